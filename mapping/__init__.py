@@ -1,0 +1,1 @@
+"""Line extraction from 2D laser scans: WSAC, with SMSM and IEPF baselines."""

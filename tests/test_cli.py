@@ -1,0 +1,27 @@
+import subprocess
+import sys
+
+from service.cli import build_parser, main
+
+
+def test_help_lists_commands(capsys):
+    parser = build_parser()
+    text = parser.format_help()
+    assert "COMMAND" in text
+
+
+def test_unknown_command_exits_2():
+    proc = subprocess.run([sys.executable, "-m", "service.cli", "no-such-command"],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert "invalid choice" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_main_requires_a_command(capsys):
+    try:
+        main([])
+    except SystemExit as exc:
+        assert exc.code == 2
+    else:  # pragma: no cover
+        raise AssertionError("expected argparse to exit")
