@@ -1,1 +1,101 @@
-"""Line extraction from 2D laser scans: WSAC, with SMSM and IEPF baselines."""
+"""Line extraction from 2D laser scans: WSAC, with SMSM and IEPF baselines.
+
+    from mapping import extract_lines
+    lines = extract_lines(ranges, angles, method="wsac", seed=None, params=None)
+
+``ranges`` metres (NaN = no return), ``angles`` radians, same length, scan order.
+Each result is a `Line` in Hesse normal form ``x cos(alpha) + y sin(alpha) = r`` in
+the scan's frame, with its readings, end points, covariance and segments.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+import numpy as np
+
+from mapping.breakpoints import BreakpointParams
+from mapping.line import Line, Segment
+from mapping.wsac import WSACParams, extract_wsac
+
+__all__ = ["extract_lines", "Line", "Segment", "WSACParams", "BreakpointParams", "METHODS"]
+
+METHODS = ("wsac", "smsm", "iepf")
+
+# method -> (module, extractor function, parameter class); smsm/iepf are imported on first use.
+_BASELINES = {
+    "smsm": ("mapping.smsm", "extract_smsm", "SMSMParams"),
+    "iepf": ("mapping.iepf", "extract_iepf", "IEPFParams"),
+}
+
+
+def __getattr__(name: str):
+    # SMSMParams / IEPFParams without importing the baselines at package import.
+    for module_name, _, params_name in _BASELINES.values():
+        if name == params_name:
+            return getattr(importlib.import_module(module_name), name)
+    raise AttributeError(f"module 'mapping' has no attribute {name!r}")
+
+
+def _validate_scan(ranges, angles) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        r = np.asarray(ranges, dtype=float)
+        a = np.asarray(angles, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"ranges and angles must be numeric arrays: {exc}") from None
+    if r.ndim != 1 or a.ndim != 1:
+        raise ValueError(f"ranges and angles must be 1-D arrays, got shapes {r.shape} and {a.shape}")
+    if r.size != a.size:
+        raise ValueError(f"ranges and angles must have the same length, got {r.size} ranges and {a.size} angles")
+    if r.size == 0:
+        raise ValueError("empty scan: ranges and angles have no readings")
+    if not np.all(np.isfinite(a)):
+        bad = np.flatnonzero(~np.isfinite(a))
+        raise ValueError(f"angles must all be finite, {bad.size} are not (first at index {bad[0]})")
+    if np.any(r < 0):
+        bad = np.flatnonzero(r < 0)
+        raise ValueError(f"ranges must be >= 0 metres or NaN, {bad.size} are negative (first at index {bad[0]})")
+    if np.any(np.isinf(r)):
+        raise ValueError("ranges must be finite or NaN (no return); got inf")
+    return r, a
+
+
+def extract_lines(ranges, angles, method: str = "wsac", seed=None, params=None) -> list[Line]:
+    """The lines of one scan, as a list of `Line` sorted by their first reading.
+
+    ranges: metres, NaN where there is no return. angles: radians, same length, scan order.
+    method: "wsac" (default), "smsm" or "iepf".
+    seed: seed (int, or a numpy Generator) of the random search; None uses the params'
+        ``seed`` if it has one, else fresh entropy.
+    params: the method's parameter dataclass (`WSACParams`, ``SMSMParams``, ``IEPFParams``);
+        None = its defaults.
+
+    Raises ValueError for mismatched lengths, non-finite angles, negative or infinite
+    ranges, an empty scan, an unknown method or params of the wrong type. An all-NaN scan
+    gives [].
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
+    r, a = _validate_scan(ranges, angles)
+    if method == "wsac":
+        params_cls, extract = WSACParams, extract_wsac
+    else:
+        module_name, func_name, params_name = _BASELINES[method]
+        module = importlib.import_module(module_name)
+        extract = getattr(module, func_name)
+        params_cls = getattr(module, params_name, None)
+    if params is None and params_cls is not None:
+        params = params_cls()
+    elif params_cls is not None and not isinstance(params, params_cls):
+        raise ValueError(
+            f"params for method {method!r} must be a {params_cls.__name__}, got {type(params).__name__}"
+        )
+    if isinstance(seed, np.random.Generator):
+        rng = seed
+    else:
+        if seed is None:
+            seed = getattr(params, "seed", None)
+        rng = np.random.default_rng(seed)
+    if not np.any(np.isfinite(r)):
+        return []
+    return extract(r, a, params, rng)
