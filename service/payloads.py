@@ -1,0 +1,186 @@
+"""Versioned wire payloads of the service (what subscribers parse).
+
+Three messages, all timestamps in seconds since the epoch (float), lengths in
+metres, angles in radians, in the scan frame (x to the device's right, y
+forward, angle 0 = right, counter-clockwise):
+
+``<prefix>/<sensor>/lines`` — JSON, encoding ``application/json``::
+
+    {"schema": "scanlines/lines/v1", "sensor": "lms0", "sequence": 42,
+     "stamp": 1765630000.123456, "method": "wsac", "n_readings": 361,
+     "processing_s": 0.00041,
+     "lines": [{"id": 0, "r": 1.9987, "alpha": 1.5702,
+                "start": [-3.1, 2.0], "end": [2.2, 2.0],
+                "segments": [[[-3.1, 2.0], [-0.4, 2.0]], [[0.5, 2.0], [2.2, 2.0]]],
+                "covariance": [[1.1e-05, 2.0e-07], [2.0e-07, 3.4e-06]],
+                "n_points": 118}]}
+
+``r``/``alpha`` are the Hesse normal form x cos(alpha) + y sin(alpha) = r;
+``covariance`` is the 2x2 covariance of (r, alpha) (m², m·rad, rad²);
+``segments`` are the collinear pieces of the line (a wall broken by a door
+is one line with two segments); ``start``/``end`` span all of them.
+
+``<prefix>/<sensor>/scan`` — binary, encoding
+``application/octet-stream;scanlines/scan/v1``, little-endian::
+
+    offset size  field
+    0      4     magic b"SLS1"
+    4      2     version (uint16) = 1
+    6      2     flags (uint16): bit 0 = partial scan
+    8      8     sequence (uint64)
+    16     8     stamp (float64, seconds since the epoch)
+    24     4     n, number of readings (uint32)
+    28     4n    ranges (float32, metres, NaN = no return)
+    28+4n  4n    angles (float32, radians)
+    28+8n  2n    reasons (uint16, driver.scan.Reason: 0 = valid reading)
+
+:func:`decode_scan` reads it back (``numpy.frombuffer``, no copies beyond the slices).
+
+``<prefix>/<sensor>/status`` — JSON, encoding ``application/json``:
+``{"schema": "scanlines/status/v1", "sensor", "stamp", "uptime_s", "streaming",
+"scans", "scans_per_s", "lines_per_scan", "processing_p50_s",
+"processing_p99_s", "dropped", "crc_errors", "resyncs", "reconnects",
+"sinks": {name: {"published", "dropped", "errors", "state"}}}``.
+
+Every sample also carries a small JSON attachment ``{"sequence": n, "stamp": t}``
+so a consumer can detect gaps without parsing the payload.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+LINES_SCHEMA = "scanlines/lines/v1"
+STATUS_SCHEMA = "scanlines/status/v1"
+SCAN_SCHEMA = "scanlines/scan/v1"
+SCAN_MAGIC = b"SLS1"
+_SCAN_HEADER = struct.Struct("<4sHHQdI")
+
+
+def _f(x: Any) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _xy(p: Any) -> list[float | None]:
+    a = np.asarray(p, dtype=float).reshape(-1)
+    return [_f(a[0]), _f(a[1])]
+
+
+def line_segments(line: Any) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The pieces of a :class:`mapping.Line` as (start, end) pairs; one piece if it has no ``segments``."""
+    segs = getattr(line, "segments", None)
+    out = []
+    if segs:
+        for seg in segs:
+            if hasattr(seg, "start"):
+                out.append((np.asarray(seg.start, float), np.asarray(seg.end, float)))
+            else:
+                a = np.asarray(seg, dtype=float).reshape(2, 2)
+                out.append((a[0], a[1]))
+    if not out:
+        out.append((np.asarray(line.start, float), np.asarray(line.end, float)))
+    return out
+
+
+def line_to_dict(line_id: int, line: Any) -> dict[str, Any]:
+    cov = getattr(line, "covariance", None)
+    cov_list = None if cov is None else [[_f(v) for v in row] for row in np.asarray(cov, float).reshape(2, 2)]
+    n_points = getattr(line, "n_points", None)
+    if n_points is None:
+        n_points = len(getattr(line, "indices", ()))
+    return {
+        "id": line_id,
+        "r": _f(line.r),
+        "alpha": _f(line.alpha),
+        "start": _xy(line.start),
+        "end": _xy(line.end),
+        "segments": [[_xy(a), _xy(b)] for a, b in line_segments(line)],
+        "covariance": cov_list,
+        "n_points": int(n_points),
+    }
+
+
+def encode_lines(scan: Any, lines: Sequence[Any], *, sensor: str, method: str,
+                 processing_s: float | None = None) -> bytes:
+    """The ``lines`` message of one scan (UTF-8 JSON bytes)."""
+    msg = {
+        "schema": LINES_SCHEMA,
+        "sensor": sensor,
+        "sequence": int(scan.sequence),
+        "stamp": float(scan.timestamp),
+        "method": method,
+        "n_readings": int(len(scan.ranges)),
+        "processing_s": None if processing_s is None else round(float(processing_s), 7),
+        "lines": [line_to_dict(i, ln) for i, ln in enumerate(lines)],
+    }
+    return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
+
+
+def attachment(scan: Any) -> bytes:
+    return json.dumps({"sequence": int(scan.sequence), "stamp": float(scan.timestamp)},
+                      separators=(",", ":")).encode()
+
+
+def _reason_codes(scan: Any, n: int) -> np.ndarray:
+    reasons = getattr(scan, "reasons", None)
+    if reasons is None:
+        return np.zeros(n, dtype=np.uint16)
+    return np.asarray(reasons).astype(np.uint16, copy=False)
+
+
+def encode_scan(scan: Any) -> bytes:
+    """The binary ``scan`` message (layout in the module docstring)."""
+    ranges = np.asarray(scan.ranges, dtype="<f4")
+    angles = np.asarray(scan.angles, dtype="<f4")
+    n = len(ranges)
+    flags = 1 if getattr(scan, "partial", False) else 0
+    head = _SCAN_HEADER.pack(SCAN_MAGIC, 1, flags, int(scan.sequence), float(scan.timestamp), n)
+    return b"".join((head, ranges.tobytes(), angles.tobytes(),
+                     _reason_codes(scan, n).astype("<u2").tobytes()))
+
+
+@dataclass(frozen=True)
+class DecodedScan:
+    """A ``scan`` message read back: ranges/angles float32 (metres/radians), reasons uint16."""
+
+    sequence: int
+    timestamp: float
+    partial: bool
+    ranges: np.ndarray
+    angles: np.ndarray
+    reasons: np.ndarray
+
+
+def decode_scan(data: bytes) -> DecodedScan:
+    """Parse a ``scanlines/scan/v1`` payload; ValueError if it is not one."""
+    if len(data) < _SCAN_HEADER.size:
+        raise ValueError("scan payload shorter than its header")
+    magic, version, flags, seq, stamp, n = _SCAN_HEADER.unpack_from(data)
+    if magic != SCAN_MAGIC or version != 1:
+        raise ValueError(f"not a scanlines/scan/v1 payload (magic {magic!r}, version {version})")
+    if len(data) != _SCAN_HEADER.size + 10 * n:
+        raise ValueError(f"scan payload length {len(data)} does not match {n} readings")
+    o = _SCAN_HEADER.size
+    ranges = np.frombuffer(data, "<f4", n, o)
+    angles = np.frombuffer(data, "<f4", n, o + 4 * n)
+    reasons = np.frombuffer(data, "<u2", n, o + 8 * n)
+    return DecodedScan(seq, stamp, bool(flags & 1), ranges, angles, reasons)
+
+
+def encode_status(status: dict[str, Any]) -> bytes:
+    msg = {"schema": STATUS_SCHEMA} | status
+    return json.dumps(msg, separators=(",", ":"), default=_json_default).encode()
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")

@@ -1,0 +1,442 @@
+"""The live pipeline: source -> newest-scan hand-off -> line extraction -> sinks.
+
+::
+
+    source.read() ──(pump thread)──► LatestScan ──(worker thread)──► extract_lines
+                                      keeps the newest,               │
+                                      counts what it drops            ├─► SinkRunner(zenoh) ─► thread
+                                                                      └─► SinkRunner(rerun) ─► thread
+
+The source (the driver session, a replay, a test's synthetic scans) has its
+own reader; the pump only moves its scans into a one-slot hand-off, so a slow
+extraction can never back up into the device: an unprocessed scan is replaced
+by the next one and counted as dropped. Each sink runs behind its own bounded
+queue and thread (:mod:`service.sinks`), so a stalled or failing sink costs
+only its own messages.
+
+:class:`Pipeline` is composed by ``scanlines run`` / ``replay`` and by tests;
+nothing here reads configuration or the environment.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import signal
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol
+
+import numpy as np
+
+from service.sinks import DeviceEvent, ScanStats, Sink, SinkRunner
+
+log = logging.getLogger("scanlines")
+
+
+class ScanSource(Protocol):
+    """What the pipeline reads scans from.
+
+    ``read(timeout)`` returns the next scan (a ``driver.scan.Scan`` or anything
+    with ``ranges``, ``angles``, ``timestamp``, ``sequence``) or ``None`` after
+    ``timeout`` seconds without one. ``exhausted`` turns True when a finite
+    source (a replay) has nothing more. ``counters()`` returns the device
+    counters the status line shows (``crc_errors``, ``resyncs``,
+    ``reconnects``, ...); ``poll_events()`` the device events since the last
+    call. ``stop()`` stops streaming and releases the device.
+    """
+
+    exhausted: bool
+
+    def start(self) -> None: ...
+    def read(self, timeout: float) -> Any | None: ...
+    def stop(self) -> None: ...
+    def counters(self) -> dict[str, int]: ...
+    def poll_events(self) -> list[DeviceEvent]: ...
+
+
+class LatestScan:
+    """A one-slot hand-off that keeps the newest item; ``dropped`` counts the ones replaced unread."""
+
+    def __init__(self) -> None:
+        self._item: Any = None
+        self._cond = threading.Condition()
+        self.put_count = 0
+        self.dropped = 0
+
+    def put(self, item: Any) -> None:
+        with self._cond:
+            if self._item is not None:
+                self.dropped += 1
+            self._item = item
+            self.put_count += 1
+            self._cond.notify()
+
+    def get(self, timeout: float) -> Any | None:
+        with self._cond:
+            if self._item is None:
+                self._cond.wait(timeout)
+            item, self._item = self._item, None
+            return item
+
+    def __bool__(self) -> bool:
+        return self._item is not None
+
+
+def default_extractor(method: str = "wsac") -> Callable[[Any], list]:
+    """``scan -> list[mapping.Line]`` with ``mapping.extract_lines``; seeded by the scan's sequence
+    so a replay gives the same lines every time."""
+    from mapping import extract_lines
+
+    def extract(scan: Any) -> list:
+        return extract_lines(np.asarray(scan.ranges, dtype=float), np.asarray(scan.angles, dtype=float),
+                             method=method, seed=int(scan.sequence) & 0xFFFFFFFF)
+    return extract
+
+
+class Pipeline:
+    """Wires a source to sinks.
+
+    Parameters
+    ----------
+    source: a :class:`ScanSource`.
+    sinks: the sinks; each gets its own :class:`SinkRunner`.
+    extract: ``scan -> list of lines`` (default: WSAC through ``mapping.extract_lines``).
+    sensor, method: reported in the status.
+    lost_after: seconds without a scan after which the stream counts as lost (a "lost" event).
+    sink_capacity, sink_stall_after: see :class:`SinkRunner`.
+    """
+
+    def __init__(self, source: ScanSource, sinks: Sequence[Sink], *,
+                 extract: Callable[[Any], list] | None = None, sensor: str = "lms0",
+                 method: str = "wsac", lost_after: float = 1.0, sink_capacity: int = 4,
+                 sink_stall_after: float = 2.0) -> None:
+        self.source = source
+        self.runners = [SinkRunner(s, capacity=sink_capacity, stall_after=sink_stall_after)
+                        for s in sinks]
+        self.extract = extract or default_extractor(method)
+        self.sensor = sensor
+        self.method = method
+        self.lost_after = lost_after
+        self.handoff = LatestScan()
+        self.started_at = time.time()
+        self.scans = 0
+        self.extract_errors = 0
+        self.streaming = False
+        self._stop = threading.Event()
+        self._pump_done = threading.Event()
+        self._handled = 0  # scans taken from the hand-off and fully processed
+        self._lock = threading.Lock()
+        self._window_times: list[float] = []
+        self._window_lines: list[int] = []
+        self._window_start = time.monotonic()
+        self._window_scans = 0
+        self._recent_times: deque[float] = deque(maxlen=2048)
+        self._last_status: dict[str, Any] = {}
+        self._pump = threading.Thread(target=self._pump_loop, name="pipeline-pump", daemon=True)
+        self._worker = threading.Thread(target=self._work_loop, name="pipeline-worker", daemon=True)
+
+    # -- lifecycle -----------------------------------------------------------------
+
+    def start(self, open_sinks_first: bool = False) -> None:
+        """Start the sinks, the worker, then the source and the pump. With
+        ``open_sinks_first`` every sink is opened on this thread first and an error
+        raises (after closing what was opened); otherwise a failing open is retried."""
+        started: list[SinkRunner] = []
+        try:
+            for r in self.runners:
+                r.start(open_first=open_sinks_first)
+                started.append(r)
+            self._worker.start()
+            self.source.start()
+        except BaseException:
+            self._stop.set()
+            for r in started:
+                r.stop(2.0)
+            raise
+        self._pump.start()
+
+    @property
+    def finished(self) -> bool:
+        """True once a finite source is exhausted and every scan has been processed."""
+        return (self._pump_done.is_set()
+                and self._handled + self.handoff.dropped >= self.handoff.put_count)
+
+    def run(self, stop: threading.Event, status_interval: float = 5.0,
+            on_status: Callable[[dict], None] | None = None) -> None:
+        """Block until ``stop`` is set or the source is exhausted; emit a status every
+        ``status_interval`` seconds (logged as one line, sent to every sink)."""
+        next_status = time.monotonic() + status_interval
+        while not stop.is_set() and not self.finished:
+            stop.wait(0.2)
+            for r in self.runners:
+                r.check_stall()
+            if time.monotonic() >= next_status:
+                next_status += status_interval
+                st = self.emit_status()
+                if on_status:
+                    on_status(st)
+
+    def stop(self, sink_timeout: float = 3.0) -> bool:
+        """Stop the pump, the source (device back to its default), the worker, then the sinks.
+        Returns False if a sink had to be abandoned (its thread still blocked)."""
+        self._stop.set()
+        if self._pump.is_alive():
+            self._pump.join(2.0)
+        try:
+            self.source.stop()
+        except Exception as exc:  # noqa: BLE001 - report and keep shutting down
+            log.warning("source stop failed: %s: %s", type(exc).__name__, exc)
+        if self._worker.is_alive():
+            self._worker.join(2.0)
+        self._forward_events()
+        self._broadcast("event", DeviceEvent("stopped", "pipeline stopped"))
+        self.emit_status(log_line=False)
+        ok = True
+        deadline = time.monotonic() + sink_timeout
+        for r in self.runners:  # ask all first, then wait, so the sinks close in parallel
+            with r._cond:
+                r._stopping = True
+                r._cond.notify()
+        for r in self.runners:
+            ok &= r.stop(max(0.05, deadline - time.monotonic()))
+        return ok
+
+    # -- threads --------------------------------------------------------------------
+
+    def _pump_loop(self) -> None:
+        last = time.monotonic()
+        try:
+            while not self._stop.is_set():
+                try:
+                    scan = self.source.read(0.1)
+                except Exception as exc:  # noqa: BLE001 - a source error is an event, not a crash
+                    self._broadcast("event", DeviceEvent("error", f"source: {type(exc).__name__}: {exc}",
+                                                         level="error"))
+                    log.warning("source read failed: %s: %s", type(exc).__name__, exc)
+                    self._stop.wait(0.2)
+                    scan = None
+                now = time.monotonic()
+                if scan is not None:
+                    last = now
+                    if not self.streaming:
+                        self.streaming = True
+                        self._broadcast("event", DeviceEvent("streaming", "scans are arriving"))
+                    self.handoff.put(scan)
+                elif self.streaming and now - last > self.lost_after:
+                    self.streaming = False
+                    self._broadcast("event", DeviceEvent(
+                        "lost", f"no scan for {now - last:.1f} s", level="warn"))
+                self._forward_events()
+                if getattr(self.source, "exhausted", False):
+                    break
+        finally:
+            self._pump_done.set()
+
+    def _work_loop(self) -> None:
+        while True:
+            scan = self.handoff.get(0.1)
+            if scan is None:
+                if self._stop.is_set():
+                    return
+                continue
+            t0 = time.perf_counter()
+            try:
+                lines = self.extract(scan)
+            except Exception as exc:  # noqa: BLE001 - one bad scan must not stop the stream
+                self.extract_errors += 1
+                self._handled += 1
+                if self.extract_errors <= 3 or self.extract_errors % 100 == 0:
+                    log.warning("line extraction failed on scan %s (%d so far): %s: %s",
+                                getattr(scan, "sequence", "?"), self.extract_errors,
+                                type(exc).__name__, exc)
+                continue
+            dt = time.perf_counter() - t0
+            with self._lock:
+                self.scans += 1
+                self._window_scans += 1
+                self._window_times.append(dt)
+                self._window_lines.append(len(lines))
+                self._recent_times.append(dt)
+            stats = ScanStats(processing_s=dt, received=time.time(), n_lines=len(lines),
+                              dropped=self.handoff.dropped)
+            for r in self.runners:
+                r.submit("publish", scan, lines, stats)
+            self._handled += 1
+
+    # -- status ------------------------------------------------------------------------
+
+    def _broadcast(self, kind: str, payload: Any) -> None:
+        if kind == "event":
+            lvl = {"warn": logging.WARNING, "error": logging.ERROR}.get(payload.level, logging.INFO)
+            log.log(lvl, "device: %s", payload.message)
+        for r in self.runners:
+            r.submit(kind, payload)
+
+    def _forward_events(self) -> None:
+        try:
+            events = self.source.poll_events()
+        except Exception:  # noqa: BLE001
+            events = []
+        for ev in events:
+            self._broadcast("event", ev)
+
+    def status(self, reset_window: bool = True) -> dict[str, Any]:
+        """The status dict (payloads.encode_status fields); the rates cover the time since the last call."""
+        now = time.monotonic()
+        with self._lock:
+            times = np.asarray(self._window_times, dtype=float)
+            lines = np.asarray(self._window_lines, dtype=float)
+            elapsed = max(1e-9, now - self._window_start)
+            n = self._window_scans
+            if reset_window:
+                self._window_times, self._window_lines = [], []
+                self._window_start, self._window_scans = now, 0
+        try:
+            dev = dict(self.source.counters())
+        except Exception:  # noqa: BLE001
+            dev = {}
+        sink_drops = sum(r.counters.dropped for r in self.runners)
+        return {
+            "sensor": self.sensor,
+            "method": self.method,
+            "stamp": time.time(),
+            "uptime_s": round(time.time() - self.started_at, 3),
+            "streaming": self.streaming,
+            "scans": self.scans,
+            "scans_per_s": round(n / elapsed, 3),
+            "lines_per_scan": round(float(lines.mean()), 3) if lines.size else None,
+            "processing_p50_s": float(np.percentile(times, 50)) if times.size else None,
+            "processing_p99_s": float(np.percentile(times, 99)) if times.size else None,
+            "dropped": self.handoff.dropped + int(dev.get("dropped", 0)),
+            "sink_dropped": sink_drops,
+            "extract_errors": self.extract_errors,
+            "crc_errors": int(dev.get("crc_errors", 0)),
+            "resyncs": int(dev.get("resyncs", 0)),
+            "reconnects": int(dev.get("reconnects", 0)),
+            "sinks": {r.name: r.snapshot() for r in self.runners},
+        }
+
+    def emit_status(self, log_line: bool = True) -> dict[str, Any]:
+        st = self.status()
+        self._last_status = st
+        if log_line:
+            log.info("%s", format_status(st))
+        for r in self.runners:
+            r.submit("status", st)
+        return st
+
+
+def format_status(st: dict[str, Any]) -> str:
+    """The one-line status: ``scans/s, lines per scan, processing p50/p99, drops, errors``."""
+    def ms(x: float | None) -> str:
+        return "-" if x is None else f"{1e3 * x:.2f}"
+    lps = "-" if st["lines_per_scan"] is None else f"{st['lines_per_scan']:.1f}"
+    sinks = " ".join(f"{k}={v['state']}" + (f"(dropped {v['dropped']})" if v["dropped"] else "")
+                     for k, v in st["sinks"].items())
+    return (f"status {st['sensor']}: {st['scans_per_s']:.1f} scans/s, {lps} lines/scan, "
+            f"processing p50 {ms(st['processing_p50_s'])} ms p99 {ms(st['processing_p99_s'])} ms, "
+            f"dropped {st['dropped']}, crc errors {st['crc_errors']}, resyncs {st['resyncs']}, "
+            f"reconnects {st['reconnects']}" + (f", sinks {sinks}" if sinks else ""))
+
+
+class ShutdownSignals:
+    """SIGINT/SIGTERM set ``stop``; a second signal exits at once (status 128 + signal number).
+
+    Use as a context manager around the run loop, on the main thread; the previous
+    handlers are restored on exit.
+    """
+
+    def __init__(self, stop: threading.Event, on_force: Callable[[], None] | None = None) -> None:
+        self.stop = stop
+        self.on_force = on_force
+        self.received: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    def _handle(self, signum: int, _frame: Any) -> None:
+        if self.stop.is_set():
+            if self.on_force:
+                with contextlib.suppress(Exception):  # nothing may delay a forced exit
+                    self.on_force()
+            os._exit(128 + signum)
+        self.received = signum
+        log.info("received %s: shutting down (send it again to force exit)", signal.Signals(signum).name)
+        self.stop.set()
+
+    def __enter__(self) -> ShutdownSignals:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for sig, prev in self._previous.items():
+            signal.signal(sig, prev)
+
+
+class DeviceSource:
+    """A :class:`ScanSource` over a :class:`driver.session.LMS2xx` (which has its own reader
+    thread and reconnects by itself). ``session_kwargs`` go to ``LMS2xx`` unchanged."""
+
+    #: LMS2xx session events -> (pipeline event kind, level).
+    EVENT_KINDS = {"connected": ("info", "info"), "reconnected": ("reconnect", "info"),
+                   "disconnected": ("lost", "warn"), "power_cycle": ("lost", "warn"),
+                   "stalled": ("lost", "warn"), "reconnect_failed": ("error", "warn"),
+                   "gave_up": ("error", "error")}
+
+    def __init__(self, port: str, baud: int = 38400, variant: str = "180/0.5", units: str = "mm",
+                 **session_kwargs: Any) -> None:
+        self.port, self.baud, self.variant, self.units = port, baud, variant, units
+        self.session_kwargs = session_kwargs
+        self.session = None
+        self.exhausted = False
+        #: The error that ended the session (it gave up reconnecting), if any.
+        self.failure: BaseException | None = None
+        self._events: deque[DeviceEvent] = deque(maxlen=256)
+
+    def _on_event(self, ev: Any) -> None:
+        kind, level = self.EVENT_KINDS.get(ev.kind, ("info", "info"))
+        self._events.append(DeviceEvent(kind, ev.message, ev.time, level))
+
+    def start(self) -> None:
+        from driver.session import LMS2xx
+
+        kwargs = {"queue_size": 8} | self.session_kwargs
+        self.session = LMS2xx(self.port, baud=self.baud, variant=self.variant, units=self.units,
+                              on_event=self._on_event, **kwargs)
+        self.session.open()
+
+    def read(self, timeout: float) -> Any | None:
+        from driver.errors import DeviceTimeout, DriverError
+
+        if self.session is None or self.exhausted:
+            return None
+        try:
+            return self.session.read_scan(timeout)
+        except DeviceTimeout:
+            return None
+        except DriverError as exc:  # closed, or gave up reconnecting
+            self.failure = exc
+            self.exhausted = True
+            return None
+
+    def stop(self) -> None:
+        session, self.session = self.session, None
+        if session is not None:
+            session.close()  # stops streaming and returns the device to 9600 Bd
+
+    def counters(self) -> dict[str, int]:
+        s = self.session
+        if s is None:
+            return {}
+        st = s.stats
+        return {"crc_errors": st.crc_errors, "resyncs": st.resyncs, "reconnects": st.reconnects,
+                "dropped": st.dropped, "naks": st.naks, "timeouts": st.timeouts}
+
+    def poll_events(self) -> list[DeviceEvent]:
+        out = []
+        while self._events:
+            out.append(self._events.popleft())
+        return out

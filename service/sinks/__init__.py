@@ -1,0 +1,251 @@
+"""Sinks: where the lines of every scan go (Zenoh, Rerun, a test's list, ...).
+
+A sink implements :class:`Sink` — ``open()``, ``publish(scan, lines, stats)``,
+``close()`` — and optionally ``status(status)`` and ``event(event)``. It
+never runs on the reader's or the worker's thread: the pipeline puts each
+sink behind a :class:`SinkRunner`, a thread fed by a small bounded queue that
+drops its oldest item when full. So a sink that is slow or stalls loses
+messages (counted) but never delays the others or the device; a sink whose
+``open`` or ``publish`` raises is reported, closed, and reopened after a
+backoff, and publishing continues with the newest data.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+log = logging.getLogger("scanlines.sinks")
+
+
+@dataclass(frozen=True)
+class ScanStats:
+    """Per-scan facts the worker measured. Seconds; ``received`` is time.time() of the hand-off."""
+
+    processing_s: float
+    received: float
+    n_lines: int
+    dropped: int = 0
+
+
+@dataclass(frozen=True)
+class DeviceEvent:
+    """Something that happened to the device or the pipeline (reconnect, error, stream lost)."""
+
+    kind: str          # "streaming", "lost", "reconnect", "error", "info", "stopped"
+    message: str
+    stamp: float = field(default_factory=time.time)
+    level: str = "info"  # "info" | "warn" | "error"
+
+
+class Sink:
+    """Base class of sinks; ``name`` appears in logs and in the status message."""
+
+    name = "sink"
+
+    def open(self) -> None:
+        """Acquire resources (sessions, files). May raise; the runner retries."""
+
+    def publish(self, scan: Any, lines: list, stats: ScanStats) -> None:
+        raise NotImplementedError
+
+    def status(self, status: dict[str, Any]) -> None:
+        """The periodic status (payloads.encode_status fields). Optional."""
+
+    def event(self, event: DeviceEvent) -> None:
+        """A device event. Optional."""
+
+    def close(self) -> None:
+        """Release everything; must not raise and should return promptly."""
+
+
+@dataclass
+class SinkCounters:
+    published: int = 0
+    dropped: int = 0
+    errors: int = 0
+    reopens: int = 0
+    stalls: int = 0
+    state: str = "new"   # new | open | failed | stalled | closed | abandoned
+    last_error: str | None = None
+
+
+class SinkRunner:
+    """One sink on its own thread behind a bounded, oldest-dropping queue.
+
+    Parameters
+    ----------
+    sink: the sink to drive.
+    capacity: queued items at most; when full the oldest is dropped and counted.
+    stall_after: seconds a single call may take before it is reported as a stall.
+    retry_min, retry_max: backoff in seconds between reopen attempts after a failure.
+    """
+
+    def __init__(self, sink: Sink, *, capacity: int = 4, stall_after: float = 2.0,
+                 retry_min: float = 0.2, retry_max: float = 5.0) -> None:
+        self.sink = sink
+        self.name = getattr(sink, "name", type(sink).__name__)
+        self.capacity = capacity
+        self.stall_after = stall_after
+        self.retry_min = retry_min
+        self.retry_max = retry_max
+        self.counters = SinkCounters()
+        self._queue: deque = deque()
+        self._cond = threading.Condition()
+        self._stopping = False
+        self._busy_since: float | None = None
+        self._busy_what = ""
+        self._stall_reported = False
+        self._opened = False
+        self._thread = threading.Thread(target=self._run, name=f"sink-{self.name}", daemon=True)
+
+    # -- producer side (the worker; never blocks) ----------------------------------
+
+    def start(self, open_first: bool = False) -> None:
+        """Start the thread; with ``open_first`` open the sink here first and let its error
+        propagate (a misconfiguration at start-up is an error; later failures are retried)."""
+        if open_first:
+            self.sink.open()
+            self._opened = True
+            self.counters.state = "open"
+        self._thread.start()
+
+    def submit(self, kind: str, *payload: Any) -> None:
+        with self._cond:
+            if self._stopping:
+                return
+            if kind == "publish":
+                # Only publish items count against the capacity; status and events are few.
+                pending = sum(1 for k, _ in self._queue if k == "publish")
+                if pending >= self.capacity:
+                    for i, (k, _) in enumerate(self._queue):
+                        if k == "publish":
+                            del self._queue[i]
+                            break
+                    self.counters.dropped += 1
+            elif len(self._queue) >= 4 * self.capacity + 16:
+                self._queue.popleft()
+            self._queue.append((kind, payload))
+            self._cond.notify()
+
+    def check_stall(self, now: float | None = None) -> float | None:
+        """Seconds the current call has been running if it is over ``stall_after``, else None.
+        Logs a warning the first time a given call is seen stalled."""
+        since = self._busy_since
+        if since is None:
+            return None
+        busy = (time.monotonic() if now is None else now) - since
+        if busy < self.stall_after:
+            return None
+        if not self._stall_reported:
+            self._stall_reported = True
+            self.counters.stalls += 1
+            self.counters.state = "stalled"
+            log.warning("sink %s: %s stalled for %.1f s; its queue drops the oldest until it returns",
+                        self.name, self._busy_what, busy)
+        return busy
+
+    def snapshot(self) -> dict[str, Any]:
+        c = self.counters
+        return {"published": c.published, "dropped": c.dropped, "errors": c.errors,
+                "stalls": c.stalls, "state": c.state}
+
+    def stop(self, timeout: float = 3.0) -> bool:
+        """Ask the thread to deliver what is queued (at most ``capacity`` scans), close the sink
+        and finish; True if it did within ``timeout``."""
+        with self._cond:
+            self._stopping = True
+            self._cond.notify()
+        if self._thread.is_alive():
+            self._thread.join(timeout)
+        if self._thread.is_alive():
+            self.counters.state = "abandoned"
+            log.warning("sink %s did not close within %.1f s; abandoned", self.name, timeout)
+            return False
+        return True
+
+    # -- the sink's thread ----------------------------------------------------------
+
+    def _call(self, what: str, fn, *args) -> None:
+        self._busy_what = what
+        self._stall_reported = False
+        self._busy_since = time.monotonic()
+        try:
+            fn(*args)
+        finally:
+            self._busy_since = None
+
+    def _fail(self, what: str, exc: BaseException) -> None:
+        c = self.counters
+        c.errors += 1
+        c.state = "failed"
+        c.last_error = f"{type(exc).__name__}: {exc}"
+        log.warning("sink %s: %s failed (%s); retrying", self.name, what, c.last_error)
+        self._opened = False
+        try:
+            self._call("close", self.sink.close)
+        except Exception as close_exc:  # noqa: BLE001 - reported, the sink is being reset anyway
+            log.debug("sink %s: close after failure raised %r", self.name, close_exc)
+
+    def _ensure_open(self, backoff: list[float]) -> bool:
+        if self._opened:
+            return True
+        now = time.monotonic()
+        if now < backoff[1]:
+            return False
+        try:
+            self._call("open", self.sink.open)
+        except Exception as exc:  # noqa: BLE001 - any sink error is reported and retried
+            self._fail("open", exc)
+            backoff[0] = min(self.retry_max, max(self.retry_min, backoff[0] * 2))
+            backoff[1] = time.monotonic() + backoff[0]
+            return False
+        if self.counters.state != "new":
+            self.counters.reopens += 1
+            log.info("sink %s: reopened", self.name)
+        self._opened = True
+        self.counters.state = "open"
+        backoff[0] = self.retry_min / 2
+        return True
+
+    def _run(self) -> None:
+        backoff = [self.retry_min / 2, 0.0]  # [current delay, next attempt monotonic]
+        while True:
+            with self._cond:
+                while not self._queue and not self._stopping:
+                    wait = None if self._opened else max(0.01, backoff[1] - time.monotonic())
+                    self._cond.wait(wait if wait is not None else 1.0)
+                    if not self._opened and time.monotonic() >= backoff[1]:
+                        break
+                if self._stopping and not self._queue:
+                    break
+                item = self._queue.popleft() if self._queue else None
+            if not self._ensure_open(backoff):
+                continue  # the item is lost: a failed sink keeps only the newest data
+            if item is None:
+                continue
+            kind, payload = item
+            try:
+                if kind == "publish":
+                    self._call("publish", self.sink.publish, *payload)
+                    self.counters.published += 1
+                elif kind == "status":
+                    self._call("status", self.sink.status, *payload)
+                elif kind == "event":
+                    self._call("event", self.sink.event, *payload)
+                if self.counters.state == "stalled":
+                    self.counters.state = "open"
+            except Exception as exc:  # noqa: BLE001
+                self._fail(kind, exc)
+                backoff[1] = time.monotonic() + max(self.retry_min, backoff[0])
+        if self._opened:
+            try:
+                self._call("close", self.sink.close)
+            except Exception as exc:  # noqa: BLE001
+                log.warning("sink %s: close raised %s: %s", self.name, type(exc).__name__, exc)
+        self._opened = False
+        self.counters.state = "closed"

@@ -1,0 +1,164 @@
+"""Stream scans and lines to the Rerun viewer (rerun-sdk 0.41).
+
+Per scan, on the ``scan`` (sequence) and ``sensor_time`` (timestamp) timelines:
+
+- ``map/points``: the readings as 2D points, class id = 1 + the index of the
+  line that explains them (cycling through :data:`PALETTE`), 0 (grey) for
+  readings no line explains; an ``AnnotationContext`` on ``map`` names them;
+- ``map/lines``: each line's segments as ``LineStrips2D`` labelled ``L<id>``;
+- ``map/sensor``: the sensor origin (static);
+- ``stats/processing_ms`` and ``stats/lines_per_scan``: time series;
+- ``log``: device events (reconnects, errors) as ``TextLog``.
+
+A blueprint puts the 2D map beside the time series and the log.
+
+Modes (``--rerun``): ``spawn`` the native viewer; ``connect URL`` to a running
+viewer; ``serve`` a gRPC server on 127.0.0.1 (never all interfaces) with a
+64 MiB memory limit that a viewer connects to later (``rerun --connect URL``);
+``save FILE`` (``FileSink(write_footer=False)`` so a long run does not keep a
+growing footer in memory). The sink runs behind the pipeline's dropping queue
+and stall watchdog: Rerun buffers without limit and then blocks ``log`` when a
+``connect`` peer is absent (see ../shared/notes/zenoh-rerun.md), which then
+costs only this sink's messages, never the pipeline.
+"""
+
+from __future__ import annotations
+
+import logging
+import uuid
+from typing import Any
+
+import numpy as np
+
+from service.sinks import DeviceEvent, ScanStats, Sink
+
+log = logging.getLogger("scanlines.rerun")
+
+APP_ID = "scanlines"
+#: Line colours (class ids 1..len); class 0 is the outliers' grey.
+PALETTE = ((230, 25, 75), (60, 180, 75), (0, 130, 200), (245, 130, 48), (145, 30, 180),
+           (70, 240, 240), (240, 50, 230), (210, 245, 60), (250, 190, 212), (0, 128, 128),
+           (220, 190, 255), (170, 110, 40), (255, 250, 200), (128, 0, 0), (170, 255, 195),
+           (128, 128, 0), (255, 215, 180), (0, 0, 128))
+OUTLIER_GREY = (140, 140, 140)
+SERVER_MEMORY_LIMIT = "64MiB"
+VIEWER_MEMORY_LIMIT = "25%"
+
+
+def blueprint():
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial2DView(name="Map", origin="/map"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(name="Processing time (ms)", origin="/stats/processing_ms"),
+                rrb.TimeSeriesView(name="Lines per scan", origin="/stats/lines_per_scan"),
+                rrb.TextLogView(name="Device log", origin="/log"),
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
+def class_ids(n_readings: int, lines: list) -> np.ndarray:
+    """Per reading: 1 + (line index mod len(PALETTE)) for readings on a line, 0 otherwise."""
+    ids = np.zeros(n_readings, dtype=np.uint16)
+    for k, line in enumerate(lines):
+        idx = np.asarray(getattr(line, "indices", ()), dtype=np.intp)
+        ids[idx] = 1 + k % len(PALETTE)
+    return ids
+
+
+class RerunSink(Sink):
+    """Parameters: ``mode`` spawn|connect|serve|save; ``url`` (connect), ``path`` (save),
+    ``port`` (serve, TCP on 127.0.0.1); ``sensor`` names the origin; ``recording_id``
+    groups several runs (default: a fresh id)."""
+
+    name = "rerun"
+
+    def __init__(self, mode: str, *, url: str | None = None, path: str | None = None,
+                 port: int = 9876, sensor: str = "lms0", recording_id: str | None = None) -> None:
+        if mode not in ("spawn", "connect", "serve", "save"):
+            raise ValueError(f"rerun mode must be spawn, connect, serve or save (got {mode!r})")
+        self.mode, self.url, self.path, self.port = mode, url, path, port
+        self.sensor = sensor
+        self.recording_id = recording_id or f"scanlines-{uuid.uuid4()}"
+        self.stream = None
+        #: The URL a viewer connects to in serve mode (set by open()).
+        self.serve_url: str | None = None
+
+    def open(self) -> None:
+        import rerun as rr
+
+        stream = rr.RecordingStream(APP_ID, recording_id=self.recording_id)
+        bp = blueprint()
+        if self.mode == "save":
+            stream.set_sinks(rr.FileSink(self.path, write_footer=False), default_blueprint=bp)
+        elif self.mode == "serve":
+            server = rr.GrpcServerSink(bind_ip="127.0.0.1", port=self.port,
+                                       server_memory_limit=SERVER_MEMORY_LIMIT)
+            stream.set_sinks(server, default_blueprint=bp)
+            self.serve_url = f"rerun+http://127.0.0.1:{self.port}/proxy"
+        elif self.mode == "connect":
+            stream.set_sinks(rr.GrpcSink(self.url), default_blueprint=bp)
+        else:  # spawn: a native viewer of our own, with a bounded memory budget
+            stream.spawn(port=self.port, memory_limit=VIEWER_MEMORY_LIMIT,
+                         server_memory_limit=SERVER_MEMORY_LIMIT, default_blueprint=bp)
+        self.stream = stream
+        annotations = [rr.AnnotationInfo(id=0, label="outlier", color=OUTLIER_GREY)]
+        annotations += [rr.AnnotationInfo(id=i + 1, label=f"line {i}", color=c)
+                        for i, c in enumerate(PALETTE)]
+        stream.log("map", rr.AnnotationContext(annotations), static=True)
+        stream.log("map/sensor", rr.Points2D([[0.0, 0.0]], radii=0.08, colors=[(255, 255, 255)],
+                                             labels=[self.sensor], show_labels=True), static=True)
+        stream.log("map/sensor/axis", rr.Arrows2D(origins=[[0.0, 0.0]], vectors=[[0.0, 0.5]],
+                                                  colors=[(255, 255, 255)]), static=True)
+        stream.log("stats/processing_ms", rr.SeriesLines(names="processing (ms)",
+                                                         colors=[(255, 120, 0)]), static=True)
+        stream.log("stats/lines_per_scan", rr.SeriesLines(names="lines per scan",
+                                                          colors=[(0, 160, 255)]), static=True)
+
+    def publish(self, scan: Any, lines: list, stats: ScanStats) -> None:
+        import rerun as rr
+
+        s = self.stream
+        ranges = np.asarray(scan.ranges, dtype=np.float64)
+        angles = np.asarray(scan.angles, dtype=np.float64)
+        valid = np.isfinite(ranges)
+        xy = np.column_stack((ranges * np.cos(angles), ranges * np.sin(angles)))[valid]
+        ids = class_ids(len(ranges), lines)[valid]
+        s.set_time("scan", sequence=int(scan.sequence))
+        s.set_time("sensor_time", timestamp=float(scan.timestamp))
+        s.log("map/points", rr.Points2D(xy, class_ids=ids, radii=0.025))
+        strips, labels, colors = [], [], []
+        from service.payloads import line_segments
+
+        for k, line in enumerate(lines):
+            for a, b in line_segments(line):
+                strips.append(np.stack((a, b)))
+                labels.append(f"L{k}")
+                colors.append(PALETTE[k % len(PALETTE)])
+        s.log("map/lines", rr.LineStrips2D(strips, labels=labels, colors=colors, radii=0.03,
+                                           show_labels=True))
+        s.log("stats/processing_ms", rr.Scalars(1e3 * stats.processing_s))
+        s.log("stats/lines_per_scan", rr.Scalars(float(len(lines))))
+
+    def event(self, event: DeviceEvent) -> None:
+        import rerun as rr
+
+        if self.stream is None:
+            return
+        level = {"warn": rr.TextLogLevel.WARN, "error": rr.TextLogLevel.ERROR}.get(
+            event.level, rr.TextLogLevel.INFO)
+        self.stream.set_time("sensor_time", timestamp=event.stamp)
+        self.stream.log("log", rr.TextLog(f"{event.kind}: {event.message}", level=level))
+
+    def close(self) -> None:
+        stream, self.stream = self.stream, None
+        if stream is not None:
+            try:
+                stream.disconnect()  # flushes; bounded by the runner's stop timeout
+            except Exception as exc:  # noqa: BLE001
+                log.warning("rerun disconnect: %s", exc)

@@ -1,0 +1,89 @@
+"""`scanlines listen` as the reference client, in a subprocess, against a real ZenohSink."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from service.sinks import ScanStats
+from service.sinks.zenoh_sink import ZenohSink
+from service.zenoh_config import session_config
+from tests.test_zenoh_sink import LINE, free_port, scan
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def listen_proc(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "service.cli", "listen", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def publish_until_exit(proc: subprocess.Popen, sinks: list[tuple[ZenohSink, list]], timeout=30.0):
+    seq = 0
+    deadline = time.monotonic() + timeout
+    while proc.poll() is None and time.monotonic() < deadline:
+        for sink, lines in sinks:
+            sink.publish(scan(seq), lines, ScanStats(0.0005, time.time(), len(lines)))
+        seq += 1
+        time.sleep(0.02)
+    if proc.poll() is None:
+        proc.kill()
+    out, err = proc.communicate(timeout=10)
+    return proc.returncode, out, err
+
+
+def test_listen_prints_each_lines_message_as_one_json_line():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    sink = ZenohSink(session_config(listen=[endpoint]), sensor="lms0")
+    sink.open()
+    try:
+        proc = listen_proc("--connect", endpoint, "--count", "3")
+        rc, out, err = publish_until_exit(proc, [(sink, [LINE])])
+    finally:
+        sink.close()
+    assert rc == 0, err
+    rows = out.splitlines()
+    assert len(rows) == 3
+    msgs = [json.loads(r) for r in rows]
+    assert all(m["schema"] == "scanlines/lines/v1" and m["sensor"] == "lms0" for m in msgs)
+    seqs = [m["sequence"] for m in msgs]
+    assert seqs == sorted(seqs) and len(set(seqs)) == 3
+    assert msgs[0]["lines"][0]["r"] == 2.0
+    assert msgs[0]["lines"][0]["alpha"] == pytest.approx(np.pi / 2)
+    assert "subscribed to scanlines/*/lines" in err
+    assert "Traceback" not in err
+
+
+def test_listen_sensor_filter_with_two_daemons():
+    e1, e2 = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+    front = ZenohSink(session_config(listen=[e1]), sensor="front")
+    rear = ZenohSink(session_config(listen=[e2]), sensor="rear")
+    front.open()
+    rear.open()
+    try:
+        proc = listen_proc("--connect", e1, "--connect", e2, "--sensor", "rear", "--count", "5")
+        rc, out, err = publish_until_exit(proc, [(front, [LINE]), (rear, [])])
+    finally:
+        front.close()
+        rear.close()
+    assert rc == 0, err
+    assert [json.loads(r)["sensor"] for r in out.splitlines()] == ["rear"] * 5
+
+
+@pytest.mark.parametrize(("args", "needle"), [
+    (["--sensor", "a/b"], "--sensor: invalid value 'a/b'"),
+    (["--connect", "localhost"], "--connect: invalid endpoint 'localhost'"),
+    (["--key", "a/**/b*"], "--key: invalid key expression"),
+    (["--count", "0"], "--count: invalid value 0"),
+])
+def test_listen_bad_arguments_exit_2_without_traceback(args, needle):
+    proc = subprocess.run([sys.executable, "-m", "service.cli", "listen", *args],
+                          capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 2
+    assert needle in proc.stderr
+    assert "Traceback" not in proc.stderr

@@ -1,0 +1,313 @@
+"""The pipeline with a synthetic source and test sinks (no device, no network)."""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from service.pipeline import LatestScan, Pipeline, format_status
+from service.sinks import DeviceEvent, Sink, SinkRunner
+
+pytestmark = pytest.mark.timeout(30)
+
+
+@dataclass
+class FakeScan:
+    """Scan-like (the fields the pipeline and sinks read)."""
+
+    sequence: int
+    timestamp: float
+    ranges: np.ndarray
+    angles: np.ndarray
+    reasons: np.ndarray | None = None
+    partial: bool = False
+
+
+def make_scan(seq: int) -> FakeScan:
+    angles = np.linspace(0, np.pi, 181)
+    return FakeScan(seq, time.time(), np.full(181, 2.0), angles, np.zeros(181, np.uint16))
+
+
+class ListSource:
+    """Emits ``n`` scans, ``interval`` seconds apart, then is exhausted."""
+
+    def __init__(self, n: int, interval: float = 0.0, events=()) -> None:
+        self.n, self.interval = n, interval
+        self.sent = 0
+        self.exhausted = False
+        self.stopped = threading.Event()
+        self._events = list(events)
+        self._next = 0.0
+
+    def start(self) -> None:
+        self._next = time.monotonic()
+
+    def read(self, timeout: float):
+        if self.sent >= self.n:
+            self.exhausted = True
+            return None
+        delay = self._next - time.monotonic()
+        if delay > timeout:
+            time.sleep(timeout)
+            return None
+        if delay > 0:
+            time.sleep(delay)
+        self._next += self.interval
+        self.sent += 1
+        return make_scan(self.sent - 1)
+
+    def stop(self) -> None:
+        self.stopped.set()
+
+    def counters(self) -> dict[str, int]:
+        return {"crc_errors": 3, "resyncs": 2, "reconnects": 1}
+
+    def poll_events(self) -> list[DeviceEvent]:
+        ev, self._events = self._events, []
+        return ev
+
+
+class RecordingSink(Sink):
+    def __init__(self, name: str = "rec") -> None:
+        self.name = name
+        self.seqs: list[int] = []
+        self.events: list[DeviceEvent] = []
+        self.statuses: list[dict] = []
+        self.opened = 0
+        self.closed = 0
+        self.got = threading.Event()
+
+    def open(self) -> None:
+        self.opened += 1
+
+    def publish(self, scan, lines, stats) -> None:
+        self.seqs.append(scan.sequence)
+        self.got.set()
+
+    def status(self, status) -> None:
+        self.statuses.append(status)
+
+    def event(self, event) -> None:
+        self.events.append(event)
+
+    def close(self) -> None:
+        self.closed += 1
+
+
+class StallingSink(RecordingSink):
+    """Blocks in publish until released."""
+
+    def __init__(self) -> None:
+        super().__init__("stall")
+        self.release = threading.Event()
+        self.entered = threading.Event()
+
+    def publish(self, scan, lines, stats) -> None:
+        self.entered.set()
+        self.release.wait(20)
+        super().publish(scan, lines, stats)
+
+
+class FlakySink(RecordingSink):
+    """Raises on the first ``fail_publishes`` publishes and on the first ``fail_opens`` opens."""
+
+    def __init__(self, fail_opens: int = 0, fail_publishes: int = 0) -> None:
+        super().__init__("flaky")
+        self.fail_opens, self.fail_publishes = fail_opens, fail_publishes
+
+    def open(self) -> None:
+        super().open()
+        if self.opened <= self.fail_opens:
+            raise ConnectionError("peer not there yet")
+
+    def publish(self, scan, lines, stats) -> None:
+        if self.fail_publishes > 0:
+            self.fail_publishes -= 1
+            raise OSError("broken pipe")
+        super().publish(scan, lines, stats)
+
+
+def wait_until(cond, timeout: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.005)
+    return cond()
+
+
+def lines_of(scan):
+    return [scan.sequence]  # a stand-in "line list": one item per scan
+
+
+def run_to_end(pipe: Pipeline, timeout: float = 10.0) -> None:
+    stop = threading.Event()
+    t = threading.Thread(target=pipe.run, args=(stop, 0.3), daemon=True)
+    pipe.start()
+    t.start()
+    t.join(timeout)
+    stop.set()
+    t.join(1)
+    assert pipe.stop(sink_timeout=2.0)
+
+
+def test_latest_scan_keeps_newest_and_counts_drops():
+    slot = LatestScan()
+    for i in range(5):
+        slot.put(i)
+    assert slot.get(0.01) == 4
+    assert slot.dropped == 4
+    assert slot.get(0.01) is None
+
+
+def test_every_scan_reaches_the_sink_when_nothing_is_slow():
+    src = ListSource(30, interval=0.01)
+    sink = RecordingSink()
+    pipe = Pipeline(src, [sink], extract=lines_of)
+    run_to_end(pipe)
+    assert sink.seqs == list(range(30))
+    assert pipe.handoff.dropped == 0
+    assert src.stopped.is_set()
+    assert sink.opened == 1 and sink.closed == 1
+    assert [e.kind for e in sink.events][:1] == ["streaming"]
+    assert sink.events[-1].kind == "stopped"
+    assert sink.statuses[-1]["scans"] == 30
+
+
+def test_slow_extraction_drops_old_scans_and_counts_them():
+    src = ListSource(40, interval=0.0)
+
+    def slow(scan):
+        time.sleep(0.01)
+        return [scan.sequence]
+
+    sink = RecordingSink()
+    pipe = Pipeline(src, [sink], extract=slow)
+    run_to_end(pipe)
+    st = pipe.status()
+    assert pipe.handoff.dropped > 0
+    assert len(sink.seqs) + pipe.handoff.dropped == 40
+    assert st["dropped"] == pipe.handoff.dropped
+    assert sink.seqs == sorted(sink.seqs)  # newest-first hand-off never reorders
+    assert sink.seqs[-1] == 39             # the last scan is always processed
+
+
+def test_a_stalling_sink_blocks_neither_the_others_nor_the_reader():
+    src = ListSource(60, interval=0.005)
+    good, stall = RecordingSink("good"), StallingSink()
+    pipe = Pipeline(src, [good, stall], extract=lines_of, sink_capacity=4, sink_stall_after=0.1)
+    stop = threading.Event()
+    pipe.start()
+    runner = threading.Thread(target=pipe.run, args=(stop, 10.0), daemon=True)
+    runner.start()
+    assert wait_until(lambda: len(good.seqs) == 60)
+    assert stall.entered.is_set()
+    stalled_runner = pipe.runners[1]
+    assert wait_until(lambda: stalled_runner.counters.stalls == 1, 2.0)
+    assert stalled_runner.counters.state == "stalled"
+    assert pipe.handoff.dropped == 0
+    # bounded: 1 in the stalled call + at most `capacity` queued, the rest dropped
+    assert stalled_runner.counters.dropped >= 60 - 1 - 4
+    stall.release.set()
+    assert wait_until(lambda: len(stall.seqs) >= 2)
+    stop.set()
+    runner.join(2)
+    assert pipe.stop(sink_timeout=2.0)
+    assert stall.seqs[-1] == 59  # after the stall it catches up with the newest data
+
+
+def test_an_abandoned_sink_does_not_hold_up_shutdown():
+    src = ListSource(5)
+    stall = StallingSink()
+    pipe = Pipeline(src, [stall], extract=lines_of)
+    pipe.start()
+    assert stall.entered.wait(5)
+    t0 = time.monotonic()
+    assert pipe.stop(sink_timeout=0.3) is False
+    assert time.monotonic() - t0 < 3.0
+    assert pipe.runners[0].counters.state == "abandoned"
+    stall.release.set()
+
+
+def test_a_raising_sink_is_reported_and_retried(caplog):
+    src = ListSource(30, interval=0.01)
+    flaky, good = FlakySink(fail_opens=2, fail_publishes=2), RecordingSink("good")
+    pipe = Pipeline(src, [flaky, good], extract=lines_of)
+    for r in pipe.runners:
+        r.retry_min, r.retry_max = 0.01, 0.05
+    with caplog.at_level("WARNING", logger="scanlines.sinks"):
+        run_to_end(pipe)
+    c = pipe.runners[0].counters
+    assert c.errors == 4                       # 2 failed opens + 2 failed publishes
+    assert flaky.opened >= 4                   # reopened after each failure
+    assert flaky.seqs and flaky.seqs[-1] == 29  # recovered and got the newest scans
+    assert good.seqs == list(range(30))        # the other sink never noticed
+    assert "sink flaky: open failed (ConnectionError: peer not there yet); retrying" in caplog.text
+    assert "publish failed (OSError: broken pipe)" in caplog.text
+
+
+def test_source_events_and_lost_stream_reach_the_sinks():
+    src = ListSource(3, interval=0.01, events=[DeviceEvent("reconnect", "port reopened", level="warn")])
+    src.exhausted_after = None
+    src.read_orig = src.read
+
+    def read_forever(timeout):  # a device that goes quiet but is not finished
+        scan = src.read_orig(timeout)
+        src.exhausted = False
+        if scan is None:
+            time.sleep(timeout)
+        return scan
+
+    src.read = read_forever
+    sink = RecordingSink()
+    pipe = Pipeline(src, [sink], extract=lines_of, lost_after=0.05)
+    pipe.start()
+    assert wait_until(lambda: any(e.kind == "lost" for e in sink.events))
+    pipe.stop()
+    kinds = [e.kind for e in sink.events]
+    assert kinds.index("streaming") < kinds.index("lost")
+    assert "reconnect" in kinds and kinds[-1] == "stopped"
+    assert sink.seqs == [0, 1, 2]
+
+
+def test_status_line_has_every_figure():
+    src = ListSource(20, interval=0.003)
+    sink = RecordingSink()
+    pipe = Pipeline(src, [sink], extract=lines_of, sensor="front")
+    run_to_end(pipe)
+    text = format_status(sink.statuses[-1] | {"scans_per_s": 37.5, "lines_per_scan": 4.0})
+    for part in ("status front:", "37.5 scans/s", "4.0 lines/scan", "processing p50", "p99",
+                 "dropped 0", "crc errors 3", "resyncs 2", "reconnects 1"):
+        assert part in text
+
+
+def test_extraction_errors_are_counted_not_fatal():
+    src = ListSource(10, interval=0.005)
+
+    def sometimes(scan):
+        if scan.sequence % 2:
+            raise ValueError("bad scan")
+        return []
+
+    sink = RecordingSink()
+    pipe = Pipeline(src, [sink], extract=sometimes)
+    run_to_end(pipe)
+    assert pipe.extract_errors == 5
+    assert sink.seqs == [0, 2, 4, 6, 8]
+
+
+def test_runner_submit_never_blocks_and_bounds_the_queue():
+    stall = StallingSink()
+    r = SinkRunner(stall, capacity=3)
+    r.start()
+    t0 = time.perf_counter()
+    for i in range(1000):
+        r.submit("publish", make_scan(i), [], None)
+    assert time.perf_counter() - t0 < 0.5
+    assert sum(1 for k, _ in r._queue if k == "publish") <= 3
+    stall.release.set()
+    assert r.stop(2.0)
