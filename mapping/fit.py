@@ -60,16 +60,19 @@ def orthogonal_distance(x, y, r: float, alpha: float) -> np.ndarray:
 def tls_params(x: np.ndarray, y: np.ndarray, w: np.ndarray | None = None) -> tuple[float, float]:
     """(r, alpha) of the (weighted) total-least-squares line; no covariance (the fast path)."""
     if w is None:
-        mx, my = float(x.mean()), float(y.mean())
-        dx, dy = x - mx, y - my
-        sxx, syy, sxy = float(dx @ dx), float(dy @ dy), float(dx @ dy)
+        sw = float(x.size)
+        sx, sy = float(x.sum()), float(y.sum())
+        sxx, syy, sxy = float(x @ x), float(y @ y), float(x @ y)
     else:
         sw = float(w.sum())
-        mx, my = float(w @ x) / sw, float(w @ y) / sw
-        dx, dy = x - mx, y - my
-        wdx = w * dx
-        sxx, syy, sxy = float(wdx @ dx), float((w * dy) @ dy), float(wdx @ dy)
-    alpha = 0.5 * math.atan2(-2.0 * sxy, syy - sxx)
+        wx, wy = w * x, w * y
+        sx, sy = float(wx.sum()), float(wy.sum())
+        sxx, syy, sxy = float(wx @ x), float(wy @ y), float(wx @ y)
+    mx, my = sx / sw, sy / sw
+    # Centred second moments; coordinates are metres within tens of metres, so the
+    # cancellation costs at most ~1e-10 relative here.
+    cxx, cyy, cxy = sxx - sx * mx, syy - sy * my, sxy - sx * my
+    alpha = 0.5 * math.atan2(-2.0 * cxy, cyy - cxx)
     return normalize(mx * math.cos(alpha) + my * math.sin(alpha), alpha)
 
 

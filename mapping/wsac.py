@@ -24,12 +24,13 @@ Because the gather looks at the whole scan, one line collects every piece of a w
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from mapping.breakpoints import BreakpointParams, keep_long_runs
+from mapping.breakpoints import BreakpointParams
 from mapping.fit import LineFit, line_covariance, make_line, tls_params
 from mapping.line import Line
 
@@ -62,6 +63,9 @@ class WSACParams:
         (Mahalanobis distance of the difference, both covariances) and that explain each
         other's readings are merged (3.0); 0 disables the merge.
     min_range: readings at or below this are no returns, metres (0.01).
+    gap, gap_readings: a line's readings are split into segments where consecutive ones are
+        more than ``gap_readings`` readings (6) and more than ``gap`` metres (0.25) apart along
+        the line; segments shorter than ``min_run`` are dropped from the line.
     breakpoints: the adaptive breakpoint detector (its sigma_r defaults to ``sigma``).
     seed: default seed of the random search when extract_lines gets none (None = fresh entropy).
     """
@@ -78,9 +82,11 @@ class WSACParams:
     min_points: int = 10
     min_length: float = 0.3
     refit_iterations: int = 2
-    fit: str = "range"
+    fit: str = "tls"
     merge_sigma: float = 3.0
     min_range: float = 0.01
+    gap: float = 0.25
+    gap_readings: int = 6
     breakpoints: BreakpointParams | None = None
     seed: int | None = None
     _bp: BreakpointParams = field(init=False, repr=False, compare=False)
@@ -115,76 +121,217 @@ class WSACParams:
         return self.t_sigma * self.sigma
 
 
-def _final_fit(x, y, phi, kind: str, gate: float) -> tuple[float, float, np.ndarray | None]:
-    """(r, alpha, weights) of the final fit of a line's readings."""
-    r, alpha = tls_params(x, y)
-    if kind == "tls":
-        return r, alpha, None
-    if kind == "wtls":
-        e = x * math.cos(alpha) + y * math.sin(alpha) - r
-        w = np.maximum(1.0 - (e / gate) ** 2, 0.0) + 1e-9
-    else:
-        w = 1.0 / np.maximum(np.cos(phi - alpha) ** 2, 0.01)  # cap at 10x: beams within ~6 deg of grazing
-    r, alpha = tls_params(x, y, w)
-    return r, alpha, w
+@functools.lru_cache(maxsize=32)
+def _hypothesis_tables(c_l: int, k_d: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every (slide k_s, pair of window readings) combination, as offsets from the reference.
+
+    Returns (first, second, mask): the two sampled readings' offsets in the extended
+    window of ``c_l + k_d`` readings after the reference, and the 0/1 mask of the
+    ``c_l`` window readings the hypothesis is scored on. Drawing a combination
+    uniformly draws k_s uniformly in 0..k_d and then a uniform pair of distinct readings.
+    """
+    i1, i2 = np.triu_indices(c_l, 1)
+    slide = np.repeat(np.arange(k_d + 1), i1.size)
+    first = slide + np.tile(i1, k_d + 1)
+    second = slide + np.tile(i2, k_d + 1)
+    offsets = np.arange(c_l + k_d)
+    mask = ((offsets >= slide[:, None]) & (offsets < slide[:, None] + c_l)).astype(float)
+    for table in (first, second, mask):
+        table.flags.writeable = False
+    return first, second, mask
+
+
+class _Scan:
+    """The valid readings of one scan as arrays, and the lean vectorised steps of WSAC on them."""
+
+    def __init__(self, ranges: np.ndarray, angles: np.ndarray, params: WSACParams):
+        valid = np.isfinite(ranges) & (ranges > params.min_range)
+        self.scan_index = np.flatnonzero(valid)
+        self.rho = ranges[self.scan_index]
+        self.phi = angles[self.scan_index]
+        self.xy1 = np.empty((self.rho.size, 3))
+        self.xy1[:, 0] = self.rho * np.cos(self.phi)
+        self.xy1[:, 1] = self.rho * np.sin(self.phi)
+        self.xy1[:, 2] = 1.0
+        self.x = self.xy1[:, 0]
+        self.y = self.xy1[:, 1]
+        self.params = params
+        self.lam = params._bp.lambda_angle
+        self.three_sigma_r = 3.0 * params._bp.sigma_r
+
+    def local_search(self, remaining, refs, combos, tables) -> tuple[np.ndarray, np.ndarray]:
+        """Algorithm 3 for several reference positions at once.
+
+        refs: (B,) first positions of the extended windows in ``remaining``;
+        combos: (B, m) drawn hypothesis combinations. Returns (best consensus (B,),
+        best line (B, 3) as (cos a, sin a, -r) up to a common scale with a unit normal).
+        """
+        first, second, mask = tables
+        p1 = self.xy1[remaining[refs[:, None] + first[combos]]]  # (B, m, 3)
+        p2 = self.xy1[remaining[refs[:, None] + second[combos]]]
+        normal = np.empty_like(p1)
+        normal[..., 0] = p1[..., 1] - p2[..., 1]
+        normal[..., 1] = p2[..., 0] - p1[..., 0]
+        norm = np.hypot(normal[..., 0], normal[..., 1])
+        norm[norm == 0] = np.inf  # coincident readings: a null hypothesis
+        normal[..., :2] /= norm[..., None]
+        normal[..., 2] = -(p1[..., 0] * normal[..., 0] + p1[..., 1] * normal[..., 1])
+        window = self.xy1[remaining[refs[:, None] + np.arange(mask.shape[1])]]  # (B, L, 3)
+        e = np.matmul(normal, window.transpose(0, 2, 1)) * (1.0 / self.params.t)  # (B, m, L)
+        consensus = (np.maximum(1.0 - e * e, 0.0) * mask[combos]).sum(axis=2)
+        best = consensus.argmax(axis=1)
+        rows = np.arange(refs.size)
+        return consensus[rows, best], normal[rows, best]
+
+    def gather(self, line: np.ndarray, tol: float, alive: np.ndarray) -> np.ndarray:
+        """Positions of the alive readings within ``tol`` metres of ``line`` = (cos a, sin a, -r)."""
+        return np.flatnonzero((np.abs(self.xy1 @ line) < tol) & alive)
+
+    def long_runs(self, members: np.ndarray, seed_span: tuple[int, int] | None = None):
+        """``members`` less the readings in runs shorter than min_run (adaptive breakpoints).
+
+        With ``seed_span`` = (first, last) positions of a window, also returns the kept
+        members of the runs that overlap the window (the seed of the refit).
+        """
+        if members.size < 2:
+            empty = members[:0]
+            return empty if seed_span is None else (empty, empty)
+        pm = self.phi[members]
+        xm = self.x[members]
+        ym = self.y[members]
+        dphi = np.abs(pm[1:] - pm[:-1])
+        dx = xm[1:] - xm[:-1]
+        dy = ym[1:] - ym[:-1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            d_max = self.rho[members[:-1]] * np.sin(dphi) / np.sin(self.lam - dphi) + self.three_sigma_r
+        brk = (dx * dx + dy * dy > d_max * d_max) | (dphi >= self.lam)
+        cut = np.flatnonzero(brk)
+        bounds = np.empty(cut.size + 2, dtype=np.intp)
+        bounds[0] = 0
+        bounds[1:-1] = cut + 1
+        bounds[-1] = members.size
+        lengths = bounds[1:] - bounds[:-1]
+        long = lengths >= self.params.min_run
+        kept = members[np.repeat(long, lengths)]
+        if seed_span is None:
+            return kept
+        lo, hi = seed_span
+        seed = long & (members[bounds[1:] - 1] >= lo) & (members[bounds[:-1]] <= hi)
+        return kept, members[np.repeat(seed, lengths)]
+
+    def short_pieces(self, members: np.ndarray, r: float, alpha: float) -> np.ndarray | None:
+        """Mask keeping the pieces of at least min_run members, or None if all are kept.
+
+        Pieces are split like `make_line` segments: where consecutive members are more than
+        ``gap_readings`` scan readings and more than ``gap`` metres (along the line) apart.
+        """
+        ca, sa = math.cos(alpha), math.sin(alpha)
+        along = self.y[members] * ca - self.x[members] * sa
+        jump = self.scan_index[members[1:]] - self.scan_index[members[:-1]]
+        cut = np.flatnonzero((jump > self.params.gap_readings) & (np.abs(along[1:] - along[:-1]) > self.params.gap))
+        if cut.size == 0:
+            return None
+        bounds = np.concatenate(([0], cut + 1, [members.size]))
+        lengths = bounds[1:] - bounds[:-1]
+        short = lengths < self.params.min_run
+        if not short.any():
+            return None
+        return np.repeat(~short, lengths)
+
+    def fit(self, members: np.ndarray, kind: str, r: float, alpha: float) -> tuple[float, float, np.ndarray | None]:
+        """(r, alpha, weights) of the fit of ``members``; WTLS weights from the estimate (r, alpha)."""
+        xm = self.x[members]
+        ym = self.y[members]
+        if kind == "tls":
+            r, alpha = tls_params(xm, ym)
+            return r, alpha, None
+        ca, sa = math.cos(alpha), math.sin(alpha)
+        if kind == "wtls":
+            gate = self.params.gate_sigma * self.params.sigma
+            e = (xm * ca + ym * sa - r) * (1.0 / gate)
+            w = np.maximum(1.0 - e * e, 0.0) + 1e-9
+        else:
+            # Range noise sigma along the beam is sigma |cos(beam - normal)| across the line;
+            # inverse variances, capped at 10x (beams within ~6 deg of grazing).
+            cos_inc = (xm * ca + ym * sa) / self.rho[members]
+            w = 1.0 / np.maximum(cos_inc * cos_inc, 0.01)
+        r, alpha = tls_params(xm, ym, w)
+        return r, alpha, w
+
+
+def _line_vector(r: float, alpha: float) -> np.ndarray:
+    return np.array([math.cos(alpha), math.sin(alpha), -r])
 
 
 def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng: np.random.Generator) -> list[Line]:
     """WSAC lines of one scan. ``ranges`` metres (NaN = no return), ``angles`` radians, validated by the caller."""
-    valid = np.isfinite(ranges) & (ranges > params.min_range)
-    scan_index = np.flatnonzero(valid)
-    n = scan_index.size
-    if n < params.min_points:
+    scan = _Scan(ranges, angles, params)
+    n = scan.rho.size
+    c_l, k_d, m, k = params.c_l, params.k_d, params.m, params.k
+    if n < max(params.min_points, c_l):
         return []
-    rho = ranges[scan_index]
-    phi = angles[scan_index]
-    x = rho * np.cos(phi)
-    y = rho * np.sin(phi)
     t = params.t
     gate = params.gate_sigma * params.sigma
-    c_l, m, k_d = params.c_l, params.m, params.k_d
-    inv_t2 = 1.0 / (t * t)
-    offsets = np.arange(c_l)
-    rows = np.arange(m)
+    tables = _hypothesis_tables(c_l, k_d)
+    n_combos = tables[0].size
+    # Random draws for the whole scan at once; topped up if the scan needs more windows.
+    draws = (rng.random((n // k + 16, m)) * n_combos).astype(np.intp)
+    used = 0
 
     alive = np.ones(n, dtype=bool)
     remaining = np.arange(n)
     found: list[tuple[np.ndarray, float, float]] = []  # (positions, r, alpha)
     ref = 0
+    chunk = 1  # windows evaluated at once: 1 after a success, doubling over failures
     while ref <= remaining.size - c_l:
         nrem = remaining.size
-        # Algorithm 3: m hypotheses in sliding windows, scored at once.
-        first = np.minimum(ref + rng.integers(0, k_d + 1, m), nrem - c_l)
-        window = remaining[first[:, None] + offsets]  # (m, c_l) positions
-        i1 = rng.integers(0, c_l, m)
-        i2 = (i1 + rng.integers(1, c_l, m)) % c_l
-        p1, p2 = window[rows, i1], window[rows, i2]
-        nx, ny = y[p1] - y[p2], x[p2] - x[p1]
-        norm = np.hypot(nx, ny)
-        norm[norm == 0] = np.inf  # coincident points: a null hypothesis
-        nx /= norm
-        ny /= norm
-        c = x[p1] * nx + y[p1] * ny
-        e = x[window] * nx[:, None] + y[window] * ny[:, None] - c[:, None]
-        consensus = np.maximum(1.0 - e * e * inv_t2, 0.0).sum(axis=1)
-        best = int(np.argmax(consensus))
-        if consensus[best] < params.c_min:
-            ref += params.k
+        if nrem < c_l + k_d:  # fewer readings than an extended window: shrink the slide
+            tables = _hypothesis_tables(c_l, nrem - c_l)
+            n_combos = tables[0].size
+        last = nrem - tables[2].shape[1]
+        n_win = min(chunk, (nrem - c_l - ref) // k + 1)
+        if used + n_win > draws.shape[0]:
+            draws = (rng.random((n // k + 16, m)) * n_combos).astype(np.intp)
+            used = 0
+        combos = draws[used : used + n_win] % n_combos
+        used += n_win
+        refs = np.minimum(ref + k * np.arange(n_win), last)
+        consensus, hypotheses = scan.local_search(remaining, refs, combos, tables)
+        ok = consensus >= params.c_min
+        hit = int(ok.argmax())
+        if not ok[hit]:
+            ref += k * n_win
+            chunk *= 2
             continue
-        # Algorithm 4: gather over the whole remaining scan, drop short runs, refit.
-        e_all = x[remaining] * nx[best] + y[remaining] * ny[best] - c[best]
-        members = keep_long_runs(remaining[np.abs(e_all) < t], rho, phi, params.min_run, params._bp)
-        if members.size < params.min_points:
-            ref += params.k
+        ref += k * hit
+        chunk = 1
+        # Algorithm 4: gather over the whole remaining scan, drop short runs, refit, re-gather.
+        window_ref = int(refs[hit])
+        span = (int(remaining[window_ref]), int(remaining[min(window_ref + tables[2].shape[1], nrem) - 1]))
+        members, seed = scan.long_runs(scan.gather(hypotheses[hit], t, alive), span)
+        if members.size < params.min_points or seed.size < 2:
+            ref += k
             continue
-        r_line, a_line = tls_params(x[members], y[members])
+        # Our addition: the first refit uses only the runs the window lies on, so that a
+        # hypothesis crossing two walls does not settle between them; the re-gathers then
+        # collect every piece of the wall across the scan.
+        r_line, a_line = tls_params(scan.x[seed], scan.y[seed])
         for _ in range(params.refit_iterations):
-            e_all = x[remaining] * math.cos(a_line) + y[remaining] * math.sin(a_line) - r_line
-            regathered = keep_long_runs(remaining[np.abs(e_all) < gate], rho, phi, params.min_run, params._bp)
+            regathered = scan.long_runs(scan.gather(_line_vector(r_line, a_line), gate, alive))
             if regathered.size < params.min_points:
                 break
             members = regathered
-            r_line, a_line, _ = _final_fit(x[members], y[members], phi[members], params.fit, gate)
+            r_line, a_line, _ = scan.fit(members, params.fit, r_line, a_line)
+        # Our addition: pieces of fewer than min_run readings separated from the rest by a gap
+        # (a reading of another surface on the line's extension, seen at grazing incidence)
+        # pass the breakpoint detector but carry high leverage: drop them and refit.
+        pieces = scan.short_pieces(members, r_line, a_line)
+        if pieces is not None:
+            members = members[pieces]
+            if members.size < params.min_points:
+                ref += k
+                continue
+            r_line, a_line, _ = scan.fit(members, params.fit, r_line, a_line)
         found.append((members, r_line, a_line))
         ref_position = remaining[ref]
         alive[members] = False
@@ -192,45 +339,45 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
         ref = int(np.searchsorted(remaining, ref_position))
 
     lines = []
-    for members, _, _ in _merge_collinear(found, x, y, phi, params, gate):
+    for members, r_line, a_line in _merge_collinear(found, scan, params):
         if members.size < params.min_points:
             continue
-        xs, ys, ps = x[members], y[members], phi[members]
-        r_line, a_line, w = _final_fit(xs, ys, ps, params.fit, gate)
+        xs, ys = scan.x[members], scan.y[members]
+        r_line, a_line, w = scan.fit(members, params.fit, r_line, a_line)
         cov, rms = line_covariance(xs, ys, r_line, a_line, w=w)
-        line = make_line(xs, ys, scan_index[members], LineFit(r_line, a_line, cov, rms))
+        line = make_line(
+            xs, ys, scan.scan_index[members], LineFit(r_line, a_line, cov, rms), params.gap, params.gap_readings
+        )
         if line.length >= params.min_length:
             lines.append(line)
     lines.sort(key=lambda line: int(line.indices[0]))
     return lines
 
 
-def _merge_collinear(found, x, y, phi, params: WSACParams, gate: float):
-    """Merge found lines that are the same line: each one's readings lie within the other's gate."""
+def _merge_collinear(found, scan: _Scan, params: WSACParams):
+    """Merge found lines that are one line: most readings of each lie within the other's band."""
     if params.merge_sigma <= 0 or len(found) < 2:
         return found
+    limit = params.merge_sigma * params.sigma
     found = list(found)
-    merged = True
-    while merged:
-        merged = False
-        for i in range(len(found)):
-            for j in range(i + 1, len(found)):
-                mi, ri, ai = found[i]
-                mj, rj, aj = found[j]
-                da = math.remainder(ai - aj, 2 * math.pi)
-                if abs(da) > 0.2 or abs(ri - rj) > 0.5:
-                    continue
-                ej = np.abs(x[mj] * math.cos(ai) + y[mj] * math.sin(ai) - ri)
-                ei = np.abs(x[mi] * math.cos(aj) + y[mi] * math.sin(aj) - rj)
-                limit = params.merge_sigma * params.sigma
-                if np.mean(ej < limit) < 0.9 or np.mean(ei < limit) < 0.9:
-                    continue
-                members = np.union1d(mi, mj)
-                r, a, _ = _final_fit(x[members], y[members], phi[members], params.fit, gate)
-                found[i] = (members, r, a)
-                del found[j]
-                merged = True
-                break
-            if merged:
-                break
+    i = 0
+    while i < len(found):
+        j = i + 1
+        while j < len(found):
+            mi, ri, ai = found[i]
+            mj, rj, aj = found[j]
+            if abs(math.remainder(ai - aj, 2 * math.pi)) > 0.2 or abs(ri - rj) > 0.5:
+                j += 1
+                continue
+            within_i = np.abs(scan.xy1[mj] @ _line_vector(ri, ai)) < limit
+            within_j = np.abs(scan.xy1[mi] @ _line_vector(rj, aj)) < limit
+            if within_i.mean() < 0.9 or within_j.mean() < 0.9:
+                j += 1
+                continue
+            members = np.union1d(mi, mj)
+            r, a, _ = scan.fit(members, params.fit, ri, ai)
+            found[i] = (members, r, a)
+            del found[j]
+            j = i + 1
+        i += 1
     return found
