@@ -1,0 +1,974 @@
+"""The LMS2xx device session over pyserial.
+
+:class:`LMS2xx` is the one object a user holds::
+
+    with LMS2xx("/dev/ttyUSB0", baud=500000, variant=Variant(180, 50)) as lms:
+        for scan in lms.scans():
+            ...
+
+Lifecycle
+---------
+``open()`` opens the port (8N1, no flow control), finds the rate the device is
+at, switches it to the requested rate, sets variant / units / measuring mode /
+real-time indices (the 77h block is written only when a value differs: it is
+EEPROM), and starts streaming (20h 24h) or, with ``stream=False``, leaves the
+device answering 30h requests. ``close()`` stops streaming (20h 25h) and puts
+the device back to 9600 Bd, so the next start finds it at its power-on rate.
+
+Finding the rate: each of the four rates is tried, the last known / requested
+one first. At each rate the input is flushed and the line is listened to for a
+CRC-valid frame (a streaming device gives its rate away), then a harmless
+20h 25h is sent; an ACK or NAK followed by a quiet line, or any valid frame,
+proves the rate (line noise at a wrong rate is never quiet). With nothing
+attached all four rates take about 1.5 s, then :class:`NoDeviceError`.
+
+Threads
+-------
+A reader thread owns every read of the port: it feeds
+:class:`driver.framing.TelegramDecoder`, abandons a partial frame when the line
+has been idle longer than ``Timeouts.idle`` (the device never pauses 14 ms
+inside a telegram), timestamps each telegram, hands replies to the waiting
+command and measured values (B0h) to a bounded queue of :class:`Scan` (the
+newest are kept; drops are counted). A supervisor thread reconnects: when the
+port vanishes (a read or write fails), the device powers up again (an
+unsolicited 90h) or a stream stops delivering, it closes the port, reopens it
+with exponential backoff, re-detects the rate, re-applies the configuration
+and resumes streaming. Commands are serialised by a lock and may come from any
+thread.
+
+Timing rules honoured (see the protocol sheet §2): a request goes out in one
+write at <= 38400 Bd (well inside the 6 ms inter-byte limit) and byte by byte
+>= 55 us apart at 500 kBd (busy-wait, since sleeps are far coarser); a NAK is
+answered by waiting >= 30 ms and resending; replies are matched by response
+code, unrelated frames (stream scans arriving mid-command) are ignored;
+per-command timeouts 1 s / 3 s (mode switch) / 15 s (77h), 3 tries.
+
+Scan timestamps are the host time (seconds since the epoch) at which the
+telegram's last byte arrived: the time the read returned, minus the wire time
+of the bytes that came after it in the same read (10 bits a byte). Sequence
+numbers count the device's scan slots: consecutive delivered scans differ by 1
+and a gap (lost telegrams, a reconnect) shows as a jump derived from the
+elapsed time and the usual interval between scans.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import errno
+import logging
+import math
+import statistics
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+
+import serial
+
+from driver import messages as msg
+from driver.errors import (
+    CommandRefused,
+    ConfigError,
+    DeviceTimeout,
+    DriverError,
+    NoDeviceError,
+    PortError,
+    ProtocolError,
+)
+from driver.framing import Ack, CorruptTelegram, Nak, Telegram, TelegramDecoder
+from driver.scan import DeviceConfig, MeasuringMode, Scan, Units, Variant, decode_scan
+
+log = logging.getLogger(__name__)
+
+#: The rates an LMS2xx can talk at, bit/s.
+BAUD_RATES = (9600, 19200, 38400, 500000)
+#: The rate the device powers up at.
+DEFAULT_BAUD = 9600
+#: The variant asked for unless told otherwise (180 deg, 0.5 deg).
+DEFAULT_VARIANT = Variant(180, 50)
+#: One mirror revolution, seconds (75 Hz).
+REVOLUTION = 1 / 75
+#: Bit times per byte on the line (8N1).
+BITS_PER_BYTE = 10
+#: Minimum gap between request bytes at 500 kBd, seconds.
+BYTE_PACING = 55e-6
+
+_POWER_ON = 0x90
+_BAD_COMMAND = 0x92
+_MODE_SWITCHED = 0xA0
+_MEASURED_VALUES = 0xB0
+
+
+@dataclass(frozen=True, slots=True)
+class Timeouts:
+    """Timing of the session, seconds (defaults are the device's own rules).
+
+    ``reply`` / ``mode_switch`` / ``configure``: how long to wait for the reply
+    to a normal request, a 20h mode switch and a 77h configuration write;
+    ``tries``: attempts before :class:`DeviceTimeout`; ``nak_wait``: pause
+    before resending a request the device NAKed (>= 30 ms) and ``nak_retries``
+    how many NAKs in a row are tolerated; ``baud_settle``: pause after the host
+    changes its rate before the first request at the new rate; ``idle``: line
+    idle time after which a partial frame is abandoned (the device pauses at
+    most 14 ms inside a telegram); ``detect_listen`` / ``detect_probe``: passive
+    listening and probe-answer window per rate during rate detection;
+    ``stall``: streaming with no scan for this long means the device is gone
+    (None: five scan intervals, at least 1.5 s).
+    """
+
+    reply: float = 1.0
+    mode_switch: float = 3.0
+    configure: float = 15.0
+    tries: int = 3
+    nak_wait: float = 0.03
+    nak_retries: int = 10
+    baud_settle: float = 0.25
+    idle: float = 0.04
+    detect_listen: float = 0.06
+    detect_probe: float = 0.3
+    stall: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Backoff:
+    """Reconnect delays, seconds: ``initial`` doubling up to ``maximum``;
+    ``attempts`` None retries until the session is closed."""
+
+    initial: float = 0.1
+    maximum: float = 2.0
+    attempts: int | None = None
+
+    def delay(self, attempt: int) -> float:
+        return min(self.maximum, self.initial * 2 ** max(0, attempt - 1))
+
+
+@dataclass(slots=True)
+class SessionStats:
+    """Counters since the session was created.
+
+    ``telegrams`` valid telegrams received; ``scans`` scans decoded;
+    ``crc_errors`` / ``resyncs`` frames rejected by CRC / candidate frames
+    abandoned (any reason) by the decoder; ``naks`` NAKs the device answered a
+    request with; ``timeouts`` request attempts that got no reply in time;
+    ``reconnects`` successful reconnections (``reconnect_attempts`` tries);
+    ``dropped`` scans pushed out of the queue unread; ``protocol_errors``
+    telegrams whose data did not fit their code; ``unrelated`` valid telegrams
+    that matched no request (e.g. a late reply).
+    """
+
+    telegrams: int = 0
+    scans: int = 0
+    crc_errors: int = 0
+    resyncs: int = 0
+    naks: int = 0
+    timeouts: int = 0
+    reconnects: int = 0
+    dropped: int = 0
+    reconnect_attempts: int = 0
+    protocol_errors: int = 0
+    unrelated: int = 0
+    bytes_in: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class SessionEvent:
+    """Something that happened to the session, for the ``on_event`` hook.
+
+    ``kind``: "connected", "disconnected", "power_cycle", "stalled",
+    "reconnect_failed", "reconnected", "gave_up"; ``time`` seconds since the
+    epoch; ``error`` the exception behind it, if any; ``attempt`` the reconnect
+    attempt number; ``delay`` the wait before the next attempt (seconds).
+    """
+
+    kind: str
+    message: str
+    time: float
+    error: BaseException | None = None
+    attempt: int = 0
+    delay: float = 0.0
+
+
+class _PortLost(DriverError):
+    """The port failed under us (a reconnect follows when enabled)."""
+
+
+class _Aborted(DriverError):
+    """A command was interrupted because the session is closing."""
+
+
+@dataclass(eq=False)
+class _Pending:
+    codes: frozenset[int]
+    event: threading.Event = field(default_factory=threading.Event)
+    reply: Telegram | None = None
+    reply_time: float = 0.0
+    acked: bool = False
+    nak: bool = False
+    error: BaseException | None = None
+
+
+class LMS2xx:
+    """A session with one LMS200/211/220/221/291 on a serial port.
+
+    Parameters
+    ----------
+    port:
+        Serial device path (``/dev/ttyUSB0``, a pty slave, ...).
+    baud:
+        Rate to talk at (9600, 19200, 38400 or 500000 bit/s).
+    variant:
+        Field of view / resolution (:class:`Variant` or ``"180/0.5"``).
+    units:
+        Distance unit of the value words (:class:`Units` or ``"mm"``/``"cm"``).
+    measuring_mode:
+        77h measuring mode to set, or None to keep the device's.
+    realtime_indices:
+        Ask the device to append its scan / telegram counters to each scan.
+    address:
+        Device address 0..0x7F (0 reaches a default unit).
+    reconnect:
+        Reconnect by itself when the port vanishes or the device power-cycles.
+    stream:
+        Stream every scan (20h 24h); False polls with :meth:`request_scan`.
+    queue_size:
+        Scans kept for the consumer; older ones are dropped (and counted).
+    on_event:
+        Called with a :class:`SessionEvent` on connects, losses and reconnects
+        (from the session's threads: keep it short, it must not block).
+    restore_on_close:
+        On close stop streaming and return the device to 9600 Bd.
+    """
+
+    def __init__(self, port: str, baud: int = 38400, variant: Variant | str = DEFAULT_VARIANT,
+                 units: Units | str = Units.MM, measuring_mode: MeasuringMode | int | None = None,
+                 realtime_indices: bool = False, address: int = 0, reconnect: bool = True, *,
+                 stream: bool = True, queue_size: int = 64,
+                 on_event: Callable[[SessionEvent], None] | None = None,
+                 timeouts: Timeouts = Timeouts(), backoff: Backoff = Backoff(),
+                 restore_on_close: bool = True) -> None:
+        if baud not in BAUD_RATES:
+            raise ConfigError(f"baud must be one of {', '.join(map(str, BAUD_RATES))} (got {baud!r})")
+        if not 0 <= int(address) <= 0x7F:
+            raise ConfigError(f"address must be 0..127 (got {address!r})")
+        if queue_size < 1:
+            raise ConfigError(f"queue_size must be at least 1 (got {queue_size!r})")
+        self.port = str(port)
+        self.baud = int(baud)
+        self.variant = Variant.parse(variant)
+        self.units = Units.parse(units)
+        self.measuring_mode = None if measuring_mode is None else MeasuringMode.parse(measuring_mode)
+        self.realtime_indices = bool(realtime_indices)
+        self.address = int(address)
+        self.reconnect = reconnect
+        self.streaming = stream
+        self.on_event = on_event
+        self.timeouts = timeouts
+        self.backoff = backoff
+        self.restore_on_close = restore_on_close
+        #: What the device is set to (None until connected).
+        self.config: DeviceConfig | None = None
+        #: The device's type string (BAh), e.g. "LMS200;301063;V02.10".
+        self.model_text = ""
+        #: The rate the device was found at when the session last connected.
+        self.found_baud: int | None = None
+
+        self._stats = SessionStats()
+        self._decoder = TelegramDecoder(from_device=True, address=self.address)
+        self._ser: serial.Serial | None = None
+        self._wire_baud = DEFAULT_BAUD
+        self._last_baud: int | None = None  # the rate the device was last seen at
+        self._cmd_lock = threading.RLock()
+        self._pending: _Pending | None = None
+        self._pending_lock = threading.Lock()
+        self._reader: threading.Thread | None = None
+        self._reader_stop = threading.Event()
+        self._supervisor: threading.Thread | None = None
+        self._lost = threading.Event()
+        self._lost_reason = ""
+        self._lost_error: BaseException | None = None
+        self._abort = threading.Event()     # interrupts commands (closing)
+        self._closed = threading.Event()
+        self._running = False               # configured and delivering
+        self._is_open = False
+        self._failure: BaseException | None = None  # why the session gave up
+        self._queue: collections.deque[Scan] = collections.deque(maxlen=queue_size)
+        self._queue_cond = threading.Condition()
+        self._sequence = -1
+        self._last_scan_mono: float | None = None
+        self._stream_since = 0.0
+        self._spacings: collections.deque[int] = collections.deque(maxlen=33)
+        self._resumed = False
+        self._revolution = REVOLUTION
+
+    # ------------------------------------------------------------------ public
+
+    def __enter__(self) -> LMS2xx:
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        state = "open" if self._is_open else "closed"
+        return f"LMS2xx({self.port!r}, baud={self.baud}, variant={self.variant}, {state})"
+
+    @property
+    def is_open(self) -> bool:
+        return self._is_open
+
+    @property
+    def connected(self) -> bool:
+        """True while the device is configured and delivering (not reconnecting)."""
+        return self._running
+
+    @property
+    def stats(self) -> SessionStats:
+        """A snapshot of the counters."""
+        snap = dataclasses.replace(self._stats)
+        d = self._decoder.stats
+        snap.crc_errors, snap.resyncs, snap.bytes_in = d.crc_errors, d.resyncs, d.bytes_in
+        return snap
+
+    def open(self) -> LMS2xx:
+        """Connect and configure the device (see the module docstring).
+
+        Raises :class:`PortError` (cannot open the port), :class:`NoDeviceError`
+        (nothing answers at any rate) or another :class:`DriverError`; the port
+        is closed and no thread is left behind when it does.
+        """
+        if self._is_open:
+            return self
+        self._closed.clear()
+        self._abort.clear()
+        self._failure = None
+        self._lost.clear()
+        self._spacings.clear()
+        try:
+            self._connect()
+        except _PortLost as exc:
+            self._teardown()
+            raise PortError(f"{self.port} failed while connecting: {exc}") from None
+        except BaseException:
+            self._teardown()
+            raise
+        self._is_open = True
+        self._emit("connected", f"{self.port}: {self._describe()}")
+        if self.reconnect:
+            self._supervisor = threading.Thread(target=self._supervise, name="lms2xx-supervisor",
+                                                daemon=True)
+            self._supervisor.start()
+        return self
+
+    def close(self) -> None:
+        """Stop streaming, return the device to 9600 Bd, close the port, end the threads."""
+        if not self._is_open and self._ser is None:
+            self._closed.set()
+            return
+        self._abort.set()
+        self._closed.set()
+        with self._pending_lock:
+            if self._pending is not None:
+                self._pending.event.set()
+        self._lost.set()  # wakes the supervisor
+        if self._supervisor is not None:
+            self._supervisor.join()
+            self._supervisor = None
+        self._abort.clear()
+        try:
+            if self._running and self.restore_on_close:
+                self._restore_defaults()
+        except (DriverError, _PortLost, _Aborted) as exc:
+            log.info("%s: could not return the device to its defaults: %s", self.port, exc)
+        finally:
+            self._running = False
+            self._teardown()
+            self._is_open = False
+            with self._queue_cond:
+                self._queue_cond.notify_all()
+
+    def read_scan(self, timeout: float | None = 1.0) -> Scan:
+        """The oldest unread scan, waiting up to ``timeout`` seconds (None: forever).
+
+        Raises :class:`DeviceTimeout` when none arrives in time and
+        :class:`DriverError` when the session is closed or has given up.
+        """
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._queue_cond:
+            while True:
+                if self._queue:
+                    return self._queue.popleft()
+                if self._failure is not None:
+                    raise self._failure
+                if self._closed.is_set():
+                    raise DriverError(f"{self.port}: session closed")
+                remaining = None if deadline is None else deadline - time.monotonic()
+                if remaining is not None and remaining <= 0:
+                    raise DeviceTimeout(f"{self.port}: no scan within {timeout:g} s")
+                self._queue_cond.wait(0.1 if remaining is None else min(remaining, 0.1))
+
+    def scans(self, timeout: float | None = None) -> Iterator[Scan]:
+        """Iterate over scans as they arrive until the session is closed.
+
+        ``timeout`` bounds the wait for each scan (:class:`DeviceTimeout`);
+        None waits through reconnects for as long as it takes.
+        """
+        if not self.streaming:
+            while self._is_open:
+                yield self.request_scan(timeout=timeout or self.timeouts.reply)
+            return
+        while True:
+            try:
+                yield self.read_scan(timeout)
+            except DriverError:
+                if self._closed.is_set() and self._failure is None:
+                    return
+                raise
+
+    def request_scan(self, timeout: float | None = None) -> Scan:
+        """One scan: the next streamed one, or (``stream=False``) one polled with 30h 01h."""
+        if self.streaming:
+            return self.read_scan(self.timeouts.reply if timeout is None else timeout)
+        telegram, t_end = self._transact(msg.RequestScan(1), frozenset((_MEASURED_VALUES,)),
+                                         self.timeouts.reply if timeout is None else timeout)
+        scan = self._make_scan(telegram, t_end)
+        if scan is None:
+            raise ProtocolError(f"{self.port}: measured values did not decode")
+        return scan
+
+    def status(self) -> msg.StatusReply:
+        """The device's status block (31h -> B1h)."""
+        return self._request(msg.RequestStatus(), 0xB1, self.timeouts.reply)
+
+    def device_type(self) -> str:
+        """The device's type string (3Ah -> BAh), e.g. ``"LMS200;301063;V02.10"``."""
+        return self._request(msg.RequestType(), 0xBA, self.timeouts.reply).text.strip()
+
+    def errors(self):
+        """The device's error memory (32h -> B2h): list of (type, number) pairs."""
+        return self._request(msg.RequestErrors(), 0xB2, self.timeouts.reply).errors
+
+    # ------------------------------------------------------------- connection
+
+    def _connect(self) -> None:
+        """Open the port, find the rate, configure, start delivering."""
+        self._open_port(self._last_baud or self.baud)
+        rate = self._detect_baud()
+        self._last_baud = self.found_baud = rate
+        self._start_reader()
+        self._configure(rate)
+        self._running = True
+
+    def _open_port(self, rate: int) -> None:
+        ser = serial.Serial(baudrate=rate, bytesize=serial.EIGHTBITS, parity=serial.PARITY_NONE,
+                            stopbits=serial.STOPBITS_ONE, timeout=0.01, write_timeout=1.0,
+                            xonxoff=False, rtscts=False, dsrdtr=False)
+        ser.port = self.port
+        try:
+            ser.open()
+        except serial.SerialException as exc:
+            raise _port_error(self.port, exc) from None
+        except (OSError, ValueError) as exc:
+            raise PortError(f"cannot open {self.port}: {exc}") from None
+        self._ser = ser
+        self._wire_baud = rate
+        self._decoder.reset()
+
+    def _teardown(self) -> None:
+        """Stop the reader and close the port; safe to call in any state."""
+        self._running = False
+        self._stop_reader()
+        with self._pending_lock:
+            if self._pending is not None:  # a command waiting on this port fails now
+                self._pending.error = _PortLost(f"{self.port} was closed")
+                self._pending.event.set()
+        ser, self._ser = self._ser, None
+        if ser is not None:
+            try:
+                ser.close()
+            except Exception as exc:  # noqa: BLE001 - a dead port may fail to close
+                log.debug("%s: close failed: %s", self.port, exc)
+
+    def _set_host_baud(self, rate: int) -> None:
+        try:
+            self._ser.baudrate = rate
+        except (serial.SerialException, OSError, ValueError) as exc:
+            if rate == 500000:
+                raise PortError(f"{self.port}: the serial adapter cannot do 500000 Bd ({exc}); "
+                                "use an RS-422 adapter with an FTDI chip or a lower --baud") from None
+            raise _PortLost(exc) from None
+        self._wire_baud = rate
+
+    def _describe(self) -> str:
+        c = self.config
+        if c is None:
+            return "not configured"
+        mode = "streaming" if self.streaming else "polled"
+        return (f"{c.model or 'LMS2xx'} {c.firmware} at {c.baud} Bd, variant {c.variant}, "
+                f"{c.units}, mode {c.measuring_mode.value:#04x}, {mode}")
+
+    # --------------------------------------------------------- baud detection
+
+    def _detect_baud(self) -> int:
+        """The rate the device answers at (port open, no reader running)."""
+        first = self._last_baud or self.baud
+        order = [first] + [r for r in (self.baud, DEFAULT_BAUD, 38400, 19200, 500000) if r != first]
+        order = list(dict.fromkeys(order))
+        probe = msg.SwitchMode.on_request().to_telegram(self.address).encode()
+        tried = []
+        for rate in order:
+            if self._abort.is_set():
+                raise _Aborted()
+            tried.append(rate)
+            try:
+                self._set_host_baud(rate)
+            except PortError:
+                if rate == 500000:
+                    continue  # the adapter cannot do it, so the device is not there
+                raise
+            try:
+                self._ser.reset_input_buffer()
+                decoder = TelegramDecoder(from_device=True, address=self.address)
+                if self._listen(decoder, self.timeouts.detect_listen, rate, accept_ack=False):
+                    return rate
+                self._write_raw(probe, rate)
+                if self._listen(decoder, self.timeouts.detect_probe, rate, accept_ack=True):
+                    return rate
+            except (serial.SerialException, OSError) as exc:
+                raise _PortLost(exc) from None
+        rates = ", ".join(map(str, tried))
+        raise NoDeviceError(f"no LMS2xx answers on {self.port} (tried {rates} Bd); is it powered, "
+                            "connected to this port, and wired for RS-232/RS-422 as the port is?")
+
+    def _listen(self, decoder: TelegramDecoder, window: float, rate: int, accept_ack: bool) -> bool:
+        """Read for ``window`` seconds: True on a valid frame, or (``accept_ack``)
+        on an ACK/NAK that the line stays quiet after."""
+        deadline = time.monotonic() + window
+        quiet = max(0.02, 20 * BITS_PER_BYTE / rate)
+        candidate_at: float | None = None
+        discarded = 0
+        last_rx = time.monotonic()
+        while True:
+            now = time.monotonic()
+            if candidate_at is not None and now - max(candidate_at, last_rx) >= quiet:
+                return True
+            if now >= deadline:
+                return candidate_at is not None and now - last_rx >= quiet / 2
+            data = self._ser.read(max(1, self._ser.in_waiting))
+            now = time.monotonic()
+            if data:
+                last_rx = now
+                events = decoder.feed(data)
+            elif decoder.pending and now - last_rx > self.timeouts.idle:
+                events = decoder.expire()
+            else:
+                continue
+            for ev in events:
+                if isinstance(ev, Telegram):
+                    return True
+                if accept_ack and isinstance(ev, Ack | Nak):
+                    candidate_at, discarded = now, decoder.stats.bytes_discarded
+            if candidate_at is not None and decoder.stats.bytes_discarded > discarded:
+                candidate_at = None  # noise after it: the 06/15 was noise too
+
+    # ----------------------------------------------------------- configuring
+
+    def _configure(self, rate: int) -> None:
+        t = self.timeouts
+        self._switch_mode(msg.SwitchMode.on_request(), "stop streaming (20h 25h)")
+        if rate != self.baud:
+            self._switch_baud(self.baud)
+        type_reply = self._request(msg.RequestType(), 0xBA, t.reply)
+        status = self._request(msg.RequestStatus(), 0xB1, t.reply)
+        current = (int(status.angle), int(status.resolution))
+        if current != (self.variant.angle, self.variant.resolution):
+            reply = self._request(msg.SetVariant(self.variant.angle, self.variant.resolution),
+                                  0xBB, t.reply)
+            if not reply.ok:
+                raise CommandRefused(f"{self.port}: the device refused variant {self.variant} "
+                                     f"(it reports {reply.angle}/{reply.resolution / 100:g})")
+        block = self._request(msg.ReadConfig(), 0xF4, t.reply).config
+        wanted = {"units": int(self.units), "realtime_indices": self.realtime_indices}
+        if self.measuring_mode is not None:
+            wanted["measuring_mode"] = int(self.measuring_mode)
+        changes = {k: v for k, v in wanted.items() if _as_int(getattr(block, k)) != int(v)}
+        if changes:
+            log.info("%s: writing configuration (77h): %s", self.port, changes)
+            self._switch_mode(msg.SwitchMode.installation(), "installation mode (20h 00h)")
+            written = self._request(msg.WriteConfig(block.replace(**changes)), 0xF7, t.configure)
+            if not written.ok:
+                raise CommandRefused(f"{self.port}: the device refused the configuration {changes}")
+            block = written.config if written.config is not None else block.replace(**changes)
+            self._switch_mode(msg.SwitchMode.on_request(), "leave installation mode (20h 25h)")
+        self.model_text = type_reply.text.strip()
+        self.config = DeviceConfig(
+            variant=self.variant, units=Units(_as_int(block.units)),
+            measuring_mode=MeasuringMode(_as_int(block.measuring_mode)), baud=self.baud,
+            realtime_indices=bool(block.realtime_indices), model=type_reply.model,
+            firmware=type_reply.firmware or status.firmware)
+        period = getattr(status, "revolution_period", 0.0)
+        self._revolution = period if 0.005 < period < 0.05 else REVOLUTION
+        self._resumed = True
+        self._running = True
+        if self.streaming:
+            self._switch_mode(msg.SwitchMode.stream_all(), "stream all values (20h 24h)")
+        self._stream_since = time.monotonic()
+
+    def _switch_mode(self, request, what: str) -> None:
+        reply = self._request(request, _MODE_SWITCHED, self.timeouts.mode_switch)
+        if not reply.ok:
+            raise CommandRefused(f"{self.port}: the device refused to {what}")
+
+    def _switch_baud(self, rate: int) -> None:
+        """The device's way: ask at the old rate, the reply comes at the old rate,
+        then the host follows and checks that the device answers."""
+        self._switch_mode(msg.SwitchMode.baud(rate), f"switch to {rate} Bd")
+        self._set_host_baud(rate)
+        self._decoder.reset()
+        self._last_baud = rate
+        if self._abort.wait(self.timeouts.baud_settle):
+            raise _Aborted()
+        self._request(msg.RequestErrors(), 0xB2, self.timeouts.reply)
+
+    def _restore_defaults(self) -> None:
+        self._switch_mode(msg.SwitchMode.on_request(), "stop streaming (20h 25h)")
+        if self._wire_baud != DEFAULT_BAUD:
+            self._switch_mode(msg.SwitchMode.baud(DEFAULT_BAUD), f"switch to {DEFAULT_BAUD} Bd")
+            self._set_host_baud(DEFAULT_BAUD)
+            self._last_baud = DEFAULT_BAUD
+
+    # --------------------------------------------------------------- commands
+
+    def _request(self, request, code: int, timeout: float):
+        """Send ``request`` and return the parsed reply with response ``code``."""
+        telegram, _ = self._transact(request, frozenset((code,)), timeout)
+        try:
+            return msg.parse_reply(telegram)
+        except ProtocolError as exc:
+            self._stats.protocol_errors += 1
+            raise ProtocolError(f"{self.port}: {exc}") from None
+
+    def _transact(self, request, codes: frozenset[int], timeout: float) -> tuple[Telegram, float]:
+        """Send ``request`` until a reply with one of ``codes`` arrives.
+
+        A NAK is answered by a resend after ``nak_wait``; a timeout by a resend
+        up to ``tries`` attempts; a 92h "bad command" raises CommandRefused.
+        """
+        payload = request.to_telegram(self.address).encode()
+        name = type(request).__name__
+        t = self.timeouts
+        with self._cmd_lock:
+            attempts = naks = 0
+            while True:
+                if self._abort.is_set():
+                    raise _Aborted()
+                if self._ser is None:
+                    raise _PortLost(f"{self.port} is not open")
+                pending = _Pending(codes | {_BAD_COMMAND})
+                with self._pending_lock:
+                    self._pending = pending
+                try:
+                    self._write_raw(payload, self._wire_baud)
+                except (serial.SerialException, OSError) as exc:
+                    self._clear_pending()
+                    raise _PortLost(exc) from None
+                pending.event.wait(timeout)
+                self._clear_pending()
+                if pending.error is not None:
+                    raise _PortLost(pending.error)
+                if self._abort.is_set():
+                    raise _Aborted()
+                reply = pending.reply
+                if reply is not None:
+                    if reply.command == _BAD_COMMAND and _BAD_COMMAND not in codes:
+                        raise CommandRefused(f"{self.port}: the device rejected {name} (92h)")
+                    return reply, pending.reply_time
+                if pending.nak:
+                    naks += 1
+                    self._stats.naks += 1
+                    if naks > t.nak_retries:
+                        raise DeviceTimeout(f"{self.port}: {name} NAKed {naks} times in a row")
+                    if self._abort.wait(t.nak_wait):
+                        raise _Aborted()
+                    continue
+                attempts += 1
+                self._stats.timeouts += 1
+                if attempts >= t.tries:
+                    raise DeviceTimeout(f"{self.port}: no reply to {name} after {attempts} tries "
+                                        f"of {timeout:g} s at {self._wire_baud} Bd")
+                log.debug("%s: %s timed out (try %d of %d)", self.port, name, attempts, t.tries)
+
+    def _clear_pending(self) -> None:
+        with self._pending_lock:
+            self._pending = None
+
+    def _write_raw(self, payload: bytes, rate: int) -> None:
+        ser = self._ser
+        if rate <= 38400:
+            # A byte lasts >= 260 us here: one write keeps the bytes back to back,
+            # far inside the 6 ms inter-byte limit.
+            ser.write(payload)
+            return
+        # 500 kBd: >= 55 us between bytes. Busy-wait: sleep() is far coarser.
+        next_at = time.perf_counter()
+        for b in payload:
+            while time.perf_counter() < next_at:
+                pass
+            ser.write(bytes((b,)))
+            next_at = time.perf_counter() + BYTE_PACING
+
+    # ----------------------------------------------------------------- reader
+
+    def _start_reader(self) -> None:
+        self._reader_stop.clear()
+        self._decoder.reset()
+        self._reader = threading.Thread(target=self._read_loop, args=(self._ser,),
+                                        name="lms2xx-reader", daemon=True)
+        self._reader.start()
+
+    def _stop_reader(self) -> None:
+        reader, self._reader = self._reader, None
+        if reader is None:
+            return
+        self._reader_stop.set()
+        if reader is not threading.current_thread():
+            reader.join()
+
+    def _read_loop(self, ser: serial.Serial) -> None:
+        decoder = self._decoder
+        last_rx = time.monotonic()
+        while not self._reader_stop.is_set():
+            try:
+                data = ser.read(max(1, ser.in_waiting))
+            except Exception as exc:  # noqa: BLE001 - any failure of the port ends the reader
+                if not self._reader_stop.is_set():
+                    self._port_failed(exc)
+                return
+            now = time.time()
+            mono = time.monotonic()
+            if data:
+                last_rx = mono
+                events = decoder.feed(data)
+            elif decoder.pending and mono - last_rx > self.timeouts.idle:
+                events = decoder.expire()
+            else:
+                continue
+            if not events:
+                continue
+            byte_time = BITS_PER_BYTE / self._wire_baud
+            offset = decoder.offset
+            for ev in events:
+                # The read returned when its last byte arrived: anything after this
+                # event's last byte was still on the wire then.
+                t_end = now - (offset - ev.end) * byte_time if data else now
+                self._dispatch(ev, t_end)
+
+    def _dispatch(self, ev, t_end: float) -> None:
+        if isinstance(ev, Telegram):
+            self._stats.telegrams += 1
+            with self._pending_lock:
+                pending = self._pending
+                if pending is not None and pending.reply is None and ev.command in pending.codes:
+                    pending.reply, pending.reply_time = ev, t_end
+                    pending.event.set()
+                    return
+            if ev.command == _MEASURED_VALUES:
+                self._deliver(ev, t_end)
+            elif ev.command == _POWER_ON:
+                if self._running:
+                    self._signal_lost("power_cycle", "the device powered up again (90h)")
+            else:
+                self._stats.unrelated += 1
+        elif isinstance(ev, Ack):
+            with self._pending_lock:
+                if self._pending is not None:
+                    self._pending.acked = True
+        elif isinstance(ev, Nak):
+            with self._pending_lock:
+                pending = self._pending
+                if pending is not None and pending.reply is None and not pending.acked:
+                    pending.nak = True
+                    pending.event.set()
+        elif isinstance(ev, CorruptTelegram):
+            pass  # counted by the decoder
+
+    def _deliver(self, telegram: Telegram, t_end: float) -> None:
+        if not self._running or self.config is None:
+            self._stats.unrelated += 1
+            return
+        scan = self._make_scan(telegram, t_end)
+        if scan is None:
+            return
+        with self._queue_cond:
+            if len(self._queue) == self._queue.maxlen:
+                self._stats.dropped += 1
+            self._queue.append(scan)
+            self._queue_cond.notify()
+
+    def _make_scan(self, telegram: Telegram, t_end: float) -> Scan | None:
+        try:
+            values = msg.parse_reply(telegram)
+            seq = self._next_sequence(time.monotonic() - (time.time() - t_end))
+            scan = decode_scan(values, self.config, timestamp=t_end, sequence=seq)
+        except (ProtocolError, ConfigError) as exc:
+            self._stats.protocol_errors += 1
+            log.debug("%s: measured values rejected: %s", self.port, exc)
+            return None
+        self._stats.scans += 1
+        return scan
+
+    def _next_sequence(self, mono: float) -> int:
+        """The previous sequence number plus the scan slots elapsed since then (>= 1).
+
+        Scans leave the device at a whole number k of scan periods P apart
+        (P = revolutions per scan x mirror period; k > 1 when the line is slower
+        than the mirror). k is the median of recent spacings in units of P, so
+        one lost telegram or a reconnect shows as a jump of dt / (k P) - 1.
+        """
+        last = self._last_scan_mono
+        self._last_scan_mono = mono
+        if last is None:
+            self._sequence += 1
+            return self._sequence
+        periods = (mono - last) / self._scan_period()
+        if self._resumed:
+            # The first scan after a (re)configuration: the time since the last
+            # one is a gap, not a spacing to learn from.
+            self._resumed = False
+            spacing = (statistics.median_low(self._spacings) if self._spacings
+                       else round(self._nominal_interval() / self._scan_period()))
+        else:
+            self._spacings.append(max(1, round(periods)))
+            spacing = statistics.median_low(self._spacings)
+        self._sequence += max(1, round(periods / max(1, spacing)))
+        return self._sequence
+
+    def _scan_period(self) -> float:
+        """Seconds the device takes to measure one complete scan."""
+        variant = self.config.variant if self.config else self.variant
+        return {100: 1, 50: 2, 25: 4}[variant.resolution] * self._revolution
+
+    def _nominal_interval(self) -> float:
+        """Expected time between delivered complete scans, seconds: a new scan can
+        only go out once the previous one has left the wire (10 bits a byte)."""
+        variant = self.config.variant if self.config else self.variant
+        size = 10 + 2 * variant.n_values + (2 if self.realtime_indices else 0)
+        wire = size * BITS_PER_BYTE / self._wire_baud
+        period = self._scan_period()
+        return math.ceil(wire / period - 1e-9) * period
+
+    # --------------------------------------------------------- loss, reconnect
+
+    def _port_failed(self, exc: BaseException) -> None:
+        with self._pending_lock:
+            if self._pending is not None:
+                self._pending.error = exc
+                self._pending.event.set()
+        self._signal_lost("disconnected", f"{self.port} failed: {exc}", exc)
+
+    def _signal_lost(self, kind: str, message: str, error: BaseException | None = None) -> None:
+        if self._lost.is_set():
+            return
+        self._lost_reason, self._lost_error = kind, error
+        self._running = False
+        self._emit(kind, message, error)
+        if not self.reconnect and self._is_open:
+            self._failure = DriverError(f"{message} (reconnect is off)")
+            with self._queue_cond:
+                self._queue_cond.notify_all()
+        self._lost.set()
+
+    def _stall_limit(self) -> float:
+        if self.timeouts.stall is not None:
+            return self.timeouts.stall
+        if self._spacings:
+            interval = statistics.median_low(self._spacings) * self._scan_period()
+            return max(1.5, 5 * interval)
+        return max(1.5, 5 * self._nominal_interval()) + self.timeouts.mode_switch
+
+    def _supervise(self) -> None:
+        while not self._closed.is_set():
+            if not self._lost.wait(0.1):
+                if self._running and self.streaming and not self._cmd_lock_busy():
+                    last = self._last_scan_mono or 0.0
+                    since = time.monotonic() - max(last, self._stream_since)
+                    if since > self._stall_limit():
+                        self._signal_lost("stalled", f"{self.port}: no scan for {since:.1f} s")
+                continue
+            if self._closed.is_set():
+                return
+            self._recover()
+
+    def _cmd_lock_busy(self) -> bool:
+        if self._cmd_lock.acquire(blocking=False):
+            self._cmd_lock.release()
+            return False
+        return True
+
+    def _recover(self) -> None:
+        self._running = False
+        self._teardown()
+        attempt = 0
+        while not self._closed.is_set():
+            attempt += 1
+            self._stats.reconnect_attempts += 1
+            try:
+                self._lost.clear()
+                self._connect()
+            except _Aborted:
+                self._teardown()
+                return
+            except (DriverError, _PortLost, serial.SerialException, OSError) as exc:
+                self._teardown()
+                limit = self.backoff.attempts
+                if limit is not None and attempt >= limit:
+                    self._failure = DriverError(f"{self.port}: gave up reconnecting after "
+                                                f"{attempt} attempts: {exc}")
+                    self._emit("gave_up", str(self._failure), exc, attempt)
+                    with self._queue_cond:
+                        self._queue_cond.notify_all()
+                    return
+                delay = self.backoff.delay(attempt)
+                self._emit("reconnect_failed", f"{self.port}: reconnect attempt {attempt} failed "
+                           f"({exc}); next in {delay:.2f} s", exc, attempt, delay)
+                if self._closed.wait(delay):
+                    return
+                continue
+            self._lost.clear()
+            self._stats.reconnects += 1
+            self._emit("reconnected", f"{self.port}: reconnected after {attempt} attempt(s): "
+                       f"{self._describe()}", None, attempt)
+            return
+
+    def _emit(self, kind: str, message: str, error: BaseException | None = None,
+              attempt: int = 0, delay: float = 0.0) -> None:
+        level = logging.INFO if kind in ("connected", "reconnected") else logging.WARNING
+        log.log(level, "%s", message)
+        if self.on_event is None:
+            return
+        try:
+            self.on_event(SessionEvent(kind, message, time.time(), error, attempt, delay))
+        except Exception:  # noqa: BLE001 - a broken hook must not stop the session
+            log.exception("on_event hook failed")
+
+
+def _as_int(value) -> int:
+    return int(value.value if hasattr(value, "value") else value)
+
+
+def _port_error(port: str, exc: serial.SerialException) -> PortError:
+    code = getattr(exc, "errno", None)
+    if code == errno.ENOENT:
+        return PortError(f"serial port {port} does not exist (check the path; "
+                         "USB adapters appear as /dev/ttyUSB* or /dev/ttyACM*)")
+    if code in (errno.EACCES, errno.EPERM):
+        return PortError(f"permission denied opening {port}: add your user to the 'dialout' group "
+                         "(sudo usermod -aG dialout $USER, then log in again)")
+    if code == errno.EBUSY or "exclusively lock" in str(exc):
+        return PortError(f"serial port {port} is busy (another program has it open)")
+    if "Could not configure port" in str(exc) or code == errno.ENOTTY:
+        return PortError(f"{port} is not a serial port")
+    return PortError(f"cannot open serial port {port}: {exc}")
+
+
+__all__ = ["BAUD_RATES", "Backoff", "LMS2xx", "SessionEvent", "SessionStats", "Timeouts"]

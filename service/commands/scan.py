@@ -1,0 +1,143 @@
+"""``scanlines scan``: read scans from an LMS2xx and print them, one per line.
+
+JSON (the default) prints one object per scan: ``sequence``, ``timestamp``
+(seconds since the epoch of the telegram's last byte), ``scan_counter`` (the
+device's, null unless real-time indices are on), ``ranges`` in metres (null for
+no return) and ``angles`` in radians (0 at the device's right, counter-clockwise).
+``--format text`` prints a short human line per scan instead. Without
+``--port`` the built-in emulator is started, so the command always works.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+from driver.errors import ConfigError
+from driver.scan import Scan, Variant
+from driver.session import BAUD_RATES, LMS2xx
+
+_RATES_TEXT = ", ".join(map(str, BAUD_RATES))
+
+
+def _baud(text: str) -> int:
+    try:
+        rate = int(text)
+    except ValueError:
+        rate = None
+    if rate not in BAUD_RATES:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a rate an LMS2xx talks at; "
+                                         f"choose from {_RATES_TEXT}")
+    return rate
+
+
+def _variant(text: str) -> Variant:
+    try:
+        return Variant.parse(text)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _count(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = -1
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of scans (0 or more; "
+                                         "0 reads until interrupted)")
+    return n
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (value > 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a time in seconds (> 0)")
+    return value
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "scan", help="read scans from an LMS2xx and print them",
+        description=__doc__.split("\n\n", 1)[1],
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--port", metavar="PATH",
+                   help="serial device of the scanner (default: start the built-in emulator)")
+    p.add_argument("--baud", type=_baud, default=38400, metavar="B",
+                   help=f"rate to talk at: {_RATES_TEXT} (default 38400)")
+    p.add_argument("--variant", type=_variant, default=Variant(180, 50), metavar="FOV/RES",
+                   help="field of view / resolution in degrees: 180/1, 180/0.5, 100/1, "
+                        "100/0.5, 100/0.25 (default 180/0.5)")
+    p.add_argument("--units", choices=("mm", "cm"), default="mm",
+                   help="distance unit of the device (default mm)")
+    p.add_argument("--count", type=_count, default=10, metavar="N",
+                   help="scans to print, 0 for no limit (default 10)")
+    p.add_argument("--format", choices=("json", "text"), default="json",
+                   help="one JSON object or one short text line per scan (default json)")
+    p.add_argument("--timeout", type=_seconds, default=10.0, metavar="S",
+                   help="give up when no scan arrives for this long (default 10 s)")
+    p.set_defaults(func=run)
+
+
+def scan_to_json(scan: Scan) -> str:
+    """One scan as a JSON object: ranges in metres (null for no return), angles in radians."""
+    ranges = np.round(scan.ranges, 4).astype(object)
+    ranges[~np.isfinite(scan.ranges)] = None
+    return json.dumps({
+        "sequence": scan.sequence,
+        "timestamp": round(scan.timestamp, 6),
+        "scan_counter": scan.scan_counter,
+        "ranges": ranges.tolist(),
+        "angles": np.round(scan.angles, 6).tolist(),
+    }, separators=(",", ":"))
+
+
+def scan_to_text(scan: Scan) -> str:
+    """A short human line: sequence, time, how many readings have a range, their spread."""
+    valid = scan.ranges[np.isfinite(scan.ranges)]
+    when = time.strftime("%H:%M:%S", time.localtime(scan.timestamp))
+    when += f".{int(scan.timestamp % 1 * 1000):03d}"
+    line = f"#{scan.sequence:<6d} {when}  {len(valid):3d}/{len(scan)} returns"
+    if len(valid):
+        line += (f"  min {valid.min():6.3f} m  median {np.median(valid):6.3f} m"
+                 f"  max {valid.max():6.3f} m")
+    return line
+
+
+def run(args: argparse.Namespace) -> int:
+    with contextlib.ExitStack() as stack:
+        port = args.port
+        if port is None:
+            from fixtures.emulator import Emulator
+
+            port = stack.enter_context(Emulator()).path
+            print(f"scanlines scan: no --port given, using the built-in emulator at {port}",
+                  file=sys.stderr)
+        session = stack.enter_context(
+            LMS2xx(port, baud=args.baud, variant=args.variant, units=args.units))
+        print(f"scanlines scan: {port}: {session.model_text or 'LMS2xx'} at {args.baud} Bd, "
+              f"variant {args.variant}, {args.units}", file=sys.stderr)
+        fmt = scan_to_json if args.format == "json" else scan_to_text
+        printed = 0
+        try:
+            for scan in session.scans(timeout=args.timeout):
+                sys.stdout.write(fmt(scan) + "\n")
+                sys.stdout.flush()
+                printed += 1
+                if args.count and printed >= args.count:
+                    break
+        except BrokenPipeError:
+            # The reader went away (e.g. `| head`): not an error. Point stdout at
+            # /dev/null so the interpreter's final flush does not complain.
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    return 0

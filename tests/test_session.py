@@ -1,0 +1,379 @@
+"""driver.session.LMS2xx against fixtures.emulator.Emulator, through a real pty and pyserial.
+
+Ground truth is the emulator's ``history``: every scan telegram it started,
+with the value words it sent, the ranges a correct decoder makes of them, the
+time its last byte left and whether a fault touched it. A delivered scan is
+matched to the history entry whose ``t_end`` is nearest its timestamp, and
+must equal it.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from driver.errors import NoDeviceError, PortError
+from driver.scan import VARIANTS, MeasuringMode, Units, Variant
+from driver.session import BAUD_RATES, LMS2xx, Timeouts
+
+emulator = pytest.importorskip("fixtures.emulator")
+Emulator, DeviceSettings, Faults = emulator.Emulator, emulator.DeviceSettings, emulator.Faults
+
+pytestmark = pytest.mark.timeout(60)
+
+#: Device timing cut down so tests are quick (the real device: 3 s, up to 60 s).
+FAST_DEVICE = dict(mode_switch_delay=0.01, boot_delay=0.05)
+#: Session timing: the device's rules, but a short pause after a baud switch.
+FAST = Timeouts(baud_settle=0.02)
+
+
+def emulate(faults: Faults | None = None, **settings) -> Emulator:
+    return Emulator(DeviceSettings(**{**FAST_DEVICE, **settings}), faults or Faults())
+
+
+def session_threads() -> list[threading.Thread]:
+    return [t for t in threading.enumerate() if t.name.startswith("lms2xx")]
+
+
+def variant_of(value) -> Variant:
+    if isinstance(value, Variant):
+        return value
+    if isinstance(value, tuple | list):
+        return Variant(int(value[0]), int(value[1]))
+    return Variant.parse(value)
+
+
+def wait_until(predicate, timeout: float, step: float = 0.01) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(step)
+    return predicate()
+
+
+def matching_entry(emu, scan, tolerance: float):
+    """The history entry sent nearest the scan's timestamp (None if none within tolerance)."""
+    entries = [e for e in list(emu.history) if e.partial is None or scan.partial is not None]
+    if not entries:
+        return None
+    best = min(entries, key=lambda e: abs(e.t_end - scan.timestamp))
+    return best if abs(best.t_end - scan.timestamp) <= tolerance else None
+
+
+def assert_matches_history(emu, scans, tolerance: float = 0.012):
+    """Every scan equals the history entry sent at its time; returns the timing errors."""
+    errors = []
+    used = set()
+    for scan in scans:
+        entry = matching_entry(emu, scan, tolerance)
+        assert entry is not None, f"scan {scan.sequence} at {scan.timestamp:.4f} matches nothing sent"
+        assert entry.index not in used, f"two scans matched history entry {entry.index}"
+        used.add(entry.index)
+        np.testing.assert_array_equal(scan.ranges, entry.ranges)
+        errors.append(scan.timestamp - entry.t_end)
+    return np.asarray(errors)
+
+
+def read_scans(session: LMS2xx, n: int, timeout: float = 5.0) -> list:
+    return [session.read_scan(timeout) for _ in range(n)]
+
+
+def assert_closed_cleanly(emu) -> None:
+    assert emu.wait_for(lambda e: e.baud == 9600 and e.mode == 0x25, timeout=2.0), \
+        f"device left at {emu.baud} Bd, mode {emu.mode:#04x}"
+    assert session_threads() == []
+
+
+class Recording(LMS2xx):
+    """A session that records the requests it sends (a spy, not a mock: it sends them)."""
+
+    def __init__(self, *args, **kwargs):
+        self.sent: list[str] = []
+        super().__init__(*args, **kwargs)
+
+    def _transact(self, request, codes, timeout):
+        self.sent.append(type(request).__name__)
+        return super()._transact(request, codes, timeout)
+
+
+# ------------------------------------------------------------------ baud rates
+
+@pytest.mark.parametrize("initial", BAUD_RATES)
+def test_finds_the_device_at_each_starting_rate(initial):
+    with emulate(initial_baud=initial, variant=(100, 100)) as emu:
+        with LMS2xx(emu.path, baud=500000, variant="100/1", timeouts=FAST) as lms:
+            assert lms.found_baud == initial
+            assert emu.baud == 500000
+            assert len(lms.read_scan(2.0)) == 101
+        assert_closed_cleanly(emu)
+
+
+@pytest.mark.parametrize("baud", BAUD_RATES)
+def test_switches_to_each_rate(baud):
+    with emulate(initial_baud=9600, variant=(100, 100)) as emu:
+        with LMS2xx(emu.path, baud=baud, variant="100/1", timeouts=FAST) as lms:
+            assert emu.baud == baud
+            assert lms.config.baud == baud
+            scans = read_scans(lms, 2)
+            assert_matches_history(emu, scans, tolerance=0.05)
+        assert_closed_cleanly(emu)
+
+
+def test_nothing_attached_fails_within_2_s_naming_port_and_rates():
+    master, slave = os.openpty()
+    try:
+        path = os.ttyname(slave)
+        lms = LMS2xx(path, baud=38400)
+        t0 = time.monotonic()
+        with pytest.raises(NoDeviceError) as err:
+            lms.open()
+        elapsed = time.monotonic() - t0
+        assert elapsed <= 2.0, f"rate detection took {elapsed:.2f} s"
+        text = str(err.value)
+        assert path in text
+        for rate in BAUD_RATES:
+            assert str(rate) in text
+        assert session_threads() == []
+        assert not lms.is_open and lms._ser is None
+        lms.close()  # closing a session that never opened is harmless
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def test_missing_port_is_a_port_error_and_leaves_no_thread(tmp_path):
+    path = str(tmp_path / "ttyNONE")
+    with pytest.raises(PortError, match="does not exist") as err:
+        LMS2xx(path).open()
+    assert path in str(err.value)
+    assert session_threads() == []
+
+
+# ---------------------------------------------------------- variant and units
+
+@pytest.mark.parametrize("variant", [Variant(a, r) for a, r in VARIANTS], ids=str)
+def test_each_variant(variant):
+    with emulate(initial_baud=500000) as emu, \
+            LMS2xx(emu.path, baud=500000, variant=variant, timeouts=FAST) as lms:
+        assert variant_of(emu.variant) == variant
+        scans = read_scans(lms, 3)
+        for scan in scans:
+            assert len(scan) == variant.n_values
+            np.testing.assert_allclose(scan.angles[[0, -1]],
+                                       np.deg2rad([(180 - variant.angle) / 2,
+                                                   (180 + variant.angle) / 2]))
+        assert_matches_history(emu, scans)
+
+
+@pytest.mark.parametrize("units", [Units.MM, Units.CM], ids=str)
+def test_each_unit(units):
+    other = Units.CM if units is Units.MM else Units.MM
+    with emulate(initial_baud=500000, units=other) as emu, \
+            Recording(emu.path, baud=500000, units=units, timeouts=FAST) as lms:
+        assert Units.parse(emu.units) is units
+        assert lms.config.units is units
+        assert lms.sent.count("WriteConfig") == 1
+        scans = read_scans(lms, 3)
+        assert all(s.config.units is units for s in scans)
+        assert_matches_history(emu, scans)
+
+
+def test_configuration_is_not_written_when_nothing_changes():
+    with emulate(initial_baud=500000, units="mm") as emu, \
+            Recording(emu.path, baud=500000, units="mm", timeouts=FAST) as lms:
+        assert "ReadConfig" in lms.sent
+        assert "WriteConfig" not in lms.sent  # EEPROM: only written on a change
+        assert "SetVariant" not in lms.sent   # already 180/0.5
+        assert len(lms.read_scan(2.0)) == 361
+
+
+def test_measuring_mode_and_realtime_indices():
+    with emulate(initial_baud=500000) as emu, \
+            LMS2xx(emu.path, baud=500000, measuring_mode=MeasuringMode.REFLECTOR_32M,
+                   realtime_indices=True, timeouts=FAST) as lms:
+        assert int(emu.measuring_mode) == MeasuringMode.REFLECTOR_32M
+        assert lms.config.realtime_indices
+        scans = read_scans(lms, 4)
+        assert all(s.scan_counter is not None for s in scans)
+        assert np.nanmax(np.concatenate([s.ranges for s in scans])) > 8.2  # beyond the 8 m mode
+        assert_matches_history(emu, scans)
+        counters = [s.telegram_counter for s in scans]
+        assert all((b - a) % 256 == 1 for a, b in zip(counters, counters[1:], strict=False))
+
+
+# ------------------------------------------------------------------ streaming
+
+def test_streamed_scans_equal_ground_truth_with_timestamps_and_sequence():
+    with emulate(initial_baud=9600) as emu, \
+            LMS2xx(emu.path, baud=500000, timeouts=FAST) as lms:
+        scans = read_scans(lms, 40)
+        errors = assert_matches_history(emu, scans)
+        assert np.median(np.abs(errors)) < 0.005, f"timestamp errors {errors}"
+        seqs = [s.sequence for s in scans]
+        assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # none lost at 500 kBd
+        stats = lms.stats
+        assert stats.scans >= 40 and stats.crc_errors == 0 and stats.dropped == 0
+
+
+def test_polling_mode_request_scan_and_queries():
+    with emulate(initial_baud=500000) as emu, \
+            LMS2xx(emu.path, baud=500000, stream=False, timeouts=FAST) as lms:
+        assert emu.mode == 0x25
+        scan = lms.request_scan()
+        assert len(scan) == 361
+        assert_matches_history(emu, [scan], tolerance=0.05)
+        assert lms.device_type().startswith("LMS200;")
+        assert lms.status().baud == 500000
+        assert lms.errors() == ()
+
+
+def test_queries_while_streaming():
+    with emulate(initial_baud=500000) as emu, \
+            LMS2xx(emu.path, baud=500000, timeouts=FAST) as lms:
+        lms.read_scan(2.0)
+        assert lms.status().variant == Variant(180, 50)
+        assert lms.device_type().startswith("LMS200")
+        assert len(lms.read_scan(2.0)) == 361  # the stream goes on
+
+
+def test_slow_consumer_keeps_the_newest_scans_and_counts_drops():
+    with emulate(initial_baud=500000) as emu, \
+            LMS2xx(emu.path, baud=500000, queue_size=4, timeouts=FAST) as lms:
+        assert wait_until(lambda: lms.stats.dropped >= 3, 5.0)
+        before = lms.stats.scans
+        newest = [lms.read_scan(1.0) for _ in range(4)]
+        seqs = [s.sequence for s in newest]
+        assert seqs == sorted(seqs)
+        # Sequence numbers start at 0 and have no gaps at 500 kBd: the queue holds
+        # the newest scans, not the first ones.
+        assert seqs[0] >= before - 5
+
+
+# ---------------------------------------------------------------------- faults
+
+FAULTS = {
+    "bit_flips": Faults(bit_flip_rate=3e-4),
+    "dropped_bytes": Faults(drop_rate=3e-4),
+    "false_headers": Faults(false_header_rate=0.3),
+    "stalls": Faults(stall_rate=0.2, stall_seconds=0.06),
+}
+
+
+@pytest.mark.parametrize("kind", FAULTS)
+def test_stream_recovers_from_faults_and_delivers_every_intact_telegram(kind):
+    with emulate(initial_baud=500000) as emu, \
+            LMS2xx(emu.path, baud=500000, timeouts=FAST, queue_size=1000) as lms:
+        lms.read_scan(2.0)
+        t0 = time.time()
+        emu.set_faults(FAULTS[kind])
+        got = []
+        while time.time() < t0 + 1.5:
+            got.append(lms.read_scan(2.0))
+        emu.set_faults(Faults())
+        t1 = time.time()
+        got += read_scans(lms, 5)  # clean again: the stream goes on
+        window = [e for e in list(emu.history) if t0 + 0.05 < e.t_end < t1 - 0.05]
+        intact = [e for e in window if e.intact]
+        hit = [e for e in window if not e.intact]
+        if kind == "false_headers":  # a false header leaves the telegram after it intact
+            assert emu.stats.false_headers > 5
+        else:
+            assert hit, f"the {kind} fault touched no telegram"
+        assert len(intact) >= 10
+        delivered = {}
+        for scan in got:
+            entry = matching_entry(emu, scan, 0.012)
+            assert entry is not None and entry.intact, \
+                f"delivered scan {scan.sequence} is not an intact telegram ({kind})"
+            np.testing.assert_array_equal(scan.ranges, entry.ranges)
+            delivered[entry.index] = scan
+        missing = [e.index for e in intact if e.index not in delivered]
+        assert not missing, f"{len(missing)} of {len(intact)} intact telegrams lost: {missing}"
+        assert lms.stats.resyncs > 0
+
+
+def test_nak_storm_is_answered_by_resending():
+    with emulate(initial_baud=500000, faults=None) as emu:
+        emu.set_faults(Faults(nak_storm=4))
+        with LMS2xx(emu.path, baud=500000, timeouts=FAST) as lms:
+            assert len(lms.read_scan(2.0)) == 361
+            assert lms.stats.naks >= 3  # the detection probe took the first NAK
+            emu.set_faults(Faults(nak_storm=3))
+            naks = lms.stats.naks
+            assert lms.status().baud == 500000
+            assert lms.stats.naks == naks + 3
+            assert lms.stats.timeouts == 0  # NAKs are retried at once, not after a timeout
+        assert_closed_cleanly(emu)
+
+
+# ------------------------------------------------------------ unplug, power
+
+def test_unplug_mid_stream_reconnects_and_sequence_shows_the_gap():
+    events = []
+    with emulate(initial_baud=500000) as emu, \
+            LMS2xx(emu.path, baud=500000, timeouts=FAST, on_event=events.append) as lms:
+        before = read_scans(lms, 3)[-1]
+        t_unplug = time.time()
+        emu.unplug(seconds=0.5)
+        after = lms.read_scan(10.0)
+        while after.timestamp < t_unplug:  # scans queued before the unplug
+            after = lms.read_scan(10.0)
+        assert lms.stats.reconnects == 1
+        kinds = [e.kind for e in events]
+        assert "disconnected" in kinds and "reconnected" in kinds
+        # 0.5 s off the line at 26.6 ms per scan: at least ~18 slots skipped.
+        assert after.sequence - before.sequence > 0.5 / 0.0267 * 0.9
+        assert_matches_history(emu, read_scans(lms, 3))
+    assert_closed_cleanly(emu)
+
+
+def test_power_cycle_at_9600_is_seen_by_its_90h_and_streaming_resumes():
+    events = []
+    with emulate(initial_baud=9600, variant=(100, 100)) as emu, \
+            LMS2xx(emu.path, baud=9600, variant="100/1", timeouts=FAST,
+                   on_event=events.append) as lms:
+        before = read_scans(lms, 2)[-1]
+        t_cycle = time.time()
+        emu.power_cycle()
+        after = lms.read_scan(10.0)
+        while after.timestamp < t_cycle:
+            after = lms.read_scan(10.0)
+        assert "power_cycle" in [e.kind for e in events]
+        assert lms.stats.reconnects == 1
+        assert after.sequence > before.sequence + 1
+        assert len(after) == 101
+    assert_closed_cleanly(emu)
+
+
+def test_power_cycle_at_500k_is_seen_as_a_stall_and_streaming_resumes():
+    events = []
+    with emulate(initial_baud=500000) as emu, \
+            LMS2xx(emu.path, baud=500000, timeouts=Timeouts(baud_settle=0.02, stall=0.4),
+                   on_event=events.append) as lms:
+        before = read_scans(lms, 2)[-1]
+        t_cycle = time.time()
+        emu.power_cycle()  # back to 9600: at 500 kBd the host hears nothing more
+        after = lms.read_scan(10.0)
+        while after.timestamp < t_cycle:
+            after = lms.read_scan(10.0)
+        assert "stalled" in [e.kind for e in events]
+        assert lms.stats.reconnects == 1
+        assert emu.baud == 500000
+        assert after.sequence - before.sequence > 10
+    assert_closed_cleanly(emu)
+
+
+def test_close_while_reconnecting_stops_every_thread():
+    with emulate(initial_baud=500000) as emu:
+        lms = LMS2xx(emu.path, baud=500000, timeouts=FAST).open()
+        lms.read_scan(2.0)
+        emu.unplug(seconds=3.0)
+        assert wait_until(lambda: lms.stats.reconnect_attempts >= 1, 3.0)
+        lms.close()
+        assert session_threads() == []
+        assert not lms.is_open
