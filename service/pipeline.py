@@ -152,6 +152,8 @@ class Pipeline:
                 started.append(r)
             self._worker.start()
             self.source.start()
+            with self._lock:
+                self._window_start = time.monotonic()  # rates count from the first scan, not set-up
         except BaseException:
             self._stop.set()
             for r in started:

@@ -1,0 +1,240 @@
+"""End to end: emulator (pty) -> `scanlines run` (subprocess) -> Zenoh subscriber (this process).
+
+Loopback only, a free port per test, multicast and gossip scouting off.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from contextlib import contextmanager
+
+import numpy as np
+import pytest
+import zenoh
+
+from fixtures.emulator import DeviceSettings, Emulator
+from fixtures.world import paper_world
+from service.zenoh_config import client_config
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(90)]
+
+FAST = DeviceSettings(mode_switch_delay=0.01, boot_delay=0.05)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(cond, timeout: float = 15.0, step: float = 0.02) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(step)
+    return bool(cond())
+
+
+@contextmanager
+def daemon(*args: str):
+    """`scanlines run ARGS` in its own process group; killed if the test fails."""
+    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "run", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    output: list[str] = []
+    reader = threading.Thread(target=lambda: output.extend(proc.stdout), daemon=True)
+    reader.start()
+    proc.output = output  # type: ignore[attr-defined]
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+        reader.join(5)
+
+
+def terminate(proc: subprocess.Popen, timeout: float = 15.0) -> int:
+    proc.send_signal(signal.SIGTERM)
+    return proc.wait(timeout)
+
+
+class Collector:
+    """Lines messages received on a key, with their arrival times."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self.msgs: list[dict] = []
+        self.lock = threading.Lock()
+        self.sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        msg = json.loads(sample.payload.to_bytes())
+        msg["_encoding"] = str(sample.encoding)
+        with self.lock:
+            self.msgs.append(msg)
+
+    def count(self, **match) -> int:
+        with self.lock:
+            return sum(all(m.get(k) == v for k, v in match.items()) for m in self.msgs)
+
+
+def wall_match_fraction(msgs: list[dict], emu: Emulator) -> tuple[float, int]:
+    """Fraction of the received lines that are one of the world's walls at the pose the
+    emulator had when it sent that scan (matched by the scan's timestamp)."""
+    world = paper_world()
+    history = list(emu.history)
+    t_end = np.array([h.t_end for h in history])
+    matched = total = 0
+    for m in msgs:
+        k = int(np.argmin(np.abs(t_end - m["stamp"])))
+        if abs(t_end[k] - m["stamp"]) > 0.005 or history[k].pose is None:
+            continue
+        walls = [w.in_scan_frame(history[k].pose) for w in world.walls]
+        for ln in m["lines"]:
+            if ln["n_points"] < 15:
+                continue
+            total += 1
+            for r_w, a_w in walls:
+                da = (ln["alpha"] - a_w + np.pi) % (2 * np.pi) - np.pi
+                if abs(ln["r"] - r_w) < 0.1 and abs(da) < 0.06:
+                    matched += 1
+                    break
+    return (matched / total if total else 0.0), total
+
+
+def test_run_publishes_world_lines_answers_queries_and_stops_cleanly(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    rrd = tmp_path / "run.rrd"
+    with Emulator(FAST) as emu, zenoh.open(client_config([endpoint])) as session:
+        alive: list[str] = []
+        session.liveliness().declare_subscriber(
+            "scanlines/e2e/alive", lambda s: alive.append(str(s.kind).rsplit(".", 1)[-1]),
+            history=True)
+        lines = Collector(session, "scanlines/*/lines")
+        with daemon("--port", emu.path, "--baud", "500000", "--sensor", "e2e", "--listen", endpoint,
+                    "--rerun", "save", str(rrd), "--status-interval", "1") as proc:
+            assert wait_until(lambda: lines.count(sensor="e2e") >= 40, 30), "".join(proc.output)
+            assert wait_until(lambda: "PUT" in alive, 5)
+            assert emu.baud == 500000
+
+            # The queryable answers with the latest lines, scan and status on their own keys.
+            assert wait_until(lambda: any("status" in line for line in proc.output), 5)
+            replies = {}
+            for _ in range(50):
+                replies = {str(r.ok.key_expr): r.ok for r in session.get("scanlines/e2e/**", timeout=3)
+                           if r.ok is not None}
+                if len(replies) == 3:
+                    break
+                time.sleep(0.1)
+            assert set(replies) == {"scanlines/e2e/lines", "scanlines/e2e/scan", "scanlines/e2e/status"}
+            status = json.loads(replies["scanlines/e2e/status"].payload.to_bytes())
+            assert status["schema"] == "scanlines/status/v1" and status["streaming"] is True
+
+            def rate() -> float:
+                got = [json.loads(r.ok.payload.to_bytes()) for r in
+                       session.get("scanlines/e2e/status", timeout=3) if r.ok is not None]
+                return got[0]["scans_per_s"] if got else 0.0
+
+            assert wait_until(lambda: rate() > 33, 5, step=0.3)  # 37.5 Hz at 180/0.5
+
+            # A subscriber that goes away and comes back receives again.
+            with zenoh.open(client_config([endpoint])) as second:
+                again = Collector(second, "scanlines/e2e/lines")
+                assert wait_until(lambda: again.count() >= 5, 10)
+            with zenoh.open(client_config([endpoint])) as third:
+                back = Collector(third, "scanlines/e2e/lines")
+                assert wait_until(lambda: back.count() >= 5, 10)
+
+            assert terminate(proc) == 0, "".join(proc.output)
+        assert emu.wait_for(lambda e: e.baud == 9600, timeout=5.0)
+        assert wait_until(lambda: "DELETE" in alive, 5)
+        lines.sub.undeclare()
+
+    msgs = [m for m in lines.msgs if m["sensor"] == "e2e"]
+    assert all(m["_encoding"] == "application/json" for m in msgs)
+    seqs = [m["sequence"] for m in msgs]
+    assert seqs == sorted(seqs)
+    fraction, total = wall_match_fraction(msgs, emu)
+    assert total >= 40 and fraction >= 0.9, (fraction, total)
+    out = "".join(proc.output)
+    assert "Traceback" not in out
+    assert "status e2e:" in out and "scans/s" in out
+
+    from rerun.chunk import RrdReader
+
+    rows: dict[str, int] = {}
+    for chunk in RrdReader(str(rrd)).stream():
+        if not chunk.is_static:
+            rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+            assert {"scan", "sensor_time"} <= set(chunk.timeline_names) or chunk.entity_path == "/log"
+    assert rows["/map/points"] >= len(msgs) * 0.9
+    assert rows["/map/lines"] == rows["/map/points"]
+    assert rows["/log"] >= 1
+
+
+def test_unplug_and_power_cycle_mid_run_lines_resume():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with Emulator(FAST) as emu, zenoh.open(client_config([endpoint])) as session:
+        lines = Collector(session, "scanlines/lms0/lines")
+        statuses = Collector(session, "scanlines/lms0/status")
+        with daemon("--port", emu.path, "--baud", "500000", "--listen", endpoint, "--rerun", "off",
+                    "--status-interval", "0.5") as proc:
+            assert wait_until(lambda: lines.count() >= 10, 30), "".join(proc.output)
+            before = lines.count()
+            emu.unplug(0.5)
+            assert wait_until(lambda: lines.count() >= before + 10, 20), "".join(proc.output)
+            before = lines.count()
+            emu.power_cycle()
+            assert wait_until(lambda: lines.count() >= before + 10, 20), "".join(proc.output)
+            assert wait_until(lambda: statuses.msgs and statuses.msgs[-1]["reconnects"] >= 2, 5), \
+                statuses.msgs[-1:]
+            assert terminate(proc) == 0, "".join(proc.output)
+        assert emu.wait_for(lambda e: e.baud == 9600, timeout=5.0)
+        lines.sub.undeclare()
+        statuses.sub.undeclare()
+    seqs = [m["sequence"] for m in lines.msgs]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+    assert "Traceback" not in "".join(proc.output)
+
+
+def test_two_daemons_with_builtin_emulators_one_wildcard_subscriber():
+    e1, e2 = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+    with zenoh.open(client_config([e1, e2])) as session:
+        lines = Collector(session, "scanlines/*/lines")
+        with daemon("--sensor", "front", "--listen", e1, "--rerun", "off") as front, \
+                daemon("--sensor", "rear", "--listen", e2, "--rerun", "off") as rear:
+            assert wait_until(lambda: lines.count(sensor="front") >= 5
+                              and lines.count(sensor="rear") >= 5, 40), \
+                "".join(front.output) + "".join(rear.output)
+            assert "built-in LMS2xx emulator" in "".join(front.output)
+            assert terminate(front) == 0
+            assert terminate(rear) == 0
+        lines.sub.undeclare()
+
+
+def test_run_with_a_missing_port_is_one_line_exit_2(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "service.cli", "run", "--port",
+                           str(tmp_path / "ttyNOPE"), "--rerun", "off", "--listen",
+                           f"tcp/127.0.0.1:{free_port()}"], capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 2, proc.stderr
+    assert "ttyNOPE" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_run_with_a_taken_zenoh_port_is_one_line_exit_2():
+    port = free_port()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", port))
+        s.listen()
+        proc = subprocess.run([sys.executable, "-m", "service.cli", "run", "--rerun", "off",
+                               "--listen", f"tcp/127.0.0.1:{port}"],
+                              capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 2, proc.stderr
+    assert "zenoh" in proc.stderr.lower() and "Traceback" not in proc.stderr
