@@ -59,9 +59,8 @@ class WSACParams:
     fit: final fit: "tls", "wtls" (MSAC weights 1 - e^2/gate^2) or "range" (WTLS with the
         inverse variances of range noise, 1 / cos^2(beam to normal): maximum likelihood for
         a range scanner) ("range").
-    merge_sigma: lines whose (r, alpha) agree within this many standard deviations
-        (Mahalanobis distance of the difference, both covariances) and that explain each
-        other's readings are merged (3.0); 0 disables the merge.
+    merge_sigma: two lines within 0.2 rad and 0.5 m are merged when the fit of their union
+        keeps >= 90 % of each one's readings within merge_sigma sigmas (3.0); 0 disables it.
     min_range: readings at or below this are no returns, metres (0.01).
     gap, gap_readings: a line's readings are split into segments where consecutive ones are
         more than ``gap_readings`` readings (6) and more than ``gap`` metres (0.25) apart along
@@ -339,7 +338,7 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
         ref = int(np.searchsorted(remaining, ref_position))
 
     lines = []
-    for members, r_line, a_line in _merge_collinear(found, scan, params):
+    for members, r_line, a_line in _reassign(_merge_collinear(found, scan, params), scan, params):
         if members.size < params.min_points:
             continue
         xs, ys = scan.x[members], scan.y[members]
@@ -354,8 +353,49 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
     return lines
 
 
+def _reassign(found, scan: _Scan, params: WSACParams):
+    """Give each reading to the nearest of the lines whose scan span it lies in (our addition).
+
+    The sequential removal of Algorithm 4 lets the first line found at a junction (a stub
+    meeting a wall, a corner) take the other wall's readings that lie within its band next to
+    the junction; those readings bias both lines. Each line is refitted if its readings changed.
+    """
+    if len(found) < 2:
+        return found
+    sizes = np.array([f[0].size for f in found])
+    members = np.concatenate([f[0] for f in found])
+    owner = np.repeat(np.arange(len(found)), sizes)
+    vectors = np.array([_line_vector(r, a) for _, r, a in found])  # (L, 3)
+    dist = np.abs(scan.xy1[members] @ vectors.T)  # (N, L)
+    index = scan.scan_index[members]
+    margin = params.gap_readings
+    first = np.array([scan.scan_index[f[0][0]] for f in found]) - margin
+    last = np.array([scan.scan_index[f[0][-1]] for f in found]) + margin
+    dist[(index[:, None] < first) | (index[:, None] > last)] = np.inf
+    dist[np.arange(members.size), owner] = np.abs(scan.xy1[members] @ vectors.T)[np.arange(members.size), owner]
+    nearest = dist.argmin(axis=1)
+    moved = nearest != owner
+    if not moved.any():
+        return found
+    changed = set(owner[moved]) | set(nearest[moved])
+    result = []
+    for i, (mem, r, a) in enumerate(found):
+        if i in changed:
+            mem = np.sort(members[nearest == i])
+            if mem.size < params.min_points:
+                continue
+            r, a, _ = scan.fit(mem, params.fit, r, a)
+        result.append((mem, r, a))
+    return result
+
+
 def _merge_collinear(found, scan: _Scan, params: WSACParams):
-    """Merge found lines that are one line: most readings of each lie within the other's band."""
+    """Merge found lines that are one line (our addition to the paper).
+
+    Two lines within 0.2 rad and 0.5 m of each other are merged when the line fitted to
+    their union keeps at least 90 % of each one's readings within ``merge_sigma`` sigmas:
+    pieces of one wall whose separate fits disagree only by their extrapolation error.
+    """
     if params.merge_sigma <= 0 or len(found) < 2:
         return found
     limit = params.merge_sigma * params.sigma
@@ -369,13 +409,13 @@ def _merge_collinear(found, scan: _Scan, params: WSACParams):
             if abs(math.remainder(ai - aj, 2 * math.pi)) > 0.2 or abs(ri - rj) > 0.5:
                 j += 1
                 continue
-            within_i = np.abs(scan.xy1[mj] @ _line_vector(ri, ai)) < limit
-            within_j = np.abs(scan.xy1[mi] @ _line_vector(rj, aj)) < limit
-            if within_i.mean() < 0.9 or within_j.mean() < 0.9:
+            members = np.union1d(mi, mj)
+            big = mi.size >= mj.size
+            r, a, _ = scan.fit(members, params.fit, ri if big else rj, ai if big else aj)
+            line = _line_vector(r, a)
+            if (np.abs(scan.xy1[mi] @ line) < limit).mean() < 0.9 or (np.abs(scan.xy1[mj] @ line) < limit).mean() < 0.9:
                 j += 1
                 continue
-            members = np.union1d(mi, mj)
-            r, a, _ = scan.fit(members, params.fit, ri, ai)
             found[i] = (members, r, a)
             del found[j]
             j = i + 1
