@@ -121,36 +121,79 @@ def test_any_chunking_gives_the_same_telegrams(stream, stream_telegrams, data):
     assert dec.stats.errors == 0
 
 
-def false_header() -> st.SearchStrategy[bytes]:
+def false_header(address: int = 0x80,
+                 codes=(0xB0, 0xA0, 0xB1, 0x90, 0xF7)) -> st.SearchStrategy[bytes]:
     """``02 80 <plausible length> <a real response code> ...``: a fake frame start."""
     return st.builds(
-        lambda n, code, tail: bytes((0x02, 0x80, n & 0xFF, n >> 8, code)) + tail,
-        st.integers(2, MAX_LENGTH), st.sampled_from([0xB0, 0xA0, 0xB1, 0x90, 0xF7]),
-        st.binary(max_size=24))
+        lambda n, code, tail: bytes((0x02, address, n & 0xFF, n >> 8, code)) + tail,
+        st.integers(1, MAX_LENGTH), st.sampled_from(codes), st.binary(max_size=24))
 
 
-garbage = st.one_of(
-    st.binary(max_size=64),
-    false_header(),
-    st.lists(st.sampled_from([0x02, 0x80, 0x06, 0x15, 0xB0, 0xD6, 0x00, 0x69, 0x41]),
-             max_size=40).map(bytes),
-)
+def garbage_strategy(address: int = 0x80, codes=(0xB0, 0xA0, 0xB1, 0x90, 0xF7)):
+    return st.one_of(
+        st.binary(max_size=64),
+        false_header(address, codes),
+        st.lists(st.sampled_from([0x02, address, 0x06, 0x15, *codes, 0xD6, 0x00, 0x69, 0x41]),
+                 max_size=40).map(bytes),
+    )
 
 
-@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+garbage = garbage_strategy()
+request_garbage = garbage_strategy(0x00, (0x20, 0x30, 0x31, 0x3B, 0x77))
+
+
+def build_with_garbage(data, picks: list[Telegram], junk_strategy=garbage):
+    """picks interleaved with garbage; some telegrams get an ACK byte right before
+    them. Returns the bytes and, per telegram, (telegram, true end offset, acked)."""
+    n = len(picks) + 1
+    junk = data.draw(st.lists(junk_strategy, min_size=n, max_size=n))
+    acked = data.draw(st.lists(st.booleans(), min_size=len(picks), max_size=len(picks)))
+    blob, truth = b"", []
+    for j, t, ack in zip(junk, picks, acked, strict=False):
+        blob += j + (b"\x06" if ack else b"") + t.encode()
+        truth.append((t, len(blob), ack))
+    return blob + junk[-1], truth
+
+
+def find_in_order(truth, events) -> None:
+    """Every real telegram is among the events, in order, at its true offset, with
+    an Ack right before it if an ACK byte preceded it."""
+    k = 0
+    for t, end, ack in truth:
+        while not (isinstance(events[k], Telegram) and events[k] == t and events[k].end == end):
+            k += 1  # IndexError here means a real telegram was lost
+        if ack:
+            assert isinstance(events[k - 1], Ack) and events[k - 1].end == end - len(t)
+        k += 1
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data())
 def test_garbage_between_telegrams_never_loses_a_telegram(stream_telegrams, data):
     picks = data.draw(st.lists(st.sampled_from(stream_telegrams), min_size=1, max_size=6))
     # Short replies make the garbage's false lengths span several real telegrams.
     picks += [Telegram(0x80, 0xA0, b"\x00", 0x10), Telegram(0x80, 0x92, b"", 0x10)]
     picks = data.draw(st.permutations(picks))
-    junk = data.draw(st.lists(garbage, min_size=len(picks) + 1, max_size=len(picks) + 1))
-    blob = b"".join(j + t.encode() for j, t in zip(junk, picks, strict=False)) + junk[-1]
+    blob, truth = build_with_garbage(data, picks)
     chunk = data.draw(st.integers(1, 2000))
     events, dec = decode_all([blob[i:i + chunk] for i in range(0, len(blob), chunk)])
     # Garbage may by chance hold a valid telegram; every real one must be there, in order.
-    assert is_subsequence(picks, telegrams(events))
+    find_in_order(truth, events)
     assert dec.pending == 0
+
+
+@settings(max_examples=100, deadline=None)
+@given(data=st.data())
+def test_garbage_between_requests_never_loses_a_request(data):
+    # The emulator's side: host-to-device requests, no status byte, any address.
+    requests = [Telegram(0, 0x20, b"\x24"), Telegram(0, 0x31), Telegram(0, 0x3B, b"\xb4\x00\x32\x00"),
+                Telegram(5, 0x30, b"\x01"), Telegram(0, 0x77, bytes(range(34)))]
+    picks = data.draw(st.lists(st.sampled_from(requests), min_size=1, max_size=8))
+    blob, truth = build_with_garbage(data, picks, request_garbage)
+    chunk = data.draw(st.integers(1, 300))
+    events, _ = decode_all([blob[i:i + chunk] for i in range(0, len(blob), chunk)],
+                           from_device=False)
+    find_in_order(truth, events)
 
 
 @settings(max_examples=150, deadline=None)
