@@ -76,23 +76,23 @@ def test_saved_recording_has_the_entities_timelines_and_values(tmp_path):
     sink.close()
 
     rows, timelines, batches = read_chunks(path)
-    for entity in ("/map/points", "/map/lines", "/stats/processing_ms", "/stats/lines_per_scan"):
+    for entity in ("/map/laser/points", "/map/laser/lines", "/stats/processing_ms", "/stats/lines_per_scan"):
         assert rows[entity] == 12, entity
         assert {"scan", "sensor_time"} <= timelines[entity]
     assert rows["/log"] == 2
-    for static in ("/map:static", "/map/sensor:static", "/stats/processing_ms:static"):
+    for static in ("/map:static", "/map/laser/origin:static", "/stats/processing_ms:static"):
         assert static in rows
     assert column(batches["/stats/processing_ms"], "Scalars:scalars") == \
         [[pytest.approx(v)] for v in expected_ms]
     assert [v[0] for v in column(batches["/stats/lines_per_scan"], "Scalars:scalars")] == expected_lines
-    first_ids = column(batches["/map/points"], "Points2D:class_ids")[0]
+    first_ids = column(batches["/map/laser/points"], "Points2D:class_ids")[0]
     assert sum(1 for c in first_ids if c > 0) == expected_classified > 0
     assert 0 in first_ids  # outliers are grey (class 0)
-    labels = column(batches["/map/lines"], "LineStrips2D:labels")[0]
+    labels = column(batches["/map/laser/lines"], "LineStrips2D:labels")[0]
     assert labels and labels[0] == "L0"
     texts = column(batches["/log"], "TextLog:text")
     assert [t[0] for t in texts] == ["reconnect: port reopened", "error: crc storm"]
-    seqs = column(batches["/map/points"], "scan")
+    seqs = column(batches["/map/laser/points"], "scan")
     assert seqs == list(range(12))
 
     from rerun.chunk import RrdReader
@@ -129,3 +129,91 @@ def test_serve_listens_on_loopback_only():
 def test_bad_mode_is_rejected():
     with pytest.raises(ValueError, match="spawn, connect, serve or save"):
         RerunSink("browser")
+
+
+def rerun_binary() -> str:
+    import os
+
+    import rerun_cli
+
+    # The real viewer binary, not the `rerun` console script: terminating the Python
+    # wrapper would leave the binary running (../shared/notes/zenoh-rerun.md).
+    return os.path.join(os.path.dirname(rerun_cli.__file__), "rerun")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_visual_check_headless_viewer_screenshot(tmp_path):
+    """The real viewer (headless, lavapipe) shows a `scanlines run` stream; saves docs/screenshot.png."""
+    import os
+    import shutil
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from rerun.experimental import ViewerClient
+
+    port = free_port()
+    url = f"rerun+http://127.0.0.1:{port}/proxy"
+    log_path = tmp_path / "viewer.log"
+    with open(log_path, "w") as log_file:
+        viewer = subprocess.Popen(
+            [rerun_binary(), "--headless", "--bind", "127.0.0.1", "--port", str(port),
+             "--memory-limit", "500MB", "--window-size", "1400x900", "--hide-welcome-screen"],
+            stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True)
+    daemon = None
+    try:
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and viewer.poll() is None:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.1)
+        else:
+            text = log_path.read_text()[-800:]
+            pytest.skip(f"the headless Rerun viewer did not start (needs Vulkan: apt-get install "
+                        f"mesa-vulkan-drivers); its log ends: {text}")
+        zport = free_port()
+        daemon = subprocess.Popen([sys.executable, "-m", "service.cli", "run", "--rerun", "connect",
+                                   url, "--listen", f"tcp/127.0.0.1:{zport}", "--sensor", "lms0"],
+                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                  start_new_session=True)
+        client = ViewerClient.connect(url)
+
+        def scans_in_viewer() -> int:
+            state = client.get_state()
+            for rec in state.recordings:
+                for tl in rec.timelines:
+                    if tl.name == "scan" and tl.end is not None:
+                        return int(tl.end) - int(tl.start)
+            return 0
+
+        deadline = time.monotonic() + 40
+        while time.monotonic() < deadline and scans_in_viewer() < 60:
+            assert daemon.poll() is None, daemon.stdout.read()
+            time.sleep(0.25)
+        state = client.get_state()
+        assert state.viewer_version.startswith("0.41")
+        rec = state.recordings[0]
+        assert "app_id=scanlines" in rec.location
+        assert {t.name for t in rec.timelines} >= {"scan", "sensor_time"}
+        assert scans_in_viewer() >= 60
+        views = {v.name: v for v in state.views}
+        assert views["Map"].view_class == "2D" and views["Map"].origin == "/map"
+        assert views["Processing time (ms)"].view_class == "TimeSeries"
+        assert views["Device log"].view_class == "TextLog"
+        assert all(v.visible for v in views.values())
+        shot = tmp_path / "screenshot.png"
+        client.save_screenshot(str(shot))
+        data = shot.read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000  # a rendered frame, not blank
+        docs = Path(__file__).resolve().parent.parent / "docs"
+        shutil.copyfile(shot, docs / "screenshot.png")
+        daemon.send_signal(signal.SIGTERM)
+        assert daemon.wait(20) == 0
+    finally:
+        for proc in (daemon, viewer):
+            if proc is not None and proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(10)

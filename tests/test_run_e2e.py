@@ -175,8 +175,8 @@ def test_run_publishes_world_lines_answers_queries_and_stops_cleanly(tmp_path):
         if not chunk.is_static:
             rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
             assert {"scan", "sensor_time"} <= set(chunk.timeline_names) or chunk.entity_path == "/log"
-    assert rows["/map/points"] >= len(msgs) * 0.9
-    assert rows["/map/lines"] == rows["/map/points"]
+    assert rows["/map/laser/points"] >= len(msgs) * 0.9
+    assert rows["/map/laser/lines"] == rows["/map/laser/points"]
     assert rows["/log"] >= 1
 
 
@@ -238,3 +238,23 @@ def test_run_with_a_taken_zenoh_port_is_one_line_exit_2():
                               capture_output=True, text=True, timeout=30)
     assert proc.returncode == 2, proc.stderr
     assert "zenoh" in proc.stderr.lower() and "Traceback" not in proc.stderr
+
+
+def test_rerun_connect_to_an_absent_viewer_never_blocks_the_pipeline():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    nobody = f"rerun+http://127.0.0.1:{free_port()}/proxy"
+    with zenoh.open(client_config([endpoint])) as session:
+        lines = Collector(session, "scanlines/lms0/lines")
+        statuses = Collector(session, "scanlines/lms0/status")
+        with daemon("--listen", endpoint, "--rerun", "connect", nobody,
+                    "--status-interval", "1") as proc:
+            assert wait_until(lambda: lines.count() >= 10, 30), "".join(proc.output)
+            assert wait_until(lambda: len(statuses.msgs) >= 3, 10)
+            assert statuses.msgs[-1]["scans_per_s"] > 33  # full rate: Rerun costs nothing here
+            assert statuses.msgs[-1]["dropped"] == 0
+            t0 = time.monotonic()
+            assert terminate(proc, 20) == 0, "".join(proc.output)
+            assert time.monotonic() - t0 < 10
+        lines.sub.undeclare()
+        statuses.sub.undeclare()
+    assert "Traceback" not in "".join(proc.output)

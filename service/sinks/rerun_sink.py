@@ -2,11 +2,15 @@
 
 Per scan, on the ``scan`` (sequence) and ``sensor_time`` (timestamp) timelines:
 
-- ``map/points``: the readings as 2D points, class id = 1 + the index of the
-  line that explains them (cycling through :data:`PALETTE`), 0 (grey) for
+- ``map/laser/points``: the readings as 2D points, class id = 1 + the index of
+  the line that explains them (cycling through :data:`PALETTE`), 0 (grey) for
   readings no line explains; an ``AnnotationContext`` on ``map`` names them;
-- ``map/lines``: each line's segments as ``LineStrips2D`` labelled ``L<id>``;
-- ``map/sensor``: the sensor origin (static);
+- ``map/laser/lines``: each line's segments as ``LineStrips2D`` labelled ``L<id>``;
+- ``map/laser/origin``: the sensor origin and its forward axis (static);
+
+``map/laser`` is the scan frame (x to the device's right, y forward, metres);
+a static transform on it flips y so that the 2D view, whose y axis points
+down, shows forward up and does not mirror the scene.
 - ``stats/processing_ms`` and ``stats/lines_per_scan``: time series;
 - ``log``: device events (reconnects, errors) as ``TextLog``.
 
@@ -111,10 +115,12 @@ class RerunSink(Sink):
         annotations += [rr.AnnotationInfo(id=i + 1, label=f"line {i}", color=c)
                         for i, c in enumerate(PALETTE)]
         stream.log("map", rr.AnnotationContext(annotations), static=True)
-        stream.log("map/sensor", rr.Points2D([[0.0, 0.0]], radii=0.08, colors=[(255, 255, 255)],
-                                             labels=[self.sensor], show_labels=True), static=True)
-        stream.log("map/sensor/axis", rr.Arrows2D(origins=[[0.0, 0.0]], vectors=[[0.0, 0.5]],
-                                                  colors=[(255, 255, 255)]), static=True)
+        stream.log("map/laser", rr.Transform3D(mat3x3=[[1, 0, 0], [0, -1, 0], [0, 0, 1]]),
+                   static=True)
+        stream.log("map/laser/origin", rr.Points2D([[0.0, 0.0]], radii=0.08, colors=[(255, 255, 255)],
+                                                   labels=[self.sensor], show_labels=True), static=True)
+        stream.log("map/laser/origin/forward", rr.Arrows2D(origins=[[0.0, 0.0]], vectors=[[0.0, 0.5]],
+                                                           colors=[(255, 255, 255)]), static=True)
         stream.log("stats/processing_ms", rr.SeriesLines(names="processing (ms)",
                                                          colors=[(255, 120, 0)]), static=True)
         stream.log("stats/lines_per_scan", rr.SeriesLines(names="lines per scan",
@@ -131,7 +137,7 @@ class RerunSink(Sink):
         ids = class_ids(len(ranges), lines)[valid]
         s.set_time("scan", sequence=int(scan.sequence))
         s.set_time("sensor_time", timestamp=float(scan.timestamp))
-        s.log("map/points", rr.Points2D(xy, class_ids=ids, radii=0.025))
+        s.log("map/laser/points", rr.Points2D(xy, class_ids=ids, radii=0.025))
         strips, labels, colors = [], [], []
         from service.payloads import line_segments
 
@@ -140,7 +146,7 @@ class RerunSink(Sink):
                 strips.append(np.stack((a, b)))
                 labels.append(f"L{k}")
                 colors.append(PALETTE[k % len(PALETTE)])
-        s.log("map/lines", rr.LineStrips2D(strips, labels=labels, colors=colors, radii=0.03,
+        s.log("map/laser/lines", rr.LineStrips2D(strips, labels=labels, colors=colors, radii=0.03,
                                            show_labels=True))
         s.log("stats/processing_ms", rr.Scalars(1e3 * stats.processing_s))
         s.log("stats/lines_per_scan", rr.Scalars(float(len(lines))))
