@@ -218,24 +218,46 @@ class _Scan:
         seed = long & (members[bounds[1:] - 1] >= lo) & (members[bounds[:-1]] <= hi)
         return kept, members[np.repeat(seed, lengths)]
 
-    def short_pieces(self, members: np.ndarray, r: float, alpha: float) -> np.ndarray | None:
-        """Mask keeping the pieces of at least min_run members, or None if all are kept.
+    def prune_pieces(self, members: np.ndarray, r: float, alpha: float) -> np.ndarray | None:
+        """Mask of the pieces of a line to keep, or None if all are kept (our addition).
 
         Pieces are split like `make_line` segments: where consecutive members are more than
         ``gap_readings`` scan readings and more than ``gap`` metres (along the line) apart.
+        Pieces of fewer than min_run readings are dropped (a reading of another surface on the
+        line's extension, seen at grazing incidence, passes the breakpoint detector but has
+        high leverage). Then the line of the largest piece alone must predict every other
+        piece: at least 80 % of a piece's readings within 3 standard deviations of the
+        prediction (reading noise plus the extrapolation of the piece's own fit), else the
+        piece (a short run of another wall the line happens to cross) is dropped.
         """
         ca, sa = math.cos(alpha), math.sin(alpha)
-        along = self.y[members] * ca - self.x[members] * sa
+        xm, ym = self.x[members], self.y[members]
+        along = ym * ca - xm * sa
         jump = self.scan_index[members[1:]] - self.scan_index[members[:-1]]
         cut = np.flatnonzero((jump > self.params.gap_readings) & (np.abs(along[1:] - along[:-1]) > self.params.gap))
         if cut.size == 0:
             return None
         bounds = np.concatenate(([0], cut + 1, [members.size]))
         lengths = bounds[1:] - bounds[:-1]
-        short = lengths < self.params.min_run
-        if not short.any():
+        keep = lengths >= self.params.min_run
+        if keep.sum() >= 2:
+            main = int(np.argmax(lengths))
+            lo, hi = bounds[main], bounds[main + 1]
+            r0, a0 = tls_params(xm[lo:hi], ym[lo:hi])
+            c0, s0 = math.cos(a0), math.sin(a0)
+            t_main = ym[lo:hi] * c0 - xm[lo:hi] * s0
+            t_mean = float(t_main.mean())
+            s_tt = float(((t_main - t_mean) ** 2).sum())
+            n_main = hi - lo
+            sigma2 = self.params.sigma**2
+            t = ym * c0 - xm * s0 - t_mean
+            band2 = 9.0 * sigma2 * (1.0 + 1.0 / n_main + t * t / max(s_tt, 1e-12))
+            e = xm * c0 + ym * s0 - r0
+            inside = np.add.reduceat((e * e < band2).astype(float), bounds[:-1]) / lengths
+            keep &= inside >= 0.8
+        if keep.all():
             return None
-        return np.repeat(~short, lengths)
+        return np.repeat(keep, lengths)
 
     def fit(self, members: np.ndarray, kind: str, r: float, alpha: float) -> tuple[float, float, np.ndarray | None]:
         """(r, alpha, weights) of the fit of ``members``; WTLS weights from the estimate (r, alpha)."""
@@ -321,10 +343,7 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
                 break
             members = regathered
             r_line, a_line, _ = scan.fit(members, params.fit, r_line, a_line)
-        # Our addition: pieces of fewer than min_run readings separated from the rest by a gap
-        # (a reading of another surface on the line's extension, seen at grazing incidence)
-        # pass the breakpoint detector but carry high leverage: drop them and refit.
-        pieces = scan.short_pieces(members, r_line, a_line)
+        pieces = scan.prune_pieces(members, r_line, a_line)
         if pieces is not None:
             members = members[pieces]
             if members.size < params.min_points:
@@ -339,6 +358,9 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
 
     lines = []
     for members, r_line, a_line in _reassign(_merge_collinear(found, scan, params), scan, params):
+        pieces = scan.prune_pieces(members, r_line, a_line)  # again: merges and moves add pieces
+        if pieces is not None:
+            members = members[pieces]
         if members.size < params.min_points:
             continue
         xs, ys = scan.x[members], scan.y[members]
@@ -354,7 +376,7 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
 
 
 def _reassign(found, scan: _Scan, params: WSACParams):
-    """Give each reading to the nearest of the lines whose scan span it lies in (our addition).
+    """Give each reading to the nearest line that reaches it (our addition).
 
     The sequential removal of Algorithm 4 lets the first line found at a junction (a stub
     meeting a wall, a corner) take the other wall's readings that lie within its band next to
@@ -366,13 +388,20 @@ def _reassign(found, scan: _Scan, params: WSACParams):
     members = np.concatenate([f[0] for f in found])
     owner = np.repeat(np.arange(len(found)), sizes)
     vectors = np.array([_line_vector(r, a) for _, r, a in found])  # (L, 3)
-    dist = np.abs(scan.xy1[members] @ vectors.T)  # (N, L)
-    index = scan.scan_index[members]
-    margin = params.gap_readings
-    first = np.array([scan.scan_index[f[0][0]] for f in found]) - margin
-    last = np.array([scan.scan_index[f[0][-1]] for f in found]) + margin
-    dist[(index[:, None] < first) | (index[:, None] > last)] = np.inf
-    dist[np.arange(members.size), owner] = np.abs(scan.xy1[members] @ vectors.T)[np.arange(members.size), owner]
+    xy1 = scan.xy1[members]
+    dist = np.abs(xy1 @ vectors.T)  # (N, L)
+    # Position along each line; a reading may only move to a line whose readings extend to
+    # within ``gap`` of it (a junction), not to the far extension of a line.
+    along = xy1[:, 1:2] * vectors[:, 0] - xy1[:, 0:1] * vectors[:, 1]  # (N, L)
+    rows = np.arange(members.size)
+    own_along = along[rows, owner]
+    starts = np.concatenate(([0], np.cumsum(sizes)[:-1]))
+    lo = np.minimum.reduceat(own_along, starts) - params.gap
+    hi = np.maximum.reduceat(own_along, starts) + params.gap
+    gate = params.gate_sigma * params.sigma
+    far = (along < lo) | (along > hi) | (dist >= gate)
+    far[rows, owner] = False
+    dist[far] = np.inf
     nearest = dist.argmin(axis=1)
     moved = nearest != owner
     if not moved.any():
