@@ -1,0 +1,898 @@
+"""The line-extraction benchmark: the WSAC paper's synthetic experiment, measured against physics.
+
+What it reproduces (paper section 4.1, ``../shared/paper/NOTES.md``): the
+12-wall world of :func:`fixtures.world.paper_world`, scans taken at poses
+evenly spaced along the path A..K, 361 readings over 180 deg at 0.5 deg,
+32 m maximum range, a fraction (default 20 %) of readings replaced by values
+uniform in [0, 32 m], the others with Gaussian range noise (default 3 cm).
+Every method sees the very same scans, interleaved scan by scan, so timing
+ratios are measured under the same machine load.
+
+How lines are matched to walls (documented because every number depends on it):
+
+1. For every scan, each wall's true line is transformed into the scan frame
+   (:meth:`fixtures.world.Wall.in_scan_frame`).
+2. A line is *a candidate for* wall w when the majority (``MatchGate.min_share``,
+   default more than half) of the readings the line explains were aimed at w
+   (the simulator knows which wall each beam hits, spurious or not), and its
+   (r, alpha) is within the gate of w's true (r, alpha): ``|dr| <= max_dr``
+   (0.3 m) and ``|dalpha| <= max_dalpha`` (0.1 rad). The majority rule makes
+   a line match at most one wall.
+3. Each wall takes as *its* line the candidate holding most of its clean
+   readings; further candidates of the same wall are *fragments*; lines that
+   are no wall's candidate are *false lines*.
+
+Per-wall statistics are taken over the scans where the wall has at least
+``min_clean`` (15) clean readings (not spurious, finite): detection rate,
+lines per detection (the matched line plus its fragments), |dalpha| (mrad)
+and |dr| (mm) of the matched line, the % of the readings aimed at the wall
+(spurious included, as in the paper's last column: at most ~80 % at 20 %
+spurious) that lie on any line matched to the wall, and the % of its clean
+readings on the matched line. The "lines" column counts every line matched
+to the wall in any scan (the paper's "line qty").
+
+The Cramer-Rao bound (CRB) per wall and scan is that of (r, alpha) from the
+wall's clean readings under the simulator's noise model: Gaussian noise of
+std sigma *along each beam* at known beam angles (:func:`mapping.fit.cramer_rao_bound`).
+Printed are its standard deviations sqrt(diag(CRB)), averaged over the same
+scans as the errors, and the ratios mean|d| / mean CRB-std. An efficient
+unbiased estimator has mean|d| = sqrt(2/pi) * std ~ 0.80 CRB-std, so a ratio
+of 1.5 leaves room for a little inefficiency, none for bias.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+#: The parameter dataclass of each method, as (module, class name).
+METHOD_PARAMS = {
+    "wsac": ("mapping.wsac", "WSACParams"),
+    "smsm": ("mapping.smsm", "SMSMParams"),
+    "iepf": ("mapping.iepf", "IEPFParams"),
+}
+METHODS = tuple(METHOD_PARAMS)
+
+#: The issue's quality bars for WSAC (issue 3, "What it must reach").
+BARS = {
+    "dr_over_crb": 1.5,
+    "dalpha_over_crb": 1.5,
+    "clean_pct": 95.0,
+    "detection_pct": 99.5,
+    "lines_per_detection": 1.05,
+    "false_per_scan": 0.01,
+    "median_ms": 0.5,
+    "p99_ms": 2.0,
+}
+
+
+@dataclass(frozen=True)
+class MatchGate:
+    """When a line counts as a wall's line (see the module docstring).
+
+    max_dr: metres, gate on |r_line - r_wall| (default 0.3).
+    max_dalpha: radians, gate on |alpha_line - alpha_wall| wrapped to (-pi, pi] (default 0.1).
+    min_share: fraction of the line's readings that must be aimed at the wall; > 0.5 makes
+        the wall unique (default 0.5, compared with ``>``).
+    """
+
+    max_dr: float = 0.3
+    max_dalpha: float = 0.1
+    min_share: float = 0.5
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """One benchmark run.
+
+    scans: number of poses along the path (paper: 1000). seed: seeds the simulator; scan i
+    gives method seed ``seed * 100_003 + i``. sigma: range noise, metres. spurious: fraction
+    of readings replaced by uniform values in [0, max_range]. max_range: metres.
+    n_beams: readings over ``fov`` radians starting at 0 (361 over pi = 0.5 deg).
+    min_clean: a wall counts in a scan's statistics when it has at least this many clean
+    readings. example_scan: index of the scan drawn in the figure (default: a third of the way).
+    """
+
+    scans: int = 1000
+    seed: int = 0
+    sigma: float = 0.03
+    spurious: float = 0.2
+    max_range: float = 32.0
+    n_beams: int = 361
+    fov: float = math.pi
+    min_clean: int = 15
+    gate: MatchGate = MatchGate()
+    example_scan: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.scans < 1:
+            raise ValueError(f"scans must be >= 1, got {self.scans}")
+        if not (self.sigma >= 0 and math.isfinite(self.sigma)):
+            raise ValueError(f"sigma must be a finite number of metres >= 0, got {self.sigma}")
+        if not 0.0 <= self.spurious <= 1.0:
+            raise ValueError(f"spurious must be a fraction in [0, 1], got {self.spurious}")
+
+    def angles(self) -> np.ndarray:
+        return np.linspace(0.0, self.fov, self.n_beams)
+
+
+# --------------------------------------------------------------------------- physics
+
+def wall_crb(true_ranges: np.ndarray, angles: np.ndarray, sigma: float) -> tuple[float, float]:
+    """Cramer-Rao bound std (r m, alpha rad) of a wall from its clean readings.
+
+    ``true_ranges``/``angles``: the noiseless ranges (m) and beam angles (rad) of the
+    readings; the bound itself is :func:`mapping.fit.cramer_rao_bound` (Gaussian noise of
+    std ``sigma`` metres along each beam). (nan, nan) when sigma is 0 or too few readings.
+    """
+    from mapping.fit import cramer_rao_bound
+
+    if not sigma > 0 or true_ranges.size < 3:
+        return math.nan, math.nan
+    cov = cramer_rao_bound(true_ranges * np.cos(angles), true_ranges * np.sin(angles), sigma)
+    if not np.all(np.isfinite(cov)):
+        return math.nan, math.nan
+    return math.sqrt(cov[0, 0]), math.sqrt(cov[1, 1])
+
+
+def wrap_angle(a):
+    """Angle(s) wrapped into (-pi, pi]."""
+    return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2 * np.pi)
+
+
+def line_residuals(line, ranges: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """Orthogonal distances (m) of the readings a line explains to that line."""
+    idx = np.asarray(line.indices, dtype=int)
+    x = ranges[idx] * np.cos(angles[idx])
+    y = ranges[idx] * np.sin(angles[idx])
+    return x * math.cos(line.alpha) + y * math.sin(line.alpha) - line.r
+
+
+# --------------------------------------------------------------------------- simulation
+
+@dataclass(frozen=True)
+class BenchScan:
+    """One simulated scan and its ground truth (see :class:`fixtures.world.SimulatedScan`)."""
+
+    pose: np.ndarray
+    ranges: np.ndarray
+    true_ranges: np.ndarray
+    wall_ids: np.ndarray
+    spurious: np.ndarray
+    truth: dict  # wall id -> (r m, alpha rad) in the scan frame
+
+
+def simulate(config: BenchConfig, world=None) -> list[BenchScan]:
+    """The scans of a run, deterministic in ``config.seed``."""
+    from fixtures.world import NoiseModel, paper_world, poses_along_path, simulate_scan
+
+    world = world if world is not None else paper_world()
+    noise = NoiseModel(sigma=config.sigma, spurious_fraction=config.spurious, max_range=config.max_range)
+    rng = np.random.default_rng(config.seed)
+    angles = config.angles()
+    scans = []
+    for pose in poses_along_path(world, config.scans):
+        sim = simulate_scan(world, pose, angles, noise, rng)
+        seen = np.unique(sim.wall_ids[sim.wall_ids > 0])
+        truth = {int(w): world.wall(int(w)).in_scan_frame(pose) for w in seen}
+        scans.append(BenchScan(pose, sim.ranges, sim.true_ranges, sim.wall_ids, sim.spurious, truth))
+    return scans
+
+
+# --------------------------------------------------------------------------- matching
+
+@dataclass(frozen=True)
+class ScanMatch:
+    """Lines of one scan matched to walls: ``best`` wall id -> line index, ``fragments``
+    wall id -> list of line indices, ``false`` line indices matching no wall."""
+
+    best: dict
+    fragments: dict
+    false: list
+
+
+def match_lines(lines: Sequence, scan: BenchScan, gate: MatchGate = MatchGate()) -> ScanMatch:
+    """Match the lines extracted from ``scan`` to its walls (rules in the module docstring)."""
+    clean = (~scan.spurious) & np.isfinite(scan.ranges)
+    candidates: dict[int, list[tuple[int, int]]] = {}
+    false = []
+    for k, line in enumerate(lines):
+        idx = np.asarray(line.indices, dtype=int)
+        wall, share = -1, 0
+        if idx.size:
+            ids = scan.wall_ids[idx]
+            walls, counts = np.unique(ids, return_counts=True)
+            j = int(np.argmax(counts))
+            wall, share = int(walls[j]), int(counts[j])
+        ok = wall > 0 and share > gate.min_share * idx.size and wall in scan.truth
+        if ok:
+            r, alpha = scan.truth[wall]
+            ok = (abs(line.r - r) <= gate.max_dr
+                  and abs(float(wrap_angle(line.alpha - alpha))) <= gate.max_dalpha)
+        if ok:
+            n_clean = int(np.count_nonzero(clean[idx] & (scan.wall_ids[idx] == wall)))
+            candidates.setdefault(wall, []).append((n_clean, k))
+        else:
+            false.append(k)
+    best, fragments = {}, {}
+    for wall, cands in candidates.items():
+        cands.sort(key=lambda c: (-c[0], c[1]))
+        best[wall] = cands[0][1]
+        fragments[wall] = [k for _, k in cands[1:]]
+    return ScanMatch(best, fragments, false)
+
+
+# --------------------------------------------------------------------------- tallies
+
+@dataclass
+class WallTally:
+    """Accumulated statistics of one wall for one method."""
+
+    lines: int = 0            # every line matched to the wall, any scan
+    eligible: int = 0         # scans with >= min_clean clean readings
+    detected: int = 0         # ... of which the wall has a matched line
+    lines_when_detected: int = 0
+    aimed: int = 0
+    aimed_on_lines: int = 0
+    clean: int = 0
+    clean_on_best: int = 0
+    dr: list = field(default_factory=list)
+    dalpha: list = field(default_factory=list)
+    crb_r: list = field(default_factory=list)
+    crb_alpha: list = field(default_factory=list)
+
+    def summary(self) -> dict:
+        dr = np.abs(np.array(self.dr))
+        da = np.abs(np.array(self.dalpha))
+        crb_r = float(np.mean(self.crb_r)) if self.crb_r else math.nan
+        crb_a = float(np.mean(self.crb_alpha)) if self.crb_alpha else math.nan
+        nan = math.nan
+        return {
+            "lines": self.lines,
+            "eligible": self.eligible,
+            "detected": self.detected,
+            "detection_pct": 100.0 * self.detected / self.eligible if self.eligible else nan,
+            "lines_per_detection": self.lines_when_detected / self.detected if self.detected else nan,
+            "dalpha_mean": float(da.mean()) if da.size else nan,
+            "dalpha_std": float(da.std()) if da.size else nan,
+            "dr_mean": float(dr.mean()) if dr.size else nan,
+            "dr_std": float(dr.std()) if dr.size else nan,
+            "crb_r": crb_r,
+            "crb_alpha": crb_a,
+            "dr_over_crb": float(dr.mean()) / crb_r if dr.size else nan,
+            "dalpha_over_crb": float(da.mean()) / crb_a if da.size else nan,
+            "aimed_pct": 100.0 * self.aimed_on_lines / self.aimed if self.aimed else nan,
+            "clean_pct": 100.0 * self.clean_on_best / self.clean if self.clean else nan,
+        }
+
+
+@dataclass
+class MethodResult:
+    """Everything measured for one method in one run."""
+
+    name: str
+    params: object
+    walls: dict                       # wall id -> WallTally
+    times: list = field(default_factory=list)   # seconds per scan
+    lines: int = 0
+    false_lines: int = 0
+    scans: int = 0
+    example_lines: list = field(default_factory=list)
+
+    def timing(self) -> dict:
+        t = np.array(self.times) * 1e3
+        if not t.size:
+            return {"median_ms": math.nan, "p99_ms": math.nan, "max_ms": math.nan}
+        return {"median_ms": float(np.median(t)), "p99_ms": float(np.percentile(t, 99)),
+                "max_ms": float(t.max())}
+
+    def overall(self) -> dict:
+        walls = [w.summary() for w in self.walls.values() if w.eligible]
+
+        def worst(key, fn):
+            vals = [w[key] for w in walls if not math.isnan(w[key])]
+            return fn(vals) if vals else math.nan
+
+        return {
+            "lines_per_scan": self.lines / self.scans if self.scans else math.nan,
+            "false_per_scan": self.false_lines / self.scans if self.scans else math.nan,
+            "max_dr_over_crb": worst("dr_over_crb", max),
+            "max_dalpha_over_crb": worst("dalpha_over_crb", max),
+            "min_clean_pct": worst("clean_pct", min),
+            "min_aimed_pct": worst("aimed_pct", min),
+            "min_detection_pct": worst("detection_pct", min),
+            "max_lines_per_detection": worst("lines_per_detection", max),
+            **self.timing(),
+        }
+
+
+@dataclass
+class BenchResult:
+    config: BenchConfig
+    methods: dict            # name -> MethodResult
+    example: BenchScan | None = None
+    label: str = ""
+
+
+def _tally(result: MethodResult, lines, scan: BenchScan, angles: np.ndarray, config: BenchConfig):
+    match = match_lines(lines, scan, config.gate)
+    result.lines += len(lines)
+    result.false_lines += len(match.false)
+    result.scans += 1
+    clean_mask = (~scan.spurious) & np.isfinite(scan.ranges)
+    for wall, (r_true, a_true) in scan.truth.items():
+        tally = result.walls.setdefault(wall, WallTally())
+        matched = ([match.best[wall]] + match.fragments[wall]) if wall in match.best else []
+        tally.lines += len(matched)
+        aimed = scan.wall_ids == wall
+        clean = aimed & clean_mask
+        n_clean = int(np.count_nonzero(clean))
+        if n_clean < config.min_clean:
+            continue
+        tally.eligible += 1
+        tally.aimed += int(np.count_nonzero(aimed))
+        tally.clean += n_clean
+        if not matched:
+            continue
+        best = lines[match.best[wall]]
+        tally.detected += 1
+        tally.lines_when_detected += len(matched)
+        on_lines = np.zeros(len(scan.ranges), dtype=bool)
+        for k in matched:
+            on_lines[np.asarray(lines[k].indices, dtype=int)] = True
+        tally.aimed_on_lines += int(np.count_nonzero(on_lines & aimed))
+        on_best = np.zeros(len(scan.ranges), dtype=bool)
+        on_best[np.asarray(best.indices, dtype=int)] = True
+        tally.clean_on_best += int(np.count_nonzero(on_best & clean))
+        tally.dr.append(best.r - r_true)
+        tally.dalpha.append(float(wrap_angle(best.alpha - a_true)))
+        crb_r, crb_a = wall_crb(scan.true_ranges[clean], angles[clean], config.sigma)
+        tally.crb_r.append(crb_r)
+        tally.crb_alpha.append(crb_a)
+
+
+def default_params(method: str):
+    """The default parameter dataclass instance of ``method``."""
+    module, name = METHOD_PARAMS[method]
+    return getattr(importlib.import_module(module), name)()
+
+
+#: The sensor noise every method's defaults assume (metres).
+REFERENCE_SIGMA = 0.03
+#: Parameters of each method that are tied to the sensor's range noise (lengths that are
+#: multiples of sigma in their defaults). A run at another sigma tells each method its
+#: sensor's noise by scaling these by sigma / REFERENCE_SIGMA (a user configures the same
+#: from the scanner's data sheet); geometric parameters are left alone.
+NOISE_FIELDS = {
+    "wsac": ("sigma",),
+    "smsm": ("breakpoints.sigma_r", "merge_sigma", "split_distance", "merge_max_residual"),
+    "iepf": ("split_distance", "merge_distance"),
+}
+
+
+def sensor_params(method: str, sigma: float, params=None):
+    """``params`` (default: the method's defaults) told a sensor of range noise ``sigma`` (m)."""
+    params = params if params is not None else default_params(method)
+    scale = sigma / REFERENCE_SIGMA
+    if scale == 1.0:
+        return params
+    for path in NOISE_FIELDS.get(method, ()):
+        value = _get_path(params, path, method)
+        if value is not None:
+            params = replace_path(params, path, value * scale)
+    return params
+
+
+def run_benchmark(config: BenchConfig, methods: dict, progress: bool = True,
+                  label: str = "", world=None) -> BenchResult:
+    """Run ``methods`` (name -> params or None for defaults) on the same simulated scans.
+
+    Methods are interleaved scan by scan; each call of :func:`mapping.extract_lines` is
+    timed with ``time.perf_counter``.
+    """
+    from mapping import extract_lines
+
+    scans = simulate(config, world)
+    angles = config.angles()
+    results = {name: MethodResult(name, params if params is not None else sensor_params(name, config.sigma), {})
+               for name, params in methods.items()}
+    example = config.example_scan if config.example_scan is not None else len(scans) // 3
+    example = min(max(example, 0), len(scans) - 1)
+    bar = _progress(len(scans), f"bench {label or 'run'}", progress)
+    try:
+        for i, scan in enumerate(scans):
+            for name, res in results.items():
+                t0 = time.perf_counter()
+                lines = extract_lines(scan.ranges, angles, method=name,
+                                      seed=config.seed * 100_003 + i, params=res.params)
+                res.times.append(time.perf_counter() - t0)
+                _tally(res, lines, scan, angles, config)
+                if i == example:
+                    res.example_lines = list(lines)
+            bar.update(1)
+    finally:
+        bar.close()
+    return BenchResult(config, results, scans[example], label)
+
+
+def _progress(total: int, desc: str, enabled: bool):
+    import sys
+
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, file=sys.stderr, disable=not enabled, leave=False,
+                dynamic_ncols=True)
+
+
+# --------------------------------------------------------------------------- bars
+
+def check_bars(result: BenchResult, method: str = "wsac", baseline: str = "smsm") -> list[tuple[str, str, bool]]:
+    """The issue's bars for ``method``: a list of (bar, measured, passed)."""
+    res = result.methods.get(method)
+    if res is None:
+        return []
+    out = []
+    summaries = {w: t.summary() for w, t in sorted(res.walls.items()) if t.eligible}
+
+    def per_wall(key, op, bar, fmt):
+        bad = [w for w, s in summaries.items() if not op(s[key], bar)]
+        vals = [s[key] for s in summaries.values()]
+        worst = max(vals) if op is _le else min(vals)
+        text = f"worst {fmt.format(worst)}" + (f"; fails on walls {bad}" if bad else "")
+        return text, not bad
+
+    _le = _le_fn
+    _ge = _ge_fn
+    for key, op, name, fmt in (
+        ("dr_over_crb", _le, "mean abs dr <= 1.5 x CRB on every wall", "{:.2f}x"),
+        ("dalpha_over_crb", _le, "mean abs dalpha <= 1.5 x CRB on every wall", "{:.2f}x"),
+        ("clean_pct", _ge, ">= 95 % of clean readings on the matched line", "{:.2f} %"),
+        ("detection_pct", _ge, "detection >= 99.5 % (walls with >= 15 clean readings)", "{:.2f} %"),
+        ("lines_per_detection", _le, "<= 1.05 lines per detected wall", "{:.3f}"),
+    ):
+        text, ok = per_wall(key, op, BARS[key], fmt)
+        out.append((name, text, ok))
+    fps = res.false_lines / res.scans
+    out.append(("<= 0.01 false lines per scan", f"{fps:.4f}", fps <= BARS["false_per_scan"]))
+    base = result.methods.get(baseline)
+    if base is not None:
+        bsum = {w: t.summary() for w, t in base.walls.items() if t.eligible}
+        for key, name, better in (
+            ("clean_pct", f"beats {baseline.upper()} on every wall in point association (clean %)", _gt_fn),
+            ("aimed_pct", f"beats {baseline.upper()} on every wall in point association (aimed %)", _gt_fn),
+            ("dr_mean", f"beats {baseline.upper()} on every wall in mean abs dr", _lt_fn),
+        ):
+            bad = [w for w, s in summaries.items()
+                   if w in bsum and not (math.isnan(bsum[w][key]) or better(s[key], bsum[w][key]))]
+            out.append((name, "all walls" if not bad else f"not on walls {bad}", not bad))
+    t = res.timing()
+    out.append(("median <= 0.5 ms per scan", f"{t['median_ms']:.3f} ms", t["median_ms"] <= BARS["median_ms"]))
+    out.append(("p99 <= 2 ms per scan", f"{t['p99_ms']:.3f} ms", t["p99_ms"] <= BARS["p99_ms"]))
+    return out
+
+
+def _le_fn(a, b):
+    return not math.isnan(a) and a <= b
+
+
+def _ge_fn(a, b):
+    return not math.isnan(a) and a >= b
+
+
+def _gt_fn(a, b):
+    return not math.isnan(a) and a > b
+
+
+def _lt_fn(a, b):
+    return not math.isnan(a) and a < b
+
+
+# --------------------------------------------------------------------------- Markdown
+
+def _f(v, fmt="{:.2f}"):
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else fmt.format(v)
+
+
+def format_table1(res: MethodResult) -> str:
+    """Table 1 of one method, per wall, as Markdown."""
+    head = ("| wall | lines | det/elig | det % | lines/det | mean abs dα (mrad) | std (mrad) | "
+            "CRB α (mrad) | dα/CRB | mean abs dr (mm) | std (mm) | CRB r (mm) | dr/CRB | "
+            "aimed on lines % | clean on line % |")
+    rows = [head, "|" + "|".join(["---"] * 15) + "|"]
+    for wall in sorted(res.walls):
+        s = res.walls[wall].summary()
+        rows.append("| " + " | ".join([
+            str(wall), str(s["lines"]), f"{s['detected']}/{s['eligible']}", _f(s["detection_pct"]),
+            _f(s["lines_per_detection"], "{:.3f}"),
+            _f(s["dalpha_mean"] * 1e3), _f(s["dalpha_std"] * 1e3), _f(s["crb_alpha"] * 1e3),
+            _f(s["dalpha_over_crb"]),
+            _f(s["dr_mean"] * 1e3, "{:.1f}"), _f(s["dr_std"] * 1e3, "{:.1f}"), _f(s["crb_r"] * 1e3, "{:.1f}"),
+            _f(s["dr_over_crb"]), _f(s["aimed_pct"], "{:.1f}"), _f(s["clean_pct"], "{:.1f}"),
+        ]) + " |")
+    o = res.overall()
+    rows.append("")
+    rows.append(f"lines per scan {o['lines_per_scan']:.2f}, false lines per scan {o['false_per_scan']:.4f}, "
+                f"time per scan median {o['median_ms']:.3f} ms, p99 {o['p99_ms']:.3f} ms, max {o['max_ms']:.3f} ms")
+    return "\n".join(rows)
+
+
+def format_timing(result: BenchResult, baseline: str = "smsm") -> str:
+    rows = ["| method | median (ms) | p99 (ms) | max (ms) | median / " + baseline.upper() + " | p99 / "
+            + baseline.upper() + " |", "|---|---|---|---|---|---|"]
+    base = result.methods[baseline].timing() if baseline in result.methods else None
+    for name, res in result.methods.items():
+        t = res.timing()
+        rm = t["median_ms"] / base["median_ms"] if base else math.nan
+        rp = t["p99_ms"] / base["p99_ms"] if base else math.nan
+        rows.append(f"| {name.upper()} | {t['median_ms']:.3f} | {t['p99_ms']:.3f} | {t['max_ms']:.3f} | "
+                    f"{_f(rm)} | {_f(rp)} |")
+    return "\n".join(rows)
+
+
+def format_comparison(result: BenchResult, method: str = "wsac", baseline: str = "smsm") -> str:
+    """Per wall, ``method`` against ``baseline``: clean %, aimed % and mean |dr| side by side."""
+    if method not in result.methods or baseline not in result.methods:
+        return ""
+    a, b = result.methods[method], result.methods[baseline]
+    m, bn = method.upper(), baseline.upper()
+    rows = [f"| wall | clean % {m} | clean % {bn} | aimed % {m} | aimed % {bn} | mean abs dr (mm) {m} | "
+            f"mean abs dr (mm) {bn} | {m} better on all three |", "|---|---|---|---|---|---|---|---|"]
+    for wall in sorted(a.walls):
+        sa, sb = a.walls[wall].summary(), b.walls.get(wall, WallTally()).summary()
+        if not a.walls[wall].eligible:
+            continue
+        better = (_gt_fn(sa["clean_pct"], sb["clean_pct"]) and _gt_fn(sa["aimed_pct"], sb["aimed_pct"])
+                  and _lt_fn(sa["dr_mean"], sb["dr_mean"]))
+        rows.append(f"| {wall} | {_f(sa['clean_pct'], '{:.1f}')} | {_f(sb['clean_pct'], '{:.1f}')} | "
+                    f"{_f(sa['aimed_pct'], '{:.1f}')} | {_f(sb['aimed_pct'], '{:.1f}')} | "
+                    f"{_f(sa['dr_mean'] * 1e3, '{:.1f}')} | {_f(sb['dr_mean'] * 1e3, '{:.1f}')} | "
+                    f"{'yes' if better else 'NO'} |")
+    return "\n".join(rows)
+
+
+def format_bars(bars: list[tuple[str, str, bool]], method: str = "wsac") -> str:
+    rows = [f"| {method.upper()} bar | measured | |", "|---|---|---|"]
+    rows += [f"| {name} | {text} | {'PASS' if ok else 'FAIL'} |" for name, text, ok in bars]
+    return "\n".join(rows)
+
+
+SUMMARY_HEAD = ("| run | method | max dr/CRB | max dα/CRB | min clean % | min aimed % | min det % | "
+                "max lines/det | false/scan | lines/scan | median ms | p99 ms |")
+
+
+def summary_row(label: str, res: MethodResult) -> str:
+    o = res.overall()
+    return (f"| {label} | {res.name.upper()} | {_f(o['max_dr_over_crb'])} | {_f(o['max_dalpha_over_crb'])} | "
+            f"{_f(o['min_clean_pct'], '{:.1f}')} | {_f(o['min_aimed_pct'], '{:.1f}')} | "
+            f"{_f(o['min_detection_pct'], '{:.2f}')} | {_f(o['max_lines_per_detection'], '{:.3f}')} | "
+            f"{_f(o['false_per_scan'], '{:.4f}')} | {_f(o['lines_per_scan'])} | {_f(o['median_ms'], '{:.3f}')} | "
+            f"{_f(o['p99_ms'], '{:.3f}')} |")
+
+
+def format_summary(results: Sequence[BenchResult]) -> str:
+    rows = [SUMMARY_HEAD, "|" + "|".join(["---"] * 12) + "|"]
+    for result in results:
+        for res in result.methods.values():
+            rows.append(summary_row(result.label, res))
+    return "\n".join(rows)
+
+
+def format_report(result: BenchResult, conditions: Sequence[BenchResult] = (),
+                  baseline: str = "smsm") -> str:
+    """The whole Markdown report of a run (Table 1 per method, timing, comparison, bars, conditions)."""
+    c = result.config
+    out = [f"# scanlines bench: {c.scans} scans, seed {c.seed}, sigma {c.sigma * 100:g} cm, "
+           f"spurious {c.spurious * 100:g} %, {c.n_beams} readings over {math.degrees(c.fov):g} deg, "
+           f"max range {c.max_range:g} m", "",
+           f"Matching gate: |dr| <= {c.gate.max_dr} m, |dα| <= {c.gate.max_dalpha} rad, more than "
+           f"{c.gate.min_share:.0%} of the line's readings aimed at the wall. Per-wall statistics over "
+           f"scans with >= {c.min_clean} clean readings of the wall. Angles in mrad, distances in mm. "
+           "CRB = Cramer-Rao bound std of the wall's clean readings under range noise; "
+           "an efficient estimator has mean abs error ~ 0.80 CRB.", ""]
+    for name, res in result.methods.items():
+        out += [f"## {name.upper()} (Table 1)", "", f"params: `{res.params}`", "", format_table1(res), ""]
+    out += ["## Time per scan", "", format_timing(result, baseline), ""]
+    comp = format_comparison(result, "wsac", baseline)
+    if comp:
+        out += ["## WSAC against " + baseline.upper(), "", comp, ""]
+    bars = check_bars(result, "wsac", baseline)
+    if bars:
+        out += ["## Pass/fail against the issue's bars", "", format_bars(bars), ""]
+    if conditions:
+        out += ["## Other conditions", "", format_summary([result, *conditions]), ""]
+        for cond in conditions:
+            b = check_bars(cond, "wsac", baseline)
+            if b:
+                failed = [name for name, _, ok in b if not ok]
+                out.append(f"- {cond.label}: WSAC " + ("passes every bar" if not failed
+                                                     else "fails: " + "; ".join(failed)))
+        out.append("")
+    return "\n".join(out)
+
+
+# --------------------------------------------------------------------------- sweeps
+
+def parse_sweep(spec: str) -> tuple[str, str, list]:
+    """``"wsac.t=0.06,0.08,0.1"`` -> ("wsac", "t", [0.06, 0.08, 0.1]).
+
+    The field may be dotted into nested dataclasses (``smsm.breakpoints.sigma_r=...``).
+    Values are converted to the type of the field's default. Raises ValueError naming the
+    accepted methods and fields.
+    """
+    if "=" not in spec or "." not in spec.split("=", 1)[0]:
+        raise ValueError(f"--sweep expects METHOD.FIELD=V1,V2,... (e.g. wsac.t=0.06,0.08), got {spec!r}")
+    key, values = spec.split("=", 1)
+    method, path = key.split(".", 1)
+    if method not in METHOD_PARAMS:
+        raise ValueError(f"--sweep: unknown method {method!r}; accepted: {', '.join(METHODS)}")
+    default = default_params(method)
+    current = _get_path(default, path, method)
+    out = []
+    for text in values.split(","):
+        text = text.strip()
+        try:
+            if isinstance(current, bool):
+                if text.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError
+                out.append(text.lower() in ("true", "1"))
+            elif isinstance(current, int):
+                out.append(int(text))
+            elif current is None or isinstance(current, float):
+                out.append(None if text.lower() == "none" else float(text))
+            else:
+                out.append(type(current)(text))
+        except ValueError:
+            raise ValueError(f"--sweep {key}: cannot read {text!r} as {type(current).__name__}") from None
+    if not out:
+        raise ValueError(f"--sweep {key}: no values")
+    return method, path, out
+
+
+def _get_path(obj, path: str, method: str):
+    for part in path.split("."):
+        if not dataclasses.is_dataclass(obj) or part not in {f.name for f in dataclasses.fields(obj)}:
+            names = [f.name for f in dataclasses.fields(obj)] if dataclasses.is_dataclass(obj) else []
+            raise ValueError(f"--sweep: {method} has no parameter {path!r}; fields here: {', '.join(names)}")
+        obj = getattr(obj, part)
+    return obj
+
+
+def replace_path(obj, path: str, value):
+    """``dataclasses.replace`` along a dotted path of nested frozen dataclasses."""
+    head, _, rest = path.partition(".")
+    if not rest:
+        return dataclasses.replace(obj, **{head: value})
+    return dataclasses.replace(obj, **{head: replace_path(getattr(obj, head), rest, value)})
+
+
+def run_sweep(config: BenchConfig, spec: str, progress: bool = True,
+              baseline: str | None = "smsm") -> tuple[list[BenchResult], str]:
+    """Run one method once per value of one parameter; returns the runs and a Markdown table."""
+    method, path, values = parse_sweep(spec)
+    default = sensor_params(method, config.sigma)
+    runs = []
+    for v in values:
+        params = replace_path(default, path, v)
+        methods = {method: params}
+        if baseline and baseline != method:
+            methods[baseline] = None
+        runs.append(run_benchmark(config, methods, progress, label=f"{method}.{path}={v}"))
+    rows = [f"## Sweep {method}.{path} (default {_get_path(default, path, method)}), "
+            f"{config.scans} scans, sigma {config.sigma * 100:g} cm, spurious {config.spurious * 100:g} %",
+            "", SUMMARY_HEAD, "|" + "|".join(["---"] * 12) + "|"]
+    for run in runs:
+        rows.append(summary_row(run.label, run.methods[method]))
+    return runs, "\n".join(rows)
+
+
+# --------------------------------------------------------------------------- real data
+
+REAL_LOGS = ("intel-lab.clf.gz", "fr079.clf.gz", "laserazos-sm3.clf.gz")
+
+
+@dataclass
+class RealTally:
+    scans: int = 0
+    lines: int = 0
+    valid: int = 0
+    explained: int = 0
+    sq_residual: float = 0.0
+    times: list = field(default_factory=list)
+    errors: int = 0
+
+    def summary(self) -> dict:
+        t = np.array(self.times) * 1e3
+        return {
+            "scans": self.scans,
+            "lines_per_scan": self.lines / self.scans if self.scans else math.nan,
+            "explained_pct": 100.0 * self.explained / self.valid if self.valid else math.nan,
+            "rms_mm": 1e3 * math.sqrt(self.sq_residual / self.explained) if self.explained else math.nan,
+            "median_ms": float(np.median(t)) if t.size else math.nan,
+            "p99_ms": float(np.percentile(t, 99)) if t.size else math.nan,
+            "errors": self.errors,
+        }
+
+
+def run_real_data(data_dir: str | Path, methods: dict, limit: int | None = None,
+                  progress: bool = True, examples: int = 2,
+                  on_scan: Callable | None = None) -> tuple[dict, dict]:
+    """Run ``methods`` on every scan of the CARMEN logs in ``data_dir``.
+
+    Returns ({log: {method: RealTally}}, {log: [(CarmenScan, {method: lines}), ...]}) with
+    ``examples`` scans per log kept for the figure. A method raising on a scan is counted
+    in ``errors`` (and re-raised by the tests, not here).
+    """
+    from mapping import extract_lines
+    from mapping.carmen import read_carmen
+
+    data_dir = Path(data_dir)
+    logs = [data_dir / name for name in REAL_LOGS if (data_dir / name).is_file()]
+    if not logs:
+        raise FileNotFoundError(f"--real-data: none of {', '.join(REAL_LOGS)} in {data_dir}")
+    params = {m: (p if p is not None else default_params(m)) for m, p in methods.items()}
+    tallies, kept = {}, {}
+    for path in logs:
+        scans = list(read_carmen(path, limit=limit))
+        per = {m: RealTally() for m in params}
+        keep_at = set(np.linspace(0, len(scans) - 1, examples + 2)[1:-1].astype(int).tolist())
+        kept[path.name] = []
+        bar = _progress(len(scans), path.name, progress)
+        for i, scan in enumerate(scans):
+            valid = np.isfinite(scan.ranges)
+            found = {}
+            for m, p in params.items():
+                t = per[m]
+                t0 = time.perf_counter()
+                try:
+                    lines = extract_lines(scan.ranges, scan.angles, method=m, seed=i, params=p)
+                except Exception:  # noqa: BLE001 - counted and reported
+                    t.errors += 1
+                    continue
+                t.times.append(time.perf_counter() - t0)
+                t.scans += 1
+                t.lines += len(lines)
+                t.valid += int(valid.sum())
+                explained = np.zeros(len(scan.ranges), dtype=bool)
+                for line in lines:
+                    explained[np.asarray(line.indices, dtype=int)] = True
+                    t.sq_residual += float(np.sum(line_residuals(line, scan.ranges, scan.angles) ** 2))
+                t.explained += int(np.count_nonzero(explained & valid))
+                found[m] = lines
+            if on_scan is not None:
+                on_scan(path.name, i, scan, found)
+            if i in keep_at:
+                kept[path.name].append((scan, found))
+            bar.update(1)
+        bar.close()
+        tallies[path.name] = per
+    return tallies, kept
+
+
+def format_real(tallies: dict) -> str:
+    rows = ["| log | method | scans | lines/scan | explained % of valid | RMS residual (mm) | "
+            "median ms | p99 ms | errors |", "|---|---|---|---|---|---|---|---|---|"]
+    for log, per in tallies.items():
+        for m, t in per.items():
+            s = t.summary()
+            rows.append(f"| {log} | {m.upper()} | {s['scans']} | {_f(s['lines_per_scan'])} | "
+                        f"{_f(s['explained_pct'], '{:.1f}')} | {_f(s['rms_mm'], '{:.1f}')} | "
+                        f"{_f(s['median_ms'], '{:.3f}')} | {_f(s['p99_ms'], '{:.3f}')} | {s['errors']} |")
+    return "\n".join(rows)
+
+
+# --------------------------------------------------------------------------- figures
+
+def _draw_scan(ax, ranges, angles, lines, title):
+    x, y = ranges * np.cos(angles), ranges * np.sin(angles)
+    ax.plot(x, y, ".", ms=2, color="0.6")
+    cmap = _colors()
+    for k, line in enumerate(lines):
+        color = cmap[k % len(cmap)]
+        segs = getattr(line, "segments", None) or [line]
+        for seg in segs:
+            (x0, y0), (x1, y1) = np.asarray(seg.start), np.asarray(seg.end)
+            ax.plot([x0, x1], [y0, y1], "-", lw=2, color=color)
+        idx = np.asarray(line.indices, dtype=int)
+        ax.plot(x[idx], y[idx], ".", ms=3, color=color)
+    ax.plot([0], [0], "k^", ms=6)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title(title, fontsize=9)
+    ax.tick_params(labelsize=7)
+
+
+def _colors():
+    import matplotlib
+
+    return [matplotlib.colormaps["tab10"](i) for i in range(10)]
+
+
+def plot_benchmark(result: BenchResult, path: str | Path) -> Path:
+    """PNG: the world and path, the example scan with each method's lines, per-wall bars."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from fixtures.world import paper_world, poses_along_path, scan_to_world
+
+    world = paper_world()
+    names = list(result.methods)
+    fig = plt.figure(figsize=(4.2 * (1 + len(names)), 9.0))
+    grid = fig.add_gridspec(2, 1 + len(names))
+    ax = fig.add_subplot(grid[0, 0])
+    for w in world.walls:
+        ax.plot([w.p0[0], w.p1[0]], [w.p0[1], w.p1[1]], "k-", lw=2)
+        ax.text((w.p0[0] + w.p1[0]) / 2, (w.p0[1] + w.p1[1]) / 2, str(w.id), color="tab:red", fontsize=8)
+    poses = poses_along_path(world, result.config.scans)
+    ax.plot(poses[:, 0], poses[:, 1], "-", color="tab:blue", lw=1)
+    for name, (px, py) in zip(world.waypoint_names, world.path, strict=False):
+        ax.text(px, py, name, color="tab:blue", fontsize=8)
+    if result.example is not None:
+        p = result.example.pose
+        ax.plot(p[0], p[1], "o", color="tab:orange")
+        ex = result.example
+        pts = scan_to_world(np.column_stack([ex.ranges * np.cos(result.config.angles()),
+                                             ex.ranges * np.sin(result.config.angles())]), p)
+        ax.plot(pts[:, 0], pts[:, 1], ".", ms=1, color="tab:orange", alpha=0.5)
+    ax.set_aspect("equal")
+    ax.set_title("world, path A..K, example scan (orange)", fontsize=9)
+    for k, name in enumerate(names):
+        res = result.methods[name]
+        a = fig.add_subplot(grid[0, 1 + k])
+        if result.example is not None:
+            _draw_scan(a, result.example.ranges, result.config.angles(), res.example_lines,
+                       f"{name.upper()}: {len(res.example_lines)} lines (scan frame)")
+    walls = sorted({w for res in result.methods.values() for w in res.walls})
+    width = 0.8 / max(len(names), 1)
+    panels = (("clean_pct", "clean readings on matched line (%)"),
+              ("dr_over_crb", "mean |dr| / CRB"), ("dalpha_over_crb", "mean |dα| / CRB"))
+    sub = grid[1, :].subgridspec(1, len(panels))
+    for j, (key, title) in enumerate(panels):
+        a = fig.add_subplot(sub[0, j])
+        for k, name in enumerate(names):
+            vals = [result.methods[name].walls.get(w, WallTally()).summary()[key] for w in walls]
+            a.bar(np.arange(len(walls)) + k * width, vals, width, label=name.upper())
+        a.set_xticks(np.arange(len(walls)) + width * (len(names) - 1) / 2, [str(w) for w in walls])
+        a.set_xlabel("wall")
+        a.set_title(title, fontsize=9)
+        if key.endswith("crb"):
+            a.axhline(1.5, color="k", ls="--", lw=1)
+            a.set_yscale("log")
+        else:
+            a.axhline(95, color="k", ls="--", lw=1)
+        a.legend(fontsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def plot_real(kept: dict, path: str | Path) -> Path:
+    """PNG: a few real scans per log, one column per method, with their lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [(log, scan, found) for log, items in kept.items() for scan, found in items]
+    methods = sorted({m for _, _, found in rows for m in found}, key=lambda m: METHODS.index(m))
+    fig, axes = plt.subplots(len(rows), len(methods), figsize=(4.0 * len(methods), 3.6 * len(rows)),
+                             squeeze=False)
+    for i, (log, scan, found) in enumerate(rows):
+        for j, m in enumerate(methods):
+            lines = found.get(m, [])
+            _draw_scan(axes[i, j], scan.ranges, scan.angles, lines,
+                       f"{log} line {scan.line}: {m.upper()} {len(lines)} lines")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path

@@ -1,0 +1,247 @@
+"""Iterative End Point Fit (IEPF), the split-and-merge baseline (WSAC paper, Algorithm 2).
+
+1. Split: a set of scan-consecutive points is split at the point farthest from
+   the chord joining its first and last points while that distance exceeds
+   ``split_distance``; the farthest point starts the second set (Algorithm 2,
+   step 2e).
+2. Fit: every final set with at least ``min_points`` readings gets a TLS line;
+   smaller sets (isolated outliers, slivers) are dropped.
+3. Merge: neighbouring lines (consecutive in scan order) are merged while the
+   TLS line of their union keeps every member within ``merge_distance`` (the
+   classic split-and-merge criterion; it needs no noise model).
+
+Plain IEPF has no outlier handling: a spurious reading inside a wall splits it,
+and what survives the merge is what it is. That is the point of the baseline.
+The recursion runs over sets, never over points: each split is one vectorised
+distance evaluation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from mapping.fit import LineFit, fit_wtls, make_line, tls_params
+from mapping.line import Line
+
+__all__ = ["IEPFParams", "extract_iepf", "split_at_farthest", "merge_neighbours", "valid_points",
+           "moments", "fits_from_moments"]
+
+
+@dataclass(frozen=True)
+class IEPFParams:
+    """Parameters of IEPF. Lengths in metres, counts in readings.
+
+    Chosen on the benchmark (``scanlines bench --sweep iepf.FIELD=...``; sweep recorded in
+    ``docs/bench.md``) for the best mean share of clean readings on the matched line.
+
+    split_distance: a set is split while its farthest point is more than this from the
+        chord (0.08 m; larger values leave spurious readings inside sets, smaller ones
+        split walls on noise).
+    min_points: readings a final set needs to enter the merge (5).
+    merge_distance: neighbouring lines merge while every member of the union is within this
+        of the union's TLS line (0.10 m; 0 disables the merge).
+    min_line_points: readings a line needs after the merge (10, as WSAC's ``min_points``).
+    min_length: a line must span at least this after the merge (0.3 m, as WSAC's).
+    fit: the final fit, "tls" (Algorithm 2) or "range" (range-noise WTLS; see
+        :func:`lines_from_groups`) ("tls").
+    min_range: readings at or below this are no returns (0.01 m, as WSAC).
+    segment_gap, segment_index_gap: a line's pieces are cut into segments across gaps longer
+        than this along the line and more readings apart (0.25 m, 6).
+    """
+
+    split_distance: float = 0.08
+    min_points: int = 5
+    merge_distance: float = 0.10
+    min_line_points: int = 10
+    min_length: float = 0.3
+    fit: str = "tls"
+    min_range: float = 0.01
+    segment_gap: float = 0.25
+    segment_index_gap: int = 6
+
+    def __post_init__(self) -> None:
+        if self.fit not in FIT_KINDS:
+            raise ValueError(f"IEPFParams.fit must be one of {FIT_KINDS}, got {self.fit!r}")
+        if not self.split_distance > 0:
+            raise ValueError(f"IEPFParams.split_distance must be > 0 (metres), got {self.split_distance}")
+        if self.min_points < 2:
+            raise ValueError(f"IEPFParams.min_points must be >= 2, got {self.min_points}")
+        if not self.merge_distance >= 0:
+            raise ValueError(f"IEPFParams.merge_distance must be >= 0 (metres), got {self.merge_distance}")
+
+
+def valid_points(ranges, angles, min_range: float = 0.0) -> tuple[np.ndarray, ...]:
+    """(indices, x, y, angles) of the finite readings beyond ``min_range`` (m), in scan order."""
+    r = np.asarray(ranges, dtype=float)
+    a = np.asarray(angles, dtype=float)
+    idx = np.flatnonzero(np.isfinite(r) & (r > min_range))
+    return idx, r[idx] * np.cos(a[idx]), r[idx] * np.sin(a[idx]), a[idx]
+
+
+def split_at_farthest(x: np.ndarray, y: np.ndarray, threshold: float, min_size: int = 1,
+                      ranges: list[tuple[int, int]] | None = None) -> list[tuple[int, int]]:
+    """IEPF's split of points (m, in scan order) into half-open ranges [lo, hi), in order.
+
+    A range is split at its point farthest from the chord of its end points while that
+    distance exceeds ``threshold`` (m); the farthest point starts the second part. Ranges
+    shorter than ``min_size`` are not split further (they are dropped anyway). ``ranges``
+    are the initial sets (default: all points as one). All ranges of one recursion level
+    are processed in one vectorised pass, so the cost is a few numpy calls per level,
+    not per set.
+    """
+    n = len(x)
+    if ranges is None:
+        ranges = [(0, n)] if n else []
+    if not ranges:
+        return []
+    lo = np.array([r[0] for r in ranges], dtype=np.intp)
+    hi = np.array([r[1] for r in ranges], dtype=np.intp)
+    done_lo, done_hi = [], []
+    while lo.size:
+        size = hi - lo
+        final = (size <= 2) | (size < min_size)
+        if final.any():
+            done_lo.append(lo[final])
+            done_hi.append(hi[final])
+            lo, hi, size = lo[~final], hi[~final], size[~final]
+            if not lo.size:
+                break
+        offsets = np.concatenate([[0], np.cumsum(size)[:-1]])
+        owner = np.repeat(np.arange(lo.size), size)
+        pos = np.arange(int(size.sum())) - offsets[owner] + lo[owner]
+        x0, y0 = x[lo], y[lo]
+        dx, dy = x[hi - 1] - x0, y[hi - 1] - y0
+        length = np.hypot(dx, dy)
+        closed = length <= 1e-12
+        px, py = x[pos] - x0[owner], y[pos] - y0[owner]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            d = np.abs(dy[owner] * px - dx[owner] * py) / length[owner]
+        if closed.any():  # a closed chord: distance to the end point
+            c = closed[owner]
+            d[c] = np.hypot(px[c], py[c])
+        dmax = np.maximum.reduceat(d, offsets)
+        hit = np.flatnonzero(d == dmax[owner])
+        _, first = np.unique(owner[hit], return_index=True)
+        k = pos[hit[first]]  # global position of each set's farthest point
+        split = (dmax > threshold) & (k > lo)
+        done_lo.append(lo[~split])
+        done_hi.append(hi[~split])
+        lo, hi, k = lo[split], hi[split], k[split]
+        lo, hi = np.concatenate([lo, k]), np.concatenate([k, hi])
+    all_lo = np.concatenate(done_lo)
+    all_hi = np.concatenate(done_hi)
+    order = np.argsort(all_lo, kind="stable")
+    return list(zip(all_lo[order].tolist(), all_hi[order].tolist(), strict=True))
+
+
+def moments(x: np.ndarray, y: np.ndarray, groups: list[np.ndarray]) -> np.ndarray:
+    """(k, 6) sums (n, Sx, Sy, Sxx, Syy, Sxy) of each group of positions into x, y (metres)."""
+    if not groups:
+        return np.zeros((0, 6))
+    sizes = np.array([len(g) for g in groups])
+    allpos = np.concatenate(groups)
+    cols = np.column_stack([np.ones(allpos.size), x[allpos], y[allpos], x[allpos] ** 2,
+                            y[allpos] ** 2, x[allpos] * y[allpos]])
+    offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    return np.add.reduceat(cols, offsets, axis=0)
+
+
+def fits_from_moments(m: np.ndarray, sigma: float | None = None):
+    """TLS lines of groups from their sums (see :func:`moments`), vectorised.
+
+    Returns (r m, alpha rad, covariance (k, 2, 2), rms m), identical to
+    :func:`mapping.fit.fit_tls` on each group (``sigma``: orthogonal noise, metres; None
+    estimates it from the residuals with n - 2 degrees of freedom).
+    """
+    n, sx, sy, sxx, syy, sxy = m.T
+    mx, my = sx / n, sy / n
+    cxx, cyy, cxy = sxx - n * mx * mx, syy - n * my * my, sxy - n * mx * my
+    alpha = 0.5 * np.arctan2(-2.0 * cxy, cyy - cxx)
+    r = mx * np.cos(alpha) + my * np.sin(alpha)
+    flip = r < 0
+    r = np.abs(r)
+    alpha = np.where(flip, alpha + np.pi, alpha)
+    alpha = np.pi - np.mod(np.pi - alpha, 2 * np.pi)
+    c, s = np.cos(alpha), np.sin(alpha)
+    sse = np.maximum(c * c * cxx + s * s * cyy + 2 * c * s * cxy, 0.0)
+    s1 = c * sy - s * sx
+    s2 = c * c * syy + s * s * sxx - 2 * c * s * sxy
+    with np.errstate(invalid="ignore", divide="ignore"):
+        var = np.full(n.shape, sigma * sigma) if sigma is not None else np.where(n > 2, sse / (n - 2), np.inf)
+        det = n * s2 - s1 * s1
+        scale = np.where(det > 1e-300, var / det, np.inf)
+        rms = np.sqrt(sse / n)
+    cov = np.empty((len(n), 2, 2))
+    cov[:, 0, 0] = scale * s2
+    cov[:, 0, 1] = cov[:, 1, 0] = scale * s1
+    cov[:, 1, 1] = scale * n
+    return r, alpha, cov, rms
+
+
+def _max_residual(x: np.ndarray, y: np.ndarray) -> float:
+    r, alpha = tls_params(x, y)
+    return float(np.max(np.abs(x * math.cos(alpha) + y * math.sin(alpha) - r)))
+
+
+def merge_neighbours(groups: list[np.ndarray], x: np.ndarray, y: np.ndarray,
+                     distance: float) -> list[np.ndarray]:
+    """Merge consecutive groups (arrays of positions into x, y) while the union's TLS line
+    keeps every member within ``distance`` (m); greedy, in scan order."""
+    if distance <= 0 or len(groups) < 2:
+        return list(groups)
+    out = [groups[0]]
+    for g in groups[1:]:
+        union = np.concatenate([out[-1], g])
+        if _max_residual(x[union], y[union]) <= distance:
+            out[-1] = union
+        else:
+            out.append(g)
+    return out
+
+
+FIT_KINDS = ("tls", "range")
+
+
+def lines_from_groups(groups, idx, x, y, phi, gap: float, index_gap: int, fit: str = "tls",
+                      min_points: int = 2, min_length: float = 0.0) -> list[Line]:
+    """A `Line` per group of positions (into idx/x/y/phi, in scan order), with its segments.
+
+    fit: "tls" (total least squares) or "range" (WTLS with the inverse variances of range
+        noise, 1 / cos^2 of the beam-to-normal angle, capped at 100: the maximum-likelihood
+        line for a range scanner, the same weighting WSAC's "range" fit uses).
+    The covariance is the first-order one of :mod:`mapping.fit`, sigma estimated from the
+    residuals. Groups with fewer than ``min_points`` readings or spanning less than
+    ``min_length`` metres give no line.
+    """
+    groups = [g for g in groups if len(g) >= max(min_points, 2)]
+    if not groups:
+        return []
+    r, alpha, cov, rms = fits_from_moments(moments(x, y, groups))
+    lines = []
+    for k, g in enumerate(groups):
+        if fit == "range":
+            w = 1.0 / np.maximum(np.cos(phi[g] - alpha[k]) ** 2, 0.01)
+            line_fit = fit_wtls(x[g], y[g], w)
+        else:
+            line_fit = LineFit(float(r[k]), float(alpha[k]), cov[k], float(rms[k]))
+        line = make_line(x[g], y[g], idx[g], line_fit, gap=gap, max_index_gap=index_gap)
+        if line.length >= min_length:
+            lines.append(line)
+    return lines
+
+
+def extract_iepf(ranges, angles, params: IEPFParams | None = None, rng=None) -> list[Line]:
+    """Lines of one scan by IEPF (``ranges`` m with NaN = no return, ``angles`` rad).
+
+    ``rng`` is accepted for a uniform interface and unused: IEPF is deterministic.
+    """
+    params = params if params is not None else IEPFParams()
+    idx, x, y, phi = valid_points(ranges, angles, params.min_range)
+    parts = split_at_farthest(x, y, params.split_distance, params.min_points)
+    groups = [np.arange(lo, hi) for lo, hi in parts if hi - lo >= params.min_points]
+    groups = merge_neighbours(groups, x, y, params.merge_distance)
+    return lines_from_groups(groups, idx, x, y, phi, params.segment_gap, params.segment_index_gap,
+                             params.fit, params.min_line_points, params.min_length)

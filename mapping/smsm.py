@@ -1,0 +1,252 @@
+"""Split-and-Merge Split-and-Merge (SMSM), the paper's baseline (Borges and Aldon 2004).
+
+G. A. Borges and M.-J. Aldon, "Line extraction in 2D range images for mobile
+robotics", J. Intelligent and Robotic Systems 40, 2004; WSAC paper section 2.2.
+
+1. Clusters: the adaptive breakpoint detector (:mod:`mapping.breakpoints`) splits
+   the finite readings into runs; runs shorter than ``min_cluster_points`` are
+   dropped as outliers.
+2. Cluster merge: consecutive surviving clusters whose facing end points are
+   closer than ``cluster_merge_distance`` are joined (a spurious reading dropped
+   in step 1 no longer cuts its wall in two).
+3. Split: IEPF (:func:`mapping.iepf.split_at_farthest`) inside every cluster;
+   final sets with fewer than ``min_points`` readings are dropped.
+4. Fit: TLS with first-order covariance per set.
+5. Collinear merge: any two lines (not only neighbours: a door or an occluder
+   may separate the pieces of one wall) whose (r, alpha) agree under their fit
+   covariances, d^T (C_1 + C_2)^-1 d <= ``merge_chi2`` with d = (dr, dalpha), are
+   merged, closest pair first, and refitted, until no pair passes. The union's
+   TLS line must also keep its members within ``merge_max_residual``, which
+   stops a long, precise line from absorbing a short, vague one that only
+   agrees within the short one's wide covariance.
+
+Vectorised numpy: clusters and splits work on index ranges, the pairwise test
+on all pairs at once; Python loops run over clusters, sets and merges only.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mapping.breakpoints import BreakpointParams, adaptive_breakpoints
+from mapping.iepf import (
+    FIT_KINDS,
+    fits_from_moments,
+    lines_from_groups,
+    moments,
+    split_at_farthest,
+    valid_points,
+)
+from mapping.line import Line
+
+__all__ = ["SMSMParams", "extract_smsm", "clusters", "merge_collinear"]
+
+
+@dataclass(frozen=True)
+class SMSMParams:
+    """Parameters of SMSM. Lengths in metres, counts in readings.
+
+    The defaults were chosen on the benchmark (``scanlines bench --sweep smsm.FIELD=...``,
+    the same scans and the same tuning effort as WSAC; the sweep is recorded in
+    ``docs/bench.md``): every value below maximised the mean share of clean readings on
+    the matched line with mean |dr| / CRB and false lines as tie-breakers.
+
+    breakpoints: the adaptive breakpoint detector (lambda 10 deg as Borges and Aldon,
+        sigma_r 0.03 m, the LMS2xx's range noise; 5 and 15 deg were no better).
+    min_cluster_points: clusters with fewer readings are outliers (2: a spurious reading is
+        a cluster of one; 3 loses the clean pairs between two spurious readings).
+    cluster_merge_distance: consecutive clusters whose facing end points are closer than
+        this merge (1.0 m; 0.15 / 0.3 / 0.6 m lose clean readings on far walls, where beams
+        are up to 0.25 m apart).
+    split_distance: IEPF's threshold inside a cluster (0.12 m = 4 sigma; 0.08 and 0.10
+        over-split walls on noise, 0.15 misses more corners).
+    min_points: readings an IEPF set needs to enter the collinear merge (3).
+    merge_chi2: chi-square (2 dof) gate of the collinearity test on (r, alpha) (13.8, the
+        99.9 % quantile; 5.99 / 9.21 leave fragments).
+    merge_max_residual: the merged line must keep every member within this (0.15 m, 5 sigma).
+    merge_sigma: orthogonal noise used for the covariances of the collinearity test (0.03 m,
+        the sensor's range noise, an upper bound of its orthogonal part; None estimates it
+        from each fit's residuals, which makes short pieces overconfident).
+    min_line_points: readings a line needs after the merge (10, as WSAC's ``min_points``).
+    min_length: a line must span at least this after the merge (0.3 m, as WSAC's).
+    fit: the final fit, "tls" or "range" (range-noise WTLS, the maximum-likelihood line, as
+        WSAC's default; see :func:`mapping.iepf.lines_from_groups`) ("range").
+    min_range: readings at or below this are no returns (0.01 m, as WSAC).
+    segment_gap, segment_index_gap: a line's pieces are cut into segments across gaps longer
+        than this along the line and more readings apart (0.25 m, 6).
+    """
+
+    breakpoints: BreakpointParams = field(
+        default_factory=lambda: BreakpointParams(lambda_angle=math.radians(10.0), sigma_r=0.03))
+    min_cluster_points: int = 2
+    cluster_merge_distance: float = 1.0
+    split_distance: float = 0.12
+    min_points: int = 3
+    merge_chi2: float = 13.8
+    merge_max_residual: float = 0.15
+    merge_sigma: float | None = 0.03
+    min_line_points: int = 10
+    min_length: float = 0.3
+    fit: str = "range"
+    min_range: float = 0.01
+    segment_gap: float = 0.25
+    segment_index_gap: int = 6
+
+    def __post_init__(self) -> None:
+        if self.fit not in FIT_KINDS:
+            raise ValueError(f"SMSMParams.fit must be one of {FIT_KINDS}, got {self.fit!r}")
+        if self.min_cluster_points < 1:
+            raise ValueError(f"SMSMParams.min_cluster_points must be >= 1, got {self.min_cluster_points}")
+        if not self.cluster_merge_distance >= 0:
+            raise ValueError("SMSMParams.cluster_merge_distance must be >= 0 (metres), "
+                             f"got {self.cluster_merge_distance}")
+        if not self.split_distance > 0:
+            raise ValueError(f"SMSMParams.split_distance must be > 0 (metres), got {self.split_distance}")
+        if self.min_points < 2:
+            raise ValueError(f"SMSMParams.min_points must be >= 2, got {self.min_points}")
+        if not self.merge_chi2 >= 0:
+            raise ValueError(f"SMSMParams.merge_chi2 must be >= 0, got {self.merge_chi2}")
+
+
+def clusters(ranges_valid: np.ndarray, angles_valid: np.ndarray, x: np.ndarray, y: np.ndarray,
+             params: SMSMParams) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    """Steps 1-2 on the valid readings (arrays in scan order).
+
+    Returns (kept, ranges): ``kept`` the positions of the readings in surviving clusters,
+    ``ranges`` half-open [lo, hi) ranges of positions into ``kept``, one per merged cluster,
+    in scan order. The readings of dropped clusters are not in ``kept``, so a merged
+    cluster does not take back the outliers that separated its parts.
+    """
+    n = len(x)
+    if n == 0:
+        return np.zeros(0, dtype=np.intp), []
+    starts = np.flatnonzero(adaptive_breakpoints(ranges_valid, angles_valid, params.breakpoints))
+    ends = np.append(starts[1:], n)
+    keep = (ends - starts) >= params.min_cluster_points
+    starts, ends = starts[keep], ends[keep]
+    if starts.size == 0:
+        return np.zeros(0, dtype=np.intp), []
+    sizes = ends - starts
+    kept = np.repeat(ends - np.cumsum(sizes), sizes) + np.arange(int(sizes.sum()))
+    # Gap between the last point of one cluster and the first of the next.
+    gap = np.hypot(x[starts[1:]] - x[ends[:-1] - 1], y[starts[1:]] - y[ends[:-1] - 1])
+    join = gap < params.cluster_merge_distance
+    bounds = np.concatenate([[0], np.cumsum(sizes)])
+    first = np.flatnonzero(np.concatenate([[True], ~join]))
+    lo = bounds[first]
+    hi = np.append(bounds[first[1:]], bounds[-1])
+    return kept, list(zip(lo.tolist(), hi.tolist(), strict=True))
+
+
+def _chi2(r, alpha, crr, cra, caa, r0, a0, c0rr, c0ra, c0aa) -> np.ndarray:
+    """Mahalanobis distance^2 of (r, alpha) between lines (arrays, broadcast) and line(s) 0."""
+    dr = r - r0
+    da = np.pi - np.mod(np.pi - (alpha - a0), 2 * np.pi)
+    a, b, d = crr + c0rr, cra + c0ra, caa + c0aa
+    det = a * d - b * b
+    chi2 = (d * dr * dr - 2 * b * dr * da + a * da * da) / det
+    chi2[~(det > 0) | ~np.isfinite(chi2)] = np.inf
+    return chi2
+
+
+def _fit_one(m: np.ndarray, sigma: float | None):
+    """:func:`mapping.iepf.fits_from_moments` for one group, in scalar arithmetic (faster).
+
+    Returns (r, alpha, cov_rr, cov_ra, cov_aa).
+    """
+    n, sx, sy, sxx, syy, sxy = (float(v) for v in m)
+    mx, my = sx / n, sy / n
+    cxx, cyy, cxy = sxx - n * mx * mx, syy - n * my * my, sxy - n * mx * my
+    alpha = 0.5 * math.atan2(-2.0 * cxy, cyy - cxx)
+    r = mx * math.cos(alpha) + my * math.sin(alpha)
+    if r < 0:
+        r, alpha = -r, alpha + math.pi
+    alpha = math.pi - (math.pi - alpha) % (2 * math.pi)
+    c, s = math.cos(alpha), math.sin(alpha)
+    sse = max(c * c * cxx + s * s * cyy + 2 * c * s * cxy, 0.0)
+    s1 = c * sy - s * sx
+    s2 = c * c * syy + s * s * sxx - 2 * c * s * sxy
+    var = sigma * sigma if sigma is not None else (sse / (n - 2) if n > 2 else math.inf)
+    det = n * s2 - s1 * s1
+    scale = var / det if det > 1e-300 else math.inf
+    return r, alpha, scale * s2, scale * s1, scale * n
+
+
+def merge_collinear(groups: list[np.ndarray], x: np.ndarray, y: np.ndarray, chi2_gate: float,
+                    max_residual: float, sigma: float | None) -> list[np.ndarray]:
+    """Step 5: merge groups (positions into x, y) whose TLS lines are collinear.
+
+    The test uses each fit's first-order covariance with orthogonal noise ``sigma`` (m; the
+    sensor's, so that a short piece's covariance is not made overconfident by a lucky
+    residual; None estimates it). Closest pair first; the union is refitted from summed
+    moments and its row of the chi-square matrix recomputed, until no pair passes.
+    """
+    k = len(groups)
+    if k < 2:
+        return list(groups)
+    cap = 2 * k
+    mom = np.zeros((cap, 6))
+    mom[:k] = moments(x, y, groups)
+    members: list[np.ndarray | None] = list(groups) + [None] * k
+    alive = np.zeros(cap, dtype=bool)
+    alive[:k] = True
+    r, alpha = np.zeros(cap), np.zeros(cap)
+    crr, cra, caa = np.ones(cap), np.zeros(cap), np.ones(cap)
+    r[:k], alpha[:k], cov, _ = fits_from_moments(mom[:k], sigma)
+    crr[:k], cra[:k], caa[:k] = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 1]
+    chi2 = np.full((cap, cap), np.inf)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        chi2[:k, :k] = _chi2(r[:k], alpha[:k], crr[:k], cra[:k], caa[:k], r[:k, None], alpha[:k, None],
+                             crr[:k, None], cra[:k, None], caa[:k, None])
+    np.fill_diagonal(chi2, np.inf)
+    top = k
+    while True:
+        flat = int(np.argmin(chi2))
+        i, j = divmod(flat, cap)
+        if not chi2[i, j] <= chi2_gate:
+            break
+        m = mom[i] + mom[j]
+        fit = _fit_one(m, sigma)
+        union = np.sort(np.concatenate([members[i], members[j]]))
+        resid = np.abs(x[union] * math.cos(fit[1]) + y[union] * math.sin(fit[1]) - fit[0])
+        if resid.max() > max_residual:
+            chi2[i, j] = chi2[j, i] = np.inf
+            continue
+        alive[i] = alive[j] = False
+        chi2[i, :] = chi2[j, :] = np.inf
+        chi2[:, i] = chi2[:, j] = np.inf
+        members[i] = members[j] = None
+        u = top
+        top += 1
+        mom[u] = m
+        members[u] = union
+        alive[u] = True
+        r[u], alpha[u], crr[u], cra[u], caa[u] = fit
+        with np.errstate(divide="ignore", invalid="ignore"):
+            row = _chi2(r[:u], alpha[:u], crr[:u], cra[:u], caa[:u], *fit)
+        row[~alive[:u]] = np.inf
+        chi2[u, :u] = row
+        chi2[:u, u] = row
+    out = [members[i] for i in np.flatnonzero(alive)]
+    out.sort(key=lambda g: int(g[0]))
+    return out
+
+
+def extract_smsm(ranges, angles, params: SMSMParams | None = None, rng=None) -> list[Line]:
+    """Lines of one scan by SMSM (``ranges`` m with NaN = no return, ``angles`` rad).
+
+    ``rng`` is accepted for a uniform interface and unused: SMSM is deterministic.
+    """
+    params = params if params is not None else SMSMParams()
+    idx, x, y, phi = valid_points(ranges, angles, params.min_range)
+    r_valid = np.asarray(ranges, dtype=float)[idx]
+    kept, ranges = clusters(r_valid, phi, x, y, params)
+    parts = split_at_farthest(x[kept], y[kept], params.split_distance, params.min_points, ranges)
+    groups = [kept[lo:hi] for lo, hi in parts if hi - lo >= params.min_points]
+    groups = merge_collinear(groups, x, y, params.merge_chi2, params.merge_max_residual,
+                             params.merge_sigma)
+    return lines_from_groups(groups, idx, x, y, phi, params.segment_gap, params.segment_index_gap,
+                             params.fit, params.min_line_points, params.min_length)

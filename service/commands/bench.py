@@ -1,0 +1,161 @@
+"""``scanlines bench``: the WSAC paper's synthetic experiment, Cramer-Rao bounds, real logs.
+
+Runs WSAC, SMSM and IEPF on the same simulated scans (:mod:`mapping.bench`),
+prints Table 1 per method and wall, the time per scan, WSAC against SMSM, a
+pass/fail summary against the issue's bars and, by default, the same summary at
+sigma 1 / 5 cm and 0 / 40 % spurious. Writes ``bench.md`` and ``bench.png``
+into ``--out``. ``--sweep METHOD.FIELD=V1,V2`` re-runs one method per value
+(the sweeps that chose the defaults); ``--real-data DIR`` runs every method on
+the CARMEN logs there and writes ``real.md`` / ``real.png``. The progress bar
+goes to stderr, the tables to stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+METHOD_NAMES = ("wsac", "smsm", "iepf")
+
+
+class BenchUsageError(ValueError):
+    """A bad ``scanlines bench`` option (exit status 2)."""
+
+    exit_code = 2
+
+
+def _positive_int(name: str):
+    def parse(text: str) -> int:
+        try:
+            n = int(text)
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise argparse.ArgumentTypeError(f"{name} must be a whole number >= 1, got {text!r}")
+        return n
+    return parse
+
+
+def _fraction(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = -1.0
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"--spurious must be a fraction in [0, 1] (0.2 = 20 %), got {text!r}")
+    return v
+
+
+def _sigma(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = -1.0
+    if not 0.0 < v < 1.0:
+        raise argparse.ArgumentTypeError(f"--sigma must be metres in (0, 1) (0.03 = 3 cm), got {text!r}")
+    return v
+
+
+def _methods(text: str) -> list[str]:
+    names = [t.strip().lower() for t in text.split(",") if t.strip()]
+    bad = [n for n in names if n not in METHOD_NAMES]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(
+            f"--methods takes a comma-separated list of {', '.join(METHOD_NAMES)}; got {text!r}")
+    return list(dict.fromkeys(names))
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "bench", help="benchmark WSAC, SMSM and IEPF (the paper's experiment, CRBs, real logs)",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scans", type=_positive_int("--scans"), default=1000,
+                   help="scans along the path (default 1000, the paper's)")
+    p.add_argument("--seed", type=int, default=0, help="simulator seed (default 0)")
+    p.add_argument("--spurious", type=_fraction, default=0.2,
+                   help="fraction of readings replaced by uniform values in [0, 32 m] (default 0.2)")
+    p.add_argument("--sigma", type=_sigma, default=0.03, help="range noise, metres (default 0.03)")
+    p.add_argument("--methods", type=_methods, default=list(METHOD_NAMES),
+                   help="comma-separated methods (default wsac,smsm,iepf)")
+    p.add_argument("--baseline", choices=METHOD_NAMES, default="smsm",
+                   help="method the time ratios and the WSAC comparison refer to (default smsm)")
+    p.add_argument("--out", type=Path, default=Path("bench-out"),
+                   help="directory for bench.md, bench.png, real.md, real.png, sweep.md (default ./bench-out)")
+    p.add_argument("--conditions", action=argparse.BooleanOptionalAction, default=True,
+                   help="also run sigma 1 / 5 cm and spurious 0 / 40 %% (default on)")
+    p.add_argument("--condition-scans", type=_positive_int("--condition-scans"), default=250,
+                   help="scans per extra condition (default 250; never more than --scans)")
+    p.add_argument("--sweep", action="append", default=[], metavar="METHOD.FIELD=V1,V2,...",
+                   help="run METHOD once per value of one parameter (e.g. wsac.t_sigma=2.5,3,3.5, "
+                        "smsm.split_distance=0.1,0.12); repeatable; replaces the main run")
+    p.add_argument("--real-data", type=Path, default=None, metavar="DIR",
+                   help="also run every method on the CARMEN logs in DIR (e.g. ../shared/data)")
+    p.add_argument("--real-scans", type=_positive_int("--real-scans"), default=None,
+                   help="at most this many scans per real log (default all)")
+    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True,
+                   help="progress bar on stderr (default on)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from mapping import bench
+
+    if args.baseline not in args.methods and "wsac" in args.methods and len(args.methods) > 1:
+        args.baseline = next(m for m in args.methods if m != "wsac")
+    if args.real_data is not None and not args.real_data.is_dir():
+        raise BenchUsageError(f"--real-data: {args.real_data} is not a directory")
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise BenchUsageError(f"--out: cannot create {args.out}: {exc.strerror}") from None
+    config = bench.BenchConfig(scans=args.scans, seed=args.seed, sigma=args.sigma, spurious=args.spurious)
+    out = sys.stdout
+
+    if args.sweep:
+        specs = []
+        for spec in args.sweep:
+            try:
+                specs.append((spec, bench.parse_sweep(spec)))
+            except ValueError as exc:
+                raise BenchUsageError(str(exc)) from None
+        texts = []
+        for spec, _ in specs:
+            _, text = bench.run_sweep(config, spec, args.progress, baseline=None)
+            print(text + "\n", file=out, flush=True)
+            texts.append(text)
+        (args.out / "sweep.md").write_text("\n\n".join(texts) + "\n")
+        print(f"wrote {args.out / 'sweep.md'}", file=out)
+        return 0
+
+    methods = {m: None for m in args.methods}
+    result = bench.run_benchmark(config, methods, args.progress, label="main")
+    conditions = []
+    if args.conditions:
+        n = min(args.condition_scans, args.scans)
+        for label, sigma, spurious in (
+            (f"sigma 1 cm, {n} scans", 0.01, args.spurious),
+            (f"sigma 5 cm, {n} scans", 0.05, args.spurious),
+            (f"spurious 0 %, {n} scans", args.sigma, 0.0),
+            (f"spurious 40 %, {n} scans", args.sigma, 0.4),
+        ):
+            cfg = bench.BenchConfig(scans=n, seed=args.seed, sigma=sigma, spurious=spurious)
+            conditions.append(bench.run_benchmark(cfg, methods, args.progress, label=label))
+    result.label = f"sigma {args.sigma * 100:g} cm, spurious {args.spurious * 100:g} %, {args.scans} scans"
+    report = bench.format_report(result, conditions, baseline=args.baseline)
+    print(report, file=out, flush=True)
+    (args.out / "bench.md").write_text(report + "\n")
+    bench.plot_benchmark(result, args.out / "bench.png")
+    print(f"wrote {args.out / 'bench.md'} and {args.out / 'bench.png'}", file=out)
+
+    if args.real_data is not None:
+        try:
+            tallies, kept = bench.run_real_data(args.real_data, methods, args.real_scans, args.progress)
+        except FileNotFoundError as exc:
+            raise BenchUsageError(str(exc)) from None
+        text = "## Real data (CARMEN logs, no ground truth)\n\n" + bench.format_real(tallies)
+        print("\n" + text, file=out, flush=True)
+        (args.out / "real.md").write_text(text + "\n")
+        bench.plot_real(kept, args.out / "real.png")
+        print(f"wrote {args.out / 'real.md'} and {args.out / 'real.png'}", file=out)
+    return 0

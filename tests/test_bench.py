@@ -1,0 +1,207 @@
+"""The benchmark engine: matching, tallies, a small run against the quality bars, the CLI."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mapping.bench import (
+    BenchConfig,
+    BenchScan,
+    MatchGate,
+    check_bars,
+    format_report,
+    match_lines,
+    parse_sweep,
+    run_benchmark,
+    sensor_params,
+    simulate,
+    wall_crb,
+)
+from mapping.fit import fit_tls, make_line
+from service.cli import main
+
+
+def _line(ranges, angles, idx):
+    idx = np.asarray(idx)
+    x, y = ranges[idx] * np.cos(angles[idx]), ranges[idx] * np.sin(angles[idx])
+    return make_line(x, y, idx, fit_tls(x, y))
+
+
+def _two_wall_scan():
+    # Wall 1: y = 2 for beams 0..59; wall 2: x = -3 for beams 60..99; beam 30 spurious.
+    angles = np.linspace(0.3, 2.8, 100)
+    wall_ids = np.where(np.arange(100) < 60, 1, 2)
+    ranges = np.where(wall_ids == 1, 2.0 / np.sin(angles), -3.0 / np.cos(angles))
+    spurious = np.zeros(100, dtype=bool)
+    spurious[30] = True
+    ranges = ranges.copy()
+    ranges[30] = 9.0
+    truth = {1: (2.0, math.pi / 2), 2: (3.0, math.pi)}
+    scan = BenchScan(np.zeros(3), ranges, np.abs(ranges), wall_ids, spurious, truth)
+    return scan, angles
+
+
+def test_match_lines_best_fragments_and_false():
+    scan, angles = _two_wall_scan()
+    lines = [
+        _line(scan.ranges, angles, range(0, 20)),     # wall 1, fragment (fewer clean readings)
+        _line(scan.ranges, angles, [i for i in range(20, 60) if i != 30]),  # wall 1, its line
+        _line(scan.ranges, angles, range(60, 100)),   # wall 2
+        _line(scan.ranges, angles, range(55, 65)),    # across the corner: matches no wall
+    ]
+    m = match_lines(lines, scan)
+    assert m.best == {1: 1, 2: 2}
+    assert m.fragments == {1: [0], 2: []}
+    assert m.false == [3]
+
+
+def test_match_gate_rejects_a_line_with_wrong_parameters():
+    scan, angles = _two_wall_scan()
+    ranges = scan.ranges.copy()
+    ranges[:20] *= 1.2  # readings aimed at wall 1, but the line is 0.4 m off
+    shifted = BenchScan(scan.pose, ranges, scan.true_ranges, scan.wall_ids, scan.spurious, scan.truth)
+    line = _line(ranges, angles, range(0, 20))
+    assert match_lines([line], shifted).false == [0]
+    assert match_lines([line], shifted, MatchGate(max_dr=1.0, max_dalpha=0.5)).best == {1: 0}
+
+
+def test_wall_crb_scales_with_sigma_and_readings():
+    angles = np.linspace(1.0, 2.0, 60)
+    true = 2.0 / np.sin(angles)
+    r1, a1 = wall_crb(true, angles, 0.03)
+    r2, a2 = wall_crb(true, angles, 0.06)
+    assert r2 == pytest.approx(2 * r1) and a2 == pytest.approx(2 * a1)
+    r4, _ = wall_crb(true[::4], angles[::4], 0.03)
+    assert r4 == pytest.approx(2 * r1, rel=0.1)  # a quarter of the readings: twice the std
+    assert all(math.isnan(v) for v in wall_crb(true[:2], angles[:2], 0.03))
+
+
+def test_simulation_is_deterministic_and_matches_the_paper_setup():
+    cfg = BenchConfig(scans=5, seed=3)
+    a, b = simulate(cfg), simulate(cfg)
+    assert len(a) == 5 and a[0].ranges.shape == (361,)
+    assert all(np.array_equal(x.ranges, y.ranges, equal_nan=True) for x, y in zip(a, b, strict=True))
+    frac = np.mean(np.concatenate([s.spurious for s in simulate(BenchConfig(scans=40))]))
+    assert frac == pytest.approx(0.2, abs=0.02)
+
+
+def test_sensor_params_scale_noise_tied_lengths_only():
+    smsm = sensor_params("smsm", 0.06)
+    assert smsm.split_distance == pytest.approx(0.24)
+    assert smsm.breakpoints.sigma_r == pytest.approx(0.06)
+    assert smsm.min_length == pytest.approx(0.3)
+    assert sensor_params("wsac", 0.01).sigma == pytest.approx(0.01)
+    assert sensor_params("iepf", 0.03) == sensor_params("iepf", 0.03)
+
+
+def test_parse_sweep_names_what_is_accepted():
+    assert parse_sweep("smsm.split_distance=0.1,0.12") == ("smsm", "split_distance", [0.1, 0.12])
+    assert parse_sweep("smsm.min_points=3,4") == ("smsm", "min_points", [3, 4])
+    assert parse_sweep("smsm.breakpoints.lambda_angle=0.1")[1] == "breakpoints.lambda_angle"
+    with pytest.raises(ValueError, match="accepted: wsac, smsm, iepf"):
+        parse_sweep("ransac.t=1")
+    with pytest.raises(ValueError, match="fields here: .*split_distance"):
+        parse_sweep("iepf.nope=1")
+    with pytest.raises(ValueError, match="cannot read 'x' as int"):
+        parse_sweep("smsm.min_points=x")
+    with pytest.raises(ValueError, match="METHOD.FIELD=V1,V2"):
+        parse_sweep("smsm")
+
+
+@pytest.fixture(scope="module")
+def small_run():
+    return run_benchmark(BenchConfig(scans=100, seed=0), {"wsac": None, "smsm": None}, progress=False)
+
+
+@pytest.mark.timeout(120)
+def test_small_benchmark_wsac_quality(small_run):
+    # Looser than the issue's bars (measured at 1000 scans), tight enough to catch a regression.
+    # Per-wall minima are noisy at 100 scans (wall 10 has ~9 eligible scans), so the tight
+    # assertions are on readings and scans pooled over walls.
+    res = small_run.methods["wsac"]
+    o = res.overall()
+    assert sorted(res.walls) == list(range(1, 13))
+    assert o["max_dr_over_crb"] <= 2.5
+    assert o["max_dalpha_over_crb"] <= 2.5
+    assert o["min_clean_pct"] >= 85.0
+    assert o["min_detection_pct"] >= 80.0
+    assert o["max_lines_per_detection"] <= 1.25
+    assert o["false_per_scan"] <= 0.1
+    walls = res.walls.values()
+    assert sum(t.clean_on_best for t in walls) >= 0.95 * sum(t.clean for t in walls)
+    assert sum(t.detected for t in walls) >= 0.98 * sum(t.eligible for t in walls)
+    assert sum(t.lines_when_detected for t in walls) <= 1.05 * sum(t.detected for t in walls)
+    mean_ratio = np.mean([t.summary()["dr_over_crb"] for t in walls])
+    assert mean_ratio <= 1.3
+
+
+@pytest.mark.timeout(120)
+def test_small_benchmark_smsm_is_a_strong_baseline(small_run):
+    o = small_run.methods["smsm"].overall()
+    assert o["max_dr_over_crb"] <= 2.0
+    assert o["min_clean_pct"] >= 80.0
+    assert o["false_per_scan"] <= 0.2
+    walls = small_run.methods["smsm"].walls.values()
+    assert sum(t.clean_on_best for t in walls) >= 0.88 * sum(t.clean for t in walls)
+    # WSAC associates more of the readings aimed at a wall, summed over walls.
+    w = small_run.methods["wsac"].walls.values()
+    s = small_run.methods["smsm"].walls.values()
+    assert sum(t.aimed_on_lines for t in w) > sum(t.aimed_on_lines for t in s)
+
+
+def test_report_and_bars_cover_every_wall(small_run):
+    text = format_report(small_run)
+    for heading in ("## WSAC (Table 1)", "## SMSM (Table 1)", "## Time per scan", "## WSAC against SMSM",
+                    "## Pass/fail against the issue's bars"):
+        assert heading in text
+    table = text.split("## WSAC (Table 1)")[1].split("## SMSM")[0]
+    assert sum(line.startswith("| ") and line[2:4].strip().isdigit() for line in table.splitlines()) == 12
+    bars = check_bars(small_run)
+    assert len(bars) == 11 and all(isinstance(ok, bool) for _, _, ok in bars)
+
+
+@pytest.mark.timeout(180)
+def test_cli_writes_markdown_and_png(tmp_path, capsys):
+    out = tmp_path / "tmp"
+    assert main(["bench", "--scans", "20", "--out", str(out), "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    assert (out / "bench.md").read_text().strip() in text
+    assert "## Other conditions" in text and "sigma 5 cm, 20 scans" in text and "spurious 40 %" in text
+    png = (out / "bench.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
+
+
+@pytest.mark.timeout(120)
+def test_cli_sweep_and_real_data(tmp_path, capsys, shared_data):
+    out = tmp_path / "o"
+    assert main(["bench", "--scans", "8", "--out", str(out), "--no-progress",
+                 "--sweep", "smsm.split_distance=0.1,0.12"]) == 0
+    sweep = (out / "sweep.md").read_text()
+    assert "smsm.split_distance=0.1 " in sweep and "smsm.split_distance=0.12 " in sweep
+    capsys.readouterr()
+    assert main(["bench", "--scans", "5", "--no-conditions", "--out", str(out), "--no-progress",
+                 "--methods", "smsm,iepf", "--real-data", str(shared_data), "--real-scans", "5"]) == 0
+    text = capsys.readouterr().out
+    for log in ("intel-lab.clf.gz", "fr079.clf.gz", "laserazos-sm3.clf.gz"):
+        assert f"| {log} | SMSM | 5 |" in text
+    assert (out / "real.png").read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--sweep", "wsac.nope=1"], "wsac has no parameter 'nope'"),
+    (["--methods", "wsac,hough"], "--methods takes a comma-separated list"),
+    (["--sigma", "3"], "--sigma must be metres"),
+    (["--real-data", "/nonexistent/dir"], "--real-data: /nonexistent/dir is not a directory"),
+])
+def test_cli_bad_options_exit_2_without_traceback(tmp_path, argv, message):
+    proc = subprocess.run([sys.executable, "-m", "service.cli", "bench", "--scans", "2", "--no-conditions",
+                           "--no-progress", "--out", str(tmp_path), *argv],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert message in proc.stderr
+    assert "Traceback" not in proc.stderr
