@@ -126,7 +126,7 @@ class Timeouts:
     baud_settle: float = 0.25
     idle: float = 0.04
     detect_listen: float = 0.06
-    detect_probe: float = 0.3
+    detect_probe: float = 0.25
     stall: float | None = None
 
 
@@ -622,6 +622,11 @@ class LMS2xx:
     def _switch_baud(self, rate: int) -> None:
         """The device's way: ask at the old rate, the reply comes at the old rate,
         then the host follows and checks that the device answers."""
+        # First make sure the host's UART can do the rate at all: once the device
+        # has switched, a host that cannot follow has lost it.
+        old = self._wire_baud
+        self._set_host_baud(rate)
+        self._set_host_baud(old)
         self._switch_mode(msg.SwitchMode.baud(rate), f"switch to {rate} Bd")
         self._set_host_baud(rate)
         self._decoder.reset()
@@ -669,6 +674,9 @@ class LMS2xx:
                     self._pending = pending
                 try:
                     self._write_raw(payload, self._wire_baud)
+                except _PortLost:
+                    self._clear_pending()
+                    raise
                 except (serial.SerialException, OSError) as exc:
                     self._clear_pending()
                     raise _PortLost(exc) from None
@@ -704,6 +712,8 @@ class LMS2xx:
 
     def _write_raw(self, payload: bytes, rate: int) -> None:
         ser = self._ser
+        if ser is None:
+            raise _PortLost(f"{self.port} is not open")
         if rate <= 38400:
             # A byte lasts >= 260 us here: one write keeps the bytes back to back,
             # far inside the 6 ms inter-byte limit.
@@ -883,8 +893,9 @@ class LMS2xx:
             return self.timeouts.stall
         if self._spacings:
             interval = statistics.median_low(self._spacings) * self._scan_period()
-            return max(1.5, 5 * interval)
-        return max(1.5, 5 * self._nominal_interval()) + self.timeouts.mode_switch
+        else:
+            interval = self._nominal_interval()
+        return max(1.5, 5 * interval)
 
     def _supervise(self) -> None:
         while not self._closed.is_set():

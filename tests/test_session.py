@@ -16,7 +16,7 @@ import time
 import numpy as np
 import pytest
 
-from driver.errors import NoDeviceError, PortError
+from driver.errors import DriverError, NoDeviceError, PortError
 from driver.scan import VARIANTS, MeasuringMode, Units, Variant
 from driver.session import BAUD_RATES, LMS2xx, Timeouts
 
@@ -377,3 +377,32 @@ def test_close_while_reconnecting_stops_every_thread():
         lms.close()
         assert session_threads() == []
         assert not lms.is_open
+
+
+def test_without_reconnect_a_vanished_port_ends_the_scans_with_an_error():
+    with emulate(initial_baud=500000) as emu:
+        lms = LMS2xx(emu.path, baud=500000, reconnect=False, timeouts=FAST).open()
+        try:
+            lms.read_scan(2.0)
+            emu.unplug(seconds=0.3)
+            with pytest.raises(DriverError, match="reconnect is off"):
+                for _ in lms.scans(timeout=5.0):
+                    pass
+            assert lms.stats.reconnects == 0
+        finally:
+            lms.close()
+        assert session_threads() == []
+
+
+@pytest.mark.parametrize("left_at", [9600, 38400, 500000])
+def test_finds_a_device_left_streaming_by_a_killed_program(left_at):
+    with emulate(initial_baud=9600, variant=(100, 100)) as emu:
+        first = LMS2xx(emu.path, baud=left_at, variant="100/1", timeouts=FAST,
+                       restore_on_close=False).open()
+        first.read_scan(2.0)
+        first.close()  # like a killed program: the device keeps streaming at left_at
+        assert emu.mode == 0x24 and emu.baud == left_at
+        with LMS2xx(emu.path, baud=500000, variant="100/1", timeouts=FAST) as lms:
+            assert lms.found_baud == left_at
+            assert_matches_history(emu, read_scans(lms, 3))
+        assert_closed_cleanly(emu)
