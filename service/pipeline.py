@@ -80,7 +80,15 @@ class LatestScan:
             if self._item is None:
                 self._cond.wait(timeout)
             item, self._item = self._item, None
+            self._cond.notify_all()
             return item
+
+    def wait_empty(self, timeout: float) -> bool:
+        """Wait until the slot has been taken (used by lossless replays); True if it is empty."""
+        with self._cond:
+            if self._item is not None:
+                self._cond.wait(timeout)
+            return self._item is None
 
     def __bool__(self) -> bool:
         return self._item is not None
@@ -108,12 +116,14 @@ class Pipeline:
     sensor, method: reported in the status.
     lost_after: seconds without a scan after which the stream counts as lost (a "lost" event).
     sink_capacity, sink_stall_after: see :class:`SinkRunner`.
+    lossless: never drop (a replay at maximum speed): the pump waits for the worker and the
+        worker for the sinks' queues, so the slowest part sets the pace. Off for a live device.
     """
 
     def __init__(self, source: ScanSource, sinks: Sequence[Sink], *,
                  extract: Callable[[Any], list] | None = None, sensor: str = "lms0",
                  method: str = "wsac", lost_after: float = 1.0, sink_capacity: int = 4,
-                 sink_stall_after: float = 2.0) -> None:
+                 sink_stall_after: float = 2.0, lossless: bool = False) -> None:
         self.source = source
         self.runners = [SinkRunner(s, capacity=sink_capacity, stall_after=sink_stall_after)
                         for s in sinks]
@@ -121,6 +131,8 @@ class Pipeline:
         self.sensor = sensor
         self.method = method
         self.lost_after = lost_after
+        self.lossless = lossless
+        self.lines_total = 0
         self.handoff = LatestScan()
         self.started_at = time.time()
         self.scans = 0
@@ -227,6 +239,9 @@ class Pipeline:
                     if not self.streaming:
                         self.streaming = True
                         self._broadcast("event", DeviceEvent("streaming", "scans are arriving"))
+                    if self.lossless:
+                        while not self.handoff.wait_empty(0.1) and not self._stop.is_set():
+                            pass
                     self.handoff.put(scan)
                 elif self.streaming and now - last > self.lost_after:
                     self.streaming = False
@@ -259,6 +274,7 @@ class Pipeline:
             dt = time.perf_counter() - t0
             with self._lock:
                 self.scans += 1
+                self.lines_total += len(lines)
                 self._window_scans += 1
                 self._window_times.append(dt)
                 self._window_lines.append(len(lines))
@@ -266,7 +282,7 @@ class Pipeline:
             stats = ScanStats(processing_s=dt, received=time.time(), n_lines=len(lines),
                               dropped=self.handoff.dropped)
             for r in self.runners:
-                r.submit("publish", scan, lines, stats)
+                r.submit("publish", scan, lines, stats, block=self.lossless)
             self._handled += 1
 
     # -- status ------------------------------------------------------------------------

@@ -311,3 +311,32 @@ def test_runner_submit_never_blocks_and_bounds_the_queue():
     assert sum(1 for k, _ in r._queue if k == "publish") <= 3
     stall.release.set()
     assert r.stop(2.0)
+
+
+def test_replay_source_keeps_the_recorded_timing_or_runs_lossless_at_max_speed():
+    from service.commands.replay import ReplaySource, parse_speed
+
+    def scans():
+        return [FakeScan(i, 100.0 + 0.1 * i, np.full(181, 2.0), np.linspace(0, np.pi, 181))
+                for i in range(6)]
+
+    timed = RecordingSink("timed")
+    t0 = time.monotonic()
+    run_to_end(Pipeline(ReplaySource(scans(), speed=parse_speed("recorded")), [timed],
+                        extract=lines_of, lost_after=float("inf")))
+    assert time.monotonic() - t0 >= 0.45  # 5 gaps of 0.1 s
+    assert timed.seqs == list(range(6))
+
+    def slow(scan):
+        time.sleep(0.01)
+        return [scan.sequence]
+
+    fast = RecordingSink("fast")
+    src = ReplaySource(scans() * 10, speed=parse_speed("max"), limit=40)
+    pipe = Pipeline(src, [fast], extract=slow, lossless=src.lossless, lost_after=float("inf"))
+    run_to_end(pipe)
+    assert len(fast.seqs) == 40 and pipe.handoff.dropped == 0  # nothing dropped though slow
+    assert pipe.runners[0].counters.dropped == 0
+    with pytest.raises(ValueError, match="--speed: invalid value 'fast'; accepted: recorded, max"):
+        parse_speed("fast")
+    assert parse_speed("2") == 2.0

@@ -258,3 +258,63 @@ def test_rerun_connect_to_an_absent_viewer_never_blocks_the_pipeline():
         lines.sub.undeclare()
         statuses.sub.undeclare()
     assert "Traceback" not in "".join(proc.output)
+
+
+def test_record_then_replay_gives_back_the_emulators_scans(tmp_path):
+    from service import payloads
+
+    raw = tmp_path / "rec.raw"
+    with Emulator(FAST) as emu:
+        rec = subprocess.run([sys.executable, "-m", "service.cli", "record", "--port", emu.path,
+                              "--out", str(raw), "--baud", "500000", "--duration", "1.5"],
+                             capture_output=True, text=True, timeout=60)
+        assert rec.returncode == 0, rec.stderr
+        assert emu.wait_for(lambda e: e.baud == 9600, timeout=5.0)
+        history = [h for h in emu.history if h.intact]
+    recorded = int(rec.stderr.rsplit("scanlines record: ", 1)[1].split()[0])
+    assert recorded >= 30  # 1.5 s at 37.5 Hz, minus set-up
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    rrd = tmp_path / "replay.rrd"
+    got: list[bytes] = []
+    with zenoh.open(client_config([endpoint])) as session:
+        sub = session.declare_subscriber("scanlines/lms0/scan", lambda s: got.append(s.payload.to_bytes()))
+        # Our peer keeps retrying the replay's endpoint; the first scans may go out before the
+        # link is up, which the count below allows for.
+        rep = subprocess.Popen([sys.executable, "-m", "service.cli", "replay", str(raw), "--speed", "1",
+                                "--listen", endpoint, "--rerun", "save", str(rrd)],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        out, _ = rep.communicate(timeout=60)
+        assert rep.returncode == 0, out
+        sub.undeclare()
+    assert f"scanlines replay: {recorded} scans" in out
+    # What came over Zenoh is bit for bit what the emulator sent (mm resolution, NaN alike).
+    t_end = np.array([h.t_end for h in history])
+    exact = 0
+    for body in got:
+        scan = payloads.decode_scan(body)
+        k = int(np.argmin(np.abs(t_end - scan.timestamp)))
+        if np.array_equal(np.float32(history[k].ranges), scan.ranges, equal_nan=True):
+            exact += 1
+    assert len(got) >= recorded - 5  # the first ones may precede the peer connection
+    assert exact >= 0.95 * len(got)
+
+    from rerun.chunk import RrdReader
+
+    rows = sum(c.num_rows for c in RrdReader(str(rrd)).stream() if c.entity_path == "/map/laser/points")
+    assert rows == recorded  # --speed 1 still delivers every scan to the file
+
+
+def test_replay_real_recordings(shared_data):
+    port = f"tcp/127.0.0.1:{free_port()}"
+    bare = subprocess.run([sys.executable, "-m", "service.cli", "replay",
+                           str(shared_data / "lms200-real-38400.bin"), "--speed", "max",
+                           "--rerun", "off", "--listen", port], capture_output=True, text=True, timeout=60)
+    assert bare.returncode == 0, bare.stderr
+    assert "scanlines replay: 227 scans" in bare.stdout  # every scan of the real LMS200 stream
+    assert "crc errors 0" in bare.stdout
+    carmen = subprocess.run([sys.executable, "-m", "service.cli", "replay",
+                             str(shared_data / "laserazos-sm3.clf.gz"), "--speed", "max", "--limit", "60",
+                             "--rerun", "off", "--listen", port], capture_output=True, text=True, timeout=60)
+    assert carmen.returncode == 0, carmen.stderr
+    assert "scanlines replay: 60 scans" in carmen.stdout and "dropped 0" in carmen.stdout

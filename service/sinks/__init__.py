@@ -114,13 +114,18 @@ class SinkRunner:
             self.counters.state = "open"
         self._thread.start()
 
-    def submit(self, kind: str, *payload: Any) -> None:
+    def submit(self, kind: str, *payload: Any, block: bool = False) -> None:
+        """Queue an item for the sink. ``block`` (lossless replays only): wait for room
+        instead of dropping the oldest scan."""
         with self._cond:
             if self._stopping:
                 return
             if kind == "publish":
                 # Only publish items count against the capacity; status and events are few.
                 pending = sum(1 for k, _ in self._queue if k == "publish")
+                while block and pending >= self.capacity and not self._stopping:
+                    self._cond.wait(0.1)
+                    pending = sum(1 for k, _ in self._queue if k == "publish")
                 if pending >= self.capacity:
                     for i, (k, _) in enumerate(self._queue):
                         if k == "publish":
@@ -130,7 +135,7 @@ class SinkRunner:
             elif len(self._queue) >= 4 * self.capacity + 16:
                 self._queue.popleft()
             self._queue.append((kind, payload))
-            self._cond.notify()
+            self._cond.notify_all()
 
     def check_stall(self, now: float | None = None) -> float | None:
         """Seconds the current call has been running if it is over ``stall_after``, else None.
@@ -224,6 +229,7 @@ class SinkRunner:
                 if self._stopping and not self._queue:
                     break
                 item = self._queue.popleft() if self._queue else None
+                self._cond.notify_all()  # room for a blocked (lossless) producer
             if not self._ensure_open(backoff):
                 continue  # the item is lost: a failed sink keeps only the newest data
             if item is None:
