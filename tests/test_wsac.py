@@ -1,0 +1,186 @@
+"""WSAC on hand-built scans with known answers, and a small run of the paper's benchmark."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from fixtures.world import (
+    NoiseModel,
+    Wall,
+    World,
+    paper_world,
+    poses_along_path,
+    raycast,
+    simulate_scan,
+)
+from mapping import WSACParams, extract_lines
+from mapping.fit import cramer_rao_bound
+
+ANGLES = np.deg2rad(np.arange(361) * 0.5)
+pytestmark = pytest.mark.timeout(60)
+
+
+def scan_of(walls, sigma=0.01, spurious=0.0, seed=0, pose=(0.0, 0.0, math.pi / 2)):
+    """A scan from the origin (heading north: scan frame = world frame) of the given walls."""
+    world = World(walls=tuple(Wall(i + 1, p0, p1) for i, (p0, p1) in enumerate(walls)), path=np.zeros((2, 2)))
+    sim = simulate_scan(world, pose, ANGLES, NoiseModel(sigma=sigma, spurious_fraction=spurious, max_range=32.0),
+                        np.random.default_rng(seed))
+    return world, sim
+
+
+def matching(lines, r, alpha, dr=0.05, dalpha=0.03):
+    return [ln for ln in lines if abs(ln.r - r) < dr and abs(math.remainder(ln.alpha - alpha, 2 * math.pi)) < dalpha]
+
+
+def test_single_wall():
+    _, sim = scan_of([((-10.0, 3.0), (10.0, 3.0))])
+    lines = extract_lines(sim.ranges, ANGLES, seed=1, params=WSACParams(sigma=0.01))
+    assert len(lines) == 1
+    line = lines[0]
+    assert line.r == pytest.approx(3.0, abs=0.005)
+    assert line.alpha == pytest.approx(math.pi / 2, abs=0.003)
+    assert line.n_points >= 0.97 * np.isfinite(sim.ranges).sum()
+    assert np.all(np.diff(line.indices) > 0)
+    assert len(line.segments) == 1
+    assert line.covariance.shape == (2, 2) and np.all(np.linalg.eigvalsh(line.covariance) > 0)
+    # The end points are the projections of the extreme readings onto the line.
+    assert line.start[1] == pytest.approx(3.0, abs=0.01) and line.end[1] == pytest.approx(3.0, abs=0.01)
+    assert line.start[0] > 5 and line.end[0] < -5  # scan order runs right to left
+
+
+def test_corner():
+    # A room corner: a wall on the right (x = 2) meets a wall ahead (y = 3).
+    _, sim = scan_of([((2.0, -5.0), (2.0, 3.0)), ((-8.0, 3.0), (2.0, 3.0))])
+    lines = extract_lines(sim.ranges, ANGLES, seed=2, params=WSACParams(sigma=0.01))
+    assert len(lines) == 2
+    right = matching(lines, 2.0, 0.0)
+    ahead = matching(lines, 3.0, math.pi / 2)
+    assert len(right) == 1 and len(ahead) == 1
+    assert right[0].indices[-1] < ahead[0].indices[0]  # in scan order: right wall first
+
+
+def test_door_gap_gives_one_line_with_two_segments():
+    # A wall at y = 3 with a 1.2 m door in it; through the door the beams hit a wall at y = 8.
+    _, sim = scan_of([((-10.0, 3.0), (-0.6, 3.0)), ((0.6, 3.0), (10.0, 3.0)), ((-3.0, 8.0), (3.0, 8.0))])
+    lines = extract_lines(sim.ranges, ANGLES, seed=3, params=WSACParams(sigma=0.01))
+    near = matching(lines, 3.0, math.pi / 2)
+    assert len(near) == 1, lines
+    assert len(near[0].segments) == 2
+    left, right = near[0].segments
+    assert right.indices[0] - left.indices[-1] > 10  # the beams through the door are between
+    assert abs(left.end[0] - right.start[0]) == pytest.approx(1.2, abs=0.1)
+    assert len(matching(lines, 8.0, math.pi / 2)) == 1  # the wall seen through the door
+
+
+def test_wall_with_heavy_outliers():
+    _, sim = scan_of([((-10.0, 3.0), (10.0, 3.0))], sigma=0.03, spurious=0.4, seed=4)
+    lines = extract_lines(sim.ranges, ANGLES, seed=4)
+    wall = matching(lines, 3.0, math.pi / 2, dr=0.03, dalpha=0.01)
+    assert len(wall) == 1
+    on_wall = np.flatnonzero((sim.wall_ids == 1) & ~sim.spurious)
+    assert np.isin(on_wall, wall[0].indices).mean() > 0.95
+    # Spurious readings on the line are only those that landed within its band by chance.
+    assert np.isin(wall[0].indices, np.flatnonzero(sim.spurious)).mean() < 0.05
+    assert len(lines) - len(wall) <= 1
+
+
+def test_all_nan_and_few_points():
+    assert extract_lines(np.full(361, np.nan), ANGLES) == []
+    ranges = np.full(361, np.nan)
+    ranges[100:105] = 2.0
+    assert extract_lines(ranges, ANGLES, seed=0) == []
+    assert extract_lines(np.array([1.0, 1.0, 1.0]), np.array([0.0, 0.01, 0.02]), seed=0) == []
+
+
+def test_determinism_under_a_seed():
+    world = paper_world()
+    pose = poses_along_path(world, 20)[7]
+    sim = simulate_scan(world, pose, ANGLES, NoiseModel(), np.random.default_rng(9))
+    a = extract_lines(sim.ranges, ANGLES, seed=42)
+    b = extract_lines(sim.ranges, ANGLES, seed=42)
+    c = extract_lines(sim.ranges, ANGLES, params=WSACParams(seed=42))
+    assert len(a) == len(b) == len(c) > 0
+    for la, lb, lc in zip(a, b, c, strict=True):
+        assert (la.r, la.alpha) == (lb.r, lb.alpha) == (lc.r, lc.alpha)
+        assert np.array_equal(la.indices, lb.indices)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [({"c_l": 2}, "c_l"), ({"fit": "ls"}, "fit"), ({"sigma": 0.0}, "sigma"), ({"m": 0}, "m")],
+)
+def test_params_validation(change, message):
+    with pytest.raises(ValueError, match=f"WSACParams.{message}"):
+        WSACParams(**change)
+
+
+def test_params_document_t():
+    assert WSACParams(sigma=0.01, t_sigma=3.0).t == pytest.approx(0.03)
+
+
+def test_small_benchmark_run():
+    """50 scans of the paper's experiment: the bars, loosened to stay stable on few scans."""
+    world = paper_world()
+    poses = poses_along_path(world, 50)
+    rng = np.random.default_rng(2024)
+    noise = NoiseModel()
+    detected = needed = false_lines = 0
+    dr_ratio, clean_on = [], []
+    for i, pose in enumerate(poses):
+        sim = simulate_scan(world, pose, ANGLES, noise, rng)
+        lines = extract_lines(sim.ranges, ANGLES, seed=i)
+        claimed = np.zeros(len(lines), bool)
+        for wall in world.walls:
+            clean = np.flatnonzero((sim.wall_ids == wall.id) & ~sim.spurious)
+            r0, a0 = wall.in_scan_frame(pose)
+            owners = [j for j, ln in enumerate(lines) if np.isin(ln.indices, clean).mean() > 0.5]
+            best = [j for j in owners if abs(lines[j].r - r0) < 0.3]
+            claimed[best] = True
+            if clean.size < 15:
+                continue
+            needed += 1
+            if not best:
+                continue
+            j = max(best, key=lambda j: np.isin(lines[j].indices, clean).sum())
+            detected += 1
+            crb = cramer_rao_bound(sim.true_ranges[clean] * np.cos(ANGLES[clean]),
+                                   sim.true_ranges[clean] * np.sin(ANGLES[clean]), noise.sigma)
+            dr_ratio.append(abs(lines[j].r - r0) / math.sqrt(crb[0, 0]))
+            clean_on.append(np.isin(clean, lines[j].indices).mean())
+        false_lines += int((~claimed).sum())
+    assert detected >= 0.98 * needed
+    assert np.mean(dr_ratio) < 1.6  # an efficient fit gives ~0.8
+    assert np.mean(clean_on) > 0.95
+    assert false_lines / len(poses) < 0.1
+
+
+def test_raycast_sanity_for_the_scans_above():
+    world = World(walls=(Wall(1, (-10.0, 3.0), (10.0, 3.0)),), path=np.zeros((2, 2)))
+    r, _ = raycast(world, (0.0, 0.0, math.pi / 2), np.array([math.pi / 2]))
+    assert r[0] == pytest.approx(3.0)
+
+
+def test_adaptive_breakpoints():
+    from mapping.breakpoints import (
+        BreakpointParams,
+        adaptive_breakpoints,
+        keep_long_runs,
+        split_runs,
+    )
+
+    angles = np.deg2rad(np.arange(0, 30, 0.5))
+    ranges = np.full(angles.size, 2.0)  # an arc: one surface
+    ranges[20:30] = 4.0  # a jump of 2 m: a breakpoint each side
+    ranges[40] = np.nan  # no return: a run of its own
+    mask = adaptive_breakpoints(ranges, angles, BreakpointParams(sigma_r=0.01))
+    assert np.flatnonzero(mask).tolist() == [0, 20, 30, 40, 41]
+    runs = split_runs(np.arange(angles.size), ranges, angles, BreakpointParams(sigma_r=0.01))
+    assert [r.size for r in runs] == [20, 10, 10, 1, 19]
+    kept = keep_long_runs(np.arange(angles.size), ranges, angles, 15, BreakpointParams(sigma_r=0.01))
+    assert kept.tolist() == list(range(20)) + list(range(41, 60))
+    # Readings far apart in angle (beyond lambda) are always split; a few missing ones are not.
+    assert adaptive_breakpoints(np.array([2.0, 2.0]), np.deg2rad([0.0, 6.0])).tolist() == [True, True]
+    assert adaptive_breakpoints(np.array([2.0, 2.0]), np.deg2rad([0.0, 1.5])).tolist() == [True, False]
