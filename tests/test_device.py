@@ -314,26 +314,50 @@ def test_garble_scales_with_the_rate_ratio():
 
 # ---------------------------------------------------------------- streaming
 
-def scan_rate(baud: int, variant, seconds: float = 8.0, interlaced: bool = False) -> float:
+def stream(baud: int, variant, seconds: float, interlaced: bool = False) -> list:
     host = booted(initial_baud=baud, variant=variant)
-    host.ask(m.SwitchMode.interlaced() if interlaced else m.SwitchMode.stream_all(), 0.1)
-    dec = TelegramDecoder()
-    dec.feed(host.run(1.0))
-    n = len(telegrams(dec.feed(host.run(seconds)), 0xB0))
-    return n / seconds
+    host.ask(m.SwitchMode.interlaced() if interlaced else m.SwitchMode.stream_all(), 0.05)
+    host.run(seconds)
+    return list(host.dev.history)
 
 
-@pytest.mark.parametrize("baud, variant, low, high", [
-    (500000, (180, 100), 74.0, 76.0),     # every scan
-    (500000, (180, 50), 37.0, 38.0),      # two revolutions per scan
-    (500000, (100, 25), 18.5, 19.0),      # four
-    (38400, (180, 50), 4.1, 4.8),         # table: ~4.2 (8 lost) .. 4.7 (wire-time bound)
-    (38400, (180, 100), 8.2, 9.5),
-    (19200, (180, 50), 2.2, 2.55),
-    (9600, (180, 50), 1.2, 1.32),
+# [TL] table 10-17, "scans lost between two transmitted scans (best case)", by
+# rate and variant (0.25 deg is the 100 deg field; "interlaced" one partial per
+# revolution). At 9600 Bd the model loses 29 partials, not the table's 30: its
+# x.50 partials are 370 bytes and fit into 29 revolutions (the table's figure
+# is for the 372-byte x.00 partial).
+@pytest.mark.parametrize("baud, variant, interlaced, lost", [
+    (9600, (100, 25), False, 16), (9600, (180, 50), False, 29), (9600, (180, 100), False, 30),
+    (19200, (100, 25), False, 8), (19200, (180, 50), False, 15), (19200, (180, 100), False, 15),
+    (19200, (180, 50), True, 15),
+    (38400, (100, 25), False, 4), (38400, (180, 50), False, 8), (38400, (180, 100), False, 8),
+    (38400, (180, 50), True, 8),
+    (500000, (100, 25), False, 0), (500000, (180, 50), False, 0), (500000, (180, 100), False, 0),
+    (500000, (180, 50), True, 0),
 ])
-def test_streaming_rate(baud, variant, low, high):
-    assert low <= scan_rate(baud, variant) <= high
+def test_scans_lost_between_transmitted_scans_match_the_telegram_listing(baud, variant,
+                                                                         interlaced, lost):
+    history = stream(baud, variant, 2.0 if baud == 500000 else 6.0, interlaced)
+    revs = 1 if interlaced else {100: 1, 50: 2, 25: 4}[variant[1]]
+    gaps = {((b.scan_counter - a.scan_counter) % 256) // revs - 1
+            for a, b in zip(history, history[1:], strict=False)}
+    assert len(history) >= 3 and gaps == {lost}
+
+
+@pytest.mark.parametrize("baud, variant, rate", [
+    (500000, (180, 100), 75.0),         # every scan
+    (500000, (180, 50), 37.5),          # two revolutions per scan
+    (500000, (100, 25), 18.75),         # four
+    (38400, (180, 50), 75 / 2 / 9),     # 4.17 Hz: every 9th scan
+    (38400, (180, 100), 75 / 9),
+    (19200, (180, 50), 75 / 2 / 16),
+    (9600, (180, 50), 75 / 2 / 30),     # 1.25 Hz
+])
+def test_streaming_rate(baud, variant, rate):
+    history = stream(baud, variant, 2.0 if baud == 500000 else 6.0)
+    periods = np.diff([s.t_end for s in history])
+    assert 1 / np.median(periods) == pytest.approx(rate, rel=0.01)
+    assert np.all(periods >= len(history[0].values) * 2 * 10 / baud)  # never faster than the wire
 
 
 def test_streaming_skips_scans_at_low_rates():
@@ -342,17 +366,6 @@ def test_streaming_skips_scans_at_low_rates():
     host.run(3.0)
     st = host.dev.stats
     assert st.scans_skipped > 5 * st.scans_sent
-
-
-def test_stream_telegrams_are_back_to_back_at_38400():
-    # A 732-byte scan takes 190.6 ms at 38400: consecutive scans end about
-    # 8 revolution pairs (213 ms) apart, never closer than the wire time.
-    host = booted(initial_baud=38400)
-    host.ask(m.SwitchMode.stream_all(), 0.1)
-    host.run(3.0)
-    ends = np.diff([s.t_end for s in host.dev.history])
-    assert np.all(ends >= 732 * 10 / 38400)
-    assert np.median(ends) == pytest.approx(8 * 0.02664, abs=0.002)
 
 
 @pytest.mark.parametrize("resolution, partials", [(50, [0, 2]), (25, [0, 1, 2, 3]), (100, [0])])
