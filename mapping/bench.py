@@ -244,6 +244,7 @@ class WallTally:
     clean: int = 0
     clean_on_best: int = 0
     dr: list = field(default_factory=list)
+    scan_ids: list = field(default_factory=list)   # the scan of each dr / dalpha entry
     dalpha: list = field(default_factory=list)
     crb_r: list = field(default_factory=list)
     crb_alpha: list = field(default_factory=list)
@@ -300,7 +301,17 @@ class MethodResult:
             vals = [w[key] for w in walls if not math.isnan(w[key])]
             return fn(vals) if vals else math.nan
 
+        tallies = [w for w in self.walls.values() if w.eligible]
+        clean = sum(w.clean for w in tallies)
+        eligible = sum(w.eligible for w in tallies)
+        detected = sum(w.detected for w in tallies)
         return {
+            "pooled_clean_pct": 100.0 * sum(w.clean_on_best for w in tallies) / clean if clean else math.nan,
+            "pooled_detection_pct": 100.0 * detected / eligible if eligible else math.nan,
+            "pooled_lines_per_detection": (sum(w.lines_when_detected for w in tallies) / detected
+                                           if detected else math.nan),
+            "mean_dr_over_crb": worst("dr_over_crb", np.mean),
+            "mean_dalpha_over_crb": worst("dalpha_over_crb", np.mean),
             "lines_per_scan": self.lines / self.scans if self.scans else math.nan,
             "false_per_scan": self.false_lines / self.scans if self.scans else math.nan,
             "max_dr_over_crb": worst("dr_over_crb", max),
@@ -351,6 +362,7 @@ def _tally(result: MethodResult, lines, scan: BenchScan, angles: np.ndarray, con
         on_best = np.zeros(len(scan.ranges), dtype=bool)
         on_best[np.asarray(best.indices, dtype=int)] = True
         tally.clean_on_best += int(np.count_nonzero(on_best & clean))
+        tally.scan_ids.append(result.scans - 1)
         tally.dr.append(best.r - r_true)
         tally.dalpha.append(float(wrap_angle(best.alpha - a_true)))
         crb_r, crb_a = wall_crb(scan.true_ranges[clean], angles[clean], config.sigma)
@@ -467,11 +479,17 @@ def check_bars(result: BenchResult, method: str = "wsac", baseline: str = "smsm"
         for key, name, better in (
             ("clean_pct", f"beats {baseline.upper()} on every wall in point association (clean %)", _gt_fn),
             ("aimed_pct", f"beats {baseline.upper()} on every wall in point association (aimed %)", _gt_fn),
-            ("dr_mean", f"beats {baseline.upper()} on every wall in mean abs dr", _lt_fn),
         ):
             bad = [w for w, s in summaries.items()
                    if w in bsum and not (math.isnan(bsum[w][key]) or better(s[key], bsum[w][key]))]
             out.append((name, "all walls" if not bad else f"not on walls {bad}", not bad))
+        bad = []
+        for w in summaries:
+            pa, pb = paired_abs_dr(res.walls[w], base.walls.get(w, WallTally()))
+            if pa.size and not pa.mean() < pb.mean():
+                bad.append(w)
+        out.append((f"beats {baseline.upper()} on every wall in mean abs dr (scans where both match it)",
+                    "all walls" if not bad else f"not on walls {bad}", not bad))
     t = res.timing()
     out.append(("median <= 0.5 ms per scan", f"{t['median_ms']:.3f} ms", t["median_ms"] <= BARS["median_ms"]))
     out.append(("p99 <= 2 ms per scan", f"{t['p99_ms']:.3f} ms", t["p99_ms"] <= BARS["p99_ms"]))
@@ -536,6 +554,16 @@ def format_timing(result: BenchResult, baseline: str = "smsm") -> str:
     return "\n".join(rows)
 
 
+def paired_abs_dr(a: WallTally, b: WallTally) -> tuple[np.ndarray, np.ndarray]:
+    """|dr| (m) of two methods' matched lines for one wall, on the scans where both matched it."""
+    ia = {s: k for k, s in enumerate(a.scan_ids)}
+    common = [(ia[s], k) for k, s in enumerate(b.scan_ids) if s in ia]
+    if not common:
+        return np.zeros(0), np.zeros(0)
+    ka, kb = np.array(common).T
+    return np.abs(np.asarray(a.dr)[ka]), np.abs(np.asarray(b.dr)[kb])
+
+
 def format_comparison(result: BenchResult, method: str = "wsac", baseline: str = "smsm") -> str:
     """Per wall, ``method`` against ``baseline``: clean %, aimed % and mean |dr| side by side."""
     if method not in result.methods or baseline not in result.methods:
@@ -543,16 +571,21 @@ def format_comparison(result: BenchResult, method: str = "wsac", baseline: str =
     a, b = result.methods[method], result.methods[baseline]
     m, bn = method.upper(), baseline.upper()
     rows = [f"| wall | clean % {m} | clean % {bn} | aimed % {m} | aimed % {bn} | mean abs dr (mm) {m} | "
-            f"mean abs dr (mm) {bn} | {m} better on all three |", "|---|---|---|---|---|---|---|---|"]
+            f"mean abs dr (mm) {bn} | paired t of abs dr ({m} - {bn}) | {m} better on all three |",
+            "|---|---|---|---|---|---|---|---|---|"]
     for wall in sorted(a.walls):
         sa, sb = a.walls[wall].summary(), b.walls.get(wall, WallTally()).summary()
         if not a.walls[wall].eligible:
             continue
         better = (_gt_fn(sa["clean_pct"], sb["clean_pct"]) and _gt_fn(sa["aimed_pct"], sb["aimed_pct"])
                   and _lt_fn(sa["dr_mean"], sb["dr_mean"]))
+        pa, pb = paired_abs_dr(a.walls[wall], b.walls.get(wall, WallTally()))
+        diff = pa - pb
+        z = (diff.mean() / (diff.std(ddof=1) / math.sqrt(diff.size))
+             if diff.size > 1 and diff.std() > 0 else math.nan)
         rows.append(f"| {wall} | {_f(sa['clean_pct'], '{:.1f}')} | {_f(sb['clean_pct'], '{:.1f}')} | "
                     f"{_f(sa['aimed_pct'], '{:.1f}')} | {_f(sb['aimed_pct'], '{:.1f}')} | "
-                    f"{_f(sa['dr_mean'] * 1e3, '{:.1f}')} | {_f(sb['dr_mean'] * 1e3, '{:.1f}')} | "
+                    f"{_f(sa['dr_mean'] * 1e3, '{:.1f}')} | {_f(sb['dr_mean'] * 1e3, '{:.1f}')} | {_f(z, '{:+.1f}')} | "
                     f"{'yes' if better else 'NO'} |")
     return "\n".join(rows)
 
@@ -563,15 +596,19 @@ def format_bars(bars: list[tuple[str, str, bool]], method: str = "wsac") -> str:
     return "\n".join(rows)
 
 
-SUMMARY_HEAD = ("| run | method | max dr/CRB | max dα/CRB | min clean % | min aimed % | min det % | "
-                "max lines/det | false/scan | lines/scan | median ms | p99 ms |")
+SUMMARY_HEAD = ("| run | method | max (mean) dr/CRB | max (mean) dα/CRB | min (pooled) clean % | "
+                "min aimed % | min (pooled) det % | max (pooled) lines/det | false/scan | lines/scan | "
+                "median ms | p99 ms |")
 
 
 def summary_row(label: str, res: MethodResult) -> str:
     o = res.overall()
-    return (f"| {label} | {res.name.upper()} | {_f(o['max_dr_over_crb'])} | {_f(o['max_dalpha_over_crb'])} | "
-            f"{_f(o['min_clean_pct'], '{:.1f}')} | {_f(o['min_aimed_pct'], '{:.1f}')} | "
-            f"{_f(o['min_detection_pct'], '{:.2f}')} | {_f(o['max_lines_per_detection'], '{:.3f}')} | "
+    return (f"| {label} | {res.name.upper()} | {_f(o['max_dr_over_crb'])} ({_f(o['mean_dr_over_crb'])}) | "
+            f"{_f(o['max_dalpha_over_crb'])} ({_f(o['mean_dalpha_over_crb'])}) | "
+            f"{_f(o['min_clean_pct'], '{:.1f}')} ({_f(o['pooled_clean_pct'], '{:.1f}')}) | "
+            f"{_f(o['min_aimed_pct'], '{:.1f}')} | "
+            f"{_f(o['min_detection_pct'], '{:.2f}')} ({_f(o['pooled_detection_pct'], '{:.2f}')}) | "
+            f"{_f(o['max_lines_per_detection'], '{:.3f}')} ({_f(o['pooled_lines_per_detection'], '{:.3f}')}) | "
             f"{_f(o['false_per_scan'], '{:.4f}')} | {_f(o['lines_per_scan'])} | {_f(o['median_ms'], '{:.3f}')} | "
             f"{_f(o['p99_ms'], '{:.3f}')} |")
 

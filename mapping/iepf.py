@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mapping.fit import LineFit, fit_wtls, make_line, tls_params
+from mapping.fit import LineFit, make_line
 from mapping.line import Line
 
 __all__ = ["IEPFParams", "extract_iepf", "split_at_farthest", "merge_neighbours", "valid_points",
@@ -34,8 +34,9 @@ __all__ = ["IEPFParams", "extract_iepf", "split_at_farthest", "merge_neighbours"
 class IEPFParams:
     """Parameters of IEPF. Lengths in metres, counts in readings.
 
-    Chosen on the benchmark (``scanlines bench --sweep iepf.FIELD=...``; sweep recorded in
-    ``docs/bench.md``) for the best mean share of clean readings on the matched line.
+    Chosen on the benchmark (reproduce with ``scanlines bench --scans 300 --sweep
+    iepf.FIELD=V1,V2,...``) for the best pooled share of clean readings on the matched line;
+    the final filters are WSAC's (``min_points`` 10, ``min_length`` 0.3 m).
 
     split_distance: a set is split while its farthest point is more than this from the
         chord (0.08 m; larger values leave spurious readings inside sets, smaller ones
@@ -137,26 +138,36 @@ def split_at_farthest(x: np.ndarray, y: np.ndarray, threshold: float, min_size: 
     return list(zip(all_lo[order].tolist(), all_hi[order].tolist(), strict=True))
 
 
-def moments(x: np.ndarray, y: np.ndarray, groups: list[np.ndarray]) -> np.ndarray:
-    """(k, 6) sums (n, Sx, Sy, Sxx, Syy, Sxy) of each group of positions into x, y (metres)."""
+def moments(x: np.ndarray, y: np.ndarray, groups: list[np.ndarray],
+            weights: np.ndarray | None = None) -> np.ndarray:
+    """(k, 6) sums (n, Sx, Sy, Sxx, Syy, Sxy) of each group of positions into x, y (metres).
+
+    ``weights``: one weight per position of the concatenated groups; the sums are then
+    weighted (Sw, Swx, ...).
+    """
     if not groups:
         return np.zeros((0, 6))
     sizes = np.array([len(g) for g in groups])
     allpos = np.concatenate(groups)
-    cols = np.column_stack([np.ones(allpos.size), x[allpos], y[allpos], x[allpos] ** 2,
-                            y[allpos] ** 2, x[allpos] * y[allpos]])
+    xs, ys = x[allpos], y[allpos]
+    cols = np.column_stack([np.ones(allpos.size), xs, ys, xs * xs, ys * ys, xs * ys])
+    if weights is not None:
+        cols *= weights[:, None]
     offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
     return np.add.reduceat(cols, offsets, axis=0)
 
 
-def fits_from_moments(m: np.ndarray, sigma: float | None = None):
+def fits_from_moments(m: np.ndarray, sigma: float | None = None, counts: np.ndarray | None = None):
     """TLS lines of groups from their sums (see :func:`moments`), vectorised.
 
     Returns (r m, alpha rad, covariance (k, 2, 2), rms m), identical to
-    :func:`mapping.fit.fit_tls` on each group (``sigma``: orthogonal noise, metres; None
-    estimates it from the residuals with n - 2 degrees of freedom).
+    :func:`mapping.fit.fit_tls` on each group, or to :func:`mapping.fit.fit_wtls` when the
+    sums are weighted and ``counts`` gives the number of points of each group (``sigma``:
+    orthogonal noise of a point of weight 1, metres; None estimates it from the residuals
+    with n - 2 degrees of freedom).
     """
     n, sx, sy, sxx, syy, sxy = m.T
+    dof = (counts if counts is not None else n) - 2
     mx, my = sx / n, sy / n
     cxx, cyy, cxy = sxx - n * mx * mx, syy - n * my * my, sxy - n * mx * my
     alpha = 0.5 * np.arctan2(-2.0 * cxy, cyy - cxx)
@@ -170,7 +181,7 @@ def fits_from_moments(m: np.ndarray, sigma: float | None = None):
     s1 = c * sy - s * sx
     s2 = c * c * syy + s * s * sxx - 2 * c * s * sxy
     with np.errstate(invalid="ignore", divide="ignore"):
-        var = np.full(n.shape, sigma * sigma) if sigma is not None else np.where(n > 2, sse / (n - 2), np.inf)
+        var = np.full(n.shape, sigma * sigma) if sigma is not None else np.where(dof > 0, sse / dof, np.inf)
         det = n * s2 - s1 * s1
         scale = np.where(det > 1e-300, var / det, np.inf)
         rms = np.sqrt(sse / n)
@@ -181,9 +192,27 @@ def fits_from_moments(m: np.ndarray, sigma: float | None = None):
     return r, alpha, cov, rms
 
 
-def _max_residual(x: np.ndarray, y: np.ndarray) -> float:
-    r, alpha = tls_params(x, y)
-    return float(np.max(np.abs(x * math.cos(alpha) + y * math.sin(alpha) - r)))
+def _fit_one(m: np.ndarray, sigma: float | None):
+    """:func:`fits_from_moments` for one group, in scalar arithmetic (faster).
+
+    Returns (r, alpha, cov_rr, cov_ra, cov_aa).
+    """
+    n, sx, sy, sxx, syy, sxy = (float(v) for v in m)
+    mx, my = sx / n, sy / n
+    cxx, cyy, cxy = sxx - n * mx * mx, syy - n * my * my, sxy - n * mx * my
+    alpha = 0.5 * math.atan2(-2.0 * cxy, cyy - cxx)
+    r = mx * math.cos(alpha) + my * math.sin(alpha)
+    if r < 0:
+        r, alpha = -r, alpha + math.pi
+    alpha = math.pi - (math.pi - alpha) % (2 * math.pi)
+    c, s = math.cos(alpha), math.sin(alpha)
+    sse = max(c * c * cxx + s * s * cyy + 2 * c * s * cxy, 0.0)
+    s1 = c * sy - s * sx
+    s2 = c * c * syy + s * s * sxx - 2 * c * s * sxy
+    var = sigma * sigma if sigma is not None else (sse / (n - 2) if n > 2 else math.inf)
+    det = n * s2 - s1 * s1
+    scale = var / det if det > 1e-300 else math.inf
+    return r, alpha, scale * s2, scale * s1, scale * n
 
 
 def merge_neighbours(groups: list[np.ndarray], x: np.ndarray, y: np.ndarray,
@@ -192,13 +221,19 @@ def merge_neighbours(groups: list[np.ndarray], x: np.ndarray, y: np.ndarray,
     keeps every member within ``distance`` (m); greedy, in scan order."""
     if distance <= 0 or len(groups) < 2:
         return list(groups)
+    mom = moments(x, y, groups)
     out = [groups[0]]
-    for g in groups[1:]:
+    current = mom[0]
+    for g, m in zip(groups[1:], mom[1:], strict=True):
+        union_m = current + m
+        r, alpha = _fit_one(union_m, None)[:2]
         union = np.concatenate([out[-1], g])
-        if _max_residual(x[union], y[union]) <= distance:
+        if np.max(np.abs(x[union] * math.cos(alpha) + y[union] * math.sin(alpha) - r)) <= distance:
             out[-1] = union
+            current = union_m
         else:
             out.append(g)
+            current = m
     return out
 
 
@@ -220,13 +255,14 @@ def lines_from_groups(groups, idx, x, y, phi, gap: float, index_gap: int, fit: s
     if not groups:
         return []
     r, alpha, cov, rms = fits_from_moments(moments(x, y, groups))
+    if fit == "range":  # weights from the TLS line, then the weighted fit, all groups at once
+        sizes = np.array([len(g) for g in groups])
+        allpos = np.concatenate(groups)
+        w = 1.0 / np.maximum(np.cos(phi[allpos] - np.repeat(alpha, sizes)) ** 2, 0.01)
+        r, alpha, cov, rms = fits_from_moments(moments(x, y, groups, w), counts=sizes)
     lines = []
     for k, g in enumerate(groups):
-        if fit == "range":
-            w = 1.0 / np.maximum(np.cos(phi[g] - alpha[k]) ** 2, 0.01)
-            line_fit = fit_wtls(x[g], y[g], w)
-        else:
-            line_fit = LineFit(float(r[k]), float(alpha[k]), cov[k], float(rms[k]))
+        line_fit = LineFit(float(r[k]), float(alpha[k]), cov[k], float(rms[k]))
         line = make_line(x[g], y[g], idx[g], line_fit, gap=gap, max_index_gap=index_gap)
         if line.length >= min_length:
             lines.append(line)

@@ -34,6 +34,7 @@ import numpy as np
 from mapping.breakpoints import BreakpointParams, adaptive_breakpoints
 from mapping.iepf import (
     FIT_KINDS,
+    _fit_one,
     fits_from_moments,
     lines_from_groups,
     moments,
@@ -49,10 +50,12 @@ __all__ = ["SMSMParams", "extract_smsm", "clusters", "merge_collinear"]
 class SMSMParams:
     """Parameters of SMSM. Lengths in metres, counts in readings.
 
-    The defaults were chosen on the benchmark (``scanlines bench --sweep smsm.FIELD=...``,
-    the same scans and the same tuning effort as WSAC; the sweep is recorded in
-    ``docs/bench.md``): every value below maximised the mean share of clean readings on
-    the matched line with mean |dr| / CRB and false lines as tie-breakers.
+    The defaults were chosen on the benchmark, the same scans and the same kind of sweep as
+    WSAC's (reproduce with ``scanlines bench --scans 300 --sweep smsm.FIELD=V1,V2,...``, one
+    field at a time around these defaults): each value maximised the pooled share of clean
+    readings on the matched line, with mean |dr| / CRB and false lines per scan as
+    tie-breakers. Its final filters (``min_line_points``, ``min_length``) and its final fit
+    are WSAC's, so the comparison measures the segmentation, not a post-filter.
 
     breakpoints: the adaptive breakpoint detector (lambda 10 deg as Borges and Aldon,
         sigma_r 0.03 m, the LMS2xx's range noise; 5 and 15 deg were no better).
@@ -150,29 +153,6 @@ def _chi2(r, alpha, crr, cra, caa, r0, a0, c0rr, c0ra, c0aa) -> np.ndarray:
     chi2 = (d * dr * dr - 2 * b * dr * da + a * da * da) / det
     chi2[~(det > 0) | ~np.isfinite(chi2)] = np.inf
     return chi2
-
-
-def _fit_one(m: np.ndarray, sigma: float | None):
-    """:func:`mapping.iepf.fits_from_moments` for one group, in scalar arithmetic (faster).
-
-    Returns (r, alpha, cov_rr, cov_ra, cov_aa).
-    """
-    n, sx, sy, sxx, syy, sxy = (float(v) for v in m)
-    mx, my = sx / n, sy / n
-    cxx, cyy, cxy = sxx - n * mx * mx, syy - n * my * my, sxy - n * mx * my
-    alpha = 0.5 * math.atan2(-2.0 * cxy, cyy - cxx)
-    r = mx * math.cos(alpha) + my * math.sin(alpha)
-    if r < 0:
-        r, alpha = -r, alpha + math.pi
-    alpha = math.pi - (math.pi - alpha) % (2 * math.pi)
-    c, s = math.cos(alpha), math.sin(alpha)
-    sse = max(c * c * cxx + s * s * cyy + 2 * c * s * cxy, 0.0)
-    s1 = c * sy - s * sx
-    s2 = c * c * syy + s * s * sxx - 2 * c * s * sxy
-    var = sigma * sigma if sigma is not None else (sse / (n - 2) if n > 2 else math.inf)
-    det = n * s2 - s1 * s1
-    scale = var / det if det > 1e-300 else math.inf
-    return r, alpha, scale * s2, scale * s1, scale * n
 
 
 def merge_collinear(groups: list[np.ndarray], x: np.ndarray, y: np.ndarray, chi2_gate: float,

@@ -211,3 +211,20 @@ def test_params_validate_with_named_fields():
         dataclasses.replace(SMSMParams(), min_points=1)
     with pytest.raises(ValueError, match="must be a SMSMParams"):
         extract_lines(np.ones(361), ANGLES, method="smsm", params=IEPFParams())
+
+
+def test_weighted_moments_fit_matches_fit_wtls():
+    from mapping.fit import fit_wtls
+
+    rng = np.random.default_rng(8)
+    x = rng.uniform(1, 6, 50)
+    y = 0.3 * x + 2 + rng.normal(0, 0.03, 50)
+    w = rng.uniform(0.5, 10, 50)
+    groups = [np.arange(20), np.arange(20, 50)]
+    r, alpha, cov, rms = fits_from_moments(moments(x, y, groups, w), counts=np.array([20, 30]))
+    for k, g in enumerate(groups):
+        ref = fit_wtls(x[g], y[g], w[g])
+        assert r[k] == pytest.approx(ref.r, abs=1e-9)
+        assert alpha[k] == pytest.approx(ref.alpha, abs=1e-9)
+        assert np.allclose(cov[k], ref.covariance, rtol=1e-6, atol=1e-15)
+        assert rms[k] == pytest.approx(ref.rms, abs=1e-9)
