@@ -20,6 +20,7 @@ import threading
 from driver.errors import ConfigError
 from driver.scan import MeasuringMode, Units, Variant
 from fixtures.emulator import BAUD_RATES, DeviceSettings, Emulator, Faults
+from fixtures.world import NoiseModel
 
 MODELS = ("LMS200", "LMS211", "LMS220", "LMS221", "LMS291")
 #: Units the model ships with ([TL] tables 4-7, 6-9).
@@ -109,6 +110,12 @@ def register(subparsers) -> None:
                    help="seed of the simulated noise and faults (default 0)")
     p.add_argument("--robot-speed", type=_number("a speed in m/s", 0.0), default=0.5,
                    metavar="M_S", help="speed of the robot along the path, m/s (default 0.5)")
+    p.add_argument("--sigma", type=_number("a distance in metres", 0.0), default=0.03,
+                   metavar="M", help="standard deviation of the range noise, m (default 0.03)")
+    p.add_argument("--spurious-fraction", type=_RATE, default=0.2, metavar="P",
+                   help="fraction of readings replaced by spurious uniform values (default 0.2)")
+    p.add_argument("--max-range", type=_number("a distance in metres", 0.1), default=32.0,
+                   metavar="M", help="walls beyond this are not seen (no return), m (default 32)")
     p.add_argument("--mode-switch-delay", type=_SECONDS, default=0.05, metavar="S",
                    help="time a mode switch (20h) takes before its reply, s (default 0.05; "
                         "the real device takes up to 3)")
@@ -136,6 +143,8 @@ def run(args: argparse.Namespace) -> int:
         model=args.model, initial_baud=args.baud, variant=args.variant, units=units,
         measuring_mode=args.measuring_mode, realtime_indices=args.realtime_indices,
         seed=args.seed, robot_speed=args.robot_speed,
+        noise=NoiseModel(sigma=args.sigma, spurious_fraction=args.spurious_fraction,
+                         max_range=args.max_range),
         mode_switch_delay=args.mode_switch_delay, boot_delay=args.boot_delay)
     faults = Faults(bit_flip_rate=args.bit_flip_rate, drop_rate=args.drop_rate,
                     false_header_rate=args.false_header_rate, stall_rate=args.stall_rate,
