@@ -555,3 +555,21 @@ def test_nak_is_the_only_answer_even_while_streaming():
     assert any(isinstance(e, Nak) for e in events)
     assert not any(isinstance(e, Ack) for e in events)
     assert math.isfinite(host.dev.next_deadline())
+
+
+def test_single_partial_scan_on_request_and_status_follows_config():
+    host = booted(initial_baud=500000, variant=(100, 25))
+    partials = []
+    for _ in range(4):
+        (b0,) = telegrams(TelegramDecoder().feed(host.ask(m.RequestScan(8), 0.06)), 0xB0)
+        values = m.parse_reply(b0)
+        assert values.interlaced and len(values.values) == (181 if values.partial == 0 else 180)
+        partials.append(values.partial)
+    assert set(partials) <= {0, 1, 2, 3} and len(set(partials)) > 1
+    host.ask(m.SwitchMode.installation())
+    host.ask(m.WriteConfig(m.ConfigBlock(units=0, measuring_mode=3)))
+    host.ask(m.SwitchMode.stream_all())
+    (tel,) = telegrams(TelegramDecoder().feed(host.ask(m.RequestStatus(), 0.01)), 0xB1)
+    status = m.parse_reply(tel)
+    assert (status.units, status.measuring_mode, status.operating_mode) == (0, 3, 0x24)
+    assert status.baud == 500000 and status.variant == Variant(100, 25)
