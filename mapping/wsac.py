@@ -32,7 +32,7 @@ import numpy as np
 
 from mapping.breakpoints import BreakpointParams
 from mapping.fit import LineFit, line_covariance, make_line, tls_params
-from mapping.line import Line
+from mapping.line import Line, Segment
 
 __all__ = ["WSACParams", "extract_wsac"]
 
@@ -67,6 +67,9 @@ class WSACParams:
         the line; segments shorter than ``min_run`` are dropped from the line.
     breakpoints: the adaptive breakpoint detector (its sigma_r defaults to ``sigma``).
     seed: default seed of the random search when extract_lines gets none (None = fresh entropy).
+    backend: "numpy" (the reference implementation), "numba" (the same algorithm compiled,
+        same draws and decisions, ~10-20x faster; needs the numba package) or "auto" (numba
+        when importable, else numpy) ("auto").
     """
 
     sigma: float = 0.03
@@ -88,6 +91,7 @@ class WSACParams:
     gap_readings: int = 6
     breakpoints: BreakpointParams | None = None
     seed: int | None = None
+    backend: str = "auto"
     _bp: BreakpointParams = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -107,6 +111,7 @@ class WSACParams:
             ("fit", self.fit in FIT_KINDS, f"one of {FIT_KINDS}"),
             ("merge_sigma", self.merge_sigma >= 0, ">= 0"),
             ("min_range", self.min_range >= 0, ">= 0 (metres)"),
+            ("backend", self.backend in ("auto", "numpy", "numba"), "one of ('auto', 'numpy', 'numba')"),
         ]
         for name, ok, accepted in checks:
             if not ok:
@@ -175,6 +180,7 @@ class _Scan:
         norm[norm == 0] = np.inf  # coincident readings: a null hypothesis
         normal[..., :2] /= norm[..., None]
         normal[..., 2] = -(p1[..., 0] * normal[..., 0] + p1[..., 1] * normal[..., 1])
+        normal[..., 2][norm == np.inf] = np.inf  # a null hypothesis explains nothing
         window = self.xy1[remaining[refs[:, None] + np.arange(mask.shape[1])]]  # (B, L, 3)
         e = np.matmul(normal, window.transpose(0, 2, 1)) * (1.0 / self.params.t)  # (B, m, L)
         consensus = (np.maximum(1.0 - e * e, 0.0) * mask[combos]).sum(axis=2)
@@ -280,6 +286,50 @@ class _Scan:
         return r, alpha, w
 
 
+def _use_numba(params: WSACParams) -> bool:
+    if params.backend == "numpy":
+        return False
+    try:
+        from mapping import _wsac_numba  # noqa: F401
+    except ImportError:
+        if params.backend == "numba":
+            raise ValueError("WSACParams.backend='numba' needs the numba package (pip install numba)") from None
+        return False
+    return True
+
+
+def _extract_numba(scan: _Scan, draws: np.ndarray, params: WSACParams) -> list[Line]:
+    from mapping._wsac_numba import FIT_CODES, wsac_kernel
+
+    pair_i, pair_j = np.triu_indices(params.c_l, 1)
+    bp = params._bp
+    label, r, alpha, cov, ends, first, seg_line, seg_lo, seg_hi, seg_ends = wsac_kernel(
+        scan.x, scan.y, scan.rho, scan.phi, scan.scan_index, draws, pair_i, pair_j,
+        params.c_l, params.k_d, params.k, float(params.c_min), params.t, params.gate_sigma * params.sigma,
+        params.min_run, params.min_points, params.refit_iterations, FIT_CODES[params.fit],
+        bp.lambda_angle, 3.0 * bp.sigma_r, params.gap, params.gap_readings, params.sigma,
+        params.merge_sigma, params.min_length,
+    )  # fmt: skip
+    lines = []
+    order = np.argsort(first, kind="stable")
+    seg_of = [[] for _ in range(r.size)]
+    for s_i in range(seg_line.size):
+        seg_of[seg_line[s_i]].append(s_i)
+    for li in order.tolist():
+        indices = scan.scan_index[label == li]
+        segments = tuple(
+            Segment(start=seg_ends[s_i, :2], end=seg_ends[s_i, 2:], indices=indices[seg_lo[s_i] : seg_hi[s_i]])
+            for s_i in seg_of[li]
+        )
+        lines.append(
+            Line(
+                r=float(r[li]), alpha=float(alpha[li]), indices=indices, start=ends[li, :2], end=ends[li, 2:],
+                covariance=cov[li], n_points=int(indices.size), segments=segments,
+            )  # fmt: skip
+        )
+    return lines
+
+
 def _line_vector(r: float, alpha: float) -> np.ndarray:
     return np.array([math.cos(alpha), math.sin(alpha), -r])
 
@@ -295,8 +345,11 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
     gate = params.gate_sigma * params.sigma
     tables = _hypothesis_tables(c_l, k_d)
     n_combos = tables[0].size
-    # Random draws for the whole scan at once; topped up if the scan needs more windows.
+    # Random draws for the whole scan at once (reused cyclically in the rare scans that need
+    # more windows); both backends consume them identically.
     draws = (rng.random((n // k + 16, m)) * n_combos).astype(np.intp)
+    if _use_numba(params):
+        return _extract_numba(scan, draws, params)
     used = 0
 
     alive = np.ones(n, dtype=bool)
@@ -311,10 +364,7 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
             n_combos = tables[0].size
         last = nrem - tables[2].shape[1]
         n_win = min(chunk, (nrem - c_l - ref) // k + 1)
-        if used + n_win > draws.shape[0]:
-            draws = (rng.random((n // k + 16, m)) * n_combos).astype(np.intp)
-            used = 0
-        combos = draws[used : used + n_win] % n_combos
+        combos = draws[(used + np.arange(n_win)) % draws.shape[0]] % n_combos
         used += n_win
         refs = np.minimum(ref + k * np.arange(n_win), last)
         consensus, hypotheses = scan.local_search(remaining, refs, combos, tables)

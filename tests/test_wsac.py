@@ -110,7 +110,7 @@ def test_determinism_under_a_seed():
 
 @pytest.mark.parametrize(
     ("change", "message"),
-    [({"c_l": 2}, "c_l"), ({"fit": "ls"}, "fit"), ({"sigma": 0.0}, "sigma"), ({"m": 0}, "m")],
+    [({"c_l": 2}, "c_l"), ({"fit": "ls"}, "fit"), ({"sigma": 0.0}, "sigma"), ({"m": 0}, "m"), ({"backend": "gpu"}, "backend")],
 )
 def test_params_validation(change, message):
     with pytest.raises(ValueError, match=f"WSACParams.{message}"):
@@ -184,3 +184,22 @@ def test_adaptive_breakpoints():
     # Readings far apart in angle (beyond lambda) are always split; a few missing ones are not.
     assert adaptive_breakpoints(np.array([2.0, 2.0]), np.deg2rad([0.0, 6.0])).tolist() == [True, True]
     assert adaptive_breakpoints(np.array([2.0, 2.0]), np.deg2rad([0.0, 1.5])).tolist() == [True, False]
+
+
+@pytest.mark.timeout(240)  # the first call compiles the kernel (cached afterwards)
+def test_numba_backend_gives_the_same_lines_as_numpy():
+    pytest.importorskip("numba")
+    world = paper_world()
+    rng = np.random.default_rng(77)
+    noise = NoiseModel(sigma=0.03, spurious_fraction=0.3)
+    for i, pose in enumerate(poses_along_path(world, 40)):
+        sim = simulate_scan(world, pose, ANGLES, noise, rng)
+        ref = extract_lines(sim.ranges, ANGLES, seed=i, params=WSACParams(backend="numpy"))
+        fast = extract_lines(sim.ranges, ANGLES, seed=i, params=WSACParams(backend="numba"))
+        assert len(ref) == len(fast)
+        for a, b in zip(ref, fast, strict=True):
+            assert np.array_equal(a.indices, b.indices)
+            assert (a.r, a.alpha) == pytest.approx((b.r, b.alpha), abs=1e-9)
+            assert np.allclose(a.covariance, b.covariance, rtol=1e-6)
+            assert np.allclose(a.start, b.start) and np.allclose(a.end, b.end)
+            assert [s.indices.tolist() for s in a.segments] == [s.indices.tolist() for s in b.segments]
