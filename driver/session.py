@@ -285,10 +285,9 @@ class LMS2xx:
         self._reader_stop = threading.Event()
         self._supervisor: threading.Thread | None = None
         self._lost = threading.Event()
-        self._lost_reason = ""
-        self._lost_error: BaseException | None = None
         self._abort = threading.Event()     # interrupts commands (closing)
         self._closed = threading.Event()
+        self._closed.set()                  # until open()
         self._running = False               # configured and delivering
         self._is_open = False
         self._failure: BaseException | None = None  # why the session gave up
@@ -299,6 +298,7 @@ class LMS2xx:
         self._stream_since = 0.0
         self._spacings: collections.deque[int] = collections.deque(maxlen=33)
         self._resumed = False
+        self._lattice: float | None = None
         self._revolution = REVOLUTION
 
     # ------------------------------------------------------------------ public
@@ -429,8 +429,14 @@ class LMS2xx:
         """One scan: the next streamed one, or (``stream=False``) one polled with 30h 01h."""
         if self.streaming:
             return self.read_scan(self.timeouts.reply if timeout is None else timeout)
-        telegram, t_end = self._transact(msg.RequestScan(1), frozenset((_MEASURED_VALUES,)),
-                                         self.timeouts.reply if timeout is None else timeout)
+        try:
+            telegram, t_end = self._transact(msg.RequestScan(1), frozenset((_MEASURED_VALUES,)),
+                                             self.timeouts.reply if timeout is None else timeout)
+        except DeviceTimeout:
+            # Polled, nobody else notices a device that went away: look for it again.
+            if self._running and self.reconnect:
+                self._signal_lost("stalled", f"{self.port}: no answer to a scan request")
+            raise
         scan = self._make_scan(telegram, t_end)
         if scan is None:
             raise ProtocolError(f"{self.port}: measured values did not decode")
@@ -515,7 +521,7 @@ class LMS2xx:
         order = [first] + [r for r in (self.baud, DEFAULT_BAUD, 38400, 19200, 500000) if r != first]
         order = list(dict.fromkeys(order))
         probe = msg.SwitchMode.on_request().to_telegram(self.address).encode()
-        tried = []
+        tried: list[int | str] = []
         for rate in order:
             if self._abort.is_set():
                 raise _Aborted()
@@ -523,8 +529,9 @@ class LMS2xx:
             try:
                 self._set_host_baud(rate)
             except PortError:
-                if rate == 500000:
-                    continue  # the adapter cannot do it, so the device is not there
+                if rate == 500000:  # the adapter cannot do it, so the device is not there
+                    tried[-1] = "500000 (not possible on this adapter)"
+                    continue
                 raise
             try:
                 self._ser.reset_input_buffer()
@@ -830,27 +837,37 @@ class LMS2xx:
     def _next_sequence(self, mono: float) -> int:
         """The previous sequence number plus the scan slots elapsed since then (>= 1).
 
-        Scans leave the device at a whole number k of scan periods P apart
-        (P = revolutions per scan x mirror period; k > 1 when the line is slower
-        than the mirror). k is the median of recent spacings in units of P, so
-        one lost telegram or a reconnect shows as a jump of dt / (k P) - 1.
+        Scans leave the device on a lattice of whole multiples k of the scan
+        period P (P = revolutions per scan x mirror period; k > 1 when the line
+        is slower than the mirror). k is the median of recent spacings in units
+        of P. The step is measured from the lattice point of the previous scan,
+        not from its timestamp, so a reader thread delayed by a busy host (which
+        only ever makes timestamps late) does not fake a gap: the lattice follows
+        early arrivals at once and late ones slowly. A lost telegram or a
+        reconnect shows as a jump.
         """
-        last = self._last_scan_mono
-        self._last_scan_mono = mono
-        if last is None:
+        last, self._last_scan_mono = self._last_scan_mono, mono
+        if last is None or self._lattice is None:
+            self._lattice = mono
             self._sequence += 1
             return self._sequence
-        periods = (mono - last) / self._scan_period()
+        period = self._scan_period()
         if self._resumed:
             # The first scan after a (re)configuration: the time since the last
-            # one is a gap, not a spacing to learn from.
+            # one is a gap, not a spacing to learn from, and the phase is new.
             self._resumed = False
             spacing = (statistics.median_low(self._spacings) if self._spacings
-                       else round(self._nominal_interval() / self._scan_period()))
+                       else round(self._nominal_interval() / period))
+            step = max(1, round((mono - last) / (max(1, spacing) * period)))
+            self._lattice = mono
         else:
-            self._spacings.append(max(1, round(periods)))
-            spacing = statistics.median_low(self._spacings)
-        self._sequence += max(1, round(periods / max(1, spacing)))
+            self._spacings.append(max(1, round((mono - last) / period)))
+            interval = statistics.median_low(self._spacings) * period
+            step = max(1, round((mono - self._lattice) / interval))
+            self._lattice += step * interval
+            late = mono - self._lattice
+            self._lattice += late if late < 0 else 0.05 * late
+        self._sequence += step
         return self._sequence
 
     def _scan_period(self) -> float:
@@ -879,7 +896,6 @@ class LMS2xx:
     def _signal_lost(self, kind: str, message: str, error: BaseException | None = None) -> None:
         if self._lost.is_set():
             return
-        self._lost_reason, self._lost_error = kind, error
         self._running = False
         self._emit(kind, message, error)
         if not self.reconnect and self._is_open:

@@ -56,25 +56,33 @@ def wait_until(predicate, timeout: float, step: float = 0.01) -> bool:
     return predicate()
 
 
-def matching_entry(emu, scan, tolerance: float):
-    """The history entry sent nearest the scan's timestamp (None if none within tolerance)."""
-    entries = [e for e in list(emu.history) if e.partial is None or scan.partial is not None]
-    if not entries:
-        return None
-    best = min(entries, key=lambda e: abs(e.t_end - scan.timestamp))
-    return best if abs(best.t_end - scan.timestamp) <= tolerance else None
+def matching_entry(emu, scan, window: float = 0.5):
+    """The history entry a scan came from: the one sent nearest the scan's timestamp
+    (within ``window`` seconds) whose ranges equal the scan's, or None.
+
+    The content decides (the simulated noise makes every scan different); the
+    time only narrows the search, so a reader thread delayed by a loaded
+    machine cannot pair a scan with its neighbour.
+    """
+    near = [e for e in list(emu.history) if abs(e.t_end - scan.timestamp) <= window
+            and len(e.ranges) == len(scan.ranges)]
+    near.sort(key=lambda e: abs(e.t_end - scan.timestamp))
+    for entry in near:
+        if np.array_equal(entry.ranges, scan.ranges, equal_nan=True):
+            return entry
+    return None
 
 
-def assert_matches_history(emu, scans, tolerance: float = 0.012):
-    """Every scan equals the history entry sent at its time; returns the timing errors."""
+def assert_matches_history(emu, scans, window: float = 0.5):
+    """Every scan equals a distinct history entry; returns timestamp - t_end per scan."""
     errors = []
     used = set()
     for scan in scans:
-        entry = matching_entry(emu, scan, tolerance)
-        assert entry is not None, f"scan {scan.sequence} at {scan.timestamp:.4f} matches nothing sent"
+        entry = matching_entry(emu, scan, window)
+        assert entry is not None, \
+            f"scan {scan.sequence} at {scan.timestamp:.4f} equals nothing the emulator sent"
         assert entry.index not in used, f"two scans matched history entry {entry.index}"
         used.add(entry.index)
-        np.testing.assert_array_equal(scan.ranges, entry.ranges)
         errors.append(scan.timestamp - entry.t_end)
     return np.asarray(errors)
 
@@ -120,7 +128,7 @@ def test_switches_to_each_rate(baud):
             assert emu.baud == baud
             assert lms.config.baud == baud
             scans = read_scans(lms, 2)
-            assert_matches_history(emu, scans, tolerance=0.05)
+            assert_matches_history(emu, scans, window=2.0)
         assert_closed_cleanly(emu)
 
 
@@ -226,7 +234,7 @@ def test_polling_mode_request_scan_and_queries():
         assert emu.mode == 0x25
         scan = lms.request_scan()
         assert len(scan) == 361
-        assert_matches_history(emu, [scan], tolerance=0.05)
+        assert_matches_history(emu, [scan])
         assert lms.device_type().startswith("LMS200;")
         assert lms.status().baud == 500000
         assert lms.errors() == ()
@@ -287,10 +295,9 @@ def test_stream_recovers_from_faults_and_delivers_every_intact_telegram(kind):
         assert len(intact) >= 10
         delivered = {}
         for scan in got:
-            entry = matching_entry(emu, scan, 0.012)
+            entry = matching_entry(emu, scan)
             assert entry is not None and entry.intact, \
                 f"delivered scan {scan.sequence} is not an intact telegram ({kind})"
-            np.testing.assert_array_equal(scan.ranges, entry.ranges)
             delivered[entry.index] = scan
         missing = [e.index for e in intact if e.index not in delivered]
         assert not missing, f"{len(missing)} of {len(intact)} intact telegrams lost: {missing}"
