@@ -632,7 +632,8 @@ def format_report(result: BenchResult, conditions: Sequence[BenchResult] = (),
            f"{c.gate.min_share:.0%} of the line's readings aimed at the wall. Per-wall statistics over "
            f"scans with >= {c.min_clean} clean readings of the wall. Angles in mrad, distances in mm. "
            "CRB = Cramer-Rao bound std of the wall's clean readings under range noise; "
-           "an efficient estimator has mean abs error ~ 0.80 CRB.", ""]
+           "an efficient estimator has mean abs error ~ 0.80 CRB. Every method sees the same scans and is "
+           f"told the sensor's noise (its noise-tied lengths scaled by sigma / {REFERENCE_SIGMA * 100:g} cm).", ""]
     for name, res in result.methods.items():
         out += [f"## {name.upper()} (Table 1)", "", f"params: `{res.params}`", "", format_table1(res), ""]
     out += ["## Time per scan", "", format_timing(result, baseline), ""]
@@ -647,7 +648,7 @@ def format_report(result: BenchResult, conditions: Sequence[BenchResult] = (),
         for cond in conditions:
             b = check_bars(cond, "wsac", baseline)
             if b:
-                failed = [name for name, _, ok in b if not ok]
+                failed = [f"{name} ({text})" for name, text, ok in b if not ok]
                 out.append(f"- {cond.label}: WSAC " + ("passes every bar" if not failed
                                                      else "fails: " + "; ".join(failed)))
         out.append("")
@@ -839,7 +840,14 @@ def _draw_scan(ax, ranges, angles, lines, title):
         idx = np.asarray(line.indices, dtype=int)
         ax.plot(x[idx], y[idx], ".", ms=3, color=color)
     ax.plot([0], [0], "k^", ms=6)
-    ax.set_aspect("equal", adjustable="datalim")
+    on = np.concatenate([np.asarray(line.indices, dtype=int) for line in lines]) if lines else np.zeros(0, int)
+    if on.size:  # frame the lines (and the scanner), not the spurious readings out to 32 m
+        xs, ys = np.append(x[on], 0.0), np.append(y[on], 0.0)
+        span = max(np.ptp(xs), np.ptp(ys)) / 2 + 1.0
+        cx, cy = (xs.max() + xs.min()) / 2, (ys.max() + ys.min()) / 2
+        ax.set_xlim(cx - span, cx + span)
+        ax.set_ylim(cy - span, cy + span)
+    ax.set_aspect("equal", adjustable="box")
     ax.set_title(title, fontsize=9)
     ax.tick_params(labelsize=7)
 
@@ -878,6 +886,9 @@ def plot_benchmark(result: BenchResult, path: str | Path) -> Path:
         pts = scan_to_world(np.column_stack([ex.ranges * np.cos(result.config.angles()),
                                              ex.ranges * np.sin(result.config.angles())]), p)
         ax.plot(pts[:, 0], pts[:, 1], ".", ms=1, color="tab:orange", alpha=0.5)
+    xmin, ymin, xmax, ymax = world.bounds
+    ax.set_xlim(xmin - 1, xmax + 1)
+    ax.set_ylim(ymin - 1, ymax + 1)
     ax.set_aspect("equal")
     ax.set_title("world, path A..K, example scan (orange)", fontsize=9)
     for k, name in enumerate(names):
