@@ -208,6 +208,79 @@ class _Pending:
     error: BaseException | None = None
 
 
+class ScanSequencer:
+    """Host sequence numbers for scans from their arrival times (sans-I/O).
+
+    Scans leave the device on a lattice of whole multiples k of the scan period
+    ``period`` (revolutions per scan x mirror period, seconds; k > 1 when the
+    line is slower than the mirror). k starts as ``nominal_spacing`` and is then
+    learnt as the median spacing of recent scans. Each step is measured from the
+    lattice point of the previous scan rather than from its timestamp, so a
+    reader thread delayed by a busy host (delays only make timestamps late) does
+    not fake a gap: the lattice follows early arrivals at once and late ones
+    slowly. A lost telegram, or the time across a reconnect, shows as a jump.
+
+    ``next(t)`` takes a monotonic arrival time (seconds) and returns the scan's
+    sequence number; ``resume()`` says the next scan follows a gap of unknown
+    phase (a reconnect); ``reset(period, nominal_spacing)`` starts learning anew.
+    """
+
+    #: Spacings observed before the learnt k replaces the nominal one.
+    LEARN = 5
+
+    def __init__(self, period: float = 2 * REVOLUTION, nominal_spacing: int = 1) -> None:
+        self.sequence = -1
+        self.last: float | None = None
+        self._lattice: float | None = None
+        self._resumed = False
+        self._spacings: collections.deque[float] = collections.deque(maxlen=33)
+        self.reset(period, nominal_spacing)
+
+    def reset(self, period: float, nominal_spacing: int = 1) -> None:
+        self.period = period
+        self.nominal_spacing = max(1, int(nominal_spacing))
+        self._spacings.clear()
+
+    def resume(self) -> None:
+        self._resumed = True
+
+    @property
+    def spacing(self) -> int:
+        """Scan periods between delivered scans (k)."""
+        if len(self._spacings) < self.LEARN:
+            return self.nominal_spacing
+        return max(1, round(statistics.median(self._spacings)))
+
+    @property
+    def interval(self) -> float:
+        """Current estimate of the time between delivered scans, seconds."""
+        return self.spacing * self.period
+
+    def next(self, t: float) -> int:
+        last, self.last = self.last, t
+        if last is None or self._lattice is None:
+            self._lattice = t
+            self.sequence += 1
+            return self.sequence
+        if self._resumed:
+            self._resumed = False
+            step = max(1, round((t - last) / self.interval))
+            self._lattice = t
+        else:
+            self._spacings.append((t - last) / self.period)
+            learning = len(self._spacings) <= self.LEARN
+            interval = self.interval
+            step = max(1, round((t - (last if learning else self._lattice)) / interval))
+            if learning:
+                self._lattice = t
+            else:
+                self._lattice += step * interval
+                late = t - self._lattice
+                self._lattice += late if late < 0 else 0.05 * late
+        self.sequence += step
+        return self.sequence
+
+
 class LMS2xx:
     """A session with one LMS200/211/220/221/291 on a serial port.
 
@@ -293,12 +366,9 @@ class LMS2xx:
         self._failure: BaseException | None = None  # why the session gave up
         self._queue: collections.deque[Scan] = collections.deque(maxlen=queue_size)
         self._queue_cond = threading.Condition()
-        self._sequence = -1
-        self._last_scan_mono: float | None = None
+        self._sequencer = ScanSequencer()
+        self._fresh = True
         self._stream_since = 0.0
-        self._spacings: collections.deque[int] = collections.deque(maxlen=33)
-        self._resumed = False
-        self._lattice: float | None = None
         self._revolution = REVOLUTION
 
     # ------------------------------------------------------------------ public
@@ -343,7 +413,7 @@ class LMS2xx:
         self._abort.clear()
         self._failure = None
         self._lost.clear()
-        self._spacings.clear()
+        self._fresh = True  # learn the scan spacing anew
         try:
             self._connect()
         except _PortLost as exc:
@@ -615,7 +685,11 @@ class LMS2xx:
             firmware=type_reply.firmware or status.firmware)
         period = getattr(status, "revolution_period", 0.0)
         self._revolution = period if 0.005 < period < 0.05 else REVOLUTION
-        self._resumed = True
+        period = self._scan_period()
+        if self._fresh or self._sequencer.period != period:
+            self._sequencer.reset(period, round(self._nominal_interval() / period))
+            self._fresh = False
+        self._sequencer.resume()
         self._running = True
         if self.streaming:
             self._switch_mode(msg.SwitchMode.stream_all(), "stream all values (20h 24h)")
@@ -825,7 +899,7 @@ class LMS2xx:
     def _make_scan(self, telegram: Telegram, t_end: float) -> Scan | None:
         try:
             values = msg.parse_reply(telegram)
-            seq = self._next_sequence(time.monotonic() - (time.time() - t_end))
+            seq = self._sequencer.next(time.monotonic() - (time.time() - t_end))
             scan = decode_scan(values, self.config, timestamp=t_end, sequence=seq)
         except (ProtocolError, ConfigError) as exc:
             self._stats.protocol_errors += 1
@@ -833,42 +907,6 @@ class LMS2xx:
             return None
         self._stats.scans += 1
         return scan
-
-    def _next_sequence(self, mono: float) -> int:
-        """The previous sequence number plus the scan slots elapsed since then (>= 1).
-
-        Scans leave the device on a lattice of whole multiples k of the scan
-        period P (P = revolutions per scan x mirror period; k > 1 when the line
-        is slower than the mirror). k is the median of recent spacings in units
-        of P. The step is measured from the lattice point of the previous scan,
-        not from its timestamp, so a reader thread delayed by a busy host (which
-        only ever makes timestamps late) does not fake a gap: the lattice follows
-        early arrivals at once and late ones slowly. A lost telegram or a
-        reconnect shows as a jump.
-        """
-        last, self._last_scan_mono = self._last_scan_mono, mono
-        if last is None or self._lattice is None:
-            self._lattice = mono
-            self._sequence += 1
-            return self._sequence
-        period = self._scan_period()
-        if self._resumed:
-            # The first scan after a (re)configuration: the time since the last
-            # one is a gap, not a spacing to learn from, and the phase is new.
-            self._resumed = False
-            spacing = (statistics.median_low(self._spacings) if self._spacings
-                       else round(self._nominal_interval() / period))
-            step = max(1, round((mono - last) / (max(1, spacing) * period)))
-            self._lattice = mono
-        else:
-            self._spacings.append(max(1, round((mono - last) / period)))
-            interval = statistics.median_low(self._spacings) * period
-            step = max(1, round((mono - self._lattice) / interval))
-            self._lattice += step * interval
-            late = mono - self._lattice
-            self._lattice += late if late < 0 else 0.05 * late
-        self._sequence += step
-        return self._sequence
 
     def _scan_period(self) -> float:
         """Seconds the device takes to measure one complete scan."""
@@ -907,17 +945,13 @@ class LMS2xx:
     def _stall_limit(self) -> float:
         if self.timeouts.stall is not None:
             return self.timeouts.stall
-        if self._spacings:
-            interval = statistics.median_low(self._spacings) * self._scan_period()
-        else:
-            interval = self._nominal_interval()
-        return max(1.5, 5 * interval)
+        return max(1.5, 5 * self._sequencer.interval)
 
     def _supervise(self) -> None:
         while not self._closed.is_set():
             if not self._lost.wait(0.1):
                 if self._running and self.streaming and not self._cmd_lock_busy():
-                    last = self._last_scan_mono or 0.0
+                    last = self._sequencer.last or 0.0
                     since = time.monotonic() - max(last, self._stream_since)
                     if since > self._stall_limit():
                         self._signal_lost("stalled", f"{self.port}: no scan for {since:.1f} s")
@@ -998,4 +1032,5 @@ def _port_error(port: str, exc: serial.SerialException) -> PortError:
     return PortError(f"cannot open serial port {port}: {exc}")
 
 
-__all__ = ["BAUD_RATES", "Backoff", "LMS2xx", "SessionEvent", "SessionStats", "Timeouts"]
+__all__ = ["BAUD_RATES", "Backoff", "LMS2xx", "ScanSequencer", "SessionEvent", "SessionStats",
+           "Timeouts"]

@@ -18,7 +18,7 @@ import pytest
 
 from driver.errors import DriverError, NoDeviceError, PortError
 from driver.scan import VARIANTS, MeasuringMode, Units, Variant
-from driver.session import BAUD_RATES, LMS2xx, Timeouts
+from driver.session import BAUD_RATES, LMS2xx, ScanSequencer, Timeouts
 
 emulator = pytest.importorskip("fixtures.emulator")
 Emulator, DeviceSettings, Faults = emulator.Emulator, emulator.DeviceSettings, emulator.Faults
@@ -413,3 +413,34 @@ def test_finds_a_device_left_streaming_by_a_killed_program(left_at):
             assert lms.found_baud == left_at
             assert_matches_history(emu, read_scans(lms, 3))
         assert_closed_cleanly(emu)
+
+
+# ------------------------------------------------------------ sequence numbers
+
+@pytest.mark.parametrize("spacing, nominal", [(1, 1), (8, 8), (9, 8)])
+def test_sequencer_counts_lost_scans_and_ignores_host_delays(spacing, nominal):
+    """Arrival times on the device's lattice, each late by up to 45 % of the
+    interval or 30 ms (a busy host), with known scans missing: the gaps are
+    exactly those, also when the nominal spacing is one period off."""
+    period = 2 * 0.01332
+    interval = spacing * period
+    rng = np.random.default_rng(1)
+    slots = np.arange(400)
+    lost = rng.choice(slots[5:], 40, replace=False)
+    kept = np.setdiff1d(slots, lost)
+    arrivals = 100.0 + kept * interval + rng.uniform(0, min(0.45 * interval, 0.03), len(kept))
+    seq = ScanSequencer(period, nominal_spacing=nominal)
+    numbers = np.array([seq.next(t) for t in arrivals])
+    np.testing.assert_array_equal(numbers - numbers[0], kept - kept[0])
+    assert seq.interval == pytest.approx(interval)
+
+
+def test_sequencer_jumps_across_a_reconnect():
+    period = 2 * 0.01332
+    seq = ScanSequencer(period, nominal_spacing=1)
+    for i in range(10):
+        seq.next(i * period)
+    seq.resume()
+    # 1.0 s away, at a new phase (the device restarted)
+    assert seq.next(9 * period + 1.0 + 0.3 * period) == 9 + round(1.0 / period)
+    assert seq.next(9 * period + 1.0 + 1.3 * period) == 10 + round(1.0 / period)
