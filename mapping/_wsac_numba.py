@@ -195,7 +195,7 @@ def _members(label, line):
 @njit(cache=True)
 def wsac_kernel(
     x, y, rho, phi, scan_index, draws, pair_i, pair_j,
-    c_l, k_d, k, c_min, t, gate, min_run, min_points, refit_iterations, kind,
+    c_l, k_d, k, c_min, t, first_gather, gate, min_run, min_points, refit_iterations, kind,
     lam, three_sigma_r, gap, gap_readings, sigma, merge_sigma, min_length,
 ):  # fmt: skip
     """The whole of WSAC for one scan. Returns (label, r, alpha, cov, ends, seg_line, seg_lo, seg_hi, seg_ends)."""
@@ -267,7 +267,7 @@ def wsac_kernel(
         window_ref = min(ref, last)
         lo = remaining[window_ref]
         hi = remaining[min(window_ref + ext, nrem) - 1]
-        count = _gather(x, y, alive, best_nx, best_ny, best_nc, t, buf)
+        count = _gather(x, y, alive, best_nx, best_ny, best_nc, first_gather, buf)
         n_kept, n_seed = _long_runs(x, y, rho, phi, buf, count, min_run, lam, three_sigma_r, lo, hi, kept, seed)
         if n_kept < min_points or n_seed < 2:
             ref += k
@@ -281,6 +281,14 @@ def wsac_kernel(
             n_kept, _unused = _long_runs(x, y, rho, phi, buf, count, min_run, lam, three_sigma_r, -1, -1, kept, seed)
             if n_kept < min_points:
                 break
+            same = n_kept == n_mem
+            if same:
+                for q in range(n_mem):
+                    if kept[q] != members[q]:
+                        same = False
+                        break
+            if same:
+                break  # converged
             n_mem = n_kept
             members[:n_mem] = kept[:n_mem]
             r_line, a_line = _fit(x, y, rho, members, n_mem, kind, r_line, a_line, gate)

@@ -47,6 +47,8 @@ class WSACParams:
         The tolerances below are multiples of it.
     t_sigma: the MSAC tolerance t of the local search and first gather, in sigmas (3.0 -> t = 9 cm).
     gate_sigma: the tolerance of the re-gathers around the refitted line, in sigmas (3.0).
+    first_gather_sigma: the tolerance of the global gather around the best hypothesis, in
+        sigmas (3.0 = t); wider lets the first refit of a short, noisy wall see all of it.
     c_l: window size, readings (12).
     k_d: slide constant: a window starts 0..k_d readings after l (4).
     m: hypotheses per window (16).
@@ -54,8 +56,9 @@ class WSACParams:
     c_min: minimum weighted consensus C* of a successful local search, readings (6.0).
     min_run: runs of the gathered readings shorter than this are dropped, readings (5).
     min_points: a line needs at least this many readings, readings (10).
-    min_length: a line must span at least this, metres (0.3).
-    refit_iterations: refit + re-gather rounds after the first gather (2).
+    min_length: a line must span at least this, metres (0.2).
+    refit_iterations: at most this many refit + re-gather rounds after the first gather; they
+        stop early when the re-gathered readings do not change (5).
     fit: final fit: "tls", "wtls" (MSAC weights 1 - e^2/gate^2) or "range" (WTLS with the
         inverse variances of range noise, 1 / cos^2(beam to normal): maximum likelihood for
         a range scanner) ("range").
@@ -75,6 +78,7 @@ class WSACParams:
     sigma: float = 0.03
     t_sigma: float = 3.0
     gate_sigma: float = 3.0
+    first_gather_sigma: float = 3.0
     c_l: int = 12
     k_d: int = 4
     m: int = 16
@@ -82,8 +86,8 @@ class WSACParams:
     c_min: float = 6.0
     min_run: int = 5
     min_points: int = 10
-    min_length: float = 0.3
-    refit_iterations: int = 2
+    min_length: float = 0.2
+    refit_iterations: int = 5
     fit: str = "tls"
     merge_sigma: float = 3.0
     min_range: float = 0.01
@@ -99,6 +103,7 @@ class WSACParams:
             ("sigma", self.sigma > 0, "> 0 (metres)"),
             ("t_sigma", self.t_sigma > 0, "> 0"),
             ("gate_sigma", self.gate_sigma > 0, "> 0"),
+            ("first_gather_sigma", self.first_gather_sigma > 0, "> 0"),
             ("c_l", isinstance(self.c_l, int) and self.c_l >= 3, "an int >= 3"),
             ("k_d", isinstance(self.k_d, int) and self.k_d >= 0, "an int >= 0"),
             ("m", isinstance(self.m, int) and self.m >= 1, "an int >= 1"),
@@ -305,7 +310,8 @@ def _extract_numba(scan: _Scan, draws: np.ndarray, params: WSACParams) -> list[L
     bp = params._bp
     label, r, alpha, cov, ends, first, seg_line, seg_lo, seg_hi, seg_ends = wsac_kernel(
         scan.x, scan.y, scan.rho, scan.phi, scan.scan_index, draws, pair_i, pair_j,
-        params.c_l, params.k_d, params.k, float(params.c_min), params.t, params.gate_sigma * params.sigma,
+        params.c_l, params.k_d, params.k, float(params.c_min), params.t, params.first_gather_sigma * params.sigma,
+        params.gate_sigma * params.sigma,
         params.min_run, params.min_points, params.refit_iterations, FIT_CODES[params.fit],
         bp.lambda_angle, 3.0 * bp.sigma_r, params.gap, params.gap_readings, params.sigma,
         params.merge_sigma, params.min_length,
@@ -341,8 +347,8 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
     c_l, k_d, m, k = params.c_l, params.k_d, params.m, params.k
     if n < max(params.min_points, c_l):
         return []
-    t = params.t
     gate = params.gate_sigma * params.sigma
+    first_gather = params.first_gather_sigma * params.sigma
     tables = _hypothesis_tables(c_l, k_d)
     n_combos = tables[0].size
     # Random draws for the whole scan at once (reused cyclically in the rare scans that need
@@ -379,7 +385,7 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
         # Algorithm 4: gather over the whole remaining scan, drop short runs, refit, re-gather.
         window_ref = int(refs[hit])
         span = (int(remaining[window_ref]), int(remaining[min(window_ref + tables[2].shape[1], nrem) - 1]))
-        members, seed = scan.long_runs(scan.gather(hypotheses[hit], t, alive), span)
+        members, seed = scan.long_runs(scan.gather(hypotheses[hit], first_gather, alive), span)
         if members.size < params.min_points or seed.size < 2:
             ref += k
             continue
@@ -391,6 +397,8 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
             regathered = scan.long_runs(scan.gather(_line_vector(r_line, a_line), gate, alive))
             if regathered.size < params.min_points:
                 break
+            if regathered.size == members.size and np.array_equal(regathered, members):
+                break  # converged
             members = regathered
             r_line, a_line, _ = scan.fit(members, params.fit, r_line, a_line)
         pieces = scan.prune_pieces(members, r_line, a_line)
