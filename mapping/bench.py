@@ -42,6 +42,7 @@ of 1.5 leaves room for a little inefficiency, none for bias.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import importlib
 import math
@@ -402,9 +403,42 @@ def sensor_params(method: str, sigma: float, params=None):
     return params
 
 
+def method_of(label: str) -> str:
+    """The algorithm of a result label: "wsac-numpy" -> "wsac" (a variant of a method)."""
+    return label if label in METHOD_PARAMS else label.partition("-")[0]
+
+
+def reference_variants(methods: dict, sigma: float) -> dict:
+    """``methods`` plus "wsac-numpy" when WSAC would run compiled (backend "auto" with numba
+    installed, or "numba"): the pure-numpy path timed in the same run, so that speed ratios
+    against the numpy baselines compare like with like."""
+    import importlib.util
+
+    out = dict(methods)
+    if "wsac" not in methods:
+        return out
+    params = methods["wsac"] if methods["wsac"] is not None else sensor_params("wsac", sigma)
+    backend = getattr(params, "backend", None)
+    compiled = backend == "numba" or (backend == "auto" and importlib.util.find_spec("numba") is not None)
+    if compiled:
+        out["wsac-numpy"] = dataclasses.replace(params, backend="numpy")
+    return out
+
+
+def same_results(a: MethodResult, b: MethodResult) -> bool:
+    """True when two results matched the same lines with the same errors on every scan."""
+    if (a.lines, a.false_lines, a.scans) != (b.lines, b.false_lines, b.scans) or set(a.walls) != set(b.walls):
+        return False
+    return all(np.allclose(a.walls[w].dr, b.walls[w].dr, atol=1e-9, rtol=0)
+               and a.walls[w].scan_ids == b.walls[w].scan_ids and a.walls[w].clean_on_best == b.walls[w].clean_on_best
+               for w in a.walls)
+
+
 def run_benchmark(config: BenchConfig, methods: dict, progress: bool = True,
                   label: str = "", world=None) -> BenchResult:
-    """Run ``methods`` (name -> params or None for defaults) on the same simulated scans.
+    """Run ``methods`` (label -> params or None for defaults) on the same simulated scans.
+
+    A label is a method name or a variant of one ("wsac-numpy": see :func:`method_of`).
 
     Methods are interleaved scan by scan; each call of :func:`mapping.extract_lines` is
     timed with ``time.perf_counter``.
@@ -413,16 +447,21 @@ def run_benchmark(config: BenchConfig, methods: dict, progress: bool = True,
 
     scans = simulate(config, world)
     angles = config.angles()
-    results = {name: MethodResult(name, params if params is not None else sensor_params(name, config.sigma), {})
+    results = {name: MethodResult(name, params if params is not None
+                                  else sensor_params(method_of(name), config.sigma), {})
                for name, params in methods.items()}
     example = config.example_scan if config.example_scan is not None else len(scans) // 3
     example = min(max(example, 0), len(scans) - 1)
+    # One untimed call per method first: a JIT backend compiles on its first call, and
+    # import-time caches fill; neither is the cost of a scan in a running service.
+    for name, res in results.items():
+        extract_lines(scans[0].ranges, angles, method=method_of(name), seed=config.seed, params=res.params)
     bar = _progress(len(scans), f"bench {label or 'run'}", progress)
     try:
         for i, scan in enumerate(scans):
             for name, res in results.items():
                 t0 = time.perf_counter()
-                lines = extract_lines(scan.ranges, angles, method=name,
+                lines = extract_lines(scan.ranges, angles, method=method_of(name),
                                       seed=config.seed * 100_003 + i, params=res.params)
                 res.times.append(time.perf_counter() - t0)
                 _tally(res, lines, scan, angles, config)
@@ -493,6 +532,12 @@ def check_bars(result: BenchResult, method: str = "wsac", baseline: str = "smsm"
     t = res.timing()
     out.append(("median <= 0.5 ms per scan", f"{t['median_ms']:.3f} ms", t["median_ms"] <= BARS["median_ms"]))
     out.append(("p99 <= 2 ms per scan", f"{t['p99_ms']:.3f} ms", t["p99_ms"] <= BARS["p99_ms"]))
+    ref = result.methods.get(f"{method}-numpy")
+    if ref is not None:
+        t = ref.timing()
+        out.append(("median <= 0.5 ms per scan (numpy backend)", f"{t['median_ms']:.3f} ms",
+                    t["median_ms"] <= BARS["median_ms"]))
+        out.append(("p99 <= 2 ms per scan (numpy backend)", f"{t['p99_ms']:.3f} ms", t["p99_ms"] <= BARS["p99_ms"]))
     return out
 
 
@@ -616,8 +661,9 @@ def summary_row(label: str, res: MethodResult) -> str:
 def format_summary(results: Sequence[BenchResult]) -> str:
     rows = [SUMMARY_HEAD, "|" + "|".join(["---"] * 12) + "|"]
     for result in results:
-        for res in result.methods.values():
-            rows.append(summary_row(result.label, res))
+        for name, res in result.methods.items():
+            if name == method_of(name):
+                rows.append(summary_row(result.label, res))
     return "\n".join(rows)
 
 
@@ -635,6 +681,12 @@ def format_report(result: BenchResult, conditions: Sequence[BenchResult] = (),
            "an efficient estimator has mean abs error ~ 0.80 CRB. Every method sees the same scans and is "
            f"told the sensor's noise (its noise-tied lengths scaled by sigma / {REFERENCE_SIGMA * 100:g} cm).", ""]
     for name, res in result.methods.items():
+        if name != method_of(name) and method_of(name) in result.methods:
+            same = same_results(res, result.methods[method_of(name)])
+            out += [f"## {name.upper()}", "", f"params: `{res.params}`", "",
+                    f"Same lines, matches and errors as {method_of(name).upper()} on every scan: "
+                    f"{'yes' if same else 'NO'} (timed below).", ""]
+            continue
         out += [f"## {name.upper()} (Table 1)", "", f"params: `{res.params}`", "", format_table1(res), ""]
     out += ["## Time per scan", "", format_timing(result, baseline), ""]
     comp = format_comparison(result, "wsac", baseline)
@@ -695,8 +747,9 @@ def parse_sweep(spec: str) -> tuple[str, str, list]:
 
 def _get_path(obj, path: str, method: str):
     for part in path.split("."):
-        if not dataclasses.is_dataclass(obj) or part not in {f.name for f in dataclasses.fields(obj)}:
-            names = [f.name for f in dataclasses.fields(obj)] if dataclasses.is_dataclass(obj) else []
+        if not dataclasses.is_dataclass(obj) or part not in {f.name for f in dataclasses.fields(obj) if f.init}:
+            names = ([f.name for f in dataclasses.fields(obj) if f.init and not f.name.startswith("_")]
+                     if dataclasses.is_dataclass(obj) else [])
             raise ValueError(f"--sweep: {method} has no parameter {path!r}; fields here: {', '.join(names)}")
         obj = getattr(obj, part)
     return obj
@@ -774,11 +827,14 @@ def run_real_data(data_dir: str | Path, methods: dict, limit: int | None = None,
     logs = [data_dir / name for name in REAL_LOGS if (data_dir / name).is_file()]
     if not logs:
         raise FileNotFoundError(f"--real-data: none of {', '.join(REAL_LOGS)} in {data_dir}")
-    params = {m: (p if p is not None else default_params(m)) for m, p in methods.items()}
+    params = {m: (p if p is not None else default_params(method_of(m))) for m, p in methods.items()}
     tallies, kept = {}, {}
     for path in logs:
         scans = list(read_carmen(path, limit=limit))
         per = {m: RealTally() for m in params}
+        for m, p in params.items():  # untimed warm-up, as in run_benchmark
+            with contextlib.suppress(Exception):
+                extract_lines(scans[0].ranges, scans[0].angles, method=method_of(m), seed=0, params=p)
         keep_at = set(np.linspace(0, len(scans) - 1, examples + 2)[1:-1].astype(int).tolist())
         kept[path.name] = []
         bar = _progress(len(scans), path.name, progress)
@@ -789,7 +845,7 @@ def run_real_data(data_dir: str | Path, methods: dict, limit: int | None = None,
                 t = per[m]
                 t0 = time.perf_counter()
                 try:
-                    lines = extract_lines(scan.ranges, scan.angles, method=m, seed=i, params=p)
+                    lines = extract_lines(scan.ranges, scan.angles, method=method_of(m), seed=i, params=p)
                 except Exception:  # noqa: BLE001 - counted and reported
                     t.errors += 1
                     continue
@@ -931,7 +987,7 @@ def plot_real(kept: dict, path: str | Path) -> Path:
     import matplotlib.pyplot as plt
 
     rows = [(log, scan, found) for log, items in kept.items() for scan, found in items]
-    methods = sorted({m for _, _, found in rows for m in found}, key=lambda m: METHODS.index(m))
+    methods = sorted({m for _, _, found in rows for m in found}, key=lambda m: (METHODS.index(method_of(m)), m))
     fig, axes = plt.subplots(len(rows), len(methods), figsize=(4.0 * len(methods), 3.6 * len(rows)),
                              squeeze=False)
     for i, (log, scan, found) in enumerate(rows):

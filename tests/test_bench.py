@@ -172,6 +172,9 @@ def test_cli_writes_markdown_and_png(tmp_path, capsys):
     text = capsys.readouterr().out
     assert (out / "bench.md").read_text().strip() in text
     assert "## Other conditions" in text and "sigma 5 cm, 20 scans" in text and "spurious 40 %" in text
+    if "## WSAC-NUMPY" in text:  # WSAC ran compiled: its numpy path was timed beside it, same lines
+        assert "Same lines, matches and errors as WSAC on every scan: yes" in text
+        assert "| WSAC-NUMPY |" in text.split("## Time per scan")[1]
     png = (out / "bench.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
 
