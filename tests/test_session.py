@@ -444,3 +444,17 @@ def test_sequencer_jumps_across_a_reconnect():
     # 1.0 s away, at a new phase (the device restarted)
     assert seq.next(9 * period + 1.0 + 0.3 * period) == 9 + round(1.0 / period)
     assert seq.next(9 * period + 1.0 + 1.3 * period) == 10 + round(1.0 / period)
+
+
+def test_opens_and_streams_through_bit_errors_on_every_reply():
+    """Replies and ACKs hit by bit errors are retried after their timeout."""
+    timeouts = Timeouts(baud_settle=0.02, reply=0.3, mode_switch=0.5, tries=5)
+    with emulate(initial_baud=500000, faults=Faults(bit_flip_rate=2e-3)) as emu, \
+            LMS2xx(emu.path, baud=500000, timeouts=timeouts) as lms:
+        scans = read_scans(lms, 10)
+        assert_matches_history(emu, scans)
+        assert all(matching_entry(emu, s).intact for s in scans)
+        assert lms.stats.crc_errors > 0
+        assert lms.status().baud == 500000
+        emu.set_faults(Faults())
+    assert_closed_cleanly(emu)

@@ -120,7 +120,9 @@ def run(args: argparse.Namespace) -> int:
         if port is None:
             from fixtures.emulator import Emulator
 
-            port = stack.enter_context(Emulator()).path
+            emulator = stack.enter_context(Emulator())
+            emulator.wait_for(lambda e: not e.booting, timeout=5.0)  # its 90h is out
+            port = emulator.path
             print(f"scanlines scan: no --port given, using the built-in emulator at {port}",
                   file=sys.stderr)
         session = stack.enter_context(
