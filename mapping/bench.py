@@ -795,6 +795,7 @@ class RealTally:
     valid: int = 0
     explained: int = 0
     sq_residual: float = 0.0
+    residuals: int = 0
     times: list = field(default_factory=list)
     errors: int = 0
 
@@ -804,7 +805,7 @@ class RealTally:
             "scans": self.scans,
             "lines_per_scan": self.lines / self.scans if self.scans else math.nan,
             "explained_pct": 100.0 * self.explained / self.valid if self.valid else math.nan,
-            "rms_mm": 1e3 * math.sqrt(self.sq_residual / self.explained) if self.explained else math.nan,
+            "rms_mm": 1e3 * math.sqrt(self.sq_residual / self.residuals) if self.residuals else math.nan,
             "median_ms": float(np.median(t)) if t.size else math.nan,
             "p99_ms": float(np.percentile(t, 99)) if t.size else math.nan,
             "errors": self.errors,
@@ -856,7 +857,9 @@ def run_real_data(data_dir: str | Path, methods: dict, limit: int | None = None,
                 explained = np.zeros(len(scan.ranges), dtype=bool)
                 for line in lines:
                     explained[np.asarray(line.indices, dtype=int)] = True
-                    t.sq_residual += float(np.sum(line_residuals(line, scan.ranges, scan.angles) ** 2))
+                    e = line_residuals(line, scan.ranges, scan.angles)
+                    t.sq_residual += float(e @ e)
+                    t.residuals += e.size
                 t.explained += int(np.count_nonzero(explained & valid))
                 found[m] = lines
             if on_scan is not None:
@@ -883,7 +886,19 @@ def format_real(tallies: dict) -> str:
 
 # --------------------------------------------------------------------------- figures
 
-def _draw_scan(ax, ranges, angles, lines, title):
+def _frame(ranges, angles, line_sets) -> tuple[float, float, float] | None:
+    """(centre x, centre y, half-width) in metres framing the scanner and every line's readings."""
+    on = [np.asarray(line.indices, dtype=int) for lines in line_sets for line in lines]
+    if not on:
+        return None
+    on = np.concatenate(on)
+    xs = np.append(ranges[on] * np.cos(angles[on]), 0.0)
+    ys = np.append(ranges[on] * np.sin(angles[on]), 0.0)
+    span = max(np.ptp(xs), np.ptp(ys)) / 2 + 1.0
+    return (xs.max() + xs.min()) / 2, (ys.max() + ys.min()) / 2, span
+
+
+def _draw_scan(ax, ranges, angles, lines, title, frame=None):
     x, y = ranges * np.cos(angles), ranges * np.sin(angles)
     ax.plot(x, y, ".", ms=2, color="0.6")
     cmap = _colors()
@@ -896,11 +911,9 @@ def _draw_scan(ax, ranges, angles, lines, title):
         idx = np.asarray(line.indices, dtype=int)
         ax.plot(x[idx], y[idx], ".", ms=3, color=color)
     ax.plot([0], [0], "k^", ms=6)
-    on = np.concatenate([np.asarray(line.indices, dtype=int) for line in lines]) if lines else np.zeros(0, int)
-    if on.size:  # frame the lines (and the scanner), not the spurious readings out to 32 m
-        xs, ys = np.append(x[on], 0.0), np.append(y[on], 0.0)
-        span = max(np.ptp(xs), np.ptp(ys)) / 2 + 1.0
-        cx, cy = (xs.max() + xs.min()) / 2, (ys.max() + ys.min()) / 2
+    frame = frame if frame is not None else _frame(ranges, angles, [lines])
+    if frame is not None:  # frame the lines (and the scanner), not the spurious readings out to 32 m
+        cx, cy, span = frame
         ax.set_xlim(cx - span, cx + span)
         ax.set_ylim(cy - span, cy + span)
     ax.set_aspect("equal", adjustable="box")
@@ -947,12 +960,14 @@ def plot_benchmark(result: BenchResult, path: str | Path) -> Path:
     ax.set_ylim(ymin - 1, ymax + 1)
     ax.set_aspect("equal")
     ax.set_title("world, path A..K, example scan (orange)", fontsize=9)
+    frame = (_frame(result.example.ranges, result.config.angles(),
+                    [r.example_lines for r in result.methods.values()]) if result.example is not None else None)
     for k, name in enumerate(names):
         res = result.methods[name]
         a = fig.add_subplot(grid[0, 1 + k])
         if result.example is not None:
             _draw_scan(a, result.example.ranges, result.config.angles(), res.example_lines,
-                       f"{name.upper()}: {len(res.example_lines)} lines (scan frame)")
+                       f"{name.upper()}: {len(res.example_lines)} lines (scan frame)", frame)
     walls = sorted({w for res in result.methods.values() for w in res.walls})
     width = 0.8 / max(len(names), 1)
     panels = (("clean_pct", "clean readings on matched line (%)"),
@@ -991,10 +1006,11 @@ def plot_real(kept: dict, path: str | Path) -> Path:
     fig, axes = plt.subplots(len(rows), len(methods), figsize=(4.0 * len(methods), 3.6 * len(rows)),
                              squeeze=False)
     for i, (log, scan, found) in enumerate(rows):
+        frame = _frame(scan.ranges, scan.angles, list(found.values()))
         for j, m in enumerate(methods):
             lines = found.get(m, [])
             _draw_scan(axes[i, j], scan.ranges, scan.angles, lines,
-                       f"{log} line {scan.line}: {m.upper()} {len(lines)} lines")
+                       f"{log} line {scan.line}: {m.upper()} {len(lines)} lines", frame)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=80)
