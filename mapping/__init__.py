@@ -21,6 +21,7 @@ from mapping.wsac import WSACParams, extract_wsac
 __all__ = ["extract_lines", "Line", "Segment", "WSACParams", "BreakpointParams", "METHODS"]
 
 METHODS = ("wsac", "smsm", "iepf")
+_DEFAULT_WSAC = WSACParams()
 
 # method -> (module, extractor function, parameter class); smsm/iepf are imported on first use.
 _BASELINES = {
@@ -39,8 +40,8 @@ def __getattr__(name: str):
 
 def _validate_scan(ranges, angles) -> tuple[np.ndarray, np.ndarray]:
     try:
-        r = np.asarray(ranges, dtype=float)
-        a = np.asarray(angles, dtype=float)
+        r = np.ascontiguousarray(ranges, dtype=float)
+        a = np.ascontiguousarray(angles, dtype=float)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"ranges and angles must be numeric arrays: {exc}") from None
     if r.ndim != 1 or a.ndim != 1:
@@ -49,13 +50,13 @@ def _validate_scan(ranges, angles) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"ranges and angles must have the same length, got {r.size} ranges and {a.size} angles")
     if r.size == 0:
         raise ValueError("empty scan: ranges and angles have no readings")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         bad = np.flatnonzero(~np.isfinite(a))
         raise ValueError(f"angles must all be finite, {bad.size} are not (first at index {bad[0]})")
-    if np.any(r < 0):
+    if (r < 0).any():
         bad = np.flatnonzero(r < 0)
         raise ValueError(f"ranges must be >= 0 metres or NaN, {bad.size} are negative (first at index {bad[0]})")
-    if np.any(np.isinf(r)):
+    if np.isinf(r).any():
         raise ValueError("ranges must be finite or NaN (no return); got inf")
     return r, a
 
@@ -85,7 +86,7 @@ def extract_lines(ranges, angles, method: str = "wsac", seed=None, params=None) 
         extract = getattr(module, func_name)
         params_cls = getattr(module, params_name, None)
     if params is None and params_cls is not None:
-        params = params_cls()
+        params = _DEFAULT_WSAC if params_cls is WSACParams else params_cls()
     elif params_cls is not None and not isinstance(params, params_cls):
         raise ValueError(
             f"params for method {method!r} must be a {params_cls.__name__}, got {type(params).__name__}"

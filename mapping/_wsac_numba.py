@@ -21,6 +21,26 @@ FIT_CODES = {"tls": 0, "wtls": 1, "range": 2}
 
 
 @njit(cache=True)
+def valid_readings(ranges, angles, min_range):
+    """(scan_index, rho, phi, x, y) of the finite readings above min_range, in scan order."""
+    n = 0
+    for i in range(ranges.size):
+        n += np.isfinite(ranges[i]) and ranges[i] > min_range
+    scan_index = np.empty(n, np.int64)
+    rho, phi, x, y = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    q = 0
+    for i in range(ranges.size):
+        if np.isfinite(ranges[i]) and ranges[i] > min_range:
+            scan_index[q] = i
+            rho[q] = ranges[i]
+            phi[q] = angles[i]
+            x[q] = ranges[i] * math.cos(angles[i])
+            y[q] = ranges[i] * math.sin(angles[i])
+            q += 1
+    return scan_index, rho, phi, x, y
+
+
+@njit(cache=True)
 def _normalize(r, alpha):
     if r < 0:
         r = -r

@@ -303,10 +303,26 @@ def _use_numba(params: WSACParams) -> bool:
     return True
 
 
-def _extract_numba(scan: _Scan, draws: np.ndarray, params: WSACParams) -> list[Line]:
+@dataclass(frozen=True)
+class _ScanArrays:
+    """The valid readings of a scan (as `_Scan` has them), prepared by the compiled backend."""
+
+    scan_index: np.ndarray
+    rho: np.ndarray
+    phi: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+
+
+@functools.lru_cache(maxsize=8)
+def _pairs(c_l: int) -> tuple[np.ndarray, np.ndarray]:
+    return np.triu_indices(c_l, 1)
+
+
+def _extract_numba(scan: _ScanArrays, draws: np.ndarray, params: WSACParams) -> list[Line]:
     from mapping._wsac_numba import FIT_CODES, wsac_kernel
 
-    pair_i, pair_j = np.triu_indices(params.c_l, 1)
+    pair_i, pair_j = _pairs(params.c_l)
     bp = params._bp
     label, r, alpha, cov, ends, first, seg_line, seg_lo, seg_hi, seg_ends = wsac_kernel(
         scan.x, scan.y, scan.rho, scan.phi, scan.scan_index, draws, pair_i, pair_j,
@@ -316,21 +332,28 @@ def _extract_numba(scan: _Scan, draws: np.ndarray, params: WSACParams) -> list[L
         bp.lambda_angle, 3.0 * bp.sigma_r, params.gap, params.gap_readings, params.sigma,
         params.merge_sigma, params.min_length,
     )  # fmt: skip
-    lines = []
-    order = np.argsort(first, kind="stable")
-    seg_of = [[] for _ in range(r.size)]
-    for s_i in range(seg_line.size):
-        seg_of[seg_line[s_i]].append(s_i)
-    for li in order.tolist():
-        indices = scan.scan_index[label == li]
-        segments = tuple(
-            Segment(start=seg_ends[s_i, :2], end=seg_ends[s_i, 2:], indices=indices[seg_lo[s_i] : seg_hi[s_i]])
-            for s_i in seg_of[li]
+    if r.size == 0:
+        return []
+    # The readings of every line in one pass: stable sort by line keeps scan order within each.
+    on_line = np.flatnonzero(label >= 0)
+    by_line = on_line[np.argsort(label[on_line], kind="stable")]
+    bounds = np.concatenate(([0], np.cumsum(np.bincount(label[on_line], minlength=r.size)))).tolist()
+    all_indices = scan.scan_index[by_line]
+    seg_line, seg_lo, seg_hi = seg_line.tolist(), seg_lo.tolist(), seg_hi.tolist()
+    segments_of: list[list[Segment]] = [[] for _ in range(r.size)]
+    for s_i, li in enumerate(seg_line):
+        base = bounds[li]
+        segments_of[li].append(
+            Segment(start=seg_ends[s_i, :2], end=seg_ends[s_i, 2:], indices=all_indices[base + seg_lo[s_i] : base + seg_hi[s_i]])
         )
+    r_list, a_list = r.tolist(), alpha.tolist()
+    lines = []
+    for li in np.argsort(first, kind="stable").tolist():
+        indices = all_indices[bounds[li] : bounds[li + 1]]
         lines.append(
             Line(
-                r=float(r[li]), alpha=float(alpha[li]), indices=indices, start=ends[li, :2], end=ends[li, 2:],
-                covariance=cov[li], n_points=int(indices.size), segments=segments,
+                r=r_list[li], alpha=a_list[li], indices=indices, start=ends[li, :2], end=ends[li, 2:],
+                covariance=cov[li], n_points=len(indices), segments=tuple(segments_of[li]),
             )  # fmt: skip
         )
     return lines
@@ -342,20 +365,26 @@ def _line_vector(r: float, alpha: float) -> np.ndarray:
 
 def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng: np.random.Generator) -> list[Line]:
     """WSAC lines of one scan. ``ranges`` metres (NaN = no return), ``angles`` radians, validated by the caller."""
-    scan = _Scan(ranges, angles, params)
-    n = scan.rho.size
     c_l, k_d, m, k = params.c_l, params.k_d, params.m, params.k
-    if n < max(params.min_points, c_l):
-        return []
-    gate = params.gate_sigma * params.sigma
-    first_gather = params.first_gather_sigma * params.sigma
     tables = _hypothesis_tables(c_l, k_d)
     n_combos = tables[0].size
+    fast = _use_numba(params)
+    if fast:
+        from mapping._wsac_numba import valid_readings
+
+        scan = _ScanArrays(*valid_readings(ranges, angles, params.min_range))
+    else:
+        scan = _Scan(ranges, angles, params)
+    n = scan.rho.size
+    if n < max(params.min_points, c_l):
+        return []
     # Random draws for the whole scan at once (reused cyclically in the rare scans that need
     # more windows); both backends consume them identically.
     draws = (rng.random((n // k + 16, m)) * n_combos).astype(np.intp)
-    if _use_numba(params):
+    if fast:
         return _extract_numba(scan, draws, params)
+    gate = params.gate_sigma * params.sigma
+    first_gather = params.first_gather_sigma * params.sigma
     used = 0
 
     alive = np.ones(n, dtype=bool)
