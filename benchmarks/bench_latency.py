@@ -130,17 +130,20 @@ def zenoh_baseline(endpoint: str, sub: Subscriber, rate: float, size: int, secon
 
 
 def run_variant(variant: str, seconds: float) -> dict:
+    import tempfile
+
     import psutil
 
     from fixtures.emulator import DeviceSettings, Emulator
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     baseline_endpoint = f"tcp/127.0.0.1:{free_port()}"
+    daemon_log = tempfile.TemporaryFile("w+")  # noqa: SIM115 - lives as long as the daemon
     with Emulator(DeviceSettings(mode_switch_delay=0.01, boot_delay=0.05)) as emu:
         daemon = subprocess.Popen([sys.executable, "-m", "service.cli", "run", "--port", emu.path,
                                    "--baud", "500000", "--variant", variant, "--rerun", "off",
                                    "--listen", endpoint, "--status-interval", "1"],
-                                  cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                  cwd=REPO, stdout=daemon_log, stderr=subprocess.STDOUT,
                                   text=True, start_new_session=True)
         sub = Subscriber(endpoint, baseline_endpoint)
         try:
@@ -149,8 +152,8 @@ def run_variant(variant: str, seconds: float) -> dict:
             while not sub.lines and time.monotonic() < deadline:
                 time.sleep(0.05)
             if not sub.lines:
-                raise RuntimeError("no lines from the daemon: " + (daemon.stderr.read() if
-                                                                   daemon.poll() is not None else ""))
+                daemon_log.seek(0)
+                raise RuntimeError("no lines from the daemon; its output:\n" + daemon_log.read()[-3000:])
             time.sleep(1.0)  # settle (first scans include connection set-up)
             proc = psutil.Process(daemon.pid)
             cpu0, wall0 = proc.cpu_times(), time.monotonic()

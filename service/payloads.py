@@ -17,6 +17,7 @@ forward, angle 0 = right, counter-clockwise):
 
 ``r``/``alpha`` are the Hesse normal form x cos(alpha) + y sin(alpha) = r;
 ``covariance`` is the 2x2 covariance of (r, alpha) (m², m·rad, rad²);
+lengths are rounded to 1 µm, angles to 0.1 µrad, covariances to 4 digits;
 ``segments`` are the collinear pieces of the line (a wall broken by a door
 is one line with two segments); ``start``/``end`` span all of them.
 
@@ -64,9 +65,20 @@ SCAN_MAGIC = b"SLS1"
 _SCAN_HEADER = struct.Struct("<4sHHQdI")
 
 
-def _f(x: Any) -> float | None:
+#: Decimals kept on the wire: 1 um for lengths, 0.1 urad for angles (far below the
+#: device's 1 mm / 0.25 deg resolution); covariances keep 4 significant digits.
+_LENGTH_DECIMALS = 6
+_ANGLE_DECIMALS = 7
+
+
+def _f(x: Any, decimals: int = _LENGTH_DECIMALS) -> float | None:
     x = float(x)
-    return x if math.isfinite(x) else None
+    return round(x, decimals) if math.isfinite(x) else None
+
+
+def _g(x: Any) -> float | None:
+    x = float(x)
+    return float(f"{x:.4g}") if math.isfinite(x) else None
 
 
 def _xy(p: Any) -> list[float | None]:
@@ -92,14 +104,14 @@ def line_segments(line: Any) -> list[tuple[np.ndarray, np.ndarray]]:
 
 def line_to_dict(line_id: int, line: Any) -> dict[str, Any]:
     cov = getattr(line, "covariance", None)
-    cov_list = None if cov is None else [[_f(v) for v in row] for row in np.asarray(cov, float).reshape(2, 2)]
+    cov_list = None if cov is None else [[_g(v) for v in row] for row in np.asarray(cov, float).reshape(2, 2)]
     n_points = getattr(line, "n_points", None)
     if n_points is None:
         n_points = len(getattr(line, "indices", ()))
     return {
         "id": line_id,
         "r": _f(line.r),
-        "alpha": _f(line.alpha),
+        "alpha": _f(line.alpha, _ANGLE_DECIMALS),
         "start": _xy(line.start),
         "end": _xy(line.end),
         "segments": [[_xy(a), _xy(b)] for a, b in line_segments(line)],

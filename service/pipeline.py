@@ -94,14 +94,23 @@ class LatestScan:
         return self._item is not None
 
 
-def default_extractor(method: str = "wsac") -> Callable[[Any], list]:
+def default_extractor(method: str = "wsac", warm_up: bool = True) -> Callable[[Any], list]:
     """``scan -> list[mapping.Line]`` with ``mapping.extract_lines``; seeded by the scan's sequence
-    so a replay gives the same lines every time."""
+    so a replay gives the same lines every time. ``warm_up`` runs it once on a synthetic scan
+    first, so a compiled (JIT) extractor is compiled before the device streams, not on its
+    first scan (which would otherwise take ~0.5 s and drop a dozen scans)."""
     from mapping import extract_lines
 
     def extract(scan: Any) -> list:
         return extract_lines(np.asarray(scan.ranges, dtype=float), np.asarray(scan.angles, dtype=float),
                              method=method, seed=int(scan.sequence) & 0xFFFFFFFF)
+
+    if warm_up:
+        angles = np.linspace(0.0, np.pi, 361)
+        # A 4 m x 3 m room seen from its middle: three walls, the distance to the nearest.
+        with np.errstate(divide="ignore"):
+            ranges = np.minimum.reduce([np.abs(2.0 / np.cos(angles)), np.abs(3.0 / np.sin(angles))])
+        extract_lines(np.minimum(ranges, 30.0), angles, method=method, seed=0)
     return extract
 
 

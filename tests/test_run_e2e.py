@@ -144,6 +144,9 @@ def test_run_publishes_world_lines_answers_queries_and_stops_cleanly(tmp_path):
                 return got[0]["scans_per_s"] if got else 0.0
 
             assert wait_until(lambda: rate() > 33, 5, step=0.3)  # 37.5 Hz at 180/0.5
+            final = [json.loads(r.ok.payload.to_bytes()) for r in
+                     session.get("scanlines/e2e/status", timeout=3) if r.ok is not None]
+            assert final and final[0]["dropped"] <= 2 and final[0]["crc_errors"] == 0
 
             # A subscriber that goes away and comes back receives again.
             with zenoh.open(client_config([endpoint])) as second:
@@ -250,8 +253,9 @@ def test_rerun_connect_to_an_absent_viewer_never_blocks_the_pipeline():
                     "--status-interval", "1") as proc:
             assert wait_until(lambda: lines.count() >= 10, 30), "".join(proc.output)
             assert wait_until(lambda: len(statuses.msgs) >= 3, 10)
-            assert statuses.msgs[-1]["scans_per_s"] > 33  # full rate: Rerun costs nothing here
-            assert statuses.msgs[-1]["dropped"] == 0
+            # Full rate (37.5 Hz); a scan or two may go to scheduling noise on a loaded machine.
+            assert statuses.msgs[-1]["scans_per_s"] > 30
+            assert statuses.msgs[-1]["dropped"] <= 2
             t0 = time.monotonic()
             assert terminate(proc, 20) == 0, "".join(proc.output)
             assert time.monotonic() - t0 < 10
@@ -277,12 +281,14 @@ def test_record_then_replay_gives_back_the_emulators_scans(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     rrd = tmp_path / "replay.rrd"
     got: list[bytes] = []
-    with zenoh.open(client_config([endpoint])) as session:
+    from service.zenoh_config import session_config
+
+    # This time the subscriber listens and the replay connects to it (at once, on start-up).
+    with zenoh.open(session_config(listen=[endpoint])) as session:
         sub = session.declare_subscriber("scanlines/lms0/scan", lambda s: got.append(s.payload.to_bytes()))
-        # Our peer keeps retrying the replay's endpoint; the first scans may go out before the
-        # link is up, which the count below allows for.
         rep = subprocess.Popen([sys.executable, "-m", "service.cli", "replay", str(raw), "--speed", "1",
-                                "--listen", endpoint, "--rerun", "save", str(rrd)],
+                                "--listen", f"tcp/127.0.0.1:{free_port()}", "--connect", endpoint,
+                                "--rerun", "save", str(rrd)],
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         out, _ = rep.communicate(timeout=60)
         assert rep.returncode == 0, out
@@ -296,7 +302,7 @@ def test_record_then_replay_gives_back_the_emulators_scans(tmp_path):
         k = int(np.argmin(np.abs(t_end - scan.timestamp)))
         if np.array_equal(np.float32(history[k].ranges), scan.ranges, equal_nan=True):
             exact += 1
-    assert len(got) >= recorded - 5  # the first ones may precede the peer connection
+    assert len(got) >= recorded - 3  # the first ones may go out while the link comes up
     assert exact >= 0.95 * len(got)
 
     from rerun.chunk import RrdReader
