@@ -36,7 +36,7 @@ class IEPFParams:
 
     Chosen on the benchmark (reproduce with ``scanlines bench --scans 300 --sweep
     iepf.FIELD=V1,V2,...``) for the best pooled share of clean readings on the matched line;
-    the final filters are WSAC's (``min_points`` 10, ``min_length`` 0.3 m).
+    its final filters are SMSM's (``min_line_points`` 10, ``min_length`` 0.3 m).
 
     split_distance: a set is split while its farthest point is more than this from the
         chord (0.08 m; larger values leave spurious readings inside sets, smaller ones
@@ -44,8 +44,8 @@ class IEPFParams:
     min_points: readings a final set needs to enter the merge (5).
     merge_distance: neighbouring lines merge while every member of the union is within this
         of the union's TLS line (0.10 m; 0 disables the merge).
-    min_line_points: readings a line needs after the merge (10, as WSAC's ``min_points``).
-    min_length: a line must span at least this after the merge (0.3 m, as WSAC's).
+    min_line_points: readings a line needs after the merge (10, as SMSM and WSAC).
+    min_length: a line must span at least this after the merge (0.3 m, as SMSM).
     fit: the final fit, "tls" (Algorithm 2) or "range" (range-noise WTLS; see
         :func:`lines_from_groups`) ("tls").
     min_range: readings at or below this are no returns (0.01 m, as WSAC).

@@ -54,8 +54,9 @@ class SMSMParams:
     WSAC's (reproduce with ``scanlines bench --scans 300 --sweep smsm.FIELD=V1,V2,...``, one
     field at a time around these defaults): each value maximised the pooled share of clean
     readings on the matched line, with mean |dr| / CRB and false lines per scan as
-    tie-breakers. Its final filters (``min_line_points``, ``min_length``) and its final fit
-    are WSAC's, so the comparison measures the segmentation, not a post-filter.
+    tie-breakers. It has the same kind of final filters as WSAC (``min_line_points``,
+    ``min_length``) and the same fit choices, so the comparison measures the segmentation,
+    not a post-filter.
 
     breakpoints: the adaptive breakpoint detector (lambda 10 deg as Borges and Aldon,
         sigma_r 0.03 m, the LMS2xx's range noise; 5 and 15 deg were no better).
@@ -73,10 +74,13 @@ class SMSMParams:
     merge_sigma: orthogonal noise used for the covariances of the collinearity test (0.03 m,
         the sensor's range noise, an upper bound of its orthogonal part; None estimates it
         from each fit's residuals, which makes short pieces overconfident).
-    min_line_points: readings a line needs after the merge (10, as WSAC's ``min_points``).
-    min_length: a line must span at least this after the merge (0.3 m, as WSAC's).
-    fit: the final fit, "tls" or "range" (range-noise WTLS, the maximum-likelihood line, as
-        WSAC's default; see :func:`mapping.iepf.lines_from_groups`) ("range").
+    min_line_points: readings a line needs after the merge (10, as WSAC's ``min_points``;
+        8 doubles the false lines, 12 loses detections).
+    min_length: a line must span at least this after the merge (0.3 m; 0.2 m, WSAC's, gives
+        the same association with 20 % more false lines).
+    fit: the final fit, "tls" or "range" (range-noise WTLS, the maximum-likelihood line; see
+        :func:`mapping.iepf.lines_from_groups`) ("tls": "range" gave the same association and
+        no better |dr| on the benchmark, where few walls are seen at grazing incidence).
     min_range: readings at or below this are no returns (0.01 m, as WSAC).
     segment_gap, segment_index_gap: a line's pieces are cut into segments across gaps longer
         than this along the line and more readings apart (0.25 m, 6).
@@ -93,7 +97,7 @@ class SMSMParams:
     merge_sigma: float | None = 0.03
     min_line_points: int = 10
     min_length: float = 0.3
-    fit: str = "range"
+    fit: str = "tls"
     min_range: float = 0.01
     segment_gap: float = 0.25
     segment_index_gap: int = 6
