@@ -228,3 +228,28 @@ def test_weighted_moments_fit_matches_fit_wtls():
         assert alpha[k] == pytest.approx(ref.alpha, abs=1e-9)
         assert np.allclose(cov[k], ref.covariance, rtol=1e-6, atol=1e-15)
         assert rms[k] == pytest.approx(ref.rms, abs=1e-9)
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("method", BASELINES)
+def test_arbitrary_scans_never_crash_and_give_well_formed_lines(method):
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    values = st.one_of(st.just(math.nan), st.just(0.0), st.floats(0.0, 40.0), st.sampled_from([1.0, 2.0, 5.0]))
+
+    @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+    @given(st.lists(values, min_size=1, max_size=400), st.booleans())
+    def check(ranges, repeat_angles):
+        r = np.array(ranges)
+        a = np.linspace(0.0, math.pi, r.size)
+        if repeat_angles:  # duplicate beams: zero-length chords, coincident points
+            a = np.round(a, 1)
+        for line in extract_lines(r, a, method=method):
+            assert line.r >= 0 and -math.pi < line.alpha <= math.pi
+            assert line.n_points == line.indices.size >= 2
+            assert np.all(np.diff(line.indices) > 0)
+            assert np.all(np.isfinite(r[line.indices])) and np.all(r[line.indices] > 0)
+            assert np.all(np.isfinite(line.covariance) | np.isinf(line.covariance))
+
+    check()
