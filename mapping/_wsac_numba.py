@@ -131,13 +131,14 @@ def _long_runs(x, y, rho, phi, mem, count, min_run, lam, three_sigma_r, lo, hi, 
 
 
 @njit(cache=True)
-def _prune(x, y, scan_index, mem, count, r, alpha, min_run, gap, gap_readings, sigma, keep_out):
+def _prune(x, y, scan_index, mem, count, r, alpha, min_run, gap, gap_readings, max_step, sigma, keep_out):
     """Mirror of `_Scan.prune_pieces`: writes the kept members to keep_out, returns their count (-1: all kept)."""
     ca, sa = math.cos(alpha), math.sin(alpha)
     n_cut = 0
     for q in range(1, count):
         a, b = mem[q - 1], mem[q]
-        if scan_index[b] - scan_index[a] > gap_readings and abs((y[b] * ca - x[b] * sa) - (y[a] * ca - x[a] * sa)) > gap:
+        step = abs((y[b] * ca - x[b] * sa) - (y[a] * ca - x[a] * sa))
+        if (scan_index[b] - scan_index[a] > gap_readings and step > gap) or step > max_step:
             n_cut += 1
     if n_cut == 0:
         return -1
@@ -146,7 +147,8 @@ def _prune(x, y, scan_index, mem, count, r, alpha, min_run, gap, gap_readings, s
     p = 1
     for q in range(1, count):
         a, b = mem[q - 1], mem[q]
-        if scan_index[b] - scan_index[a] > gap_readings and abs((y[b] * ca - x[b] * sa) - (y[a] * ca - x[a] * sa)) > gap:
+        step = abs((y[b] * ca - x[b] * sa) - (y[a] * ca - x[a] * sa))
+        if (scan_index[b] - scan_index[a] > gap_readings and step > gap) or step > max_step:
             bounds[p] = q
             p += 1
     bounds[p] = count
@@ -216,7 +218,7 @@ def _members(label, line):
 def wsac_kernel(
     x, y, rho, phi, scan_index, draws, pair_i, pair_j,
     c_l, k_d, k, c_min, t, first_gather, gate, min_run, min_points, refit_iterations, kind,
-    lam, three_sigma_r, gap, gap_readings, sigma, merge_sigma, min_length,
+    lam, three_sigma_r, gap, gap_readings, max_step, sigma, merge_sigma, min_length,
 ):  # fmt: skip
     """The whole of WSAC for one scan. Returns (label, r, alpha, cov, ends, seg_line, seg_lo, seg_hi, seg_ends)."""
     n = x.size
@@ -312,7 +314,7 @@ def wsac_kernel(
             n_mem = n_kept
             members[:n_mem] = kept[:n_mem]
             r_line, a_line = _fit(x, y, rho, members, n_mem, kind, r_line, a_line, gate)
-        n_pruned = _prune(x, y, scan_index, members, n_mem, r_line, a_line, min_run, gap, gap_readings, sigma, pruned)
+        n_pruned = _prune(x, y, scan_index, members, n_mem, r_line, a_line, min_run, gap, gap_readings, max_step, sigma, pruned)
         if n_pruned >= 0:
             n_mem = n_pruned
             members[:n_mem] = pruned[:n_mem]
@@ -448,7 +450,7 @@ def wsac_kernel(
             continue
         mem = _members(label, li)
         count = mem.size
-        n_pruned = _prune(x, y, scan_index, mem, count, line_r[li], line_a[li], min_run, gap, gap_readings, sigma, pruned)
+        n_pruned = _prune(x, y, scan_index, mem, count, line_r[li], line_a[li], min_run, gap, gap_readings, max_step, sigma, pruned)
         if n_pruned >= 0:
             mem = pruned[:n_pruned].copy()
             count = n_pruned
@@ -492,7 +494,8 @@ def wsac_kernel(
         for q in range(1, count + 1):
             cut = q == count
             if not cut:
-                cut = scan_index[mem[q]] - scan_index[mem[q - 1]] > gap_readings and abs(along[q] - along[q - 1]) > gap
+                step = abs(along[q] - along[q - 1])
+                cut = (scan_index[mem[q]] - scan_index[mem[q - 1]] > gap_readings and step > gap) or step > max_step
             if cut:
                 lo_t, hi_t = along[start:q].min(), along[start:q].max()
                 ta, tb = (lo_t, hi_t) if orient > 0 else (hi_t, lo_t)

@@ -172,12 +172,14 @@ def make_line(
     fit: LineFit,
     gap: float = 0.25,
     max_index_gap: int = 6,
+    max_step: float | None = None,
 ) -> Line:
     """Build a `Line` from its member points (m), their scan indices (scan order) and its fit.
 
     The line is split into segments where consecutive members are more than
     ``max_index_gap`` scan indices apart AND more than ``gap`` metres apart along the
-    line: a door or an occluder, not a few spurious readings in between.
+    line: a door or an occluder, not a few spurious readings in between; and, if
+    ``max_step`` (metres) is given, wherever consecutive members are more than that apart.
     """
     x = np.asarray(x, dtype=float)
     y = np.asarray(y, dtype=float)
@@ -193,7 +195,11 @@ def make_line(
         a, b = (lo, hi) if orient > 0 else (hi, lo)
         return foot + a * direction, foot + b * direction
 
-    cuts = np.flatnonzero((np.diff(indices) > max_index_gap) & (np.abs(np.diff(t)) > gap)) + 1
+    step = np.abs(np.diff(t))
+    split = (np.diff(indices) > max_index_gap) & (step > gap)
+    if max_step is not None:
+        split |= step > max_step
+    cuts = np.flatnonzero(split) + 1
     bounds = np.concatenate([[0], cuts, [len(indices)]])
     segments = []
     for i0, i1 in zip(bounds[:-1], bounds[1:], strict=True):

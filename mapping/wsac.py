@@ -67,7 +67,9 @@ class WSACParams:
     min_range: readings at or below this are no returns, metres (0.01).
     gap, gap_readings: a line's readings are split into segments where consecutive ones are
         more than ``gap_readings`` readings (6) and more than ``gap`` metres (0.25) apart along
-        the line; segments shorter than ``min_run`` are dropped from the line.
+        the line, or more than ``max_step`` metres (1.0) apart whatever the readings between;
+        segments shorter than ``min_run`` are dropped from the line (a few readings of another
+        surface where it crosses the extension of a wall seen at grazing incidence).
     breakpoints: the adaptive breakpoint detector (its sigma_r defaults to ``sigma``).
     seed: default seed of the random search when extract_lines gets none (None = fresh entropy).
     backend: "numpy" (the reference implementation), "numba" (the same algorithm compiled,
@@ -93,6 +95,7 @@ class WSACParams:
     min_range: float = 0.01
     gap: float = 0.25
     gap_readings: int = 6
+    max_step: float = 1.0
     breakpoints: BreakpointParams | None = None
     seed: int | None = None
     backend: str = "auto"
@@ -116,6 +119,7 @@ class WSACParams:
             ("fit", self.fit in FIT_KINDS, f"one of {FIT_KINDS}"),
             ("merge_sigma", self.merge_sigma >= 0, ">= 0"),
             ("min_range", self.min_range >= 0, ">= 0 (metres)"),
+            ("max_step", self.max_step > 0, "> 0 (metres)"),
             ("backend", self.backend in ("auto", "numpy", "numba"), "one of ('auto', 'numpy', 'numba')"),
         ]
         for name, ok, accepted in checks:
@@ -245,7 +249,8 @@ class _Scan:
         xm, ym = self.x[members], self.y[members]
         along = ym * ca - xm * sa
         jump = self.scan_index[members[1:]] - self.scan_index[members[:-1]]
-        cut = np.flatnonzero((jump > self.params.gap_readings) & (np.abs(along[1:] - along[:-1]) > self.params.gap))
+        step = np.abs(along[1:] - along[:-1])
+        cut = np.flatnonzero(((jump > self.params.gap_readings) & (step > self.params.gap)) | (step > self.params.max_step))
         if cut.size == 0:
             return None
         bounds = np.concatenate(([0], cut + 1, [members.size]))
@@ -329,7 +334,7 @@ def _extract_numba(scan: _ScanArrays, draws: np.ndarray, params: WSACParams) -> 
         params.c_l, params.k_d, params.k, float(params.c_min), params.t, params.first_gather_sigma * params.sigma,
         params.gate_sigma * params.sigma,
         params.min_run, params.min_points, params.refit_iterations, FIT_CODES[params.fit],
-        bp.lambda_angle, 3.0 * bp.sigma_r, params.gap, params.gap_readings, params.sigma,
+        bp.lambda_angle, 3.0 * bp.sigma_r, params.gap, params.gap_readings, params.max_step, params.sigma,
         params.merge_sigma, params.min_length,
     )  # fmt: skip
     if r.size == 0:
@@ -454,7 +459,8 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
         r_line, a_line, w = scan.fit(members, params.fit, r_line, a_line)
         cov, rms = line_covariance(xs, ys, r_line, a_line, w=w)
         line = make_line(
-            xs, ys, scan.scan_index[members], LineFit(r_line, a_line, cov, rms), params.gap, params.gap_readings
+            xs, ys, scan.scan_index[members], LineFit(r_line, a_line, cov, rms), params.gap, params.gap_readings,
+            params.max_step,
         )
         if line.length >= params.min_length:
             lines.append(line)
