@@ -695,8 +695,8 @@ class LMS2xx:
             self._switch_mode(msg.SwitchMode.stream_all(), "stream all values (20h 24h)")
         self._stream_since = time.monotonic()
 
-    def _switch_mode(self, request, what: str) -> None:
-        reply = self._request(request, _MODE_SWITCHED, self.timeouts.mode_switch)
+    def _switch_mode(self, request, what: str, tries: int | None = None) -> None:
+        reply = self._request(request, _MODE_SWITCHED, self.timeouts.mode_switch, tries)
         if not reply.ok:
             raise CommandRefused(f"{self.port}: the device refused to {what}")
 
@@ -717,24 +717,27 @@ class LMS2xx:
         self._request(msg.RequestErrors(), 0xB2, self.timeouts.reply)
 
     def _restore_defaults(self) -> None:
-        self._switch_mode(msg.SwitchMode.on_request(), "stop streaming (20h 25h)")
+        # One try each: a device that went silent must not hold up close() for 2 x 9 s.
+        self._switch_mode(msg.SwitchMode.on_request(), "stop streaming (20h 25h)", tries=1)
         if self._wire_baud != DEFAULT_BAUD:
-            self._switch_mode(msg.SwitchMode.baud(DEFAULT_BAUD), f"switch to {DEFAULT_BAUD} Bd")
+            self._switch_mode(msg.SwitchMode.baud(DEFAULT_BAUD), f"switch to {DEFAULT_BAUD} Bd",
+                              tries=1)
             self._set_host_baud(DEFAULT_BAUD)
             self._last_baud = DEFAULT_BAUD
 
     # --------------------------------------------------------------- commands
 
-    def _request(self, request, code: int, timeout: float):
+    def _request(self, request, code: int, timeout: float, tries: int | None = None):
         """Send ``request`` and return the parsed reply with response ``code``."""
-        telegram, _ = self._transact(request, frozenset((code,)), timeout)
+        telegram, _ = self._transact(request, frozenset((code,)), timeout, tries)
         try:
             return msg.parse_reply(telegram)
         except ProtocolError as exc:
             self._stats.protocol_errors += 1
             raise ProtocolError(f"{self.port}: {exc}") from None
 
-    def _transact(self, request, codes: frozenset[int], timeout: float) -> tuple[Telegram, float]:
+    def _transact(self, request, codes: frozenset[int], timeout: float,
+                  tries: int | None = None) -> tuple[Telegram, float]:
         """Send ``request`` until a reply with one of ``codes`` arrives.
 
         A NAK is answered by a resend after ``nak_wait``; a timeout by a resend
@@ -782,7 +785,7 @@ class LMS2xx:
                     continue
                 attempts += 1
                 self._stats.timeouts += 1
-                if attempts >= t.tries:
+                if attempts >= (tries or t.tries):
                     raise DeviceTimeout(f"{self.port}: no reply to {name} after {attempts} tries "
                                         f"of {timeout:g} s at {self._wire_baud} Bd")
                 log.debug("%s: %s timed out (try %d of %d)", self.port, name, attempts, t.tries)
@@ -875,9 +878,12 @@ class LMS2xx:
                 if self._pending is not None:
                     self._pending.acked = True
         elif isinstance(ev, Nak):
+            # Honoured even after an ACK: the decoder's ACK/NAK are hints (a 06h or
+            # 15h before a false STX inside a cut-off scan fakes one), and resending
+            # an idempotent request costs 30 ms where a missed NAK costs a timeout.
             with self._pending_lock:
                 pending = self._pending
-                if pending is not None and pending.reply is None and not pending.acked:
+                if pending is not None and pending.reply is None:
                     pending.nak = True
                     pending.event.set()
         elif isinstance(ev, CorruptTelegram):
