@@ -470,3 +470,47 @@ def test_close_does_not_hang_when_the_device_went_silent():
         lms.close()
         assert time.monotonic() - t0 < 2.0  # one try of the 0.5 s mode switch, not 2 x 3 tries
         assert session_threads() == [] and not lms.is_open
+
+
+class _WriteSpy:
+    """Wraps a pyserial port to record when each write() starts (perf_counter)."""
+
+    def __init__(self, ser):
+        self._ser, self.calls = ser, []
+
+    def write(self, data):
+        self.calls.append((time.perf_counter(), bytes(data)))
+        return self._ser.write(data)
+
+    def __getattr__(self, name):
+        return getattr(self._ser, name)
+
+
+@pytest.mark.parametrize("rate", [38400, 500000])
+def test_request_bytes_are_paced_at_500k_and_written_at_once_below(rate):
+    import serial
+
+    from driver import messages as msg
+
+    master, slave = os.openpty()
+    try:
+        lms = LMS2xx(os.ttyname(slave))
+        spy = lms._ser = _WriteSpy(serial.Serial(os.ttyname(slave), rate, timeout=0.1))
+        payload = msg.SwitchMode.installation().to_telegram().encode()  # 16 bytes
+        lms._write_raw(payload, rate)
+        assert b"".join(d for _, d in spy.calls) == payload
+        received = b""
+        deadline = time.monotonic() + 2.0
+        while len(received) < len(payload) and time.monotonic() < deadline:
+            received += os.read(master, 64)  # the pty may hand it over in pieces
+        assert received == payload
+        if rate <= 38400:
+            assert len(spy.calls) == 1  # back to back: far inside the 6 ms inter-byte limit
+        else:
+            gaps = np.diff([t for t, _ in spy.calls])
+            assert len(spy.calls) == len(payload)
+            assert gaps.min() >= 55e-6  # the device needs >= 55 us between bytes
+        spy.close()
+    finally:
+        os.close(master)
+        os.close(slave)
