@@ -357,11 +357,11 @@ def test_power_cycle_at_9600_is_seen_by_its_90h_and_streaming_resumes():
     assert_closed_cleanly(emu)
 
 
-def test_power_cycle_at_500k_is_seen_as_a_stall_and_streaming_resumes():
+def test_power_cycle_at_500k_is_seen_as_a_stall_and_the_configuration_is_reapplied():
     events = []
     with emulate(initial_baud=500000) as emu, \
-            LMS2xx(emu.path, baud=500000, timeouts=Timeouts(baud_settle=0.02, stall=0.4),
-                   on_event=events.append) as lms:
+            LMS2xx(emu.path, baud=500000, variant="100/1",
+                   timeouts=Timeouts(baud_settle=0.02, stall=0.4), on_event=events.append) as lms:
         before = read_scans(lms, 2)[-1]
         t_cycle = time.time()
         emu.power_cycle()  # back to 9600: at 500 kBd the host hears nothing more
@@ -370,8 +370,11 @@ def test_power_cycle_at_500k_is_seen_as_a_stall_and_streaming_resumes():
             after = lms.read_scan(10.0)
         assert "stalled" in [e.kind for e in events]
         assert lms.stats.reconnects == 1
-        assert emu.baud == 500000
+        # The device came back at 9600 with its power-on variant (180/0.5): both re-applied.
+        assert emu.baud == 500000 and variant_of(emu.variant) == Variant(100, 100)
+        assert len(after) == 101
         assert after.sequence - before.sequence > 10
+        assert_matches_history(emu, read_scans(lms, 3))
     assert_closed_cleanly(emu)
 
 
