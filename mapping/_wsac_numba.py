@@ -218,7 +218,7 @@ def _members(label, line):
 def wsac_kernel(
     x, y, rho, phi, scan_index, draws, pair_i, pair_j,
     c_l, k_d, k, c_min, t, first_gather, gate, min_run, min_points, refit_iterations, kind,
-    lam, three_sigma_r, gap, gap_readings, max_step, sigma, merge_sigma, min_length,
+    lam, three_sigma_r, gap, gap_readings, max_step, sigma, merge_sigma, min_length, max_alpha_std,
 ):  # fmt: skip
     """The whole of WSAC for one scan. Returns (label, r, alpha, cov, ends, seg_line, seg_lo, seg_hi, seg_ends)."""
     n = x.size
@@ -479,6 +479,8 @@ def wsac_kernel(
         fx, fy, dx, dy = r * c, r * s, -s, c
         if math.hypot((tb - ta) * dx, (tb - ta) * dy) < min_length:
             continue
+        if not (det > 1e-300 * max(1.0, s0 * s2) and var / det * s0 <= max_alpha_std * max_alpha_std):
+            continue  # orientation not determined (mirror of the numpy path)
         if det > 1e-300 * max(1.0, s0 * s2):
             out_cov[n_out, 0, 0] = var / det * s2
             out_cov[n_out, 0, 1] = var / det * s1

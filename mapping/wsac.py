@@ -64,6 +64,9 @@ class WSACParams:
         a range scanner) ("range").
     merge_sigma: two lines within 0.2 rad and 0.5 m are merged when the fit of their union
         keeps >= 90 % of each one's readings within merge_sigma sigmas (3.0); 0 disables it.
+    max_alpha_std: a line whose fitted alpha has a standard deviation (from its covariance)
+        above this is dropped, radians (0.07): a short noisy piece whose orientation the
+        readings do not determine.
     min_range: readings at or below this are no returns, metres (0.01).
     gap, gap_readings: a line's readings are split into segments where consecutive ones are
         more than ``gap_readings`` readings (6) and more than ``gap`` metres (0.25) apart along
@@ -96,6 +99,7 @@ class WSACParams:
     gap: float = 0.25
     gap_readings: int = 6
     max_step: float = 1.0
+    max_alpha_std: float = 0.07
     breakpoints: BreakpointParams | None = None
     seed: int | None = None
     backend: str = "auto"
@@ -120,6 +124,7 @@ class WSACParams:
             ("merge_sigma", self.merge_sigma >= 0, ">= 0"),
             ("min_range", self.min_range >= 0, ">= 0 (metres)"),
             ("max_step", self.max_step > 0, "> 0 (metres)"),
+            ("max_alpha_std", self.max_alpha_std > 0, "> 0 (radians)"),
             ("backend", self.backend in ("auto", "numpy", "numba"), "one of ('auto', 'numpy', 'numba')"),
         ]
         for name, ok, accepted in checks:
@@ -335,7 +340,7 @@ def _extract_numba(scan: _ScanArrays, draws: np.ndarray, params: WSACParams) -> 
         params.gate_sigma * params.sigma,
         params.min_run, params.min_points, params.refit_iterations, FIT_CODES[params.fit],
         bp.lambda_angle, 3.0 * bp.sigma_r, params.gap, params.gap_readings, params.max_step, params.sigma,
-        params.merge_sigma, params.min_length,
+        params.merge_sigma, params.min_length, params.max_alpha_std,
     )  # fmt: skip
     if r.size == 0:
         return []
@@ -458,6 +463,8 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
         xs, ys = scan.x[members], scan.y[members]
         r_line, a_line, w = scan.fit(members, params.fit, r_line, a_line)
         cov, rms = line_covariance(xs, ys, r_line, a_line, w=w)
+        if not cov[1, 1] <= params.max_alpha_std**2:
+            continue  # orientation not determined: a short, noisy piece
         line = make_line(
             xs, ys, scan.scan_index[members], LineFit(r_line, a_line, cov, rms), params.gap, params.gap_readings,
             params.max_step,
