@@ -20,7 +20,7 @@ one first. At each rate the input is flushed and the line is listened to for a
 CRC-valid frame (a streaming device gives its rate away), then a harmless
 20h 25h is sent; an ACK or NAK followed by a quiet line, or any valid frame,
 proves the rate (line noise at a wrong rate is never quiet). With nothing
-attached all four rates take about 1.5 s, then :class:`NoDeviceError`.
+attached all four rates take about 1.3 s, then :class:`NoDeviceError`.
 
 Threads
 -------
