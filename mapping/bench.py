@@ -282,7 +282,8 @@ class MethodResult:
     name: str
     params: object
     walls: dict                       # wall id -> WallTally
-    times: list = field(default_factory=list)   # seconds per scan
+    times: list = field(default_factory=list)   # seconds per scan (wall clock)
+    cpu_times: list = field(default_factory=list)  # seconds per scan (this thread's CPU time)
     lines: int = 0
     false_lines: int = 0
     scans: int = 0
@@ -292,8 +293,10 @@ class MethodResult:
         t = np.array(self.times) * 1e3
         if not t.size:
             return {"median_ms": math.nan, "p99_ms": math.nan, "max_ms": math.nan}
+        c = np.array(self.cpu_times) * 1e3 if self.cpu_times else np.full(1, math.nan)
         return {"median_ms": float(np.median(t)), "p99_ms": float(np.percentile(t, 99)),
-                "max_ms": float(t.max())}
+                "max_ms": float(t.max()), "cpu_median_ms": float(np.median(c)),
+                "cpu_p99_ms": float(np.percentile(c, 99))}
 
     def overall(self) -> dict:
         walls = [w.summary() for w in self.walls.values() if w.eligible]
@@ -460,10 +463,12 @@ def run_benchmark(config: BenchConfig, methods: dict, progress: bool = True,
     try:
         for i, scan in enumerate(scans):
             for name, res in results.items():
+                c0 = time.thread_time()
                 t0 = time.perf_counter()
                 lines = extract_lines(scan.ranges, angles, method=method_of(name),
                                       seed=config.seed * 100_003 + i, params=res.params)
                 res.times.append(time.perf_counter() - t0)
+                res.cpu_times.append(time.thread_time() - c0)
                 _tally(res, lines, scan, angles, config)
                 if i == example:
                     res.example_lines = list(lines)
@@ -587,15 +592,19 @@ def format_table1(res: MethodResult) -> str:
 
 
 def format_timing(result: BenchResult, baseline: str = "smsm") -> str:
-    rows = ["| method | median (ms) | p99 (ms) | max (ms) | median / " + baseline.upper() + " | p99 / "
-            + baseline.upper() + " |", "|---|---|---|---|---|---|"]
+    b = baseline.upper()
+    rows = [f"| method | median (ms) | p99 (ms) | max (ms) | median / {b} | p99 / {b} | "
+            "CPU median (ms) | CPU p99 (ms) |", "|---|---|---|---|---|---|---|---|"]
     base = result.methods[baseline].timing() if baseline in result.methods else None
     for name, res in result.methods.items():
         t = res.timing()
         rm = t["median_ms"] / base["median_ms"] if base else math.nan
         rp = t["p99_ms"] / base["p99_ms"] if base else math.nan
         rows.append(f"| {name.upper()} | {t['median_ms']:.3f} | {t['p99_ms']:.3f} | {t['max_ms']:.3f} | "
-                    f"{_f(rm)} | {_f(rp)} |")
+                    f"{_f(rm)} | {_f(rp)} | {_f(t['cpu_median_ms'], '{:.3f}')} | {_f(t['cpu_p99_ms'], '{:.3f}')} |")
+    rows += ["", "Wall-clock time of each extract_lines call (the bars use it); CPU time is this thread's "
+             "(time.thread_time, CLOCK_THREAD_CPUTIME_ID): a wall p99 far above the CPU p99 means the "
+             "process was preempted by other load on the machine."]
     return "\n".join(rows)
 
 
