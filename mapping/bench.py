@@ -37,7 +37,21 @@ std sigma *along each beam* at known beam angles (:func:`mapping.fit.cramer_rao_
 Printed are its standard deviations sqrt(diag(CRB)), averaged over the same
 scans as the errors, and the ratios mean|d| / mean CRB-std. An efficient
 unbiased estimator has mean|d| = sqrt(2/pi) * std ~ 0.80 CRB-std, so a ratio
-of 1.5 leaves room for a little inefficiency, none for bias.
+of 1.5 leaves room for a little inefficiency, none for bias. (Ratios a little
+under 0.8 on walls seen in few readings come from the gate: the rare line
+with a large error on such a wall is a false line, not a detection.)
+
+WSAC against SMSM in |dr| is compared on the scans where both matched the
+wall (a paired t statistic is printed: both methods sit near the CRB, so most
+differences are within noise).
+
+Fairness of the set-up: each method's defaults assume a 3 cm sensor; at
+another sigma every method is told it by scaling its noise-tied lengths
+(:data:`NOISE_FIELDS`, :func:`sensor_params`). Timing: one untimed warm-up call
+per method (a JIT backend compiles there), then wall-clock and thread CPU time
+of every ``extract_lines`` call; when WSAC runs compiled (numba), its pure
+numpy path is run too (:func:`reference_variants`) and checked to give the same
+lines, so numpy-to-numpy speed ratios are in the same table.
 """
 
 from __future__ import annotations
