@@ -82,7 +82,7 @@ def _weights(x, y, rho, mem, count, kind, r, alpha, gate):
             w[q] = max(1.0 - e * e, 0.0) + 1e-9
         else:
             ci = (x[i] * ca + y[i] * sa) / rho[i]
-            w[q] = 1.0 / max(ci * ci, 0.01)
+            w[q] = 1.0 / max(ci * ci, 0.1)
     return w
 
 

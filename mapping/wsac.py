@@ -60,8 +60,9 @@ class WSACParams:
     refit_iterations: at most this many refit + re-gather rounds after the first gather; they
         stop early when the re-gathered readings do not change (5).
     fit: final fit: "tls", "wtls" (MSAC weights 1 - e^2/gate^2) or "range" (WTLS with the
-        inverse variances of range noise, 1 / cos^2(beam to normal): maximum likelihood for
-        a range scanner) ("range").
+        inverse variances of range noise, 1 / cos^2(beam to normal) capped at 10: maximum
+        likelihood for a range scanner) ("range": on the benchmark mean |dr| / CRB 0.85 vs
+        0.86 for "tls", worst wall 0.99 vs 1.00).
     merge_sigma: two lines within 0.2 rad and 0.5 m are merged when the fit of their union
         keeps >= 90 % of each one's readings within merge_sigma sigmas (3.0); 0 disables it.
     max_alpha_std: a line whose fitted alpha has a standard deviation (from its covariance)
@@ -93,7 +94,7 @@ class WSACParams:
     min_points: int = 10
     min_length: float = 0.2
     refit_iterations: int = 5
-    fit: str = "tls"
+    fit: str = "range"
     merge_sigma: float = 3.0
     min_range: float = 0.01
     gap: float = 0.25
@@ -294,9 +295,11 @@ class _Scan:
             w = np.maximum(1.0 - e * e, 0.0) + 1e-9
         else:
             # Range noise sigma along the beam is sigma |cos(beam - normal)| across the line;
-            # inverse variances, capped at 10x (beams within ~6 deg of grazing).
+            # inverse variances, capped at 10 (beams within ~18 deg of grazing): the benchmark
+            # (sweep of the cap: 100, 25, 10) shows that higher caps let a reading of another
+            # surface near a grazing end pull the line.
             cos_inc = (xm * ca + ym * sa) / self.rho[members]
-            w = 1.0 / np.maximum(cos_inc * cos_inc, 0.01)
+            w = 1.0 / np.maximum(cos_inc * cos_inc, 0.1)
         r, alpha = tls_params(xm, ym, w)
         return r, alpha, w
 
