@@ -20,6 +20,25 @@ fewer than ``min_points`` readings are dropped.
 
 Because the gather looks at the whole scan, one line collects every piece of a wall
 (across doors and occluders) with no separate merge of collinear segments.
+
+Our additions, each one fixing a failure seen on the benchmark: the first refit uses
+only the runs the window lies on (a hypothesis crossing two walls otherwise settles
+between them); pieces of a line shorter than ``min_run`` or not predicted by its main
+piece are dropped (a reading of another surface on the extension of a wall seen at
+grazing incidence has high leverage); collinear lines are merged; at junctions each
+reading goes to the nearest line that reaches it; lines whose orientation the readings
+do not determine (``max_alpha_std``) are dropped.
+
+Defaults, from ``scanlines bench --scans 1000 --methods wsac --sweep wsac.FIELD=...`` (with
+fit="tls", before the final fit became "range")
+(worst wall mean|dr|/CRB, worst wall detection %, false lines per scan):
+c_l 8 / 12 / 16: 1.05 / 1.00 / 1.17, 95.5 / 97.3 / 98.2 %; m 8 / 16 / 32: 1.02 / 1.00 /
+1.03 (32 doubles p99 time); k 2 / 4 / 8: 1.14 / 1.00 / 1.10; t_sigma 2 / 3 / 4: equal
+quality, false lines 0.003 / 0.003 / 0.005; c_min 4 / 6 / 8: 1.03 / 1.00 / 1.02 (8 loses
+pooled detection); min_run 3 / 5 / 7: false lines 0.006 / 0.003 / 0.003, clean 97.6 /
+98.8 / 98.4 %; merge off / on: 1.021 / 1.000 lines per detected wall; gate_sigma 2 / 2.5
+/ 3: worse |dr| than SMSM on 7 / 5 / 4 walls; max_alpha_std 0.05 / 0.07 / 0.09 / off:
+worst detection 96.4 / 97.3 / 97.3 / 98.2 %, false lines 0.003 / 0.003 / 0.010 / 0.014.
 """
 
 from __future__ import annotations

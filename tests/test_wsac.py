@@ -151,10 +151,12 @@ def test_small_benchmark_run():
             dr_ratio.append(abs(lines[j].r - r0) / math.sqrt(crb[0, 0]))
             clean_on.append(np.isin(clean, lines[j].indices).mean())
         false_lines += int((~claimed).sum())
+    print(f"detected {detected}/{needed}, mean |dr|/CRB {np.mean(dr_ratio):.3f}, "
+          f"clean {np.mean(clean_on):.4f}, false/scan {false_lines / len(poses):.3f}")
     assert detected >= 0.98 * needed
-    assert np.mean(dr_ratio) < 1.6  # an efficient fit gives ~0.8
-    assert np.mean(clean_on) > 0.95
-    assert false_lines / len(poses) < 0.1
+    assert np.mean(dr_ratio) < 1.15  # an efficient fit gives ~0.8; measured ~0.85
+    assert np.mean(clean_on) > 0.97  # measured ~0.99
+    assert false_lines / len(poses) < 0.06
 
 
 def test_raycast_sanity_for_the_scans_above():
