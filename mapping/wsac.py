@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import functools
 import math
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -323,8 +324,17 @@ class _Scan:
         return r, alpha, w
 
 
+_numba_failed: str | None = None  # why "auto" gave up on the compiled backend, if it did
+
+
+def _give_up_numba(exc: Exception) -> None:
+    global _numba_failed
+    _numba_failed = f"{type(exc).__name__}: {exc}"
+    warnings.warn(f"WSAC: the numba backend failed ({_numba_failed}); using the numpy path", RuntimeWarning, stacklevel=3)
+
+
 def _use_numba(params: WSACParams) -> bool:
-    if params.backend == "numpy":
+    if params.backend == "numpy" or (params.backend == "auto" and _numba_failed):
         return False
     try:
         from mapping import _wsac_numba  # noqa: F401
@@ -402,10 +412,16 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
     n_combos = tables[0].size
     fast = _use_numba(params)
     if fast:
-        from mapping._wsac_numba import valid_readings
+        try:
+            from mapping._wsac_numba import valid_readings
 
-        scan = _ScanArrays(*valid_readings(ranges, angles, params.min_range))
-    else:
+            scan = _ScanArrays(*valid_readings(ranges, angles, params.min_range))
+        except Exception as exc:  # a numba that cannot compile here: "auto" falls back to numpy
+            if params.backend == "numba":
+                raise
+            _give_up_numba(exc)
+            fast = False
+    if not fast:
         scan = _Scan(ranges, angles, params)
     n = scan.rho.size
     if n < max(params.min_points, c_l):
@@ -414,7 +430,13 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
     # more windows); both backends consume them identically.
     draws = (rng.random((n // k + 16, m)) * n_combos).astype(np.intp)
     if fast:
-        return _extract_numba(scan, draws, params)
+        try:
+            return _extract_numba(scan, draws, params)
+        except Exception as exc:
+            if params.backend == "numba":
+                raise
+            _give_up_numba(exc)
+            scan = _Scan(ranges, angles, params)  # same draws: the numpy path gives the same lines
     gate = params.gate_sigma * params.sigma
     first_gather = params.first_gather_sigma * params.sigma
     used = 0
