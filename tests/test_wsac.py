@@ -205,3 +205,21 @@ def test_numba_backend_gives_the_same_lines_as_numpy():
             assert np.allclose(a.covariance, b.covariance, rtol=1e-6)
             assert np.allclose(a.start, b.start) and np.allclose(a.end, b.end)
             assert [s.indices.tolist() for s in a.segments] == [s.indices.tolist() for s in b.segments]
+
+
+def test_auto_backend_falls_back_to_numpy(monkeypatch):
+    numba_backend = pytest.importorskip("mapping._wsac_numba")
+    import mapping.wsac as wsac
+
+    def broken(*args):
+        raise RuntimeError("no compiler here")
+
+    monkeypatch.setattr(numba_backend, "wsac_kernel", broken)
+    monkeypatch.setattr(wsac, "_numba_failed", None)
+    _, sim = scan_of([((-10.0, 3.0), (10.0, 3.0))], sigma=0.02, spurious=0.2, seed=8)
+    with pytest.warns(RuntimeWarning, match="numpy path"):
+        fallback = extract_lines(sim.ranges, ANGLES, seed=5)
+    reference = extract_lines(sim.ranges, ANGLES, seed=5, params=WSACParams(backend="numpy"))
+    assert [(ln.r, ln.alpha) for ln in fallback] == [(ln.r, ln.alpha) for ln in reference]
+    with pytest.raises(RuntimeError, match="no compiler"):
+        extract_lines(sim.ranges, ANGLES, seed=5, params=WSACParams(backend="numba"))
