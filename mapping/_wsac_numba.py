@@ -104,6 +104,30 @@ def _gather(x, y, alive, nx, ny, nc, tol, out):
 
 
 @njit(cache=True)
+def _gather_band(x, y, alive, r, alpha, fitted, n_fitted, gate, out):
+    """Mirror of `_Scan.gather_band`."""
+    ca, sa = math.cos(alpha), math.sin(alpha)
+    t_mean = 0.0
+    for q in range(n_fitted):
+        t_mean += y[fitted[q]] * ca - x[fitted[q]] * sa
+    t_mean /= n_fitted
+    s_tt = 0.0
+    for q in range(n_fitted):
+        d = y[fitted[q]] * ca - x[fitted[q]] * sa - t_mean
+        s_tt += d * d
+    s_tt = max(s_tt, 1e-12)
+    count = 0
+    for i in range(x.size):
+        if alive[i]:
+            e = x[i] * ca + y[i] * sa - r
+            t = y[i] * ca - x[i] * sa - t_mean
+            if e * e < gate * gate * (1.0 + 1.0 / n_fitted + t * t * (1.0 / s_tt)):
+                out[count] = i
+                count += 1
+    return count
+
+
+@njit(cache=True)
 def _long_runs(x, y, rho, phi, mem, count, min_run, lam, three_sigma_r, lo, hi, kept, seed):
     """Keep the runs of >= min_run readings (adaptive breakpoints); seed = kept runs overlapping [lo, hi]."""
     n_kept = n_seed = 0
@@ -218,7 +242,7 @@ def _members(label, line):
 def wsac_kernel(
     x, y, rho, phi, scan_index, draws, pair_i, pair_j,
     c_l, k_d, k, c_min, t, first_gather, gate, min_run, min_points, refit_iterations, kind,
-    lam, three_sigma_r, gap, gap_readings, max_step, sigma, merge_sigma, min_length, max_alpha_std,
+    lam, three_sigma_r, gap, gap_readings, max_step, sigma, merge_sigma, min_length, max_alpha_std, complete,
 ):  # fmt: skip
     """The whole of WSAC for one scan. Returns (label, r, alpha, cov, ends, seg_line, seg_lo, seg_hi, seg_ends)."""
     n = x.size
@@ -432,6 +456,40 @@ def wsac_kernel(
                         label[mem[q]] = -1
                     continue
                 line_r[li], line_a[li] = _fit(x, y, rho, mem, mem.size, kind, line_r[li], line_a[li], gate)
+
+    # Complete the lines with runs of unexplained readings in their prediction band (mirror of `_complete`).
+    if complete:
+        free = label < 0
+        for li in range(n_lines):
+            if not active[li]:
+                continue
+            mem = _members(label, li)
+            count = _gather_band(x, y, free, line_r[li], line_a[li], mem, mem.size, gate, buf)
+            n_kept, _unused = _long_runs(x, y, rho, phi, buf, count, min_run, lam, three_sigma_r, -1, -1, kept, seed)
+            if n_kept == 0:
+                continue
+            union = np.empty(mem.size + n_kept, np.int64)
+            a = b = 0
+            for q in range(union.size):
+                if b >= n_kept or (a < mem.size and mem[a] < kept[b]):
+                    union[q] = mem[a]
+                    a += 1
+                else:
+                    union[q] = kept[b]
+                    b += 1
+            n_union = union.size
+            n_pruned = _prune(x, y, scan_index, union, n_union, line_r[li], line_a[li], min_run, gap, gap_readings,
+                              max_step, sigma, pruned)  # fmt: skip
+            if n_pruned >= 0:
+                union = pruned[:n_pruned].copy()
+                n_union = n_pruned
+            if n_union > mem.size:
+                for q in range(mem.size):
+                    label[mem[q]] = -1
+                for q in range(n_union):
+                    label[union[q]] = li
+                    free[union[q]] = False
+                line_r[li], line_a[li] = _fit(x, y, rho, union, n_union, kind, line_r[li], line_a[li], gate)
 
     # Final fits, covariance and segments (mirror of the numpy path's last loop and `make_line`).
     out_label = np.full(n, -1, np.int64)

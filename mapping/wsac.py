@@ -88,6 +88,8 @@ class WSACParams:
     max_alpha_std: a line whose fitted alpha has a standard deviation (from its covariance)
         above this is dropped, radians (0.07): a short noisy piece whose orientation the
         readings do not determine.
+    complete: after the loop, give each line the runs of unexplained readings within its
+        prediction band (collinear pieces beyond an occluder a short piece's fit missed) (True).
     min_range: readings at or below this are no returns, metres (0.01).
     gap, gap_readings: a line's readings are split into segments where consecutive ones are
         more than ``gap_readings`` readings (6) and more than ``gap`` metres (0.25) apart along
@@ -121,6 +123,7 @@ class WSACParams:
     gap_readings: int = 6
     max_step: float = 1.0
     max_alpha_std: float = 0.07
+    complete: bool = True
     breakpoints: BreakpointParams | None = None
     seed: int | None = None
     backend: str = "auto"
@@ -226,6 +229,23 @@ class _Scan:
     def gather(self, line: np.ndarray, tol: float, alive: np.ndarray) -> np.ndarray:
         """Positions of the alive readings within ``tol`` metres of ``line`` = (cos a, sin a, -r)."""
         return np.flatnonzero((np.abs(self.xy1 @ line) < tol) & alive)
+
+    def gather_band(self, r: float, alpha: float, fitted_on: np.ndarray, gate: float, alive: np.ndarray) -> np.ndarray:
+        """Alive readings within ``gate`` prediction standard deviations (in units of sigma) of a line.
+
+        The tolerance at a reading is ``gate * sqrt(1 + 1/n + (t - t_mean)^2 / S_tt)``: its own
+        noise plus the uncertainty of the line fitted on ``fitted_on`` (n readings at positions
+        t along the line) extrapolated to it.
+        """
+        ca, sa = math.cos(alpha), math.sin(alpha)
+        t_fit = self.y[fitted_on] * ca - self.x[fitted_on] * sa
+        t_mean = float(t_fit.mean())
+        dt = t_fit - t_mean
+        s_tt = max(float(dt @ dt), 1e-12)
+        e = self.xy1 @ np.array([ca, sa, -r])
+        t = self.y * ca - self.x * sa - t_mean
+        tol2 = (gate * gate) * (1.0 + 1.0 / fitted_on.size + t * t * (1.0 / s_tt))
+        return np.flatnonzero((e * e < tol2) & alive)
 
     def long_runs(self, members: np.ndarray, seed_span: tuple[int, int] | None = None):
         """``members`` less the readings in runs shorter than min_run (adaptive breakpoints).
@@ -372,7 +392,7 @@ def _extract_numba(scan: _ScanArrays, draws: np.ndarray, params: WSACParams) -> 
         params.gate_sigma * params.sigma,
         params.min_run, params.min_points, params.refit_iterations, FIT_CODES[params.fit],
         bp.lambda_angle, 3.0 * bp.sigma_r, params.gap, params.gap_readings, params.max_step, params.sigma,
-        params.merge_sigma, params.min_length, params.max_alpha_std,
+        params.merge_sigma, params.min_length, params.max_alpha_std, params.complete,
     )  # fmt: skip
     if r.size == 0:
         return []
@@ -497,8 +517,13 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
         remaining = np.flatnonzero(alive)
         ref = int(np.searchsorted(remaining, ref_position))
 
+    found = _reassign(_merge_collinear(found, scan, params), scan, params)
+    if params.complete and found:
+        free = np.ones(n, dtype=bool)
+        free[np.concatenate([f[0] for f in found])] = False
+        found = _complete(found, scan, params, free)
     lines = []
-    for members, r_line, a_line in _reassign(_merge_collinear(found, scan, params), scan, params):
+    for members, r_line, a_line in found:
         pieces = scan.prune_pieces(members, r_line, a_line)  # again: merges and moves add pieces
         if pieces is not None:
             members = members[pieces]
@@ -517,6 +542,32 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
             lines.append(line)
     lines.sort(key=lambda line: int(line.indices[0]))
     return lines
+
+
+def _complete(found, scan: _Scan, params: WSACParams, free: np.ndarray):
+    """Give each line the runs of still unexplained readings its prediction band covers (our addition).
+
+    A line fitted on a short piece of a wall can miss a collinear piece far beyond an
+    occluder when the gathers use a fixed band; once every line is found, the leftover
+    readings (spurious ones and such pieces) are gathered within ``gate_sigma`` prediction
+    standard deviations (reading noise plus the line's extrapolation uncertainty), kept if
+    in runs of min_run and predicted by the line's main piece (`_Scan.prune_pieces`).
+    """
+    gate = params.gate_sigma * params.sigma
+    result = []
+    for members, r, a in found:
+        extra = scan.long_runs(scan.gather_band(r, a, members, gate, free))
+        if extra.size:
+            union = np.union1d(members, extra)
+            pieces = scan.prune_pieces(union, r, a)
+            if pieces is not None:
+                union = union[pieces]
+            if union.size > members.size:
+                members = union
+                r, a, _ = scan.fit(members, params.fit, r, a)
+                free[members] = False
+        result.append((members, r, a))
+    return result
 
 
 def _reassign(found, scan: _Scan, params: WSACParams):
