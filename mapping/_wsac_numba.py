@@ -242,7 +242,7 @@ def _members(label, line):
 def wsac_kernel(
     x, y, rho, phi, scan_index, draws, pair_i, pair_j,
     c_l, k_d, k, c_min, t, first_gather, gate, min_run, min_points, refit_iterations, kind,
-    lam, three_sigma_r, gap, gap_readings, max_step, sigma, merge_sigma, min_length, max_alpha_std, complete,
+    lam, three_sigma_r, gap, gap_readings, max_step, sigma, merge_sigma, min_length, max_alpha_std, complete, complete_min_run,
 ):  # fmt: skip
     """The whole of WSAC for one scan. Returns (label, r, alpha, cov, ends, seg_line, seg_lo, seg_hi, seg_ends)."""
     n = x.size
@@ -465,7 +465,8 @@ def wsac_kernel(
                 continue
             mem = _members(label, li)
             count = _gather_band(x, y, free, line_r[li], line_a[li], mem, mem.size, gate, buf)
-            n_kept, _unused = _long_runs(x, y, rho, phi, buf, count, min_run, lam, three_sigma_r, -1, -1, kept, seed)
+            n_kept, _unused = _long_runs(x, y, rho, phi, buf, count, complete_min_run, lam, three_sigma_r, -1, -1,
+                                         kept, seed)  # fmt: skip
             if n_kept == 0:
                 continue
             union = np.empty(mem.size + n_kept, np.int64)
@@ -478,7 +479,7 @@ def wsac_kernel(
                     union[q] = kept[b]
                     b += 1
             n_union = union.size
-            n_pruned = _prune(x, y, scan_index, union, n_union, line_r[li], line_a[li], min_run, gap, gap_readings,
+            n_pruned = _prune(x, y, scan_index, union, n_union, line_r[li], line_a[li], complete_min_run, gap, gap_readings,
                               max_step, sigma, pruned)  # fmt: skip
             if n_pruned >= 0:
                 union = pruned[:n_pruned].copy()
@@ -492,6 +493,7 @@ def wsac_kernel(
                 line_r[li], line_a[li] = _fit(x, y, rho, union, n_union, kind, line_r[li], line_a[li], gate)
 
     # Final fits, covariance and segments (mirror of the numpy path's last loop and `make_line`).
+    final_min_run = min(min_run, complete_min_run) if complete else min_run
     out_label = np.full(n, -1, np.int64)
     out_r = np.empty(n_lines)
     out_a = np.empty(n_lines)
@@ -508,7 +510,8 @@ def wsac_kernel(
             continue
         mem = _members(label, li)
         count = mem.size
-        n_pruned = _prune(x, y, scan_index, mem, count, line_r[li], line_a[li], min_run, gap, gap_readings, max_step, sigma, pruned)
+        n_pruned = _prune(x, y, scan_index, mem, count, line_r[li], line_a[li], final_min_run, gap, gap_readings,
+                          max_step, sigma, pruned)  # fmt: skip
         if n_pruned >= 0:
             mem = pruned[:n_pruned].copy()
             count = n_pruned

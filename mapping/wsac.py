@@ -89,7 +89,10 @@ class WSACParams:
         above this is dropped, radians (0.07): a short noisy piece whose orientation the
         readings do not determine.
     complete: after the loop, give each line the runs of unexplained readings within its
-        prediction band (collinear pieces beyond an occluder a short piece's fit missed) (True).
+        prediction band (collinear pieces beyond an occluder a short piece's fit missed) (True);
+        complete_min_run: the shortest run the completion adds, readings (3: the band is narrow;
+        3 / 4 / off: worst wall mean|dr|/CRB 0.97 / 0.96 / 0.99, walls where SMSM's |dr| is
+        lower 1 / 1 / 1 (paired t +0.0 / +0.3 / +1.0); at 40 % spurious 1.47 / 1.25 / 1.25).
     min_range: readings at or below this are no returns, metres (0.01).
     gap, gap_readings: a line's readings are split into segments where consecutive ones are
         more than ``gap_readings`` readings (6) and more than ``gap`` metres (0.25) apart along
@@ -124,6 +127,7 @@ class WSACParams:
     max_step: float = 1.0
     max_alpha_std: float = 0.07
     complete: bool = True
+    complete_min_run: int = 3
     breakpoints: BreakpointParams | None = None
     seed: int | None = None
     backend: str = "auto"
@@ -149,6 +153,7 @@ class WSACParams:
             ("min_range", self.min_range >= 0, ">= 0 (metres)"),
             ("max_step", self.max_step > 0, "> 0 (metres)"),
             ("max_alpha_std", self.max_alpha_std > 0, "> 0 (radians)"),
+            ("complete_min_run", isinstance(self.complete_min_run, int) and self.complete_min_run >= 1, "an int >= 1"),
             ("backend", self.backend in ("auto", "numpy", "numba"), "one of ('auto', 'numpy', 'numba')"),
         ]
         for name, ok, accepted in checks:
@@ -247,7 +252,7 @@ class _Scan:
         tol2 = (gate * gate) * (1.0 + 1.0 / fitted_on.size + t * t * (1.0 / s_tt))
         return np.flatnonzero((e * e < tol2) & alive)
 
-    def long_runs(self, members: np.ndarray, seed_span: tuple[int, int] | None = None):
+    def long_runs(self, members: np.ndarray, seed_span: tuple[int, int] | None = None, min_run: int = 0):
         """``members`` less the readings in runs shorter than min_run (adaptive breakpoints).
 
         With ``seed_span`` = (first, last) positions of a window, also returns the kept
@@ -271,7 +276,7 @@ class _Scan:
         bounds[1:-1] = cut + 1
         bounds[-1] = members.size
         lengths = bounds[1:] - bounds[:-1]
-        long = lengths >= self.params.min_run
+        long = lengths >= (min_run or self.params.min_run)
         kept = members[np.repeat(long, lengths)]
         if seed_span is None:
             return kept
@@ -279,7 +284,7 @@ class _Scan:
         seed = long & (members[bounds[1:] - 1] >= lo) & (members[bounds[:-1]] <= hi)
         return kept, members[np.repeat(seed, lengths)]
 
-    def prune_pieces(self, members: np.ndarray, r: float, alpha: float) -> np.ndarray | None:
+    def prune_pieces(self, members: np.ndarray, r: float, alpha: float, min_run: int = 0) -> np.ndarray | None:
         """Mask of the pieces of a line to keep, or None if all are kept (our addition).
 
         Pieces are split like `make_line` segments: where consecutive members are more than
@@ -301,7 +306,7 @@ class _Scan:
             return None
         bounds = np.concatenate(([0], cut + 1, [members.size]))
         lengths = bounds[1:] - bounds[:-1]
-        keep = lengths >= self.params.min_run
+        keep = lengths >= (min_run or self.params.min_run)
         if keep.sum() >= 2:
             main = int(np.argmax(lengths))
             lo, hi = bounds[main], bounds[main + 1]
@@ -392,7 +397,7 @@ def _extract_numba(scan: _ScanArrays, draws: np.ndarray, params: WSACParams) -> 
         params.gate_sigma * params.sigma,
         params.min_run, params.min_points, params.refit_iterations, FIT_CODES[params.fit],
         bp.lambda_angle, 3.0 * bp.sigma_r, params.gap, params.gap_readings, params.max_step, params.sigma,
-        params.merge_sigma, params.min_length, params.max_alpha_std, params.complete,
+        params.merge_sigma, params.min_length, params.max_alpha_std, params.complete, params.complete_min_run,
     )  # fmt: skip
     if r.size == 0:
         return []
@@ -522,9 +527,10 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
         free = np.ones(n, dtype=bool)
         free[np.concatenate([f[0] for f in found])] = False
         found = _complete(found, scan, params, free)
+    final_min_run = min(params.min_run, params.complete_min_run) if params.complete else params.min_run
     lines = []
     for members, r_line, a_line in found:
-        pieces = scan.prune_pieces(members, r_line, a_line)  # again: merges and moves add pieces
+        pieces = scan.prune_pieces(members, r_line, a_line, final_min_run)  # again: merges and moves add pieces
         if pieces is not None:
             members = members[pieces]
         if members.size < params.min_points:
@@ -556,10 +562,10 @@ def _complete(found, scan: _Scan, params: WSACParams, free: np.ndarray):
     gate = params.gate_sigma * params.sigma
     result = []
     for members, r, a in found:
-        extra = scan.long_runs(scan.gather_band(r, a, members, gate, free))
+        extra = scan.long_runs(scan.gather_band(r, a, members, gate, free), None, params.complete_min_run)
         if extra.size:
             union = np.union1d(members, extra)
-            pieces = scan.prune_pieces(union, r, a)
+            pieces = scan.prune_pieces(union, r, a, params.complete_min_run)
             if pieces is not None:
                 union = union[pieces]
             if union.size > members.size:
