@@ -20,7 +20,7 @@ from mapping import WSACParams, extract_lines
 from mapping.fit import cramer_rao_bound
 
 ANGLES = np.deg2rad(np.arange(361) * 0.5)
-pytestmark = pytest.mark.timeout(60)
+pytestmark = pytest.mark.timeout(180)  # the first WSAC call may compile the numba kernel (~20 s)
 
 
 def scan_of(walls, sigma=0.01, spurious=0.0, seed=0, pose=(0.0, 0.0, math.pi / 2)):
