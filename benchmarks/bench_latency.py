@@ -159,12 +159,19 @@ def run_variant(variant: str, seconds: float) -> dict:
             cpu0, wall0 = proc.cpu_times(), time.monotonic()
             t_start = time.time()
             n_before = len(sub.lines)
-            time.sleep(seconds)
+            # emu.history is bounded (~2000 scans): collect it as it grows.
+            sent: dict[int, object] = {}
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                time.sleep(min(1.0, max(0.0, end - time.monotonic())))
+                sent.update((h.index, h) for h in list(emu.history))
             t_stop = time.time()
             cpu1, wall1 = proc.cpu_times(), time.monotonic()
             time.sleep(0.3)  # let the last messages arrive
+            sent.update((h.index, h) for h in list(emu.history))
             # Telegrams that ended inside the window, each looked for among all messages.
-            history = [h for h in emu.history if t_start <= h.t_end <= t_stop]
+            history = sorted((h for h in sent.values() if t_start <= h.t_end <= t_stop),
+                             key=lambda h: h.index)
             window = [m for m in sub.lines[max(0, n_before - 10):] if t_start - 0.05 <= m[1] <= t_stop + 0.05]
             size = int(np.median([m[3] for m in window])) if window else 1000
             rate = len(history) / seconds

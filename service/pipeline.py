@@ -10,7 +10,11 @@
 The source (the driver session, a replay, a test's synthetic scans) has its
 own reader; the pump only moves its scans into a one-slot hand-off, so a slow
 extraction can never back up into the device: an unprocessed scan is replaced
-by the next one and counted as dropped. Each sink runs behind its own bounded
+by the next one and counted as dropped. A source with its own reader thread
+and queue (``direct = True``: the driver session) skips the pump: the worker
+reads that queue itself and keeps only the newest scan waiting in it (the
+others counted as dropped) — the same policy, one thread hop less between the
+device and the sinks. Each sink runs behind its own bounded
 queue and thread (:mod:`service.sinks`), so a stalled or failing sink costs
 only its own messages.
 
@@ -141,6 +145,10 @@ class Pipeline:
         self.method = method
         self.lost_after = lost_after
         self.lossless = lossless
+        #: The source has its own reader thread and queue (the driver session): the worker
+        #: reads it directly instead of through the pump thread and the one-slot hand-off.
+        self.direct = bool(getattr(source, "direct", False)) and not lossless
+        self._last_arrival = time.monotonic()
         self.lines_total = 0
         self.handoff = LatestScan()
         self.started_at = time.time()
@@ -180,7 +188,8 @@ class Pipeline:
             for r in started:
                 r.stop(2.0)
             raise
-        self._pump.start()
+        if not self.direct:
+            self._pump.start()
 
     @property
     def finished(self) -> bool:
@@ -207,14 +216,14 @@ class Pipeline:
         """Stop the pump, the source (device back to its default), the worker, then the sinks.
         Returns False if a sink had to be abandoned (its thread still blocked)."""
         self._stop.set()
-        if self._pump.is_alive():
-            self._pump.join(2.0)
+        # Nothing may be reading the source when it stops (a closed session is an error).
+        for t in (self._pump, self._worker):
+            if t.is_alive():
+                t.join(2.0)
         try:
             self.source.stop()
         except Exception as exc:  # noqa: BLE001 - report and keep shutting down
             log.warning("source stop failed: %s: %s", type(exc).__name__, exc)
-        if self._worker.is_alive():
-            self._worker.join(2.0)
         self._forward_events()
         self._broadcast("event", DeviceEvent("stopped", "pipeline stopped"))
         self.emit_status(log_line=False)
@@ -230,41 +239,70 @@ class Pipeline:
 
     # -- threads --------------------------------------------------------------------
 
+    def _read_once(self, timeout: float) -> Any | None:
+        """One ``source.read``: errors become events; tracks streaming / lost; forwards events."""
+        try:
+            scan = self.source.read(timeout)
+        except Exception as exc:  # noqa: BLE001 - a source error is an event, not a crash
+            self._broadcast("event", DeviceEvent("error", f"source: {type(exc).__name__}: {exc}",
+                                                 level="error"))
+            log.warning("source read failed: %s: %s", type(exc).__name__, exc)
+            self._stop.wait(0.2)
+            scan = None
+        now = time.monotonic()
+        if scan is not None:
+            self._last_arrival = now
+            if not self.streaming:
+                self.streaming = True
+                self._broadcast("event", DeviceEvent("streaming", "scans are arriving"))
+        elif self.streaming and now - self._last_arrival > self.lost_after:
+            self.streaming = False
+            self._broadcast("event", DeviceEvent(
+                "lost", f"no scan for {now - self._last_arrival:.1f} s", level="warn"))
+        self._forward_events()
+        return scan
+
     def _pump_loop(self) -> None:
-        last = time.monotonic()
         try:
             while not self._stop.is_set():
-                try:
-                    scan = self.source.read(0.1)
-                except Exception as exc:  # noqa: BLE001 - a source error is an event, not a crash
-                    self._broadcast("event", DeviceEvent("error", f"source: {type(exc).__name__}: {exc}",
-                                                         level="error"))
-                    log.warning("source read failed: %s: %s", type(exc).__name__, exc)
-                    self._stop.wait(0.2)
-                    scan = None
-                now = time.monotonic()
+                scan = self._read_once(0.1)
                 if scan is not None:
-                    last = now
-                    if not self.streaming:
-                        self.streaming = True
-                        self._broadcast("event", DeviceEvent("streaming", "scans are arriving"))
                     if self.lossless:
                         while not self.handoff.wait_empty(0.1) and not self._stop.is_set():
                             pass
                     self.handoff.put(scan)
-                elif self.streaming and now - last > self.lost_after:
-                    self.streaming = False
-                    self._broadcast("event", DeviceEvent(
-                        "lost", f"no scan for {now - last:.1f} s", level="warn"))
-                self._forward_events()
                 if getattr(self.source, "exhausted", False):
                     break
         finally:
             self._pump_done.set()
 
+    def _take_direct(self) -> Any | None:
+        """Direct mode: read the source's own queue on the worker thread (one thread hop less
+        from the device to the sinks) and keep only the newest scan, counting the others."""
+        if getattr(self.source, "exhausted", False):
+            self._pump_done.set()
+            return None
+        scan = self._read_once(0.1)
+        if scan is None:
+            return None
+        while True:
+            try:
+                newer = self.source.read(0)
+            except Exception:  # noqa: BLE001 - reported by the next _read_once
+                newer = None
+            if newer is None:
+                break
+            self.handoff.put_count += 1
+            self.handoff.dropped += 1
+            scan = newer
+        self.handoff.put_count += 1
+        return scan
+
     def _work_loop(self) -> None:
         while True:
-            scan = self.handoff.get(0.1)
+            if self.direct and self._stop.is_set():
+                return
+            scan = self._take_direct() if self.direct else self.handoff.get(0.1)
             if scan is None:
                 if self._stop.is_set():
                     return
@@ -406,6 +444,9 @@ class ShutdownSignals:
 class DeviceSource:
     """A :class:`ScanSource` over a :class:`driver.session.LMS2xx` (which has its own reader
     thread and reconnects by itself). ``session_kwargs`` go to ``LMS2xx`` unchanged."""
+
+    #: The pipeline's worker reads the session's queue directly (see Pipeline.direct).
+    direct = True
 
     #: LMS2xx session events -> (pipeline event kind, level).
     EVENT_KINDS = {"connected": ("info", "info"), "reconnected": ("reconnect", "info"),

@@ -340,3 +340,55 @@ def test_replay_source_keeps_the_recorded_timing_or_runs_lossless_at_max_speed()
     with pytest.raises(ValueError, match="--speed: invalid value 'fast'; accepted: recorded, max"):
         parse_speed("fast")
     assert parse_speed("2") == 2.0
+
+
+SIGNAL_SCRIPT = r"""
+import threading, time
+from service.pipeline import ShutdownSignals
+stop = threading.Event()
+with ShutdownSignals(stop):
+    print("ready", flush=True)
+    stop.wait(30)
+    print("stopping", flush=True)
+    time.sleep(30)  # a shutdown that hangs
+"""
+
+
+def test_first_signal_stops_cleanly_second_forces_exit():
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-c", SIGNAL_SCRIPT], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.stdout.readline().strip() == "stopping"  # the first one only asked to stop
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(5) == 128 + signal.SIGINT
+        assert time.monotonic() - t0 < 2
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_direct_source_keeps_the_newest_and_counts_what_it_skips():
+    src = ListSource(40, interval=0.0)
+    src.direct = True  # as the driver session: the worker reads the source's own queue
+
+    def slow(scan):
+        time.sleep(0.01)
+        return [scan.sequence]
+
+    sink = RecordingSink()
+    pipe = Pipeline(src, [sink], extract=slow)
+    assert pipe.direct
+    run_to_end(pipe)
+    assert not pipe._pump.is_alive() and pipe._pump.ident is None  # no pump thread
+    assert pipe.handoff.dropped > 0
+    assert len(sink.seqs) + pipe.handoff.dropped == 40
+    assert sink.seqs == sorted(sink.seqs)
+    assert src.stopped.is_set()

@@ -5,8 +5,9 @@ the driver's codec), a CARMEN log (``FLASER`` lines, plain or ``.gz``, as in
 ``../shared/data``), or a bare device-to-host byte capture without header
 (such as ``lms200-real-38400.bin``; timed by its wire time at 38400 Bd). Scans go through the same hand-off, line extraction and
 sinks as ``scanlines run``, so the same subscribers and viewer work. Speed:
-``recorded`` (the file's own timing), ``max`` (as fast as extraction allows;
-nothing is dropped), or a factor such as ``2`` (twice as fast).
+``recorded`` (the file's own timing), ``max`` (as fast as extraction allows),
+or a factor such as ``2`` (twice as fast). Nothing is dropped at any speed: a
+replay that cannot keep up falls behind.
 """
 
 from __future__ import annotations
@@ -131,9 +132,11 @@ def carmen_scans(path: str) -> Iterator[Any]:
 class ReplaySource:
     """A finite :class:`service.pipeline.ScanSource` over an iterator of scans.
 
-    ``speed``: None = as fast as the pipeline takes them (``lossless``: the pump
-    waits for the worker, so nothing is dropped); a factor = the recorded gaps
-    divided by it. ``limit`` stops after that many scans.
+    ``speed``: None = as fast as the pipeline takes them; a factor = the recorded
+    gaps divided by it. A replay is ``lossless`` either way (the pump waits for the
+    worker and the worker for the sinks), so its result never depends on the load
+    of the machine: a replay that cannot keep up falls behind instead of dropping.
+    ``limit`` stops after that many scans.
     """
 
     def __init__(self, scans: Any, speed: float | None = 1.0, limit: int | None = None,
@@ -143,7 +146,7 @@ class ReplaySource:
         self.speed = speed
         self.limit = limit
         self.name = name
-        self.lossless = speed is None
+        self.lossless = True
         self.exhausted = False
         self.sent = 0
         self._t0_file: float | None = None

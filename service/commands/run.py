@@ -28,12 +28,6 @@ this works with no laser attached. Stop with Ctrl-C (or SIGTERM).
 """
 
 
-class StartupError(RuntimeError):
-    """A sink or the device could not be set up at start (exit status 2)."""
-
-    exit_code = 2
-
-
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser("run", help="run the live service (serial laser or emulator -> "
                               "lines over Zenoh and Rerun)", description=DESCRIPTION,
@@ -119,12 +113,9 @@ def run_service(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:
         pipeline = Pipeline(source, sinks, extract=default_extractor(cfg.method),
                             sensor=cfg.sensor, method=cfg.method)
         with ShutdownSignals(stop):
-            try:
-                pipeline.start(open_sinks_first=True)
-            except Exception as exc:
-                if getattr(exc, "exit_code", None) is not None:
-                    raise  # driver errors (PortError, NoDeviceError...) carry their own
-                raise StartupError(f"{_who(exc, sinks)}: {type(exc).__name__}: {exc}") from None
+            # A sink that cannot open raises SinkOpenError and the driver its DriverError
+            # (PortError, NoDeviceError, ...); both carry an exit code for the CLI.
+            pipeline.start(open_sinks_first=True)
             for line in describe_outputs(cfg, sinks):
                 print(f"scanlines run: {line}", flush=True)
             print(f"scanlines run: streaming from {port} ({source.session!r}); Ctrl-C to stop",
@@ -143,13 +134,6 @@ def run_service(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:
         sys.stderr.flush()
         os._exit(0)
     return 0
-
-
-def _who(exc: BaseException, sinks: list) -> str:
-    text = str(exc).lower()
-    if "address already in use" in text or "zenoh" in type(exc).__module__.lower():
-        return "zenoh (check --listen/--connect/--zenoh-config)"
-    return "startup"
 
 
 __all__ = ["ConfigError", "register", "run_service"]

@@ -12,6 +12,7 @@ backoff, and publishing continues with the newest data.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -63,6 +64,12 @@ class Sink:
         """Release everything; must not raise and should return promptly."""
 
 
+class SinkOpenError(RuntimeError):
+    """A sink could not be opened at start-up (exit status 2); names the sink."""
+
+    exit_code = 2
+
+
 @dataclass
 class SinkCounters:
     published: int = 0
@@ -109,7 +116,12 @@ class SinkRunner:
         """Start the thread; with ``open_first`` open the sink here first and let its error
         propagate (a misconfiguration at start-up is an error; later failures are retried)."""
         if open_first:
-            self.sink.open()
+            try:
+                self.sink.open()
+            except Exception as exc:
+                with contextlib.suppress(Exception):
+                    self.sink.close()
+                raise SinkOpenError(f"{self.name}: cannot open: {type(exc).__name__}: {exc}") from exc
             self._opened = True
             self.counters.state = "open"
         self._thread.start()
