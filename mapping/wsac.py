@@ -73,7 +73,9 @@ class WSACParams:
     k_d: slide constant: a window starts 0..k_d readings after l (4).
     m: hypotheses per window (16).
     k: advance of l after an unsuccessful local search, readings (4).
-    c_min: minimum weighted consensus C* of a successful local search, readings (6.0).
+    c_min: minimum weighted consensus C* of a successful local search, readings (5.0: with 40 %
+        spurious a window holds ~7 good readings of consensus ~6.4, so 6 rejects good windows;
+        5 vs 6 at 40 % spurious: worst dalpha/CRB 1.31 vs 1.54, pooled detection 99.6 vs 99.3 %).
     min_run: runs of the gathered readings shorter than this are dropped, readings (5).
     min_points: a line needs at least this many readings, readings (10).
     min_length: a line must span at least this, metres (0.2).
@@ -114,7 +116,7 @@ class WSACParams:
     k_d: int = 4
     m: int = 16
     k: int = 4
-    c_min: float = 6.0
+    c_min: float = 5.0
     min_run: int = 5
     min_points: int = 10
     min_length: float = 0.2
