@@ -104,7 +104,7 @@ def _gather(x, y, alive, nx, ny, nc, tol, out):
 
 
 @njit(cache=True)
-def _gather_band(x, y, alive, r, alpha, fitted, n_fitted, gate, out):
+def _gather_band(x, y, alive, r, alpha, fitted, n_fitted, gate, max_band2, out):
     """Mirror of `_Scan.gather_band`."""
     ca, sa = math.cos(alpha), math.sin(alpha)
     t_mean = 0.0
@@ -121,7 +121,7 @@ def _gather_band(x, y, alive, r, alpha, fitted, n_fitted, gate, out):
         if alive[i]:
             e = x[i] * ca + y[i] * sa - r
             t = y[i] * ca - x[i] * sa - t_mean
-            if e * e < gate * gate * (1.0 + 1.0 / n_fitted + t * t * (1.0 / s_tt)):
+            if e * e < gate * gate * min(1.0 + 1.0 / n_fitted + t * t * (1.0 / s_tt), max_band2):
                 out[count] = i
                 count += 1
     return count
@@ -155,7 +155,7 @@ def _long_runs(x, y, rho, phi, mem, count, min_run, lam, three_sigma_r, lo, hi, 
 
 
 @njit(cache=True)
-def _prune(x, y, scan_index, mem, count, r, alpha, min_run, gap, gap_readings, max_step, sigma, keep_out):
+def _prune(x, y, scan_index, mem, count, r, alpha, min_run, gap, gap_readings, max_step, sigma, max_band2, keep_out):
     """Mirror of `_Scan.prune_pieces`: writes the kept members to keep_out, returns their count (-1: all kept)."""
     ca, sa = math.cos(alpha), math.sin(alpha)
     n_cut = 0
@@ -206,7 +206,7 @@ def _prune(x, y, scan_index, mem, count, r, alpha, min_run, gap, gap_readings, m
                 i = mem[q]
                 t = y[i] * c0 - x[i] * s0 - t_mean
                 e = x[i] * c0 + y[i] * s0 - r0
-                if e * e < 9.0 * sigma2 * (1.0 + 1.0 / (hi - lo) + t * t / s_tt):
+                if e * e < 9.0 * sigma2 * min(1.0 + 1.0 / (hi - lo) + t * t / s_tt, max_band2):
                     inside += 1
             if inside / (bounds[j + 1] - bounds[j]) < 0.8:
                 keep[j] = False
@@ -242,7 +242,7 @@ def _members(label, line):
 def wsac_kernel(
     x, y, rho, phi, scan_index, draws, pair_i, pair_j,
     c_l, k_d, k, c_min, t, first_gather, gate, min_run, min_points, refit_iterations, kind,
-    lam, three_sigma_r, gap, gap_readings, max_step, sigma, merge_sigma, min_length, max_alpha_std, complete, complete_min_run,
+    lam, three_sigma_r, gap, gap_readings, max_step, sigma, merge_sigma, min_length, max_alpha_std, complete, complete_min_run, max_band2,
 ):  # fmt: skip
     """The whole of WSAC for one scan. Returns (label, r, alpha, cov, ends, seg_line, seg_lo, seg_hi, seg_ends)."""
     n = x.size
@@ -338,7 +338,8 @@ def wsac_kernel(
             n_mem = n_kept
             members[:n_mem] = kept[:n_mem]
             r_line, a_line = _fit(x, y, rho, members, n_mem, kind, r_line, a_line, gate)
-        n_pruned = _prune(x, y, scan_index, members, n_mem, r_line, a_line, min_run, gap, gap_readings, max_step, sigma, pruned)
+        n_pruned = _prune(x, y, scan_index, members, n_mem, r_line, a_line, min_run, gap, gap_readings, max_step, sigma,
+                          max_band2, pruned)  # fmt: skip
         if n_pruned >= 0:
             n_mem = n_pruned
             members[:n_mem] = pruned[:n_mem]
@@ -464,7 +465,7 @@ def wsac_kernel(
             if not active[li]:
                 continue
             mem = _members(label, li)
-            count = _gather_band(x, y, free, line_r[li], line_a[li], mem, mem.size, gate, buf)
+            count = _gather_band(x, y, free, line_r[li], line_a[li], mem, mem.size, gate, max_band2, buf)
             n_kept, _unused = _long_runs(x, y, rho, phi, buf, count, complete_min_run, lam, three_sigma_r, -1, -1,
                                          kept, seed)  # fmt: skip
             if n_kept == 0:
@@ -480,7 +481,7 @@ def wsac_kernel(
                     b += 1
             n_union = union.size
             n_pruned = _prune(x, y, scan_index, union, n_union, line_r[li], line_a[li], complete_min_run, gap, gap_readings,
-                              max_step, sigma, pruned)  # fmt: skip
+                              max_step, sigma, max_band2, pruned)  # fmt: skip
             if n_pruned >= 0:
                 union = pruned[:n_pruned].copy()
                 n_union = n_pruned
@@ -511,7 +512,7 @@ def wsac_kernel(
         mem = _members(label, li)
         count = mem.size
         n_pruned = _prune(x, y, scan_index, mem, count, line_r[li], line_a[li], final_min_run, gap, gap_readings,
-                          max_step, sigma, pruned)  # fmt: skip
+                          max_step, sigma, max_band2, pruned)  # fmt: skip
         if n_pruned >= 0:
             mem = pruned[:n_pruned].copy()
             count = n_pruned

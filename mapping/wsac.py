@@ -95,6 +95,9 @@ class WSACParams:
         complete_min_run: the shortest run the completion adds, readings (3: the band is narrow;
         3 / 4 / off: worst wall mean|dr|/CRB 0.97 / 0.96 / 0.99, walls where SMSM's |dr| is
         lower 1 / 1 / 1 (paired t +0.0 / +0.3 / +1.0); at 40 % spurious 1.47 / 1.25 / 1.25).
+    max_band: the prediction bands of the completion and of the piece test widen with the
+        extrapolation uncertainty up to this factor of their base (2.0; unbounded, a line fitted
+        on a short piece took readings 1.9 m away on a real log).
     min_range: readings at or below this are no returns, metres (0.01).
     gap, gap_readings: a line's readings are split into segments where consecutive ones are
         more than ``gap_readings`` readings (6) and more than ``gap`` metres (0.25) apart along
@@ -130,6 +133,7 @@ class WSACParams:
     max_alpha_std: float = 0.07
     complete: bool = True
     complete_min_run: int = 3
+    max_band: float = 2.0
     breakpoints: BreakpointParams | None = None
     seed: int | None = None
     backend: str = "auto"
@@ -154,6 +158,7 @@ class WSACParams:
             ("merge_sigma", self.merge_sigma >= 0, ">= 0"),
             ("min_range", self.min_range >= 0, ">= 0 (metres)"),
             ("max_step", self.max_step > 0, "> 0 (metres)"),
+            ("max_band", self.max_band >= 1, ">= 1"),
             ("max_alpha_std", self.max_alpha_std > 0, "> 0 (radians)"),
             ("complete_min_run", isinstance(self.complete_min_run, int) and self.complete_min_run >= 1, "an int >= 1"),
             ("backend", self.backend in ("auto", "numpy", "numba"), "one of ('auto', 'numpy', 'numba')"),
@@ -207,6 +212,7 @@ class _Scan:
         self.params = params
         self.lam = params._bp.lambda_angle
         self.three_sigma_r = 3.0 * params._bp.sigma_r
+        self.max_band2 = params.max_band**2
 
     def local_search(self, remaining, refs, combos, tables) -> tuple[np.ndarray, np.ndarray]:
         """Algorithm 3 for several reference positions at once.
@@ -251,7 +257,7 @@ class _Scan:
         s_tt = max(float(dt @ dt), 1e-12)
         e = self.xy1 @ np.array([ca, sa, -r])
         t = self.y * ca - self.x * sa - t_mean
-        tol2 = (gate * gate) * (1.0 + 1.0 / fitted_on.size + t * t * (1.0 / s_tt))
+        tol2 = (gate * gate) * np.minimum(1.0 + 1.0 / fitted_on.size + t * t * (1.0 / s_tt), self.max_band2)
         return np.flatnonzero((e * e < tol2) & alive)
 
     def long_runs(self, members: np.ndarray, seed_span: tuple[int, int] | None = None, min_run: int = 0):
@@ -320,7 +326,7 @@ class _Scan:
             n_main = hi - lo
             sigma2 = self.params.sigma**2
             t = ym * c0 - xm * s0 - t_mean
-            band2 = 9.0 * sigma2 * (1.0 + 1.0 / n_main + t * t / max(s_tt, 1e-12))
+            band2 = 9.0 * sigma2 * np.minimum(1.0 + 1.0 / n_main + t * t / max(s_tt, 1e-12), self.max_band2)
             e = xm * c0 + ym * s0 - r0
             inside = np.add.reduceat((e * e < band2).astype(float), bounds[:-1]) / lengths
             keep &= inside >= 0.8
@@ -400,6 +406,7 @@ def _extract_numba(scan: _ScanArrays, draws: np.ndarray, params: WSACParams) -> 
         params.min_run, params.min_points, params.refit_iterations, FIT_CODES[params.fit],
         bp.lambda_angle, 3.0 * bp.sigma_r, params.gap, params.gap_readings, params.max_step, params.sigma,
         params.merge_sigma, params.min_length, params.max_alpha_std, params.complete, params.complete_min_run,
+        params.max_band**2,
     )  # fmt: skip
     if r.size == 0:
         return []
