@@ -223,3 +223,19 @@ def test_auto_backend_falls_back_to_numpy(monkeypatch):
     assert [(ln.r, ln.alpha) for ln in fallback] == [(ln.r, ln.alpha) for ln in reference]
     with pytest.raises(RuntimeError, match="no compiler"):
         extract_lines(sim.ranges, ANGLES, seed=5, params=WSACParams(backend="numba"))
+
+
+def test_every_reading_of_a_line_lies_near_it():
+    """No step (merge, reassignment, completion, pruning) may leave far readings on a line."""
+    world = paper_world()
+    rng = np.random.default_rng(11)
+    noise = NoiseModel(sigma=0.03, spurious_fraction=0.4)
+    for i, pose in enumerate(poses_along_path(world, 60)):
+        sim = simulate_scan(world, pose, ANGLES, noise, rng)
+        for line in extract_lines(sim.ranges, ANGLES, seed=i):
+            x, y = sim.ranges[line.indices] * np.cos(ANGLES[line.indices]), sim.ranges[line.indices] * np.sin(
+                ANGLES[line.indices]
+            )
+            e = line.distance(x, y)
+            assert np.abs(e).max() < 2 * 3 * 0.03 + 1e-9, (i, line)  # within the widest band used
+            assert math.sqrt(np.mean(e * e)) < 0.045, (i, line)
