@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import socket
+import threading
 import time
 
 import numpy as np
@@ -157,13 +158,28 @@ def test_visual_check_headless_viewer_screenshot(tmp_path):
     port = free_port()
     url = f"rerun+http://127.0.0.1:{port}/proxy"
     log_path = tmp_path / "viewer.log"
-    with open(log_path, "w") as log_file:
-        viewer = subprocess.Popen(
-            [rerun_binary(), "--headless", "--bind", "127.0.0.1", "--port", str(port),
-             "--memory-limit", "500MB", "--window-size", "1400x900", "--hide-welcome-screen"],
-            stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True)
-    daemon = None
+    # The daemon starts first, with no viewer there: it must run at full rate without
+    # buffering for it, then stream to the viewer once one appears.
+    zport = free_port()
+    daemon = subprocess.Popen([sys.executable, "-m", "service.cli", "run", "--rerun", "connect",
+                               url, "--listen", f"tcp/127.0.0.1:{zport}", "--sensor", "lms0"],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                              start_new_session=True)
+    viewer = None
     try:
+        daemon_out: list[str] = []
+        reader = threading.Thread(target=lambda: daemon_out.extend(daemon.stdout), daemon=True)
+        reader.start()
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not any("no viewer at" in ln for ln in daemon_out):
+            assert daemon.poll() is None, "".join(daemon_out)
+            time.sleep(0.1)
+        assert any("no viewer at" in ln for ln in daemon_out), "".join(daemon_out)
+        with open(log_path, "w") as log_file:
+            viewer = subprocess.Popen(
+                [rerun_binary(), "--headless", "--bind", "127.0.0.1", "--port", str(port),
+                 "--memory-limit", "500MB", "--window-size", "1400x900", "--hide-welcome-screen"],
+                stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True)
         deadline = time.monotonic() + 20
         while time.monotonic() < deadline and viewer.poll() is None:
             with socket.socket() as s:
@@ -174,11 +190,6 @@ def test_visual_check_headless_viewer_screenshot(tmp_path):
             text = log_path.read_text()[-800:]
             pytest.skip(f"the headless Rerun viewer did not start (needs Vulkan: apt-get install "
                         f"mesa-vulkan-drivers); its log ends: {text}")
-        zport = free_port()
-        daemon = subprocess.Popen([sys.executable, "-m", "service.cli", "run", "--rerun", "connect",
-                                   url, "--listen", f"tcp/127.0.0.1:{zport}", "--sensor", "lms0"],
-                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                  start_new_session=True)
         client = ViewerClient.connect(url)
 
         def scans_in_viewer() -> int:
@@ -191,7 +202,7 @@ def test_visual_check_headless_viewer_screenshot(tmp_path):
 
         deadline = time.monotonic() + 40
         while time.monotonic() < deadline and scans_in_viewer() < 60:
-            assert daemon.poll() is None, daemon.stdout.read()
+            assert daemon.poll() is None, "".join(daemon_out)
             time.sleep(0.25)
         state = client.get_state()
         assert state.viewer_version.startswith("0.41")

@@ -250,7 +250,7 @@ def main(args: argparse.Namespace) -> int:
     print(f"scanlines replay: {pipeline.scans} scans, {per_scan:.2f} lines/scan, dropped "
           f"{st['dropped']}, extraction errors {pipeline.extract_errors}, crc errors "
           f"{st['crc_errors']}", flush=True)
-    if not clean:
+    if not clean or any(getattr(s, "needs_hard_exit", False) for s in sinks):
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(0)

@@ -126,10 +126,12 @@ def run_service(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:
                 clean = pipeline.stop()
         if source.failure is not None:
             raise source.failure
-    if not clean:
-        # A sink is stuck inside a call (e.g. Rerun flushing to a viewer that went away);
-        # everything that matters is closed, so do not wait for its thread at exit.
-        log.warning("exiting without waiting for stuck sinks")
+    if not clean or any(getattr(s, "needs_hard_exit", False) for s in sinks):
+        # A sink is stuck inside a call, or holds data it cannot flush (Rerun with its viewer
+        # gone); everything that matters is closed, so do not let the interpreter's teardown
+        # wait for them.
+        if not clean:
+            log.warning("exiting without waiting for stuck sinks")
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(0)

@@ -21,16 +21,22 @@ viewer; ``serve`` a gRPC server on 127.0.0.1 (never all interfaces) with a
 64 MiB memory limit that a viewer connects to later (``rerun --connect URL``);
 ``save FILE`` (``FileSink(write_footer=False)`` so a long run does not keep a
 growing footer in memory). The sink runs behind the pipeline's dropping queue
-and stall watchdog: Rerun buffers without limit and then blocks ``log`` when a
-``connect`` peer is absent (see ../shared/notes/zenoh-rerun.md), which then
-costs only this sink's messages, never the pipeline.
+and stall watchdog, so a slow viewer costs only this sink's messages, never the
+pipeline. Rerun buffers without limit when a ``connect`` peer is absent (and
+then blocks ``log``, see ../shared/notes/zenoh-rerun.md), so in ``connect``
+mode the sink checks at most once a second that the viewer's port accepts a
+TCP connection and has no stream while it does not: memory stays flat while
+the viewer is away, and a new stream (same recording id) starts when it is back.
 """
 
 from __future__ import annotations
 
 import logging
+import socket
+import time
 import uuid
 from typing import Any
+from urllib.parse import urlsplit
 
 import numpy as np
 
@@ -47,6 +53,11 @@ PALETTE = ((230, 25, 75), (60, 180, 75), (0, 130, 200), (245, 130, 48), (145, 30
 OUTLIER_GREY = (140, 140, 140)
 SERVER_MEMORY_LIMIT = "64MiB"
 VIEWER_MEMORY_LIMIT = "25%"
+#: Streams that could not be flushed at close (see RerunSink.close).
+_UNFLUSHABLE: list = []
+#: connect mode: seconds between checks that the viewer is there, and the TCP connect timeout.
+PROBE_INTERVAL = 1.0
+PROBE_TIMEOUT = 0.2
 
 
 def blueprint():
@@ -92,8 +103,66 @@ class RerunSink(Sink):
         self.stream = None
         #: The URL a viewer connects to in serve mode (set by open()).
         self.serve_url: str | None = None
+        #: connect mode: scans not logged because the viewer was not there.
+        self.skipped = 0
+        #: Set by close() when the stream could not be flushed: exit with os._exit.
+        self.needs_hard_exit = False
+        self._viewer_up: bool | None = None
+        self._probed_at = -float("inf")
+        self._viewer_addr: tuple[str, int] | None = None
+        if mode == "connect":
+            parts = urlsplit(url or "")
+            if not parts.hostname:
+                raise ValueError(f"rerun connect: no host in URL {url!r}")
+            self._viewer_addr = (parts.hostname, parts.port or 9876)
+
+    def viewer_reachable(self) -> bool:
+        """connect mode: whether the viewer's port accepts connections (checked at most once
+        per PROBE_INTERVAL); always True in the other modes."""
+        if self._viewer_addr is None:
+            return True
+        now = time.monotonic()
+        if now - self._probed_at < PROBE_INTERVAL and self._viewer_up is not None:
+            return self._viewer_up
+        self._probed_at = now
+        try:
+            with socket.create_connection(self._viewer_addr, timeout=PROBE_TIMEOUT):
+                up = True
+        except OSError:
+            up = False
+        if up != self._viewer_up:
+            if up:
+                log.info("rerun: viewer at %s is there; logging", self.url)
+            else:
+                log.warning("rerun: no viewer at %s; not logging until it is there "
+                            "(start one with: rerun --port %d)", self.url, self._viewer_addr[1])
+        self._viewer_up = up
+        return up
 
     def open(self) -> None:
+        if self.mode == "connect" and not self.viewer_reachable():
+            return  # the stream is made when the viewer is there (see _connected_stream)
+        self.stream = self._make_stream()
+
+    def _connected_stream(self) -> Any | None:
+        """The stream to log to, or None. In connect mode the stream exists only while the
+        viewer is there: a GrpcSink made while its viewer is absent buffers without bound
+        and, here, never delivered the per-scan data once the viewer came up; so the stream
+        is made when the viewer appears and retired (not flushed) when it goes away. Every
+        stream uses the same recording id, so the viewer shows one recording."""
+        if self._viewer_addr is None:
+            return self.stream
+        if self.viewer_reachable():
+            if self.stream is None:
+                self.stream = self._make_stream()
+            return self.stream
+        if self.stream is not None:
+            _UNFLUSHABLE.append(self.stream)
+            self.needs_hard_exit = True
+            self.stream = None
+        return None
+
+    def _make_stream(self) -> Any:
         import rerun as rr
 
         stream = rr.RecordingStream(APP_ID, recording_id=self.recording_id)
@@ -110,7 +179,6 @@ class RerunSink(Sink):
         else:  # spawn: a native viewer of our own, with a bounded memory budget
             stream.spawn(port=self.port, memory_limit=VIEWER_MEMORY_LIMIT,
                          server_memory_limit=SERVER_MEMORY_LIMIT, default_blueprint=bp)
-        self.stream = stream
         annotations = [rr.AnnotationInfo(id=0, label="outlier", color=OUTLIER_GREY)]
         annotations += [rr.AnnotationInfo(id=i + 1, label=f"line {i}", color=c)
                         for i, c in enumerate(PALETTE)]
@@ -125,11 +193,15 @@ class RerunSink(Sink):
                                                          colors=[(255, 120, 0)]), static=True)
         stream.log("stats/lines_per_scan", rr.SeriesLines(names="lines per scan",
                                                           colors=[(0, 160, 255)]), static=True)
+        return stream
 
     def publish(self, scan: Any, lines: list, stats: ScanStats) -> None:
         import rerun as rr
 
-        s = self.stream
+        s = self._connected_stream()
+        if s is None:
+            self.skipped += 1
+            return
         ranges = np.asarray(scan.ranges, dtype=np.float64)
         angles = np.asarray(scan.angles, dtype=np.float64)
         valid = np.isfinite(ranges)
@@ -154,16 +226,24 @@ class RerunSink(Sink):
     def event(self, event: DeviceEvent) -> None:
         import rerun as rr
 
-        if self.stream is None:
+        stream = self._connected_stream()
+        if stream is None:
             return
         level = {"warn": rr.TextLogLevel.WARN, "error": rr.TextLogLevel.ERROR}.get(
             event.level, rr.TextLogLevel.INFO)
-        self.stream.set_time("sensor_time", timestamp=event.stamp)
-        self.stream.log("log", rr.TextLog(f"{event.kind}: {event.message}", level=level))
+        stream.set_time("sensor_time", timestamp=event.stamp)
+        stream.log("log", rr.TextLog(f"{event.kind}: {event.message}", level=level))
 
     def close(self) -> None:
         stream, self.stream = self.stream, None
         if stream is not None:
+            if self._viewer_addr is not None and not self.viewer_reachable():
+                # Nobody to flush to: disconnecting, or merely dropping the stream, waits for
+                # Rerun's flush timeout. Keep it referenced and let the process exit without
+                # the interpreter's teardown (needs_hard_exit); its few buffered rows are lost.
+                _UNFLUSHABLE.append(stream)
+                self.needs_hard_exit = True
+                return
             try:
                 stream.disconnect()  # flushes; bounded by the runner's stop timeout
             except Exception as exc:  # noqa: BLE001
