@@ -219,8 +219,11 @@ def test_visual_check_headless_viewer_screenshot(tmp_path):
         client.save_screenshot(str(shot))
         data = shot.read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000  # a rendered frame, not blank
-        docs = Path(__file__).resolve().parent.parent / "docs"
-        shutil.copyfile(shot, docs / "screenshot.png")
+        # The README's screenshot: written when missing or on request, so a test run does
+        # not dirty the checkout (SCANLINES_UPDATE_SCREENSHOT=1 pytest -k visual).
+        target = Path(__file__).resolve().parent.parent / "docs" / "screenshot.png"
+        if not target.exists() or os.environ.get("SCANLINES_UPDATE_SCREENSHOT") == "1":
+            shutil.copyfile(shot, target)
         daemon.send_signal(signal.SIGTERM)
         assert daemon.wait(20) == 0
     finally:
