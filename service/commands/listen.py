@@ -3,7 +3,7 @@
 By default it connects to the local daemon (``tcp/127.0.0.1:7447``) as a peer
 that listens nowhere, subscribes to ``scanlines/<sensor>/lines`` (every sensor
 without ``--sensor``) and writes every message to stdout, one per line, as
-received (see docs/service.md for the schema). ``--count N`` exits after N.
+received (see the README, "Payload schema"). ``--count N`` exits after N.
 """
 
 from __future__ import annotations
