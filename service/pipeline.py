@@ -131,13 +131,18 @@ class Pipeline:
     sink_capacity, sink_stall_after: see :class:`SinkRunner`.
     lossless: never drop (a replay at maximum speed): the pump waits for the worker and the
         worker for the sinks' queues, so the slowest part sets the pace. Off for a live device.
+    warmup: prepares a faster extractor in the background (``service.warmup.NumbaWarmup``:
+        WSAC's compiled backend) while the stream runs on ``extract`` as given; it has
+        ``start(on_event)`` and ``stop()``; ``on_event(level, message)`` reaches the sinks as
+        an "info" event. Started first in :meth:`start`, stopped in :meth:`stop`.
     """
 
     def __init__(self, source: ScanSource, sinks: Sequence[Sink], *,
                  extract: Callable[[Any], list] | None = None, sensor: str = "lms0",
                  method: str = "wsac", lost_after: float = 1.0, sink_capacity: int = 4,
-                 sink_stall_after: float = 2.0, lossless: bool = False) -> None:
+                 sink_stall_after: float = 2.0, lossless: bool = False, warmup: Any = None) -> None:
         self.source = source
+        self.warmup = warmup
         self.runners = [SinkRunner(s, capacity=sink_capacity, stall_after=sink_stall_after)
                         for s in sinks]
         self.extract = extract or default_extractor(method)
@@ -176,6 +181,8 @@ class Pipeline:
         raises (after closing what was opened); otherwise a failing open is retried."""
         started: list[SinkRunner] = []
         try:
+            if self.warmup is not None:
+                self.warmup.start(self._warmup_event)
             for r in self.runners:
                 r.start(open_first=open_sinks_first)
                 started.append(r)
@@ -185,6 +192,8 @@ class Pipeline:
                 self._window_start = time.monotonic()  # rates count from the first scan, not set-up
         except BaseException:
             self._stop.set()
+            if self.warmup is not None:
+                self.warmup.stop()
             for r in started:
                 r.stop(2.0)
             raise
@@ -216,6 +225,8 @@ class Pipeline:
         """Stop the pump, the source (device back to its default), the worker, then the sinks.
         Returns False if a sink had to be abandoned (its thread still blocked)."""
         self._stop.set()
+        if self.warmup is not None:
+            self.warmup.stop()
         # Nothing may be reading the source when it stops (a closed session is an error).
         for t in (self._pump, self._worker):
             if t.is_alive():
@@ -341,6 +352,11 @@ class Pipeline:
         for r in self.runners:
             r.submit(kind, payload)
 
+    def _warmup_event(self, level: str, message: str) -> None:
+        # Logged by the warm-up itself; the sinks get it like a device event.
+        for r in self.runners:
+            r.submit("event", DeviceEvent("info", message, level=level))
+
     def _forward_events(self) -> None:
         try:
             events = self.source.poll_events()
@@ -368,6 +384,8 @@ class Pipeline:
         return {
             "sensor": self.sensor,
             "method": self.method,
+            # WSAC's backend ("numpy" until the compiled one is ready, then "numba"), if known.
+            "backend": getattr(self.extract, "backend", None),
             "stamp": time.time(),
             "uptime_s": round(time.time() - self.started_at, 3),
             "streaming": self.streaming,
