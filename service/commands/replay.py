@@ -214,7 +214,8 @@ def main(args: argparse.Namespace) -> int:
 
     from service.commands.record import is_raw
     from service.commands.run import build_sinks, describe_outputs, setup_logging
-    from service.pipeline import Pipeline, ShutdownSignals, default_extractor
+    from service.pipeline import Pipeline, ShutdownSignals
+    from service.warmup import LineExtractor, NumbaWarmup
 
     speed = parse_speed(args.speed)
     if args.limit is not None and args.limit < 1:
@@ -232,8 +233,11 @@ def main(args: argparse.Namespace) -> int:
         kind = "CARMEN log"
     source = ReplaySource(scans, speed=speed, limit=args.limit, name=f"{kind} {args.file}")
     sinks = build_sinks(cfg)
-    pipeline = Pipeline(source, sinks, extract=default_extractor(cfg.method), sensor=cfg.sensor,
-                        method=cfg.method, lossless=source.lossless, lost_after=float("inf"))
+    # As in `scanlines run`: numpy at once, numba when its kernels are ready. Both backends
+    # make the same decisions on the same draws, so the switch does not change the lines.
+    extractor = LineExtractor(cfg.method, backend="numpy")
+    pipeline = Pipeline(source, sinks, extract=extractor, sensor=cfg.sensor, method=cfg.method,
+                        lossless=source.lossless, lost_after=float("inf"), warmup=NumbaWarmup(extractor))
     stop = threading.Event()
     with ShutdownSignals(stop):
         pipeline.start(open_sinks_first=True)

@@ -95,7 +95,8 @@ def describe_outputs(cfg: ServiceConfig, sinks: list) -> list[str]:
 
 def run_service(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:
     """Run until ``stop`` is set or SIGINT/SIGTERM; returns the exit status."""
-    from service.pipeline import DeviceSource, Pipeline, ShutdownSignals, default_extractor
+    from service.pipeline import DeviceSource, Pipeline, ShutdownSignals
+    from service.warmup import LineExtractor, NumbaWarmup
 
     stop = stop or threading.Event()
     with contextlib.ExitStack() as stack:
@@ -110,8 +111,11 @@ def run_service(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:
             port = cfg.port
         source = DeviceSource(port, baud=cfg.effective_baud, variant=cfg.variant, units=cfg.units)
         sinks = build_sinks(cfg)
-        pipeline = Pipeline(source, sinks, extract=default_extractor(cfg.method),
-                            sensor=cfg.sensor, method=cfg.method)
+        # Stream at once on WSAC's numpy path; the compiled one is prepared out of process
+        # (a cold numba compile takes ~20 s) and swapped in when ready.
+        extractor = LineExtractor(cfg.method, backend="numpy")
+        pipeline = Pipeline(source, sinks, extract=extractor, sensor=cfg.sensor, method=cfg.method,
+                            warmup=NumbaWarmup(extractor))
         with ShutdownSignals(stop):
             # A sink that cannot open raises SinkOpenError and the driver its DriverError
             # (PortError, NoDeviceError, ...); both carry an exit code for the CLI.
