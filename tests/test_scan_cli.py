@@ -160,3 +160,27 @@ def test_scan_to_json_is_valid_json_with_nulls():
     assert obj["sequence"] == 7 and obj["timestamp"] == 1.5e9
     assert obj["ranges"][0] is None and obj["ranges"][50] is None
     assert obj["ranges"][1] == round(1.0 + 1 / 100, 4)
+
+
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGINT"])
+def test_a_signal_stops_streaming_and_returns_the_device_to_9600(emu, signame):
+    # `timeout 60 scanlines scan --count 0`, a supervisor, Ctrl-C: the device must be
+    # left at its power-on state (25h, 9600 Bd), not streaming at the session's rate.
+    import signal
+
+    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "scan", "--port", emu.path,
+                             "--baud", "38400", "--count", "0", "--format", "text"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    try:
+        first = proc.stdout.readline()  # a scan has been printed: the device is streaming
+        assert first.startswith("#"), proc.stderr.read() if proc.poll() is not None else first
+        assert emu.baud == 38400 and emu.mode == 0x24
+        proc.send_signal(getattr(signal, signame))
+        _out, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    assert proc.returncode == {"SIGTERM": 0, "SIGINT": 130}[signame], err
+    assert "Traceback" not in err
+    assert emu.wait_for(lambda e: e.baud == 9600 and e.mode == 0x25, timeout=2.0)

@@ -15,6 +15,7 @@ import contextlib
 import json
 import math
 import os
+import signal
 import sys
 import time
 
@@ -114,7 +115,27 @@ def scan_to_text(scan: Scan) -> str:
     return line
 
 
+class _Terminated(Exception):
+    """SIGTERM arrived: unwind like Ctrl-C, so the session's close() puts the device back
+    to 25h and 9600 Bd (the default action would kill the process with it streaming)."""
+
+
+def _on_sigterm(signum, frame) -> None:
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a second one kills at once
+    raise _Terminated()
+
+
 def run(args: argparse.Namespace) -> int:
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        return _run(args)
+    except _Terminated:
+        return 0
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _run(args: argparse.Namespace) -> int:
     with contextlib.ExitStack() as stack:
         port = args.port
         if port is None:
