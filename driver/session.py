@@ -1033,6 +1033,8 @@ def _port_error(port: str, exc: serial.SerialException) -> PortError:
                          "(sudo usermod -aG dialout $USER, then log in again)")
     if code == errno.EBUSY or "exclusively lock" in str(exc):
         return PortError(f"serial port {port} is busy (another program has it open)")
+    if code == errno.EISDIR:
+        return PortError(f"{port} is a directory, not a serial port")
     if "Could not configure port" in str(exc) or code == errno.ENOTTY:
         return PortError(f"{port} is not a serial port")
     return PortError(f"cannot open serial port {port}: {exc}")

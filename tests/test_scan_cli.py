@@ -112,6 +112,12 @@ def test_not_a_serial_port(tmp_path):
     assert_usage_error(scan_cli("--port", str(path)), str(path), "not a serial port")
 
 
+def test_a_directory_is_not_a_serial_port(tmp_path):
+    proc = scan_cli("--port", str(tmp_path))
+    assert_usage_error(proc, str(tmp_path), "is a directory, not a serial port")
+    assert "Errno" not in proc.stderr
+
+
 def test_port_with_nothing_on_it():
     master, slave = os.openpty()
     try:
