@@ -243,6 +243,7 @@ def wsac_kernel(
     x, y, rho, phi, scan_index, draws, pair_i, pair_j,
     c_l, k_d, k, c_min, t, first_gather, gate, min_run, min_points, refit_iterations, kind,
     lam, three_sigma_r, gap, gap_readings, max_step, sigma, merge_sigma, min_length, max_alpha_std, complete, complete_min_run, max_band2,
+    band_regather,
 ):  # fmt: skip
     """The whole of WSAC for one scan. Returns (label, r, alpha, cov, ends, seg_line, seg_lo, seg_hi, seg_ends)."""
     n = x.size
@@ -321,9 +322,15 @@ def wsac_kernel(
         n_mem = n_kept
         members[:n_mem] = kept[:n_mem]
         r_line, a_line = _tls(x, y, seed, n_seed, np.empty(0))
-        for _ in range(refit_iterations):
-            ca, sa = math.cos(a_line), math.sin(a_line)
-            count = _gather(x, y, alive, ca, sa, -r_line, gate, buf)
+        for it in range(refit_iterations):
+            if band_regather:
+                if it == 0:
+                    count = _gather_band(x, y, alive, r_line, a_line, seed, n_seed, gate, max_band2, buf)
+                else:
+                    count = _gather_band(x, y, alive, r_line, a_line, members, n_mem, gate, max_band2, buf)
+            else:
+                ca, sa = math.cos(a_line), math.sin(a_line)
+                count = _gather(x, y, alive, ca, sa, -r_line, gate, buf)
             n_kept, _unused = _long_runs(x, y, rho, phi, buf, count, min_run, lam, three_sigma_r, -1, -1, kept, seed)
             if n_kept < min_points:
                 break

@@ -38,7 +38,8 @@ quality, false lines 0.003 / 0.003 / 0.005; c_min 4 / 6 / 8: 1.03 / 1.00 / 1.02 
 pooled detection); min_run 3 / 5 / 7: false lines 0.006 / 0.003 / 0.003, clean 97.6 /
 98.8 / 98.4 %; merge off / on: 1.021 / 1.000 lines per detected wall; gate_sigma 2 / 2.5
 / 3: worse |dr| than SMSM on 7 / 5 / 4 walls; max_alpha_std 0.05 / 0.07 / 0.09 / off:
-worst detection 96.4 / 97.3 / 97.3 / 98.2 %, false lines 0.003 / 0.003 / 0.010 / 0.014.
+worst detection 96.4 / 97.3 / 97.3 / 98.2 %, false lines 0.003 / 0.003 / 0.010 / 0.014 (with
+the fixed 0.1 rad match gate; re-swept with the CRB-aware gate: see ``max_alpha_std``).
 """
 
 from __future__ import annotations
@@ -88,8 +89,14 @@ class WSACParams:
     merge_sigma: two lines within 0.2 rad and 0.5 m are merged when the fit of their union
         keeps >= 90 % of each one's readings within merge_sigma sigmas (3.0); 0 disables it.
     max_alpha_std: a line whose fitted alpha has a standard deviation (from its covariance)
-        above this is dropped, radians (0.07): a short noisy piece whose orientation the
-        readings do not determine.
+        above this is dropped, radians (0.1): a short noisy piece whose orientation the
+        readings do not determine. 0.1 rather than 0.07: a 0.3-0.5 m sliver of a wall at the
+        edge of the scan (15-26 readings at 1.8 m) has a CRB alpha std of ~0.04-0.09 rad, so
+        0.07 dropped real walls (1000 scans, CRB-aware match gate; worst wall detection,
+        false lines per scan, for 0.07 / 0.1 / 0.15: 3 cm 20 %: 97.3 / 99.1 / 99.1 %,
+        0.001 / 0.003 / 0.004; 5 cm: 95.5 / 97.3 / 98.2 %, 0.022 / 0.031 / 0.038; 0 %
+        spurious: 97.8 / 99.3 / 99.3 %, 0.001 / 0.003 / 0.006; 40 %: 99.0 / 99.0 / 99.0 %,
+        0.004 / 0.005 / 0.007).
     complete: after the loop, give each line the runs of unexplained readings within its
         prediction band (collinear pieces beyond an occluder a short piece's fit missed) (True);
         complete_min_run: the shortest run the completion adds, readings (3: the band is narrow;
@@ -98,6 +105,12 @@ class WSACParams:
     max_band: the prediction bands of the completion and of the piece test widen with the
         extrapolation uncertainty up to this factor of their base (2.0; unbounded, a line fitted
         on a short piece took readings 1.9 m away on a real log).
+    band_regather: the re-gathers after each refit use the line's prediction band (``gate_sigma``
+        sigmas of reading noise plus the refitted line's extrapolation uncertainty, capped at
+        ``max_band``) instead of a fixed band (False: meant for a short wall whose first fit,
+        tilted by noise, locks out its own end readings; on 1000 scans it costs more than it
+        gives: worst wall mean|dr|/CRB 1.21 vs 0.96 at 20 % spurious, 1.17 vs 1.14 at 40 %, and
+        it lets junk grow along a line at 40 % spurious).
     min_range: readings at or below this are no returns, metres (0.01).
     gap, gap_readings: a line's readings are split into segments where consecutive ones are
         more than ``gap_readings`` readings (6) and more than ``gap`` metres (0.25) apart along
@@ -130,10 +143,11 @@ class WSACParams:
     gap: float = 0.25
     gap_readings: int = 6
     max_step: float = 1.0
-    max_alpha_std: float = 0.07
+    max_alpha_std: float = 0.1
     complete: bool = True
     complete_min_run: int = 3
     max_band: float = 2.0
+    band_regather: bool = False
     breakpoints: BreakpointParams | None = None
     seed: int | None = None
     backend: str = "auto"
@@ -406,7 +420,7 @@ def _extract_numba(scan: _ScanArrays, draws: np.ndarray, params: WSACParams) -> 
         params.min_run, params.min_points, params.refit_iterations, FIT_CODES[params.fit],
         bp.lambda_angle, 3.0 * bp.sigma_r, params.gap, params.gap_readings, params.max_step, params.sigma,
         params.merge_sigma, params.min_length, params.max_alpha_std, params.complete, params.complete_min_run,
-        params.max_band**2,
+        params.max_band**2, params.band_regather,
     )  # fmt: skip
     if r.size == 0:
         return []
@@ -510,13 +524,19 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
         # hypothesis crossing two walls does not settle between them; the re-gathers then
         # collect every piece of the wall across the scan.
         r_line, a_line = tls_params(scan.x[seed], scan.y[seed])
+        fitted_on = seed
         for _ in range(params.refit_iterations):
-            regathered = scan.long_runs(scan.gather(_line_vector(r_line, a_line), gate, alive))
+            if params.band_regather:
+                band = scan.gather_band(r_line, a_line, fitted_on, gate, alive)
+            else:
+                band = scan.gather(_line_vector(r_line, a_line), gate, alive)
+            regathered = scan.long_runs(band)
             if regathered.size < params.min_points:
                 break
             if regathered.size == members.size and np.array_equal(regathered, members):
                 break  # converged
             members = regathered
+            fitted_on = members
             r_line, a_line, _ = scan.fit(members, params.fit, r_line, a_line)
         pieces = scan.prune_pieces(members, r_line, a_line)
         if pieces is not None:

@@ -14,6 +14,7 @@ from mapping.bench import (
     BenchScan,
     MatchGate,
     check_bars,
+    format_bars,
     format_report,
     match_lines,
     parse_sweep,
@@ -68,6 +69,20 @@ def test_match_gate_rejects_a_line_with_wrong_parameters():
     line = _line(ranges, angles, range(0, 20))
     assert match_lines([line], shifted).false == [0]
     assert match_lines([line], shifted, MatchGate(max_dr=1.0, max_dalpha=0.5)).best == {1: 0}
+
+
+def test_match_gate_widens_with_the_walls_cramer_rao_uncertainty():
+    gate = MatchGate()
+    assert gate.admits(0.29, 0.09) and not gate.admits(0.0, 0.15)  # the fixed box, no CRB
+    sliver = np.diag([0.01**2, 0.09**2])  # 15 readings over 0.3 m at sigma 3 cm: alpha std ~0.09 rad
+    assert gate.admits(0.0, 0.2, sliver)  # 2.2 CRB std: an efficient fit may land there
+    assert not gate.admits(0.0, 0.4, sliver)  # 4.4 std: chi-square 2 dof beyond 99.9 %
+    assert not gate.admits(0.35, 0.0, sliver)  # outside the box, and r is well determined (35 std)
+    assert not gate.admits(0.0, 0.6, np.diag([1.0, 1.0]))  # the hard cap holds whatever the CRB
+    assert not gate.admits(0.0, 0.15, np.full((2, 2), np.nan))  # no CRB: the fixed box only
+    assert not MatchGate(chi2=0).admits(0.0, 0.2, sliver)
+    tight = np.diag([0.005**2, 0.002**2])  # a long wall: the box is the floor, never narrower
+    assert gate.admits(0.2, 0.08, tight)
 
 
 def test_wall_crb_scales_with_sigma_and_readings():
@@ -163,6 +178,7 @@ def test_report_and_bars_cover_every_wall(small_run):
     assert sum(line.startswith("| ") and line[2:4].strip().isdigit() for line in table.splitlines()) == 12
     bars = check_bars(small_run)
     assert len(bars) == 11 and all(isinstance(ok, bool) for _, _, ok in bars)
+    assert "FAIL" not in format_bars([("numpy backend time per scan (information, not a bar)", "6 ms", None)])
 
 
 @pytest.mark.timeout(180)

@@ -84,8 +84,8 @@ def register(subparsers) -> None:
                    help="directory for bench.md, bench.png, real.md, real.png, sweep.md (default ./bench-out)")
     p.add_argument("--conditions", action=argparse.BooleanOptionalAction, default=True,
                    help="also run sigma 1 / 5 cm and spurious 0 / 40 %% (default on)")
-    p.add_argument("--condition-scans", type=_positive_int("--condition-scans"), default=250,
-                   help="scans per extra condition (default 250; never more than --scans)")
+    p.add_argument("--condition-scans", type=_positive_int("--condition-scans"), default=1000,
+                   help="scans per extra condition (default 1000; never more than --scans)")
     p.add_argument("--sweep", action="append", default=[], metavar="METHOD.FIELD=V1,V2,...",
                    help="run METHOD once per value of one parameter (e.g. wsac.t_sigma=2.5,3,3.5, "
                         "smsm.split_distance=0.1,0.12); repeatable; replaces the main run")
