@@ -243,7 +243,7 @@ def wsac_kernel(
     x, y, rho, phi, scan_index, draws, pair_i, pair_j,
     c_l, k_d, k, c_min, t, first_gather, gate, min_run, min_points, refit_iterations, kind,
     lam, three_sigma_r, gap, gap_readings, max_step, sigma, merge_sigma, min_length, max_alpha_std, complete, complete_min_run, max_band2,
-    band_regather,
+    band_regather, junction_core,
 ):  # fmt: skip
     """The whole of WSAC for one scan. Returns (label, r, alpha, cov, ends, seg_line, seg_lo, seg_hi, seg_ends)."""
     n = x.size
@@ -424,14 +424,47 @@ def wsac_kernel(
     for i in range(n_lines):
         n_active += active[i]
     if n_active >= 2:
+        cos_a = np.cos(line_a[:n_lines])
+        sin_a = np.sin(line_a[:n_lines])
         lo_along = np.full(n_lines, np.inf)
         hi_along = np.full(n_lines, -np.inf)
         for p in range(n):
             li = label[p]
             if li >= 0:
-                t_along = y[p] * math.cos(line_a[li]) - x[p] * math.sin(line_a[li])
+                t_along = y[p] * cos_a[li] - x[p] * sin_a[li]
                 lo_along[li] = min(lo_along[li], t_along)
                 hi_along[li] = max(hi_along[li], t_along)
+        core_r = line_r.copy()
+        core_a = line_a.copy()
+        if junction_core:
+            ambiguous = np.zeros(n, np.bool_)
+            has_ambiguous = np.zeros(n_lines, np.bool_)
+            for p in range(n):
+                own = label[p]
+                if own < 0:
+                    continue
+                for li in range(n_lines):
+                    if not active[li] or li == own:
+                        continue
+                    ca, sa = cos_a[li], sin_a[li]
+                    d = abs(x[p] * ca + y[p] * sa - line_r[li])
+                    t_along = y[p] * ca - x[p] * sa
+                    if d < gate and lo_along[li] - gap <= t_along <= hi_along[li] + gap:
+                        ambiguous[p] = True
+                        has_ambiguous[own] = True
+                        break
+            for li in range(n_lines):
+                if not (active[li] and has_ambiguous[li]):
+                    continue
+                n_core = 0
+                for p in range(n):
+                    if label[p] == li and not ambiguous[p]:
+                        buf[n_core] = p
+                        n_core += 1
+                if n_core >= min_points:
+                    core_r[li], core_a[li] = _fit(x, y, rho, buf, n_core, kind, line_r[li], line_a[li], gate)
+        cos_core = np.cos(core_a[:n_lines])
+        sin_core = np.sin(core_a[:n_lines])
         new_label = label.copy()
         changed = np.zeros(n_lines, np.bool_)
         for p in range(n):
@@ -439,15 +472,15 @@ def wsac_kernel(
             if own < 0:
                 continue
             best = own
-            best_d = abs(x[p] * math.cos(line_a[own]) + y[p] * math.sin(line_a[own]) - line_r[own])
+            best_d = abs(x[p] * cos_core[own] + y[p] * sin_core[own] - core_r[own])
             for li in range(n_lines):
                 if not active[li] or li == own:
                     continue
-                ca, sa = math.cos(line_a[li]), math.sin(line_a[li])
-                d = abs(x[p] * ca + y[p] * sa - line_r[li])
+                ca, sa = cos_a[li], sin_a[li]
                 t_along = y[p] * ca - x[p] * sa
-                if d >= gate or t_along < lo_along[li] - gap or t_along > hi_along[li] + gap:
+                if abs(x[p] * ca + y[p] * sa - line_r[li]) >= gate or t_along < lo_along[li] - gap or t_along > hi_along[li] + gap:
                     continue
+                d = abs(x[p] * cos_core[li] + y[p] * sin_core[li] - core_r[li])
                 if d < best_d or (d == best_d and li < best):
                     best, best_d = li, d
             if best != own:

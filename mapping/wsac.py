@@ -111,6 +111,9 @@ class WSACParams:
         tilted by noise, locks out its own end readings; on 1000 scans it costs more than it
         gives: worst wall mean|dr|/CRB 1.21 vs 0.96 at 20 % spurious, 1.17 vs 1.14 at 40 %, and
         it lets junk grow along a line at 40 % spurious).
+    junction_core: at junctions, each reading within the band of two lines goes to the nearer
+        line as fitted WITHOUT such ambiguous readings (True; False: as fitted with them, so a
+        line found first keeps the other wall's readings near the corner that biased it).
     min_range: readings at or below this are no returns, metres (0.01).
     gap, gap_readings: a line's readings are split into segments where consecutive ones are
         more than ``gap_readings`` readings (6) and more than ``gap`` metres (0.25) apart along
@@ -148,6 +151,7 @@ class WSACParams:
     complete_min_run: int = 3
     max_band: float = 2.0
     band_regather: bool = False
+    junction_core: bool = True
     breakpoints: BreakpointParams | None = None
     seed: int | None = None
     backend: str = "auto"
@@ -420,7 +424,7 @@ def _extract_numba(scan: _ScanArrays, draws: np.ndarray, params: WSACParams) -> 
         params.min_run, params.min_points, params.refit_iterations, FIT_CODES[params.fit],
         bp.lambda_angle, 3.0 * bp.sigma_r, params.gap, params.gap_readings, params.max_step, params.sigma,
         params.merge_sigma, params.min_length, params.max_alpha_std, params.complete, params.complete_min_run,
-        params.max_band**2, params.band_regather,
+        params.max_band**2, params.band_regather, params.junction_core,
     )  # fmt: skip
     if r.size == 0:
         return []
@@ -631,6 +635,20 @@ def _reassign(found, scan: _Scan, params: WSACParams):
     gate = params.gate_sigma * params.sigma
     far = (along < lo) | (along > hi) | (dist >= gate)
     far[rows, owner] = False
+    if params.junction_core:
+        # Judge the readings near a junction by each line's fit without them: a line found
+        # first fits some readings of the other wall and is pulled towards them.
+        near = ~far
+        near[rows, owner] = False
+        ambiguous = near.any(axis=1)
+        if ambiguous.any():
+            for i in np.unique(owner[ambiguous]).tolist():
+                core = members[(owner == i) & ~ambiguous]
+                if core.size >= params.min_points:
+                    _, r, a = found[i]
+                    r, a, _ = scan.fit(core, params.fit, r, a)
+                    vectors[i] = _line_vector(r, a)
+            dist = np.abs(xy1 @ vectors.T)
     dist[far] = np.inf
     nearest = dist.argmin(axis=1)
     moved = nearest != owner
