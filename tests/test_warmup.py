@@ -139,7 +139,7 @@ def test_warmup_fills_a_fresh_cache_and_the_pipeline_switches_to_numba(tmp_path,
     assert any(p.suffix == ".nbc" for p in tmp_path.rglob("*"))
     # It kept publishing on numpy while the child compiled, then on numba; nothing lost.
     backends = [b for _, b in sink.published]
-    assert backends.count("numpy") >= 1 and backends.count("numba") >= 30
+    assert backends.count("numpy") >= 100 and backends.count("numba") >= 30  # ~1000 during a compile
     assert backends == sorted(backends, key=lambda b: b == "numba")  # numpy..., then numba...
     assert [s for s, _ in sink.published] == list(range(len(sink.published)))
     switched = [e for _, e in sink.events if "numba backend" in e.message]
@@ -180,3 +180,21 @@ def test_stopping_the_pipeline_kills_a_compiling_child(tmp_path):
     assert pipe.stop(sink_timeout=2.0)
     assert proc.wait(5.0) != 0
     assert warmup.done.wait(5.0) and warmup.outcome == "numpy" and extractor.backend == "numpy"
+
+
+def test_a_numba_failure_on_a_live_scan_redoes_it_on_numpy_and_stays_there(monkeypatch, caplog):
+    numba_kernels = pytest.importorskip("mapping._wsac_numba")
+
+    def broken(*args):
+        raise RuntimeError("no compiler here")
+
+    monkeypatch.setattr(numba_kernels, "valid_readings", broken)
+    extractor = LineExtractor("wsac", backend="numba")
+    scan = device_scan(3)
+    lines = extractor(scan)
+    assert extractor.backend == "numpy"
+    assert [ln.indices.tolist() for ln in lines] == \
+        [ln.indices.tolist() for ln in LineExtractor("wsac", backend="numpy")(scan)]
+    assert len(lines) >= 3  # the room's walls
+    assert any("back on the numpy path" in r.getMessage() and "no compiler here" in r.getMessage()
+               for r in caplog.records)
