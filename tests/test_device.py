@@ -155,6 +155,20 @@ def test_other_address_gets_silence():
     assert host.ask(bytes(bad), 0.5) == b""
 
 
+def test_request_cut_after_its_stx_is_counted_as_dropped():
+    # The host was held up right after the first byte (seen on a loaded machine):
+    # the device drops the request, and says so in its counters.
+    host = booted()
+    req = m.RequestStatus().encode()
+    host.send(req[:1])
+    host.run(0.009)
+    host.send(req[1:])
+    assert host.run(0.3) == b""
+    assert host.dev.stats.dropped_requests == 1
+    assert host.ask(req, 0.3)[:6] == H("06 02 80 9A 00 B1")
+    assert host.dev.stats.dropped_requests == 1
+
+
 def test_device_with_another_address_answers_it():
     host = booted(address=5)
     assert host.ask(m.RequestStatus().encode(), 0.3) == b""
