@@ -39,7 +39,9 @@ thread.
 Timing rules honoured (see the protocol sheet §2): a request goes out in one
 write at <= 38400 Bd (well inside the 6 ms inter-byte limit) and byte by byte
 >= 55 us apart at 500 kBd (busy-wait, since sleeps are far coarser); a NAK is
-answered by waiting >= 30 ms and resending; replies are matched by response
+answered by waiting >= 30 ms and resending (as is a 500 kBd request whose
+write this thread was held up in, e.g. by the GIL, unless the device answers
+within those 30 ms); replies are matched by response
 code, unrelated frames (stream scans arriving mid-command) are ignored;
 per-command timeouts 1 s / 3 s (mode switch) / 15 s (77h), 3 tries.
 
@@ -114,7 +116,11 @@ class Timeouts:
     most 14 ms inside a telegram); ``detect_listen`` / ``detect_probe``: passive
     listening and probe-answer window per rate during rate detection;
     ``stall``: streaming with no scan for this long means the device is gone
-    (None: five scan intervals, at least 1.5 s).
+    (None: five scan intervals, at least 1.5 s); ``write_gap``: at 500 kBd, a
+    request whose paced write took this much longer than its pacing may have
+    had a byte gap beyond the device's 6 ms limit (this thread was descheduled,
+    e.g. by the GIL), so unless the device answers within ``nak_wait`` it is
+    resent at once instead of after the reply timeout.
     """
 
     reply: float = 1.0
@@ -128,6 +134,7 @@ class Timeouts:
     detect_listen: float = 0.06
     detect_probe: float = 0.25
     stall: float | None = None
+    write_gap: float = 0.004
 
 
 @dataclass(frozen=True, slots=True)
@@ -154,7 +161,9 @@ class SessionStats:
     ``reconnects`` successful reconnections (``reconnect_attempts`` tries);
     ``dropped`` scans pushed out of the queue unread; ``protocol_errors``
     telegrams whose data did not fit their code; ``unrelated`` valid telegrams
-    that matched no request (e.g. a late reply).
+    that matched no request (e.g. a late reply); ``late_writes`` requests
+    whose 500 kBd write was held up long enough to break the 6 ms rule
+    (``resends`` of them were resent because the device stayed silent).
     """
 
     telegrams: int = 0
@@ -169,6 +178,8 @@ class SessionStats:
     protocol_errors: int = 0
     unrelated: int = 0
     bytes_in: int = 0
+    late_writes: int = 0
+    resends: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -201,6 +212,7 @@ class _Aborted(DriverError):
 class _Pending:
     codes: frozenset[int]
     event: threading.Event = field(default_factory=threading.Event)
+    heard: threading.Event = field(default_factory=threading.Event)  # ACK, NAK, reply or error
     reply: Telegram | None = None
     reply_time: float = 0.0
     acked: bool = False
@@ -747,7 +759,7 @@ class LMS2xx:
         name = type(request).__name__
         t = self.timeouts
         with self._cmd_lock:
-            attempts = naks = 0
+            attempts = naks = resends = 0
             while True:
                 if self._abort.is_set():
                     raise _Aborted()
@@ -756,6 +768,7 @@ class LMS2xx:
                 pending = _Pending(codes | {_BAD_COMMAND})
                 with self._pending_lock:
                     self._pending = pending
+                started = time.perf_counter()
                 try:
                     self._write_raw(payload, self._wire_baud)
                 except _PortLost:
@@ -764,6 +777,20 @@ class LMS2xx:
                 except (serial.SerialException, OSError) as exc:
                     self._clear_pending()
                     raise _PortLost(exc) from None
+                if self._wire_baud > 38400 and time.perf_counter() - started > \
+                        (len(payload) - 1) * BYTE_PACING + t.write_gap:
+                    # Held up mid-telegram: the device may have dropped it (> 6 ms
+                    # between bytes). An ACK, NAK or reply says it did not; silence
+                    # for nak_wait (>= 30 ms, so its partial frame has expired) means
+                    # resend now rather than after the full reply timeout.
+                    self._stats.late_writes += 1
+                    if not pending.heard.wait(t.nak_wait) and not pending.event.is_set() \
+                            and resends < t.nak_retries:
+                        resends += 1
+                        self._stats.resends += 1
+                        self._clear_pending()
+                        log.debug("%s: %s write was held up; resending", self.port, name)
+                        continue
                 pending.event.wait(timeout)
                 self._clear_pending()
                 if pending.error is not None:
@@ -864,6 +891,7 @@ class LMS2xx:
                 pending = self._pending
                 if pending is not None and pending.reply is None and ev.command in pending.codes:
                     pending.reply, pending.reply_time = ev, t_end
+                    pending.heard.set()
                     pending.event.set()
                     return
             if ev.command == _MEASURED_VALUES:
@@ -877,6 +905,7 @@ class LMS2xx:
             with self._pending_lock:
                 if self._pending is not None:
                     self._pending.acked = True
+                    self._pending.heard.set()
         elif isinstance(ev, Nak):
             # Honoured even after an ACK: the decoder's ACK/NAK are hints (a 06h or
             # 15h before a false STX inside a cut-off scan fakes one), and resending
@@ -885,6 +914,7 @@ class LMS2xx:
                 pending = self._pending
                 if pending is not None and pending.reply is None:
                     pending.nak = True
+                    pending.heard.set()
                     pending.event.set()
         elif isinstance(ev, CorruptTelegram):
             pass  # counted by the decoder

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from driver.errors import DriverError, NoDeviceError, PortError
+from driver.messages import RequestStatus
 from driver.scan import VARIANTS, MeasuringMode, Units, Variant
 from driver.session import BAUD_RATES, LMS2xx, ScanSequencer, Timeouts
 
@@ -315,6 +316,38 @@ def test_nak_storm_is_answered_by_resending():
             assert lms.status().baud == 500000
             assert lms.stats.naks >= naks + 3
             assert lms.stats.timeouts == 0  # NAKs are retried at once, not after a timeout
+        assert_closed_cleanly(emu)
+
+
+class _HeldUpWriter(LMS2xx):
+    """A session whose thread is descheduled for 12 ms in the middle of its next status
+    request at 500 kBd (the GIL or a loaded machine does this for real): the device
+    drops a request whose bytes come > 6 ms apart."""
+
+    hold_next_status = False
+
+    def _write_raw(self, payload: bytes, rate: int) -> None:
+        if self.hold_next_status and payload == RequestStatus().encode():
+            self.hold_next_status = False
+            super()._write_raw(payload[:3], rate)
+            time.sleep(0.012)  # the descheduling being reproduced, not synchronisation
+            super()._write_raw(payload[3:], rate)
+            return
+        super()._write_raw(payload, rate)
+
+
+def test_a_request_held_up_mid_write_is_resent_at_once_not_after_a_timeout():
+    with emulate(initial_baud=500000) as emu:
+        with _HeldUpWriter(emu.path, baud=500000, timeouts=FAST) as lms:
+            assert len(lms.read_scan(2.0)) == 361
+            dropped = emu.stats.dropped_requests
+            lms.hold_next_status = True
+            t0 = time.monotonic()
+            assert lms.status().baud == 500000
+            took = time.monotonic() - t0
+            assert emu.stats.dropped_requests == dropped + 1  # the device did drop it
+            assert lms.stats.timeouts == 0, f"waited out a reply timeout ({took:.2f} s)"
+            assert lms.stats.late_writes >= 1 and lms.stats.resends >= 1
         assert_closed_cleanly(emu)
 
 
