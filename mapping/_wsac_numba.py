@@ -239,6 +239,89 @@ def _members(label, line):
 
 
 @njit(cache=True)
+def _reassign_lines(x, y, rho, label, line_r, line_a, active, n_lines, gate, gap, min_points, kind, junction_core, buf):
+    """Mirror of `_reassign`: each reading to the nearest line that reaches it (in place)."""
+    n = x.size
+    n_active = 0
+    for i in range(n_lines):
+        n_active += active[i]
+    if n_active >= 2:
+        cos_a = np.cos(line_a[:n_lines])
+        sin_a = np.sin(line_a[:n_lines])
+        lo_along = np.full(n_lines, np.inf)
+        hi_along = np.full(n_lines, -np.inf)
+        for p in range(n):
+            li = label[p]
+            if li >= 0:
+                t_along = y[p] * cos_a[li] - x[p] * sin_a[li]
+                lo_along[li] = min(lo_along[li], t_along)
+                hi_along[li] = max(hi_along[li], t_along)
+        core_r = line_r.copy()
+        core_a = line_a.copy()
+        if junction_core:
+            ambiguous = np.zeros(n, np.bool_)
+            has_ambiguous = np.zeros(n_lines, np.bool_)
+            for p in range(n):
+                own = label[p]
+                if own < 0:
+                    continue
+                for li in range(n_lines):
+                    if not active[li] or li == own:
+                        continue
+                    ca, sa = cos_a[li], sin_a[li]
+                    d = abs(x[p] * ca + y[p] * sa - line_r[li])
+                    t_along = y[p] * ca - x[p] * sa
+                    if d < gate and lo_along[li] - gap <= t_along <= hi_along[li] + gap:
+                        ambiguous[p] = True
+                        has_ambiguous[own] = True
+                        break
+            for li in range(n_lines):
+                if not (active[li] and has_ambiguous[li]):
+                    continue
+                n_core = 0
+                for p in range(n):
+                    if label[p] == li and not ambiguous[p]:
+                        buf[n_core] = p
+                        n_core += 1
+                if n_core >= min_points:
+                    core_r[li], core_a[li] = _fit(x, y, rho, buf, n_core, kind, line_r[li], line_a[li], gate)
+        cos_core = np.cos(core_a[:n_lines])
+        sin_core = np.sin(core_a[:n_lines])
+        new_label = label.copy()
+        changed = np.zeros(n_lines, np.bool_)
+        for p in range(n):
+            own = label[p]
+            if own < 0:
+                continue
+            best = own
+            best_d = abs(x[p] * cos_core[own] + y[p] * sin_core[own] - core_r[own])
+            for li in range(n_lines):
+                if not active[li] or li == own:
+                    continue
+                ca, sa = cos_a[li], sin_a[li]
+                t_along = y[p] * ca - x[p] * sa
+                if abs(x[p] * ca + y[p] * sa - line_r[li]) >= gate or t_along < lo_along[li] - gap or t_along > hi_along[li] + gap:
+                    continue
+                d = abs(x[p] * cos_core[li] + y[p] * sin_core[li] - core_r[li])
+                if d < best_d or (d == best_d and li < best):
+                    best, best_d = li, d
+            if best != own:
+                new_label[p] = best
+                changed[own] = True
+                changed[best] = True
+        label[:] = new_label
+        for li in range(n_lines):
+            if active[li] and changed[li]:
+                mem = _members(label, li)
+                if mem.size < min_points:
+                    active[li] = False
+                    for q in range(mem.size):
+                        label[mem[q]] = -1
+                    continue
+                line_r[li], line_a[li] = _fit(x, y, rho, mem, mem.size, kind, line_r[li], line_a[li], gate)
+
+
+@njit(cache=True)
 def wsac_kernel(
     x, y, rho, phi, scan_index, draws, pair_i, pair_j,
     c_l, k_d, k, c_min, t, first_gather, gate, min_run, min_points, refit_iterations, kind,
@@ -420,83 +503,7 @@ def wsac_kernel(
             i += 1
 
     # Reassign readings to the nearest line that reaches them (mirror of `_reassign`).
-    n_active = 0
-    for i in range(n_lines):
-        n_active += active[i]
-    if n_active >= 2:
-        cos_a = np.cos(line_a[:n_lines])
-        sin_a = np.sin(line_a[:n_lines])
-        lo_along = np.full(n_lines, np.inf)
-        hi_along = np.full(n_lines, -np.inf)
-        for p in range(n):
-            li = label[p]
-            if li >= 0:
-                t_along = y[p] * cos_a[li] - x[p] * sin_a[li]
-                lo_along[li] = min(lo_along[li], t_along)
-                hi_along[li] = max(hi_along[li], t_along)
-        core_r = line_r.copy()
-        core_a = line_a.copy()
-        if junction_core:
-            ambiguous = np.zeros(n, np.bool_)
-            has_ambiguous = np.zeros(n_lines, np.bool_)
-            for p in range(n):
-                own = label[p]
-                if own < 0:
-                    continue
-                for li in range(n_lines):
-                    if not active[li] or li == own:
-                        continue
-                    ca, sa = cos_a[li], sin_a[li]
-                    d = abs(x[p] * ca + y[p] * sa - line_r[li])
-                    t_along = y[p] * ca - x[p] * sa
-                    if d < gate and lo_along[li] - gap <= t_along <= hi_along[li] + gap:
-                        ambiguous[p] = True
-                        has_ambiguous[own] = True
-                        break
-            for li in range(n_lines):
-                if not (active[li] and has_ambiguous[li]):
-                    continue
-                n_core = 0
-                for p in range(n):
-                    if label[p] == li and not ambiguous[p]:
-                        buf[n_core] = p
-                        n_core += 1
-                if n_core >= min_points:
-                    core_r[li], core_a[li] = _fit(x, y, rho, buf, n_core, kind, line_r[li], line_a[li], gate)
-        cos_core = np.cos(core_a[:n_lines])
-        sin_core = np.sin(core_a[:n_lines])
-        new_label = label.copy()
-        changed = np.zeros(n_lines, np.bool_)
-        for p in range(n):
-            own = label[p]
-            if own < 0:
-                continue
-            best = own
-            best_d = abs(x[p] * cos_core[own] + y[p] * sin_core[own] - core_r[own])
-            for li in range(n_lines):
-                if not active[li] or li == own:
-                    continue
-                ca, sa = cos_a[li], sin_a[li]
-                t_along = y[p] * ca - x[p] * sa
-                if abs(x[p] * ca + y[p] * sa - line_r[li]) >= gate or t_along < lo_along[li] - gap or t_along > hi_along[li] + gap:
-                    continue
-                d = abs(x[p] * cos_core[li] + y[p] * sin_core[li] - core_r[li])
-                if d < best_d or (d == best_d and li < best):
-                    best, best_d = li, d
-            if best != own:
-                new_label[p] = best
-                changed[own] = True
-                changed[best] = True
-        label = new_label
-        for li in range(n_lines):
-            if active[li] and changed[li]:
-                mem = _members(label, li)
-                if mem.size < min_points:
-                    active[li] = False
-                    for q in range(mem.size):
-                        label[mem[q]] = -1
-                    continue
-                line_r[li], line_a[li] = _fit(x, y, rho, mem, mem.size, kind, line_r[li], line_a[li], gate)
+    _reassign_lines(x, y, rho, label, line_r, line_a, active, n_lines, gate, gap, min_points, kind, junction_core, buf)
 
     # Complete the lines with runs of unexplained readings in their prediction band (mirror of `_complete`).
     if complete:
@@ -532,6 +539,10 @@ def wsac_kernel(
                     label[union[q]] = li
                     free[union[q]] = False
                 line_r[li], line_a[li] = _fit(x, y, rho, union, n_union, kind, line_r[li], line_a[li], gate)
+
+    if complete:  # the completion extends lines: readings near junctions may now have a nearer line
+        _reassign_lines(x, y, rho, label, line_r, line_a, active, n_lines, gate, gap, min_points, kind, junction_core,
+                        buf)  # fmt: skip
 
     # Final fits, covariance and segments (mirror of the numpy path's last loop and `make_line`).
     final_min_run = min(min_run, complete_min_run) if complete else min_run

@@ -67,7 +67,11 @@ class WSACParams:
     sigma: range noise standard deviation of the scanner, metres (0.03: LMS2xx, the benchmark).
         The tolerances below are multiples of it.
     t_sigma: the MSAC tolerance t of the local search and first gather, in sigmas (3.0 -> t = 9 cm).
-    gate_sigma: the tolerance of the re-gathers around the refitted line, in sigmas (3.0).
+    gate_sigma: the tolerance of the re-gathers around the refitted line, in sigmas (3.5; with
+        junction_core and the CRB-aware match gate, 1000 scans, 3.0 / 3.5 / 4.0: worst wall
+        detection 99.09 / 100.00 / 98.18 %, worst mean|dr|/CRB 1.01 / 0.93 / 0.94, dα/CRB
+        0.97 / 1.02 / 0.97, false lines 0.003 / 0.003 / 0.004 per scan: at 3.0 a short wall
+        whose first refit is tilted by noise locks out its own end readings, 2.4-3.3 sigma out).
     first_gather_sigma: the tolerance of the global gather around the best hypothesis, in
         sigmas (3.0 = t); wider lets the first refit of a short, noisy wall see all of it.
     c_l: window size, readings (12).
@@ -129,7 +133,7 @@ class WSACParams:
 
     sigma: float = 0.03
     t_sigma: float = 3.0
-    gate_sigma: float = 3.0
+    gate_sigma: float = 3.5
     first_gather_sigma: float = 3.0
     c_l: int = 12
     k_d: int = 4
@@ -559,7 +563,8 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
     if params.complete and found:
         free = np.ones(n, dtype=bool)
         free[np.concatenate([f[0] for f in found])] = False
-        found = _complete(found, scan, params, free)
+        # The completion extends lines: readings near a junction may now have a nearer line.
+        found = _reassign(_complete(found, scan, params, free), scan, params)
     final_min_run = min(params.min_run, params.complete_min_run) if params.complete else params.min_run
     lines = []
     for members, r_line, a_line in found:
