@@ -146,10 +146,10 @@ def test_small_benchmark_wsac_quality(small_run):
     assert o["min_clean_pct"] >= 85.0
     assert o["min_detection_pct"] >= 80.0
     assert o["max_lines_per_detection"] <= 1.25
-    assert o["false_per_scan"] <= 0.1
+    assert o["false_per_scan"] <= 0.05
     walls = res.walls.values()
-    assert sum(t.clean_on_best for t in walls) >= 0.95 * sum(t.clean for t in walls)
-    assert sum(t.detected for t in walls) >= 0.98 * sum(t.eligible for t in walls)
+    assert sum(t.clean_on_best for t in walls) >= 0.98 * sum(t.clean for t in walls)
+    assert sum(t.detected for t in walls) >= 0.99 * sum(t.eligible for t in walls)
     assert sum(t.lines_when_detected for t in walls) <= 1.05 * sum(t.detected for t in walls)
     mean_ratio = np.mean([t.summary()["dr_over_crb"] for t in walls])
     assert mean_ratio <= 1.3

@@ -239,3 +239,29 @@ def test_every_reading_of_a_line_lies_near_it():
             e = line.distance(x, y)
             assert np.abs(e).max() < 2 * 3 * 0.03 + 1e-9, (i, line)  # within the widest band used
             assert math.sqrt(np.mean(e * e)) < 0.045, (i, line)
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("backend", ["numpy", "auto"])
+def test_corner_readings_of_the_other_wall_do_not_bias_a_line(backend):
+    """Benchmark scan 42 at 0 % spurious: wall 10 is seen at grazing incidence up to its corner
+    with wall 1, whose first readings lie within wall 10's band; the line found first took them
+    and settled 17 CRB off in alpha. The junction test (fit without the ambiguous readings,
+    reassign again after the completion) gives them back to wall 1."""
+    from mapping.bench import BenchConfig, simulate
+
+    scan = simulate(BenchConfig(scans=1000, seed=0, spurious=0.0))[42]
+    r_true, a_true = scan.truth[10]
+    crb = np.sqrt(np.diag(scan.crb[10]))
+
+    def wall10_error(**kw):
+        lines = extract_lines(scan.ranges, ANGLES, seed=42, params=WSACParams(backend=backend, **kw))
+        line = max(lines, key=lambda ln: np.count_nonzero(scan.wall_ids[ln.indices] == 10))
+        assert np.mean(scan.wall_ids[line.indices] == 10) > 0.5
+        foreign = np.count_nonzero(scan.wall_ids[line.indices] != 10)
+        return abs(line.r - r_true) / crb[0], abs(math.remainder(line.alpha - a_true, 2 * math.pi)) / crb[1], foreign
+
+    dr, da, foreign = wall10_error()
+    assert dr < 3 and da < 3 and foreign <= 1
+    dr, da, foreign = wall10_error(junction_core=False)
+    assert da > 4  # the test can fail: without the junction test the line stays biased
