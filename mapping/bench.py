@@ -720,7 +720,7 @@ def format_bars(bars: list[tuple[str, str, bool]], method: str = "wsac") -> str:
 
 SUMMARY_HEAD = ("| run | method | max (mean) dr/CRB | max (mean) dα/CRB | min (pooled) clean % | "
                 "min aimed % | min (pooled) det % | max (pooled) lines/det | false/scan | lines/scan | "
-                "median ms | p99 ms |")
+                "median ms | p99 ms | CPU p99 ms |")
 
 
 def summary_row(label: str, res: MethodResult) -> str:
@@ -732,11 +732,11 @@ def summary_row(label: str, res: MethodResult) -> str:
             f"{_f(o['min_detection_pct'], '{:.2f}')} ({_f(o['pooled_detection_pct'], '{:.2f}')}) | "
             f"{_f(o['max_lines_per_detection'], '{:.3f}')} ({_f(o['pooled_lines_per_detection'], '{:.3f}')}) | "
             f"{_f(o['false_per_scan'], '{:.4f}')} | {_f(o['lines_per_scan'])} | {_f(o['median_ms'], '{:.3f}')} | "
-            f"{_f(o['p99_ms'], '{:.3f}')} |")
+            f"{_f(o['p99_ms'], '{:.3f}')} | {_f(o['cpu_p99_ms'], '{:.3f}')} |")
 
 
 def format_summary(results: Sequence[BenchResult]) -> str:
-    rows = [SUMMARY_HEAD, "|" + "|".join(["---"] * 12) + "|"]
+    rows = [SUMMARY_HEAD, "|" + "|".join(["---"] * 13) + "|"]
     for result in results:
         for name, res in result.methods.items():
             if name == method_of(name):
@@ -776,7 +776,9 @@ def format_report(result: BenchResult, conditions: Sequence[BenchResult] = (),
     if bars:
         out += ["## Pass/fail against the issue's bars", "", format_bars(bars), ""]
     if conditions:
-        out += ["## Other conditions", "", format_summary([result, *conditions]), ""]
+        out += ["## Other conditions", "", format_summary([result, *conditions]), "",
+                "Times are wall clock (the bars use them); CPU p99 is this thread's CPU time: a wall p99 "
+                "far above it means the process was preempted by other load on the shared machine.", ""]
         for cond in conditions:
             b = check_bars(cond, "wsac", baseline)
             if b:
@@ -857,7 +859,7 @@ def run_sweep(config: BenchConfig, spec: str, progress: bool = True,
         runs.append(run_benchmark(config, methods, progress, label=f"{method}.{path}={v}"))
     rows = [f"## Sweep {method}.{path} (default {_get_path(default, path, method)}), "
             f"{config.scans} scans, sigma {config.sigma * 100:g} cm, spurious {config.spurious * 100:g} %",
-            "", SUMMARY_HEAD, "|" + "|".join(["---"] * 12) + "|"]
+            "", SUMMARY_HEAD, "|" + "|".join(["---"] * 13) + "|"]
     for run in runs:
         rows.append(summary_row(run.label, run.methods[method]))
     return runs, "\n".join(rows)
