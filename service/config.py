@@ -42,7 +42,20 @@ DEFAULT_PORT_BAUD = 38400
 DEFAULT_RERUN_PORT = 9876
 
 _CHUNK = re.compile(r"^[^/*$?#]+$")
-_ENDPOINT = re.compile(r"^[a-z0-9]+/[^\s]+$")
+_ENDPOINT = re.compile(r"^(?P<proto>[a-z0-9][a-z0-9-]*)/(?P<addr>[^\s?#]+)(?:[?#]\S*)?$")
+#: Protocols whose address is host:port (the others, e.g. unixsock-stream, take a path).
+_HOST_PORT_PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws"})
+_HOST_PORT = re.compile(r"^(?:\[[0-9A-Fa-f:.]+\]|[^:\[\]]+):(?P<port>\d{1,5})$")
+
+
+def _endpoint_ok(item: str) -> bool:
+    m = _ENDPOINT.match(item)
+    if m is None:
+        return False
+    if m["proto"] not in _HOST_PORT_PROTOCOLS:
+        return True
+    hp = _HOST_PORT.match(m["addr"])
+    return hp is not None and int(hp["port"]) <= 65535
 
 
 class ConfigError(ValueError):
@@ -154,9 +167,10 @@ def _endpoints(name: str) -> Callable[[Any], tuple[str, ...]]:
     def check(value: Any) -> tuple[str, ...]:
         items = [value] if isinstance(value, str) else list(value or ())
         for item in items:
-            if not isinstance(item, str) or not _ENDPOINT.match(item):
+            if not isinstance(item, str) or not _endpoint_ok(item):
                 raise ConfigError(f"--{name}: invalid endpoint {item!r}; accepted: Zenoh locators "
-                                  "like tcp/127.0.0.1:7447, tcp/192.168.1.20:7447, tls/host:7447")
+                                  "like tcp/127.0.0.1:7447, tcp/192.168.1.20:7447, tls/host:7447 "
+                                  "(host:port, port 0..65535)")
         return tuple(items)
     return check
 

@@ -73,6 +73,9 @@ def test_every_option_is_settable_in_the_file(tmp_path):
     (["--sensor", "a/b"], "--sensor: invalid value 'a/b'"),
     (["--sensor", "*"], "--sensor: invalid value '*'"),
     (["--listen", "127.0.0.1:7447"], "--listen: invalid endpoint '127.0.0.1:7447'"),
+    (["--listen", "tcp/127.0.0.1:99999"], "--listen: invalid endpoint 'tcp/127.0.0.1:99999'"),
+    (["--connect", "tcp/127.0.0.1:x"], "--connect: invalid endpoint 'tcp/127.0.0.1:x'"),
+    (["--connect", "tcp/127.0.0.1"], "--connect: invalid endpoint 'tcp/127.0.0.1'"),
     (["--rerun", "browser"], "--rerun: invalid value 'browser'; accepted: auto, spawn, connect URL"),
     (["--rerun", "save"], "--rerun save: needs exactly one FILE"),
     (["--rerun", "connect", "http://x"], "--rerun connect: invalid URL"),
@@ -126,3 +129,10 @@ def test_run_help_explains_each_flag_with_its_default():
     for opt in OPTIONS:
         assert f"--{opt.name}" in text
     assert text.count("(default:") >= len(OPTIONS)
+
+
+@pytest.mark.parametrize("endpoint", ["tcp/127.0.0.1:7447", "tcp/[::1]:7447", "tcp/0.0.0.0:0",
+                                      "tls/robot.local:7447", "udp/10.0.0.2:7447",
+                                      "tcp/127.0.0.1:7447#iface=lo", "unixsock-stream/tmp/z.sock"])
+def test_good_endpoints_pass(endpoint):
+    assert parse(["--connect", endpoint]).connect == (endpoint,)
