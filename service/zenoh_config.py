@@ -15,7 +15,7 @@ from collections.abc import Sequence
 
 import zenoh
 
-from service.config import DEFAULT_ENDPOINT
+from service.config import DEFAULT_ENDPOINT, ConfigError
 
 
 def session_config(listen: Sequence[str] | None = (DEFAULT_ENDPOINT,),
@@ -30,7 +30,7 @@ def session_config(listen: Sequence[str] | None = (DEFAULT_ENDPOINT,),
     the file's endpoint lists (the CLI passes ``None`` unless the flag was given).
     """
     if config_file is not None:
-        conf = zenoh.Config.from_file(config_file)
+        conf = load_config_file(config_file)
     else:
         conf = zenoh.Config()
         conf.insert_json5("mode", json.dumps(mode))
@@ -43,6 +43,24 @@ def session_config(listen: Sequence[str] | None = (DEFAULT_ENDPOINT,),
     if connect is not None:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     return conf
+
+
+def load_config_file(path: str) -> zenoh.Config:
+    """Zenoh's own JSON5 config from ``path``; a missing or malformed file is a
+    :class:`ConfigError` naming ``--zenoh-config`` (Zenoh's message, first line)."""
+    try:
+        with open(path, encoding="utf-8"):
+            pass
+    except OSError as exc:
+        raise ConfigError(f"--zenoh-config: file not found or unreadable: {path} "
+                          f"({exc.strerror})") from None
+    try:
+        return zenoh.Config.from_file(path)
+    except Exception as exc:  # noqa: BLE001 - zenoh raises its own ZError
+        detail = " ".join(str(exc).split())
+        detail = detail.split(" at /")[0]  # drop the Rust source location
+        raise ConfigError(f"--zenoh-config: {path} is not a valid Zenoh config (JSON5): "
+                          f"{detail[:300]}") from None
 
 
 def client_config(connect: Sequence[str] = (DEFAULT_ENDPOINT,),

@@ -80,10 +80,23 @@ def test_listen_sensor_filter_with_two_daemons():
     (["--connect", "localhost"], "--connect: invalid endpoint 'localhost'"),
     (["--key", "a/**/b*"], "--key: invalid key expression"),
     (["--count", "0"], "--count: invalid value 0"),
+    (["--count", "x"], "--count: invalid value 'x'; accepted: an integer >= 1"),
+    (["--connect", "tcp/127.0.0.1:notaport"], "--connect: invalid endpoint"),
+    (["--zenoh-config", "/no/such/zenoh.json5"], "--zenoh-config: file not found"),
 ])
 def test_listen_bad_arguments_exit_2_without_traceback(args, needle):
     proc = subprocess.run([sys.executable, "-m", "service.cli", "listen", *args],
                           capture_output=True, text=True, timeout=30)
     assert proc.returncode == 2
     assert needle in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_listen_with_a_malformed_zenoh_config_exits_2_without_traceback(tmp_path):
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: ")
+    proc = subprocess.run([sys.executable, "-m", "service.cli", "listen", "--zenoh-config",
+                           str(bad)], capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 2, proc.stderr
+    assert f"--zenoh-config: {bad} is not a valid Zenoh config" in proc.stderr
     assert "Traceback" not in proc.stderr

@@ -232,3 +232,15 @@ def test_a_taken_port_fails_open_with_a_clear_error(endpoint):
         second.close()
     finally:
         first.close()
+
+
+def test_a_malformed_zenoh_config_file_is_a_config_error(tmp_path):
+    from service.config import ConfigError
+
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ listen: { endpoints: [ } }")
+    with pytest.raises(ConfigError, match=r"--zenoh-config: .*bad.json5 is not a valid Zenoh config") as err:
+        session_config(config_file=str(bad))
+    assert err.value.exit_code == 2
+    with pytest.raises(ConfigError, match="--zenoh-config: file not found"):
+        session_config(config_file=str(tmp_path / "missing.json5"))

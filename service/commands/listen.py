@@ -19,6 +19,15 @@ from typing import Any
 from service.config import DEFAULT_ENDPOINT, ConfigError, _endpoints, _key_chunks
 
 
+def _count(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid value {text!r}; accepted: an integer >= 1") \
+            from None
+    return n
+
+
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser("listen", help="print the lines a running service publishes "
                               "(one JSON object per line)", description=__doc__,
@@ -34,7 +43,7 @@ def register(subparsers: Any) -> None:
                    help=f"endpoint of the service or a router; repeatable (default: {DEFAULT_ENDPOINT})")
     p.add_argument("--zenoh-config", metavar="FILE", default=None,
                    help="Zenoh JSON5 config file, used as is (default: the safe built-in config)")
-    p.add_argument("--count", metavar="N", type=int, default=None,
+    p.add_argument("--count", metavar="N", type=_count, default=None,
                    help="exit after N messages (default: run until Ctrl-C)")
     p.set_defaults(func=main)
 
