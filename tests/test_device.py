@@ -169,6 +169,16 @@ def test_request_cut_after_its_stx_is_counted_as_dropped():
     assert host.dev.stats.dropped_requests == 1
 
 
+def test_missed_requests_get_no_ack_and_no_reply():
+    host = booted()
+    host.dev.set_faults(Faults(missed_requests=2))
+    req = m.RequestStatus().encode()
+    assert host.ask(req, 0.3) == b""
+    assert host.ask(req, 0.3) == b""
+    assert host.ask(req, 0.3)[:6] == H("06 02 80 9A 00 B1")
+    assert host.dev.stats.ignored_requests == 2
+
+
 def test_device_with_another_address_answers_it():
     host = booted(address=5)
     assert host.ask(m.RequestStatus().encode(), 0.3) == b""

@@ -134,6 +134,10 @@ def register(subparsers) -> None:
                         help="length of such a pause, s (default 0.05)")
     faults.add_argument("--nak-storm", type=_number("a number of requests", 0, integer=True),
                         default=0, metavar="N", help="answer the first N valid requests with NAK")
+    faults.add_argument("--missed-requests", type=_number("a number of requests", 0, integer=True),
+                        default=0, metavar="N",
+                        help="miss the first N valid requests (no ACK, no reply), as the real "
+                             "device sometimes does while scanning")
     p.set_defaults(func=run)
 
 
@@ -148,7 +152,8 @@ def run(args: argparse.Namespace) -> int:
         mode_switch_delay=args.mode_switch_delay, boot_delay=args.boot_delay)
     faults = Faults(bit_flip_rate=args.bit_flip_rate, drop_rate=args.drop_rate,
                     false_header_rate=args.false_header_rate, stall_rate=args.stall_rate,
-                    stall_seconds=args.stall_seconds, nak_storm=args.nak_storm)
+                    stall_seconds=args.stall_seconds, nak_storm=args.nak_storm,
+                    missed_requests=args.missed_requests)
     stop = threading.Event()
 
     def on_signal(signum, frame) -> None:
