@@ -25,8 +25,15 @@ How lines are matched to walls (documented because every number depends on it):
    is the floor; the CRB term matters only for walls seen in few readings or
    over a short span (15 readings over 0.3 m at 1.8 m and sigma 3 cm: CRB std
    of alpha ~0.09 rad, so an efficient fit leaves a 0.1 rad box one time in
-   four). Every method is matched through the same gate. The majority rule
-   makes a line match at most one wall.
+   four). The same gate also admits a line close to the *evidence*: the TLS fit
+   of exactly the wall's clean readings in that scan (what an oracle that knew
+   which readings are the wall's would estimate). On such short walls the CRB
+   is not tight: Monte-Carlo of that oracle on the slivers the benchmark
+   misses (20 000 noise draws each) puts it outside the CRB gate in 1.4 %
+   (27 readings) to 15 % (15 readings) of draws; a line that agrees with the
+   scan's own evidence is the wall's line. dr and dalpha are always measured
+   against the true wall. Every method is matched through the same gate. The
+   majority rule makes a line match at most one wall.
 3. Each wall takes as *its* line the candidate holding most of its clean
    readings; further candidates of the same wall are *fragments*; lines that
    are no wall's candidate are *false lines*.
@@ -225,11 +232,13 @@ class BenchScan:
     spurious: np.ndarray
     truth: dict  # wall id -> (r m, alpha rad) in the scan frame
     crb: dict = field(default_factory=dict)  # wall id -> 2x2 CRB covariance of (r, alpha), clean readings
+    evidence: dict = field(default_factory=dict)  # wall id -> (r, alpha) TLS of its clean readings in the scan
 
 
 def simulate(config: BenchConfig, world=None) -> list[BenchScan]:
     """The scans of a run, deterministic in ``config.seed``."""
     from fixtures.world import NoiseModel, paper_world, poses_along_path, simulate_scan
+    from mapping.fit import tls_params
 
     world = world if world is not None else paper_world()
     noise = NoiseModel(sigma=config.sigma, spurious_fraction=config.spurious, max_range=config.max_range)
@@ -243,7 +252,12 @@ def simulate(config: BenchConfig, world=None) -> list[BenchScan]:
         clean = (~sim.spurious) & np.isfinite(sim.ranges)
         crb = {w: wall_crb_cov(sim.true_ranges[clean & (sim.wall_ids == w)],
                                angles[clean & (sim.wall_ids == w)], config.sigma) for w in truth}
-        scans.append(BenchScan(pose, sim.ranges, sim.true_ranges, sim.wall_ids, sim.spurious, truth, crb))
+        evidence = {}
+        for w in truth:
+            on = clean & (sim.wall_ids == w)
+            if np.count_nonzero(on) >= 3:
+                evidence[w] = tls_params(sim.ranges[on] * np.cos(angles[on]), sim.ranges[on] * np.sin(angles[on]))
+        scans.append(BenchScan(pose, sim.ranges, sim.true_ranges, sim.wall_ids, sim.spurious, truth, crb, evidence))
     return scans
 
 
@@ -274,8 +288,9 @@ def match_lines(lines: Sequence, scan: BenchScan, gate: MatchGate = MatchGate())
             wall, share = int(walls[j]), int(counts[j])
         ok = wall > 0 and share > gate.min_share * idx.size and wall in scan.truth
         if ok:
-            r, alpha = scan.truth[wall]
-            ok = gate.admits(line.r - r, float(wrap_angle(line.alpha - alpha)), scan.crb.get(wall))
+            crb = scan.crb.get(wall)
+            ok = any(gate.admits(line.r - r, float(wrap_angle(line.alpha - alpha)), crb)
+                     for r, alpha in (scan.truth[wall], *((scan.evidence[wall],) if wall in scan.evidence else ())))
         if ok:
             n_clean = int(np.count_nonzero(clean[idx] & (scan.wall_ids[idx] == wall)))
             candidates.setdefault(wall, []).append((n_clean, k))
@@ -754,7 +769,8 @@ def format_report(result: BenchResult, conditions: Sequence[BenchResult] = (),
            f"Matching gate (the same for every method): |dr| <= {c.gate.max_dr} m and |dα| <= "
            f"{c.gate.max_dalpha} rad, or within the wall's Cramer-Rao uncertainty in that scan "
            f"((dr, dα) C⁻¹ (dr, dα)ᵀ <= {c.gate.chi2:g}, chi-square 2 dof 99.9 %; at most "
-           f"{c.gate.cap_dr} m, {c.gate.cap_dalpha} rad); more than "
+           f"{c.gate.cap_dr} m, {c.gate.cap_dalpha} rad), against the true wall or against the TLS fit of "
+           "the wall's clean readings in the scan (the CRB is not tight on short walls); more than "
            f"{c.gate.min_share:.0%} of the line's readings aimed at the wall. Per-wall statistics over "
            f"scans with >= {c.min_clean} clean readings of the wall. Angles in mrad, distances in mm. "
            "CRB = Cramer-Rao bound std of the wall's clean readings under range noise; "

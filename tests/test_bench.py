@@ -85,6 +85,32 @@ def test_match_gate_widens_with_the_walls_cramer_rao_uncertainty():
     assert gate.admits(0.2, 0.08, tight)
 
 
+def test_match_gate_admits_a_line_that_agrees_with_the_scans_own_evidence():
+    scan, angles = _two_wall_scan()
+    ranges = scan.ranges.copy()
+    ranges[:20] *= 1.2  # the line is 0.4 m off the true wall 1 ...
+    line = _line(ranges, angles, range(0, 20))
+    crb = {1: np.diag([0.01**2, 0.01**2])}
+    shifted = BenchScan(scan.pose, ranges, scan.true_ranges, scan.wall_ids, scan.spurious, scan.truth, crb)
+    assert match_lines([line], shifted).false == [0]
+    # ... but the wall's own clean readings in this scan say the same: it is the wall's line
+    with_evidence = BenchScan(scan.pose, ranges, scan.true_ranges, scan.wall_ids, scan.spurious, scan.truth, crb,
+                              {1: (line.r, line.alpha)})
+    assert match_lines([line], with_evidence).best == {1: 0}
+    moved = BenchScan(scan.pose, ranges, scan.true_ranges, scan.wall_ids, scan.spurious, scan.truth, crb,
+                      {1: (line.r + 0.5, line.alpha)})
+    assert match_lines([line], moved).false == [0]
+
+
+def test_simulated_scans_carry_crb_and_evidence():
+    scan = simulate(BenchConfig(scans=3, seed=1))[1]
+    for w in scan.truth:
+        on = (~scan.spurious) & np.isfinite(scan.ranges) & (scan.wall_ids == w)
+        if np.count_nonzero(on) >= 15:
+            r, a = scan.evidence[w]
+            assert abs(r - scan.truth[w][0]) < 0.1 and np.all(np.isfinite(scan.crb[w]))
+
+
 def test_wall_crb_scales_with_sigma_and_readings():
     angles = np.linspace(1.0, 2.0, 60)
     true = 2.0 / np.sin(angles)
