@@ -120,7 +120,9 @@ class Timeouts:
     request whose paced write took this much longer than its pacing may have
     had a byte gap beyond the device's 6 ms limit (this thread was descheduled,
     e.g. by the GIL), so unless the device answers within ``nak_wait`` it is
-    resent at once instead of after the reply timeout.
+    resent at once instead of after the reply timeout; ``ack_wait``: on close,
+    a request not even ACKed within this time (the device ACKs within 60 ms) was
+    missed by the device and is resent, up to ``tries`` times.
     """
 
     reply: float = 1.0
@@ -135,6 +137,7 @@ class Timeouts:
     detect_probe: float = 0.25
     stall: float | None = None
     write_gap: float = 0.004
+    ack_wait: float = 0.25
 
 
 @dataclass(frozen=True, slots=True)
@@ -707,8 +710,9 @@ class LMS2xx:
             self._switch_mode(msg.SwitchMode.stream_all(), "stream all values (20h 24h)")
         self._stream_since = time.monotonic()
 
-    def _switch_mode(self, request, what: str, tries: int | None = None) -> None:
-        reply = self._request(request, _MODE_SWITCHED, self.timeouts.mode_switch, tries)
+    def _switch_mode(self, request, what: str, tries: int | None = None,
+                     ack_wait: float | None = None) -> None:
+        reply = self._request(request, _MODE_SWITCHED, self.timeouts.mode_switch, tries, ack_wait)
         if not reply.ok:
             raise CommandRefused(f"{self.port}: the device refused to {what}")
 
@@ -729,19 +733,23 @@ class LMS2xx:
         self._request(msg.RequestErrors(), 0xB2, self.timeouts.reply)
 
     def _restore_defaults(self) -> None:
-        # One try each: a device that went silent must not hold up close() for 2 x 9 s.
-        self._switch_mode(msg.SwitchMode.on_request(), "stop streaming (20h 25h)", tries=1)
+        # The device can miss a request while it scans, so each one is resent when not
+        # ACKed within ack_wait; a device that went silent therefore holds close() up
+        # for tries x ack_wait, not 2 x 9 s of mode-switch timeouts.
+        ack = self.timeouts.ack_wait
+        self._switch_mode(msg.SwitchMode.on_request(), "stop streaming (20h 25h)", ack_wait=ack)
         if self._wire_baud != DEFAULT_BAUD:
             self._switch_mode(msg.SwitchMode.baud(DEFAULT_BAUD), f"switch to {DEFAULT_BAUD} Bd",
-                              tries=1)
+                              ack_wait=ack)
             self._set_host_baud(DEFAULT_BAUD)
             self._last_baud = DEFAULT_BAUD
 
     # --------------------------------------------------------------- commands
 
-    def _request(self, request, code: int, timeout: float, tries: int | None = None):
+    def _request(self, request, code: int, timeout: float, tries: int | None = None,
+                 ack_wait: float | None = None):
         """Send ``request`` and return the parsed reply with response ``code``."""
-        telegram, _ = self._transact(request, frozenset((code,)), timeout, tries)
+        telegram, _ = self._transact(request, frozenset((code,)), timeout, tries, ack_wait)
         try:
             return msg.parse_reply(telegram)
         except ProtocolError as exc:
@@ -749,11 +757,14 @@ class LMS2xx:
             raise ProtocolError(f"{self.port}: {exc}") from None
 
     def _transact(self, request, codes: frozenset[int], timeout: float,
-                  tries: int | None = None) -> tuple[Telegram, float]:
+                  tries: int | None = None,
+                  ack_wait: float | None = None) -> tuple[Telegram, float]:
         """Send ``request`` until a reply with one of ``codes`` arrives.
 
         A NAK is answered by a resend after ``nak_wait``; a timeout by a resend
         up to ``tries`` attempts; a 92h "bad command" raises CommandRefused.
+        With ``ack_wait``, an attempt that gets no ACK, NAK or reply within that
+        time counts as timed out at once (the device missed it).
         """
         payload = request.to_telegram(self.address).encode()
         name = type(request).__name__
@@ -791,7 +802,8 @@ class LMS2xx:
                         self._clear_pending()
                         log.debug("%s: %s write was held up; resending", self.port, name)
                         continue
-                pending.event.wait(timeout)
+                if ack_wait is None or pending.heard.wait(ack_wait):
+                    pending.event.wait(timeout)
                 self._clear_pending()
                 if pending.error is not None:
                     raise _PortLost(pending.error)
@@ -813,8 +825,10 @@ class LMS2xx:
                 attempts += 1
                 self._stats.timeouts += 1
                 if attempts >= (tries or t.tries):
+                    waited = f"{timeout:g} s" if ack_wait is None or pending.acked else \
+                        f"{ack_wait:g} s without an ACK"
                     raise DeviceTimeout(f"{self.port}: no reply to {name} after {attempts} tries "
-                                        f"of {timeout:g} s at {self._wire_baud} Bd")
+                                        f"of {waited} at {self._wire_baud} Bd")
                 log.debug("%s: %s timed out (try %d of %d)", self.port, name, attempts, t.tries)
 
     def _clear_pending(self) -> None:

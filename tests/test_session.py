@@ -105,9 +105,9 @@ class Recording(LMS2xx):
         self.sent: list[str] = []
         super().__init__(*args, **kwargs)
 
-    def _transact(self, request, codes, timeout, tries=None):
+    def _transact(self, request, codes, timeout, *args, **kwargs):
         self.sent.append(type(request).__name__)
-        return super()._transact(request, codes, timeout, tries)
+        return super()._transact(request, codes, timeout, *args, **kwargs)
 
 
 # ------------------------------------------------------------------ baud rates
@@ -506,6 +506,22 @@ def test_close_does_not_hang_when_the_device_went_silent():
         lms.close()
         assert time.monotonic() - t0 < 2.0  # one try of the 0.5 s mode switch, not 2 x 3 tries
         assert session_threads() == [] and not lms.is_open
+
+
+@pytest.mark.parametrize("missed", [1, 2])
+def test_close_resends_a_stop_request_the_device_missed(missed):
+    # The LMS can miss a request while it scans; close() must still leave it at 25h and
+    # 9600 Bd, and must not sit out a 3 s mode-switch timeout per miss to get there.
+    with emulate(initial_baud=500000) as emu:
+        lms = LMS2xx(emu.path, baud=500000, timeouts=FAST).open()
+        lms.read_scan(2.0)
+        emu.set_faults(Faults(missed_requests=missed))
+        t0 = time.monotonic()
+        lms.close()
+        took = time.monotonic() - t0
+        assert emu.stats.ignored_requests >= missed
+        assert_closed_cleanly(emu)
+        assert took < 1.5, f"close took {took:.2f} s"
 
 
 class _WriteSpy:
