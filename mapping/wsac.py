@@ -93,14 +93,15 @@ class WSACParams:
     merge_sigma: two lines within 0.2 rad and 0.5 m are merged when the fit of their union
         keeps >= 90 % of each one's readings within merge_sigma sigmas (3.0); 0 disables it.
     max_alpha_std: a line whose fitted alpha has a standard deviation (from its covariance)
-        above this is dropped, radians (0.1): a short noisy piece whose orientation the
-        readings do not determine. 0.1 rather than 0.07: a 0.3-0.5 m sliver of a wall at the
-        edge of the scan (15-26 readings at 1.8 m) has a CRB alpha std of ~0.04-0.09 rad, so
-        0.07 dropped real walls (1000 scans, CRB-aware match gate; worst wall detection,
-        false lines per scan, for 0.07 / 0.1 / 0.15: 3 cm 20 %: 97.3 / 99.1 / 99.1 %,
-        0.001 / 0.003 / 0.004; 5 cm: 95.5 / 97.3 / 98.2 %, 0.022 / 0.031 / 0.038; 0 %
-        spurious: 97.8 / 99.3 / 99.3 %, 0.001 / 0.003 / 0.006; 40 %: 99.0 / 99.0 / 99.0 %,
-        0.004 / 0.005 / 0.007).
+        above this is dropped, radians (0.15): a short noisy piece whose orientation the
+        readings do not determine. Not 0.07 (the first default): a 0.3-0.5 m sliver of a wall
+        at the edge of the scan (15-26 readings at 1.8 m) has a CRB alpha std of 0.04-0.09 rad
+        at 3 cm and 0.07-0.13 rad at 5 cm. Sweep, 1000 scans, final defaults otherwise (worst
+        wall detection %, false lines per scan) for 0.1 / 0.15: 3 cm 20 %: 100 / 100, 0.001 /
+        0.001; 1 cm: 99.84 / 99.84, 0 / 0; 5 cm: 97.27 / 98.95, 0.025 / 0.026; 0 % spurious:
+        99.73 / 100, 0 / 0.001; 40 %: 99.41 / 99.41, 0.002 / 0.003 (0.07 at 5 cm: 95.45, 0.016;
+        0.2 at 5 cm: 98.95, 0.027). min_points 12 instead of 10 would cut false lines at 5 cm
+        to 0.010 but loses slivers everywhere (3 cm: 99.52 % worst detection).
     complete: after the loop, give each line the runs of unexplained readings within its
         prediction band (collinear pieces beyond an occluder a short piece's fit missed) (True);
         complete_min_run: the shortest run the completion adds, readings (3: the band is narrow;
@@ -150,7 +151,7 @@ class WSACParams:
     gap: float = 0.25
     gap_readings: int = 6
     max_step: float = 1.0
-    max_alpha_std: float = 0.1
+    max_alpha_std: float = 0.15
     complete: bool = True
     complete_min_run: int = 3
     max_band: float = 2.0
