@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mapping._params import check_fields
 from mapping.fit import LineFit, make_line
 from mapping.line import Line
 
@@ -64,14 +65,12 @@ class IEPFParams:
     segment_index_gap: int = 6
 
     def __post_init__(self) -> None:
-        if self.fit not in FIT_KINDS:
-            raise ValueError(f"IEPFParams.fit must be one of {FIT_KINDS}, got {self.fit!r}")
-        if not self.split_distance > 0:
-            raise ValueError(f"IEPFParams.split_distance must be > 0 (metres), got {self.split_distance}")
-        if self.min_points < 2:
-            raise ValueError(f"IEPFParams.min_points must be >= 2, got {self.min_points}")
-        if not self.merge_distance >= 0:
-            raise ValueError(f"IEPFParams.merge_distance must be >= 0 (metres), got {self.merge_distance}")
+        check_fields(self, [
+            ("fit", self.fit in FIT_KINDS, f"one of {FIT_KINDS}"),
+            ("split_distance", self.split_distance > 0, "> 0 (metres)"),
+            ("min_points", self.min_points >= 2, ">= 2"),
+            ("merge_distance", self.merge_distance >= 0, ">= 0 (metres)"),
+        ])
 
 
 def valid_points(ranges, angles, min_range: float = 0.0) -> tuple[np.ndarray, ...]:

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mapping._params import check_fields
 from mapping.breakpoints import BreakpointParams, adaptive_breakpoints
 from mapping.iepf import (
     FIT_KINDS,
@@ -103,19 +104,14 @@ class SMSMParams:
     segment_index_gap: int = 6
 
     def __post_init__(self) -> None:
-        if self.fit not in FIT_KINDS:
-            raise ValueError(f"SMSMParams.fit must be one of {FIT_KINDS}, got {self.fit!r}")
-        if self.min_cluster_points < 1:
-            raise ValueError(f"SMSMParams.min_cluster_points must be >= 1, got {self.min_cluster_points}")
-        if not self.cluster_merge_distance >= 0:
-            raise ValueError("SMSMParams.cluster_merge_distance must be >= 0 (metres), "
-                             f"got {self.cluster_merge_distance}")
-        if not self.split_distance > 0:
-            raise ValueError(f"SMSMParams.split_distance must be > 0 (metres), got {self.split_distance}")
-        if self.min_points < 2:
-            raise ValueError(f"SMSMParams.min_points must be >= 2, got {self.min_points}")
-        if not self.merge_chi2 >= 0:
-            raise ValueError(f"SMSMParams.merge_chi2 must be >= 0, got {self.merge_chi2}")
+        check_fields(self, [
+            ("fit", self.fit in FIT_KINDS, f"one of {FIT_KINDS}"),
+            ("min_cluster_points", self.min_cluster_points >= 1, ">= 1"),
+            ("cluster_merge_distance", self.cluster_merge_distance >= 0, ">= 0 (metres)"),
+            ("split_distance", self.split_distance > 0, "> 0 (metres)"),
+            ("min_points", self.min_points >= 2, ">= 2"),
+            ("merge_chi2", self.merge_chi2 >= 0, ">= 0"),
+        ])
 
 
 def clusters(ranges_valid: np.ndarray, angles_valid: np.ndarray, x: np.ndarray, y: np.ndarray,

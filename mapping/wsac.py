@@ -51,6 +51,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mapping._params import check_fields
 from mapping.breakpoints import BreakpointParams
 from mapping.fit import LineFit, line_covariance, make_line, tls_params
 from mapping.line import Line, Segment
@@ -186,9 +187,7 @@ class WSACParams:
             ("complete_min_run", isinstance(self.complete_min_run, int) and self.complete_min_run >= 1, "an int >= 1"),
             ("backend", self.backend in ("auto", "numpy", "numba"), "one of ('auto', 'numpy', 'numba')"),
         ]
-        for name, ok, accepted in checks:
-            if not ok:
-                raise ValueError(f"WSACParams.{name} must be {accepted}, got {getattr(self, name)!r}")
+        check_fields(self, checks)
         bp = self.breakpoints if self.breakpoints is not None else BreakpointParams(sigma_r=self.sigma)
         object.__setattr__(self, "_bp", bp)
 
