@@ -26,8 +26,9 @@ only the runs the window lies on (a hypothesis crossing two walls otherwise sett
 between them); pieces of a line shorter than ``min_run`` or not predicted by its main
 piece are dropped (a reading of another surface on the extension of a wall seen at
 grazing incidence has high leverage); collinear lines are merged; at junctions each
-reading goes to the nearest line that reaches it; lines whose orientation the readings
-do not determine (``max_alpha_std``) are dropped.
+reading goes to the nearest line that reaches it, judged by each line's fit without the
+readings that lie in two lines' bands (``junction_core``), again after the completion;
+lines whose orientation the readings do not determine (``max_alpha_std``) are dropped.
 
 Defaults, from ``scanlines bench --scans 1000 --methods wsac --sweep wsac.FIELD=...`` (with
 fit="tls", before the final fit became "range")
