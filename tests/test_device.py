@@ -597,3 +597,22 @@ def test_single_partial_scan_on_request_and_status_follows_config():
     status = m.parse_reply(tel)
     assert (status.units, status.measuring_mode, status.operating_mode) == (0, 3, 0x24)
     assert status.baud == 500000 and status.variant == Variant(100, 25)
+
+
+def test_a_caller_held_up_mid_telegram_marks_it_late():
+    # The emulator's thread was late (a loaded host): the telegram half way out reaches
+    # the host with a pause the real device never makes, so it is not ground truth.
+    host = booted(initial_baud=38400)
+    host.send(m.SwitchMode.stream_all())
+    host.run(0.2)
+    n = len(host.dev.history)
+    while len(host.dev.history) == n or not host.dev._tx or host.dev._tx[0].sent == 0:
+        host.run(0.002)  # until a scan telegram is part way out
+    host.dev.mark_late()
+    late = host.dev._tx[0]
+    host.run(0.3)
+    entry = next(e for e in host.dev.history if e.index == late.scan["index"])
+    assert not entry.intact and "late" in entry.faults
+    others = [e for e in host.dev.history if e.index != entry.index and "truncated" not in e.faults]
+    assert others and all(e.intact for e in others)
+    host.dev.mark_late()  # nothing half way out: no effect

@@ -358,3 +358,27 @@ def test_values_are_numpy_words(emu, port):
     (b0,) = telegrams(r.events, 0xB0)
     values = m.parse_reply(b0)
     assert values.values.dtype == np.dtype("<u2") and len(values.values) == 361
+
+
+def test_an_emulator_held_up_mid_telegram_does_not_call_it_intact(emu, port):
+    # A loaded host delays the emulator's thread: the telegram on the line then reaches
+    # the host with a pause the real device never makes (> 14 ms), so the ground truth
+    # must not promise it. The hold-up is reproduced by holding the emulator's lock.
+    r = Reader(port)
+    r.ask(m.SwitchMode.stream_all(), 0xA0)
+    index = None
+    deadline = time.monotonic() + 2.0
+    while index is None and time.monotonic() < deadline:
+        with emu._lock:
+            tx = emu._device._tx
+            if tx and tx[0].scan is not None and 0 < tx[0].sent < len(tx[0].data):
+                index = tx[0].scan["index"]  # a scan telegram is part way out: hold it up
+                time.sleep(0.05)  # the hold-up being reproduced, not synchronisation
+        if index is None:
+            time.sleep(0.001)
+    assert index is not None, "no scan telegram seen part way out"
+    assert emu.wait_for(lambda e: any(s.index == index for s in e.history), 2.0)
+    entry = next(s for s in emu.history if s.index == index)
+    assert not entry.intact and "late" in entry.faults
+    # The scans after it, sent in time, are intact again.
+    assert emu.wait_for(lambda e: any(s.index > index and s.intact for s in e.history), 2.0)
