@@ -601,7 +601,7 @@ def test_single_partial_scan_on_request_and_status_follows_config():
 
 def test_a_caller_held_up_mid_telegram_marks_it_late():
     # The emulator's thread was late (a loaded host): the telegram half way out reaches
-    # the host with a pause the real device never makes, so it is not ground truth.
+    # the host with a pause the real device never makes, so a driver may lose it.
     host = booted(initial_baud=38400)
     host.send(m.SwitchMode.stream_all())
     host.run(0.2)
@@ -612,7 +612,7 @@ def test_a_caller_held_up_mid_telegram_marks_it_late():
     late = host.dev._tx[0]
     host.run(0.3)
     entry = next(e for e in host.dev.history if e.index == late.scan["index"])
-    assert not entry.intact and "late" in entry.faults
+    assert "late" in entry.faults and entry.intact  # its bytes are right, its timing is not
     others = [e for e in host.dev.history if e.index != entry.index and "truncated" not in e.faults]
-    assert others and all(e.intact for e in others)
+    assert others and all(e.intact and "late" not in e.faults for e in others)
     host.dev.mark_late()  # nothing half way out: no effect

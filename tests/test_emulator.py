@@ -360,10 +360,10 @@ def test_values_are_numpy_words(emu, port):
     assert values.values.dtype == np.dtype("<u2") and len(values.values) == 361
 
 
-def test_an_emulator_held_up_mid_telegram_does_not_call_it_intact(emu, port):
+def test_an_emulator_held_up_mid_telegram_marks_it_late(emu, port):
     # A loaded host delays the emulator's thread: the telegram on the line then reaches
     # the host with a pause the real device never makes (> 14 ms), so the ground truth
-    # must not promise it. The hold-up is reproduced by holding the emulator's lock.
+    # must say so. The hold-up is reproduced by holding the emulator's lock.
     r = Reader(port)
     r.ask(m.SwitchMode.stream_all(), 0xA0)
     index = None
@@ -379,6 +379,7 @@ def test_an_emulator_held_up_mid_telegram_does_not_call_it_intact(emu, port):
     assert index is not None, "no scan telegram seen part way out"
     assert emu.wait_for(lambda e: any(s.index == index for s in e.history), 2.0)
     entry = next(s for s in emu.history if s.index == index)
-    assert not entry.intact and "late" in entry.faults
-    # The scans after it, sent in time, are intact again.
-    assert emu.wait_for(lambda e: any(s.index > index and s.intact for s in e.history), 2.0)
+    assert "late" in entry.faults and entry.intact  # right bytes, wrong timing
+    # The scans after it, sent in time, are not late.
+    assert emu.wait_for(lambda e: any(s.index > index and "late" not in s.faults
+                                      for s in e.history), 2.0)
