@@ -326,7 +326,7 @@ def wsac_kernel(
     x, y, rho, phi, scan_index, draws, pair_i, pair_j,
     c_l, k_d, k, c_min, t, first_gather, gate, min_run, min_points, refit_iterations, kind,
     lam, three_sigma_r, gap, gap_readings, max_step, sigma, merge_sigma, min_length, max_alpha_std, complete, complete_min_run, max_band2,
-    band_regather, junction_core,
+    band_regather, junction_core, merge_angle, merge_offset,
 ):  # fmt: skip
     """The whole of WSAC for one scan. Returns (label, r, alpha, cov, ends, seg_line, seg_lo, seg_hi, seg_ends)."""
     n = x.size
@@ -467,7 +467,7 @@ def wsac_kernel(
                     continue
                 ri, ai, rj, aj = line_r[i], line_a[i], line_r[j], line_a[j]
                 da = (ai - aj) - 2 * math.pi * round((ai - aj) / (2 * math.pi))
-                if abs(da) > 0.2 or abs(ri - rj) > 0.5:
+                if abs(da) > merge_angle or abs(ri - rj) > merge_offset:
                     j += 1
                     continue
                 n_i = n_j = n_u = 0

@@ -92,8 +92,15 @@ class WSACParams:
         inverse variances of range noise, 1 / cos^2(beam to normal) capped at 10: maximum
         likelihood for a range scanner) ("range": on the benchmark mean |dr| / CRB 0.85 vs
         0.86 for "tls", worst wall 0.99 vs 1.00).
-    merge_sigma: two lines within 0.2 rad and 0.5 m are merged when the fit of their union
-        keeps >= 90 % of each one's readings within merge_sigma sigmas (3.0); 0 disables it.
+    merge_sigma: two lines within ``merge_angle`` and ``merge_offset`` of each other are merged
+        when the fit of their union keeps >= 90 % of each one's readings within merge_sigma
+        sigmas (3.0); 0 disables it.
+    merge_angle, merge_offset: the candidates of that merge test, radians and metres (0.8, 0.5).
+        The union test decides; this only pre-selects. Not 0.2 rad (the first default): at 5 cm
+        a short wall near the robot is found as two interleaved pieces whose fits disagree by
+        0.3-0.6 rad, both false. Sweep, 1000 scans (false lines per scan) 0.2 / 0.4 / 0.8:
+        5 cm 0.026 / 0.016 / 0.014; 3 cm 0.001 / 0 / 0; 40 % spurious 0.003 / 0.003 / 0.003;
+        every other figure equal. merge_offset 0.5 / 1.0 / 3.0 at 5 cm: 0.014 / 0.014 / 0.013.
     max_alpha_std: a line whose fitted alpha has a standard deviation (from its covariance)
         above this is dropped, radians (0.15): a short noisy piece whose orientation the
         readings do not determine. Not 0.07 (the first default): a 0.3-0.5 m sliver of a wall
@@ -149,6 +156,8 @@ class WSACParams:
     refit_iterations: int = 5
     fit: str = "range"
     merge_sigma: float = 3.0
+    merge_angle: float = 0.8
+    merge_offset: float = 0.5
     min_range: float = 0.01
     gap: float = 0.25
     gap_readings: int = 6
@@ -181,6 +190,8 @@ class WSACParams:
             ("refit_iterations", isinstance(self.refit_iterations, int) and self.refit_iterations >= 0, "an int >= 0"),
             ("fit", self.fit in FIT_KINDS, f"one of {FIT_KINDS}"),
             ("merge_sigma", self.merge_sigma >= 0, ">= 0"),
+            ("merge_angle", self.merge_angle >= 0, ">= 0 (radians)"),
+            ("merge_offset", self.merge_offset >= 0, ">= 0 (metres)"),
             ("min_range", self.min_range >= 0, ">= 0 (metres)"),
             ("max_step", self.max_step > 0, "> 0 (metres)"),
             ("max_band", self.max_band >= 1, ">= 1"),
@@ -429,7 +440,7 @@ def _extract_numba(scan: _ScanArrays, draws: np.ndarray, params: WSACParams) -> 
         params.min_run, params.min_points, params.refit_iterations, FIT_CODES[params.fit],
         bp.lambda_angle, 3.0 * bp.sigma_r, params.gap, params.gap_readings, params.max_step, params.sigma,
         params.merge_sigma, params.min_length, params.max_alpha_std, params.complete, params.complete_min_run,
-        params.max_band**2, params.band_regather, params.junction_core,
+        params.max_band**2, params.band_regather, params.junction_core, params.merge_angle, params.merge_offset,
     )  # fmt: skip
     if r.size == 0:
         return []
@@ -675,8 +686,8 @@ def _reassign(found, scan: _Scan, params: WSACParams):
 def _merge_collinear(found, scan: _Scan, params: WSACParams):
     """Merge found lines that are one line (our addition to the paper).
 
-    Two lines within 0.2 rad and 0.5 m of each other are merged when the line fitted to
-    their union keeps at least 90 % of each one's readings within ``merge_sigma`` sigmas:
+    Two lines within ``merge_angle`` and ``merge_offset`` of each other are merged when the line fitted
+    to their union keeps at least 90 % of each one's readings within ``merge_sigma`` sigmas:
     pieces of one wall whose separate fits disagree only by their extrapolation error.
     """
     if params.merge_sigma <= 0 or len(found) < 2:
@@ -689,7 +700,7 @@ def _merge_collinear(found, scan: _Scan, params: WSACParams):
         while j < len(found):
             mi, ri, ai = found[i]
             mj, rj, aj = found[j]
-            if abs(math.remainder(ai - aj, 2 * math.pi)) > 0.2 or abs(ri - rj) > 0.5:
+            if abs(math.remainder(ai - aj, 2 * math.pi)) > params.merge_angle or abs(ri - rj) > params.merge_offset:
                 j += 1
                 continue
             members = np.union1d(mi, mj)
