@@ -136,3 +136,12 @@ def test_run_help_explains_each_flag_with_its_default():
                                       "tcp/127.0.0.1:7447#iface=lo", "unixsock-stream/tmp/z.sock"])
 def test_good_endpoints_pass(endpoint):
     assert parse(["--connect", endpoint]).connect == (endpoint,)
+
+
+def test_run_prints_a_listen_command_that_reaches_a_non_default_endpoint():
+    from service.commands.run import describe_outputs
+
+    default = describe_outputs(parse(["--rerun", "off"]), [])
+    assert any(line.endswith("scanlines listen --sensor lms0") for line in default)
+    moved = describe_outputs(parse(["--rerun", "off", "--listen", "tcp/0.0.0.0:17447"]), [])
+    assert any("scanlines listen --sensor lms0 --connect tcp/127.0.0.1:17447" in line for line in moved)

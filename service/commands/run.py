@@ -16,7 +16,7 @@ import sys
 import threading
 from typing import Any
 
-from service.config import ConfigError, ServiceConfig, add_arguments, from_sources
+from service.config import DEFAULT_ENDPOINT, ConfigError, ServiceConfig, add_arguments, from_sources
 
 log = logging.getLogger("scanlines")
 
@@ -72,13 +72,24 @@ def build_sinks(cfg: ServiceConfig) -> list:
     return sinks
 
 
+def _listen_hint(cfg: ServiceConfig) -> str:
+    """The ``--connect`` a local ``scanlines listen`` needs when the service is not on the default."""
+    if cfg.zenoh_config or not cfg.listen or tuple(cfg.listen) == (DEFAULT_ENDPOINT,):
+        return ""
+    endpoint = cfg.listen[0]
+    for wildcard in ("0.0.0.0", "[::]"):
+        endpoint = endpoint.replace(f"/{wildcard}:", "/127.0.0.1:")
+    return f" --connect {endpoint}"
+
+
 def describe_outputs(cfg: ServiceConfig, sinks: list) -> list[str]:
     base = f"{cfg.prefix}/{cfg.sensor}"
     endpoints = ", ".join(cfg.listen) if not cfg.zenoh_config else f"as in {cfg.zenoh_config}"
     out = [f"zenoh: publishing {base}/lines (application/json), {base}/scan, {base}/status; "
            f"liveliness {base}/alive; listening on {endpoints}",
            f"zenoh: watch the lines with: scanlines listen --sensor {cfg.sensor}"
-           + ("" if cfg.prefix == "scanlines" else f" --key '{base}/lines'")]
+           + ("" if cfg.prefix == "scanlines" else f" --key '{base}/lines'")
+           + _listen_hint(cfg)]
     for s in sinks:
         if getattr(s, "name", "") == "rerun":
             if s.mode == "serve":
