@@ -25,3 +25,12 @@ def test_main_requires_a_command(capsys):
         assert exc.code == 2
     else:  # pragma: no cover
         raise AssertionError("expected argparse to exit")
+
+
+def test_help_texts_carry_no_rest_markup():
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    for name, command in sub.choices.items():
+        text = command.format_help()
+        assert "``" not in text, name
+        assert ":mod:`" not in text and ":class:`" not in text, name
