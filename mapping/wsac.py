@@ -80,9 +80,14 @@ class WSACParams:
     k_d: slide constant: a window starts 0..k_d readings after l (4).
     m: hypotheses per window (16).
     k: advance of l after an unsuccessful local search, readings (4).
-    c_min: minimum weighted consensus C* of a successful local search, readings (5.0: with 40 %
+    c_min: minimum weighted consensus C* of a successful local search, readings (4.0: with 40 %
         spurious a window holds ~7 good readings of consensus ~6.4, so 6 rejects good windows;
-        5 vs 6 at 40 % spurious: worst dalpha/CRB 1.31 vs 1.54, pooled detection 99.6 vs 99.3 %).
+        5 vs 6 at 40 % spurious: worst dalpha/CRB 1.31 vs 1.54, pooled detection 99.6 vs 99.3 %.
+        Then 5 -> 4, 1000 scans, final defaults otherwise (worst wall detection %): 40 % spurious
+        99.41 -> 99.66 (4.5: 99.49, 3.5: 99.68; a 15-18-reading wall at 40 % has no window of
+        consensus 5), 1 cm 99.84 -> 100, 3 cm 100 -> 100 (worst mean|dr|/CRB 0.93 -> 1.00, false
+        lines 0 -> 0), 5 cm 98.95 -> 98.95 (false lines 0.014 -> 0.013, lines per detected wall
+        1.002 -> 1.018), 0 % equal).
     min_run: runs of the gathered readings shorter than this are dropped, readings (5).
     min_points: a line needs at least this many readings, readings (10).
     min_length: a line must span at least this, metres (0.2).
@@ -149,7 +154,7 @@ class WSACParams:
     k_d: int = 4
     m: int = 16
     k: int = 4
-    c_min: float = 5.0
+    c_min: float = 4.0
     min_run: int = 5
     min_points: int = 10
     min_length: float = 0.2
