@@ -17,47 +17,22 @@ import signal
 import sys
 import threading
 
-from driver.errors import ConfigError
 from driver.scan import MeasuringMode, Units, Variant
-from fixtures.emulator import BAUD_RATES, DeviceSettings, Emulator, Faults
+from fixtures.emulator import DeviceSettings, Emulator, Faults
 from fixtures.world import NoiseModel
+from service.commands import _args
 
 MODELS = ("LMS200", "LMS211", "LMS220", "LMS221", "LMS291")
 #: Units the model ships with ([TL] tables 4-7, 6-9).
 _DEFAULT_UNITS = {"LMS200": Units.MM, "LMS220": Units.MM}
-_RATES_TEXT = ", ".join(map(str, BAUD_RATES))
 
 
-def _baud(text: str) -> int:
-    try:
-        rate = int(text)
-    except ValueError:
-        rate = None
-    if rate not in BAUD_RATES:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a rate an LMS2xx talks at; "
-                                         f"choose from {_RATES_TEXT}")
-    return rate
 
 
-def _variant(text: str) -> Variant:
-    try:
-        return Variant.parse(text)
-    except ConfigError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def _units(text: str) -> Units:
-    try:
-        return Units.parse(text)
-    except ConfigError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def _measuring_mode(text: str) -> MeasuringMode:
-    try:
-        return MeasuringMode.parse(text)
-    except ConfigError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _model(text: str) -> str:
@@ -90,16 +65,16 @@ def register(subparsers) -> None:
         "emulate", help="run an emulated LMS2xx on a pseudo-terminal",
         description=__doc__.split("\n\n", 1)[1],
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--baud", type=_baud, default=9600, metavar="B",
-                   help=f"rate the device is at when it starts: {_RATES_TEXT} (default 9600, "
+    p.add_argument("--baud", type=_args.baud, default=9600, metavar="B",
+                   help=f"rate the device is at when it starts: {_args.RATES_TEXT} (default 9600, "
                         "the power-on rate)")
-    p.add_argument("--variant", type=_variant, default=Variant(180, 50), metavar="FOV/RES",
+    p.add_argument("--variant", type=_args.variant, default=Variant(180, 50), metavar="FOV/RES",
                    help="power-on field of view / resolution in degrees: 180/1, 180/0.5, "
                         "100/1, 100/0.5, 100/0.25 (default 180/0.5)")
-    p.add_argument("--units", type=_units, default=None, metavar="U",
+    p.add_argument("--units", type=_args.units, default=None, metavar="U",
                    help="distance units: mm or cm (default: the model's, mm for LMS200/220, "
                         "cm for the others)")
-    p.add_argument("--measuring-mode", type=_measuring_mode, default=MeasuringMode.DEFAULT,
+    p.add_argument("--measuring-mode", type=_args.measuring_mode, default=MeasuringMode.DEFAULT,
                    metavar="CODE", help="77h measuring mode code, e.g. 0 (8 m, default), "
                                         "4 (16 m), 6 (32 m)")
     p.add_argument("--realtime-indices", action="store_true",

@@ -21,29 +21,9 @@ import time
 
 import numpy as np
 
-from driver.errors import ConfigError
 from driver.scan import Scan, Variant
-from driver.session import BAUD_RATES, LMS2xx
-
-_RATES_TEXT = ", ".join(map(str, BAUD_RATES))
-
-
-def _baud(text: str) -> int:
-    try:
-        rate = int(text)
-    except ValueError:
-        rate = None
-    if rate not in BAUD_RATES:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a rate an LMS2xx talks at; "
-                                         f"choose from {_RATES_TEXT}")
-    return rate
-
-
-def _variant(text: str) -> Variant:
-    try:
-        return Variant.parse(text)
-    except ConfigError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+from driver.session import LMS2xx
+from service.commands import _args
 
 
 def _count(text: str) -> int:
@@ -74,9 +54,9 @@ def register(subparsers) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--port", metavar="PATH",
                    help="serial device of the scanner (default: start the built-in emulator)")
-    p.add_argument("--baud", type=_baud, default=38400, metavar="B",
-                   help=f"rate to talk at: {_RATES_TEXT} (default 38400)")
-    p.add_argument("--variant", type=_variant, default=Variant(180, 50), metavar="FOV/RES",
+    p.add_argument("--baud", type=_args.baud, default=38400, metavar="B",
+                   help=f"rate to talk at: {_args.RATES_TEXT} (default 38400)")
+    p.add_argument("--variant", type=_args.variant, default=Variant(180, 50), metavar="FOV/RES",
                    help="field of view / resolution in degrees: 180/1, 180/0.5, 100/1, "
                         "100/0.5, 100/0.25 (default 180/0.5)")
     p.add_argument("--units", choices=("mm", "cm"), default="mm",
