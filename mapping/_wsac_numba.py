@@ -322,11 +322,63 @@ def _reassign_lines(x, y, rho, label, line_r, line_a, active, n_lines, gate, gap
 
 
 @njit(cache=True)
+def _merge_lines(x, y, rho, label, line_r, line_a, active, n_lines, kind, gate, limit, merge_angle, merge_offset, buf):
+    """Mirror of `_merge_collinear`: merges line j into line i in place (label, line_r/a, active)."""
+    n = x.size
+    i = 0
+    while i < n_lines:
+        if not active[i]:
+            i += 1
+            continue
+        j = i + 1
+        while j < n_lines:
+            if not active[j]:
+                j += 1
+                continue
+            ri, ai, rj, aj = line_r[i], line_a[i], line_r[j], line_a[j]
+            da = (ai - aj) - 2 * math.pi * round((ai - aj) / (2 * math.pi))
+            if abs(da) > merge_angle or abs(ri - rj) > merge_offset:
+                j += 1
+                continue
+            n_i = n_j = n_u = 0
+            for p in range(n):
+                if label[p] == i:
+                    n_i += 1
+                    buf[n_u] = p
+                    n_u += 1
+                elif label[p] == j:
+                    n_j += 1
+                    buf[n_u] = p
+                    n_u += 1
+            big = n_i >= n_j
+            r, a = _fit(x, y, rho, buf, n_u, kind, ri if big else rj, ai if big else aj, gate)
+            ca, sa = math.cos(a), math.sin(a)
+            in_i = in_j = 0
+            for p in range(n):
+                if label[p] == i or label[p] == j:
+                    inside = abs(x[p] * ca + y[p] * sa - r) < limit
+                    if label[p] == i:
+                        in_i += inside
+                    else:
+                        in_j += inside
+            if in_i / n_i < 0.9 or in_j / n_j < 0.9:
+                j += 1
+                continue
+            for p in range(n):
+                if label[p] == j:
+                    label[p] = i
+            line_r[i], line_a[i] = r, a
+            active[j] = False
+            j = i + 1
+        i += 1
+
+
+@njit(cache=True)
 def wsac_kernel(
     x, y, rho, phi, scan_index, draws, pair_i, pair_j,
     c_l, k_d, k, c_min, t, first_gather, gate, min_run, min_points, refit_iterations, kind,
     lam, three_sigma_r, gap, gap_readings, max_step, sigma, merge_sigma, min_length, max_alpha_std, complete, complete_min_run, max_band2,
-    band_regather, junction_core, merge_angle, merge_offset,
+    band_regather, junction_core, merge_angle, merge_offset, merge_again,
 ):  # fmt: skip
     """The whole of WSAC for one scan. Returns (label, r, alpha, cov, ends, seg_line, seg_lo, seg_hi, seg_ends)."""
     n = x.size
@@ -454,53 +506,8 @@ def wsac_kernel(
     active = np.ones(n_lines, np.bool_)
     # Merge collinear lines (mirror of `_merge_collinear`).
     if merge_sigma > 0 and n_lines >= 2:
-        limit = merge_sigma * sigma
-        i = 0
-        while i < n_lines:
-            if not active[i]:
-                i += 1
-                continue
-            j = i + 1
-            while j < n_lines:
-                if not active[j]:
-                    j += 1
-                    continue
-                ri, ai, rj, aj = line_r[i], line_a[i], line_r[j], line_a[j]
-                da = (ai - aj) - 2 * math.pi * round((ai - aj) / (2 * math.pi))
-                if abs(da) > merge_angle or abs(ri - rj) > merge_offset:
-                    j += 1
-                    continue
-                n_i = n_j = n_u = 0
-                for p in range(n):
-                    if label[p] == i:
-                        n_i += 1
-                        buf[n_u] = p
-                        n_u += 1
-                    elif label[p] == j:
-                        n_j += 1
-                        buf[n_u] = p
-                        n_u += 1
-                big = n_i >= n_j
-                r, a = _fit(x, y, rho, buf, n_u, kind, ri if big else rj, ai if big else aj, gate)
-                ca, sa = math.cos(a), math.sin(a)
-                in_i = in_j = 0
-                for p in range(n):
-                    if label[p] == i or label[p] == j:
-                        inside = abs(x[p] * ca + y[p] * sa - r) < limit
-                        if label[p] == i:
-                            in_i += inside
-                        else:
-                            in_j += inside
-                if in_i / n_i < 0.9 or in_j / n_j < 0.9:
-                    j += 1
-                    continue
-                for p in range(n):
-                    if label[p] == j:
-                        label[p] = i
-                line_r[i], line_a[i] = r, a
-                active[j] = False
-                j = i + 1
-            i += 1
+        _merge_lines(x, y, rho, label, line_r, line_a, active, n_lines, kind, gate, merge_sigma * sigma, merge_angle,
+                     merge_offset, buf)  # fmt: skip
 
     # Reassign readings to the nearest line that reaches them (mirror of `_reassign`).
     _reassign_lines(x, y, rho, label, line_r, line_a, active, n_lines, gate, gap, min_points, kind, junction_core, buf)
@@ -543,6 +550,9 @@ def wsac_kernel(
     if complete:  # the completion extends lines: readings near junctions may now have a nearer line
         _reassign_lines(x, y, rho, label, line_r, line_a, active, n_lines, gate, gap, min_points, kind, junction_core,
                         buf)  # fmt: skip
+    if merge_sigma > 0 and n_lines >= 2 and merge_again:  # the moves can leave two pieces of one wall
+        _merge_lines(x, y, rho, label, line_r, line_a, active, n_lines, kind, gate, merge_sigma * sigma, merge_angle,
+                     merge_offset, buf)  # fmt: skip
 
     # Final fits, covariance and segments (mirror of the numpy path's last loop and `make_line`).
     final_min_run = min(min_run, complete_min_run) if complete else min_run

@@ -106,6 +106,11 @@ class WSACParams:
         0.3-0.6 rad, both false. Sweep, 1000 scans (false lines per scan) 0.2 / 0.4 / 0.8:
         5 cm 0.026 / 0.016 / 0.014; 3 cm 0.001 / 0 / 0; 40 % spurious 0.003 / 0.003 / 0.003;
         every other figure equal. merge_offset 0.5 / 1.0 / 3.0 at 5 cm: 0.014 / 0.014 / 0.013.
+    merge_again: merge once more after the reassignment and the completion (True): moving the
+        readings at junctions can leave a wall as two pieces (at 5 cm, a 0.7 m wall near the robot
+        whose interleaved readings a crossing line had taken). Off / on, 1000 scans: 5 cm false
+        lines 0.013 / 0.009 per scan, lines per detected wall 1.018 / 1.009, clean 98.1 / 98.7 %;
+        3 cm and 40 % spurious equal.
     max_alpha_std: a line whose fitted alpha has a standard deviation (from its covariance)
         above this is dropped, radians (0.15): a short noisy piece whose orientation the
         readings do not determine. Not 0.07 (the first default): a 0.3-0.5 m sliver of a wall
@@ -163,6 +168,7 @@ class WSACParams:
     merge_sigma: float = 3.0
     merge_angle: float = 0.8
     merge_offset: float = 0.5
+    merge_again: bool = True
     min_range: float = 0.01
     gap: float = 0.25
     gap_readings: int = 6
@@ -446,6 +452,7 @@ def _extract_numba(scan: _ScanArrays, draws: np.ndarray, params: WSACParams) -> 
         bp.lambda_angle, 3.0 * bp.sigma_r, params.gap, params.gap_readings, params.max_step, params.sigma,
         params.merge_sigma, params.min_length, params.max_alpha_std, params.complete, params.complete_min_run,
         params.max_band**2, params.band_regather, params.junction_core, params.merge_angle, params.merge_offset,
+        params.merge_again,
     )  # fmt: skip
     if r.size == 0:
         return []
@@ -582,6 +589,8 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
         free[np.concatenate([f[0] for f in found])] = False
         # The completion extends lines: readings near a junction may now have a nearer line.
         found = _reassign(_complete(found, scan, params, free), scan, params)
+    if params.merge_again:  # the moves of the reassignment can leave two pieces of one wall
+        found = _merge_collinear(found, scan, params)
     final_min_run = min(params.min_run, params.complete_min_run) if params.complete else params.min_run
     lines = []
     for members, r_line, a_line in found:
