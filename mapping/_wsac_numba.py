@@ -374,11 +374,53 @@ def _merge_lines(x, y, rho, label, line_r, line_a, active, n_lines, kind, gate, 
 
 
 @njit(cache=True)
+def _end_outlier(x, y, mem, lo, hi, end, z2sigma2):
+    """Mirror of `_Scan.end_outlier`: is reading mem[end] off the TLS line of mem[lo:hi] without it?"""
+    n_core = hi - lo - 1
+    core = np.empty(n_core, np.int64)
+    q = 0
+    for p in range(lo, hi):
+        if p != end:
+            core[q] = mem[p]
+            q += 1
+    r0, a0 = _tls(x, y, core, n_core, np.empty(0))
+    c0, s0 = math.cos(a0), math.sin(a0)
+    t_mean = 0.0
+    for q in range(n_core):
+        t_mean += y[core[q]] * c0 - x[core[q]] * s0
+    t_mean /= n_core
+    s_tt = 0.0
+    for q in range(n_core):
+        d = y[core[q]] * c0 - x[core[q]] * s0 - t_mean
+        s_tt += d * d
+    i = mem[end]
+    t = y[i] * c0 - x[i] * s0 - t_mean
+    e = x[i] * c0 + y[i] * s0 - r0
+    return e * e > z2sigma2 * (1.0 + 1.0 / n_core + t * t / max(s_tt, 1e-12))
+
+
+@njit(cache=True)
+def _trim_ends(x, y, mem, count, min_points, end_sigma, sigma, max_trim):
+    """Mirror of `_Scan.trim_ends`: (lo, hi) of the members kept."""
+    lo, hi = 0, count
+    z2sigma2 = end_sigma * end_sigma * sigma * sigma
+    for _ in range(max_trim):
+        if hi - lo <= min_points or not _end_outlier(x, y, mem, lo, hi, lo, z2sigma2):
+            break
+        lo += 1
+    for _ in range(max_trim):
+        if hi - lo <= min_points or not _end_outlier(x, y, mem, lo, hi, hi - 1, z2sigma2):
+            break
+        hi -= 1
+    return lo, hi
+
+
+@njit(cache=True)
 def wsac_kernel(
     x, y, rho, phi, scan_index, draws, pair_i, pair_j,
     c_l, k_d, k, c_min, t, first_gather, gate, min_run, min_points, refit_iterations, kind,
     lam, three_sigma_r, gap, gap_readings, max_step, sigma, merge_sigma, min_length, max_alpha_std, complete, complete_min_run, max_band2,
-    band_regather, junction_core, merge_angle, merge_offset, merge_again,
+    band_regather, junction_core, merge_angle, merge_offset, merge_again, end_sigma, max_trim,
 ):  # fmt: skip
     """The whole of WSAC for one scan. Returns (label, r, alpha, cov, ends, seg_line, seg_lo, seg_hi, seg_ends)."""
     n = x.size
@@ -577,6 +619,10 @@ def wsac_kernel(
         if n_pruned >= 0:
             mem = pruned[:n_pruned].copy()
             count = n_pruned
+        if end_sigma > 0 and count > min_points:
+            lo, hi = _trim_ends(x, y, mem, count, min_points, end_sigma, sigma, max_trim)
+            mem = mem[lo:hi].copy()
+            count = hi - lo
         if count < min_points:
             continue
         weighted = kind != 0

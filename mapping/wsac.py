@@ -111,6 +111,18 @@ class WSACParams:
         whose interleaved readings a crossing line had taken). Off / on, 1000 scans: 5 cm false
         lines 0.013 / 0.009 per scan, lines per detected wall 1.018 / 1.009, clean 98.1 / 98.7 %;
         3 cm and 40 % spurious equal.
+    end_sigma, end_trim: before the final fit, an end reading of a line is dropped while its
+        residual to the TLS line of the line's other readings exceeds ``end_sigma`` prediction
+        standard deviations (reading noise plus that line's extrapolation), at most ``end_trim``
+        readings per end, never below ``min_points`` (3.5, 3; 0 disables it): a spurious reading
+        next to a short wall's end, once it has tilted the line, lies in its band (at 5 cm a
+        20-reading wall at 1.9 m tilted 0.8 rad by one reading 0.9 m beyond its end, 8.6
+        prediction sigmas off the rest). Sweep, 1000 scans, end_sigma off / 3.5 / 4 / 5 at 5 cm:
+        worst wall detection 98.95 / 99.52 / 99.52 / 99.52 %, false lines 0.009 / 0.004 / 0.006 /
+        0.008 per scan, worst mean|dr|/CRB 1.51 / 1.45 / 1.45 / 1.51, dα/CRB 1.58 / 1.52 / 1.52 /
+        1.58; at 3 cm 20 %: worst mean|dr|/CRB 1.00 / 0.93 / 1.00 / 1.00, the rest equal; 1 cm,
+        0 % and 40 % spurious: equal (40 %: false lines 0.003 -> 0.002). end_trim 1 / 3 / 6 / 12:
+        equal at 5 cm.
     max_alpha_std: a line whose fitted alpha has a standard deviation (from its covariance)
         above this is dropped, radians (0.15): a short noisy piece whose orientation the
         readings do not determine. Not 0.07 (the first default): a 0.3-0.5 m sliver of a wall
@@ -169,6 +181,8 @@ class WSACParams:
     merge_angle: float = 0.8
     merge_offset: float = 0.5
     merge_again: bool = True
+    end_sigma: float = 3.5
+    end_trim: int = 3
     min_range: float = 0.01
     gap: float = 0.25
     gap_readings: int = 6
@@ -203,6 +217,8 @@ class WSACParams:
             ("merge_sigma", self.merge_sigma >= 0, ">= 0"),
             ("merge_angle", self.merge_angle >= 0, ">= 0 (radians)"),
             ("merge_offset", self.merge_offset >= 0, ">= 0 (metres)"),
+            ("end_sigma", self.end_sigma >= 0, ">= 0 (0 = off)"),
+            ("end_trim", isinstance(self.end_trim, int) and self.end_trim >= 0, "an int >= 0"),
             ("min_range", self.min_range >= 0, ">= 0 (metres)"),
             ("max_step", self.max_step > 0, "> 0 (metres)"),
             ("max_band", self.max_band >= 1, ">= 1"),
@@ -379,6 +395,44 @@ class _Scan:
             return None
         return np.repeat(keep, lengths)
 
+    def end_outlier(self, members: np.ndarray, end: int, z2sigma2: float) -> bool:
+        """Is reading ``members[end]`` off the TLS line of the other ``members`` (our addition)?
+
+        Off: its residual exceeds ``sqrt(z2sigma2)`` prediction standard deviations (reading noise
+        plus the extrapolation of that line to it), without the cap of the piece test.
+        """
+        core = np.delete(members, end)
+        xc, yc = self.x[core], self.y[core]
+        r0, a0 = tls_params(xc, yc)
+        c0, s0 = math.cos(a0), math.sin(a0)
+        t_core = yc * c0 - xc * s0
+        t_mean = float(t_core.mean())
+        s_tt = float(((t_core - t_mean) ** 2).sum())
+        i = members[end]
+        t = float(self.y[i] * c0 - self.x[i] * s0) - t_mean
+        e = float(self.x[i] * c0 + self.y[i] * s0) - r0
+        return e * e > z2sigma2 * (1.0 + 1.0 / core.size + t * t / max(s_tt, 1e-12))
+
+    def trim_ends(self, members: np.ndarray) -> np.ndarray:
+        """``members`` without the end readings that the rest of the line does not predict (our addition).
+
+        A reading of another surface next to a short wall's end joins the wall's band once it has
+        tilted the line; it is a high-leverage end reading. Up to ``end_trim`` readings are peeled
+        from the first end, then from the last, while the line keeps more than ``min_points``.
+        """
+        p = self.params
+        z2sigma2 = (p.end_sigma * p.sigma) ** 2
+        lo, hi = 0, members.size
+        for _ in range(p.end_trim):
+            if hi - lo <= p.min_points or not self.end_outlier(members[lo:hi], 0, z2sigma2):
+                break
+            lo += 1
+        for _ in range(p.end_trim):
+            if hi - lo <= p.min_points or not self.end_outlier(members[lo:hi], hi - lo - 1, z2sigma2):
+                break
+            hi -= 1
+        return members[lo:hi]
+
     def fit(self, members: np.ndarray, kind: str, r: float, alpha: float) -> tuple[float, float, np.ndarray | None]:
         """(r, alpha, weights) of the fit of ``members``; WTLS weights from the estimate (r, alpha)."""
         xm = self.x[members]
@@ -452,7 +506,7 @@ def _extract_numba(scan: _ScanArrays, draws: np.ndarray, params: WSACParams) -> 
         bp.lambda_angle, 3.0 * bp.sigma_r, params.gap, params.gap_readings, params.max_step, params.sigma,
         params.merge_sigma, params.min_length, params.max_alpha_std, params.complete, params.complete_min_run,
         params.max_band**2, params.band_regather, params.junction_core, params.merge_angle, params.merge_offset,
-        params.merge_again,
+        params.merge_again, params.end_sigma, params.end_trim,
     )  # fmt: skip
     if r.size == 0:
         return []
@@ -597,6 +651,8 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
         pieces = scan.prune_pieces(members, r_line, a_line, final_min_run)  # again: merges and moves add pieces
         if pieces is not None:
             members = members[pieces]
+        if params.end_sigma > 0 and members.size > params.min_points:
+            members = scan.trim_ends(members)
         if members.size < params.min_points:
             continue
         xs, ys = scan.x[members], scan.y[members]
