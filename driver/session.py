@@ -15,6 +15,13 @@ EEPROM), and starts streaming (20h 24h) or, with ``stream=False``, leaves the
 device answering 30h requests. ``close()`` stops streaming (20h 25h) and puts
 the device back to 9600 Bd, so the next start finds it at its power-on rate.
 
+``reset_device()`` resets the device (10h -> 91h), follows it to 9600 Bd, waits
+for the 90h it sends once restarted and re-applies the configuration as a
+reconnect does (a "reset" event, ``stats.resets``; not counted as a reconnect).
+``interlaced=True`` delivers every mirror revolution as its own partial scan
+(20h 2Ah, or 30h 08h when polled): ``Scan.partial`` 0..3, a 180 deg field in
+1 deg steps offset by 0.25 deg x partial, one sequence number per revolution.
+
 Finding the rate: each of the four rates is tried, the last known / requested
 one first. At each rate the input is flushed and the line is listened to for a
 CRC-valid frame (a streaming device gives its rate away), then a harmless
@@ -122,7 +129,9 @@ class Timeouts:
     e.g. by the GIL), so unless the device answers within ``nak_wait`` it is
     resent at once instead of after the reply timeout; ``ack_wait``: on close,
     a request not even ACKed within this time (the device ACKs within 60 ms) was
-    missed by the device and is resent, up to ``tries`` times.
+    missed by the device and is resent, up to ``tries`` times; ``reset`` /
+    ``power_on``: how long :meth:`LMS2xx.reset_device` waits for the 91h that
+    acknowledges a 10h reset and then for the 90h the restarted device sends.
     """
 
     reply: float = 1.0
@@ -138,6 +147,8 @@ class Timeouts:
     stall: float | None = None
     write_gap: float = 0.004
     ack_wait: float = 0.25
+    reset: float = 60.0
+    power_on: float = 30.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -166,7 +177,8 @@ class SessionStats:
     telegrams whose data did not fit their code; ``unrelated`` valid telegrams
     that matched no request (e.g. a late reply); ``late_writes`` requests
     whose 500 kBd write was held up long enough to break the 6 ms rule
-    (``resends`` of them were resent because the device stayed silent).
+    (``resends`` of them were resent because the device stayed silent);
+    ``resets`` device resets done by :meth:`LMS2xx.reset_device`.
     """
 
     telegrams: int = 0
@@ -183,6 +195,7 @@ class SessionStats:
     bytes_in: int = 0
     late_writes: int = 0
     resends: int = 0
+    resets: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -190,7 +203,8 @@ class SessionEvent:
     """Something that happened to the session, for the ``on_event`` hook.
 
     ``kind``: "connected", "disconnected", "power_cycle", "stalled",
-    "reconnect_failed", "reconnected", "gave_up"; ``time`` seconds since the
+    "reconnect_failed", "reconnected", "gave_up", "reset" (a 10h reset done and
+    the configuration re-applied), "reset_failed"; ``time`` seconds since the
     epoch; ``error`` the exception behind it, if any; ``attempt`` the reconnect
     attempt number; ``delay`` the wait before the next attempt (seconds).
     """
@@ -319,6 +333,12 @@ class LMS2xx:
         Reconnect by itself when the port vanishes or the device power-cycles.
     stream:
         Stream every scan (20h 24h); False polls with :meth:`request_scan`.
+    interlaced:
+        Deliver each mirror revolution as its own partial scan (streaming with
+        20h 2Ah, polling with 30h 08h): ``Scan.partial`` 0..3, a 180 deg field
+        at 1 deg steps offset by 0.25 deg x partial, whatever the variant (the
+        variant's resolution picks the partials: 1 deg -> 0, 0.5 deg -> 0, 2,
+        0.25 deg -> 0..3, so 100/0.25 gives 180 deg at 0.25 deg in four partials).
     queue_size:
         Scans kept for the consumer; older ones are dropped (and counted).
     on_event:
@@ -331,7 +351,7 @@ class LMS2xx:
     def __init__(self, port: str, baud: int = 38400, variant: Variant | str = DEFAULT_VARIANT,
                  units: Units | str = Units.MM, measuring_mode: MeasuringMode | int | None = None,
                  realtime_indices: bool = False, address: int = 0, reconnect: bool = True, *,
-                 stream: bool = True, queue_size: int = 64,
+                 stream: bool = True, interlaced: bool = False, queue_size: int = 64,
                  on_event: Callable[[SessionEvent], None] | None = None,
                  timeouts: Timeouts = Timeouts(), backoff: Backoff = Backoff(),
                  restore_on_close: bool = True) -> None:
@@ -350,6 +370,7 @@ class LMS2xx:
         self.address = int(address)
         self.reconnect = reconnect
         self.streaming = stream
+        self.interlaced = bool(interlaced)
         self.on_event = on_event
         self.timeouts = timeouts
         self.backoff = backoff
@@ -385,6 +406,8 @@ class LMS2xx:
         self._fresh = True
         self._stream_since = 0.0
         self._revolution = REVOLUTION
+        self._resetting = False             # reset_device() owns the 90h
+        self._powered_on = threading.Event()
 
     # ------------------------------------------------------------------ public
 
@@ -511,11 +534,13 @@ class LMS2xx:
                 raise
 
     def request_scan(self, timeout: float | None = None) -> Scan:
-        """One scan: the next streamed one, or (``stream=False``) one polled with 30h 01h."""
+        """One scan: the next streamed one, or (``stream=False``) one polled with 30h 01h
+        (30h 08h, the current partial scan, when ``interlaced``)."""
         if self.streaming:
             return self.read_scan(self.timeouts.reply if timeout is None else timeout)
         try:
-            telegram, t_end = self._transact(msg.RequestScan(1), frozenset((_MEASURED_VALUES,)),
+            request = msg.RequestScan(8 if self.interlaced else 1)
+            telegram, t_end = self._transact(request, frozenset((_MEASURED_VALUES,)),
                                              self.timeouts.reply if timeout is None else timeout)
         except DeviceTimeout:
             # Polled, nobody else notices a device that went away: look for it again.
@@ -538,6 +563,63 @@ class LMS2xx:
     def errors(self):
         """The device's error memory (32h -> B2h): list of (type, number) pairs."""
         return self._request(msg.RequestErrors(), 0xB2, self.timeouts.reply).errors
+
+    def reset_device(self) -> None:
+        """Reset the device (10h) and bring it back to the session's configuration.
+
+        Waits up to ``Timeouts.reset`` for the 91h, returns the host to 9600 Bd
+        (the restarted device talks at its power-on rate), waits up to
+        ``Timeouts.power_on`` for its 90h, then re-applies the configuration
+        exactly as a reconnect does (rate, variant, the 77h block only if a value
+        differs, streaming if the session streams). Counts ``stats.resets`` and
+        emits a "reset" event; the reset's own 90h is not taken for a power
+        cycle. The revolutions spent restarting show as a sequence gap.
+
+        Raises :class:`DeviceTimeout` when the 91h or the 90h does not come and
+        another :class:`DriverError` when the port fails or the session closes
+        meanwhile; with ``reconnect`` the session then reconnects by itself
+        (a "reset_failed" event).
+        """
+        if not self._is_open:
+            raise DriverError(f"{self.port}: the session is not open")
+        t = self.timeouts
+        with self._cmd_lock:
+            if not self._running:
+                raise DriverError(f"{self.port}: not connected (reconnecting); cannot reset now")
+            self._powered_on.clear()
+            self._resetting = True
+            self._running = False  # the old configuration's scans are no longer delivered
+            try:
+                try:
+                    self._request(msg.Reset(), msg.Reset.REPLY, t.reset)
+                    self._set_host_baud(DEFAULT_BAUD)
+                    self._decoder.reset()
+                    self._last_baud = DEFAULT_BAUD
+                    self._wait_power_on(t.power_on)
+                finally:
+                    self._resetting = False
+                self._configure(DEFAULT_BAUD)
+            except (DriverError, _PortLost, serial.SerialException, OSError) as exc:
+                if isinstance(exc, _Aborted) or self._closed.is_set():
+                    raise DriverError(f"{self.port}: the session closed during the reset") from None
+                self._signal_lost("reset_failed", f"{self.port}: reset failed: {exc}", exc)
+                if isinstance(exc, DriverError) and not isinstance(exc, _PortLost):
+                    raise
+                raise PortError(f"{self.port} failed during the reset: {exc}") from None
+        self._stats.resets += 1
+        self._emit("reset", f"{self.port}: device reset; {self._describe()}")
+
+    def _wait_power_on(self, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while not self._powered_on.wait(0.02):
+            if self._abort.is_set() or self._closed.is_set():
+                raise _Aborted()
+            if self._lost.is_set() or self._ser is None:
+                raise _PortLost(f"{self.port} was lost while the device restarted")
+            if time.monotonic() > deadline:
+                self._stats.timeouts += 1
+                raise DeviceTimeout(f"{self.port}: no power-on message (90h) within {timeout:g} s "
+                                    f"of the reset, listening at {DEFAULT_BAUD} Bd")
 
     # ------------------------------------------------------------- connection
 
@@ -595,6 +677,8 @@ class LMS2xx:
         if c is None:
             return "not configured"
         mode = "streaming" if self.streaming else "polled"
+        if self.interlaced:
+            mode += " interlaced partial scans"
         return (f"{c.model or 'LMS2xx'} {c.firmware} at {c.baud} Bd, variant {c.variant}, "
                 f"{c.units}, mode {c.measuring_mode.value:#04x}, {mode}")
 
@@ -706,7 +790,9 @@ class LMS2xx:
             self._fresh = False
         self._sequencer.resume()
         self._running = True
-        if self.streaming:
+        if self.streaming and self.interlaced:
+            self._switch_mode(msg.SwitchMode.interlaced(), "stream partial scans (20h 2Ah)")
+        elif self.streaming:
             self._switch_mode(msg.SwitchMode.stream_all(), "stream all values (20h 24h)")
         self._stream_since = time.monotonic()
 
@@ -911,7 +997,9 @@ class LMS2xx:
             if ev.command == _MEASURED_VALUES:
                 self._deliver(ev, t_end)
             elif ev.command == _POWER_ON:
-                if self._running:
+                if self._resetting:
+                    self._powered_on.set()  # the reset's own 90h, not a power cycle
+                elif self._running:
                     self._signal_lost("power_cycle", "the device powered up again (90h)")
             else:
                 self._stats.unrelated += 1
@@ -959,7 +1047,10 @@ class LMS2xx:
         return scan
 
     def _scan_period(self) -> float:
-        """Seconds the device takes to measure one complete scan."""
+        """Seconds the device takes to measure one complete scan (one revolution for
+        an interlaced partial scan)."""
+        if self.interlaced:
+            return self._revolution
         variant = self.config.variant if self.config else self.variant
         return {100: 1, 50: 2, 25: 4}[variant.resolution] * self._revolution
 
@@ -967,7 +1058,8 @@ class LMS2xx:
         """Expected time between delivered complete scans, seconds: a new scan can
         only go out once the previous one has left the wire (10 bits a byte)."""
         variant = self.config.variant if self.config else self.variant
-        size = 10 + 2 * variant.n_values + (2 if self.realtime_indices else 0)
+        n_values = 181 if self.interlaced else variant.n_values
+        size = 10 + 2 * n_values + (2 if self.realtime_indices else 0)
         wire = size * BITS_PER_BYTE / self._wire_baud
         period = self._scan_period()
         return math.ceil(wire / period - 1e-9) * period
