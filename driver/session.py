@@ -209,6 +209,10 @@ class SessionEvent:
     attempt number; ``delay`` the wait before the next attempt (seconds).
     """
 
+    #: Every ``kind`` the session emits.
+    KINDS = ("connected", "disconnected", "power_cycle", "stalled", "reconnect_failed",
+             "reconnected", "gave_up", "reset", "reset_failed")
+
     kind: str
     message: str
     time: float

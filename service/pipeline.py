@@ -470,7 +470,8 @@ class DeviceSource:
     EVENT_KINDS = {"connected": ("info", "info"), "reconnected": ("reconnect", "info"),
                    "disconnected": ("lost", "warn"), "power_cycle": ("lost", "warn"),
                    "stalled": ("lost", "warn"), "reconnect_failed": ("error", "warn"),
-                   "gave_up": ("error", "error")}
+                   "gave_up": ("error", "error"), "reset": ("reconnect", "info"),
+                   "reset_failed": ("lost", "warn")}
 
     def __init__(self, port: str, baud: int = 38400, variant: str = "180/0.5", units: str = "mm",
                  **session_kwargs: Any) -> None:

@@ -392,3 +392,16 @@ def test_direct_source_keeps_the_newest_and_counts_what_it_skips():
     assert len(sink.seqs) + pipe.handoff.dropped == 40
     assert sink.seqs == sorted(sink.seqs)
     assert src.stopped.is_set()
+
+
+def test_every_session_event_kind_has_a_pipeline_meaning():
+    import re
+    from pathlib import Path
+
+    from driver.session import SessionEvent
+    from service.pipeline import DeviceSource
+
+    source = Path(__file__).resolve().parent.parent.joinpath("driver", "session.py").read_text()
+    emitted = set(re.findall(r'(?:_emit|_signal_lost)\("([a-z_]+)"', source))
+    assert emitted <= set(SessionEvent.KINDS)
+    assert set(SessionEvent.KINDS) <= set(DeviceSource.EVENT_KINDS)
