@@ -374,7 +374,7 @@ def _merge_lines(x, y, rho, label, line_r, line_a, active, n_lines, kind, gate, 
 
 
 @njit(cache=True)
-def _end_outlier(x, y, mem, lo, hi, end, z2sigma2):
+def _end_outlier(x, y, rho, mem, lo, hi, end, z2sigma2):
     """Mirror of `_Scan.end_outlier`: is reading mem[end] off the TLS line of mem[lo:hi] without it?"""
     n_core = hi - lo - 1
     core = np.empty(n_core, np.int64)
@@ -386,9 +386,14 @@ def _end_outlier(x, y, mem, lo, hi, end, z2sigma2):
     r0, a0 = _tls(x, y, core, n_core, np.empty(0))
     c0, s0 = math.cos(a0), math.sin(a0)
     t_mean = 0.0
+    f2_mean = 0.0
     for q in range(n_core):
-        t_mean += y[core[q]] * c0 - x[core[q]] * s0
+        i = core[q]
+        t_mean += y[i] * c0 - x[i] * s0
+        cos_inc = (x[i] * c0 + y[i] * s0) / rho[i]
+        f2_mean += max(cos_inc * cos_inc, 0.1)
     t_mean /= n_core
+    f2_mean /= n_core
     s_tt = 0.0
     for q in range(n_core):
         d = y[core[q]] * c0 - x[core[q]] * s0 - t_mean
@@ -396,20 +401,22 @@ def _end_outlier(x, y, mem, lo, hi, end, z2sigma2):
     i = mem[end]
     t = y[i] * c0 - x[i] * s0 - t_mean
     e = x[i] * c0 + y[i] * s0 - r0
-    return e * e > z2sigma2 * (1.0 + 1.0 / n_core + t * t / max(s_tt, 1e-12))
+    cos_inc = (x[i] * c0 + y[i] * s0) / rho[i]
+    f2 = max(cos_inc * cos_inc, 0.1)
+    return e * e > z2sigma2 * (f2 + f2_mean * (1.0 / n_core + t * t / max(s_tt, 1e-12)))
 
 
 @njit(cache=True)
-def _trim_ends(x, y, mem, count, min_points, end_sigma, sigma, max_trim):
+def _trim_ends(x, y, rho, mem, count, min_points, end_sigma, sigma, max_trim):
     """Mirror of `_Scan.trim_ends`: (lo, hi) of the members kept."""
     lo, hi = 0, count
     z2sigma2 = end_sigma * end_sigma * sigma * sigma
     for _ in range(max_trim):
-        if hi - lo <= min_points or not _end_outlier(x, y, mem, lo, hi, lo, z2sigma2):
+        if hi - lo <= min_points or not _end_outlier(x, y, rho, mem, lo, hi, lo, z2sigma2):
             break
         lo += 1
     for _ in range(max_trim):
-        if hi - lo <= min_points or not _end_outlier(x, y, mem, lo, hi, hi - 1, z2sigma2):
+        if hi - lo <= min_points or not _end_outlier(x, y, rho, mem, lo, hi, hi - 1, z2sigma2):
             break
         hi -= 1
     return lo, hi
@@ -620,7 +627,7 @@ def wsac_kernel(
             mem = pruned[:n_pruned].copy()
             count = n_pruned
         if end_sigma > 0 and count > min_points:
-            lo, hi = _trim_ends(x, y, mem, count, min_points, end_sigma, sigma, max_trim)
+            lo, hi = _trim_ends(x, y, rho, mem, count, min_points, end_sigma, sigma, max_trim)
             mem = mem[lo:hi].copy()
             count = hi - lo
         if count < min_points:

@@ -113,16 +113,22 @@ class WSACParams:
         3 cm and 40 % spurious equal.
     end_sigma, end_trim: before the final fit, an end reading of a line is dropped while its
         residual to the TLS line of the line's other readings exceeds ``end_sigma`` prediction
-        standard deviations (reading noise plus that line's extrapolation), at most ``end_trim``
-        readings per end, never below ``min_points`` (3.5, 3; 0 disables it): a spurious reading
-        next to a short wall's end, once it has tilted the line, lies in its band (at 5 cm a
-        20-reading wall at 1.9 m tilted 0.8 rad by one reading 0.9 m beyond its end, 8.6
-        prediction sigmas off the rest). Sweep, 1000 scans, end_sigma off / 3.5 / 4 / 5 at 5 cm:
-        worst wall detection 98.95 / 99.52 / 99.52 / 99.52 %, false lines 0.009 / 0.004 / 0.006 /
-        0.008 per scan, worst mean|dr|/CRB 1.51 / 1.45 / 1.45 / 1.51, dα/CRB 1.58 / 1.52 / 1.52 /
-        1.58; at 3 cm 20 %: worst mean|dr|/CRB 1.00 / 0.93 / 1.00 / 1.00, the rest equal; 1 cm,
-        0 % and 40 % spurious: equal (40 %: false lines 0.003 -> 0.002). end_trim 1 / 3 / 6 / 12:
-        equal at 5 cm.
+        standard deviations, at most ``end_trim`` readings per end, never below ``min_points``
+        (3.5, 8; 0 disables it). The prediction variance is the reading's orthogonal range
+        noise, sigma^2 max(cos^2(beam to normal), 0.1), plus that line's extrapolation to it
+        (`_Scan.end_outlier`). It catches a reading that a short line took after it tilted the
+        line (at 5 cm a 20-reading wall at 1.9 m tilted 0.8 rad by one spurious reading 0.9 m
+        beyond its end, 8.6 prediction sigmas off the rest), and the end of the other wall at a
+        corner taken by a wall seen at grazing incidence, whose own readings predict to ~1.6 cm
+        while the fixed 3.5-sigma band is 17 cm wide (at 5 cm wall 10 took 5-10 readings of
+        wall 1 beyond the corner, 0.7 m from wall 1's main piece and so out of the
+        reassignment's reach; mean|dα| 12-16 CRB in those scans). Sweep, 1000 scans, at 5 cm
+        (worst wall mean|dr|/CRB, mean|dα|/CRB, detection %, false lines per scan): off 1.51,
+        1.58, 98.95, 0.009; noise sigma for every reading (not per beam), end_trim 3: 1.45, 1.52,
+        99.52, 0.004; per-beam noise, end_trim 3: 1.21, 1.20, 99.84, 0.003; end_trim 8: 1.10,
+        1.16, 99.84, 0.003; end_sigma 3 / 4 with end_trim 8: 1.09 / 1.13, 1.16 / 1.16, 99.84,
+        0.004 / 0.003. At 3 cm 20 % worst mean|dr|/CRB 1.00 -> 0.91; 1 cm, 0 % and 40 %
+        spurious pass as before (40 %: false lines 0.003 -> 0.001, worst dr/CRB 1.05 -> 0.96).
     max_alpha_std: a line whose fitted alpha has a standard deviation (from its covariance)
         above this is dropped, radians (0.15): a short noisy piece whose orientation the
         readings do not determine. Not 0.07 (the first default): a 0.3-0.5 m sliver of a wall
@@ -182,7 +188,7 @@ class WSACParams:
     merge_offset: float = 0.5
     merge_again: bool = True
     end_sigma: float = 3.5
-    end_trim: int = 3
+    end_trim: int = 8
     min_range: float = 0.01
     gap: float = 0.25
     gap_readings: int = 6
@@ -398,8 +404,11 @@ class _Scan:
     def end_outlier(self, members: np.ndarray, end: int, z2sigma2: float) -> bool:
         """Is reading ``members[end]`` off the TLS line of the other ``members`` (our addition)?
 
-        Off: its residual exceeds ``sqrt(z2sigma2)`` prediction standard deviations (reading noise
-        plus the extrapolation of that line to it), without the cap of the piece test.
+        Off: its residual exceeds ``sqrt(z2sigma2)`` prediction standard deviations. The
+        prediction variance is the reading's orthogonal range noise plus the extrapolation of
+        that line to it; range noise is ``sigma |cos(beam to normal)|`` across the line (floored
+        at sqrt(0.1), as the "range" weights), so a wall seen at grazing incidence predicts
+        tightly and the end of the other wall at a corner stands out.
         """
         core = np.delete(members, end)
         xc, yc = self.x[core], self.y[core]
@@ -407,11 +416,15 @@ class _Scan:
         c0, s0 = math.cos(a0), math.sin(a0)
         t_core = yc * c0 - xc * s0
         t_mean = float(t_core.mean())
+        cos_core = (xc * c0 + yc * s0) / self.rho[core]
+        f2_mean = float(np.maximum(cos_core * cos_core, 0.1).mean())
         s_tt = float(((t_core - t_mean) ** 2).sum())
         i = members[end]
         t = float(self.y[i] * c0 - self.x[i] * s0) - t_mean
         e = float(self.x[i] * c0 + self.y[i] * s0) - r0
-        return e * e > z2sigma2 * (1.0 + 1.0 / core.size + t * t / max(s_tt, 1e-12))
+        cos_inc = float(self.x[i] * c0 + self.y[i] * s0) / float(self.rho[i])
+        f2 = max(cos_inc * cos_inc, 0.1)
+        return e * e > z2sigma2 * (f2 + f2_mean * (1.0 / core.size + t * t / max(s_tt, 1e-12)))
 
     def trim_ends(self, members: np.ndarray) -> np.ndarray:
         """``members`` without the end readings that the rest of the line does not predict (our addition).
