@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -263,5 +264,25 @@ def test_corner_readings_of_the_other_wall_do_not_bias_a_line(backend):
 
     dr, da, foreign = wall10_error()
     assert dr < 3 and da < 3 and foreign <= 1
+    dr, da, foreign = wall10_error(junction_core=False, end_sigma=0.0)
+    assert da > 4  # the test can fail: without the junction and end tests the line stays biased
     dr, da, foreign = wall10_error(junction_core=False)
-    assert da > 4  # the test can fail: without the junction test the line stays biased
+    assert dr < 3 and da < 3  # the end test alone peels wall 1's readings off wall 10's end
+
+
+@pytest.mark.parametrize("backend", ["numpy", "auto"])
+def test_an_end_reading_that_tilts_a_short_line_is_dropped(backend):
+    """Benchmark scan 634 at sigma 5 cm: one spurious reading 0.9 m beyond the end of a
+    20-reading wall (wall 12) tilted the line 0.8 rad, and then lay in its band; the end test
+    (its residual to the fit of the other readings) drops it and the wall is found."""
+    from mapping.bench import BenchConfig, match_lines, sensor_params, simulate
+
+    scan = simulate(BenchConfig(scans=1000, seed=0, sigma=0.05))[634]
+    base = dataclasses.replace(sensor_params("wsac", 0.05), backend=backend)
+
+    def found(**kw):
+        lines = extract_lines(scan.ranges, ANGLES, seed=634, params=dataclasses.replace(base, **kw))
+        return 12 in match_lines(lines, scan).best
+
+    assert found()
+    assert not found(end_sigma=0.0)  # the test can fail: without the end test the line is 0.8 rad off
