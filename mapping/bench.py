@@ -795,12 +795,22 @@ def format_report(result: BenchResult, conditions: Sequence[BenchResult] = (),
         out += ["## Other conditions", "", format_summary([result, *conditions]), "",
                 "Times are wall clock (the bars use them); CPU p99 is this thread's CPU time: a wall p99 "
                 "far above it means the process was preempted by other load on the shared machine.", ""]
+        # "The same quality holds" outside the paper's setting: the quality bars are
+        # asserted there; beating the baseline is the paper's claim for its own setting,
+        # so it is reported separately.
         for cond in conditions:
             b = check_bars(cond, "wsac", baseline)
             if b:
-                failed = [f"{name} ({text})" for name, text, ok in b if ok is False]
-                out.append(f"- {cond.label}: WSAC " + ("passes every bar" if not failed
-                                                     else "fails: " + "; ".join(failed)))
+                failed = [f"{name} ({text})" for name, text, ok in b
+                          if ok is False and not name.startswith("beats")]
+                behind = [f"{name} ({text})" for name, text, ok in b
+                          if ok is False and name.startswith("beats")]
+                line = f"- {cond.label}: WSAC " + ("meets every quality bar" if not failed
+                                                  else "fails: " + "; ".join(failed))
+                if behind:
+                    line += (f"; compared with {baseline.upper()} (the paper's claim, a bar only in "
+                             "its own setting): not ahead on " + "; ".join(behind))
+                out.append(line)
         out.append("")
     return "\n".join(out)
 
