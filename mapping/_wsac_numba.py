@@ -155,8 +155,13 @@ def _long_runs(x, y, rho, phi, mem, count, min_run, lam, three_sigma_r, lo, hi, 
 
 
 @njit(cache=True)
-def _prune(x, y, scan_index, mem, count, r, alpha, min_run, gap, gap_readings, max_step, sigma, max_band2, keep_out):
-    """Mirror of `_Scan.prune_pieces`: writes the kept members to keep_out, returns their count (-1: all kept)."""
+def _prune(x, y, scan_index, mem, count, r, alpha, min_run, gap, gap_readings, max_step, sigma, max_band2, keep_out,
+           completed, completed_min_run):
+    """Mirror of `_Scan.prune_pieces`: writes the kept members to keep_out, returns their count (-1: all kept).
+
+    ``completed``: per reading of the scan, given by the completion (empty: none);
+    ``completed_min_run``: the shortest piece kept when it holds such a reading.
+    """
     ca, sa = math.cos(alpha), math.sin(alpha)
     n_cut = 0
     for q in range(1, count):
@@ -183,6 +188,11 @@ def _prune(x, y, scan_index, mem, count, r, alpha, min_run, gap, gap_readings, m
     for j in range(n_pieces):
         length = bounds[j + 1] - bounds[j]
         keep[j] = length >= min_run
+        if not keep[j] and completed.size and length >= completed_min_run:
+            for q in range(bounds[j], bounds[j + 1]):
+                if completed[mem[q]]:
+                    keep[j] = True
+                    break
         n_keep += keep[j]
         if length > bounds[main + 1] - bounds[main]:
             main = j
@@ -444,6 +454,7 @@ def wsac_kernel(
     kept = np.empty(n, np.int64)
     seed = np.empty(n, np.int64)
     pruned = np.empty(n, np.int64)
+    no_completed = np.zeros(0, np.bool_)
     members = np.empty(n, np.int64)
     inv_t = 1.0 / t
     used = 0
@@ -530,7 +541,7 @@ def wsac_kernel(
             members[:n_mem] = kept[:n_mem]
             r_line, a_line = _fit(x, y, rho, members, n_mem, kind, r_line, a_line, gate)
         n_pruned = _prune(x, y, scan_index, members, n_mem, r_line, a_line, min_run, gap, gap_readings, max_step, sigma,
-                          max_band2, pruned)  # fmt: skip
+                          max_band2, pruned, no_completed, 0)  # fmt: skip
         if n_pruned >= 0:
             n_mem = n_pruned
             members[:n_mem] = pruned[:n_mem]
@@ -562,6 +573,7 @@ def wsac_kernel(
     _reassign_lines(x, y, rho, label, line_r, line_a, active, n_lines, gate, gap, min_points, kind, junction_core, buf)
 
     # Complete the lines with runs of unexplained readings in their prediction band (mirror of `_complete`).
+    completed = np.zeros(n, np.bool_)  # readings the completion gave to a line
     if complete:
         free = label < 0
         for li in range(n_lines):
@@ -584,7 +596,7 @@ def wsac_kernel(
                     b += 1
             n_union = union.size
             n_pruned = _prune(x, y, scan_index, union, n_union, line_r[li], line_a[li], complete_min_run, gap, gap_readings,
-                              max_step, sigma, max_band2, pruned)  # fmt: skip
+                              max_step, sigma, max_band2, pruned, no_completed, 0)  # fmt: skip
             if n_pruned >= 0:
                 union = pruned[:n_pruned].copy()
                 n_union = n_pruned
@@ -593,6 +605,8 @@ def wsac_kernel(
                     label[mem[q]] = -1
                 for q in range(n_union):
                     label[union[q]] = li
+                    if free[union[q]]:
+                        completed[union[q]] = True
                     free[union[q]] = False
                 line_r[li], line_a[li] = _fit(x, y, rho, union, n_union, kind, line_r[li], line_a[li], gate)
 
@@ -604,7 +618,10 @@ def wsac_kernel(
                      merge_offset, buf)  # fmt: skip
 
     # Final fits, covariance and segments (mirror of the numpy path's last loop and `make_line`).
-    final_min_run = min(min_run, complete_min_run) if complete else min_run
+    # A piece shorter than min_run survives only if the completion gave it a reading: a piece
+    # found in the loop that the reassignment whittled below min_run (a crossing wall's
+    # readings moved to that wall's line) is a remnant, not a collinear piece.
+    final_completed = completed if complete else no_completed
     out_label = np.full(n, -1, np.int64)
     out_r = np.empty(n_lines)
     out_a = np.empty(n_lines)
@@ -621,8 +638,8 @@ def wsac_kernel(
             continue
         mem = _members(label, li)
         count = mem.size
-        n_pruned = _prune(x, y, scan_index, mem, count, line_r[li], line_a[li], final_min_run, gap, gap_readings,
-                          max_step, sigma, max_band2, pruned)  # fmt: skip
+        n_pruned = _prune(x, y, scan_index, mem, count, line_r[li], line_a[li], min_run, gap, gap_readings,
+                          max_step, sigma, max_band2, pruned, final_completed, complete_min_run)  # fmt: skip
         if n_pruned >= 0:
             mem = pruned[:n_pruned].copy()
             count = n_pruned

@@ -130,9 +130,15 @@ class WSACParams:
         0.004 / 0.003. At 3 cm 20 % worst mean|dr|/CRB 1.00 -> 0.91; 1 cm, 0 % and 40 %
         spurious pass as before (40 %: false lines 0.003 -> 0.001, worst dr/CRB 1.05 -> 0.96).
     max_alpha_std: a line whose fitted alpha has a standard deviation (from its covariance)
-        above this is dropped, radians (0.15): a short noisy piece whose orientation the
-        readings do not determine. Not 0.07 (the first default): a 0.3-0.5 m sliver of a wall
-        at the edge of the scan (15-26 readings at 1.8 m) has a CRB alpha std of 0.04-0.09 rad
+        above this is dropped, radians (0.2): a short noisy piece whose orientation the
+        readings do not determine. 0.15 until a 3-reading remnant of a crossing wall could
+        no longer stay on a line (`_Scan.prune_pieces`): that remnant's lever arm had shrunk
+        the std of wall 11's sliver (15-17 readings at 1.8 m, CRB alpha std 0.14-0.17 rad at
+        5 cm) below 0.15 in the scans where it was found. With the remnant dropped, 1000 scans,
+        seeds 0 / 1, 5 cm, 0.15 vs 0.2: worst wall detection 99.09 / 99.10 vs 99.84 / 99.84 %,
+        false lines per scan 0.003 / 0.003 vs 0.003 / 0.004; the other conditions' rows barely
+        move. The older sweep below predates both changes. Not 0.07 (the first default): a
+        0.3-0.5 m sliver of a wall at the edge of the scan (15-26 readings at 1.8 m) has a CRB alpha std of 0.04-0.09 rad
         at 3 cm and 0.07-0.13 rad at 5 cm. Sweep, 1000 scans, final defaults otherwise (worst
         wall detection %, false lines per scan) for 0.1 / 0.15: 3 cm 20 %: 100 / 100, 0.001 /
         0.001; 1 cm: 99.84 / 99.84, 0 / 0; 5 cm: 97.27 / 98.95, 0.025 / 0.026; 0 % spurious:
@@ -193,7 +199,7 @@ class WSACParams:
     gap: float = 0.25
     gap_readings: int = 6
     max_step: float = 1.0
-    max_alpha_std: float = 0.15
+    max_alpha_std: float = 0.2
     complete: bool = True
     complete_min_run: int = 3
     max_band: float = 2.0
@@ -359,7 +365,10 @@ class _Scan:
         seed = long & (members[bounds[1:] - 1] >= lo) & (members[bounds[:-1]] <= hi)
         return kept, members[np.repeat(seed, lengths)]
 
-    def prune_pieces(self, members: np.ndarray, r: float, alpha: float, min_run: int = 0) -> np.ndarray | None:
+    def prune_pieces(
+        self, members: np.ndarray, r: float, alpha: float, min_run: int = 0, completed: np.ndarray | None = None,
+        completed_min_run: int = 0,
+    ) -> np.ndarray | None:
         """Mask of the pieces of a line to keep, or None if all are kept (our addition).
 
         Pieces are split like `make_line` segments: where consecutive members are more than
@@ -370,6 +379,8 @@ class _Scan:
         piece: at least 80 % of a piece's readings within 3 standard deviations of the
         prediction (reading noise plus the extrapolation of the piece's own fit), else the
         piece (a short run of another wall the line happens to cross) is dropped.
+        ``completed`` (per reading of the scan: given by the completion) keeps a piece of
+        completed_min_run or more readings that holds such a reading.
         """
         ca, sa = math.cos(alpha), math.sin(alpha)
         xm, ym = self.x[members], self.y[members]
@@ -382,6 +393,9 @@ class _Scan:
         bounds = np.concatenate(([0], cut + 1, [members.size]))
         lengths = bounds[1:] - bounds[:-1]
         keep = lengths >= (min_run or self.params.min_run)
+        if completed is not None:
+            given = np.add.reduceat(completed[members].astype(np.intp), bounds[:-1]) > 0
+            keep |= given & (lengths >= completed_min_run)
         if keep.sum() >= 2:
             main = int(np.argmax(lengths))
             lo, hi = bounds[main], bounds[main + 1]
@@ -651,17 +665,23 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
         ref = int(np.searchsorted(remaining, ref_position))
 
     found = _reassign(_merge_collinear(found, scan, params), scan, params)
+    completed = None  # readings the completion gave to a line
     if params.complete and found:
         free = np.ones(n, dtype=bool)
         free[np.concatenate([f[0] for f in found])] = False
+        before = free.copy()
         # The completion extends lines: readings near a junction may now have a nearer line.
         found = _reassign(_complete(found, scan, params, free), scan, params)
+        completed = before & ~free
     if params.merge_again:  # the moves of the reassignment can leave two pieces of one wall
         found = _merge_collinear(found, scan, params)
-    final_min_run = min(params.min_run, params.complete_min_run) if params.complete else params.min_run
+    # A piece shorter than min_run survives only if the completion gave it a reading: a piece
+    # found in the loop that the reassignment whittled below min_run (a crossing wall's
+    # readings moved to that wall's line) is a remnant, not a collinear piece.
     lines = []
     for members, r_line, a_line in found:
-        pieces = scan.prune_pieces(members, r_line, a_line, final_min_run)  # again: merges and moves add pieces
+        # again: merges and moves add pieces
+        pieces = scan.prune_pieces(members, r_line, a_line, params.min_run, completed, params.complete_min_run)
         if pieces is not None:
             members = members[pieces]
         if params.end_sigma > 0 and members.size > params.min_points:

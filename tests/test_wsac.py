@@ -286,3 +286,23 @@ def test_an_end_reading_that_tilts_a_short_line_is_dropped(backend):
 
     assert found()
     assert not found(end_sigma=0.0)  # the test can fail: without the end test the line is 0.8 rad off
+
+
+@pytest.mark.parametrize("backend", ["numpy", "auto"])
+def test_a_remnant_of_a_crossing_wall_does_not_stay_on_a_line(backend):
+    """Benchmark seed 1, scan 25: wall 10's line, extended 3 m, crosses wall 5; the loop's gather
+    took a run of wall 5's readings there, the reassignment moved most of them to wall 5's line,
+    and the 3 left (2 of wall 5, 1 spurious) stayed as a piece of wall 10's line under the
+    completion's shorter minimum run, 4 CRB off in r. A piece shorter than min_run is kept only
+    if the completion gave it a reading."""
+    from mapping.bench import BenchConfig, match_lines, sensor_params, simulate
+
+    scan = simulate(BenchConfig(scans=1000, seed=1))[25]
+    params = dataclasses.replace(sensor_params("wsac", 0.03), backend=backend)
+    lines = extract_lines(scan.ranges, ANGLES, seed=100_003 + 25, params=params)
+    best = match_lines(lines, scan).best
+    assert 10 in best and 5 in best
+    line = lines[best[10]]
+    assert np.all(scan.wall_ids[line.indices] == 10)
+    assert len(line.segments) == 1
+    assert abs(line.r - scan.truth[10][0]) < 3 * math.sqrt(scan.crb[10][0, 0])
