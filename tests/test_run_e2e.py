@@ -258,7 +258,11 @@ def test_rerun_connect_to_an_absent_viewer_never_blocks_the_pipeline():
             first, last = statuses.msgs[1], statuses.msgs[-1]
             rate = (last["scans"] - first["scans"]) / (last["stamp"] - first["stamp"])
             assert rate > 30, statuses.msgs
-            assert last["dropped"] <= 0.05 * last["scans"], last
+            # Counted over the same window: drops while the first scans meet a cold start
+            # (numba compiling in the background on a loaded 2-core machine) say nothing
+            # about the viewer.
+            assert last["dropped"] - first["dropped"] <= 0.05 * (last["scans"] - first["scans"]), \
+                statuses.msgs
             t0 = time.monotonic()
             assert terminate(proc, 20) == 0, "".join(proc.output)
             assert time.monotonic() - t0 < 10
