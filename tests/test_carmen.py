@@ -12,10 +12,10 @@ from mapping import extract_lines
 from mapping.bench import line_residuals
 from mapping.carmen import CarmenStats, beam_angles, no_return_mask, parse_flaser, read_carmen
 
-LOGS = {  # name: (scans, beams, no-return codes in metres present in the raw file)
-    "intel-lab.clf.gz": (910, 180, (81.83,)),
-    "fr079.clf.gz": (4791, 360, (81.91,)),
-    "laserazos-sm3.clf.gz": (778, 361, (8.183, 8.191, 8.187)),
+LOGS = {  # name: (scans, beams, no-return codes in metres present in the raw file, no-returns)
+    "intel-lab.clf.gz": (910, 180, (81.83,), 4172),
+    "fr079.clf.gz": (4791, 360, (81.91,), 36004),
+    "laserazos-sm3.clf.gz": (778, 361, (8.183, 8.191, 8.187), 17768),
 }
 
 
@@ -31,7 +31,7 @@ def raw_ranges(path):
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("name", sorted(LOGS))
 def test_log_scan_counts_angles_and_no_returns(shared_data, name):
-    n_scans, n_beams, codes = LOGS[name]
+    n_scans, n_beams, codes, no_returns = LOGS[name]
     stats = CarmenStats()
     scans = list(read_carmen(shared_data / name, stats))
     assert stats.scans == len(scans) == n_scans
@@ -48,7 +48,13 @@ def test_log_scan_counts_angles_and_no_returns(shared_data, name):
         hits = np.isclose(raw, code, atol=5e-5)
         assert hits.any(), code
         assert np.all(np.isnan(ours[hits]))
-    assert np.isnan(ours).sum() == stats.no_return == no_return_mask(raw).sum()
+    assert np.isnan(ours).sum() == stats.no_return == no_return_mask(raw).sum() == no_returns
+    # Exactly the readings in the code band are no-returns: the cm logs' real 8.18 / 8.19 m
+    # readings (mm-mode codes 0x1FFA / 0x1FFE) stay ranges.
+    band = raw >= min(codes) - 5e-5
+    assert np.array_equal(np.isnan(ours), band)
+    if name != "laserazos-sm3.clf.gz":
+        assert np.any(np.isclose(ours, 8.19, atol=1e-9))
     finite = np.isfinite(ours)
     assert np.array_equal(ours[finite], raw[finite])
     assert np.nanmax(ours) < 80.0
@@ -56,23 +62,93 @@ def test_log_scan_counts_angles_and_no_returns(shared_data, name):
     assert scans[-1].timestamp > scans[0].timestamp
 
 
+def flaser(ranges, t=123.25, pose="1 2 0.5") -> str:
+    """A FLASER line with these range texts."""
+    return f"FLASER {len(ranges)} {' '.join(map(str, ranges))} {pose} 1 2 0.5 {t} host {t}"
+
+
 def test_parse_flaser_and_malformed_lines(tmp_path):
-    values = " ".join(["1.5"] * 178 + ["81.83", "8.187"])
-    good = f"FLASER 180 {values} 1 2 0.5 1 2 0.5 123.25 host 123.5"
+    good = flaser(["1.5"] * 179 + ["8.187"])
     scan = parse_flaser(good)
     assert scan.pose == (1.0, 2.0, 0.5)
     assert scan.timestamp == 123.25
-    assert np.isnan(scan.ranges[-2:]).all() and np.all(scan.ranges[:-2] == 1.5)
+    assert np.isnan(scan.ranges[-1]) and np.all(scan.ranges[:-1] == 1.5)  # mm mode: 0x1FFB
     assert parse_flaser("ODOM 0 0 0 0 0 0 1 host 1") is None
+    bad = {  # reason: line
+        "wrong field count": "FLASER 180 1 2 3",
+        "no beam count": "FLASER x",
+        "non-numeric": good.replace("1.5", "abc", 1),
+        "negative range": flaser(["-1"] * 180),
+        "NaN or infinite": flaser(["nan"] + ["1.5"] * 179),
+    }
     log = tmp_path / "log.clf"
-    log.write_text("\n".join([
-        "# comment", good, "FLASER 180 1 2 3", "FLASER x", good.replace("1.5", "abc", 1),
-        "FLASER 180 " + " ".join(["-1"] * 180) + " 1 2 0.5 1 2 0.5 1 h 1", good,
-    ]) + "\n")
+    log.write_text("\n".join(["# comment", good, *bad.values(), flaser(["1.5"] * 179 + ["inf"]),
+                               flaser(["1.5"] * 180, t="nan"), flaser(["1.5"] * 180, pose="1 inf 0"),
+                               flaser(["1.5"] * 180, t="1e18"), flaser(["1.5"] * 180, t="-5"),
+                               flaser(["1.5"] * 181).replace("FLASER 181", "FLASER 180"), good]) + "\n")
     stats = CarmenStats()
     assert len(list(read_carmen(log, stats))) == 2
-    assert (stats.scans, stats.skipped, stats.no_return) == (2, 4, 4)
+    assert (stats.scans, stats.skipped, stats.no_return) == (2, 11, 2)
+    assert stats.skipped_by_reason == {"wrong field count": 2, "no beam count": 1, "non-numeric": 1,
+                                       "negative range": 1, "NaN or infinite": 4, "bad timestamp": 2}
     assert len(list(read_carmen(log, limit=1))) == 1
+
+
+def write_log(path, scans, params=()):
+    path.write_text("".join(f"PARAM {k} {v} host 0\n" for k, v in params)
+                    + "".join(flaser(r, t=i) + "\n" for i, r in enumerate(scans)))
+    return path
+
+
+def read_ranges(path):
+    stats = CarmenStats()
+    return np.array([s.ranges for s in read_carmen(path, stats)]), stats
+
+
+def test_cm_log_keeps_real_8_19_m_readings_and_drops_its_cm_codes(tmp_path):
+    # Two decimals throughout: cm units, where 8.19 m is a distance and 81.83 / 81.91 codes.
+    scans = [["8.19", "8.18", "8.183", "81.83", "2.5"][:2] + ["81.83", "81.91", "2.5"]] * 3
+    ranges, stats = read_ranges(write_log(tmp_path / "cm.clf", [r * 36 for r in scans]))
+    assert stats.rules.resolution == pytest.approx(0.01)
+    assert np.all(ranges[:, 0::5] == 8.19) and np.all(ranges[:, 1::5] == 8.18)
+    assert np.isnan(ranges[:, 2::5]).all() and np.isnan(ranges[:, 3::5]).all()
+    assert stats.no_return == 2 * 36 * 3
+
+
+def test_mm_log_codes_follow_its_measuring_mode(tmp_path):
+    # Up to 8.191 m in mm: the 8 m mode, 8.183 .. 8.191 are codes.
+    mm8 = [["3.727", "8.183", "8.191", "8.187", "1.2"] * 36]
+    ranges, _ = read_ranges(write_log(tmp_path / "mm8.clf", mm8))
+    assert np.isnan(ranges[0, 1::5]).all() and np.isnan(ranges[0, 2::5]).all()
+    # Values beyond 8.191 m in mm: a 16 m mode, where 8.183 m is a distance and 16.383 a code.
+    mm16 = [["9.215", "8.183", "8.191", "16.383", "16.375"] * 36]
+    ranges, stats = read_ranges(write_log(tmp_path / "mm16.clf", mm16))
+    assert np.all(ranges[0, 0::5] == 9.215) and np.all(ranges[0, 1::5] == 8.183)
+    assert np.all(ranges[0, 2::5] == 8.191)
+    assert np.isnan(ranges[0, 3::5]).all() and np.isnan(ranges[0, 4::5]).all()
+    assert stats.no_return == 72
+    # 32 m mode (Radish logs' 32.767 m = 0x7FFF): 16.383 is a distance there.
+    mm32 = [["20.5", "16.383", "32.767", "32.759", "1.0"] * 36]
+    ranges, _ = read_ranges(write_log(tmp_path / "mm32.clf", mm32))
+    assert np.all(ranges[0, 1::5] == 16.383)
+    assert np.isnan(ranges[0, 2::5]).all() and np.isnan(ranges[0, 3::5]).all()
+
+
+def test_log_maximum_range_marks_no_return_and_finer_values_get_no_code_table(tmp_path):
+    # A Radish-style log: "no return" at or just above robot_front_laser_max (50 m).
+    values = ["50.0", "51.3", "50.73", "49.99", "8.19"] * 36
+    ranges, stats = read_ranges(write_log(tmp_path / "max.clf", [values],
+                                          params=[("robot_front_laser_max", "50")]))
+    assert stats.rules.max_range == 50.0
+    assert np.isnan(ranges[0, 0::5]).all() and np.isnan(ranges[0, 1::5]).all()
+    assert np.isnan(ranges[0, 2::5]).all()
+    assert np.all(ranges[0, 3::5] == 49.99) and np.all(ranges[0, 4::5] == 8.19)
+    # Without the PARAM line the same values are real ranges (cm, beyond 81.91: no LMS table).
+    ranges, _ = read_ranges(write_log(tmp_path / "nomax.clf", [["50.0", "90.5", "8.19"] * 60]))
+    assert np.isfinite(ranges).all()
+    # Finer than a millimetre (a simulator): no LMS unit, no code table.
+    ranges, stats = read_ranges(write_log(tmp_path / "fine.clf", [["8.1830", "8.1911", "1.23456"] * 60]))
+    assert stats.rules.resolution == 0.0 and np.isfinite(ranges).all()
 
 
 def test_beam_angles_rejects_unknown_layouts():
