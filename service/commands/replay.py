@@ -13,8 +13,12 @@ replay that cannot keep up falls behind.
 from __future__ import annotations
 
 import argparse
+import math
+import re
 import threading
 import time
+import zlib
+from collections import Counter
 from collections.abc import Iterator
 from typing import Any
 
@@ -44,6 +48,19 @@ def parse_speed(text: str) -> float | None:
 
 #: The rate a bare capture (no header) is assumed to have been taken at.
 BARE_CAPTURE_BAUD = 38400
+#: Bytes of a file looked at to tell its format.
+SNIFF_BYTES = 256 * 1024
+#: What replay reads, for the error on anything else.
+ACCEPTED_FORMATS = ("a scanlines-raw recording (scanlines record), a CARMEN log (FLASER lines, "
+                    "plain or .gz), or a bare LMS2xx device-to-host byte capture")
+#: A line of a CARMEN log: a comment, or an upper-case message name and its fields.
+_CARMEN_LINE = re.compile(rb"#|[A-Z][A-Z0-9_]*(?:[ \t]|$)")
+
+
+class ReplayFormatError(ValueError):
+    """A file replay cannot read (exit status 2)."""
+
+    exit_code = 2
 
 
 def _bare_records(path: str, chunk: int = 4096) -> Iterator[tuple[float, bytes]]:
@@ -55,37 +72,140 @@ def _bare_records(path: str, chunk: int = 4096) -> Iterator[tuple[float, bytes]]
             yield t0 + sent * 10 / BARE_CAPTURE_BAUD, data
 
 
-def is_text_log(path: str) -> bool:
-    """A CARMEN log: gzip, or printable ASCII at the start."""
-    with open(path, "rb") as fh:
-        head = fh.read(512)
+def _gunzip_head(data: bytes) -> bytes | None:
+    """What the start of a gzip stream decompresses to (a cut stream gives what is there);
+    None if it is not gzip data."""
+    try:
+        return zlib.decompressobj(wbits=31).decompress(data, SNIFF_BYTES)
+    except zlib.error:
+        return None
+
+
+def looks_like_carmen(text: bytes) -> bool:
+    """True if the complete lines of ``text`` (up to 50) are all CARMEN messages or
+    comments and at least one is a message."""
+    lines = [ln.strip() for ln in text.split(b"\n")]
+    if not text.endswith(b"\n"):
+        lines = lines[:-1]  # cut mid-line
+    lines = [ln for ln in lines if ln][:50]
+    return (all(_CARMEN_LINE.match(ln) for ln in lines)
+            and any(not ln.startswith(b"#") for ln in lines))
+
+
+def looks_like_device_stream(data: bytes) -> bool:
+    """True if ``data`` holds at least one CRC-valid LMS2xx device-to-host telegram."""
+    from driver.framing import Telegram, TelegramDecoder
+
+    return any(isinstance(ev, Telegram) for ev in
+               TelegramDecoder(from_device=True, address=None).feed(data))
+
+
+def detect_format(path: str) -> str:
+    """``"raw"``, ``"carmen"`` or ``"bare"`` from the file's first bytes; ReplayFormatError
+    (one line naming the file and the accepted formats) for anything else."""
+    from service.commands.record import MAGIC
+
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(SNIFF_BYTES)
+    except OSError as exc:
+        raise ReplayFormatError(f"cannot read {path}: {exc.strerror}") from None
+    if not head:
+        raise ReplayFormatError(f"{path}: the file is empty; accepted: {ACCEPTED_FORMATS}")
+    if head.startswith(MAGIC):
+        return "raw"
     if head[:2] == b"\x1f\x8b":
-        return True
-    return bool(head) and all(b in b"\t\r\n" or 32 <= b < 127 for b in head)
+        text = _gunzip_head(head)
+        if text is not None and looks_like_carmen(text):
+            return "carmen"
+    elif looks_like_carmen(head):
+        return "carmen"
+    elif looks_like_device_stream(head):
+        return "bare"
+    raise ReplayFormatError(f"{path} is none of the formats replay reads; accepted: {ACCEPTED_FORMATS}")
+
+
+def _plural(n: int, what: str) -> str:
+    return f"{n} {what}{'' if n == 1 else 's'}"
 
 
 class RawRecording:
-    """Iterates over the ``driver.scan.Scan`` objects of a ``scanlines-raw`` recording,
-    decoded with the driver's codec; corrupt telegrams are counted by ``decoder`` and
-    skipped, B0 replies that do not fit the variant are skipped."""
+    """Iterates over the ``driver.scan.Scan`` objects of a ``scanlines-raw`` recording
+    or a bare capture (``bare=True``), decoded with the driver's codec.
 
-    def __init__(self, path: str, variant: str | None = None, units: str | None = None) -> None:
+    The device's configuration comes from the stream itself, as the driver would
+    have it: the header's ``units`` / ``measuring_mode`` / ``variant`` to begin
+    with, then every 74h (F4h), 77h (F7h) and status (B1h) reply in the stream
+    updates the measuring mode and units (a B1h and a BBh the variant) for the B0
+    telegrams after it. ``variant`` / ``measuring_mode`` given here override the
+    file's. Corrupt telegrams are counted by ``decoder``; B0 telegrams that do not
+    fit the variant or cannot be decoded are counted in ``skipped`` and
+    ``unfit`` (values per telegram -> count).
+    """
+
+    def __init__(self, path: str, variant: str | None = None, units: str | None = None,
+                 measuring_mode: Any = None, bare: bool = False) -> None:
+        from driver.errors import ConfigError as DriverConfigError
         from driver.framing import TelegramDecoder
         from driver.scan import DeviceConfig
-        from service.commands.record import is_raw, read_raw
+        from service.commands.record import RecordingError, read_raw
 
-        if is_raw(path):
+        if not bare:
             self.header, self._records = read_raw(path)
         else:  # a bare capture: no timestamps, so time it by its bytes on the wire
             self.header, self._records = {"baud": BARE_CAPTURE_BAUD}, _bare_records(path)
-        self.baud = int(self.header.get("baud", 38400))
-        self.config = DeviceConfig(variant=variant or self.header.get("variant", "180/0.5"),
-                                   units=units or self.header.get("units", "mm"), baud=self.baud)
+        self.baud = int(self.header.get("baud") or 38400)
+        self.variant_given = variant is not None
+        self.mode_given = measuring_mode is not None
+        h = self.header
+        try:
+            self.config = DeviceConfig(
+                variant=variant or h.get("variant") or "180/0.5", units=units or h.get("units") or "mm",
+                measuring_mode=measuring_mode if self.mode_given else h.get("measuring_mode") or 0,
+                baud=self.baud, model=h.get("model") or "")
+        except DriverConfigError as exc:
+            raise RecordingError(f"{path}: header: {exc}") from None
         self.decoder = TelegramDecoder(from_device=True, address=None)
+        self.skipped: Counter[str] = Counter()
+        self.unfit: Counter[int] = Counter()
+
+    @property
+    def truncated(self) -> str:
+        return getattr(self._records, "truncated", "")
+
+    def learn(self, reply: Any) -> None:
+        """Take the device's configuration from a set-up reply (F4h, F7h, B1h, BBh)."""
+        from driver import messages
+        from driver.scan import MeasuringMode, Units, Variant
+
+        changes: dict[str, Any] = {}
+        if isinstance(reply, messages.ConfigReply | messages.ConfigWritten):
+            block = reply.config
+            if block is None or not getattr(reply, "ok", True):
+                return
+            changes = {"measuring_mode": block.measuring_mode, "units": block.units}
+        elif isinstance(reply, messages.StatusReply):
+            changes = {"measuring_mode": reply.measuring_mode, "units": reply.units,
+                       "variant": (reply.angle, reply.resolution)}
+        elif isinstance(reply, messages.VariantReply) and reply.ok:
+            changes = {"variant": (reply.angle, reply.resolution)}
+        if self.mode_given:
+            changes.pop("measuring_mode", None)
+        if self.variant_given:
+            changes.pop("variant", None)
+        typed: dict[str, Any] = {}
+        for key, value in changes.items():
+            try:
+                typed[key] = {"measuring_mode": MeasuringMode, "units": Units,
+                              "variant": lambda v: Variant(*map(int, v))}[key](value)
+            except (ValueError, TypeError):
+                self.skipped[f"set-up replies with an unknown {key.replace('_', ' ')}"] += 1
+        if typed:
+            self.config = self.config.replace(**typed)
 
     def __iter__(self) -> Iterator[Any]:
         from driver import messages
-        from driver.errors import DriverError
+        from driver.errors import DriverError, ProtocolError
         from driver.framing import Telegram
         from driver.scan import decode_scan
 
@@ -95,13 +215,24 @@ class RawRecording:
             events = self.decoder.feed(data)
             offset = self.decoder.offset
             for ev in events:
-                if not isinstance(ev, Telegram) or ev.command != 0xB0:
+                if not isinstance(ev, Telegram):
                     continue
                 try:
-                    values = messages.parse_reply(ev)
-                    scan = decode_scan(values, self.config,
-                                       timestamp=t - (offset - ev.end) * byte_time, sequence=seq)
+                    reply = messages.parse_reply(ev)
                 except (DriverError, ValueError):
+                    self.skipped["telegrams that do not parse"] += 1
+                    continue
+                if ev.command != 0xB0:
+                    self.learn(reply)
+                    continue
+                try:
+                    scan = decode_scan(reply, self.config,
+                                       timestamp=t - (offset - ev.end) * byte_time, sequence=seq)
+                except ProtocolError:
+                    self.unfit[len(reply.values)] += 1
+                    continue
+                except (DriverError, ValueError):  # e.g. the reflectivity mode: no distances
+                    self.skipped[f"B0 telegrams in measuring mode {self.config.measuring_mode:#04x}"] += 1
                     continue
                 seq += 1
                 yield scan
@@ -110,23 +241,77 @@ class RawRecording:
         st = self.decoder.stats
         return {"crc_errors": st.crc_errors, "resyncs": st.resyncs}
 
+    def skip_report(self) -> list[str]:
+        """One phrase per kind of record skipped, with its count."""
+        from driver.errors import ProtocolError
+        from driver.scan import Variant
 
-def carmen_scans(path: str) -> Iterator[Any]:
-    """``driver.scan.Scan`` objects from a CARMEN log (``mapping.carmen.read_carmen``)."""
-    from driver.scan import DeviceConfig, Reason, Scan, Variant
-    from mapping.carmen import read_carmen
-
-    configs: dict[int, DeviceConfig] = {}
-    for seq, cs in enumerate(read_carmen(path)):
-        n = len(cs.ranges)
-        if n not in configs:
+        out = []
+        for n, count in sorted(self.unfit.items()):
             try:
-                configs[n] = DeviceConfig(variant=Variant.from_n_values(n))
-            except Exception:  # noqa: BLE001 - e.g. 180 beams: not a device variant; metadata only
-                configs[n] = DeviceConfig()
-        reasons = np.where(np.isnan(cs.ranges), Reason.NO_MEASUREMENT, Reason.OK).astype(np.uint16)
-        yield Scan(np.asarray(cs.ranges, dtype=float), np.asarray(cs.angles, dtype=float), reasons,
-                   np.zeros(n, np.uint8), float(cs.timestamp), seq, None, None, None, configs[n])
+                fits = Variant.from_n_values(n)
+                hint = f"variant {fits} has {n}: try --variant {fits}"
+            except ProtocolError:
+                hint = f"no variant has {n}"
+            out.append(f"{_plural(count, 'B0 telegram')} with {n} values, which do not fit variant "
+                       f"{self.config.variant} ({self.config.variant.n_values} values; {hint})")
+        out += [f"{count} {what}" for what, count in self.skipped.items()]
+        retimed = getattr(self._records, "retimed", 0)
+        if retimed:
+            out.append(f"{_plural(retimed, 'record')} with a time that is no time (re-timed "
+                       "after the record before)")
+        return out
+
+
+class CarmenReplay:
+    """``driver.scan.Scan`` objects from a CARMEN log (``mapping.carmen.read_carmen``);
+    ``stats`` counts what it skipped; a file that ends early (a cut ``.gz``) ends the
+    iteration and sets ``truncated``."""
+
+    def __init__(self, path: str) -> None:
+        from mapping.carmen import CarmenStats
+
+        self.path = path
+        self.stats = CarmenStats()
+        self.truncated = ""
+
+    def __iter__(self) -> Iterator[Any]:
+        from driver.scan import DeviceConfig, Reason, Scan, Variant
+        from mapping.carmen import read_carmen
+
+        configs: dict[int, DeviceConfig] = {}
+        scans = read_carmen(self.path, self.stats)
+        seq = 0
+        while True:
+            try:
+                cs = next(scans)
+            except StopIteration:
+                return
+            except (EOFError, OSError, zlib.error) as exc:  # gzip: cut or corrupt stream
+                self.truncated = f"{type(exc).__name__}: {exc}"
+                return
+            n = len(cs.ranges)
+            if n not in configs:
+                try:
+                    configs[n] = DeviceConfig(variant=Variant.from_n_values(n))
+                except Exception:  # noqa: BLE001 - e.g. 180 beams: not a device variant; metadata only
+                    configs[n] = DeviceConfig()
+            reasons = np.where(np.isnan(cs.ranges), Reason.NO_MEASUREMENT, Reason.OK).astype(np.uint16)
+            yield Scan(np.asarray(cs.ranges, dtype=float), np.asarray(cs.angles, dtype=float), reasons,
+                       np.zeros(n, np.uint8), float(cs.timestamp), seq, None, None, None, configs[n])
+            seq += 1
+
+    def skip_report(self) -> list[str]:
+        st = self.stats
+        if not st.skipped:
+            return []
+        detail = ", ".join(f"{why} {count}" for why, count in sorted(st.skipped_by_reason.items()))
+        return [f"{_plural(st.skipped, 'malformed FLASER line')} ({detail})"]
+
+
+#: A jump between two scans' timestamps longer than this (s, file time, either way) is
+#: not waited out: the replay's clock restarts at the later scan (counted as a time jump).
+MAX_GAP = 10.0
 
 
 class ReplaySource:
@@ -137,26 +322,49 @@ class ReplaySource:
     worker and the worker for the sinks), so its result never depends on the load
     of the machine: a replay that cannot keep up falls behind instead of dropping.
     ``limit`` stops after that many scans.
+
+    A replay never waits on a bad clock: a scan whose timestamp is not finite is
+    skipped (``bad_timestamps``), and a jump of more than ``max_gap`` seconds
+    between consecutive scans restarts the replay's clock there (``time_jumps``).
+    An error while reading the file ends the replay (``failure`` says what).
     """
 
     def __init__(self, scans: Any, speed: float | None = 1.0, limit: int | None = None,
-                 name: str = "") -> None:
+                 name: str = "", max_gap: float = MAX_GAP) -> None:
         self._counters = getattr(scans, "counters", None)
+        self.reader = scans
         self._scans = iter(scans)
         self.speed = speed
         self.limit = limit
         self.name = name
+        self.max_gap = max_gap
         self.lossless = True
         self.exhausted = False
         self.sent = 0
+        self.bad_timestamps = 0
+        self.time_jumps = 0
+        self.failure = ""
         self._t0_file: float | None = None
         self._t0_wall = 0.0
+        self._last_stamp: float | None = None
         self._pending: Any = None
         self._stop = threading.Event()
         self._events: list[DeviceEvent] = []
 
     def start(self) -> None:
         self._events.append(DeviceEvent("info", f"replaying {self.name}"))
+
+    def _next_scan(self) -> Any | None:
+        """The next scan with a finite timestamp, or None at the end (or on a read error)."""
+        while True:
+            try:
+                scan = next(self._scans, None)
+            except Exception as exc:  # noqa: BLE001 - a file that cannot be read further
+                self.failure = f"{type(exc).__name__}: {exc}"
+                return None
+            if scan is None or math.isfinite(scan.timestamp):
+                return scan
+            self.bad_timestamps += 1
 
     def read(self, timeout: float) -> Any | None:
         if self.exhausted:
@@ -165,14 +373,19 @@ class ReplaySource:
             if self.limit is not None and self.sent >= self.limit:
                 self.exhausted = True
                 return None
-            self._pending = next(self._scans, None)
+            self._pending = self._next_scan()
             if self._pending is None:
                 self.exhausted = True
                 return None
         scan = self._pending
         if self.speed is not None:
+            now = time.monotonic()
             if self._t0_file is None:
-                self._t0_file, self._t0_wall = scan.timestamp, time.monotonic()
+                self._t0_file, self._t0_wall = scan.timestamp, now
+            elif abs(scan.timestamp - self._last_stamp) > self.max_gap:
+                self.time_jumps += 1
+                self._t0_file, self._t0_wall = scan.timestamp, now
+            self._last_stamp = scan.timestamp
             due = self._t0_wall + (scan.timestamp - self._t0_file) / self.speed
             wait = due - time.monotonic()
             if wait > timeout:
@@ -183,6 +396,21 @@ class ReplaySource:
         self._pending = None
         self.sent += 1
         return scan
+
+    def skip_report(self) -> list[str]:
+        """One phrase per kind of record the replay skipped or treated, with its count."""
+        report = getattr(self.reader, "skip_report", None)
+        out = list(report()) if report else []
+        if self.bad_timestamps:
+            out.append(f"{_plural(self.bad_timestamps, 'scan')} with a non-finite timestamp")
+        if self.time_jumps:
+            out.append(f"{_plural(self.time_jumps, 'time jump')} over {self.max_gap:g} s "
+                       "not waited out")
+        return out
+
+    def problem(self) -> str:
+        """Why the file could not be read to its end ("" if it could)."""
+        return getattr(self.reader, "truncated", "") or self.failure
 
     def stop(self) -> None:
         self._stop.set()
@@ -195,15 +423,51 @@ class ReplaySource:
         return ev
 
 
+#: Exit status of a replay that could not read its file to the end (cut or corrupt).
+EXIT_TRUNCATED = 1
+
+
+def parse_measuring_mode(text: str) -> Any:
+    """``--measuring-mode``: a 77h mode code (``4``, ``0x04``, ``04h``) or name with distances."""
+    from driver.errors import ConfigError as DriverConfigError
+    from driver.scan import MeasuringMode
+
+    t = str(text).strip()
+    if re.fullmatch(r"[0-9a-fA-F]{1,2}[hH]", t):
+        t = "0x" + t[:-1]
+    try:
+        mode = MeasuringMode.parse(t)
+    except DriverConfigError:
+        mode = None
+    if mode is None or not mode.has_distances:
+        accepted = ", ".join(f"{m.value:#04x}" for m in MeasuringMode
+                             if m.has_distances and m.name != "DEFAULT")
+        raise ConfigError(f"--measuring-mode: invalid value {text!r}; accepted: {accepted} "
+                          "(00h-02h 8 m, 03h-04h 16 m, 05h-06h and 0Fh 32 m) or a mode name")
+    return mode
+
+
+def describe_mode(config: Any) -> str:
+    """E.g. ``measuring mode 0x04 (14-bit distances, up to 16.37 m), units mm``."""
+    mode = config.measuring_mode
+    return (f"measuring mode {mode.value:#04x} ({mode.distance_bits}-bit distances, up to "
+            f"{mode.max_range(config.units):.2f} m), units {config.units}")
+
+
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser("replay", help="run a recording (scanlines record or CARMEN log) "
                               "through the pipeline", description=DESCRIPTION,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("file", metavar="FILE", help="a scanlines record file or a CARMEN log (.clf[.gz])")
+    p.add_argument("file", metavar="FILE", help="a scanlines record file, a bare device capture "
+                   "or a CARMEN log (.clf[.gz])")
     p.add_argument("--speed", default="recorded", metavar="S",
                    help="recorded, max, or a factor such as 2 (default: recorded)")
     p.add_argument("--limit", type=int, default=None, metavar="N",
                    help="stop after N scans (default: the whole file)")
+    p.add_argument("--measuring-mode", default=None, metavar="M",
+                   help="decode device streams in this 77h measuring mode (0x00-0x06, 0x0f), "
+                        "whatever the stream says (default: the mode the stream's own "
+                        "74h/77h/B1h replies and header say, else 0x00)")
     add_arguments(p, exclude=("port", "baud"))
     p.set_defaults(func=main)
 
@@ -212,7 +476,6 @@ def main(args: argparse.Namespace) -> int:
     import os
     import sys
 
-    from service.commands.record import is_raw
     from service.commands.run import build_sinks, describe_outputs, setup_logging
     from service.pipeline import Pipeline, ShutdownSignals
     from service.warmup import LineExtractor, NumbaWarmup
@@ -220,17 +483,20 @@ def main(args: argparse.Namespace) -> int:
     speed = parse_speed(args.speed)
     if args.limit is not None and args.limit < 1:
         raise ConfigError(f"--limit: invalid value {args.limit}; accepted: an integer >= 1")
+    mode = None if args.measuring_mode is None else parse_measuring_mode(args.measuring_mode)
     if not os.path.isfile(args.file):
         raise ConfigError(f"replay: file not found: {args.file}")
     cfg = from_sources(args)
+    fmt = detect_format(args.file)
     setup_logging()
-    if is_raw(args.file) or not is_text_log(args.file):
-        scans = RawRecording(args.file, cfg.variant if "variant" in cfg.given else None,
-                             cfg.units if "units" in cfg.given else None)
-        kind = "scanlines-raw recording" if is_raw(args.file) else "bare device capture"
-    else:
-        scans = carmen_scans(args.file)
+    if fmt == "carmen":
+        scans: Any = CarmenReplay(args.file)
         kind = "CARMEN log"
+    else:
+        scans = RawRecording(args.file, cfg.variant if "variant" in cfg.given else None,
+                             cfg.units if "units" in cfg.given else None, measuring_mode=mode,
+                             bare=fmt == "bare")
+        kind = "scanlines-raw recording" if fmt == "raw" else "bare device capture"
     source = ReplaySource(scans, speed=speed, limit=args.limit, name=f"{kind} {args.file}")
     sinks = build_sinks(cfg)
     # As in `scanlines run`: numpy at once, numba when its kernels are ready. Both backends
@@ -254,8 +520,20 @@ def main(args: argparse.Namespace) -> int:
     print(f"scanlines replay: {pipeline.scans} scans, {per_scan:.2f} lines/scan, dropped "
           f"{st['dropped']}, extraction errors {pipeline.extract_errors}, crc errors "
           f"{st['crc_errors']}", flush=True)
+    if isinstance(scans, RawRecording):
+        given = " (--measuring-mode)" if mode is not None else ""
+        print(f"scanlines replay: decoded in {describe_mode(scans.config)}{given}", flush=True)
+    skipped = source.skip_report()
+    if skipped:
+        print(f"scanlines replay: skipped {'; '.join(skipped)}", flush=True)
+    status = 0
+    problem = source.problem()
+    if problem:
+        print(f"scanlines replay: error: {args.file} ends early or is corrupt ({problem}); "
+              f"replayed the {pipeline.scans} scans before", file=sys.stderr, flush=True)
+        status = EXIT_TRUNCATED
     if not clean or any(getattr(s, "needs_hard_exit", False) for s in sinks):
         sys.stdout.flush()
         sys.stderr.flush()
-        os._exit(0)
-    return 0
+        os._exit(status)
+    return status
