@@ -137,18 +137,22 @@ def corrupt_raw(tmp_path, shared_data):
     with open(path, "wb") as fh:
         fh.write(MAGIC + b'{"baud": 38400, "measuring_mode": 4}\n')
         t = 1000.0
-        for i in range(0, len(stream) // 2, 4096):  # NaN times among them: re-timed, counted
-            fh.write(RECORD.pack(math.nan if i == 8192 else t, len(stream[i:i + 4096])) + stream[i:i + 4096])
-            t += 1.07
+        bad_times = {8192: math.nan, 16384: math.inf, 24576: 1e18}  # re-timed, counted
+        for i in range(0, len(stream) // 2, 4096):
+            fh.write(RECORD.pack(bad_times.get(i, t), len(stream[i:i + 4096])) + stream[i:i + 4096])
+            t += 1.07  # 4096 bytes at 38400 Bd
         fh.write(RECORD.pack(t, 10**9) + stream[:4096])  # a length no record has
     return path
 
 
-@pytest.mark.parametrize("make, problem", [(cut_gz, "EOFError: Compressed file ended"),
-                                           (corrupt_raw, "corrupt record length 1000000000")])
-def test_a_cut_or_corrupt_file_says_how_many_scans_it_read_and_exits_1(tmp_path, shared_data, make, problem):
+@pytest.mark.parametrize("make, speed, problem", [
+    (cut_gz, "max", "EOFError: Compressed file ended"),
+    (corrupt_raw, "20", "corrupt record length 1000000000"),  # timed: bad times must not hang it
+])
+def test_a_cut_or_corrupt_file_says_how_many_scans_it_read_and_exits_1(tmp_path, shared_data, make,
+                                                                     speed, problem):
     path = make(tmp_path, shared_data)
-    proc = replay(path, "--speed", "max", "--listen", f"tcp/127.0.0.1:{free_port()}", "--rerun=off")
+    proc = replay(path, "--speed", speed, "--listen", f"tcp/127.0.0.1:{free_port()}", "--rerun=off")
     assert proc.returncode == 1, proc.stdout + proc.stderr
     assert "Traceback" not in proc.stderr
     scans = summary_scans(proc.stdout)
@@ -157,7 +161,7 @@ def test_a_cut_or_corrupt_file_says_how_many_scans_it_read_and_exits_1(tmp_path,
     assert problem in err and f"replayed the {scans} scans before" in err
     assert proc.stderr.count(problem.split(":")[0]) == 1  # said once, not logged twice
     if path.suffix == ".raw":
-        assert "1 record with a time that is no time" in proc.stdout
+        assert "3 records with a time that is no time" in proc.stdout
 
 
 # ------------------------------------------------- item 3: a 16 m-mode round trip
