@@ -3,11 +3,19 @@
 FILE is a ``scanlines record`` file (the raw device bytes, decoded again by
 the driver's codec), a CARMEN log (``FLASER`` lines, plain or ``.gz``, as in
 ``../shared/data``), or a bare device-to-host byte capture without header
-(such as ``lms200-real-38400.bin``; timed by its wire time at 38400 Bd). Scans go through the same hand-off, line extraction and
-sinks as ``scanlines run``, so the same subscribers and viewer work. Speed:
-``recorded`` (the file's own timing), ``max`` (as fast as extraction allows),
-or a factor such as ``2`` (twice as fast). Nothing is dropped at any speed: a
-replay that cannot keep up falls behind.
+(such as ``lms200-real-38400.bin``; timed by its wire time at 38400 Bd). Scans
+go through the same hand-off, line extraction and sinks as ``scanlines run``,
+so the same subscribers and viewer work. Speed: ``recorded`` (the file's own
+timing), ``max`` (as fast as extraction allows), or a factor such as ``2``
+(twice as fast). Nothing is dropped at any speed: a replay that cannot keep
+up falls behind.
+
+Device streams are decoded in the measuring mode the stream itself gives (the
+header, then each 74h/77h/B1h reply; ``--measuring-mode`` overrides). What is
+skipped is counted in the summary (malformed FLASER lines, B0 telegrams that do
+not fit the variant, records re-timed, time jumps not waited out). Exit status:
+0; 2 for a file of no known format or a bad recording header; 1 for a file that
+ends early or is corrupt (after replaying the scans before that point).
 """
 
 from __future__ import annotations
