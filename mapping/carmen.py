@@ -31,7 +31,8 @@ The resolution and the largest value are learnt as the log is read (the finest
 resolution and largest value seen so far, this scan included), so a stream is
 never read twice. Other message types (``ODOM``, ``NEFF``, comments) are
 skipped; malformed ``FLASER`` lines (wrong field count, non-numeric, NaN or
-infinite values, negative ranges, a timestamp that is no time) are counted by
+infinite values, negative ranges or ranges over :data:`MAX_RANGE`, a timestamp
+that is no time) are counted by
 reason in :class:`CarmenStats` and skipped, never raised.
 """
 
@@ -63,6 +64,8 @@ _TOLERANCE = 5e-5
 #: A FLASER timestamp must be within [0, MAX_TIMESTAMP) seconds: since the epoch
 #: (to the year 2286) or from the start of the log (laserazos counts scans).
 MAX_TIMESTAMP = 1e10
+#: A FLASER range beyond this (m) is no reading of any 2-D laser but a corrupt line.
+MAX_RANGE = 1000.0
 
 
 def value_resolution(ranges: np.ndarray) -> float:
@@ -224,6 +227,8 @@ def parse_flaser(text: str, line: int = 0, rules: RangeRules | None = None) -> C
     raw = values[:n]
     if np.any(raw < 0):
         raise MalformedLine(line, "negative range", "with negative ranges")
+    if np.any(raw > MAX_RANGE):
+        raise MalformedLine(line, "range over 1000 m", f"with a range of {raw.max():g} m")
     timestamp = float(values[n + 6])
     if not 0 <= timestamp < MAX_TIMESTAMP:
         raise MalformedLine(line, "bad timestamp", f"with timestamp {timestamp:g}, accepted: "

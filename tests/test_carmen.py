@@ -85,12 +85,14 @@ def test_parse_flaser_and_malformed_lines(tmp_path):
     log.write_text("\n".join(["# comment", good, *bad.values(), flaser(["1.5"] * 179 + ["inf"]),
                                flaser(["1.5"] * 180, t="nan"), flaser(["1.5"] * 180, pose="1 inf 0"),
                                flaser(["1.5"] * 180, t="1e18"), flaser(["1.5"] * 180, t="-5"),
-                               flaser(["1.5"] * 181).replace("FLASER 181", "FLASER 180"), good]) + "\n")
+                               flaser(["1.5"] * 181).replace("FLASER 181", "FLASER 180"),
+                               flaser(["1.5"] * 179 + ["1e300"]), good]) + "\n")
     stats = CarmenStats()
     assert len(list(read_carmen(log, stats))) == 2
-    assert (stats.scans, stats.skipped, stats.no_return) == (2, 11, 2)
+    assert (stats.scans, stats.skipped, stats.no_return) == (2, 12, 2)
     assert stats.skipped_by_reason == {"wrong field count": 2, "no beam count": 1, "non-numeric": 1,
-                                       "negative range": 1, "NaN or infinite": 4, "bad timestamp": 2}
+                                       "negative range": 1, "NaN or infinite": 4, "bad timestamp": 2,
+                                       "range over 1000 m": 1}
     assert len(list(read_carmen(log, limit=1))) == 1
 
 
