@@ -116,7 +116,8 @@ def test_detect_format_names_the_file_and_the_accepted_formats(tmp_path, shared_
     cut.write_bytes((shared_data / "fr079.clf.gz").read_bytes()[:50_000])
     assert detect_format(str(cut)) == "carmen"
     plain = tmp_path / "log.clf"
-    plain.write_text("# a log\nPARAM robot_front_laser_max 50 h 0\nODOM 0 0 0 0 0 0 1 h 1\n")
+    plain.write_text("# a log\nPARAM robot_front_laser_max 50 h 0\n" + "ODOM 0 0 0 0 0 0 1 h 1\n" * 8
+                     + "a corrupt line\n")
     assert detect_format(str(plain)) == "carmen"
     assert detect_format(str(raw_file(tmp_path / "r.raw", {}, []))) == "raw"
     bad = {

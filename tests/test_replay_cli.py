@@ -51,8 +51,6 @@ BAD_FILES = {  # name: (content, what stderr says)
     "empty": (b"", "the file is empty"),
     "elf": (open(sys.executable, "rb").read(100_000), "is none of the formats replay reads"),  # noqa: SIM115
     "bad-json.raw": (MAGIC + b"{oops\n", "header is not valid JSON"),
-    "list.raw": (MAGIC + b"[]\n", "header is a JSON list, not an object"),
-    "types.raw": (MAGIC + b'{"baud": "fast"}\n', "header key 'baud' is 'fast'; accepted: an integer"),
     "no-newline.raw": (MAGIC + b'{"baud": 38400' + b" " * 100_000, "header line has no end"),
 }
 

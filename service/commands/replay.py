@@ -90,14 +90,15 @@ def _gunzip_head(data: bytes) -> bytes | None:
 
 
 def looks_like_carmen(text: bytes) -> bool:
-    """True if the complete lines of ``text`` (up to 50) are all CARMEN messages or
-    comments and at least one is a message."""
+    """True if most (80 %) of the first 50 complete lines of ``text`` are CARMEN messages
+    or comments, and at least one is a message (a corrupt line is the reader's to count)."""
     lines = [ln.strip() for ln in text.split(b"\n")]
     if not text.endswith(b"\n"):
         lines = lines[:-1]  # cut mid-line
     lines = [ln for ln in lines if ln][:50]
-    return (all(_CARMEN_LINE.match(ln) for ln in lines)
-            and any(not ln.startswith(b"#") for ln in lines))
+    matching = [ln for ln in lines if _CARMEN_LINE.match(ln)]
+    return (bool(lines) and len(matching) >= 0.8 * len(lines)
+            and any(not ln.startswith(b"#") for ln in matching))
 
 
 def looks_like_device_stream(data: bytes) -> bool:
