@@ -244,7 +244,7 @@ def parse_flaser(text: str, line: int = 0, rules: RangeRules | None = None) -> C
 
 def read_carmen(path: str | Path, stats: CarmenStats | None = None,
                 limit: int | None = None) -> Iterator[CarmenScan]:
-    """Yield the ``FLASER`` scans of a CARMEN log (plain or ``.gz``), in file order.
+    """Yield the ``FLASER`` scans of a CARMEN log (plain or gzip), in file order.
 
     Malformed ``FLASER`` lines are counted in ``stats.skipped`` (by reason) and
     skipped; ``PARAM robot_front_laser_max`` sets ``stats.rules.max_range``;
@@ -254,7 +254,9 @@ def read_carmen(path: str | Path, stats: CarmenStats | None = None,
     stats = stats if stats is not None else CarmenStats()
     rules = stats.rules
     path = Path(path)
-    opener = gzip.open if path.suffix == ".gz" else open
+    with open(path, "rb") as probe:
+        gzipped = probe.read(2) == b"\x1f\x8b"  # whatever the file is called
+    opener = gzip.open if gzipped else open
     with opener(path, "rt", encoding="ascii", errors="replace") as fh:
         for number, text in enumerate(fh, start=1):
             param = parse_param(text) if text.startswith("PARAM") else None

@@ -94,6 +94,10 @@ def test_parse_flaser_and_malformed_lines(tmp_path):
                                        "negative range": 1, "NaN or infinite": 4, "bad timestamp": 2,
                                        "range over 1000 m": 1}
     assert len(list(read_carmen(log, limit=1))) == 1
+    # gzip or not by its content, not its name
+    (tmp_path / "log.clf.gz").write_bytes(log.read_bytes())
+    (tmp_path / "packed.clf").write_bytes(gzip.compress(log.read_bytes()))
+    assert [len(list(read_carmen(tmp_path / name))) for name in ("log.clf.gz", "packed.clf")] == [2, 2]
 
 
 def write_log(path, scans, params=()):
