@@ -106,6 +106,14 @@ def test_raw_recording_takes_the_mode_from_its_header_then_from_each_config_repl
     assert second.config.measuring_mode == 0
 
 
+def test_a_bare_capture_begins_in_the_mode_of_its_first_config_reply(tmp_path):
+    m16 = DeviceConfig(measuring_mode=4)
+    status_16m = messages.ConfigReply(messages.ConfigBlock(measuring_mode=4)).to_telegram().encode()
+    path = tmp_path / "mid-stream.bin"  # a capture started while the laser streamed
+    path.write_bytes(b0(np.full(361, 9.215), m16) + status_16m + b0(np.full(361, 12.5), m16))
+    assert [float(s.ranges[0]) for s in RawRecording(str(path), bare=True)] == [9.215, 12.5]
+
+
 # --------------------------------------------------------------------- formats
 
 def test_detect_format_names_the_file_and_the_accepted_formats(tmp_path, shared_data):

@@ -134,6 +134,26 @@ def detect_format(path: str) -> str:
     raise ReplayFormatError(f"{path} is none of the formats replay reads; accepted: {ACCEPTED_FORMATS}")
 
 
+def first_config_reply(path: str, window: int = 4 * SNIFF_BYTES) -> Any | None:
+    """The first reply in the first ``window`` bytes of a device stream that says the
+    measuring mode (F4h, F7h with a block, B1h), or None."""
+    from driver import messages
+    from driver.errors import DriverError
+    from driver.framing import Telegram, TelegramDecoder
+
+    with open(path, "rb") as fh:
+        events = TelegramDecoder(from_device=True, address=None).feed(fh.read(window))
+    for ev in events:
+        if isinstance(ev, Telegram) and ev.command in (0xF4, 0xF7, 0xB1):
+            try:
+                reply = messages.parse_reply(ev)
+            except (DriverError, ValueError):
+                continue
+            if getattr(reply, "config", True) is not None:
+                return reply
+    return None
+
+
 def _plural(n: int, what: str) -> str:
     return f"{n} {what}{'' if n == 1 else 's'}"
 
@@ -146,7 +166,8 @@ class RawRecording:
     have it: the header's ``units`` / ``measuring_mode`` / ``variant`` to begin
     with, then every 74h (F4h), 77h (F7h) and status (B1h) reply in the stream
     updates the measuring mode and units (a B1h and a BBh the variant) for the B0
-    telegrams after it. ``variant`` / ``measuring_mode`` given here override the
+    telegrams after it (a bare capture, without header, begins with the first such
+    reply in its first MiB). ``variant`` / ``measuring_mode`` given here override the
     file's. Corrupt telegrams are counted by ``decoder``; B0 telegrams that do not
     fit the variant or cannot be decoded are counted in ``skipped`` and
     ``unfit`` (values per telegram -> count).
@@ -177,6 +198,10 @@ class RawRecording:
         self.decoder = TelegramDecoder(from_device=True, address=None)
         self.skipped: Counter[str] = Counter()
         self.unfit: Counter[int] = Counter()
+        if bare:  # no header: scans before the first set-up reply get that reply's mode
+            first = first_config_reply(path)
+            if first is not None:
+                self.learn(first)
 
     @property
     def truncated(self) -> str:
