@@ -45,6 +45,12 @@ is one line with two segments); ``start``/``end`` span all of them.
 
 Every sample also carries a small JSON attachment ``{"sequence": n, "stamp": t}``
 so a consumer can detect gaps without parsing the payload.
+
+Non-finite numbers (NaN, inf: a stamp the host could not take, a fit that did
+not converge) are JSON ``null`` in every JSON message and attachment, so each
+message is strict JSON (RFC 8259) that any parser reads; the binary ``scan``
+keeps IEEE floats as they are (NaN stamp = unknown). A message is never lost
+because one of its numbers is not finite.
 """
 
 from __future__ import annotations
@@ -69,6 +75,12 @@ _SCAN_HEADER = struct.Struct("<4sHHQdI")
 #: device's 1 mm / 0.25 deg resolution); covariances keep 4 significant digits.
 _LENGTH_DECIMALS = 6
 _ANGLE_DECIMALS = 7
+
+
+def finite_or_none(x: Any) -> float | None:
+    """``float(x)``, or None (JSON null) when it is NaN or infinite."""
+    x = float(x)
+    return x if math.isfinite(x) else None
 
 
 def _f(x: Any, decimals: int = _LENGTH_DECIMALS) -> float | None:
@@ -127,18 +139,19 @@ def encode_lines(scan: Any, lines: Sequence[Any], *, sensor: str, method: str,
         "schema": LINES_SCHEMA,
         "sensor": sensor,
         "sequence": int(scan.sequence),
-        "stamp": float(scan.timestamp),
+        "stamp": finite_or_none(scan.timestamp),
         "method": method,
         "n_readings": int(len(scan.ranges)),
-        "processing_s": None if processing_s is None else round(float(processing_s), 7),
+        "processing_s": None if processing_s is None else _f(processing_s, 7),
         "lines": [line_to_dict(i, ln) for i, ln in enumerate(lines)],
     }
     return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
 
 
 def attachment(scan: Any) -> bytes:
-    return json.dumps({"sequence": int(scan.sequence), "stamp": float(scan.timestamp)},
-                      separators=(",", ":")).encode()
+    """The ``{"sequence", "stamp"}`` attachment of every sample (stamp null when not finite)."""
+    return json.dumps({"sequence": int(scan.sequence), "stamp": finite_or_none(scan.timestamp)},
+                      separators=(",", ":"), allow_nan=False).encode()
 
 
 def _reason_codes(scan: Any, n: int) -> np.ndarray:
@@ -188,11 +201,21 @@ def decode_scan(data: bytes) -> DecodedScan:
 
 
 def encode_status(status: dict[str, Any]) -> bytes:
-    msg = {"schema": STATUS_SCHEMA} | status
-    return json.dumps(msg, separators=(",", ":"), default=_json_default).encode()
+    """The ``status`` message (UTF-8 JSON bytes); non-finite numbers become null."""
+    msg = _json_safe({"schema": STATUS_SCHEMA} | status)
+    return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
 
 
-def _json_default(obj: Any) -> Any:
+def _json_safe(obj: Any) -> Any:
+    """``obj`` with numpy scalars as Python numbers and non-finite floats as None, recursively."""
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
     if isinstance(obj, np.generic):
-        return obj.item()
+        obj = obj.item()
+    if isinstance(obj, float):
+        return finite_or_none(obj)
+    if obj is None or isinstance(obj, (str, int, bool)):
+        return obj
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")

@@ -418,12 +418,21 @@ def format_status(st: dict[str, Any]) -> str:
     def ms(x: float | None) -> str:
         return "-" if x is None else f"{1e3 * x:.2f}"
     lps = "-" if st["lines_per_scan"] is None else f"{st['lines_per_scan']:.1f}"
-    sinks = " ".join(f"{k}={v['state']}" + (f"(dropped {v['dropped']})" if v["dropped"] else "")
-                     for k, v in st["sinks"].items())
+    sinks = " ".join(f"{k}={v['state']}" + _sink_losses(v) for k, v in st["sinks"].items())
     return (f"status {st['sensor']}: {st['scans_per_s']:.1f} scans/s, {lps} lines/scan, "
             f"processing p50 {ms(st['processing_p50_s'])} ms p99 {ms(st['processing_p99_s'])} ms, "
             f"dropped {st['dropped']}, crc errors {st['crc_errors']}, resyncs {st['resyncs']}, "
             f"reconnects {st['reconnects']}" + (f", sinks {sinks}" if sinks else ""))
+
+
+def _sink_losses(counts: dict[str, Any]) -> str:
+    """``(failed 3 of 10, dropped 2)`` for a sink that lost scans, else ``""``."""
+    parts = []
+    if counts.get("failed"):
+        parts.append(f"failed {counts['failed']} of {counts['failed'] + counts['published']}")
+    if counts.get("dropped"):
+        parts.append(f"dropped {counts['dropped']}")
+    return f"({', '.join(parts)})" if parts else ""
 
 
 class ShutdownSignals:

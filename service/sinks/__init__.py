@@ -5,9 +5,21 @@ A sink implements :class:`Sink` — ``open()``, ``publish(scan, lines, stats)``,
 never runs on the reader's or the worker's thread: the pipeline puts each
 sink behind a :class:`SinkRunner`, a thread fed by a small bounded queue that
 drops its oldest item when full. So a sink that is slow or stalls loses
-messages (counted) but never delays the others or the device; a sink whose
-``open`` or ``publish`` raises is reported, closed, and reopened after a
-backoff, and publishing continues with the newest data.
+messages (counted) but never delays the others or the device.
+
+Two kinds of failure, told apart by what the sink raises:
+
+- a message that cannot be delivered (any exception from ``publish``,
+  ``status`` or ``event``): that message is counted as failed, the sink stays
+  open and gets the next one;
+- a broken connection (:class:`SinkBroken`, or an :class:`OSError` such as
+  a reset socket or a broken pipe, from a call; any exception from ``open``):
+  the sink is closed and reopened after a backoff; what arrives meanwhile is
+  counted as dropped.
+
+Per sink the runner counts ``published`` (delivered), ``failed``, ``dropped``;
+:func:`undelivered` names a sink that delivered nothing of a stream, which
+``run`` and ``replay`` report as an error and exit status.
 """
 
 from __future__ import annotations
@@ -64,6 +76,17 @@ class Sink:
         """Release everything; must not raise and should return promptly."""
 
 
+class SinkBroken(RuntimeError):
+    """Raised by a sink's ``publish`` / ``status`` / ``event`` when its connection is gone,
+    not just the message: the runner closes the sink and reopens it with backoff."""
+
+
+#: Exceptions from a call that mean the sink's connection (socket, pipe, file) is broken and
+#: a reopen may help; anything else (ValueError, TypeError, a library's own error) is about
+#: the one message and is only counted.
+BROKEN = (SinkBroken, OSError)
+
+
 class SinkOpenError(RuntimeError):
     """A sink could not be opened at start-up (exit status 2); names the sink."""
 
@@ -72,13 +95,48 @@ class SinkOpenError(RuntimeError):
 
 @dataclass
 class SinkCounters:
+    """What one sink did with the scans it was given.
+
+    ``published``: publish calls that returned (delivered); ``failed``: publish calls that
+    raised (that scan is lost, the sink stays open); ``dropped``: scans it never got to
+    (its queue was full, or it was closed waiting to reopen); ``errors``: every failed call
+    (open, publish, status, event); ``reopens``: reopens after a broken connection.
+    ``state``: new | open | failing (its last publish raised) | failed (broken, waiting to
+    reopen) | stalled | closed | abandoned.
+    """
+
     published: int = 0
+    failed: int = 0
     dropped: int = 0
     errors: int = 0
     reopens: int = 0
     stalls: int = 0
-    state: str = "new"   # new | open | failed | stalled | closed | abandoned
+    state: str = "new"
     last_error: str | None = None
+
+
+def delivery_summary(sinks: dict[str, dict[str, Any]]) -> str:
+    """Per sink what it delivered: ``zenoh delivered 227, failed 0, dropped 0; rerun ...``
+    (``sinks`` as in the status: name -> :meth:`SinkRunner.snapshot`)."""
+    return "; ".join(f"{name} delivered {c['published']}, failed {c['failed']}, dropped {c['dropped']}"
+                     for name, c in sinks.items())
+
+
+def undelivered(status: dict[str, Any]) -> list[str]:
+    """One message per sink that delivered none of the scans the pipeline processed
+    (``status`` as from ``Pipeline.status``: ``scans`` and ``sinks``). Empty when no scan
+    was processed or every sink delivered at least one: a stream that reached nobody is
+    an error, never a quiet "dropped 0"."""
+    scans = int(status.get("scans") or 0)
+    if scans == 0:
+        return []
+    out = []
+    for name, c in status.get("sinks", {}).items():
+        if c["published"] == 0:
+            why = f"; last error: {c['last_error']}" if c.get("last_error") else ""
+            out.append(f"sink {name} delivered none of {scans} scans ({c['failed']} failed, "
+                       f"{c['dropped']} dropped{why})")
+    return out
 
 
 class SinkRunner:
@@ -168,8 +226,9 @@ class SinkRunner:
 
     def snapshot(self) -> dict[str, Any]:
         c = self.counters
-        return {"published": c.published, "dropped": c.dropped, "errors": c.errors,
-                "stalls": c.stalls, "state": c.state}
+        return {"published": c.published, "failed": c.failed, "dropped": c.dropped,
+                "errors": c.errors, "reopens": c.reopens, "stalls": c.stalls, "state": c.state,
+                "last_error": c.last_error}
 
     def stop(self, timeout: float = 3.0) -> bool:
         """Ask the thread to deliver what is queued (at most ``capacity`` scans), close the sink
@@ -196,7 +255,24 @@ class SinkRunner:
         finally:
             self._busy_since = None
 
-    def _fail(self, what: str, exc: BaseException) -> None:
+    def _message_failed(self, kind: str, exc: BaseException) -> None:
+        """A call raised for this message only: count it, keep the sink open."""
+        c = self.counters
+        c.errors += 1
+        c.last_error = f"{type(exc).__name__}: {exc}"
+        if kind == "publish":
+            c.failed += 1
+            c.state = "failing"
+            n = c.failed
+        else:
+            n = c.errors
+        if n <= 3 or n % 100 == 0:
+            log.warning("sink %s: %s failed (%s); %d so far, the sink stays open",
+                        self.name, kind, c.last_error, n)
+
+    def _broken(self, what: str, exc: BaseException) -> None:
+        """The sink cannot go on (its open failed or its connection broke): close it; it is
+        reopened after a backoff."""
         c = self.counters
         c.errors += 1
         c.state = "failed"
@@ -208,16 +284,41 @@ class SinkRunner:
         except Exception as close_exc:  # noqa: BLE001 - reported, the sink is being reset anyway
             log.debug("sink %s: close after failure raised %r", self.name, close_exc)
 
+    def _open_joinable(self) -> None:
+        """``sink.open()`` on a short-lived non-daemon thread, waited for here.
+
+        Why: Zenoh (pyo3) starts its callback thread with the daemon flag of the thread that
+        opens the session. Opened on this (daemon) runner thread, that callback thread is
+        not waited for at interpreter exit; woken by the session's close while the
+        interpreter finalises, it dies inside Rust and the process aborts ("FATAL:
+        exception not rethrown", exit status 134). Opened on a non-daemon thread, it is
+        one the interpreter joins at exit, as after the first open on the main thread."""
+        failure: list[BaseException] = []
+
+        def target() -> None:
+            try:
+                self.sink.open()
+            except BaseException as exc:  # noqa: BLE001 - re-raised on the runner thread
+                failure.append(exc)
+
+        opener = threading.Thread(target=target, name=f"sink-{self.name}-open", daemon=False)
+        opener.start()
+        opener.join()
+        if failure:
+            raise failure[0]
+
     def _ensure_open(self, backoff: list[float]) -> bool:
         if self._opened:
             return True
+        if self._stopping:
+            return False  # never (re)open while shutting down: a reopen would race the exit
         now = time.monotonic()
         if now < backoff[1]:
             return False
         try:
-            self._call("open", self.sink.open)
+            self._call("open", self._open_joinable)
         except Exception as exc:  # noqa: BLE001 - any sink error is reported and retried
-            self._fail("open", exc)
+            self._broken("open", exc)
             backoff[0] = min(self.retry_max, max(self.retry_min, backoff[0] * 2))
             backoff[1] = time.monotonic() + backoff[0]
             return False
@@ -243,7 +344,9 @@ class SinkRunner:
                 item = self._queue.popleft() if self._queue else None
                 self._cond.notify_all()  # room for a blocked (lossless) producer
             if not self._ensure_open(backoff):
-                continue  # the item is lost: a failed sink keeps only the newest data
+                if item is not None and item[0] == "publish":
+                    self.counters.dropped += 1  # a closed sink keeps only the newest data
+                continue
             if item is None:
                 continue
             kind, payload = item
@@ -255,11 +358,14 @@ class SinkRunner:
                     self._call("status", self.sink.status, *payload)
                 elif kind == "event":
                     self._call("event", self.sink.event, *payload)
-                if self.counters.state == "stalled":
+                state = self.counters.state
+                if state == "stalled" or (state == "failing" and kind == "publish"):
                     self.counters.state = "open"
-            except Exception as exc:  # noqa: BLE001
-                self._fail(kind, exc)
+            except BROKEN as exc:
+                self._broken(kind, exc)
                 backoff[1] = time.monotonic() + max(self.retry_min, backoff[0])
+            except Exception as exc:  # noqa: BLE001 - one message, not the sink
+                self._message_failed(kind, exc)
         if self._opened:
             try:
                 self._call("close", self.sink.close)

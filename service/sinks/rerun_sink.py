@@ -208,7 +208,10 @@ class RerunSink(Sink):
         xy = np.column_stack((ranges * np.cos(angles), ranges * np.sin(angles)))[valid]
         ids = class_ids(len(ranges), lines)[valid]
         s.set_time("scan", sequence=int(scan.sequence))
-        s.set_time("sensor_time", timestamp=float(scan.timestamp))
+        try:
+            s.set_time("sensor_time", timestamp=float(scan.timestamp))
+        except (ValueError, OverflowError):  # NaN, inf, out of Rerun's range: on "scan" only
+            s.disable_timeline("sensor_time")
         s.log("map/laser/points", rr.Points2D(xy, class_ids=ids, radii=0.025))
         strips, labels, colors = [], [], []
         from service.payloads import line_segments

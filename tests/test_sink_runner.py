@@ -1,0 +1,115 @@
+"""SinkRunner: a message that fails is counted and the sink stays open; a broken sink is
+reopened with backoff, never while shutting down; a sink that delivers nothing is an error."""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+
+from service.pipeline import Pipeline, format_status
+from service.sinks import SinkBroken, SinkRunner, delivery_summary, undelivered
+from tests.test_pipeline import (
+    ListSource,
+    RecordingSink,
+    lines_of,
+    make_scan,
+    run_to_end,
+    wait_until,
+)
+from tests.test_zenoh_sink import STATS
+
+pytestmark = pytest.mark.timeout(30)
+
+
+class RefusingSink(RecordingSink):
+    """Every publish raises ``error`` (a message its encoder cannot take, by default)."""
+
+    def __init__(self, error: Exception | None = None) -> None:
+        super().__init__("refusing")
+        self.error = error or ValueError("Out of range float values are not JSON compliant")
+
+    def publish(self, scan, lines, stats) -> None:
+        raise self.error
+
+
+def test_a_message_that_fails_is_counted_and_the_sink_stays_open():
+    src = ListSource(25, interval=0.002)
+    refusing, good = RefusingSink(), RecordingSink("good")
+    pipe = Pipeline(src, [refusing, good], extract=lines_of, lossless=True)
+    run_to_end(pipe)
+    c = pipe.runners[0].counters
+    assert refusing.opened == 1 and refusing.closed == 1  # never torn down, never reopened
+    assert (c.published, c.failed, c.dropped, c.reopens) == (0, 25, 0, 0)
+    assert c.last_error == "ValueError: Out of range float values are not JSON compliant"
+    assert good.seqs == list(range(25))
+    st = pipe.status(reset_window=False)
+    assert st["sinks"]["refusing"]["failed"] == 25
+    assert undelivered(st) == ["sink refusing delivered none of 25 scans (25 failed, 0 dropped; "
+                               "last error: ValueError: Out of range float values are not JSON "
+                               "compliant)"]
+    assert "refusing delivered 0, failed 25, dropped 0; good delivered 25" in delivery_summary(st["sinks"])
+
+
+def test_the_status_line_shows_a_failing_sink():
+    src = ListSource(10, interval=0.002)
+    refusing = RefusingSink()
+    pipe = Pipeline(src, [refusing, RecordingSink("good")], extract=lines_of, lossless=True)
+    run_to_end(pipe)
+    st = pipe.status(reset_window=False)
+    st["sinks"]["refusing"]["state"] = "failing"  # as it was while running (now closed)
+    text = format_status(st)
+    assert "refusing=failing(failed 10 of 10)" in text
+    assert "good=closed" in text and "good=closed(" not in text
+
+
+def test_a_sink_that_delivers_some_is_not_an_error_and_no_scans_is_no_error():
+    assert undelivered({"scans": 0, "sinks": {"z": {"published": 0, "failed": 0, "dropped": 0}}}) == []
+    assert undelivered({"scans": 5, "sinks": {"z": {"published": 1, "failed": 4, "dropped": 0}}}) == []
+    assert undelivered({"scans": 5, "sinks": {"z": {"published": 0, "failed": 0, "dropped": 5}}}) == [
+        "sink z delivered none of 5 scans (0 failed, 5 dropped)"]
+
+
+def test_a_broken_connection_is_reopened_with_backoff():
+    sink = RefusingSink(SinkBroken("session gone"))
+    runner = SinkRunner(sink, retry_min=0.01, retry_max=0.02)
+    runner.start(open_first=True)
+    try:
+        for i in range(3):
+            runner.submit("publish", make_scan(i), [], STATS)
+            assert wait_until(lambda i=i: sink.opened >= i + 2)  # closed and opened again
+    finally:
+        assert runner.stop(3.0)
+    assert runner.counters.reopens >= 2 and runner.counters.failed == 0
+
+
+def test_no_reopen_once_stopping():
+    """A sink that breaks while the runner is being stopped stays closed: a reopen racing the
+    exit is what left Zenoh's callback thread running into the interpreter's teardown."""
+
+    class BreaksWhenReleased(RecordingSink):
+        def __init__(self) -> None:
+            super().__init__("breaks")
+            self.entered, self.release = threading.Event(), threading.Event()
+
+        def publish(self, scan, lines, stats) -> None:
+            if not self.entered.is_set():
+                self.entered.set()
+                self.release.wait(10)
+                raise SinkBroken("connection reset")
+            super().publish(scan, lines, stats)
+
+    sink = BreaksWhenReleased()
+    runner = SinkRunner(sink, retry_min=0.0, retry_max=0.0)  # a reopen would be due at once
+    runner.start(open_first=True)
+    runner.submit("publish", make_scan(0), [], STATS)
+    assert sink.entered.wait(5)
+    runner.submit("publish", make_scan(1), [], STATS)  # waits in the queue
+    stopper = threading.Thread(target=runner.stop, args=(5.0,))
+    stopper.start()
+    assert wait_until(lambda: runner._stopping)
+    sink.release.set()
+    stopper.join(6)
+    assert not stopper.is_alive()
+    assert sink.opened == 1 and sink.seqs == []
+    assert runner.counters.dropped == 1 and runner.counters.state == "closed"
