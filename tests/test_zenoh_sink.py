@@ -244,3 +244,144 @@ def test_a_malformed_zenoh_config_file_is_a_config_error(tmp_path):
     assert err.value.exit_code == 2
     with pytest.raises(ConfigError, match="--zenoh-config: file not found"):
         session_config(config_file=str(tmp_path / "missing.json5"))
+
+
+# -- non-finite values and failing sinks (issue 7, item 7) -------------------------------
+
+def strict_json(data: bytes):
+    """json.loads that refuses NaN / Infinity, as a non-Python consumer would."""
+    def refuse(name):
+        raise ValueError(f"not JSON: {name}")
+    return json.loads(data, parse_constant=refuse)
+
+
+def test_non_finite_numbers_are_json_null():
+    bad = scan(3)
+    bad.timestamp = float("nan")
+    line = FakeLine(float("nan"), np.inf, np.array([np.nan, 2.0]), np.array([1.0, np.inf]),
+                    np.array([[np.nan, 0.0], [0.0, np.inf]]), 3)
+    msg = strict_json(payloads.encode_lines(bad, [line], sensor="s", method="wsac",
+                                            processing_s=float("inf")))
+    assert msg["stamp"] is None and msg["processing_s"] is None and msg["sequence"] == 3
+    ln = msg["lines"][0]
+    assert ln["r"] is None and ln["alpha"] is None and ln["start"] == [None, 2.0]
+    assert ln["covariance"] == [[None, 0.0], [0.0, None]]
+    assert strict_json(payloads.attachment(bad)) == {"sequence": 3, "stamp": None}
+    status = strict_json(payloads.encode_status({"scans_per_s": float("nan"), "n": np.int64(2),
+                                                 "sinks": {"z": {"p99": np.float64(np.inf)}}}))
+    assert status["scans_per_s"] is None and status["n"] == 2 and status["sinks"]["z"]["p99"] is None
+    assert np.isnan(payloads.decode_scan(payloads.encode_scan(bad)).timestamp)  # binary: IEEE as is
+
+
+def test_a_nan_stamp_scan_reaches_a_subscriber_and_the_sink_is_not_reopened(endpoint):
+    from service.sinks import SinkRunner
+
+    runner = SinkRunner(ZenohSink(session_config(listen=[endpoint])))
+    runner.start(open_first=True)
+    got: list[tuple[bytes, bytes]] = []
+    done = threading.Event()
+    try:
+        with zenoh.open(client_config([endpoint])) as sub_session:
+            def on_lines(sample: zenoh.Sample) -> None:
+                got.append((sample.payload.to_bytes(), sample.attachment.to_bytes()))
+                done.set()
+
+            sub = sub_session.declare_subscriber("scanlines/lms0/lines", on_lines)
+            seq = 0
+            while not done.is_set() and seq < 500:  # until the subscriber is matched
+                bad = scan(seq)
+                bad.timestamp = float("nan") if seq % 2 else float("inf")
+                bad.ranges[:5] = np.nan
+                runner.submit("publish", bad, [LINE], STATS, block=True)
+                seq += 1
+                done.wait(0.02)
+            assert done.is_set()
+            assert wait_until(lambda: runner.counters.published == seq)
+            sub.undeclare()
+    finally:
+        assert runner.stop(5.0)
+    c = runner.counters
+    assert (c.published, c.failed, c.errors, c.reopens) == (seq, 0, 0, 0)
+    body, att = got[0]
+    assert strict_json(body)["stamp"] is None and strict_json(att)["stamp"] is None
+
+
+class BreakingZenohSink(ZenohSink):
+    """A real Zenoh sink whose connection 'breaks' on every ``every``-th publish."""
+
+    def __init__(self, *args, every: int = 1, **kw) -> None:
+        super().__init__(*args, **kw)
+        self.every, self.calls, self.opens = every, 0, 0
+
+    def open(self) -> None:
+        self.opens += 1
+        super().open()
+
+    def publish(self, scan, lines, stats) -> None:
+        self.calls += 1
+        if self.calls % self.every == 0:
+            raise ConnectionError("connection reset")
+        super().publish(scan, lines, stats)
+
+
+def test_a_reopened_session_leaves_no_daemon_callback_thread(endpoint):
+    """Zenoh's callback thread takes the daemon flag of the thread that opens the session;
+    a daemon one is not waited for at exit and aborted the process (rc 134) when the
+    session's close woke it during the interpreter's teardown."""
+    from service.sinks import SinkRunner
+
+    sink = BreakingZenohSink(session_config(listen=[endpoint]), every=1)
+    runner = SinkRunner(sink, retry_min=0.01, retry_max=0.02)
+    runner.start(open_first=True)
+    try:
+        runner.submit("publish", scan(1), [LINE], STATS)
+        assert wait_until(lambda: runner.counters.reopens == 1)
+        callback_threads = [t for t in threading.enumerate() if "pyo3-closure" in t.name]
+        assert callback_threads  # the queryable's callback thread of the reopened session
+        assert [t.name for t in callback_threads if t.daemon] == []
+    finally:
+        assert runner.stop(5.0)
+
+
+REPLAY_WITH_REOPENS = """
+import sys
+sys.path.insert(0, {repo!r})
+from service.commands.replay import ReplaySource
+from service.pipeline import Pipeline
+from service.zenoh_config import session_config
+from tests.test_zenoh_sink import BreakingZenohSink, scan
+
+scans = []
+for i in range(120):
+    s = scan(i)
+    s.timestamp = float("nan")
+    scans.append(s)
+sink = BreakingZenohSink(session_config(listen=[{endpoint!r}]), every=3)
+source = ReplaySource(scans, speed=None)
+pipe = Pipeline(source, [sink], extract=lambda s: [], lossless=True, lost_after=float("inf"))
+for r in pipe.runners:
+    r.retry_min = r.retry_max = 0.0  # reopen at once: sessions opened up to the shutdown
+import threading
+pipe.start(open_sinks_first=True)
+pipe.run(threading.Event(), 5.0)
+assert pipe.stop()
+print("opens", sink.opens, pipe.runners[0].snapshot(), flush=True)
+"""
+
+
+@pytest.mark.timeout(200)
+def test_replay_with_sessions_reopened_until_shutdown_exits_cleanly(endpoint, tmp_path):
+    """The condition of the rc 134 aborts: Zenoh sessions reopened on the sink's thread during
+    a replay and right up to its end; every run must exit 0 (bounded: 5 runs)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = str(Path(__file__).resolve().parent.parent)
+    script = tmp_path / "replay_reopens.py"
+    script.write_text(REPLAY_WITH_REOPENS.format(repo=repo, endpoint=endpoint))
+    for _ in range(5):
+        proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                              timeout=35, cwd=repo)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        assert "opens" in proc.stdout and "FATAL" not in proc.stderr
