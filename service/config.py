@@ -9,16 +9,21 @@ given with ``--config`` (dashes or underscores, flat, no tables)::
     variant = "180/0.5"
     sensor = "front"
     listen = ["tcp/0.0.0.0:7447"]
-    rerun = "save run.rrd"
+    rerun = "save:run.rrd"
 
 Precedence: built-in defaults, then the file, then the flags. A bad value (in
 either place) raises :class:`ConfigError` naming the option and the values it
-accepts; the CLI turns that into one line on stderr and exit status 2.
+accepts; the CLI turns that into one line on stderr and exit status 2. File
+values must have the TOML type of their option (a number is not a string, a
+boolean is not a number, a float is not an integer, an array is not a string):
+nothing is coerced.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import os
 import re
 import tomllib
@@ -27,10 +32,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from driver.scan import VARIANTS as _DRIVER_VARIANTS
+
 #: Baud rates an LMS2xx can be switched to.
 BAUD_RATES = (9600, 19200, 38400, 500000)
-#: Scan variants (angle/resolution in degrees) the LMS2xx family supports.
-VARIANTS = ("100/0.25", "100/0.5", "100/1", "180/0.5", "180/1")
+#: Scan variants (angle/resolution in degrees) the LMS2xx family supports, in the driver's
+#: order (driver.scan.VARIANTS, the one list every command shows).
+VARIANTS = tuple(f"{angle}/{res / 100:g}" for angle, res in _DRIVER_VARIANTS)
 UNITS = ("mm", "cm")
 METHODS = ("wsac", "smsm", "iepf")
 RERUN_MODES = ("auto", "spawn", "connect", "serve", "save", "off")
@@ -163,9 +171,12 @@ def _key_chunks(name: str, single: bool) -> Callable[[Any], str]:
     return check
 
 
-def _endpoints(name: str) -> Callable[[Any], tuple[str, ...]]:
+def _endpoints(name: str, allow_none: bool) -> Callable[[Any], tuple[str, ...]]:
     def check(value: Any) -> tuple[str, ...]:
         items = [value] if isinstance(value, str) else list(value or ())
+        if not items and not allow_none:
+            raise ConfigError(f"--{name}: no endpoint given; accepted: one or more Zenoh locators "
+                              f"like {DEFAULT_ENDPOINT} (the default)")
         for item in items:
             if not isinstance(item, str) or not _endpoint_ok(item):
                 raise ConfigError(f"--{name}: invalid endpoint {item!r}; accepted: Zenoh locators "
@@ -186,12 +197,21 @@ def _existing_file(name: str) -> Callable[[Any], str]:
 def _positive_float(name: str) -> Callable[[Any], float]:
     def check(value: Any) -> float:
         try:
-            x = float(value)
+            x = -1.0 if isinstance(value, bool) else float(value)
         except (TypeError, ValueError):
             x = -1.0
-        if not x > 0:
+        if not (x > 0 and math.isfinite(x)):
             raise ConfigError(f"--{name}: invalid value {value!r}; accepted: a number of seconds > 0")
         return x
+    return check
+
+
+def _path(name: str) -> Callable[[Any], str]:
+    def check(value: Any) -> str:
+        if not isinstance(value, str) or not value.strip():
+            raise ConfigError(f"--{name}: invalid value {value!r}; accepted: a device path "
+                              "such as /dev/ttyUSB0")
+        return value
     return check
 
 
@@ -208,29 +228,47 @@ def _bool(name: str) -> Callable[[Any], bool]:
     return check
 
 
+#: How --rerun is written: MODE or MODE:ARG (MODE ARG, with a space, is read too).
+RERUN_USAGE = ("accepted: auto, spawn, connect:URL, serve[:PORT], save:FILE, off "
+               "(e.g. --rerun save:run.rrd, --rerun serve:9877, "
+               "--rerun connect:rerun+http://127.0.0.1:9876/proxy)")
+_RERUN_VALUE = re.compile(r"^\s*(?P<mode>[A-Za-z]+)(?:(?::|\s+)(?P<arg>.*))?$", re.DOTALL)
+
+
+def split_rerun(value: Any) -> tuple[str, str | None]:
+    """``"save:run.rrd"``, ``"save run.rrd"`` or ``["save", "run.rrd"]`` -> ``("save", "run.rrd")``;
+    ``"off"`` -> ``("off", None)``. The mode is lower-cased; ConfigError if there is none."""
+    text = " ".join(map(str, value)) if isinstance(value, (list, tuple)) else str(value)
+    m = _RERUN_VALUE.match(text)
+    if m is None or m["mode"].lower() not in RERUN_MODES:
+        raise ConfigError(f"--rerun: invalid value {text!r}; {RERUN_USAGE}")
+    arg = None if m["arg"] is None else m["arg"].strip()
+    return m["mode"].lower(), arg
+
+
 def parse_rerun(value: Any) -> RerunTarget:
-    """``spawn``, ``connect URL``, ``serve [PORT]``, ``save FILE``, ``off`` or ``auto``."""
-    words = value.split() if isinstance(value, str) else [str(v) for v in value]
-    usage = ("accepted: auto, spawn, connect URL, serve [PORT], save FILE, off "
-             "(e.g. --rerun save run.rrd, --rerun connect rerun+http://127.0.0.1:9876/proxy)")
-    if not words or words[0].lower() not in RERUN_MODES:
-        raise ConfigError(f"--rerun: invalid value {' '.join(words)!r}; {usage}")
-    mode, rest = words[0].lower(), words[1:]
-    if mode in ("connect", "save") and len(rest) != 1:
-        raise ConfigError(f"--rerun {mode}: needs exactly one {'URL' if mode == 'connect' else 'FILE'}; {usage}")
+    """``auto``, ``spawn``, ``connect:URL``, ``serve[:PORT]``, ``save:FILE``, ``off`` (one value;
+    ``MODE ARG`` with a space and a TOML array ``["save", "FILE"]`` are read too)."""
+    mode, arg = split_rerun(value)
+    if mode in ("connect", "save") and not arg:
+        what = "URL" if mode == "connect" else "FILE"
+        raise ConfigError(f"--rerun {mode}: needs a {what}, as --rerun {mode}:{what}; {RERUN_USAGE}")
     if mode == "connect":
-        if not re.match(r"^rerun(\+https?)?://", rest[0]):
-            raise ConfigError(f"--rerun connect: invalid URL {rest[0]!r}; accepted: "
+        if not re.match(r"^rerun(\+https?)?://\S+$", arg):
+            raise ConfigError(f"--rerun connect: invalid URL {arg!r}; accepted: "
                               "rerun+http://HOST:PORT/proxy")
-        return RerunTarget(mode, url=rest[0])
+        return RerunTarget(mode, url=arg)
     if mode == "save":
-        return RerunTarget(mode, path=rest[0])
+        return RerunTarget(mode, path=arg)
     if mode == "serve":
-        if len(rest) > 1 or (rest and not (rest[0].isdigit() and 0 < int(rest[0]) < 65536)):
-            raise ConfigError(f"--rerun serve: invalid port {' '.join(rest)!r}; accepted: 1..65535")
-        return RerunTarget(mode, port=int(rest[0]) if rest else DEFAULT_RERUN_PORT)
-    if rest:
-        raise ConfigError(f"--rerun {mode}: takes no argument; {usage}")
+        if arg is None:
+            return RerunTarget(mode, port=DEFAULT_RERUN_PORT)
+        if not (arg.isdigit() and 0 < int(arg) < 65536):
+            raise ConfigError(f"--rerun serve: invalid port {arg!r}; accepted: 1..65535 "
+                              "(e.g. --rerun serve:9877)")
+        return RerunTarget(mode, port=int(arg))
+    if arg is not None:
+        raise ConfigError(f"--rerun {mode}: takes no argument (got {arg!r}); {RERUN_USAGE}")
     return RerunTarget(mode)
 
 
@@ -238,7 +276,9 @@ def parse_rerun(value: Any) -> RerunTarget:
 
 @dataclass(frozen=True)
 class Option:
-    """One setting: its flag ``--name``, the ServiceConfig field, how to check it, its help."""
+    """One setting: its flag ``--name``, the ServiceConfig field, how to check it, its help;
+    ``toml`` the TOML types its key accepts (see :func:`toml_kind`) and ``example`` a line
+    of TOML that sets it."""
 
     name: str
     attr: str
@@ -247,38 +287,90 @@ class Option:
     metavar: str | None = None
     nargs: str | None = None
     action: str | None = None
+    toml: tuple[str, ...] = ("string",)
+    example: str = ""
 
+
+#: TOML kinds as an error message names them.
+_KIND_TEXT = {"string": "a string", "integer": "an integer", "float": "a float",
+              "boolean": "true or false", "array of strings": "an array of strings",
+              "array": "an array", "table": "a table", "date/time": "a date/time"}
+
+
+def toml_kind(value: Any) -> str:
+    """The TOML type of a parsed value: string, integer, float, boolean, array of strings,
+    array (of anything else), table or date/time."""
+    if isinstance(value, bool):
+        return "boolean"
+    if isinstance(value, int):
+        return "integer"
+    for kind, types in (("float", float), ("string", str), ("table", dict)):
+        if isinstance(value, types):
+            return kind
+    if isinstance(value, list):
+        return "array of strings" if all(isinstance(v, str) for v in value) else "array"
+    return "date/time"
+
+
+def _toml_text(value: Any) -> str:
+    """A value as TOML writes it (true, 7447, "a", ["a", 1])."""
+    try:
+        return json.dumps(value, default=str)
+    except (TypeError, ValueError):
+        return repr(value)
+
+
+def check_toml_type(opt: Option, key: str, value: Any, path: str | os.PathLike) -> None:
+    """ConfigError unless ``value`` (the file's ``key``) has a TOML type ``opt`` accepts:
+    a number is not a string, a boolean is not a number, a float is not an integer."""
+    kind = toml_kind(value)
+    if kind in opt.toml:
+        return
+    accepted = " or ".join(_KIND_TEXT[k] for k in opt.toml)
+    raise ConfigError(f"--config {path}: {key} = {_toml_text(value)} is {_KIND_TEXT[kind]}; "
+                      f"accepted: {accepted}" + (f" (e.g. {opt.example})" if opt.example else ""))
+
+
+_ENDPOINTS_TOML = ("string", "array of strings")
 
 OPTIONS: tuple[Option, ...] = (
-    Option("port", "port", str, "serial port of the laser (e.g. /dev/ttyUSB0); without it the "
-           "built-in LMS2xx emulator runs (default: emulator)", "PATH"),
+    Option("port", "port", _path("port"), "serial port of the laser (e.g. /dev/ttyUSB0); without "
+           "it the built-in LMS2xx emulator runs (default: emulator)", "PATH",
+           example='port = "/dev/ttyUSB0"'),
     Option("baud", "baud", _baud, "serial rate to run the device at: " + ", ".join(map(str, BAUD_RATES))
-           + f" (default: {DEFAULT_PORT_BAUD} on a real port, {EMULATOR_BAUD} with the emulator)", "B"),
+           + f" (default: {DEFAULT_PORT_BAUD} on a real port, {EMULATOR_BAUD} with the emulator)", "B",
+           toml=("integer",), example="baud = 500000"),
     Option("variant", "variant", _variant, "scan angle/resolution in degrees: " + ", ".join(VARIANTS)
-           + " (default: 180/0.5)", "A/R"),
+           + " (default: 180/0.5)", "A/R", example='variant = "180/0.5"'),
     Option("units", "units", _choice("units", UNITS), "range units on the wire: mm (8 m range) or cm "
-           "(80 m) (default: mm)", "U"),
+           "(80 m) (default: mm)", "U", example='units = "mm"'),
     Option("method", "method", _choice("method", METHODS), "line extraction method: "
-           + ", ".join(METHODS) + " (default: wsac)", "M"),
+           + ", ".join(METHODS) + " (default: wsac)", "M", example='method = "wsac"'),
     Option("sensor", "sensor", _key_chunks("sensor", True), "sensor name, the key chunk after the "
-           "prefix (default: lms0)", "NAME"),
+           "prefix (default: lms0)", "NAME", example='sensor = "front"'),
     Option("prefix", "prefix", _key_chunks("prefix", False), "Zenoh key prefix (default: scanlines)",
-           "KEY"),
-    Option("listen", "listen", _endpoints("listen"), "Zenoh endpoint to listen on; repeatable "
-           f"(default: {DEFAULT_ENDPOINT} only, i.e. this machine)", "ENDPOINT", action="append"),
-    Option("connect", "connect", _endpoints("connect"), "Zenoh endpoint to connect to (a router or a "
-           "peer); repeatable (default: none)", "ENDPOINT", action="append"),
+           "KEY", example='prefix = "scanlines"'),
+    Option("listen", "listen", _endpoints("listen", allow_none=False), "Zenoh endpoint to listen "
+           f"on; repeatable (default: {DEFAULT_ENDPOINT} only, i.e. this machine)", "ENDPOINT",
+           action="append", toml=_ENDPOINTS_TOML, example=f'listen = ["{DEFAULT_ENDPOINT}"]'),
+    Option("connect", "connect", _endpoints("connect", allow_none=True), "Zenoh endpoint to connect "
+           "to (a router or a peer); repeatable (default: none)", "ENDPOINT", action="append",
+           toml=_ENDPOINTS_TOML, example='connect = ["tcp/192.168.1.10:7447"]'),
     Option("zenoh-config", "zenoh_config", _existing_file("zenoh-config"), "Zenoh JSON5 config file, "
            "used as is (TLS, access control, routers); --listen/--connect given too are applied on "
-           "top (default: the safe built-in config: peer, loopback, no scouting)", "FILE"),
+           "top (default: the safe built-in config: peer, loopback, no scouting)", "FILE",
+           example='zenoh-config = "robot.json5"'),
     Option("publish-scan", "publish_scan", _bool("publish-scan"), "also publish every scan on "
-           "<prefix>/<sensor>/scan: true or false (default: true)", "BOOL"),
-    Option("rerun", "rerun", parse_rerun, "Rerun output: auto, spawn, connect URL, serve [PORT], "
-           "save FILE, off (default: auto = spawn the viewer when a display is available, else serve "
-           f"on 127.0.0.1:{DEFAULT_RERUN_PORT} and print the command to connect a viewer)",
-           "MODE", nargs="+"),
+           "<prefix>/<sensor>/scan: true or false (default: true)", "BOOL", toml=("boolean",),
+           example="publish-scan = false"),
+    Option("rerun", "rerun", parse_rerun, "Rerun output, one value: auto, spawn, connect:URL, "
+           "serve[:PORT], save:FILE, off (default: auto = spawn the viewer when a display is "
+           f"available, else serve on 127.0.0.1:{DEFAULT_RERUN_PORT} and print the command to "
+           "connect a viewer)", "MODE[:ARG]", toml=("string", "array of strings"),
+           example='rerun = "save:/var/log/scanlines/front.rrd"'),
     Option("status-interval", "status_interval", _positive_float("status-interval"),
-           "seconds between status log lines and status messages (default: 5)", "S"),
+           "seconds between status log lines and status messages (default: 5)", "S",
+           toml=("integer", "float"), example="status-interval = 5"),
 )
 
 _BY_KEY = {o.name: o for o in OPTIONS} | {o.name.replace("-", "_"): o for o in OPTIONS}
@@ -317,6 +409,7 @@ def load_toml(path: str | os.PathLike) -> dict[str, Any]:
         if opt is None:
             raise ConfigError(f"--config: unknown key {key!r} in {p}; accepted: "
                               + ", ".join(o.name for o in OPTIONS))
+        check_toml_type(opt, key, value, p)
         out[opt.attr] = (opt, value)
     return out
 

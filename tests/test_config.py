@@ -67,7 +67,7 @@ def test_every_option_is_settable_in_the_file(tmp_path):
 
 @pytest.mark.parametrize(("argv", "needle"), [
     (["--baud", "115200"], "--baud: invalid value '115200'; accepted: 9600, 19200, 38400, 500000"),
-    (["--variant", "270/1"], "--variant: invalid value '270/1'; accepted: 100/0.25, 100/0.5, 100/1, 180/0.5, 180/1"),
+    (["--variant", "270/1"], "--variant: invalid value '270/1'; accepted: 180/1, 180/0.5, 100/1, 100/0.5, 100/0.25"),
     (["--units", "inch"], "--units: invalid value 'inch'; accepted: mm, cm"),
     (["--method", "hough"], "--method: invalid value 'hough'; accepted: wsac, smsm, iepf"),
     (["--sensor", "a/b"], "--sensor: invalid value 'a/b'"),
@@ -76,9 +76,12 @@ def test_every_option_is_settable_in_the_file(tmp_path):
     (["--listen", "tcp/127.0.0.1:99999"], "--listen: invalid endpoint 'tcp/127.0.0.1:99999'"),
     (["--connect", "tcp/127.0.0.1:x"], "--connect: invalid endpoint 'tcp/127.0.0.1:x'"),
     (["--connect", "tcp/127.0.0.1"], "--connect: invalid endpoint 'tcp/127.0.0.1'"),
-    (["--rerun", "browser"], "--rerun: invalid value 'browser'; accepted: auto, spawn, connect URL"),
-    (["--rerun", "save"], "--rerun save: needs exactly one FILE"),
-    (["--rerun", "connect", "http://x"], "--rerun connect: invalid URL"),
+    (["--rerun", "browser"], "--rerun: invalid value 'browser'; accepted: auto, spawn, connect:URL"),
+    (["--rerun", "save"], "--rerun save: needs a FILE, as --rerun save:FILE"),
+    (["--rerun", "connect:http://x"], "--rerun connect: invalid URL"),
+    (["--rerun", "serve:99999"], "--rerun serve: invalid port '99999'; accepted: 1..65535"),
+    (["--rerun", "off:now"], "--rerun off: takes no argument"),
+    (["--status-interval", "inf"], "--status-interval: invalid value 'inf'"),
     (["--zenoh-config", "/no/such.json5"], "--zenoh-config: file not found"),
     (["--status-interval", "0"], "--status-interval: invalid value '0'"),
 ])
@@ -145,3 +148,118 @@ def test_run_prints_a_listen_command_that_reaches_a_non_default_endpoint():
     assert any(line.endswith("scanlines listen --sensor lms0") for line in default)
     moved = describe_outputs(parse(["--rerun", "off", "--listen", "tcp/0.0.0.0:17447"]), [])
     assert any("scanlines listen --sensor lms0 --connect tcp/127.0.0.1:17447" in line for line in moved)
+
+
+# -- TOML values of the wrong type (issue 7, item 8) -------------------------------------
+
+@pytest.mark.parametrize(("line", "needle"), [
+    ("listen = 7447", "listen = 7447 is an integer; accepted: a string or an array of strings"),
+    ("connect = 1", "connect = 1 is an integer; accepted: a string or an array of strings"),
+    ("rerun = 5", "rerun = 5 is an integer; accepted: a string or an array of strings"),
+    ("rerun = true", "rerun = true is true or false; accepted: a string or an array of strings"),
+    ("baud = 500000.9", "baud = 500000.9 is a float; accepted: an integer (e.g. baud = 500000)"),
+    ("baud = 500000.0", "baud = 500000.0 is a float; accepted: an integer"),
+    ('baud = "500000"', 'baud = "500000" is a string; accepted: an integer'),
+    ("baud = true", "baud = true is true or false; accepted: an integer"),
+    ("status_interval = true", "status_interval = true is true or false; accepted: an integer or a float"),
+    ('status-interval = "5"', 'status-interval = "5" is a string; accepted: an integer or a float'),
+    ('sensor = ["a", "b"]', 'sensor = ["a", "b"] is an array of strings; accepted: a string'),
+    ("port = 5", "port = 5 is an integer; accepted: a string"),
+    ("variant = 180", "variant = 180 is an integer; accepted: a string"),
+    ('units = ["mm"]', 'units = ["mm"] is an array of strings; accepted: a string'),
+    ("method = 1.5", "method = 1.5 is a float; accepted: a string"),
+    ("prefix = {a = 1}", "prefix = {\"a\": 1} is a table; accepted: a string"),
+    ("zenoh-config = false", "zenoh-config = false is true or false; accepted: a string"),
+    ("publish-scan = 1", "publish-scan = 1 is an integer; accepted: true or false"),
+    ('publish_scan = "no"', 'publish_scan = "no" is a string; accepted: true or false'),
+    ('listen = ["tcp/127.0.0.1:7447", 7448]', "is an array; accepted: a string or an array of strings"),
+    ("listen = []", "--listen: no endpoint given; accepted: one or more Zenoh locators"),
+    ("status_interval = inf", "--status-interval: invalid value inf; accepted: a number of seconds > 0"),
+    ('port = ""', "--port: invalid value ''; accepted: a device path"),
+    ("rerun = []", "--rerun: invalid value ''"),
+    ('rerun = ["browser", "x"]', "--rerun: invalid value 'browser x'"),
+])
+def test_file_values_of_the_wrong_type_are_one_line_errors(tmp_path, line, needle):
+    f = tmp_path / "robot.toml"
+    f.write_text(line + "\n")
+    with pytest.raises(ConfigError) as err:
+        from_sources(None, load_toml(f))
+    assert needle in str(err.value)
+    assert "\n" not in str(err.value) and err.value.exit_code == 2
+
+
+def test_file_values_of_the_right_type_still_load(tmp_path):
+    f = tmp_path / "ok.toml"
+    f.write_text('status_interval = 2\nlisten = "tcp/127.0.0.1:7500"\nconnect = []\n'
+                 'rerun = "save /var/log/x.rrd"\npublish_scan = false\nbaud = 19200\n')
+    c = from_sources(None, load_toml(f))
+    assert c.status_interval == 2.0 and c.listen == ("tcp/127.0.0.1:7500",) and c.connect == ()
+    assert c.rerun == RerunTarget("save", path="/var/log/x.rrd")
+    assert c.publish_scan is False and c.baud == 19200
+
+
+def test_cli_strings_parse_as_before():
+    c = parse(["--baud", "19200", "--status-interval", "2.5", "--publish-scan", "no",
+               "--listen", "tcp/127.0.0.1:7500", "--listen", "tcp/127.0.0.1:7501"])
+    assert c.baud == 19200 and c.status_interval == 2.5 and c.publish_scan is False
+    assert c.listen == ("tcp/127.0.0.1:7500", "tcp/127.0.0.1:7501")
+
+
+@pytest.mark.timeout(60)
+def test_cli_wrong_toml_type_is_one_line_exit_2(tmp_path):
+    f = tmp_path / "robot.toml"
+    f.write_text("listen = 7447\n")
+    proc = subprocess.run([sys.executable, "-m", "service.cli", "run", "--config", str(f)],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [
+        f"scanlines run: error: --config {f}: listen = 7447 is an integer; accepted: a string "
+        'or an array of strings (e.g. listen = ["tcp/127.0.0.1:7447"])']
+
+
+# -- --rerun is one value (should-fix: it swallowed replay's FILE) --------------------------
+
+@pytest.mark.parametrize(("flag", "target"), [
+    ("off", RerunTarget("off")),
+    ("serve:9877", RerunTarget("serve", port=9877)),
+    ("serve", RerunTarget("serve")),
+    ("save:run.rrd", RerunTarget("save", path="run.rrd")),
+    ("save run.rrd", RerunTarget("save", path="run.rrd")),  # the old spelling, as one argument
+    ("connect:rerun+http://127.0.0.1:9876/proxy",
+     RerunTarget("connect", url="rerun+http://127.0.0.1:9876/proxy")),
+])
+def test_replay_rerun_takes_one_value_and_keeps_the_file(flag, target):
+    from service.cli import build_parser
+
+    args = build_parser().parse_args(["replay", "--rerun", flag, "capture.raw"])
+    assert args.file == "capture.raw"
+    assert from_sources(args).rerun == target
+
+
+# -- help texts: a summary first, one list of variants (should-fix) ----------------------------
+
+def help_text(command: str, capsys) -> str:
+    from service.cli import build_parser
+
+    with pytest.raises(SystemExit) as done:
+        build_parser().parse_args([command, "--help"])
+    assert done.value.code == 0
+    return " ".join(capsys.readouterr().out.split())
+
+
+@pytest.mark.parametrize(("command", "summary"), [
+    ("scan", "scanlines scan: read scans from an LMS2xx and print them, one per line."),
+    ("emulate", "scanlines emulate: run an emulated LMS2xx on a pseudo-terminal."),
+])
+def test_help_starts_with_the_commands_summary(command, summary, capsys):
+    text = help_text(command, capsys)
+    assert summary in text.split(" options: ")[0]  # the description, above the options
+
+
+@pytest.mark.parametrize("command", ["run", "replay", "scan", "emulate"])
+def test_every_command_lists_the_variants_in_the_drivers_order(command, capsys):
+    from driver.scan import VARIANTS as DRIVER_VARIANTS
+
+    listed = ", ".join(f"{a}/{r / 100:g}" for a, r in DRIVER_VARIANTS)
+    assert listed == "180/1, 180/0.5, 100/1, 100/0.5, 100/0.25"
+    assert listed in help_text(command, capsys)

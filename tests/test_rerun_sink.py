@@ -161,8 +161,8 @@ def test_visual_check_headless_viewer_screenshot(tmp_path):
     # The daemon starts first, with no viewer there: it must run at full rate without
     # buffering for it, then stream to the viewer once one appears.
     zport = free_port()
-    daemon = subprocess.Popen([sys.executable, "-m", "service.cli", "run", "--rerun", "connect",
-                               url, "--listen", f"tcp/127.0.0.1:{zport}", "--sensor", "lms0"],
+    daemon = subprocess.Popen([sys.executable, "-m", "service.cli", "run", "--rerun", f"connect:{url}",
+                               "--listen", f"tcp/127.0.0.1:{zport}", "--sensor", "lms0"],
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                               start_new_session=True)
     viewer = None

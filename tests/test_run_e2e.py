@@ -120,7 +120,7 @@ def test_run_publishes_world_lines_answers_queries_and_stops_cleanly(tmp_path):
             history=True)
         lines = Collector(session, "scanlines/*/lines")
         with daemon("--port", emu.path, "--baud", "500000", "--sensor", "e2e", "--listen", endpoint,
-                    "--rerun", "save", str(rrd), "--status-interval", "1") as proc:
+                    "--rerun", f"save:{rrd}", "--status-interval", "1") as proc:
             assert wait_until(lambda: lines.count(sensor="e2e") >= 40, 30), "".join(proc.output)
             assert wait_until(lambda: "PUT" in alive, 5)
             assert emu.baud == 500000
@@ -249,7 +249,7 @@ def test_rerun_connect_to_an_absent_viewer_never_blocks_the_pipeline():
     with zenoh.open(client_config([endpoint])) as session:
         lines = Collector(session, "scanlines/lms0/lines")
         statuses = Collector(session, "scanlines/lms0/status")
-        with daemon("--listen", endpoint, "--rerun", "connect", nobody,
+        with daemon("--listen", endpoint, "--rerun", f"connect:{nobody}",
                     "--status-interval", "1") as proc:
             assert wait_until(lambda: lines.count() >= 10, 30), "".join(proc.output)
             assert wait_until(lambda: len(statuses.msgs) >= 4, 10)
@@ -295,7 +295,7 @@ def test_record_then_replay_gives_back_the_emulators_scans(tmp_path):
         sub = session.declare_subscriber("scanlines/lms0/scan", lambda s: got.append(s.payload.to_bytes()))
         rep = subprocess.Popen([sys.executable, "-m", "service.cli", "replay", str(raw), "--speed", "1",
                                 "--listen", f"tcp/127.0.0.1:{free_port()}", "--connect", endpoint,
-                                "--rerun", "save", str(rrd)],
+                                "--rerun", f"save:{rrd}"],
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         out, _ = rep.communicate(timeout=60)
         assert rep.returncode == 0, out

@@ -14,10 +14,13 @@ from typing import TypeVar
 from driver.errors import ConfigError
 from driver.scan import MeasuringMode, Units, Variant
 from driver.session import BAUD_RATES
+from service.config import VARIANTS
 
 T = TypeVar("T")
 
 RATES_TEXT = ", ".join(map(str, BAUD_RATES))
+#: The scan variants as every command lists them (driver.scan.VARIANTS, in its order).
+VARIANTS_TEXT = ", ".join(VARIANTS)
 
 
 def baud(text: str) -> int:

@@ -63,14 +63,14 @@ _RATE = _number("a probability", 0.0, 1.0)
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "emulate", help="run an emulated LMS2xx on a pseudo-terminal",
-        description=__doc__.split("\n\n", 1)[1],
+        description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--baud", type=_args.baud, default=9600, metavar="B",
                    help=f"rate the device is at when it starts: {_args.RATES_TEXT} (default 9600, "
                         "the power-on rate)")
     p.add_argument("--variant", type=_args.variant, default=Variant(180, 50), metavar="FOV/RES",
-                   help="power-on field of view / resolution in degrees: 180/1, 180/0.5, "
-                        "100/1, 100/0.5, 100/0.25 (default 180/0.5)")
+                   help="power-on field of view / resolution in degrees: "
+                        f"{_args.VARIANTS_TEXT} (default 180/0.5)")
     p.add_argument("--units", type=_args.units, default=None, metavar="U",
                    help="distance units: mm or cm (default: the model's, mm for LMS200/220, "
                         "cm for the others)")

@@ -50,15 +50,15 @@ def _seconds(text: str) -> float:
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "scan", help="read scans from an LMS2xx and print them",
-        description=__doc__.split("\n\n", 1)[1],
+        description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--port", metavar="PATH",
                    help="serial device of the scanner (default: start the built-in emulator)")
     p.add_argument("--baud", type=_args.baud, default=38400, metavar="B",
                    help=f"rate to talk at: {_args.RATES_TEXT} (default 38400)")
     p.add_argument("--variant", type=_args.variant, default=Variant(180, 50), metavar="FOV/RES",
-                   help="field of view / resolution in degrees: 180/1, 180/0.5, 100/1, "
-                        "100/0.5, 100/0.25 (default 180/0.5)")
+                   help=f"field of view / resolution in degrees: {_args.VARIANTS_TEXT} "
+                        "(default 180/0.5)")
     p.add_argument("--units", choices=("mm", "cm"), default="mm",
                    help="distance unit of the device (default mm)")
     p.add_argument("--count", type=_count, default=10, metavar="N",

@@ -16,10 +16,10 @@ down, shows forward up and does not mirror the scene.
 
 A blueprint puts the 2D map beside the time series and the log.
 
-Modes (``--rerun``): ``spawn`` the native viewer; ``connect URL`` to a running
+Modes (``--rerun``): ``spawn`` the native viewer; ``connect:URL`` to a running
 viewer; ``serve`` a gRPC server on 127.0.0.1 (never all interfaces) with a
 64 MiB memory limit that a viewer connects to later (``rerun --connect URL``);
-``save FILE`` (``FileSink(write_footer=False)`` so a long run does not keep a
+``save:FILE`` (``FileSink(write_footer=False)`` so a long run does not keep a
 growing footer in memory). The sink runs behind the pipeline's dropping queue
 and stall watchdog, so a slow viewer costs only this sink's messages, never the
 pipeline. Rerun buffers without limit when a ``connect`` peer is absent (and
