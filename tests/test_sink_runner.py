@@ -113,3 +113,67 @@ def test_no_reopen_once_stopping():
     assert not stopper.is_alive()
     assert sink.opened == 1 and sink.seqs == []
     assert runner.counters.dropped == 1 and runner.counters.state == "closed"
+
+
+# -- the end summary and exit status of replay and run -------------------------------------
+
+def write_carmen(path, n_scans: int) -> None:
+    """A CARMEN log of ``n_scans`` 181-beam scans of a wall 2 m ahead, 0.1 s apart."""
+    import numpy as np
+
+    angles = np.linspace(0.0, np.pi, 181)
+    ranges = np.minimum(2.0 / np.maximum(np.sin(angles), 1e-3), 7.5)
+    text = " ".join(f"{r:.3f}" for r in ranges)
+    with open(path, "w") as fh:
+        for i in range(n_scans):
+            t = 1000.0 + 0.1 * i
+            fh.write(f"FLASER 181 {text} 0 0 0 0 0 0 {t:.6f} host {t:.6f}\n")
+
+
+@pytest.mark.parametrize("refusing", [True, False])
+def test_replay_summary_and_exit_status_show_a_sink_that_delivered_nothing(
+        refusing, tmp_path, monkeypatch, capsys):
+    import service.commands.run as run_command
+    from service.cli import main
+    from service.sinks.zenoh_sink import ZenohSink
+    from service.warmup import FAIL_ENV
+    from service.zenoh_config import session_config
+    from tests.test_zenoh_sink import free_port
+
+    class RefusingZenohSink(ZenohSink):
+        def publish(self, scan, lines, stats) -> None:
+            raise ValueError("Out of range float values are not JSON compliant")
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    sink_class = RefusingZenohSink if refusing else ZenohSink
+    monkeypatch.setattr(run_command, "build_sinks",
+                        lambda cfg: [sink_class(session_config(listen=[endpoint]))])
+    monkeypatch.setenv(FAIL_ENV, "1")  # no numba warm-up child: the numpy path is enough here
+    log = tmp_path / "wall.clf"
+    write_carmen(log, 12)
+    status = main(["replay", str(log), "--speed", "max", "--rerun", "off", "--listen", endpoint])
+    out, err = capsys.readouterr()
+    if refusing:
+        assert status == 1
+        assert "scanlines replay: 12 scans" in out and "zenoh delivered 0, failed 12, dropped 0" in out
+        assert ("scanlines replay: error: sink zenoh delivered none of 12 scans (12 failed, 0 dropped; "
+                "last error: ValueError: Out of range float values are not JSON compliant)") in err
+    else:
+        assert status == 0
+        assert "zenoh delivered 12, failed 0, dropped 0" in out and "error:" not in err
+
+
+def test_run_reports_what_each_sink_delivered_and_fails_when_one_got_nothing(capsys):
+    from service.commands.run import _report_delivery
+
+    sinks = {"zenoh": {"published": 0, "failed": 40, "dropped": 2, "last_error": "ZError: x"},
+             "rerun": {"published": 42, "failed": 0, "dropped": 0, "last_error": None}}
+    assert _report_delivery({"scans": 42, "sinks": sinks}) == 1
+    out, err = capsys.readouterr()
+    assert "scanlines run: 42 scans; zenoh delivered 0, failed 40, dropped 2; rerun delivered 42" in out
+    assert err == ("scanlines run: error: sink zenoh delivered none of 42 scans (40 failed, 2 dropped; "
+                   "last error: ZError: x)\n")
+    sinks["zenoh"]["published"] = 1
+    assert _report_delivery({"scans": 42, "sinks": sinks}) == 0
+    assert _report_delivery({"scans": 0, "sinks": {"zenoh": {"published": 0, "failed": 0,
+                                                            "dropped": 0}}}) == 0
