@@ -138,7 +138,7 @@ def _choice(name: str, choices: tuple) -> Callable[[Any], Any]:
 
 def _baud(value: Any) -> int:
     try:
-        rate = int(value)
+        rate = None if isinstance(value, (bool, float)) else int(value)  # 500000.9 is no rate
     except (TypeError, ValueError):
         rate = None
     if rate not in BAUD_RATES:
@@ -161,7 +161,7 @@ def _variant(value: Any) -> str:
 
 def _key_chunks(name: str, single: bool) -> Callable[[Any], str]:
     def check(value: Any) -> str:
-        text = str(value)
+        text = value if isinstance(value, str) else ""
         chunks = text.split("/")
         if not text or (single and len(chunks) != 1) or not all(_CHUNK.match(c) for c in chunks):
             what = "one key-expression chunk" if single else "key-expression chunks separated by /"
@@ -401,6 +401,11 @@ def load_toml(path: str | os.PathLike) -> dict[str, Any]:
             data = tomllib.load(fh)
     except FileNotFoundError:
         raise ConfigError(f"--config: file not found: {p}") from None
+    except OSError as exc:  # a directory, no permission
+        raise ConfigError(f"--config: cannot read {p}: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"--config: {p} is not valid TOML: not UTF-8 text at byte "
+                          f"{exc.start}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"--config: {p} is not valid TOML: {exc}") from None
     out: dict[str, Any] = {}

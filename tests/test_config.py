@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 import subprocess
 import sys
 
@@ -105,6 +106,11 @@ def test_bad_file_values_and_unknown_keys(tmp_path):
         parse(["--config", str(f)])
     with pytest.raises(ConfigError, match="--config: file not found"):
         parse(["--config", str(tmp_path / "missing.toml")])
+    with pytest.raises(ConfigError, match="--config: cannot read .*: Is a directory"):
+        parse(["--config", str(tmp_path)])
+    f.write_bytes(b'port = "\xff"\n')
+    with pytest.raises(ConfigError, match="is not valid TOML: not UTF-8 text at byte 8"):
+        parse(["--config", str(f)])
 
 
 def test_auto_rerun_follows_the_display():
@@ -186,6 +192,19 @@ def test_file_values_of_the_wrong_type_are_one_line_errors(tmp_path, line, needl
         from_sources(None, load_toml(f))
     assert needle in str(err.value)
     assert "\n" not in str(err.value) and err.value.exit_code == 2
+
+
+@pytest.mark.parametrize(("attr", "value", "needle"), [
+    ("baud", 500000.9, "--baud: invalid value 500000.9"),
+    ("baud", True, "--baud: invalid value True"),
+    ("sensor", ["a", "b"], "--sensor: invalid value ['a', 'b']"),
+    ("status_interval", True, "--status-interval: invalid value True"),
+])
+def test_the_checks_themselves_do_not_coerce(attr, value, needle):
+    """Values that bypass the file's type check (a caller's own dict) are not coerced either."""
+    opt = next(o for o in OPTIONS if o.attr == attr)
+    with pytest.raises(ConfigError, match=re.escape(needle)):
+        from_sources(None, {attr: (opt, value)})
 
 
 def test_file_values_of_the_right_type_still_load(tmp_path):
