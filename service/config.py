@@ -171,7 +171,7 @@ def _key_chunks(name: str, single: bool) -> Callable[[Any], str]:
     return check
 
 
-def _endpoints(name: str, allow_none: bool) -> Callable[[Any], tuple[str, ...]]:
+def _endpoints(name: str, allow_none: bool = True) -> Callable[[Any], tuple[str, ...]]:
     def check(value: Any) -> tuple[str, ...]:
         items = [value] if isinstance(value, str) else list(value or ())
         if not items and not allow_none:
