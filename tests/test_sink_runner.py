@@ -163,17 +163,19 @@ def test_replay_summary_and_exit_status_show_a_sink_that_delivered_nothing(
         assert "zenoh delivered 12, failed 0, dropped 0" in out and "error:" not in err
 
 
-def test_run_reports_what_each_sink_delivered_and_fails_when_one_got_nothing(capsys):
-    from service.commands.run import _report_delivery
+def test_the_delivery_report_fails_when_a_sink_got_nothing(capsys):
+    """What run and replay print at the end, and the exit status that follows."""
+    from service.sinks import report_delivery
 
     sinks = {"zenoh": {"published": 0, "failed": 40, "dropped": 2, "last_error": "ZError: x"},
              "rerun": {"published": 42, "failed": 0, "dropped": 0, "last_error": None}}
-    assert _report_delivery({"scans": 42, "sinks": sinks}) == 1
+    assert report_delivery("scanlines run", {"scans": 42, "sinks": sinks}) == 1
     out, err = capsys.readouterr()
-    assert "scanlines run: 42 scans; zenoh delivered 0, failed 40, dropped 2; rerun delivered 42" in out
-    assert err == ("scanlines run: error: sink zenoh delivered none of 42 scans (40 failed, 2 dropped; "
-                   "last error: ZError: x)\n")
+    assert out == ("scanlines run: 42 scans processed; zenoh delivered 0, failed 40, dropped 2; "
+                   "rerun delivered 42, failed 0, dropped 0\n")
+    assert err == ("scanlines run: error: sink zenoh delivered none of 42 scans (40 failed, "
+                   "2 dropped; last error: ZError: x)\n")
     sinks["zenoh"]["published"] = 1
-    assert _report_delivery({"scans": 42, "sinks": sinks}) == 0
-    assert _report_delivery({"scans": 0, "sinks": {"zenoh": {"published": 0, "failed": 0,
-                                                            "dropped": 0}}}) == 0
+    assert report_delivery("scanlines run", {"scans": 42, "sinks": sinks}) == 0
+    assert report_delivery("scanlines run", {"scans": 0, "sinks": {
+        "zenoh": {"published": 0, "failed": 0, "dropped": 0}}}) == 0

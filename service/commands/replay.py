@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from service.config import ConfigError, add_arguments, from_sources
-from service.sinks import DeviceEvent, delivery_summary, undelivered
+from service.sinks import DeviceEvent, report_delivery
 
 DESCRIPTION = __doc__
 
@@ -253,11 +253,8 @@ def main(args: argparse.Namespace) -> int:
     per_scan = pipeline.lines_total / max(1, pipeline.scans)
     print(f"scanlines replay: {pipeline.scans} scans, {per_scan:.2f} lines/scan, dropped "
           f"{st['dropped']}, extraction errors {pipeline.extract_errors}, crc errors "
-          f"{st['crc_errors']}; {delivery_summary(st['sinks'])}", flush=True)
-    failures = undelivered(st)  # a sink that got none of the scans is an error, not "dropped 0"
-    for message in failures:
-        print(f"scanlines replay: error: {message}", file=sys.stderr, flush=True)
-    status = 1 if failures else 0
+          f"{st['crc_errors']}", flush=True)
+    status = report_delivery("scanlines replay", st)  # 1 if a sink got none of the scans
     if not clean or any(getattr(s, "needs_hard_exit", False) for s in sinks):
         sys.stdout.flush()
         sys.stderr.flush()

@@ -107,6 +107,7 @@ def describe_outputs(cfg: ServiceConfig, sinks: list) -> list[str]:
 def run_service(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:
     """Run until ``stop`` is set or SIGINT/SIGTERM; returns the exit status."""
     from service.pipeline import DeviceSource, Pipeline, ShutdownSignals
+    from service.sinks import report_delivery
     from service.warmup import LineExtractor, NumbaWarmup
 
     stop = stop or threading.Event()
@@ -141,7 +142,7 @@ def run_service(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:
                 clean = pipeline.stop()
         if source.failure is not None:
             raise source.failure
-    status = _report_delivery(pipeline.status(reset_window=False))
+    status = report_delivery("scanlines run", pipeline.status(reset_window=False))
     if not clean or any(getattr(s, "needs_hard_exit", False) for s in sinks):
         # A sink is stuck inside a call, or holds data it cannot flush (Rerun with its viewer
         # gone); everything that matters is closed, so do not let the interpreter's teardown
@@ -152,19 +153,6 @@ def run_service(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:
         sys.stderr.flush()
         os._exit(status)
     return status
-
-
-def _report_delivery(st: dict) -> int:
-    """Print what each sink delivered; 1 (with an error line per sink) if a sink delivered
-    none of the scans processed, else 0."""
-    from service.sinks import delivery_summary, undelivered
-
-    print(f"scanlines run: {st['scans']} scans; "
-          f"{delivery_summary(st['sinks'])}", flush=True)
-    failures = undelivered(st)
-    for message in failures:
-        print(f"scanlines run: error: {message}", file=sys.stderr, flush=True)
-    return 1 if failures else 0
 
 
 __all__ = ["ConfigError", "register", "run_service"]

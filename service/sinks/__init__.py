@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import sys
 import threading
 import time
 from collections import deque
@@ -137,6 +138,19 @@ def undelivered(status: dict[str, Any]) -> list[str]:
             out.append(f"sink {name} delivered none of {scans} scans ({c['failed']} failed, "
                        f"{c['dropped']} dropped{why})")
     return out
+
+
+def report_delivery(prog: str, status: dict[str, Any]) -> int:
+    """Print what each sink delivered (``prog: 227 scans processed; zenoh delivered 227, ...``)
+    on stdout and an error line per sink that delivered none of them on stderr; return the
+    exit status that follows: 1 if such a sink exists, else 0. ``status`` as from
+    ``Pipeline.status``."""
+    print(f"{prog}: {status['scans']} scans processed; {delivery_summary(status['sinks'])}",
+          flush=True)
+    failures = undelivered(status)
+    for message in failures:
+        print(f"{prog}: error: {message}", file=sys.stderr, flush=True)
+    return 1 if failures else 0
 
 
 class SinkRunner:
