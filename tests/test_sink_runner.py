@@ -3,6 +3,7 @@ reopened with backoff, never while shutting down; a sink that delivers nothing i
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 
 import pytest
@@ -179,3 +180,22 @@ def test_the_delivery_report_fails_when_a_sink_got_nothing(capsys):
     assert report_delivery("scanlines run", {"scans": 42, "sinks": sinks}) == 0
     assert report_delivery("scanlines run", {"scans": 0, "sinks": {
         "zenoh": {"published": 0, "failed": 0, "dropped": 0}}}) == 0
+
+
+def test_rerun_logs_a_scan_whose_stamp_it_cannot_take_on_the_scan_timeline(tmp_path):
+    """NaN, inf and 1e18 s stamps: Rerun's set_time refuses them; the scan is still logged
+    (on the ``scan`` timeline, without ``sensor_time``) instead of failing the sink."""
+    from service.sinks.rerun_sink import RerunSink
+    from tests.test_rerun_sink import column, read_chunks, world_scans
+
+    path = tmp_path / "odd-stamps.rrd"
+    sink = RerunSink("save", path=str(path))
+    stamps = (1765630000.0, float("nan"), float("inf"), 1e18)
+    scans = [dataclasses.replace(sc, timestamp=t) for sc, t in zip(world_scans(4), stamps, strict=True)]
+    sink.open()
+    for sc in scans:
+        sink.publish(sc, [], STATS)
+    sink.close()
+    rows, _, batches = read_chunks(path)
+    assert rows["/map/laser/points"] == 4
+    assert column(batches["/map/laser/points"], "scan") == [0, 1, 2, 3]
