@@ -105,7 +105,7 @@ def test_skipped_lines_are_counted_and_subscribers_get_what_the_summary_reports(
     with zenoh.open(session_config(listen=[endpoint])) as session:
         sub = session.declare_subscriber("scanlines/lms0/lines", on_lines)
         proc = replay(log, "--speed", "1", "--listen", f"tcp/127.0.0.1:{free_port()}",
-                      "--connect", endpoint, "--rerun", "save", str(rrd))
+                      "--connect", endpoint, "--rerun", f"save:{rrd}")
         sub.undeclare()
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr and error_lines(proc) == []

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from service.config import ConfigError, add_arguments, from_sources
-from service.sinks import DeviceEvent
+from service.sinks import DeviceEvent, report_delivery
 
 DESCRIPTION = __doc__
 
@@ -566,6 +566,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"scanlines replay: error: {args.file} ends early or is corrupt ({problem}); "
               f"replayed the {pipeline.scans} scans before", file=sys.stderr, flush=True)
         status = EXIT_TRUNCATED
+    status = report_delivery("scanlines replay", st) or status  # 1 if a sink got none of the scans
     if not clean or any(getattr(s, "needs_hard_exit", False) for s in sinks):
         sys.stdout.flush()
         sys.stderr.flush()

@@ -107,6 +107,7 @@ def describe_outputs(cfg: ServiceConfig, sinks: list) -> list[str]:
 def run_service(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:
     """Run until ``stop`` is set or SIGINT/SIGTERM; returns the exit status."""
     from service.pipeline import DeviceSource, Pipeline, ShutdownSignals
+    from service.sinks import report_delivery
     from service.warmup import LineExtractor, NumbaWarmup
 
     stop = stop or threading.Event()
@@ -141,6 +142,7 @@ def run_service(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:
                 clean = pipeline.stop()
         if source.failure is not None:
             raise source.failure
+    status = report_delivery("scanlines run", pipeline.status(reset_window=False))
     if not clean or any(getattr(s, "needs_hard_exit", False) for s in sinks):
         # A sink is stuck inside a call, or holds data it cannot flush (Rerun with its viewer
         # gone); everything that matters is closed, so do not let the interpreter's teardown
@@ -149,8 +151,8 @@ def run_service(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:
             log.warning("exiting without waiting for stuck sinks")
         sys.stdout.flush()
         sys.stderr.flush()
-        os._exit(0)
-    return 0
+        os._exit(status)
+    return status
 
 
 __all__ = ["ConfigError", "register", "run_service"]

@@ -16,10 +16,10 @@ down, shows forward up and does not mirror the scene.
 
 A blueprint puts the 2D map beside the time series and the log.
 
-Modes (``--rerun``): ``spawn`` the native viewer; ``connect URL`` to a running
+Modes (``--rerun``): ``spawn`` the native viewer; ``connect:URL`` to a running
 viewer; ``serve`` a gRPC server on 127.0.0.1 (never all interfaces) with a
 64 MiB memory limit that a viewer connects to later (``rerun --connect URL``);
-``save FILE`` (``FileSink(write_footer=False)`` so a long run does not keep a
+``save:FILE`` (``FileSink(write_footer=False)`` so a long run does not keep a
 growing footer in memory). The sink runs behind the pipeline's dropping queue
 and stall watchdog, so a slow viewer costs only this sink's messages, never the
 pipeline. Rerun buffers without limit when a ``connect`` peer is absent (and
@@ -208,7 +208,10 @@ class RerunSink(Sink):
         xy = np.column_stack((ranges * np.cos(angles), ranges * np.sin(angles)))[valid]
         ids = class_ids(len(ranges), lines)[valid]
         s.set_time("scan", sequence=int(scan.sequence))
-        s.set_time("sensor_time", timestamp=float(scan.timestamp))
+        try:
+            s.set_time("sensor_time", timestamp=float(scan.timestamp))
+        except (ValueError, OverflowError):  # NaN, inf, out of Rerun's range: on "scan" only
+            s.disable_timeline("sensor_time")
         s.log("map/laser/points", rr.Points2D(xy, class_ids=ids, radii=0.025))
         strips, labels, colors = [], [], []
         from service.payloads import line_segments
