@@ -6,12 +6,27 @@ listens on ``tcp/127.0.0.1:7447`` only with multicast *and* gossip scouting
 off, so nothing leaves the machine unless endpoints are given explicitly. A
 user config file (``--zenoh-config``, Zenoh's JSON5) is loaded as is: TLS,
 access control and routers work exactly as Zenoh documents them.
+
+Several daemons on one machine (:func:`local_mesh_config`, the default of
+``scanlines run``): each listens on the meeting point ``tcp/127.0.0.1:7447``
+when it is free and on an ephemeral ``tcp/127.0.0.1`` port, connects to the
+meeting point, and has gossip scouting on (multicast stays off; every locator
+it can learn is a loopback one). Whoever holds the meeting point tells a
+newcomer the ephemeral endpoints of the others, so every peer (daemons,
+``scanlines listen``) ends up connected to every other one directly: peers do
+not forward each other's data, a direct link does. A daemon that could not
+bind the meeting point keeps retrying it in the background, so when its
+holder exits another daemon takes it over and later subscribers still find
+every sensor there.
 """
 
 from __future__ import annotations
 
+import ipaddress
 import json
-from collections.abc import Sequence
+import os
+import re
+from collections.abc import Mapping, Sequence
 
 import zenoh
 
@@ -66,6 +81,117 @@ def load_config_file(path: str) -> zenoh.Config:
 def client_config(connect: Sequence[str] = (DEFAULT_ENDPOINT,),
                   config_file: str | None = None) -> zenoh.Config:
     """What a subscriber such as ``scanlines listen`` uses: a peer that listens
-    nowhere and connects to ``connect`` (by default the local daemon)."""
-    return session_config(listen=None if config_file else (), connect=list(connect),
+    nowhere and connects to ``connect`` (by default the local daemon). Gossip is on
+    when every endpoint is a loopback one, so that through the meeting point it
+    learns (and connects to) every daemon on this machine (see the module doc)."""
+    conf = session_config(listen=None if config_file else (), connect=list(connect),
                           config_file=config_file)
+    if config_file is None and connect and all(is_loopback(e) for e in connect):
+        conf.insert_json5("scouting/gossip/enabled", "true")
+    return conf
+
+
+#: Environment variable that moves the local meeting point off 7447 (tests, or two
+#: independent installations on one machine): a TCP port on 127.0.0.1.
+MEETING_PORT_ENV = "SCANLINES_ZENOH_PORT"
+#: The ephemeral loopback endpoint every daemon of the local mesh listens on as well.
+EPHEMERAL_LOOPBACK = "tcp/127.0.0.1:0"
+#: Seconds between a joined daemon's attempts to take the meeting point over.
+TAKEOVER_RETRY_MS = 1000
+
+
+def meeting_endpoint(environ: Mapping[str, str] | None = None) -> str:
+    """The local meeting point: ``tcp/127.0.0.1:7447``, or the port in $SCANLINES_ZENOH_PORT."""
+    env = os.environ if environ is None else environ
+    raw = env.get(MEETING_PORT_ENV, "").strip()
+    if not raw:
+        return DEFAULT_ENDPOINT
+    if not raw.isdigit() or not 0 < int(raw) < 65536:
+        raise ConfigError(f"{MEETING_PORT_ENV}: invalid port {raw!r}; accepted: 1..65535 "
+                          "(unset it for the default 7447)")
+    return f"tcp/127.0.0.1:{int(raw)}"
+
+
+def local_mesh_config(connect: Sequence[str] = (), meeting: str | None = None) -> zenoh.Config:
+    """The default of ``scanlines run``: listen on ``meeting`` (retried in the background
+    while another process holds it) and on an ephemeral loopback port, connect to
+    ``meeting`` and ``connect``; gossip on while every endpoint is loopback."""
+    meeting = meeting or meeting_endpoint()
+    extra = [e for e in connect if e != meeting]
+    conf = session_config(listen=[meeting, EPHEMERAL_LOOPBACK], connect=[meeting, *extra])
+    # A listener that cannot bind does not fail the open; Zenoh retries it (needs a
+    # non-zero timeout: with 0 it gives up at once).
+    conf.insert_json5("listen/exit_on_failure", "false")
+    conf.insert_json5("listen/timeout_ms", "1")
+    conf.insert_json5("listen/retry", json.dumps({"period_init_ms": TAKEOVER_RETRY_MS,
+                                                  "period_max_ms": TAKEOVER_RETRY_MS,
+                                                  "period_increase_factor": 1}))
+    if all(is_loopback(e) for e in extra):
+        conf.insert_json5("scouting/gossip/enabled", "true")
+    return conf
+
+
+def endpoint_host_port(endpoint: str) -> tuple[str, str, int | None]:
+    """``tcp/[::1]:7447?x=y`` -> ("tcp", "::1", 7447); the port is None for path endpoints."""
+    proto, _, addr = re.split(r"[?#]", endpoint, maxsplit=1)[0].partition("/")
+    host, sep, port = addr.rpartition(":")
+    if not sep or not port.isdigit():
+        return proto, addr, None
+    return proto, host.strip("[]"), int(port)
+
+
+def is_loopback(endpoint: str) -> bool:
+    """Whether ``endpoint`` names this machine only (127.0.0.0/8, ::1, localhost)."""
+    _, host, _ = endpoint_host_port(endpoint)
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+#: Transport (kernel socket kind) of each Zenoh protocol that runs over IP.
+_TRANSPORT = {"tcp": "tcp", "tls": "tcp", "ws": "tcp", "udp": "udp", "quic": "udp"}
+
+
+def real_endpoints(configured: Sequence[str], bound: set) -> list[str]:
+    """The endpoints a session really listens on: each socket in ``bound``
+    (:class:`service.sockets.Bound`, those that appeared while it opened) named with the
+    protocol of the configured endpoint it serves (same transport and port, or port 0)."""
+    out = []
+    for b in sorted(bound, key=lambda b: (b.transport, b.port, b.host)):
+        proto = b.transport
+        for e in configured:
+            p, _, port = endpoint_host_port(e)
+            if _TRANSPORT.get(p) == b.transport and port in (b.port, 0):
+                proto = p
+                if port == b.port:
+                    break
+        out.append(f"{proto}/{b.address()}")
+    return out
+
+
+def configured_listen(conf: zenoh.Config) -> list[str]:
+    """The listen endpoints a config asks for (Zenoh's per-mode default when it names none)."""
+    value = json.loads(conf.get_json("listen/endpoints"))
+    if isinstance(value, dict):
+        mode = json.loads(conf.get_json("mode")) or "peer"
+        value = value.get(mode, [])
+    return list(value or [])
+
+
+_IN_USE = re.compile(r"(?:listener bound to|bind to)\s+(\S+?):?\s+.*(?:in use|os error 98)",
+                     re.IGNORECASE | re.DOTALL)
+
+
+def open_error_message(exc: BaseException, option: str = "--listen") -> str:
+    """Zenoh's open error as one short line: an endpoint in use names the endpoint and
+    ``option``; anything else loses the Rust source paths."""
+    text = " ".join(str(exc).split())
+    m = _IN_USE.search(text)
+    if m:
+        return (f"{option}: {m[1]} is already in use by another process (another scanlines run? "
+                f"check with: ss -ltnp | grep :{endpoint_host_port(m[1])[2]}); choose another "
+                f"endpoint, or leave {option} out to join the Zenoh peers already there")
+    return re.sub(r"\s+at /\S+", "", text)[:300]

@@ -12,11 +12,19 @@ import argparse
 import contextlib
 import logging
 import os
+import shutil
 import sys
 import threading
+from pathlib import Path
 from typing import Any
 
-from service.config import DEFAULT_ENDPOINT, ConfigError, ServiceConfig, add_arguments, from_sources
+from service.config import (
+    DEFAULT_RERUN_PORT,
+    ConfigError,
+    ServiceConfig,
+    add_arguments,
+    from_sources,
+)
 
 log = logging.getLogger("scanlines")
 
@@ -50,51 +58,113 @@ def main(args: argparse.Namespace) -> int:
 
 
 def build_sinks(cfg: ServiceConfig) -> list:
-    """The Zenoh sink, and the Rerun sink unless ``--rerun off``."""
-    from service.sinks.zenoh_sink import ZenohSink
-    from service.zenoh_config import session_config
+    """The Zenoh sink, and the Rerun sink unless ``--rerun off``.
 
+    Without ``--listen`` and ``--zenoh-config`` the daemon joins the local mesh
+    (:func:`service.zenoh_config.local_mesh_config`): the first daemon on the machine
+    holds the meeting point 7447, the others join it, so several sensors need no options."""
+    from service.sinks.zenoh_sink import ZenohSink
+    from service.zenoh_config import local_mesh_config, meeting_endpoint, session_config
+
+    meeting = None
+    option = "--listen"
     if cfg.zenoh_config:
         # The file as is; only flags (or file keys) the user actually gave go on top.
         listen = cfg.listen if "listen" in cfg.given else None
         connect = cfg.connect if "connect" in cfg.given else None
+        zconf = session_config(listen=listen, connect=connect, config_file=cfg.zenoh_config)
+        if listen is None:
+            option = f"--zenoh-config {cfg.zenoh_config} (its listen endpoints)"
+    elif "listen" in cfg.given:
+        zconf = session_config(listen=cfg.listen, connect=cfg.connect)
     else:
-        listen, connect = cfg.listen, cfg.connect
-    zconf = session_config(listen=listen, connect=connect, config_file=cfg.zenoh_config)
+        meeting = meeting_endpoint()
+        zconf = local_mesh_config(cfg.connect, meeting)
     sinks: list = [ZenohSink(zconf, prefix=cfg.prefix, sensor=cfg.sensor, method=cfg.method,
-                             publish_scan=cfg.publish_scan)]
+                             publish_scan=cfg.publish_scan, meeting=meeting, listen_option=option)]
     target = cfg.rerun.resolved()
     if target.mode != "off":
         from service.sinks.rerun_sink import RerunSink
 
+        # serve: the default port (auto, or serve without PORT) moves to a free one when
+        # taken, e.g. by the daemon of another sensor; a port the user chose must be free.
         sinks.append(RerunSink(target.mode, url=target.url, path=target.path, port=target.port,
-                               sensor=cfg.sensor))
+                               sensor=cfg.sensor,
+                               port_fallback=target.port == DEFAULT_RERUN_PORT))
     return sinks
 
 
-def _listen_hint(cfg: ServiceConfig) -> str:
-    """The ``--connect`` a local ``scanlines listen`` needs when the service is not on the default."""
-    if cfg.zenoh_config or not cfg.listen or tuple(cfg.listen) == (DEFAULT_ENDPOINT,):
-        return ""
-    endpoint = cfg.listen[0]
-    for wildcard in ("0.0.0.0", "[::]"):
-        endpoint = endpoint.replace(f"/{wildcard}:", "/127.0.0.1:")
-    return f" --connect {endpoint}"
+def command_path(name: str) -> str:
+    """How to run this installation's console script ``name`` from the current directory:
+    the bare name when PATH finds this very script (an activated venv), else its path,
+    relative when it lies below the working directory; ``python -m service.cli`` when
+    scanlines runs from a source tree without its scripts."""
+    here = Path(sys.executable).parent / name
+    if not here.exists():
+        return f"{sys.executable} -m service.cli" if name == "scanlines" else name
+    found = shutil.which(name)
+    if found and Path(found).resolve() == here.resolve():
+        return name
+    rel = os.path.relpath(here)
+    return rel if not rel.startswith("..") else str(here)
+
+
+def _reachable_locally(endpoint: str) -> str:
+    """``endpoint`` with a wildcard host replaced by the loopback address (for a local client)."""
+    return endpoint.replace("/0.0.0.0:", "/127.0.0.1:").replace("/[::]:", "/[::1]:")
+
+
+def describe_zenoh(cfg: ServiceConfig, sink: Any) -> list[str]:
+    """The start lines about Zenoh: keys, what the session really listens on (and whether it
+    holds or joined the local meeting point), a warning for any non-loopback listener, and
+    the command that shows the lines."""
+    from service.zenoh_config import is_loopback
+
+    base = f"{cfg.prefix}/{cfg.sensor}"
+    out = [f"zenoh: publishing {base}/lines (application/json), {base}/scan, {base}/status; "
+           f"liveliness {base}/alive"]
+    meeting = sink.meeting
+    listening = list(sink.listening)
+    own = [e for e in listening if e != meeting]
+    if meeting is not None and sink.holds_meeting:
+        out.append(f"zenoh: listening on {meeting} (the meeting point: further scanlines runs "
+                   f"and listens on this machine join here) and {', '.join(own) or 'nothing else'}")
+    elif meeting is not None and sink.holds_meeting is False:
+        out.append(f"zenoh: {meeting} is held by another process (another scanlines run?): "
+                   f"joined the Zenoh peers there; listening on {', '.join(own) or 'nothing'}; "
+                   f"takes {meeting} over when its holder exits")
+    else:
+        source = f" (from --zenoh-config {cfg.zenoh_config})" if cfg.zenoh_config else ""
+        out.append(f"zenoh: listening on {', '.join(listening) or 'nothing'}{source}")
+    exposed = [e for e in listening if not is_loopback(e)]
+    if exposed:
+        out.append(f"zenoh: WARNING: {', '.join(exposed)} can be reached from other machines; "
+                   "listen on tcp/127.0.0.1:PORT only unless that is intended (then use TLS and "
+                   "access control, see the README)")
+    hint = f"zenoh: watch the lines with: {command_path('scanlines')} listen --sensor {cfg.sensor}"
+    if cfg.prefix != "scanlines":
+        hint += f" --key '{base}/lines'"
+    if meeting is None and listening:
+        from service.zenoh_config import meeting_endpoint
+
+        local = [_reachable_locally(e) for e in listening]
+        if meeting_endpoint() not in local:
+            hint += f" --connect {local[0]}"
+    out.append(hint)
+    return out
 
 
 def describe_outputs(cfg: ServiceConfig, sinks: list) -> list[str]:
-    base = f"{cfg.prefix}/{cfg.sensor}"
-    endpoints = ", ".join(cfg.listen) if not cfg.zenoh_config else f"as in {cfg.zenoh_config}"
-    out = [f"zenoh: publishing {base}/lines (application/json), {base}/scan, {base}/status; "
-           f"liveliness {base}/alive; listening on {endpoints}",
-           f"zenoh: watch the lines with: scanlines listen --sensor {cfg.sensor}"
-           + ("" if cfg.prefix == "scanlines" else f" --key '{base}/lines'")
-           + _listen_hint(cfg)]
+    out: list[str] = []
     for s in sinks:
-        if getattr(s, "name", "") == "rerun":
+        if getattr(s, "name", "") == "zenoh":
+            out += describe_zenoh(cfg, s)
+        elif getattr(s, "name", "") == "rerun":
             if s.mode == "serve":
-                out.append(f"rerun: serving on 127.0.0.1:{s.port}; view with: "
-                           f"rerun --connect {s.serve_url}")
+                moved = (f" ({s.requested_port} is taken, by another scanlines run?)"
+                         if s.port != s.requested_port else "")
+                out.append(f"rerun: serving on 127.0.0.1:{s.port}{moved}; view with: "
+                           f"{command_path('rerun')} --connect {s.serve_url}")
             elif s.mode == "save":
                 out.append(f"rerun: saving to {s.path}")
             elif s.mode == "connect":

@@ -27,12 +27,21 @@ then blocks ``log``, see ../shared/notes/zenoh-rerun.md), so in ``connect``
 mode the sink checks at most once a second that the viewer's port accepts a
 TCP connection and has no stream while it does not: memory stays flat while
 the viewer is away, and a new stream (same recording id) starts when it is back.
+
+``serve`` checks that its server really listens: Rerun reports a port that is
+taken only in its log and carries on without a server. The default port
+(9876) moves to the next free one (the daemon of a second sensor, say); a port
+the user chose that is taken is an error.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import socket
+import sys
+import tempfile
 import time
 import uuid
 from typing import Any
@@ -40,6 +49,7 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
+from service import sockets
 from service.sinks import DeviceEvent, ScanStats, Sink
 
 log = logging.getLogger("scanlines.rerun")
@@ -58,10 +68,39 @@ _UNFLUSHABLE: list = []
 #: connect mode: seconds between checks that the viewer is there, and the TCP connect timeout.
 PROBE_INTERVAL = 1.0
 PROBE_TIMEOUT = 0.2
+#: serve: ports tried after a taken default port (9877, 9878, ...).
+FALLBACK_PORTS = 16
+#: serve: seconds to wait for Rerun's server to listen after set_sinks.
+SERVE_BIND_WAIT = 2.0
+#: Rerun's own log filter (its default, "warn") minus the FileSink warning that
+#: ``write_footer=False`` prints on every save: that choice is deliberate (see above).
+RUST_LOG_FOR_RERUN = "warn,re_log_encoding::rrd::file_sink=error"
+
+
+class RerunPortInUse(RuntimeError):
+    """The serve port is taken (exit status 2)."""
+
+    exit_code = 2
+
+
+def _rerun() -> Any:
+    """The ``rerun`` module. Its Rust log filter is read from RUST_LOG once, when it is first
+    imported: unless the user set RUST_LOG, import it with :data:`RUST_LOG_FOR_RERUN`
+    (and restore the environment, so child processes keep the defaults)."""
+    if "rerun" in sys.modules or "RUST_LOG" in os.environ:
+        import rerun
+
+        return rerun
+    os.environ["RUST_LOG"] = RUST_LOG_FOR_RERUN
+    try:
+        import rerun
+    finally:
+        del os.environ["RUST_LOG"]
+    return rerun
 
 
 def blueprint():
-    import rerun.blueprint as rrb
+    rrb = _rerun().blueprint
 
     return rrb.Blueprint(
         rrb.Horizontal(
@@ -77,6 +116,40 @@ def blueprint():
     )
 
 
+@contextlib.contextmanager
+def _port_choice_lock():
+    """Serialises the check-then-bind of serve ports between the scanlines processes of
+    this machine (several daemons started at once would otherwise pick the same free
+    port, and Rerun reports the loser's failure only as error logs)."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: the bind check afterwards still catches a lost race
+        yield
+        return
+    path = os.path.join(tempfile.gettempdir(), f"scanlines-rerun-ports-{os.getuid()}.lock")
+    with open(path, "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def _serving_on(port: int) -> bool:
+    """Whether this process's Rerun server listens on 127.0.0.1:``port`` (waits for it up to
+    SERVE_BIND_WAIT); False when another process holds the port. Without /proc, whether
+    anyone listens there."""
+    deadline = time.monotonic() + SERVE_BIND_WAIT
+    while True:
+        ours = sockets.listens_here("127.0.0.1", port)
+        taken = not sockets.tcp_port_free("127.0.0.1", port)
+        if ours or (ours is None and taken):
+            return True
+        if (taken and ours is False) or time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+
+
 def class_ids(n_readings: int, lines: list) -> np.ndarray:
     """Per reading: 1 + (line index mod len(PALETTE)) for readings on a line, 0 otherwise."""
     ids = np.zeros(n_readings, dtype=np.uint16)
@@ -88,16 +161,20 @@ def class_ids(n_readings: int, lines: list) -> np.ndarray:
 
 class RerunSink(Sink):
     """Parameters: ``mode`` spawn|connect|serve|save; ``url`` (connect), ``path`` (save),
-    ``port`` (serve, TCP on 127.0.0.1); ``sensor`` names the origin; ``recording_id``
-    groups several runs (default: a fresh id)."""
+    ``port`` (serve, TCP on 127.0.0.1); ``port_fallback`` (serve) whether a taken ``port``
+    moves to the next free one (else it is an error); ``sensor`` names the origin;
+    ``recording_id`` groups several runs (default: a fresh id). After open() in serve
+    mode, ``port`` is the port really served on and ``requested_port`` the one asked for."""
 
     name = "rerun"
 
     def __init__(self, mode: str, *, url: str | None = None, path: str | None = None,
-                 port: int = 9876, sensor: str = "lms0", recording_id: str | None = None) -> None:
+                 port: int = 9876, port_fallback: bool = False, sensor: str = "lms0",
+                 recording_id: str | None = None) -> None:
         if mode not in ("spawn", "connect", "serve", "save"):
             raise ValueError(f"rerun mode must be spawn, connect, serve or save (got {mode!r})")
         self.mode, self.url, self.path, self.port = mode, url, path, port
+        self.requested_port, self.port_fallback = port, port_fallback
         self.sensor = sensor
         self.recording_id = recording_id or f"scanlines-{uuid.uuid4()}"
         self.stream = None
@@ -162,21 +239,49 @@ class RerunSink(Sink):
             self.stream = None
         return None
 
-    def _make_stream(self) -> Any:
-        import rerun as rr
+    def _serve(self) -> Any:
+        """A stream with a gRPC server that really listens on 127.0.0.1; sets ``port``."""
+        rr = _rerun()
+        first = self.requested_port
+        last = min(first + FALLBACK_PORTS, 65535) if self.port_fallback else first
+        with _port_choice_lock():
+            stream = self._serve_first_free(rr, first, last)
+        if stream is not None:
+            return stream
+        if not self.port_fallback:
+            raise RerunPortInUse(f"--rerun serve {first}: 127.0.0.1:{first} is already in use "
+                                 "(another scanlines run or a rerun viewer?); choose another "
+                                 "port, or give no port to take a free one")
+        raise RerunPortInUse(f"--rerun serve: 127.0.0.1:{first}..{last} are all in use; "
+                             "give a free port: --rerun serve PORT")
 
-        stream = rr.RecordingStream(APP_ID, recording_id=self.recording_id)
+    def _serve_first_free(self, rr: Any, first: int, last: int) -> Any | None:
+        for port in range(first, last + 1):
+            if not sockets.tcp_port_free("127.0.0.1", port):
+                continue
+            stream = rr.RecordingStream(APP_ID, recording_id=self.recording_id)
+            stream.set_sinks(rr.GrpcServerSink(bind_ip="127.0.0.1", port=port,
+                                               server_memory_limit=SERVER_MEMORY_LIMIT),
+                             default_blueprint=blueprint())
+            if _serving_on(port):
+                self.port = port
+                self.serve_url = f"rerun+http://127.0.0.1:{port}/proxy"
+                return stream
+            # Another process bound it between the check and Rerun's bind: try the next.
+        return None
+
+    def _make_stream(self) -> Any:
+        rr = _rerun()
         bp = blueprint()
+        if self.mode == "serve":
+            stream = self._serve()
+        else:
+            stream = rr.RecordingStream(APP_ID, recording_id=self.recording_id)
         if self.mode == "save":
             stream.set_sinks(rr.FileSink(self.path, write_footer=False), default_blueprint=bp)
-        elif self.mode == "serve":
-            server = rr.GrpcServerSink(bind_ip="127.0.0.1", port=self.port,
-                                       server_memory_limit=SERVER_MEMORY_LIMIT)
-            stream.set_sinks(server, default_blueprint=bp)
-            self.serve_url = f"rerun+http://127.0.0.1:{self.port}/proxy"
         elif self.mode == "connect":
             stream.set_sinks(rr.GrpcSink(self.url), default_blueprint=bp)
-        else:  # spawn: a native viewer of our own, with a bounded memory budget
+        elif self.mode == "spawn":  # a native viewer of our own, with a bounded memory budget
             stream.spawn(port=self.port, memory_limit=VIEWER_MEMORY_LIMIT,
                          server_memory_limit=SERVER_MEMORY_LIMIT, default_blueprint=bp)
         annotations = [rr.AnnotationInfo(id=0, label="outlier", color=OUTLIER_GREY)]
@@ -196,7 +301,7 @@ class RerunSink(Sink):
         return stream
 
     def publish(self, scan: Any, lines: list, stats: ScanStats) -> None:
-        import rerun as rr
+        rr = _rerun()
 
         s = self._connected_stream()
         if s is None:
@@ -224,7 +329,7 @@ class RerunSink(Sink):
         s.log("stats/lines_per_scan", rr.Scalars(float(len(lines))))
 
     def event(self, event: DeviceEvent) -> None:
-        import rerun as rr
+        rr = _rerun()
 
         stream = self._connected_stream()
         if stream is None:

@@ -17,12 +17,19 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from typing import Any
 
 import zenoh
 
-from service import payloads
+from service import payloads, sockets
 from service.sinks import DeviceEvent, ScanStats, Sink
+from service.zenoh_config import (
+    configured_listen,
+    endpoint_host_port,
+    open_error_message,
+    real_endpoints,
+)
 
 log = logging.getLogger("scanlines.zenoh")
 
@@ -30,16 +37,39 @@ SCAN_ENCODING = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(payloads.SCA
 JSON = zenoh.Encoding.APPLICATION_JSON
 
 
+#: Seconds open() waits for the meeting point's listener to appear (Zenoh binds it in the
+#: background when the open's listen timeout is short, see zenoh_config.local_mesh_config).
+MEETING_BIND_WAIT = 1.0
+
+
+class ZenohOpenError(RuntimeError):
+    """The session could not open (an endpoint in use, a bad TLS file, ...): exit status 2,
+    one short line (Zenoh's own message carries Rust source paths)."""
+
+    exit_code = 2
+
+
 class ZenohSink(Sink):
     """Parameters: ``config`` a :class:`zenoh.Config` (see :mod:`service.zenoh_config`);
     ``prefix``, ``sensor`` the key chunks; ``method`` reported in the lines message;
-    ``publish_scan`` whether to publish every scan too."""
+    ``publish_scan`` whether to publish every scan too; ``meeting`` the local meeting
+    point when ``config`` is :func:`~service.zenoh_config.local_mesh_config`;
+    ``listen_option`` the option an endpoint-in-use error names.
+
+    After :meth:`open`: ``listening`` the endpoints the session really listens on (from
+    the kernel's socket table; the configured ones where that is unavailable) and
+    ``holds_meeting`` whether this session got the meeting point (None: unknown)."""
 
     name = "zenoh"
 
     def __init__(self, config: zenoh.Config, *, prefix: str = "scanlines", sensor: str = "lms0",
-                 method: str = "wsac", publish_scan: bool = True) -> None:
+                 method: str = "wsac", publish_scan: bool = True, meeting: str | None = None,
+                 listen_option: str = "--listen") -> None:
         self.config = config
+        self.meeting = meeting
+        self.listen_option = listen_option
+        self.listening: list[str] = []
+        self.holds_meeting: bool | None = None
         self.prefix, self.sensor, self.method = prefix, sensor, method
         self.publish_scan = publish_scan
         base = f"{prefix}/{sensor}"
@@ -55,7 +85,12 @@ class ZenohSink(Sink):
     # -- Sink ------------------------------------------------------------------------
 
     def open(self) -> None:
-        self.session = zenoh.open(self.config)
+        before = sockets.own_listening()
+        try:
+            self.session = zenoh.open(self.config)
+        except zenoh.ZError as exc:
+            raise ZenohOpenError(open_error_message(exc, self.listen_option)) from None
+        self._find_listeners(before)
         try:
             s = self.session
             drop = zenoh.CongestionControl.DROP
@@ -107,6 +142,24 @@ class ZenohSink(Sink):
                 log.warning("zenoh session close: %s", exc)
 
     # -- internals --------------------------------------------------------------------
+
+    def _find_listeners(self, before: set | None) -> None:
+        """Set ``listening`` and ``holds_meeting`` from the sockets that appeared in open()."""
+        configured = configured_listen(self.config)
+        if before is None:
+            self.listening = configured
+            return
+        meeting = endpoint_host_port(self.meeting) if self.meeting else None
+        deadline = time.monotonic() + MEETING_BIND_WAIT
+        while True:
+            new = (sockets.own_listening() or set()) - before
+            held = meeting is not None and any(b.port == meeting[2] for b in new)
+            if (meeting is None or held or time.monotonic() > deadline
+                    or not sockets.tcp_port_free(meeting[1], meeting[2])):
+                break
+            time.sleep(0.02)  # the meeting point is free: Zenoh's listener is about to bind it
+        self.listening = real_endpoints(configured, new)
+        self.holds_meeting = held if meeting is not None else None
 
     def _set_alive(self, alive: bool) -> None:
         if self.session is None:
