@@ -100,3 +100,55 @@ def test_listen_with_a_malformed_zenoh_config_exits_2_without_traceback(tmp_path
     assert proc.returncode == 2, proc.stderr
     assert f"--zenoh-config: {bad} is not a valid Zenoh config" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def read_stderr_until(proc: subprocess.Popen, needle: str, timeout: float = 30.0) -> str:
+    """stderr of ``proc`` up to the first line containing ``needle`` (or all of it on timeout)."""
+    import threading
+
+    seen: list[str] = []
+    found = threading.Event()
+
+    def reader() -> None:
+        for row in proc.stderr:
+            seen.append(row)
+            if needle in row:
+                found.set()
+                return
+
+    threading.Thread(target=reader, daemon=True).start()
+    found.wait(timeout)
+    return "".join(seen)
+
+
+def test_listen_says_what_it_waits_for_and_how_to_check_when_nobody_publishes():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"  # nobody there
+    proc = listen_proc("--connect", endpoint, "--hint-after", "0.5")
+    try:
+        err = read_stderr_until(proc, "no publisher yet")
+    finally:
+        proc.kill()
+        proc.wait(10)
+    assert f"subscribed to scanlines/*/lines via {endpoint}; waiting for publishers (liveliness " \
+           "scanlines/*/alive)" in err, err
+    assert "no publisher yet after 0.5 s (no liveliness token on scanlines/*/alive via " \
+           f"{endpoint}); is a service running? start one with: " in err, err
+    assert "--connect tcp/HOST:PORT" in err
+
+
+def test_listen_reports_a_publisher_that_comes_up():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    sink = ZenohSink(session_config(listen=[endpoint]), sensor="front")
+    sink.open()
+    try:
+        sink.publish(scan(1), [LINE], ScanStats(0.0005, time.time(), 1))  # declares the token
+        proc = listen_proc("--connect", endpoint, "--hint-after", "60")
+        try:
+            err = read_stderr_until(proc, "publisher scanlines/front is up")
+        finally:
+            proc.kill()
+            proc.wait(10)
+    finally:
+        sink.close()
+    assert "publisher scanlines/front is up" in err, err
+    assert "no publisher yet" not in err
