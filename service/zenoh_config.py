@@ -191,7 +191,7 @@ def open_error_message(exc: BaseException, option: str = "--listen") -> str:
     text = " ".join(str(exc).split())
     m = _IN_USE.search(text)
     if m:
-        return (f"{option}: {m[1]} is already in use by another process (another scanlines run? "
+        return (f"{option}: {m[1]}: address already in use (by another scanlines run? "
                 f"check with: ss -ltnp | grep :{endpoint_host_port(m[1])[2]}); choose another "
                 f"endpoint, or leave {option} out to join the Zenoh peers already there")
     return re.sub(r"\s+at /\S+", "", text)[:300]

@@ -16,7 +16,7 @@ from service.config import ServiceConfig
 from service.sinks.zenoh_sink import ZenohSink
 from service.sockets import Bound
 from service.zenoh_config import client_config, real_endpoints, session_config
-from tests.test_run_e2e import Collector, daemon, free_port, terminate, wait_until
+from tests.test_run_e2e import Collector, daemon, terminate, wait_until
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -71,7 +71,7 @@ def test_an_endpoint_in_use_is_one_short_line_naming_it_and_the_option():
     assert proc.returncode == 2, proc.stdout + proc.stderr
     errors = [line for line in proc.stderr.splitlines() if "error" in line.lower()]
     assert len(errors) == 1, proc.stderr
-    assert f"--listen: {endpoint} is already in use by another process" in errors[0]
+    assert f"--listen: {endpoint}: address already in use (by another scanlines run?" in errors[0]
     assert ".cargo" not in errors[0] and " at /" not in errors[0] and len(errors[0]) < 400
     assert "Traceback" not in proc.stderr
 

@@ -16,6 +16,7 @@ import shutil
 import sys
 import threading
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 from service.config import (
@@ -133,6 +134,10 @@ def describe_zenoh(cfg: ServiceConfig, sink: Any) -> list[str]:
         out.append(f"zenoh: {meeting} is held by another process (another scanlines run?): "
                    f"joined the Zenoh peers there; listening on {', '.join(own) or 'nothing'}; "
                    f"takes {meeting} over when its holder exits")
+    elif meeting is not None:  # not known whether it holds the meeting point (no /proc)
+        out.append(f"zenoh: listening on {', '.join(own) or 'an ephemeral loopback port'}, and "
+                   f"on {meeting} (the meeting point) unless another process holds it: then "
+                   "joined the Zenoh peers there")
     else:
         source = f" (from --zenoh-config {cfg.zenoh_config})" if cfg.zenoh_config else ""
         out.append(f"zenoh: listening on {', '.join(listening) or 'nothing'}{source}")
@@ -155,7 +160,16 @@ def describe_zenoh(cfg: ServiceConfig, sink: Any) -> list[str]:
 
 
 def describe_outputs(cfg: ServiceConfig, sinks: list) -> list[str]:
+    """The start lines; without an (opened) Zenoh sink among ``sinks``, the Zenoh lines
+    describe what ``cfg`` asks for."""
     out: list[str] = []
+    if not any(getattr(s, "name", "") == "zenoh" for s in sinks):
+        from service.zenoh_config import meeting_endpoint
+
+        given = "listen" in cfg.given or cfg.zenoh_config
+        out += describe_zenoh(cfg, SimpleNamespace(
+            meeting=None if given else meeting_endpoint(), holds_meeting=None,
+            listening=[] if cfg.zenoh_config else list(cfg.listen)))
     for s in sinks:
         if getattr(s, "name", "") == "zenoh":
             out += describe_zenoh(cfg, s)
