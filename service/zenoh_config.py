@@ -8,16 +8,17 @@ user config file (``--zenoh-config``, Zenoh's JSON5) is loaded as is: TLS,
 access control and routers work exactly as Zenoh documents them.
 
 Several daemons on one machine (:func:`local_mesh_config`, the default of
-``scanlines run``): each listens on the meeting point ``tcp/127.0.0.1:7447``
-when it is free and on an ephemeral ``tcp/127.0.0.1`` port, connects to the
-meeting point, and has gossip scouting on (multicast stays off; every locator
-it can learn is a loopback one). Whoever holds the meeting point tells a
-newcomer the ephemeral endpoints of the others, so every peer (daemons,
+``scanlines run``): each daemon's session listens on an ephemeral
+``tcp/127.0.0.1`` port, connects to the meeting point ``tcp/127.0.0.1:7447``
+and has gossip scouting on (multicast stays off; every locator it can learn is
+a loopback one). One daemon also holds the meeting point, with a second,
+data-less session (:func:`meeting_point_config`) that listens there and is
+linked to its own data session. Whoever holds the meeting point tells a
+newcomer the endpoints of the others, so every peer (daemons,
 ``scanlines listen``) ends up connected to every other one directly: peers do
-not forward each other's data, a direct link does. A daemon that could not
-bind the meeting point keeps retrying it in the background, so when its
-holder exits another daemon takes it over and later subscribers still find
-every sensor there.
+not forward each other's data, a direct link does. The daemons that do not
+hold it try once a second to take it (see ``ZenohSink``), so when its holder
+exits, another one takes it over and later subscribers still find every sensor.
 """
 
 from __future__ import annotations
@@ -96,8 +97,6 @@ def client_config(connect: Sequence[str] = (DEFAULT_ENDPOINT,),
 MEETING_PORT_ENV = "SCANLINES_ZENOH_PORT"
 #: The ephemeral loopback endpoint every daemon of the local mesh listens on as well.
 EPHEMERAL_LOOPBACK = "tcp/127.0.0.1:0"
-#: Seconds between a joined daemon's attempts to take the meeting point over.
-TAKEOVER_RETRY_MS = 1000
 
 
 def meeting_endpoint(environ: Mapping[str, str] | None = None) -> str:
@@ -113,21 +112,23 @@ def meeting_endpoint(environ: Mapping[str, str] | None = None) -> str:
 
 
 def local_mesh_config(connect: Sequence[str] = (), meeting: str | None = None) -> zenoh.Config:
-    """The default of ``scanlines run``: listen on ``meeting`` (retried in the background
-    while another process holds it) and on an ephemeral loopback port, connect to
-    ``meeting`` and ``connect``; gossip on while every endpoint is loopback."""
+    """A daemon's data session in the local mesh (the default of ``scanlines run``):
+    listen on an ephemeral loopback port, connect to ``meeting`` and ``connect``; gossip
+    on while every endpoint is loopback."""
     meeting = meeting or meeting_endpoint()
     extra = [e for e in connect if e != meeting]
-    conf = session_config(listen=[meeting, EPHEMERAL_LOOPBACK], connect=[meeting, *extra])
-    # A listener that cannot bind does not fail the open; Zenoh retries it (needs a
-    # non-zero timeout: with 0 it gives up at once).
-    conf.insert_json5("listen/exit_on_failure", "false")
-    conf.insert_json5("listen/timeout_ms", "1")
-    conf.insert_json5("listen/retry", json.dumps({"period_init_ms": TAKEOVER_RETRY_MS,
-                                                  "period_max_ms": TAKEOVER_RETRY_MS,
-                                                  "period_increase_factor": 1}))
+    conf = session_config(listen=[EPHEMERAL_LOOPBACK], connect=[meeting, *extra])
     if all(is_loopback(e) for e in extra):
         conf.insert_json5("scouting/gossip/enabled", "true")
+    return conf
+
+
+def meeting_point_config(meeting: str, own: Sequence[str]) -> zenoh.Config:
+    """The session that holds the meeting point: listens on ``meeting`` only (an open
+    fails at once when it is taken: Zenoh's own listen retry would make close() wait
+    10 s), linked to this daemon's data session at ``own``, gossip on (all loopback)."""
+    conf = session_config(listen=[meeting], connect=list(own))
+    conf.insert_json5("scouting/gossip/enabled", "true")
     return conf
 
 

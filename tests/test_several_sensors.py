@@ -108,3 +108,28 @@ def test_when_the_meeting_point_holder_exits_the_others_keep_serving_old_and_new
                 early.stop()
             assert "via " + meeting in "".join(late.stderr)
             assert all(terminate(p) == 0 for p in (second, third))
+
+
+def test_daemons_join_a_zenoh_router_that_holds_the_meeting_point(meeting_port):
+    """As next to ROS 2, where rmw_zenohd holds 7447: the daemons join it as peers and do
+    not compete for its port."""
+    import zenoh
+
+    from service.zenoh_config import session_config
+
+    meeting = f"tcp/127.0.0.1:{meeting_port}"
+    router = session_config(listen=[meeting], mode="router")
+    router.insert_json5("scouting/gossip/enabled", "true")  # as rmw_zenohd's and zenohd's default
+    with zenoh.open(router):
+        with daemon("--sensor", "front", "--rerun", "off") as a, \
+                daemon("--sensor", "rear", "--rerun", "off") as b:
+            listener = Listener()
+            try:
+                assert wait_until(lambda: listener.has(("front", "rear")), 60), \
+                    dict(listener.sensors)
+            finally:
+                listener.stop()
+            for p in (a, b):
+                assert f"joined the Zenoh router at {meeting}" in start_lines(p), p.output
+                assert "takes" not in start_lines(p)
+            assert all(terminate(p) == 0 for p in (a, b))

@@ -130,6 +130,9 @@ def describe_zenoh(cfg: ServiceConfig, sink: Any) -> list[str]:
     if meeting is not None and sink.holds_meeting:
         out.append(f"zenoh: listening on {meeting} (the meeting point: further scanlines runs "
                    f"and listens on this machine join here) and {', '.join(own) or 'nothing else'}")
+    elif meeting is not None and getattr(sink, "router_at_meeting", False):
+        out.append(f"zenoh: joined the Zenoh router at {meeting} (rmw_zenohd or zenohd); "
+                   f"listening on {', '.join(own) or 'nothing'}")
     elif meeting is not None and sink.holds_meeting is False:
         out.append(f"zenoh: {meeting} is held by another process (another scanlines run?): "
                    f"joined the Zenoh peers there; listening on {', '.join(own) or 'nothing'}; "

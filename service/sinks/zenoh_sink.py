@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from typing import Any
 
 import zenoh
@@ -25,8 +24,10 @@ import zenoh
 from service import payloads, sockets
 from service.sinks import DeviceEvent, ScanStats, Sink
 from service.zenoh_config import (
+    EPHEMERAL_LOOPBACK,
     configured_listen,
     endpoint_host_port,
+    meeting_point_config,
     open_error_message,
     real_endpoints,
 )
@@ -37,9 +38,8 @@ SCAN_ENCODING = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(payloads.SCA
 JSON = zenoh.Encoding.APPLICATION_JSON
 
 
-#: Seconds open() waits for the meeting point's listener to appear (Zenoh binds it in the
-#: background when the open's listen timeout is short, see zenoh_config.local_mesh_config).
-MEETING_BIND_WAIT = 1.0
+#: Seconds between a joined daemon's checks whether the meeting point is free to take over.
+TAKEOVER_INTERVAL = 1.0
 
 
 class ZenohOpenError(RuntimeError):
@@ -57,8 +57,11 @@ class ZenohSink(Sink):
     ``listen_option`` the option an endpoint-in-use error names.
 
     After :meth:`open`: ``listening`` the endpoints the session really listens on (from
-    the kernel's socket table; the configured ones where that is unavailable) and
-    ``holds_meeting`` whether this session got the meeting point (None: unknown)."""
+    the kernel's socket table; the configured ones where that is unavailable),
+    ``holds_meeting`` whether this daemon holds the meeting point (None: not in the local
+    mesh) and ``router_at_meeting`` whether a Zenoh router holds it (then it is not taken
+    over). A joined daemon checks every TAKEOVER_INTERVAL whether the meeting point is
+    free and then takes it (a second, data-less session, see zenoh_config)."""
 
     name = "zenoh"
 
@@ -70,6 +73,10 @@ class ZenohSink(Sink):
         self.listen_option = listen_option
         self.listening: list[str] = []
         self.holds_meeting: bool | None = None
+        self.router_at_meeting = False
+        self._meeting_session: zenoh.Session | None = None
+        self._meeting_stop = threading.Event()
+        self._meeting_thread: threading.Thread | None = None
         self.prefix, self.sensor, self.method = prefix, sensor, method
         self.publish_scan = publish_scan
         base = f"{prefix}/{sensor}"
@@ -90,7 +97,11 @@ class ZenohSink(Sink):
             self.session = zenoh.open(self.config)
         except zenoh.ZError as exc:
             raise ZenohOpenError(open_error_message(exc, self.listen_option)) from None
-        self._find_listeners(before)
+        configured = configured_listen(self.config)
+        self.listening = configured if before is None else real_endpoints(
+            configured, (sockets.own_listening() or set()) - before)
+        if self.meeting is not None:
+            self._join_meeting()
         try:
             s = self.session
             drop = zenoh.CongestionControl.DROP
@@ -133,6 +144,16 @@ class ZenohSink(Sink):
             self._set_alive(True)
 
     def close(self) -> None:
+        self._meeting_stop.set()
+        if self._meeting_thread is not None:
+            self._meeting_thread.join(5.0)
+            self._meeting_thread = None
+        meeting, self._meeting_session = self._meeting_session, None
+        if meeting is not None:
+            try:
+                meeting.close()
+            except Exception as exc:  # noqa: BLE001 - close can time out on a lossy link
+                log.warning("zenoh meeting-point session close: %s", exc)
         session, self.session = self.session, None
         self._pubs, self._queryable, self._token = {}, None, None
         if session is not None:
@@ -143,23 +164,42 @@ class ZenohSink(Sink):
 
     # -- internals --------------------------------------------------------------------
 
-    def _find_listeners(self, before: set | None) -> None:
-        """Set ``listening`` and ``holds_meeting`` from the sockets that appeared in open()."""
-        configured = configured_listen(self.config)
-        if before is None:
-            self.listening = configured
+    def _join_meeting(self) -> None:
+        """Hold the meeting point if it is free, else note who holds it; a joined daemon
+        (not next to a router) then watches for the chance to take it over."""
+        self.holds_meeting = self._take_meeting()
+        if self.holds_meeting:
             return
-        meeting = endpoint_host_port(self.meeting) if self.meeting else None
-        deadline = time.monotonic() + MEETING_BIND_WAIT
-        while True:
-            new = (sockets.own_listening() or set()) - before
-            held = meeting is not None and any(b.port == meeting[2] for b in new)
-            if (meeting is None or held or time.monotonic() > deadline
-                    or not sockets.tcp_port_free(meeting[1], meeting[2])):
-                break
-            time.sleep(0.02)  # the meeting point is free: Zenoh's listener is about to bind it
-        self.listening = real_endpoints(configured, new)
-        self.holds_meeting = held if meeting is not None else None
+        # The data session connected to the holder while it opened.
+        self.router_at_meeting = bool(list(self.session.info.routers_zid()))
+        if self.router_at_meeting:
+            # rmw_zenohd next to ROS 2, or a zenohd: the meeting point for good; never
+            # compete for its port (a restarted router would find it taken).
+            return
+        self._meeting_stop.clear()
+        self._meeting_thread = threading.Thread(target=self._watch_meeting, daemon=True,
+                                                name="zenoh-meeting-point")
+        self._meeting_thread.start()
+
+    def _take_meeting(self) -> bool:
+        """Open the session that holds the meeting point; False when it is taken."""
+        _, host, port = endpoint_host_port(self.meeting)
+        if port is None or not sockets.tcp_port_free(host, port):
+            return False
+        own = [e for e in self.listening if e != EPHEMERAL_LOOPBACK]
+        try:
+            self._meeting_session = zenoh.open(meeting_point_config(self.meeting, own))
+        except zenoh.ZError:
+            return False  # another daemon took it between the check and the bind
+        return True
+
+    def _watch_meeting(self) -> None:
+        while not self._meeting_stop.wait(TAKEOVER_INTERVAL):
+            if self._take_meeting():
+                self.holds_meeting = True
+                log.info("zenoh: took over the meeting point %s (its holder exited)",
+                         self.meeting)
+                return
 
     def _set_alive(self, alive: bool) -> None:
         if self.session is None:
