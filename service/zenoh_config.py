@@ -11,9 +11,10 @@ Several daemons on one machine (:func:`local_mesh_config`, the default of
 ``scanlines run``): each daemon's session listens on an ephemeral
 ``tcp/127.0.0.1`` port, connects to the meeting point ``tcp/127.0.0.1:7447``
 and has gossip scouting on (multicast stays off; every locator it can learn is
-a loopback one). One daemon also holds the meeting point, with a second,
-data-less session (:func:`meeting_point_config`) that listens there and is
-linked to its own data session. Whoever holds the meeting point tells a
+a loopback one). The first daemon's session also listens on the meeting
+point (so a plain client there gets its data as with a single daemon); a
+daemon that takes it over later holds it with a second, data-less session
+(:func:`meeting_point_config`) linked to its own. Whoever holds the meeting point tells a
 newcomer the endpoints of the others, so every peer (daemons,
 ``scanlines listen``) ends up connected to every other one directly: peers do
 not forward each other's data, a direct link does. The daemons that do not
@@ -111,13 +112,17 @@ def meeting_endpoint(environ: Mapping[str, str] | None = None) -> str:
     return f"tcp/127.0.0.1:{int(raw)}"
 
 
-def local_mesh_config(connect: Sequence[str] = (), meeting: str | None = None) -> zenoh.Config:
-    """A daemon's data session in the local mesh (the default of ``scanlines run``):
-    listen on an ephemeral loopback port, connect to ``meeting`` and ``connect``; gossip
-    on while every endpoint is loopback."""
+def local_mesh_config(connect: Sequence[str] = (), meeting: str | None = None,
+                      hold: bool = False) -> zenoh.Config:
+    """A daemon's session in the local mesh (the default of ``scanlines run``): listen on
+    an ephemeral loopback port, and with ``hold`` on ``meeting`` too, else connect to it;
+    connect to ``connect``; gossip on while every endpoint is loopback."""
     meeting = meeting or meeting_endpoint()
     extra = [e for e in connect if e != meeting]
-    conf = session_config(listen=[EPHEMERAL_LOOPBACK], connect=[meeting, *extra])
+    if hold:
+        conf = session_config(listen=[meeting, EPHEMERAL_LOOPBACK], connect=extra)
+    else:
+        conf = session_config(listen=[EPHEMERAL_LOOPBACK], connect=[meeting, *extra])
     if all(is_loopback(e) for e in extra):
         conf.insert_json5("scouting/gossip/enabled", "true")
     return conf

@@ -133,3 +133,20 @@ def test_daemons_join_a_zenoh_router_that_holds_the_meeting_point(meeting_port):
                 assert f"joined the Zenoh router at {meeting}" in start_lines(p), p.output
                 assert "takes" not in start_lines(p)
             assert all(terminate(p) == 0 for p in (a, b))
+
+
+def test_the_first_daemon_serves_a_plain_peer_on_the_meeting_point(meeting_port):
+    """The quickstart case: a Zenoh peer with gossip off (it learns no other endpoint)
+    connecting to the meeting point gets the lines of the daemon that holds it."""
+    import zenoh
+
+    from service.zenoh_config import session_config
+    from tests.test_run_e2e import Collector
+
+    meeting = f"tcp/127.0.0.1:{meeting_port}"
+    with daemon("--sensor", "solo", "--rerun", "off") as proc, \
+            zenoh.open(session_config(listen=[], connect=[meeting])) as session:
+        lines = Collector(session, "scanlines/*/lines")
+        assert wait_until(lambda: lines.count(sensor="solo") >= 3, 60), proc.output
+        assert "(the meeting point" in start_lines(proc)
+        assert terminate(proc) == 0

@@ -81,8 +81,10 @@ def build_sinks(cfg: ServiceConfig) -> list:
     else:
         meeting = meeting_endpoint()
         zconf = local_mesh_config(cfg.connect, meeting)
+    holder = local_mesh_config(cfg.connect, meeting, hold=True) if meeting else None
     sinks: list = [ZenohSink(zconf, prefix=cfg.prefix, sensor=cfg.sensor, method=cfg.method,
-                             publish_scan=cfg.publish_scan, meeting=meeting, listen_option=option)]
+                             publish_scan=cfg.publish_scan, meeting=meeting, holder_config=holder,
+                             listen_option=option)]
     target = cfg.rerun.resolved()
     if target.mode != "off":
         from service.sinks.rerun_sink import RerunSink

@@ -53,7 +53,9 @@ class ZenohSink(Sink):
     """Parameters: ``config`` a :class:`zenoh.Config` (see :mod:`service.zenoh_config`);
     ``prefix``, ``sensor`` the key chunks; ``method`` reported in the lines message;
     ``publish_scan`` whether to publish every scan too; ``meeting`` the local meeting
-    point when ``config`` is :func:`~service.zenoh_config.local_mesh_config`;
+    point when ``config`` is :func:`~service.zenoh_config.local_mesh_config`, and
+    ``holder_config`` the config used instead when the meeting point is free (the same
+    session then listens there too, so any client on the meeting point gets its data);
     ``listen_option`` the option an endpoint-in-use error names.
 
     After :meth:`open`: ``listening`` the endpoints the session really listens on (from
@@ -67,9 +69,11 @@ class ZenohSink(Sink):
 
     def __init__(self, config: zenoh.Config, *, prefix: str = "scanlines", sensor: str = "lms0",
                  method: str = "wsac", publish_scan: bool = True, meeting: str | None = None,
+                 holder_config: zenoh.Config | None = None,
                  listen_option: str = "--listen") -> None:
         self.config = config
         self.meeting = meeting
+        self.holder_config = holder_config
         self.listen_option = listen_option
         self.listening: list[str] = []
         self.holds_meeting: bool | None = None
@@ -93,14 +97,22 @@ class ZenohSink(Sink):
 
     def open(self) -> None:
         before = sockets.own_listening()
-        try:
-            self.session = zenoh.open(self.config)
-        except zenoh.ZError as exc:
-            raise ZenohOpenError(open_error_message(exc, self.listen_option)) from None
-        configured = configured_listen(self.config)
+        self.session, config = None, self.config
+        if self.holder_config is not None and self._meeting_free():
+            try:
+                self.session, config = zenoh.open(self.holder_config), self.holder_config
+                self.holds_meeting = True
+            except zenoh.ZError:
+                pass  # another daemon bound it between the check and the open: join it
+        if self.session is None:
+            try:
+                self.session = zenoh.open(self.config)
+            except zenoh.ZError as exc:
+                raise ZenohOpenError(open_error_message(exc, self.listen_option)) from None
+        configured = configured_listen(config)
         self.listening = configured if before is None else real_endpoints(
             configured, (sockets.own_listening() or set()) - before)
-        if self.meeting is not None:
+        if self.meeting is not None and not self.holds_meeting:
             self._join_meeting()
         try:
             s = self.session
@@ -164,12 +176,14 @@ class ZenohSink(Sink):
 
     # -- internals --------------------------------------------------------------------
 
+    def _meeting_free(self) -> bool:
+        _, host, port = endpoint_host_port(self.meeting or "")
+        return port is not None and sockets.tcp_port_free(host, port)
+
     def _join_meeting(self) -> None:
-        """Hold the meeting point if it is free, else note who holds it; a joined daemon
-        (not next to a router) then watches for the chance to take it over."""
-        self.holds_meeting = self._take_meeting()
-        if self.holds_meeting:
-            return
+        """Note who holds the meeting point; a joined daemon (not next to a router) then
+        watches for the chance to take it over."""
+        self.holds_meeting = False
         # The data session connected to the holder while it opened.
         self.router_at_meeting = bool(list(self.session.info.routers_zid()))
         if self.router_at_meeting:
@@ -182,9 +196,9 @@ class ZenohSink(Sink):
         self._meeting_thread.start()
 
     def _take_meeting(self) -> bool:
-        """Open the session that holds the meeting point; False when it is taken."""
-        _, host, port = endpoint_host_port(self.meeting)
-        if port is None or not sockets.tcp_port_free(host, port):
+        """Open a data-less session that holds the meeting point (a holder that exited left
+        it); False when it is taken."""
+        if not self._meeting_free():
             return False
         own = [e for e in self.listening if e != EPHEMERAL_LOOPBACK]
         try:
