@@ -98,6 +98,7 @@ class ZenohSink(Sink):
     def open(self) -> None:
         before = sockets.own_listening()
         self.session, config = None, self.config
+        self.holds_meeting, self.router_at_meeting = None, False  # (re)opened: found anew
         if self.holder_config is not None and self._meeting_free():
             try:
                 self.session, config = zenoh.open(self.holder_config), self.holder_config
