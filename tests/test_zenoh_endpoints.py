@@ -89,3 +89,16 @@ def test_hints_name_the_script_path_when_the_venv_is_not_on_path(monkeypatch, tm
     assert command_path("rerun") == "bin/rerun"
     monkeypatch.setenv("PATH", f"{bindir}:/usr/bin:/bin")
     assert command_path("scanlines") == "scanlines"
+
+
+@pytest.mark.parametrize("command", ["run", "listen"])
+def test_a_bad_meeting_port_in_the_environment_is_one_line_exit_2(command):
+    import os
+
+    env = dict(os.environ, SCANLINES_ZENOH_PORT="74x7")
+    proc = subprocess.run([sys.executable, "-m", "service.cli", command, "--rerun", "off"]
+                          if command == "run" else [sys.executable, "-m", "service.cli", command],
+                          capture_output=True, text=True, timeout=60, env=env)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert "SCANLINES_ZENOH_PORT: invalid port '74x7'; accepted: 1..65535" in proc.stderr
+    assert "Traceback" not in proc.stderr
