@@ -120,19 +120,18 @@ def test_daemons_join_a_zenoh_router_that_holds_the_meeting_point(meeting_port):
     meeting = f"tcp/127.0.0.1:{meeting_port}"
     router = session_config(listen=[meeting], mode="router")
     router.insert_json5("scouting/gossip/enabled", "true")  # as rmw_zenohd's and zenohd's default
-    with zenoh.open(router):
-        with daemon("--sensor", "front", "--rerun", "off") as a, \
+    with zenoh.open(router), daemon("--sensor", "front", "--rerun", "off") as a, \
                 daemon("--sensor", "rear", "--rerun", "off") as b:
-            listener = Listener()
-            try:
-                assert wait_until(lambda: listener.has(("front", "rear")), 60), \
+        listener = Listener()
+        try:
+            assert wait_until(lambda: listener.has(("front", "rear")), 60), \
                     dict(listener.sensors)
-            finally:
-                listener.stop()
-            for p in (a, b):
-                assert f"joined the Zenoh router at {meeting}" in start_lines(p), p.output
-                assert "takes" not in start_lines(p)
-            assert all(terminate(p) == 0 for p in (a, b))
+        finally:
+            listener.stop()
+        for p in (a, b):
+            assert f"joined the Zenoh router at {meeting}" in start_lines(p), p.output
+            assert "takes" not in start_lines(p)
+        assert all(terminate(p) == 0 for p in (a, b))
 
 
 def test_the_first_daemon_serves_a_plain_peer_on_the_meeting_point(meeting_port):
