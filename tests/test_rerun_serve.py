@@ -46,20 +46,21 @@ def test_a_taken_default_port_moves_to_a_free_one_that_really_serves(taken_port)
 
 def test_a_taken_port_the_user_chose_is_an_error(taken_port):
     sink = RerunSink("serve", port=taken_port, port_fallback=False)
-    with pytest.raises(RerunPortInUse, match=rf"--rerun serve {taken_port}: 127.0.0.1:"
-                                             rf"{taken_port} is already in use"):
+    with pytest.raises(RerunPortInUse, match=rf"--rerun serve: 127.0.0.1:{taken_port} is "
+                                             "already in use"):
         sink.open()
     sink.close()
 
 
-def test_run_with_a_taken_rerun_port_exits_2_with_one_line(taken_port):
-    proc = subprocess.run([sys.executable, "-m", "service.cli", "run", "--listen",
-                           f"tcp/127.0.0.1:{free_port()}", "--rerun", "serve", str(taken_port)],
+def test_run_with_a_taken_rerun_port_exits_2_with_one_line(taken_port, tmp_path):
+    robot = tmp_path / "robot.toml"  # the TOML form of --rerun reads the same in every grammar
+    robot.write_text(f'listen = ["tcp/127.0.0.1:{free_port()}"]\nrerun = "serve {taken_port}"\n')
+    proc = subprocess.run([sys.executable, "-m", "service.cli", "run", "--config", str(robot)],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2, proc.stdout + proc.stderr
     errors = [line for line in proc.stderr.splitlines() if "error" in line.lower()]
-    assert errors == [errors[0]] and f"--rerun serve {taken_port}: 127.0.0.1:{taken_port} is " \
-        "already in use" in errors[0], proc.stderr
+    assert errors == [errors[0]] and f"--rerun serve: 127.0.0.1:{taken_port} is already in use" \
+        in errors[0], proc.stderr
     assert "rerun: serving" not in proc.stdout
     assert "Traceback" not in proc.stderr
 

@@ -249,11 +249,11 @@ class RerunSink(Sink):
         if stream is not None:
             return stream
         if not self.port_fallback:
-            raise RerunPortInUse(f"--rerun serve {first}: 127.0.0.1:{first} is already in use "
+            raise RerunPortInUse(f"--rerun serve: 127.0.0.1:{first} is already in use "
                                  "(another scanlines run or a rerun viewer?); choose another "
-                                 "port, or give no port to take a free one")
+                                 "port, or give none to take a free one")
         raise RerunPortInUse(f"--rerun serve: 127.0.0.1:{first}..{last} are all in use; "
-                             "give a free port: --rerun serve PORT")
+                             "give a free port")
 
     def _serve_first_free(self, rr: Any, first: int, last: int) -> Any | None:
         for port in range(first, last + 1):
