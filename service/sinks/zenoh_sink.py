@@ -21,8 +21,16 @@ from typing import Any
 
 import zenoh
 
-from service import payloads
+from service import payloads, sockets
 from service.sinks import DeviceEvent, ScanStats, Sink
+from service.zenoh_config import (
+    EPHEMERAL_LOOPBACK,
+    configured_listen,
+    endpoint_host_port,
+    meeting_point_config,
+    open_error_message,
+    real_endpoints,
+)
 
 log = logging.getLogger("scanlines.zenoh")
 
@@ -30,16 +38,49 @@ SCAN_ENCODING = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(payloads.SCA
 JSON = zenoh.Encoding.APPLICATION_JSON
 
 
+#: Seconds between a joined daemon's checks whether the meeting point is free to take over.
+TAKEOVER_INTERVAL = 1.0
+
+
+class ZenohOpenError(RuntimeError):
+    """The session could not open (an endpoint in use, a bad TLS file, ...): exit status 2,
+    one short line (Zenoh's own message carries Rust source paths)."""
+
+    exit_code = 2
+
+
 class ZenohSink(Sink):
     """Parameters: ``config`` a :class:`zenoh.Config` (see :mod:`service.zenoh_config`);
     ``prefix``, ``sensor`` the key chunks; ``method`` reported in the lines message;
-    ``publish_scan`` whether to publish every scan too."""
+    ``publish_scan`` whether to publish every scan too; ``meeting`` the local meeting
+    point when ``config`` is :func:`~service.zenoh_config.local_mesh_config`, and
+    ``holder_config`` the config used instead when the meeting point is free (the same
+    session then listens there too, so any client on the meeting point gets its data);
+    ``listen_option`` the option an endpoint-in-use error names.
+
+    After :meth:`open`: ``listening`` the endpoints the session really listens on (from
+    the kernel's socket table; the configured ones where that is unavailable),
+    ``holds_meeting`` whether this daemon holds the meeting point (None: not in the local
+    mesh) and ``router_at_meeting`` whether a Zenoh router holds it (then it is not taken
+    over). A joined daemon checks every TAKEOVER_INTERVAL whether the meeting point is
+    free and then takes it (a second, data-less session, see zenoh_config)."""
 
     name = "zenoh"
 
     def __init__(self, config: zenoh.Config, *, prefix: str = "scanlines", sensor: str = "lms0",
-                 method: str = "wsac", publish_scan: bool = True) -> None:
+                 method: str = "wsac", publish_scan: bool = True, meeting: str | None = None,
+                 holder_config: zenoh.Config | None = None,
+                 listen_option: str = "--listen") -> None:
         self.config = config
+        self.meeting = meeting
+        self.holder_config = holder_config
+        self.listen_option = listen_option
+        self.listening: list[str] = []
+        self.holds_meeting: bool | None = None
+        self.router_at_meeting = False
+        self._meeting_session: zenoh.Session | None = None
+        self._meeting_stop = threading.Event()
+        self._meeting_thread: threading.Thread | None = None
         self.prefix, self.sensor, self.method = prefix, sensor, method
         self.publish_scan = publish_scan
         base = f"{prefix}/{sensor}"
@@ -55,7 +96,25 @@ class ZenohSink(Sink):
     # -- Sink ------------------------------------------------------------------------
 
     def open(self) -> None:
-        self.session = zenoh.open(self.config)
+        before = sockets.own_listening()
+        self.session, config = None, self.config
+        self.holds_meeting, self.router_at_meeting = None, False  # (re)opened: found anew
+        if self.holder_config is not None and self._meeting_free():
+            try:
+                self.session, config = zenoh.open(self.holder_config), self.holder_config
+                self.holds_meeting = True
+            except zenoh.ZError:
+                pass  # another daemon bound it between the check and the open: join it
+        if self.session is None:
+            try:
+                self.session = zenoh.open(self.config)
+            except zenoh.ZError as exc:
+                raise ZenohOpenError(open_error_message(exc, self.listen_option)) from None
+        configured = configured_listen(config)
+        self.listening = configured if before is None else real_endpoints(
+            configured, (sockets.own_listening() or set()) - before)
+        if self.meeting is not None and not self.holds_meeting:
+            self._join_meeting()
         try:
             s = self.session
             drop = zenoh.CongestionControl.DROP
@@ -98,6 +157,16 @@ class ZenohSink(Sink):
             self._set_alive(True)
 
     def close(self) -> None:
+        self._meeting_stop.set()
+        if self._meeting_thread is not None:
+            self._meeting_thread.join(5.0)
+            self._meeting_thread = None
+        meeting, self._meeting_session = self._meeting_session, None
+        if meeting is not None:
+            try:
+                meeting.close()
+            except Exception as exc:  # noqa: BLE001 - close can time out on a lossy link
+                log.warning("zenoh meeting-point session close: %s", exc)
         session, self.session = self.session, None
         self._pubs, self._queryable, self._token = {}, None, None
         if session is not None:
@@ -107,6 +176,45 @@ class ZenohSink(Sink):
                 log.warning("zenoh session close: %s", exc)
 
     # -- internals --------------------------------------------------------------------
+
+    def _meeting_free(self) -> bool:
+        _, host, port = endpoint_host_port(self.meeting or "")
+        return port is not None and sockets.tcp_port_free(host, port)
+
+    def _join_meeting(self) -> None:
+        """Note who holds the meeting point; a joined daemon (not next to a router) then
+        watches for the chance to take it over."""
+        self.holds_meeting = False
+        # The data session connected to the holder while it opened.
+        self.router_at_meeting = bool(list(self.session.info.routers_zid()))
+        if self.router_at_meeting:
+            # rmw_zenohd next to ROS 2, or a zenohd: the meeting point for good; never
+            # compete for its port (a restarted router would find it taken).
+            return
+        self._meeting_stop.clear()
+        self._meeting_thread = threading.Thread(target=self._watch_meeting, daemon=True,
+                                                name="zenoh-meeting-point")
+        self._meeting_thread.start()
+
+    def _take_meeting(self) -> bool:
+        """Open a data-less session that holds the meeting point (a holder that exited left
+        it); False when it is taken."""
+        if not self._meeting_free():
+            return False
+        own = [e for e in self.listening if e != EPHEMERAL_LOOPBACK]
+        try:
+            self._meeting_session = zenoh.open(meeting_point_config(self.meeting, own))
+        except zenoh.ZError:
+            return False  # another daemon took it between the check and the bind
+        return True
+
+    def _watch_meeting(self) -> None:
+        while not self._meeting_stop.wait(TAKEOVER_INTERVAL):
+            if self._take_meeting():
+                self.holds_meeting = True
+                log.info("zenoh: took over the meeting point %s (its holder exited)",
+                         self.meeting)
+                return
 
     def _set_alive(self, alive: bool) -> None:
         if self.session is None:
