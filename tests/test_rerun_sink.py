@@ -5,6 +5,8 @@ from __future__ import annotations
 import socket
 import threading
 import time
+from collections.abc import Mapping
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -142,16 +144,114 @@ def rerun_binary() -> str:
     return os.path.join(os.path.dirname(rerun_cli.__file__), "rerun")
 
 
+def vulkan_icd_files(env: Mapping[str, str]) -> list[Path]:
+    """The Vulkan driver manifests (ICD JSON files) the Vulkan loader would find with ``env``.
+
+    Follows the loader's search order on Linux: ``VK_DRIVER_FILES`` / ``VK_ICD_FILENAMES``
+    (files or folders) replace the search; otherwise ``vulkan/icd.d`` under the XDG config
+    and data folders and ``/etc``. lavapipe (Debian's ``mesa-vulkan-drivers``) installs
+    ``/usr/share/vulkan/icd.d/lvp_icd.<arch>.json``.
+    """
+    def manifests(entries: list[Path]) -> list[Path]:
+        found = []
+        for e in entries:
+            if e.is_dir():
+                found.extend(sorted(e.glob("*.json")))
+            elif e.suffix == ".json" and e.is_file():
+                found.append(e)
+        return found
+
+    explicit = env.get("VK_DRIVER_FILES") or env.get("VK_ICD_FILENAMES")
+    if explicit:
+        return manifests([Path(x) for x in explicit.split(":") if x])
+    home = Path(env.get("HOME", "/nonexistent"))
+    roots = [env.get("XDG_CONFIG_HOME") or str(home / ".config"),
+             *(env.get("XDG_CONFIG_DIRS") or "/etc/xdg").split(":"), "/etc",
+             env.get("XDG_DATA_HOME") or str(home / ".local/share"),
+             *(env.get("XDG_DATA_DIRS") or "/usr/local/share:/usr/share").split(":")]
+    extra = [Path(x) for x in env.get("VK_ADD_DRIVER_FILES", "").split(":") if x]
+    return manifests([Path(r) / "vulkan" / "icd.d" for r in roots if r] + extra)
+
+
+#: What the 0.41 viewer prints when wgpu finds no adapter it can render with.
+RENDER_FAILURE = "Failed to get render context"
+
+
+def viewer_skip_reason(returncode: int | None, log_text: str, icds: list[Path]) -> str | None:
+    """Why the headless viewer cannot run on this machine, or None if its state is no excuse.
+
+    Only a viewer that has exited without a Vulkan driver present is a machine that cannot
+    render (the test skips); with a driver present, or a viewer still running, whatever went
+    wrong is a failure to report, not to skip.
+    """
+    if returncode is None or icds:
+        return None
+    panic = next((ln.strip() for ln in log_text.splitlines() if RENDER_FAILURE in ln), None)
+    why = panic or f"it exited with status {returncode}: {log_text[-300:].strip()}"
+    return (f"the headless Rerun viewer cannot render here: no Vulkan driver (ICD) found and {why} "
+            f"(apt-get install mesa-vulkan-drivers to run this check)")
+
+
+def test_viewer_skip_reason_only_excuses_a_machine_without_vulkan(tmp_path):
+    icd_dir = tmp_path / "vulkan" / "icd.d"
+    icd_dir.mkdir(parents=True)
+    assert vulkan_icd_files({"XDG_DATA_DIRS": str(tmp_path), "HOME": str(tmp_path)}) == []
+    (icd_dir / "lvp_icd.x86_64.json").write_text("{}")
+    icds = vulkan_icd_files({"XDG_DATA_DIRS": str(tmp_path), "HOME": str(tmp_path)})
+    assert icds == [icd_dir / "lvp_icd.x86_64.json"]
+    assert vulkan_icd_files({"VK_DRIVER_FILES": str(icds[0])}) == icds
+    assert vulkan_icd_files({"VK_ICD_FILENAMES": str(tmp_path / "none.json"),
+                             "XDG_DATA_DIRS": str(tmp_path)}) == []
+
+    panic = f"thread 'main' panicked at '{RENDER_FAILURE}'\nre_viewer/src/app/mod.rs:1425\n"
+    reason = viewer_skip_reason(102, panic, [])
+    assert reason and RENDER_FAILURE in reason and "mesa-vulkan-drivers" in reason
+    assert "status 101" in viewer_skip_reason(101, "something else", [])
+    assert viewer_skip_reason(102, panic, icds) is None  # a driver is there: a real failure
+    assert viewer_skip_reason(None, panic, []) is None   # still running: nothing to excuse
+
+
+@pytest.fixture
+def process_group(tmp_path):
+    """Start commands in their own process groups with TMPDIR inside ``tmp_path``; at the end
+    each still running gets SIGTERM (so the daemon removes its emulator's pty folder and the
+    viewer its data folder), then SIGKILL after 10 s."""
+    import os
+    import signal
+    import subprocess
+
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    started: list[subprocess.Popen] = []
+
+    def start(cmd: list[str], **kw) -> subprocess.Popen:
+        proc = subprocess.Popen(cmd, env={**os.environ, "TMPDIR": str(tmp)},
+                                start_new_session=True, **kw)
+        started.append(proc)
+        return proc
+
+    start.tmp = tmp  # type: ignore[attr-defined]
+    yield start
+    for proc in started:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGTERM)
+    for proc in started:
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(120)
-def test_visual_check_headless_viewer_screenshot(tmp_path):
+def test_visual_check_headless_viewer_screenshot(tmp_path, process_group):
     """The real viewer (headless, lavapipe) shows a `scanlines run` stream; saves docs/screenshot.png."""
     import os
     import shutil
     import signal
     import subprocess
     import sys
-    from pathlib import Path
 
     from rerun.experimental import ViewerClient
 
@@ -161,35 +261,42 @@ def test_visual_check_headless_viewer_screenshot(tmp_path):
     # The daemon starts first, with no viewer there: it must run at full rate without
     # buffering for it, then stream to the viewer once one appears.
     zport = free_port()
-    daemon = subprocess.Popen([sys.executable, "-m", "service.cli", "run", "--rerun", "connect",
-                               url, "--listen", f"tcp/127.0.0.1:{zport}", "--sensor", "lms0"],
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                              start_new_session=True)
-    viewer = None
+    daemon = process_group([sys.executable, "-m", "service.cli", "run", "--rerun", "connect", url,
+                            "--listen", f"tcp/127.0.0.1:{zport}", "--sensor", "lms0"],
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    daemon_out: list[str] = []
+    reader = threading.Thread(target=lambda: daemon_out.extend(daemon.stdout), daemon=True)
+    reader.start()
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and not any("no viewer at" in ln for ln in daemon_out):
+        assert daemon.poll() is None, "".join(daemon_out)
+        time.sleep(0.1)
+    assert any("no viewer at" in ln for ln in daemon_out), "".join(daemon_out)
+    with open(log_path, "w") as log_file:
+        viewer = process_group(
+            [rerun_binary(), "--headless", "--bind", "127.0.0.1", "--port", str(port),
+             "--memory-limit", "500MB", "--window-size", "1400x900", "--hide-welcome-screen"],
+            stdout=log_file, stderr=subprocess.STDOUT)
+
+    def skip_if_it_cannot_render() -> None:
+        # The viewer may open its port and only then find it has nothing to render with.
+        if viewer.poll() is None:
+            try:
+                viewer.wait(2)
+            except subprocess.TimeoutExpired:
+                return
+        reason = viewer_skip_reason(viewer.returncode, log_path.read_text(), vulkan_icd_files(os.environ))
+        if reason:
+            pytest.skip(reason)
+
     try:
-        daemon_out: list[str] = []
-        reader = threading.Thread(target=lambda: daemon_out.extend(daemon.stdout), daemon=True)
-        reader.start()
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and not any("no viewer at" in ln for ln in daemon_out):
-            assert daemon.poll() is None, "".join(daemon_out)
-            time.sleep(0.1)
-        assert any("no viewer at" in ln for ln in daemon_out), "".join(daemon_out)
-        with open(log_path, "w") as log_file:
-            viewer = subprocess.Popen(
-                [rerun_binary(), "--headless", "--bind", "127.0.0.1", "--port", str(port),
-                 "--memory-limit", "500MB", "--window-size", "1400x900", "--hide-welcome-screen"],
-                stdout=log_file, stderr=subprocess.STDOUT, start_new_session=True)
         deadline = time.monotonic() + 20
         while time.monotonic() < deadline and viewer.poll() is None:
             with socket.socket() as s:
                 if s.connect_ex(("127.0.0.1", port)) == 0:
                     break
             time.sleep(0.1)
-        else:
-            text = log_path.read_text()[-800:]
-            pytest.skip(f"the headless Rerun viewer did not start (needs Vulkan: apt-get install "
-                        f"mesa-vulkan-drivers); its log ends: {text}")
+        assert viewer.poll() is None, "the viewer exited"
         client = ViewerClient.connect(url)
 
         def scans_in_viewer() -> int:
@@ -205,29 +312,29 @@ def test_visual_check_headless_viewer_screenshot(tmp_path):
             assert daemon.poll() is None, "".join(daemon_out)
             time.sleep(0.25)
         state = client.get_state()
-        assert state.viewer_version.startswith("0.41")
-        rec = state.recordings[0]
-        assert "app_id=scanlines" in rec.location
-        assert {t.name for t in rec.timelines} >= {"scan", "sensor_time"}
-        assert scans_in_viewer() >= 60
-        views = {v.name: v for v in state.views}
-        assert views["Map"].view_class == "2D" and views["Map"].origin == "/map"
-        assert views["Processing time (ms)"].view_class == "TimeSeries"
-        assert views["Device log"].view_class == "TextLog"
-        assert all(v.visible for v in views.values())
         shot = tmp_path / "screenshot.png"
         client.save_screenshot(str(shot))
-        data = shot.read_bytes()
-        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000  # a rendered frame, not blank
-        # The README's screenshot: written when missing or on request, so a test run does
-        # not dirty the checkout (SCANLINES_UPDATE_SCREENSHOT=1 pytest -k visual).
-        target = Path(__file__).resolve().parent.parent / "docs" / "screenshot.png"
-        if not target.exists() or os.environ.get("SCANLINES_UPDATE_SCREENSHOT") == "1":
-            shutil.copyfile(shot, target)
-        daemon.send_signal(signal.SIGTERM)
-        assert daemon.wait(20) == 0
-    finally:
-        for proc in (daemon, viewer):
-            if proc is not None and proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait(10)
+    except Exception:
+        skip_if_it_cannot_render()
+        raise AssertionError(f"viewer log: {log_path.read_text()[-2000:]}\ndaemon: {''.join(daemon_out)}")
+    assert state.viewer_version.startswith("0.41")
+    rec = state.recordings[0]
+    assert "app_id=scanlines" in rec.location
+    assert {t.name for t in rec.timelines} >= {"scan", "sensor_time"}
+    assert scans_in_viewer() >= 60
+    views = {v.name: v for v in state.views}
+    assert views["Map"].view_class == "2D" and views["Map"].origin == "/map"
+    assert views["Processing time (ms)"].view_class == "TimeSeries"
+    assert views["Device log"].view_class == "TextLog"
+    assert all(v.visible for v in views.values())
+    data = shot.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000  # a rendered frame, not blank
+    # The README's screenshot: written when missing or on request, so a test run does
+    # not dirty the checkout (SCANLINES_UPDATE_SCREENSHOT=1 pytest -k visual).
+    target = Path(__file__).resolve().parent.parent / "docs" / "screenshot.png"
+    if not target.exists() or os.environ.get("SCANLINES_UPDATE_SCREENSHOT") == "1":
+        shutil.copyfile(shot, target)
+    daemon.send_signal(signal.SIGTERM)
+    assert daemon.wait(20) == 0, "".join(daemon_out)
+    # A clean stop removes the emulator's pty folder.
+    assert not list(process_group.tmp.glob("scanlines-emu-*"))
