@@ -314,9 +314,10 @@ def test_visual_check_headless_viewer_screenshot(tmp_path, process_group):
         state = client.get_state()
         shot = tmp_path / "screenshot.png"
         client.save_screenshot(str(shot))
-    except Exception:
+    except Exception as exc:
         skip_if_it_cannot_render()
-        raise AssertionError(f"viewer log: {log_path.read_text()[-2000:]}\ndaemon: {''.join(daemon_out)}")
+        raise AssertionError(f"viewer log: {log_path.read_text()[-2000:]}\n"
+                             f"daemon: {''.join(daemon_out)}") from exc
     assert state.viewer_version.startswith("0.41")
     rec = state.recordings[0]
     assert "app_id=scanlines" in rec.location
