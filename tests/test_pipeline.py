@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,10 +34,17 @@ def make_scan(seq: int) -> FakeScan:
 
 
 class ListSource:
-    """Emits ``n`` scans, ``interval`` seconds apart, then is exhausted."""
+    """Emits ``n`` scans, ``interval`` seconds apart, then is exhausted.
 
-    def __init__(self, n: int, interval: float = 0.0, events=()) -> None:
+    ``ready(k)``, if given, holds scan ``k`` back until it is true (e.g. "the sink has scan
+    k - 1"): a source paced by what the pipeline has consumed, so that a test of what
+    arrives does not depend on how fast a loaded machine runs the pipeline's threads.
+    """
+
+    def __init__(self, n: int, interval: float = 0.0, events=(),
+                 ready: Callable[[int], bool] | None = None) -> None:
         self.n, self.interval = n, interval
+        self.ready = ready
         self.sent = 0
         self.exhausted = False
         self.stopped = threading.Event()
@@ -49,6 +57,8 @@ class ListSource:
     def read(self, timeout: float):
         if self.sent >= self.n:
             self.exhausted = True
+            return None
+        if self.ready is not None and not wait_until(lambda: self.ready(self.sent), timeout):
             return None
         delay = self._next - time.monotonic()
         if delay > timeout:
@@ -69,6 +79,11 @@ class ListSource:
     def poll_events(self) -> list[DeviceEvent]:
         ev, self._events = self._events, []
         return ev
+
+
+def received(sink: RecordingSink) -> Callable[[int], bool]:
+    """``ready`` for a :class:`ListSource` paced by ``sink``: scan k once the sink has k - 1."""
+    return lambda k: len(sink.seqs) >= k
 
 
 class RecordingSink(Sink):
@@ -165,8 +180,8 @@ def test_latest_scan_keeps_newest_and_counts_drops():
 
 
 def test_every_scan_reaches_the_sink_when_nothing_is_slow():
-    src = ListSource(30, interval=0.01)
     sink = RecordingSink()
+    src = ListSource(30, ready=received(sink))
     pipe = Pipeline(src, [sink], extract=lines_of)
     run_to_end(pipe)
     assert sink.seqs == list(range(30))
@@ -179,10 +194,13 @@ def test_every_scan_reaches_the_sink_when_nothing_is_slow():
 
 
 def test_slow_extraction_drops_old_scans_and_counts_them():
-    src = ListSource(40, interval=0.0)
+    busy = threading.Event()
+    # The rest come in while the worker is busy with the first; it is busy until the last.
+    src = ListSource(40, ready=lambda k: k == 0 or busy.is_set())
 
     def slow(scan):
-        time.sleep(0.01)
+        busy.set()
+        assert wait_until(lambda: src.exhausted, 10)
         return [scan.sequence]
 
     sink = RecordingSink()
@@ -192,22 +210,21 @@ def test_slow_extraction_drops_old_scans_and_counts_them():
     assert pipe.handoff.dropped > 0
     assert len(sink.seqs) + pipe.handoff.dropped == 40
     assert st["dropped"] == pipe.handoff.dropped
-    assert sink.seqs == sorted(sink.seqs)  # newest-first hand-off never reorders
-    assert sink.seqs[-1] == 39             # the last scan is always processed
+    assert sink.seqs == [0, 39]  # the newest waiting replaces the others; the last is processed
 
 
 def test_a_stalling_sink_blocks_neither_the_others_nor_the_reader():
-    src = ListSource(60, interval=0.005)
     good, stall = RecordingSink("good"), StallingSink()
+    src = ListSource(60, ready=received(good))  # paced by the good sink, never the stalled one
     pipe = Pipeline(src, [good, stall], extract=lines_of, sink_capacity=4, sink_stall_after=0.1)
     stop = threading.Event()
     pipe.start()
     runner = threading.Thread(target=pipe.run, args=(stop, 10.0), daemon=True)
     runner.start()
-    assert wait_until(lambda: len(good.seqs) == 60)
+    assert wait_until(lambda: len(good.seqs) == 60, 20)
     assert stall.entered.is_set()
     stalled_runner = pipe.runners[1]
-    assert wait_until(lambda: stalled_runner.counters.stalls == 1, 2.0)
+    assert wait_until(lambda: stalled_runner.counters.stalls == 1, 10)
     assert stalled_runner.counters.state == "stalled"
     assert pipe.handoff.dropped == 0
     # bounded: 1 in the stalled call + at most `capacity` queued, the rest dropped
@@ -228,15 +245,21 @@ def test_an_abandoned_sink_does_not_hold_up_shutdown():
     assert stall.entered.wait(5)
     t0 = time.monotonic()
     assert pipe.stop(sink_timeout=0.3) is False
-    assert time.monotonic() - t0 < 3.0
+    assert time.monotonic() - t0 < 15.0  # did not wait for the sink (it blocks for 20 s)
     assert pipe.runners[0].counters.state == "abandoned"
     stall.release.set()
 
 
 def test_a_raising_sink_is_reported_and_retried(caplog):
-    src = ListSource(30, interval=0.01)
     flaky, good = FlakySink(fail_opens=2, fail_publishes=2), RecordingSink("good")
+    # Paced by the good sink; after the first 10 (which meet the flaky one failing to open)
+    # each scan waits for the flaky sink to be open again, so its publishes fail and recover.
+    src = ListSource(30, ready=lambda k: received(good)(k) and (k < 10 or flaky_state() == "open"))
     pipe = Pipeline(src, [flaky, good], extract=lines_of)
+
+    def flaky_state() -> str:
+        return pipe.runners[0].counters.state
+
     for r in pipe.runners:
         r.retry_min, r.retry_max = 0.01, 0.05
     with caplog.at_level("WARNING", logger="scanlines.sinks"):
@@ -251,8 +274,9 @@ def test_a_raising_sink_is_reported_and_retried(caplog):
 
 
 def test_source_events_and_lost_stream_reach_the_sinks():
-    src = ListSource(3, interval=0.01, events=[DeviceEvent("reconnect", "port reopened", level="warn")])
-    src.exhausted_after = None
+    sink = RecordingSink()
+    src = ListSource(3, events=[DeviceEvent("reconnect", "port reopened", level="warn")],
+                     ready=received(sink))
     src.read_orig = src.read
 
     def read_forever(timeout):  # a device that goes quiet but is not finished
@@ -263,7 +287,6 @@ def test_source_events_and_lost_stream_reach_the_sinks():
         return scan
 
     src.read = read_forever
-    sink = RecordingSink()
     pipe = Pipeline(src, [sink], extract=lines_of, lost_after=0.05)
     pipe.start()
     assert wait_until(lambda: any(e.kind == "lost" for e in sink.events))
@@ -275,8 +298,8 @@ def test_source_events_and_lost_stream_reach_the_sinks():
 
 
 def test_status_line_has_every_figure():
-    src = ListSource(20, interval=0.003)
     sink = RecordingSink()
+    src = ListSource(20, ready=received(sink))  # nothing to drop: dropped 0 is what it shows
     pipe = Pipeline(src, [sink], extract=lines_of, sensor="front")
     run_to_end(pipe)
     text = format_status(sink.statuses[-1] | {"scans_per_s": 37.5, "lines_per_scan": 4.0})
@@ -286,14 +309,15 @@ def test_status_line_has_every_figure():
 
 
 def test_extraction_errors_are_counted_not_fatal():
-    src = ListSource(10, interval=0.005)
+    sink = RecordingSink()
+    # Scan k once scan k - 1 is through: published, or counted as an extraction error.
+    src = ListSource(10, ready=lambda k: len(sink.seqs) + pipe.extract_errors >= k)
 
     def sometimes(scan):
         if scan.sequence % 2:
             raise ValueError("bad scan")
         return []
 
-    sink = RecordingSink()
     pipe = Pipeline(src, [sink], extract=sometimes)
     run_to_end(pipe)
     assert pipe.extract_errors == 5
@@ -307,7 +331,7 @@ def test_runner_submit_never_blocks_and_bounds_the_queue():
     t0 = time.perf_counter()
     for i in range(1000):
         r.submit("publish", make_scan(i), [], None)
-    assert time.perf_counter() - t0 < 0.5
+    assert time.perf_counter() - t0 < 10  # a blocking submit would wait out the 20 s stall
     assert sum(1 for k, _ in r._queue if k == "publish") <= 3
     stall.release.set()
     assert r.stop(2.0)
@@ -365,10 +389,8 @@ def test_first_signal_stops_cleanly_second_forces_exit():
         assert proc.stdout.readline().strip() == "ready"
         proc.send_signal(signal.SIGTERM)
         assert proc.stdout.readline().strip() == "stopping"  # the first one only asked to stop
-        t0 = time.monotonic()
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(5) == 128 + signal.SIGINT
-        assert time.monotonic() - t0 < 2
+        assert proc.wait(15) == 128 + signal.SIGINT  # not after the hung shutdown's 30 s
     finally:
         if proc.poll() is None:
             proc.kill()
