@@ -91,7 +91,7 @@ METHOD_PARAMS = {
 }
 METHODS = tuple(METHOD_PARAMS)
 
-#: The issue's quality bars for WSAC (issue 3, "What it must reach").
+#: The quality bars WSAC is held to (at the paper's 1000 scans).
 BARS = {
     "dr_over_crb": 1.5,
     "dalpha_over_crb": 1.5,
@@ -102,6 +102,57 @@ BARS = {
     "median_ms": 0.5,
     "p99_ms": 2.0,
 }
+
+#: Scans along the path in the paper's experiment.
+PAPER_SCANS = 1000
+
+#: A bar's verdict when the samples it rests on are too few to tell (instead of FAIL).
+TOO_FEW = "too few"
+
+#: The fewest samples a failure is judged on, per bar; below them one unlucky sample decides
+#: it. A rate bar needs one event to stay within it (1 / the rate it allows): 200 scans of a
+#: wall for detection >= 99.5 %, 100 scans for 0.01 false lines per scan, 20 detections for
+#: 1.05 lines per detection, 20 clean readings for 95 %; a p99 needs 100 scans. A mean abs
+#: error (and a comparison of two) needs 30 matched scans of the wall: its relative standard
+#: error is then about 14 %, a third of the way from an efficient fit (~1.0 x CRB) to the bar.
+MIN_SAMPLES = {
+    "dr_over_crb": 30,
+    "dalpha_over_crb": 30,
+    "clean_pct": 20,
+    "detection_pct": 200,
+    "lines_per_detection": 20,
+    "false_per_scan": 100,
+    "compare": 30,
+    "median_ms": 1,
+    "p99_ms": 100,
+}
+
+#: What each per-wall bar's sample size counts, for the messages.
+SAMPLE_UNITS = {"dr_over_crb": "matched scans", "dalpha_over_crb": "matched scans",
+                "clean_pct": "clean readings", "detection_pct": "scans seeing it",
+                "lines_per_detection": "detections", "compare": "scans both match it"}
+
+
+def wall_samples(tally: WallTally, key: str) -> int:
+    """How many samples a per-wall figure ``key`` of ``tally`` rests on (see MIN_SAMPLES)."""
+    return {"dr_over_crb": len(tally.dr), "dalpha_over_crb": len(tally.dalpha),
+            "clean_pct": tally.clean, "detection_pct": tally.eligible,
+            "lines_per_detection": tally.detected, "compare": len(tally.dr)}[key]
+
+
+def verdict(failing: dict[int, int], key: str, verb: str = "fails") -> tuple[str, bool | str]:
+    """A per-wall bar's verdict from its failing walls (wall -> samples): FAIL when a wall
+    with enough samples fails, TOO_FEW when only walls with too few do, else PASS; and the
+    text that says which ("" for a pass)."""
+    need = MIN_SAMPLES[key]
+    judged = sorted(w for w, n in failing.items() if n >= need)
+    if judged:
+        return f"{verb} on walls {judged}", False
+    if failing:
+        few = ", ".join(f"{w} ({n})" for w, n in sorted(failing.items()))
+        return (f"{verb} only on walls with too few {SAMPLE_UNITS[key]} to judge, {few}; "
+                f"a verdict needs >= {need}"), TOO_FEW
+    return "", True
 
 
 @dataclass(frozen=True)
@@ -565,8 +616,11 @@ def _progress(total: int, desc: str, enabled: bool):
 
 # --------------------------------------------------------------------------- bars
 
-def check_bars(result: BenchResult, method: str = "wsac", baseline: str = "smsm") -> list[tuple[str, str, bool]]:
-    """The issue's bars for ``method``: a list of (bar, measured, passed)."""
+def check_bars(result: BenchResult, method: str = "wsac",
+               baseline: str = "smsm") -> list[tuple[str, str, bool | str | None]]:
+    """The quality bars for ``method``: a list of (bar, measured, verdict); the verdict is True
+    (pass), False (fail), TOO_FEW (it fails only where the run has too few samples to tell,
+    see MIN_SAMPLES) or None (information, not a bar)."""
     res = result.methods.get(method)
     if res is None:
         return []
@@ -574,11 +628,11 @@ def check_bars(result: BenchResult, method: str = "wsac", baseline: str = "smsm"
     summaries = {w: t.summary() for w, t in sorted(res.walls.items()) if t.eligible}
 
     def per_wall(key, op, bar, fmt):
-        bad = [w for w, s in summaries.items() if not op(s[key], bar)]
+        bad = {w: wall_samples(res.walls[w], key) for w, s in summaries.items() if not op(s[key], bar)}
         vals = [s[key] for s in summaries.values()]
         worst = max(vals) if op is _le else min(vals)
-        text = f"worst {fmt.format(worst)}" + (f"; fails on walls {bad}" if bad else "")
-        return text, not bad
+        why, ok = verdict(bad, key)
+        return f"worst {fmt.format(worst)}" + (f"; {why}" if why else ""), ok
 
     _le = _le_fn
     _ge = _ge_fn
@@ -592,7 +646,8 @@ def check_bars(result: BenchResult, method: str = "wsac", baseline: str = "smsm"
         text, ok = per_wall(key, op, BARS[key], fmt)
         out.append((name, text, ok))
     fps = res.false_lines / res.scans
-    out.append(("<= 0.01 false lines per scan", f"{fps:.4f}", fps <= BARS["false_per_scan"]))
+    out.append(("<= 0.01 false lines per scan", f"{fps:.4f}",
+                _or_too_few(fps <= BARS["false_per_scan"], res.scans, "false_per_scan")))
     base = result.methods.get(baseline)
     if base is not None:
         bsum = {w: t.summary() for w, t in base.walls.items() if t.eligible}
@@ -600,19 +655,20 @@ def check_bars(result: BenchResult, method: str = "wsac", baseline: str = "smsm"
             ("clean_pct", f"beats {baseline.upper()} on every wall in point association (clean %)", _gt_fn),
             ("aimed_pct", f"beats {baseline.upper()} on every wall in point association (aimed %)", _gt_fn),
         ):
-            bad = [w for w, s in summaries.items()
-                   if w in bsum and not (math.isnan(bsum[w][key]) or better(s[key], bsum[w][key]))]
-            out.append((name, "all walls" if not bad else f"not on walls {bad}", not bad))
-        bad = []
+            bad = {w: wall_samples(res.walls[w], "compare") for w, s in summaries.items()
+                   if w in bsum and not (math.isnan(bsum[w][key]) or better(s[key], bsum[w][key]))}
+            out.append((name, *_comparison(bad)))
+        bad = {}
         for w in summaries:
             pa, pb = paired_abs_dr(res.walls[w], base.walls.get(w, WallTally()))
             if pa.size and not pa.mean() < pb.mean():
-                bad.append(w)
+                bad[w] = pa.size
         out.append((f"beats {baseline.upper()} on every wall in mean abs dr (scans where both match it)",
-                    "all walls" if not bad else f"not on walls {bad}", not bad))
+                    *_comparison(bad)))
     t = res.timing()
     out.append(("median <= 0.5 ms per scan", f"{t['median_ms']:.3f} ms", t["median_ms"] <= BARS["median_ms"]))
-    out.append(("p99 <= 2 ms per scan", f"{t['p99_ms']:.3f} ms", t["p99_ms"] <= BARS["p99_ms"]))
+    out.append(("p99 <= 2 ms per scan", f"{t['p99_ms']:.3f} ms",
+                _or_too_few(t["p99_ms"] <= BARS["p99_ms"], len(res.times), "p99_ms")))
     ref = result.methods.get(f"{method}-numpy")
     if ref is not None:
         # The bar is WSAC's (compiled when numba is there); the pure-numpy path is kept and
@@ -624,6 +680,16 @@ def check_bars(result: BenchResult, method: str = "wsac", baseline: str = "smsm"
         out.append(("numpy backend time per scan (information, not a bar)",
                     f"median {t['median_ms']:.3f} ms, p99 {t['p99_ms']:.3f} ms{ratio}", None))
     return out
+
+
+def _comparison(failing: dict[int, int]) -> tuple[str, bool | str]:
+    why, ok = verdict(failing, "compare", verb="not ahead")
+    return why or "all walls", ok
+
+
+def _or_too_few(passed: bool, samples: int, key: str) -> bool | str:
+    """A whole-run bar's verdict: a failure on fewer than MIN_SAMPLES[key] samples is TOO_FEW."""
+    return passed or (False if samples >= MIN_SAMPLES[key] else TOO_FEW)
 
 
 def _le_fn(a, b):
@@ -727,10 +793,26 @@ def format_comparison(result: BenchResult, method: str = "wsac", baseline: str =
     return "\n".join(rows)
 
 
-def format_bars(bars: list[tuple[str, str, bool]], method: str = "wsac") -> str:
+def verdict_word(ok: bool | str | None) -> str:
+    return {None: "info", TOO_FEW: "too few to judge", True: "PASS", False: "FAIL"}[ok]
+
+
+def format_bars(bars: list[tuple[str, str, bool | str | None]], method: str = "wsac") -> str:
     rows = [f"| {method.upper()} bar | measured | |", "|---|---|---|"]
-    rows += [f"| {name} | {text} | {'info' if ok is None else 'PASS' if ok else 'FAIL'} |" for name, text, ok in bars]
+    rows += [f"| {name} | {text} | {verdict_word(ok)} |" for name, text, ok in bars]
     return "\n".join(rows)
+
+
+def small_sample_note(scans: int) -> str | None:
+    """What a run smaller than the paper's says about its verdicts (None at full size)."""
+    if scans >= PAPER_SCANS:
+        return None
+    return (f"Small sample: {scans} scans (the paper's experiment has {PAPER_SCANS}), so every "
+            "figure is noisy. A bar that fails only on fewer samples than a verdict needs says "
+            f"'{verdict_word(TOO_FEW)}' instead of FAIL (a verdict needs, per wall: "
+            f"{MIN_SAMPLES['detection_pct']} scans for detection, {MIN_SAMPLES['dr_over_crb']} "
+            f"matched scans for a mean error or a comparison; per run: "
+            f"{MIN_SAMPLES['false_per_scan']} scans for false lines and the p99).")
 
 
 SUMMARY_HEAD = ("| run | method | max (mean) dr/CRB | max (mean) dα/CRB | min (pooled) clean % | "
@@ -790,7 +872,9 @@ def format_report(result: BenchResult, conditions: Sequence[BenchResult] = (),
         out += ["## WSAC against " + baseline.upper(), "", comp, ""]
     bars = check_bars(result, "wsac", baseline)
     if bars:
-        out += ["## Pass/fail against the issue's bars", "", format_bars(bars), ""]
+        note = small_sample_note(c.scans)
+        out += ["## Pass/fail against WSAC's quality bars", "", *([note, ""] if note else []),
+                format_bars(bars), ""]
     if conditions:
         out += ["## Other conditions", "", format_summary([result, *conditions]), "",
                 "Times are wall clock (the bars use them); CPU p99 is this thread's CPU time: a wall p99 "
@@ -801,31 +885,55 @@ def format_report(result: BenchResult, conditions: Sequence[BenchResult] = (),
         for cond in conditions:
             b = check_bars(cond, "wsac", baseline)
             if b:
-                failed = [f"{name} ({text})" for name, text, ok in b
-                          if ok is False and not name.startswith("beats")]
-                behind = [f"{name} ({text})" for name, text, ok in b
-                          if ok is False and name.startswith("beats")]
-                line = f"- {cond.label}: WSAC " + ("meets every quality bar" if not failed
-                                                  else "fails: " + "; ".join(failed))
-                if behind:
-                    line += (f"; compared with {baseline.upper()} (the paper's claim, a bar only in "
-                             "its own setting): not ahead on " + "; ".join(behind))
-                out.append(line)
-        out.append("")
+                out.append(condition_line(cond.label, b, baseline))
+        note = small_sample_note(min(cond.config.scans for cond in conditions))
+        out += ([note] if note and small_sample_note(c.scans) is None else []) + [""]
     return "\n".join(out)
+
+
+def condition_line(label: str, bars: list[tuple[str, str, bool | str | None]], baseline: str) -> str:
+    """One condition's verdict in a sentence: the quality bars it fails, those it has too few
+    samples for, and the walls where WSAC is not ahead of ``baseline`` (the paper's claim,
+    held as a bar only in the paper's own setting)."""
+    def topic(name: str) -> str:  # "beats SMSM on every wall in mean abs dr (...)" -> "mean abs dr (...)"
+        return name.split(" on every wall in ", 1)[-1]
+
+    quality = [(n, t, ok) for n, t, ok in bars if not n.startswith("beats")]
+    failed = [f"{n} ({t})" for n, t, ok in quality if ok is False]
+    few = [n for n, _, ok in quality if ok == TOO_FEW]
+    behind = [f"{topic(n)} {t.removeprefix('not ahead ')}" for n, t, ok in bars
+              if n.startswith("beats") and ok is False]
+    line = f"- {label}: WSAC " + ("fails " + "; ".join(failed) if failed
+                                  else "meets every quality bar it has enough samples for" if few
+                                  else "meets every quality bar")
+    if few:
+        line += "; too few samples to judge " + "; ".join(few)
+    if behind:
+        line += (f"; not ahead of {baseline.upper()} (the paper's claim, a bar only in the paper's "
+                 "setting) in " + "; ".join(behind))
+    return line
 
 
 # --------------------------------------------------------------------------- sweeps
 
+def sweep_example(method: str = "wsac") -> str:
+    """A valid ``--sweep`` value for ``method`` from its first float parameter other than the
+    noise ``sigma`` (which the sensor's noise sets): its default and 1.25 times it."""
+    params = default_params(method)
+    name, value = next((f.name, getattr(params, f.name)) for f in dataclasses.fields(params)
+                       if f.init and f.name != "sigma" and type(getattr(params, f.name)) is float)
+    return f"{method}.{name}={value:g},{value * 1.25:g}"
+
+
 def parse_sweep(spec: str) -> tuple[str, str, list]:
-    """``"wsac.t=0.06,0.08,0.1"`` -> ("wsac", "t", [0.06, 0.08, 0.1]).
+    """``"wsac.t_sigma=2.5,3,3.5"`` -> ("wsac", "t_sigma", [2.5, 3.0, 3.5]).
 
     The field may be dotted into nested dataclasses (``smsm.breakpoints.sigma_r=...``).
     Values are converted to the type of the field's default. Raises ValueError naming the
     accepted methods and fields.
     """
     if "=" not in spec or "." not in spec.split("=", 1)[0]:
-        raise ValueError(f"--sweep expects METHOD.FIELD=V1,V2,... (e.g. wsac.t=0.06,0.08), got {spec!r}")
+        raise ValueError(f"--sweep expects METHOD.FIELD=V1,V2,... (e.g. {sweep_example()}), got {spec!r}")
     key, values = spec.split("=", 1)
     method, path = key.split(".", 1)
     if method not in METHOD_PARAMS:

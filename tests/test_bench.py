@@ -10,10 +10,13 @@ import numpy as np
 import pytest
 
 from mapping.bench import (
+    MIN_SAMPLES,
+    TOO_FEW,
     BenchConfig,
     BenchScan,
     MatchGate,
     check_bars,
+    condition_line,
     format_bars,
     format_report,
     match_lines,
@@ -21,6 +24,8 @@ from mapping.bench import (
     run_benchmark,
     sensor_params,
     simulate,
+    sweep_example,
+    verdict,
     wall_crb,
 )
 from mapping.fit import fit_tls, make_line
@@ -198,12 +203,12 @@ def test_small_benchmark_smsm_is_a_strong_baseline(small_run):
 def test_report_and_bars_cover_every_wall(small_run):
     text = format_report(small_run)
     for heading in ("## WSAC (Table 1)", "## SMSM (Table 1)", "## Time per scan", "## WSAC against SMSM",
-                    "## Pass/fail against the issue's bars"):
+                    "## Pass/fail against WSAC's quality bars"):
         assert heading in text
     table = text.split("## WSAC (Table 1)")[1].split("## SMSM")[0]
     assert sum(line.startswith("| ") and line[2:4].strip().isdigit() for line in table.splitlines()) == 12
     bars = check_bars(small_run)
-    assert len(bars) == 11 and all(isinstance(ok, bool) for _, _, ok in bars)
+    assert len(bars) == 11 and all(ok in (True, False, TOO_FEW) for _, _, ok in bars)
     assert "FAIL" not in format_bars([("numpy backend time per scan (information, not a bar)", "6 ms", None)])
 
 
@@ -250,3 +255,60 @@ def test_cli_bad_options_exit_2_without_traceback(tmp_path, argv, message):
     assert proc.returncode == 2
     assert message in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_report_text_is_for_users(small_run):
+    text = format_report(small_run, [small_run])
+    assert "issue" not in text.lower()
+    assert "not ahead on beats" not in text
+    bars = [("mean abs dr <= 1.5 x CRB on every wall", "worst 1.6x; fails on walls [3]", False),
+            ("detection >= 99.5 % (walls with >= 15 clean readings)", "worst 98 %; ...", TOO_FEW),
+            ("beats SMSM on every wall in mean abs dr (scans where both match it)",
+             "not ahead on walls [1, 6]", False)]
+    assert condition_line("sigma 5 cm", bars, "smsm") == (
+        "- sigma 5 cm: WSAC fails mean abs dr <= 1.5 x CRB on every wall (worst 1.6x; fails on "
+        "walls [3]); too few samples to judge detection >= 99.5 % (walls with >= 15 clean "
+        "readings); not ahead of SMSM (the paper's claim, a bar only in the paper's setting) in "
+        "mean abs dr (scans where both match it) on walls [1, 6]")
+
+
+def test_a_small_run_says_so_and_fails_a_bar_only_on_enough_samples(small_run):
+    text = format_report(small_run)
+    assert "Small sample: 100 scans (the paper's experiment has 1000)" in text
+    need = MIN_SAMPLES["detection_pct"]
+    assert verdict({7: need - 1}, "detection_pct")[1] == TOO_FEW  # one miss would decide it
+    assert verdict({7: need, 9: 3}, "detection_pct") == ("fails on walls [7]", False)
+    assert verdict({}, "dr_over_crb") == ("", True)
+    assert "too few to judge" in format_bars([("p99 <= 2 ms per scan", "4 ms", TOO_FEW)])
+    # At 100 scans some walls have enough matched scans for a verdict on their mean error
+    # and some have not: the rule decides real cases.
+    matched = [len(t.dr) for t in small_run.methods["wsac"].walls.values() if t.eligible]
+    assert min(matched) < MIN_SAMPLES["dr_over_crb"] <= max(matched)
+
+
+def test_the_sweep_examples_are_accepted(capsys):
+    import re
+
+    with pytest.raises(ValueError) as err:
+        parse_sweep("garbage")
+    suggested = re.search(r"e\.g\. (\S+)\)", str(err.value)).group(1)
+    assert suggested == sweep_example()
+    assert parse_sweep(suggested)[:2] == ("wsac", "t_sigma")
+    with pytest.raises(SystemExit):
+        main(["bench", "--help"])
+    in_help = re.findall(r"\b(\w+\.\w+=[\d.,]*\d)", " ".join(capsys.readouterr().out.split()))
+    assert len(in_help) >= 2
+    for spec in in_help:
+        parse_sweep(spec)
+
+
+def test_bench_without_out_writes_to_the_user_cache_not_the_current_dir(tmp_path, monkeypatch, capsys):
+    checkout = tmp_path / "checkout"
+    checkout.mkdir()
+    monkeypatch.chdir(checkout)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    assert main(["bench", "--scans", "2", "--no-conditions", "--no-progress", "--methods", "smsm"]) == 0
+    out = tmp_path / "cache" / "scanlines" / "bench"
+    assert (out / "bench.md").is_file() and (out / "bench.png").is_file()
+    assert list(checkout.iterdir()) == []
+    assert f"wrote {out / 'bench.md'}" in capsys.readouterr().out

@@ -2,9 +2,10 @@
 
 Runs WSAC, SMSM and IEPF on the same simulated scans (:mod:`mapping.bench`),
 prints Table 1 per method and wall, the time per scan, WSAC against SMSM, a
-pass/fail summary against the issue's bars and, by default, the same summary at
+pass/fail summary against WSAC's quality bars and, by default, the same summary at
 sigma 1 / 5 cm and 0 / 40 % spurious. Writes ``bench.md`` and ``bench.png``
-into ``--out``. ``--sweep METHOD.FIELD=V1,V2`` re-runs one method per value
+into ``--out`` (default: scanlines/bench in the user's cache folder, never the
+current directory) and says where. ``--sweep METHOD.FIELD=V1,V2`` re-runs one method per value
 (the sweeps that chose the defaults); ``--real-data DIR`` runs every method on
 the CARMEN logs there and writes ``real.md`` / ``real.png``. The progress bar
 goes to stderr, the tables to stdout.
@@ -13,6 +14,7 @@ goes to stderr, the tables to stdout.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -66,6 +68,13 @@ def _methods(text: str) -> list[str]:
     return list(dict.fromkeys(names))
 
 
+def default_out_dir(env=os.environ) -> Path:
+    """Where ``bench`` writes without ``--out``: ``$XDG_CACHE_HOME/scanlines/bench``, else
+    ``~/.cache/scanlines/bench`` (outside any checkout, so a run never dirties one)."""
+    cache = env.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(cache) / "scanlines" / "bench"
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "bench", help="benchmark WSAC, SMSM and IEPF (the paper's experiment, CRBs, real logs)",
@@ -80,8 +89,9 @@ def register(subparsers) -> None:
                    help="comma-separated methods (default wsac,smsm,iepf)")
     p.add_argument("--baseline", choices=METHOD_NAMES, default="smsm",
                    help="method the time ratios and the WSAC comparison refer to (default smsm)")
-    p.add_argument("--out", type=Path, default=Path("bench-out"),
-                   help="directory for bench.md, bench.png, real.md, real.png, sweep.md (default ./bench-out)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="directory for bench.md, bench.png, real.md, real.png, sweep.md "
+                        "(default $XDG_CACHE_HOME/scanlines/bench, else ~/.cache/scanlines/bench)")
     p.add_argument("--conditions", action=argparse.BooleanOptionalAction, default=True,
                    help="also run sigma 1 / 5 cm and spurious 0 / 40 %% (default on)")
     p.add_argument("--condition-scans", type=_positive_int("--condition-scans"), default=1000,
@@ -105,6 +115,14 @@ def run(args) -> int:
         args.baseline = next(m for m in args.methods if m != "wsac")
     if args.real_data is not None and not args.real_data.is_dir():
         raise BenchUsageError(f"--real-data: {args.real_data} is not a directory")
+    specs = []
+    for spec in args.sweep:  # checked before anything is created
+        try:
+            specs.append((spec, bench.parse_sweep(spec)))
+        except ValueError as exc:
+            raise BenchUsageError(str(exc)) from None
+    if args.out is None:
+        args.out = default_out_dir()
     try:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -112,13 +130,7 @@ def run(args) -> int:
     config = bench.BenchConfig(scans=args.scans, seed=args.seed, sigma=args.sigma, spurious=args.spurious)
     out = sys.stdout
 
-    if args.sweep:
-        specs = []
-        for spec in args.sweep:
-            try:
-                specs.append((spec, bench.parse_sweep(spec)))
-            except ValueError as exc:
-                raise BenchUsageError(str(exc)) from None
+    if specs:
         texts = []
         for spec, _ in specs:
             _, text = bench.run_sweep(config, spec, args.progress, baseline=None)
