@@ -12,8 +12,9 @@ own reader; the pump only moves its scans into a one-slot hand-off, so a slow
 extraction can never back up into the device: an unprocessed scan is replaced
 by the next one and counted as dropped. A source with its own reader thread
 and queue (``direct = True``: the driver session) skips the pump: the worker
-reads that queue itself and keeps only the newest scan waiting in it (the
-others counted as dropped) — the same policy, one thread hop less between the
+reads that queue itself into a short backlog processed oldest first (a worker
+held up for a few scan periods catches up; past the backlog the oldest are
+dropped and counted) — one thread hop less between the
 device and the sinks. Each sink runs behind its own bounded
 queue and thread (:mod:`service.sinks`), so a stalled or failing sink costs
 only its own messages.
@@ -134,15 +135,29 @@ class Pipeline:
     warmup: prepares a faster extractor in the background (``service.warmup.NumbaWarmup``:
         WSAC's compiled backend) while the stream runs on ``extract`` as given; it has
         ``start(on_event)`` and ``stop()``; ``on_event(level, message)`` reaches the sinks as
-        an "info" event. Started first in :meth:`start`, stopped in :meth:`stop`.
+        an "info" event. Started first in :meth:`start`, stopped in :meth:`stop`. If it has
+        ``settle(timeout)``, :meth:`start` calls it before starting the source (NumbaWarmup
+        loads cached kernels there, before the first scan), waiting at most ``warmup_wait`` s.
+    backlog: direct mode: scans kept waiting for the worker, processed oldest first (a worker
+        held up briefly catches up); past it the oldest are dropped and counted. 8 scans are
+        107 ms at 75 Hz. In direct mode each sink's queue holds at least as many.
     """
 
     def __init__(self, source: ScanSource, sinks: Sequence[Sink], *,
                  extract: Callable[[Any], list] | None = None, sensor: str = "lms0",
                  method: str = "wsac", lost_after: float = 1.0, sink_capacity: int = 4,
-                 sink_stall_after: float = 2.0, lossless: bool = False, warmup: Any = None) -> None:
+                 sink_stall_after: float = 2.0, lossless: bool = False, warmup: Any = None,
+                 warmup_wait: float = 15.0, backlog: int = 8) -> None:
         self.source = source
         self.warmup = warmup
+        self.warmup_wait = warmup_wait
+        #: The source has its own reader thread and queue (the driver session): the worker
+        #: reads it directly instead of through the pump thread and the one-slot hand-off.
+        self.direct = bool(getattr(source, "direct", False)) and not lossless
+        #: Direct mode: scans read from the source and waiting for the worker, oldest first.
+        self._backlog: deque[Any] = deque(maxlen=max(1, backlog))
+        if self.direct:  # a backlog caught up leaves the worker in a burst: the sinks' queues hold it
+            sink_capacity = max(sink_capacity, self._backlog.maxlen)
         self.runners = [SinkRunner(s, capacity=sink_capacity, stall_after=sink_stall_after)
                         for s in sinks]
         self.extract = extract or default_extractor(method)
@@ -150,9 +165,6 @@ class Pipeline:
         self.method = method
         self.lost_after = lost_after
         self.lossless = lossless
-        #: The source has its own reader thread and queue (the driver session): the worker
-        #: reads it directly instead of through the pump thread and the one-slot hand-off.
-        self.direct = bool(getattr(source, "direct", False)) and not lossless
         self._last_arrival = time.monotonic()
         self.lines_total = 0
         self.handoff = LatestScan()
@@ -187,6 +199,9 @@ class Pipeline:
                 r.start(open_first=open_sinks_first)
                 started.append(r)
             self._worker.start()
+            settle = getattr(self.warmup, "settle", None)
+            if settle is not None:
+                settle(self.warmup_wait)  # a warm cache: load the kernels before any scan exists
             self.source.start()
             with self._lock:
                 self._window_start = time.monotonic()  # rates count from the first scan, not set-up
@@ -289,13 +304,18 @@ class Pipeline:
 
     def _take_direct(self) -> Any | None:
         """Direct mode: read the source's own queue on the worker thread (one thread hop less
-        from the device to the sinks) and keep only the newest scan, counting the others."""
-        if getattr(self.source, "exhausted", False):
+        from the device to the sinks). Every scan waiting there joins the backlog; the oldest
+        is processed first, so a worker held up for a few scan periods (a busy host, the GIL
+        taken by another thread) catches up instead of dropping; past ``backlog`` scans the
+        oldest are dropped and counted."""
+        if getattr(self.source, "exhausted", False) and not self._backlog:
             self._pump_done.set()
             return None
-        scan = self._read_once(0.1)
-        if scan is None:
-            return None
+        if not self._backlog:
+            scan = self._read_once(0.1)
+            if scan is None:
+                return None
+            self._queue_direct(scan)
         while True:
             try:
                 newer = self.source.read(0)
@@ -303,11 +323,14 @@ class Pipeline:
                 newer = None
             if newer is None:
                 break
-            self.handoff.put_count += 1
-            self.handoff.dropped += 1
-            scan = newer
+            self._queue_direct(newer)
+        return self._backlog.popleft()
+
+    def _queue_direct(self, scan: Any) -> None:
+        if len(self._backlog) == self._backlog.maxlen:
+            self.handoff.dropped += 1  # the oldest waiting scan makes room
+        self._backlog.append(scan)
         self.handoff.put_count += 1
-        return scan
 
     def _work_loop(self) -> None:
         while True:
@@ -510,15 +533,17 @@ class DeviceSource:
             return None
 
     def stop(self) -> None:
-        session, self.session = self.session, None
+        session = self.session
         if session is not None:
             session.close()  # stops streaming and returns the device to 9600 Bd
+            self._final_stats = session.stats  # the last status still counts what it dropped
+        self.session = None
 
     def counters(self) -> dict[str, int]:
         s = self.session
-        if s is None:
+        st = s.stats if s is not None else getattr(self, "_final_stats", None)
+        if st is None:
             return {}
-        st = s.stats
         return {"crc_errors": st.crc_errors, "resyncs": st.resyncs, "reconnects": st.reconnects,
                 "dropped": st.dropped, "naks": st.naks, "timeouts": st.timeouts}
 

@@ -158,6 +158,9 @@ class NumbaWarmup:
         self.timeout = timeout
         self.nice = nice
         self.done = threading.Event()
+        #: Set once the child has said whether numba's cache holds the kernels (``cached``).
+        self.verdict = threading.Event()
+        self.cached: bool | None = None
         self.outcome = extractor.backend
         self.reason = ""
         #: Seconds: the child (compile or cache check), then loading the kernels in this process.
@@ -191,6 +194,22 @@ class NumbaWarmup:
             return
         self._thread.start()
 
+    def settle(self, timeout: float) -> bool:
+        """Call before the source starts. When numba's cache holds the kernels, wait (at most
+        ``timeout`` s in all) until they are loaded here and the extractor is switched, so the
+        stall of loading them (a few hundred ms of held GIL, more on a busy machine) comes
+        before the first scan; when they must be compiled first, return as soon as the child
+        says so and stream on numpy. True if the extractor is on numba."""
+        deadline = time.monotonic() + timeout
+        if not self.done.is_set() and self._thread.is_alive():
+            self.verdict.wait(timeout)
+            if self.cached:
+                log.info("WSAC: loading the cached numba kernels before streaming")
+                if not self.done.wait(max(0.0, deadline - time.monotonic())):
+                    log.info("WSAC: the cached kernels are not loaded after %.0f s; streaming on the "
+                             "numpy path meanwhile", timeout)
+        return self.extractor.backend == "numba"
+
     def stop(self, timeout: float = 2.0) -> None:
         """Kill the child if it is still compiling; wait for the monitor thread."""
         self._stopping.set()
@@ -210,6 +229,7 @@ class NumbaWarmup:
 
     def _keep_numpy(self, why: str) -> None:
         self.outcome, self.reason = "numpy", why
+        self.verdict.set()
         if not self._stopping.is_set():
             self._emit(logging.WARNING, f"WSAC: staying on the numpy path: {why}")
         self.done.set()
@@ -231,11 +251,15 @@ class NumbaWarmup:
         timer.daemon = True
         timer.start()
         compiling = False
-        for raw in proc.stdout:  # one word per line: "cold" (compiling), "warm" (cache hit)
-            if raw.strip() == b"cold" and not compiling:
-                compiling = True
-                log.info("WSAC: compiling the numba kernels in the background (first run only); "
-                         "using the numpy path meanwhile")
+        for raw in proc.stdout:  # one word: "cold" (compiling now), "warm" (the cache holds them)
+            word = raw.strip()
+            if word in (b"cold", b"warm") and self.cached is None:
+                self.cached = word == b"warm"
+                compiling = not self.cached
+                if compiling:
+                    log.info("WSAC: compiling the numba kernels in the background (first run only); "
+                             "using the numpy path meanwhile")
+                self.verdict.set()
         rc = proc.wait()
         timer.cancel()
         drain.join(1.0)
@@ -255,7 +279,9 @@ class NumbaWarmup:
         try:
             # The child filled the cache; loading every specialisation here, on this thread,
             # means the worker never meets an uncompiled one.
-            load_kernels(self.extractor.method)
+            # While scans stream (after a compile), pause between kernels so the reader and
+            # the worker get the GIL; before streaming (cache warm) there is no one to wait for.
+            load_kernels(self.extractor.method, pause=0.0 if self.cached else 0.01)
         except Exception as exc:  # noqa: BLE001 - whatever it is, numpy still works
             self._keep_numpy(f"loading the compiled kernels failed: {type(exc).__name__}: {exc}")
             return
@@ -265,6 +291,7 @@ class NumbaWarmup:
             return
         self.extractor.use_backend("numba")
         self.outcome = "numba"
+        self.verdict.set()
         if compiling:
             self._emit(logging.INFO, f"WSAC: switched to the numba backend after {self.child_s + self.load_s:.1f} s "
                        f"(compiled in {self.child_s:.1f} s, loaded in {self.load_s:.1f} s)")
@@ -274,21 +301,30 @@ class NumbaWarmup:
         self.done.set()
 
 
-def load_kernels(method: str = "wsac") -> None:
-    """Run every representative scan through the numba backend (compiles, or loads from cache)."""
+def load_kernels(method: str = "wsac", pause: float = 0.0) -> None:
+    """Run every representative scan through the numba backend (compiles, or loads from cache),
+    sleeping ``pause`` seconds between two (lets other threads have the GIL)."""
     from mapping import WSACParams
 
     extractor = LineExtractor(method)
     params = WSACParams(backend="numba")
     for scan in representative_scans():
         extractor.extract(scan, params)
+        if pause:
+            time.sleep(pause)
 
 
-def _kernels_cached() -> bool:
-    """Whether the first kernel came from the on-disk cache (call after it ran once)."""
+def kernels_cached() -> bool:
+    """Whether numba's on-disk cache holds current kernels for WSAC's entry points, judged from
+    its index files without compiling or loading anything (an index written for another
+    version of the source counts as empty). False if numba's cache cannot be read."""
     from mapping import _wsac_numba
 
-    return sum(_wsac_numba.valid_readings.stats.cache_misses.values()) == 0
+    try:
+        return all(bool(k._cache._cache_file._load_index())  # numba's own freshness check
+                   for k in (_wsac_numba.valid_readings, _wsac_numba.wsac_kernel))
+    except Exception:  # noqa: BLE001 - a numba without these internals: say "compile"
+        return False
 
 
 def _watch_parent(parent: int) -> None:
@@ -320,9 +356,7 @@ def _child_main(argv: list[str]) -> int:
         print(f"numba is not importable: {exc}", file=sys.stderr)
         return EXIT_NO_NUMBA
     try:
-        first = representative_scans()[0]
-        _wsac_numba.valid_readings(first.ranges, first.angles, 0.01)  # a small kernel: tells cold from warm
-        print("warm" if _kernels_cached() else "cold", flush=True)
+        print("warm" if kernels_cached() else "cold", flush=True)
         load_kernels()
     except Exception as exc:  # noqa: BLE001 - the parent logs the last stderr line
         print(f"{type(exc).__name__}: {exc}", file=sys.stderr)

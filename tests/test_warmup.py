@@ -7,6 +7,7 @@ scans are the driver's own (``driver.scan.decode_scan``: read-only arrays, as li
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import threading
 import time
@@ -19,6 +20,8 @@ from driver.scan import DeviceConfig, decode_scan, encode_values
 from service.pipeline import Pipeline
 from service.sinks import Sink
 from service.warmup import FAIL_ENV, LineExtractor, NumbaWarmup
+from tests.conftest import REPO
+from tests.test_pipeline import wait_until
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -198,3 +201,141 @@ def test_a_numba_failure_on_a_live_scan_redoes_it_on_numpy_and_stays_there(monke
     assert len(lines) >= 3  # the room's walls
     assert any("back on the numpy path" in r.getMessage() and "no compiler here" in r.getMessage()
                for r in caplog.records)
+
+
+class QueueSource(PacedSource):
+    """A source with its own queue, as the driver session (``direct``): the test puts scans in."""
+
+    direct = True
+
+    def __init__(self) -> None:
+        super().__init__(threading.Event())
+        self.queue: list = []
+        self.backend_at_start: str | None = None
+        self.on_start = None
+
+    def start(self) -> None:
+        if self.on_start is not None:
+            self.on_start()
+
+    def read(self, timeout: float):
+        if self.queue:
+            return self.queue.pop(0)
+        self._stop.wait(min(timeout, 0.01))
+        return None
+
+
+def test_a_worker_held_up_for_a_few_scans_catches_up_without_dropping():
+    """Loading kernels (or any busy moment) holds the worker for a few scan periods: the scans
+    waiting in the source's queue meanwhile are all processed, in order, none dropped."""
+    held, release = threading.Event(), threading.Event()
+
+    def extract(scan):
+        if scan.sequence == 0:
+            held.set()
+            assert release.wait(10.0)
+        return []
+
+    src = QueueSource()
+    sink = BackendSink(LineExtractor("wsac"))
+    pipe = Pipeline(src, [sink], extract=extract, lost_after=float("inf"))
+    assert pipe.direct
+    src.queue.append(device_scan(0))
+    pipe.start()
+    try:
+        assert held.wait(10.0)
+        src.queue.extend(device_scan(i) for i in range(1, 6))  # five arrive while it is held
+        release.set()
+        assert wait_until(lambda: len(sink.published) == 6, 10.0), sink.published
+    finally:
+        release.set()
+        assert pipe.stop(sink_timeout=2.0)
+    assert [s for s, _ in sink.published] == list(range(6))
+    assert pipe.handoff.dropped == 0 and pipe.status()["dropped"] == 0
+
+
+def test_a_backlog_beyond_its_bound_drops_the_oldest_and_counts_them():
+    held, release = threading.Event(), threading.Event()
+
+    def extract(scan):
+        if scan.sequence == 0:
+            held.set()
+            assert release.wait(10.0)
+        return []
+
+    src = QueueSource()
+    sink = BackendSink(LineExtractor("wsac"))
+    pipe = Pipeline(src, [sink], extract=extract, lost_after=float("inf"), backlog=3)
+    src.queue.append(device_scan(0))
+    pipe.start()
+    try:
+        assert held.wait(10.0)
+        src.queue.extend(device_scan(i) for i in range(1, 8))
+        release.set()
+        assert wait_until(lambda: sink.published and sink.published[-1][0] == 7, 10.0), sink.published
+    finally:
+        release.set()
+        assert pipe.stop(sink_timeout=2.0)
+    assert [s for s, _ in sink.published] == [0, 5, 6, 7]
+    assert pipe.handoff.dropped == 4 and pipe.status()["dropped"] == 4
+
+
+@pytest.fixture(scope="module")
+def warm_cache() -> dict[str, str]:
+    """numba's cache, as this process uses it, filled by a real ``python -m service.warmup``
+    (a cold compile the first time: tens of seconds). Returns the child environment to use."""
+    pytest.importorskip("numba")
+    import subprocess
+
+    from numba.core import config as numba_config
+
+    env = {"NUMBA_CACHE_DIR": numba_config.CACHE_DIR} if numba_config.CACHE_DIR else {}
+    proc = subprocess.run([sys.executable, "-m", "service.warmup"], env=os.environ | env,
+                          cwd=REPO, capture_output=True, text=True, timeout=280)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return env
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_with_a_warm_cache_the_kernels_are_loaded_before_the_source_starts(warm_cache, caplog):
+    caplog.set_level(logging.INFO, logger="scanlines")
+    extractor = LineExtractor("wsac", backend="numpy")
+    warmup = NumbaWarmup(extractor, child_env=warm_cache)
+    src = QueueSource()
+    at_start: list = []
+    src.on_start = lambda: at_start.append((extractor.backend, getattr(warmup, "cached", None)))
+    sink = BackendSink(extractor)
+    pipe = Pipeline(src, [sink], extract=extractor, lost_after=float("inf"), warmup=warmup,
+                    warmup_wait=120.0)
+    pipe.start()
+    try:
+        src.queue.extend(device_scan(i) for i in range(3))
+        assert wait_until(lambda: len(sink.published) == 3, 20.0)
+    finally:
+        assert pipe.stop(sink_timeout=2.0)
+    assert at_start == [("numba", True)]  # before the device streams, not during
+    assert {b for _, b in sink.published} == {"numba"}
+    messages = [r.getMessage() for r in caplog.records]
+    assert any("loading the cached numba kernels before streaming" in m for m in messages), messages
+    assert not any("compiling" in m for m in messages)
+
+
+def test_with_an_empty_cache_the_source_starts_at_once_on_numpy(tmp_path):
+    """A first run must not wait for a compile: the source starts while the child compiles."""
+    pytest.importorskip("numba")
+    extractor = LineExtractor("wsac", backend="numpy")
+    warmup = NumbaWarmup(extractor, child_env={"NUMBA_CACHE_DIR": str(tmp_path)})
+    src = QueueSource()
+    at_start: list = []
+    src.on_start = lambda: at_start.append((extractor.backend, getattr(warmup, "cached", None), warmup.done.is_set()))
+    pipe = Pipeline(src, [BackendSink(extractor)], extract=extractor, lost_after=float("inf"),
+                    warmup=warmup, warmup_wait=120.0)
+    pipe.start()
+    proc = warmup._proc
+    try:
+        assert at_start == [("numpy", False, False)]
+        assert proc is not None and proc.poll() is None  # still compiling
+    finally:
+        assert pipe.stop(sink_timeout=2.0)
+    assert proc.wait(5.0) != 0
