@@ -54,7 +54,11 @@ per-command timeouts 1 s / 3 s (mode switch) / 15 s (77h), 3 tries.
 
 Scan timestamps are the host time (seconds since the epoch) at which the
 telegram's last byte arrived: the time the read returned, minus the wire time
-of the bytes that came after it in the same read (10 bits a byte). Sequence
+of the bytes that came after it in the same read (10 bits a byte); a scan that
+came back to back with a later one in the same read (the reader was held up,
+e.g. by another thread holding the GIL) ended at least one scan interval
+before it; and no later than the lattice point :class:`ScanSequencer` expects,
+so a reader's delays stay out of the timestamps (see ``lattice_times``). Sequence
 numbers count the device's scan slots: consecutive delivered scans differ by 1
 and a gap (lost telegrams, a reconnect) shows as a jump derived from the
 elapsed time and the usual interval between scans.
@@ -285,6 +289,13 @@ class ScanSequencer:
         return max(1, round(statistics.median(self._spacings)))
 
     @property
+    def expected(self) -> float:
+        """When the last scan given to :meth:`next` left the device, by the lattice (the same
+        clock as ``t``): never later than its arrival; a late arrival moves it only 5 % of
+        the way."""
+        return self._lattice if self._lattice is not None else float("nan")
+
+    @property
     def interval(self) -> float:
         """Current estimate of the time between delivered scans, seconds."""
         return self.spacing * self.period
@@ -312,6 +323,31 @@ class ScanSequencer:
                 self._lattice += late if late < 0 else 0.05 * late
         self.sequence += step
         return self.sequence
+
+
+def wire_times(ends: list[int], offset: int, now: float, byte_time: float) -> list[float]:
+    """Arrival of each telegram's last byte (s) from one read that returned at ``now`` with
+    ``offset`` bytes read in all: the bytes after a telegram's end were still on the wire,
+    ``byte_time`` s each. An upper bound: it counts no idle line between telegrams, so a read
+    that was late (the reader thread held up) makes every telegram but the last one late too."""
+    return [now - (offset - end) * byte_time for end in ends]
+
+
+def lattice_times(times: list[float], ends: list[int], sizes: list[int], interval: float) -> list[float]:
+    """Sharpen the wire-time bounds ``times`` (s) of the scans of one read, knowing that a
+    streaming device starts a scan at most every ``interval`` s: a scan that came back to
+    back with the next one in the byte stream (``ends``: offsets just past each scan;
+    ``sizes``: their lengths, bytes) ended at least ``interval`` before it.
+
+    Each result is the smaller bound (both are upper bounds: a late reader only makes times
+    late), so a reader held up for several scans gives each the time it left at, up to the
+    delay of the last one, where the wire bound counts the idle line between scans as if
+    bytes had been on it."""
+    out = list(times)
+    for k in range(len(out) - 2, -1, -1):
+        if ends[k + 1] - ends[k] == sizes[k + 1]:
+            out[k] = min(out[k], out[k + 1] - interval)
+    return out
 
 
 class LMS2xx:
@@ -980,13 +1016,24 @@ class LMS2xx:
                 continue
             if not events:
                 continue
-            byte_time = BITS_PER_BYTE / self._wire_baud
-            offset = decoder.offset
-            for ev in events:
-                # The read returned when its last byte arrived: anything after this
-                # event's last byte was still on the wire then.
-                t_end = now - (offset - ev.end) * byte_time if data else now
+            for ev, t_end in zip(events, self._arrival_times(events, now, bool(data)), strict=True):
                 self._dispatch(ev, t_end)
+
+    def _arrival_times(self, events: list, now: float, read_data: bool) -> list[float]:
+        """When each event's last byte arrived (epoch s); the read returned at ``now``."""
+        if not read_data:
+            return [now] * len(events)
+        decoder = self._decoder
+        byte_time = BITS_PER_BYTE / self._wire_baud
+        times = wire_times([ev.end for ev in events], decoder.offset, now, byte_time)
+        if self._running and self._pending is None:  # streaming: scans leave on a lattice
+            scans = [i for i, ev in enumerate(events)
+                     if isinstance(ev, Telegram) and ev.command == _MEASURED_VALUES]
+            refined = lattice_times([times[i] for i in scans], [events[i].end for i in scans],
+                                    [len(events[i]) for i in scans], self._sequencer.interval)
+            for i, t in zip(scans, refined, strict=True):
+                times[i] = t
+        return times
 
     def _dispatch(self, ev, t_end: float) -> None:
         if isinstance(ev, Telegram):
@@ -1041,7 +1088,10 @@ class LMS2xx:
     def _make_scan(self, telegram: Telegram, t_end: float) -> Scan | None:
         try:
             values = msg.parse_reply(telegram)
-            seq = self._sequencer.next(time.monotonic() - (time.time() - t_end))
+            arrival = time.monotonic() - (time.time() - t_end)
+            seq = self._sequencer.next(arrival)
+            # The lattice point is the better estimate: it keeps most of a late reader's delay out.
+            t_end -= max(0.0, arrival - self._sequencer.expected)
             scan = decode_scan(values, self.config, timestamp=t_end, sequence=seq)
         except (ProtocolError, ConfigError) as exc:
             self._stats.protocol_errors += 1
