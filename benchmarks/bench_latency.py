@@ -74,8 +74,10 @@ def pct(a: np.ndarray, q: float) -> float:
 
 
 class Subscriber:
-    def __init__(self, *endpoints: str) -> None:
-        self.proc = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, *endpoints], cwd=REPO,
+    """The subscriber process (``script``: SUBSCRIBER, or a variant of it) and what it printed."""
+
+    def __init__(self, *endpoints: str, script: str = SUBSCRIBER) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-c", script, *endpoints], cwd=REPO,
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         self.lines: list[tuple[float, float, int, int, float]] = []
         self.status: list[dict] = []
