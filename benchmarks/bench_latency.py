@@ -76,8 +76,8 @@ def pct(a: np.ndarray, q: float) -> float:
 class Subscriber:
     """The subscriber process (``script``: SUBSCRIBER, or a variant of it) and what it printed."""
 
-    def __init__(self, *endpoints: str, script: str = SUBSCRIBER) -> None:
-        self.proc = subprocess.Popen([sys.executable, "-c", script, *endpoints], cwd=REPO,
+    def __init__(self, *endpoints: str, script: str = SUBSCRIBER, preexec_fn=None) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-c", script, *endpoints], cwd=REPO, preexec_fn=preexec_fn,
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         self.lines: list[tuple[float, float, int, int, float]] = []
         self.status: list[dict] = []

@@ -166,16 +166,23 @@ def main() -> int:
     # The emulator stands in for the laser, whose bytes leave on time whatever the host does:
     # give its thread the GIL promptly (the subscriber's reader thread shares this process)
     # and, where allowed, the CPU before the other processes.
+    # The daemon and the subscriber keep the ordinary priority (``as_usual``).
     sys.setswitchinterval(0.0005)
+    raised = 0
     with contextlib.suppress(OSError):
         os.nice(-10)
+        raised = 10
+
+    def as_usual() -> None:
+        with contextlib.suppress(OSError):
+            os.nice(raised)
     endpoint, sub_endpoint = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
     daemon_log = tempfile.NamedTemporaryFile("w+", prefix="soak-daemon-", suffix=".log", delete=False)  # noqa: SIM115
     sent: dict[int, float] = {}
     late: set[int] = set()  # telegrams the emulator's own thread was held up on (its bytes late)
     load0 = os.getloadavg()
     with Emulator(DeviceSettings()) as emu:
-        sub = Subscriber(sub_endpoint, script=LISTENING_SUBSCRIBER)
+        sub = Subscriber(sub_endpoint, script=LISTENING_SUBSCRIBER, preexec_fn=as_usual)
         if not sub.ready.wait(20):
             raise RuntimeError("the subscriber did not start")
         t_process = time.time()
@@ -183,7 +190,7 @@ def main() -> int:
                                    "--baud", str(BAUD), "--variant", VARIANT, "--rerun", "off",
                                    "--listen", endpoint, "--connect", sub_endpoint, "--status-interval", "1"],
                                   cwd=REPO, stdout=daemon_log, stderr=subprocess.STDOUT, text=True,
-                                  start_new_session=True)
+                                  start_new_session=True, preexec_fn=as_usual)
         try:
             end = time.monotonic() + args.duration
             next_progress = time.monotonic() + args.progress

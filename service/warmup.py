@@ -1,18 +1,25 @@
 """WSAC's compiled backend, made ready without stalling the stream.
 
-numba compiles WSAC's kernels on their first call (~20 s on a 2-core machine) and
+numba compiles WSAC's kernels on their first call (~25-40 s on a 2-core machine) and
 keeps them in its on-disk cache (``cache=True``; ``NUMBA_CACHE_DIR`` if set, else
-``mapping/__pycache__``). The service must show data at once, so it starts on the
-numpy path (the same lines, ~5 ms per scan) and :class:`NumbaWarmup` prepares
-the compiled one out of process::
+``mapping/__pycache__``). Loading them from that cache still holds the GIL for
+a few hundred ms (seconds on a loaded machine), which would starve the driver's
+reader and the worker if scans were already streaming. So :class:`NumbaWarmup`
+asks a child first::
 
     NumbaWarmup.start() ──► child: python -m service.warmup   (its own interpreter and GIL,
-          │                   niced; runs every kernel specialisation the live path
-          │                   calls, filling the on-disk cache; exit 0 = ready)
+          │                   niced): prints "warm" (numba's cache index holds the kernels)
+          │                   or "cold", then runs every kernel specialisation the live path
+          │                   calls, filling the cache; exit 0 = ready
           ▼
-    monitor thread: loads the kernels from the cache in this process (~1 s, off the
-          worker thread), then LineExtractor.use_backend("numba"): one reference swap,
-          taken by the worker between two scans.
+    monitor thread: loads the kernels from the cache in this process, then
+          LineExtractor.use_backend("numba"): one reference swap, taken by the worker
+          between two scans.
+
+    Pipeline.start() ──► settle(): "warm" -> wait until loaded and switched, THEN start the
+                         source: the stall comes before the first scan exists;
+                         "cold" -> start the source at once: stream on the numpy path
+                         (the same lines, ~5 ms per scan) until the switch.
 
 A spawned interpreter, not a fork: the daemon's Zenoh session must not be forked.
 If numba is missing or the child fails, the extractor stays on numpy and one log
