@@ -257,8 +257,11 @@ class ScanSequencer:
     not fake a gap: the lattice follows early arrivals at once and late ones
     slowly. A lost telegram, or the time across a reconnect, shows as a jump.
 
-    ``next(t)`` takes a monotonic arrival time (seconds) and returns the scan's
-    sequence number; ``resume()`` says the next scan follows a gap of unknown
+    ``next(t, back_to_back)`` takes a monotonic arrival time (seconds) and returns the
+    scan's sequence number; ``back_to_back``: the scan's first byte came right after the
+    previous scan's last one (no byte lost or discarded between), so a step of two is a
+    late arrival (more than half an interval: at 500 kBd 180/1 the idle line between two
+    scans is 5.8 ms of a 13.3 ms interval), not a lost scan; ``resume()`` says the next scan follows a gap of unknown
     phase (a reconnect); ``reset(period, nominal_spacing)`` starts learning anew.
     """
 
@@ -300,7 +303,7 @@ class ScanSequencer:
         """Current estimate of the time between delivered scans, seconds."""
         return self.spacing * self.period
 
-    def next(self, t: float) -> int:
+    def next(self, t: float, back_to_back: bool = False) -> int:
         last, self.last = self.last, t
         if last is None or self._lattice is None:
             self._lattice = t
@@ -315,6 +318,8 @@ class ScanSequencer:
             learning = len(self._spacings) <= self.LEARN
             interval = self.interval
             step = max(1, round((t - (last if learning else self._lattice)) / interval))
+            if back_to_back and step == 2:
+                step = 1  # nothing lost between them in the byte stream: a late arrival
             if learning:
                 self._lattice = t
             else:
@@ -443,6 +448,7 @@ class LMS2xx:
         self._queue: collections.deque[Scan] = collections.deque(maxlen=queue_size)
         self._queue_cond = threading.Condition()
         self._sequencer = ScanSequencer()
+        self._last_scan_end: int | None = None  # stream offset just past the last scan made
         self._fresh = True
         self._stream_since = 0.0
         self._revolution = REVOLUTION
@@ -983,6 +989,7 @@ class LMS2xx:
     def _start_reader(self) -> None:
         self._reader_stop.clear()
         self._decoder.reset()
+        self._last_scan_end = None
         self._reader = threading.Thread(target=self._read_loop, args=(self._ser,),
                                         name="lms2xx-reader", daemon=True)
         self._reader.start()
@@ -1089,7 +1096,10 @@ class LMS2xx:
         try:
             values = msg.parse_reply(telegram)
             arrival = time.monotonic() - (time.time() - t_end)
-            seq = self._sequencer.next(arrival)
+            start = telegram.end - len(telegram) if telegram.end is not None else None
+            back_to_back = start is not None and start == self._last_scan_end
+            self._last_scan_end = telegram.end
+            seq = self._sequencer.next(arrival, back_to_back)
             # The lattice point is the better estimate: it keeps most of a late reader's delay out.
             t_end -= max(0.0, arrival - self._sequencer.expected)
             scan = decode_scan(values, self.config, timestamp=t_end, sequence=seq)

@@ -75,3 +75,20 @@ def test_the_sequencer_lattice_keeps_a_late_reader_out_of_the_timestamps():
     assert np.all(expected <= true + late)
     error = np.abs(expected - true)[50:]  # after it learnt the spacing
     assert np.median(error) < 0.4 * np.median(late) and error.max() < 0.5 * late.max()
+
+
+def test_a_scan_back_to_back_with_the_last_is_not_counted_lost_however_late():
+    """Late by 60 % of the interval (more than the idle line between two scans at 500 kBd,
+    so the wire time cannot take it back): time alone says a scan was lost; the byte stream
+    says none was, and the sequence has no gap. Without that, the same arrivals show gaps."""
+    true = 100.0 + np.arange(40) * INTERVAL
+    arrivals = true.copy()
+    arrivals[20] += 0.6 * INTERVAL
+    for back_to_back, gaps in ((True, 0), (False, 1)):
+        seq = ScanSequencer(INTERVAL, nominal_spacing=1)
+        numbers = [seq.next(t, back_to_back) for t in arrivals]
+        assert numbers[-1] - numbers[0] - (len(numbers) - 1) == gaps, numbers
+    seq = ScanSequencer(INTERVAL, nominal_spacing=1)
+    kept = np.delete(np.arange(40), 25)  # a scan really lost: its bytes are not back to back
+    numbers = [seq.next(t, bool(k != 26)) for k, t in zip(kept, true[kept], strict=True)]
+    assert np.diff(numbers).tolist() == np.diff(kept).tolist()
