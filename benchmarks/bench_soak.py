@@ -94,21 +94,23 @@ HEADER = (f"{'window':>14} {'sent':>7} {'lost':>6} {'gaps':>6} {'fake':>6} {'lat
 def match_telegrams(messages: list[tuple], sent: dict[int, float], period: float) -> list[int | None]:
     """The telegram index each lines message came from: the telegram whose end is nearest to
     the message's stamp, if within half a scan period (``period``, s) and not matched before;
-    else None. By time, not by sequence number: a numbering mistake must show, not shift the
-    match."""
+    then, for a message still without one (its stamp off by more), the nearest telegram not
+    taken within 5 periods. By time, not by sequence number: a numbering mistake must show,
+    not shift the match. None if nothing fits."""
     index = np.array(sorted(sent))
     t_end = np.array([sent[i] for i in index])
     taken: set[int] = set()
-    out: list[int | None] = []
-    for _arrival, stamp, *_ in messages:
-        k = int(np.clip(np.searchsorted(t_end, stamp), 1, len(t_end) - 1))
-        k = k if abs(t_end[k] - stamp) < abs(t_end[k - 1] - stamp) else k - 1
-        i = int(index[k])
-        if abs(t_end[k] - stamp) < period / 2 and i not in taken:
-            taken.add(i)
-            out.append(i)
-        else:
-            out.append(None)
+    out: list[int | None] = [None] * len(messages)
+    for limit in (period / 2, 5 * period):
+        for n, (_arrival, stamp, *_) in enumerate(messages):
+            if out[n] is not None:
+                continue
+            lo, hi = np.searchsorted(t_end, [stamp - limit, stamp + limit])
+            free = [k for k in range(lo, hi) if int(index[k]) not in taken]
+            if free:
+                k = min(free, key=lambda k: abs(t_end[k] - stamp))
+                taken.add(int(index[k]))
+                out[n] = int(index[k])
     return out
 
 
@@ -147,26 +149,14 @@ def collect(history, sent: dict[int, float], late: set[int]) -> None:
             late.add(h.index)
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--duration", type=float, default=600.0,
-                    help="seconds from the daemon's start (default: 600)")
-    ap.add_argument("--start-window", type=float, default=10.0,
-                    help="seconds of the stream reported separately as the start (default: 10)")
-    ap.add_argument("--progress", type=float, default=10.0, help="seconds between progress lines (default: 10)")
-    ap.add_argument("--json", type=Path, help="also write the figures to this file")
-    ap.add_argument("--raw", type=Path, help="also write what was measured (telegram ends, messages, "
-                    "statuses) to this JSON file, for another look")
-    args = ap.parse_args()
-    if args.duration <= args.start_window:
-        ap.error(f"--duration must be longer than --start-window ({args.start_window:g} s)")
-
+def measure(args: argparse.Namespace) -> dict:
+    """Run the soak; returns what was measured (the ``--raw`` file's content)."""
     from fixtures.emulator import DeviceSettings, Emulator
 
     # The emulator stands in for the laser, whose bytes leave on time whatever the host does:
     # give its thread the GIL promptly (the subscriber's reader thread shares this process)
-    # and, where allowed, the CPU before the other processes.
-    # The daemon and the subscriber keep the ordinary priority (``as_usual``).
+    # and, where allowed, the CPU before the other processes. The daemon and the subscriber
+    # keep the ordinary priority (``as_usual``).
     sys.setswitchinterval(0.0005)
     raised = 0
     with contextlib.suppress(OSError):
@@ -176,6 +166,7 @@ def main() -> int:
     def as_usual() -> None:
         with contextlib.suppress(OSError):
             os.nice(raised)
+
     endpoint, sub_endpoint = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
     daemon_log = tempfile.NamedTemporaryFile("w+", prefix="soak-daemon-", suffix=".log", delete=False)  # noqa: SIM115
     sent: dict[int, float] = {}
@@ -216,29 +207,39 @@ def main() -> int:
             time.sleep(0.3)
             collect(emu.history, sent, late)
             sub.close()
-    load1 = os.getloadavg()
     daemon_log.seek(0)
-    log_text = daemon_log.read()
-    if not sub.lines or not sent:
-        print("no lines received; the daemon's output:\n" + log_text[-3000:])
+    return {"duration_s": args.duration, "t_process": t_process, "load_start": load0,
+            "load_end": os.getloadavg(), "exit_status": rc, "daemon_log": daemon_log.name,
+            "log": daemon_log.read(), "sent": sorted(sent.items()), "late": sorted(late),
+            "lines": sub.lines, "status": sub.status}
+
+
+def report(raw: dict, start_window: float, json_out: Path | None) -> int:
+    """Print the figures of one soak (``raw``: what :func:`measure` returned); 0 if the bar holds."""
+    sent = {int(i): t for i, t in raw["sent"]}
+    lines = [tuple(m) for m in raw["lines"]]
+    status, t_process, load0, load1 = raw["status"], raw["t_process"], raw["load_start"], raw["load_end"]
+    if not lines or not sent:
+        print("no lines received; the daemon's output:\n" + raw["log"][-3000:])
         return 1
-    if args.raw:
-        args.raw.write_text(json.dumps({"t_process": t_process, "sent": sorted(sent.items()), "late": sorted(late),
-                                        "lines": sub.lines, "status": sub.status}))
-    windows, extra = analyse(sent, sub.lines, args.start_window, PERIOD, late)
-    st = sub.status[-1] if sub.status else {}
-    # The largest count any status gave (counters only grow; a source's may be gone at the end).
-    dropped = max((int(s.get("dropped") or 0) for s in sub.status), default=0)
-    sink_dropped = max((int(s.get("sink_dropped") or 0) for s in sub.status), default=0)
-    daemon_counted = dropped + sink_dropped
-    first_line = min(m[0] for m in sub.lines)
+    windows, extra = analyse(sent, lines, start_window, PERIOD, set(raw["late"]))
+    st = status[-1] if status else {}
+
+    def counted(key: str) -> int:  # the largest any status gave (a source's may be gone at the end)
+        return max((int(s.get(key) or 0) for s in status), default=0)
+
+    # Scans the daemon knows it lost: dropped (queue, backlog), sink_dropped, and in the
+    # driver a telegram abandoned mid-way (resyncs) or failing its CRC (crc_errors).
+    dropped, sink_dropped = counted("dropped"), counted("sink_dropped")
+    resyncs, crc_errors = counted("resyncs"), counted("crc_errors")
+    daemon_counted = dropped + sink_dropped + resyncs + crc_errors
     gaps = sum(w.gaps for w in windows)
     start = windows[0]
-    print(f"\nsoak: emulator {BAUD} Bd {VARIANT}, {args.duration:g} s from the daemon's start, "
+    print(f"\nsoak: emulator {BAUD} Bd {VARIANT}, {raw['duration_s']:g} s from the daemon's start, "
           f"{os.cpu_count()} cores, load average {load0[0]:.2f} at start, {load1[0]:.2f}/{load1[1]:.2f}/"
-          f"{load1[2]:.2f} (1/5/15 min) at the end; daemon exit status {rc}")
+          f"{load1[2]:.2f} (1/5/15 min) at the end; daemon exit status {raw['exit_status']}")
     print(f"process start -> first telegram {extra['t_first_telegram'] - t_process:.2f} s, "
-          f"-> first lines {first_line - t_process:.2f} s; backend at the end: {st.get('backend')}")
+          f"-> first lines {min(m[0] for m in lines) - t_process:.2f} s; backend at the end: {st.get('backend')}")
     print(HEADER)
     print("-" * len(HEADER))
     for w in windows:
@@ -246,23 +247,53 @@ def main() -> int:
     print("(lost: telegrams sent, never received; gaps: missing sequence numbers the subscriber saw; "
           "fake: of those, numbers skipped where no telegram was lost; latency and |stamp error| in ms;\n"
           " emu late: telegrams the emulator itself sent late, its thread held up by the machine's load)")
-    print(f"daemon's own count: dropped {dropped}, sink_dropped {sink_dropped}; "
-          f"subscriber saw {gaps} missing")
+    print(f"daemon's own count: dropped {dropped}, sink_dropped {sink_dropped}, resyncs {resyncs}, "
+          f"crc errors {crc_errors}; subscriber saw {gaps} missing; "
+          f"{extra['unmatched']} messages matched no telegram")
     ok = gaps <= daemon_counted and start.gaps == 0 and start.lost == 0
     print(f"bar: no gap the daemon does not count ({gaps} <= {daemon_counted}), none in the first "
-          f"{args.start_window:g} s ({start.gaps} gaps, {start.lost} lost): {'PASS' if ok else 'FAIL'}")
-    wsac = [ln for ln in log_text.splitlines() if "WSAC" in ln]
-    for ln in wsac:
-        print("daemon: " + ln.split("scanlines: ", 1)[-1])
-    if args.json:
-        args.json.write_text(json.dumps({
-            "duration_s": args.duration, "load_start": load0, "load_end": load1, "daemon_status": st,
+          f"{start_window:g} s ({start.gaps} gaps, {start.lost} lost): {'PASS' if ok else 'FAIL'}")
+    for ln in raw["log"].splitlines():
+        if "WSAC" in ln:
+            print("daemon: " + ln.split("scanlines: ", 1)[-1])
+    if json_out:
+        json_out.write_text(json.dumps({
+            "duration_s": raw["duration_s"], "load_start": load0, "load_end": load1, "daemon_status": st,
+            "daemon_counted": daemon_counted, "subscriber_gaps": gaps,
             "windows": [{"name": w.name, "sent": w.sent, "lost": w.lost, "gaps": w.gaps, "fake_gaps": w.fake_gaps,
                          "latency_p50_ms": pct(w.latency_ms, 50), "latency_p99_ms": pct(w.latency_ms, 99),
-                         "stamp_err_abs_p99_ms": pct(np.abs(w.stamp_err_ms), 99)} for w in windows],
+                         "stamp_err_abs_p99_ms": pct(np.abs(w.stamp_err_ms), 99),
+                         "emulator_late": w.emulator_late} for w in windows],
             **extra}, indent=1))
-    print(f"daemon log: {daemon_log.name}")
+    print(f"daemon log: {raw['daemon_log']}")
     return 0 if ok else 1
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--duration", type=float, default=600.0,
+                    help="seconds from the daemon's start (default: 600)")
+    ap.add_argument("--start-window", type=float, default=10.0,
+                    help="seconds of the stream reported separately as the start (default: 10)")
+    ap.add_argument("--progress", type=float, default=10.0, help="seconds between progress lines (default: 10)")
+    ap.add_argument("--json", type=Path, help="also write the figures to this file")
+    ap.add_argument("--raw", type=Path, help="also write what was measured (telegram ends, messages, "
+                    "statuses) to this JSON file, for another look")
+    ap.add_argument("--analyse", type=Path, metavar="RAW",
+                    help="measure nothing: report the figures of a --raw file")
+    args = ap.parse_args()
+    if args.analyse:
+        try:
+            raw = json.loads(args.analyse.read_text())
+        except (OSError, ValueError) as exc:
+            ap.error(f"--analyse: cannot read {args.analyse}: {exc}")
+        return report(raw, args.start_window, args.json)
+    if args.duration <= args.start_window:
+        ap.error(f"--duration must be longer than --start-window ({args.start_window:g} s)")
+    raw = measure(args)
+    if args.raw:
+        args.raw.write_text(json.dumps(raw))
+    return report(raw, args.start_window, args.json)
 
 
 if __name__ == "__main__":
