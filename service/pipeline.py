@@ -505,6 +505,7 @@ class DeviceSource:
         #: The error that ended the session (it gave up reconnecting), if any.
         self.failure: BaseException | None = None
         self._events: deque[DeviceEvent] = deque(maxlen=256)
+        self._final_stats = None  # the session's counters once it is closed
 
     def _on_event(self, ev: Any) -> None:
         kind, level = self.EVENT_KINDS.get(ev.kind, ("info", "info"))
@@ -541,7 +542,7 @@ class DeviceSource:
 
     def counters(self) -> dict[str, int]:
         s = self.session
-        st = s.stats if s is not None else getattr(self, "_final_stats", None)
+        st = s.stats if s is not None else self._final_stats
         if st is None:
             return {}
         return {"crc_errors": st.crc_errors, "resyncs": st.resyncs, "reconnects": st.reconnects,

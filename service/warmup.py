@@ -1,6 +1,6 @@
 """WSAC's compiled backend, made ready without stalling the stream.
 
-numba compiles WSAC's kernels on their first call (~25-40 s on a 2-core machine) and
+numba compiles WSAC's kernels on their first call (15-40 s on a 2-core machine) and
 keeps them in its on-disk cache (``cache=True``; ``NUMBA_CACHE_DIR`` if set, else
 ``mapping/__pycache__``). Loading them from that cache still holds the GIL for
 a few hundred ms (seconds on a loaded machine), which would starve the driver's
