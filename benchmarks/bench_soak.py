@@ -19,7 +19,7 @@ emulator sent) and for the rest:
   user of the lines sees);
 - *lost*: telegrams the emulator sent whose lines never arrived (the truth; a gap can also be
   a sequencer mistake, a loss a gap the numbering hid);
-- the daemon's own count (``dropped`` + ``sink_dropped`` of its last status);
+- the daemon's own count (``dropped`` + ``sink_dropped`` + ``missed`` of its statuses);
 - latency (arrival - telegram end) and timestamp error (stamp - telegram end), p50/p99/max.
 
 The bar (issue 7): no gap the daemon does not count, and none in the first 10 s.
@@ -228,11 +228,13 @@ def report(raw: dict, start_window: float, json_out: Path | None) -> int:
     def counted(key: str) -> int:  # the largest any status gave (a source's may be gone at the end)
         return max((int(s.get(key) or 0) for s in status), default=0)
 
-    # Scans the daemon knows it lost: dropped (queue, backlog), sink_dropped, and in the
-    # driver a telegram abandoned mid-way (resyncs) or failing its CRC (crc_errors).
+    # Scans the daemon knows it lost: dropped (queue, backlog), sink_dropped, and missed (the
+    # sequence numbers its driver skipped: telegrams lost on the line, failing their CRC
+    # (crc_errors) or abandoned (resyncs)). A daemon before "missed" existed: resyncs + CRC.
     dropped, sink_dropped = counted("dropped"), counted("sink_dropped")
     resyncs, crc_errors = counted("resyncs"), counted("crc_errors")
-    daemon_counted = dropped + sink_dropped + resyncs + crc_errors
+    missed = counted("missed") if any("missed" in s for s in status) else resyncs + crc_errors
+    daemon_counted = dropped + sink_dropped + missed
     gaps = sum(w.gaps for w in windows)
     start = windows[0]
     print(f"\nsoak: emulator {BAUD} Bd {VARIANT}, {raw['duration_s']:g} s from the daemon's start, "
@@ -247,8 +249,8 @@ def report(raw: dict, start_window: float, json_out: Path | None) -> int:
     print("(lost: telegrams sent, never received; gaps: missing sequence numbers the subscriber saw; "
           "fake: of those, numbers skipped where no telegram was lost; latency and |stamp error| in ms;\n"
           " emu late: telegrams the emulator itself sent late, its thread held up by the machine's load)")
-    print(f"daemon's own count: dropped {dropped}, sink_dropped {sink_dropped}, resyncs {resyncs}, "
-          f"crc errors {crc_errors}; subscriber saw {gaps} missing; "
+    print(f"daemon's own count: dropped {dropped}, sink_dropped {sink_dropped}, missed {missed} "
+          f"(resyncs {resyncs}, crc errors {crc_errors}); subscriber saw {gaps} missing; "
           f"{extra['unmatched']} messages matched no telegram")
     ok = gaps <= daemon_counted and start.gaps == 0 and start.lost == 0
     print(f"bar: no gap the daemon does not count ({gaps} <= {daemon_counted}), none in the first "

@@ -182,7 +182,9 @@ class SessionStats:
     that matched no request (e.g. a late reply); ``late_writes`` requests
     whose 500 kBd write was held up long enough to break the 6 ms rule
     (``resends`` of them were resent because the device stayed silent);
-    ``resets`` device resets done by :meth:`LMS2xx.reset_device`.
+    ``resets`` device resets done by :meth:`LMS2xx.reset_device`; ``missed`` sequence
+    numbers skipped (scans the device sent that never became a scan here: lost on the line,
+    rejected by CRC, abandoned, or the time across a reconnect).
     """
 
     telegrams: int = 0
@@ -200,6 +202,7 @@ class SessionStats:
     late_writes: int = 0
     resends: int = 0
     resets: int = 0
+    missed: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -270,6 +273,8 @@ class ScanSequencer:
 
     def __init__(self, period: float = 2 * REVOLUTION, nominal_spacing: int = 1) -> None:
         self.sequence = -1
+        #: Sequence numbers skipped so far (the scans the gaps stand for).
+        self.skipped = 0
         self.last: float | None = None
         self._lattice: float | None = None
         self._resumed = False
@@ -327,6 +332,7 @@ class ScanSequencer:
                 late = t - self._lattice
                 self._lattice += late if late < 0 else 0.05 * late
         self.sequence += step
+        self.skipped += step - 1
         return self.sequence
 
 
@@ -1100,6 +1106,7 @@ class LMS2xx:
             back_to_back = start is not None and start == self._last_scan_end
             self._last_scan_end = telegram.end
             seq = self._sequencer.next(arrival, back_to_back)
+            self._stats.missed = self._sequencer.skipped
             # The lattice point is the better estimate: it keeps most of a late reader's delay out.
             t_end -= max(0.0, arrival - self._sequencer.expected)
             scan = decode_scan(values, self.config, timestamp=t_end, sequence=seq)

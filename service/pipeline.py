@@ -418,6 +418,8 @@ class Pipeline:
             "processing_p50_s": float(np.percentile(times, 50)) if times.size else None,
             "processing_p99_s": float(np.percentile(times, 99)) if times.size else None,
             "dropped": self.handoff.dropped + int(dev.get("dropped", 0)),
+            # Sequence numbers the source skipped: scans the device sent that never arrived.
+            "missed": int(dev.get("missed", 0)),
             "sink_dropped": sink_drops,
             "extract_errors": self.extract_errors,
             "crc_errors": int(dev.get("crc_errors", 0)),
@@ -445,7 +447,8 @@ def format_status(st: dict[str, Any]) -> str:
                      for k, v in st["sinks"].items())
     return (f"status {st['sensor']}: {st['scans_per_s']:.1f} scans/s, {lps} lines/scan, "
             f"processing p50 {ms(st['processing_p50_s'])} ms p99 {ms(st['processing_p99_s'])} ms, "
-            f"dropped {st['dropped']}, crc errors {st['crc_errors']}, resyncs {st['resyncs']}, "
+            f"dropped {st['dropped']}, missed {st.get('missed', 0)}, crc errors {st['crc_errors']}, "
+            f"resyncs {st['resyncs']}, "
             f"reconnects {st['reconnects']}" + (f", sinks {sinks}" if sinks else ""))
 
 
@@ -546,7 +549,7 @@ class DeviceSource:
         if st is None:
             return {}
         return {"crc_errors": st.crc_errors, "resyncs": st.resyncs, "reconnects": st.reconnects,
-                "dropped": st.dropped, "naks": st.naks, "timeouts": st.timeouts}
+                "dropped": st.dropped, "naks": st.naks, "timeouts": st.timeouts, "missed": st.missed}
 
     def poll_events(self) -> list[DeviceEvent]:
         out = []

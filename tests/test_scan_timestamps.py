@@ -13,7 +13,7 @@ import pytest
 from driver.framing import TelegramDecoder
 from driver.messages import MeasuredValues
 from driver.scan import DeviceConfig, encode_values
-from driver.session import BITS_PER_BYTE, ScanSequencer, lattice_times, wire_times
+from driver.session import BITS_PER_BYTE, LMS2xx, ScanSequencer, lattice_times, wire_times
 
 CONFIG = DeviceConfig(variant="180/1")
 BYTE_TIME = BITS_PER_BYTE / 500000
@@ -92,3 +92,29 @@ def test_a_scan_back_to_back_with_the_last_is_not_counted_lost_however_late():
     kept = np.delete(np.arange(40), 25)  # a scan really lost: its bytes are not back to back
     numbers = [seq.next(t, bool(k != 26)) for k, t in zip(kept, true[kept], strict=True)]
     assert np.diff(numbers).tolist() == np.diff(kept).tolist()
+
+
+def test_the_sequencer_counts_the_numbers_it_skips():
+    """Every gap in the sequence numbers is counted (``skipped``), so the daemon's status can
+    say how many scans never arrived, whatever lost them."""
+    true = 100.0 + np.arange(200) * INTERVAL
+    kept = np.setdiff1d(np.arange(200), [30, 31, 32, 90, 150])
+    seq = ScanSequencer(INTERVAL, nominal_spacing=1)
+    numbers = [seq.next(t) for t in true[kept]]
+    assert seq.skipped == 5 == sum(b - a - 1 for a, b in zip(numbers, numbers[1:], strict=False))
+
+
+def test_a_live_session_counts_the_scans_lost_on_the_line():
+    """Bit errors on the line at 500 kBd: scans fail their CRC and never arrive; the session's
+    ``missed`` covers every gap in the sequence numbers of the scans it delivered."""
+    from fixtures.emulator import Faults
+    from tests.test_session import FAST, emulate, read_scans
+
+    with emulate(initial_baud=500000, faults=Faults(bit_flip_rate=2e-4)) as emu, \
+            LMS2xx(emu.path, baud=500000, variant="180/1", timeouts=FAST) as lms:
+        scans = read_scans(lms, 60)
+        stats = lms.stats
+    numbers = [s.sequence for s in scans]
+    gaps = sum(b - a - 1 for a, b in zip(numbers, numbers[1:], strict=False))
+    assert stats.crc_errors + stats.resyncs > 0  # the faults did cost scans
+    assert stats.missed >= gaps > 0
