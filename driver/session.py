@@ -54,7 +54,11 @@ per-command timeouts 1 s / 3 s (mode switch) / 15 s (77h), 3 tries.
 
 Scan timestamps are the host time (seconds since the epoch) at which the
 telegram's last byte arrived: the time the read returned, minus the wire time
-of the bytes that came after it in the same read (10 bits a byte). Sequence
+of the bytes that came after it in the same read (10 bits a byte); a scan that
+came back to back with a later one in the same read (the reader was held up,
+e.g. by another thread holding the GIL) ended at least one scan interval
+before it; and no later than the lattice point :class:`ScanSequencer` expects,
+so a reader's delays stay out of the timestamps (see ``lattice_times``). Sequence
 numbers count the device's scan slots: consecutive delivered scans differ by 1
 and a gap (lost telegrams, a reconnect) shows as a jump derived from the
 elapsed time and the usual interval between scans.
@@ -178,7 +182,9 @@ class SessionStats:
     that matched no request (e.g. a late reply); ``late_writes`` requests
     whose 500 kBd write was held up long enough to break the 6 ms rule
     (``resends`` of them were resent because the device stayed silent);
-    ``resets`` device resets done by :meth:`LMS2xx.reset_device`.
+    ``resets`` device resets done by :meth:`LMS2xx.reset_device`; ``missed`` sequence
+    numbers skipped (scans the device sent that never became a scan here: lost on the line,
+    rejected by CRC, abandoned, or the time across a reconnect).
     """
 
     telegrams: int = 0
@@ -196,6 +202,7 @@ class SessionStats:
     late_writes: int = 0
     resends: int = 0
     resets: int = 0
+    missed: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -253,8 +260,11 @@ class ScanSequencer:
     not fake a gap: the lattice follows early arrivals at once and late ones
     slowly. A lost telegram, or the time across a reconnect, shows as a jump.
 
-    ``next(t)`` takes a monotonic arrival time (seconds) and returns the scan's
-    sequence number; ``resume()`` says the next scan follows a gap of unknown
+    ``next(t, back_to_back)`` takes a monotonic arrival time (seconds) and returns the
+    scan's sequence number; ``back_to_back``: the scan's first byte came right after the
+    previous scan's last one (no byte lost or discarded between), so a step of two is a
+    late arrival (more than half an interval: at 500 kBd 180/1 the idle line between two
+    scans is 5.8 ms of a 13.3 ms interval), not a lost scan; ``resume()`` says the next scan follows a gap of unknown
     phase (a reconnect); ``reset(period, nominal_spacing)`` starts learning anew.
     """
 
@@ -263,6 +273,8 @@ class ScanSequencer:
 
     def __init__(self, period: float = 2 * REVOLUTION, nominal_spacing: int = 1) -> None:
         self.sequence = -1
+        #: Sequence numbers skipped so far (the scans the gaps stand for).
+        self.skipped = 0
         self.last: float | None = None
         self._lattice: float | None = None
         self._resumed = False
@@ -285,11 +297,18 @@ class ScanSequencer:
         return max(1, round(statistics.median(self._spacings)))
 
     @property
+    def expected(self) -> float:
+        """When the last scan given to :meth:`next` left the device, by the lattice (the same
+        clock as ``t``): never later than its arrival; a late arrival moves it only 5 % of
+        the way."""
+        return self._lattice if self._lattice is not None else float("nan")
+
+    @property
     def interval(self) -> float:
         """Current estimate of the time between delivered scans, seconds."""
         return self.spacing * self.period
 
-    def next(self, t: float) -> int:
+    def next(self, t: float, back_to_back: bool = False) -> int:
         last, self.last = self.last, t
         if last is None or self._lattice is None:
             self._lattice = t
@@ -304,6 +323,8 @@ class ScanSequencer:
             learning = len(self._spacings) <= self.LEARN
             interval = self.interval
             step = max(1, round((t - (last if learning else self._lattice)) / interval))
+            if back_to_back and step == 2:
+                step = 1  # nothing lost between them in the byte stream: a late arrival
             if learning:
                 self._lattice = t
             else:
@@ -311,7 +332,33 @@ class ScanSequencer:
                 late = t - self._lattice
                 self._lattice += late if late < 0 else 0.05 * late
         self.sequence += step
+        self.skipped += step - 1
         return self.sequence
+
+
+def wire_times(ends: list[int], offset: int, now: float, byte_time: float) -> list[float]:
+    """Arrival of each telegram's last byte (s) from one read that returned at ``now`` with
+    ``offset`` bytes read in all: the bytes after a telegram's end were still on the wire,
+    ``byte_time`` s each. An upper bound: it counts no idle line between telegrams, so a read
+    that was late (the reader thread held up) makes every telegram but the last one late too."""
+    return [now - (offset - end) * byte_time for end in ends]
+
+
+def lattice_times(times: list[float], ends: list[int], sizes: list[int], interval: float) -> list[float]:
+    """Sharpen the wire-time bounds ``times`` (s) of the scans of one read, knowing that a
+    streaming device starts a scan at most every ``interval`` s: a scan that came back to
+    back with the next one in the byte stream (``ends``: offsets just past each scan;
+    ``sizes``: their lengths, bytes) ended at least ``interval`` before it.
+
+    Each result is the smaller bound (both are upper bounds: a late reader only makes times
+    late), so a reader held up for several scans gives each the time it left at, up to the
+    delay of the last one, where the wire bound counts the idle line between scans as if
+    bytes had been on it."""
+    out = list(times)
+    for k in range(len(out) - 2, -1, -1):
+        if ends[k + 1] - ends[k] == sizes[k + 1]:
+            out[k] = min(out[k], out[k + 1] - interval)
+    return out
 
 
 class LMS2xx:
@@ -407,6 +454,7 @@ class LMS2xx:
         self._queue: collections.deque[Scan] = collections.deque(maxlen=queue_size)
         self._queue_cond = threading.Condition()
         self._sequencer = ScanSequencer()
+        self._last_scan_end: int | None = None  # stream offset just past the last scan made
         self._fresh = True
         self._stream_since = 0.0
         self._revolution = REVOLUTION
@@ -947,6 +995,7 @@ class LMS2xx:
     def _start_reader(self) -> None:
         self._reader_stop.clear()
         self._decoder.reset()
+        self._last_scan_end = None
         self._reader = threading.Thread(target=self._read_loop, args=(self._ser,),
                                         name="lms2xx-reader", daemon=True)
         self._reader.start()
@@ -980,13 +1029,24 @@ class LMS2xx:
                 continue
             if not events:
                 continue
-            byte_time = BITS_PER_BYTE / self._wire_baud
-            offset = decoder.offset
-            for ev in events:
-                # The read returned when its last byte arrived: anything after this
-                # event's last byte was still on the wire then.
-                t_end = now - (offset - ev.end) * byte_time if data else now
+            for ev, t_end in zip(events, self._arrival_times(events, now, bool(data)), strict=True):
                 self._dispatch(ev, t_end)
+
+    def _arrival_times(self, events: list, now: float, read_data: bool) -> list[float]:
+        """When each event's last byte arrived (epoch s); the read returned at ``now``."""
+        if not read_data:
+            return [now] * len(events)
+        decoder = self._decoder
+        byte_time = BITS_PER_BYTE / self._wire_baud
+        times = wire_times([ev.end for ev in events], decoder.offset, now, byte_time)
+        if self._running and self._pending is None:  # streaming: scans leave on a lattice
+            scans = [i for i, ev in enumerate(events)
+                     if isinstance(ev, Telegram) and ev.command == _MEASURED_VALUES]
+            refined = lattice_times([times[i] for i in scans], [events[i].end for i in scans],
+                                    [len(events[i]) for i in scans], self._sequencer.interval)
+            for i, t in zip(scans, refined, strict=True):
+                times[i] = t
+        return times
 
     def _dispatch(self, ev, t_end: float) -> None:
         if isinstance(ev, Telegram):
@@ -1041,7 +1101,14 @@ class LMS2xx:
     def _make_scan(self, telegram: Telegram, t_end: float) -> Scan | None:
         try:
             values = msg.parse_reply(telegram)
-            seq = self._sequencer.next(time.monotonic() - (time.time() - t_end))
+            arrival = time.monotonic() - (time.time() - t_end)
+            start = telegram.end - len(telegram) if telegram.end is not None else None
+            back_to_back = start is not None and start == self._last_scan_end
+            self._last_scan_end = telegram.end
+            seq = self._sequencer.next(arrival, back_to_back)
+            self._stats.missed = self._sequencer.skipped
+            # The lattice point is the better estimate: it keeps most of a late reader's delay out.
+            t_end -= max(0.0, arrival - self._sequencer.expected)
             scan = decode_scan(values, self.config, timestamp=t_end, sequence=seq)
         except (ProtocolError, ConfigError) as exc:
             self._stats.protocol_errors += 1
