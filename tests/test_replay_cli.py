@@ -16,9 +16,8 @@ import threading
 import numpy as np
 import pytest
 import zenoh
-from test_run_e2e import FAST, free_port
+from test_run_e2e import FAST, free_port, record_emulator
 
-from fixtures.emulator import Emulator
 from service.commands.record import MAGIC, RECORD, read_raw
 from service.commands.replay import RawRecording
 from service.zenoh_config import session_config
@@ -166,13 +165,7 @@ def test_a_cut_or_corrupt_file_says_how_many_scans_it_read_and_exits_1(tmp_path,
 
 def test_record_then_replay_keeps_16m_mode_ranges_beyond_8_19_m(tmp_path):
     raw = tmp_path / "m16.raw"
-    with Emulator(dataclasses.replace(FAST, measuring_mode=4)) as emu:
-        rec = subprocess.run([sys.executable, "-m", "service.cli", "record", "--port", emu.path,
-                              "--out", str(raw), "--baud", "500000", "--duration", "1.5"],
-                             capture_output=True, text=True, timeout=60)
-        assert rec.returncode == 0, rec.stderr
-        assert emu.wait_for(lambda e: e.baud == 9600, timeout=5.0)
-        history = [h for h in emu.history if h.intact]
+    _, history = record_emulator(dataclasses.replace(FAST, measuring_mode=4), raw)
     header, _ = read_raw(raw)
     assert header["measuring_mode"] == 4 and header["units"] == "mm" and header["model"]
     scans = list(RawRecording(str(raw)))

@@ -113,6 +113,19 @@ def wall_match_fraction(msgs: list[dict], emu: Emulator) -> tuple[float, int]:
     return (matched / total if total else 0.0), total
 
 
+
+def record_emulator(settings: DeviceSettings, raw, duration: float = 1.5):
+    """``scanlines record`` of an emulator with ``settings`` for ``duration`` s into ``raw``;
+    returns the finished process and the telegrams the emulator sent intact. The record
+    must leave the device at 9600 Bd."""
+    with Emulator(settings) as emu:
+        rec = subprocess.run([sys.executable, "-m", "service.cli", "record", "--port", emu.path,
+                              "--out", str(raw), "--baud", "500000", "--duration", str(duration)],
+                             capture_output=True, text=True, timeout=60)
+        assert rec.returncode == 0, rec.stderr
+        assert emu.wait_for(lambda e: e.baud == 9600, timeout=5.0)
+        return rec, [h for h in emu.history if h.intact]
+
 def test_run_publishes_world_lines_answers_queries_and_stops_cleanly(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     rrd = tmp_path / "run.rrd"
@@ -293,13 +306,7 @@ def test_record_then_replay_gives_back_the_emulators_scans(tmp_path):
     from service import payloads
 
     raw = tmp_path / "rec.raw"
-    with Emulator(FAST) as emu:
-        rec = subprocess.run([sys.executable, "-m", "service.cli", "record", "--port", emu.path,
-                              "--out", str(raw), "--baud", "500000", "--duration", "1.5"],
-                             capture_output=True, text=True, timeout=60)
-        assert rec.returncode == 0, rec.stderr
-        assert emu.wait_for(lambda e: e.baud == 9600, timeout=5.0)
-        history = [h for h in emu.history if h.intact]
+    rec, history = record_emulator(FAST, raw)
     recorded = int(rec.stderr.rsplit("scanlines record: ", 1)[1].split()[0])
     assert recorded >= 30  # 1.5 s at 37.5 Hz, minus set-up
 

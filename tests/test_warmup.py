@@ -225,9 +225,10 @@ class QueueSource(PacedSource):
         return None
 
 
-def test_a_worker_held_up_for_a_few_scans_catches_up_without_dropping():
-    """Loading kernels (or any busy moment) holds the worker for a few scan periods: the scans
-    waiting in the source's queue meanwhile are all processed, in order, none dropped."""
+
+def held_at_scan_0():
+    """An extractor that holds the worker on scan 0 until ``release`` is set (``held`` says
+    it is waiting there); every scan has no lines."""
     held, release = threading.Event(), threading.Event()
 
     def extract(scan):
@@ -235,6 +236,13 @@ def test_a_worker_held_up_for_a_few_scans_catches_up_without_dropping():
             held.set()
             assert release.wait(10.0)
         return []
+
+    return extract, held, release
+
+def test_a_worker_held_up_for_a_few_scans_catches_up_without_dropping():
+    """Loading kernels (or any busy moment) holds the worker for a few scan periods: the scans
+    waiting in the source's queue meanwhile are all processed, in order, none dropped."""
+    extract, held, release = held_at_scan_0()
 
     src = QueueSource()
     sink = BackendSink(LineExtractor("wsac"))
@@ -255,13 +263,7 @@ def test_a_worker_held_up_for_a_few_scans_catches_up_without_dropping():
 
 
 def test_a_backlog_beyond_its_bound_drops_the_oldest_and_counts_them():
-    held, release = threading.Event(), threading.Event()
-
-    def extract(scan):
-        if scan.sequence == 0:
-            held.set()
-            assert release.wait(10.0)
-        return []
+    extract, held, release = held_at_scan_0()
 
     src = QueueSource()
     sink = BackendSink(LineExtractor("wsac"))
