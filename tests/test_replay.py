@@ -258,3 +258,79 @@ def test_record_header_holds_the_devices_units_and_mode():
     cfg = DeviceConfig(units=Units.CM, measuring_mode=4, model="LMS200")
     assert device_header(cfg) == {"units": "cm", "measuring_mode": 4, "model": "LMS200"}
     assert device_header(None) == {}
+
+
+# ------------------------------------------------------------ a host's text log
+
+def test_a_host_log_replays_the_devices_telegrams_in_its_mode_and_timing(shared_data, tmp_path):
+    """The real LMS200's own text log (no byte capture): every telegram rebuilt and
+    CRC-checked, decoded in the mode of its F4h reply, every reading the logger's own
+    decoding within 0.5 mm, timed by the host's receive times (213 ms apart at 38400 Bd)."""
+    log = shared_data / f"{REAL}.log.xz"
+    assert detect_format(str(log)) == "host-log"
+    rec = RawRecording(str(log), host_log=True)
+    scans = list(rec)
+    assert rec.config.measuring_mode is MeasuringMode.FIELDS_16M
+    ours = np.array([s.ranges for s in scans])
+    device = logged_distances(log)
+    assert ours.shape == device.shape == (227, 361)
+    assert np.array_equal(np.isnan(ours), device == 0)
+    finite = ~np.isnan(ours)
+    assert (ours[finite] > 8.191).sum() > 800
+    assert np.max(np.abs(ours[finite] - device[finite])) < 5e-4
+    assert rec.counters()["crc_errors"] == 0 and rec.skip_report() == []
+    period = np.median(np.diff([s.timestamp for s in scans]))
+    assert 0.2 < period < 0.23
+    # Plain text, a line the logger garbled (counted), and a cut .xz (a problem, not a crash).
+    text = lzma.decompress(log.read_bytes()).decode()
+    lines = text.splitlines(keepends=True)
+    first = next(i for i, ln in enumerate(lines) if "Got message: length = 726" in ln)
+    lines[first] = lines[first].replace("payload = b'", "payload = b'\\x", 1)
+    plain = tmp_path / "host.log"
+    plain.write_text("".join(lines))
+    assert detect_format(str(plain)) == "host-log"
+    rec = RawRecording(str(plain), host_log=True)
+    assert len(list(rec)) == 226
+    assert rec.skip_report() == ["1 Got message line that cannot be read"]
+    cut = tmp_path / "cut.log.xz"
+    cut.write_bytes(log.read_bytes()[:40_000])
+    rec = RawRecording(str(cut), host_log=True)
+    assert 0 < len(list(rec)) < 227 and "EOFError" in rec.truncated
+
+
+def test_a_stream_that_never_says_its_mode_is_decoded_in_the_mode_its_readings_imply(shared_data, tmp_path):
+    """The real 16 m-mode capture with its F4h/F7h/B1h replies cut out: the 14-bit split is
+    inferred from the readings (said in the summary), every reading the logger's; an
+    8 m-mode stream whose field flags are set keeps 13 bits."""
+    from driver.framing import Telegram, TelegramDecoder
+
+    data = (shared_data / f"{REAL}.bin").read_bytes()
+    events = TelegramDecoder(from_device=True, address=None).feed(data)
+    kept = []
+    for ev in events:
+        if isinstance(ev, Telegram):
+            size = len(ev.encode())
+            if ev.command not in (0xF4, 0xF7, 0xB1):
+                kept.append(data[ev.end - size:ev.end])
+    silent = tmp_path / "silent.bin"
+    silent.write_bytes(b"".join(kept))
+    rec = RawRecording(str(silent), bare=True)
+    ours = np.array([s.ranges for s in rec])
+    assert rec.mode_source == "data" and rec.config.measuring_mode is MeasuringMode.FIELDS_16M
+    device = logged_distances(shared_data / f"{REAL}.log.xz")
+    finite = ~np.isnan(ours)
+    assert np.array_equal(~finite, device == 0)
+    assert np.max(np.abs(ours[finite] - device[finite])) < 5e-4
+
+    eight = DeviceConfig(variant="180/0.5", units="mm", measuring_mode=0)
+    angles = np.deg2rad(np.arange(0, 180.5, 0.5))
+    ranges = 2.0 + 3.0 * np.abs(np.sin(3 * angles))  # 2..5 m, under 8.19 m
+    flags = np.zeros(361, dtype=np.uint16)
+    flags[100:200] = 0b001  # field A over a stretch, as a configured field would
+    flagged = tmp_path / "flags.bin"
+    flagged.write_bytes(messages.MeasuredValues(encode_values(ranges, eight, flags=flags), units=Units.MM)
+                        .to_telegram(address=0x80).encode())
+    rec = RawRecording(str(flagged), bare=True)
+    (scan,) = list(rec)
+    assert rec.mode_source == "data" and rec.config.measuring_mode.distance_bits == 13
+    np.testing.assert_allclose(scan.ranges, np.round(ranges, 3), atol=5e-4)

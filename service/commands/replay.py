@@ -2,8 +2,11 @@
 
 FILE is a ``scanlines record`` file (the raw device bytes, decoded again by
 the driver's codec), a CARMEN log (``FLASER`` lines, plain or ``.gz``, as in
-``../shared/data``), or a bare device-to-host byte capture without header
-(such as ``lms200-real-38400.bin``; timed by its wire time at 38400 Bd). Scans
+``../shared/data``), a host's text log of the device's telegrams ('Got message'
+lines with the host's receive time, plain, ``.gz`` or ``.xz``, such as
+``lms200-real-38400.log.xz``; timed by that clock), or a bare device-to-host
+byte capture without header (such as ``lms200-real-38400.bin``; timed by its
+wire time at 38400 Bd). Scans
 go through the same hand-off, line extraction and sinks as ``scanlines run``,
 so the same subscribers and viewer work. Speed: ``recorded`` (the file's own
 timing), ``max`` (as fast as extraction allows), or a factor such as ``2``
@@ -28,6 +31,7 @@ import time
 import zlib
 from collections import Counter
 from collections.abc import Iterator
+from datetime import UTC
 from typing import Any
 
 import numpy as np
@@ -60,7 +64,15 @@ BARE_CAPTURE_BAUD = 38400
 SNIFF_BYTES = 256 * 1024
 #: What replay reads, for the error on anything else.
 ACCEPTED_FORMATS = ("a scanlines-raw recording (scanlines record), a CARMEN log (FLASER lines, "
-                    "plain or .gz), or a bare LMS2xx device-to-host byte capture")
+                    "plain or .gz), a host log of the device's telegrams ('Got message' lines, "
+                    "plain, .gz or .xz), or a bare LMS2xx device-to-host byte capture")
+#: A telegram in a host's text log (the LMS200 logger of ``lms200-real-38400.log.xz``):
+#: the host's receive time, then the telegram's length word, payload (command, data,
+#: status) as a Python bytes literal, and CRC, as the logger printed them.
+_HOST_LOG_LINE = re.compile(
+    r"(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d[,.]\d{3}): Got message: length = (\d+), "
+    r"payload = (b'.*'|b\".*\"), checksum = (\d+)\s*$")
+_XZ_MAGIC = b"\xfd7zXZ\x00"
 #: A line of a CARMEN log: a comment, or an upper-case message name and its fields.
 _CARMEN_LINE = re.compile(rb"#|[A-Z][A-Z0-9_]*(?:[ \t]|$)")
 
@@ -89,6 +101,52 @@ def _gunzip_head(data: bytes) -> bytes | None:
         return None
 
 
+def _unxz_head(data: bytes) -> bytes | None:
+    """What the start of an xz stream decompresses to; None if it is not xz data."""
+    import lzma
+
+    try:
+        return lzma.LZMADecompressor().decompress(data, SNIFF_BYTES)
+    except lzma.LZMAError:
+        return None
+
+
+def open_text(path: str):
+    """``path`` as text lines, gzip or xz by its content."""
+    import gzip
+    import lzma
+
+    with open(path, "rb") as fh:
+        magic = fh.read(6)
+    if magic[:2] == b"\x1f\x8b":
+        return gzip.open(path, "rt", encoding="utf-8", errors="replace")
+    if magic == _XZ_MAGIC:
+        return lzma.open(path, "rt", encoding="utf-8", errors="replace")
+    return open(path, encoding="utf-8", errors="replace")
+
+
+#: Characters of a text file searched for a host log's first telegram line (loggers
+#: write pages of start-up messages and tracebacks before it).
+HOST_LOG_SNIFF_CHARS = 8 * 1024 * 1024
+
+
+def looks_like_host_log(path: str) -> bool:
+    """True if the first :data:`HOST_LOG_SNIFF_CHARS` of the text file ``path`` (plain,
+    gzip or xz) hold a telegram line of a host's text log ('Got message: ...')."""
+    read = 0
+    try:
+        with open_text(path) as fh:
+            for line in fh:
+                if "Got message" in line and _HOST_LOG_LINE.search(line):
+                    return True
+                read += len(line)
+                if read > HOST_LOG_SNIFF_CHARS:
+                    return False
+    except (EOFError, OSError, ValueError):
+        return False
+    return False
+
+
 def looks_like_carmen(text: bytes) -> bool:
     """True if most (80 %) of the first 50 complete lines of ``text`` are CARMEN messages
     or comments, and at least one is a message (a corrupt line is the reader's to count)."""
@@ -110,7 +168,7 @@ def looks_like_device_stream(data: bytes) -> bool:
 
 
 def detect_format(path: str) -> str:
-    """``"raw"``, ``"carmen"`` or ``"bare"`` from the file's first bytes; ReplayFormatError
+    """``"raw"``, ``"carmen"``, ``"host-log"`` or ``"bare"`` from the file's first bytes; ReplayFormatError
     (one line naming the file and the accepted formats) for anything else."""
     from service.commands.record import MAGIC
 
@@ -123,26 +181,44 @@ def detect_format(path: str) -> str:
         raise ReplayFormatError(f"{path}: the file is empty; accepted: {ACCEPTED_FORMATS}")
     if head.startswith(MAGIC):
         return "raw"
-    if head[:2] == b"\x1f\x8b":
-        text = _gunzip_head(head)
+    if head[:2] == b"\x1f\x8b" or head.startswith(_XZ_MAGIC):
+        text = _gunzip_head(head) if head[:2] == b"\x1f\x8b" else _unxz_head(head)
         if text is not None and looks_like_carmen(text):
             return "carmen"
+        if text is not None and looks_like_host_log(path):
+            return "host-log"
     elif looks_like_carmen(head):
         return "carmen"
     elif looks_like_device_stream(head):
         return "bare"
+    elif looks_like_host_log(path):
+        return "host-log"
     raise ReplayFormatError(f"{path} is none of the formats replay reads; accepted: {ACCEPTED_FORMATS}")
 
 
 def first_config_reply(path: str, window: int = 4 * SNIFF_BYTES) -> Any | None:
     """The first reply in the first ``window`` bytes of a device stream that says the
     measuring mode (F4h, F7h with a block, B1h), or None."""
+    with open(path, "rb") as fh:
+        return first_config_reply_in([fh.read(window)], window)
+
+
+def first_config_reply_in(chunks: Any, window: int = 4 * SNIFF_BYTES) -> Any | None:
+    """:func:`first_config_reply` of a device stream given as byte chunks (read up to
+    ``window`` bytes)."""
     from driver import messages
     from driver.errors import DriverError
     from driver.framing import Telegram, TelegramDecoder
 
-    with open(path, "rb") as fh:
-        events = TelegramDecoder(from_device=True, address=None).feed(fh.read(window))
+    decoder = TelegramDecoder(from_device=True, address=None)
+    events: list = []
+    seen = 0
+    for chunk in chunks:
+        events += decoder.feed(chunk)
+        seen += len(chunk)
+        if seen >= window or any(isinstance(ev, Telegram) and ev.command in (0xF4, 0xF7, 0xB1)
+                                 for ev in events):
+            break
     for ev in events:
         if isinstance(ev, Telegram) and ev.command in (0xF4, 0xF7, 0xB1):
             try:
@@ -152,6 +228,69 @@ def first_config_reply(path: str, window: int = 4 * SNIFF_BYTES) -> Any | None:
             if getattr(reply, "config", True) is not None:
                 return reply
     return None
+
+
+class HostLogRecords:
+    """The telegrams of a host's text log as ``(receive time, telegram bytes)`` records.
+
+    Each 'Got message' line is rebuilt into the telegram the device sent (STX, address
+    80h, the logged length word, payload, logged CRC), so the driver's codec checks it
+    as it would a live one. The log's times carry no time zone: they are taken as UTC,
+    in seconds since the epoch. A 'Got message' line that cannot be read is counted in
+    ``bad_lines``; a cut compressed file ends the records and sets ``truncated``.
+    """
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+        self.bad_lines = 0
+        self.truncated = ""
+        self.retimed = 0
+
+    def __iter__(self) -> Iterator[tuple[float, bytes]]:
+        import ast
+        from datetime import datetime
+
+        try:
+            with open_text(self.path) as fh:
+                for line in fh:
+                    if "Got message" not in line:
+                        continue
+                    m = _HOST_LOG_LINE.search(line)
+                    try:
+                        payload = ast.literal_eval(m.group(3)) if m else None
+                        length, crc = (int(m.group(2)), int(m.group(4))) if m else (0, 0)
+                        stamp = datetime.strptime(m.group(1).replace(",", "."), "%Y-%m-%d %H:%M:%S.%f")
+                    except (ValueError, SyntaxError):
+                        payload = None
+                    if not isinstance(payload, bytes) or not 0 <= length < 1 << 16 or crc >= 1 << 16:
+                        self.bad_lines += 1
+                        continue
+                    t = stamp.replace(tzinfo=UTC).timestamp()
+                    yield t, (bytes([0x02, 0x80]) + length.to_bytes(2, "little") + payload
+                              + crc.to_bytes(2, "little"))
+        except (EOFError, OSError) as exc:
+            self.truncated = f"{type(exc).__name__}: {exc}"
+
+
+def infer_distance_bits(values: np.ndarray) -> int:
+    """How many low bits of a B0 telegram's value words are distance (13, 14 or 15), for a
+    stream that never says its measuring mode: the split under which neighbouring readings
+    vary least. A flag bit read as distance jumps by 8.19 m (16.38 m) wherever the flag
+    changes; a distance bit read as a flag jumps wherever a reading crosses 8.19 m
+    (16.38 m). Readings at the top of a split (its no-return codes) are left out; a
+    wider split must vary less by more than half such a jump, so 13 bits stays unless
+    the data say otherwise."""
+    v = np.asarray(values, dtype=np.int64)
+    best, best_tv = 13, None
+    for bits in (13, 14, 15):
+        top = (1 << bits) - 1
+        d = v & top
+        ok = d < top - 8
+        pair = ok[1:] & ok[:-1]
+        tv = float(np.abs(np.diff(d))[pair].sum())
+        if best_tv is None or tv < best_tv - (1 << (bits - 2)):
+            best, best_tv = bits, tv
+    return best
 
 
 def _plural(n: int, what: str) -> str:
@@ -174,13 +313,15 @@ class RawRecording:
     """
 
     def __init__(self, path: str, variant: str | None = None, units: str | None = None,
-                 measuring_mode: Any = None, bare: bool = False) -> None:
+                 measuring_mode: Any = None, bare: bool = False, host_log: bool = False) -> None:
         from driver.errors import ConfigError as DriverConfigError
         from driver.framing import TelegramDecoder
         from driver.scan import DeviceConfig
         from service.commands.record import RecordingError, read_raw
 
-        if not bare:
+        if host_log:  # one telegram a line, timed by the host's clock
+            self.header, self._records = {"baud": BARE_CAPTURE_BAUD}, HostLogRecords(path)
+        elif not bare:
             self.header, self._records = read_raw(path)
         else:  # a bare capture: no timestamps, so time it by its bytes on the wire
             self.header, self._records = {"baud": BARE_CAPTURE_BAUD}, _bare_records(path)
@@ -195,11 +336,15 @@ class RawRecording:
                 baud=self.baud, model=h.get("model") or "")
         except DriverConfigError as exc:
             raise RecordingError(f"{path}: header: {exc}") from None
+        #: Where the measuring mode came from: "option", "header", "stream" (a set-up
+        #: reply), "data" (inferred from the first scan: nothing said it), or None yet.
+        self.mode_source = "option" if self.mode_given else "header" if "measuring_mode" in h else None
         self.decoder = TelegramDecoder(from_device=True, address=None)
         self.skipped: Counter[str] = Counter()
         self.unfit: Counter[int] = Counter()
-        if bare:  # no header: scans before the first set-up reply get that reply's mode
-            first = first_config_reply(path)
+        if bare or host_log:  # no header: scans before the first set-up reply get its mode
+            first = first_config_reply(path) if bare else first_config_reply_in(
+                data for _, data in HostLogRecords(path))
             if first is not None:
                 self.learn(first)
 
@@ -236,12 +381,14 @@ class RawRecording:
                 self.skipped[f"set-up replies with an unknown {key.replace('_', ' ')}"] += 1
         if typed:
             self.config = self.config.replace(**typed)
+        if "measuring_mode" in typed:
+            self.mode_source = "stream"
 
     def __iter__(self) -> Iterator[Any]:
         from driver import messages
         from driver.errors import DriverError, ProtocolError
         from driver.framing import Telegram
-        from driver.scan import decode_scan
+        from driver.scan import MeasuringMode, decode_scan
 
         byte_time = 10 / self.baud
         seq = 0
@@ -259,6 +406,11 @@ class RawRecording:
                 if ev.command != 0xB0:
                     self.learn(reply)
                     continue
+                if self.mode_source is None:
+                    self.mode_source = "data"
+                    mode = {13: MeasuringMode.FIELDS_DAZZLE_8M, 14: MeasuringMode.FIELDS_16M,
+                            15: MeasuringMode.FIELD_A_32M}[infer_distance_bits(reply.values)]
+                    self.config = self.config.replace(measuring_mode=mode)
                 try:
                     scan = decode_scan(reply, self.config,
                                        timestamp=t - (offset - ev.end) * byte_time, sequence=seq)
@@ -290,6 +442,9 @@ class RawRecording:
             out.append(f"{_plural(count, 'B0 telegram')} with {n} values, which do not fit variant "
                        f"{self.config.variant} ({self.config.variant.n_values} values; {hint})")
         out += [f"{count} {what}" for what, count in self.skipped.items()]
+        bad_lines = getattr(self._records, "bad_lines", 0)
+        if bad_lines:
+            out.append(f"{_plural(bad_lines, 'Got message line')} that cannot be read")
         retimed = getattr(self._records, "retimed", 0)
         if retimed:
             out.append(f"{_plural(retimed, 'record')} with a time that is no time (re-timed "
@@ -529,8 +684,9 @@ def main(args: argparse.Namespace) -> int:
     else:
         scans = RawRecording(args.file, cfg.variant if "variant" in cfg.given else None,
                              cfg.units if "units" in cfg.given else None, measuring_mode=mode,
-                             bare=fmt == "bare")
-        kind = "scanlines-raw recording" if fmt == "raw" else "bare device capture"
+                             bare=fmt == "bare", host_log=fmt == "host-log")
+        kind = {"raw": "scanlines-raw recording", "bare": "bare device capture",
+                "host-log": "host log of the device's telegrams"}[fmt]
     source = ReplaySource(scans, speed=speed, limit=args.limit, name=f"{kind} {args.file}")
     sinks = build_sinks(cfg)
     # As in `scanlines run`: numpy at once, numba when its kernels are ready. Both backends
@@ -555,7 +711,9 @@ def main(args: argparse.Namespace) -> int:
           f"{st['dropped']}, extraction errors {pipeline.extract_errors}, crc errors "
           f"{st['crc_errors']}", flush=True)
     if isinstance(scans, RawRecording):
-        given = " (--measuring-mode)" if mode is not None else ""
+        given = {"option": " (--measuring-mode)", "data": " (inferred from the readings: "
+                 "nothing in the stream says the mode; --measuring-mode sets it)"}.get(
+                     scans.mode_source, "")
         print(f"scanlines replay: decoded in {describe_mode(scans.config)}{given}", flush=True)
     skipped = source.skip_report()
     if skipped:
