@@ -8,9 +8,13 @@ import numpy as np
 import pytest
 
 from fixtures.world import (
+    RAILING_POST,
+    Arc,
     NoiseModel,
     Wall,
     World,
+    depth_edges,
+    furnished_world,
     paper_world,
     poses_along_path,
     raycast,
@@ -116,3 +120,108 @@ def test_simulation_is_reproducible():
     a = simulate_scan(world, pose, ANGLES, NoiseModel(), np.random.default_rng(3))
     b = simulate_scan(world, pose, ANGLES, NoiseModel(), np.random.default_rng(3))
     assert np.array_equal(a.ranges, b.ranges, equal_nan=True)
+
+
+# --------------------------------------------------------------------------- the furnished world
+
+def _beam(world, pose, scan_angle=math.pi / 2):
+    r, ids = raycast(world, pose, np.array([scan_angle]))
+    return float(r[0]), int(ids[0])
+
+
+def test_a_ray_through_a_doorway_hits_the_wall_behind():
+    world = furnished_world()
+    # Heading east along y = 4.5 m: through the door (x = 8 m, y 4..5 m) to the east wall.
+    assert _beam(world, (4.0, 4.5, 0.0)) == (pytest.approx(12.0), 2)
+    # A metre further north the partition (wall 6) stops it.
+    assert _beam(world, (4.0, 5.5, 0.0)) == (pytest.approx(4.0), 6)
+    # Through the hole in the east room's inner wall (x 12.5..13.3 m) to the north wall.
+    assert _beam(world, (12.9, 3.0, math.pi / 2)) == (pytest.approx(7.0), 3)
+
+
+def test_a_ray_at_a_railing_post_hits_the_post_and_between_posts_the_wall():
+    world = furnished_world()
+    post = next(a for a in world.arcs if a.kind == "post" and a.centre[0] == pytest.approx(10.6))
+    south = -math.pi / 2
+    assert _beam(world, (10.6, 3.5, south)) == (pytest.approx(1.5 - RAILING_POST), post.id)
+    assert world.kind(post.id) == "post"
+    assert _beam(world, (10.66, 3.5, south)) == (pytest.approx(3.5), 1)  # between two posts
+    # Grazing a post 1 mm inside its radius still hits it, at the closed-form range.
+    x = 10.6 + RAILING_POST - 0.001
+    r, wall = _beam(world, (x, 3.5, south))
+    assert wall == post.id and r == pytest.approx(1.5 - math.sqrt(RAILING_POST**2 - (RAILING_POST - 0.001) ** 2))
+
+
+def test_the_curved_wall_at_known_distances():
+    world = furnished_world()
+    arc = world.arcs[0]
+    assert (arc.kind, arc.centre, arc.radius) == ("curved wall", (2.0, 2.0), 2.0)
+    # From its centre, every beam towards the arc's quarter turn is at its radius.
+    angles = math.pi / 2 + np.linspace(-0.7, 0.7, 57)
+    r, ids = raycast(world, (2.0, 2.0, 1.25 * math.pi), angles)
+    assert np.allclose(r, 2.0, atol=1e-12) and np.all(ids == arc.id)
+    # The rest of the circle is not there: east from the centre is the partition at 6 m.
+    assert _beam(world, (2.0, 2.0, 0.0)) == (pytest.approx(6.0), 5)
+    # Off centre: from (1, 3) south, x = 1 meets the circle at y = 2 - sqrt(3).
+    assert _beam(world, (1.0, 3.0, -math.pi / 2)) == (pytest.approx(1.0 + math.sqrt(3.0), abs=1e-12), arc.id)
+
+
+def test_the_furnished_path_sees_every_kind_and_keeps_clear():
+    world = furnished_world()
+    kinds = set()
+    for pose in poses_along_path(world, 120):
+        r, ids = raycast(world, pose, ANGLES)
+        assert np.all(ids >= 1), "the rooms are closed: every beam hits a surface"
+        assert r.min() > 0.3, "the path keeps clear of every surface"
+        kinds |= {world.kind(int(i)) for i in np.unique(ids)}
+    assert kinds == {"wall", "curved wall", "pillar", "person", "leg", "post"}
+
+
+def test_mixed_pixels_lie_between_the_near_and_the_far_surface():
+    world = furnished_world()
+    pose = poses_along_path(world, 50)[3]
+    noise = NoiseModel(sigma=0.03, spurious_fraction=0.0, mixed_fraction=1.0)
+    sim = simulate_scan(world, pose, ANGLES, noise, np.random.default_rng(1))
+    near, far = depth_edges(sim.true_ranges, noise.depth_edge)
+    at_edge = np.isfinite(near)
+    assert np.count_nonzero(sim.mixed) >= 4
+    assert np.array_equal(sim.mixed, at_edge), "with probability 1 every beam at an edge, and only those"
+    m = sim.mixed
+    assert np.all((sim.ranges[m] >= near[m]) & (sim.ranges[m] <= far[m]))
+    assert np.all(far[m] - near[m] > noise.depth_edge)
+    # Mixed readings are not on either surface: most lie well away from both.
+    off = np.minimum(sim.ranges[m] - near[m], far[m] - sim.ranges[m])
+    assert np.median(off) > 3 * noise.sigma
+    # Without mixing (the default, the paper's model) there is none.
+    plain = simulate_scan(world, pose, ANGLES, NoiseModel(spurious_fraction=0.0), np.random.default_rng(1))
+    assert not plain.mixed.any()
+
+
+def test_depth_edges_closed_form():
+    near, far = depth_edges(np.array([2.0, 2.0, 5.0, 5.1, np.inf, 3.0]), 0.3)
+    assert np.allclose(near, [np.nan, 2.0, 2.0, np.nan, np.nan, np.nan], equal_nan=True)
+    assert np.allclose(far, [np.nan, 5.0, 5.0, np.nan, np.nan, np.nan], equal_nan=True)
+
+
+def test_the_paper_world_simulates_exactly_as_before():
+    # The digest of ranges, true ranges, ids and spurious flags of 25 scans at seed 7,
+    # taken from the simulator before arcs and mixed pixels were added.
+    import hashlib
+
+    world, h = paper_world(), hashlib.sha256()
+    rng = np.random.default_rng(7)
+    for pose in poses_along_path(world, 25):
+        s = simulate_scan(world, pose, ANGLES, NoiseModel(), rng)
+        for a in (s.ranges, s.true_ranges, s.wall_ids.astype(np.int64), s.spurious):
+            h.update(np.ascontiguousarray(a).tobytes())
+    assert h.hexdigest() == "82d4bf2c1a26701832422cecc634595a343e32b1d8da87057b8013703ddfe56c"
+    assert world.arcs == () and not s.mixed.any()
+
+
+def test_world_rejects_bad_surfaces():
+    with pytest.raises(ValueError, match="unique"):
+        World(walls=(Wall(1, (0, 0), (1, 0)),), path=np.zeros((2, 2)), arcs=(Arc(1, (0, 0), 1.0),))
+    with pytest.raises(ValueError, match="radius"):
+        Arc(5, (0, 0), 0.0)
+    with pytest.raises(ValueError, match="mixed_fraction"):
+        NoiseModel(mixed_fraction=2.0)
