@@ -202,6 +202,9 @@ class BenchConfig:
     n_beams: readings over ``fov`` radians starting at 0 (361 over pi = 0.5 deg).
     min_clean: a wall counts in a scan's statistics when it has at least this many clean
     readings. example_scan: index of the scan drawn in the figure (default: a third of the way).
+    mixed: probability of a mixed pixel at a depth edge (:class:`fixtures.world.NoiseModel`
+    ``mixed_fraction``; default 0, the paper's model). A mixed reading counts as spurious
+    (not clean) in every statistic.
     """
 
     scans: int = 1000
@@ -214,6 +217,7 @@ class BenchConfig:
     min_clean: int = 15
     gate: MatchGate = MatchGate()
     example_scan: int | None = None
+    mixed: float = 0.0
 
     def __post_init__(self) -> None:
         if self.scans < 1:
@@ -287,18 +291,27 @@ class BenchScan:
 
 
 def simulate(config: BenchConfig, world=None) -> list[BenchScan]:
-    """The scans of a run, deterministic in ``config.seed``."""
+    """The scans of a run, deterministic in ``config.seed``.
+
+    Only straight walls have a true line (``truth``); a beam on an arc (a leg, a post, a
+    curved wall) keeps the arc's id in ``wall_ids``, so a line on it is a false line.
+    Mixed pixels are flagged in ``spurious`` (not clean readings).
+    """
     from fixtures.world import NoiseModel, paper_world, poses_along_path, simulate_scan
     from mapping.fit import tls_params
 
     world = world if world is not None else paper_world()
-    noise = NoiseModel(sigma=config.sigma, spurious_fraction=config.spurious, max_range=config.max_range)
+    noise = NoiseModel(sigma=config.sigma, spurious_fraction=config.spurious, max_range=config.max_range,
+                       mixed_fraction=config.mixed)
     rng = np.random.default_rng(config.seed)
     angles = config.angles()
+    straight = set(world.wall_ids.tolist())
     scans = []
     for pose in poses_along_path(world, config.scans):
         sim = simulate_scan(world, pose, angles, noise, rng)
-        seen = np.unique(sim.wall_ids[sim.wall_ids > 0])
+        if sim.mixed is not None and sim.mixed.any():
+            sim = dataclasses.replace(sim, spurious=sim.spurious | sim.mixed)
+        seen = [w for w in np.unique(sim.wall_ids[sim.wall_ids > 0]) if int(w) in straight]
         truth = {int(w): world.wall(int(w)).in_scan_frame(pose) for w in seen}
         clean = (~sim.spurious) & np.isfinite(sim.ranges)
         crb = {w: wall_crb_cov(sim.true_ranges[clean & (sim.wall_ids == w)],
@@ -565,10 +578,12 @@ def same_results(a: MethodResult, b: MethodResult) -> bool:
 
 
 def run_benchmark(config: BenchConfig, methods: dict, progress: bool = True,
-                  label: str = "", world=None) -> BenchResult:
+                  label: str = "", world=None, on_scan: Callable | None = None) -> BenchResult:
     """Run ``methods`` (label -> params or None for defaults) on the same simulated scans.
 
     A label is a method name or a variant of one ("wsac-numpy": see :func:`method_of`).
+    ``world``: default :func:`fixtures.world.paper_world`. ``on_scan(label, i, scan, lines)``
+    is called after every method's lines of every scan (untimed).
 
     Methods are interleaved scan by scan; each call of :func:`mapping.extract_lines` is
     timed with ``time.perf_counter``.
@@ -597,6 +612,8 @@ def run_benchmark(config: BenchConfig, methods: dict, progress: bool = True,
                 res.times.append(time.perf_counter() - t0)
                 res.cpu_times.append(time.thread_time() - c0)
                 _tally(res, lines, scan, angles, config)
+                if on_scan is not None:
+                    on_scan(name, i, scan, lines)
                 if i == example:
                     res.example_lines = list(lines)
             bar.update(1)

@@ -7,7 +7,9 @@ sigma 1 / 5 cm and 0 / 40 % spurious. Writes ``bench.md`` and ``bench.png``
 into ``--out`` (default: scanlines/bench in the user's cache folder, never the
 current directory) and says where. ``--sweep METHOD.FIELD=V1,V2`` re-runs one method per value
 (the sweeps that chose the defaults); ``--real-data DIR`` runs every method on
-the CARMEN logs there and writes ``real.md`` / ``real.png``. The progress bar
+the CARMEN logs there and writes ``real.md`` / ``real.png``. ``--furnished`` (on by
+default) adds the furnished rooms (:mod:`mapping.furnished_bench`): rays that pass
+through each method's segments, in ``bench.md`` and ``furnished.png``. The progress bar
 goes to stderr, the tables to stdout.
 """
 
@@ -96,6 +98,11 @@ def register(subparsers) -> None:
                    help="also run sigma 1 / 5 cm and spurious 0 / 40 %% (default on)")
     p.add_argument("--condition-scans", type=_positive_int("--condition-scans"), default=1000,
                    help="scans per extra condition (default 1000; never more than --scans)")
+    p.add_argument("--furnished", action=argparse.BooleanOptionalAction, default=True,
+                   help="also run the furnished rooms (doorways, clutter, railing, curved wall, mixed "
+                        "pixels): rays through segments per method, in bench.md and furnished.png (default on)")
+    p.add_argument("--furnished-scans", type=_positive_int("--furnished-scans"), default=300,
+                   help="scans of the furnished rooms (default 300; never more than --scans)")
     p.add_argument("--sweep", action="append", default=[], metavar="METHOD.FIELD=V1,V2,...",
                    help="run METHOD once per value of one parameter (e.g. wsac.t_sigma=2.5,3,3.5, "
                         "smsm.split_distance=0.1,0.12); repeatable; replaces the main run")
@@ -157,10 +164,20 @@ def run(args) -> int:
             conditions.append(bench.run_benchmark(cfg, methods, args.progress, label=label))
     result.label = f"sigma {args.sigma * 100:g} cm, spurious {args.spurious * 100:g} %, {args.scans} scans"
     report = bench.format_report(result, conditions, baseline=args.baseline)
+    furnished = None
+    if args.furnished:
+        from mapping import furnished_bench
+
+        furnished = furnished_bench.run_furnished(
+            furnished_bench.furnished_config(min(args.furnished_scans, args.scans), args.seed, args.sigma), methods, args.progress)
+        report += "\n\n" + furnished_bench.format_furnished(furnished)
     print(report, file=out, flush=True)
     (args.out / "bench.md").write_text(report + "\n")
     bench.plot_benchmark(result, args.out / "bench.png")
     print(f"wrote {args.out / 'bench.md'} and {args.out / 'bench.png'}", file=out)
+    if furnished is not None:
+        furnished_bench.plot_furnished(furnished, args.out / "furnished.png")
+        print(f"wrote {args.out / 'furnished.png'}", file=out)
 
     if args.real_data is not None:
         try:

@@ -1,0 +1,245 @@
+"""The benchmark's furnished-rooms condition: rays that pass through a returned segment.
+
+The world is :func:`fixtures.world.furnished_world` (doorways, openings, table and chair
+legs, a pillar, a person, a see-through railing, a curved wall), scans along its path
+with the benchmark's noise plus mixed pixels at depth edges (:data:`MIXED`). Every method
+sees the same scans (:func:`mapping.bench.run_benchmark`, which also gives detection of
+the straight walls, false lines and time with the paper setting's matching rules).
+
+Per scan and method, with the simulator's ground truth:
+
+- *pass-through rays*: valid rays (0 <= measured range <= max range) that meet a
+  returned segment (:func:`mapping.raycast.predicted_ranges`, the nearest segment) and
+  whose TRUE range exceeds the segment's predicted range by more than
+  :data:`PASS_SIGMAS` sigma of the range noise: the laser saw through where the segment
+  claims a surface. Split by what the segment's line lies on (the kind of the surface
+  most of its clean readings hit: "wall", "post", "leg", ...; "spurious" when it has none).
+- the PLE-style scores against the MEASURED ranges: dr = measured - predicted over the
+  valid rays that meet a segment; RMSE of dr, f = those rays / valid rays, and rays with
+  |dr| > :data:`BIG_DR` per scan.
+- false lines per scan split by the kind of surface they lie on (a line on the railing's
+  posts or on the curved wall matches no wall: it is false by the matching rules).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mapping.bench import (
+    BenchConfig,
+    BenchResult,
+    _draw_scan,
+    _f,
+    _frame,
+    match_lines,
+    run_benchmark,
+)
+from mapping.raycast import predicted_ranges, segment_end_points, segment_ranges
+
+#: A ray passes through a segment when its true range exceeds the predicted one by more than this many sigma.
+PASS_SIGMAS = 3.0
+#: metres: a ray-cast error beyond this is a gross one (the PLE protocol's 0.5 m).
+BIG_DR = 0.5
+#: Probability of a mixed pixel at a depth edge in this condition.
+MIXED = 0.5
+#: Fraction of spurious readings (uniform in [0, max range]) in this condition: a few, as in
+#: real logs (the paper's 20 % would make the measured-range RMSE that of the spurious readings).
+SPURIOUS = 0.02
+#: Scans of the condition by default.
+FURNISHED_SCANS = 300
+
+
+def furnished_config(scans: int = FURNISHED_SCANS, seed: int = 0, sigma: float = 0.03) -> BenchConfig:
+    """The condition's run: ``scans`` poses along the furnished path, :data:`SPURIOUS`,
+    :data:`MIXED`, the benchmark's scanner otherwise."""
+    return BenchConfig(scans=scans, seed=seed, sigma=sigma, spurious=SPURIOUS, mixed=MIXED)
+
+
+@dataclass
+class FurnishedTally:
+    """What one method did on the furnished scans (counts summed over scans)."""
+
+    scans: int = 0
+    lines: int = 0
+    segments: int = 0
+    valid: int = 0
+    met: int = 0
+    sq_dr: float = 0.0
+    big_dr: int = 0
+    passing: int = 0
+    passing_by_kind: Counter = field(default_factory=Counter)
+    false_by_kind: Counter = field(default_factory=Counter)
+    examples: dict = field(default_factory=dict)  # scan index -> (lines, pass-through mask), every scan
+
+    def summary(self) -> dict:
+        n = self.scans or math.nan
+        return {
+            "scans": self.scans,
+            "pass_per_scan": self.passing / n,
+            "rmse_mm": 1e3 * math.sqrt(self.sq_dr / self.met) if self.met else math.nan,
+            "f": self.met / self.valid if self.valid else math.nan,
+            "big_dr_per_scan": self.big_dr / n,
+            "lines_per_scan": self.lines / n,
+            "segments_per_scan": self.segments / n,
+        }
+
+
+def valid_rays(ranges: np.ndarray, max_range: float) -> np.ndarray:
+    """Rays with a reading 0 <= range <= max_range (m), the PLE protocol's valid rays."""
+    r = np.asarray(ranges, dtype=float)
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(r) & (r >= 0.0) & (r <= max_range)
+
+
+def pass_through_rays(lines, ranges, true_ranges, angles, sigma: float, max_range: float) -> np.ndarray:
+    """Valid rays that meet a segment of ``lines`` and truly return from more than
+    PASS_SIGMAS * sigma (m) beyond it (true range inf, nothing hit, counts as beyond)."""
+    starts, ends = segment_end_points(lines)
+    predicted = predicted_ranges(angles, starts, ends)
+    met = valid_rays(ranges, max_range) & np.isfinite(predicted)
+    with np.errstate(invalid="ignore"):
+        return met & (np.asarray(true_ranges, dtype=float) - predicted > PASS_SIGMAS * sigma)
+
+
+def line_kind(line, scan, kind_of) -> str:
+    """The kind of surface most of ``line``'s clean readings hit ("spurious" when none is clean)."""
+    idx = np.asarray(line.indices, dtype=int)
+    clean = idx[~scan.spurious[idx] & (scan.wall_ids[idx] > 0)]
+    if not clean.size:
+        return "spurious"
+    ids, counts = np.unique(scan.wall_ids[clean], return_counts=True)
+    return kind_of(int(ids[np.argmax(counts)]))
+
+
+def tally_scan(tally: FurnishedTally, lines, scan, angles, config: BenchConfig, kind_of) -> np.ndarray:
+    """Add one scan's figures to ``tally``; returns its pass-through mask."""
+    starts, ends = segment_end_points(lines)
+    predicted = predicted_ranges(angles, starts, ends)
+    valid = valid_rays(scan.ranges, config.max_range)
+    met = valid & np.isfinite(predicted)
+    dr = scan.ranges[met] - predicted[met]
+    passing = pass_through_rays(lines, scan.ranges, scan.true_ranges, angles, config.sigma, config.max_range)
+    tally.scans += 1
+    tally.lines += len(lines)
+    tally.segments += len(starts)
+    tally.valid += int(valid.sum())
+    tally.met += int(met.sum())
+    tally.sq_dr += float(dr @ dr)
+    tally.big_dr += int(np.count_nonzero(np.abs(dr) > BIG_DR))
+    tally.passing += int(passing.sum())
+    if passing.any():
+        # Which segment each passing ray meets first, and what that segment's line lies on.
+        owner = np.array([k for k, line in enumerate(lines) for _ in line.segments], dtype=int)
+        t = segment_ranges(angles[passing], starts, ends)
+        first = owner[np.nanargmin(np.where(np.isfinite(t), t, np.inf), axis=0)]
+        kinds = [line_kind(line, scan, kind_of) for line in lines]
+        tally.passing_by_kind.update(kinds[k] for k in first)
+    for k in match_lines(lines, scan, config.gate).false:
+        tally.false_by_kind[line_kind(lines[k], scan, kind_of)] += 1
+    return passing
+
+
+@dataclass
+class FurnishedResult:
+    """The condition's figures: ``bench`` (detection, false lines, time: BenchResult) and
+    ``tallies`` (method -> FurnishedTally), ``scans`` (the BenchScans, for the figure)."""
+
+    config: BenchConfig
+    bench: BenchResult
+    tallies: dict
+    scans: list
+
+
+def example_indices(result: FurnishedResult, count: int = 3) -> list[int]:
+    """The figure's scans: the ``count`` with the most pass-through rays over all methods
+    (ties: the earlier scan)."""
+    totals = Counter()
+    for tally in result.tallies.values():
+        for i, (_, passing) in tally.examples.items():
+            totals[i] += int(passing.sum())
+    return sorted(sorted(totals, key=lambda i: (-totals[i], i))[:count])
+
+
+def run_furnished(config: BenchConfig, methods: dict, progress: bool = True,
+                  label: str = "furnished rooms") -> FurnishedResult:
+    """Run ``methods`` (label -> params or None) on the furnished world (``config.mixed``
+    and ``config.spurious`` as given; the condition's are :data:`MIXED`, :data:`SPURIOUS`)."""
+    from fixtures.world import furnished_world
+
+    world = furnished_world()
+    angles = config.angles()
+    tallies = {name: FurnishedTally() for name in methods}
+    scans: dict[int, object] = {}
+
+    def on_scan(name, i, scan, lines):
+        passing = tally_scan(tallies[name], lines, scan, angles, config, world.kind)
+        tallies[name].examples[i] = (list(lines), passing)
+        scans[i] = scan
+
+    bench = run_benchmark(config, methods, progress, label=label, world=world, on_scan=on_scan)
+    return FurnishedResult(config, bench, tallies, [scans[i] for i in sorted(scans)])
+
+
+def format_furnished(result: FurnishedResult) -> str:
+    """Markdown: the condition's table per method, and the pass-through / false-line splits."""
+    cfg = result.config
+    head = (f"## Furnished rooms (doorways, legs, pillar, person, railing, curved wall), {cfg.scans} scans\n\n"
+            f"sigma {cfg.sigma * 100:g} cm, spurious {cfg.spurious * 100:g} %, mixed pixels at "
+            f"{cfg.mixed * 100:g} % of depth edges. A pass-through ray meets a returned segment and "
+            f"truly returns from more than {PASS_SIGMAS:g} sigma behind it; RMSE, f and |dr| > "
+            f"{BIG_DR:g} m are against the measured ranges (PLE protocol); detection, lines per "
+            "detection and false lines are the paper setting's matching on the straight walls.\n")
+    rows = ["| method | pass-through rays/scan | RMSE (mm) | f | |dr| > 0.5 m /scan | lines/scan | "
+            "segments/scan | detection % (pooled) | lines/detection | false lines/scan | median ms |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
+    splits = []
+    for name, tally in result.tallies.items():
+        s = tally.summary()
+        o = result.bench.methods[name].overall()
+        rows.append(f"| {name.upper()} | {_f(s['pass_per_scan'])} | {_f(s['rmse_mm'], '{:.1f}')} | "
+                    f"{_f(s['f'], '{:.3f}')} | {_f(s['big_dr_per_scan'])} | {_f(s['lines_per_scan'])} | "
+                    f"{_f(s['segments_per_scan'])} | {_f(o['pooled_detection_pct'], '{:.1f}')} | "
+                    f"{_f(o['pooled_lines_per_detection'])} | {_f(o['false_per_scan'])} | "
+                    f"{_f(o['median_ms'], '{:.3f}')} |")
+        n = max(tally.scans, 1)
+        passing = ", ".join(f"{k} {v / n:.2f}" for k, v in tally.passing_by_kind.most_common()) or "none"
+        false = ", ".join(f"{k} {v / n:.2f}" for k, v in tally.false_by_kind.most_common()) or "none"
+        splits.append(f"- {name.upper()}: pass-through rays per scan by what the segment lies on: {passing}; "
+                      f"false lines per scan by what they lie on: {false}")
+    return head + "\n" + "\n".join(rows) + "\n\n" + "\n".join(splits)
+
+
+def plot_furnished(result: FurnishedResult, path: str | Path) -> Path:
+    """PNG: a few furnished scans (rows) per method (columns), segments drawn, the rays
+    that pass through a segment in red from the scanner to their reading."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(result.tallies)
+    indices = example_indices(result)
+    angles = result.config.angles()
+    fig, axes = plt.subplots(max(len(indices), 1), max(len(names), 1),
+                             figsize=(4.2 * max(len(names), 1), 4.0 * max(len(indices), 1)), squeeze=False)
+    for row, i in enumerate(indices):
+        scan = result.scans[i]
+        frame = _frame(scan.ranges, angles, [result.tallies[n].examples[i][0] for n in names])
+        for col, name in enumerate(names):
+            lines, passing = result.tallies[name].examples[i]
+            ax = axes[row, col]
+            _draw_scan(ax, scan.ranges, angles, lines,
+                       f"scan {i}: {name.upper()} {len(lines)} lines, {int(passing.sum())} pass-through", frame)
+            for k in np.flatnonzero(passing):
+                r = scan.ranges[k]
+                ax.plot([0, r * math.cos(angles[k])], [0, r * math.sin(angles[k])], "-", color="red", lw=0.6)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
