@@ -16,7 +16,8 @@ Per scan and method, with the simulator's ground truth:
   most of its clean readings hit: "wall", "post", "leg", ...; "spurious" when it has none).
 - the PLE-style scores against the MEASURED ranges: dr = measured - predicted over the
   valid rays that meet a segment; RMSE of dr, f = those rays / valid rays, and rays with
-  |dr| > :data:`BIG_DR` per scan.
+  |dr| > :data:`BIG_DR` per scan, and the RMSE of the rest (|dr| <= BIG_DR: how well the
+  segments sit on their surfaces once the gross errors are set apart).
 - false lines per scan split by the kind of surface they lie on (a line on the railing's
   posts or on the curved wall matches no wall: it is false by the matching rules).
 """
@@ -47,9 +48,10 @@ PASS_SIGMAS = 3.0
 BIG_DR = 0.5
 #: Probability of a mixed pixel at a depth edge in this condition.
 MIXED = 0.5
-#: Fraction of spurious readings (uniform in [0, max range]) in this condition: a few, as in
-#: real logs (the paper's 20 % would make the measured-range RMSE that of the spurious readings).
-SPURIOUS = 0.02
+#: Fraction of spurious readings (uniform in [0, max range]) in this condition: none. The
+#: paper setting covers them; here even 2 % (7 readings a scan, errors of metres) would make
+#: the measured-range RMSE theirs. The mixed pixels are this world's stray readings.
+SPURIOUS = 0.0
 #: Scans of the condition by default.
 FURNISHED_SCANS = 300
 
@@ -71,6 +73,7 @@ class FurnishedTally:
     met: int = 0
     sq_dr: float = 0.0
     big_dr: int = 0
+    sq_small_dr: float = 0.0  # the sum of dr^2 over the rays with |dr| <= BIG_DR
     passing: int = 0
     passing_by_kind: Counter = field(default_factory=Counter)
     false_by_kind: Counter = field(default_factory=Counter)
@@ -84,6 +87,8 @@ class FurnishedTally:
             "rmse_mm": 1e3 * math.sqrt(self.sq_dr / self.met) if self.met else math.nan,
             "f": self.met / self.valid if self.valid else math.nan,
             "big_dr_per_scan": self.big_dr / n,
+            "rmse_small_mm": (1e3 * math.sqrt(self.sq_small_dr / (self.met - self.big_dr))
+                              if self.met > self.big_dr else math.nan),
             "lines_per_scan": self.lines / n,
             "segments_per_scan": self.segments / n,
         }
@@ -130,7 +135,9 @@ def tally_scan(tally: FurnishedTally, lines, scan, angles, config: BenchConfig, 
     tally.valid += int(valid.sum())
     tally.met += int(met.sum())
     tally.sq_dr += float(dr @ dr)
-    tally.big_dr += int(np.count_nonzero(np.abs(dr) > BIG_DR))
+    big = np.abs(dr) > BIG_DR
+    tally.big_dr += int(np.count_nonzero(big))
+    tally.sq_small_dr += float(dr[~big] @ dr[~big])
     tally.passing += int(passing.sum())
     if passing.any():
         # Which segment each passing ray meets first, and what that segment's line lies on.
@@ -194,15 +201,16 @@ def format_furnished(result: FurnishedResult) -> str:
             f"truly returns from more than {PASS_SIGMAS:g} sigma behind it; RMSE, f and |dr| > "
             f"{BIG_DR:g} m are against the measured ranges (PLE protocol); detection, lines per "
             "detection and false lines are the paper setting's matching on the straight walls.\n")
-    rows = ["| method | pass-through rays/scan | RMSE (mm) | f | |dr| > 0.5 m /scan | lines/scan | "
-            "segments/scan | detection % (pooled) | lines/detection | false lines/scan | median ms |",
-            "|---|---|---|---|---|---|---|---|---|---|---|"]
+    rows = ["| method | pass-through rays/scan | RMSE (mm) | f | |dr| > 0.5 m /scan | RMSE of |dr| <= 0.5 m (mm) | "
+            "lines/scan | segments/scan | detection % (pooled) | lines/detection | false lines/scan | median ms |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     splits = []
     for name, tally in result.tallies.items():
         s = tally.summary()
         o = result.bench.methods[name].overall()
         rows.append(f"| {name.upper()} | {_f(s['pass_per_scan'])} | {_f(s['rmse_mm'], '{:.1f}')} | "
-                    f"{_f(s['f'], '{:.3f}')} | {_f(s['big_dr_per_scan'])} | {_f(s['lines_per_scan'])} | "
+                    f"{_f(s['f'], '{:.3f}')} | {_f(s['big_dr_per_scan'])} | {_f(s['rmse_small_mm'], '{:.1f}')} | "
+                    f"{_f(s['lines_per_scan'])} | "
                     f"{_f(s['segments_per_scan'])} | {_f(o['pooled_detection_pct'], '{:.1f}')} | "
                     f"{_f(o['pooled_lines_per_detection'])} | {_f(o['false_per_scan'])} | "
                     f"{_f(o['median_ms'], '{:.3f}')} |")
