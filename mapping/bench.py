@@ -295,7 +295,10 @@ def simulate(config: BenchConfig, world=None) -> list[BenchScan]:
 
     Only straight walls have a true line (``truth``); a beam on an arc (a leg, a post, a
     curved wall) keeps the arc's id in ``wall_ids``, so a line on it is a false line.
-    Mixed pixels are flagged in ``spurious`` (not clean readings).
+    Mixed pixels are flagged in ``spurious`` (not clean readings). Collinear walls (a wall
+    with a door or an opening in it, :meth:`fixtures.world.World.wall_lines`) are one line:
+    their beams carry the id of the first of them, so one line with a segment on each is
+    that wall's line.
     """
     from fixtures.world import NoiseModel, paper_world, poses_along_path, simulate_scan
     from mapping.fit import tls_params
@@ -306,9 +309,15 @@ def simulate(config: BenchConfig, world=None) -> list[BenchScan]:
     rng = np.random.default_rng(config.seed)
     angles = config.angles()
     straight = set(world.wall_ids.tolist())
+    merged = {w: line for w, line in world.wall_lines().items() if w != line}
     scans = []
     for pose in poses_along_path(world, config.scans):
         sim = simulate_scan(world, pose, angles, noise, rng)
+        if merged:
+            ids = sim.wall_ids.copy()
+            for w, line in merged.items():
+                ids[sim.wall_ids == w] = line
+            sim = dataclasses.replace(sim, wall_ids=ids)
         if sim.mixed is not None and sim.mixed.any():
             sim = dataclasses.replace(sim, spurious=sim.spurious | sim.mixed)
         seen = [w for w in np.unique(sim.wall_ids[sim.wall_ids > 0]) if int(w) in straight]

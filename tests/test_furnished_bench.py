@@ -97,8 +97,10 @@ def test_mixed_pixels_reach_the_benchmark_as_not_clean():
     assert flagged.any(), "with spurious 0, every flagged reading is a mixed pixel"
     plain = simulate(BenchConfig(scans=5, spurious=0.0), world)
     assert not np.concatenate([s.spurious for s in plain]).any()
-    # Arcs have no true line: only straight walls are in the truth.
-    assert all(set(s.truth) <= set(world.wall_ids.tolist()) for s in scans)
+    # Arcs have no true line: only straight walls are in the truth, collinear walls as one.
+    seen = set().union(*(s.truth for s in scans))
+    assert seen <= {1, 2, 3, 4, 5, 8, 10} and 5 in seen
+    assert not np.isin(np.concatenate([s.wall_ids for s in scans]), (6, 7, 9)).any()
 
 
 def test_the_paper_settings_scans_are_unchanged():

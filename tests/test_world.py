@@ -225,3 +225,11 @@ def test_world_rejects_bad_surfaces():
         Arc(5, (0, 0), 0.0)
     with pytest.raises(ValueError, match="mixed_fraction"):
         NoiseModel(mixed_fraction=2.0)
+
+
+def test_collinear_walls_are_one_line():
+    # The partition at x = 8 m is three walls around a door and an opening; the inner wall
+    # at y = 6 m two around a hole: one line each. The paper world has no collinear walls.
+    lines = furnished_world().wall_lines()
+    assert {w: lines[w] for w in (5, 6, 7, 8, 9, 10)} == {5: 5, 6: 5, 7: 5, 8: 8, 9: 8, 10: 10}
+    assert all(w == line for w, line in paper_world().wall_lines().items())
