@@ -164,12 +164,20 @@ class FurnishedResult:
 
 def example_indices(result: FurnishedResult, count: int = 3) -> list[int]:
     """The figure's scans: the ``count`` with the most pass-through rays over all methods
-    (ties: the earlier scan)."""
+    (ties: the earlier scan), at least an eighth of the path apart (neighbouring scans
+    look alike)."""
     totals = Counter()
     for tally in result.tallies.values():
         for i, (_, passing) in tally.examples.items():
             totals[i] += int(passing.sum())
-    return sorted(sorted(totals, key=lambda i: (-totals[i], i))[:count])
+    apart = max(1, len(totals) // 8)
+    chosen: list[int] = []
+    for i in sorted(totals, key=lambda i: (-totals[i], i)):
+        if all(abs(i - j) >= apart for j in chosen):
+            chosen.append(i)
+        if len(chosen) == count:
+            break
+    return sorted(chosen)
 
 
 def run_furnished(config: BenchConfig, methods: dict, progress: bool = True,
