@@ -168,8 +168,8 @@ def run(args) -> int:
     if args.furnished:
         from mapping import furnished_bench
 
-        furnished = furnished_bench.run_furnished(
-            furnished_bench.furnished_config(min(args.furnished_scans, args.scans), args.seed, args.sigma), methods, args.progress)
+        cfg = furnished_bench.furnished_config(min(args.furnished_scans, args.scans), args.seed, args.sigma)
+        furnished = furnished_bench.run_furnished(cfg, methods, args.progress)
         report += "\n\n" + furnished_bench.format_furnished(furnished)
     print(report, file=out, flush=True)
     (args.out / "bench.md").write_text(report + "\n")
