@@ -77,7 +77,7 @@ import dataclasses
 import importlib
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -1001,103 +1001,259 @@ def run_sweep(config: BenchConfig, spec: str, progress: bool = True,
 
 # --------------------------------------------------------------------------- real data
 
-REAL_LOGS = ("intel-lab.clf.gz", "fr079.clf.gz", "laserazos-sm3.clf.gz")
+#: The PLE protocol's threshold on |dr| (m): a ray beyond it is a gross error of the line map.
+FAR_DR = 0.5
+#: A ray that returns more than this many sigma (the sensor noise the defaults assume,
+#: REFERENCE_SIGMA) beyond the segment it meets passed through it; drawn in the figure.
+PASS_SIGMAS = 3.0
+#: A device capture or log with fewer scans than this is a sample telegram, not a log.
+MIN_LOG_SCANS = 20
+#: Figures quoted from the issue that asked for this evaluation, measured by its author on
+#: other Radish logs with the ROS extractor kam3k/laser_line_extraction (C++); not run here.
+QUOTED_ROS = {"rmse_mm": 121.0, "f": 0.577, "far_per_scan": 0.5, "median_ms": 0.91}
+
+
+@dataclass(frozen=True)
+class RealScan:
+    """One real scan: ``ranges`` metres (NaN = no return), ``angles`` radians (scan frame),
+    ``max_range`` metres (a range beyond it is no valid ray), ``label`` where it is in its
+    log (e.g. "line 1234", "scan 17")."""
+
+    ranges: np.ndarray
+    angles: np.ndarray
+    max_range: float
+    label: str
 
 
 @dataclass
-class RealTally:
+class RealLog:
+    """The scans of one real log evaluated: ``name`` (file name), ``scans`` (a sample or all),
+    ``total`` scans in the log, ``max_range_source`` where the maximum range comes from."""
+
+    name: str
+    scans: list
+    total: int
+    max_range_source: str
+
+
+def carmen_max_range(rules) -> tuple[float, str]:
+    """A CARMEN log's maximum range (m) and where it comes from: its ``PARAM
+    robot_front_laser_max``, else the largest distance the LMS2xx can give in the log's unit
+    (one unit below its no-return codes, :meth:`mapping.carmen.RangeRules.code_floor`), else
+    no limit (inf)."""
+    if rules.max_range is not None:
+        return rules.max_range, f"PARAM robot_front_laser_max {rules.max_range:g} m"
+    floor = rules.code_floor()
+    if floor is not None and rules.resolution:
+        top = round(floor - rules.resolution, 6)
+        unit = "cm" if rules.resolution == 0.01 else "mm"
+        return top, f"sensor maximum {top:g} m (LMS2xx, {unit} values)"
+    return math.inf, "no maximum known: every finite range"
+
+
+def sample_indices(total: int, n: int | None, seed: int = 0) -> np.ndarray:
+    """Indices (in file order) of ``n`` scans drawn at random without replacement from
+    ``total`` (every scan when ``n`` is None or >= total), seeded by ``seed``."""
+    if n is None or n >= total:
+        return np.arange(total)
+    return np.sort(np.random.default_rng(seed).choice(total, size=n, replace=False))
+
+
+def carmen_log(path: str | Path, n: int | None = None, seed: int = 0) -> RealLog:
+    """A CARMEN log (:func:`mapping.carmen.read_carmen`) as a :class:`RealLog`, ``n`` random
+    scans of it (:func:`sample_indices`) or all."""
+    from mapping.carmen import CarmenStats, read_carmen
+
+    stats = CarmenStats()
+    scans = list(read_carmen(path, stats))
+    top, source = carmen_max_range(stats.rules)  # after the read: PARAM lines may come late
+    keep = sample_indices(len(scans), n, seed)
+    return RealLog(Path(path).name, [RealScan(scans[i].ranges, scans[i].angles, top, f"line {scans[i].line}")
+                                     for i in keep], len(scans), source)
+
+
+def valid_rays(ranges: np.ndarray, max_range: float) -> np.ndarray:
+    """The PLE protocol's valid rays: 0 <= range <= max_range (m); NaN (no return) is not."""
+    r = np.asarray(ranges, dtype=float)
+    with np.errstate(invalid="ignore"):
+        return (r >= 0.0) & (r <= max_range)
+
+
+def ray_errors(ranges: np.ndarray, angles: np.ndarray, lines, max_range: float) -> tuple[np.ndarray, np.ndarray]:
+    """(dr, valid): per ray, dr = measured - predicted range (m), the predicted range being
+    the distance along the ray to the nearest segment of ``lines`` it meets
+    (:func:`mapping.raycast.predicted_ranges`), NaN where the ray is not valid
+    (:func:`valid_rays`) or meets no segment; ``valid`` the valid rays."""
+    from mapping.raycast import predicted_ranges, segment_end_points
+
+    valid = valid_rays(ranges, max_range)
+    predicted = predicted_ranges(angles, *segment_end_points(lines))
+    return np.where(valid & np.isfinite(predicted), np.asarray(ranges, dtype=float) - predicted, np.nan), valid
+
+
+@dataclass
+class PLETally:
+    """The PLE ray-cast evaluation of one method on one log, accumulated over scans."""
+
     scans: int = 0
+    valid: int = 0           # valid rays
+    hits: int = 0            # valid rays that meet a segment
+    sq_dr: float = 0.0       # sum of dr^2 over those, m^2
+    far: int = 0             # ... of which |dr| > FAR_DR
     lines: int = 0
-    valid: int = 0
-    explained: int = 0
-    sq_residual: float = 0.0
-    residuals: int = 0
-    times: list = field(default_factory=list)
-    errors: int = 0
+    segments: int = 0
+    times: list = field(default_factory=list)   # seconds per extract_lines call
+    errors: int = 0          # scans where the method raised
+
+    def add(self, dr: np.ndarray, valid: np.ndarray, lines) -> None:
+        hit = np.isfinite(dr)
+        self.scans += 1
+        self.valid += int(np.count_nonzero(valid))
+        self.hits += int(np.count_nonzero(hit))
+        self.sq_dr += float(np.sum(dr[hit] ** 2))
+        self.far += int(np.count_nonzero(np.abs(dr[hit]) > FAR_DR))
+        self.lines += len(lines)
+        self.segments += sum(len(line.segments) for line in lines)
 
     def summary(self) -> dict:
+        """rmse_mm over valid rays that meet a segment; f = those / valid rays; far, lines
+        and segments per scan; median / p99 ms."""
         t = np.array(self.times) * 1e3
+        per = (lambda v: v / self.scans) if self.scans else (lambda v: math.nan)
         return {
             "scans": self.scans,
-            "lines_per_scan": self.lines / self.scans if self.scans else math.nan,
-            "explained_pct": 100.0 * self.explained / self.valid if self.valid else math.nan,
-            "rms_mm": 1e3 * math.sqrt(self.sq_residual / self.residuals) if self.residuals else math.nan,
+            "rmse_mm": 1e3 * math.sqrt(self.sq_dr / self.hits) if self.hits else math.nan,
+            "f": self.hits / self.valid if self.valid else math.nan,
+            "far_per_scan": per(self.far),
+            "lines_per_scan": per(self.lines),
+            "segments_per_scan": per(self.segments),
             "median_ms": float(np.median(t)) if t.size else math.nan,
             "p99_ms": float(np.percentile(t, 99)) if t.size else math.nan,
             "errors": self.errors,
         }
 
 
-def run_real_data(data_dir: str | Path, methods: dict, limit: int | None = None,
-                  progress: bool = True, examples: int = 2,
-                  on_scan: Callable | None = None) -> tuple[dict, dict]:
-    """Run ``methods`` on every scan of the CARMEN logs in ``data_dir``.
+@dataclass
+class RealResult:
+    """Per log: ``tallies`` {log: {method: PLETally}}, ``common`` {log: (sum dr^2 m^2, rays)
+    per method} over the rays every method's segments meet, ``kept`` {log: [(RealScan,
+    {method: lines}), ...]} for the figure, ``logs`` the RealLog of each (scans dropped)."""
 
-    Returns ({log: {method: RealTally}}, {log: [(CarmenScan, {method: lines}), ...]}) with
-    ``examples`` scans per log kept for the figure. A method raising on a scan is counted
-    in ``errors`` (and re-raised by the tests, not here).
-    """
+    tallies: dict
+    common: dict
+    kept: dict
+    logs: dict
+
+
+def run_real_logs(logs: Sequence[RealLog], methods: dict, progress: bool = True,
+                  examples: int = 2) -> RealResult:
+    """Run ``methods`` (label -> params or None) on every scan of ``logs``, interleaved scan
+    by scan, and evaluate each with the PLE protocol (:func:`ray_errors`). A method raising
+    on a scan is counted in ``errors``; ``examples`` scans per log are kept for the figure."""
     from mapping import extract_lines
-    from mapping.carmen import read_carmen
 
-    data_dir = Path(data_dir)
-    logs = [data_dir / name for name in REAL_LOGS if (data_dir / name).is_file()]
-    if not logs:
-        raise FileNotFoundError(f"--real-data: none of {', '.join(REAL_LOGS)} in {data_dir}")
     params = {m: (p if p is not None else default_params(method_of(m))) for m, p in methods.items()}
-    tallies, kept = {}, {}
-    for path in logs:
-        scans = list(read_carmen(path, limit=limit))
-        per = {m: RealTally() for m in params}
-        for m, p in params.items():  # untimed warm-up, as in run_benchmark
-            with contextlib.suppress(Exception):
-                extract_lines(scans[0].ranges, scans[0].angles, method=method_of(m), seed=0, params=p)
-        keep_at = set(np.linspace(0, len(scans) - 1, examples + 2)[1:-1].astype(int).tolist())
-        kept[path.name] = []
-        bar = _progress(len(scans), path.name, progress)
-        for i, scan in enumerate(scans):
-            valid = np.isfinite(scan.ranges)
-            found = {}
+    tallies, common, kept, info = {}, {}, {}, {}
+    for log in logs:
+        per = {m: PLETally() for m in params}
+        sums = {m: [0.0, 0] for m in params}
+        if log.scans:  # untimed warm-up, as in run_benchmark
             for m, p in params.items():
-                t = per[m]
+                with contextlib.suppress(Exception):
+                    extract_lines(log.scans[0].ranges, log.scans[0].angles, method=method_of(m), seed=0, params=p)
+        keep_at = set(np.linspace(0, len(log.scans) - 1, examples + 2)[1:-1].astype(int).tolist())
+        kept[log.name] = []
+        bar = _progress(len(log.scans), log.name, progress)
+        for i, scan in enumerate(log.scans):
+            found, drs = {}, {}
+            for m, p in params.items():
                 t0 = time.perf_counter()
                 try:
                     lines = extract_lines(scan.ranges, scan.angles, method=method_of(m), seed=i, params=p)
                 except Exception:  # noqa: BLE001 - counted and reported
-                    t.errors += 1
+                    per[m].errors += 1
                     continue
-                t.times.append(time.perf_counter() - t0)
-                t.scans += 1
-                t.lines += len(lines)
-                t.valid += int(valid.sum())
-                explained = np.zeros(len(scan.ranges), dtype=bool)
-                for line in lines:
-                    explained[np.asarray(line.indices, dtype=int)] = True
-                    e = line_residuals(line, scan.ranges, scan.angles)
-                    t.sq_residual += float(e @ e)
-                    t.residuals += e.size
-                t.explained += int(np.count_nonzero(explained & valid))
+                per[m].times.append(time.perf_counter() - t0)
+                drs[m], valid = ray_errors(scan.ranges, scan.angles, lines, scan.max_range)
+                per[m].add(drs[m], valid, lines)
                 found[m] = lines
-            if on_scan is not None:
-                on_scan(path.name, i, scan, found)
+            if len(drs) == len(params):
+                every = np.logical_and.reduce([np.isfinite(d) for d in drs.values()])
+                for m, d in drs.items():
+                    sums[m][0] += float(np.sum(d[every] ** 2))
+                    sums[m][1] += int(np.count_nonzero(every))
             if i in keep_at:
-                kept[path.name].append((scan, found))
+                kept[log.name].append((scan, found))
             bar.update(1)
         bar.close()
-        tallies[path.name] = per
-    return tallies, kept
+        tallies[log.name], common[log.name] = per, sums
+        info[log.name] = RealLog(log.name, [], log.total, log.max_range_source)
+    return RealResult(tallies, common, kept, info)
 
 
-def format_real(tallies: dict) -> str:
-    rows = ["| log | method | scans | lines/scan | explained % of valid | RMS residual (mm) | "
-            "median ms | p99 ms | errors |", "|---|---|---|---|---|---|---|---|---|"]
-    for log, per in tallies.items():
+def _common_rmse_mm(sums) -> float:
+    sq, n = sums
+    return 1e3 * math.sqrt(sq / n) if n else math.nan
+
+
+def real_means(result: RealResult) -> dict:
+    """{method: summary} averaged over logs (each log weighs the same, as in the PLE paper)."""
+    out = {}
+    methods = list(next(iter(result.tallies.values()), {}))
+    for m in methods:
+        rows = [per[m].summary() for per in result.tallies.values()]
+        mean = {k: float(np.nanmean([r[k] for r in rows])) if rows else math.nan
+                for k in ("rmse_mm", "f", "far_per_scan", "lines_per_scan", "segments_per_scan", "median_ms",
+                          "p99_ms")}
+        mean["common_rmse_mm"] = float(np.nanmean([_common_rmse_mm(c[m]) for c in result.common.values()]))
+        mean["scans"] = sum(r["scans"] for r in rows)
+        mean["errors"] = sum(r["errors"] for r in rows)
+        out[m] = mean
+    return out
+
+
+PLE_HEAD = ("| log | method | scans | ray-cast RMSE (mm) | f | rays \\|dr\\| > 0.5 m per scan | "
+            "RMSE on rays every method meets (mm) | lines/scan | segments/scan | median ms | p99 ms | "
+            "median / {b} | p99 / {b} | errors |")
+
+
+def format_ple(result: RealResult, baseline: str = "smsm", sample: str = "") -> str:
+    """The PLE table: per log and method, then the mean over logs and the quoted ROS figures."""
+    b = baseline.upper()
+    rows = [PLE_HEAD.format(b=b), "|" + "|".join(["---"] * 14) + "|"]
+
+    def row(log, m, s, common, base):
+        rm = s["median_ms"] / base["median_ms"] if base else math.nan
+        rp = s["p99_ms"] / base["p99_ms"] if base else math.nan
+        return (f"| {log} | {m.upper()} | {s['scans']} | {_f(s['rmse_mm'], '{:.1f}')} | {_f(s['f'], '{:.3f}')} | "
+                f"{_f(s['far_per_scan'])} | {_f(common, '{:.1f}')} | {_f(s['lines_per_scan'])} | "
+                f"{_f(s['segments_per_scan'])} | {_f(s['median_ms'], '{:.3f}')} | {_f(s['p99_ms'], '{:.3f}')} | "
+                f"{_f(rm)} | {_f(rp)} | {s['errors']} |")
+
+    for log, per in result.tallies.items():
+        base = per[baseline].summary() if baseline in per else None
         for m, t in per.items():
-            s = t.summary()
-            rows.append(f"| {log} | {m.upper()} | {s['scans']} | {_f(s['lines_per_scan'])} | "
-                        f"{_f(s['explained_pct'], '{:.1f}')} | {_f(s['rms_mm'], '{:.1f}')} | "
-                        f"{_f(s['median_ms'], '{:.3f}')} | {_f(s['p99_ms'], '{:.3f}')} | {s['errors']} |")
-    return "\n".join(rows)
+            rows.append(row(log, m, t.summary(), _common_rmse_mm(result.common[log][m]), base))
+    means = real_means(result)
+    for m, s in means.items():
+        rows.append(row("**mean over logs**", m, s, s["common_rmse_mm"], means.get(baseline)))
+    q = QUOTED_ROS
+    rows.append(f"| quoted, not measured here | ROS extractor (kam3k/laser_line_extraction, C++) | - | "
+                f"{q['rmse_mm']:.0f} | {q['f']:.3f} | {q['far_per_scan']:.1f} | - | - | - | {q['median_ms']:.2f} | "
+                "- | - | - | - |")
+    logs = "; ".join(f"{name}: {info.total} scans, max range {info.max_range_source}"
+                     for name, info in result.logs.items())
+    text = [
+        "PLE protocol (Schaefer et al., IROS 2018): a ray is valid iff 0 <= range <= the log's maximum "
+        "range (no return is not valid); it meets a segment iff its bearing lies strictly between the "
+        "bearings of the segment's ends, and its predicted range is the distance along it to the nearest "
+        "segment it meets; dr = measured - predicted. RMSE over the valid rays that meet a segment; "
+        "f = those rays / valid rays. Times are wall clock per extract_lines call.",
+        "", f"Scans: {sample or 'every scan of each log'}. Logs: {logs}.", "", *rows, "",
+        "The ROS extractor's row is quoted from the issue that asked for this evaluation (measured by its "
+        "author on other Radish logs, 50 random scans per log); it is not run here.",
+    ]
+    return "\n".join(text)
 
 
 # --------------------------------------------------------------------------- figures
@@ -1210,8 +1366,26 @@ def plot_benchmark(result: BenchResult, path: str | Path) -> Path:
     return path
 
 
+def _draw_pass_through(ax, scan: RealScan, lines) -> tuple[int, int]:
+    """Draw the rays of ``scan`` that return beyond the segment they meet: more than FAR_DR
+    (red) or more than PASS_SIGMAS sigma (orange), from the scanner to the reading. Returns
+    (far, beyond sigma) counts."""
+    dr, _ = ray_errors(scan.ranges, scan.angles, lines, scan.max_range)
+    with np.errstate(invalid="ignore"):
+        far = dr > FAR_DR
+        near = (dr > PASS_SIGMAS * REFERENCE_SIGMA) & ~far
+    for mask, color in ((near, "tab:orange"), (far, "tab:red")):
+        x = scan.ranges[mask] * np.cos(scan.angles[mask])
+        y = scan.ranges[mask] * np.sin(scan.angles[mask])
+        for xi, yi in zip(x, y, strict=True):
+            ax.plot([0.0, xi], [0.0, yi], "-", lw=0.6, color=color, alpha=0.8)
+        ax.plot(x, y, "x", ms=4, color=color)
+    return int(far.sum()), int(near.sum())
+
+
 def plot_real(kept: dict, path: str | Path) -> Path:
-    """PNG: a few real scans per log, one column per method, with their lines."""
+    """PNG: a few real scans per log, one column per method, with their segments and the rays
+    that pass through a segment marked (red: |dr| > 0.5 m beyond it; orange: > 3 sigma)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -1219,16 +1393,53 @@ def plot_real(kept: dict, path: str | Path) -> Path:
 
     rows = [(log, scan, found) for log, items in kept.items() for scan, found in items]
     methods = sorted({m for _, _, found in rows for m in found}, key=lambda m: (METHODS.index(method_of(m)), m))
-    fig, axes = plt.subplots(len(rows), len(methods), figsize=(4.0 * len(methods), 3.6 * len(rows)),
-                             squeeze=False)
+    fig, axes = plt.subplots(max(len(rows), 1), max(len(methods), 1),
+                             figsize=(4.0 * max(len(methods), 1), 3.8 * max(len(rows), 1)), squeeze=False)
     for i, (log, scan, found) in enumerate(rows):
         frame = _frame(scan.ranges, scan.angles, list(found.values()))
         for j, m in enumerate(methods):
             lines = found.get(m, [])
-            _draw_scan(axes[i, j], scan.ranges, scan.angles, lines,
-                       f"{log} line {scan.line}: {m.upper()} {len(lines)} lines", frame)
+            ax = axes[i, j]
+            far, near = _draw_pass_through(ax, scan, lines)
+            _draw_scan(ax, scan.ranges, scan.angles, lines,
+                       f"{log} {scan.label}: {m.upper()} {len(lines)} lines\n"
+                       f"rays through a segment: {far} > {FAR_DR:g} m, {near} > {PASS_SIGMAS:g} sigma", frame)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path
+
+
+def plot_real_summary(result: RealResult, path: str | Path) -> Path:
+    """PNG: ray-cast RMSE and f per log and method (bars), the mean over logs, and the quoted
+    ROS extractor's figures as a dashed line (quoted, not measured here)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    logs = list(result.tallies)
+    methods = list(next(iter(result.tallies.values()), {}))
+    means = real_means(result)
+    labels = logs + ["mean over logs"]
+    fig, axes = plt.subplots(1, 2, figsize=(5.0 + 1.6 * len(labels), 4.6), squeeze=False)
+    width = 0.8 / max(len(methods), 1)
+    x = np.arange(len(labels))
+    for ax, key, title, quoted in ((axes[0, 0], "rmse_mm", "ray-cast RMSE (mm)", QUOTED_ROS["rmse_mm"]),
+                                   (axes[0, 1], "f", "f = rays meeting a segment / valid rays",
+                                    QUOTED_ROS["f"])):
+        for k, m in enumerate(methods):
+            vals = [result.tallies[log][m].summary()[key] for log in logs] + [means[m][key]]
+            ax.bar(x + k * width, vals, width, label=m.upper())
+        ax.axhline(quoted, color="k", ls="--", lw=1, label="ROS extractor, quoted (other logs)")
+        ax.set_xticks(x + width * (len(methods) - 1) / 2, [lb.removesuffix(".clf.gz") for lb in labels],
+                      fontsize=7, rotation=15)
+        ax.set_title(title, fontsize=9)
+    handles, names = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, names, loc="lower center", ncol=len(names), fontsize=8)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
+    path = Path(path)
+    fig.savefig(path, dpi=90)
     plt.close(fig)
     return path

@@ -10,25 +10,36 @@ import numpy as np
 import pytest
 
 from mapping.bench import (
+    FAR_DR,
     MIN_SAMPLES,
     TOO_FEW,
     BenchConfig,
     BenchScan,
     MatchGate,
+    PLETally,
+    RealLog,
+    RealScan,
+    carmen_max_range,
     check_bars,
     condition_line,
     format_bars,
     format_report,
     match_lines,
     parse_sweep,
+    ray_errors,
     run_benchmark,
+    run_real_logs,
+    sample_indices,
     sensor_params,
     simulate,
     sweep_example,
+    valid_rays,
     verdict,
     wall_crb,
 )
+from mapping.carmen import RangeRules
 from mapping.fit import fit_tls, make_line
+from mapping.line import Line, Segment
 from service.cli import main
 
 
@@ -227,19 +238,118 @@ def test_cli_writes_markdown_and_png(tmp_path, capsys):
 
 
 @pytest.mark.timeout(120)
-def test_cli_sweep_and_real_data(tmp_path, capsys, shared_data):
+def test_cli_sweep(tmp_path):
     out = tmp_path / "o"
     assert main(["bench", "--scans", "8", "--out", str(out), "--no-progress",
                  "--sweep", "smsm.split_distance=0.1,0.12"]) == 0
     sweep = (out / "sweep.md").read_text()
     assert "smsm.split_distance=0.1 " in sweep and "smsm.split_distance=0.12 " in sweep
-    capsys.readouterr()
-    assert main(["bench", "--scans", "5", "--no-conditions", "--out", str(out), "--no-progress",
-                 "--methods", "smsm,iepf", "--real-data", str(shared_data), "--real-scans", "5"]) == 0
+
+
+# --------------------------------------------------------------------------- real logs (PLE protocol)
+
+def _wall(x0, x1, y, n_points=10):
+    """A Line along y = ``y`` from x0 to x1 (one segment), as any method returns one."""
+    start, end = np.array([x0, y]), np.array([x1, y])
+    return Line(r=abs(y), alpha=math.copysign(math.pi / 2, y), indices=np.arange(n_points), start=start, end=end,
+                covariance=np.eye(2), n_points=n_points, segments=(Segment(start, end, np.arange(n_points)),))
+
+
+def _wall_with_a_hole():
+    # A wall y = 2 seen over beams 60..120 deg; the beam at 90 deg goes through a hole and
+    # returns from 5 m; the beam at 100 deg returns 1 cm behind the wall; the beams at 30
+    # and 150 deg (off the wall) and one no-return are valid / not valid but meet nothing.
+    angles = np.deg2rad([30.0, 70.0, 80.0, 90.0, 100.0, 110.0, 150.0, 85.0])
+    ranges = 2.0 / np.sin(angles)
+    ranges[0], ranges[6] = 4.0, 3.0
+    ranges[3] = 5.0
+    ranges[4] += 0.01
+    ranges[7] = np.nan
+    line = _wall(2.0 / math.tan(math.radians(60)), 2.0 / math.tan(math.radians(120)), 2.0)
+    return ranges, angles, line
+
+
+def test_ray_cast_errors_of_a_wall_with_a_hole():
+    ranges, angles, line = _wall_with_a_hole()
+    dr, valid = ray_errors(ranges, angles, [line], max_range=8.0)
+    assert valid.tolist() == [True] * 7 + [False]
+    assert dr[3] == pytest.approx(5.0 - 2.0)  # through the hole: its range minus the wall's
+    assert dr[4] == pytest.approx(0.01)
+    assert dr[1] == pytest.approx(0.0, abs=1e-12) and dr[2] == pytest.approx(0.0, abs=1e-12)
+    assert np.isnan(dr[[0, 6, 7]]).all()  # off the wall, and no return
+    tally = PLETally()
+    tally.add(dr, valid, [line])
+    s = tally.summary()
+    assert s["f"] == pytest.approx(5 / 7)  # 5 of the 7 valid rays meet the segment
+    assert s["rmse_mm"] == pytest.approx(1e3 * math.sqrt((3.0**2 + 0.01**2) / 5))
+    assert s["far_per_scan"] == 1 and s["lines_per_scan"] == 1 and s["segments_per_scan"] == 1
+    assert FAR_DR == 0.5
+
+
+def test_a_ray_beyond_the_logs_max_range_is_not_valid():
+    assert valid_rays(np.array([np.nan, -0.1, 0.0, 5.0, 8.182, 8.183]), 8.182).tolist() == [
+        False, False, True, True, True, False]
+    ranges, angles, line = _wall_with_a_hole()
+    dr, valid = ray_errors(ranges, angles, [line], max_range=4.5)  # the 5 m ray through the hole
+    assert not valid[3] and np.isnan(dr[3]) and np.count_nonzero(valid) == 6
+    rules = RangeRules(max_range=80.99)
+    assert carmen_max_range(rules)[0] == 80.99
+    cm = RangeRules(resolution=0.01, peak=81.83)  # intel-lab: whole cm, no PARAM
+    assert carmen_max_range(cm)[0] == pytest.approx(81.82)
+    mm = RangeRules(resolution=0.001, peak=8.191)  # laserazos: mm, 8 m mode
+    assert carmen_max_range(mm)[0] == pytest.approx(8.182)
+    assert carmen_max_range(RangeRules(resolution=0.0, peak=3.0))[0] == math.inf
+
+
+def test_run_real_logs_evaluates_every_method_and_the_rays_all_meet():
+    ranges, angles, _ = _wall_with_a_hole()
+    log = RealLog("hole", [RealScan(ranges, angles, 8.0, "scan 0")] * 3, 3, "test")
+    result = run_real_logs([log], {"smsm": None, "iepf": None}, progress=False)
+    for m in ("smsm", "iepf"):
+        s = result.tallies["hole"][m].summary()
+        assert s["scans"] == 3 and s["errors"] == 0 and 0.0 <= s["f"] <= 1.0
+        assert len(result.tallies["hole"][m].times) == 3
+    sq, n = result.common["hole"]["smsm"]
+    assert n == result.common["hole"]["iepf"][1]
+
+
+def test_sample_indices_seeded_and_in_file_order():
+    a = sample_indices(100, 10, seed=3)
+    assert a.tolist() == sorted(a.tolist()) and len(set(a.tolist())) == 10
+    assert a.tolist() == sample_indices(100, 10, seed=3).tolist() != sample_indices(100, 10, seed=4).tolist()
+    assert sample_indices(5, 10).tolist() == sample_indices(5, None).tolist() == [0, 1, 2, 3, 4]
+
+
+@pytest.mark.timeout(180)
+def test_cli_real_data_writes_the_ple_table_and_figures(tmp_path, capsys, shared_data):
+    out = tmp_path / "o"
+    assert main(["bench", "--scans", "3", "--no-conditions", "--out", str(out), "--no-progress",
+                 "--methods", "wsac,smsm,iepf", "--real-data", str(shared_data), "--real-scans", "3"]) == 0
     text = capsys.readouterr().out
-    for log in ("intel-lab.clf.gz", "fr079.clf.gz", "laserazos-sm3.clf.gz"):
-        assert f"| {log} | SMSM | 5 |" in text
-    assert (out / "real.png").read_bytes()[:4] == b"\x89PNG"
+    real = (out / "real.md").read_text()
+    assert real.strip() in text
+    for log in ("intel-lab.clf.gz", "fr079.clf.gz", "laserazos-sm3.clf.gz", "lms200-real-38400.bin"):
+        for m in ("WSAC", "SMSM", "IEPF"):
+            assert f"| {log} | {m} | 3 |" in real
+    for m in ("WSAC", "SMSM", "IEPF"):
+        assert f"| **mean over logs** | {m} | 12 |" in real
+    assert "| quoted, not measured here | ROS extractor (kam3k/laser_line_extraction, C++) | - | 121 | 0.577 | 0.5 |" in real
+    assert "3 random scans per log (seed 0" in real
+    assert "fr079.clf.gz: 4791 scans, max range PARAM robot_front_laser_max 80.99 m" in real
+    assert "lms200-real-38400.bin: 227 scans, max range LMS2xx measuring mode's maximum 16.374 m" in real
+    assert "lms2xx-b0-361-mm.bin (1 scan: fewer than 20" in real
+    for png in ("real.png", "real-summary.png"):
+        data = (out / png).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
+
+
+def test_cli_real_data_without_logs_exits_2(tmp_path):
+    (tmp_path / "notes.txt").write_text("no log here\n")
+    proc = subprocess.run([sys.executable, "-m", "service.cli", "bench", "--scans", "1", "--no-conditions",
+                           "--no-progress", "--methods", "iepf", "--out", str(tmp_path / "o"),
+                           "--real-data", str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert f"--real-data: no log in {tmp_path}" in proc.stderr and "Traceback" not in proc.stderr
 
 
 @pytest.mark.parametrize("argv, message", [

@@ -7,8 +7,10 @@ sigma 1 / 5 cm and 0 / 40 % spurious. Writes ``bench.md`` and ``bench.png``
 into ``--out`` (default: scanlines/bench in the user's cache folder, never the
 current directory) and says where. ``--sweep METHOD.FIELD=V1,V2`` re-runs one method per value
 (the sweeps that chose the defaults); ``--real-data DIR`` runs every method on
-the CARMEN logs there and writes ``real.md`` / ``real.png``. The progress bar
-goes to stderr, the tables to stdout.
+every log there (CARMEN logs and LMS2xx device captures), evaluates the lines
+with the ray-cast protocol of the PLE paper and writes ``real.md``, ``real.png``
+(scans with the rays that pass through segments) and ``real-summary.png``. The
+progress bar goes to stderr, the tables to stdout.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import zlib
 from pathlib import Path
 
 METHOD_NAMES = ("wsac", "smsm", "iepf")
@@ -100,9 +103,12 @@ def register(subparsers) -> None:
                    help="run METHOD once per value of one parameter (e.g. wsac.t_sigma=2.5,3,3.5, "
                         "smsm.split_distance=0.1,0.12); repeatable; replaces the main run")
     p.add_argument("--real-data", type=Path, default=None, metavar="DIR",
-                   help="also run every method on the CARMEN logs in DIR (e.g. ../shared/data)")
-    p.add_argument("--real-scans", type=_positive_int("--real-scans"), default=None,
-                   help="at most this many scans per real log (default all)")
+                   help="also run every method on every log in DIR (CARMEN logs, scanlines-raw "
+                        "recordings, bare LMS2xx captures; e.g. ../shared/data) and evaluate them "
+                        "with the PLE paper's ray-cast protocol")
+    p.add_argument("--real-scans", type=_positive_int("--real-scans"), default=None, metavar="N",
+                   help="N random scans per real log, seeded by --seed (the PLE paper used 50; "
+                        "default every scan)")
     p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True,
                    help="progress bar on stderr (default on)")
     p.set_defaults(func=run)
@@ -163,13 +169,63 @@ def run(args) -> int:
     print(f"wrote {args.out / 'bench.md'} and {args.out / 'bench.png'}", file=out)
 
     if args.real_data is not None:
-        try:
-            tallies, kept = bench.run_real_data(args.real_data, methods, args.real_scans, args.progress)
-        except FileNotFoundError as exc:
-            raise BenchUsageError(str(exc)) from None
-        text = "## Real data (CARMEN logs, no ground truth)\n\n" + bench.format_real(tallies)
+        logs, skipped = load_real_logs(args.real_data, args.real_scans, args.seed)
+        if not logs:
+            raise BenchUsageError(f"--real-data: no log in {args.real_data} (accepted: CARMEN logs, "
+                                  "scanlines-raw recordings, bare LMS2xx captures)")
+        result = bench.run_real_logs(logs, methods, args.progress)
+        sample = (f"{args.real_scans} random scans per log (seed {args.seed}; every scan of a log with fewer)"
+                  if args.real_scans is not None else "every scan of each log")
+        text = "## Real data (ray-cast evaluation, no ground truth)\n\n" + bench.format_ple(
+            result, args.baseline if args.baseline in methods else next(iter(methods)), sample)
+        if skipped:
+            text += "\n\nNot evaluated: " + "; ".join(skipped) + "."
         print("\n" + text, file=out, flush=True)
         (args.out / "real.md").write_text(text + "\n")
-        bench.plot_real(kept, args.out / "real.png")
-        print(f"wrote {args.out / 'real.md'} and {args.out / 'real.png'}", file=out)
+        bench.plot_real(result.kept, args.out / "real.png")
+        bench.plot_real_summary(result, args.out / "real-summary.png")
+        print(f"wrote {args.out / 'real.md'}, {args.out / 'real.png'} and {args.out / 'real-summary.png'}",
+              file=out)
     return 0
+
+
+def device_capture_log(path: Path, bare: bool, n: int | None, seed: int):
+    """A scanlines-raw recording or bare LMS2xx capture as a ``mapping.bench.RealLog``: decoded
+    with the driver's codec in the measuring mode the stream says (``RawRecording``); each
+    scan's maximum range is its measuring mode's largest distance."""
+    from mapping import bench
+    from service.commands.replay import RawRecording
+
+    scans = [bench.RealScan(s.ranges, s.angles, s.config.measuring_mode.max_range(s.config.units),
+                            f"scan {s.sequence}") for s in RawRecording(str(path), bare=bare)]
+    tops = sorted({s.max_range for s in scans})
+    source = f"LMS2xx measuring mode's maximum {', '.join(f'{t:g}' for t in tops)} m"
+    keep = bench.sample_indices(len(scans), n, seed)
+    return bench.RealLog(path.name, [scans[i] for i in keep], len(scans), source)
+
+
+def load_real_logs(data_dir: Path, n: int | None = None, seed: int = 0) -> tuple[list, list[str]]:
+    """Every log in ``data_dir`` (file name order) as ``mapping.bench.RealLog`` (``n`` random
+    scans of each, or all), and a phrase per file not evaluated and why (not a log, too few
+    scans to be one, unreadable)."""
+    from mapping import bench
+    from service.commands.record import RecordingError
+    from service.commands.replay import ReplayFormatError, detect_format
+
+    logs, skipped = [], []
+    for path in sorted(p for p in data_dir.iterdir() if p.is_file()):
+        try:
+            fmt = detect_format(str(path))
+            log = (bench.carmen_log(path, n, seed) if fmt == "carmen"
+                   else device_capture_log(path, fmt == "bare", n, seed))
+        except ReplayFormatError:
+            skipped.append(f"{path.name} (not a log)")
+            continue
+        except (OSError, EOFError, ValueError, RecordingError, zlib.error) as exc:
+            skipped.append(f"{path.name} (unreadable: {exc})")
+            continue
+        if log.total < bench.MIN_LOG_SCANS:
+            skipped.append(f"{path.name} ({log.total} scan{'' if log.total == 1 else 's'}: fewer than {bench.MIN_LOG_SCANS}, a sample, not a log)")
+            continue
+        logs.append(log)
+    return logs, skipped
