@@ -77,6 +77,7 @@ import dataclasses
 import importlib
 import math
 import time
+import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -1028,12 +1029,14 @@ class RealScan:
 @dataclass
 class RealLog:
     """The scans of one real log evaluated: ``name`` (file name), ``scans`` (a sample or all),
-    ``total`` scans in the log, ``max_range_source`` where the maximum range comes from."""
+    ``total`` scans in the log, ``max_range_source`` where the maximum range comes from,
+    ``problem`` why the log ends early ("" for a whole log: its scans before the cut count)."""
 
     name: str
     scans: list
     total: int
     max_range_source: str
+    problem: str = ""
 
 
 def carmen_max_range(rules) -> tuple[float, str]:
@@ -1065,11 +1068,15 @@ def carmen_log(path: str | Path, n: int | None = None, seed: int = 0) -> RealLog
     from mapping.carmen import CarmenStats, read_carmen
 
     stats = CarmenStats()
-    scans = list(read_carmen(path, stats))
+    scans, problem = [], ""
+    try:
+        scans.extend(read_carmen(path, stats))
+    except (EOFError, OSError, zlib.error) as exc:  # a cut or corrupt .gz: the scans before it
+        problem = f"ends early ({type(exc).__name__}: {exc})"
     top, source = carmen_max_range(stats.rules)  # after the read: PARAM lines may come late
     keep = sample_indices(len(scans), n, seed)
     return RealLog(Path(path).name, [RealScan(scans[i].ranges, scans[i].angles, top, f"line {scans[i].line}")
-                                     for i in keep], len(scans), source)
+                                     for i in keep], len(scans), source, problem)
 
 
 def valid_rays(ranges: np.ndarray, max_range: float) -> np.ndarray:
@@ -1187,7 +1194,7 @@ def run_real_logs(logs: Sequence[RealLog], methods: dict, progress: bool = True,
             bar.update(1)
         bar.close()
         tallies[log.name], common[log.name] = per, sums
-        info[log.name] = RealLog(log.name, [], log.total, log.max_range_source)
+        info[log.name] = RealLog(log.name, [], log.total, log.max_range_source, log.problem)
     return RealResult(tallies, common, kept, info)
 
 
@@ -1241,8 +1248,8 @@ def format_ple(result: RealResult, baseline: str = "smsm", sample: str = "") -> 
     rows.append(f"| quoted, not measured here | ROS extractor (kam3k/laser_line_extraction, C++) | - | "
                 f"{q['rmse_mm']:.0f} | {q['f']:.3f} | {q['far_per_scan']:.1f} | - | - | - | {q['median_ms']:.2f} | "
                 "- | - | - | - |")
-    logs = "; ".join(f"{name}: {info.total} scans, max range {info.max_range_source}"
-                     for name, info in result.logs.items())
+    logs = "; ".join(f"{name}: {info.total} scans{' (' + info.problem + ')' if info.problem else ''}, "
+                     f"max range {info.max_range_source}" for name, info in result.logs.items())
     text = [
         "PLE protocol (Schaefer et al., IROS 2018): a ray is valid iff 0 <= range <= the log's maximum "
         "range (no return is not valid); it meets a segment iff its bearing lies strictly between the "

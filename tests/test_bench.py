@@ -343,6 +343,20 @@ def test_cli_real_data_writes_the_ple_table_and_figures(tmp_path, capsys, shared
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
 
 
+@pytest.mark.timeout(120)
+def test_cli_real_data_evaluates_a_cut_log_up_to_the_cut_and_says_so(tmp_path, capsys, shared_data):
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    whole = (shared_data / "intel-lab.clf.gz").read_bytes()
+    (logs / "cut.clf.gz").write_bytes(whole[:len(whole) // 2])
+    assert main(["bench", "--scans", "1", "--no-conditions", "--out", str(tmp_path / "o"), "--no-progress",
+                 "--methods", "iepf", "--real-data", str(logs), "--real-scans", "2"]) == 0
+    real = (tmp_path / "o" / "real.md").read_text()
+    assert "| cut.clf.gz | IEPF | 2 |" in real
+    n = int(real.split("cut.clf.gz: ")[1].split(" scans")[0])
+    assert 20 <= n < 910 and "(ends early (EOFError" in real
+
+
 def test_cli_real_data_without_logs_exits_2(tmp_path):
     (tmp_path / "notes.txt").write_text("no log here\n")
     proc = subprocess.run([sys.executable, "-m", "service.cli", "bench", "--scans", "1", "--no-conditions",

@@ -196,12 +196,14 @@ def device_capture_log(path: Path, bare: bool, n: int | None, seed: int):
     from mapping import bench
     from service.commands.replay import RawRecording
 
+    recording = RawRecording(str(path), bare=bare)
     scans = [bench.RealScan(s.ranges, s.angles, s.config.measuring_mode.max_range(s.config.units),
-                            f"scan {s.sequence}") for s in RawRecording(str(path), bare=bare)]
+                            f"scan {s.sequence}") for s in recording]
     tops = sorted({s.max_range for s in scans})
     source = f"LMS2xx measuring mode's maximum {', '.join(f'{t:g}' for t in tops)} m"
     keep = bench.sample_indices(len(scans), n, seed)
-    return bench.RealLog(path.name, [scans[i] for i in keep], len(scans), source)
+    problem = f"ends early ({recording.truncated})" if recording.truncated else ""
+    return bench.RealLog(path.name, [scans[i] for i in keep], len(scans), source, problem)
 
 
 def load_real_logs(data_dir: Path, n: int | None = None, seed: int = 0) -> tuple[list, list[str]]:
