@@ -77,7 +77,6 @@ import dataclasses
 import importlib
 import math
 import time
-import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -1030,7 +1029,8 @@ class RealScan:
 class RealLog:
     """The scans of one real log evaluated: ``name`` (file name), ``scans`` (a sample or all),
     ``total`` scans in the log, ``max_range_source`` where the maximum range comes from,
-    ``problem`` why the log ends early ("" for a whole log: its scans before the cut count)."""
+    ``problem`` what was wrong with it, e.g. it ends early (its scans before the cut count)
+    or records were skipped ("" for a sound log)."""
 
     name: str
     scans: list
@@ -1060,23 +1060,6 @@ def sample_indices(total: int, n: int | None, seed: int = 0) -> np.ndarray:
     if n is None or n >= total:
         return np.arange(total)
     return np.sort(np.random.default_rng(seed).choice(total, size=n, replace=False))
-
-
-def carmen_log(path: str | Path, n: int | None = None, seed: int = 0) -> RealLog:
-    """A CARMEN log (:func:`mapping.carmen.read_carmen`) as a :class:`RealLog`, ``n`` random
-    scans of it (:func:`sample_indices`) or all."""
-    from mapping.carmen import CarmenStats, read_carmen
-
-    stats = CarmenStats()
-    scans, problem = [], ""
-    try:
-        scans.extend(read_carmen(path, stats))
-    except (EOFError, OSError, zlib.error) as exc:  # a cut or corrupt .gz: the scans before it
-        problem = f"ends early ({type(exc).__name__}: {exc})"
-    top, source = carmen_max_range(stats.rules)  # after the read: PARAM lines may come late
-    keep = sample_indices(len(scans), n, seed)
-    return RealLog(Path(path).name, [RealScan(scans[i].ranges, scans[i].angles, top, f"line {scans[i].line}")
-                                     for i in keep], len(scans), source, problem)
 
 
 def valid_rays(ranges: np.ndarray, max_range: float) -> np.ndarray:

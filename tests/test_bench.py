@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gzip
 import math
 import subprocess
 import sys
@@ -344,17 +345,22 @@ def test_cli_real_data_writes_the_ple_table_and_figures(tmp_path, capsys, shared
 
 
 @pytest.mark.timeout(120)
-def test_cli_real_data_evaluates_a_cut_log_up_to_the_cut_and_says_so(tmp_path, capsys, shared_data):
+def test_cli_real_data_evaluates_a_cut_log_up_to_the_cut_and_counts_malformed_lines(tmp_path, capsys, shared_data):
     logs = tmp_path / "logs"
     logs.mkdir()
     whole = (shared_data / "intel-lab.clf.gz").read_bytes()
     (logs / "cut.clf.gz").write_bytes(whole[:len(whole) // 2])
+    text = gzip.decompress(whole).decode("ascii").splitlines()
+    flaser = [i for i, line in enumerate(text) if line.startswith("FLASER")]
+    text[flaser[3]] = "FLASER 180 1.0 2.0"  # a line cut short
+    (logs / "malformed.clf").write_text("\n".join(text) + "\n")
     assert main(["bench", "--scans", "1", "--no-conditions", "--out", str(tmp_path / "o"), "--no-progress",
                  "--methods", "iepf", "--real-data", str(logs), "--real-scans", "2"]) == 0
     real = (tmp_path / "o" / "real.md").read_text()
-    assert "| cut.clf.gz | IEPF | 2 |" in real
+    assert "| cut.clf.gz | IEPF | 2 |" in real and "| malformed.clf | IEPF | 2 |" in real
     n = int(real.split("cut.clf.gz: ")[1].split(" scans")[0])
     assert 20 <= n < 910 and "(ends early (EOFError" in real
+    assert "malformed.clf: 909 scans (skipped 1 malformed FLASER lines: wrong field count 1)" in real
 
 
 def test_cli_real_data_without_logs_exits_2(tmp_path):

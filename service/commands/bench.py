@@ -84,7 +84,8 @@ def register(subparsers) -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scans", type=_positive_int("--scans"), default=1000,
                    help="scans along the path (default 1000, the paper's)")
-    p.add_argument("--seed", type=int, default=0, help="simulator seed (default 0)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="simulator seed, and the seed of the --real-scans sample (default 0)")
     p.add_argument("--spurious", type=_fraction, default=0.2,
                    help="fraction of readings replaced by uniform values in [0, 32 m] (default 0.2)")
     p.add_argument("--sigma", type=_sigma, default=0.03, help="range noise, metres (default 0.03)")
@@ -93,7 +94,7 @@ def register(subparsers) -> None:
     p.add_argument("--baseline", choices=METHOD_NAMES, default="smsm",
                    help="method the time ratios and the WSAC comparison refer to (default smsm)")
     p.add_argument("--out", type=Path, default=None,
-                   help="directory for bench.md, bench.png, real.md, real.png, sweep.md "
+                   help="directory for bench.md, bench.png, real.md, real.png, real-summary.png, sweep.md "
                         "(default $XDG_CACHE_HOME/scanlines/bench, else ~/.cache/scanlines/bench)")
     p.add_argument("--conditions", action=argparse.BooleanOptionalAction, default=True,
                    help="also run sigma 1 / 5 cm and spurious 0 / 40 %% (default on)")
@@ -189,6 +190,28 @@ def run(args) -> int:
     return 0
 
 
+def carmen_log(path: Path, n: int | None = None, seed: int = 0):
+    """A CARMEN log (``mapping.carmen.read_carmen``) as a ``mapping.bench.RealLog``, ``n``
+    random scans of it (``mapping.bench.sample_indices``) or all; a cut or corrupt ``.gz``
+    gives the scans before the cut and says so in ``problem``."""
+    from mapping import bench
+    from mapping.carmen import CarmenStats, read_carmen
+
+    stats = CarmenStats()
+    scans, problem = [], ""
+    try:
+        scans.extend(read_carmen(path, stats))  # malformed lines are counted by reason and skipped
+    except (EOFError, OSError, zlib.error) as exc:
+        problem = f"ends early ({type(exc).__name__}: {exc})"
+    if stats.skipped:
+        skipped = ", ".join(f"{k} {v}" for k, v in sorted(stats.skipped_by_reason.items()))
+        problem = "; ".join(filter(None, [problem, f"skipped {stats.skipped} malformed FLASER lines: {skipped}"]))
+    top, source = bench.carmen_max_range(stats.rules)  # after the read: PARAM lines may come late
+    keep = bench.sample_indices(len(scans), n, seed)
+    return bench.RealLog(path.name, [bench.RealScan(scans[i].ranges, scans[i].angles, top, f"line {scans[i].line}")
+                                     for i in keep], len(scans), source, problem)
+
+
 def device_capture_log(path: Path, bare: bool, n: int | None, seed: int):
     """A scanlines-raw recording or bare LMS2xx capture as a ``mapping.bench.RealLog``: decoded
     with the driver's codec in the measuring mode the stream says (``RawRecording``); each
@@ -202,7 +225,10 @@ def device_capture_log(path: Path, bare: bool, n: int | None, seed: int):
     tops = sorted({s.max_range for s in scans})
     source = f"LMS2xx measuring mode's maximum {', '.join(f'{t:g}' for t in tops)} m"
     keep = bench.sample_indices(len(scans), n, seed)
-    problem = f"ends early ({recording.truncated})" if recording.truncated else ""
+    crc = recording.counters()["crc_errors"]
+    problem = "; ".join(filter(None, [f"ends early ({recording.truncated})" if recording.truncated else "",
+                                      *(f"skipped {what}" for what in recording.skip_report()),
+                                      f"{crc} telegrams with a bad CRC" if crc else ""]))
     return bench.RealLog(path.name, [scans[i] for i in keep], len(scans), source, problem)
 
 
@@ -218,7 +244,7 @@ def load_real_logs(data_dir: Path, n: int | None = None, seed: int = 0) -> tuple
     for path in sorted(p for p in data_dir.iterdir() if p.is_file()):
         try:
             fmt = detect_format(str(path))
-            log = (bench.carmen_log(path, n, seed) if fmt == "carmen"
+            log = (carmen_log(path, n, seed) if fmt == "carmen"
                    else device_capture_log(path, fmt == "bare", n, seed))
         except ReplayFormatError:
             skipped.append(f"{path.name} (not a log)")
