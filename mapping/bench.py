@@ -74,6 +74,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hashlib
 import importlib
 import math
 import time
@@ -1037,6 +1038,18 @@ class RealLog:
     total: int
     max_range_source: str
     problem: str = ""
+    fingerprint: str = ""  # of every scan's ranges (:func:`ranges_fingerprint`): the same recording twice
+
+
+def ranges_fingerprint(ranges_of_scans) -> str:
+    """A digest of the ranges (m) of every scan of a log, in order: two files with the same
+    digest hold the same recording (e.g. a device capture and the host's text log of it)."""
+    digest = hashlib.sha256()
+    for ranges in ranges_of_scans:
+        r = np.asarray(ranges, dtype=np.float64)
+        digest.update(np.where(np.isnan(r), np.nan, r).tobytes())  # one NaN bit pattern
+        digest.update(b"|")
+    return digest.hexdigest()
 
 
 def carmen_max_range(rules) -> tuple[float, str]:

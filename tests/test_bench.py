@@ -363,6 +363,17 @@ def test_cli_real_data_evaluates_a_cut_log_up_to_the_cut_and_counts_malformed_li
     assert "malformed.clf: 909 scans (skipped 1 malformed FLASER lines: wrong field count 1)" in real
 
 
+def test_load_real_logs_counts_one_recording_in_two_files_once(tmp_path, shared_data):
+    from service.commands.bench import load_real_logs
+
+    data = (shared_data / "laserazos-sm3.clf.gz").read_bytes()
+    (tmp_path / "a.clf.gz").write_bytes(data)
+    (tmp_path / "b.clf").write_bytes(gzip.decompress(data))  # the same scans, uncompressed
+    logs, skipped = load_real_logs(tmp_path, n=2)
+    assert [log.name for log in logs] == ["a.clf.gz"] and len(logs[0].scans) == 2
+    assert skipped == ["b.clf (the same 778 scans as a.clf.gz)"]
+
+
 def test_cli_real_data_without_logs_exits_2(tmp_path):
     (tmp_path / "notes.txt").write_text("no log here\n")
     proc = subprocess.run([sys.executable, "-m", "service.cli", "bench", "--scans", "1", "--no-conditions",

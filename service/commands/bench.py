@@ -209,17 +209,21 @@ def carmen_log(path: Path, n: int | None = None, seed: int = 0):
     top, source = bench.carmen_max_range(stats.rules)  # after the read: PARAM lines may come late
     keep = bench.sample_indices(len(scans), n, seed)
     return bench.RealLog(path.name, [bench.RealScan(scans[i].ranges, scans[i].angles, top, f"line {scans[i].line}")
-                                     for i in keep], len(scans), source, problem)
+                                     for i in keep], len(scans), source, problem,
+                         bench.ranges_fingerprint(s.ranges for s in scans))
 
 
-def device_capture_log(path: Path, bare: bool, n: int | None, seed: int):
-    """A scanlines-raw recording or bare LMS2xx capture as a ``mapping.bench.RealLog``: decoded
-    with the driver's codec in the measuring mode the stream says (``RawRecording``); each
-    scan's maximum range is its measuring mode's largest distance."""
+def device_capture_log(path: Path, fmt: str, n: int | None, seed: int):
+    """A device capture (``fmt`` as ``replay.detect_format`` names it: a scanlines-raw
+    recording, a bare LMS2xx capture, a host's text log of the telegrams) as a
+    ``mapping.bench.RealLog``: decoded with the driver's codec in the measuring mode the
+    stream says (``RawRecording``); each scan's maximum range is its measuring mode's
+    largest distance."""
     from mapping import bench
     from service.commands.replay import RawRecording
 
-    recording = RawRecording(str(path), bare=bare)
+    kind = {"bare": {"bare": True}, "host-log": {"host_log": True}}.get(fmt, {})
+    recording = RawRecording(str(path), **kind)
     scans = [bench.RealScan(s.ranges, s.angles, s.config.measuring_mode.max_range(s.config.units),
                             f"scan {s.sequence}") for s in recording]
     tops = sorted({s.max_range for s in scans})
@@ -229,13 +233,15 @@ def device_capture_log(path: Path, bare: bool, n: int | None, seed: int):
     problem = "; ".join(filter(None, [f"ends early ({recording.truncated})" if recording.truncated else "",
                                       *(f"skipped {what}" for what in recording.skip_report()),
                                       f"{crc} telegrams with a bad CRC" if crc else ""]))
-    return bench.RealLog(path.name, [scans[i] for i in keep], len(scans), source, problem)
+    return bench.RealLog(path.name, [scans[i] for i in keep], len(scans), source, problem,
+                         bench.ranges_fingerprint(s.ranges for s in scans))
 
 
 def load_real_logs(data_dir: Path, n: int | None = None, seed: int = 0) -> tuple[list, list[str]]:
     """Every log in ``data_dir`` (file name order) as ``mapping.bench.RealLog`` (``n`` random
     scans of each, or all), and a phrase per file not evaluated and why (not a log, too few
-    scans to be one, unreadable)."""
+    scans to be one, unreadable, the same scans as a file before it: one recording in two
+    formats counts once)."""
     from mapping import bench
     from service.commands.record import RecordingError
     from service.commands.replay import ReplayFormatError, detect_format
@@ -244,8 +250,7 @@ def load_real_logs(data_dir: Path, n: int | None = None, seed: int = 0) -> tuple
     for path in sorted(p for p in data_dir.iterdir() if p.is_file()):
         try:
             fmt = detect_format(str(path))
-            log = (carmen_log(path, n, seed) if fmt == "carmen"
-                   else device_capture_log(path, fmt == "bare", n, seed))
+            log = carmen_log(path, n, seed) if fmt == "carmen" else device_capture_log(path, fmt, n, seed)
         except ReplayFormatError:
             skipped.append(f"{path.name} (not a log)")
             continue
@@ -254,6 +259,10 @@ def load_real_logs(data_dir: Path, n: int | None = None, seed: int = 0) -> tuple
             continue
         if log.total < bench.MIN_LOG_SCANS:
             skipped.append(f"{path.name} ({log.total} scan{'' if log.total == 1 else 's'}: fewer than {bench.MIN_LOG_SCANS}, a sample, not a log)")
+            continue
+        same = next((other.name for other in logs if other.fingerprint == log.fingerprint), None)
+        if same is not None:
+            skipped.append(f"{path.name} (the same {log.total} scans as {same})")
             continue
         logs.append(log)
     return logs, skipped
