@@ -87,28 +87,40 @@ VARIANTS = {
     "-alpha std": (dataclasses.replace(BASE, max_alpha_std=1e9), None, "orientation filter (max_alpha_std)"),
     "-min length": (dataclasses.replace(BASE, min_length=0.0), None, "length filter (min_length=0)"),
     "fit tls": (dataclasses.replace(BASE, fit="tls"), None, "final fit TLS instead of range-noise WTLS"),
+    # Field merges the next step may make (not stages): does the simpler form lose anything?
+    "complete_min_run=min_run": (dataclasses.replace(BASE, complete_min_run=BASE.min_run), None,
+                                 "one minimum run for the loop and the completion"),
+    "no merge preselect": (dataclasses.replace(BASE, merge_angle=math.pi, merge_offset=1e9), None,
+                           "merge candidates decided by the union test alone"),
+    "refit_iterations=2": (dataclasses.replace(BASE, refit_iterations=2), None, "at most 2 re-gathers"),
 }
+#: The one-at-a-time stage ablation (the default --variants); the field merges are asked for by name.
+STAGES = [v for v in VARIANTS if v not in ("complete_min_run=min_run", "no merge preselect", "refit_iterations=2")]
 
 
-def _call(variant: str, ranges, angles, seed: int):
+def _call(variant: str, ranges, angles, seed: int, sigma: float = 0.03):
     params, patch, _ = VARIANTS[variant]
+    if sigma != params.sigma:
+        params = dataclasses.replace(params, sigma=sigma)
     with patch() if patch else contextlib.nullcontext():
         t0 = time.perf_counter()
         lines = extract_lines(ranges, angles, method="wsac", seed=seed, params=params)
         return lines, time.perf_counter() - t0
 
 
-def run_synthetic(n_scans: int, variants: list[str], progress: bool) -> dict:
-    config = BenchConfig(scans=n_scans)
+def run_synthetic(n_scans: int, variants: list[str], progress: bool, sigma: float = 0.03,
+                  spurious: float = 0.2, seed: int = 0) -> dict:
+    """{variant: MethodResult} on the benchmark's scans; every variant is told ``sigma`` (m)."""
+    config = BenchConfig(scans=n_scans, sigma=sigma, spurious=spurious, seed=seed)
     scans = simulate(config)
     angles = config.angles()
     results = {v: MethodResult(v, VARIANTS[v][0], {}) for v in variants}
-    compiled = MethodResult("default (numba)", WSACParams(), {})
+    compiled = MethodResult("default (numba)", WSACParams(sigma=sigma), {})
     extract_lines(scans[0].ranges, angles, method="wsac", seed=0, params=compiled.params)  # compile / load
     for i, scan in enumerate(tqdm(scans, desc="synthetic", file=sys.stderr, disable=not progress)):
         seed = config.seed * 100_003 + i
         for v in variants:
-            lines, dt = _call(v, scan.ranges, angles, seed)
+            lines, dt = _call(v, scan.ranges, angles, seed, sigma)
             results[v].times.append(dt)
             _tally(results[v], lines, scan, angles, config)
         t0 = time.perf_counter()
@@ -213,10 +225,13 @@ def format_real(real: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scans", type=int, default=300, help="synthetic scans, paper setting (default 300)")
+    ap.add_argument("--sigma", type=float, default=0.03, help="synthetic range noise, metres (default 0.03)")
+    ap.add_argument("--spurious", type=float, default=0.2, help="synthetic spurious fraction (default 0.2)")
+    ap.add_argument("--seed", type=int, default=0, help="synthetic seed, as scanlines bench --seed (default 0)")
     ap.add_argument("--real-scans", type=int, default=100, help="evenly spaced scans per real log (default 100; 0 = none)")
     ap.add_argument("--real-data", type=Path, default=Path(__file__).resolve().parents[1].parent / "shared" / "data",
                     help="directory with the CARMEN logs (default ../shared/data)")
-    ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated subset of: " + ", ".join(VARIANTS))
+    ap.add_argument("--variants", default=",".join(STAGES), help="comma-separated subset of: " + ", ".join(VARIANTS))
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
@@ -227,8 +242,10 @@ def main(argv: list[str] | None = None) -> int:
     for label in variants:
         print(f"  {label}: {VARIANTS[label][2]}")
     if args.scans > 0:
-        print(f"\nSynthetic benchmark, paper setting (3 cm, 20 % spurious), {args.scans} scans\n")
-        print(format_synthetic(run_synthetic(args.scans, variants, not args.no_progress)))
+        print(f"\nSynthetic benchmark, paper world, sigma {100 * args.sigma:g} cm, {100 * args.spurious:g} % spurious, "
+              f"{args.scans} scans, seed {args.seed}\n")
+        print(format_synthetic(run_synthetic(args.scans, variants, not args.no_progress, args.sigma, args.spurious,
+                                             args.seed)))
     if args.real_scans > 0:
         real = run_real(args.real_data, args.real_scans, variants, not args.no_progress)
         if real:

@@ -35,21 +35,19 @@ __all__ = ["IEPFParams", "extract_iepf", "split_at_farthest", "merge_neighbours"
 class IEPFParams:
     """Parameters of IEPF. Lengths in metres, counts in readings.
 
-    Chosen on the benchmark (reproduce with ``scanlines bench --scans 300 --sweep
-    iepf.FIELD=V1,V2,...``) for the best pooled share of clean readings on the matched line;
-    its final filters are SMSM's (``min_line_points`` 10, ``min_length`` 0.3 m).
+    Its final filters are SMSM's (``min_line_points`` 10, ``min_length`` 0.3 m). Defaults in
+    parentheses; how each was chosen on the benchmark is in docs/tuning.md.
 
     split_distance: a set is split while its farthest point is more than this from the
-        chord (0.08 m; larger values leave spurious readings inside sets, smaller ones
-        split walls on noise).
+        chord, metres (0.08).
     min_points: readings a final set needs to enter the merge (5).
     merge_distance: neighbouring lines merge while every member of the union is within this
-        of the union's TLS line (0.10 m; 0 disables the merge).
+        of the union's TLS line, metres (0.10; 0 disables the merge).
     min_line_points: readings a line needs after the merge (10, as SMSM and WSAC).
-    min_length: a line must span at least this after the merge (0.3 m, as SMSM).
+    min_length: a line must span at least this after the merge, metres (0.3, as SMSM).
     fit: the final fit, "tls" (Algorithm 2) or "range" (range-noise WTLS; see
         :func:`lines_from_groups`) ("tls").
-    min_range: readings at or below this are no returns (0.01 m, as WSAC).
+    min_range: readings at or below this are no returns, metres (0.01, as WSAC).
     segment_gap, segment_index_gap: a line's pieces are cut into segments across gaps longer
         than this along the line and more readings apart (0.25 m, 6).
     """

@@ -51,38 +51,29 @@ __all__ = ["SMSMParams", "extract_smsm", "clusters", "merge_collinear"]
 class SMSMParams:
     """Parameters of SMSM. Lengths in metres, counts in readings.
 
-    The defaults were chosen on the benchmark, the same scans and the same kind of sweep as
-    WSAC's (reproduce with ``scanlines bench --scans 300 --sweep smsm.FIELD=V1,V2,...``, one
-    field at a time around these defaults): each value maximised the pooled share of clean
-    readings on the matched line, with mean |dr| / CRB and false lines per scan as
-    tie-breakers. It has the same kind of final filters as WSAC (``min_line_points``,
-    ``min_length``) and the same fit choices, so the comparison measures the segmentation,
-    not a post-filter.
+    It has the same kind of final filters as WSAC (``min_line_points``, ``min_length``) and
+    the same fit choices, so the comparison measures the segmentation, not a post-filter.
+    Defaults in parentheses; how each was chosen on the benchmark is in docs/tuning.md.
 
     breakpoints: the adaptive breakpoint detector (lambda 10 deg as Borges and Aldon,
-        sigma_r 0.03 m, the LMS2xx's range noise; 5 and 15 deg were no better).
+        sigma_r 0.03 m, the LMS2xx's range noise).
     min_cluster_points: clusters with fewer readings are outliers (2: a spurious reading is
-        a cluster of one; 3 loses the clean pairs between two spurious readings).
+        a cluster of one).
     cluster_merge_distance: consecutive clusters whose facing end points are closer than
-        this merge (1.0 m; 0.15 / 0.3 / 0.6 m lose clean readings on far walls, where beams
-        are up to 0.25 m apart).
-    split_distance: IEPF's threshold inside a cluster (0.12 m = 4 sigma; 0.08 and 0.10
-        over-split walls on noise, 0.15 misses more corners).
+        this merge, metres (1.0: on far walls beams are up to 0.25 m apart).
+    split_distance: IEPF's threshold inside a cluster, metres (0.12 = 4 sigma).
     min_points: readings an IEPF set needs to enter the collinear merge (3).
     merge_chi2: chi-square (2 dof) gate of the collinearity test on (r, alpha) (13.8, the
-        99.9 % quantile; 5.99 / 9.21 leave fragments).
-    merge_max_residual: the merged line must keep every member within this (0.15 m, 5 sigma).
-    merge_sigma: orthogonal noise used for the covariances of the collinearity test (0.03 m,
-        the sensor's range noise, an upper bound of its orthogonal part; None estimates it
-        from each fit's residuals, which makes short pieces overconfident).
-    min_line_points: readings a line needs after the merge (10, as WSAC's ``min_points``;
-        8 doubles the false lines, 12 loses detections).
-    min_length: a line must span at least this after the merge (0.3 m; 0.2 m, WSAC's, gives
-        the same association with 20 % more false lines).
+        99.9 % quantile).
+    merge_max_residual: the merged line must keep every member within this, metres (0.15, 5 sigma).
+    merge_sigma: orthogonal noise used for the covariances of the collinearity test, metres
+        (0.03, the sensor's range noise, an upper bound of its orthogonal part; None estimates
+        it from each fit's residuals, which makes short pieces overconfident).
+    min_line_points: readings a line needs after the merge (10, as WSAC's ``min_points``).
+    min_length: a line must span at least this after the merge, metres (0.3).
     fit: the final fit, "tls" or "range" (range-noise WTLS, the maximum-likelihood line; see
-        :func:`mapping.iepf.lines_from_groups`) ("tls": "range" gave the same association and
-        no better |dr| on the benchmark, where few walls are seen at grazing incidence).
-    min_range: readings at or below this are no returns (0.01 m, as WSAC).
+        :func:`mapping.iepf.lines_from_groups`) ("tls").
+    min_range: readings at or below this are no returns, metres (0.01, as WSAC).
     segment_gap, segment_index_gap: a line's pieces are cut into segments across gaps longer
         than this along the line and more readings apart (0.25 m, 6).
     """

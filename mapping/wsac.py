@@ -30,17 +30,7 @@ reading goes to the nearest line that reaches it, judged by each line's fit with
 readings that lie in two lines' bands (``junction_core``), again after the completion;
 lines whose orientation the readings do not determine (``max_alpha_std``) are dropped.
 
-Defaults, from ``scanlines bench --scans 1000 --methods wsac --sweep wsac.FIELD=...`` (with
-fit="tls", before the final fit became "range")
-(worst wall mean|dr|/CRB, worst wall detection %, false lines per scan):
-c_l 8 / 12 / 16: 1.05 / 1.00 / 1.17, 95.5 / 97.3 / 98.2 %; m 8 / 16 / 32: 1.02 / 1.00 /
-1.03 (32 doubles p99 time); k 2 / 4 / 8: 1.14 / 1.00 / 1.10; t_sigma 2 / 3 / 4: equal
-quality, false lines 0.003 / 0.003 / 0.005; c_min 4 / 6 / 8: 1.03 / 1.00 / 1.02 (8 loses
-pooled detection); min_run 3 / 5 / 7: false lines 0.006 / 0.003 / 0.003, clean 97.6 /
-98.8 / 98.4 %; merge off / on: 1.021 / 1.000 lines per detected wall; gate_sigma 2 / 2.5
-/ 3: worse |dr| than SMSM on 7 / 5 / 4 walls; max_alpha_std 0.05 / 0.07 / 0.09 / off:
-worst detection 96.4 / 97.3 / 97.3 / 98.2 %, false lines 0.003 / 0.003 / 0.010 / 0.014 (with
-the fixed 0.1 rad match gate; re-swept with the CRB-aware gate: see ``max_alpha_std``).
+The defaults, and the benchmark evidence behind each stage and value, are in docs/tuning.md.
 """
 
 from __future__ import annotations
@@ -66,28 +56,21 @@ FIT_KINDS = ("tls", "wtls", "range")
 class WSACParams:
     """Parameters of WSAC. Lengths in metres, angles in radians, counts in readings.
 
-    sigma: range noise standard deviation of the scanner, metres (0.03: LMS2xx, the benchmark).
-        The tolerances below are multiples of it.
-    t_sigma: the MSAC tolerance t of the local search and first gather, in sigmas (3.0 -> t = 9 cm).
-    gate_sigma: the tolerance of the re-gathers around the refitted line, in sigmas (3.5; with
-        junction_core and the CRB-aware match gate, 1000 scans, 3.0 / 3.5 / 4.0: worst wall
-        detection 99.09 / 100.00 / 98.18 %, worst mean|dr|/CRB 1.01 / 0.93 / 0.94, dα/CRB
-        0.97 / 1.02 / 0.97, false lines 0.003 / 0.003 / 0.004 per scan: at 3.0 a short wall
-        whose first refit is tilted by noise locks out its own end readings, 2.4-3.3 sigma out).
+    Defaults in parentheses; how each was chosen (the sweeps, old values, the walls that
+    failed) is in docs/tuning.md.
+
+    sigma: range noise standard deviation of the scanner, metres (0.03, the LMS2xx). The
+        tolerances below are multiples of it.
+    t_sigma: the MSAC tolerance t of the local search, in sigmas (3.0: t = 9 cm).
+    gate_sigma: the tolerance of the re-gathers around the refitted line, in sigmas (3.5).
     first_gather_sigma: the tolerance of the global gather around the best hypothesis, in
         sigmas (3.0 = t); wider lets the first refit of a short, noisy wall see all of it.
     c_l: window size, readings (12).
     k_d: slide constant: a window starts 0..k_d readings after l (4).
     m: hypotheses per window (16).
     k: advance of l after an unsuccessful local search, readings (4).
-    c_min: minimum weighted consensus C* of a successful local search, readings (4.0: with 40 %
-        spurious a window holds ~7 good readings of consensus ~6.4, so 6 rejects good windows;
-        5 vs 6 at 40 % spurious: worst dalpha/CRB 1.31 vs 1.54, pooled detection 99.6 vs 99.3 %.
-        Then 5 -> 4, 1000 scans, final defaults otherwise (worst wall detection %): 40 % spurious
-        99.41 -> 99.66 (4.5: 99.49, 3.5: 99.68; a 15-18-reading wall at 40 % has no window of
-        consensus 5), 1 cm 99.84 -> 100, 3 cm 100 -> 100 (worst mean|dr|/CRB 0.93 -> 1.00, false
-        lines 0 -> 0), 5 cm 98.95 -> 98.95 (false lines 0.014 -> 0.013, lines per detected wall
-        1.002 -> 1.018), 0 % equal).
+    c_min: minimum weighted consensus C* of a successful local search, readings (4.0: a
+        15-18-reading wall at 40 % spurious has no window of consensus 5).
     min_run: runs of the gathered readings shorter than this are dropped, readings (5).
     min_points: a line needs at least this many readings, readings (10).
     min_length: a line must span at least this, metres (0.2).
@@ -95,70 +78,34 @@ class WSACParams:
         stop early when the re-gathered readings do not change (5).
     fit: final fit: "tls", "wtls" (MSAC weights 1 - e^2/gate^2) or "range" (WTLS with the
         inverse variances of range noise, 1 / cos^2(beam to normal) capped at 10: maximum
-        likelihood for a range scanner) ("range": on the benchmark mean |dr| / CRB 0.85 vs
-        0.86 for "tls", worst wall 0.99 vs 1.00).
+        likelihood for a range scanner) ("range").
     merge_sigma: two lines within ``merge_angle`` and ``merge_offset`` of each other are merged
         when the fit of their union keeps >= 90 % of each one's readings within merge_sigma
         sigmas (3.0); 0 disables it.
     merge_angle, merge_offset: the candidates of that merge test, radians and metres (0.8, 0.5).
-        The union test decides; this only pre-selects. Not 0.2 rad (the first default): at 5 cm
-        a short wall near the robot is found as two interleaved pieces whose fits disagree by
-        0.3-0.6 rad, both false. Sweep, 1000 scans (false lines per scan) 0.2 / 0.4 / 0.8:
-        5 cm 0.026 / 0.016 / 0.014; 3 cm 0.001 / 0 / 0; 40 % spurious 0.003 / 0.003 / 0.003;
-        every other figure equal. merge_offset 0.5 / 1.0 / 3.0 at 5 cm: 0.014 / 0.014 / 0.013.
+        The union test decides; this only pre-selects (at 5 cm two interleaved pieces of one
+        short wall can disagree by 0.3-0.6 rad).
     merge_again: merge once more after the reassignment and the completion (True): moving the
-        readings at junctions can leave a wall as two pieces (at 5 cm, a 0.7 m wall near the robot
-        whose interleaved readings a crossing line had taken). Off / on, 1000 scans: 5 cm false
-        lines 0.013 / 0.009 per scan, lines per detected wall 1.018 / 1.009, clean 98.1 / 98.7 %;
-        3 cm and 40 % spurious equal.
+        readings at junctions can leave a wall as two pieces.
     end_sigma, end_trim: before the final fit, an end reading of a line is dropped while its
         residual to the TLS line of the line's other readings exceeds ``end_sigma`` prediction
         standard deviations, at most ``end_trim`` readings per end, never below ``min_points``
-        (3.5, 8; 0 disables it). The prediction variance is the reading's orthogonal range
-        noise, sigma^2 max(cos^2(beam to normal), 0.1), plus that line's extrapolation to it
-        (`_Scan.end_outlier`). It catches a reading that a short line took after it tilted the
-        line (at 5 cm a 20-reading wall at 1.9 m tilted 0.8 rad by one spurious reading 0.9 m
-        beyond its end, 8.6 prediction sigmas off the rest), and the end of the other wall at a
-        corner taken by a wall seen at grazing incidence, whose own readings predict to ~1.6 cm
-        while the fixed 3.5-sigma band is 17 cm wide (at 5 cm wall 10 took 5-10 readings of
-        wall 1 beyond the corner, 0.7 m from wall 1's main piece and so out of the
-        reassignment's reach; mean|dα| 12-16 CRB in those scans). Sweep, 1000 scans, at 5 cm
-        (worst wall mean|dr|/CRB, mean|dα|/CRB, detection %, false lines per scan): off 1.51,
-        1.58, 98.95, 0.009; noise sigma for every reading (not per beam), end_trim 3: 1.45, 1.52,
-        99.52, 0.004; per-beam noise, end_trim 3: 1.21, 1.20, 99.84, 0.003; end_trim 8: 1.10,
-        1.16, 99.84, 0.003; end_sigma 3 / 4 with end_trim 8: 1.09 / 1.13, 1.16 / 1.16, 99.84,
-        0.004 / 0.003. At 3 cm 20 % worst mean|dr|/CRB 1.00 -> 0.91; 1 cm, 0 % and 40 %
-        spurious pass as before (40 %: false lines 0.003 -> 0.001, worst dr/CRB 1.05 -> 0.96).
+        (3.5, 8; end_sigma 0 disables it). The prediction variance is the reading's orthogonal
+        range noise, sigma^2 max(cos^2(beam to normal), 0.1), plus that line's extrapolation to
+        it (`_Scan.end_outlier`): a reading of another surface a short line took after it tilted,
+        or the end of the other wall at a corner taken by a wall seen at grazing incidence.
     max_alpha_std: a line whose fitted alpha has a standard deviation (from its covariance)
-        above this is dropped, radians (0.2): a short noisy piece whose orientation the
-        readings do not determine. 0.15 until a 3-reading remnant of a crossing wall could
-        no longer stay on a line (`_Scan.prune_pieces`): that remnant's lever arm had shrunk
-        the std of wall 11's sliver (15-17 readings at 1.8 m, CRB alpha std 0.14-0.17 rad at
-        5 cm) below 0.15 in the scans where it was found. With the remnant dropped, 1000 scans,
-        seeds 0 / 1, 5 cm, 0.15 vs 0.2: worst wall detection 99.09 / 99.10 vs 99.84 / 99.84 %,
-        false lines per scan 0.003 / 0.003 vs 0.003 / 0.004; the other conditions' rows barely
-        move. The older sweep below predates both changes. Not 0.07 (the first default): a
-        0.3-0.5 m sliver of a wall at the edge of the scan (15-26 readings at 1.8 m) has a CRB alpha std of 0.04-0.09 rad
-        at 3 cm and 0.07-0.13 rad at 5 cm. Sweep, 1000 scans, final defaults otherwise (worst
-        wall detection %, false lines per scan) for 0.1 / 0.15: 3 cm 20 %: 100 / 100, 0.001 /
-        0.001; 1 cm: 99.84 / 99.84, 0 / 0; 5 cm: 97.27 / 98.95, 0.025 / 0.026; 0 % spurious:
-        99.73 / 100, 0 / 0.001; 40 %: 99.41 / 99.41, 0.002 / 0.003 (0.07 at 5 cm: 95.45, 0.016;
-        0.2 at 5 cm: 98.95, 0.027). min_points 12 instead of 10 would cut false lines at 5 cm
-        to 0.010 but loses slivers everywhere (3 cm: 99.52 % worst detection).
+        above this is dropped, radians (0.2): a short noisy piece whose orientation the readings
+        do not determine (a 0.3-0.5 m sliver at 1.8 m has a CRB alpha std of 0.14-0.17 rad at 5 cm).
     complete: after the loop, give each line the runs of unexplained readings within its
-        prediction band (collinear pieces beyond an occluder a short piece's fit missed) (True);
-        complete_min_run: the shortest run the completion adds, readings (3: the band is narrow;
-        3 / 4 / off: worst wall mean|dr|/CRB 0.97 / 0.96 / 0.99, walls where SMSM's |dr| is
-        lower 1 / 1 / 1 (paired t +0.0 / +0.3 / +1.0); at 40 % spurious 1.47 / 1.25 / 1.25).
+        prediction band (collinear pieces beyond an occluder a short piece's fit missed) (True).
+    complete_min_run: the shortest run the completion adds, readings (3: the band is narrow).
     max_band: the prediction bands of the completion and of the piece test widen with the
         extrapolation uncertainty up to this factor of their base (2.0; unbounded, a line fitted
         on a short piece took readings 1.9 m away on a real log).
     band_regather: the re-gathers after each refit use the line's prediction band (``gate_sigma``
         sigmas of reading noise plus the refitted line's extrapolation uncertainty, capped at
-        ``max_band``) instead of a fixed band (False: meant for a short wall whose first fit,
-        tilted by noise, locks out its own end readings; on 1000 scans it costs more than it
-        gives: worst wall mean|dr|/CRB 1.21 vs 0.96 at 20 % spurious, 1.17 vs 1.14 at 40 %, and
-        it lets junk grow along a line at 40 % spurious).
+        ``max_band``) instead of a fixed band (False).
     junction_core: at junctions, each reading within the band of two lines goes to the nearer
         line as fitted WITHOUT such ambiguous readings (True; False: as fitted with them, so a
         line found first keeps the other wall's readings near the corner that biased it).
@@ -474,9 +421,8 @@ class _Scan:
             w = np.maximum(1.0 - e * e, 0.0) + 1e-9
         else:
             # Range noise sigma along the beam is sigma |cos(beam - normal)| across the line;
-            # inverse variances, capped at 10 (beams within ~18 deg of grazing): the benchmark
-            # (sweep of the cap: 100, 25, 10) shows that higher caps let a reading of another
-            # surface near a grazing end pull the line.
+            # inverse variances, capped at 10 (beams within ~18 deg of grazing): a higher cap
+            # lets a reading of another surface near a grazing end pull the line.
             cos_inc = (xm * ca + ym * sa) / self.rho[members]
             w = 1.0 / np.maximum(cos_inc * cos_inc, 0.1)
         r, alpha = tls_params(xm, ym, w)
