@@ -62,7 +62,8 @@ class WSACParams:
     sigma: range noise standard deviation of the scanner, metres (0.03, the LMS2xx). The
         tolerances below are multiples of it.
     t_sigma: the MSAC tolerance t of the local search, in sigmas (3.0: t = 9 cm).
-    gate_sigma: the tolerance of the re-gathers around the refitted line, in sigmas (3.5).
+    gate_sigma: the tolerance of the re-gathers around the refitted line, in sigmas (3.5: at
+        3.0 a short wall whose first refit is tilted by noise locks out its own end readings).
     first_gather_sigma: the tolerance of the global gather around the best hypothesis, in
         sigmas (3.0 = t); wider lets the first refit of a short, noisy wall see all of it.
     c_l: window size, readings (12).
@@ -105,7 +106,7 @@ class WSACParams:
         on a short piece took readings 1.9 m away on a real log).
     band_regather: the re-gathers after each refit use the line's prediction band (``gate_sigma``
         sigmas of reading noise plus the refitted line's extrapolation uncertainty, capped at
-        ``max_band``) instead of a fixed band (False).
+        ``max_band``) instead of a fixed band (False: measured worse on the benchmark).
     junction_core: at junctions, each reading within the band of two lines goes to the nearer
         line as fitted WITHOUT such ambiguous readings (True; False: as fitted with them, so a
         line found first keeps the other wall's readings near the corner that biased it).
