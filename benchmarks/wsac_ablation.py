@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from mapping import WSACParams, extract_lines
 from mapping import wsac as wsac_module
-from mapping.bench import REAL_LOGS, BenchConfig, MethodResult, _tally, simulate
+from mapping.bench import BenchConfig, MethodResult, _tally, simulate
 from mapping.carmen import read_carmen
 from mapping.raycast import predicted_ranges, segment_end_points
 
@@ -170,13 +170,15 @@ class PLETally:
 
 
 def run_real(data_dir: Path, per_log: int, variants: list[str], progress: bool) -> dict:
-    """{log: {variant or "smsm"/"iepf": PLETally}} on ``per_log`` evenly spaced scans of each log."""
+    """{log: {variant or "smsm"/"iepf": PLETally}} on ``per_log`` evenly spaced scans of every
+    CARMEN log (``*.clf.gz``) in ``data_dir``."""
     out = {}
-    for name in REAL_LOGS:
-        path = data_dir / name
-        if not path.is_file():
-            print(f"wsac_ablation: {path} missing, skipped", file=sys.stderr)
-            continue
+    known = ("intel-lab.clf.gz", "fr079.clf.gz", "laserazos-sm3.clf.gz")  # the order of docs/tuning.md
+    logs = sorted(data_dir.glob("*.clf.gz"), key=lambda p: (known.index(p.name) if p.name in known else 3, p.name))
+    if not logs:
+        print(f"wsac_ablation: --real-data: no CARMEN log (*.clf.gz) in {data_dir}", file=sys.stderr)
+    for path in logs:
+        name = path.name
         scans = list(read_carmen(path))
         picks = np.unique(np.linspace(0, len(scans) - 1, min(per_log, len(scans))).astype(int))
         tallies = {v: PLETally() for v in [*variants, "smsm", "iepf"]}
