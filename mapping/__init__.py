@@ -5,7 +5,9 @@
 
 ``ranges`` metres (NaN = no return), ``angles`` radians, same length, scan order.
 Each result is a `Line` in Hesse normal form ``x cos(alpha) + y sin(alpha) = r`` in
-the scan's frame, with its readings, end points, covariance and segments.
+the scan's frame, with its readings, end points, covariance and segments. Every method's
+segments obey the free-space rule (`mapping.freespace`): no segment spans a ray that
+returned clearly beyond it.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import importlib
 import numpy as np
 
 from mapping.breakpoints import BreakpointParams
+from mapping.freespace import cut_lines
 from mapping.line import Line, Segment
 from mapping.wsac import WSACParams, extract_wsac
 
@@ -71,6 +74,12 @@ def extract_lines(ranges, angles, method: str = "wsac", seed=None, params=None) 
     params: the method's parameter dataclass (`WSACParams`, ``SMSMParams``, ``IEPFParams``);
         None = its defaults.
 
+    Free space is evidence (:mod:`mapping.freespace`): no returned segment is met by a ray
+    whose finite range exceeds the segment's range along it by more than the params'
+    ``free_space_sigmas`` times ``sigma`` (the range noise, metres): segments are cut there,
+    each piece keeps only the readings on its side, a line keeps its fit and readings and
+    lists its pieces in ``segments``; a line left without a piece is dropped.
+
     Raises ValueError for mismatched lengths, non-finite angles, negative or infinite
     ranges, an empty scan, an unknown method or params of the wrong type. An all-NaN scan
     gives [].
@@ -99,4 +108,5 @@ def extract_lines(ranges, angles, method: str = "wsac", seed=None, params=None) 
         rng = np.random.default_rng(seed)
     if not np.any(np.isfinite(r)):
         return []
-    return extract(r, a, params, rng)
+    lines = extract(r, a, params, rng)
+    return cut_lines(lines, r, a, params.sigma, params.free_space_sigmas)

@@ -52,6 +52,10 @@ class IEPFParams:
     min_range: readings at or below this are no returns (0.01 m, as WSAC).
     segment_gap, segment_index_gap: a line's pieces are cut into segments across gaps longer
         than this along the line and more readings apart (0.25 m, 6).
+    sigma: range noise standard deviation of the scanner along the beam, metres (0.03, as
+        WSACParams.sigma); used by the free-space rule.
+    free_space_sigmas: the free-space rule (:mod:`mapping.freespace`): a segment is cut where a
+        ray meets it and returns more than this many ``sigma`` beyond it (5.0, as WSAC).
     """
 
     split_distance: float = 0.08
@@ -63,9 +67,13 @@ class IEPFParams:
     min_range: float = 0.01
     segment_gap: float = 0.25
     segment_index_gap: int = 6
+    sigma: float = 0.03
+    free_space_sigmas: float = 5.0
 
     def __post_init__(self) -> None:
         check_fields(self, [
+            ("sigma", self.sigma > 0, "> 0 (metres)"),
+            ("free_space_sigmas", self.free_space_sigmas > 0, "> 0 (sigmas)"),
             ("fit", self.fit in FIT_KINDS, f"one of {FIT_KINDS}"),
             ("split_distance", self.split_distance > 0, "> 0 (metres)"),
             ("min_points", self.min_points >= 2, ">= 2"),

@@ -168,6 +168,9 @@ class WSACParams:
         the line, or more than ``max_step`` metres (1.0) apart whatever the readings between;
         segments shorter than ``min_run`` are dropped from the line (a few readings of another
         surface where it crosses the extension of a wall seen at grazing incidence).
+    free_space_sigmas: the free-space rule (:mod:`mapping.freespace`): a segment is cut where a
+        ray meets it and returns more than this many ``sigma`` beyond it (5.0; the same field
+        in SMSMParams and IEPFParams).
     breakpoints: the adaptive breakpoint detector (its sigma_r defaults to ``sigma``).
     seed: default seed of the random search when extract_lines gets none (None = fresh entropy).
     backend: "numpy" (the reference implementation), "numba" (the same algorithm compiled,
@@ -205,6 +208,7 @@ class WSACParams:
     max_band: float = 2.0
     band_regather: bool = False
     junction_core: bool = True
+    free_space_sigmas: float = 5.0
     breakpoints: BreakpointParams | None = None
     seed: int | None = None
     backend: str = "auto"
@@ -235,6 +239,7 @@ class WSACParams:
             ("max_step", self.max_step > 0, "> 0 (metres)"),
             ("max_band", self.max_band >= 1, ">= 1"),
             ("max_alpha_std", self.max_alpha_std > 0, "> 0 (radians)"),
+            ("free_space_sigmas", self.free_space_sigmas > 0, "> 0 (sigmas)"),
             ("complete_min_run", isinstance(self.complete_min_run, int) and self.complete_min_run >= 1, "an int >= 1"),
             ("backend", self.backend in ("auto", "numpy", "numba"), "one of ('auto', 'numpy', 'numba')"),
         ]

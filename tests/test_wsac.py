@@ -298,7 +298,8 @@ def test_a_remnant_of_a_crossing_wall_does_not_stay_on_a_line(backend):
     from mapping.bench import BenchConfig, match_lines, sensor_params, simulate
 
     scan = simulate(BenchConfig(scans=1000, seed=1))[25]
-    params = dataclasses.replace(sensor_params("wsac", 0.03), backend=backend)
+    # free-space rule off: its 20 % spurious readings beyond wall 10 would cut the segment (by design)
+    params = dataclasses.replace(sensor_params("wsac", 0.03), backend=backend, free_space_sigmas=math.inf)
     lines = extract_lines(scan.ranges, ANGLES, seed=100_003 + 25, params=params)
     best = match_lines(lines, scan).best
     assert 10 in best and 5 in best
