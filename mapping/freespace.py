@@ -42,7 +42,7 @@ import math
 import numpy as np
 
 from mapping.line import Line, Segment
-from mapping.raycast import segment_ranges
+from mapping.raycast import segment_end_points, segment_ranges
 
 __all__ = ["violations", "cut_lines", "DEFAULT_FREE_SPACE_SIGMAS"]
 
@@ -59,59 +59,36 @@ def violations(ranges: np.ndarray, angles: np.ndarray, starts: np.ndarray, ends:
         return np.asarray(ranges, dtype=float)[None, :] > t + margin
 
 
-def _piece_ends(lines, line_of, pieces, x, y) -> tuple[np.ndarray, np.ndarray]:
+def _piece_ends(t, foot, direction, forward, first, last) -> tuple[np.ndarray, np.ndarray]:
     """(P, 2) starts and ends (metres) of pieces, as `mapping.fit.make_line` makes segments:
-    the extreme projections of the piece's readings onto its line, the start on the side of
-    the line's start. line_of: (P,) line of each piece; pieces: list of P scan-index arrays."""
-    sizes = np.array([p.size for p in pieces])
-    idx = np.concatenate(pieces)
-    at = np.concatenate(([0], np.cumsum(sizes)[:-1]))
-    rho = np.array([lines[li].r for li in line_of])
-    alpha = np.array([lines[li].alpha for li in line_of])
-    c, s = np.cos(alpha), np.sin(alpha)
-    rep = np.repeat(np.arange(sizes.size), sizes)
-    t = y[idx] * c[rep] - x[idx] * s[rep]  # position along the line, metres
-    lo, hi = np.minimum.reduceat(t, at), np.maximum.reduceat(t, at)
-    # the line's own orientation: its start is the extreme on its first reading's side
-    forward = np.array([float(np.dot(lines[li].end - lines[li].start, (-math.sin(lines[li].alpha), math.cos(lines[li].alpha)))) >= 0
-                        for li in line_of])
+    the extreme projections of a piece's readings onto its line, the start on the line's
+    start side. t: the readings' positions along their lines (metres), a piece being
+    ``t[first:last + 1]``; foot, direction: (P, 2) the foot of each piece's line and its unit
+    direction; forward: (P,) the line's start is at its low t."""
+    bounds = np.empty(2 * first.size, dtype=np.intp)
+    bounds[0::2], bounds[1::2] = first, last + 1
+    padded = np.append(t, 0.0)  # reduceat needs each piece's end bound inside the array
+    lo, hi = np.minimum.reduceat(padded, bounds)[0::2], np.maximum.reduceat(padded, bounds)[0::2]
     a, b = np.where(forward, lo, hi), np.where(forward, hi, lo)
-    foot = np.stack([rho * c, rho * s], axis=1)
-    direction = np.stack([-s, c], axis=1)
     return foot + a[:, None] * direction, foot + b[:, None] * direction
 
 
-def _pieces(indices: np.ndarray, cuts: np.ndarray) -> list[np.ndarray]:
-    """Split scan indices (scan order) at the sorted beams ``cuts``: readings on either side of
-    a cutting beam go to different pieces, a reading at a cutting beam to none."""
-    group = np.searchsorted(cuts, indices, side="left")
-    at_cut = cuts[np.minimum(group, cuts.size - 1)] == indices
-    kept, grp = indices[~at_cut], group[~at_cut]
-    if kept.size == 0:
-        return []
-    return np.split(kept, np.flatnonzero(np.diff(grp)) + 1)
+def _first_pieces(indices: np.ndarray, row: np.ndarray, bad_rows: np.ndarray):
+    """Split the violated segments' readings at their violating beams, all at once.
 
-
-def _first_pieces(segs, bad: np.ndarray, hit: np.ndarray):
-    """The pieces of the violated segments, all at once: (segment row, first, last) of every
-    piece of >= 2 readings (positions into the concatenated ``indices``) and those indices."""
-    rows = np.flatnonzero(hit)
-    idx = [np.asarray(segs[k][1].indices, dtype=np.intp) for k in rows.tolist()]
-    sizes = np.array([i.size for i in idx])
-    indices = np.concatenate(idx)
-    row = np.repeat(np.arange(rows.size), sizes)
-    cum = np.cumsum(bad[rows], axis=1)  # violating beams of the segment up to each beam
-    at_cut = bad[rows[row], indices]
-    key = row * (bad.shape[1] + 1) + cum[row, indices]
-    keep = np.flatnonzero(~at_cut)
+    indices: the concatenated scan indices of the violated segments, row: (len,) which of
+    them each belongs to, bad_rows: (H, N) their violating beams. Returns (row, first,
+    last) of every piece of >= 2 readings (positions into ``indices``)."""
+    cum = np.cumsum(bad_rows, axis=1)  # violating beams of the segment up to each beam
+    keep = np.flatnonzero(~bad_rows[row, indices])  # a reading at a violating beam leaves
     if keep.size == 0:
-        return rows, np.empty(0, np.intp), np.empty(0, np.intp), np.empty(0, np.intp), indices
-    k = key[keep]
-    new = np.flatnonzero(np.diff(k)) + 1
+        return np.empty(0, np.intp), np.empty(0, np.intp), np.empty(0, np.intp)
+    key = (row * (bad_rows.shape[1] + 1) + cum[row, indices])[keep]
+    new = np.flatnonzero(np.diff(key)) + 1
     first = keep[np.concatenate(([0], new))]
     last = keep[np.concatenate((new - 1, [keep.size - 1]))]
     big = last > first
-    return rows, row[first[big]], first[big], last[big], indices
+    return row[first[big]], first[big], last[big]
 
 
 def cut_lines(lines: list[Line], ranges: np.ndarray, angles: np.ndarray, sigma: float,
@@ -128,37 +105,55 @@ def cut_lines(lines: list[Line], ranges: np.ndarray, angles: np.ndarray, sigma: 
     r = np.asarray(ranges, dtype=float)
     a = np.asarray(angles, dtype=float)
     margin = free_space_sigmas * sigma
-    starts = np.array([s.start for _, s in segs], dtype=float)
-    ends = np.array([s.end for _, s in segs], dtype=float)
-    bad = violations(r, a, starts, ends, margin)
+    bad = violations(r, a, *segment_end_points(lines), margin)
     hit = bad.any(axis=1)
     if not hit.any():
         return lines
-    x, y = r * np.cos(a), r * np.sin(a)
     seg_line = np.array([li for li, _ in segs])
     kept: dict[int, list[Segment]] = {li: [] for li in seg_line[hit].tolist()}
     for (li, seg), violated in zip(segs, hit.tolist(), strict=True):
         if not violated and li in kept:
             kept[li].append(seg)
-    rows, piece_row, first, last, indices = _first_pieces(segs, bad, hit)
-    # A piece lies within its segment, on the same line: only the segment's violating rays can
-    # violate it, where a projected end reaches past its reading's beam (grazing incidence).
-    line_of = seg_line[rows[piece_row]].tolist()
-    pieces = [indices[f: e + 1] for f, e in zip(first.tolist(), last.tolist(), strict=True)]
-    if pieces:
-        p0, p1 = _piece_ends(lines, line_of, pieces, x, y)
-    else:
-        p0 = p1 = np.empty((0, 2))
-    cols = np.flatnonzero(bad[rows].any(axis=0))
-    still = violations(r[cols], a[cols], p0, p1, margin) & bad[rows[piece_row]][:, cols]
-    todo = []
-    for k, (li, piece) in enumerate(zip(line_of, pieces, strict=True)):
-        if still[k].any():
-            todo.append((li, piece))
-        else:
-            kept[li].append(Segment(start=p0[k], end=p1[k], indices=piece))
-    for li, piece in todo:
-        kept[li].extend(_recut(lines, li, piece, r, a, x, y, margin))
+    rows = np.flatnonzero(hit)
+    parts = [np.asarray(segs[k][1].indices, dtype=np.intp) for k in rows.tolist()]
+    indices = np.concatenate(parts)
+    row, first, last = _first_pieces(indices, np.repeat(np.arange(rows.size), [p.size for p in parts]), bad[rows])
+    line_of = seg_line[rows[row]]
+    # Each line's foot, direction and orientation, and every reading's position along it.
+    alpha = np.array([ln.alpha for ln in lines])
+    c, sn = np.cos(alpha), np.sin(alpha)
+    direction = np.column_stack([-sn, c])
+    foot = np.array([ln.r for ln in lines])[:, None] * np.column_stack([c, sn])
+    forward = np.einsum("ij,ij->i", np.array([ln.end for ln in lines]) - np.array([ln.start for ln in lines]),
+                        direction) >= 0
+    reading_line = seg_line[rows][np.repeat(np.arange(rows.size), [p.size for p in parts])]
+    t = (r[indices] * (np.sin(a[indices]) * c[reading_line] - np.cos(a[indices]) * sn[reading_line]))
+    # A piece lies within its segment, on the same line, so only rays that violate a segment
+    # can violate a piece: where its extreme projection reaches past the beam next to it
+    # (grazing incidence). Such a piece loses an end reading: the first round checks every
+    # piece as it is, each later round the rest without their first, their last and both
+    # end readings at once, keeping the first of those that no violating ray meets.
+    cols = np.flatnonzero(hit @ bad)
+    r_c, a_c = r[cols], a[cols]
+    variants = 1
+    while first.size:
+        n = first.size
+        f4 = np.concatenate([first, first + 1, first, first + 1][:variants])
+        l4 = np.maximum(np.concatenate([last, last, last - 1, last - 1][:variants]), f4)  # < 2 readings: a placeholder
+        line4 = np.tile(line_of, variants)
+        p0, p1 = _piece_ends(t, foot[line4], direction[line4], forward[line4], f4, l4)
+        clean = ~violations(r_c, a_c, p0, p1, margin).any(axis=1)
+        clean = clean.reshape(variants, n) & (l4 > f4).reshape(variants, n)
+        done = np.flatnonzero(clean.any(axis=0))
+        v = np.argmax(clean[:, done], axis=0) * n + done  # the first clean variant of each
+        for li, start, end, f, e in zip(line_of[done].tolist(), p0[v], p1[v], f4[v].tolist(), (l4[v] + 1).tolist(),
+                                        strict=True):
+            kept[li].append(Segment(start=start, end=end, indices=indices[f:e]))
+        again = ~clean.any(axis=0) & (last - first > (1 if variants == 1 else 3))
+        first, last, line_of = first[again], last[again], line_of[again]
+        if variants == 4:
+            first, last = first + 1, last - 1
+        variants = 4
     result = []
     for li, line in enumerate(lines):
         if li not in kept:
@@ -168,27 +163,3 @@ def cut_lines(lines: list[Line], ranges: np.ndarray, angles: np.ndarray, sigma: 
             result.append(Line(r=line.r, alpha=line.alpha, indices=line.indices, start=line.start, end=line.end,
                                covariance=line.covariance, n_points=line.n_points, segments=pieces))
     return result
-
-
-def _recut(lines, li: int, indices: np.ndarray, r, a, x, y, margin: float) -> list[Segment]:
-    """The pieces of ``indices`` (on line ``li``) that no violating ray meets, cutting and
-    trimming until none does (the rare pieces whose extreme projection reaches past a
-    violating beam, at grazing incidence)."""
-    todo, done = [indices], []
-    while todo:
-        idx = todo.pop()
-        if idx.size < 2:
-            continue
-        p0, p1 = _piece_ends(lines, [li], [idx], x, y)
-        cuts = np.flatnonzero(violations(r, a, p0, p1, margin)[0])
-        if cuts.size == 0:
-            done.append(Segment(start=p0[0], end=p1[0], indices=idx))
-            continue
-        inside = cuts[(cuts > idx[0]) & (cuts < idx[-1])]
-        if inside.size:
-            todo.extend(_pieces(idx, inside))
-        elif abs(int(cuts[0]) - int(idx[0])) <= abs(int(cuts[0]) - int(idx[-1])):
-            todo.append(idx[1:])  # the piece reaches past a violating beam before its first reading
-        else:
-            todo.append(idx[:-1])
-    return done
