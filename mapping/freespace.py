@@ -25,9 +25,10 @@ parameters ``sigma`` and ``free_space_sigmas`` have the same name and meaning in
 Rays in front of a segment (an occluder, a person) are no evidence against it; NaN (no
 return) says nothing about where a surface is. The comparison is along the ray, where the
 range noise is: measured > predicted + free_space_sigmas * sigma. On the real logs in
-../shared/data the rays that a comparison along the normal (dr |cos(beam to normal)|)
-would keep return a median 12-19 cm beyond the segment along the ray (4-6 sigma), grazing
-rays past a wall's end that the ray-cast RMSE counts. The default, 5 sigma (15 cm at 3
+../shared/data, of the rays this cuts at 5 sigma, the 25-80 % (per log and method) that a
+comparison along the normal (dr |cos(beam to normal)|) would keep return a median 20-28 cm
+beyond the segment along the ray (6-9 sigma): grazing rays past a wall's end that the
+ray-cast RMSE counts, not noise. The default, 5 sigma (15 cm at 3
 cm), makes a false cut by range noise alone unlikely in a scan (a one-sided 5-sigma tail
 over 361 rays: 1e-4 per scan; at 3 sigma a clean 20 m wall seen from 3 m was cut in 29 %
 of scans) and gave the same ray-cast RMSE on those logs as 3 sigma (within 2 mm).
