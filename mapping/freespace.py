@@ -34,6 +34,11 @@ over 361 rays: 1e-4 per scan; at 3 sigma a clean 20 m wall seen from 3 m was cut
 of scans) and gave the same ray-cast RMSE on those logs as 3 sigma (within 2 mm).
 Uniformly spurious readings beyond a wall (the WSAC paper's benchmark) cut it too: a single
 reading beyond a surface is the same evidence whatever caused it.
+
+Cost (numpy, one core, CPU time per 361-reading scan): about 0.05 ms when no ray violates a
+segment (the one `segment_ranges` call), 0.25-0.4 ms median when segments are cut (the
+real logs; the paper's benchmark at 20 % spurious, ~10 pieces per line). That is more than
+WSAC itself takes there: the pass is a candidate for the compiled backend.
 """
 
 from __future__ import annotations
