@@ -43,8 +43,6 @@ WSAC itself takes there: the pass is a candidate for the compiled backend.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from mapping.line import Line, Segment
