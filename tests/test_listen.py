@@ -121,14 +121,20 @@ def read_stderr_until(proc: subprocess.Popen, needle: str, timeout: float = 30.0
     return "".join(seen)
 
 
-def test_listen_says_what_it_waits_for_and_how_to_check_when_nobody_publishes():
-    endpoint = f"tcp/127.0.0.1:{free_port()}"  # nobody there
-    proc = listen_proc("--connect", endpoint, "--hint-after", "0.5")
+
+def listen_stderr_until(needle: str, *args: str) -> str:
+    """The stderr of ``scanlines listen ARGS`` up to the first line holding ``needle``
+    (or its timeout); the process is killed after."""
+    proc = listen_proc(*args)
     try:
-        err = read_stderr_until(proc, "no publisher yet")
+        return read_stderr_until(proc, needle)
     finally:
         proc.kill()
         proc.wait(10)
+
+def test_listen_says_what_it_waits_for_and_how_to_check_when_nobody_publishes():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"  # nobody there
+    err = listen_stderr_until("no publisher yet", "--connect", endpoint, "--hint-after", "0.5")
     assert f"subscribed to scanlines/*/lines via {endpoint}; waiting for publishers (liveliness " \
            "scanlines/*/alive)" in err, err
     assert "no publisher yet after 0.5 s (no liveliness token on scanlines/*/alive via " \
@@ -142,12 +148,8 @@ def test_listen_reports_a_publisher_that_comes_up():
     sink.open()
     try:
         sink.publish(scan(1), [LINE], ScanStats(0.0005, time.time(), 1))  # declares the token
-        proc = listen_proc("--connect", endpoint, "--hint-after", "60")
-        try:
-            err = read_stderr_until(proc, "publisher scanlines/front is up")
-        finally:
-            proc.kill()
-            proc.wait(10)
+        err = listen_stderr_until("publisher scanlines/front is up", "--connect", endpoint,
+                                  "--hint-after", "60")
     finally:
         sink.close()
     assert "publisher scanlines/front is up" in err, err
