@@ -32,20 +32,24 @@ from pathlib import Path
 import numpy as np
 
 from mapping.bench import (
+    FAR_DR,
     BenchConfig,
     BenchResult,
+    PLETally,
     _draw_scan,
     _f,
     _frame,
     match_lines,
+    ray_errors,
     run_benchmark,
+    valid_rays,
 )
 from mapping.raycast import predicted_ranges, segment_end_points, segment_ranges
 
 #: A ray passes through a segment when its true range exceeds the predicted one by more than this many sigma.
 PASS_SIGMAS = 3.0
 #: metres: a ray-cast error beyond this is a gross one (the PLE protocol's 0.5 m).
-BIG_DR = 0.5
+BIG_DR = FAR_DR
 #: Probability of a mixed pixel at a depth edge in this condition.
 MIXED = 0.5
 #: Fraction of spurious readings (uniform in [0, max range]) in this condition: none. The
@@ -63,16 +67,11 @@ def furnished_config(scans: int = FURNISHED_SCANS, seed: int = 0, sigma: float =
 
 
 @dataclass
-class FurnishedTally:
-    """What one method did on the furnished scans (counts summed over scans)."""
+class FurnishedTally(PLETally):
+    """What one method did on the furnished scans: the real logs' ray-cast tally
+    (:class:`mapping.bench.PLETally`: the same RMSE, f and |dr| > BIG_DR) and what ground
+    truth adds."""
 
-    scans: int = 0
-    lines: int = 0
-    segments: int = 0
-    valid: int = 0
-    met: int = 0
-    sq_dr: float = 0.0
-    big_dr: int = 0
     sq_small_dr: float = 0.0  # the sum of dr^2 over the rays with |dr| <= BIG_DR
     passing: int = 0
     passing_by_kind: Counter = field(default_factory=Counter)
@@ -81,24 +80,18 @@ class FurnishedTally:
 
     def summary(self) -> dict:
         n = self.scans or math.nan
+        s = super().summary()
         return {
             "scans": self.scans,
             "pass_per_scan": self.passing / n,
-            "rmse_mm": 1e3 * math.sqrt(self.sq_dr / self.met) if self.met else math.nan,
-            "f": self.met / self.valid if self.valid else math.nan,
-            "big_dr_per_scan": self.big_dr / n,
-            "rmse_small_mm": (1e3 * math.sqrt(self.sq_small_dr / (self.met - self.big_dr))
-                              if self.met > self.big_dr else math.nan),
-            "lines_per_scan": self.lines / n,
-            "segments_per_scan": self.segments / n,
+            "rmse_mm": s["rmse_mm"],
+            "f": s["f"],
+            "big_dr_per_scan": s["far_per_scan"],
+            "rmse_small_mm": (1e3 * math.sqrt(self.sq_small_dr / (self.hits - self.far))
+                              if self.hits > self.far else math.nan),
+            "lines_per_scan": s["lines_per_scan"],
+            "segments_per_scan": s["segments_per_scan"],
         }
-
-
-def valid_rays(ranges: np.ndarray, max_range: float) -> np.ndarray:
-    """Rays with a reading 0 <= range <= max_range (m), the PLE protocol's valid rays."""
-    r = np.asarray(ranges, dtype=float)
-    with np.errstate(invalid="ignore"):
-        return np.isfinite(r) & (r >= 0.0) & (r <= max_range)
 
 
 def pass_through_rays(lines, ranges, true_ranges, angles, sigma: float, max_range: float) -> np.ndarray:
@@ -124,20 +117,12 @@ def line_kind(line, scan, kind_of) -> str:
 def tally_scan(tally: FurnishedTally, lines, scan, angles, config: BenchConfig, kind_of) -> np.ndarray:
     """Add one scan's figures to ``tally``; returns its pass-through mask."""
     starts, ends = segment_end_points(lines)
-    predicted = predicted_ranges(angles, starts, ends)
-    valid = valid_rays(scan.ranges, config.max_range)
-    met = valid & np.isfinite(predicted)
-    dr = scan.ranges[met] - predicted[met]
+    dr_all, valid = ray_errors(scan.ranges, angles, lines, config.max_range)
+    tally.add(dr_all, valid, lines)
+    dr = dr_all[np.isfinite(dr_all)]
+    small = dr[np.abs(dr) <= BIG_DR]
+    tally.sq_small_dr += float(small @ small)
     passing = pass_through_rays(lines, scan.ranges, scan.true_ranges, angles, config.sigma, config.max_range)
-    tally.scans += 1
-    tally.lines += len(lines)
-    tally.segments += len(starts)
-    tally.valid += int(valid.sum())
-    tally.met += int(met.sum())
-    tally.sq_dr += float(dr @ dr)
-    big = np.abs(dr) > BIG_DR
-    tally.big_dr += int(np.count_nonzero(big))
-    tally.sq_small_dr += float(dr[~big] @ dr[~big])
     tally.passing += int(passing.sum())
     if passing.any():
         # Which segment each passing ray meets first, and what that segment's line lies on.

@@ -70,11 +70,11 @@ def test_tally_counts_the_bridging_segments_rays_by_what_the_segment_lies_on():
     door = int(_door_beams().sum())
     assert tally.passing == door and tally.passing_by_kind == {"wall": door}
     # The measured ranges through the door are 8 m beyond the segment: gross ray-cast errors.
-    assert tally.big_dr == door and tally.scans == 1 and tally.segments == 1
+    assert tally.far == door and tally.scans == 1 and tally.segments == 1
     cut = _line([((8.0, 3.0), (8.0, 4.0)), ((8.0, 5.0), (8.0, 6.0))], on_partition)
     clean = FurnishedTally()
     tally_scan(clean, [cut], scan, ANGLES, config, world.kind)
-    assert clean.passing == 0 and clean.big_dr == 0 and clean.met > 0
+    assert clean.passing == 0 and clean.far == 0 and clean.hits > 0
     assert clean.summary()["rmse_mm"] == pytest.approx(0.0, abs=1e-6)
 
 
