@@ -6,8 +6,8 @@
 ``ranges`` metres (NaN = no return), ``angles`` radians, same length, scan order.
 Each result is a `Line` in Hesse normal form ``x cos(alpha) + y sin(alpha) = r`` in
 the scan's frame, with its readings, end points, covariance and segments. Every method's
-segments obey the free-space rule (`mapping.freespace`): no segment spans a ray that
-returned clearly beyond it.
+segments obey the free-space rule (`mapping.freespace`): no segment spans a ray whose
+reading lies clearly beyond or in front of it (a segment is what was observed).
 """
 
 from __future__ import annotations
@@ -74,9 +74,10 @@ def extract_lines(ranges, angles, method: str = "wsac", seed=None, params=None) 
     params: the method's parameter dataclass (`WSACParams`, ``SMSMParams``, ``IEPFParams``);
         None = its defaults.
 
-    Free space is evidence (:mod:`mapping.freespace`): no returned segment is met by a ray
-    whose finite range exceeds the segment's range along it by more than the params'
-    ``free_space_sigmas`` times ``sigma`` (the range noise, metres): segments are cut there,
+    A segment is what was observed (:mod:`mapping.freespace`): no returned segment is met by
+    a ray whose finite range differs from the segment's range along it by more than the
+    params' ``free_space_sigmas`` times ``sigma`` (the range noise, metres), beyond (the
+    laser saw through) or in front (something else was seen there): segments are cut there,
     each piece keeps only the readings on its side, a line keeps its fit and readings and
     lists its pieces in ``segments``; a line left without a piece is dropped.
 

@@ -1,10 +1,15 @@
-"""Free space is evidence: no returned segment spans a ray that saw through it.
+"""A segment is what was observed: no returned segment spans a ray it does not explain.
 
 A reading whose ray meets a segment (its bearing strictly between the bearings of the
-segment's ends, `mapping.raycast.segment_ranges`) and whose measured range exceeds the
+segment's ends, `mapping.raycast.segment_ranges`) and whose measured range differs from the
 segment's range along that ray by more than ``free_space_sigmas`` times the beam's range
-noise ``sigma`` shows there is no surface there: the laser saw through it (a doorway, a
-hole, a gap between two posts of a railing, past the edge of an occluder).
+noise ``sigma`` is evidence against the segment there:
+
+- **beyond** it, the laser saw through: there is no surface (a doorway, a hole, a gap
+  between two posts of a railing, past the edge of an occluder);
+- **in front** of it, something else was seen (an occluder, a person, a chair leg): the
+  surface may continue behind, but it was not observed there, and a map that draws it
+  claims a range the laser did not measure.
 
 The rule, applied by `mapping.extract_lines` after every method (WSAC, SMSM, IEPF; the
 parameters ``sigma`` and ``free_space_sigmas`` have the same name and meaning in all three):
@@ -13,32 +18,27 @@ parameters ``sigma`` and ``free_space_sigmas`` have the same name and meaning in
   between the readings on either side of the ray's beam; a reading of the segment whose own
   ray violates it leaves the segment (it stays among the line's readings);
 - a piece's ends are the extreme projections of its readings onto the line, the start on the
-  side of the line's start, as `mapping.fit.make_line` makes every segment: a piece is what
-  was actually observed. A piece the cut leaves with fewer than 2 readings is no segment (a
-  point meets no ray); its reading stays on the line;
+  side of the line's start, as `mapping.fit.make_line` makes every segment. A piece the cut
+  leaves with fewer than 2 readings is no segment (a point meets no ray); its reading stays
+  on the line;
 - a piece whose end still reaches past a violating beam (a projection lands beyond its
   reading's beam at grazing incidence) loses that end reading, until no violating ray meets
   any piece: the rule holds exactly, whatever the geometry;
 - a line keeps its (r, alpha), covariance, readings, start and end (the fit is the same
   evidence); only its ``segments`` change. A line left with no segment is dropped.
 
-Rays in front of a segment (an occluder, a person) are no evidence against it; NaN (no
-return) says nothing about where a surface is. The comparison is along the ray, where the
-range noise is: measured > predicted + free_space_sigmas * sigma. On the real logs in
-../shared/data, of the rays this cuts at 5 sigma, the 25-80 % (per log and method) that a
-comparison along the normal (dr |cos(beam to normal)|) would keep return a median 20-28 cm
-beyond the segment along the ray (6-9 sigma): grazing rays past a wall's end that the
-ray-cast RMSE counts, not noise. The default, 5 sigma (15 cm at 3
-cm), makes a false cut by range noise alone unlikely in a scan (a one-sided 5-sigma tail
-over 361 rays: 1e-4 per scan; at 3 sigma a clean 20 m wall seen from 3 m was cut in 29 %
-of scans) and gave the same ray-cast RMSE on those logs as 3 sigma (within 2 mm).
-Uniformly spurious readings beyond a wall (the WSAC paper's benchmark) cut it too: a single
-reading beyond a surface is the same evidence whatever caused it.
+NaN (no return) says nothing about where a surface is and cuts nothing. The comparison is
+along the ray, where the range noise is: |measured - predicted| > free_space_sigmas * sigma.
+The default, 5 sigma (15 cm at 3 cm), makes a false cut by range noise alone unlikely in a
+scan (a two-sided 5-sigma tail over 361 rays: 2e-4 per scan). Spurious readings (the WSAC
+paper's benchmark) cut the walls they fall in front of or behind: a single reading off a
+surface is the same evidence whatever caused it. Why both sides, and the figures on real
+logs: docs/tuning.md ("The free-space rule").
 
-Cost (numpy, one core, CPU time per 361-reading scan): about 0.05 ms when no ray violates a
-segment (the one `segment_ranges` call), 0.25-0.4 ms median when segments are cut (the
-real logs; the paper's benchmark at 20 % spurious, ~10 pieces per line). That is more than
-WSAC itself takes there: the pass is a candidate for the compiled backend.
+WSAC's kernel already ends its segments where a ray between two of its readings is not
+explained (the same test), so this pass finds nothing to cut in WSAC's lines in almost every
+scan: it costs the one `segment_ranges` call (about 0.05 ms per 361-reading scan) and
+guarantees the rule for every method, whatever the geometry.
 """
 
 from __future__ import annotations
@@ -55,12 +55,12 @@ DEFAULT_FREE_SPACE_SIGMAS = 5.0
 
 def violations(ranges: np.ndarray, angles: np.ndarray, starts: np.ndarray, ends: np.ndarray,
                margin: float) -> np.ndarray:
-    """(S, N) bool: ray n meets segment s and its measured range exceeds the segment's range
-    along it by more than ``margin`` metres. ranges metres (NaN = no return), angles radians,
-    starts/ends (S, 2) metres."""
+    """(S, N) bool: ray n meets segment s and its measured range differs from the segment's
+    range along it by more than ``margin`` metres, beyond or in front. ranges metres (NaN =
+    no return), angles radians, starts/ends (S, 2) metres."""
     t = segment_ranges(angles, starts, ends)
     with np.errstate(invalid="ignore"):
-        return np.asarray(ranges, dtype=float)[None, :] > t + margin
+        return np.abs(np.asarray(ranges, dtype=float)[None, :] - t) > margin
 
 
 def _piece_ends(t, foot, direction, forward, first, last) -> tuple[np.ndarray, np.ndarray]:
@@ -97,7 +97,7 @@ def _first_pieces(indices: np.ndarray, row: np.ndarray, bad_rows: np.ndarray):
 
 def cut_lines(lines: list[Line], ranges: np.ndarray, angles: np.ndarray, sigma: float,
               free_space_sigmas: float = DEFAULT_FREE_SPACE_SIGMAS) -> list[Line]:
-    """``lines`` with every segment cut where a ray saw through it (the module's rule).
+    """``lines`` with every segment cut where a ray does not explain it (the module's rule).
 
     ranges: (N,) metres, NaN = no return; angles: (N,) radians, scan order; sigma: range
     noise standard deviation along the beam, metres; free_space_sigmas: the threshold in

@@ -1,4 +1,5 @@
-"""The free-space rule: no segment `extract_lines` returns spans a ray that saw through it."""
+"""The free-space rule: no segment `extract_lines` returns spans a ray it does not explain
+(a reading clearly beyond it, or clearly in front of it)."""
 
 from __future__ import annotations
 
@@ -22,15 +23,22 @@ ANGLES = np.radians(np.arange(361) * 0.5)
 ROBOT = (0.0, 0.0, math.pi / 2)  # facing north: the scan's pi/2 beam points along +y
 
 
-def see_through(lines, ranges, angles, margin=K * SIGMA) -> np.ndarray:
+def unexplained(lines, ranges, angles, margin=K * SIGMA, side=0) -> np.ndarray:
     """Indices of the finite rays that meet a segment of ``lines`` and return more than
-    ``margin`` metres beyond it."""
+    ``margin`` metres from it along the ray: beyond it (side > 0), in front (side < 0) or
+    either (0)."""
     p, q = segment_end_points(lines)
     if p.size == 0:
         return np.empty(0, dtype=int)
-    t = segment_ranges(angles, p, q)
+    dr = np.asarray(ranges)[None, :] - segment_ranges(angles, p, q)
     with np.errstate(invalid="ignore"):
-        return np.flatnonzero((np.asarray(ranges)[None, :] > t + margin).any(axis=0))
+        off = dr > margin if side > 0 else dr < -margin if side < 0 else np.abs(dr) > margin
+    return np.flatnonzero(off.any(axis=0))
+
+
+def see_through(lines, ranges, angles, margin=K * SIGMA) -> np.ndarray:
+    """The rays that pass through a segment of ``lines`` and return beyond it."""
+    return unexplained(lines, ranges, angles, margin, side=1)
 
 
 def assert_pieces_observed(lines, ranges, angles):
@@ -53,8 +61,8 @@ def assert_pieces_observed(lines, ranges, angles):
 
 def assert_free_space_rule(ranges, angles, method, seed=0):
     lines = extract_lines(ranges, angles, method=method, seed=seed)
-    bad = see_through(lines, ranges, angles)
-    assert bad.size == 0, f"{method}: rays {bad.tolist()} pass through a segment and return beyond it"
+    bad = unexplained(lines, ranges, angles)
+    assert bad.size == 0, f"{method}: rays {bad.tolist()} meet a segment and return off it"
     assert_pieces_observed(lines, ranges, angles)
     return lines
 
@@ -120,9 +128,23 @@ def test_a_ray_far_behind_cuts_but_one_within_noise_does_not():
     assert near is line
 
 
-def test_an_occluder_in_front_keeps_the_walls_pieces_on_each_side():
-    # A pillar 0.3 m wide at 1.5 m in front of the wall: its rays return in front, which is
-    # no evidence against the wall; a 15 cm crack in the wall beside it is.
+def test_a_ray_in_front_cuts_too_and_the_noise_band_does_not():
+    r = flat_wall()
+    members = np.flatnonzero(np.isfinite(r))
+    line = wall_line(r, ANGLES, members)
+    r_leg, r_near = r.copy(), r.copy()
+    r_leg[200:203] -= 1.0  # a chair leg 1 m in front of the wall: the wall was not seen there
+    r_near[200] -= 4.5 * SIGMA
+    (leg,) = cut_lines([line], r_leg, ANGLES, SIGMA, K)
+    (near,) = cut_lines([line], r_near, ANGLES, SIGMA, K)
+    assert [(int(s.indices[0]), int(s.indices[-1])) for s in leg.segments] == [(members[0], 199), (203, members[-1])]
+    assert unexplained([leg], r_leg, ANGLES).size == 0
+    assert near is line
+
+
+def test_an_occluder_in_front_leaves_the_walls_observed_pieces_on_each_side():
+    # A pillar 0.3 m wide at 1.5 m in front of the wall, and a 15 cm crack in the wall
+    # beside it: the wall is kept on both sides of each, and spans neither.
     world = World(walls=(Wall(1, (-4.0, 3.0), (1.5, 3.0)), Wall(2, (1.65, 3.0), (4.0, 3.0)),
                          Wall(3, (-8.0, 6.0), (8.0, 6.0)),
                          Wall(4, (-0.15, 1.5), (0.15, 1.5))), path=np.zeros((1, 2)))
@@ -131,8 +153,10 @@ def test_an_occluder_in_front_keeps_the_walls_pieces_on_each_side():
     wall = min((ln for ln in lines if abs(ln.r - 3.0) < 0.1), key=lambda ln: -ln.n_points)
     x = np.concatenate([[s.start[0], s.end[0]] for s in wall.segments])
     assert x.min() < -3.0 and x.max() > 3.0  # both sides of the pillar and of the crack kept
-    behind_pillar = np.flatnonzero(np.abs(r * np.sin(ANGLES) - 1.5) < 0.1)
-    assert behind_pillar.size > 5 and see_through([wall], r, ANGLES).size == 0
+    pillar = np.flatnonzero(np.abs(r * np.sin(ANGLES) - 1.5) < 0.1)
+    assert pillar.size > 5 and unexplained([wall], r, ANGLES).size == 0
+    behind = segment_ranges(ANGLES[pillar], *segment_end_points([wall]))
+    assert np.isnan(behind).all()  # no piece of the wall is drawn behind the pillar
 
 
 # --- the property, on every method -----------------------------------------------------
@@ -182,8 +206,8 @@ def test_the_rule_holds_on_real_scans(shared_data, method):
     cut_somewhere = 0
     for name, r, a in real_scans(shared_data):
         lines = extract_lines(r, a, method=method, seed=0)
-        bad = see_through(lines, r, a)
-        assert bad.size == 0, f"{method} on {name}: rays {bad.tolist()} pass through a segment"
+        bad = unexplained(lines, r, a)
+        assert bad.size == 0, f"{method} on {name}: rays {bad.tolist()} meet a segment and return off it"
         assert_pieces_observed(lines, r, a)
         uncut = extract_lines(r, a, method=method, seed=0,
                               params=_replace(default_params(method), free_space_sigmas=math.inf))
