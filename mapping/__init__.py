@@ -64,15 +64,17 @@ def _validate_scan(ranges, angles) -> tuple[np.ndarray, np.ndarray]:
     return r, a
 
 
-def extract_lines(ranges, angles, method: str = "wsac", seed=None, params=None) -> list[Line]:
+def extract_lines(ranges, angles, method: str = "wsac", seed=None, params=None, compiled: bool | None = None) -> list[Line]:
     """The lines of one scan, as a list of `Line` sorted by their first reading.
 
     ranges: metres, NaN where there is no return. angles: radians, same length, scan order.
     method: "wsac" (default), "smsm" or "iepf".
-    seed: seed (int, or a numpy Generator) of the random search; None uses the params'
-        ``seed`` if it has one, else fresh entropy.
+    seed: seed (int, or a numpy Generator) of the random search; None = fresh entropy.
     params: the method's parameter dataclass (`WSACParams`, ``SMSMParams``, ``IEPFParams``);
         None = its defaults.
+    compiled: WSAC only: run its numba-compiled kernel (True; the first call compiles it or
+        loads it from numba's cache), the same kernel interpreted (False; the same lines,
+        ~15 ms per scan), or compiled when numba is importable (None).
 
     A segment is what was observed (:mod:`mapping.freespace`): no returned segment is met by
     a ray whose finite range differs from the segment's range along it by more than the
@@ -101,13 +103,10 @@ def extract_lines(ranges, angles, method: str = "wsac", seed=None, params=None) 
         raise ValueError(
             f"params for method {method!r} must be a {params_cls.__name__}, got {type(params).__name__}"
         )
-    if isinstance(seed, np.random.Generator):
-        rng = seed
-    else:
-        if seed is None:
-            seed = getattr(params, "seed", None)
-        rng = np.random.default_rng(seed)
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     if not np.any(np.isfinite(r)):
         return []
-    lines = extract(r, a, params, rng)
-    return cut_lines(lines, r, a, params.sigma, params.free_space_sigmas)
+    lines = extract_wsac(r, a, params, rng, compiled) if method == "wsac" else extract(r, a, params, rng)
+    with np.errstate(invalid="ignore"):
+        returns = np.where(r > params.min_range, r, np.nan)  # at or below min_range: no return
+    return cut_lines(lines, returns, a, params.sigma, params.free_space_sigmas)

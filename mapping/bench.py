@@ -65,9 +65,8 @@ Fairness of the set-up: each method's defaults assume a 3 cm sensor; at
 another sigma every method is told it by scaling its noise-tied lengths
 (:data:`NOISE_FIELDS`, :func:`sensor_params`). Timing: one untimed warm-up call
 per method (a JIT backend compiles there), then wall-clock and thread CPU time
-of every ``extract_lines`` call; when WSAC runs compiled (numba), its pure
-numpy path is run too (:func:`reference_variants`) and checked to give the same
-lines, so numpy-to-numpy speed ratios are in the same table.
+of every ``extract_lines`` call. WSAC runs compiled (numba), the baselines are
+numpy: the ratios compare the implementations a user gets.
 """
 
 from __future__ import annotations
@@ -557,25 +556,8 @@ def sensor_params(method: str, sigma: float, params=None):
 
 
 def method_of(label: str) -> str:
-    """The algorithm of a result label: "wsac-numpy" -> "wsac" (a variant of a method)."""
+    """The algorithm of a result label: "wsac-x" -> "wsac" (a variant of a method)."""
     return label if label in METHOD_PARAMS else label.partition("-")[0]
-
-
-def reference_variants(methods: dict, sigma: float) -> dict:
-    """``methods`` plus "wsac-numpy" when WSAC would run compiled (backend "auto" with numba
-    installed, or "numba"): the pure-numpy path timed in the same run, so that speed ratios
-    against the numpy baselines compare like with like."""
-    import importlib.util
-
-    out = dict(methods)
-    if "wsac" not in methods:
-        return out
-    params = methods["wsac"] if methods["wsac"] is not None else sensor_params("wsac", sigma)
-    backend = getattr(params, "backend", None)
-    compiled = backend == "numba" or (backend == "auto" and importlib.util.find_spec("numba") is not None)
-    if compiled:
-        out["wsac-numpy"] = dataclasses.replace(params, backend="numpy")
-    return out
 
 
 def same_results(a: MethodResult, b: MethodResult) -> bool:
@@ -591,7 +573,7 @@ def run_benchmark(config: BenchConfig, methods: dict, progress: bool = True,
                   label: str = "", world=None, on_scan: Callable | None = None) -> BenchResult:
     """Run ``methods`` (label -> params or None for defaults) on the same simulated scans.
 
-    A label is a method name or a variant of one ("wsac-numpy": see :func:`method_of`).
+    A label is a method name or a variant of one ("wsac-x": see :func:`method_of`).
     ``world``: default :func:`fixtures.world.paper_world`. ``on_scan(label, i, scan, lines)``
     is called after every method's lines of every scan (untimed).
 
@@ -696,16 +678,6 @@ def check_bars(result: BenchResult, method: str = "wsac",
     out.append(("median <= 0.5 ms per scan", f"{t['median_ms']:.3f} ms", t["median_ms"] <= BARS["median_ms"]))
     out.append(("p99 <= 2 ms per scan", f"{t['p99_ms']:.3f} ms",
                 _or_too_few(t["p99_ms"] <= BARS["p99_ms"], len(res.times), "p99_ms")))
-    ref = result.methods.get(f"{method}-numpy")
-    if ref is not None:
-        # The bar is WSAC's (compiled when numba is there); the pure-numpy path is kept and
-        # reported beside the numpy baseline, not held to the bar (passed = None: information).
-        t = ref.timing()
-        tb = base.timing() if base is not None else None
-        ratio = (f" ({t['median_ms'] / tb['median_ms']:.2f}x {baseline.upper()}'s median, "
-                 f"{t['p99_ms'] / tb['p99_ms']:.2f}x its p99)") if tb else ""
-        out.append(("numpy backend time per scan (information, not a bar)",
-                    f"median {t['median_ms']:.3f} ms, p99 {t['p99_ms']:.3f} ms{ratio}", None))
     return out
 
 

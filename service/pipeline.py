@@ -407,7 +407,7 @@ class Pipeline:
         return {
             "sensor": self.sensor,
             "method": self.method,
-            # WSAC's backend ("numpy" until the compiled one is ready, then "numba"), if known.
+            # WSAC's kernel ("interpreted" until the compiled one is ready, then "compiled"), if known.
             "backend": getattr(self.extract, "backend", None),
             "stamp": time.time(),
             "uptime_s": round(time.time() - self.started_at, 3),

@@ -13,16 +13,16 @@ asks a child first::
           │                   calls, filling the cache; exit 0 = ready
           ▼
     monitor thread: loads the kernels from the cache in this process, then
-          LineExtractor.use_backend("numba"): one reference swap, taken by the worker
+          LineExtractor.use_backend("compiled"): one reference swap, taken by the worker
           between two scans.
 
     Pipeline.start() ──► settle(): "warm" -> wait until loaded and switched, THEN start the
                          source: the stall comes before the first scan exists;
-                         "cold" -> start the source at once: stream on the numpy path
-                         (the same lines, ~5 ms per scan) until the switch.
+                         "cold" -> start the source at once: stream on the interpreted
+                         kernel (the same lines, ~15-25 ms per scan) until the switch.
 
 A spawned interpreter, not a fork: the daemon's Zenoh session must not be forked.
-If numba is missing or the child fails, the extractor stays on numpy and one log
+If numba is missing or the child fails, the extractor stays interpreted and one log
 line says why. Setting ``SCANLINES_WARMUP_FAIL=1`` in the child's environment
 makes it fail on purpose (tests, and to check that failure path by hand).
 """
@@ -96,62 +96,57 @@ def representative_scans() -> list[_WarmupScan]:
 
 class LineExtractor:
     """``scan -> list[mapping.Line]`` through ``mapping.extract_lines``, seeded by the scan's
-    sequence (a replay gives the same lines every time), with WSAC's backend switchable while
+    sequence (a replay gives the same lines every time), with WSAC's kernel switchable while
     it runs.
 
-    ``backend``: "numpy" or "numba" (for ``method="wsac"``; None for the other methods).
-    :meth:`use_backend` swaps the parameters by one reference assignment, so a scan already
-    being extracted finishes on the backend it started with and the next one uses the new.
-    Should the compiled backend raise on a scan, that scan is redone on numpy (same draws,
-    same lines) and the extractor stays on numpy.
+    ``backend``: "interpreted" or "compiled" (WSAC's one kernel, run by Python or compiled by
+    numba: the same lines; for ``method="wsac"``; None for the other methods).
+    :meth:`use_backend` swaps it by one reference assignment, so a scan already being
+    extracted finishes the way it started and the next one uses the new. Should the compiled
+    kernel raise on a scan, that scan is redone interpreted (same draws, same lines) and the
+    extractor stays interpreted.
     """
 
-    def __init__(self, method: str = "wsac", backend: str = "numpy") -> None:
-        from mapping import WSACParams
-
+    def __init__(self, method: str = "wsac", backend: str = "interpreted") -> None:
         self.method = method
-        self._params = WSACParams(backend=backend) if method == "wsac" else None
+        self._backend = backend if method == "wsac" else None
 
     @property
     def backend(self) -> str | None:
-        params = self._params
-        return params.backend if params is not None else None
+        return self._backend
 
     def use_backend(self, backend: str) -> None:
-        from mapping import WSACParams
-
         if self.method == "wsac":
-            self._params = WSACParams(backend=backend)
+            self._backend = backend
 
-    def extract(self, scan: Any, params: Any) -> list:
+    def extract(self, scan: Any, backend: str | None) -> list:
         from mapping import extract_lines
 
         return extract_lines(np.asarray(scan.ranges, dtype=float), np.asarray(scan.angles, dtype=float),
-                             method=self.method, seed=int(scan.sequence) & 0xFFFFFFFF, params=params)
+                             method=self.method, seed=int(scan.sequence) & 0xFFFFFFFF,
+                             compiled=backend == "compiled")
 
     def __call__(self, scan: Any) -> list:
-        params = self._params
-        if params is None or params.backend != "numba":
-            return self.extract(scan, params)
+        backend = self._backend
+        if backend != "compiled":
+            return self.extract(scan, backend)
         try:
-            return self.extract(scan, params)
+            return self.extract(scan, backend)
         except Exception as exc:
-            from mapping import WSACParams
-
-            lines = self.extract(scan, WSACParams(backend="numpy"))  # a bad scan raises here too
-            if self._params is params:
-                self._params = WSACParams(backend="numpy")
-                log.warning("WSAC: the numba backend failed on scan %s (%s: %s); back on the numpy path",
+            lines = self.extract(scan, "interpreted")  # a bad scan raises here too
+            if self._backend == backend:
+                self._backend = "interpreted"
+                log.warning("WSAC: the compiled kernel failed on scan %s (%s: %s); back to the interpreted one",
                             getattr(scan, "sequence", "?"), type(exc).__name__, exc)
             return lines
 
 
 class NumbaWarmup:
-    """Prepares WSAC's numba backend in a child process, then switches ``extractor`` to it.
+    """Prepares WSAC's compiled kernel in a child process, then switches ``extractor`` to it.
 
     ``start(on_event)`` returns at once. ``on_event(level, message)`` is called (from the
     monitor thread) once with the outcome. ``done`` is set when it is decided; ``outcome`` is
-    then "numba" (switched) or "numpy" (kept; ``reason`` says why, "" if stopped).
+    then "compiled" (switched) or "interpreted" (kept; ``reason`` says why, "" if stopped).
     ``child_env``: extra environment variables for the child (tests set ``NUMBA_CACHE_DIR``
     or ``SCANLINES_WARMUP_FAIL``). ``timeout``: seconds before a child that has not
     finished is killed. ``nice``: the child's niceness increment, so compiling takes the
@@ -180,11 +175,11 @@ class NumbaWarmup:
 
     def start(self, on_event: Callable[[str, str], None] | None = None) -> None:
         self._on_event = on_event
-        if self.extractor.method != "wsac" or self.extractor.backend == "numba":
+        if self.extractor.method != "wsac" or self.extractor.backend == "compiled":
             self.done.set()
             return
         if importlib.util.find_spec("numba") is None:
-            self._keep_numpy("numba is not installed (pip install numba)")
+            self._keep_interpreted("numba is not installed (pip install numba)")
             return
         root = str(Path(__file__).resolve().parent.parent)
         env = os.environ | self.child_env
@@ -197,7 +192,7 @@ class NumbaWarmup:
                 start_new_session=True,  # a Ctrl-C in the terminal is the daemon's to handle, not the child's
             )  # fmt: skip
         except OSError as exc:
-            self._keep_numpy(f"could not start {sys.executable}: {exc}")
+            self._keep_interpreted(f"could not start {sys.executable}: {exc}")
             return
         self._thread.start()
 
@@ -206,7 +201,7 @@ class NumbaWarmup:
         ``timeout`` s in all) until they are loaded here and the extractor is switched, so the
         stall of loading them (a few hundred ms of held GIL, more on a busy machine) comes
         before the first scan; when they must be compiled first, return as soon as the child
-        says so and stream on numpy. True if the extractor is on numba."""
+        says so and stream interpreted. True if the extractor is compiled."""
         deadline = time.monotonic() + timeout
         if not self.done.is_set() and self._thread.is_alive():
             self.verdict.wait(timeout)
@@ -214,8 +209,8 @@ class NumbaWarmup:
                 log.info("WSAC: loading the cached numba kernels before streaming")
                 if not self.done.wait(max(0.0, deadline - time.monotonic())):
                     log.info("WSAC: the cached kernels are not loaded after %.0f s; streaming on the "
-                             "numpy path meanwhile", timeout)
-        return self.extractor.backend == "numba"
+                             "interpreted kernel meanwhile", timeout)
+        return self.extractor.backend == "compiled"
 
     def stop(self, timeout: float = 2.0) -> None:
         """Kill the child if it is still compiling; wait for the monitor thread."""
@@ -234,11 +229,11 @@ class NumbaWarmup:
             with contextlib.suppress(Exception):  # a sink's trouble is not the warm-up's
                 self._on_event("info" if level <= logging.INFO else "warn", message)
 
-    def _keep_numpy(self, why: str) -> None:
-        self.outcome, self.reason = "numpy", why
+    def _keep_interpreted(self, why: str) -> None:
+        self.outcome, self.reason = "interpreted", why
         self.verdict.set()
         if not self._stopping.is_set():
-            self._emit(logging.WARNING, f"WSAC: staying on the numpy path: {why}")
+            self._emit(logging.WARNING, f"WSAC: staying on the interpreted kernel (the same lines, slower): {why}")
         self.done.set()
 
     def _monitor(self) -> None:
@@ -265,22 +260,22 @@ class NumbaWarmup:
                 compiling = not self.cached
                 if compiling:
                     log.info("WSAC: compiling the numba kernels in the background (first run only); "
-                             "using the numpy path meanwhile")
+                             "using the interpreted kernel meanwhile (the same lines, slower)")
                 self.verdict.set()
         rc = proc.wait()
         timer.cancel()
         drain.join(1.0)
         self.child_s = time.monotonic() - self._t0
         if timed_out.is_set():
-            self._keep_numpy(f"the numba warm-up did not finish within {self.timeout:g} s")
+            self._keep_interpreted(f"the numba warm-up did not finish within {self.timeout:g} s")
             return
         if self._stopping.is_set():
-            self._keep_numpy("")
+            self._keep_interpreted("")
             return
         if rc != 0:
             last = next((s.strip() for s in reversed([x.decode(errors="replace") for x in stderr]) if s.strip()),
                         "no output")
-            self._keep_numpy(f"the numba warm-up process failed (exit status {rc}): {last}")
+            self._keep_interpreted(f"the numba warm-up process failed (exit status {rc}): {last}")
             return
         t1 = time.monotonic()
         try:
@@ -289,34 +284,31 @@ class NumbaWarmup:
             # While scans stream (after a compile), pause between kernels so the reader and
             # the worker get the GIL; before streaming (cache warm) there is no one to wait for.
             load_kernels(self.extractor.method, pause=0.0 if self.cached else 0.01)
-        except Exception as exc:  # noqa: BLE001 - whatever it is, numpy still works
-            self._keep_numpy(f"loading the compiled kernels failed: {type(exc).__name__}: {exc}")
+        except Exception as exc:  # noqa: BLE001 - whatever it is, the interpreted kernel still works
+            self._keep_interpreted(f"loading the compiled kernels failed: {type(exc).__name__}: {exc}")
             return
         self.load_s = time.monotonic() - t1
         if self._stopping.is_set():
-            self._keep_numpy("")
+            self._keep_interpreted("")
             return
-        self.extractor.use_backend("numba")
-        self.outcome = "numba"
+        self.extractor.use_backend("compiled")
+        self.outcome = "compiled"
         self.verdict.set()
         if compiling:
-            self._emit(logging.INFO, f"WSAC: switched to the numba backend after {self.child_s + self.load_s:.1f} s "
+            self._emit(logging.INFO, f"WSAC: switched to the compiled kernel after {self.child_s + self.load_s:.1f} s "
                        f"(compiled in {self.child_s:.1f} s, loaded in {self.load_s:.1f} s)")
         else:
-            self._emit(logging.INFO, f"WSAC: using the numba backend (cached kernels, ready in "
+            self._emit(logging.INFO, f"WSAC: using the compiled kernel (cached, ready in "
                        f"{self.child_s + self.load_s:.1f} s)")
         self.done.set()
 
 
 def load_kernels(method: str = "wsac", pause: float = 0.0) -> None:
-    """Run every representative scan through the numba backend (compiles, or loads from cache),
+    """Run every representative scan through the compiled kernel (compiles, or loads from cache),
     sleeping ``pause`` seconds between two (lets other threads have the GIL)."""
-    from mapping import WSACParams
-
     extractor = LineExtractor(method)
-    params = WSACParams(backend="numba")
     for scan in representative_scans():
-        extractor.extract(scan, params)
+        extractor.extract(scan, "compiled")
         if pause:
             time.sleep(pause)
 

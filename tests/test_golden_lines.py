@@ -1,7 +1,7 @@
-"""Golden lines: each method's extractor (WSAC on both backends, SMSM, IEPF) gives, on a
-fixed set of scans and seeds, exactly the lines the code gave when the fixture was written
-(tests/data/golden_lines.npz, from main at 6d4951e). Pins behaviour across edits meant to
-change none (the tuning record moved out of the docstrings into docs/tuning.md).
+"""Golden lines: each method's extractor (WSAC's kernel interpreted and compiled, SMSM, IEPF)
+gives, on a fixed set of scans and seeds, exactly the lines the code gave when the fixture
+was written (tests/data/golden_lines.npz; last written with WSAC's one-kernel rewrite, issue
+8). Pins behaviour across edits meant to change none.
 
 The scans are stored in the fixture (12 of the synthetic benchmark's paper setting, 3 cm,
 20 % spurious, and 6 real ones from the CARMEN logs), so neither a change of the simulated
@@ -13,6 +13,7 @@ Regenerate (only for a deliberate behaviour change): ``python tests/test_golden_
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import sys
 from pathlib import Path
@@ -27,8 +28,8 @@ from mapping.wsac import WSACParams, extract_wsac
 FIXTURE = Path(__file__).parent / "data" / "golden_lines.npz"
 HAS_NUMBA = importlib.util.find_spec("numba") is not None
 EXTRACTORS = {
-    "wsac-numpy": (extract_wsac, WSACParams(backend="numpy")),
-    "wsac-numba": (extract_wsac, WSACParams(backend="numba")),
+    "wsac-interpreted": (functools.partial(extract_wsac, compiled=False), WSACParams()),
+    "wsac-compiled": (functools.partial(extract_wsac, compiled=True), WSACParams()),
     "smsm": (extract_smsm, SMSMParams()),
     "iepf": (extract_iepf, IEPFParams()),
 }
@@ -79,8 +80,8 @@ N_SCANS = 18  # 12 synthetic + 2 from each of the 3 logs
 @pytest.mark.parametrize("name", list(EXTRACTORS))
 @pytest.mark.parametrize("k", range(N_SCANS))
 def test_lines_equal_the_golden_record(k, name):
-    if name == "wsac-numba" and not HAS_NUMBA:
-        pytest.skip("numba not installed: the compiled backend is not available")
+    if name == "wsac-compiled" and not HAS_NUMBA:
+        pytest.skip("numba not installed: the compiled kernel is not available")
     golden = np.load(FIXTURE)
     got = run(name, golden[f"scan{k}_ranges"], golden[f"scan{k}_angles"], 1000 + k)
     for key, value in got.items():

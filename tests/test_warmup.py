@@ -1,4 +1,4 @@
-"""WSAC's compiled backend prepared in a child process while the pipeline streams on numpy.
+"""WSAC's compiled backend prepared in a child process while the pipeline streams on the interpreted kernel.
 
 The child is a real ``python -m service.warmup`` filling a fresh ``NUMBA_CACHE_DIR``; the
 scans are the driver's own (``driver.scan.decode_scan``: read-only arrays, as live).
@@ -115,7 +115,7 @@ def test_warmup_fills_a_fresh_cache_and_the_pipeline_switches_to_numba(tmp_path,
     pytest.importorskip("numba")
     # For this process too: if numba is not imported yet, its kernels load from this cache.
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
-    extractor = LineExtractor("wsac", backend="numpy")
+    extractor = LineExtractor("wsac", backend="interpreted")
     warmup = NumbaWarmup(extractor, child_env={"NUMBA_CACHE_DIR": str(tmp_path)})
     signatures: dict[str, int] = {}
 
@@ -125,7 +125,7 @@ def test_warmup_fills_a_fresh_cache_and_the_pipeline_switches_to_numba(tmp_path,
 
     class Snapshot(BackendSink):
         def event(self, event) -> None:
-            if "numba backend" in event.message:
+            if "compiled kernel" in event.message:
                 signatures.update(count_signatures())
             super().event(event)
 
@@ -134,18 +134,18 @@ def test_warmup_fills_a_fresh_cache_and_the_pipeline_switches_to_numba(tmp_path,
                     lost_after=float("inf"), warmup=warmup)
     run_until_done(pipe, warmup, timeout=120.0)
 
-    assert warmup.outcome == "numba", warmup.reason
-    assert extractor.backend == "numba"
-    assert pipe.status()["backend"] == "numba"
+    assert warmup.outcome == "compiled", warmup.reason
+    assert extractor.backend == "compiled"
+    assert pipe.status()["backend"] == "compiled"
     cached = {p.name.split(".")[1].rsplit("-", 1)[0] for p in tmp_path.rglob("*.nbi")}
     assert {"valid_readings", "wsac_kernel"} <= cached, cached
     assert any(p.suffix == ".nbc" for p in tmp_path.rglob("*"))
     # It kept publishing on numpy while the child compiled, then on numba; nothing lost.
     backends = [b for _, b in sink.published]
-    assert backends.count("numpy") >= 100 and backends.count("numba") >= 30  # ~1000 during a compile
-    assert backends == sorted(backends, key=lambda b: b == "numba")  # numpy..., then numba...
+    assert backends.count("interpreted") >= 100 and backends.count("compiled") >= 30  # ~1000 during a compile
+    assert backends == sorted(backends, key=lambda b: b == "compiled")  # numpy..., then numba...
     assert [s for s, _ in sink.published] == list(range(len(sink.published)))
-    switched = [e for _, e in sink.events if "numba backend" in e.message]
+    switched = [e for _, e in sink.events if "compiled kernel" in e.message]
     assert len(switched) == 1 and switched[0].level == "info"
     # The warm-up covered every type the live path passes (the driver's read-only arrays
     # included): once switched, no scan made numba compile on the worker (a stall, drops).
@@ -154,26 +154,26 @@ def test_warmup_fills_a_fresh_cache_and_the_pipeline_switches_to_numba(tmp_path,
 
 def test_a_failing_child_keeps_numpy_and_logs_why(caplog):
     caplog.set_level(logging.INFO, logger="scanlines")
-    extractor = LineExtractor("wsac", backend="numpy")
+    extractor = LineExtractor("wsac", backend="interpreted")
     warmup = NumbaWarmup(extractor, child_env={FAIL_ENV: "1"})
     sink = BackendSink(extractor)
     pipe = Pipeline(PacedSource(warmup.done, tail=10), [sink], extract=extractor, lossless=True,
                     lost_after=float("inf"), warmup=warmup)
     run_until_done(pipe, warmup, timeout=30.0)
 
-    assert warmup.outcome == "numpy" and extractor.backend == "numpy"
+    assert warmup.outcome == "interpreted" and extractor.backend == "interpreted"
     assert FAIL_ENV in warmup.reason and "exit status 4" in warmup.reason
-    why = [r.getMessage() for r in caplog.records if "staying on the numpy path" in r.getMessage()]
+    why = [r.getMessage() for r in caplog.records if "staying on the interpreted kernel" in r.getMessage()]
     assert len(why) == 1 and FAIL_ENV in why[0], why
     assert not any("compiling the numba kernels" in r.getMessage() for r in caplog.records)
-    assert [e.level for _, e in sink.events if "numpy path" in e.message] == ["warn"]
-    assert len(sink.published) >= 10 and {b for _, b in sink.published} == {"numpy"}
+    assert [e.level for _, e in sink.events if "interpreted kernel" in e.message] == ["warn"]
+    assert len(sink.published) >= 10 and {b for _, b in sink.published} == {"interpreted"}
 
 
 def test_stopping_the_pipeline_kills_a_compiling_child(tmp_path):
     """A daemon stopped during a cold compile leaves no child behind and does not switch."""
     pytest.importorskip("numba")
-    extractor = LineExtractor("wsac", backend="numpy")
+    extractor = LineExtractor("wsac", backend="interpreted")
     warmup = NumbaWarmup(extractor, child_env={"NUMBA_CACHE_DIR": str(tmp_path)})
     pipe = Pipeline(PacedSource(threading.Event()), [BackendSink(extractor)], extract=extractor,
                     warmup=warmup)
@@ -182,7 +182,7 @@ def test_stopping_the_pipeline_kills_a_compiling_child(tmp_path):
     assert proc is not None and proc.poll() is None
     assert pipe.stop(sink_timeout=2.0)
     assert proc.wait(5.0) != 0
-    assert warmup.done.wait(5.0) and warmup.outcome == "numpy" and extractor.backend == "numpy"
+    assert warmup.done.wait(5.0) and warmup.outcome == "interpreted" and extractor.backend == "interpreted"
 
 
 def test_a_numba_failure_on_a_live_scan_redoes_it_on_numpy_and_stays_there(monkeypatch, caplog):
@@ -192,14 +192,14 @@ def test_a_numba_failure_on_a_live_scan_redoes_it_on_numpy_and_stays_there(monke
         raise RuntimeError("no compiler here")
 
     monkeypatch.setattr(numba_kernels, "valid_readings", broken)
-    extractor = LineExtractor("wsac", backend="numba")
+    extractor = LineExtractor("wsac", backend="compiled")
     scan = device_scan(3)
     lines = extractor(scan)
-    assert extractor.backend == "numpy"
+    assert extractor.backend == "interpreted"
     assert [ln.indices.tolist() for ln in lines] == \
-        [ln.indices.tolist() for ln in LineExtractor("wsac", backend="numpy")(scan)]
+        [ln.indices.tolist() for ln in LineExtractor("wsac", backend="interpreted")(scan)]
     assert len(lines) >= 3  # the room's walls
-    assert any("back on the numpy path" in r.getMessage() and "no compiler here" in r.getMessage()
+    assert any("back to the interpreted one" in r.getMessage() and "no compiler here" in r.getMessage()
                for r in caplog.records)
 
 
@@ -302,7 +302,7 @@ def warm_cache() -> dict[str, str]:
 @pytest.mark.timeout(300)
 def test_with_a_warm_cache_the_kernels_are_loaded_before_the_source_starts(warm_cache, caplog):
     caplog.set_level(logging.INFO, logger="scanlines")
-    extractor = LineExtractor("wsac", backend="numpy")
+    extractor = LineExtractor("wsac", backend="interpreted")
     warmup = NumbaWarmup(extractor, child_env=warm_cache)
     src = QueueSource()
     at_start: list = []
@@ -316,8 +316,8 @@ def test_with_a_warm_cache_the_kernels_are_loaded_before_the_source_starts(warm_
         assert wait_until(lambda: len(sink.published) == 3, 20.0)
     finally:
         assert pipe.stop(sink_timeout=2.0)
-    assert at_start == [("numba", True)]  # before the device streams, not during
-    assert {b for _, b in sink.published} == {"numba"}
+    assert at_start == [("compiled", True)]  # before the device streams, not during
+    assert {b for _, b in sink.published} == {"compiled"}
     messages = [r.getMessage() for r in caplog.records]
     assert any("loading the cached numba kernels before streaming" in m for m in messages), messages
     assert not any("compiling" in m for m in messages)
@@ -326,7 +326,7 @@ def test_with_a_warm_cache_the_kernels_are_loaded_before_the_source_starts(warm_
 def test_with_an_empty_cache_the_source_starts_at_once_on_numpy(tmp_path):
     """A first run must not wait for a compile: the source starts while the child compiles."""
     pytest.importorskip("numba")
-    extractor = LineExtractor("wsac", backend="numpy")
+    extractor = LineExtractor("wsac", backend="interpreted")
     warmup = NumbaWarmup(extractor, child_env={"NUMBA_CACHE_DIR": str(tmp_path)})
     src = QueueSource()
     at_start: list = []
@@ -336,7 +336,7 @@ def test_with_an_empty_cache_the_source_starts_at_once_on_numpy(tmp_path):
     pipe.start()
     proc = warmup._proc
     try:
-        assert at_start == [("numpy", False, False)]
+        assert at_start == [("interpreted", False, False)]
         assert proc is not None and proc.poll() is None  # still compiling
     finally:
         assert pipe.stop(sink_timeout=2.0)

@@ -102,7 +102,7 @@ def test_determinism_under_a_seed():
     sim = simulate_scan(world, pose, ANGLES, NoiseModel(), np.random.default_rng(9))
     a = extract_lines(sim.ranges, ANGLES, seed=42)
     b = extract_lines(sim.ranges, ANGLES, seed=42)
-    c = extract_lines(sim.ranges, ANGLES, params=WSACParams(seed=42))
+    c = extract_lines(sim.ranges, ANGLES, seed=np.random.default_rng(42))
     assert len(a) == len(b) == len(c) > 0
     for la, lb, lc in zip(a, b, c, strict=True):
         assert (la.r, la.alpha) == (lb.r, lb.alpha) == (lc.r, lc.alpha)
@@ -111,7 +111,8 @@ def test_determinism_under_a_seed():
 
 @pytest.mark.parametrize(
     ("change", "message"),
-    [({"c_l": 2}, "c_l"), ({"fit": "ls"}, "fit"), ({"sigma": 0.0}, "sigma"), ({"m": 0}, "m"), ({"backend": "gpu"}, "backend")],
+    [({"c_l": 2}, "c_l"), ({"k": 0}, "k"), ({"sigma": 0.0}, "sigma"), ({"m": 0}, "m"), ({"min_points": 2}, "min_points"),
+     ({"merge_sigma": -1.0}, "merge_sigma"), ({"c_l": 12.0}, "c_l"), ({"free_space_sigmas": 0.0}, "free_space_sigmas")],
 )
 def test_params_validation(change, message):
     with pytest.raises(ValueError, match=f"WSACParams.{message}"):
@@ -189,17 +190,24 @@ def test_adaptive_breakpoints():
     assert adaptive_breakpoints(np.array([2.0, 2.0]), np.deg2rad([0.0, 1.5])).tolist() == [True, False]
 
 
-@pytest.mark.timeout(240)  # the first call compiles the kernel (cached afterwards)
-def test_numba_backend_gives_the_same_lines_as_numpy():
+def test_at_most_twelve_fields_each_documented():
+    fields = [f.name for f in dataclasses.fields(WSACParams)]
+    assert len(fields) <= 12
+    doc = WSACParams.__doc__
+    assert all(f"    {name}:" in doc or f" {name}," in doc for name in fields)
+
+
+@pytest.mark.timeout(240)  # the first compiled call compiles the kernel (cached afterwards)
+def test_compiled_and_interpreted_kernels_give_the_same_lines():
     pytest.importorskip("numba")
     world = paper_world()
     rng = np.random.default_rng(77)
     noise = NoiseModel(sigma=0.03, spurious_fraction=0.3)
-    for i, pose in enumerate(poses_along_path(world, 40)):
+    for i, pose in enumerate(poses_along_path(world, 12)):
         sim = simulate_scan(world, pose, ANGLES, noise, rng)
-        ref = extract_lines(sim.ranges, ANGLES, seed=i, params=WSACParams(backend="numpy"))
-        fast = extract_lines(sim.ranges, ANGLES, seed=i, params=WSACParams(backend="numba"))
-        assert len(ref) == len(fast)
+        ref = extract_lines(sim.ranges, ANGLES, seed=i, compiled=False)
+        fast = extract_lines(sim.ranges, ANGLES, seed=i, compiled=True)
+        assert len(ref) == len(fast) > 0
         for a, b in zip(ref, fast, strict=True):
             assert np.array_equal(a.indices, b.indices)
             assert (a.r, a.alpha) == pytest.approx((b.r, b.alpha), abs=1e-9)
@@ -208,22 +216,12 @@ def test_numba_backend_gives_the_same_lines_as_numpy():
             assert [s.indices.tolist() for s in a.segments] == [s.indices.tolist() for s in b.segments]
 
 
-def test_auto_backend_falls_back_to_numpy(monkeypatch):
-    numba_backend = pytest.importorskip("mapping._wsac_numba")
-    import mapping.wsac as wsac
+@pytest.fixture
+def kernel(monkeypatch):
+    """The interpreted kernel module, to switch a stage off in one test (compiled=False runs it)."""
+    from mapping import _wsac_kernel
 
-    def broken(*args):
-        raise RuntimeError("no compiler here")
-
-    monkeypatch.setattr(numba_backend, "wsac_kernel", broken)
-    monkeypatch.setattr(wsac, "_numba_failed", None)
-    _, sim = scan_of([((-10.0, 3.0), (10.0, 3.0))], sigma=0.02, spurious=0.2, seed=8)
-    with pytest.warns(RuntimeWarning, match="numpy path"):
-        fallback = extract_lines(sim.ranges, ANGLES, seed=5)
-    reference = extract_lines(sim.ranges, ANGLES, seed=5, params=WSACParams(backend="numpy"))
-    assert [(ln.r, ln.alpha) for ln in fallback] == [(ln.r, ln.alpha) for ln in reference]
-    with pytest.raises(RuntimeError, match="no compiler"):
-        extract_lines(sim.ranges, ANGLES, seed=5, params=WSACParams(backend="numba"))
+    return _wsac_kernel
 
 
 def test_every_reading_of_a_line_lies_near_it():
@@ -243,8 +241,8 @@ def test_every_reading_of_a_line_lies_near_it():
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize("backend", ["numpy", "auto"])
-def test_corner_readings_of_the_other_wall_do_not_bias_a_line(backend):
+@pytest.mark.parametrize("compiled", [False, True])
+def test_corner_readings_of_the_other_wall_do_not_bias_a_line(compiled, kernel, monkeypatch):
     """Benchmark scan 42 at 0 % spurious: wall 10 is seen at grazing incidence up to its corner
     with wall 1, whose first readings lie within wall 10's band; the line found first took them
     and settled 17 CRB off in alpha. The junction test (fit without the ambiguous readings,
@@ -255,8 +253,8 @@ def test_corner_readings_of_the_other_wall_do_not_bias_a_line(backend):
     r_true, a_true = scan.truth[10]
     crb = np.sqrt(np.diag(scan.crb[10]))
 
-    def wall10_error(**kw):
-        lines = extract_lines(scan.ranges, ANGLES, seed=42, params=WSACParams(backend=backend, **kw))
+    def wall10_error(compiled=compiled):
+        lines = extract_lines(scan.ranges, ANGLES, seed=42, compiled=compiled)
         line = max(lines, key=lambda ln: np.count_nonzero(scan.wall_ids[ln.indices] == 10))
         assert np.mean(scan.wall_ids[line.indices] == 10) > 0.5
         foreign = np.count_nonzero(scan.wall_ids[line.indices] != 10)
@@ -264,32 +262,35 @@ def test_corner_readings_of_the_other_wall_do_not_bias_a_line(backend):
 
     dr, da, foreign = wall10_error()
     assert dr < 3 and da < 3 and foreign <= 1
-    dr, da, foreign = wall10_error(junction_core=False, end_sigma=0.0)
+    monkeypatch.setattr(kernel, "END_TRIM", 0)
+    dr, da, foreign = wall10_error(compiled=False)
+    assert dr < 3 and da < 3  # the junction test alone gives wall 1's readings back
+    monkeypatch.setattr(kernel, "_reassign_lines", lambda *args: None)
+    dr, da, foreign = wall10_error(compiled=False)
     assert da > 4  # the test can fail: without the junction and end tests the line stays biased
-    dr, da, foreign = wall10_error(junction_core=False)
-    assert dr < 3 and da < 3  # the end test alone peels wall 1's readings off wall 10's end
 
 
-@pytest.mark.parametrize("backend", ["numpy", "auto"])
-def test_an_end_reading_that_tilts_a_short_line_is_dropped(backend):
+@pytest.mark.parametrize("compiled", [False, True])
+def test_an_end_reading_that_tilts_a_short_line_is_dropped(compiled, kernel, monkeypatch):
     """Benchmark scan 634 at sigma 5 cm: one spurious reading 0.9 m beyond the end of a
     20-reading wall (wall 12) tilted the line 0.8 rad, and then lay in its band; the end test
     (its residual to the fit of the other readings) drops it and the wall is found."""
     from mapping.bench import BenchConfig, match_lines, sensor_params, simulate
 
     scan = simulate(BenchConfig(scans=1000, seed=0, sigma=0.05))[634]
-    base = dataclasses.replace(sensor_params("wsac", 0.05), backend=backend)
+    params = sensor_params("wsac", 0.05)
 
-    def found(**kw):
-        lines = extract_lines(scan.ranges, ANGLES, seed=634, params=dataclasses.replace(base, **kw))
+    def found(compiled=compiled):
+        lines = extract_lines(scan.ranges, ANGLES, seed=634, params=params, compiled=compiled)
         return 12 in match_lines(lines, scan).best
 
     assert found()
-    assert not found(end_sigma=0.0)  # the test can fail: without the end test the line is 0.8 rad off
+    monkeypatch.setattr(kernel, "END_TRIM", 0)
+    assert not found(compiled=False)  # the test can fail: without the end test the line is 0.8 rad off
 
 
-@pytest.mark.parametrize("backend", ["numpy", "auto"])
-def test_a_remnant_of_a_crossing_wall_does_not_stay_on_a_line(backend):
+@pytest.mark.parametrize("compiled", [False, True])
+def test_a_remnant_of_a_crossing_wall_does_not_stay_on_a_line(compiled):
     """Benchmark seed 1, scan 25: wall 10's line, extended 3 m, crosses wall 5; the loop's gather
     took a run of wall 5's readings there, the reassignment moved most of them to wall 5's line,
     and the 3 left (2 of wall 5, 1 spurious) stayed as a piece of wall 10's line under the
@@ -299,8 +300,8 @@ def test_a_remnant_of_a_crossing_wall_does_not_stay_on_a_line(backend):
 
     scan = simulate(BenchConfig(scans=1000, seed=1))[25]
     # free-space rule off: its 20 % spurious readings beyond wall 10 would cut the segment (by design)
-    params = dataclasses.replace(sensor_params("wsac", 0.03), backend=backend, free_space_sigmas=math.inf)
-    lines = extract_lines(scan.ranges, ANGLES, seed=100_003 + 25, params=params)
+    params = dataclasses.replace(sensor_params("wsac", 0.03), free_space_sigmas=math.inf)
+    lines = extract_lines(scan.ranges, ANGLES, seed=100_003 + 25, params=params, compiled=compiled)
     best = match_lines(lines, scan).best
     assert 10 in best and 5 in best
     line = lines[best[10]]

@@ -156,8 +156,7 @@ def run(args) -> int:
         return 0
 
     methods = {m: None for m in args.methods}
-    # The main run also times WSAC's pure-numpy path when it would otherwise run compiled.
-    result = bench.run_benchmark(config, bench.reference_variants(methods, args.sigma), args.progress,
+    result = bench.run_benchmark(config, methods, args.progress,
                                  label="main")
     conditions = []
     if args.conditions:

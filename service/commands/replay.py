@@ -689,9 +689,9 @@ def main(args: argparse.Namespace) -> int:
                 "host-log": "host log of the device's telegrams"}[fmt]
     source = ReplaySource(scans, speed=speed, limit=args.limit, name=f"{kind} {args.file}")
     sinks = build_sinks(cfg)
-    # As in `scanlines run`: numpy at once, numba when its kernels are ready. Both backends
-    # make the same decisions on the same draws, so the switch does not change the lines.
-    extractor = LineExtractor(cfg.method, backend="numpy")
+    # As in `scanlines run`: interpreted at once, compiled when its kernels are ready. Both run
+    # the same kernel on the same draws, so the switch does not change the lines.
+    extractor = LineExtractor(cfg.method, backend="interpreted")
     pipeline = Pipeline(source, sinks, extract=extractor, sensor=cfg.sensor, method=cfg.method,
                         lossless=source.lossless, lost_after=float("inf"), warmup=NumbaWarmup(extractor))
     stop = threading.Event()

@@ -212,9 +212,9 @@ def run_service(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:
             port = cfg.port
         source = DeviceSource(port, baud=cfg.effective_baud, variant=cfg.variant, units=cfg.units)
         sinks = build_sinks(cfg)
-        # Stream at once on WSAC's numpy path; the compiled one is prepared out of process
-        # (a cold numba compile takes ~20 s) and swapped in when ready.
-        extractor = LineExtractor(cfg.method, backend="numpy")
+        # Stream at once on WSAC's interpreted kernel; the compiled one is prepared out of
+        # process (a cold numba compile takes ~20 s) and swapped in when ready.
+        extractor = LineExtractor(cfg.method, backend="interpreted")
         pipeline = Pipeline(source, sinks, extract=extractor, sensor=cfg.sensor, method=cfg.method,
                             warmup=NumbaWarmup(extractor))
         with ShutdownSignals(stop):
