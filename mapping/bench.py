@@ -538,7 +538,7 @@ REFERENCE_SIGMA = 0.03
 #: from the scanner's data sheet); geometric parameters are left alone.
 NOISE_FIELDS = {
     "wsac": ("sigma",),
-    "smsm": ("breakpoints.sigma_r", "merge_sigma", "split_distance", "merge_max_residual", "sigma"),
+    "smsm": ("breakpoints.sigma_r", "split_distance", "merge_max_residual", "sigma"),
     "iepf": ("split_distance", "merge_distance", "sigma"),
 }
 

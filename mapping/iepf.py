@@ -4,11 +4,14 @@
    the chord joining its first and last points while that distance exceeds
    ``split_distance``; the farthest point starts the second set (Algorithm 2,
    step 2e).
-2. Fit: every final set with at least ``min_points`` readings gets a TLS line;
-   smaller sets (isolated outliers, slivers) are dropped.
+2. Fit: every final set with at least ``min_split_points`` readings gets a TLS
+   line; smaller sets (isolated outliers, slivers) are dropped.
 3. Merge: neighbouring lines (consecutive in scan order) are merged while the
    TLS line of their union keeps every member within ``merge_distance`` (the
    classic split-and-merge criterion; it needs no noise model).
+4. Lines: a merged set with at least ``min_points`` readings spanning at least
+   ``min_length`` is a line, one segment from its first to its last reading;
+   `mapping.extract_lines` then cuts it where rays show it was not observed.
 
 Plain IEPF has no outlier handling: a spurious reading inside a wall splits it,
 and what survives the merge is what it is. That is the point of the baseline.
@@ -33,48 +36,53 @@ __all__ = ["IEPFParams", "extract_iepf", "split_at_farthest", "merge_neighbours"
 
 @dataclass(frozen=True)
 class IEPFParams:
-    """Parameters of IEPF. Lengths in metres, counts in readings.
+    """Parameters of IEPF. Lengths in metres, counts in readings; defaults in parentheses.
 
-    Its final filters are SMSM's (``min_line_points`` 10, ``min_length`` 0.3 m). Defaults in
-    parentheses; how each was chosen on the benchmark is in docs/tuning.md.
+    The fields shared with WSACParams and SMSMParams have the same name, meaning and default
+    (``min_length`` is SMSM's). How the IEPF-specific defaults were chosen on the benchmark
+    is in docs/tuning.md.
 
-    split_distance: a set is split while its farthest point is more than this from the
-        chord, metres (0.08).
-    min_points: readings a final set needs to enter the merge (5).
-    merge_distance: neighbouring lines merge while every member of the union is within this
-        of the union's TLS line, metres (0.10; 0 disables the merge).
-    min_line_points: readings a line needs after the merge (10, as SMSM and WSAC).
-    min_length: a line must span at least this after the merge, metres (0.3, as SMSM).
+    sigma: range noise standard deviation of the scanner along the beam, metres (0.03); the
+        free-space rule's unit.
+    min_range: readings at or below this are no returns, metres (0.01).
+    min_points: a line needs at least this many readings, after the merge (10).
+    min_length: a line must span at least this from its first to its last reading, after the
+        merge, metres (0.3).
+    free_space_sigmas: the free-space rule (:mod:`mapping.freespace`): a segment is cut where a
+        ray meets it and its reading is more than this many ``sigma`` from it along the ray
+        (5.0). Each line is one segment from its first to its last reading until that rule
+        cuts it.
     fit: the final fit, "tls" (Algorithm 2) or "range" (range-noise WTLS; see
         :func:`lines_from_groups`) ("tls").
-    min_range: readings at or below this are no returns, metres (0.01, as WSAC).
-    segment_gap, segment_index_gap: a line's pieces are cut into segments across gaps longer
-        than this along the line and more readings apart (0.25 m, 6).
-    sigma: range noise standard deviation of the scanner along the beam, metres (0.03, as
-        WSACParams.sigma); used by the free-space rule.
-    free_space_sigmas: the free-space rule (:mod:`mapping.freespace`): a segment is cut where a
-        ray meets it and returns more than this many ``sigma`` beyond it (5.0, as WSAC).
+    split_distance: a set is split while its farthest point is more than this from the
+        chord, metres (0.08).
+    min_split_points: a set the split leaves needs at least this many readings to enter the
+        merge; smaller ones (isolated outliers, slivers) are dropped (5).
+    merge_distance: neighbouring lines merge while every member of the union is within this
+        of the union's TLS line, metres (0.10; 0 disables the merge).
     """
 
-    split_distance: float = 0.08
-    min_points: int = 5
-    merge_distance: float = 0.10
-    min_line_points: int = 10
-    min_length: float = 0.3
-    fit: str = "tls"
-    min_range: float = 0.01
-    segment_gap: float = 0.25
-    segment_index_gap: int = 6
     sigma: float = 0.03
+    min_range: float = 0.01
+    min_points: int = 10
+    min_length: float = 0.3
     free_space_sigmas: float = 5.0
+    fit: str = "tls"
+    split_distance: float = 0.08
+    min_split_points: int = 5
+    merge_distance: float = 0.10
 
     def __post_init__(self) -> None:
         check_fields(self, [
             ("sigma", self.sigma > 0, "> 0 (metres)"),
+            ("min_range", self.min_range >= 0, ">= 0 (metres)"),
+            ("min_points", isinstance(self.min_points, int) and self.min_points >= 2, "an int >= 2"),
+            ("min_length", self.min_length >= 0, ">= 0 (metres)"),
             ("free_space_sigmas", self.free_space_sigmas > 0, "> 0 (sigmas)"),
             ("fit", self.fit in FIT_KINDS, f"one of {FIT_KINDS}"),
             ("split_distance", self.split_distance > 0, "> 0 (metres)"),
-            ("min_points", self.min_points >= 2, ">= 2"),
+            ("min_split_points", isinstance(self.min_split_points, int) and self.min_split_points >= 2,
+             "an int >= 2"),
             ("merge_distance", self.merge_distance >= 0, ">= 0 (metres)"),
         ])
 
@@ -245,9 +253,11 @@ def merge_neighbours(groups: list[np.ndarray], x: np.ndarray, y: np.ndarray,
 FIT_KINDS = ("tls", "range")
 
 
-def lines_from_groups(groups, idx, x, y, phi, gap: float, index_gap: int, fit: str = "tls",
-                      min_points: int = 2, min_length: float = 0.0) -> list[Line]:
-    """A `Line` per group of positions (into idx/x/y/phi, in scan order), with its segments.
+def lines_from_groups(groups, idx, x, y, phi, fit: str = "tls", min_points: int = 2,
+                      min_length: float = 0.0) -> list[Line]:
+    """A `Line` per group of positions (into idx/x/y/phi, in scan order), each one segment
+    from its first to its last reading (`mapping.extract_lines`' free-space rule cuts it
+    where rays show it was not observed).
 
     fit: "tls" (total least squares) or "range" (WTLS with the inverse variances of range
         noise, 1 / cos^2 of the beam-to-normal angle, capped at 100: the maximum-likelihood
@@ -268,7 +278,7 @@ def lines_from_groups(groups, idx, x, y, phi, gap: float, index_gap: int, fit: s
     lines = []
     for k, g in enumerate(groups):
         line_fit = LineFit(float(r[k]), float(alpha[k]), cov[k], float(rms[k]))
-        line = make_line(x[g], y[g], idx[g], line_fit, gap=gap, max_index_gap=index_gap)
+        line = make_line(x[g], y[g], idx[g], line_fit, gap=math.inf)
         if line.length >= min_length:
             lines.append(line)
     return lines
@@ -281,8 +291,7 @@ def extract_iepf(ranges, angles, params: IEPFParams | None = None, rng=None) -> 
     """
     params = params if params is not None else IEPFParams()
     idx, x, y, phi = valid_points(ranges, angles, params.min_range)
-    parts = split_at_farthest(x, y, params.split_distance, params.min_points)
-    groups = [np.arange(lo, hi) for lo, hi in parts if hi - lo >= params.min_points]
+    parts = split_at_farthest(x, y, params.split_distance, params.min_split_points)
+    groups = [np.arange(lo, hi) for lo, hi in parts if hi - lo >= params.min_split_points]
     groups = merge_neighbours(groups, x, y, params.merge_distance)
-    return lines_from_groups(groups, idx, x, y, phi, params.segment_gap, params.segment_index_gap,
-                             params.fit, params.min_line_points, params.min_length)
+    return lines_from_groups(groups, idx, x, y, phi, params.fit, params.min_points, params.min_length)

@@ -10,15 +10,18 @@ robotics", J. Intelligent and Robotic Systems 40, 2004; WSAC paper section 2.2.
    closer than ``cluster_merge_distance`` are joined (a spurious reading dropped
    in step 1 no longer cuts its wall in two).
 3. Split: IEPF (:func:`mapping.iepf.split_at_farthest`) inside every cluster;
-   final sets with fewer than ``min_points`` readings are dropped.
+   final sets with fewer than ``min_split_points`` readings are dropped.
 4. Fit: TLS with first-order covariance per set.
 5. Collinear merge: any two lines (not only neighbours: a door or an occluder
    may separate the pieces of one wall) whose (r, alpha) agree under their fit
-   covariances, d^T (C_1 + C_2)^-1 d <= ``merge_chi2`` with d = (dr, dalpha), are
-   merged, closest pair first, and refitted, until no pair passes. The union's
-   TLS line must also keep its members within ``merge_max_residual``, which
-   stops a long, precise line from absorbing a short, vague one that only
-   agrees within the short one's wide covariance.
+   covariances (orthogonal noise ``sigma``), d^T (C_1 + C_2)^-1 d <= ``merge_chi2``
+   with d = (dr, dalpha), are merged, closest pair first, and refitted, until no
+   pair passes. The union's TLS line must also keep its members within
+   ``merge_max_residual``, which stops a long, precise line from absorbing a
+   short, vague one that only agrees within the short one's wide covariance.
+6. Lines: a merged set with at least ``min_points`` readings spanning at least
+   ``min_length`` is a line, one segment from its first to its last reading;
+   `mapping.extract_lines` then cuts it where rays show it was not observed.
 
 Vectorised numpy: clusters and splits work on index ranges, the pairwise test
 on all pairs at once; Python loops run over clusters, sets and merges only.
@@ -49,12 +52,27 @@ __all__ = ["SMSMParams", "extract_smsm", "clusters", "merge_collinear"]
 
 @dataclass(frozen=True)
 class SMSMParams:
-    """Parameters of SMSM. Lengths in metres, counts in readings.
+    """Parameters of SMSM. Lengths in metres, counts in readings; defaults in parentheses.
 
-    It has the same kind of final filters as WSAC (``min_line_points``, ``min_length``) and
-    the same fit choices, so the comparison measures the segmentation, not a post-filter.
-    Defaults in parentheses; how each was chosen on the benchmark is in docs/tuning.md.
+    The fields shared with WSACParams and IEPFParams have the same name, meaning and default
+    (``min_length`` is IEPF's), and the same fit choices, so the comparison measures the
+    segmentation, not a post-filter. How the SMSM-specific defaults were chosen on the
+    benchmark is in docs/tuning.md.
 
+    sigma: range noise standard deviation of the scanner along the beam, metres (0.03); the
+        free-space rule's unit, and the orthogonal noise of the fit covariances in the
+        collinearity test (an upper bound of its orthogonal part; estimating it from each
+        fit's residuals makes short pieces overconfident).
+    min_range: readings at or below this are no returns, metres (0.01).
+    min_points: a line needs at least this many readings, after the merge (10).
+    min_length: a line must span at least this from its first to its last reading, after the
+        merge, metres (0.3).
+    free_space_sigmas: the free-space rule (:mod:`mapping.freespace`): a segment is cut where a
+        ray meets it and its reading is more than this many ``sigma`` from it along the ray
+        (5.0). Each line is one segment from its first to its last reading until that rule
+        cuts it.
+    fit: the final fit, "tls" or "range" (range-noise WTLS, the maximum-likelihood line; see
+        :func:`mapping.iepf.lines_from_groups`) ("tls").
     breakpoints: the adaptive breakpoint detector (lambda 10 deg as Borges and Aldon,
         sigma_r 0.03 m, the LMS2xx's range noise).
     min_cluster_points: clusters with fewer readings are outliers (2: a spurious reading is
@@ -62,53 +80,41 @@ class SMSMParams:
     cluster_merge_distance: consecutive clusters whose facing end points are closer than
         this merge, metres (1.0: on far walls beams are up to 0.25 m apart).
     split_distance: IEPF's threshold inside a cluster, metres (0.12 = 4 sigma).
-    min_points: readings an IEPF set needs to enter the collinear merge (3).
+    min_split_points: a set the split leaves needs at least this many readings to enter the
+        collinear merge (3).
     merge_chi2: chi-square (2 dof) gate of the collinearity test on (r, alpha) (13.8, the
         99.9 % quantile).
     merge_max_residual: the merged line must keep every member within this, metres (0.15, 5 sigma).
-    merge_sigma: orthogonal noise used for the covariances of the collinearity test, metres
-        (0.03, the sensor's range noise, an upper bound of its orthogonal part; None estimates
-        it from each fit's residuals, which makes short pieces overconfident).
-    min_line_points: readings a line needs after the merge (10, as WSAC's ``min_points``).
-    min_length: a line must span at least this after the merge, metres (0.3).
-    fit: the final fit, "tls" or "range" (range-noise WTLS, the maximum-likelihood line; see
-        :func:`mapping.iepf.lines_from_groups`) ("tls").
-    min_range: readings at or below this are no returns, metres (0.01, as WSAC).
-    segment_gap, segment_index_gap: a line's pieces are cut into segments across gaps longer
-        than this along the line and more readings apart (0.25 m, 6).
-    sigma: range noise standard deviation of the scanner along the beam, metres (0.03, as
-        WSACParams.sigma); used by the free-space rule.
-    free_space_sigmas: the free-space rule (:mod:`mapping.freespace`): a segment is cut where a
-        ray meets it and returns more than this many ``sigma`` beyond it (5.0, as WSAC).
     """
 
+    sigma: float = 0.03
+    min_range: float = 0.01
+    min_points: int = 10
+    min_length: float = 0.3
+    free_space_sigmas: float = 5.0
+    fit: str = "tls"
     breakpoints: BreakpointParams = field(
         default_factory=lambda: BreakpointParams(lambda_angle=math.radians(10.0), sigma_r=0.03))
     min_cluster_points: int = 2
     cluster_merge_distance: float = 1.0
     split_distance: float = 0.12
-    min_points: int = 3
+    min_split_points: int = 3
     merge_chi2: float = 13.8
     merge_max_residual: float = 0.15
-    merge_sigma: float | None = 0.03
-    min_line_points: int = 10
-    min_length: float = 0.3
-    fit: str = "tls"
-    min_range: float = 0.01
-    segment_gap: float = 0.25
-    segment_index_gap: int = 6
-    sigma: float = 0.03
-    free_space_sigmas: float = 5.0
 
     def __post_init__(self) -> None:
         check_fields(self, [
             ("sigma", self.sigma > 0, "> 0 (metres)"),
+            ("min_range", self.min_range >= 0, ">= 0 (metres)"),
+            ("min_points", isinstance(self.min_points, int) and self.min_points >= 2, "an int >= 2"),
+            ("min_length", self.min_length >= 0, ">= 0 (metres)"),
             ("free_space_sigmas", self.free_space_sigmas > 0, "> 0 (sigmas)"),
             ("fit", self.fit in FIT_KINDS, f"one of {FIT_KINDS}"),
             ("min_cluster_points", self.min_cluster_points >= 1, ">= 1"),
             ("cluster_merge_distance", self.cluster_merge_distance >= 0, ">= 0 (metres)"),
             ("split_distance", self.split_distance > 0, "> 0 (metres)"),
-            ("min_points", self.min_points >= 2, ">= 2"),
+            ("min_split_points", isinstance(self.min_split_points, int) and self.min_split_points >= 2,
+             "an int >= 2"),
             ("merge_chi2", self.merge_chi2 >= 0, ">= 0"),
         ])
 
@@ -159,8 +165,8 @@ def merge_collinear(groups: list[np.ndarray], x: np.ndarray, y: np.ndarray, chi2
     """Step 5: merge groups (positions into x, y) whose TLS lines are collinear.
 
     The test uses each fit's first-order covariance with orthogonal noise ``sigma`` (m; the
-    sensor's, so that a short piece's covariance is not made overconfident by a lucky
-    residual; None estimates it). Closest pair first; the union is refitted from summed
+    sensor's range noise, so that a short piece's covariance is not made overconfident by a
+    lucky residual; None estimates it from the residuals). Closest pair first; the union is refitted from summed
     moments and its row of the chi-square matrix recomputed, until no pair passes.
     """
     k = len(groups)
@@ -223,9 +229,7 @@ def extract_smsm(ranges, angles, params: SMSMParams | None = None, rng=None) -> 
     idx, x, y, phi = valid_points(ranges, angles, params.min_range)
     r_valid = np.asarray(ranges, dtype=float)[idx]
     kept, ranges = clusters(r_valid, phi, x, y, params)
-    parts = split_at_farthest(x[kept], y[kept], params.split_distance, params.min_points, ranges)
-    groups = [kept[lo:hi] for lo, hi in parts if hi - lo >= params.min_points]
-    groups = merge_collinear(groups, x, y, params.merge_chi2, params.merge_max_residual,
-                             params.merge_sigma)
-    return lines_from_groups(groups, idx, x, y, phi, params.segment_gap, params.segment_index_gap,
-                             params.fit, params.min_line_points, params.min_length)
+    parts = split_at_farthest(x[kept], y[kept], params.split_distance, params.min_split_points, ranges)
+    groups = [kept[lo:hi] for lo, hi in parts if hi - lo >= params.min_split_points]
+    groups = merge_collinear(groups, x, y, params.merge_chi2, params.merge_max_residual, params.sigma)
+    return lines_from_groups(groups, idx, x, y, phi, params.fit, params.min_points, params.min_length)

@@ -11,7 +11,7 @@ import pytest
 from mapping import extract_lines
 from mapping.fit import fit_tls
 from mapping.iepf import IEPFParams, fits_from_moments, moments, split_at_farthest
-from mapping.smsm import SMSMParams, clusters, merge_collinear
+from mapping.smsm import SMSMParams, clusters, extract_smsm, merge_collinear
 
 BASELINES = ("smsm", "iepf")
 ANGLES = np.linspace(0.0, math.pi, 361)
@@ -98,6 +98,29 @@ def test_door_gap_smsm_returns_one_line_with_two_segments():
     mid, half = math.radians(door_lo + door_hi) / 2, math.radians(door_hi - door_lo) / 2
     door = np.abs(ANGLES - mid) <= half
     assert not np.any(door[wall.indices])
+
+
+def test_smsm_line_is_one_segment_until_the_free_space_rule_cuts_it_at_the_door():
+    # The extractor draws each line from its first to its last reading; the rays through
+    # the door, returning from the far wall, are what cuts it (extract_lines).
+    ranges, _ = door_scan()
+    uncut = [ln for ln in extract_smsm(ranges, ANGLES) if close_to(ln, 3.0, math.pi / 2)]
+    assert len(uncut) == 1 and len(uncut[0].segments) == 1
+    assert np.array_equal(uncut[0].segments[0].indices, uncut[0].indices)
+    cut = [ln for ln in extract_lines(ranges, ANGLES, method="smsm") if close_to(ln, 3.0, math.pi / 2)]
+    assert len(cut) == 1 and len(cut[0].segments) == 2
+
+
+@pytest.mark.parametrize("method", BASELINES)
+def test_wall_across_no_returns_is_one_segment(method):
+    # 1.5 m of a wall gives no return (glass, a black surface): no ray saw through it, so
+    # nothing cuts the line there (no gap rule).
+    gap_lo, gap_hi = (math.degrees(math.atan2(3.0, x)) for x in (0.75, -0.75))
+    ranges = scan_of(((3.0, math.pi / 2), (20, gap_lo)), ((3.0, math.pi / 2), (gap_hi, 160)))
+    lines = extract_lines(ranges, ANGLES, method=method)
+    assert len(lines) == 1 and close_to(lines[0], 3.0, math.pi / 2)
+    (segment,) = lines[0].segments
+    assert segment.start[0] > 0.75 + 1.0 and segment.end[0] < -0.75 - 1.0
 
 
 def test_door_gap_iepf_keeps_two_pieces():
@@ -209,6 +232,8 @@ def test_params_validate_with_named_fields():
         IEPFParams(split_distance=0)
     with pytest.raises(ValueError, match="SMSMParams.min_points"):
         dataclasses.replace(SMSMParams(), min_points=1)
+    with pytest.raises(ValueError, match="IEPFParams.min_split_points"):
+        dataclasses.replace(IEPFParams(), min_split_points=1)
     with pytest.raises(ValueError, match="must be a SMSMParams"):
         extract_lines(np.ones(361), ANGLES, method="smsm", params=IEPFParams())
 
