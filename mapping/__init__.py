@@ -17,6 +17,7 @@ import importlib
 import numpy as np
 
 from mapping.breakpoints import BreakpointParams
+from mapping.cost import params_cost
 from mapping.freespace import cut_lines
 from mapping.line import Line, Segment
 from mapping.wsac import WSACParams, extract_wsac
@@ -64,7 +65,7 @@ def _validate_scan(ranges, angles) -> tuple[np.ndarray, np.ndarray]:
     return r, a
 
 
-def extract_lines(ranges, angles, method: str = "wsac", seed=None, params=None) -> list[Line]:
+def extract_lines(ranges, angles, method: str = "wsac", seed=None, params=None, return_cost: bool = False):
     """The lines of one scan, as a list of `Line` sorted by their first reading.
 
     ranges: metres, NaN where there is no return. angles: radians, same length, scan order.
@@ -73,6 +74,9 @@ def extract_lines(ranges, angles, method: str = "wsac", seed=None, params=None) 
         ``seed`` if it has one, else fresh entropy.
     params: the method's parameter dataclass (`WSACParams`, ``SMSMParams``, ``IEPFParams``);
         None = its defaults.
+    return_cost: True returns ``(lines, cost)``, ``cost`` the `mapping.cost.LineSetCost` of
+        the lines (nats, total and per term) under the params' ``sigma``,
+        ``free_space_sigmas`` and ``min_range`` (:func:`mapping.cost.params_cost`).
 
     Free space is evidence (:mod:`mapping.freespace`): no returned segment is met by a ray
     whose finite range exceeds the segment's range along it by more than the params'
@@ -106,7 +110,8 @@ def extract_lines(ranges, angles, method: str = "wsac", seed=None, params=None) 
         if seed is None:
             seed = getattr(params, "seed", None)
         rng = np.random.default_rng(seed)
-    if not np.any(np.isfinite(r)):
-        return []
-    lines = extract(r, a, params, rng)
-    return cut_lines(lines, r, a, params.sigma, params.free_space_sigmas)
+    lines = [] if not np.any(np.isfinite(r)) else extract(r, a, params, rng)
+    lines = cut_lines(lines, r, a, params.sigma, params.free_space_sigmas)
+    if return_cost:
+        return lines, params_cost(r, a, lines, params)
+    return lines
