@@ -436,6 +436,7 @@ class MethodResult:
     false_lines: int = 0
     scans: int = 0
     example_lines: list = field(default_factory=list)
+    costs: list = field(default_factory=list)  # nats per scan (mapping.cost, the params' sigma)
 
     def timing(self) -> dict:
         t = np.array(self.times) * 1e3
@@ -466,6 +467,7 @@ class MethodResult:
             "mean_dalpha_over_crb": worst("dalpha_over_crb", np.mean),
             "lines_per_scan": self.lines / self.scans if self.scans else math.nan,
             "false_per_scan": self.false_lines / self.scans if self.scans else math.nan,
+            "cost_per_scan": float(np.mean(self.costs)) if self.costs else math.nan,
             "max_dr_over_crb": worst("dr_over_crb", max),
             "max_dalpha_over_crb": worst("dalpha_over_crb", max),
             "min_clean_pct": worst("clean_pct", min),
@@ -599,6 +601,7 @@ def run_benchmark(config: BenchConfig, methods: dict, progress: bool = True,
     timed with ``time.perf_counter``.
     """
     from mapping import extract_lines
+    from mapping.cost import params_cost
 
     scans = simulate(config, world)
     angles = config.angles()
@@ -622,6 +625,7 @@ def run_benchmark(config: BenchConfig, methods: dict, progress: bool = True,
                 res.times.append(time.perf_counter() - t0)
                 res.cpu_times.append(time.thread_time() - c0)
                 _tally(res, lines, scan, angles, config)
+                res.costs.append(params_cost(scan.ranges, angles, lines, res.params).total)
                 if on_scan is not None:
                     on_scan(name, i, scan, lines)
                 if i == example:
@@ -760,6 +764,7 @@ def format_table1(res: MethodResult) -> str:
     o = res.overall()
     rows.append("")
     rows.append(f"lines per scan {o['lines_per_scan']:.2f}, false lines per scan {o['false_per_scan']:.4f}, "
+                f"cost per scan {_f(o['cost_per_scan'], '{:.1f}')} nats (mapping.cost), "
                 f"time per scan median {o['median_ms']:.3f} ms, p99 {o['p99_ms']:.3f} ms, max {o['max_ms']:.3f} ms")
     return "\n".join(rows)
 
@@ -844,7 +849,7 @@ def small_sample_note(scans: int) -> str | None:
 
 SUMMARY_HEAD = ("| run | method | max (mean) dr/CRB | max (mean) dα/CRB | min (pooled) clean % | "
                 "min aimed % | min (pooled) det % | max (pooled) lines/det | false/scan | lines/scan | "
-                "median ms | p99 ms | CPU p99 ms |")
+                "cost/scan (nats) | median ms | p99 ms | CPU p99 ms |")
 
 
 def summary_row(label: str, res: MethodResult) -> str:
@@ -855,12 +860,13 @@ def summary_row(label: str, res: MethodResult) -> str:
             f"{_f(o['min_aimed_pct'], '{:.1f}')} | "
             f"{_f(o['min_detection_pct'], '{:.2f}')} ({_f(o['pooled_detection_pct'], '{:.2f}')}) | "
             f"{_f(o['max_lines_per_detection'], '{:.3f}')} ({_f(o['pooled_lines_per_detection'], '{:.3f}')}) | "
-            f"{_f(o['false_per_scan'], '{:.4f}')} | {_f(o['lines_per_scan'])} | {_f(o['median_ms'], '{:.3f}')} | "
+            f"{_f(o['false_per_scan'], '{:.4f}')} | {_f(o['lines_per_scan'])} | {_f(o['cost_per_scan'], '{:.1f}')} | "
+            f"{_f(o['median_ms'], '{:.3f}')} | "
             f"{_f(o['p99_ms'], '{:.3f}')} | {_f(o['cpu_p99_ms'], '{:.3f}')} |")
 
 
 def format_summary(results: Sequence[BenchResult]) -> str:
-    rows = [SUMMARY_HEAD, "|" + "|".join(["---"] * 13) + "|"]
+    rows = [SUMMARY_HEAD, "|" + "|".join(["---"] * 14) + "|"]
     for result in results:
         for name, res in result.methods.items():
             if name == method_of(name):
@@ -1020,7 +1026,7 @@ def run_sweep(config: BenchConfig, spec: str, progress: bool = True,
         runs.append(run_benchmark(config, methods, progress, label=f"{method}.{path}={v}"))
     rows = [f"## Sweep {method}.{path} (default {_get_path(default, path, method)}), "
             f"{config.scans} scans, sigma {config.sigma * 100:g} cm, spurious {config.spurious * 100:g} %",
-            "", SUMMARY_HEAD, "|" + "|".join(["---"] * 13) + "|"]
+            "", SUMMARY_HEAD, "|" + "|".join(["---"] * 14) + "|"]
     for run in runs:
         rows.append(summary_row(run.label, run.methods[method]))
     return runs, "\n".join(rows)
@@ -1133,10 +1139,12 @@ class PLETally:
     segments: int = 0
     times: list = field(default_factory=list)   # seconds per extract_lines call
     errors: int = 0          # scans where the method raised
+    cost: float = 0.0        # sum of the scans' line-set costs, nats (mapping.cost); NaN if one is not given
 
-    def add(self, dr: np.ndarray, valid: np.ndarray, lines) -> None:
+    def add(self, dr: np.ndarray, valid: np.ndarray, lines, cost: float = math.nan) -> None:
         hit = np.isfinite(dr)
         self.scans += 1
+        self.cost += cost
         self.valid += int(np.count_nonzero(valid))
         self.hits += int(np.count_nonzero(hit))
         self.sq_dr += float(np.sum(dr[hit] ** 2))
@@ -1145,8 +1153,9 @@ class PLETally:
         self.segments += sum(len(line.segments) for line in lines)
 
     def summary(self) -> dict:
-        """rmse_mm over valid rays that meet a segment; f = those / valid rays; far, lines
-        and segments per scan; median / p99 ms."""
+        """rmse_mm over valid rays that meet a segment; f = those / valid rays; far, lines,
+        segments and cost (nats, total of :func:`mapping.cost.params_cost`) per scan; median
+        / p99 ms."""
         t = np.array(self.times) * 1e3
         per = (lambda v: v / self.scans) if self.scans else (lambda v: math.nan)
         return {
@@ -1156,6 +1165,7 @@ class PLETally:
             "far_per_scan": per(self.far),
             "lines_per_scan": per(self.lines),
             "segments_per_scan": per(self.segments),
+            "cost_per_scan": per(self.cost),
             "median_ms": float(np.median(t)) if t.size else math.nan,
             "p99_ms": float(np.percentile(t, 99)) if t.size else math.nan,
             "errors": self.errors,
@@ -1180,6 +1190,7 @@ def run_real_logs(logs: Sequence[RealLog], methods: dict, progress: bool = True,
     by scan, and evaluate each with the PLE protocol (:func:`ray_errors`). A method raising
     on a scan is counted in ``errors``; ``examples`` scans per log are kept for the figure."""
     from mapping import extract_lines
+    from mapping.cost import params_cost
 
     params = {m: (p if p is not None else default_params(method_of(m))) for m, p in methods.items()}
     tallies, common, kept, info = {}, {}, {}, {}
@@ -1204,7 +1215,7 @@ def run_real_logs(logs: Sequence[RealLog], methods: dict, progress: bool = True,
                     continue
                 per[m].times.append(time.perf_counter() - t0)
                 drs[m], valid = ray_errors(scan.ranges, scan.angles, lines, scan.max_range)
-                per[m].add(drs[m], valid, lines)
+                per[m].add(drs[m], valid, lines, params_cost(scan.ranges, scan.angles, lines, p).total)
                 found[m] = lines
             if len(drs) == len(params):
                 every = np.logical_and.reduce([np.isfinite(d) for d in drs.values()])
@@ -1232,8 +1243,8 @@ def real_means(result: RealResult) -> dict:
     for m in methods:
         rows = [per[m].summary() for per in result.tallies.values()]
         mean = {k: float(np.nanmean([r[k] for r in rows])) if rows else math.nan
-                for k in ("rmse_mm", "f", "far_per_scan", "lines_per_scan", "segments_per_scan", "median_ms",
-                          "p99_ms")}
+                for k in ("rmse_mm", "f", "far_per_scan", "lines_per_scan", "segments_per_scan", "cost_per_scan",
+                          "median_ms", "p99_ms")}
         mean["common_rmse_mm"] = float(np.nanmean([_common_rmse_mm(c[m]) for c in result.common.values()]))
         mean["scans"] = sum(r["scans"] for r in rows)
         mean["errors"] = sum(r["errors"] for r in rows)
@@ -1242,21 +1253,22 @@ def real_means(result: RealResult) -> dict:
 
 
 PLE_HEAD = ("| log | method | scans | ray-cast RMSE (mm) | f | rays \\|dr\\| > 0.5 m per scan | "
-            "RMSE on rays every method meets (mm) | lines/scan | segments/scan | median ms | p99 ms | "
+            "RMSE on rays every method meets (mm) | lines/scan | segments/scan | cost/scan (nats) | median ms | p99 ms | "
             "median / {b} | p99 / {b} | errors |")
 
 
 def format_ple(result: RealResult, baseline: str = "smsm", sample: str = "") -> str:
     """The PLE table: per log and method, then the mean over logs and the quoted ROS figures."""
     b = baseline.upper()
-    rows = [PLE_HEAD.format(b=b), "|" + "|".join(["---"] * 14) + "|"]
+    rows = [PLE_HEAD.format(b=b), "|" + "|".join(["---"] * 15) + "|"]
 
     def row(log, m, s, common, base):
         rm = s["median_ms"] / base["median_ms"] if base else math.nan
         rp = s["p99_ms"] / base["p99_ms"] if base else math.nan
         return (f"| {log} | {m.upper()} | {s['scans']} | {_f(s['rmse_mm'], '{:.1f}')} | {_f(s['f'], '{:.3f}')} | "
                 f"{_f(s['far_per_scan'])} | {_f(common, '{:.1f}')} | {_f(s['lines_per_scan'])} | "
-                f"{_f(s['segments_per_scan'])} | {_f(s['median_ms'], '{:.3f}')} | {_f(s['p99_ms'], '{:.3f}')} | "
+                f"{_f(s['segments_per_scan'])} | {_f(s['cost_per_scan'], '{:.1f}')} | "
+                f"{_f(s['median_ms'], '{:.3f}')} | {_f(s['p99_ms'], '{:.3f}')} | "
                 f"{_f(rm)} | {_f(rp)} | {s['errors']} |")
 
     for log, per in result.tallies.items():
@@ -1268,7 +1280,7 @@ def format_ple(result: RealResult, baseline: str = "smsm", sample: str = "") -> 
         rows.append(row("**mean over logs**", m, s, s["common_rmse_mm"], means.get(baseline)))
     q = QUOTED_ROS
     rows.append(f"| quoted, not measured here | ROS extractor (kam3k/laser_line_extraction, C++) | - | "
-                f"{q['rmse_mm']:.0f} | {q['f']:.3f} | {q['far_per_scan']:.1f} | - | - | - | {q['median_ms']:.2f} | "
+                f"{q['rmse_mm']:.0f} | {q['f']:.3f} | {q['far_per_scan']:.1f} | - | - | - | - | {q['median_ms']:.2f} | "
                 "- | - | - | - |")
     logs = "; ".join(f"{name}: {info.total} scans{' (' + info.problem + ')' if info.problem else ''}, "
                      f"max range {info.max_range_source}" for name, info in result.logs.items())
@@ -1277,7 +1289,9 @@ def format_ple(result: RealResult, baseline: str = "smsm", sample: str = "") -> 
         "range (no return is not valid); it meets a segment iff its bearing lies strictly between the "
         "bearings of the segment's ends, and its predicted range is the distance along it to the nearest "
         "segment it meets; dr = measured - predicted. RMSE over the valid rays that meet a segment; "
-        "f = those rays / valid rays. Times are wall clock per extract_lines call.",
+        "f = those rays / valid rays. Cost: the line set's total cost (mapping.cost, nats; lower is better) "
+        "under the method's sigma, free_space_sigmas and min_range, clutter uniform up to the scan's largest "
+        "finite range. Times are wall clock per extract_lines call.",
         "", f"Scans: {sample or 'every scan of each log'}. Logs: {logs}.", "", *rows, "",
         "The ROS extractor's row is quoted from the issue that asked for this evaluation (measured by its "
         "author on other Radish logs, 50 random scans per log); it is not run here.",

@@ -8,7 +8,16 @@ import numpy as np
 import pytest
 
 from mapping import METHODS, extract_lines
-from mapping.bench import default_params
+from mapping.bench import (
+    BenchConfig,
+    RealLog,
+    RealScan,
+    default_params,
+    format_ple,
+    format_summary,
+    run_benchmark,
+    run_real_logs,
+)
 from mapping.cost import MIN_ABS_COS, line_set_cost, params_cost
 from mapping.line import Line, Segment
 from mapping.raycast import segment_end_points, segment_ranges
@@ -162,3 +171,26 @@ def test_bad_arguments_are_refused():
             line_set_cost(r, a, [], **kw)
     with pytest.raises(ValueError):
         line_set_cost(r, a[:1], [], SIGMA)
+
+
+def test_the_benchmarks_report_each_methods_mean_cost_per_scan():
+    r, wall, clutter = wall_and_clutter()
+    scans = [RealScan(r, ANGLES, 8.0, "scan 0"), RealScan(flat_wall(), ANGLES, 8.0, "scan 1")]
+    real = run_real_logs([RealLog("room", scans, 2, "test")], {"smsm": None, "iepf": None}, progress=False)
+    text = format_ple(real)
+    for m in ("smsm", "iepf"):
+        want = np.mean([extract_lines(s.ranges, s.angles, method=m, seed=i, return_cost=True)[1].total
+                        for i, s in enumerate(scans)])
+        got = real.tallies["room"][m].summary()["cost_per_scan"]
+        assert got == pytest.approx(want, rel=1e-12)
+        assert f"| room | {m.upper()} | 2 |" in text and f"| {got:.1f} |" in text
+    assert "cost/scan (nats)" in text
+
+    seen = {}
+    config = BenchConfig(scans=3)
+    synthetic = run_benchmark(config, {"iepf": None}, progress=False,
+                              on_scan=lambda name, i, scan, lines: seen.setdefault(i, params_cost(
+                                  scan.ranges, config.angles(), lines, default_params("iepf")).total))
+    mean = synthetic.methods["iepf"].overall()["cost_per_scan"]
+    assert mean == pytest.approx(np.mean(list(seen.values())), rel=1e-12) and len(seen) == 3
+    assert "cost/scan (nats)" in format_summary([synthetic]) and f"| {mean:.1f} |" in format_summary([synthetic])
