@@ -26,6 +26,14 @@ scan), ``free_space_sigmas`` (k, default 5) and ``min_range`` (metres, default 0
 total = readings + free space + model. The free-space and clutter terms make a segment
 across an opening, or a line through readings that do not fit it, cost more than leaving
 them out; a line through many readings that fit pays for itself many times over.
+
+The clamp is on the prediction, so a reading beyond it (more than 84 deg from the line's
+normal) is compared with ``r / 0.1``, not with where its ray meets the line: a few cm off
+the line it costs thousands of nats. On the real logs in ../shared/data (100 scans each)
+such readings carry most of the mean cost of WSAC's lines on fr079 (510 nats per scan;
+110 with e = orthogonal residual / max(|cos|, 0.1) instead); medians are barely affected.
+
+Cost (numpy, one core): about 0.1 ms CPU per 361-reading scan (median on real scans).
 """
 
 from __future__ import annotations
