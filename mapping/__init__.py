@@ -17,6 +17,7 @@ import importlib
 import numpy as np
 
 from mapping.breakpoints import BreakpointParams
+from mapping.cost import params_cost
 from mapping.freespace import cut_lines
 from mapping.line import Line, Segment
 from mapping.wsac import WSACParams, extract_wsac
@@ -64,7 +65,8 @@ def _validate_scan(ranges, angles) -> tuple[np.ndarray, np.ndarray]:
     return r, a
 
 
-def extract_lines(ranges, angles, method: str = "wsac", seed=None, params=None, compiled: bool | None = None) -> list[Line]:
+def extract_lines(ranges, angles, method: str = "wsac", seed=None, params=None, compiled: bool | None = None,
+                  return_cost: bool = False):
     """The lines of one scan, as a list of `Line` sorted by their first reading.
 
     ranges: metres, NaN where there is no return. angles: radians, same length, scan order.
@@ -75,6 +77,9 @@ def extract_lines(ranges, angles, method: str = "wsac", seed=None, params=None, 
     compiled: WSAC only: run its numba-compiled kernel (True; the first call compiles it or
         loads it from numba's cache), the same kernel interpreted (False; the same lines,
         ~15 ms per scan), or compiled when numba is importable (None).
+    return_cost: True returns ``(lines, cost)``, ``cost`` the `mapping.cost.LineSetCost` of
+        the lines (nats, total and per term) under the params' ``sigma``,
+        ``free_space_sigmas`` and ``min_range`` (:func:`mapping.cost.params_cost`).
 
     A segment is what was observed (:mod:`mapping.freespace`): no returned segment is met by
     a ray whose finite range differs from the segment's range along it by more than the
@@ -104,9 +109,12 @@ def extract_lines(ranges, angles, method: str = "wsac", seed=None, params=None, 
             f"params for method {method!r} must be a {params_cls.__name__}, got {type(params).__name__}"
         )
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    if not np.any(np.isfinite(r)):
-        return []
-    lines = extract_wsac(r, a, params, rng, compiled) if method == "wsac" else extract(r, a, params, rng)
+    lines = []
+    if np.any(np.isfinite(r)):
+        lines = extract_wsac(r, a, params, rng, compiled) if method == "wsac" else extract(r, a, params, rng)
     with np.errstate(invalid="ignore"):
         returns = np.where(r > params.min_range, r, np.nan)  # at or below min_range: no return
-    return cut_lines(lines, returns, a, params.sigma, params.free_space_sigmas)
+    lines = cut_lines(lines, returns, a, params.sigma, params.free_space_sigmas)
+    if return_cost:
+        return lines, params_cost(r, a, lines, params)
+    return lines
