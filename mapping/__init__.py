@@ -112,9 +112,10 @@ def extract_lines(ranges, angles, method: str = "wsac", seed=None, params=None, 
     lines = []
     if np.any(np.isfinite(r)):
         lines = extract_wsac(r, a, params, rng, compiled) if method == "wsac" else extract(r, a, params, rng)
-    with np.errstate(invalid="ignore"):
-        returns = np.where(r > params.min_range, r, np.nan)  # at or below min_range: no return
-    lines = cut_lines(lines, returns, a, params.sigma, params.free_space_sigmas)
+    if method != "wsac":  # WSAC's kernel ends its segments by the same rule (mapping.wsac)
+        with np.errstate(invalid="ignore"):
+            returns = np.where(r > params.min_range, r, np.nan)  # at or below min_range: no return
+        lines = cut_lines(lines, returns, a, params.sigma, params.free_space_sigmas)
     if return_cost:
         return lines, params_cost(r, a, lines, params)
     return lines

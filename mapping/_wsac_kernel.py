@@ -26,10 +26,9 @@ END_TRIM = 8
 MAX_BAND = 2.0
 #: The shortest run of leftover readings the completion adds to a line, readings.
 COMPLETE_MIN_RUN = 3
-#: The adaptive breakpoint detector's angle (Borges and Aldon), radians.
+#: The adaptive breakpoint detector's angle (Borges and Aldon), radians: the most grazing
+#: incidence still taken as one surface (mapping.breakpoints' default).
 LAMBDA_ANGLE = math.radians(5.0)
-#: The breakpoint angle that separates a line's pieces (0: pieces split only at holes).
-PIECE_LAMBDA = float(__import__("os").environ.get("PL", "5")) * math.pi / 180
 #: A junction reading may move to a line whose extent it lies within, extended by this many
 #: gates (the reassignment's reach).
 REACH_GATES = 2.5
@@ -135,15 +134,15 @@ def _gather_band(x, y, alive, r, alpha, fitted, n_fitted, gate, out):
     return count
 
 
-def _breaks(x, y, rho, phi, a, b, three_sigma_r, lam=LAMBDA_ANGLE):
+def _breaks(x, y, rho, phi, a, b, three_sigma_r):
     """Whether readings a and b (in scan order, maybe not adjacent) are separated by a
     breakpoint of the adaptive detector (Borges and Aldon): further apart than a surface at
-    ``lam`` (radians) to the beam could put them, plus 3 sigma."""
+    LAMBDA_ANGLE to the beam could put them, plus 3 sigma."""
     dphi = abs(phi[b] - phi[a])
-    if dphi >= lam:
+    if dphi >= LAMBDA_ANGLE:
         return True
     dx, dy = x[b] - x[a], y[b] - y[a]
-    d_max = rho[a] * math.sin(dphi) / math.sin(lam - dphi) + three_sigma_r
+    d_max = rho[a] * math.sin(dphi) / math.sin(LAMBDA_ANGLE - dphi) + three_sigma_r
     return dx * dx + dy * dy > d_max * d_max
 
 
@@ -170,7 +169,7 @@ def _piece_break(x, y, rho, phi, a, b, hole, three_sigma_r):
     """Whether consecutive members a < b of a line lie in different pieces: a breakpoint
     between them (`_breaks`), or ``hole`` or more valid readings between them that the line
     does not have (something else was seen there)."""
-    return b - a - 1 >= hole or (PIECE_LAMBDA > 0 and _breaks(x, y, rho, phi, a, b, three_sigma_r, PIECE_LAMBDA))
+    return b - a - 1 >= hole or _breaks(x, y, rho, phi, a, b, three_sigma_r)
 
 
 def _prune(x, y, rho, phi, mem, count, min_run, hole, three_sigma_r, sigma, keep_out, completed, completed_min_run):
@@ -351,9 +350,32 @@ def _reassign_lines(x, y, rho, label, line_r, line_a, active, n_lines, gate, min
                 line_r[li], line_a[li] = _fit(x, y, rho, mem, mem.size, line_r[li], line_a[li])
 
 
-def _merge_lines(x, y, rho, label, line_r, line_a, active, n_lines, limit, buf):
-    """Merges collinear lines in place (label, line_r/a, active): line j joins line i when
-    the fit of their union keeps >= 90 % of each one's readings within ``limit`` metres."""
+def _reading_cost(x, y, rho, i, ca, sa, r, sigma, log_clutter):
+    """The cost (nats) of reading i on the line x ca + y sa = r, under the mixture of
+    `mapping.cost`: the Gaussian range noise of its beam, or clutter (uniform over the
+    scan's range, cost log_clutter) when that is likelier. The range residual along the beam
+    is the orthogonal one over |cos(beam to normal)|, at least 0.1."""
+    e_orth = x[i] * ca + y[i] * sa - r
+    cos_inc = max(abs((x[i] * ca + y[i] * sa) / rho[i]), 0.1)
+    z = e_orth / (cos_inc * sigma)
+    return min(0.5 * z * z + math.log(sigma * math.sqrt(2.0 * math.pi)), log_clutter)
+
+
+def _pays_for_itself(x, y, rho, mem, count, r, alpha, sigma, log_clutter, model_cost):
+    """Whether the line (r, alpha) lowers the cost of the line set: its readings cost less
+    on it than as clutter by more than ``model_cost`` (nats: the line and its segments)."""
+    ca, sa = math.cos(alpha), math.sin(alpha)
+    gain = 0.0
+    for q in range(count):
+        gain += log_clutter - _reading_cost(x, y, rho, mem[q], ca, sa, r, sigma, log_clutter)
+    return gain > model_cost
+
+
+def _merge_lines(x, y, rho, label, line_r, line_a, active, n_lines, sigma, log_clutter, line_cost, buf):
+    """Merges lines in place (label, line_r/a, active) while that lowers the cost of the line
+    set: line j joins line i when the readings of both cost less than ``line_cost`` (nats,
+    the model cost of the line the merge saves) more on the fit of their union than on
+    their own two lines."""
     n = x.size
     i = 0
     while i < n_lines:
@@ -379,15 +401,16 @@ def _merge_lines(x, y, rho, label, line_r, line_a, active, n_lines, limit, buf):
             big = n_i >= n_j
             r, a = _fit(x, y, rho, buf, n_u, ri if big else rj, ai if big else aj)
             ca, sa = math.cos(a), math.sin(a)
-            in_i = in_j = 0
-            for p in range(n):
-                if label[p] == i or label[p] == j:
-                    inside = abs(x[p] * ca + y[p] * sa - r) < limit
-                    if label[p] == i:
-                        in_i += inside
-                    else:
-                        in_j += inside
-            if in_i / n_i < 0.9 or in_j / n_j < 0.9:
+            cai, sai, caj, saj = math.cos(ai), math.sin(ai), math.cos(aj), math.sin(aj)
+            delta = 0.0
+            for q in range(n_u):
+                p = buf[q]
+                delta += _reading_cost(x, y, rho, p, ca, sa, r, sigma, log_clutter)
+                if label[p] == i:
+                    delta -= _reading_cost(x, y, rho, p, cai, sai, ri, sigma, log_clutter)
+                else:
+                    delta -= _reading_cost(x, y, rho, p, caj, saj, rj, sigma, log_clutter)
+            if delta >= line_cost:
                 j += 1
                 continue
             for p in range(n):
@@ -462,20 +485,26 @@ def _unexplained(rho_p, phi_p, r, alpha, fs_margin):
 def _observed_ends(rho, phi, mem, along, lo, hi, r, alpha, fs_margin):
     """(lo, hi): the piece mem[lo:hi] without the end readings whose projection reaches past
     an unexplained ray (at grazing incidence an end's projection onto the line can lie beyond
-    its neighbour's beam). A ray meets the piece iff it meets the line ahead (cos > 0) at a
-    position along it strictly between the piece's extreme projections: r tan(phi - alpha)."""
+    its neighbours' beams). A ray meets the piece iff it meets the line ahead (cos > 0) at a
+    position along it strictly between the piece's extreme projections: r tan(phi - alpha),
+    which grows with phi: walking out from either end, a ray the piece does not yet reach
+    may be followed by one it does, until the position passes the piece's far end."""
     n = rho.size
+    up = phi[n - 1] >= phi[0]  # scan order is increasing bearing: positions along grow with it
     while hi - lo >= 2:
         lo_t, hi_t = along[lo:hi].min(), along[lo:hi].max()
         bad_lo = bad_hi = False
         for step in (-1, 1):
             p = mem[lo] - 1 if step < 0 else mem[hi - 1] + 1
+            growing = up == (step > 0)
             while 0 <= p < n:
                 cos_inc = math.cos(phi[p] - alpha)
-                t_p = r * math.tan(phi[p] - alpha)
-                if cos_inc <= 1e-9 or not lo_t < t_p < hi_t:
+                if cos_inc <= 1e-9:
                     break
-                if _unexplained(rho[p], phi[p], r, alpha, fs_margin):
+                t_p = r * math.tan(phi[p] - alpha)
+                if (growing and t_p >= hi_t) or (not growing and t_p <= lo_t):
+                    break  # past the piece's far end: no ray further out meets it
+                if lo_t < t_p < hi_t and _unexplained(rho[p], phi[p], r, alpha, fs_margin):
                     if step < 0:
                         bad_lo = True
                     else:
@@ -490,7 +519,7 @@ def _observed_ends(rho, phi, mem, along, lo, hi, r, alpha, fs_margin):
 
 
 def wsac_kernel(x, y, rho, phi, draws, pair_i, pair_j, c_l, k, m, c_min, t, gate, min_run, min_points, sigma,
-                merge_sigma, fs_margin):
+                fs_margin):
     """The whole of WSAC for one scan (the arguments are `mapping.wsac.WSACParams`' fields in
     metres: t = t_sigma sigma, gate = gate_sigma sigma, fs_margin = free_space_sigmas sigma).
 
@@ -618,9 +647,12 @@ def wsac_kernel(x, y, rho, phi, draws, pair_i, pair_j, c_l, k, m, c_min, t, gate
         ref = np.searchsorted(remaining[:nrem], ref_position)
 
     active = np.ones(n_lines, np.bool_)
-    limit = merge_sigma * sigma
-    if merge_sigma > 0 and n_lines >= 2:
-        _merge_lines(x, y, rho, label, line_r, line_a, active, n_lines, limit, buf)
+    # The cost of the line set (mapping.cost): clutter is uniform over the scan's range,
+    # a line and a segment each cost log(n) (BIC).
+    log_clutter = math.log(rho.max())
+    line_cost = math.log(n)
+    if n_lines >= 2:
+        _merge_lines(x, y, rho, label, line_r, line_a, active, n_lines, sigma, log_clutter, line_cost, buf)
     _reassign_lines(x, y, rho, label, line_r, line_a, active, n_lines, gate, min_points, buf)
 
     # The completion: each line gets the runs of unexplained readings in its prediction band
@@ -663,8 +695,8 @@ def wsac_kernel(x, y, rho, phi, draws, pair_i, pair_j, c_l, k, m, c_min, t, gate
     # The completion extends lines: readings near junctions may now have a nearer line, and
     # the moves can leave two pieces of one wall.
     _reassign_lines(x, y, rho, label, line_r, line_a, active, n_lines, gate, min_points, buf)
-    if merge_sigma > 0 and n_lines >= 2:
-        _merge_lines(x, y, rho, label, line_r, line_a, active, n_lines, limit, buf)
+    if n_lines >= 2:
+        _merge_lines(x, y, rho, label, line_r, line_a, active, n_lines, sigma, log_clutter, line_cost, buf)
 
     # Final fits, covariance and segments. A piece shorter than min_run survives only if the
     # completion gave it a reading: a piece found in the loop that the reassignment whittled
@@ -727,6 +759,7 @@ def wsac_kernel(x, y, rho, phi, draws, pair_i, pair_j, c_l, k, m, c_min, t, gate
         out_ends[n_out, 0], out_ends[n_out, 1] = fx + ta * dx, fy + ta * dy
         out_ends[n_out, 2], out_ends[n_out, 3] = fx + tb * dx, fy + tb * dy
         out_first[n_out] = mem[0]
+        seg_first = n_seg
         # Segments are what was observed: a segment ends where a ray between two of its
         # readings returned more than fs_margin off the line along the ray (beyond: seen
         # through; in front: not observed there); a reading of the line whose own ray is that
@@ -757,6 +790,10 @@ def wsac_kernel(x, y, rho, phi, draws, pair_i, pair_j, c_l, k, m, c_min, t, gate
                 start = -1
             if q < count and not skip and start < 0:
                 start = q
+        if n_seg == seg_first or not _pays_for_itself(x, y, rho, mem, count, r, a, sigma, log_clutter,
+                                                       line_cost * (1 + n_seg - seg_first)):
+            n_seg = seg_first
+            continue
         for q in range(count):
             out_label[mem[q]] = n_out
         n_out += 1

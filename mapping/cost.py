@@ -9,11 +9,12 @@ scan), ``free_space_sigmas`` (k, default 5) and ``min_range`` (metres, default 0
 
 - valid readings are finite and > ``min_range``; N is their number. No-returns cost the same
   in every line set of the scan, so they are left out.
-- **readings** (hard-assignment mixture negative log-likelihood): a valid reading among a
-  line's ``indices`` costs ``0.5 * (e / sigma)**2 + log(sigma * sqrt(2 pi))``, e = measured
-  range - ``r / cos(phi - alpha)`` (metres), the range along the reading's ray to the line's
-  infinite line, the cosine clamped to >= 0.1 in absolute value (grazing incidence); a reading
-  among several lines' indices takes the line it fits best (the smallest cost). Every other
+- **readings** (the mixture's negative log-likelihood, each reading taking its likelier
+  component): a valid reading among a line's ``indices`` costs
+  ``min(0.5 * (e / sigma)**2 + log(sigma * sqrt(2 pi)), log(max_range))``: the Gaussian range
+  noise of its beam, e = the orthogonal residual / max(|cos(beam to normal)|, 0.1) (metres,
+  the range residual along the beam, bounded at grazing incidence), or clutter when that is
+  likelier; a reading among several lines' indices takes the line it fits best. Every other
   valid reading is clutter, uniform over [0, max_range]: ``log(max_range)``. Reported as
   ``on_lines`` + ``clutter``. Readings of a line that are not valid cost nothing.
 - **free space**: each (ray, segment) pair where a valid ray meets the segment
@@ -27,11 +28,9 @@ total = readings + free space + model. The free-space and clutter terms make a s
 across an opening, or a line through readings that do not fit it, cost more than leaving
 them out; a line through many readings that fit pays for itself many times over.
 
-The clamp is on the prediction, so a reading beyond it (more than 84 deg from the line's
-normal) is compared with ``r / 0.1``, not with where its ray meets the line: a few cm off
-the line it costs thousands of nats. On the real logs in ../shared/data (100 scans each)
-such readings carry most of the mean cost of WSAC's lines on fr079 (510 nats per scan;
-110 with e = orthogonal residual / max(|cos|, 0.1) instead); medians are barely affected.
+WSAC decides its merges with the same per-reading cost and the same log(N) per line
+(`mapping._wsac_kernel._reading_cost`, `_merge_lines`), and drops a line its readings do not
+pay for.
 
 Cost (numpy, one core): about 0.1 ms CPU per 361-reading scan (median on real scans).
 """
@@ -47,7 +46,7 @@ from mapping.raycast import segment_end_points, segment_ranges
 
 __all__ = ["LineSetCost", "line_set_cost", "params_cost", "MIN_ABS_COS"]
 
-#: Incidence clamp of the on-line term: |cos(beam to normal)| is taken as at least this.
+#: Incidence bound of the on-line term: |cos(beam to normal)| is taken as at least this.
 MIN_ABS_COS = 0.1
 
 
@@ -79,7 +78,8 @@ class LineSetCost:
     n_valid: int
 
 
-def _on_line_costs(r: np.ndarray, a: np.ndarray, valid: np.ndarray, lines, sigma: float) -> np.ndarray:
+def _on_line_costs(r: np.ndarray, a: np.ndarray, valid: np.ndarray, lines, sigma: float,
+                   log_clutter: float) -> np.ndarray:
     """(N,) the on-line cost (nats) of every reading on a line, the best line's where several
     claim it; inf for readings on none (and for invalid ones)."""
     best = np.full(r.size, np.inf)
@@ -93,9 +93,9 @@ def _on_line_costs(r: np.ndarray, a: np.ndarray, valid: np.ndarray, lines, sigma
     line_r = np.array([line.r for line in lines], dtype=float)[line_of]
     line_alpha = np.array([line.alpha for line in lines], dtype=float)[line_of]
     c = np.cos(a[idx] - line_alpha)
-    c = np.where(c >= 0.0, np.maximum(c, MIN_ABS_COS), np.minimum(c, -MIN_ABS_COS))
-    e = r[idx] - line_r / c
-    np.minimum.at(best, idx, 0.5 * (e / sigma) ** 2 + math.log(sigma * math.sqrt(2.0 * math.pi)))
+    e = (r[idx] * c - line_r) / np.maximum(np.abs(c), MIN_ABS_COS)
+    gauss = 0.5 * (e / sigma) ** 2 + math.log(sigma * math.sqrt(2.0 * math.pi))
+    np.minimum.at(best, idx, np.minimum(gauss, log_clutter))
     return best
 
 
@@ -122,7 +122,7 @@ def line_set_cost(ranges, angles, lines, sigma: float, max_range: float | None =
     if not (max_range > 0 and math.isfinite(max_range)):
         raise ValueError(f"max_range must be a finite number of metres > 0, got {max_range!r}")
 
-    best = _on_line_costs(r, a, valid, lines, sigma)
+    best = _on_line_costs(r, a, valid, lines, sigma, math.log(max_range))
     on = np.isfinite(best)
     on_lines = float(best[on].sum())
     clutter = (n_valid - int(np.count_nonzero(on))) * math.log(max_range)

@@ -17,12 +17,19 @@ benchmark and on real logs in docs/tuning.md ("What each stage adds"): the first
 only the runs the window lies on (a hypothesis crossing two walls otherwise settles between
 them); a line's pieces (runs by the breakpoint detector) shorter than ``min_run``, or not
 predicted by its longest piece, are dropped (a reading of another surface on the extension
-of a wall seen at grazing incidence has high leverage); collinear lines are merged
-(``merge_sigma``); at junctions each reading goes to the nearest line that reaches it,
-judged by each line's fit without the readings two lines claim; each line gets the runs of
-leftover readings in its prediction band (the completion); an end reading the rest of the
-line does not predict within ``gate_sigma`` is peeled. The final fit weights each reading by
-its range noise (maximum likelihood for a range scanner).
+of a wall seen at grazing incidence has high leverage); at junctions each reading goes to
+the nearest line that reaches it, judged by each line's fit without the readings two lines
+claim; each line gets the runs of leftover readings in its prediction band (the
+completion); an end reading the rest of the line does not predict within ``gate_sigma`` is
+peeled. The final fit weights each reading by its range noise (maximum likelihood for a
+range scanner).
+
+The cost of the line set decides what the windowed search proposes (`mapping.cost`: each
+reading costs its Gaussian range noise on its line, or log(max range) as clutter when that
+is likelier; each line and each segment log(N), N valid readings): two lines are merged when
+the fit of their union costs their readings less than the line it saves, and a line whose
+readings do not pay for it and its segments is dropped. ``extract_lines(...,
+return_cost=True)`` reports that cost.
 
 Segments are what was observed: a line's segment ends where a ray between two of its
 readings returned more than ``free_space_sigmas`` sigma off the line along the ray (beyond:
@@ -65,8 +72,6 @@ class WSACParams:
         dropped, readings (5).
     min_points: a line needs at least this many readings (10; the same field in SMSMParams
         and IEPFParams).
-    merge_sigma: two lines are merged when the fit of their union keeps >= 90 % of each
-        one's readings within merge_sigma sigmas (3.0); 0 disables the merge.
     min_range: readings at or below this are no returns, metres (0.01).
     free_space_sigmas: a segment is cut where a ray meets it and returns more than this many
         ``sigma`` beyond or in front of it along the ray (5.0; :mod:`mapping.freespace`; the
@@ -82,7 +87,6 @@ class WSACParams:
     c_min: float = 4.0
     min_run: int = 5
     min_points: int = 10
-    merge_sigma: float = 3.0
     min_range: float = 0.01
     free_space_sigmas: float = 5.0
 
@@ -99,8 +103,7 @@ class WSACParams:
             ("k", count(self.k, 1), "an int >= 1 (readings)"),
             ("c_min", self.c_min >= 0, ">= 0 (readings)"),
             ("min_run", count(self.min_run, 1), "an int >= 1 (readings)"),
-            ("min_points", count(self.min_points, 3), "an int >= 3 (readings)"),
-            ("merge_sigma", self.merge_sigma >= 0, ">= 0 (sigmas; 0 = no merge)"),
+            ("min_points", count(self.min_points, 2), "an int >= 2"),
             ("min_range", self.min_range >= 0, ">= 0 (metres)"),
             ("free_space_sigmas", self.free_space_sigmas > 0, "> 0 (sigmas)"),
         ])
@@ -154,8 +157,7 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
     sigma = float(params.sigma)
     label, r, alpha, cov, ends, first, seg_line, seg_lo, seg_hi, seg_ends = kernels.wsac_kernel(
         x, y, rho, phi, draws, pair_i, pair_j, params.c_l, params.k, params.m, float(params.c_min), params.t,
-        params.gate_sigma * sigma, params.min_run, params.min_points, sigma, float(params.merge_sigma),
-        params.free_space_sigmas * sigma,
+        params.gate_sigma * sigma, params.min_run, params.min_points, sigma, params.free_space_sigmas * sigma,
     )  # fmt: skip
     if r.size == 0:
         return []

@@ -18,9 +18,8 @@ from mapping.bench import (
     run_benchmark,
     run_real_logs,
 )
-from mapping.cost import MIN_ABS_COS, line_set_cost, params_cost
+from mapping.cost import line_set_cost, params_cost
 from mapping.line import Line, Segment
-from mapping.raycast import segment_end_points, segment_ranges
 from tests.test_freespace import ANGLES, SIGMA, K, flat_wall, real_scans, wall_line
 
 GAUSS = math.log(SIGMA * math.sqrt(2 * math.pi))  # the on-line cost of a reading exactly on its line
@@ -74,12 +73,14 @@ def test_a_tiny_scan_by_hand():
     assert line_set_cost(r, deg, [line], SIGMA, max_range=8.0).clutter == pytest.approx(math.log(8.0), rel=1e-12)
 
 
-def test_grazing_readings_are_predicted_with_the_cosine_clamped_at_a_tenth():
-    a = np.radians([3.0, -3.0 + 180.0])  # 87 deg from the normal of y = 2, on both sides
-    r = 2.0 / np.sin(a) + 0.01
-    c = line_set_cost(r, a, [horizontal_line(2.0, [0, 1], 30.0, -30.0)], SIGMA)
-    e = r - 2.0 / 0.1
-    assert c.on_lines == pytest.approx(float(np.sum(0.5 * (e / SIGMA) ** 2 + GAUSS)), rel=1e-12)
+def test_grazing_residuals_are_bounded_and_a_reading_far_off_costs_what_clutter_does():
+    a = np.radians([3.0, -3.0 + 180.0, 90.0])  # 87 deg from the normal of y = 2 on both sides; one square on
+    r = 2.0 / np.sin(a) + np.array([0.01, 0.01, 1.0])  # the third 1 m beyond the line
+    c = line_set_cost(r, a, [horizontal_line(2.0, [0, 1, 2], 30.0, -30.0)], SIGMA, max_range=8.0)
+    e_orth = r[:2] * np.abs(np.sin(a[:2])) - 2.0  # orthogonal residuals, metres
+    e = e_orth / 0.1  # along the beam, |cos| bounded at a tenth
+    want = float(np.sum(0.5 * (e / SIGMA) ** 2 + GAUSS)) + math.log(8.0)  # the far reading: clutter's cost
+    assert c.on_lines == pytest.approx(want, rel=1e-12)
 
 
 def test_a_reading_on_two_lines_costs_what_it_costs_on_the_one_it_fits():
@@ -143,25 +144,15 @@ def real_scans_of_carmen(per_log=12):
     return ((name, r, a) for name, r, a in real_scans(DATA, per_log) if ".clf" in name)
 
 
-def test_wsac_lines_beat_no_lines_and_no_ray_passes_beyond_them_on_real_scans():
-    checked = judged = 0
+def test_every_methods_lines_beat_no_lines_and_violate_no_ray_on_real_scans():
+    checked = 0
     for name, r, a in real_scans_of_carmen():
-        lines, cost = extract_lines(r, a, method="wsac", seed=0, return_cost=True)
-        # A reading on a line at grazing incidence beyond the clamp is predicted at r / 0.1,
-        # not where its ray meets the line, and may cost thousands of nats (one scan of 36:
-        # laserazos-sm3 #211). Elsewhere the lines must beat no lines.
-        if not any((np.abs(np.cos(a[ln.indices] - ln.alpha)) < MIN_ABS_COS).any() for ln in lines):
-            assert cost.total < line_set_cost(r, a, [], SIGMA).total, name
-            judged += 1
-        # The free-space rule leaves no valid ray beyond a segment; a ray in front of one is
-        # a violation of the cost only (rule 1 made symmetric cuts those too: then both are 0).
-        t = segment_ranges(a, *segment_end_points(lines))
-        valid = np.isfinite(r) & (r > 0.01)
-        with np.errstate(invalid="ignore"):
-            in_front = int(np.count_nonzero(valid & (r < t - K * SIGMA)))
-        assert cost.violations == in_front, name
+        for method in ("wsac", "smsm", "iepf"):
+            lines, cost = extract_lines(r, a, method=method, seed=0, return_cost=True)
+            assert cost.total < line_set_cost(r, a, [], SIGMA).total, (method, name)
+            assert cost.violations == 0, (method, name)  # the free-space rule, both sides
         checked += 1
-    assert checked == 36 and judged >= 30
+    assert checked == 36
 
 
 def test_bad_arguments_are_refused():

@@ -75,21 +75,6 @@ def _write() -> None:  # pragma: no cover - fixture generation
 
 
 N_SCANS = 18  # 12 synthetic + 2 from each of the 3 logs
-#: Methods whose extractors draw each line as one segment, first reading to last (their gap
-#: rules went; extract_lines' free-space rule cuts segments). The fixture predates that: its
-#: pieces of a line are compared as one, from the first piece's start to the last one's end
-#: (the identity once the fixture is regenerated).
-ONE_SEGMENT_PER_LINE = {"smsm", "iepf"}
-
-
-def one_segment_per_line(golden, prefix: str) -> dict[str, np.ndarray]:
-    """The golden segment arrays of ``prefix`` ("scan{k}_{name}") with each line's pieces joined."""
-    n_segments = golden[f"{prefix}_n_segments"]
-    ends = golden[f"{prefix}_segment_ends"]
-    last = np.cumsum(n_segments) - 1
-    first = last - n_segments + 1
-    return {"n_segments": np.ones_like(n_segments),
-            "segment_ends": np.column_stack([ends[first, :2], ends[last, 2:]]).reshape(-1, 4)}
 
 
 @pytest.mark.parametrize("name", list(EXTRACTORS))
@@ -99,9 +84,8 @@ def test_lines_equal_the_golden_record(k, name):
         pytest.skip("numba not installed: the compiled kernel is not available")
     golden = np.load(FIXTURE)
     got = run(name, golden[f"scan{k}_ranges"], golden[f"scan{k}_angles"], 1000 + k)
-    joined = one_segment_per_line(golden, f"scan{k}_{name}") if name in ONE_SEGMENT_PER_LINE else {}
     for key, value in got.items():
-        want = joined.get(key, golden[f"scan{k}_{name}_{key}"])
+        want = golden[f"scan{k}_{name}_{key}"]
         assert value.shape == want.shape, f"scan {k} {name} {key}: shape {value.shape} != golden {want.shape}"
         if value.dtype.kind == "f":
             np.testing.assert_allclose(value, want, rtol=0, atol=1e-9, err_msg=f"scan {k} {name} {key}")

@@ -111,8 +111,8 @@ def test_determinism_under_a_seed():
 
 @pytest.mark.parametrize(
     ("change", "message"),
-    [({"c_l": 2}, "c_l"), ({"k": 0}, "k"), ({"sigma": 0.0}, "sigma"), ({"m": 0}, "m"), ({"min_points": 2}, "min_points"),
-     ({"merge_sigma": -1.0}, "merge_sigma"), ({"c_l": 12.0}, "c_l"), ({"free_space_sigmas": 0.0}, "free_space_sigmas")],
+    [({"c_l": 2}, "c_l"), ({"k": 0}, "k"), ({"sigma": 0.0}, "sigma"), ({"m": 0}, "m"), ({"min_points": 1}, "min_points"),
+     ({"gate_sigma": -1.0}, "gate_sigma"), ({"c_l": 12.0}, "c_l"), ({"free_space_sigmas": 0.0}, "free_space_sigmas")],
 )
 def test_params_validation(change, message):
     with pytest.raises(ValueError, match=f"WSACParams.{message}"):
