@@ -780,7 +780,8 @@ def wsac_kernel(x, y, rho, phi, draws, pair_i, pair_j, c_l, k, m, c_min, t, gate
                             break
             if close and start >= 0:
                 lo, hi = _observed_ends(rho, phi, mem, along, start, q, r, a, fs_margin)
-                if hi - lo >= 2:
+                if hi - lo >= 2 and _pays_for_itself(x, y, rho, mem[lo:hi], hi - lo, r, a, sigma, log_clutter,
+                                                     line_cost):
                     lo_t, hi_t = along[lo:hi].min(), along[lo:hi].max()
                     ta, tb = (lo_t, hi_t) if orient > 0 else (hi_t, lo_t)
                     seg_line[n_seg], seg_lo[n_seg], seg_hi[n_seg] = n_out, lo, hi

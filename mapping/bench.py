@@ -100,7 +100,7 @@ BARS = {
     "lines_per_detection": 1.05,
     "false_per_scan": 0.01,
     "median_ms": 0.5,
-    "p99_ms": 2.0,
+    "p99_ms": 1.0,
 }
 
 #: Scans along the path in the paper's experiment.
@@ -680,7 +680,7 @@ def check_bars(result: BenchResult, method: str = "wsac",
                     *_comparison(bad)))
     t = res.timing()
     out.append(("median <= 0.5 ms per scan", f"{t['median_ms']:.3f} ms", t["median_ms"] <= BARS["median_ms"]))
-    out.append(("p99 <= 2 ms per scan", f"{t['p99_ms']:.3f} ms",
+    out.append((f"p99 <= {BARS['p99_ms']:g} ms per scan", f"{t['p99_ms']:.3f} ms",
                 _or_too_few(t["p99_ms"] <= BARS["p99_ms"], len(res.times), "p99_ms")))
     return out
 
