@@ -308,3 +308,41 @@ def test_a_remnant_of_a_crossing_wall_does_not_stay_on_a_line(compiled):
     assert np.all(scan.wall_ids[line.indices] == 10)
     assert len(line.segments) == 1
     assert abs(line.r - scan.truth[10][0]) < 3 * math.sqrt(scan.crb[10][0, 0])
+
+
+def test_the_cost_keeps_two_parallel_walls_apart_and_merges_a_wall_across_a_door():
+    # Two walls side by side, 15 cm (5 sigma) apart: their readings would cost far more on
+    # the fit of their union than the line a merge saves (mapping.cost), so they stay two;
+    # the two pieces of one wall either side of a door cost nothing more as one line.
+    _, sim = scan_of([((-4.0, 3.0), (-0.05, 3.0)), ((0.05, 3.15), (4.0, 3.15))], sigma=0.03, seed=5)
+    lines = extract_lines(sim.ranges, ANGLES, seed=5)
+    assert len(matching(lines, 3.0, math.pi / 2, dr=0.04)) == 1
+    assert len(matching(lines, 3.15, math.pi / 2, dr=0.04)) == 1
+    _, sim = scan_of([((-4.0, 3.0), (-0.5, 3.0)), ((0.5, 3.0), (4.0, 3.0)), ((-2.0, 6.0), (2.0, 6.0))],
+                     sigma=0.03, seed=5)
+    (wall,) = matching(extract_lines(sim.ranges, ANGLES, seed=5), 3.0, math.pi / 2, dr=0.04)
+    assert len(wall.segments) == 2
+
+
+def test_every_line_lowers_the_cost_of_the_line_set():
+    """The kernel keeps a line only if its readings pay for it and its segments: removing
+    any one line from the answer raises the cost `extract_lines` reports (synthetic scans at
+    20 % spurious and real ones)."""
+    from mapping.cost import params_cost
+    from tests.conftest import DATA
+    from tests.test_freespace import real_scans
+
+    world = paper_world()
+    rng = np.random.default_rng(3)
+    scans = [(simulate_scan(world, pose, ANGLES, NoiseModel(), rng).ranges, ANGLES)
+             for pose in poses_along_path(world, 10)]
+    if DATA.is_dir():
+        scans += [(r, a) for _, r, a in real_scans(DATA, per_log=12)]  # without the keep test 8 of 318 lines fail here
+    checked = 0
+    for i, (r, a) in enumerate(scans):
+        lines, cost = extract_lines(r, a, seed=i, return_cost=True)
+        for k in range(len(lines)):
+            without = params_cost(r, a, lines[:k] + lines[k + 1:], WSACParams())
+            assert without.total > cost.total, (i, k)
+            checked += 1
+    assert checked > 50
