@@ -648,9 +648,9 @@ def wsac_kernel(x, y, rho, phi, draws, pair_i, pair_j, c_l, k, m, c_min, t, gate
 
     active = np.ones(n_lines, np.bool_)
     # The cost of the line set (mapping.cost): clutter is uniform over the scan's range,
-    # a line and a segment each cost log(n) (BIC).
+    # a line and a segment each cost 2 log(n) (two parameters, each one of ~n values).
     log_clutter = math.log(rho.max())
-    line_cost = math.log(n)
+    line_cost = 2.0 * math.log(n)
     if n_lines >= 2:
         _merge_lines(x, y, rho, label, line_r, line_a, active, n_lines, sigma, log_clutter, line_cost, buf)
     _reassign_lines(x, y, rho, label, line_r, line_a, active, n_lines, gate, min_points, buf)

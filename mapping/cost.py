@@ -21,14 +21,17 @@ scan), ``free_space_sigmas`` (k, default 5) and ``min_range`` (metres, default 0
   (:func:`mapping.raycast.segment_ranges`) and its measured range is more than
   ``k * sigma`` from the segment's range along it, beyond or in front, costs ``0.5 * k**2``
   (the Gaussian cost of a reading k sigma off); their count is ``violations``.
-- **model** (BIC): each line costs ``log(N)`` (two parameters r, alpha at 0.5 log N each)
-  and each segment ``log(N)`` (its two ends); with no valid reading, nothing.
+- **model** (description length): each line costs ``2 log(N)`` and each segment
+  ``2 log(N)``: a line's two parameters (r, alpha) and a segment's two ends each name one of
+  ~N distinguishable values (log N nats each). BIC's 0.5 log N per parameter understates
+  what parameters chosen by a search over the whole scan cost; docs/tuning.md has both
+  measured. With no valid reading, nothing.
 
 total = readings + free space + model. The free-space and clutter terms make a segment
 across an opening, or a line through readings that do not fit it, cost more than leaving
 them out; a line through many readings that fit pays for itself many times over.
 
-WSAC decides its merges with the same per-reading cost and the same log(N) per line
+WSAC decides its merges with the same per-reading cost and the same 2 log(N) per line
 (`mapping._wsac_kernel._reading_cost`, `_merge_lines`), and drops a line its readings do not
 pay for.
 
@@ -44,7 +47,10 @@ import numpy as np
 
 from mapping.raycast import segment_end_points, segment_ranges
 
-__all__ = ["LineSetCost", "line_set_cost", "params_cost", "MIN_ABS_COS"]
+__all__ = ["LineSetCost", "line_set_cost", "params_cost", "MIN_ABS_COS", "MODEL_LOGS"]
+
+#: log(N) nats per parameter: a line has two (r, alpha), a segment two (its ends).
+MODEL_LOGS = 2.0
 
 #: Incidence bound of the on-line term: |cos(beam to normal)| is taken as at least this.
 MIN_ABS_COS = 0.1
@@ -61,7 +67,7 @@ class LineSetCost:
     free_space: 0.5 * free_space_sigmas**2 per violation, nats.
     violations: (ray, segment) pairs where a valid ray meets a segment and returns more
         than free_space_sigmas * sigma from it along the ray (count).
-    model: log(n_valid) per line and per segment, nats.
+    model: 2 log(n_valid) per line and per segment, nats.
     lines, segments: how many of each the set has (count).
     n_valid: valid readings of the scan, N (count).
     """
@@ -136,7 +142,7 @@ def line_set_cost(ranges, angles, lines, sigma: float, max_range: float | None =
     free_space = violations * 0.5 * free_space_sigmas ** 2 if violations else 0.0
 
     n_segments = len(starts)
-    model = (len(lines) + n_segments) * math.log(n_valid) if n_valid else 0.0
+    model = (len(lines) + n_segments) * MODEL_LOGS * math.log(n_valid) if n_valid else 0.0
     readings = on_lines + clutter
     return LineSetCost(total=readings + free_space + model, readings=readings, on_lines=on_lines, clutter=clutter,
                        free_space=free_space, violations=violations, model=model, lines=len(lines),

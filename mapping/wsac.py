@@ -26,7 +26,7 @@ range scanner).
 
 The cost of the line set decides what the windowed search proposes (`mapping.cost`: each
 reading costs its Gaussian range noise on its line, or log(max range) as clutter when that
-is likelier; each line and each segment log(N), N valid readings): two lines are merged when
+is likelier; each line and each segment 2 log(N), N valid readings): two lines are merged when
 the fit of their union costs their readings less than the line it saves, and a line whose
 readings do not pay for it and its segments is dropped. ``extract_lines(...,
 return_cost=True)`` reports that cost.

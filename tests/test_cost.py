@@ -49,7 +49,7 @@ def assert_terms_add_up(c):
     assert c.readings == pytest.approx(c.on_lines + c.clutter, rel=1e-12, abs=1e-9)
     assert c.total == pytest.approx(c.readings + c.free_space + c.model, rel=1e-12, abs=1e-9)
     assert c.free_space == pytest.approx(c.violations * 0.5 * K ** 2)
-    assert c.model == pytest.approx((c.lines + c.segments) * math.log(c.n_valid))
+    assert c.model == pytest.approx((c.lines + c.segments) * 2 * math.log(c.n_valid))
 
 
 def test_a_tiny_scan_by_hand():
@@ -65,7 +65,7 @@ def test_a_tiny_scan_by_hand():
     n = 4
     clutter = math.log(5.0)  # max_range: the largest finite range
     free = 0.5 * K ** 2
-    model = 2 * math.log(n)
+    model = 2 * 2 * math.log(n)  # one line and one segment, 2 log N each
     assert (c.n_valid, c.lines, c.segments, c.violations) == (n, 1, 1, 1)
     for got, want in ((c.on_lines, on), (c.clutter, clutter), (c.free_space, free), (c.model, model),
                       (c.readings, on + clutter), (c.total, on + clutter + free + model)):
