@@ -439,7 +439,8 @@ class Pipeline:
 
 
 def format_status(st: dict[str, Any]) -> str:
-    """The one-line status: ``scans/s, lines per scan, processing p50/p99, drops, errors``."""
+    """The one-line status: ``scans/s, lines per scan, processing p50/p99, drops, errors``,
+    the sinks' states and WSAC's kernel ("interpreted" until the compiled one is ready)."""
     def ms(x: float | None) -> str:
         return "-" if x is None else f"{1e3 * x:.2f}"
     lps = "-" if st["lines_per_scan"] is None else f"{st['lines_per_scan']:.1f}"
@@ -448,7 +449,8 @@ def format_status(st: dict[str, Any]) -> str:
             f"processing p50 {ms(st['processing_p50_s'])} ms p99 {ms(st['processing_p99_s'])} ms, "
             f"dropped {st['dropped']}, missed {st.get('missed', 0)}, crc errors {st['crc_errors']}, "
             f"resyncs {st['resyncs']}, "
-            f"reconnects {st['reconnects']}" + (f", sinks {sinks}" if sinks else ""))
+            f"reconnects {st['reconnects']}" + (f", sinks {sinks}" if sinks else "")
+            + (f", WSAC {st['backend']}" if st.get("backend") else ""))
 
 
 def _sink_losses(counts: dict[str, Any]) -> str:

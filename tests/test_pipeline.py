@@ -306,6 +306,8 @@ def test_status_line_has_every_figure():
     for part in ("status front:", "37.5 scans/s", "4.0 lines/scan", "processing p50", "p99",
                  "dropped 0", "crc errors 3", "resyncs 2", "reconnects 1"):
         assert part in text
+    assert "WSAC" not in text  # an extractor without a kernel to report
+    assert format_status(sink.statuses[-1] | {"backend": "interpreted"}).endswith(", WSAC interpreted")
 
 
 def test_extraction_errors_are_counted_not_fatal():
