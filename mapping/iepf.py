@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mapping._params import check_fields
+from mapping._params import check_fields, shared_checks
 from mapping.fit import LineFit, make_line
 from mapping.line import Line
 
@@ -44,14 +44,11 @@ class IEPFParams:
 
     sigma: range noise standard deviation of the scanner along the beam, metres (0.03); the
         free-space rule's unit.
-    min_range: readings at or below this are no returns, metres (0.01).
-    min_points: a line needs at least this many readings, after the merge (10).
+    min_range, min_points (after the merge), free_space_sigmas: as in `WSACParams`; each
+        line is one segment from its first to its last reading until the free-space rule
+        (:mod:`mapping.freespace`) cuts it.
     min_length: a line must span at least this from its first to its last reading, after the
         merge, metres (0.3).
-    free_space_sigmas: the free-space rule (:mod:`mapping.freespace`): a segment is cut where a
-        ray meets it and its reading is more than this many ``sigma`` from it along the ray
-        (5.0). Each line is one segment from its first to its last reading until that rule
-        cuts it.
     fit: the final fit, "tls" (Algorithm 2) or "range" (range-noise WTLS; see
         :func:`lines_from_groups`) ("tls").
     split_distance: a set is split while its farthest point is more than this from the
@@ -74,11 +71,8 @@ class IEPFParams:
 
     def __post_init__(self) -> None:
         check_fields(self, [
-            ("sigma", self.sigma > 0, "> 0 (metres)"),
-            ("min_range", self.min_range >= 0, ">= 0 (metres)"),
-            ("min_points", isinstance(self.min_points, int) and self.min_points >= 2, "an int >= 2"),
+            *shared_checks(self),
             ("min_length", self.min_length >= 0, ">= 0 (metres)"),
-            ("free_space_sigmas", self.free_space_sigmas > 0, "> 0 (sigmas)"),
             ("fit", self.fit in FIT_KINDS, f"one of {FIT_KINDS}"),
             ("split_distance", self.split_distance > 0, "> 0 (metres)"),
             ("min_split_points", isinstance(self.min_split_points, int) and self.min_split_points >= 2,

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mapping._params import check_fields
+from mapping._params import check_fields, shared_checks
 from mapping.breakpoints import BreakpointParams, adaptive_breakpoints
 from mapping.iepf import (
     FIT_KINDS,
@@ -63,14 +63,11 @@ class SMSMParams:
         free-space rule's unit, and the orthogonal noise of the fit covariances in the
         collinearity test (an upper bound of its orthogonal part; estimating it from each
         fit's residuals makes short pieces overconfident).
-    min_range: readings at or below this are no returns, metres (0.01).
-    min_points: a line needs at least this many readings, after the merge (10).
+    min_range, min_points (after the merge), free_space_sigmas: as in `WSACParams`; each
+        line is one segment from its first to its last reading until the free-space rule
+        (:mod:`mapping.freespace`) cuts it.
     min_length: a line must span at least this from its first to its last reading, after the
         merge, metres (0.3).
-    free_space_sigmas: the free-space rule (:mod:`mapping.freespace`): a segment is cut where a
-        ray meets it and its reading is more than this many ``sigma`` from it along the ray
-        (5.0). Each line is one segment from its first to its last reading until that rule
-        cuts it.
     fit: the final fit, "tls" or "range" (range-noise WTLS, the maximum-likelihood line; see
         :func:`mapping.iepf.lines_from_groups`) ("tls").
     breakpoints: the adaptive breakpoint detector (lambda 10 deg as Borges and Aldon,
@@ -104,11 +101,8 @@ class SMSMParams:
 
     def __post_init__(self) -> None:
         check_fields(self, [
-            ("sigma", self.sigma > 0, "> 0 (metres)"),
-            ("min_range", self.min_range >= 0, ">= 0 (metres)"),
-            ("min_points", isinstance(self.min_points, int) and self.min_points >= 2, "an int >= 2"),
+            *shared_checks(self),
             ("min_length", self.min_length >= 0, ">= 0 (metres)"),
-            ("free_space_sigmas", self.free_space_sigmas > 0, "> 0 (sigmas)"),
             ("fit", self.fit in FIT_KINDS, f"one of {FIT_KINDS}"),
             ("min_cluster_points", self.min_cluster_points >= 1, ">= 1"),
             ("cluster_merge_distance", self.cluster_merge_distance >= 0, ">= 0 (metres)"),

@@ -48,7 +48,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mapping._params import check_fields
+from mapping._params import check_fields, shared_checks
 from mapping.line import Line, Segment
 
 __all__ = ["WSACParams", "extract_wsac", "compiled_available"]
@@ -95,7 +95,7 @@ class WSACParams:
             return isinstance(v, int) and not isinstance(v, bool) and v >= lo
 
         check_fields(self, [
-            ("sigma", self.sigma > 0, "> 0 (metres)"),
+            *shared_checks(self),
             ("t_sigma", self.t_sigma > 0, "> 0 (sigmas)"),
             ("gate_sigma", self.gate_sigma > 0, "> 0 (sigmas)"),
             ("c_l", count(self.c_l, 3), "an int >= 3 (readings)"),
@@ -103,9 +103,6 @@ class WSACParams:
             ("k", count(self.k, 1), "an int >= 1 (readings)"),
             ("c_min", self.c_min >= 0, ">= 0 (readings)"),
             ("min_run", count(self.min_run, 1), "an int >= 1 (readings)"),
-            ("min_points", count(self.min_points, 2), "an int >= 2"),
-            ("min_range", self.min_range >= 0, ">= 0 (metres)"),
-            ("free_space_sigmas", self.free_space_sigmas > 0, "> 0 (sigmas)"),
         ])
 
     @property
