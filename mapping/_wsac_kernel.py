@@ -518,6 +518,27 @@ def _observed_ends(rho, phi, mem, along, lo, hi, r, alpha, fs_margin):
     return lo, hi
 
 
+def _beam_test(x, y, rho, phi, mem, count, r, alpha, fs_margin, min_points):
+    """The beam test: (count, r, alpha) after the members more than fs_margin off the line
+    along their beam leave (moved to the front of mem, in order), refitting until none does
+    (at most REFIT_ROUNDS times; stops below min_points). Such a reading lies within the gate
+    across the beam, near grazing incidence, but its range disagrees with the line by more
+    than the range noise the fit weights by allows: it is not of this line."""
+    for _round in range(REFIT_ROUNDS):
+        kept = 0
+        for q in range(count):
+            if not _unexplained(rho[mem[q]], phi[mem[q]], r, alpha, fs_margin):
+                mem[kept] = mem[q]
+                kept += 1
+        if kept == count:
+            break
+        count = kept
+        if count < min_points:
+            break
+        r, alpha = _fit(x, y, rho, mem, count, r, alpha)
+    return count, r, alpha
+
+
 def wsac_kernel(x, y, rho, phi, draws, pair_i, pair_j, c_l, k, m, c_min, t, gate, min_run, min_points, sigma,
                 fs_margin):
     """The whole of WSAC for one scan (the arguments are `mapping.wsac.WSACParams`' fields in
@@ -728,6 +749,12 @@ def wsac_kernel(x, y, rho, phi, draws, pair_i, pair_j, c_l, k, m, c_min, t, gate
             count = hi - lo
         if count < min_points:
             continue
+        line_r[li], line_a[li] = _fit(x, y, rho, mem, count, line_r[li], line_a[li])
+        count, line_r[li], line_a[li] = _beam_test(x, y, rho, phi, mem, count, line_r[li], line_a[li], fs_margin,
+                                                   min_points)  # fmt: skip
+        if count < min_points:
+            continue
+        mem = mem[:count]
         w = _range_weights(x, y, rho, mem, count, line_r[li], line_a[li])
         r, a = _tls(x, y, mem, count, w)
         c, s = math.cos(a), math.sin(a)

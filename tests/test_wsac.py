@@ -266,8 +266,9 @@ def test_corner_readings_of_the_other_wall_do_not_bias_a_line(compiled, kernel, 
     dr, da, foreign = wall10_error(compiled=False)
     assert dr < 3 and da < 3  # the junction test alone gives wall 1's readings back
     monkeypatch.setattr(kernel, "_reassign_lines", lambda *args: None)
+    monkeypatch.setattr(kernel, "_beam_test", lambda x, y, rho, phi, mem, count, r, alpha, *rest: (count, r, alpha))
     dr, da, foreign = wall10_error(compiled=False)
-    assert da > 4  # the test can fail: without the junction and end tests the line stays biased
+    assert da > 4  # the test can fail: without the junction, end and beam tests the line stays biased
 
 
 @pytest.mark.parametrize("compiled", [False, True])
