@@ -21,8 +21,9 @@ of a wall seen at grazing incidence has high leverage); at junctions each readin
 the nearest line that reaches it, judged by each line's fit without the readings two lines
 claim; each line gets the runs of leftover readings in its prediction band (the
 completion); an end reading the rest of the line does not predict within ``gate_sigma`` is
-peeled. The final fit weights each reading by its range noise (maximum likelihood for a
-range scanner).
+peeled, and a reading more than ``free_space_sigmas`` sigma off the line along its beam
+(near grazing incidence) leaves it. The final fit weights each reading by its range noise
+(maximum likelihood for a range scanner).
 
 The cost of the line set decides what the windowed search proposes (`mapping.cost`: each
 reading costs its Gaussian range noise on its line, or log(max range) as clutter when that
@@ -75,7 +76,8 @@ class WSACParams:
     min_range: readings at or below this are no returns, metres (0.01).
     free_space_sigmas: a segment is cut where a ray meets it and returns more than this many
         ``sigma`` beyond or in front of it along the ray (5.0; :mod:`mapping.freespace`; the
-        same field in SMSMParams and IEPFParams).
+        same field in SMSMParams and IEPFParams); a reading that far off its line along its
+        own beam leaves the line before the final fit (the beam test).
     """
 
     sigma: float = 0.03

@@ -211,9 +211,10 @@ def test_the_rule_holds_on_real_scans(shared_data, method):
         assert_pieces_observed(lines, r, a)
         uncut = extract_lines(r, a, method=method, seed=0,
                               params=_replace(default_params(method), free_space_sigmas=math.inf))
-        # the fit is the same evidence: every line is one of the uncut ones, (r, alpha) and all
-        fits = {(ln.r, ln.alpha, ln.n_points, ln.indices.tobytes()) for ln in uncut}
-        assert all((ln.r, ln.alpha, ln.n_points, ln.indices.tobytes()) in fits for ln in lines)
+        if method != "wsac":  # WSAC's beam test uses free_space_sigmas before its final fit
+            # the fit is the same evidence: every line is one of the uncut ones, (r, alpha) and all
+            fits = {(ln.r, ln.alpha, ln.n_points, ln.indices.tobytes()) for ln in uncut}
+            assert all((ln.r, ln.alpha, ln.n_points, ln.indices.tobytes()) in fits for ln in lines)
         cut_somewhere += sum(len(ln.segments) for ln in lines) > sum(len(ln.segments) for ln in uncut)
     assert cut_somewhere > 0  # the real logs do have rays through uncut segments
 
