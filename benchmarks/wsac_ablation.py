@@ -35,7 +35,16 @@ import numpy as np
 from tqdm import tqdm
 
 from mapping import WSACParams, _wsac_kernel, extract_lines
-from mapping.bench import BenchConfig, MethodResult, PLETally, _tally, ray_errors, same_results, sensor_params, simulate
+from mapping.bench import (
+    BenchConfig,
+    MethodResult,
+    PLETally,
+    _tally,
+    ray_errors,
+    same_results,
+    sensor_params,
+    simulate,
+)
 from mapping.cost import params_cost
 from mapping.freespace import cut_lines
 
