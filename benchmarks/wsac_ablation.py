@@ -76,6 +76,12 @@ def _long_runs_every_run_a_seed(x, y, rho, phi, mem, count, min_run, three_sigma
     return n_kept, n_kept
 
 
+def _unexplained_beyond_only(rho_p, phi_p, r, alpha, fs_margin):
+    """`_unexplained` with the rule one-sided: only a ray that returned beyond the line."""
+    cos_inc = math.cos(phi_p - alpha)
+    return cos_inc > 1e-9 and rho_p - r / cos_inc > fs_margin
+
+
 def _none(*_args):
     return None
 
@@ -107,12 +113,14 @@ VARIANTS = {
     "LAMBDA_ANGLE=10deg": Variant("breakpoint angle 10 deg (not 5)", kernel={"LAMBDA_ANGLE": math.radians(10.0)}),
     "MAX_BAND=1": Variant("prediction bands not widened by extrapolation (MAX_BAND = 1, not 2)",
                           kernel={"MAX_BAND": 1.0}),
-    # The free-space rule's multiple (a field), for docs/tuning.md's section on the rule.
+    # The free-space rule (docs/tuning.md's section on it): one side only, and its multiple (a field).
+    "free space beyond only": Variant("the in-kernel cut one-sided: a ray returning in front of a segment "
+                                      "does not end it", kernel={"_unexplained": _unexplained_beyond_only}),
     "free_space_sigmas=2.5": Variant("free-space rule at 2.5 sigma (not 5)", params={"free_space_sigmas": 2.5}),
     "free_space_sigmas=3.5": Variant("free-space rule at 3.5 sigma (not 5)", params={"free_space_sigmas": 3.5}),
 }
 #: The default --variants: the stages, one at a time, and the constants.
-STAGES = [v for v in VARIANTS if not v.startswith("free_space_sigmas")]
+STAGES = [v for v in VARIANTS if not v.startswith("free")]
 COMPILED = "default (compiled)"
 
 
