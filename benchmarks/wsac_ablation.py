@@ -111,6 +111,7 @@ VARIANTS = {
                                         kernel={"COMPLETE_MIN_RUN": WSACParams().min_run}),
     "REACH_GATES=1": Variant("the reassignment's reach 1 gate (not 2.5)", kernel={"REACH_GATES": 1.0}),
     "LAMBDA_ANGLE=10deg": Variant("breakpoint angle 10 deg (not 5)", kernel={"LAMBDA_ANGLE": math.radians(10.0)}),
+    "LAMBDA_ANGLE=7.5deg": Variant("breakpoint angle 7.5 deg (not 5)", kernel={"LAMBDA_ANGLE": math.radians(7.5)}),
     "MAX_BAND=1": Variant("prediction bands not widened by extrapolation (MAX_BAND = 1, not 2)",
                           kernel={"MAX_BAND": 1.0}),
     # The free-space rule (docs/tuning.md's section on it): one side only, and its multiple (a field).
@@ -119,8 +120,8 @@ VARIANTS = {
     "free_space_sigmas=2.5": Variant("free-space rule at 2.5 sigma (not 5)", params={"free_space_sigmas": 2.5}),
     "free_space_sigmas=3.5": Variant("free-space rule at 3.5 sigma (not 5)", params={"free_space_sigmas": 3.5}),
 }
-#: The default --variants: the stages, one at a time, and the constants.
-STAGES = [v for v in VARIANTS if not v.startswith("free")]
+#: The default --variants: the stages, one at a time, and one value of each constant.
+STAGES = [v for v in VARIANTS if not v.startswith("free") and v != "LAMBDA_ANGLE=7.5deg"]
 COMPILED = "default (compiled)"
 
 
