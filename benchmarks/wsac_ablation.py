@@ -99,6 +99,8 @@ VARIANTS = {
     "-completion": Variant("no completion (_gather_band finds nothing)", kernel={"_gather_band": lambda *a: 0}),
     "-merge": Variant("no cost merge (_merge_lines, both passes)", kernel={"_merge_lines": _none}),
     "-end test": Variant("no end test (END_TRIM = 0)", kernel={"END_TRIM": 0}),
+    "-beam test": Variant("no beam test (_beam_test keeps every member)",
+                          kernel={"_beam_test": lambda x, y, rho, phi, mem, count, r, alpha, *rest: (count, r, alpha)}),
     "-cost keep": Variant("every line and segment kept (_pays_for_itself always true)",
                           kernel={"_pays_for_itself": lambda *a: True}),
     "-observation cut": Variant("no in-kernel observation cut and no rule (free_space_sigmas = inf)",

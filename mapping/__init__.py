@@ -76,7 +76,7 @@ def extract_lines(ranges, angles, method: str = "wsac", seed=None, params=None, 
         None = its defaults.
     compiled: WSAC only: run its numba-compiled kernel (True; the first call compiles it or
         loads it from numba's cache), the same kernel interpreted (False; the same lines,
-        ~15 ms per scan), or compiled when numba is importable (None).
+        20-50 ms per scan), or compiled when numba is importable (None).
     return_cost: True returns ``(lines, cost)``, ``cost`` the `mapping.cost.LineSetCost` of
         the lines (nats, total and per term) under the params' ``sigma``,
         ``free_space_sigmas`` and ``min_range`` (:func:`mapping.cost.params_cost`).

@@ -2,7 +2,7 @@
 
 Plain Python over numpy arrays, written in the subset numba compiles: `mapping._wsac_numba`
 compiles these very functions (the same source); run as they are, they give the same lines
-~50x slower (about 15 ms per 361-reading scan), which is what the service uses in the first
+50-100x slower (20-50 ms per 361-reading scan), which is what the service uses in the first
 seconds of a first run while the compiled kernels are built.
 
 Readings are positions 0..n-1 into the scan's valid readings; a line's readings are

@@ -39,7 +39,7 @@ exactly for every method (:mod:`mapping.freespace`).
 
 The algorithm exists once, in `mapping._wsac_kernel` (plain Python in the subset numba
 compiles); it runs compiled (`mapping._wsac_numba`, the same functions through numba) or, while
-those are not built yet, interpreted: the same lines, ~50x slower.
+those are not built yet, interpreted: the same lines, 50-100x slower.
 """
 
 from __future__ import annotations

@@ -19,7 +19,7 @@ asks a child first::
     Pipeline.start() ──► settle(): "warm" -> wait until loaded and switched, THEN start the
                          source: the stall comes before the first scan exists;
                          "cold" -> start the source at once: stream on the interpreted
-                         kernel (the same lines, ~15-25 ms per scan) until the switch.
+                         kernel (the same lines, 20-50 ms per scan) until the switch.
 
 A spawned interpreter, not a fork: the daemon's Zenoh session must not be forked.
 If numba is missing or the child fails, the extractor stays interpreted and one log

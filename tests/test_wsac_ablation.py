@@ -78,7 +78,7 @@ def test_the_seed_refit_switch_makes_every_kept_run_a_seed(ablation):
 
 
 @pytest.mark.parametrize("label", ["-seed refit", "-regather", "-piece test", "-reassign", "-completion", "-merge",
-                                   "-end test", "-observation cut", "-observation cut +rule after",
+                                   "-end test", "-beam test", "-observation cut", "-observation cut +rule after",
                                    "COMPLETE_MIN_RUN=min_run", "REACH_GATES=1", "LAMBDA_ANGLE=10deg", "MAX_BAND=1",
                                    "free space beyond only"])
 def test_each_switch_changes_the_lines_of_some_paper_scan(ablation, paper_scans, label):
