@@ -78,12 +78,22 @@ def test_the_seed_refit_switch_makes_every_kept_run_a_seed(ablation):
 
 
 @pytest.mark.parametrize("label", ["-seed refit", "-regather", "-piece test", "-reassign", "-completion", "-merge",
-                                   "-end test", "-beam test", "-observation cut", "-observation cut +rule after",
+                                   "-beam test", "-observation cut", "-observation cut +rule after",
                                    "COMPLETE_MIN_RUN=min_run", "REACH_GATES=1", "LAMBDA_ANGLE=10deg", "MAX_BAND=1",
                                    "free space beyond only"])
 def test_each_switch_changes_the_lines_of_some_paper_scan(ablation, paper_scans, label):
     scans, angles = paper_scans
     assert changed_scans(ablation, label, scans, angles), f"{label}: no effect on 12 paper scans: a dead switch"
+
+
+def test_the_end_test_switch_changes_the_lines_of_some_real_scan(ablation, shared_data):
+    # With the beam test in place, the end test rarely changes a paper scan; on real logs it
+    # lowers the RMSE (docs/tuning.md).
+    from service.commands.bench import carmen_log
+
+    log = carmen_log(shared_data / "intel-lab.clf.gz", 12, seed=0)
+    scans = list(log.scans)
+    assert changed_scans(ablation, "-end test", scans, scans[0].angles), "-end test: no effect on 12 real scans"
 
 
 def test_the_cost_keep_switch_keeps_a_line_or_segment_on_a_real_scan(ablation, shared_data):
