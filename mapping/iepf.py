@@ -30,33 +30,21 @@ from mapping._params import check_fields, shared_checks
 from mapping.fit import LineFit, make_line
 from mapping.line import Line
 
-__all__ = ["IEPFParams", "extract_iepf", "split_at_farthest", "merge_neighbours", "valid_points",
+__all__ = ["IEPFParams", "BaselineParams", "extract_iepf", "split_at_farthest", "merge_neighbours", "valid_points",
            "moments", "fits_from_moments"]
 
 
 @dataclass(frozen=True)
-class IEPFParams:
-    """Parameters of IEPF. Lengths in metres, counts in readings; defaults in parentheses.
+class BaselineParams:
+    """The fields SMSM and IEPF share (``SMSMParams`` and `IEPFParams` add their own).
 
-    The fields shared with WSACParams and SMSMParams have the same name, meaning and default
-    (``min_length`` is SMSM's). How the IEPF-specific defaults were chosen on the benchmark
-    is in docs/tuning.md.
-
-    sigma: range noise standard deviation of the scanner along the beam, metres (0.03); the
-        free-space rule's unit.
-    min_range, min_points (after the merge), free_space_sigmas: as in `WSACParams`; each
-        line is one segment from its first to its last reading until the free-space rule
-        (:mod:`mapping.freespace`) cuts it.
+    sigma, min_range, min_points (after the merge), free_space_sigmas: as in `WSACParams`
+        (same name, meaning, unit and default); each line is one segment from its first to
+        its last reading until the free-space rule (:mod:`mapping.freespace`) cuts it.
     min_length: a line must span at least this from its first to its last reading, after the
         merge, metres (0.3).
-    fit: the final fit, "tls" (Algorithm 2) or "range" (range-noise WTLS; see
+    fit: the final fit, "tls" or "range" (range-noise WTLS, the maximum-likelihood line; see
         :func:`lines_from_groups`) ("tls").
-    split_distance: a set is split while its farthest point is more than this from the
-        chord, metres (0.08).
-    min_split_points: a set the split leaves needs at least this many readings to enter the
-        merge; smaller ones (isolated outliers, slivers) are dropped (5).
-    merge_distance: neighbouring lines merge while every member of the union is within this
-        of the union's TLS line, metres (0.10; 0 disables the merge).
     """
 
     sigma: float = 0.03
@@ -65,15 +53,38 @@ class IEPFParams:
     min_length: float = 0.3
     free_space_sigmas: float = 5.0
     fit: str = "tls"
+
+    def baseline_checks(self) -> list[tuple[str, bool, str]]:
+        """The shared fields' checks, for `mapping._params.check_fields`."""
+        return [*shared_checks(self), ("min_length", self.min_length >= 0, ">= 0 (metres)"),
+                ("fit", self.fit in FIT_KINDS, f"one of {FIT_KINDS}")]
+
+
+@dataclass(frozen=True)
+class IEPFParams(BaselineParams):
+    """Parameters of IEPF. Lengths in metres, counts in readings; defaults in parentheses.
+
+    The fields shared with WSACParams and SMSMParams have the same name, meaning and default
+    (``min_length`` is SMSM's). How the IEPF-specific defaults were chosen on the benchmark
+    is in docs/tuning.md.
+
+    The shared fields (sigma, min_range, min_points, min_length, free_space_sigmas, fit):
+        `BaselineParams`; "tls" is the paper's Algorithm 2.
+    split_distance: a set is split while its farthest point is more than this from the
+        chord, metres (0.08).
+    min_split_points: a set the split leaves needs at least this many readings to enter the
+        merge; smaller ones (isolated outliers, slivers) are dropped (5).
+    merge_distance: neighbouring lines merge while every member of the union is within this
+        of the union's TLS line, metres (0.10; 0 disables the merge).
+    """
+
     split_distance: float = 0.08
     min_split_points: int = 5
     merge_distance: float = 0.10
 
     def __post_init__(self) -> None:
         check_fields(self, [
-            *shared_checks(self),
-            ("min_length", self.min_length >= 0, ">= 0 (metres)"),
-            ("fit", self.fit in FIT_KINDS, f"one of {FIT_KINDS}"),
+            *self.baseline_checks(),
             ("split_distance", self.split_distance > 0, "> 0 (metres)"),
             ("min_split_points", isinstance(self.min_split_points, int) and self.min_split_points >= 2,
              "an int >= 2"),

@@ -34,10 +34,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mapping._params import check_fields, shared_checks
+from mapping._params import check_fields
 from mapping.breakpoints import BreakpointParams, adaptive_breakpoints
 from mapping.iepf import (
-    FIT_KINDS,
+    BaselineParams,
     _fit_one,
     fits_from_moments,
     lines_from_groups,
@@ -51,7 +51,7 @@ __all__ = ["SMSMParams", "extract_smsm", "clusters", "merge_collinear"]
 
 
 @dataclass(frozen=True)
-class SMSMParams:
+class SMSMParams(BaselineParams):
     """Parameters of SMSM. Lengths in metres, counts in readings; defaults in parentheses.
 
     The fields shared with WSACParams and IEPFParams have the same name, meaning and default
@@ -59,17 +59,10 @@ class SMSMParams:
     segmentation, not a post-filter. How the SMSM-specific defaults were chosen on the
     benchmark is in docs/tuning.md.
 
-    sigma: range noise standard deviation of the scanner along the beam, metres (0.03); the
-        free-space rule's unit, and the orthogonal noise of the fit covariances in the
-        collinearity test (an upper bound of its orthogonal part; estimating it from each
-        fit's residuals makes short pieces overconfident).
-    min_range, min_points (after the merge), free_space_sigmas: as in `WSACParams`; each
-        line is one segment from its first to its last reading until the free-space rule
-        (:mod:`mapping.freespace`) cuts it.
-    min_length: a line must span at least this from its first to its last reading, after the
-        merge, metres (0.3).
-    fit: the final fit, "tls" or "range" (range-noise WTLS, the maximum-likelihood line; see
-        :func:`mapping.iepf.lines_from_groups`) ("tls").
+    The shared fields (sigma, min_range, min_points, min_length, free_space_sigmas, fit):
+        `mapping.iepf.BaselineParams`. SMSM's collinearity test takes ``sigma`` as the
+        orthogonal noise of the fit covariances (an upper bound of its orthogonal part;
+        estimating it from each fit's residuals makes short pieces overconfident).
     breakpoints: the adaptive breakpoint detector (lambda 10 deg as Borges and Aldon,
         sigma_r 0.03 m, the LMS2xx's range noise).
     min_cluster_points: clusters with fewer readings are outliers (2: a spurious reading is
@@ -84,12 +77,6 @@ class SMSMParams:
     merge_max_residual: the merged line must keep every member within this, metres (0.15, 5 sigma).
     """
 
-    sigma: float = 0.03
-    min_range: float = 0.01
-    min_points: int = 10
-    min_length: float = 0.3
-    free_space_sigmas: float = 5.0
-    fit: str = "tls"
     breakpoints: BreakpointParams = field(
         default_factory=lambda: BreakpointParams(lambda_angle=math.radians(10.0), sigma_r=0.03))
     min_cluster_points: int = 2
@@ -101,9 +88,7 @@ class SMSMParams:
 
     def __post_init__(self) -> None:
         check_fields(self, [
-            *shared_checks(self),
-            ("min_length", self.min_length >= 0, ">= 0 (metres)"),
-            ("fit", self.fit in FIT_KINDS, f"one of {FIT_KINDS}"),
+            *self.baseline_checks(),
             ("min_cluster_points", self.min_cluster_points >= 1, ">= 1"),
             ("cluster_merge_distance", self.cluster_merge_distance >= 0, ">= 0 (metres)"),
             ("split_distance", self.split_distance > 0, "> 0 (metres)"),
