@@ -68,3 +68,88 @@ def test_the_driver_reports_the_model_from_the_type_string(model):
         assert lms.config.model == model
         assert lms.model_text == settings.type_string.strip()
         assert lms.model_text.startswith(tuple(SICKTOOLBOX_TYPES))
+
+
+# ------------------------------------------------------------ real-time indices
+#
+# The protocol sheet (3. 30h, B0h layout): with 77h block C bit 1 set, a B0
+# ends with BYTE scan counter (+1 per mirror revolution, mod 256) and BYTE
+# telegram counter (+1 per measured-value telegram). The emulator keeps the
+# scan counter as the number of the revolution that completed the scan, so it
+# advances by 2 per 180/0.5 scan at 500 kBd and by the revolutions between two
+# sent scans at lower rates. The real capture cannot show the counter itself:
+# that unit ran with the indices off (availability 0, every B0 exactly 2 + 2 * 361
+# data bytes). What it does show is that the telegrams are a whole number of
+# mirror revolutions apart (16 at 38400 Bd, 213.3 ms), the unit a revolution
+# counter counts in.
+
+REVOLUTION = 1 / 75  # s, the LMS2xx mirror (75 Hz)
+
+
+def real_capture_replies(shared_data) -> list[m.Reply]:
+    data = (shared_data / "lms200-real-38400.bin").read_bytes()
+    return [m.parse_reply(e) for e in TelegramDecoder().feed(data) if isinstance(e, Telegram)]
+
+
+def real_b0_receive_times(shared_data) -> list[float]:
+    """The host's receive time (s) of every B0 in the real text log."""
+    import datetime
+    import lzma
+    import re
+    stamp = re.compile(r"(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}): Got message: .*payload = b['\"]\\xb0")
+    times = []
+    with lzma.open(shared_data / "lms200-real-38400.log.xz", "rt", errors="replace") as log:
+        for line in log:
+            if found := stamp.search(line):
+                when = datetime.datetime.strptime(found.group(1), "%Y-%m-%d %H:%M:%S,%f")
+                times.append(when.timestamp())
+    return times
+
+
+def test_the_real_unit_sent_no_realtime_indices(shared_data):
+    replies = real_capture_replies(shared_data)
+    scans = [r for r in replies if isinstance(r, m.MeasuredValues)]
+    config = next(r for r in replies if isinstance(r, m.ConfigReply)).config
+    assert len(scans) == 227
+    assert config.availability & 0b10 == 0  # block C bit 1 "send real-time indices" off
+    assert {(len(s.values), s.scan_counter, s.telegram_counter) for s in scans} == {(361, None, None)}
+
+
+def test_real_telegrams_are_whole_mirror_revolutions_apart(shared_data):
+    import numpy as np
+    times = real_b0_receive_times(shared_data)
+    assert len(times) == 227
+    gaps = np.diff(times)
+    # The real log: median 213.0 ms = 15.98 revolutions; 182 of 226 gaps are 16
+    # revolutions, the rest (scans the host lost) 32 or 48, within the log's 1 ms stamps
+    # and 3-4 ms jitter.
+    assert np.median(gaps) == pytest.approx(16 * REVOLUTION, rel=0.005)
+    revolutions = np.round(gaps / REVOLUTION)
+    assert np.sum(revolutions == 16) >= 180
+    assert set(np.unique(revolutions[np.abs(revolutions - 16) > 2])) <= {32, 48}
+
+
+@pytest.mark.parametrize("baud", [500000, 38400])
+def test_emulator_scan_counter_counts_mirror_revolutions(baud):
+    device = Device(DeviceSettings(initial_baud=baud, realtime_indices=True, variant=(180, 50),
+                                   boot_delay=0.0, mode_switch_delay=0.01))
+    t, step = 0.0, 0.001
+    device.receive(m.SwitchMode.stream_all().encode(), 0.05)
+    out = bytearray()
+    while t < 3.0:
+        t += step
+        out += device.transmit(t)
+    scans = [r for r in map(m.parse_reply, (e for e in TelegramDecoder().feed(bytes(out))
+                                            if isinstance(e, Telegram) and e.command == 0xB0))]
+    sent = list(device.history)
+    assert len(scans) >= 10
+    assert [s.scan_counter for s in scans] == [h.scan_counter & 0xFF for h in sent][:len(scans)]
+    telegram_steps = {(b.telegram_counter - a.telegram_counter) % 256
+                      for a, b in zip(scans, scans[1:], strict=False)}
+    assert telegram_steps == {1}
+    for a, b in zip(sent, sent[1:], strict=False):
+        revolutions = round((b.t_end - a.t_end) / device.settings.revolution_period)
+        assert (b.scan_counter - a.scan_counter) % 256 == revolutions
+    if baud == 500000:  # every 180/0.5 scan: two revolutions each
+        assert {(b.scan_counter - a.scan_counter) % 256
+                for a, b in zip(sent, sent[1:], strict=False)} == {2}
