@@ -54,6 +54,7 @@ class OperatingMode:
     ON_REQUEST = 0x25
     MEAN = 0x26
     SUBRANGE = 0x27
+    MEAN_SUBRANGE = 0x28
     INTERLACED = 0x2A
     TEST_PASSWORD = 0x30
 
@@ -63,6 +64,31 @@ def check_baud(rate: int) -> int:
     if rate not in BAUD_CODES:
         raise ConfigError(f"baud must be one of {_BAUD_TEXT} (got {rate!r})")
     return rate
+
+
+#: Scans a mean may average (20h 26h/28h), and the value numbers a sub-range may span (27h/28h).
+MEANS_RANGE = (2, 250)
+SUBRANGE_LIMITS = (1, 401)
+
+
+def check_means(means: int) -> int:
+    """``means`` if the device can average that many scans (2..250), else :class:`ConfigError`."""
+    lo, hi = MEANS_RANGE
+    if isinstance(means, bool) or not isinstance(means, int) or not lo <= means <= hi:
+        raise ConfigError(f"number of scans to average must be an integer {lo}..{hi} "
+                          f"(got {means!r})")
+    return means
+
+
+def check_subrange(first: int, last: int) -> tuple[int, int]:
+    """(first, last) if they are a sub-range the device accepts: 1-based value numbers,
+    1 <= first <= last <= 401; else :class:`ConfigError`."""
+    lo, hi = SUBRANGE_LIMITS
+    if not all(isinstance(v, int) and not isinstance(v, bool) for v in (first, last)) \
+            or not lo <= first <= last <= hi:
+        raise ConfigError(f"sub-range must be value numbers FIRST:LAST with {lo} <= FIRST <= "
+                          f"LAST <= {hi} (got {first!r}:{last!r})")
+    return first, last
 
 
 def _fixed(name: str, data: bytes, n: int) -> None:
@@ -146,6 +172,38 @@ class SwitchMode(Request):
     def interlaced(cls) -> SwitchMode:
         """2Ah: stream every partial scan as soon as it is measured."""
         return cls(OperatingMode.INTERLACED)
+
+    @classmethod
+    def mean(cls, means: int) -> SwitchMode:
+        """26h: stream the mean of every ``means`` scans (2..250) as B6h."""
+        return cls(OperatingMode.MEAN, bytes((check_means(means),)))
+
+    @classmethod
+    def subrange(cls, first: int, last: int) -> SwitchMode:
+        """27h: stream values ``first``..``last`` (1-based, 1..401) of every scan as B7h."""
+        first, last = check_subrange(first, last)
+        return cls(OperatingMode.SUBRANGE, struct.pack("<HH", first, last))
+
+    @classmethod
+    def mean_subrange(cls, means: int, first: int, last: int) -> SwitchMode:
+        """28h: stream the mean of every ``means`` scans, values ``first``..``last``, as BFh."""
+        first, last = check_subrange(first, last)
+        return cls(OperatingMode.MEAN_SUBRANGE, struct.pack("<BHH", check_means(means), first, last))
+
+    @property
+    def means(self) -> int | None:
+        """The number of scans averaged (26h/28h), else None."""
+        if self.mode in (OperatingMode.MEAN, OperatingMode.MEAN_SUBRANGE) and self.params:
+            return self.params[0]
+        return None
+
+    @property
+    def value_range(self) -> tuple[int, int] | None:
+        """(first, last), 1-based value numbers of a sub-range (27h/28h), else None."""
+        p = self.params[1:] if self.mode == OperatingMode.MEAN_SUBRANGE else self.params
+        if self.mode in (OperatingMode.SUBRANGE, OperatingMode.MEAN_SUBRANGE) and len(p) == 4:
+            return struct.unpack("<HH", p)
+        return None
 
     @classmethod
     def baud(cls, rate: int) -> SwitchMode:
@@ -531,43 +589,162 @@ class MeasuredValues(Reply):
         return (len(self.values) | (self.partial & 3) << 11 | bool(self.interlaced) << 13
                 | int(self.units) << 14)
 
+    #: The first (0-based, into the variant's values) and number of scans averaged;
+    #: a B0h is every value of one scan.
+    first_index: ClassVar[int] = 0
+    means: ClassVar[int] = 1
+
+    def _header(self) -> bytes:
+        """The bytes before the count word (none in a B0h)."""
+        return b""
+
     def encode_data(self) -> bytes:
-        out = self.count_word.to_bytes(2, "little") + self.values.astype(_VALUE_DTYPE).tobytes()
+        out = (self._header() + self.count_word.to_bytes(2, "little")
+               + self.values.astype(_VALUE_DTYPE).tobytes())
         if self.scan_counter is not None:
             out += bytes((self.scan_counter, self.telegram_counter))
         return out
 
     @classmethod
     def from_data(cls, data: bytes) -> MeasuredValues:
-        if len(data) < 2:
-            raise ProtocolError(f"measured values (B0h): {len(data)} data bytes, no count word")
-        count = data[0] | data[1] << 8
-        n = count & 0x3FF
-        extra = len(data) - 2 - 2 * n
-        if extra == 0:
-            scan_counter = telegram_counter = None
-        elif extra == 2:
-            scan_counter, telegram_counter = data[-2], data[-1]
-        else:
-            raise ProtocolError(f"measured values (B0h): count word says {n} values but there "
-                                f"are {len(data) - 2} bytes after it")
-        unit_bits = count >> 14
-        if unit_bits > 1:
-            raise ProtocolError(f"measured values (B0h): reserved units bits {unit_bits:02b}")
-        return cls(np.frombuffer(data, dtype=_VALUE_DTYPE, count=n, offset=2),
-                   Units(unit_bits), (count >> 11) & 3, bool(count & 0x2000),
-                   scan_counter, telegram_counter)
+        return cls(**_values_fields("measured values (B0h)", data))
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, MeasuredValues):
             return NotImplemented
-        return (self.units == other.units and self.partial == other.partial
+        return (type(self) is type(other) and self._header() == other._header()
+                and self.units == other.units and self.partial == other.partial
                 and self.interlaced == other.interlaced
                 and self.scan_counter == other.scan_counter
                 and self.telegram_counter == other.telegram_counter
                 and np.array_equal(self.values, other.values))
 
     __hash__ = None  # type: ignore[assignment]
+
+
+def _values_fields(name: str, data: bytes) -> dict:
+    """The fields of a count word, its values and the optional real-time indices
+    (``data`` from the count word on), as keyword arguments of :class:`MeasuredValues`."""
+    if len(data) < 2:
+        raise ProtocolError(f"{name}: {len(data)} data bytes, no count word")
+    count = data[0] | data[1] << 8
+    n = count & 0x3FF
+    extra = len(data) - 2 - 2 * n
+    if extra == 0:
+        scan_counter = telegram_counter = None
+    elif extra == 2:
+        scan_counter, telegram_counter = data[-2], data[-1]
+    else:
+        raise ProtocolError(f"{name}: count word says {n} values but there "
+                            f"are {len(data) - 2} bytes after it")
+    unit_bits = count >> 14
+    if unit_bits > 1:
+        raise ProtocolError(f"{name}: reserved units bits {unit_bits:02b}")
+    return dict(values=np.frombuffer(data, dtype=_VALUE_DTYPE, count=n, offset=2),
+                units=Units(unit_bits), partial=(count >> 11) & 3,
+                interlaced=bool(count & 0x2000), scan_counter=scan_counter,
+                telegram_counter=telegram_counter)
+
+
+def _check_header_means(name: str, means: int) -> None:
+    if not MEANS_RANGE[0] <= means <= MEANS_RANGE[1]:
+        raise ProtocolError(f"{name}: the mean of {means} scans (the device averages "
+                            f"{MEANS_RANGE[0]}..{MEANS_RANGE[1]})")
+
+
+def _check_header_range(name: str, first: int, last: int, n: int) -> None:
+    if not SUBRANGE_LIMITS[0] <= first <= last <= SUBRANGE_LIMITS[1] or last - first + 1 != n:
+        raise ProtocolError(f"{name}: sub-range {first}..{last} with {n} values "
+                            f"(needs 1 <= first <= last <= 401 and last - first + 1 values)")
+
+
+@_reply
+@dataclass(frozen=True, eq=False, slots=True)
+class MeanValues(MeasuredValues):
+    """B6h (mode 26h): the mean of ``n_means`` scans (2..250), every value.
+
+    Data: BYTE n_means, then a B0h body (count word, values, [indices])."""
+
+    n_means: int = 2
+    CODE: ClassVar[int] = 0xB6
+
+    @property
+    def means(self) -> int:  # type: ignore[override]
+        return self.n_means
+
+    def _header(self) -> bytes:
+        return bytes((self.n_means,))
+
+    @classmethod
+    def from_data(cls, data: bytes) -> MeanValues:
+        name = "mean values (B6h)"
+        if len(data) < 1:
+            raise ProtocolError(f"{name}: no data")
+        _check_header_means(name, data[0])
+        return cls(n_means=data[0], **_values_fields(name, data[1:]))
+
+
+@_reply
+@dataclass(frozen=True, eq=False, slots=True)
+class SubrangeValues(MeasuredValues):
+    """B7h (mode 27h): values ``first``..``last`` of one scan (1-based value numbers
+    of the variant's scan, as sent). Data: WORD first, WORD last, then a B0h body."""
+
+    first: int = 1
+    last: int = 1
+    CODE: ClassVar[int] = 0xB7
+
+    @property
+    def first_index(self) -> int:  # type: ignore[override]
+        return self.first - 1
+
+    def _header(self) -> bytes:
+        return struct.pack("<HH", self.first, self.last)
+
+    @classmethod
+    def from_data(cls, data: bytes) -> SubrangeValues:
+        name = "sub-range values (B7h)"
+        if len(data) < 4:
+            raise ProtocolError(f"{name}: {len(data)} data bytes, no sub-range")
+        first, last = struct.unpack_from("<HH", data)
+        fields = _values_fields(name, data[4:])
+        _check_header_range(name, first, last, len(fields["values"]))
+        return cls(first=first, last=last, **fields)
+
+
+@_reply
+@dataclass(frozen=True, eq=False, slots=True)
+class MeanSubrangeValues(MeasuredValues):
+    """BFh (mode 28h): the mean of ``n_means`` scans, values ``first``..``last``.
+
+    Data: BYTE n_means, WORD first, WORD last, then a B0h body."""
+
+    n_means: int = 2
+    first: int = 1
+    last: int = 1
+    CODE: ClassVar[int] = 0xBF
+
+    @property
+    def means(self) -> int:  # type: ignore[override]
+        return self.n_means
+
+    @property
+    def first_index(self) -> int:  # type: ignore[override]
+        return self.first - 1
+
+    def _header(self) -> bytes:
+        return struct.pack("<BHH", self.n_means, self.first, self.last)
+
+    @classmethod
+    def from_data(cls, data: bytes) -> MeanSubrangeValues:
+        name = "mean sub-range values (BFh)"
+        if len(data) < 5:
+            raise ProtocolError(f"{name}: {len(data)} data bytes, no sub-range")
+        means, first, last = struct.unpack_from("<BHH", data)
+        _check_header_means(name, means)
+        fields = _values_fields(name, data[5:])
+        _check_header_range(name, first, last, len(fields["values"]))
+        return cls(n_means=means, first=first, last=last, **fields)
 
 
 # B1h status block: field -> (data offset, struct format). Data offset = payload
@@ -891,9 +1068,10 @@ REPLY_TYPES = dict(_REPLIES)
 __all__ = [
     "BAUD_CODES", "BAUD_WORDS", "CONFIG_BLOCK_SIZE", "DEFAULT_PASSWORD", "REPLY_TYPES",
     "REQUEST_TYPES", "STATUS_SIZE", "BadCommand", "ConfigBlock", "ConfigReply", "ConfigWritten",
-    "ErrorsReply", "MeasuredValues", "ModeSwitched", "OperatingMode", "PermanentBaudReply",
+    "MEANS_RANGE", "SUBRANGE_LIMITS", "ErrorsReply", "MeanSubrangeValues", "MeanValues",
+    "MeasuredValues", "ModeSwitched", "OperatingMode", "PermanentBaudReply",
     "PowerOn", "ReadConfig", "Reply", "Request", "RequestErrors", "RequestScan",
     "RequestStatus", "RequestType", "Reset", "ResetAck", "SetPermanentBaud", "SetVariant",
-    "StatusReply", "SwitchMode", "TypeReply", "UnknownReply", "UnknownRequest",
-    "VariantReply", "WriteConfig", "check_baud", "parse_reply", "parse_request",
+    "StatusReply", "SubrangeValues", "SwitchMode", "TypeReply", "UnknownReply", "UnknownRequest",
+    "VariantReply", "WriteConfig", "check_baud", "check_means", "check_subrange", "parse_reply", "parse_request",
 ]

@@ -347,7 +347,10 @@ class Scan:
     (the host's estimate of when the telegram's last byte left the device);
     ``sequence`` the host's count of scans; ``scan_counter`` / ``telegram_counter``
     the device's real-time indices (None unless enabled); ``partial`` the
-    interlaced partial number 0..3 (None for a complete scan).
+    interlaced partial number 0..3 (None for a complete scan); ``first`` the
+    0-based number, in the variant's values, of the first reading (0 unless the
+    device sent a sub-range, B7h/BFh) and ``means`` the number of scans each
+    reading is the mean of (1 unless B6h/BFh).
     """
 
     ranges: np.ndarray
@@ -360,6 +363,8 @@ class Scan:
     telegram_counter: int | None
     partial: int | None
     config: DeviceConfig
+    first: int = 0
+    means: int = 1
 
     def __len__(self) -> int:
         return len(self.ranges)
@@ -394,9 +399,16 @@ def decode_scan(values: MeasuredValues, config: DeviceConfig, timestamp: float =
                           "distances; use one of the distance modes 00h-06h, 0Fh")
     raw = values.values
     n = len(raw)
+    first = values.first_index
     if values.interlaced:
         angles = partial_angles(values.partial, n)
         partial: int | None = values.partial
+    elif getattr(values, "last", None) is not None:  # a sub-range (B7h, BFh)
+        if first + n > config.variant.n_values:
+            raise ProtocolError(f"measured values: sub-range {first + 1}..{first + n}, but "
+                                f"variant {config.variant} has {config.variant.n_values} values")
+        angles = config.variant.angles()[first:first + n]
+        partial = None
     else:
         if n != config.variant.n_values:
             raise ProtocolError(f"measured values: {n} values, but variant {config.variant} "
@@ -419,6 +431,8 @@ def decode_scan(values: MeasuredValues, config: DeviceConfig, timestamp: float =
         telegram_counter=values.telegram_counter,
         partial=partial,
         config=config,
+        first=first,
+        means=values.means,
     )
 
 

@@ -251,9 +251,9 @@ def test_malformed_request_raises_protocol_error(command, data):
 
 
 def test_unknown_codes_are_kept():
-    r = parse_reply(Telegram(0x80, 0xB6, b"\x01\x02", 0x11))
-    assert r == UnknownReply(0xB6, b"\x01\x02", 0x11)
-    assert r.to_telegram().encode() == Telegram(0x80, 0xB6, b"\x01\x02", 0x11).encode()
+    r = parse_reply(Telegram(0x80, 0xC4, b"\x01\x02", 0x11))
+    assert r == UnknownReply(0xC4, b"\x01\x02", 0x11)
+    assert r.to_telegram().encode() == Telegram(0x80, 0xC4, b"\x01\x02", 0x11).encode()
     q = parse_request(Telegram(0x00, 0x44, b"\x07"))
     assert q == UnknownRequest(0x44, b"\x07")
     assert q.encode() == Telegram(0x00, 0x44, b"\x07").encode()
