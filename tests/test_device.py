@@ -102,7 +102,8 @@ def test_requests_are_ignored_while_booting():
     ("02 00 01 00 10 34 12", "02 80 02 00 91 10 79 30"),
     (encode_request(0x55).hex(), "02 80 02 00 92 10 7F 33"),  # unknown command
     (encode_request(0x30, b"\x05").hex(), "02 80 02 00 92 10 7F 33"),  # unsupported 30h mode
-    (encode_request(0x20, b"\x26\x05").hex(), "02 80 02 00 92 10 7F 33"),  # mean values: not modelled
+    (encode_request(0x20, b"\x29\x01\x00\x05\x00").hex(),
+     "02 80 02 00 92 10 7F 33"),  # values with field values (BEh): not modelled
 ])
 def test_ack_then_exact_reply(request_bytes, reply):
     host = booted()

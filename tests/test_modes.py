@@ -137,3 +137,79 @@ def test_subrange_beyond_the_variant_is_refused():
     r = m.SubrangeValues(np.arange(10, dtype=np.uint16), first=180, last=189)
     with pytest.raises(ProtocolError, match="variant 180/1 has 181 values"):
         decode_scan(r, DeviceConfig(variant=Variant(180, 100)))
+
+
+# ------------------------------------------------------- the emulated device (virtual clock)
+
+from fixtures.device import Device, DeviceSettings  # noqa: E402
+from fixtures.world import NoiseModel  # noqa: E402
+
+
+def stream_replies(request: m.SwitchMode, seconds: float = 1.0, **settings) -> tuple[Device, list]:
+    """Boot a Device at 500 kBd, send ``request``, run ``seconds``: the device and its replies."""
+    device = Device(DeviceSettings(**{"initial_baud": 500000, "boot_delay": 0.0,
+                                      "mode_switch_delay": 0.01, **settings}))
+    t, out = 0.01, bytearray(device.transmit(0.01))
+    device.receive(request.encode(), t)
+    while t < seconds:
+        t += 0.001
+        out += device.transmit(t)
+    return device, [m.parse_reply(e) for e in TelegramDecoder().feed(bytes(out))
+                    if isinstance(e, Telegram) and e.command != 0x90]
+
+
+@pytest.mark.parametrize("request_, kind, n, first, means", [
+    (m.SwitchMode.mean(5), m.MeanValues, 361, 0, 5),
+    (m.SwitchMode.subrange(27, 299), m.SubrangeValues, 273, 26, 1),
+    (m.SwitchMode.mean_subrange(3, 10, 20), m.MeanSubrangeValues, 11, 9, 3),
+])
+def test_device_answers_the_mode_with_a0_and_streams_it(request_, kind, n, first, means):
+    device, replies = stream_replies(request_)
+    assert replies[0] == m.ModeSwitched(True)
+    scans = replies[1:]
+    assert scans and all(type(r) is kind for r in scans)
+    assert {(len(r.values), r.first_index, r.means) for r in scans} == {(n, first, means)}
+    # 180/0.5 at 500 kBd: a scan every 2 revolutions (37.5 Hz), a mean every `means` scans
+    assert len(scans) == pytest.approx(0.99 * 37.5 / means, abs=1.5)
+    sent = list(device.history)
+    assert [s.values.tolist() for s in sent][:len(scans)] == [r.values.tolist() for r in scans]
+
+
+def test_mean_values_are_the_mean_of_that_many_scans():
+    """A still robot and Gaussian noise only: consecutive B0 scans differ by sigma * sqrt(2)
+    per beam, consecutive means of 16 scans by a quarter of that."""
+    still = dict(robot_speed=0.0, noise=NoiseModel(sigma=0.05, spurious_fraction=0.0),
+                 variant=(180, 100))
+
+    def spread(request, seconds):
+        device, replies = stream_replies(request, seconds, **still)
+        config = device.device_config
+        ranges = np.array([decode_scan(r, config).ranges for r in replies[1:]])
+        return np.nanstd(np.diff(ranges, axis=0))
+
+    single = spread(m.SwitchMode.stream_all(), 0.5)
+    mean16 = spread(m.SwitchMode.mean(16), 2.5)
+    assert single == pytest.approx(0.05 * np.sqrt(2), rel=0.1)
+    assert mean16 / single == pytest.approx(1 / 4, rel=0.15)
+
+
+@pytest.mark.parametrize("params", ["26 01", "26 FB", "27 00 00 05 00", "27 0A 00 6A 01",
+                                    "28 05 14 00 0A 00"])
+def test_device_refuses_out_of_range_parameters(params):
+    # 27h 10..362: beyond the 361 values of 180/0.5
+    _, replies = stream_replies(m.SwitchMode(int(params[:2], 16), H(params[3:])), 0.3)
+    assert replies == [m.ModeSwitched(False)]
+
+
+@pytest.mark.parametrize("params", ["26", "27 01 00 05", "28 05 01 00"])
+def test_device_answers_92h_to_parameters_of_the_wrong_size(params):
+    _, replies = stream_replies(m.SwitchMode(int(params[:2], 16), H(params[3:])), 0.3)
+    assert [r.CODE for r in replies] == [0x92]
+
+
+def test_stop_streaming_ends_a_value_mode():
+    device, _ = stream_replies(m.SwitchMode.mean_subrange(2, 1, 5), 0.3)
+    device.receive(m.SwitchMode.on_request().encode(), 0.3)
+    device.transmit(0.5)
+    sent = device.stats.scans_sent
+    assert device.transmit(1.0) == b"" and device.stats.scans_sent == sent
