@@ -111,6 +111,9 @@ _POWER_ON = 0x90
 _BAD_COMMAND = 0x92
 _MODE_SWITCHED = 0xA0
 _MEASURED_VALUES = 0xB0
+#: Every reply that carries a scan's values: B0h, mean values B6h, sub-range B7h,
+#: mean sub-range BFh.
+_SCAN_REPLIES = frozenset((0xB0, 0xB6, 0xB7, 0xBF))
 
 
 @dataclass(frozen=True, slots=True)
@@ -390,6 +393,12 @@ class LMS2xx:
         at 1 deg steps offset by 0.25 deg x partial, whatever the variant (the
         variant's resolution picks the partials: 1 deg -> 0, 0.5 deg -> 0, 2,
         0.25 deg -> 0..3, so 100/0.25 gives 180 deg at 0.25 deg in four partials).
+    means:
+        Stream the mean of every ``means`` scans (2..250; 20h 26h, B6h); 1: every scan.
+    subrange:
+        (first, last): stream only values first..last of each scan (1-based value
+        numbers of the variant, 1..401; 20h 27h, B7h; with ``means``: 20h 28h, BFh).
+        ``Scan.first`` is then first - 1.
     queue_size:
         Scans kept for the consumer; older ones are dropped (and counted).
     on_event:
@@ -402,7 +411,8 @@ class LMS2xx:
     def __init__(self, port: str, baud: int = 38400, variant: Variant | str = DEFAULT_VARIANT,
                  units: Units | str = Units.MM, measuring_mode: MeasuringMode | int | None = None,
                  realtime_indices: bool = False, address: int = 0, reconnect: bool = True, *,
-                 stream: bool = True, interlaced: bool = False, queue_size: int = 64,
+                 stream: bool = True, interlaced: bool = False, means: int = 1,
+                 subrange: tuple[int, int] | None = None, queue_size: int = 64,
                  on_event: Callable[[SessionEvent], None] | None = None,
                  timeouts: Timeouts = Timeouts(), backoff: Backoff = Backoff(),
                  restore_on_close: bool = True) -> None:
@@ -415,6 +425,14 @@ class LMS2xx:
         self.port = str(port)
         self.baud = int(baud)
         self.variant = Variant.parse(variant)
+        self.means = 1 if means == 1 else msg.check_means(means)
+        self.subrange = None if subrange is None else msg.check_subrange(*subrange)
+        if (self.means > 1 or self.subrange) and (interlaced or not stream):
+            raise ConfigError("mean values and sub-ranges are streamed scans: they do not go "
+                              "with interlaced or polled scans")
+        if self.subrange and self.subrange[1] > self.variant.n_values:
+            raise ConfigError(f"sub-range {self.subrange[0]}:{self.subrange[1]} is beyond the "
+                              f"{self.variant.n_values} values of variant {self.variant}")
         self.units = Units.parse(units)
         self.measuring_mode = None if measuring_mode is None else MeasuringMode.parse(measuring_mode)
         self.realtime_indices = bool(realtime_indices)
@@ -731,6 +749,10 @@ class LMS2xx:
         mode = "streaming" if self.streaming else "polled"
         if self.interlaced:
             mode += " interlaced partial scans"
+        if self.means > 1:
+            mode += f", mean of {self.means} scans"
+        if self.subrange:
+            mode += f", values {self.subrange[0]}..{self.subrange[1]}"
         return (f"{c.model or 'LMS2xx'} {c.firmware} at {c.baud} Bd, variant {c.variant}, "
                 f"{c.units}, mode {c.measuring_mode.value:#04x}, {mode}")
 
@@ -845,8 +867,21 @@ class LMS2xx:
         if self.streaming and self.interlaced:
             self._switch_mode(msg.SwitchMode.interlaced(), "stream partial scans (20h 2Ah)")
         elif self.streaming:
-            self._switch_mode(msg.SwitchMode.stream_all(), "stream all values (20h 24h)")
+            self._switch_mode(*self._stream_request())
         self._stream_since = time.monotonic()
+
+    def _stream_request(self) -> tuple[msg.SwitchMode, str]:
+        """The 20h request that streams what was asked for, and what it does."""
+        if self.subrange and self.means > 1:
+            return (msg.SwitchMode.mean_subrange(self.means, *self.subrange),
+                    f"stream the mean of {self.means} scans, values {self.subrange[0]}.."
+                    f"{self.subrange[1]} (20h 28h)")
+        if self.subrange:
+            return (msg.SwitchMode.subrange(*self.subrange),
+                    f"stream values {self.subrange[0]}..{self.subrange[1]} (20h 27h)")
+        if self.means > 1:
+            return msg.SwitchMode.mean(self.means), f"stream the mean of {self.means} scans (20h 26h)"
+        return msg.SwitchMode.stream_all(), "stream all values (20h 24h)"
 
     def _switch_mode(self, request, what: str, tries: int | None = None,
                      ack_wait: float | None = None) -> None:
@@ -1041,7 +1076,7 @@ class LMS2xx:
         times = wire_times([ev.end for ev in events], decoder.offset, now, byte_time)
         if self._running and self._pending is None:  # streaming: scans leave on a lattice
             scans = [i for i, ev in enumerate(events)
-                     if isinstance(ev, Telegram) and ev.command == _MEASURED_VALUES]
+                     if isinstance(ev, Telegram) and ev.command in _SCAN_REPLIES]
             refined = lattice_times([times[i] for i in scans], [events[i].end for i in scans],
                                     [len(events[i]) for i in scans], self._sequencer.interval)
             for i, t in zip(scans, refined, strict=True):
@@ -1058,7 +1093,7 @@ class LMS2xx:
                     pending.heard.set()
                     pending.event.set()
                     return
-            if ev.command == _MEASURED_VALUES:
+            if ev.command in _SCAN_REPLIES:
                 self._deliver(ev, t_end)
             elif ev.command == _POWER_ON:
                 if self._resetting:
@@ -1123,14 +1158,20 @@ class LMS2xx:
         if self.interlaced:
             return self._revolution
         variant = self.config.variant if self.config else self.variant
-        return {100: 1, 50: 2, 25: 4}[variant.resolution] * self._revolution
+        return {100: 1, 50: 2, 25: 4}[variant.resolution] * self._revolution * self.means
 
     def _nominal_interval(self) -> float:
         """Expected time between delivered complete scans, seconds: a new scan can
         only go out once the previous one has left the wire (10 bits a byte)."""
         variant = self.config.variant if self.config else self.variant
         n_values = 181 if self.interlaced else variant.n_values
-        size = 10 + 2 * n_values + (2 if self.realtime_indices else 0)
+        header = 0  # the bytes before the count word: BYTE n (B6h), WORD first, last (B7h)
+        if self.subrange:
+            n_values = self.subrange[1] - self.subrange[0] + 1
+            header += 4
+        if self.means > 1:
+            header += 1
+        size = 10 + header + 2 * n_values + (2 if self.realtime_indices else 0)
         wire = size * BITS_PER_BYTE / self._wire_baud
         period = self._scan_period()
         return math.ceil(wire / period - 1e-9) * period

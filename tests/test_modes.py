@@ -213,3 +213,42 @@ def test_stop_streaming_ends_a_value_mode():
     device.transmit(0.5)
     sent = device.stats.scans_sent
     assert device.transmit(1.0) == b"" and device.stats.scans_sent == sent
+
+
+# ------------------------------------------------- the driver against the emulator, through a pty
+
+from driver.session import LMS2xx, Timeouts  # noqa: E402
+from fixtures.emulator import Emulator  # noqa: E402
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("options, n, first, means", [
+    (dict(means=4), 361, 0, 4),
+    (dict(subrange=(27, 299)), 273, 26, 1),
+    (dict(means=3, subrange=(1, 10)), 10, 0, 3),
+    (dict(subrange=(361, 361)), 1, 360, 1),
+])
+def test_driver_streams_each_mode_from_the_emulator(options, n, first, means):
+    settings = DeviceSettings(initial_baud=500000, mode_switch_delay=0.01, boot_delay=0.05)
+    with Emulator(settings) as emu, \
+            LMS2xx(emu.path, baud=500000, variant="180/0.5", timeouts=Timeouts(baud_settle=0.02),
+                   **options) as lms:
+        scans = [lms.read_scan(timeout=5.0) for _ in range(4)]
+        sent = list(emu.history)
+    angles = Variant(180, 50).angles()[first:first + n]
+    for scan in scans:
+        assert (len(scan), scan.first, scan.means) == (n, first, means)
+        assert np.array_equal(scan.angles, angles)
+        assert any(np.array_equal(e.ranges, scan.ranges, equal_nan=True) for e in sent)
+    assert lms.stats.protocol_errors == 0
+
+
+@pytest.mark.parametrize("options, text", [
+    (dict(means=1000), "2..250"),
+    (dict(subrange=(0, 3)), "1 <= FIRST <= LAST <= 401"),
+    (dict(subrange=(1, 362)), "beyond the 361 values of variant 180/0.5"),
+    (dict(means=2, interlaced=True), "do not go with interlaced or polled"),
+])
+def test_driver_options_are_checked_before_opening(options, text):
+    with pytest.raises(ConfigError, match=text):
+        LMS2xx("/dev/null-not-opened", variant="180/0.5", **options)
