@@ -252,3 +252,50 @@ def test_driver_streams_each_mode_from_the_emulator(options, n, first, means):
 def test_driver_options_are_checked_before_opening(options, text):
     with pytest.raises(ConfigError, match=text):
         LMS2xx("/dev/null-not-opened", variant="180/0.5", **options)
+
+
+# ------------------------------------------------------------------ scanlines scan
+
+import json  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def scan_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "service.cli", "scan", *args],
+                          capture_output=True, text=True, timeout=60, cwd=REPO)
+
+
+@pytest.mark.timeout(90)
+def test_scan_command_streams_a_mean_subrange_from_the_emulator():
+    settings = DeviceSettings(initial_baud=9600, mode_switch_delay=0.01, boot_delay=0.05)
+    with Emulator(settings) as emu:
+        proc = scan_cli("--port", emu.path, "--baud", "500000", "--variant", "180/1",
+                        "--mean", "3", "--subrange", "10:20", "--count", "2")
+    assert proc.returncode == 0, proc.stderr
+    objs = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert len(objs) == 2
+    for obj in objs:
+        assert (len(obj["ranges"]), obj["first"], obj["means"]) == (11, 9, 3)
+        assert np.degrees(obj["angles"][0]) == pytest.approx(9.0, abs=1e-3)
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--mean", "1"], ["--mean", "'1'", "2..250"]),
+    (["--mean", "many"], ["--mean", "2..250"]),
+    (["--subrange", "5"], ["--subrange", "FIRST:LAST", "1 <= FIRST <= LAST <= 401"]),
+    (["--subrange", "20:10"], ["--subrange", "1 <= FIRST <= LAST <= 401"]),
+    (["--subrange", "1:402"], ["--subrange", "401"]),
+    (["--variant", "180/1", "--subrange", "1:200"], ["--subrange", "181 values", "--variant"]),
+])
+def test_bad_mode_options_exit_2_naming_the_option_and_accepted_values(args, words):
+    proc = scan_cli("--port", "/dev/null", *args)
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if "error" in line]
+    assert len(lines) == 1, proc.stderr
+    for word in words:
+        assert word in lines[0], f"{word!r} not in {lines[0]!r}"

@@ -3,7 +3,11 @@
 JSON (the default) prints one object per scan: ``sequence``, ``timestamp``
 (seconds since the epoch of the telegram's last byte), ``scan_counter`` (the
 device's, null unless real-time indices are on), ``ranges`` in metres (null for
-no return) and ``angles`` in radians (0 at the device's right, counter-clockwise).
+no return) and ``angles`` in radians (0 at the device's right, counter-clockwise),
+``first`` (the 0-based number of the first value, 0 unless ``--subrange``) and
+``means`` (scans averaged into each value, 1 unless ``--mean``).
+``--mean N`` streams the mean of every N scans (20h 26h), ``--subrange
+FIRST:LAST`` only values FIRST..LAST, 1-based (20h 27h); both together: 20h 28h.
 ``--format text`` prints a short human line per scan instead. Without
 ``--port`` the built-in emulator is started, so the command always works.
 """
@@ -21,6 +25,8 @@ import time
 
 import numpy as np
 
+from driver import messages
+from driver.errors import ConfigError
 from driver.scan import Scan, Variant
 from driver.session import LMS2xx
 from service.commands import _args
@@ -47,6 +53,27 @@ def _seconds(text: str) -> float:
     return value
 
 
+def _means(text: str) -> int:
+    lo, hi = messages.MEANS_RANGE
+    try:
+        return messages.check_means(int(text))
+    except (ValueError, ConfigError):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of scans to average "
+                                         f"({lo}..{hi})") from None
+
+
+def _subrange(text: str) -> tuple[int, int]:
+    lo, hi = messages.SUBRANGE_LIMITS
+    try:
+        first, last = (int(part) for part in text.split(":"))
+        return messages.check_subrange(first, last)
+    except (ValueError, ConfigError):
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a sub-range FIRST:LAST of value numbers, "
+            f"{lo} <= FIRST <= LAST <= {hi} (and at most the variant's values: 181 for "
+            "180/1, 361 for 180/0.5, 101, 201, 401 for 100/1, 100/0.5, 100/0.25)") from None
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "scan", help="read scans from an LMS2xx and print them",
@@ -61,6 +88,11 @@ def register(subparsers) -> None:
                         "(default 180/0.5)")
     p.add_argument("--units", choices=("mm", "cm"), default="mm",
                    help="distance unit of the device (default mm)")
+    p.add_argument("--mean", type=_means, default=1, metavar="N",
+                   help="stream the mean of every N scans, 2..250 (20h 26h; default: every scan)")
+    p.add_argument("--subrange", type=_subrange, default=None, metavar="FIRST:LAST",
+                   help="stream only values FIRST..LAST of each scan, 1-based, 1..401 and at "
+                        "most the variant's values (20h 27h; with --mean 20h 28h)")
     p.add_argument("--count", type=_count, default=10, metavar="N",
                    help="scans to print, 0 for no limit (default 10)")
     p.add_argument("--format", choices=("json", "text"), default="json",
@@ -80,6 +112,8 @@ def scan_to_json(scan: Scan) -> str:
         "scan_counter": scan.scan_counter,
         "ranges": ranges.tolist(),
         "angles": np.round(scan.angles, 6).tolist(),
+        "first": scan.first,
+        "means": scan.means,
     }, separators=(",", ":"))
 
 
@@ -116,6 +150,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    if args.subrange and args.subrange[1] > args.variant.n_values:
+        print(f"scanlines scan: error: argument --subrange: {args.subrange[0]}:"
+              f"{args.subrange[1]} goes beyond the {args.variant.n_values} values of "
+              f"--variant {args.variant} (LAST 1..{args.variant.n_values})", file=sys.stderr)
+        return 2
     with contextlib.ExitStack() as stack:
         port = args.port
         if port is None:
@@ -127,7 +166,8 @@ def _run(args: argparse.Namespace) -> int:
             print(f"scanlines scan: no --port given, using the built-in emulator at {port}",
                   file=sys.stderr)
         session = stack.enter_context(
-            LMS2xx(port, baud=args.baud, variant=args.variant, units=args.units))
+            LMS2xx(port, baud=args.baud, variant=args.variant, units=args.units,
+                   means=args.mean, subrange=args.subrange))
         print(f"scanlines scan: {port}: {session.model_text or 'LMS2xx'} at {args.baud} Bd, "
               f"variant {args.variant}, {args.units}", file=sys.stderr)
         fmt = scan_to_json if args.format == "json" else scan_to_text
