@@ -10,7 +10,11 @@ WORD first, WORD last, count word, values, [indices], status.
 
 from __future__ import annotations
 
+import json
 import struct
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +23,12 @@ from driver import messages as m
 from driver.errors import ConfigError, ProtocolError
 from driver.framing import Telegram, TelegramDecoder, sick_crc16_reference
 from driver.scan import DeviceConfig, Units, Variant, decode_scan
+from driver.session import LMS2xx, Timeouts
+from fixtures.device import Device, DeviceSettings
+from fixtures.emulator import Emulator
+from fixtures.world import NoiseModel
+
+REPO = Path(__file__).resolve().parent.parent
 
 
 def H(text: str) -> bytes:
@@ -141,8 +151,6 @@ def test_subrange_beyond_the_variant_is_refused():
 
 # ------------------------------------------------------- the emulated device (virtual clock)
 
-from fixtures.device import Device, DeviceSettings  # noqa: E402
-from fixtures.world import NoiseModel  # noqa: E402
 
 
 def stream_replies(request: m.SwitchMode, seconds: float = 1.0, **settings) -> tuple[Device, list]:
@@ -217,8 +225,6 @@ def test_stop_streaming_ends_a_value_mode():
 
 # ------------------------------------------------- the driver against the emulator, through a pty
 
-from driver.session import LMS2xx, Timeouts  # noqa: E402
-from fixtures.emulator import Emulator  # noqa: E402
 
 
 @pytest.mark.timeout(60)
@@ -256,12 +262,6 @@ def test_driver_options_are_checked_before_opening(options, text):
 
 # ------------------------------------------------------------------ scanlines scan
 
-import json  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-REPO = Path(__file__).resolve().parent.parent
 
 
 def scan_cli(*args: str) -> subprocess.CompletedProcess:
