@@ -120,13 +120,12 @@ def test_real_telegrams_are_whole_mirror_revolutions_apart(shared_data):
     times = real_b0_receive_times(shared_data)
     assert len(times) == 227
     gaps = np.diff(times)
-    # The real log: median 213.0 ms = 15.98 revolutions; 182 of 226 gaps are 16
-    # revolutions, the rest (scans the host lost) 32 or 48, within the log's 1 ms stamps
-    # and 3-4 ms jitter.
+    # The real log: median 213.0 ms = 15.98 revolutions; 223 of the 226 gaps round to
+    # 16 revolutions, one to 14 and two to 17 (the host's receive jitter, 1 ms stamps).
     assert np.median(gaps) == pytest.approx(16 * REVOLUTION, rel=0.005)
     revolutions = np.round(gaps / REVOLUTION)
-    assert np.sum(revolutions == 16) >= 180
-    assert set(np.unique(revolutions[np.abs(revolutions - 16) > 2])) <= {32, 48}
+    assert np.sum(revolutions == 16) >= 220
+    assert np.all(np.abs(revolutions - 16) <= 2)
 
 
 @pytest.mark.parametrize("baud", [500000, 38400])
