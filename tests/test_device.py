@@ -345,24 +345,33 @@ def stream(baud: int, variant, seconds: float, interlaced: bool = False) -> list
     return list(host.dev.history)
 
 
-# [TL] table 10-17, "scans lost between two transmitted scans (best case)", by
-# rate and variant (0.25 deg is the 100 deg field; "interlaced" one partial per
-# revolution). At 9600 Bd the model loses 29 partials, not the table's 30: its
-# x.50 partials are 370 bytes and fit into 29 revolutions (the table's figure
-# is for the 372-byte x.00 partial).
+def wire_bound_losses(baud: int, n_bytes: int, revolutions: int) -> int:
+    """Scans lost between two streamed ones when the next scan complete after the
+    telegram has left goes out: its wire time rounded up to whole scans, less one."""
+    return math.ceil(n_bytes * 10 / baud / (revolutions * 0.01332)) - 1
+
+
+# Scans lost between two transmitted scans, by rate and variant (0.25 deg is the
+# 100 deg field; "interlaced" one partial per revolution): the wire-time bound of
+# the protocol sheet, which the real LMS200 reaches at 38400 (213 ms, 7 lost at
+# 180/0.5; [TL] table 10-17's "best case" says 8). Telegram sizes in bytes: 180/1
+# 372, 180/0.5 732, 100/0.25 812, interlaced partials 372 (x.00) / 370.
 @pytest.mark.parametrize("baud, variant, interlaced, lost", [
-    (9600, (100, 25), False, 16), (9600, (180, 50), False, 29), (9600, (180, 100), False, 30),
-    (19200, (100, 25), False, 8), (19200, (180, 50), False, 15), (19200, (180, 100), False, 15),
-    (19200, (180, 50), True, 15),
-    (38400, (100, 25), False, 4), (38400, (180, 50), False, 8), (38400, (180, 100), False, 8),
-    (38400, (180, 50), True, 8),
+    (9600, (100, 25), False, 15), (9600, (180, 50), False, 28), (9600, (180, 100), False, 29),
+    (19200, (100, 25), False, 7), (19200, (180, 50), False, 14), (19200, (180, 100), False, 14),
+    (19200, (180, 50), True, 14),
+    (38400, (100, 25), False, 3), (38400, (180, 50), False, 7), (38400, (180, 100), False, 7),
+    (38400, (180, 50), True, 7),
     (500000, (100, 25), False, 0), (500000, (180, 50), False, 0), (500000, (180, 100), False, 0),
     (500000, (180, 50), True, 0),
 ])
-def test_scans_lost_between_transmitted_scans_match_the_telegram_listing(baud, variant,
-                                                                         interlaced, lost):
+def test_scans_lost_between_transmitted_scans_are_the_wire_time_bound(baud, variant,
+                                                                      interlaced, lost):
     history = stream(baud, variant, 2.0 if baud == 500000 else 6.0, interlaced)
     revs = 1 if interlaced else {100: 1, 50: 2, 25: 4}[variant[1]]
+    n_bytes = 2 * len(history[0].values) + 10
+    if not interlaced:
+        assert wire_bound_losses(baud, n_bytes, revs) == lost
     gaps = {((b.scan_counter - a.scan_counter) % 256) // revs - 1
             for a, b in zip(history, history[1:], strict=False)}
     assert len(history) >= 3 and gaps == {lost}
@@ -372,16 +381,40 @@ def test_scans_lost_between_transmitted_scans_match_the_telegram_listing(baud, v
     (500000, (180, 100), 75.0),         # every scan
     (500000, (180, 50), 37.5),          # two revolutions per scan
     (500000, (100, 25), 18.75),         # four
-    (38400, (180, 50), 75 / 2 / 9),     # 4.17 Hz: every 9th scan
-    (38400, (180, 100), 75 / 9),
-    (19200, (180, 50), 75 / 2 / 16),
-    (9600, (180, 50), 75 / 2 / 30),     # 1.25 Hz
+    (38400, (180, 50), 75 / 2 / 8),     # 4.69 Hz: every 8th scan, as the real LMS200
+    (38400, (180, 100), 75 / 8),        # 9.4 Hz
+    (19200, (180, 50), 75 / 2 / 15),    # 2.5 Hz
+    (9600, (180, 50), 75 / 2 / 29),     # 1.29 Hz
 ])
 def test_streaming_rate(baud, variant, rate):
     history = stream(baud, variant, 2.0 if baud == 500000 else 6.0)
     periods = np.diff([s.t_end for s in history])
     assert 1 / np.median(periods) == pytest.approx(rate, rel=0.01)
     assert np.all(periods >= len(history[0].values) * 2 * 10 / baud)  # never faster than the wire
+
+
+def real_streaming_periods(path) -> np.ndarray:
+    """Seconds between the B0 telegrams a host received from the real LMS200."""
+    from service.commands.replay import HostLogRecords
+    times = [t for t, telegram in HostLogRecords(str(path)) if telegram[4] == 0xB0]
+    return np.diff(times)
+
+
+def test_streaming_period_at_38400_is_the_real_lms200s(shared_data):
+    """The real unit's B0 telegrams at 38400 Bd, 180/0.5 arrive every 213 ms (its
+    host's receive times); the model's period, on its own clock, within 2 % of that."""
+    log = shared_data / "lms200-real-38400.log.xz"
+    if not log.exists():
+        pytest.skip(f"{log} not present")
+    real = real_streaming_periods(log)
+    assert len(real) == 226
+    real_period = float(np.median(real))
+    assert real_period == pytest.approx(0.2133, abs=0.001)
+    assert float(np.std(real)) < 0.004
+    history = stream(38400, (180, 50), 6.0)
+    model = float(np.median(np.diff([s.t_end for s in history])))
+    assert model == pytest.approx(real_period, rel=0.02)
+    assert model != pytest.approx(0.2398, rel=0.02)  # the old "free when it began" rule
 
 
 def test_streaming_skips_scans_at_low_rates():
