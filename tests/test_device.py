@@ -169,6 +169,35 @@ def test_request_cut_after_its_stx_is_counted_as_dropped():
     assert host.dev.stats.dropped_requests == 1
 
 
+def test_inter_byte_gaps_are_timed_by_arrival_not_by_when_the_caller_passes_the_bytes():
+    # The caller's loop was held up 17 ms: it passes the request's bytes late, each
+    # with the time it arrived (5 ms apart, within the 6 ms rule). Accepted.
+    host = booted()
+    req = m.RequestStatus().encode()
+    t_arrived = host.t + 0.001
+    host.run(0.020)  # the device's clock runs on meanwhile
+    for i, byte in enumerate(req):
+        host.dev.receive(byte.to_bytes(1, "little"), t_arrived + 0.005 * i)
+    assert host.run(0.3)[:6] == H("06 02 80 9A 00 B1")
+    assert host.dev.stats.dropped_requests == 0 and host.dev.stats.last_drop_reason == ""
+
+
+def test_a_real_gap_over_the_rule_is_dropped_with_its_reason_even_when_passed_at_once():
+    # Passed to the device together, but the bytes arrived 12.7 ms apart: dropped.
+    host = booted()
+    req = m.RequestStatus().encode()
+    host.run(0.020)
+    t = host.t - 0.015
+    host.dev.receive(req[:3], t)
+    host.dev.receive(req[3:], t + 0.0127)
+    assert host.run(0.3) == b""
+    st = host.dev.stats
+    assert st.dropped_requests == 1
+    assert st.last_drop_reason == "inter-byte gap 12.7 ms > 6.0 ms after 3 bytes of a request"
+    assert st.last_drop_time == pytest.approx(t + 0.0127)
+    assert host.ask(req, 0.3)[:6] == H("06 02 80 9A 00 B1")  # the next one is fine
+
+
 def test_missed_requests_get_no_ack_and_no_reply():
     host = booted()
     host.dev.set_faults(Faults(missed_requests=2))
