@@ -383,3 +383,25 @@ def test_an_emulator_held_up_mid_telegram_marks_it_late(emu, port):
     # The scans after it, sent in time, are not late.
     assert emu.wait_for(lambda e: any(s.index > index and "late" not in s.faults
                                       for s in e.history), 2.0)
+
+
+def test_inter_byte_gaps_are_timed_by_arrival_while_the_device_loop_is_held_up():
+    # The device loop has taken the first bytes of a request, then is held up 100 ms
+    # (the lock it runs under, as a slow scan simulation would) while the rest
+    # arrives a moment later. The loop must judge the gap by the bytes' arrival
+    # (the reader thread's stamps), not by when it gets to them: accepted. A 20 ms
+    # limit leaves room for a loaded host between the two writes.
+    with Emulator(DeviceSettings(initial_baud=38400, inter_byte_timeout=0.02, **FAST)) as emu, \
+            serial.Serial(emu.path, 38400, timeout=0.02) as p:
+        assert emu.wait_for(lambda e: not e.booting and e.line_idle, 2.0)
+        p.reset_input_buffer()
+        req = m.RequestStatus().encode()
+        p.write(req[:3])
+        assert emu.wait_for(lambda e: e._device._rx.pending == 3, 2.0)
+        with emu._lock:
+            p.write(req[3:])
+            time.sleep(0.1)  # the held-up loop being reproduced, not synchronisation
+        r = Reader(p)
+        events = r.read_for(2.0, lambda ev: telegrams(ev, 0xB1))
+        assert telegrams(events, 0xB1), f"dropped: {emu.stats.last_drop_reason}"
+        assert emu.stats.dropped_requests == 0
