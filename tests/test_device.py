@@ -678,3 +678,72 @@ def test_a_caller_held_up_mid_telegram_marks_it_late():
     others = [e for e in host.dev.history if e.index != entry.index and "truncated" not in e.faults]
     assert others and all(e.intact and "late" not in e.faults for e in others)
     host.dev.mark_late()  # nothing half way out: no effect
+
+
+ACK_BYTE = b"\x06"
+
+
+def stop_while_a_scan_is_on_the_line(request_in_flight: str):
+    """Stream at 38400 180/0.5, send 20h 25h 50 ms into a scan telegram; (host, the
+    request's time, the bytes after it, their decoded events)."""
+    host = booted(initial_baud=38400, request_in_flight=request_in_flight)
+    host.ask(m.SwitchMode.stream_all(), 0.05)
+    seen = b""
+    while b"\x02\x80\xd6\x02\xb0" not in seen:
+        seen += host.run(0.001)
+    host.run(0.05)
+    t_request = host.t
+    host.send(m.SwitchMode.on_request())
+    n_before = len(host.log)
+    events = host.events(0.6)
+    return host, t_request, host.log[n_before:], events
+
+
+def test_a_stop_while_streaming_lets_the_scan_in_flight_finish_when_so_set():
+    host, t_request, log, events = stop_while_a_scan_is_on_the_line("finish")
+    scan = host.dev.history[-1]
+    assert scan.intact and "truncated" not in scan.faults
+    wire = 732 * 10 / 38400
+    ack_time = next(t for t, chunk in log if ACK_BYTE in chunk)
+    assert scan.t_end < ack_time <= scan.t_end + 0.003  # ack_delay, one byte, a 1 ms step
+    assert wire - 0.05 <= ack_time - t_request <= wire - 0.05 + 0.004
+    kinds = [e.command if isinstance(e, Telegram) else type(e).__name__ for e in events]
+    assert kinds[-2:] == ["Ack", 0xA0]  # the rest of the scan went out first
+    assert host.dev.mode == m.OperatingMode.ON_REQUEST
+
+
+def test_a_stop_while_streaming_cuts_the_scan_in_flight_by_default():
+    host, t_request, log, events = stop_while_a_scan_is_on_the_line("cut")
+    scan = host.dev.history[-1]
+    assert "truncated" in scan.faults
+    ack_time = next(t for t, chunk in log if ACK_BYTE in chunk)
+    assert ack_time - t_request <= 0.003
+    assert [e for e in events if isinstance(e, Telegram)][-1].command == 0xA0
+
+
+def test_the_real_lms200_answered_a_stop_before_its_scan_in_flight_would_have_ended(shared_data):
+    """The one real trace of a request while streaming (38400, 180/0.5): the 20h 25h
+    goes out 35 ms after a B0 ended, so the next B0 (every 213 ms, 190.6 ms on the
+    wire) is on the line; the A0 comes 109 ms after the request, before the 178 ms
+    that scan had left: the device did not finish it first (so "cut" is the default)."""
+    import lzma
+    import re
+    from datetime import UTC, datetime
+
+    from service.commands.replay import HostLogRecords
+    log = shared_data / "lms200-real-38400.log.xz"
+    if not log.exists():
+        pytest.skip(f"{log} not present")
+    stop_line = next(ln for ln in lzma.open(log, "rt") if "MONITOR_REQUEST_VALUES" in ln)
+    text = re.search(r"\] (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}):", stop_line).group(1)
+    t_request = datetime.strptime(text, "%Y-%m-%d %H:%M:%S,%f").replace(tzinfo=UTC).timestamp()
+    records = list(HostLogRecords(str(log)))
+    b0 = [t for t, telegram in records if telegram[4] == 0xB0 and t < t_request]
+    t_reply = next(t for t, telegram in records if t > t_request)
+    period = float(np.median(np.diff(b0)))
+    in_flight_end = b0[-1] + period
+    assert in_flight_end - 732 * 10 / 38400 < t_request  # the next scan had started
+    assert t_reply - t_request == pytest.approx(0.109, abs=0.002)
+    assert in_flight_end - t_request == pytest.approx(0.178, abs=0.003)
+    assert t_reply < in_flight_end - 0.05
+    assert DeviceSettings().request_in_flight == "cut"
