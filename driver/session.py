@@ -50,7 +50,9 @@ answered by waiting >= 30 ms and resending (as is a 500 kBd request whose
 write this thread was held up in, e.g. by the GIL, unless the device answers
 within those 30 ms); replies are matched by response
 code, unrelated frames (stream scans arriving mid-command) are ignored;
-per-command timeouts 1 s / 3 s (mode switch) / 15 s (77h), 3 tries.
+per-command timeouts 1 s / 3 s (mode switch) / 15 s (77h), 3 tries, each
+lengthened by the wire time of one longest telegram (a device may finish the
+telegram it is sending before it ACKs: ``in_flight_allowance``).
 
 Scan timestamps are the host time (seconds since the epoch) at which the
 telegram's last byte arrived: the time the read returned, minus the wire time
@@ -89,7 +91,7 @@ from driver.errors import (
     PortError,
     ProtocolError,
 )
-from driver.framing import Ack, CorruptTelegram, Nak, Telegram, TelegramDecoder
+from driver.framing import MAX_LENGTH, Ack, CorruptTelegram, Nak, Telegram, TelegramDecoder
 from driver.scan import DeviceConfig, MeasuringMode, Scan, Units, Variant, decode_scan
 
 log = logging.getLogger(__name__)
@@ -334,6 +336,15 @@ class ScanSequencer:
         self.sequence += step
         self.skipped += step - 1
         return self.sequence
+
+
+def in_flight_allowance(baud: int) -> float:
+    """Seconds a request may wait for its ACK behind a telegram already on the line:
+    the wire time of the longest telegram (STX, address, length, payload, CRC) at
+    ``baud``, 10 bits a byte. A device that finishes the telegram it is sending
+    before it answers (as some hosts see the LMS do) adds up to this to every
+    ACK and reply: 0.85 s at 9600, 0.21 s at 38400, 16 ms at 500 kBd."""
+    return (MAX_LENGTH + 6) * 10 / baud
 
 
 def wire_times(ends: list[int], offset: int, now: float, byte_time: float) -> list[float]:
@@ -902,11 +913,17 @@ class LMS2xx:
         A NAK is answered by a resend after ``nak_wait``; a timeout by a resend
         up to ``tries`` attempts; a 92h "bad command" raises CommandRefused.
         With ``ack_wait``, an attempt that gets no ACK, NAK or reply within that
-        time counts as timed out at once (the device missed it).
+        time counts as timed out at once (the device missed it). Both waits are
+        lengthened by :func:`in_flight_allowance`, so a device that sends the rest
+        of a telegram before it answers is not taken for one that missed the request.
         """
         payload = request.to_telegram(self.address).encode()
         name = type(request).__name__
         t = self.timeouts
+        allowance = in_flight_allowance(self._wire_baud)
+        timeout += allowance
+        if ack_wait is not None:
+            ack_wait += allowance
         with self._cmd_lock:
             attempts = naks = resends = 0
             while True:

@@ -575,3 +575,24 @@ def test_request_bytes_are_paced_at_500k_and_written_at_once_below(rate):
     finally:
         os.close(master)
         os.close(slave)
+
+
+@pytest.mark.parametrize("request_in_flight", ["cut", "finish"])
+@pytest.mark.parametrize("baud", [9600, 38400, 500000])
+def test_requests_while_streaming_succeed_whether_the_device_cuts_or_finishes_its_telegram(
+        request_in_flight, baud):
+    # A device that finishes the telegram on the line before it ACKs a request can
+    # keep a request waiting one 732-byte scan (762 ms at 9600) longer: a status
+    # query and the stop on close must still succeed, without a timeout.
+    with emulate(initial_baud=baud, request_in_flight=request_in_flight) as emu:
+        with LMS2xx(emu.path, baud=baud, timeouts=FAST) as lms:
+            read_scans(lms, 1, timeout=5.0)
+            assert emu.wait_for(lambda e: not e.line_idle, 2.0)  # a scan is on the line
+            assert lms.status().operating_mode == 0x24
+            read_scans(lms, 1, timeout=5.0)
+            assert emu.wait_for(lambda e: not e.line_idle, 2.0)
+            lms.close()
+            assert lms.stats.timeouts == 0
+        assert_closed_cleanly(emu)
+        if request_in_flight == "finish":
+            assert not any("truncated" in s.faults for s in emu.history)
