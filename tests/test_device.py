@@ -734,7 +734,8 @@ def test_the_real_lms200_answered_a_stop_before_its_scan_in_flight_would_have_en
     log = shared_data / "lms200-real-38400.log.xz"
     if not log.exists():
         pytest.skip(f"{log} not present")
-    stop_line = next(ln for ln in lzma.open(log, "rt") if "MONITOR_REQUEST_VALUES" in ln)
+    with lzma.open(log, "rt") as fh:
+        stop_line = next(ln for ln in fh if "MONITOR_REQUEST_VALUES" in ln)
     text = re.search(r"\] (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}):", stop_line).group(1)
     t_request = datetime.strptime(text, "%Y-%m-%d %H:%M:%S,%f").replace(tzinfo=UTC).timestamp()
     records = list(HostLogRecords(str(log)))
