@@ -170,6 +170,35 @@ def test_request_cut_after_its_stx_is_counted_as_dropped():
     assert host.dev.stats.dropped_requests == 1
 
 
+def test_inter_byte_gaps_are_timed_by_arrival_not_by_when_the_caller_passes_the_bytes():
+    # The caller's loop was held up 17 ms: it passes the request's bytes late, each
+    # with the time it arrived (5 ms apart, within the 6 ms rule). Accepted.
+    host = booted()
+    req = m.RequestStatus().encode()
+    t_arrived = host.t + 0.001
+    host.run(0.020)  # the device's clock runs on meanwhile
+    for i, byte in enumerate(req):
+        host.dev.receive(byte.to_bytes(1, "little"), t_arrived + 0.005 * i)
+    assert host.run(0.3)[:6] == H("06 02 80 9A 00 B1")
+    assert host.dev.stats.dropped_requests == 0 and host.dev.stats.last_drop_reason == ""
+
+
+def test_a_real_gap_over_the_rule_is_dropped_with_its_reason_even_when_passed_at_once():
+    # Passed to the device together, but the bytes arrived 12.7 ms apart: dropped.
+    host = booted()
+    req = m.RequestStatus().encode()
+    host.run(0.020)
+    t = host.t - 0.015
+    host.dev.receive(req[:3], t)
+    host.dev.receive(req[3:], t + 0.0127)
+    assert host.run(0.3) == b""
+    st = host.dev.stats
+    assert st.dropped_requests == 1
+    assert st.last_drop_reason == "inter-byte gap 12.7 ms > 6.0 ms after 3 bytes of a request"
+    assert st.last_drop_time == pytest.approx(t + 0.0127)
+    assert host.ask(req, 0.3)[:6] == H("06 02 80 9A 00 B1")  # the next one is fine
+
+
 def test_missed_requests_get_no_ack_and_no_reply():
     host = booted()
     host.dev.set_faults(Faults(missed_requests=2))
@@ -346,24 +375,33 @@ def stream(baud: int, variant, seconds: float, interlaced: bool = False) -> list
     return list(host.dev.history)
 
 
-# [TL] table 10-17, "scans lost between two transmitted scans (best case)", by
-# rate and variant (0.25 deg is the 100 deg field; "interlaced" one partial per
-# revolution). At 9600 Bd the model loses 29 partials, not the table's 30: its
-# x.50 partials are 370 bytes and fit into 29 revolutions (the table's figure
-# is for the 372-byte x.00 partial).
+def wire_bound_losses(baud: int, n_bytes: int, revolutions: int) -> int:
+    """Scans lost between two streamed ones when the next scan complete after the
+    telegram has left goes out: its wire time rounded up to whole scans, less one."""
+    return math.ceil(n_bytes * 10 / baud / (revolutions * 0.01332)) - 1
+
+
+# Scans lost between two transmitted scans, by rate and variant (0.25 deg is the
+# 100 deg field; "interlaced" one partial per revolution): the wire-time bound of
+# the protocol sheet, which the real LMS200 reaches at 38400 (213 ms, 7 lost at
+# 180/0.5; [TL] table 10-17's "best case" says 8). Telegram sizes in bytes: 180/1
+# 372, 180/0.5 732, 100/0.25 812, interlaced partials 372 (x.00) / 370.
 @pytest.mark.parametrize("baud, variant, interlaced, lost", [
-    (9600, (100, 25), False, 16), (9600, (180, 50), False, 29), (9600, (180, 100), False, 30),
-    (19200, (100, 25), False, 8), (19200, (180, 50), False, 15), (19200, (180, 100), False, 15),
-    (19200, (180, 50), True, 15),
-    (38400, (100, 25), False, 4), (38400, (180, 50), False, 8), (38400, (180, 100), False, 8),
-    (38400, (180, 50), True, 8),
+    (9600, (100, 25), False, 15), (9600, (180, 50), False, 28), (9600, (180, 100), False, 29),
+    (19200, (100, 25), False, 7), (19200, (180, 50), False, 14), (19200, (180, 100), False, 14),
+    (19200, (180, 50), True, 14),
+    (38400, (100, 25), False, 3), (38400, (180, 50), False, 7), (38400, (180, 100), False, 7),
+    (38400, (180, 50), True, 7),
     (500000, (100, 25), False, 0), (500000, (180, 50), False, 0), (500000, (180, 100), False, 0),
     (500000, (180, 50), True, 0),
 ])
-def test_scans_lost_between_transmitted_scans_match_the_telegram_listing(baud, variant,
-                                                                         interlaced, lost):
+def test_scans_lost_between_transmitted_scans_are_the_wire_time_bound(baud, variant,
+                                                                      interlaced, lost):
     history = stream(baud, variant, 2.0 if baud == 500000 else 6.0, interlaced)
     revs = 1 if interlaced else {100: 1, 50: 2, 25: 4}[variant[1]]
+    n_bytes = 2 * len(history[0].values) + 10
+    if not interlaced:
+        assert wire_bound_losses(baud, n_bytes, revs) == lost
     gaps = {((b.scan_counter - a.scan_counter) % 256) // revs - 1
             for a, b in zip(history, history[1:], strict=False)}
     assert len(history) >= 3 and gaps == {lost}
@@ -373,16 +411,40 @@ def test_scans_lost_between_transmitted_scans_match_the_telegram_listing(baud, v
     (500000, (180, 100), 75.0),         # every scan
     (500000, (180, 50), 37.5),          # two revolutions per scan
     (500000, (100, 25), 18.75),         # four
-    (38400, (180, 50), 75 / 2 / 9),     # 4.17 Hz: every 9th scan
-    (38400, (180, 100), 75 / 9),
-    (19200, (180, 50), 75 / 2 / 16),
-    (9600, (180, 50), 75 / 2 / 30),     # 1.25 Hz
+    (38400, (180, 50), 75 / 2 / 8),     # 4.69 Hz: every 8th scan, as the real LMS200
+    (38400, (180, 100), 75 / 8),        # 9.4 Hz
+    (19200, (180, 50), 75 / 2 / 15),    # 2.5 Hz
+    (9600, (180, 50), 75 / 2 / 29),     # 1.29 Hz
 ])
 def test_streaming_rate(baud, variant, rate):
     history = stream(baud, variant, 2.0 if baud == 500000 else 6.0)
     periods = np.diff([s.t_end for s in history])
     assert 1 / np.median(periods) == pytest.approx(rate, rel=0.01)
     assert np.all(periods >= len(history[0].values) * 2 * 10 / baud)  # never faster than the wire
+
+
+def real_streaming_periods(path) -> np.ndarray:
+    """Seconds between the B0 telegrams a host received from the real LMS200."""
+    from service.commands.replay import HostLogRecords
+    times = [t for t, telegram in HostLogRecords(str(path)) if telegram[4] == 0xB0]
+    return np.diff(times)
+
+
+def test_streaming_period_at_38400_is_the_real_lms200s(shared_data):
+    """The real unit's B0 telegrams at 38400 Bd, 180/0.5 arrive every 213 ms (its
+    host's receive times); the model's period, on its own clock, within 2 % of that."""
+    log = shared_data / "lms200-real-38400.log.xz"
+    if not log.exists():
+        pytest.skip(f"{log} not present")
+    real = real_streaming_periods(log)
+    assert len(real) == 226
+    real_period = float(np.median(real))
+    assert real_period == pytest.approx(0.2133, abs=0.001)
+    assert float(np.std(real)) < 0.004
+    history = stream(38400, (180, 50), 6.0)
+    model = float(np.median(np.diff([s.t_end for s in history])))
+    assert model == pytest.approx(real_period, rel=0.02)
+    assert model != pytest.approx(0.2398, rel=0.02)  # the old "free when it began" rule
 
 
 def test_streaming_skips_scans_at_low_rates():
@@ -617,3 +679,73 @@ def test_a_caller_held_up_mid_telegram_marks_it_late():
     others = [e for e in host.dev.history if e.index != entry.index and "truncated" not in e.faults]
     assert others and all(e.intact and "late" not in e.faults for e in others)
     host.dev.mark_late()  # nothing half way out: no effect
+
+
+ACK_BYTE = b"\x06"
+
+
+def stop_while_a_scan_is_on_the_line(request_in_flight: str):
+    """Stream at 38400 180/0.5, send 20h 25h 50 ms into a scan telegram; (host, the
+    request's time, the bytes after it, their decoded events)."""
+    host = booted(initial_baud=38400, request_in_flight=request_in_flight)
+    host.ask(m.SwitchMode.stream_all(), 0.05)
+    seen = b""
+    while b"\x02\x80\xd6\x02\xb0" not in seen:
+        seen += host.run(0.001)
+    host.run(0.05)
+    t_request = host.t
+    host.send(m.SwitchMode.on_request())
+    n_before = len(host.log)
+    events = host.events(0.6)
+    return host, t_request, host.log[n_before:], events
+
+
+def test_a_stop_while_streaming_lets_the_scan_in_flight_finish_when_so_set():
+    host, t_request, log, events = stop_while_a_scan_is_on_the_line("finish")
+    scan = host.dev.history[-1]
+    assert scan.intact and "truncated" not in scan.faults
+    wire = 732 * 10 / 38400
+    ack_time = next(t for t, chunk in log if ACK_BYTE in chunk)
+    assert scan.t_end < ack_time <= scan.t_end + 0.003  # ack_delay, one byte, a 1 ms step
+    assert wire - 0.05 <= ack_time - t_request <= wire - 0.05 + 0.004
+    kinds = [e.command if isinstance(e, Telegram) else type(e).__name__ for e in events]
+    assert kinds[-2:] == ["Ack", 0xA0]  # the rest of the scan went out first
+    assert host.dev.mode == m.OperatingMode.ON_REQUEST
+
+
+def test_a_stop_while_streaming_cuts_the_scan_in_flight_by_default():
+    host, t_request, log, events = stop_while_a_scan_is_on_the_line("cut")
+    scan = host.dev.history[-1]
+    assert "truncated" in scan.faults
+    ack_time = next(t for t, chunk in log if ACK_BYTE in chunk)
+    assert ack_time - t_request <= 0.003
+    assert [e for e in events if isinstance(e, Telegram)][-1].command == 0xA0
+
+
+def test_the_real_lms200_answered_a_stop_before_its_scan_in_flight_would_have_ended(shared_data):
+    """The one real trace of a request while streaming (38400, 180/0.5): the 20h 25h
+    goes out 35 ms after a B0 ended, so the next B0 (every 213 ms, 190.6 ms on the
+    wire) is on the line; the A0 comes 109 ms after the request, before the 178 ms
+    that scan had left: the device did not finish it first (so "cut" is the default)."""
+    import lzma
+    import re
+    from datetime import UTC, datetime
+
+    from service.commands.replay import HostLogRecords
+    log = shared_data / "lms200-real-38400.log.xz"
+    if not log.exists():
+        pytest.skip(f"{log} not present")
+    with lzma.open(log, "rt") as fh:
+        stop_line = next(ln for ln in fh if "MONITOR_REQUEST_VALUES" in ln)
+    text = re.search(r"\] (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}):", stop_line).group(1)
+    t_request = datetime.strptime(text, "%Y-%m-%d %H:%M:%S,%f").replace(tzinfo=UTC).timestamp()
+    records = list(HostLogRecords(str(log)))
+    b0 = [t for t, telegram in records if telegram[4] == 0xB0 and t < t_request]
+    t_reply = next(t for t, telegram in records if t > t_request)
+    period = float(np.median(np.diff(b0)))
+    in_flight_end = b0[-1] + period
+    assert in_flight_end - 732 * 10 / 38400 < t_request  # the next scan had started
+    assert t_reply - t_request == pytest.approx(0.109, abs=0.002)
+    assert in_flight_end - t_request == pytest.approx(0.178, abs=0.003)
+    assert t_reply < in_flight_end - 0.05
+    assert DeviceSettings().request_in_flight == "cut"
