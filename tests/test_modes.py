@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import json
 import struct
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +25,7 @@ from driver.session import LMS2xx, Timeouts
 from fixtures.device import Device, DeviceSettings
 from fixtures.emulator import Emulator
 from fixtures.world import NoiseModel
+from tests.test_scan_cli import assert_usage_error, scan_cli
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -264,11 +263,6 @@ def test_driver_options_are_checked_before_opening(options, text):
 
 
 
-def scan_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "service.cli", "scan", *args],
-                          capture_output=True, text=True, timeout=60, cwd=REPO)
-
-
 @pytest.mark.timeout(90)
 def test_scan_command_streams_a_mean_subrange_from_the_emulator():
     settings = DeviceSettings(initial_baud=9600, mode_switch_delay=0.01, boot_delay=0.05)
@@ -292,10 +286,4 @@ def test_scan_command_streams_a_mean_subrange_from_the_emulator():
     (["--variant", "180/1", "--subrange", "1:200"], ["--subrange", "181 values", "--variant"]),
 ])
 def test_bad_mode_options_exit_2_naming_the_option_and_accepted_values(args, words):
-    proc = scan_cli("--port", "/dev/null", *args)
-    assert proc.returncode == 2, proc.stderr
-    assert "Traceback" not in proc.stderr
-    lines = [line for line in proc.stderr.splitlines() if "error" in line]
-    assert len(lines) == 1, proc.stderr
-    for word in words:
-        assert word in lines[0], f"{word!r} not in {lines[0]!r}"
+    assert_usage_error(scan_cli("--port", "/dev/null", *args), *words)
