@@ -12,9 +12,9 @@ the default also runs compiled ("default (compiled)": the real time; the table s
 its lines are the interpreted default's).
 
 Synthetic: `scanlines bench` conditions (paper world, 361 beams over 180 deg), tallied by
-`mapping.bench`'s own matching. Real logs: every log `scanlines bench --real-data` reads
+`service.benchmark.synthetic`'s own matching. Real logs: every log `scanlines bench --real-data` reads
 (`service.commands.bench.load_real_logs`, ``--real-scans`` random scans per log, seed
-``--real-seed``), evaluated by `mapping.bench.ray_errors` / `PLETally` (the PLE protocol),
+``--real-seed``), evaluated by `service.benchmark.real_logs.ray_errors` / `PLETally` (the PLE protocol),
 with SMSM and IEPF at their defaults beside. The cost per scan (`mapping.cost`) is always
 taken under the default WSACParams (sigma of the run), so variants that change a field are
 comparable.
@@ -35,18 +35,17 @@ import numpy as np
 from tqdm import tqdm
 
 from mapping import WSACParams, _wsac_kernel, extract_lines
-from mapping.bench import (
+from mapping.cost import params_cost
+from mapping.freespace import cut_lines
+from service.benchmark.real_logs import PLETally, ray_errors
+from service.benchmark.synthetic import (
     BenchConfig,
     MethodResult,
-    PLETally,
-    _tally,
-    ray_errors,
     same_results,
     sensor_params,
     simulate,
+    tally_matches,
 )
-from mapping.cost import params_cost
-from mapping.freespace import cut_lines
 
 DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -174,7 +173,7 @@ def run_synthetic(config: BenchConfig, variants: list[str], progress: bool) -> d
             lines, dt = _compiled(scan.ranges, angles, seed, base) if v == COMPILED else \
                 run_variant(VARIANTS[v], scan.ranges, angles, seed, base)
             results[v].times.append(dt)
-            _tally(results[v], lines, scan, angles, config)
+            tally_matches(results[v], lines, scan, angles, config)
             results[v].costs.append(params_cost(scan.ranges, angles, lines, base).total)
     return results
 

@@ -10,37 +10,36 @@ import sys
 import numpy as np
 import pytest
 
-from mapping.bench import (
+from mapping.carmen import RangeRules
+from mapping.fit import fit_tls, make_line
+from mapping.line import Line, Segment
+from service.benchmark.real_logs import (
     FAR_DR,
+    PLETally,
+    RealLog,
+    RealScan,
+    carmen_max_range,
+    ray_errors,
+    run_real_logs,
+    sample_indices,
+    valid_rays,
+)
+from service.benchmark.report import condition_line, format_bars, format_report
+from service.benchmark.sweep import parse_sweep, sweep_example
+from service.benchmark.synthetic import (
     MIN_SAMPLES,
     TOO_FEW,
     BenchConfig,
     BenchScan,
     MatchGate,
-    PLETally,
-    RealLog,
-    RealScan,
-    carmen_max_range,
     check_bars,
-    condition_line,
-    format_bars,
-    format_report,
     match_lines,
-    parse_sweep,
-    ray_errors,
     run_benchmark,
-    run_real_logs,
-    sample_indices,
     sensor_params,
     simulate,
-    sweep_example,
-    valid_rays,
     verdict,
     wall_crb,
 )
-from mapping.carmen import RangeRules
-from mapping.fit import fit_tls, make_line
-from mapping.line import Line, Segment
 from service.cli import main
 
 

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from mapping import extract_lines
-from mapping.bench import line_residuals
 from mapping.carmen import CarmenStats, beam_angles, no_return_mask, parse_flaser, read_carmen
+from service.benchmark.synthetic import line_residuals
 
 LOGS = {  # name: (scans, beams, no-return codes in metres present in the raw file, no-returns)
     "intel-lab.clf.gz": (910, 180, (81.83,), 4172),

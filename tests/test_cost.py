@@ -8,18 +8,11 @@ import numpy as np
 import pytest
 
 from mapping import METHODS, extract_lines
-from mapping.bench import (
-    BenchConfig,
-    RealLog,
-    RealScan,
-    default_params,
-    format_ple,
-    format_summary,
-    run_benchmark,
-    run_real_logs,
-)
 from mapping.cost import line_set_cost, params_cost
 from mapping.line import Line, Segment
+from service.benchmark.real_logs import RealLog, RealScan, run_real_logs
+from service.benchmark.report import format_ple, format_summary
+from service.benchmark.synthetic import BenchConfig, default_params, run_benchmark
 from tests.test_freespace import ANGLES, SIGMA, K, flat_wall, real_scans, wall_line
 
 GAUSS = math.log(SIGMA * math.sqrt(2 * math.pi))  # the on-line cost of a reading exactly on its line

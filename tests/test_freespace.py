@@ -12,10 +12,10 @@ from hypothesis import strategies as st
 
 from fixtures.world import NoiseModel, Wall, World, simulate_scan
 from mapping import METHODS, extract_lines
-from mapping.bench import default_params
 from mapping.fit import fit_tls, make_line
 from mapping.freespace import cut_lines
 from mapping.raycast import segment_end_points, segment_ranges
+from service.benchmark.synthetic import default_params
 
 SIGMA = 0.03  # every method's default range noise, metres
 K = 5.0  # every method's default free_space_sigmas

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from fixtures.world import furnished_world, raycast, world_to_scan
-from mapping.bench import BenchConfig, BenchScan, simulate
-from mapping.furnished_bench import (
+from mapping.line import Line, Segment
+from service.benchmark.furnished import (
     FurnishedTally,
     format_furnished,
     furnished_config,
@@ -18,7 +18,7 @@ from mapping.furnished_bench import (
     run_furnished,
     tally_scan,
 )
-from mapping.line import Line, Segment
+from service.benchmark.synthetic import BenchConfig, BenchScan, simulate
 from service.cli import main
 
 ANGLES = BenchConfig().angles()
@@ -104,7 +104,7 @@ def test_mixed_pixels_reach_the_benchmark_as_not_clean():
 
 
 def test_the_paper_settings_scans_are_unchanged():
-    # Digest from mapping.bench.simulate before the furnished world was added.
+    # Digest from the benchmark's simulate (then mapping.bench) before the furnished world was added.
     h = hashlib.sha256()
     for sc in simulate(BenchConfig(scans=30, seed=3)):
         h.update(sc.ranges.tobytes())

@@ -55,8 +55,8 @@ def run(name: str, ranges: np.ndarray, angles: np.ndarray, seed: int) -> dict[st
 
 
 def _write() -> None:  # pragma: no cover - fixture generation
-    from mapping.bench import BenchConfig, simulate
     from mapping.carmen import read_carmen
+    from service.benchmark.synthetic import BenchConfig, simulate
 
     config = BenchConfig(scans=12, seed=7)
     scans = [(s.ranges, config.angles()) for s in simulate(config)]

@@ -247,7 +247,7 @@ def test_corner_readings_of_the_other_wall_do_not_bias_a_line(compiled, kernel, 
     with wall 1, whose first readings lie within wall 10's band; the line found first took them
     and settled 17 CRB off in alpha. The junction test (fit without the ambiguous readings,
     reassign again after the completion) gives them back to wall 1."""
-    from mapping.bench import BenchConfig, simulate
+    from service.benchmark.synthetic import BenchConfig, simulate
 
     scan = simulate(BenchConfig(scans=1000, seed=0, spurious=0.0))[42]
     r_true, a_true = scan.truth[10]
@@ -276,7 +276,7 @@ def test_an_end_reading_that_tilts_a_short_line_is_dropped(compiled, kernel, mon
     """Benchmark scan 634 at sigma 5 cm: one spurious reading 0.9 m beyond the end of a
     20-reading wall (wall 12) tilted the line 0.8 rad, and then lay in its band; the end test
     (its residual to the fit of the other readings) drops it and the wall is found."""
-    from mapping.bench import BenchConfig, match_lines, sensor_params, simulate
+    from service.benchmark.synthetic import BenchConfig, match_lines, sensor_params, simulate
 
     scan = simulate(BenchConfig(scans=1000, seed=0, sigma=0.05))[634]
     params = sensor_params("wsac", 0.05)
@@ -297,7 +297,7 @@ def test_a_remnant_of_a_crossing_wall_does_not_stay_on_a_line(compiled):
     and the 3 left (2 of wall 5, 1 spurious) stayed as a piece of wall 10's line under the
     completion's shorter minimum run, 4 CRB off in r. A piece shorter than min_run is kept only
     if the completion gave it a reading."""
-    from mapping.bench import BenchConfig, match_lines, sensor_params, simulate
+    from service.benchmark.synthetic import BenchConfig, match_lines, sensor_params, simulate
 
     scan = simulate(BenchConfig(scans=1000, seed=1))[25]
     # free-space rule off: its 20 % spurious readings beyond wall 10 would cut the segment (by design)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from mapping import WSACParams, _wsac_kernel
-from mapping.bench import BenchConfig, simulate
+from service.benchmark.synthetic import BenchConfig, simulate
 from tests.conftest import REPO
 
 

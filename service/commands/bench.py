@@ -1,6 +1,6 @@
 """``scanlines bench``: the WSAC paper's synthetic experiment, Cramer-Rao bounds, real logs.
 
-Runs WSAC, SMSM and IEPF on the same simulated scans (:mod:`mapping.bench`),
+Runs WSAC, SMSM and IEPF on the same simulated scans (:mod:`service.benchmark.synthetic`),
 prints Table 1 per method and wall, the time per scan, WSAC against SMSM, a
 pass/fail summary against WSAC's quality bars and, by default, the same summary at
 sigma 1 / 5 cm and 0 / 40 % spurious. Writes ``bench.md`` and ``bench.png``
@@ -11,7 +11,7 @@ every log there (CARMEN logs and LMS2xx device captures), evaluates the lines
 with the ray-cast protocol of the PLE paper and writes ``real.md``, ``real.png``
 (scans with the rays that pass through segments) and ``real-summary.png``.
 ``--furnished`` (on by default) adds the furnished rooms
-(:mod:`mapping.furnished_bench`): rays that pass through each method's segments, in
+(:mod:`service.benchmark.furnished`): rays that pass through each method's segments, in
 ``bench.md`` and ``furnished.png``. The progress bar goes to stderr, the tables to
 stdout.
 """
@@ -124,7 +124,7 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from mapping import bench
+    from service.benchmark import plots, real_logs, report, sweep, synthetic
 
     if args.baseline not in args.methods and "wsac" in args.methods and len(args.methods) > 1:
         args.baseline = next(m for m in args.methods if m != "wsac")
@@ -133,7 +133,7 @@ def run(args) -> int:
     specs = []
     for spec in args.sweep:  # checked before anything is created
         try:
-            specs.append((spec, bench.parse_sweep(spec)))
+            specs.append((spec, sweep.parse_sweep(spec)))
         except ValueError as exc:
             raise BenchUsageError(str(exc)) from None
     if args.out is None:
@@ -142,13 +142,13 @@ def run(args) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise BenchUsageError(f"--out: cannot create {args.out}: {exc.strerror}") from None
-    config = bench.BenchConfig(scans=args.scans, seed=args.seed, sigma=args.sigma, spurious=args.spurious)
+    config = synthetic.BenchConfig(scans=args.scans, seed=args.seed, sigma=args.sigma, spurious=args.spurious)
     out = sys.stdout
 
     if specs:
         texts = []
         for spec, _ in specs:
-            _, text = bench.run_sweep(config, spec, args.progress, baseline=None)
+            _, text = sweep.run_sweep(config, spec, args.progress, baseline=None)
             print(text + "\n", file=out, flush=True)
             texts.append(text)
         (args.out / "sweep.md").write_text("\n\n".join(texts) + "\n")
@@ -156,7 +156,7 @@ def run(args) -> int:
         return 0
 
     methods = {m: None for m in args.methods}
-    result = bench.run_benchmark(config, methods, args.progress,
+    result = synthetic.run_benchmark(config, methods, args.progress,
                                  label="main")
     conditions = []
     if args.conditions:
@@ -167,23 +167,23 @@ def run(args) -> int:
             (f"spurious 0 %, {n} scans", args.sigma, 0.0),
             (f"spurious 40 %, {n} scans", args.sigma, 0.4),
         ):
-            cfg = bench.BenchConfig(scans=n, seed=args.seed, sigma=sigma, spurious=spurious)
-            conditions.append(bench.run_benchmark(cfg, methods, args.progress, label=label))
+            cfg = synthetic.BenchConfig(scans=n, seed=args.seed, sigma=sigma, spurious=spurious)
+            conditions.append(synthetic.run_benchmark(cfg, methods, args.progress, label=label))
     result.label = f"sigma {args.sigma * 100:g} cm, spurious {args.spurious * 100:g} %, {args.scans} scans"
-    report = bench.format_report(result, conditions, baseline=args.baseline)
+    bench_md = report.format_report(result, conditions, baseline=args.baseline)
     furnished = None
     if args.furnished:
-        from mapping import furnished_bench
+        from service.benchmark import furnished as furnished_rooms
 
-        cfg = furnished_bench.furnished_config(min(args.furnished_scans, args.scans), args.seed, args.sigma)
-        furnished = furnished_bench.run_furnished(cfg, methods, args.progress)
-        report += "\n\n" + furnished_bench.format_furnished(furnished)
-    print(report, file=out, flush=True)
-    (args.out / "bench.md").write_text(report + "\n")
-    bench.plot_benchmark(result, args.out / "bench.png")
+        cfg = furnished_rooms.furnished_config(min(args.furnished_scans, args.scans), args.seed, args.sigma)
+        furnished = furnished_rooms.run_furnished(cfg, methods, args.progress)
+        bench_md += "\n\n" + furnished_rooms.format_furnished(furnished)
+    print(bench_md, file=out, flush=True)
+    (args.out / "bench.md").write_text(bench_md + "\n")
+    plots.plot_benchmark(result, args.out / "bench.png")
     print(f"wrote {args.out / 'bench.md'} and {args.out / 'bench.png'}", file=out)
     if furnished is not None:
-        furnished_bench.plot_furnished(furnished, args.out / "furnished.png")
+        plots.plot_furnished(furnished, args.out / "furnished.png")
         print(f"wrote {args.out / 'furnished.png'}", file=out)
 
     if args.real_data is not None:
@@ -191,28 +191,28 @@ def run(args) -> int:
         if not logs:
             raise BenchUsageError(f"--real-data: no log in {args.real_data} (accepted: CARMEN logs, "
                                   "scanlines-raw recordings, bare LMS2xx captures)")
-        result = bench.run_real_logs(logs, methods, args.progress)
+        result = real_logs.run_real_logs(logs, methods, args.progress)
         sample = (f"{args.real_scans} random scans per log (seed {args.seed}; every scan of a log with fewer)"
                   if args.real_scans is not None else "every scan of each log")
-        text = "## Real data (ray-cast evaluation, no ground truth)\n\n" + bench.format_ple(
+        text = "## Real data (ray-cast evaluation, no ground truth)\n\n" + report.format_ple(
             result, args.baseline if args.baseline in methods else next(iter(methods)), sample)
         if skipped:
             text += "\n\nNot evaluated: " + "; ".join(skipped) + "."
         print("\n" + text, file=out, flush=True)
         (args.out / "real.md").write_text(text + "\n")
-        bench.plot_real(result.kept, args.out / "real.png")
-        bench.plot_real_summary(result, args.out / "real-summary.png")
+        plots.plot_real(result.kept, args.out / "real.png")
+        plots.plot_real_summary(result, args.out / "real-summary.png")
         print(f"wrote {args.out / 'real.md'}, {args.out / 'real.png'} and {args.out / 'real-summary.png'}",
               file=out)
     return 0
 
 
 def carmen_log(path: Path, n: int | None = None, seed: int = 0):
-    """A CARMEN log (``mapping.carmen.read_carmen``) as a ``mapping.bench.RealLog``, ``n``
-    random scans of it (``mapping.bench.sample_indices``) or all; a cut or corrupt ``.gz``
+    """A CARMEN log (``mapping.carmen.read_carmen``) as a ``service.benchmark.real_logs.RealLog``, ``n``
+    random scans of it (``real_logs.sample_indices``) or all; a cut or corrupt ``.gz``
     gives the scans before the cut and says so in ``problem``."""
-    from mapping import bench
     from mapping.carmen import CarmenStats, read_carmen
+    from service.benchmark import real_logs
 
     stats = CarmenStats()
     scans, problem = [], ""
@@ -223,43 +223,43 @@ def carmen_log(path: Path, n: int | None = None, seed: int = 0):
     if stats.skipped:
         skipped = ", ".join(f"{k} {v}" for k, v in sorted(stats.skipped_by_reason.items()))
         problem = "; ".join(filter(None, [problem, f"skipped {stats.skipped} malformed FLASER lines: {skipped}"]))
-    top, source = bench.carmen_max_range(stats.rules)  # after the read: PARAM lines may come late
-    keep = bench.sample_indices(len(scans), n, seed)
-    return bench.RealLog(path.name, [bench.RealScan(scans[i].ranges, scans[i].angles, top, f"line {scans[i].line}")
+    top, source = real_logs.carmen_max_range(stats.rules)  # after the read: PARAM lines may come late
+    keep = real_logs.sample_indices(len(scans), n, seed)
+    return real_logs.RealLog(path.name, [real_logs.RealScan(scans[i].ranges, scans[i].angles, top, f"line {scans[i].line}")
                                      for i in keep], len(scans), source, problem,
-                         bench.ranges_fingerprint(s.ranges for s in scans))
+                         real_logs.ranges_fingerprint(s.ranges for s in scans))
 
 
 def device_capture_log(path: Path, fmt: str, n: int | None, seed: int):
     """A device capture (``fmt`` as ``replay.detect_format`` names it: a scanlines-raw
     recording, a bare LMS2xx capture, a host's text log of the telegrams) as a
-    ``mapping.bench.RealLog``: decoded with the driver's codec in the measuring mode the
+    ``service.benchmark.real_logs.RealLog``: decoded with the driver's codec in the measuring mode the
     stream says (``RawRecording``); each scan's maximum range is its measuring mode's
     largest distance."""
-    from mapping import bench
+    from service.benchmark import real_logs
     from service.commands.replay import RawRecording
 
     kind = {"bare": {"bare": True}, "host-log": {"host_log": True}}.get(fmt, {})
     recording = RawRecording(str(path), **kind)
-    scans = [bench.RealScan(s.ranges, s.angles, s.config.measuring_mode.max_range(s.config.units),
+    scans = [real_logs.RealScan(s.ranges, s.angles, s.config.measuring_mode.max_range(s.config.units),
                             f"scan {s.sequence}") for s in recording]
     tops = sorted({s.max_range for s in scans})
     source = f"LMS2xx measuring mode's maximum {', '.join(f'{t:g}' for t in tops)} m"
-    keep = bench.sample_indices(len(scans), n, seed)
+    keep = real_logs.sample_indices(len(scans), n, seed)
     crc = recording.counters()["crc_errors"]
     problem = "; ".join(filter(None, [f"ends early ({recording.truncated})" if recording.truncated else "",
                                       *(f"skipped {what}" for what in recording.skip_report()),
                                       f"{crc} telegrams with a bad CRC" if crc else ""]))
-    return bench.RealLog(path.name, [scans[i] for i in keep], len(scans), source, problem,
-                         bench.ranges_fingerprint(s.ranges for s in scans))
+    return real_logs.RealLog(path.name, [scans[i] for i in keep], len(scans), source, problem,
+                         real_logs.ranges_fingerprint(s.ranges for s in scans))
 
 
 def load_real_logs(data_dir: Path, n: int | None = None, seed: int = 0) -> tuple[list, list[str]]:
-    """Every log in ``data_dir`` (file name order) as ``mapping.bench.RealLog`` (``n`` random
+    """Every log in ``data_dir`` (file name order) as ``service.benchmark.real_logs.RealLog`` (``n`` random
     scans of each, or all), and a phrase per file not evaluated and why (not a log, too few
     scans to be one, unreadable, the same scans as a file before it: one recording in two
     formats counts once)."""
-    from mapping import bench
+    from service.benchmark import real_logs
     from service.commands.record import RecordingError
     from service.commands.replay import ReplayFormatError, detect_format
 
@@ -274,8 +274,8 @@ def load_real_logs(data_dir: Path, n: int | None = None, seed: int = 0) -> tuple
         except (OSError, EOFError, ValueError, RecordingError, zlib.error) as exc:
             skipped.append(f"{path.name} (unreadable: {exc})")
             continue
-        if log.total < bench.MIN_LOG_SCANS:
-            skipped.append(f"{path.name} ({log.total} scan{'' if log.total == 1 else 's'}: fewer than {bench.MIN_LOG_SCANS}, a sample, not a log)")
+        if log.total < real_logs.MIN_LOG_SCANS:
+            skipped.append(f"{path.name} ({log.total} scan{'' if log.total == 1 else 's'}: fewer than {real_logs.MIN_LOG_SCANS}, a sample, not a log)")
             continue
         same = next((other.name for other in logs if other.fingerprint == log.fingerprint), None)
         if same is not None:

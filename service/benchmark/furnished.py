@@ -3,7 +3,7 @@
 The world is :func:`fixtures.world.furnished_world` (doorways, openings, table and chair
 legs, a pillar, a person, a see-through railing, a curved wall), scans along its path
 with the benchmark's noise plus mixed pixels at depth edges (:data:`MIXED`). Every method
-sees the same scans (:func:`mapping.bench.run_benchmark`, which also gives detection of
+sees the same scans (:func:`service.benchmark.synthetic.run_benchmark`, which also gives detection of
 the straight walls, false lines and time with the paper setting's matching rules).
 
 Per scan and method, with the simulator's ground truth:
@@ -27,24 +27,13 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
-from mapping.bench import (
-    FAR_DR,
-    BenchConfig,
-    BenchResult,
-    PLETally,
-    _draw_scan,
-    _f,
-    _frame,
-    match_lines,
-    ray_errors,
-    run_benchmark,
-    valid_rays,
-)
 from mapping.raycast import predicted_ranges, segment_end_points, segment_ranges
+from service.benchmark.real_logs import FAR_DR, PLETally, ray_errors, valid_rays
+from service.benchmark.report import cell
+from service.benchmark.synthetic import BenchConfig, BenchResult, match_lines, run_benchmark
 
 #: A ray passes through a segment when its true range exceeds the predicted one by more than this many sigma.
 PASS_SIGMAS = 3.0
@@ -69,7 +58,7 @@ def furnished_config(scans: int = FURNISHED_SCANS, seed: int = 0, sigma: float =
 @dataclass
 class FurnishedTally(PLETally):
     """What one method did on the furnished scans: the real logs' ray-cast tally
-    (:class:`mapping.bench.PLETally`: the same RMSE, f and |dr| > BIG_DR) and what ground
+    (:class:`service.benchmark.real_logs.PLETally`: the same RMSE, f and |dr| > BIG_DR) and what ground
     truth adds."""
 
     sq_small_dr: float = 0.0  # the sum of dr^2 over the rays with |dr| <= BIG_DR
@@ -201,46 +190,15 @@ def format_furnished(result: FurnishedResult) -> str:
     for name, tally in result.tallies.items():
         s = tally.summary()
         o = result.bench.methods[name].overall()
-        rows.append(f"| {name.upper()} | {_f(s['pass_per_scan'])} | {_f(s['rmse_mm'], '{:.1f}')} | "
-                    f"{_f(s['f'], '{:.3f}')} | {_f(s['big_dr_per_scan'])} | {_f(s['rmse_small_mm'], '{:.1f}')} | "
-                    f"{_f(s['lines_per_scan'])} | "
-                    f"{_f(s['segments_per_scan'])} | {_f(o['pooled_detection_pct'], '{:.1f}')} | "
-                    f"{_f(o['pooled_lines_per_detection'])} | {_f(o['false_per_scan'])} | "
-                    f"{_f(o['median_ms'], '{:.3f}')} |")
+        rows.append(f"| {name.upper()} | {cell(s['pass_per_scan'])} | {cell(s['rmse_mm'], '{:.1f}')} | "
+                    f"{cell(s['f'], '{:.3f}')} | {cell(s['big_dr_per_scan'])} | {cell(s['rmse_small_mm'], '{:.1f}')} | "
+                    f"{cell(s['lines_per_scan'])} | "
+                    f"{cell(s['segments_per_scan'])} | {cell(o['pooled_detection_pct'], '{:.1f}')} | "
+                    f"{cell(o['pooled_lines_per_detection'])} | {cell(o['false_per_scan'])} | "
+                    f"{cell(o['median_ms'], '{:.3f}')} |")
         n = max(tally.scans, 1)
         passing = ", ".join(f"{k} {v / n:.2f}" for k, v in tally.passing_by_kind.most_common()) or "none"
         false = ", ".join(f"{k} {v / n:.2f}" for k, v in tally.false_by_kind.most_common()) or "none"
         splits.append(f"- {name.upper()}: pass-through rays per scan by what the segment lies on: {passing}; "
                       f"false lines per scan by what they lie on: {false}")
     return head + "\n" + "\n".join(rows) + "\n\n" + "\n".join(splits)
-
-
-def plot_furnished(result: FurnishedResult, path: str | Path) -> Path:
-    """PNG: a few furnished scans (rows) per method (columns), segments drawn, the rays
-    that pass through a segment in red from the scanner to their reading."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    names = list(result.tallies)
-    indices = example_indices(result)
-    angles = result.config.angles()
-    fig, axes = plt.subplots(max(len(indices), 1), max(len(names), 1),
-                             figsize=(4.2 * max(len(names), 1), 4.0 * max(len(indices), 1)), squeeze=False)
-    for row, i in enumerate(indices):
-        scan = result.scans[i]
-        frame = _frame(scan.ranges, angles, [result.tallies[n].examples[i][0] for n in names])
-        for col, name in enumerate(names):
-            lines, passing = result.tallies[name].examples[i]
-            ax = axes[row, col]
-            _draw_scan(ax, scan.ranges, angles, lines,
-                       f"scan {i}: {name.upper()} {len(lines)} lines, {int(passing.sum())} pass-through", frame)
-            for k in np.flatnonzero(passing):
-                r = scan.ranges[k]
-                ax.plot([0, r * math.cos(angles[k])], [0, r * math.sin(angles[k])], "-", color="red", lw=0.6)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
-    return path

@@ -1,0 +1,270 @@
+"""The benchmark's Markdown: Table 1 per method, time per scan, the comparison, the bars,
+the other conditions' summary and the real logs' PLE table (pure text from results)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+from service.benchmark.real_logs import QUOTED_ROS, RealResult, common_rmse_mm, real_means
+from service.benchmark.synthetic import (
+    MIN_SAMPLES,
+    PAPER_SCANS,
+    REFERENCE_SIGMA,
+    TOO_FEW,
+    BenchResult,
+    MethodResult,
+    WallTally,
+    above,
+    check_bars,
+    method_of,
+    paired_abs_dr,
+    same_results,
+)
+
+# --------------------------------------------------------------------------- Markdown
+
+def cell(v, fmt="{:.2f}"):
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else fmt.format(v)
+
+
+def format_table1(res: MethodResult) -> str:
+    """Table 1 of one method, per wall, as Markdown."""
+    head = ("| wall | lines | det/elig | det % | lines/det | mean abs dα (mrad) | std (mrad) | "
+            "CRB α (mrad) | dα/CRB | mean abs dr (mm) | std (mm) | CRB r (mm) | dr/CRB | "
+            "aimed on lines % | clean on line % |")
+    rows = [head, "|" + "|".join(["---"] * 15) + "|"]
+    for wall in sorted(res.walls):
+        s = res.walls[wall].summary()
+        rows.append("| " + " | ".join([
+            str(wall), str(s["lines"]), f"{s['detected']}/{s['eligible']}", cell(s["detection_pct"]),
+            cell(s["lines_per_detection"], "{:.3f}"),
+            cell(s["dalpha_mean"] * 1e3), cell(s["dalpha_std"] * 1e3), cell(s["crb_alpha"] * 1e3),
+            cell(s["dalpha_over_crb"]),
+            cell(s["dr_mean"] * 1e3, "{:.1f}"), cell(s["dr_std"] * 1e3, "{:.1f}"), cell(s["crb_r"] * 1e3, "{:.1f}"),
+            cell(s["dr_over_crb"]), cell(s["aimed_pct"], "{:.1f}"), cell(s["clean_pct"], "{:.1f}"),
+        ]) + " |")
+    o = res.overall()
+    rows.append("")
+    rows.append(f"lines per scan {o['lines_per_scan']:.2f}, false lines per scan {o['false_per_scan']:.4f}, "
+                f"cost per scan {cell(o['cost_per_scan'], '{:.1f}')} nats (mapping.cost), "
+                f"time per scan median {o['median_ms']:.3f} ms, p99 {o['p99_ms']:.3f} ms, max {o['max_ms']:.3f} ms")
+    return "\n".join(rows)
+
+
+def format_timing(result: BenchResult, baseline: str = "smsm") -> str:
+    b = baseline.upper()
+    rows = [f"| method | median (ms) | p99 (ms) | max (ms) | median / {b} | p99 / {b} | "
+            "CPU median (ms) | CPU p99 (ms) |", "|---|---|---|---|---|---|---|---|"]
+    base = result.methods[baseline].timing() if baseline in result.methods else None
+    for name, res in result.methods.items():
+        t = res.timing()
+        rm = t["median_ms"] / base["median_ms"] if base else math.nan
+        rp = t["p99_ms"] / base["p99_ms"] if base else math.nan
+        rows.append(f"| {name.upper()} | {t['median_ms']:.3f} | {t['p99_ms']:.3f} | {t['max_ms']:.3f} | "
+                    f"{cell(rm)} | {cell(rp)} | {cell(t['cpu_median_ms'], '{:.3f}')} | {cell(t['cpu_p99_ms'], '{:.3f}')} |")
+    rows += ["", "Wall-clock time of each extract_lines call (the bars use it); CPU time is this thread's "
+             "(time.thread_time, CLOCK_THREAD_CPUTIME_ID): a wall p99 far above the CPU p99 means the "
+             "process was preempted by other load on the machine."]
+    return "\n".join(rows)
+
+
+def format_comparison(result: BenchResult, method: str = "wsac", baseline: str = "smsm") -> str:
+    """Per wall, ``method`` against ``baseline``: clean %, aimed % and mean |dr| side by side."""
+    if method not in result.methods or baseline not in result.methods:
+        return ""
+    a, b = result.methods[method], result.methods[baseline]
+    m, bn = method.upper(), baseline.upper()
+    rows = [f"| wall | clean % {m} | clean % {bn} | aimed % {m} | aimed % {bn} | mean abs dr (mm) {m} | "
+            f"mean abs dr (mm) {bn} | paired scans | paired mean abs dr (mm) {m} / {bn} | "
+            f"paired t of abs dr ({m} - {bn}) | {m} better on all three (paired dr) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for wall in sorted(a.walls):
+        sa, sb = a.walls[wall].summary(), b.walls.get(wall, WallTally()).summary()
+        if not a.walls[wall].eligible:
+            continue
+        pa, pb = paired_abs_dr(a.walls[wall], b.walls.get(wall, WallTally()))
+        better = (above(sa["clean_pct"], sb["clean_pct"]) and above(sa["aimed_pct"], sb["aimed_pct"])
+                  and (not pa.size or pa.mean() < pb.mean()))  # the bar's rule (check_bars)
+        diff = pa - pb
+        z = (diff.mean() / (diff.std(ddof=1) / math.sqrt(diff.size))
+             if diff.size > 1 and diff.std() > 0 else math.nan)
+        rows.append(f"| {wall} | {cell(sa['clean_pct'], '{:.1f}')} | {cell(sb['clean_pct'], '{:.1f}')} | "
+                    f"{cell(sa['aimed_pct'], '{:.1f}')} | {cell(sb['aimed_pct'], '{:.1f}')} | "
+                    f"{cell(sa['dr_mean'] * 1e3, '{:.1f}')} | {cell(sb['dr_mean'] * 1e3, '{:.1f}')} | {pa.size} | "
+                    f"{cell(pa.mean() * 1e3 if pa.size else math.nan, '{:.2f}')} / "
+                    f"{cell(pb.mean() * 1e3 if pb.size else math.nan, '{:.2f}')} | {cell(z, '{:+.1f}')} | "
+                    f"{'yes' if better else 'NO'} |")
+    return "\n".join(rows)
+
+
+def verdict_word(ok: bool | str | None) -> str:
+    return {None: "info", TOO_FEW: "too few to judge", True: "PASS", False: "FAIL"}[ok]
+
+
+def format_bars(bars: list[tuple[str, str, bool | str | None]], method: str = "wsac") -> str:
+    rows = [f"| {method.upper()} bar | measured | |", "|---|---|---|"]
+    rows += [f"| {name} | {text} | {verdict_word(ok)} |" for name, text, ok in bars]
+    return "\n".join(rows)
+
+
+def small_sample_note(scans: int) -> str | None:
+    """What a run smaller than the paper's says about its verdicts (None at full size)."""
+    if scans >= PAPER_SCANS:
+        return None
+    return (f"Small sample: {scans} scans (the paper's experiment has {PAPER_SCANS}), so every "
+            "figure is noisy. A bar that fails only on fewer samples than a verdict needs says "
+            f"'{verdict_word(TOO_FEW)}' instead of FAIL (a verdict needs, per wall: "
+            f"{MIN_SAMPLES['detection_pct']} scans for detection, {MIN_SAMPLES['dr_over_crb']} "
+            f"matched scans for a mean error or a comparison; per run: "
+            f"{MIN_SAMPLES['false_per_scan']} scans for false lines and the p99).")
+
+
+SUMMARY_HEAD = ("| run | method | max (mean) dr/CRB | max (mean) dα/CRB | min (pooled) clean % | "
+                "min aimed % | min (pooled) det % | max (pooled) lines/det | false/scan | lines/scan | "
+                "cost/scan (nats) | median ms | p99 ms | CPU p99 ms |")
+
+
+def summary_row(label: str, res: MethodResult) -> str:
+    o = res.overall()
+    return (f"| {label} | {res.name.upper()} | {cell(o['max_dr_over_crb'])} ({cell(o['mean_dr_over_crb'])}) | "
+            f"{cell(o['max_dalpha_over_crb'])} ({cell(o['mean_dalpha_over_crb'])}) | "
+            f"{cell(o['min_clean_pct'], '{:.1f}')} ({cell(o['pooled_clean_pct'], '{:.1f}')}) | "
+            f"{cell(o['min_aimed_pct'], '{:.1f}')} | "
+            f"{cell(o['min_detection_pct'], '{:.2f}')} ({cell(o['pooled_detection_pct'], '{:.2f}')}) | "
+            f"{cell(o['max_lines_per_detection'], '{:.3f}')} ({cell(o['pooled_lines_per_detection'], '{:.3f}')}) | "
+            f"{cell(o['false_per_scan'], '{:.4f}')} | {cell(o['lines_per_scan'])} | {cell(o['cost_per_scan'], '{:.1f}')} | "
+            f"{cell(o['median_ms'], '{:.3f}')} | "
+            f"{cell(o['p99_ms'], '{:.3f}')} | {cell(o['cpu_p99_ms'], '{:.3f}')} |")
+
+
+def format_summary(results: Sequence[BenchResult]) -> str:
+    rows = [SUMMARY_HEAD, "|" + "|".join(["---"] * 14) + "|"]
+    for result in results:
+        for name, res in result.methods.items():
+            if name == method_of(name):
+                rows.append(summary_row(result.label, res))
+    return "\n".join(rows)
+
+
+def format_report(result: BenchResult, conditions: Sequence[BenchResult] = (),
+                  baseline: str = "smsm") -> str:
+    """The whole Markdown report of a run (Table 1 per method, timing, comparison, bars, conditions)."""
+    c = result.config
+    out = [f"# scanlines bench: {c.scans} scans, seed {c.seed}, sigma {c.sigma * 100:g} cm, "
+           f"spurious {c.spurious * 100:g} %, {c.n_beams} readings over {math.degrees(c.fov):g} deg, "
+           f"max range {c.max_range:g} m", "",
+           f"Matching gate (the same for every method): |dr| <= {c.gate.max_dr} m and |dα| <= "
+           f"{c.gate.max_dalpha} rad, or within the wall's Cramer-Rao uncertainty in that scan "
+           f"((dr, dα) C⁻¹ (dr, dα)ᵀ <= {c.gate.chi2:g}, chi-square 2 dof 99.9 %; at most "
+           f"{c.gate.cap_dr} m, {c.gate.cap_dalpha} rad), against the true wall or against the TLS fit of "
+           "the wall's clean readings in the scan (the CRB is not tight on short walls); more than "
+           f"{c.gate.min_share:.0%} of the line's readings aimed at the wall. Per-wall statistics over "
+           f"scans with >= {c.min_clean} clean readings of the wall. Angles in mrad, distances in mm. "
+           "CRB = Cramer-Rao bound std of the wall's clean readings under range noise; "
+           "an efficient estimator has mean abs error ~ 0.80 CRB. Every method sees the same scans and is "
+           f"told the sensor's noise (its noise-tied lengths scaled by sigma / {REFERENCE_SIGMA * 100:g} cm).", ""]
+    for name, res in result.methods.items():
+        if name != method_of(name) and method_of(name) in result.methods:
+            same = same_results(res, result.methods[method_of(name)])
+            out += [f"## {name.upper()}", "", f"params: `{res.params}`", "",
+                    f"Same lines, matches and errors as {method_of(name).upper()} on every scan: "
+                    f"{'yes' if same else 'NO'} (timed below).", ""]
+            continue
+        out += [f"## {name.upper()} (Table 1)", "", f"params: `{res.params}`", "", format_table1(res), ""]
+    out += ["## Time per scan", "", format_timing(result, baseline), ""]
+    comp = format_comparison(result, "wsac", baseline)
+    if comp:
+        out += ["## WSAC against " + baseline.upper(), "", comp, ""]
+    bars = check_bars(result, "wsac", baseline)
+    if bars:
+        note = small_sample_note(c.scans)
+        out += ["## Pass/fail against WSAC's quality bars", "", *([note, ""] if note else []),
+                format_bars(bars), ""]
+    if conditions:
+        out += ["## Other conditions", "", format_summary([result, *conditions]), "",
+                "Times are wall clock (the bars use them); CPU p99 is this thread's CPU time: a wall p99 "
+                "far above it means the process was preempted by other load on the shared machine.", ""]
+        # "The same quality holds" outside the paper's setting: the quality bars are
+        # asserted there; beating the baseline is the paper's claim for its own setting,
+        # so it is reported separately.
+        for cond in conditions:
+            b = check_bars(cond, "wsac", baseline)
+            if b:
+                out.append(condition_line(cond.label, b, baseline))
+        note = small_sample_note(min(cond.config.scans for cond in conditions))
+        out += ([note] if note and small_sample_note(c.scans) is None else []) + [""]
+    return "\n".join(out)
+
+
+def condition_line(label: str, bars: list[tuple[str, str, bool | str | None]], baseline: str) -> str:
+    """One condition's verdict in a sentence: the quality bars it fails, those it has too few
+    samples for, and the walls where WSAC is not ahead of ``baseline`` (the paper's claim,
+    held as a bar only in the paper's own setting)."""
+    def topic(name: str) -> str:  # "beats SMSM on every wall in mean abs dr (...)" -> "mean abs dr (...)"
+        return name.split(" on every wall in ", 1)[-1]
+
+    quality = [(n, t, ok) for n, t, ok in bars if not n.startswith("beats")]
+    failed = [f"{n} ({t})" for n, t, ok in quality if ok is False]
+    few = [n for n, _, ok in quality if ok == TOO_FEW]
+    behind = [f"{topic(n)} {t.removeprefix('not ahead ')}" for n, t, ok in bars
+              if n.startswith("beats") and ok is False]
+    line = f"- {label}: WSAC " + ("fails " + "; ".join(failed) if failed
+                                  else "meets every quality bar it has enough samples for" if few
+                                  else "meets every quality bar")
+    if few:
+        line += "; too few samples to judge " + "; ".join(few)
+    if behind:
+        line += (f"; not ahead of {baseline.upper()} (the paper's claim, a bar only in the paper's "
+                 "setting) in " + "; ".join(behind))
+    return line
+
+
+
+PLE_HEAD = ("| log | method | scans | ray-cast RMSE (mm) | f | rays \\|dr\\| > 0.5 m per scan | "
+            "RMSE on rays every method meets (mm) | lines/scan | segments/scan | cost/scan (nats) | median ms | p99 ms | "
+            "median / {b} | p99 / {b} | errors |")
+
+
+def format_ple(result: RealResult, baseline: str = "smsm", sample: str = "") -> str:
+    """The PLE table: per log and method, then the mean over logs and the quoted ROS figures."""
+    b = baseline.upper()
+    rows = [PLE_HEAD.format(b=b), "|" + "|".join(["---"] * 15) + "|"]
+
+    def row(log, m, s, common, base):
+        rm = s["median_ms"] / base["median_ms"] if base else math.nan
+        rp = s["p99_ms"] / base["p99_ms"] if base else math.nan
+        return (f"| {log} | {m.upper()} | {s['scans']} | {cell(s['rmse_mm'], '{:.1f}')} | {cell(s['f'], '{:.3f}')} | "
+                f"{cell(s['far_per_scan'])} | {cell(common, '{:.1f}')} | {cell(s['lines_per_scan'])} | "
+                f"{cell(s['segments_per_scan'])} | {cell(s['cost_per_scan'], '{:.1f}')} | "
+                f"{cell(s['median_ms'], '{:.3f}')} | {cell(s['p99_ms'], '{:.3f}')} | "
+                f"{cell(rm)} | {cell(rp)} | {s['errors']} |")
+
+    for log, per in result.tallies.items():
+        base = per[baseline].summary() if baseline in per else None
+        for m, t in per.items():
+            rows.append(row(log, m, t.summary(), common_rmse_mm(result.common[log][m]), base))
+    means = real_means(result)
+    for m, s in means.items():
+        rows.append(row("**mean over logs**", m, s, s["common_rmse_mm"], means.get(baseline)))
+    q = QUOTED_ROS
+    rows.append(f"| quoted, not measured here | ROS extractor (kam3k/laser_line_extraction, C++) | - | "
+                f"{q['rmse_mm']:.0f} | {q['f']:.3f} | {q['far_per_scan']:.1f} | - | - | - | - | {q['median_ms']:.2f} | "
+                "- | - | - | - |")
+    logs = "; ".join(f"{name}: {info.total} scans{' (' + info.problem + ')' if info.problem else ''}, "
+                     f"max range {info.max_range_source}" for name, info in result.logs.items())
+    text = [
+        "PLE protocol (Schaefer et al., IROS 2018): a ray is valid iff 0 <= range <= the log's maximum "
+        "range (no return is not valid); it meets a segment iff its bearing lies strictly between the "
+        "bearings of the segment's ends, and its predicted range is the distance along it to the nearest "
+        "segment it meets; dr = measured - predicted. RMSE over the valid rays that meet a segment; "
+        "f = those rays / valid rays. Cost: the line set's total cost (mapping.cost, nats; lower is better) "
+        "under the method's sigma, free_space_sigmas and min_range, clutter uniform up to the scan's largest "
+        "finite range. Times are wall clock per extract_lines call.",
+        "", f"Scans: {sample or 'every scan of each log'}. Logs: {logs}.", "", *rows, "",
+        "The ROS extractor's row is quoted from the issue that asked for this evaluation (measured by its "
+        "author on other Radish logs, 50 random scans per log); it is not run here.",
+    ]
+    return "\n".join(text)
+
+
