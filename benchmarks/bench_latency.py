@@ -13,7 +13,7 @@ estimate of that telegram's last byte) and the latency is arrival - t_end, i.e. 
 service adds on top of the wire time. Baseline measured in the same run: Zenoh alone, the
 same subscriber receiving a message of the same size put by this process (put -> arrival).
 Also: dropped scans (sent by the emulator but never published), the daemon's CPU use
-(psutil, % of one core) and its own processing p50/p99 from its status messages.
+(psutil, from the `test` extra: % of one core) and its own processing p50/p99 from its status messages.
 
     nice .venv/bin/python benchmarks/bench_latency.py              # 60 s per variant
     .venv/bin/python benchmarks/bench_latency.py --duration 10     # quick look
