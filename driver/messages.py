@@ -36,7 +36,9 @@ BAUD_CODES = {38400: 0x40, 19200: 0x41, 9600: 0x42, 500000: 0x48}
 BAUD_WORDS = {9600: 0x8067, 19200: 0x8033, 38400: 0x8019, 500000: 0x8001}
 _BAUD_BY_CODE = {code: rate for rate, code in BAUD_CODES.items()}
 _BAUD_BY_WORD = {word: rate for rate, word in BAUD_WORDS.items()}
-_BAUD_TEXT = ", ".join(str(r) for r in sorted(BAUD_CODES))
+#: The rates an LMS2xx can talk at, bit/s, slowest first: the one list every part uses.
+BAUD_RATES = tuple(sorted(BAUD_CODES))
+_BAUD_TEXT = ", ".join(map(str, BAUD_RATES))
 
 #: The factory password of installation mode.
 DEFAULT_PASSWORD = b"SICK_LMS"
@@ -1066,7 +1068,7 @@ REQUEST_TYPES = dict(_REQUESTS)
 REPLY_TYPES = dict(_REPLIES)
 
 __all__ = [
-    "BAUD_CODES", "BAUD_WORDS", "CONFIG_BLOCK_SIZE", "DEFAULT_PASSWORD", "REPLY_TYPES",
+    "BAUD_CODES", "BAUD_RATES", "BAUD_WORDS", "CONFIG_BLOCK_SIZE", "DEFAULT_PASSWORD", "REPLY_TYPES",
     "REQUEST_TYPES", "STATUS_SIZE", "BadCommand", "ConfigBlock", "ConfigReply", "ConfigWritten",
     "MEANS_RANGE", "SUBRANGE_LIMITS", "ErrorsReply", "MeanSubrangeValues", "MeanValues",
     "MeasuredValues", "ModeSwitched", "OperatingMode", "PermanentBaudReply",

@@ -96,8 +96,7 @@ from driver.scan import DeviceConfig, MeasuringMode, Scan, Units, Variant, decod
 
 log = logging.getLogger(__name__)
 
-#: The rates an LMS2xx can talk at, bit/s.
-BAUD_RATES = (9600, 19200, 38400, 500000)
+BAUD_RATES = msg.BAUD_RATES  # the driver's one list (driver.messages), kept here for importers
 #: The rate the device powers up at.
 DEFAULT_BAUD = 9600
 #: The variant asked for unless told otherwise (180 deg, 0.5 deg).

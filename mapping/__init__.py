@@ -17,14 +17,16 @@ import importlib
 import numpy as np
 
 from mapping.breakpoints import BreakpointParams
-from mapping.cost import params_cost
+from mapping.cost import LineSetCost, params_cost
 from mapping.freespace import cut_lines
 from mapping.line import Line, Segment
 from mapping.wsac import WSACParams, extract_wsac
 
-__all__ = ["extract_lines", "Line", "Segment", "WSACParams", "BreakpointParams", "METHODS"]
+__all__ = [
+    "METHODS", "BreakpointParams", "IEPFParams", "Line", "LineSetCost", "SMSMParams", "Segment",
+    "WSACParams", "extract_lines", "params_class",
+]
 
-METHODS = ("wsac", "smsm", "iepf")
 _DEFAULT_WSAC = WSACParams()
 
 # method -> (module, extractor function, parameter class); smsm/iepf are imported on first use.
@@ -32,6 +34,9 @@ _BASELINES = {
     "smsm": ("mapping.smsm", "extract_smsm", "SMSMParams"),
     "iepf": ("mapping.iepf", "extract_iepf", "IEPFParams"),
 }
+#: The line extraction methods, the default first: the one list the CLI, the config and the
+#: benchmark offer.
+METHODS = ("wsac", *_BASELINES)
 
 
 def __getattr__(name: str):
@@ -40,6 +45,17 @@ def __getattr__(name: str):
         if name == params_name:
             return getattr(importlib.import_module(module_name), name)
     raise AttributeError(f"module 'mapping' has no attribute {name!r}")
+
+
+def params_class(method: str) -> type:
+    """The frozen parameter dataclass of ``method`` (one of :data:`METHODS`): `WSACParams`,
+    ``SMSMParams`` or ``IEPFParams``. Raises ValueError naming the methods."""
+    if method == "wsac":
+        return WSACParams
+    if method not in _BASELINES:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
+    module_name, _, params_name = _BASELINES[method]
+    return getattr(importlib.import_module(module_name), params_name)
 
 
 def _validate_scan(ranges, angles) -> tuple[np.ndarray, np.ndarray]:

@@ -18,6 +18,9 @@ import math
 
 import numpy as np
 
+# The adaptive breakpoint detector's angle (Borges and Aldon), radians: the detector's default.
+from mapping.breakpoints import LAMBDA_ANGLE
+
 #: Refit + re-gather rounds after the first gather, at most (they stop when converged).
 REFIT_ROUNDS = 5
 #: End readings the end test may peel per end.
@@ -26,9 +29,6 @@ END_TRIM = 8
 MAX_BAND = 2.0
 #: The shortest run of leftover readings the completion adds to a line, readings.
 COMPLETE_MIN_RUN = 3
-#: The adaptive breakpoint detector's angle (Borges and Aldon), radians: the most grazing
-#: incidence still taken as one surface (mapping.breakpoints' default).
-LAMBDA_ANGLE = math.radians(5.0)
 #: A junction reading may move to a line whose extent it lies within, extended by this many
 #: gates (the reassignment's reach).
 REACH_GATES = 2.5
@@ -142,6 +142,7 @@ def _breaks(x, y, rho, phi, a, b, three_sigma_r):
     if dphi >= LAMBDA_ANGLE:
         return True
     dx, dy = x[b] - x[a], y[b] - y[a]
+    # mapping.breakpoints.max_jump inlined: numba compiles only this module's functions (_wsac_numba).
     d_max = rho[a] * math.sin(dphi) / math.sin(LAMBDA_ANGLE - dphi) + three_sigma_r
     return dx * dx + dy * dy > d_max * d_max
 

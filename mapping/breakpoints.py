@@ -19,7 +19,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["BreakpointParams", "adaptive_breakpoints", "split_runs", "keep_long_runs"]
+__all__ = ["LAMBDA_ANGLE", "BreakpointParams", "adaptive_breakpoints", "max_jump", "split_runs",
+           "keep_long_runs"]
+
+#: radians: the default most grazing incidence still taken as one surface (5 deg: the
+#: benchmark's corridor walls are seen down to ~5 deg; Borges and Aldon use ~10 deg).
+LAMBDA_ANGLE = math.radians(5.0)
 
 
 @dataclass(frozen=True)
@@ -27,12 +32,11 @@ class BreakpointParams:
     """Parameters of the adaptive breakpoint detector.
 
     lambda_angle: radians, the most grazing incidence (beam to surface) still taken as one
-        surface; default 0.0873 (5 deg: the benchmark's corridor walls are seen down to ~5 deg;
-        Borges and Aldon use ~10 deg).
+        surface; default :data:`LAMBDA_ANGLE` (5 deg).
     sigma_r: metres, range noise standard deviation; default 0.03 (the LMS2xx and the benchmark).
     """
 
-    lambda_angle: float = math.radians(5.0)
+    lambda_angle: float = LAMBDA_ANGLE
     sigma_r: float = 0.03
 
     def __post_init__(self) -> None:
@@ -40,6 +44,13 @@ class BreakpointParams:
             raise ValueError(f"BreakpointParams.lambda_angle must be in (0, pi/2) rad, got {self.lambda_angle}")
         if not self.sigma_r >= 0:
             raise ValueError(f"BreakpointParams.sigma_r must be >= 0 (metres), got {self.sigma_r}")
+
+
+def max_jump(r_prev, dphi, lambda_angle: float, sigma_r: float):
+    """D_max (metres): the largest distance between the points of two readings of one surface,
+    the first at range ``r_prev`` (m), ``dphi`` (rad, < ``lambda_angle``) apart in angle:
+    ``r_prev sin(dphi) / sin(lambda_angle - dphi) + 3 sigma_r``. Scalars or numpy arrays."""
+    return r_prev * np.sin(dphi) / np.sin(lambda_angle - dphi) + 3.0 * sigma_r
 
 
 def adaptive_breakpoints(ranges, angles, params: BreakpointParams = BreakpointParams()) -> np.ndarray:
@@ -59,7 +70,7 @@ def adaptive_breakpoints(ranges, angles, params: BreakpointParams = BreakpointPa
     dphi = np.abs(np.diff(phi))
     with np.errstate(invalid="ignore", divide="ignore"):
         dist = np.sqrt(np.maximum(r0 * r0 + r1 * r1 - 2.0 * r0 * r1 * np.cos(dphi), 0.0))
-        d_max = r0 * np.sin(dphi) / np.sin(params.lambda_angle - dphi) + 3.0 * params.sigma_r
+        d_max = max_jump(r0, dphi, params.lambda_angle, params.sigma_r)
         same = (dphi < params.lambda_angle) & (dist <= d_max)
     mask[1:] = ~same  # NaN ranges compare False: a break on both sides
     return mask

@@ -32,15 +32,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from driver.messages import BAUD_RATES
 from driver.scan import VARIANTS as _DRIVER_VARIANTS
+from mapping import METHODS
 
-#: Baud rates an LMS2xx can be switched to.
-BAUD_RATES = (9600, 19200, 38400, 500000)
 #: Scan variants (angle/resolution in degrees) the LMS2xx family supports, in the driver's
 #: order (driver.scan.VARIANTS, the one list every command shows).
 VARIANTS = tuple(f"{angle}/{res / 100:g}" for angle, res in _DRIVER_VARIANTS)
 UNITS = ("mm", "cm")
-METHODS = ("wsac", "smsm", "iepf")
 RERUN_MODES = ("auto", "spawn", "connect", "serve", "save", "off")
 #: Default Zenoh endpoint: the daemon listens here, ``scanlines listen`` connects here.
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"

@@ -7,7 +7,6 @@ import dataclasses
 
 from service.benchmark.report import SUMMARY_HEAD, summary_row
 from service.benchmark.synthetic import (
-    METHOD_PARAMS,
     METHODS,
     BenchConfig,
     BenchResult,
@@ -40,7 +39,7 @@ def parse_sweep(spec: str) -> tuple[str, str, list]:
         raise ValueError(f"--sweep expects METHOD.FIELD=V1,V2,... (e.g. {sweep_example()}), got {spec!r}")
     key, values = spec.split("=", 1)
     method, path = key.split(".", 1)
-    if method not in METHOD_PARAMS:
+    if method not in METHODS:
         raise ValueError(f"--sweep: unknown method {method!r}; accepted: {', '.join(METHODS)}")
     default = default_params(method)
     current = get_path(default, path, method)

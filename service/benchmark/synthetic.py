@@ -72,7 +72,6 @@ numpy: the ratios compare the implementations a user gets.
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -80,15 +79,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mapping import METHODS, params_class
 from service.benchmark.progress import progress_bar
-
-#: The parameter dataclass of each method, as (module, class name).
-METHOD_PARAMS = {
-    "wsac": ("mapping.wsac", "WSACParams"),
-    "smsm": ("mapping.smsm", "SMSMParams"),
-    "iepf": ("mapping.iepf", "IEPFParams"),
-}
-METHODS = tuple(METHOD_PARAMS)
 
 #: The quality bars WSAC is held to (at the paper's 1000 scans).
 BARS = {
@@ -526,8 +518,7 @@ def tally_matches(result: MethodResult, lines, scan: BenchScan, angles: np.ndarr
 
 def default_params(method: str):
     """The default parameter dataclass instance of ``method``."""
-    module, name = METHOD_PARAMS[method]
-    return getattr(importlib.import_module(module), name)()
+    return params_class(method)()
 
 
 #: The sensor noise every method's defaults assume (metres).
@@ -558,7 +549,7 @@ def sensor_params(method: str, sigma: float, params=None):
 
 def method_of(label: str) -> str:
     """The algorithm of a result label: "wsac-x" -> "wsac" (a variant of a method)."""
-    return label if label in METHOD_PARAMS else label.partition("-")[0]
+    return label if label in METHODS else label.partition("-")[0]
 
 
 def same_results(a: MethodResult, b: MethodResult) -> bool:

@@ -12,8 +12,8 @@ from collections.abc import Callable
 from typing import TypeVar
 
 from driver.errors import ConfigError
+from driver.messages import BAUD_RATES
 from driver.scan import MeasuringMode, Units, Variant
-from driver.session import BAUD_RATES
 from service.config import VARIANTS
 
 T = TypeVar("T")

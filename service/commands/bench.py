@@ -24,7 +24,7 @@ import sys
 import zlib
 from pathlib import Path
 
-METHOD_NAMES = ("wsac", "smsm", "iepf")
+from mapping import METHODS
 
 
 class BenchUsageError(ValueError):
@@ -67,10 +67,10 @@ def _sigma(text: str) -> float:
 
 def _methods(text: str) -> list[str]:
     names = [t.strip().lower() for t in text.split(",") if t.strip()]
-    bad = [n for n in names if n not in METHOD_NAMES]
+    bad = [n for n in names if n not in METHODS]
     if bad or not names:
         raise argparse.ArgumentTypeError(
-            f"--methods takes a comma-separated list of {', '.join(METHOD_NAMES)}; got {text!r}")
+            f"--methods takes a comma-separated list of {', '.join(METHODS)}; got {text!r}")
     return list(dict.fromkeys(names))
 
 
@@ -92,9 +92,9 @@ def register(subparsers) -> None:
     p.add_argument("--spurious", type=_fraction, default=0.2,
                    help="fraction of readings replaced by uniform values in [0, 32 m] (default 0.2)")
     p.add_argument("--sigma", type=_sigma, default=0.03, help="range noise, metres (default 0.03)")
-    p.add_argument("--methods", type=_methods, default=list(METHOD_NAMES),
+    p.add_argument("--methods", type=_methods, default=list(METHODS),
                    help="comma-separated methods (default wsac,smsm,iepf)")
-    p.add_argument("--baseline", choices=METHOD_NAMES, default="smsm",
+    p.add_argument("--baseline", choices=METHODS, default="smsm",
                    help="method the time ratios and the WSAC comparison refer to (default smsm)")
     p.add_argument("--out", type=Path, default=None,
                    help="directory for bench.md, bench.png, real.md, real.png, real-summary.png, sweep.md "
