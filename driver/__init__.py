@@ -1,4 +1,24 @@
-"""SICK LMS2xx serial protocol: a sans-I/O codec and a pyserial device session."""
+"""SICK LMS2xx serial protocol: a sans-I/O codec and a pyserial device session.
+
+The names a user needs, here::
+
+    from driver import LMS2xx, Variant, Units
+    with LMS2xx("/dev/ttyUSB0", baud=38400, variant=Variant(180, 50), units=Units.MM) as laser:
+        for scan in laser.scans():
+            ...  # scan.ranges (m, NaN = no return), scan.angles (rad), scan.reasons
+
+and the codec's entry points (``TelegramDecoder(...).feed(bytes)`` -> events,
+``parse_reply`` / ``parse_request`` -> typed messages, ``decode_scan``). The typed
+requests and replies themselves are in :mod:`driver.messages`, the framing details
+(``STX``, ``ACK``, ``sick_crc16``, ...) in :mod:`driver.framing`.
+
+``LMS2xx`` and its companions are imported on first use, so the codec alone does not
+load pyserial.
+"""
+
+from __future__ import annotations
+
+import importlib
 
 from driver.errors import (
     CommandRefused,
@@ -9,55 +29,8 @@ from driver.errors import (
     PortError,
     ProtocolError,
 )
-from driver.framing import (
-    ACK,
-    MAX_LENGTH,
-    NAK,
-    STX,
-    Ack,
-    CorruptTelegram,
-    DecoderStats,
-    Nak,
-    Telegram,
-    TelegramDecoder,
-    encode_reply,
-    encode_request,
-    sick_crc16,
-)
-from driver.messages import (
-    BAUD_CODES,
-    BAUD_WORDS,
-    BadCommand,
-    ConfigBlock,
-    ConfigReply,
-    ConfigWritten,
-    ErrorsReply,
-    MeasuredValues,
-    ModeSwitched,
-    OperatingMode,
-    PermanentBaudReply,
-    PowerOn,
-    ReadConfig,
-    Reply,
-    Request,
-    RequestErrors,
-    RequestScan,
-    RequestStatus,
-    RequestType,
-    Reset,
-    ResetAck,
-    SetPermanentBaud,
-    SetVariant,
-    StatusReply,
-    SwitchMode,
-    TypeReply,
-    UnknownReply,
-    UnknownRequest,
-    VariantReply,
-    WriteConfig,
-    parse_reply,
-    parse_request,
-)
+from driver.framing import Ack, CorruptTelegram, Nak, Telegram, TelegramDecoder
+from driver.messages import BAUD_RATES, parse_reply, parse_request
 from driver.scan import (
     VARIANTS,
     DeviceConfig,
@@ -67,20 +40,26 @@ from driver.scan import (
     Units,
     Variant,
     decode_scan,
-    encode_values,
 )
 
+#: The device session's public names, from driver.session on first use (it imports pyserial).
+_SESSION_NAMES = ("LMS2xx", "SessionEvent", "SessionStats", "Timeouts", "Backoff")
+
 __all__ = [
-    "ACK", "MAX_LENGTH", "NAK", "STX", "Ack", "CorruptTelegram", "DecoderStats", "Nak",
-    "Telegram", "TelegramDecoder", "encode_reply", "encode_request", "sick_crc16",
-    "CommandRefused", "ConfigError", "DeviceTimeout", "DriverError", "NoDeviceError",
-    "PortError", "ProtocolError",
-    "VARIANTS", "DeviceConfig", "MeasuringMode", "Reason", "Scan", "Units", "Variant",
-    "decode_scan", "encode_values",
-    "BAUD_CODES", "BAUD_WORDS", "BadCommand", "ConfigBlock", "ConfigReply", "ConfigWritten",
-    "ErrorsReply", "MeasuredValues", "ModeSwitched", "OperatingMode", "PermanentBaudReply",
-    "PowerOn", "ReadConfig", "Reply", "Request", "RequestErrors", "RequestScan",
-    "RequestStatus", "RequestType", "Reset", "ResetAck", "SetPermanentBaud", "SetVariant",
-    "StatusReply", "SwitchMode", "TypeReply", "UnknownReply", "UnknownRequest",
-    "VariantReply", "WriteConfig", "parse_reply", "parse_request",
+    # the device session
+    "LMS2xx", "SessionEvent", "SessionStats", "Timeouts", "Backoff",
+    # scans and their configuration
+    "Scan", "Variant", "VARIANTS", "Units", "MeasuringMode", "Reason", "DeviceConfig", "BAUD_RATES",
+    # errors (each with the exit_code the CLI honours)
+    "DriverError", "PortError", "NoDeviceError", "DeviceTimeout", "ProtocolError",
+    "CommandRefused", "ConfigError",
+    # the codec's entry points
+    "Telegram", "TelegramDecoder", "Ack", "Nak", "CorruptTelegram", "parse_reply",
+    "parse_request", "decode_scan",
 ]
+
+
+def __getattr__(name: str):
+    if name in _SESSION_NAMES:
+        return getattr(importlib.import_module("driver.session"), name)
+    raise AttributeError(f"module 'driver' has no attribute {name!r}")

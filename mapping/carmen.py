@@ -68,7 +68,7 @@ MAX_TIMESTAMP = 1e10
 MAX_RANGE = 1000.0
 
 
-def value_resolution(ranges: np.ndarray) -> float:
+def _value_resolution(ranges: np.ndarray) -> float:
     """The unit the finite ``ranges`` (m) are whole multiples of: :data:`CM`, :data:`MM`,
     or 0.0 for finer values (no LMS unit)."""
     r = np.asarray(ranges, dtype=float)
@@ -96,7 +96,7 @@ class RangeRules:
 
     def learn(self, ranges: np.ndarray) -> None:
         """Take one scan's raw ranges (m) into account."""
-        res = value_resolution(ranges)
+        res = _value_resolution(ranges)
         self.resolution = res if self.resolution is None else min(self.resolution, res)
         finite = np.asarray(ranges, dtype=float)
         finite = finite[np.isfinite(finite)]
@@ -192,7 +192,7 @@ def no_return_mask(ranges: np.ndarray, rules: RangeRules | None = None) -> np.nd
     return rules.no_return(ranges)
 
 
-def parse_param(text: str) -> tuple[str, str] | None:
+def _parse_param(text: str) -> tuple[str, str] | None:
     """``(name, value)`` of a ``PARAM name value ...`` line, else None."""
     fields = text.split()
     if len(fields) >= 3 and fields[0] == "PARAM":
@@ -259,7 +259,7 @@ def read_carmen(path: str | Path, stats: CarmenStats | None = None,
     opener = gzip.open if gzipped else open
     with opener(path, "rt", encoding="ascii", errors="replace") as fh:
         for number, text in enumerate(fh, start=1):
-            param = parse_param(text) if text.startswith("PARAM") else None
+            param = _parse_param(text) if text.startswith("PARAM") else None
             if param and param[0] == "robot_front_laser_max":
                 with contextlib.suppress(ValueError):
                     value = float(param[1])

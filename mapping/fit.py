@@ -31,7 +31,7 @@ __all__ = [
     "cramer_rao_bound",
 ]
 
-TWO_PI = 2.0 * math.pi
+_TWO_PI = 2.0 * math.pi
 
 
 @dataclass(frozen=True, eq=False)
@@ -48,7 +48,7 @@ def normalize(r: float, alpha: float) -> tuple[float, float]:
     """The same line with r >= 0 and alpha in (-pi, pi]."""
     if r < 0:
         r, alpha = -r, alpha + math.pi
-    alpha = math.pi - (math.pi - alpha) % TWO_PI
+    alpha = math.pi - (math.pi - alpha) % _TWO_PI
     return float(r), float(alpha)
 
 
