@@ -21,7 +21,7 @@ from service.benchmark.synthetic import METHODS, REFERENCE_SIGMA, BenchResult, W
 
 # --------------------------------------------------------------------------- figures
 
-def scan_frame(ranges, angles, line_sets) -> tuple[float, float, float] | None:
+def _scan_frame(ranges, angles, line_sets) -> tuple[float, float, float] | None:
     """(centre x, centre y, half-width) in metres framing the scanner and every line's readings."""
     on = [np.asarray(line.indices, dtype=int) for lines in line_sets for line in lines]
     if not on:
@@ -33,7 +33,7 @@ def scan_frame(ranges, angles, line_sets) -> tuple[float, float, float] | None:
     return (xs.max() + xs.min()) / 2, (ys.max() + ys.min()) / 2, span
 
 
-def draw_scan(ax, ranges, angles, lines, title, frame=None):
+def _draw_scan(ax, ranges, angles, lines, title, frame=None):
     x, y = ranges * np.cos(angles), ranges * np.sin(angles)
     ax.plot(x, y, ".", ms=2, color="0.6")
     cmap = _colors()
@@ -46,7 +46,7 @@ def draw_scan(ax, ranges, angles, lines, title, frame=None):
         idx = np.asarray(line.indices, dtype=int)
         ax.plot(x[idx], y[idx], ".", ms=3, color=color)
     ax.plot([0], [0], "k^", ms=6)
-    frame = frame if frame is not None else scan_frame(ranges, angles, [lines])
+    frame = frame if frame is not None else _scan_frame(ranges, angles, [lines])
     if frame is not None:  # frame the lines (and the scanner), not the spurious readings out to 32 m
         cx, cy, span = frame
         ax.set_xlim(cx - span, cx + span)
@@ -95,13 +95,13 @@ def plot_benchmark(result: BenchResult, path: str | Path) -> Path:
     ax.set_ylim(ymin - 1, ymax + 1)
     ax.set_aspect("equal")
     ax.set_title("world, path A..K, example scan (orange)", fontsize=9)
-    frame = (scan_frame(result.example.ranges, result.config.angles(),
+    frame = (_scan_frame(result.example.ranges, result.config.angles(),
                     [r.example_lines for r in result.methods.values()]) if result.example is not None else None)
     for k, name in enumerate(names):
         res = result.methods[name]
         a = fig.add_subplot(grid[0, 1 + k])
         if result.example is not None:
-            draw_scan(a, result.example.ranges, result.config.angles(), res.example_lines,
+            _draw_scan(a, result.example.ranges, result.config.angles(), res.example_lines,
                        f"{name.upper()}: {len(res.example_lines)} lines (scan frame)", frame)
     walls = sorted({w for res in result.methods.values() for w in res.walls})
     width = 0.8 / max(len(names), 1)
@@ -159,12 +159,12 @@ def plot_real(kept: dict, path: str | Path) -> Path:
     fig, axes = plt.subplots(max(len(rows), 1), max(len(methods), 1),
                              figsize=(4.0 * max(len(methods), 1), 3.8 * max(len(rows), 1)), squeeze=False)
     for i, (log, scan, found) in enumerate(rows):
-        frame = scan_frame(scan.ranges, scan.angles, list(found.values()))
+        frame = _scan_frame(scan.ranges, scan.angles, list(found.values()))
         for j, m in enumerate(methods):
             lines = found.get(m, [])
             ax = axes[i, j]
             far, near = _draw_pass_through(ax, scan, lines)
-            draw_scan(ax, scan.ranges, scan.angles, lines,
+            _draw_scan(ax, scan.ranges, scan.angles, lines,
                        f"{log} {scan.label}: {m.upper()} {len(lines)} lines\n"
                        f"rays through a segment: {far} > {FAR_DR:g} m, {near} > {PASS_SIGMAS:g} sigma", frame)
     fig.tight_layout()
@@ -223,11 +223,11 @@ def plot_furnished(result: FurnishedResult, path: str | Path) -> Path:
                              figsize=(4.2 * max(len(names), 1), 4.0 * max(len(indices), 1)), squeeze=False)
     for row, i in enumerate(indices):
         scan = result.scans[i]
-        frame = scan_frame(scan.ranges, angles, [result.tallies[n].examples[i][0] for n in names])
+        frame = _scan_frame(scan.ranges, angles, [result.tallies[n].examples[i][0] for n in names])
         for col, name in enumerate(names):
             lines, passing = result.tallies[name].examples[i]
             ax = axes[row, col]
-            draw_scan(ax, scan.ranges, angles, lines,
+            _draw_scan(ax, scan.ranges, angles, lines,
                        f"scan {i}: {name.upper()} {len(lines)} lines, {int(passing.sum())} pass-through", frame)
             for k in np.flatnonzero(passing):
                 r = scan.ranges[k]
