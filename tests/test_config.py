@@ -148,7 +148,7 @@ def test_good_endpoints_pass(endpoint):
 
 
 def test_run_prints_a_listen_command_that_reaches_a_non_default_endpoint():
-    from service.commands.run import describe_outputs
+    from service.app import describe_outputs
 
     default = describe_outputs(parse(["--rerun", "off"]), [])
     assert any(line.endswith("scanlines listen --sensor lms0") for line in default)

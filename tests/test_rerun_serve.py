@@ -10,7 +10,7 @@ import textwrap
 import pytest
 
 from service import sockets
-from service.commands.run import describe_outputs
+from service.app import describe_outputs
 from service.config import ServiceConfig
 from service.sinks.rerun_sink import RerunPortInUse, RerunSink
 from tests.test_run_e2e import free_port

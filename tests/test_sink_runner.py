@@ -134,7 +134,7 @@ def write_carmen(path, n_scans: int) -> None:
 @pytest.mark.parametrize("refusing", [True, False])
 def test_replay_summary_and_exit_status_show_a_sink_that_delivered_nothing(
         refusing, tmp_path, monkeypatch, capsys):
-    import service.commands.run as run_command
+    import service.app as app
     from service.cli import main
     from service.sinks.zenoh_sink import ZenohSink
     from service.warmup import FAIL_ENV
@@ -147,7 +147,7 @@ def test_replay_summary_and_exit_status_show_a_sink_that_delivered_nothing(
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     sink_class = RefusingZenohSink if refusing else ZenohSink
-    monkeypatch.setattr(run_command, "build_sinks",
+    monkeypatch.setattr(app, "build_sinks",
                         lambda cfg: [sink_class(session_config(listen=[endpoint]))])
     monkeypatch.setenv(FAIL_ENV, "1")  # no numba warm-up child: the numpy path is enough here
     log = tmp_path / "wall.clf"

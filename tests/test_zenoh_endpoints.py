@@ -11,8 +11,9 @@ import sys
 import pytest
 import zenoh
 
-from service.commands.run import command_path, describe_zenoh
+from service.app import describe_zenoh
 from service.config import ServiceConfig
+from service.console import command_path
 from service.sinks.zenoh_sink import ZenohSink
 from service.sockets import Bound
 from service.zenoh_config import client_config, real_endpoints, session_config

@@ -92,7 +92,7 @@ def _note(text: str) -> None:
 
 def no_publisher_hint(alive_key: str, via: str, seconds: float) -> str:
     """What to check when no publisher showed up within ``seconds``."""
-    from service.commands.run import command_path
+    from service.console import command_path
 
     return (f"no publisher yet after {seconds:g} s (no liveliness token on {alive_key} via {via}); "
             f"is a service running? start one with: {command_path('scanlines')} run; one on "

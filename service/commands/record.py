@@ -248,7 +248,7 @@ def register(subparsers: Any) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from driver.session import LMS2xx
-    from service.commands.run import setup_logging
+    from service.console import setup_logging
     from service.pipeline import ShutdownSignals
 
     baud, variant = _baud(args.baud), _variant(args.variant)

@@ -37,7 +37,8 @@ from typing import Any
 import numpy as np
 
 from service.config import ConfigError, add_arguments, from_sources
-from service.sinks import DeviceEvent, report_delivery
+from service.console import setup_logging
+from service.sinks import DeviceEvent
 
 DESCRIPTION = __doc__
 
@@ -665,9 +666,7 @@ def main(args: argparse.Namespace) -> int:
     import os
     import sys
 
-    from service.commands.run import build_sinks, describe_outputs, setup_logging
-    from service.pipeline import Pipeline, ShutdownSignals
-    from service.warmup import LineExtractor, NumbaWarmup
+    from service.app import build_service, serve
 
     speed = parse_speed(args.speed)
     if args.limit is not None and args.limit < 1:
@@ -688,45 +687,29 @@ def main(args: argparse.Namespace) -> int:
         kind = {"raw": "scanlines-raw recording", "bare": "bare device capture",
                 "host-log": "host log of the device's telegrams"}[fmt]
     source = ReplaySource(scans, speed=speed, limit=args.limit, name=f"{kind} {args.file}")
-    sinks = build_sinks(cfg)
-    # As in `scanlines run`: interpreted at once, compiled when its kernels are ready. Both run
-    # the same kernel on the same draws, so the switch does not change the lines.
-    extractor = LineExtractor(cfg.method, backend="interpreted")
-    pipeline = Pipeline(source, sinks, extract=extractor, sensor=cfg.sensor, method=cfg.method,
-                        lossless=source.lossless, lost_after=float("inf"), warmup=NumbaWarmup(extractor))
-    stop = threading.Event()
-    with ShutdownSignals(stop):
-        pipeline.start(open_sinks_first=True)
-        for line in describe_outputs(cfg, sinks):
-            print(f"scanlines replay: {line}", flush=True)
-        print(f"scanlines replay: {kind} {args.file} at "
-              f"{'maximum' if speed is None else f'{speed:g}x recorded'} speed", flush=True)
-        try:
-            pipeline.run(stop, cfg.status_interval)
-        finally:
-            clean = pipeline.stop()
-    st = pipeline.status(reset_window=False)
-    per_scan = pipeline.lines_total / max(1, pipeline.scans)
-    print(f"scanlines replay: {pipeline.scans} scans, {per_scan:.2f} lines/scan, dropped "
-          f"{st['dropped']}, extraction errors {pipeline.extract_errors}, crc errors "
-          f"{st['crc_errors']}", flush=True)
-    if isinstance(scans, RawRecording):
-        given = {"option": " (--measuring-mode)", "data": " (inferred from the readings: "
-                 "nothing in the stream says the mode; --measuring-mode sets it)"}.get(
-                     scans.mode_source, "")
-        print(f"scanlines replay: decoded in {describe_mode(scans.config)}{given}", flush=True)
-    skipped = source.skip_report()
-    if skipped:
-        print(f"scanlines replay: skipped {'; '.join(skipped)}", flush=True)
-    status = 0
-    problem = source.problem()
-    if problem:
-        print(f"scanlines replay: error: {args.file} ends early or is corrupt ({problem}); "
-              f"replayed the {pipeline.scans} scans before", file=sys.stderr, flush=True)
-        status = EXIT_TRUNCATED
-    status = report_delivery("scanlines replay", st) or status  # 1 if a sink got none of the scans
-    if not clean or any(getattr(s, "needs_hard_exit", False) for s in sinks):
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(status)
-    return status
+
+    def finish(service: Any, st: dict) -> int:
+        """The replay's summary; EXIT_TRUNCATED when the file could not be read to its end."""
+        pipeline = service.pipeline
+        per_scan = pipeline.lines_total / max(1, pipeline.scans)
+        print(f"scanlines replay: {pipeline.scans} scans, {per_scan:.2f} lines/scan, dropped "
+              f"{st['dropped']}, extraction errors {pipeline.extract_errors}, crc errors "
+              f"{st['crc_errors']}", flush=True)
+        if isinstance(scans, RawRecording):
+            given = {"option": " (--measuring-mode)", "data": " (inferred from the readings: "
+                     "nothing in the stream says the mode; --measuring-mode sets it)"}.get(
+                         scans.mode_source, "")
+            print(f"scanlines replay: decoded in {describe_mode(scans.config)}{given}", flush=True)
+        skipped = source.skip_report()
+        if skipped:
+            print(f"scanlines replay: skipped {'; '.join(skipped)}", flush=True)
+        problem = source.problem()
+        if problem:
+            print(f"scanlines replay: error: {args.file} ends early or is corrupt ({problem}); "
+                  f"replayed the {pipeline.scans} scans before", file=sys.stderr, flush=True)
+            return EXIT_TRUNCATED
+        return 0
+
+    at = "maximum" if speed is None else f"{speed:g}x recorded"
+    return serve(build_service("scanlines replay", cfg, source),
+                 started=lambda: [f"{kind} {args.file} at {at} speed"], finish=finish)

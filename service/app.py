@@ -1,0 +1,270 @@
+"""The composition root: source -> line extractor -> sinks, built and run in one place.
+
+``scanlines run`` (a device) and ``scanlines replay`` (a file) differ only in their
+source and in what they say about it; both go through here::
+
+    source ─┐
+            ├─ build_service(prog, cfg, source) ─► Service(source, extractor, sinks, pipeline)
+    cfg ────┘        │ extractor: service.warmup.LineExtractor (interpreted at once) and its
+                     │   NumbaWarmup (compiled kernel swapped in when ready)
+                     │ sinks: build_sinks(cfg), one per entry of OUTPUTS that cfg turns on
+                     ▼
+               serve(service, stop, started=..., finish=...) ─► exit status
+                     signals (SIGINT/SIGTERM stop, a second one exits at once), sinks opened
+                     first (a sink that cannot open: exit 2), the start lines, the status
+                     line every --status-interval, the delivery report (exit 1 when a sink
+                     delivered none of the scans), a hard exit past sinks that cannot close.
+
+An output is an :class:`Output`: its name, ``build(cfg) -> Sink | None`` (None: ``cfg``
+turns it off) and ``describe(cfg, sink) -> start lines``. A new one (a ROS 2 publisher,
+an MCAP writer) is one more entry of :data:`OUTPUTS` and its options in
+``service.config.OPTIONS``; ``run`` and ``replay`` do not change.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import sys
+import threading
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from types import SimpleNamespace
+from typing import Any
+
+from service.config import DEFAULT_RERUN_PORT, ServiceConfig
+from service.console import command_path
+
+log = logging.getLogger("scanlines")
+
+
+# ------------------------------------------------------------------------ outputs
+
+def zenoh_sink(cfg: ServiceConfig) -> Any:
+    """The Zenoh sink (always on).
+
+    Without ``--listen`` and ``--zenoh-config`` the daemon joins the local mesh
+    (:func:`service.zenoh_config.local_mesh_config`): the first daemon on the machine
+    holds the meeting point 7447, the others join it, so several sensors need no options."""
+    from service.sinks.zenoh_sink import ZenohSink
+    from service.zenoh_config import local_mesh_config, meeting_endpoint, session_config
+
+    meeting = None
+    option = "--listen"
+    if cfg.zenoh_config:
+        # The file as is; only flags (or file keys) the user actually gave go on top.
+        listen = cfg.listen if "listen" in cfg.given else None
+        connect = cfg.connect if "connect" in cfg.given else None
+        zconf = session_config(listen=listen, connect=connect, config_file=cfg.zenoh_config)
+        if listen is None:
+            option = f"--zenoh-config {cfg.zenoh_config} (its listen endpoints)"
+    elif "listen" in cfg.given:
+        zconf = session_config(listen=cfg.listen, connect=cfg.connect)
+    else:
+        meeting = meeting_endpoint()
+        zconf = local_mesh_config(cfg.connect, meeting)
+    holder = local_mesh_config(cfg.connect, meeting, hold=True) if meeting else None
+    return ZenohSink(zconf, prefix=cfg.prefix, sensor=cfg.sensor, method=cfg.method,
+                     publish_scan=cfg.publish_scan, meeting=meeting, holder_config=holder,
+                     listen_option=option)
+
+
+def rerun_sink(cfg: ServiceConfig) -> Any:
+    """The Rerun sink, or None with ``--rerun off``."""
+    target = cfg.rerun.resolved()
+    if target.mode == "off":
+        return None
+    from service.sinks.rerun_sink import RerunSink
+
+    # serve: the default port (auto, or serve without PORT) moves to a free one when
+    # taken, e.g. by the daemon of another sensor; a port the user chose must be free.
+    return RerunSink(target.mode, url=target.url, path=target.path, port=target.port,
+                     sensor=cfg.sensor, port_fallback=target.port == DEFAULT_RERUN_PORT)
+
+
+def _reachable_locally(endpoint: str) -> str:
+    """``endpoint`` with a wildcard host replaced by the loopback address (for a local client)."""
+    return endpoint.replace("/0.0.0.0:", "/127.0.0.1:").replace("/[::]:", "/[::1]:")
+
+
+def describe_zenoh(cfg: ServiceConfig, sink: Any) -> list[str]:
+    """The start lines about Zenoh: keys, what the session really listens on (and whether it
+    holds or joined the local meeting point), a warning for any non-loopback listener, and
+    the command that shows the lines. ``sink`` None (no opened Zenoh sink): what ``cfg``
+    asks for."""
+    from service.zenoh_config import is_loopback, meeting_endpoint
+
+    if sink is None:
+        given = "listen" in cfg.given or cfg.zenoh_config
+        sink = SimpleNamespace(meeting=None if given else meeting_endpoint(), holds_meeting=None,
+                               listening=[] if cfg.zenoh_config else list(cfg.listen))
+    base = f"{cfg.prefix}/{cfg.sensor}"
+    out = [f"zenoh: publishing {base}/lines (application/json), {base}/scan, {base}/status; "
+           f"liveliness {base}/alive"]
+    meeting = sink.meeting
+    listening = list(sink.listening)
+    own = [e for e in listening if e != meeting]
+    if meeting is not None and sink.holds_meeting:
+        out.append(f"zenoh: listening on {meeting} (the meeting point: further scanlines runs "
+                   f"and listens on this machine join here) and {', '.join(own) or 'nothing else'}")
+    elif meeting is not None and getattr(sink, "router_at_meeting", False):
+        out.append(f"zenoh: joined the Zenoh router at {meeting} (rmw_zenohd or zenohd); "
+                   f"listening on {', '.join(own) or 'nothing'}")
+    elif meeting is not None and sink.holds_meeting is False:
+        out.append(f"zenoh: {meeting} is held by another process (another scanlines run?): "
+                   f"joined the Zenoh peers there; listening on {', '.join(own) or 'nothing'}; "
+                   f"takes {meeting} over when its holder exits")
+    elif meeting is not None:  # not known whether it holds the meeting point (no /proc)
+        out.append(f"zenoh: listening on {', '.join(own) or 'an ephemeral loopback port'}, and "
+                   f"on {meeting} (the meeting point) unless another process holds it: then "
+                   "joined the Zenoh peers there")
+    else:
+        source = f" (from --zenoh-config {cfg.zenoh_config})" if cfg.zenoh_config else ""
+        out.append(f"zenoh: listening on {', '.join(listening) or 'nothing'}{source}")
+    exposed = [e for e in listening if not is_loopback(e)]
+    if exposed:
+        out.append(f"zenoh: WARNING: {', '.join(exposed)} can be reached from other machines; "
+                   "listen on tcp/127.0.0.1:PORT only unless that is intended (then use TLS and "
+                   "access control, see the README)")
+    hint = f"zenoh: watch the lines with: {command_path('scanlines')} listen --sensor {cfg.sensor}"
+    if cfg.prefix != "scanlines":
+        hint += f" --key '{base}/lines'"
+    if meeting is None and listening:
+        local = [_reachable_locally(e) for e in listening]
+        if meeting_endpoint() not in local:
+            hint += f" --connect {local[0]}"
+    out.append(hint)
+    return out
+
+
+def describe_rerun(cfg: ServiceConfig, sink: Any) -> list[str]:
+    """The start line about Rerun: where it serves, saves or streams to (none without a sink)."""
+    if sink is None:
+        return []
+    if sink.mode == "serve":
+        moved = (f" ({sink.requested_port} is taken, by another scanlines run?)"
+                 if sink.port != sink.requested_port else "")
+        return [f"rerun: serving on 127.0.0.1:{sink.port}{moved}; view with: "
+                f"{command_path('rerun')} --connect {sink.serve_url}"]
+    if sink.mode == "save":
+        return [f"rerun: saving to {sink.path}"]
+    if sink.mode == "connect":
+        return [f"rerun: streaming to {sink.url}"]
+    return ["rerun: spawned the viewer"]
+
+
+@dataclass(frozen=True)
+class Output:
+    """One kind of sink the service feeds. ``build(cfg)``: the sink, or None when ``cfg``
+    turns it off; ``describe(cfg, sink)``: its start lines (``sink`` None when there is
+    none of this name among the sinks); ``name``: the sink's ``name``."""
+
+    name: str
+    build: Callable[[ServiceConfig], Any]
+    describe: Callable[[ServiceConfig, Any], list[str]]
+
+
+#: Every output of the service, in the order they are built and described.
+OUTPUTS: tuple[Output, ...] = (
+    Output("zenoh", zenoh_sink, describe_zenoh),
+    Output("rerun", rerun_sink, describe_rerun),
+)
+
+
+def build_sinks(cfg: ServiceConfig, outputs: Sequence[Output] = OUTPUTS) -> list:
+    """The sinks ``cfg`` asks for, one per output that is on, in ``outputs`` order."""
+    return [sink for out in outputs if (sink := out.build(cfg)) is not None]
+
+
+def describe_outputs(cfg: ServiceConfig, sinks: Sequence[Any],
+                     outputs: Sequence[Output] = OUTPUTS) -> list[str]:
+    """The start lines about every output; an output without a sink among ``sinks`` is
+    described from what ``cfg`` asks for (Zenoh), or not at all (Rerun)."""
+    by_name = {getattr(s, "name", ""): s for s in sinks}
+    return [line for out in outputs for line in out.describe(cfg, by_name.get(out.name))]
+
+
+# ------------------------------------------------------------------------ service
+
+@dataclass
+class Service:
+    """The assembled pipeline of one command (``prog``, e.g. ``"scanlines run"``), not yet
+    started: its ``source``, the one ``extractor`` the worker calls, the ``sinks`` and the
+    ``pipeline`` joining them."""
+
+    prog: str
+    config: ServiceConfig
+    source: Any
+    extractor: Any
+    sinks: list
+    pipeline: Any
+
+
+def build_service(prog: str, cfg: ServiceConfig, source: Any) -> Service:
+    """Source -> extractor -> sinks for ``cfg``.
+
+    The extractor streams on WSAC's interpreted kernel at once; the compiled one is
+    prepared out of process (a cold numba compile takes ~20 s) and swapped in when ready:
+    the same kernel on the same draws, so the switch does not change the lines. A
+    ``lossless`` source (a replay) paces itself by the pipeline: nothing is dropped, and a
+    pause in it is the file's, never a lost stream."""
+    from service.pipeline import Pipeline
+    from service.warmup import LineExtractor, NumbaWarmup
+
+    sinks = build_sinks(cfg)
+    extractor = LineExtractor(cfg.method, backend="interpreted")
+    lossless = bool(getattr(source, "lossless", False))
+    pipeline = Pipeline(source, sinks, extract=extractor, sensor=cfg.sensor, method=cfg.method,
+                        lossless=lossless, lost_after=float("inf") if lossless else 1.0,
+                        warmup=NumbaWarmup(extractor))
+    return Service(prog, cfg, source, extractor, sinks, pipeline)
+
+
+def serve(service: Service, stop: threading.Event | None = None, *,
+          started: Callable[[], Iterable[str]] | None = None,
+          finish: Callable[[Service, dict], int] | None = None,
+          resources: contextlib.ExitStack | None = None) -> int:
+    """Run ``service`` until ``stop`` is set, SIGINT/SIGTERM, or a finite source ends;
+    returns the exit status.
+
+    Every sink is opened first (one that cannot: :class:`service.sinks.SinkOpenError`,
+    exit 2; the source's own errors carry their exit code too). Then the start lines,
+    each prefixed with ``prog``: the outputs', then ``started()``'s (called once the
+    source runs). After the stop, ``finish(service, status)`` (the command's summary)
+    returns its exit status, or raises; ``resources`` (what the source needed, such as
+    the built-in emulator) are closed; then the delivery report, which makes the status
+    1 when a sink delivered none of the scans. A sink still stuck in a call, or holding
+    data it cannot flush, is not waited for: the process exits at once (``os._exit``)."""
+    from service.pipeline import ShutdownSignals
+    from service.sinks import report_delivery
+
+    stop = stop or threading.Event()
+    pipeline = service.pipeline
+    with ShutdownSignals(stop):
+        pipeline.start(open_sinks_first=True)
+        for line in [*describe_outputs(service.config, service.sinks), *(started() if started else ())]:
+            print(f"{service.prog}: {line}", flush=True)
+        try:
+            pipeline.run(stop, service.config.status_interval)
+        finally:
+            clean = pipeline.stop()
+    status = pipeline.status(reset_window=False)
+    code = finish(service, status) if finish else 0
+    if resources is not None:
+        resources.close()
+    code = report_delivery(service.prog, status) or code
+    if not clean or any(getattr(s, "needs_hard_exit", False) for s in service.sinks):
+        # A sink is stuck inside a call, or holds data it cannot flush (Rerun with its viewer
+        # gone); everything that matters is closed, so do not let the interpreter's teardown
+        # wait for them.
+        if not clean:
+            log.warning("exiting without waiting for stuck sinks")
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
+
+
+__all__ = ["OUTPUTS", "Output", "Service", "build_service", "build_sinks", "describe_outputs",
+           "describe_rerun", "describe_zenoh", "rerun_sink", "serve", "zenoh_sink"]
