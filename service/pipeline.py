@@ -19,8 +19,8 @@ device and the sinks. Each sink runs behind its own bounded
 queue and thread (:mod:`service.sinks`), so a stalled or failing sink costs
 only its own messages.
 
-:class:`Pipeline` is composed by ``scanlines run`` / ``replay`` and by tests;
-nothing here reads configuration or the environment.
+:class:`Pipeline` is composed by :mod:`service.app` (for ``scanlines run`` and
+``replay``) and by tests; nothing here reads configuration or the environment.
 """
 
 from __future__ import annotations
@@ -99,26 +99,6 @@ class LatestScan:
         return self._item is not None
 
 
-def default_extractor(method: str = "wsac", warm_up: bool = True) -> Callable[[Any], list]:
-    """``scan -> list[mapping.Line]`` with ``mapping.extract_lines``; seeded by the scan's sequence
-    so a replay gives the same lines every time. ``warm_up`` runs it once on a synthetic scan
-    first, so a compiled (JIT) extractor is compiled before the device streams, not on its
-    first scan (which would otherwise take ~0.5 s and drop a dozen scans)."""
-    from mapping import extract_lines
-
-    def extract(scan: Any) -> list:
-        return extract_lines(np.asarray(scan.ranges, dtype=float), np.asarray(scan.angles, dtype=float),
-                             method=method, seed=int(scan.sequence) & 0xFFFFFFFF)
-
-    if warm_up:
-        angles = np.linspace(0.0, np.pi, 361)
-        # A 4 m x 3 m room seen from its middle: three walls, the distance to the nearest.
-        with np.errstate(divide="ignore"):
-            ranges = np.minimum.reduce([np.abs(2.0 / np.cos(angles)), np.abs(3.0 / np.sin(angles))])
-        extract_lines(np.minimum(ranges, 30.0), angles, method=method, seed=0)
-    return extract
-
-
 class Pipeline:
     """Wires a source to sinks.
 
@@ -126,7 +106,8 @@ class Pipeline:
     ----------
     source: a :class:`ScanSource`.
     sinks: the sinks; each gets its own :class:`SinkRunner`.
-    extract: ``scan -> list of lines`` (default: WSAC through ``mapping.extract_lines``).
+    extract: ``scan -> list of lines``, the one extractor the worker calls (the service passes
+        ``service.warmup.LineExtractor``; tests pass their own).
     sensor, method: reported in the status.
     lost_after: seconds without a scan after which the stream counts as lost (a "lost" event).
     sink_capacity, sink_stall_after: see :class:`SinkRunner`.
@@ -144,7 +125,7 @@ class Pipeline:
     """
 
     def __init__(self, source: ScanSource, sinks: Sequence[Sink], *,
-                 extract: Callable[[Any], list] | None = None, sensor: str = "lms0",
+                 extract: Callable[[Any], list], sensor: str = "lms0",
                  method: str = "wsac", lost_after: float = 1.0, sink_capacity: int = 4,
                  sink_stall_after: float = 2.0, lossless: bool = False, warmup: Any = None,
                  warmup_wait: float = 15.0, backlog: int = 8) -> None:
@@ -160,7 +141,7 @@ class Pipeline:
             sink_capacity = max(sink_capacity, self._backlog.maxlen)
         self.runners = [SinkRunner(s, capacity=sink_capacity, stall_after=sink_stall_after)
                         for s in sinks]
-        self.extract = extract or default_extractor(method)
+        self.extract = extract
         self.sensor = sensor
         self.method = method
         self.lost_after = lost_after
@@ -256,9 +237,7 @@ class Pipeline:
         ok = True
         deadline = time.monotonic() + sink_timeout
         for r in self.runners:  # ask all first, then wait, so the sinks close in parallel
-            with r._cond:
-                r._stopping = True
-                r._cond.notify()
+            r.request_stop()
         for r in self.runners:
             ok &= r.stop(max(0.05, deadline - time.monotonic()))
         return ok

@@ -108,7 +108,7 @@ def test_no_reopen_once_stopping():
     runner.submit("publish", make_scan(1), [], STATS)  # waits in the queue
     stopper = threading.Thread(target=runner.stop, args=(5.0,))
     stopper.start()
-    assert wait_until(lambda: runner._stopping)
+    assert wait_until(lambda: runner.stopping)
     sink.release.set()
     stopper.join(6)
     assert not stopper.is_alive()

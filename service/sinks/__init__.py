@@ -244,12 +244,23 @@ class SinkRunner:
                 "errors": c.errors, "reopens": c.reopens, "stalls": c.stalls, "state": c.state,
                 "last_error": c.last_error}
 
-    def stop(self, timeout: float = 3.0) -> bool:
+    @property
+    def stopping(self) -> bool:
+        """True once :meth:`request_stop` (or :meth:`stop`) was called: nothing more is queued."""
+        return self._stopping
+
+    def request_stop(self) -> None:
         """Ask the thread to deliver what is queued (at most ``capacity`` scans), close the sink
-        and finish; True if it did within ``timeout``."""
+        and finish, without waiting for it; later submits are ignored. Lets several runners
+        close in parallel: ask them all, then :meth:`stop` each."""
         with self._cond:
             self._stopping = True
             self._cond.notify()
+
+    def stop(self, timeout: float = 3.0) -> bool:
+        """:meth:`request_stop`, then wait for the thread; True if it finished (the sink closed)
+        within ``timeout``, else the sink is abandoned (its thread still blocked in a call)."""
+        self.request_stop()
         if self._thread.is_alive():
             self._thread.join(timeout)
         if self._thread.is_alive():
