@@ -172,17 +172,18 @@ OUTPUTS: tuple[Output, ...] = (
 )
 
 
-def build_sinks(cfg: ServiceConfig, outputs: Sequence[Output] = OUTPUTS) -> list:
-    """The sinks ``cfg`` asks for, one per output that is on, in ``outputs`` order."""
-    return [sink for out in outputs if (sink := out.build(cfg)) is not None]
+def build_sinks(cfg: ServiceConfig, outputs: Sequence[Output] | None = None) -> list:
+    """The sinks ``cfg`` asks for, one per output that is on, in ``outputs`` order
+    (default: :data:`OUTPUTS`)."""
+    return [sink for out in (OUTPUTS if outputs is None else outputs) if (sink := out.build(cfg)) is not None]
 
 
 def describe_outputs(cfg: ServiceConfig, sinks: Sequence[Any],
-                     outputs: Sequence[Output] = OUTPUTS) -> list[str]:
+                     outputs: Sequence[Output] | None = None) -> list[str]:
     """The start lines about every output; an output without a sink among ``sinks`` is
     described from what ``cfg`` asks for (Zenoh), or not at all (Rerun)."""
     by_name = {getattr(s, "name", ""): s for s in sinks}
-    return [line for out in outputs for line in out.describe(cfg, by_name.get(out.name))]
+    return [line for out in (OUTPUTS if outputs is None else outputs) for line in out.describe(cfg, by_name.get(out.name))]
 
 
 # ------------------------------------------------------------------------ service

@@ -17,13 +17,15 @@ accepts; the CLI turns that into one line on stderr and exit status 2. File
 values must have the TOML type of their option (a number is not a string, a
 boolean is not a number, a float is not an integer, an array is not a string):
 nothing is coerced.
+
+The checks themselves are :mod:`service.validators`, shared with the other commands;
+:class:`ConfigError` is ``driver.errors.ConfigError`` (one class for every bad value).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import re
 import tomllib
@@ -32,15 +34,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from driver.scan import VARIANTS as _DRIVER_VARIANTS
+from driver.errors import ConfigError
+from service import validators
+from service.validators import BAUD_RATES, METHODS, VARIANTS
 
-#: Baud rates an LMS2xx can be switched to.
-BAUD_RATES = (9600, 19200, 38400, 500000)
-#: Scan variants (angle/resolution in degrees) the LMS2xx family supports, in the driver's
-#: order (driver.scan.VARIANTS, the one list every command shows).
-VARIANTS = tuple(f"{angle}/{res / 100:g}" for angle, res in _DRIVER_VARIANTS)
-UNITS = ("mm", "cm")
-METHODS = ("wsac", "smsm", "iepf")
 RERUN_MODES = ("auto", "spawn", "connect", "serve", "save", "off")
 #: Default Zenoh endpoint: the daemon listens here, ``scanlines listen`` connects here.
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -48,28 +45,6 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 EMULATOR_BAUD = 500000
 DEFAULT_PORT_BAUD = 38400
 DEFAULT_RERUN_PORT = 9876
-
-_CHUNK = re.compile(r"^[^/*$?#]+$")
-_ENDPOINT = re.compile(r"^(?P<proto>[a-z0-9][a-z0-9-]*)/(?P<addr>[^\s?#]+)(?:[?#]\S*)?$")
-#: Protocols whose address is host:port (the others, e.g. unixsock-stream, take a path).
-_HOST_PORT_PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws"})
-_HOST_PORT = re.compile(r"^(?:\[[0-9A-Fa-f:.]+\]|[^:\[\]]+):(?P<port>\d{1,5})$")
-
-
-def _endpoint_ok(item: str) -> bool:
-    m = _ENDPOINT.match(item)
-    if m is None:
-        return False
-    if m["proto"] not in _HOST_PORT_PROTOCOLS:
-        return True
-    hp = _HOST_PORT.match(m["addr"])
-    return hp is not None and int(hp["port"]) <= 65535
-
-
-class ConfigError(ValueError):
-    """A bad option value (exit status 2); the message names the option and what it accepts."""
-
-    exit_code = 2
 
 
 @dataclass(frozen=True)
@@ -124,109 +99,7 @@ class ServiceConfig:
         return int(angle), float(res)
 
 
-# ------------------------------------------------------------------ validators
-
-def _choice(name: str, choices: tuple) -> Callable[[Any], Any]:
-    def check(value: Any) -> Any:
-        v = value.lower() if isinstance(value, str) else value
-        if v not in choices:
-            raise ConfigError(f"--{name}: invalid value {value!r}; accepted: "
-                              + ", ".join(str(c) for c in choices))
-        return v
-    return check
-
-
-def _baud(value: Any) -> int:
-    try:
-        rate = None if isinstance(value, (bool, float)) else int(value)  # 500000.9 is no rate
-    except (TypeError, ValueError):
-        rate = None
-    if rate not in BAUD_RATES:
-        raise ConfigError(f"--baud: invalid value {value!r}; accepted: "
-                          + ", ".join(map(str, BAUD_RATES)))
-    return rate
-
-
-def _variant(value: Any) -> str:
-    text = str(value).strip()
-    try:
-        angle, res = text.split("/")
-        canonical = f"{int(angle)}/{float(res):g}"
-    except ValueError:
-        canonical = None
-    if canonical not in VARIANTS:
-        raise ConfigError(f"--variant: invalid value {value!r}; accepted: " + ", ".join(VARIANTS))
-    return canonical
-
-
-def _key_chunks(name: str, single: bool) -> Callable[[Any], str]:
-    def check(value: Any) -> str:
-        text = value if isinstance(value, str) else ""
-        chunks = text.split("/")
-        if not text or (single and len(chunks) != 1) or not all(_CHUNK.match(c) for c in chunks):
-            what = "one key-expression chunk" if single else "key-expression chunks separated by /"
-            raise ConfigError(f"--{name}: invalid value {value!r}; accepted: {what}, "
-                              "without '*', '$', '?', '#' or empty chunks (e.g. 'lms0')")
-        return text
-    return check
-
-
-def _endpoints(name: str, allow_none: bool = True) -> Callable[[Any], tuple[str, ...]]:
-    def check(value: Any) -> tuple[str, ...]:
-        items = [value] if isinstance(value, str) else list(value or ())
-        if not items and not allow_none:
-            raise ConfigError(f"--{name}: no endpoint given; accepted: one or more Zenoh locators "
-                              f"like {DEFAULT_ENDPOINT} (the default)")
-        for item in items:
-            if not isinstance(item, str) or not _endpoint_ok(item):
-                raise ConfigError(f"--{name}: invalid endpoint {item!r}; accepted: Zenoh locators "
-                                  "like tcp/127.0.0.1:7447, tcp/192.168.1.20:7447, tls/host:7447 "
-                                  "(host:port, port 0..65535)")
-        return tuple(items)
-    return check
-
-
-def _existing_file(name: str) -> Callable[[Any], str]:
-    def check(value: Any) -> str:
-        if not Path(str(value)).is_file():
-            raise ConfigError(f"--{name}: file not found: {value}")
-        return str(value)
-    return check
-
-
-def _positive_float(name: str) -> Callable[[Any], float]:
-    def check(value: Any) -> float:
-        try:
-            x = -1.0 if isinstance(value, bool) else float(value)
-        except (TypeError, ValueError):
-            x = -1.0
-        if not (x > 0 and math.isfinite(x)):
-            raise ConfigError(f"--{name}: invalid value {value!r}; accepted: a number of seconds > 0")
-        return x
-    return check
-
-
-def _path(name: str) -> Callable[[Any], str]:
-    def check(value: Any) -> str:
-        if not isinstance(value, str) or not value.strip():
-            raise ConfigError(f"--{name}: invalid value {value!r}; accepted: a device path "
-                              "such as /dev/ttyUSB0")
-        return value
-    return check
-
-
-def _bool(name: str) -> Callable[[Any], bool]:
-    def check(value: Any) -> bool:
-        if isinstance(value, bool):
-            return value
-        text = str(value).lower()
-        if text in ("1", "true", "yes", "on"):
-            return True
-        if text in ("0", "false", "no", "off"):
-            return False
-        raise ConfigError(f"--{name}: invalid value {value!r}; accepted: true, false")
-    return check
-
+# ------------------------------------------------------------------ --rerun
 
 #: How --rerun is written: MODE or MODE:ARG (MODE ARG, with a space, is read too).
 RERUN_USAGE = ("accepted: auto, spawn, connect:URL, serve[:PORT], save:FILE, off "
@@ -334,33 +207,33 @@ def check_toml_type(opt: Option, key: str, value: Any, path: str | os.PathLike) 
 _ENDPOINTS_TOML = ("string", "array of strings")
 
 OPTIONS: tuple[Option, ...] = (
-    Option("port", "port", _path("port"), "serial port of the laser (e.g. /dev/ttyUSB0); without "
+    Option("port", "port", validators.device_path("port"), "serial port of the laser (e.g. /dev/ttyUSB0); without "
            "it the built-in LMS2xx emulator runs (default: emulator)", "PATH",
            example='port = "/dev/ttyUSB0"'),
-    Option("baud", "baud", _baud, "serial rate to run the device at: " + ", ".join(map(str, BAUD_RATES))
+    Option("baud", "baud", validators.baud(), "serial rate to run the device at: " + ", ".join(map(str, BAUD_RATES))
            + f" (default: {DEFAULT_PORT_BAUD} on a real port, {EMULATOR_BAUD} with the emulator)", "B",
            toml=("integer",), example="baud = 500000"),
-    Option("variant", "variant", _variant, "scan angle/resolution in degrees: " + ", ".join(VARIANTS)
+    Option("variant", "variant", validators.variant(), "scan angle/resolution in degrees: " + ", ".join(VARIANTS)
            + " (default: 180/0.5)", "A/R", example='variant = "180/0.5"'),
-    Option("units", "units", _choice("units", UNITS), "range units on the wire: mm (8 m range) or cm "
+    Option("units", "units", validators.units(), "range units on the wire: mm (8 m range) or cm "
            "(80 m) (default: mm)", "U", example='units = "mm"'),
-    Option("method", "method", _choice("method", METHODS), "line extraction method: "
+    Option("method", "method", validators.method(), "line extraction method: "
            + ", ".join(METHODS) + " (default: wsac)", "M", example='method = "wsac"'),
-    Option("sensor", "sensor", _key_chunks("sensor", True), "sensor name, the key chunk after the "
+    Option("sensor", "sensor", validators.key_chunks("sensor", True), "sensor name, the key chunk after the "
            "prefix (default: lms0)", "NAME", example='sensor = "front"'),
-    Option("prefix", "prefix", _key_chunks("prefix", False), "Zenoh key prefix (default: scanlines)",
+    Option("prefix", "prefix", validators.key_chunks("prefix", False), "Zenoh key prefix (default: scanlines)",
            "KEY", example='prefix = "scanlines"'),
-    Option("listen", "listen", _endpoints("listen", allow_none=False), "Zenoh endpoint to listen "
+    Option("listen", "listen", validators.endpoints("listen", allow_none=False), "Zenoh endpoint to listen "
            f"on; repeatable (default: {DEFAULT_ENDPOINT} only, i.e. this machine)", "ENDPOINT",
            action="append", toml=_ENDPOINTS_TOML, example=f'listen = ["{DEFAULT_ENDPOINT}"]'),
-    Option("connect", "connect", _endpoints("connect", allow_none=True), "Zenoh endpoint to connect "
+    Option("connect", "connect", validators.endpoints("connect", allow_none=True), "Zenoh endpoint to connect "
            "to (a router or a peer); repeatable (default: none)", "ENDPOINT", action="append",
            toml=_ENDPOINTS_TOML, example='connect = ["tcp/192.168.1.10:7447"]'),
-    Option("zenoh-config", "zenoh_config", _existing_file("zenoh-config"), "Zenoh JSON5 config file, "
+    Option("zenoh-config", "zenoh_config", validators.existing_file("zenoh-config"), "Zenoh JSON5 config file, "
            "used as is (TLS, access control, routers); --listen/--connect given too are applied on "
            "top (default: the safe built-in config: peer, loopback, no scouting)", "FILE",
            example='zenoh-config = "robot.json5"'),
-    Option("publish-scan", "publish_scan", _bool("publish-scan"), "also publish every scan on "
+    Option("publish-scan", "publish_scan", validators.boolean("publish-scan"), "also publish every scan on "
            "<prefix>/<sensor>/scan: true or false (default: true)", "BOOL", toml=("boolean",),
            example="publish-scan = false"),
     Option("rerun", "rerun", parse_rerun, "Rerun output, one value: auto, spawn, connect:URL, "
@@ -368,7 +241,7 @@ OPTIONS: tuple[Option, ...] = (
            f"available, else serve on 127.0.0.1:{DEFAULT_RERUN_PORT} and print the command to "
            "connect a viewer)", "MODE[:ARG]", toml=("string", "array of strings"),
            example='rerun = "save:/var/log/scanlines/front.rrd"'),
-    Option("status-interval", "status_interval", _positive_float("status-interval"),
+    Option("status-interval", "status_interval", validators.positive_seconds("status-interval"),
            "seconds between status log lines and status messages (default: 5)", "S",
            toml=("integer", "float"), example="status-interval = 5"),
 )

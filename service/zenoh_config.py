@@ -137,6 +137,33 @@ def meeting_point_config(meeting: str, own: Sequence[str]) -> zenoh.Config:
     return conf
 
 
+#: Protocols whose address is host:port (the others, e.g. unixsock-stream, take a path).
+HOST_PORT_PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws"})
+_PROTOCOL = re.compile(r"^[a-z0-9][a-z0-9-]*$")
+_HOST_PORT = re.compile(r"^(?:\[[0-9A-Fa-f:.]+\]|[^:\[\]\s/]+):(?P<port>\d{1,5})$")
+
+
+def endpoint_ok(endpoint: str) -> bool:
+    """Whether ``endpoint`` is one Zenoh can listen on or connect to, as far as can be told
+    before opening a session: Zenoh's own parser takes it (``<protocol>/<address>
+    [?<metadata>][#<config>]``: a Config refuses anything else), its protocol is written
+    as Zenoh names them (lower case), and for tcp/udp/tls/quic/ws its address is
+    ``host:port`` with a port 0..65535 (Zenoh checks that only when the session opens,
+    with a message naming no option)."""
+    try:
+        zenoh.Config().insert_json5("connect/endpoints", json.dumps([endpoint]))
+    except Exception:  # noqa: BLE001 - zenoh raises its own error type
+        return False
+    proto, _, rest = endpoint.partition("/")
+    if not _PROTOCOL.match(proto):
+        return False
+    if proto not in HOST_PORT_PROTOCOLS:
+        return True
+    address = re.split(r"[?#]", rest, maxsplit=1)[0]
+    hp = _HOST_PORT.match(address)
+    return hp is not None and int(hp["port"]) <= 65535
+
+
 def endpoint_host_port(endpoint: str) -> tuple[str, str, int | None]:
     """``tcp/[::1]:7447?x=y`` -> ("tcp", "::1", 7447); the port is None for path endpoints."""
     proto, _, addr = re.split(r"[?#]", endpoint, maxsplit=1)[0].partition("/")

@@ -20,7 +20,7 @@ import threading
 from driver.scan import MeasuringMode, Units, Variant
 from fixtures.emulator import DeviceSettings, Emulator, Faults
 from fixtures.world import NoiseModel
-from service.commands import _args
+from service import arguments as _args
 
 MODELS = ("LMS200", "LMS211", "LMS220", "LMS221", "LMS291")
 #: Units the model ships with ([TL] tables 4-7, 6-9).

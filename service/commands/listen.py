@@ -21,7 +21,8 @@ import threading
 import time
 from typing import Any
 
-from service.config import DEFAULT_ENDPOINT, ConfigError, _endpoints, _key_chunks
+from service import validators
+from service.config import DEFAULT_ENDPOINT, ConfigError
 
 #: Default seconds without any publisher before listen says how to check.
 HINT_AFTER = 5.0
@@ -72,8 +73,8 @@ def register(subparsers: Any) -> None:
 def key_for(args: argparse.Namespace) -> str:
     if args.key:
         return args.key
-    prefix = _key_chunks("prefix", False)(args.prefix)
-    sensor = "*" if args.sensor is None else _key_chunks("sensor", True)(args.sensor)
+    prefix = validators.key_chunks("prefix", False)(args.prefix)
+    sensor = "*" if args.sensor is None else validators.key_chunks("sensor", True)(args.sensor)
     return f"{prefix}/{sensor}/lines"
 
 
@@ -112,7 +113,7 @@ def main(args: argparse.Namespace) -> int:
     except Exception:  # noqa: BLE001 - zenoh raises its own error type
         raise ConfigError(f"--key: invalid key expression {key!r}; accepted: chunks separated by "
                           "/, with * and ** as whole chunks (e.g. scanlines/*/lines)") from None
-    connect = _endpoints("connect")(args.connect or [meeting_endpoint()])
+    connect = validators.endpoints("connect")(args.connect or [meeting_endpoint()])
     if args.count is not None and args.count < 1:
         raise ConfigError(f"--count: invalid value {args.count}; accepted: an integer >= 1")
     conf = client_config(connect, config_file=args.zenoh_config)

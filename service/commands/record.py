@@ -43,7 +43,8 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 from driver.framing import TelegramDecoder
-from service.config import ConfigError, _baud, _choice, _variant
+from service import validators
+from service.config import ConfigError
 
 MAGIC = b"SCANLINES-RAW/1\n"
 RECORD = struct.Struct("<dI")
@@ -251,8 +252,8 @@ def main(args: argparse.Namespace) -> int:
     from service.console import setup_logging
     from service.pipeline import ShutdownSignals
 
-    baud, variant = _baud(args.baud), _variant(args.variant)
-    units = _choice("units", ("mm", "cm"))(args.units)
+    baud, variant = validators.baud()(args.baud), validators.variant()(args.variant)
+    units = validators.units()(args.units)
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration: invalid value {args.duration}; accepted: seconds > 0")
     setup_logging()

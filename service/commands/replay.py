@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from service import validators
 from service.config import ConfigError, add_arguments, from_sources
 from service.console import setup_logging
 from service.sinks import DeviceEvent
@@ -617,24 +618,8 @@ class ReplaySource:
 EXIT_TRUNCATED = 1
 
 
-def parse_measuring_mode(text: str) -> Any:
-    """``--measuring-mode``: a 77h mode code (``4``, ``0x04``, ``04h``) or name with distances."""
-    from driver.errors import ConfigError as DriverConfigError
-    from driver.scan import MeasuringMode
-
-    t = str(text).strip()
-    if re.fullmatch(r"[0-9a-fA-F]{1,2}[hH]", t):
-        t = "0x" + t[:-1]
-    try:
-        mode = MeasuringMode.parse(t)
-    except DriverConfigError:
-        mode = None
-    if mode is None or not mode.has_distances:
-        accepted = ", ".join(f"{m.value:#04x}" for m in MeasuringMode
-                             if m.has_distances and m.name != "DEFAULT")
-        raise ConfigError(f"--measuring-mode: invalid value {text!r}; accepted: {accepted} "
-                          "(00h-02h 8 m, 03h-04h 16 m, 05h-06h and 0Fh 32 m) or a mode name")
-    return mode
+#: ``--measuring-mode``: a 77h mode code (``4``, ``0x04``, ``04h``) or name, with distances.
+parse_measuring_mode = validators.measuring_mode("measuring-mode", distances_only=True)
 
 
 def describe_mode(config: Any) -> str:

@@ -27,9 +27,9 @@ import numpy as np
 
 from driver import messages
 from driver.errors import ConfigError
-from driver.scan import Scan, Variant
+from driver.scan import Scan, Units, Variant
 from driver.session import LMS2xx
-from service.commands import _args
+from service import arguments
 
 
 def _count(text: str) -> int:
@@ -81,13 +81,13 @@ def register(subparsers) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--port", metavar="PATH",
                    help="serial device of the scanner (default: start the built-in emulator)")
-    p.add_argument("--baud", type=_args.baud, default=38400, metavar="B",
-                   help=f"rate to talk at: {_args.RATES_TEXT} (default 38400)")
-    p.add_argument("--variant", type=_args.variant, default=Variant(180, 50), metavar="FOV/RES",
-                   help=f"field of view / resolution in degrees: {_args.VARIANTS_TEXT} "
+    p.add_argument("--baud", type=arguments.baud, default=38400, metavar="B",
+                   help=f"rate to talk at: {arguments.RATES_TEXT} (default 38400)")
+    p.add_argument("--variant", type=arguments.variant, default=Variant(180, 50), metavar="FOV/RES",
+                   help=f"field of view / resolution in degrees: {arguments.VARIANTS_TEXT} "
                         "(default 180/0.5)")
-    p.add_argument("--units", choices=("mm", "cm"), default="mm",
-                   help="distance unit of the device (default mm)")
+    p.add_argument("--units", type=arguments.units, default=Units.MM, metavar="U",
+                   help="distance unit of the device: mm or cm (default mm)")
     p.add_argument("--mean", type=_means, default=1, metavar="N",
                    help="stream the mean of every N scans, 2..250 (20h 26h; default: every scan)")
     p.add_argument("--subrange", type=_subrange, default=None, metavar="FIRST:LAST",
