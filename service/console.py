@@ -21,6 +21,11 @@ def setup_logging() -> None:
                             format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
 
+def plural(n: int, what: str) -> str:
+    """``1 scan``, ``2 scans``."""
+    return f"{n} {what}{'' if n == 1 else 's'}"
+
+
 def command_path(name: str) -> str:
     """How to run this installation's console script ``name`` from the current directory:
     the bare name when PATH finds this very script (an activated venv), else its path,
@@ -36,4 +41,4 @@ def command_path(name: str) -> str:
     return rel if not rel.startswith("..") else str(here)
 
 
-__all__ = ["command_path", "setup_logging"]
+__all__ = ["command_path", "plural", "setup_logging"]

@@ -425,7 +425,7 @@ def test_streaming_rate(baud, variant, rate):
 
 def real_streaming_periods(path) -> np.ndarray:
     """Seconds between the B0 telegrams a host received from the real LMS200."""
-    from service.commands.replay import HostLogRecords
+    from service.recordings import HostLogRecords
     times = [t for t, telegram in HostLogRecords(str(path)) if telegram[4] == 0xB0]
     return np.diff(times)
 
@@ -731,7 +731,7 @@ def test_the_real_lms200_answered_a_stop_before_its_scan_in_flight_would_have_en
     import re
     from datetime import UTC, datetime
 
-    from service.commands.replay import HostLogRecords
+    from service.recordings import HostLogRecords
     log = shared_data / "lms200-real-38400.log.xz"
     if not log.exists():
         pytest.skip(f"{log} not present")

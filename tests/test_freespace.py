@@ -190,7 +190,7 @@ def test_no_segment_spans_a_ray_that_saw_through_it(method, slots, wall_y, depth
 
 def real_scans(data_dir, per_log=12):
     from mapping.carmen import read_carmen
-    from service.commands.replay import RawRecording
+    from service.recordings import RawRecording
 
     for name in ("intel-lab.clf.gz", "fr079.clf.gz", "laserazos-sm3.clf.gz"):
         scans = list(read_carmen(data_dir / name))

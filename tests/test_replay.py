@@ -15,16 +15,19 @@ import pytest
 
 from driver import messages
 from driver.scan import DeviceConfig, MeasuringMode, Units, encode_values
-from service.commands.record import MAGIC, RECORD, RawWriter, RecordingError, read_raw
-from service.commands.replay import (
+from service.commands.replay import ReplaySource, parse_measuring_mode
+from service.config import ConfigError
+from service.recordings import (
+    MAGIC,
+    RECORD,
     CarmenReplay,
     RawRecording,
+    RawWriter,
+    RecordingError,
     ReplayFormatError,
-    ReplaySource,
     detect_format,
-    parse_measuring_mode,
+    read_raw,
 )
-from service.config import ConfigError
 
 REAL = "lms200-real-38400"
 
@@ -253,7 +256,7 @@ def test_a_read_error_ends_the_replay_and_is_its_problem(tmp_path, shared_data):
 
 
 def test_record_header_holds_the_devices_units_and_mode():
-    from service.commands.record import device_header
+    from service.recordings import device_header
 
     cfg = DeviceConfig(units=Units.CM, measuring_mode=4, model="LMS200")
     assert device_header(cfg) == {"units": "cm", "measuring_mode": 4, "model": "LMS200"}

@@ -18,8 +18,7 @@ import pytest
 import zenoh
 from test_run_e2e import FAST, free_port, record_emulator
 
-from service.commands.record import MAGIC, RECORD, read_raw
-from service.commands.replay import RawRecording
+from service.recordings import MAGIC, RECORD, RawRecording, read_raw
 from service.zenoh_config import session_config
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(120)]

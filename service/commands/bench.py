@@ -231,13 +231,13 @@ def carmen_log(path: Path, n: int | None = None, seed: int = 0):
 
 
 def device_capture_log(path: Path, fmt: str, n: int | None, seed: int):
-    """A device capture (``fmt`` as ``replay.detect_format`` names it: a scanlines-raw
+    """A device capture (``fmt`` as ``service.recordings.detect_format`` names it: a scanlines-raw
     recording, a bare LMS2xx capture, a host's text log of the telegrams) as a
     ``mapping.bench.RealLog``: decoded with the driver's codec in the measuring mode the
     stream says (``RawRecording``); each scan's maximum range is its measuring mode's
     largest distance."""
     from mapping import bench
-    from service.commands.replay import RawRecording
+    from service.recordings import RawRecording
 
     kind = {"bare": {"bare": True}, "host-log": {"host_log": True}}.get(fmt, {})
     recording = RawRecording(str(path), **kind)
@@ -260,8 +260,7 @@ def load_real_logs(data_dir: Path, n: int | None = None, seed: int = 0) -> tuple
     scans to be one, unreadable, the same scans as a file before it: one recording in two
     formats counts once)."""
     from mapping import bench
-    from service.commands.record import RecordingError
-    from service.commands.replay import ReplayFormatError, detect_format
+    from service.recordings import RecordingError, ReplayFormatError, detect_format
 
     logs, skipped = [], []
     for path in sorted(p for p in data_dir.iterdir() if p.is_file()):

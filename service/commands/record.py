@@ -4,17 +4,7 @@ The driver sets the device up (rate, variant, units, streaming) exactly as
 ``scanlines run`` does; every byte the host receives is written as it arrives,
 the set-up replies included. ``scanlines replay FILE`` decodes it again.
 
-File format ``scanlines-raw`` version 1 (all integers little-endian)::
-
-    b"SCANLINES-RAW/1\\n"                     16-byte magic
-    one line of JSON, then b"\\n":            {"format": "scanlines-raw", "version": 1,
-                                              "port": ..., "baud": 500000, "variant": "180/0.5",
-                                              "units": "mm", "measuring_mode": 0,
-                                              "model": "LMS200", "started": <epoch s>}
-    then records, back to back, until EOF:
-        float64  t       time.time() when the read that returned these bytes completed
-        uint32   n       number of bytes
-        n bytes          the bytes as received (device-to-host direction only)
+File format ``scanlines-raw`` version 1: see :mod:`service.recordings`.
 
 The rate in the header is the one requested; ``units`` and ``measuring_mode``
 (the 77h code: how many bits of a value word are distance) are what the device
@@ -31,78 +21,19 @@ says so (:attr:`RawRecords.truncated`).
 from __future__ import annotations
 
 import argparse
-import json
 import logging
-import math
-import struct
 import sys
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any
 
 from driver.framing import TelegramDecoder
 from service import validators
 from service.config import ConfigError
-
-MAGIC = b"SCANLINES-RAW/1\n"
-RECORD = struct.Struct("<dI")
-#: Longest header line read (bytes); a longer one is not a scanlines-raw header.
-MAX_HEADER = 64 * 1024
-#: Largest record a reader accepts (bytes): a serial read returns far less, so a
-#: longer length is a corrupt record, not a reason to allocate it.
-MAX_RECORD = 16 * 1024 * 1024
-#: A record time (time.time()) must be within [0, MAX_TIME) s, else it is re-timed.
-MAX_TIME = 1e10
+from service.recordings import RawWriter, device_header
 
 log = logging.getLogger("scanlines")
-
-
-class RawWriter:
-    """Appends timestamped chunks to a ``scanlines-raw`` file (thread-safe).
-
-    With ``header`` the magic and header are written at once; without, chunks are
-    kept in memory until :meth:`start` writes the header (known only once the
-    device is set up) and then them.
-    """
-
-    def __init__(self, fh: BinaryIO, header: dict[str, Any] | None = None) -> None:
-        self.fh = fh
-        self.lock = threading.Lock()
-        self.bytes = 0
-        self.records = 0
-        self._early: list[tuple[float, bytes]] | None = []
-        if header is not None:
-            self.start(header)
-
-    @property
-    def started(self) -> bool:
-        return self._early is None
-
-    def start(self, header: dict[str, Any]) -> None:
-        """Write the magic and ``header``, then the chunks received before."""
-        with self.lock:
-            if self._early is None:
-                return
-            self.fh.write(MAGIC)
-            self.fh.write(json.dumps({"format": "scanlines-raw", "version": 1} | header).encode() + b"\n")
-            early, self._early = self._early, None
-            for t, data in early:
-                self._put(t, data)
-
-    def write(self, t: float, data: bytes) -> None:
-        with self.lock:
-            if self._early is not None:
-                self._early.append((t, data))
-            else:
-                self._put(t, data)
-
-    def _put(self, t: float, data: bytes) -> None:
-        self.fh.write(RECORD.pack(t, len(data)))
-        self.fh.write(data)
-        self.bytes += len(data)
-        self.records += 1
 
 
 class TappedDecoder(TelegramDecoder):
@@ -116,120 +47,6 @@ class TappedDecoder(TelegramDecoder):
         if data:
             self._tap(time.time(), bytes(data))
         return super().feed(data)
-
-
-class RecordingError(ValueError):
-    """A file that is not a readable ``scanlines-raw`` recording (exit status 2)."""
-
-    exit_code = 2
-
-
-#: Header keys a reader uses, with the JSON types they must have.
-HEADER_TYPES: dict[str, tuple[type, ...]] = {
-    "format": (str,), "version": (int,), "port": (str,), "baud": (int,), "variant": (str,),
-    "units": (str,), "measuring_mode": (int,), "model": (str,), "started": (int, float),
-}
-
-
-def parse_header(line: bytes, path: str | Path = "") -> dict[str, Any]:
-    """The header object of a ``scanlines-raw`` file from its JSON line; RecordingError
-    (one line, naming the file) if it is no JSON object or a key has the wrong type."""
-    try:
-        header = json.loads(line)
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise RecordingError(f"{path}: the scanlines-raw header is not valid JSON ({exc})") from None
-    if not isinstance(header, dict):
-        raise RecordingError(f"{path}: the scanlines-raw header is a JSON {type(header).__name__}, "
-                             "not an object")
-    for key, types in HEADER_TYPES.items():
-        value = header.get(key)
-        if value is not None and (not isinstance(value, types) or isinstance(value, bool)):
-            names = " or ".join({int: "an integer", float: "a number", str: "a string"}[t] for t in types)
-            raise RecordingError(f"{path}: header key {key!r} is {value!r}; accepted: {names}")
-    return header
-
-
-class RawRecords:
-    """Iterates over the ``(t, bytes)`` records of an open ``scanlines-raw`` file
-    (positioned after the header), closing it at the end.
-
-    A record whose time is not a time (NaN, infinite, outside [0, MAX_TIME)) keeps its
-    bytes and is timed after the one before it (counted in ``retimed``). A record
-    length beyond :data:`MAX_RECORD` or the end of the file ends the read there
-    (``truncated`` says why), as does a file cut inside a record.
-    """
-
-    def __init__(self, fh: BinaryIO, baud: int = 38400) -> None:
-        self._fh = fh
-        self._byte_time = 10 / baud
-        self.records = 0
-        self.retimed = 0
-        self.truncated = ""
-
-    def __iter__(self) -> Iterator[tuple[float, bytes]]:
-        last_t = 0.0
-        with self._fh as fh:
-            while True:
-                offset = fh.tell()
-                head = fh.read(RECORD.size)
-                if not head:
-                    return
-                if len(head) < RECORD.size:
-                    self.truncated = f"cut inside a record header at byte {offset}"
-                    return
-                t, n = RECORD.unpack(head)
-                if n > MAX_RECORD:
-                    self.truncated = (f"corrupt record length {n} at byte {offset} "
-                                      f"(at most {MAX_RECORD}); the rest is not read")
-                    return
-                data = fh.read(n)
-                if len(data) < n:
-                    self.truncated = (f"cut inside a record at byte {offset} "
-                                      f"({len(data)} of {n} bytes)")
-                    return
-                if not (math.isfinite(t) and 0 <= t < MAX_TIME):
-                    self.retimed += 1
-                    t = last_t + n * self._byte_time
-                last_t = t
-                self.records += 1
-                yield t, data
-
-
-def read_raw(path: str | Path) -> tuple[dict[str, Any], RawRecords]:
-    """The header and an iterator over ``(t, bytes)`` records of a ``scanlines-raw`` file.
-
-    Raises :class:`RecordingError` for a file without the magic, a header line
-    longer than :data:`MAX_HEADER`, bad JSON, or a key of the wrong type.
-    """
-    fh = open(path, "rb")  # noqa: SIM115 - closed by the iterator
-    try:
-        if fh.read(len(MAGIC)) != MAGIC:
-            raise RecordingError(f"{path} is not a scanlines-raw recording")
-        line = fh.readline(MAX_HEADER + 1)
-        if not line.endswith(b"\n"):
-            raise RecordingError(f"{path}: the scanlines-raw header line has no end within "
-                                 f"{MAX_HEADER} bytes")
-        header = parse_header(line, path)
-        baud = header.get("baud") or 38400
-        if baud <= 0:
-            raise RecordingError(f"{path}: header key 'baud' is {baud!r}; accepted: an integer > 0")
-    except BaseException:
-        fh.close()
-        raise
-    return header, RawRecords(fh, baud)
-
-
-def is_raw(path: str | Path) -> bool:
-    with open(path, "rb") as fh:
-        return fh.read(len(MAGIC)) == MAGIC
-
-
-def device_header(config: Any) -> dict[str, Any]:
-    """Header keys from the session's ``DeviceConfig`` (None before set-up: nothing)."""
-    if config is None:
-        return {}
-    return {"units": str(config.units), "measuring_mode": int(config.measuring_mode),
-            "model": config.model}
 
 
 def register(subparsers: Any) -> None:
