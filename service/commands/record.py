@@ -55,7 +55,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--port", required=True, metavar="PATH", help="serial port of the laser")
     p.add_argument("--out", required=True, metavar="FILE", help="recording to write (overwritten)")
     p.add_argument("--baud", default="38400", metavar="B",
-                   help="rate to stream at: 9600, 19200, 38400, 500000 (default: 38400)")
+                   help=f"rate to stream at: {validators.RATES_TEXT} (default: 38400)")
     p.add_argument("--variant", default="180/0.5", metavar="A/R",
                    help="angle/resolution in degrees (default: 180/0.5)")
     p.add_argument("--units", default="mm", metavar="U", help="mm or cm (default: mm)")
