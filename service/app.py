@@ -31,17 +31,24 @@ import threading
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from types import SimpleNamespace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from service.config import DEFAULT_RERUN_PORT, ServiceConfig
 from service.console import command_path
+
+if TYPE_CHECKING:
+    from service.pipeline import Pipeline, ScanSource
+    from service.sinks import Sink
+    from service.sinks.rerun_sink import RerunSink
+    from service.sinks.zenoh_sink import ZenohSink
+    from service.warmup import LineExtractor
 
 log = logging.getLogger("scanlines")
 
 
 # ------------------------------------------------------------------------ outputs
 
-def zenoh_sink(cfg: ServiceConfig) -> Any:
+def zenoh_sink(cfg: ServiceConfig) -> ZenohSink:
     """The Zenoh sink (always on).
 
     Without ``--listen`` and ``--zenoh-config`` the daemon joins the local mesh
@@ -70,7 +77,7 @@ def zenoh_sink(cfg: ServiceConfig) -> Any:
                      listen_option=option)
 
 
-def rerun_sink(cfg: ServiceConfig) -> Any:
+def rerun_sink(cfg: ServiceConfig) -> RerunSink | None:
     """The Rerun sink, or None with ``--rerun off``."""
     target = cfg.rerun.resolved()
     if target.mode == "off":
@@ -161,7 +168,7 @@ class Output:
     none of this name among the sinks); ``name``: the sink's ``name``."""
 
     name: str
-    build: Callable[[ServiceConfig], Any]
+    build: Callable[[ServiceConfig], Sink | None]
     describe: Callable[[ServiceConfig, Any], list[str]]
 
 
@@ -172,7 +179,7 @@ OUTPUTS: tuple[Output, ...] = (
 )
 
 
-def build_sinks(cfg: ServiceConfig, outputs: Sequence[Output] | None = None) -> list:
+def build_sinks(cfg: ServiceConfig, outputs: Sequence[Output] | None = None) -> list[Sink]:
     """The sinks ``cfg`` asks for, one per output that is on, in ``outputs`` order
     (default: :data:`OUTPUTS`)."""
     return [sink for out in (OUTPUTS if outputs is None else outputs) if (sink := out.build(cfg)) is not None]
@@ -196,13 +203,13 @@ class Service:
 
     prog: str
     config: ServiceConfig
-    source: Any
-    extractor: Any
-    sinks: list
-    pipeline: Any
+    source: ScanSource
+    extractor: LineExtractor
+    sinks: list[Sink]
+    pipeline: Pipeline
 
 
-def build_service(prog: str, cfg: ServiceConfig, source: Any) -> Service:
+def build_service(prog: str, cfg: ServiceConfig, source: ScanSource) -> Service:
     """Source -> extractor -> sinks for ``cfg``.
 
     The extractor streams on WSAC's interpreted kernel at once; the compiled one is

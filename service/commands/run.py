@@ -1,9 +1,11 @@
-"""``scanlines run``: the live service (the composition root).
+"""``scanlines run``: the live service.
 
 Serial laser (or, without ``--port``, the built-in emulator) -> driver session
 -> newest-scan hand-off -> WSAC on every scan -> Zenoh (lines, scan, status,
 liveliness, queryable) and Rerun. SIGINT / SIGTERM stop it cleanly (device
 back to 9600 Bd, sinks flushed and closed, exit 0); a second signal exits at once.
+This module only picks the source; the rest is assembled by :mod:`service.app`,
+the composition root ``replay`` shares.
 """
 
 from __future__ import annotations
