@@ -31,7 +31,6 @@ from typing import Any
 from driver.framing import TelegramDecoder
 from service import validators
 from service.config import ConfigError
-from service.recordings import RawWriter, device_header
 
 log = logging.getLogger("scanlines")
 
@@ -68,6 +67,7 @@ def main(args: argparse.Namespace) -> int:
     from driver.session import LMS2xx
     from service.console import setup_logging
     from service.pipeline import ShutdownSignals
+    from service.recordings import RawWriter, device_header
 
     baud, variant = validators.baud()(args.baud), validators.variant()(args.variant)
     units = validators.units()(args.units)

@@ -32,7 +32,6 @@ from typing import Any
 from service import validators
 from service.config import ConfigError, add_arguments, from_sources
 from service.console import plural, setup_logging
-from service.recordings import CarmenReplay, RawRecording, detect_format
 from service.sinks import DeviceEvent
 
 DESCRIPTION = __doc__
@@ -206,6 +205,7 @@ def main(args: argparse.Namespace) -> int:
     import sys
 
     from service.app import build_service, serve
+    from service.recordings import CarmenReplay, RawRecording, detect_format
 
     speed = parse_speed(args.speed)
     if args.limit is not None and args.limit < 1:
