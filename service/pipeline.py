@@ -51,7 +51,10 @@ class ScanSource(Protocol):
     source (a replay) has nothing more. ``counters()`` returns the device
     counters the status line shows (``crc_errors``, ``resyncs``,
     ``reconnects``, ...); ``poll_events()`` the device events since the last
-    call. ``stop()`` stops streaming and releases the device.
+    call. ``stop()`` stops streaming and releases the device. Optional attributes:
+    ``direct`` (it has its own reader thread and queue: see :class:`Pipeline`) and
+    ``lossless`` (a replay that waits for the pipeline: ``service.app.build_service``
+    then builds a pipeline that never drops from it and never calls its pauses lost).
     """
 
     exhausted: bool
