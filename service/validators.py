@@ -18,9 +18,9 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from driver.errors import ConfigError
+from driver.messages import BAUD_RATES
 from driver.scan import VARIANTS as _DRIVER_VARIANTS
 from driver.scan import MeasuringMode
-from driver.messages import BAUD_RATES
 from mapping import METHODS
 
 T = TypeVar("T")
