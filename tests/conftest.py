@@ -1,16 +1,24 @@
-"""Shared test fixtures."""
+"""Shared test fixtures, and the check that the suite writes nothing into the checkout.
+
+The helpers the tests share (``wait_until``, ``free_port``, ``cli``, ``daemon``, ...) are in
+``tests/_helpers.py``.
+"""
 
 from __future__ import annotations
 
 import os
+import subprocess
 from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parent.parent
+from tests._helpers import REPO
+
 #: The project's shared material (real recordings, protocol sheet), beside the checkout.
 SHARED = Path(os.environ.get("SCANLINES_SHARED", REPO.parent / "shared"))
 DATA = SHARED / "data"
+
+__all__ = ["REPO", "SHARED", "DATA"]
 
 
 @pytest.fixture(scope="session")
@@ -18,3 +26,68 @@ def shared_data() -> Path:
     if not DATA.is_dir():
         pytest.skip(f"shared data not found at {DATA} (set SCANLINES_SHARED)")
     return DATA
+
+
+#: What a run may leave in the checkout: Python's and numba's caches (numba keeps the
+#: compiled WSAC kernels in ``mapping/__pycache__``), pytest's, hypothesis' example
+#: database, the virtualenv and the egg-info of the editable install.
+RUN_CACHES = ("__pycache__", ".pytest_cache", ".hypothesis", ".ruff_cache", ".venv")
+
+#: Set by ``python -m tests.test_rerun_sink --write``: a run asked to write the README's
+#: screenshot, so not checked for writes.
+WRITES_ASKED_ENV = "SCANLINES_UPDATE_SCREENSHOT"
+
+
+def checkout_status() -> frozenset[str] | None:
+    """The checkout's ``git status --porcelain`` entries, ignored files included (a file
+    written into the tree is a write even where ``.gitignore`` hides it), less the caches
+    of :data:`RUN_CACHES`; None outside a git checkout."""
+    try:
+        proc = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--ignored"],
+                              capture_output=True, text=True, timeout=60)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    if proc.returncode != 0:
+        return None
+
+    def is_cache(entry: str) -> bool:
+        parts = Path(entry[3:].strip('"')).parts
+        return any(p in RUN_CACHES or p.endswith(".egg-info") for p in parts)
+
+    return frozenset(e for e in proc.stdout.splitlines() if not is_cache(e))
+
+
+def is_xdist_worker(config: pytest.Config) -> bool:
+    return hasattr(config, "workerinput")
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    if not is_xdist_worker(session.config) and os.environ.get(WRITES_ASKED_ENV) != "1":
+        session.config.stash[_STATUS_BEFORE] = checkout_status()
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    """The suite writes nothing into the checkout: what ``git status`` shows afterwards is
+    what it showed before (a check of the whole run, on the controller when distributed)."""
+    if is_xdist_worker(session.config):
+        return
+    before = session.config.stash.get(_STATUS_BEFORE, None)
+    after = checkout_status()
+    if before is None or after is None or after == before:
+        return
+    changed = sorted(after ^ before)
+    session.config.stash[_WROTE] = changed
+    session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Config) -> None:
+    changed = config.stash.get(_WROTE, None)
+    if changed:
+        terminalreporter.section("the suite wrote into the checkout", red=True)
+        terminalreporter.line("git status --porcelain changed by the run (write to tmp_path instead):")
+        for line in changed:
+            terminalreporter.line(f"  {line}")
+
+
+_STATUS_BEFORE = pytest.StashKey[frozenset[str] | None]()
+_WROTE = pytest.StashKey[list[str]]()

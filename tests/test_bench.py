@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import gzip
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -42,6 +40,7 @@ from mapping.carmen import RangeRules
 from mapping.fit import fit_tls, make_line
 from mapping.line import Line, Segment
 from service.cli import main
+from tests._helpers import cli
 
 
 def _line(ranges, angles, idx):
@@ -376,9 +375,8 @@ def test_load_real_logs_counts_one_recording_in_two_files_once(tmp_path, shared_
 
 def test_cli_real_data_without_logs_exits_2(tmp_path):
     (tmp_path / "notes.txt").write_text("no log here\n")
-    proc = subprocess.run([sys.executable, "-m", "service.cli", "bench", "--scans", "1", "--no-conditions",
-                           "--no-progress", "--methods", "iepf", "--out", str(tmp_path / "o"),
-                           "--real-data", str(tmp_path)], capture_output=True, text=True, timeout=120)
+    proc = cli("bench", "--scans", "1", "--no-conditions", "--no-progress", "--methods", "iepf",
+               "--out", str(tmp_path / "o"), "--real-data", str(tmp_path), timeout=120)
     assert proc.returncode == 2
     assert f"--real-data: no log in {tmp_path}" in proc.stderr and "Traceback" not in proc.stderr
 
@@ -390,9 +388,8 @@ def test_cli_real_data_without_logs_exits_2(tmp_path):
     (["--real-data", "/nonexistent/dir"], "--real-data: /nonexistent/dir is not a directory"),
 ])
 def test_cli_bad_options_exit_2_without_traceback(tmp_path, argv, message):
-    proc = subprocess.run([sys.executable, "-m", "service.cli", "bench", "--scans", "2", "--no-conditions",
-                           "--no-progress", "--out", str(tmp_path), *argv],
-                          capture_output=True, text=True, timeout=120)
+    proc = cli("bench", "--scans", "2", "--no-conditions", "--no-progress", "--out", str(tmp_path),
+               *argv, timeout=120)
     assert proc.returncode == 2
     assert message in proc.stderr
     assert "Traceback" not in proc.stderr

@@ -1,7 +1,6 @@
-import subprocess
-import sys
 
 from service.cli import build_parser, main
+from tests._helpers import cli
 
 
 def test_help_lists_commands(capsys):
@@ -11,8 +10,7 @@ def test_help_lists_commands(capsys):
 
 
 def test_unknown_command_exits_2():
-    proc = subprocess.run([sys.executable, "-m", "service.cli", "no-such-command"],
-                          capture_output=True, text=True, timeout=60)
+    proc = cli("no-such-command")
     assert proc.returncode == 2
     assert "invalid choice" in proc.stderr
     assert "Traceback" not in proc.stderr

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import argparse
 import re
-import subprocess
-import sys
 
 import pytest
 
@@ -19,6 +17,7 @@ from service.config import (
     from_sources,
     load_toml,
 )
+from tests._helpers import cli
 
 
 def parse(argv: list[str]) -> ServiceConfig:
@@ -122,8 +121,7 @@ def test_auto_rerun_follows_the_display():
 
 @pytest.mark.timeout(60)
 def test_cli_bad_value_is_one_line_exit_2():
-    proc = subprocess.run([sys.executable, "-m", "service.cli", "run", "--baud", "12"],
-                          capture_output=True, text=True, timeout=60)
+    proc = cli("run", "--baud", "12")
     assert proc.returncode == 2
     assert "--baud: invalid value '12'; accepted: 9600, 19200, 38400, 500000" in proc.stderr
     assert "Traceback" not in proc.stderr
@@ -131,8 +129,7 @@ def test_cli_bad_value_is_one_line_exit_2():
 
 @pytest.mark.timeout(60)
 def test_run_help_explains_each_flag_with_its_default():
-    proc = subprocess.run([sys.executable, "-m", "service.cli", "run", "--help"],
-                          capture_output=True, text=True, timeout=60)
+    proc = cli("run", "--help")
     assert proc.returncode == 0
     text = " ".join(proc.stdout.split())
     for opt in OPTIONS:
@@ -228,8 +225,7 @@ def test_cli_strings_parse_as_before():
 def test_cli_wrong_toml_type_is_one_line_exit_2(tmp_path):
     f = tmp_path / "robot.toml"
     f.write_text("listen = 7447\n")
-    proc = subprocess.run([sys.executable, "-m", "service.cli", "run", "--config", str(f)],
-                          capture_output=True, text=True, timeout=60)
+    proc = cli("run", "--config", str(f))
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [
         f"scanlines run: error: --config {f}: listen = 7447 is an integer; accepted: a string "

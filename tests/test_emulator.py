@@ -9,7 +9,6 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,8 +17,8 @@ import serial
 from driver import messages as m
 from driver.framing import Ack, Nak, Telegram, TelegramDecoder
 from fixtures.emulator import DeviceSettings, Emulator, Faults
+from tests._helpers import REPO, cli
 
-REPO = Path(__file__).resolve().parent.parent
 FAST = dict(boot_delay=0.0, mode_switch_delay=0.01)
 
 pytestmark = pytest.mark.timeout(30)
@@ -343,8 +342,7 @@ def test_cli_prints_the_path_first_and_exits_0_on_sigterm():
     (["--drop-rate", "1.5"], ["--drop-rate", "probability"]),
 ])
 def test_cli_bad_option_exits_2_naming_it(args, names):
-    proc = subprocess.run([sys.executable, "-m", "service.cli", "emulate", *args], cwd=REPO,
-                          capture_output=True, text=True, timeout=20)
+    proc = cli("emulate", *args, timeout=20)
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr
     for name in names:

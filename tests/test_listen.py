@@ -13,7 +13,8 @@ import pytest
 from service.sinks import ScanStats
 from service.sinks.zenoh_sink import ZenohSink
 from service.zenoh_config import session_config
-from tests.test_zenoh_sink import LINE, free_port, scan
+from tests._helpers import cli, free_port
+from tests.test_zenoh_sink import LINE, scan
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -85,8 +86,7 @@ def test_listen_sensor_filter_with_two_daemons():
     (["--zenoh-config", "/no/such/zenoh.json5"], "--zenoh-config: file not found"),
 ])
 def test_listen_bad_arguments_exit_2_without_traceback(args, needle):
-    proc = subprocess.run([sys.executable, "-m", "service.cli", "listen", *args],
-                          capture_output=True, text=True, timeout=30)
+    proc = cli("listen", *args, timeout=30)
     assert proc.returncode == 2
     assert needle in proc.stderr
     assert "Traceback" not in proc.stderr
@@ -95,8 +95,7 @@ def test_listen_bad_arguments_exit_2_without_traceback(args, needle):
 def test_listen_with_a_malformed_zenoh_config_exits_2_without_traceback(tmp_path):
     bad = tmp_path / "bad.json5"
     bad.write_text("{ mode: ")
-    proc = subprocess.run([sys.executable, "-m", "service.cli", "listen", "--zenoh-config",
-                           str(bad)], capture_output=True, text=True, timeout=30)
+    proc = cli("listen", "--zenoh-config", str(bad), timeout=30)
     assert proc.returncode == 2, proc.stderr
     assert f"--zenoh-config: {bad} is not a valid Zenoh config" in proc.stderr
     assert "Traceback" not in proc.stderr
@@ -119,7 +118,6 @@ def read_stderr_until(proc: subprocess.Popen, needle: str, timeout: float = 30.0
     threading.Thread(target=reader, daemon=True).start()
     found.wait(timeout)
     return "".join(seen)
-
 
 
 def listen_stderr_until(needle: str, *args: str) -> str:

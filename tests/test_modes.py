@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import struct
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,8 +25,6 @@ from fixtures.device import Device, DeviceSettings
 from fixtures.emulator import Emulator
 from fixtures.world import NoiseModel
 from tests.test_scan_cli import assert_usage_error, scan_cli
-
-REPO = Path(__file__).resolve().parent.parent
 
 
 def H(text: str) -> bytes:

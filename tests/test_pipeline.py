@@ -12,6 +12,7 @@ import pytest
 
 from service.pipeline import LatestScan, Pipeline, format_status
 from service.sinks import DeviceEvent, Sink, SinkRunner
+from tests._helpers import wait_until
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -144,15 +145,6 @@ class FlakySink(RecordingSink):
             self.fail_publishes -= 1
             raise OSError("broken pipe")
         super().publish(scan, lines, stats)
-
-
-def wait_until(cond, timeout: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.005)
-    return cond()
 
 
 def lines_of(scan):

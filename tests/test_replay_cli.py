@@ -16,19 +16,19 @@ import threading
 import numpy as np
 import pytest
 import zenoh
-from test_run_e2e import FAST, free_port, record_emulator
 
 from service.commands.record import MAGIC, RECORD, read_raw
 from service.commands.replay import RawRecording
 from service.zenoh_config import session_config
+from tests._helpers import cli, free_port
+from tests.test_run_e2e import FAST, record_emulator
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(120)]
 
 
 def replay(file, *options: str, timeout: float = 90) -> subprocess.CompletedProcess:
     """`scanlines replay FILE OPTIONS` (FILE first: --rerun takes several values)."""
-    return subprocess.run([sys.executable, "-m", "service.cli", "replay", str(file), *options],
-                          capture_output=True, text=True, timeout=timeout)
+    return cli("replay", str(file), *options, timeout=timeout)
 
 
 def error_lines(proc: subprocess.CompletedProcess) -> list[str]:

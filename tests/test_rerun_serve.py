@@ -13,7 +13,7 @@ from service import sockets
 from service.commands.run import describe_outputs
 from service.config import ServiceConfig
 from service.sinks.rerun_sink import RerunPortInUse, RerunSink
-from tests.test_run_e2e import free_port
+from tests._helpers import cli, free_port
 
 pytestmark = [pytest.mark.timeout(60),
               pytest.mark.filterwarnings("ignore:RRD file has no footer")]
@@ -55,8 +55,7 @@ def test_a_taken_port_the_user_chose_is_an_error(taken_port):
 def test_run_with_a_taken_rerun_port_exits_2_with_one_line(taken_port, tmp_path):
     robot = tmp_path / "robot.toml"  # the TOML form of --rerun reads the same in every grammar
     robot.write_text(f'listen = ["tcp/127.0.0.1:{free_port()}"]\nrerun = "serve {taken_port}"\n')
-    proc = subprocess.run([sys.executable, "-m", "service.cli", "run", "--config", str(robot)],
-                          capture_output=True, text=True, timeout=60)
+    proc = cli("run", "--config", str(robot))
     assert proc.returncode == 2, proc.stdout + proc.stderr
     errors = [line for line in proc.stderr.splitlines() if "error" in line.lower()]
     assert errors == [errors[0]] and f"--rerun serve: 127.0.0.1:{taken_port} is already in use" \

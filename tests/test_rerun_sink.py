@@ -16,8 +16,15 @@ from fixtures.world import NoiseModel, paper_world, poses_along_path, simulate_s
 from mapping import extract_lines
 from service.sinks import DeviceEvent, ScanStats
 from service.sinks.rerun_sink import RerunSink, class_ids
+from tests._helpers import REPO, free_port
 
 pytestmark = pytest.mark.timeout(60)
+
+#: The README's screenshot. The suite checks its rendering in a temporary folder and writes
+#: nothing here; ``python -m tests.test_rerun_sink --write`` (from the checkout) takes a new
+#: one: that command sets this environment variable for the test.
+SCREENSHOT = REPO / "docs" / "screenshot.png"
+WRITE_SCREENSHOT_ENV = "SCANLINES_UPDATE_SCREENSHOT"
 
 
 def world_scans(n: int, seed: int = 0) -> list[Scan]:
@@ -103,12 +110,6 @@ def test_saved_recording_has_the_entities_timelines_and_values(tmp_path):
     reader = RrdReader(str(path))
     assert [r.application_id for r in reader.recordings()] == ["scanlines"]
     assert len(reader.blueprints()) == 1
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_serve_listens_on_loopback_only():
@@ -246,7 +247,9 @@ def process_group(tmp_path):
 @pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_visual_check_headless_viewer_screenshot(tmp_path, process_group):
-    """The real viewer (headless, lavapipe) shows a `scanlines run` stream; saves docs/screenshot.png."""
+    """The real viewer (headless, lavapipe) shows a `scanlines run` stream: its views, and a
+    screenshot (in tmp_path) with the readings coloured by line; writes the README's
+    docs/screenshot.png only when asked (``python -m tests.test_rerun_sink --write``)."""
     import os
     import shutil
     import signal
@@ -330,12 +333,40 @@ def test_visual_check_headless_viewer_screenshot(tmp_path, process_group):
     assert all(v.visible for v in views.values())
     data = shot.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000  # a rendered frame, not blank
-    # The README's screenshot: written when missing or on request, so a test run does
-    # not dirty the checkout (SCANLINES_UPDATE_SCREENSHOT=1 pytest -k visual).
-    target = Path(__file__).resolve().parent.parent / "docs" / "screenshot.png"
-    if not target.exists() or os.environ.get("SCANLINES_UPDATE_SCREENSHOT") == "1":
-        shutil.copyfile(shot, target)
+    assert line_colours_in_map(shot) >= 2, "the map shows no readings coloured by line"
+    if os.environ.get(WRITE_SCREENSHOT_ENV) == "1":
+        shutil.copyfile(shot, SCREENSHOT)
     daemon.send_signal(signal.SIGTERM)
     assert daemon.wait(20) == 0, "".join(daemon_out)
     # A clean stop removes the emulator's pty folder.
     assert not list(process_group.tmp.glob("scanlines-emu-*"))
+
+
+def line_colours_in_map(png: Path, min_pixels: int = 150) -> int:
+    """How many distinct colours (hue twelfths) of at least ``min_pixels`` vivid pixels the
+    Map view of a viewer screenshot shows: the readings coloured by their line (outliers and
+    the background are grey, not vivid). The Map view is the left 58 % of the window below
+    its top bar."""
+    from PIL import Image
+
+    hsv = np.asarray(Image.open(png).convert("HSV")).astype(int)
+    height, width = hsv.shape[:2]
+    view = hsv[int(0.06 * height):int(0.93 * height), :int(0.58 * width)]
+    vivid = (view[..., 1] > 120) & (view[..., 2] > 120)
+    counts = np.bincount(view[..., 0][vivid] * 12 // 256, minlength=12)
+    return int(np.count_nonzero(counts >= min_pixels))
+
+
+def test_the_readme_screenshot_shows_lines_in_colour():
+    """The committed screenshot passes the same rendering check as a fresh one."""
+    assert line_colours_in_map(SCREENSHOT) >= 2
+
+
+if __name__ == "__main__":  # pragma: no cover - the README's screenshot, on request
+    import os
+    import sys
+
+    if sys.argv[1:] != ["--write"]:
+        sys.exit("usage: python -m tests.test_rerun_sink --write   (takes docs/screenshot.png anew)")
+    os.environ[WRITE_SCREENSHOT_ENV] = "1"
+    sys.exit(pytest.main([f"{__file__}::test_visual_check_headless_viewer_screenshot", "-q"]))

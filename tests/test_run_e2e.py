@@ -11,9 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
-from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -22,68 +20,11 @@ import zenoh
 from fixtures.emulator import DeviceSettings, Emulator
 from fixtures.world import paper_world
 from service.zenoh_config import client_config
+from tests._helpers import FAST_DEVICE, Collector, cli, daemon, free_port, terminate, wait_until
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(90)]
 
-FAST = DeviceSettings(mode_switch_delay=0.01, boot_delay=0.05)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_until(cond, timeout: float = 15.0, step: float = 0.02) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(step)
-    return bool(cond())
-
-
-@contextmanager
-def daemon(*args: str):
-    """`scanlines run ARGS` in its own process group; killed if the test fails."""
-    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "run", *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True)
-    output: list[str] = []
-    reader = threading.Thread(target=lambda: output.extend(proc.stdout), daemon=True)
-    reader.start()
-    proc.output = output  # type: ignore[attr-defined]
-    try:
-        yield proc
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(10)
-        reader.join(5)
-
-
-def terminate(proc: subprocess.Popen, timeout: float = 15.0) -> int:
-    proc.send_signal(signal.SIGTERM)
-    return proc.wait(timeout)
-
-
-class Collector:
-    """Lines messages received on a key, with their arrival times."""
-
-    def __init__(self, session: zenoh.Session, key: str) -> None:
-        self.msgs: list[dict] = []
-        self.lock = threading.Lock()
-        self.sub = session.declare_subscriber(key, self._on)
-
-    def _on(self, sample: zenoh.Sample) -> None:
-        msg = json.loads(sample.payload.to_bytes())
-        msg["_encoding"] = str(sample.encoding)
-        with self.lock:
-            self.msgs.append(msg)
-
-    def count(self, **match) -> int:
-        with self.lock:
-            return sum(all(m.get(k) == v for k, v in match.items()) for m in self.msgs)
+FAST = DeviceSettings(**FAST_DEVICE)
 
 
 def wall_match_fraction(msgs: list[dict], emu: Emulator) -> tuple[float, int]:
@@ -113,15 +54,13 @@ def wall_match_fraction(msgs: list[dict], emu: Emulator) -> tuple[float, int]:
     return (matched / total if total else 0.0), total
 
 
-
 def record_emulator(settings: DeviceSettings, raw, duration: float = 1.5):
     """``scanlines record`` of an emulator with ``settings`` for ``duration`` s into ``raw``;
     returns the finished process and the telegrams the emulator sent intact. The record
     must leave the device at 9600 Bd."""
     with Emulator(settings) as emu:
-        rec = subprocess.run([sys.executable, "-m", "service.cli", "record", "--port", emu.path,
-                              "--out", str(raw), "--baud", "500000", "--duration", str(duration)],
-                             capture_output=True, text=True, timeout=60)
+        rec = cli("record", "--port", emu.path, "--out", str(raw), "--baud", "500000",
+                  "--duration", str(duration))
         assert rec.returncode == 0, rec.stderr
         assert emu.wait_for(lambda e: e.baud == 9600, timeout=5.0)
         return rec, [h for h in emu.history if h.intact]
@@ -255,9 +194,8 @@ def test_two_daemons_with_builtin_emulators_one_wildcard_subscriber():
 
 
 def test_run_with_a_missing_port_is_one_line_exit_2(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "service.cli", "run", "--port",
-                           str(tmp_path / "ttyNOPE"), "--rerun", "off", "--listen",
-                           f"tcp/127.0.0.1:{free_port()}"], capture_output=True, text=True, timeout=30)
+    proc = cli("run", "--port", str(tmp_path / "ttyNOPE"), "--rerun", "off", "--listen",
+               f"tcp/127.0.0.1:{free_port()}", timeout=30)
     assert proc.returncode == 2, proc.stderr
     assert "ttyNOPE" in proc.stderr and "Traceback" not in proc.stderr
 
@@ -267,9 +205,7 @@ def test_run_with_a_taken_zenoh_port_is_one_line_exit_2():
     with socket.socket() as s:
         s.bind(("127.0.0.1", port))
         s.listen()
-        proc = subprocess.run([sys.executable, "-m", "service.cli", "run", "--rerun", "off",
-                               "--listen", f"tcp/127.0.0.1:{port}"],
-                              capture_output=True, text=True, timeout=30)
+        proc = cli("run", "--rerun", "off", "--listen", f"tcp/127.0.0.1:{port}", timeout=30)
     assert proc.returncode == 2, proc.stderr
     assert "zenoh" in proc.stderr.lower() and "Traceback" not in proc.stderr
 
@@ -345,14 +281,12 @@ def test_record_then_replay_gives_back_the_emulators_scans(tmp_path):
 
 def test_replay_real_recordings(shared_data):
     port = f"tcp/127.0.0.1:{free_port()}"
-    bare = subprocess.run([sys.executable, "-m", "service.cli", "replay",
-                           str(shared_data / "lms200-real-38400.bin"), "--speed", "max",
-                           "--rerun", "off", "--listen", port], capture_output=True, text=True, timeout=60)
+    bare = cli("replay", str(shared_data / "lms200-real-38400.bin"), "--speed", "max",
+               "--rerun", "off", "--listen", port)
     assert bare.returncode == 0, bare.stderr
     assert "scanlines replay: 227 scans" in bare.stdout  # every scan of the real LMS200 stream
     assert "crc errors 0" in bare.stdout
-    carmen = subprocess.run([sys.executable, "-m", "service.cli", "replay",
-                             str(shared_data / "laserazos-sm3.clf.gz"), "--speed", "max", "--limit", "60",
-                             "--rerun", "off", "--listen", port], capture_output=True, text=True, timeout=60)
+    carmen = cli("replay", str(shared_data / "laserazos-sm3.clf.gz"), "--speed", "max", "--limit", "60",
+                 "--rerun", "off", "--listen", port)
     assert carmen.returncode == 0, carmen.stderr
     assert "scanlines replay: 60 scans" in carmen.stdout and "dropped 0" in carmen.stdout

@@ -8,12 +8,11 @@ import math
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parent.parent
+from tests._helpers import REPO
 
 pytestmark = pytest.mark.timeout(60)
 

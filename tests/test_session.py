@@ -20,14 +20,13 @@ from driver.errors import DriverError, NoDeviceError, PortError
 from driver.messages import RequestStatus
 from driver.scan import VARIANTS, MeasuringMode, Units, Variant
 from driver.session import BAUD_RATES, LMS2xx, ScanSequencer, Timeouts
+from tests._helpers import FAST_DEVICE, wait_until
 
 emulator = pytest.importorskip("fixtures.emulator")
 Emulator, DeviceSettings, Faults = emulator.Emulator, emulator.DeviceSettings, emulator.Faults
 
 pytestmark = pytest.mark.timeout(60)
 
-#: Device timing cut down so tests are quick (the real device: 3 s, up to 60 s).
-FAST_DEVICE = dict(mode_switch_delay=0.01, boot_delay=0.05)
 #: Session timing: the device's rules, but a short pause after a baud switch.
 FAST = Timeouts(baud_settle=0.02)
 
@@ -46,15 +45,6 @@ def variant_of(value) -> Variant:
     if isinstance(value, tuple | list):
         return Variant(int(value[0]), int(value[1]))
     return Variant.parse(value)
-
-
-def wait_until(predicate, timeout: float, step: float = 0.01) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(step)
-    return predicate()
 
 
 def matching_entry(emu, scan, window: float = 0.5):

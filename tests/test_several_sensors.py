@@ -13,7 +13,7 @@ from collections import Counter
 import pytest
 
 from service.zenoh_config import MEETING_PORT_ENV
-from tests.test_run_e2e import daemon, free_port, terminate, wait_until
+from tests._helpers import Collector, daemon, free_port, terminate, wait_until
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(120)]
 
@@ -140,7 +140,6 @@ def test_the_first_daemon_serves_a_plain_peer_on_the_meeting_point(meeting_port)
     import zenoh
 
     from service.zenoh_config import session_config
-    from tests.test_run_e2e import Collector
 
     meeting = f"tcp/127.0.0.1:{meeting_port}"
     with daemon("--sensor", "solo", "--rerun", "off") as proc, \

@@ -10,13 +10,13 @@ import pytest
 
 from service.pipeline import Pipeline, format_status
 from service.sinks import SinkBroken, SinkRunner, delivery_summary, undelivered
+from tests._helpers import wait_until
 from tests.test_pipeline import (
     ListSource,
     RecordingSink,
     lines_of,
     make_scan,
     run_to_end,
-    wait_until,
 )
 from tests.test_zenoh_sink import STATS
 

@@ -20,8 +20,7 @@ from driver.scan import DeviceConfig, decode_scan, encode_values
 from service.pipeline import Pipeline
 from service.sinks import Sink
 from service.warmup import FAIL_ENV, LineExtractor, NumbaWarmup
-from tests.conftest import REPO
-from tests.test_pipeline import wait_until
+from tests._helpers import REPO, wait_until
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -223,7 +222,6 @@ class QueueSource(PacedSource):
             return self.queue.pop(0)
         self._stop.wait(min(timeout, 0.01))
         return None
-
 
 
 def held_at_scan_0():

@@ -10,7 +10,7 @@ import pytest
 
 from mapping import WSACParams, _wsac_kernel
 from mapping.bench import BenchConfig, simulate
-from tests.conftest import REPO
+from tests._helpers import REPO
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import socket
-import subprocess
 import sys
 
 import pytest
@@ -16,7 +15,7 @@ from service.config import ServiceConfig
 from service.sinks.zenoh_sink import ZenohSink
 from service.sockets import Bound
 from service.zenoh_config import client_config, real_endpoints, session_config
-from tests.test_run_e2e import Collector, daemon, terminate, wait_until
+from tests._helpers import Collector, cli, daemon, terminate, wait_until
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -66,8 +65,7 @@ def test_an_endpoint_in_use_is_one_short_line_naming_it_and_the_option():
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         endpoint = f"tcp/127.0.0.1:{taken.getsockname()[1]}"
-        proc = subprocess.run([sys.executable, "-m", "service.cli", "run", "--listen", endpoint,
-                               "--rerun", "off"], capture_output=True, text=True, timeout=60)
+        proc = cli("run", "--listen", endpoint, "--rerun", "off")
     assert proc.returncode == 2, proc.stdout + proc.stderr
     errors = [line for line in proc.stderr.splitlines() if "error" in line.lower()]
     assert len(errors) == 1, proc.stderr
@@ -96,9 +94,7 @@ def test_a_bad_meeting_port_in_the_environment_is_one_line_exit_2(command):
     import os
 
     env = dict(os.environ, SCANLINES_ZENOH_PORT="74x7")
-    proc = subprocess.run([sys.executable, "-m", "service.cli", command, "--rerun", "off"]
-                          if command == "run" else [sys.executable, "-m", "service.cli", command],
-                          capture_output=True, text=True, timeout=60, env=env)
+    proc = cli(command, *(["--rerun", "off"] if command == "run" else []), env=env)
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert "SCANLINES_ZENOH_PORT: invalid port '74x7'; accepted: 1..65535" in proc.stderr
     assert "Traceback" not in proc.stderr

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import socket
 import threading
 import time
 from dataclasses import dataclass
@@ -16,14 +15,9 @@ from service import payloads
 from service.sinks import DeviceEvent, ScanStats
 from service.sinks.zenoh_sink import ZenohSink
 from service.zenoh_config import client_config, session_config
+from tests._helpers import free_port, loopback_endpoint, wait_until
 
 pytestmark = pytest.mark.timeout(30)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @dataclass
@@ -65,16 +59,7 @@ STATS = ScanStats(processing_s=0.0004, received=time.time(), n_lines=1)
 
 @pytest.fixture
 def endpoint():
-    return f"tcp/127.0.0.1:{free_port()}"
-
-
-def wait_until(cond, timeout=5.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()
+    return loopback_endpoint()
 
 
 def open_sink(endpoint: str, sensor: str = "lms0", **kw) -> ZenohSink:
