@@ -10,6 +10,7 @@ import os
 import subprocess
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tests._helpers import REPO
@@ -91,3 +92,45 @@ def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Co
 
 _STATUS_BEFORE = pytest.StashKey[frozenset[str] | None]()
 _WROTE = pytest.StashKey[list[str]]()
+
+
+@pytest.fixture(scope="session")
+def bench_scan():
+    """``bench_scan(config, index, world=None)``: the benchmark's scan ``index`` of the run
+    ``config`` describes, equal to ``simulate(config, world)[index]`` but made directly
+    (:func:`fixtures.world.path_scan`: the scans before it are not simulated), for a test
+    that needs one scan of a 1000-scan run. Ground truth as ``simulate`` makes it
+    (pinned by tests/test_world.py)."""
+    import dataclasses
+
+    from fixtures.world import NoiseModel, paper_world, path_scan
+    from mapping.bench import BenchScan, wall_crb_cov
+    from mapping.fit import tls_params
+
+    def make(config, index: int, world=None):
+        world = world if world is not None else paper_world()
+        noise = NoiseModel(sigma=config.sigma, spurious_fraction=config.spurious,
+                           max_range=config.max_range, mixed_fraction=config.mixed)
+        angles = config.angles()
+        pose, sim = path_scan(world, config.scans, index, angles, noise, config.seed)
+        ids = sim.wall_ids.copy()
+        for w, line in world.wall_lines().items():
+            ids[sim.wall_ids == w] = line
+        spurious = sim.spurious | sim.mixed if sim.mixed is not None else sim.spurious
+        straight = set(world.wall_ids.tolist())
+        seen = [int(w) for w in np.unique(ids[ids > 0]) if int(w) in straight]
+        truth = {w: world.wall(w).in_scan_frame(pose) for w in seen}
+        clean = ~spurious & np.isfinite(sim.ranges)
+        crb = {w: wall_crb_cov(sim.true_ranges[clean & (ids == w)], angles[clean & (ids == w)],
+                               config.sigma) for w in truth}
+        evidence = {}
+        for w in truth:
+            on = clean & (ids == w)
+            if np.count_nonzero(on) >= 3:
+                evidence[w] = tls_params(sim.ranges[on] * np.cos(angles[on]),
+                                         sim.ranges[on] * np.sin(angles[on]))
+        sim = dataclasses.replace(sim, wall_ids=ids, spurious=spurious)
+        return BenchScan(pose, sim.ranges, sim.true_ranges, sim.wall_ids, sim.spurious, truth,
+                         crb, evidence)
+
+    return make

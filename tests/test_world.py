@@ -16,6 +16,7 @@ from fixtures.world import (
     depth_edges,
     furnished_world,
     paper_world,
+    path_scan,
     poses_along_path,
     raycast,
     scan_to_world,
@@ -233,3 +234,42 @@ def test_collinear_walls_are_one_line():
     lines = furnished_world().wall_lines()
     assert {w: lines[w] for w in (5, 6, 7, 8, 9, 10)} == {5: 5, 6: 5, 7: 5, 8: 8, 9: 8, 10: 10}
     assert all(w == line for w, line in paper_world().wall_lines().items())
+
+
+@pytest.mark.parametrize("world, noise", [
+    (paper_world(), NoiseModel()),                           # the paper's setting
+    (paper_world(), NoiseModel(sigma=0.0)),                  # no range noise: no normal draws
+    (paper_world(), NoiseModel(spurious_fraction=0.0)),
+    (furnished_world(), NoiseModel(mixed_fraction=0.5)),     # draws that depend on the world
+])
+def test_a_scan_made_directly_equals_that_scan_of_the_run(world, noise):
+    rng = np.random.default_rng(11)
+    poses = poses_along_path(world, 30)
+    run = [simulate_scan(world, pose, ANGLES, noise, rng) for pose in poses]
+    for i in (0, 1, 13, 29):
+        pose, scan = path_scan(world, 30, i, ANGLES, noise, 11)
+        assert np.array_equal(pose, poses[i])
+        for field in ("ranges", "true_ranges", "wall_ids", "spurious", "mixed"):
+            assert np.array_equal(getattr(scan, field), getattr(run[i], field), equal_nan=True), (i, field)
+    with pytest.raises(ValueError, match="index"):
+        path_scan(world, 30, 30, ANGLES, noise, 11)
+
+
+@pytest.mark.parametrize("world, config", [
+    (None, dict(scans=25, seed=3)),
+    (None, dict(scans=25, seed=0, sigma=0.05, spurious=0.0)),
+    ("furnished", dict(scans=25, seed=1, mixed=1.0)),
+])
+def test_the_bench_scan_fixture_equals_the_benchmarks_own(bench_scan, world, config):
+    from mapping.bench import BenchConfig, simulate
+
+    world = furnished_world() if world == "furnished" else None
+    config = BenchConfig(**config)
+    run = simulate(config, world)
+    for i in (0, 7, 24):
+        got, want = bench_scan(config, i, world), run[i]
+        for field in ("pose", "ranges", "true_ranges", "wall_ids", "spurious"):
+            assert np.array_equal(getattr(got, field), getattr(want, field), equal_nan=True), (i, field)
+        assert got.truth == want.truth and got.evidence == want.evidence
+        assert got.crb.keys() == want.crb.keys()
+        assert all(np.array_equal(got.crb[w], want.crb[w], equal_nan=True) for w in want.crb)

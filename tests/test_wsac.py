@@ -242,14 +242,14 @@ def test_every_reading_of_a_line_lies_near_it():
 
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("compiled", [False, True])
-def test_corner_readings_of_the_other_wall_do_not_bias_a_line(compiled, kernel, monkeypatch):
+def test_corner_readings_of_the_other_wall_do_not_bias_a_line(compiled, kernel, monkeypatch, bench_scan):
     """Benchmark scan 42 at 0 % spurious: wall 10 is seen at grazing incidence up to its corner
     with wall 1, whose first readings lie within wall 10's band; the line found first took them
     and settled 17 CRB off in alpha. The junction test (fit without the ambiguous readings,
     reassign again after the completion) gives them back to wall 1."""
-    from mapping.bench import BenchConfig, simulate
+    from mapping.bench import BenchConfig
 
-    scan = simulate(BenchConfig(scans=1000, seed=0, spurious=0.0))[42]
+    scan = bench_scan(BenchConfig(scans=1000, seed=0, spurious=0.0), 42)
     r_true, a_true = scan.truth[10]
     crb = np.sqrt(np.diag(scan.crb[10]))
 
@@ -272,13 +272,13 @@ def test_corner_readings_of_the_other_wall_do_not_bias_a_line(compiled, kernel, 
 
 
 @pytest.mark.parametrize("compiled", [False, True])
-def test_an_end_reading_that_tilts_a_short_line_is_dropped(compiled, kernel, monkeypatch):
+def test_an_end_reading_that_tilts_a_short_line_is_dropped(compiled, kernel, monkeypatch, bench_scan):
     """Benchmark scan 634 at sigma 5 cm: one spurious reading 0.9 m beyond the end of a
     20-reading wall (wall 12) tilted the line 0.8 rad, and then lay in its band; the end test
     (its residual to the fit of the other readings) drops it and the wall is found."""
-    from mapping.bench import BenchConfig, match_lines, sensor_params, simulate
+    from mapping.bench import BenchConfig, match_lines, sensor_params
 
-    scan = simulate(BenchConfig(scans=1000, seed=0, sigma=0.05))[634]
+    scan = bench_scan(BenchConfig(scans=1000, seed=0, sigma=0.05), 634)
     params = sensor_params("wsac", 0.05)
 
     def found(compiled=compiled):
@@ -291,15 +291,15 @@ def test_an_end_reading_that_tilts_a_short_line_is_dropped(compiled, kernel, mon
 
 
 @pytest.mark.parametrize("compiled", [False, True])
-def test_a_remnant_of_a_crossing_wall_does_not_stay_on_a_line(compiled):
+def test_a_remnant_of_a_crossing_wall_does_not_stay_on_a_line(compiled, bench_scan):
     """Benchmark seed 1, scan 25: wall 10's line, extended 3 m, crosses wall 5; the loop's gather
     took a run of wall 5's readings there, the reassignment moved most of them to wall 5's line,
     and the 3 left (2 of wall 5, 1 spurious) stayed as a piece of wall 10's line under the
     completion's shorter minimum run, 4 CRB off in r. A piece shorter than min_run is kept only
     if the completion gave it a reading."""
-    from mapping.bench import BenchConfig, match_lines, sensor_params, simulate
+    from mapping.bench import BenchConfig, match_lines, sensor_params
 
-    scan = simulate(BenchConfig(scans=1000, seed=1))[25]
+    scan = bench_scan(BenchConfig(scans=1000, seed=1), 25)
     # free-space rule off: its 20 % spurious readings beyond wall 10 would cut the segment (by design)
     params = dataclasses.replace(sensor_params("wsac", 0.03), free_space_sigmas=math.inf)
     lines = extract_lines(scan.ranges, ANGLES, seed=100_003 + 25, params=params, compiled=compiled)
