@@ -39,6 +39,14 @@ RUN_CACHES = ("__pycache__", ".pytest_cache", ".hypothesis", ".ruff_cache", ".ve
 WRITES_ASKED_ENV = "SCANLINES_UPDATE_SCREENSHOT"
 
 
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Files with slow tests (``@pytest.mark.slow``) first, each file's tests in their order:
+    the workers of a parallel run (``--dist loadfile``) then finish together instead of one
+    starting a long file last. The same order in every worker (xdist needs that)."""
+    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.path not in slow_files)
+
+
 def checkout_status() -> frozenset[str] | None:
     """The checkout's ``git status --porcelain`` entries, ignored files included (a file
     written into the tree is a write even where ``.gitignore`` hides it), less the caches
