@@ -178,21 +178,6 @@ def test_unplug_and_power_cycle_mid_run_lines_resume():
     assert "Traceback" not in "".join(proc.output)
 
 
-def test_two_daemons_with_builtin_emulators_one_wildcard_subscriber():
-    e1, e2 = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
-    with zenoh.open(client_config([e1, e2])) as session:
-        lines = Collector(session, "scanlines/*/lines")
-        with daemon("--sensor", "front", "--listen", e1, "--rerun", "off") as front, \
-                daemon("--sensor", "rear", "--listen", e2, "--rerun", "off") as rear:
-            assert wait_until(lambda: lines.count(sensor="front") >= 5
-                              and lines.count(sensor="rear") >= 5, 40), \
-                "".join(front.output) + "".join(rear.output)
-            assert "built-in LMS2xx emulator" in "".join(front.output)
-            assert terminate(front) == 0
-            assert terminate(rear) == 0
-        lines.sub.undeclare()
-
-
 def test_run_with_a_missing_port_is_one_line_exit_2(tmp_path):
     proc = cli("run", "--port", str(tmp_path / "ttyNOPE"), "--rerun", "off", "--listen",
                f"tcp/127.0.0.1:{free_port()}", timeout=30)
@@ -210,32 +195,41 @@ def test_run_with_a_taken_zenoh_port_is_one_line_exit_2():
     assert "zenoh" in proc.stderr.lower() and "Traceback" not in proc.stderr
 
 
-def test_rerun_connect_to_an_absent_viewer_never_blocks_the_pipeline():
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+def test_two_daemons_with_builtin_emulators_one_wildcard_subscriber_and_an_absent_viewer():
+    """Two daemons on their built-in emulators, one subscriber on both endpoints gets every
+    sensor; the front one streams to a Rerun viewer that is not there, which never blocks
+    its pipeline (two independent checks sharing the daemons' start-up)."""
+    e1, e2 = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
     nobody = f"rerun+http://127.0.0.1:{free_port()}/proxy"
-    with zenoh.open(client_config([endpoint])) as session:
-        lines = Collector(session, "scanlines/lms0/lines")
-        statuses = Collector(session, "scanlines/lms0/status")
-        with daemon("--listen", endpoint, "--rerun", f"connect:{nobody}",
-                    "--status-interval", "1") as proc:
-            assert wait_until(lambda: lines.count() >= 10, 30), "".join(proc.output)
+    with zenoh.open(client_config([e1, e2])) as session:
+        lines = Collector(session, "scanlines/*/lines")
+        statuses = Collector(session, "scanlines/front/status")
+        with daemon("--sensor", "front", "--listen", e1, "--rerun", f"connect:{nobody}",
+                    "--status-interval", "1") as front, \
+                daemon("--sensor", "rear", "--listen", e2, "--rerun", "off") as rear:
+            assert wait_until(lambda: lines.count(sensor="front") >= 10
+                              and lines.count(sensor="rear") >= 5, 40), \
+                "".join(front.output) + "".join(rear.output)
+            assert "built-in LMS2xx emulator" in "".join(front.output)
+            assert terminate(rear) == 0, "".join(rear.output)
+
             assert wait_until(lambda: len(statuses.msgs) >= 4, 10)
             # The pipeline goes on while the Rerun sink has nowhere to send to: scans are
             # processed and lines published status after status (its pace on an idle machine,
             # the device's 37.5 Hz, is benchmarks/bench_latency.py's to measure).
-            before = lines.count()
-            assert wait_until(lambda: lines.count() >= before + 20, 20), statuses.msgs[-1:]
+            before = lines.count(sensor="front")
+            assert wait_until(lambda: lines.count(sensor="front") >= before + 20, 20), statuses.msgs[-1:]
             n = len(statuses.msgs)
             assert wait_until(lambda: len(statuses.msgs) >= n + 2, 10)
             first, last = statuses.msgs[1], statuses.msgs[-1]
             assert last["scans"] > first["scans"] and last["streaming"], statuses.msgs
             assert last["sinks"]["zenoh"]["state"] == "open", last
             t0 = time.monotonic()
-            assert terminate(proc, 20) == 0, "".join(proc.output)
+            assert terminate(front, 20) == 0, "".join(front.output)
             assert time.monotonic() - t0 < 10
         lines.sub.undeclare()
         statuses.sub.undeclare()
-    assert "Traceback" not in "".join(proc.output)
+    assert "Traceback" not in "".join(front.output) + "".join(rear.output)
 
 
 def test_record_then_replay_gives_back_the_emulators_scans(tmp_path):

@@ -59,6 +59,13 @@ def start_lines(proc) -> str:
 
 
 def test_three_daemons_without_options_and_one_listen_receive_every_sensor(meeting_port):
+    """... and the quickstart case on the same daemons: a Zenoh peer with gossip off (it
+    learns no other endpoint) connecting to the meeting point gets the lines of the daemon
+    that holds it."""
+    import zenoh
+
+    from service.zenoh_config import session_config
+
     names = ("front", "left", "rear")
     with daemon("--sensor", "front", "--rerun", "off") as a, \
             daemon("--sensor", "left", "--rerun", "off") as b, \
@@ -76,6 +83,11 @@ def test_three_daemons_without_options_and_one_listen_receive_every_sensor(meeti
         assert sum(f"listening on {meeting} (the meeting point" in s for s in starts) == 1, starts
         assert sum(f"{meeting} is held by another process" in s and "joined" in s
                    for s in starts) == 2, starts
+        holder = next(name for name, s in zip(names, starts, strict=True) if "(the meeting point" in s)
+        with zenoh.open(session_config(listen=[], connect=[meeting])) as session:
+            lines = Collector(session, "scanlines/*/lines")
+            assert wait_until(lambda: lines.count(sensor=holder) >= 3, 60), holder
+            lines.sub.undeclare()
         assert all(terminate(p) == 0 for p in (a, b, c))
     assert "Traceback" not in "".join(listener.stderr)
 
@@ -132,19 +144,3 @@ def test_daemons_join_a_zenoh_router_that_holds_the_meeting_point(meeting_port):
             assert f"joined the Zenoh router at {meeting}" in start_lines(p), p.output
             assert "takes" not in start_lines(p)
         assert all(terminate(p) == 0 for p in (a, b))
-
-
-def test_the_first_daemon_serves_a_plain_peer_on_the_meeting_point(meeting_port):
-    """The quickstart case: a Zenoh peer with gossip off (it learns no other endpoint)
-    connecting to the meeting point gets the lines of the daemon that holds it."""
-    import zenoh
-
-    from service.zenoh_config import session_config
-
-    meeting = f"tcp/127.0.0.1:{meeting_port}"
-    with daemon("--sensor", "solo", "--rerun", "off") as proc, \
-            zenoh.open(session_config(listen=[], connect=[meeting])) as session:
-        lines = Collector(session, "scanlines/*/lines")
-        assert wait_until(lambda: lines.count(sensor="solo") >= 3, 60), proc.output
-        assert "(the meeting point" in start_lines(proc)
-        assert terminate(proc) == 0
