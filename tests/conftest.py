@@ -142,3 +142,29 @@ def bench_scan():
                          crb, evidence)
 
     return make
+
+
+@pytest.fixture(scope="session", autouse=True)
+def compiled_kernels(tmp_path_factory) -> None:
+    """numba's cache holds WSAC's compiled kernels before any test runs: if it does not (a
+    fresh clone, an edited kernel), one ``python -m service.warmup`` compiles them, once per
+    run (the workers of a parallel run take turns on a lock; the first compiles, the others
+    find them). Without it every worker, and the warm-up child of every daemon a test starts,
+    would compile on its own. The warm-up tests use caches of their own."""
+    import fcntl
+    import importlib.util
+    import sys
+
+    if importlib.util.find_spec("numba") is None:
+        return
+    from service.warmup import kernels_cached
+
+    if kernels_cached():
+        return
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if base.name.startswith("popen-gw") else base  # xdist: one per worker
+    with open(shared / "numba-warmup.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not kernels_cached():
+            subprocess.run([sys.executable, "-m", "service.warmup"], cwd=REPO, capture_output=True,
+                           timeout=600)
