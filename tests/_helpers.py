@@ -28,6 +28,15 @@ REPO = Path(__file__).resolve().parent.parent
 FAST_DEVICE = dict(mode_switch_delay=0.01, boot_delay=0.05)
 
 
+def emulate(faults=None, **settings):
+    """An :class:`fixtures.emulator.Emulator` (a device on a pty; use it as a context
+    manager) with :data:`FAST_DEVICE` timing and ``settings`` (``DeviceSettings`` keywords,
+    which win), under ``faults`` (``fixtures.emulator.Faults``; none by default)."""
+    from fixtures.emulator import DeviceSettings, Emulator, Faults
+
+    return Emulator(DeviceSettings(**{**FAST_DEVICE, **settings}), faults or Faults())
+
+
 def wait_until(cond: Callable[[], object], timeout: float = 10.0, step: float = 0.01) -> bool:
     """True as soon as ``cond()`` is true, polled every ``step`` s; after ``timeout`` s, the
     last ``cond()``. The timeout is how long a loaded machine may take, not an expectation."""

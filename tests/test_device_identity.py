@@ -12,8 +12,8 @@ from driver import messages as m
 from driver.framing import Telegram, TelegramDecoder, encode_request
 from driver.session import LMS2xx, Timeouts
 from fixtures.device import TYPE_KEYS, Device, DeviceSettings
-from fixtures.emulator import Emulator
 from service.commands.emulate import MODELS
+from tests._helpers import emulate
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -60,13 +60,11 @@ def test_every_model_the_emulator_offers_has_a_type_key():
 
 @pytest.mark.parametrize("model", ["LMS291", "LMS211"])
 def test_the_driver_reports_the_model_from_the_type_string(model):
-    settings = DeviceSettings(model=model, initial_baud=500000, units="cm",
-                              mode_switch_delay=0.01, boot_delay=0.05)
-    with Emulator(settings) as emu, \
+    with emulate(model=model, initial_baud=500000, units="cm") as emu, \
             LMS2xx(emu.path, baud=500000, variant="180/1", units="cm",
                    timeouts=Timeouts(baud_settle=0.02)) as lms:
         assert lms.config.model == model
-        assert lms.model_text == settings.type_string.strip()
+        assert lms.model_text == emu.settings.type_string.strip()
         assert lms.model_text.startswith(tuple(SICKTOOLBOX_TYPES))
 
 

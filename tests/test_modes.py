@@ -22,8 +22,8 @@ from driver.framing import Telegram, TelegramDecoder, sick_crc16_reference
 from driver.scan import DeviceConfig, Units, Variant, decode_scan
 from driver.session import LMS2xx, Timeouts
 from fixtures.device import Device, DeviceSettings
-from fixtures.emulator import Emulator
 from fixtures.world import NoiseModel
+from tests._helpers import emulate
 from tests.test_scan_cli import assert_usage_error, scan_cli
 
 
@@ -231,8 +231,7 @@ def test_stop_streaming_ends_a_value_mode():
     (dict(subrange=(361, 361)), 1, 360, 1),
 ])
 def test_driver_streams_each_mode_from_the_emulator(options, n, first, means):
-    settings = DeviceSettings(initial_baud=500000, mode_switch_delay=0.01, boot_delay=0.05)
-    with Emulator(settings) as emu, \
+    with emulate(initial_baud=500000) as emu, \
             LMS2xx(emu.path, baud=500000, variant="180/0.5", timeouts=Timeouts(baud_settle=0.02),
                    **options) as lms:
         scans = [lms.read_scan(timeout=5.0) for _ in range(4)]
@@ -262,8 +261,7 @@ def test_driver_options_are_checked_before_opening(options, text):
 
 @pytest.mark.timeout(90)
 def test_scan_command_streams_a_mean_subrange_from_the_emulator():
-    settings = DeviceSettings(initial_baud=9600, mode_switch_delay=0.01, boot_delay=0.05)
-    with Emulator(settings) as emu:
+    with emulate(initial_baud=9600) as emu:
         proc = scan_cli("--port", emu.path, "--baud", "500000", "--variant", "180/1",
                         "--mean", "3", "--subrange", "10:20", "--count", "2")
     assert proc.returncode == 0, proc.stderr

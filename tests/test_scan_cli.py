@@ -12,7 +12,7 @@ import sys
 import numpy as np
 import pytest
 
-from tests._helpers import REPO
+from tests._helpers import REPO, emulate
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -37,9 +37,7 @@ def assert_usage_error(proc, *words: str) -> None:
 
 @pytest.fixture
 def emu():
-    emulator = pytest.importorskip("fixtures.emulator")
-    settings = emulator.DeviceSettings(initial_baud=9600, mode_switch_delay=0.01, boot_delay=0.05)
-    with emulator.Emulator(settings) as e:
+    with emulate(initial_baud=9600) as e:
         yield e
 
 

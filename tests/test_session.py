@@ -20,7 +20,7 @@ from driver.errors import DriverError, NoDeviceError, PortError
 from driver.messages import RequestStatus
 from driver.scan import VARIANTS, MeasuringMode, Units, Variant
 from driver.session import BAUD_RATES, LMS2xx, ScanSequencer, Timeouts
-from tests._helpers import FAST_DEVICE, wait_until
+from tests._helpers import emulate, wait_until
 
 emulator = pytest.importorskip("fixtures.emulator")
 Emulator, DeviceSettings, Faults = emulator.Emulator, emulator.DeviceSettings, emulator.Faults
@@ -29,10 +29,6 @@ pytestmark = pytest.mark.timeout(60)
 
 #: Session timing: the device's rules, but a short pause after a baud switch.
 FAST = Timeouts(baud_settle=0.02)
-
-
-def emulate(faults: Faults | None = None, **settings) -> Emulator:
-    return Emulator(DeviceSettings(**{**FAST_DEVICE, **settings}), faults or Faults())
 
 
 def session_threads() -> list[threading.Thread]:
