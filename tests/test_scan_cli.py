@@ -12,18 +12,17 @@ import sys
 import numpy as np
 import pytest
 
-from tests._helpers import REPO, emulate
+from tests._helpers import REPO, cli, emulate
 
 pytestmark = pytest.mark.timeout(60)
 
 
 def scan_cli(*args: str, timeout: float = 30.0, preexec=None, code=None):
+    """``scanlines scan ARGS``; with ``code``, that Python code run as the CLI instead."""
     if code is None:
-        cmd = [sys.executable, "-m", "service.cli", "scan", *args]
-    else:
-        cmd = [sys.executable, "-c", code, "scan", *args]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=REPO,
-                          preexec_fn=preexec)
+        return cli("scan", *args, timeout=timeout, preexec_fn=preexec)
+    return subprocess.run([sys.executable, "-c", code, "scan", *args], capture_output=True,
+                          text=True, timeout=timeout, cwd=REPO, preexec_fn=preexec)
 
 
 def assert_usage_error(proc, *words: str) -> None:
