@@ -157,7 +157,10 @@ def compiled_kernels(tmp_path_factory) -> None:
 
     if importlib.util.find_spec("numba") is None:
         return
-    from service.warmup import kernels_cached
+    try:
+        from service.warmup import kernels_cached
+    except ImportError:  # moved: the tests compile as they go, as without this fixture
+        return
 
     if kernels_cached():
         return
