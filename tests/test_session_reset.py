@@ -29,6 +29,13 @@ pytestmark = pytest.mark.timeout(60)
 
 MODE_STREAM, MODE_ON_REQUEST, MODE_INTERLACED = 0x24, 0x25, 0x2A
 
+#: How long the emulated device takes to restart after a reset, seconds: far less than the
+#: real LMS's seconds, but not less than the host may need on a loaded machine between the
+#: reset's reply and its port at 9600 Bd with a fresh decoder (driver.session.reset_device;
+#: with 0.1 s the power-on message could come before that and be dropped, which no real
+#: device is quick enough to cause).
+BOOT_DELAY = 0.5
+
 
 def scans_after(lms: LMS2xx, t: float, n: int, timeout: float = 5.0) -> list:
     """The next ``n`` scans measured after host time ``t`` (older queued ones skipped)."""
@@ -43,7 +50,7 @@ def scans_after(lms: LMS2xx, t: float, n: int, timeout: float = 5.0) -> list:
 def test_reset_while_streaming_reapplies_rate_variant_and_stream_without_a_reconnect():
     events = []
     # The device powers up (and restarts) at 9600 with 180/0.5; the session wants 500 kBd, 100/1.
-    with emulate(initial_baud=9600, boot_delay=0.1) as emu, \
+    with emulate(initial_baud=9600, boot_delay=BOOT_DELAY) as emu, \
             Recording(emu.path, baud=500000, variant="100/1", timeouts=FAST,
                       on_event=events.append) as lms:
         before = read_scans(lms, 3)[-1]
@@ -75,7 +82,7 @@ def test_reset_while_streaming_reapplies_rate_variant_and_stream_without_a_recon
 
 
 def test_reset_while_polling_at_9600_leaves_the_device_answering_requests():
-    with emulate(initial_baud=38400, boot_delay=0.1) as emu, \
+    with emulate(initial_baud=38400, boot_delay=BOOT_DELAY) as emu, \
             LMS2xx(emu.path, baud=9600, variant="100/1", stream=False, timeouts=FAST) as lms:
         assert_matches_history(emu, [lms.request_scan()], window=2.0)
         lms.reset_device()
@@ -154,7 +161,7 @@ def test_interlaced_polling_returns_the_current_partial():
 
 
 def test_reset_resumes_interlaced_streaming():
-    with emulate(initial_baud=9600, boot_delay=0.1) as emu, \
+    with emulate(initial_baud=9600, boot_delay=BOOT_DELAY) as emu, \
             LMS2xx(emu.path, baud=500000, variant="180/0.5", interlaced=True,
                    timeouts=FAST) as lms:
         read_scans(lms, 2)
