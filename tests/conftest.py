@@ -41,8 +41,8 @@ WRITES_ASKED_ENV = "SCANLINES_UPDATE_SCREENSHOT"
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """Files with slow tests (``@pytest.mark.slow``) first, each file's tests in their order:
-    the workers of a parallel run (``--dist loadfile``) then finish together instead of one
-    starting a long file last. The same order in every worker (xdist needs that)."""
+    the workers of a parallel run (``--dist loadfile --no-loadscope-reorder``) then finish
+    together instead of one starting a long file last. The same order in every worker (xdist needs that)."""
     slow_files = {item.path for item in items if item.get_closest_marker("slow")}
     items.sort(key=lambda item: item.path not in slow_files)
 
@@ -157,17 +157,15 @@ def compiled_kernels(tmp_path_factory) -> None:
 
     if importlib.util.find_spec("numba") is None:
         return
-    try:
-        from service.warmup import kernels_cached
-    except ImportError:  # moved: the tests compile as they go, as without this fixture
-        return
-
-    if kernels_cached():
-        return
+    # Asked in a child: the cache that matters is the one the daemons' warm-up children
+    # use (this process's numba may have been pointed at a test's own cache).
+    cached = [sys.executable, "-c", "import sys; from service.warmup import kernels_cached; "
+              "sys.exit(0 if kernels_cached() else 1)"]
     base = tmp_path_factory.getbasetemp()
     shared = base.parent if base.name.startswith("popen-gw") else base  # xdist: one per worker
     with open(shared / "numba-warmup.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        if not kernels_cached():
+        if subprocess.run(cached, cwd=REPO, capture_output=True, timeout=120).returncode != 0:
+            # Cold (or service.warmup moved: then this fails too, and tests compile as they go).
             subprocess.run([sys.executable, "-m", "service.warmup"], cwd=REPO, capture_output=True,
                            timeout=600)
