@@ -257,12 +257,14 @@ def test_record_then_replay_gives_back_the_emulators_scans(tmp_path):
         sub.undeclare()
     assert f"scanlines replay: {recorded} scans" in out
     # What came over Zenoh is bit for bit what the emulator sent (mm resolution, NaN alike).
+    # Matched by content (the simulated noise makes every scan different): the time only
+    # narrows the search, since the recorded stamps are when a loaded host read the bytes.
     t_end = np.array([h.t_end for h in history])
     exact = 0
     for body in got:
         scan = payloads.decode_scan(body)
-        k = int(np.argmin(np.abs(t_end - scan.timestamp)))
-        if np.array_equal(np.float32(history[k].ranges), scan.ranges, equal_nan=True):
+        near = np.flatnonzero(np.abs(t_end - scan.timestamp) <= 1.0)
+        if any(np.array_equal(np.float32(history[k].ranges), scan.ranges, equal_nan=True) for k in near):
             exact += 1
     assert len(got) >= recorded // 2  # the first ones may go out while the link comes up
     assert exact >= 0.95 * len(got)
