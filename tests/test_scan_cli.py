@@ -8,23 +8,21 @@ import math
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parent.parent
+from tests._helpers import REPO, cli, emulate
 
 pytestmark = pytest.mark.timeout(60)
 
 
 def scan_cli(*args: str, timeout: float = 30.0, preexec=None, code=None):
+    """``scanlines scan ARGS``; with ``code``, that Python code run as the CLI instead."""
     if code is None:
-        cmd = [sys.executable, "-m", "service.cli", "scan", *args]
-    else:
-        cmd = [sys.executable, "-c", code, "scan", *args]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=REPO,
-                          preexec_fn=preexec)
+        return cli("scan", *args, timeout=timeout, preexec_fn=preexec)
+    return subprocess.run([sys.executable, "-c", code, "scan", *args], capture_output=True,
+                          text=True, timeout=timeout, cwd=REPO, preexec_fn=preexec)
 
 
 def assert_usage_error(proc, *words: str) -> None:
@@ -38,9 +36,7 @@ def assert_usage_error(proc, *words: str) -> None:
 
 @pytest.fixture
 def emu():
-    emulator = pytest.importorskip("fixtures.emulator")
-    settings = emulator.DeviceSettings(initial_baud=9600, mode_switch_delay=0.01, boot_delay=0.05)
-    with emulator.Emulator(settings) as e:
+    with emulate(initial_baud=9600) as e:
         yield e
 
 

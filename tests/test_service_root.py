@@ -15,15 +15,7 @@ from service import app
 from service.cli import build_parser, main
 from service.config import from_sources
 from service.sinks import Sink
-
-REPO = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
+from tests._helpers import REPO, free_port
 
 # -- one composition root -----------------------------------------------------------------
 
