@@ -1,0 +1,160 @@
+"""Scan timing on the host side, sans-I/O: wire times, sequence numbers, allowances.
+
+Pure functions and one small state machine over arrival times (seconds, any
+monotonic clock) that the device conversation (:mod:`driver.conversation`)
+uses to stamp and number scans: :func:`wire_times` and :func:`lattice_times`
+bound when each telegram of one read left the wire, :class:`ScanSequencer`
+numbers scans by the device's scan slots, :func:`in_flight_allowance` is the
+extra wait behind a telegram already on the line.
+"""
+
+from __future__ import annotations
+
+import collections
+import statistics
+
+from driver.framing import MAX_LENGTH
+
+#: The rates an LMS2xx can talk at, bit/s.
+BAUD_RATES = (9600, 19200, 38400, 500000)
+#: The rate the device powers up at.
+DEFAULT_BAUD = 9600
+#: One mirror revolution, seconds (75 Hz).
+REVOLUTION = 1 / 75
+#: Bit times per byte on the line (8N1).
+BITS_PER_BYTE = 10
+#: Minimum gap between request bytes at 500 kBd, seconds.
+BYTE_PACING = 55e-6
+
+
+class ScanSequencer:
+    """Host sequence numbers for scans from their arrival times (sans-I/O).
+
+    Scans leave the device on a lattice of whole multiples k of the scan period
+    ``period`` (revolutions per scan x mirror period, seconds; k > 1 when the
+    line is slower than the mirror). k starts as ``nominal_spacing`` and is then
+    learnt as the median spacing of recent scans. Each step is measured from the
+    lattice point of the previous scan rather than from its timestamp, so a
+    reader thread delayed by a busy host (delays only make timestamps late) does
+    not fake a gap: the lattice follows early arrivals at once and late ones
+    slowly. A lost telegram, or the time across a reconnect, shows as a jump.
+
+    ``next(t, back_to_back)`` takes a monotonic arrival time (seconds) and returns the
+    scan's sequence number; ``back_to_back``: the scan's first byte came right after the
+    previous scan's last one (no byte lost or discarded between), so a step of two is a
+    late arrival (more than half an interval: at 500 kBd 180/1 the idle line between two
+    scans is 5.8 ms of a 13.3 ms interval), not a lost scan; ``resume()`` says the next scan follows a gap of unknown
+    phase (a reconnect); ``reset(period, nominal_spacing)`` starts learning anew.
+    """
+
+    #: Spacings observed before the learnt k replaces the nominal one.
+    LEARN = 5
+
+    def __init__(self, period: float = 2 * REVOLUTION, nominal_spacing: int = 1) -> None:
+        self.sequence = -1
+        #: Sequence numbers skipped so far (the scans the gaps stand for).
+        self.skipped = 0
+        self.last: float | None = None
+        self._lattice: float | None = None
+        self._resumed = False
+        self._spacings: collections.deque[float] = collections.deque(maxlen=33)
+        self.reset(period, nominal_spacing)
+
+    def reset(self, period: float, nominal_spacing: int = 1) -> None:
+        self.period = period
+        self.nominal_spacing = max(1, int(nominal_spacing))
+        self._spacings.clear()
+
+    def resume(self) -> None:
+        self._resumed = True
+
+    @property
+    def spacing(self) -> int:
+        """Scan periods between delivered scans (k)."""
+        if len(self._spacings) < self.LEARN:
+            return self.nominal_spacing
+        return max(1, round(statistics.median(self._spacings)))
+
+    @property
+    def expected(self) -> float:
+        """When the last scan given to :meth:`next` left the device, by the lattice (the same
+        clock as ``t``): never later than its arrival; a late arrival moves it only 5 % of
+        the way."""
+        return self._lattice if self._lattice is not None else float("nan")
+
+    @property
+    def interval(self) -> float:
+        """Current estimate of the time between delivered scans, seconds."""
+        return self.spacing * self.period
+
+    def next(self, t: float, back_to_back: bool = False) -> int:
+        last, self.last = self.last, t
+        if last is None or self._lattice is None:
+            self._lattice = t
+            self.sequence += 1
+            return self.sequence
+        if self._resumed:
+            self._resumed = False
+            step = max(1, round((t - last) / self.interval))
+            self._lattice = t
+        else:
+            self._spacings.append((t - last) / self.period)
+            learning = len(self._spacings) <= self.LEARN
+            interval = self.interval
+            step = max(1, round((t - (last if learning else self._lattice)) / interval))
+            if back_to_back and step == 2:
+                step = 1  # nothing lost between them in the byte stream: a late arrival
+            if learning:
+                self._lattice = t
+            else:
+                self._lattice += step * interval
+                late = t - self._lattice
+                self._lattice += late if late < 0 else 0.05 * late
+        self.sequence += step
+        self.skipped += step - 1
+        return self.sequence
+
+
+def byte_gap(rate: int) -> float:
+    """Seconds to leave between the bytes of a request written at ``rate``: none at
+    <= 38400 Bd (a byte lasts >= 260 us, so back to back is far inside the device's
+    6 ms inter-byte limit), :data:`BYTE_PACING` at 500 kBd."""
+    return BYTE_PACING if rate > 38400 else 0.0
+
+
+def in_flight_allowance(baud: int) -> float:
+    """Seconds a request may wait for its ACK behind a telegram already on the line:
+    the wire time of the longest telegram (STX, address, length, payload, CRC) at
+    ``baud``, 10 bits a byte. A device that finishes the telegram it is sending
+    before it answers (as some hosts see the LMS do) adds up to this to every
+    ACK and reply: 0.85 s at 9600, 0.21 s at 38400, 16 ms at 500 kBd."""
+    return (MAX_LENGTH + 6) * 10 / baud
+
+
+def wire_times(ends: list[int], offset: int, now: float, byte_time: float) -> list[float]:
+    """Arrival of each telegram's last byte (s) from one read that returned at ``now`` with
+    ``offset`` bytes read in all: the bytes after a telegram's end were still on the wire,
+    ``byte_time`` s each. An upper bound: it counts no idle line between telegrams, so a read
+    that was late (the reader thread held up) makes every telegram but the last one late too."""
+    return [now - (offset - end) * byte_time for end in ends]
+
+
+def lattice_times(times: list[float], ends: list[int], sizes: list[int], interval: float) -> list[float]:
+    """Sharpen the wire-time bounds ``times`` (s) of the scans of one read, knowing that a
+    streaming device starts a scan at most every ``interval`` s: a scan that came back to
+    back with the next one in the byte stream (``ends``: offsets just past each scan;
+    ``sizes``: their lengths, bytes) ended at least ``interval`` before it.
+
+    Each result is the smaller bound (both are upper bounds: a late reader only makes times
+    late), so a reader held up for several scans gives each the time it left at, up to the
+    delay of the last one, where the wire bound counts the idle line between scans as if
+    bytes had been on it."""
+    out = list(times)
+    for k in range(len(out) - 2, -1, -1):
+        if ends[k + 1] - ends[k] == sizes[k + 1]:
+            out[k] = min(out[k], out[k + 1] - interval)
+    return out
+
+
+__all__ = ["BAUD_RATES", "BITS_PER_BYTE", "BYTE_PACING", "DEFAULT_BAUD", "REVOLUTION",
+           "ScanSequencer", "byte_gap", "in_flight_allowance", "lattice_times", "wire_times"]
