@@ -25,31 +25,22 @@ reconnect does (a "reset" event, ``stats.resets``; not counted as a reconnect).
 What is said and when (rate detection, ACK/NAK, retries, timeouts, the
 configuration sequence, streaming, scan numbering and timestamps, stall
 detection, reconnecting with backoff) is decided by the sans-I/O
-:class:`driver.conversation.Conversation`; its docstrings hold those rules.
-This module only carries its actions out.
-
-Threads
--------
-A reader thread owns every read of the port and hands the bytes, with the time
-the read returned, to the conversation. A service thread performs what the
-conversation asks (open or close the port, set the UART's rate, flush input,
-write a request), wakes it at its deadlines, puts scans in a bounded queue (the
-newest are kept; drops are counted), answers the waiting callers and calls
-``on_event``. One lock guards the conversation; commands may come from any
+:class:`driver.conversation.Conversation`, whose docstrings hold those rules.
+Here, a reader thread owns every read of the port and hands the bytes, with the
+time the read returned, to the conversation; a service thread performs what it
+asks (open or close the port, set the UART's rate, flush input, write a request:
+in one write at <= 38400 Bd, byte by byte >= 55 us apart at 500 kBd, busy-waiting
+since sleeps are far coarser), wakes it at its deadlines, puts scans in a bounded
+queue (the newest are kept; drops are counted), answers the waiting callers and
+calls ``on_event``. One lock guards the conversation; commands may come from any
 thread and run one at a time.
-
-Writes: a request goes out in one write at <= 38400 Bd (well inside the 6 ms
-inter-byte limit) and byte by byte >= 55 us apart at 500 kBd (busy-wait, since
-sleeps are far coarser); how long the write took goes back to the conversation,
-which resends a 500 kBd request whose write was held up (e.g. by the GIL)
-unless the device answers within 30 ms.
 """
 
 from __future__ import annotations
 
 import collections
+import contextlib
 import dataclasses
-import errno
 import logging
 import threading
 import time
@@ -57,37 +48,16 @@ from collections.abc import Callable, Iterator
 
 import serial
 
+from driver import events as ev
 from driver import messages as msg
-from driver.conversation import (
-    Action,
-    ClosePort,
-    Conversation,
-    FlushInput,
-    OpenPort,
-    PortLost,
-    RequestDone,
-    RequestStarted,
-    ScanReceived,
-    SessionEvent,
-    SessionStats,
-    SetBaud,
-    Write,
-)
-from driver.errors import ConfigError, DeviceTimeout, DriverError, PortError
+from driver import serial_port, timing
+from driver.conversation import Conversation
+from driver.errors import ConfigError, DeviceTimeout, DriverError
+from driver.events import SessionEvent, SessionStats
 from driver.framing import TelegramDecoder
 from driver.scan import DeviceConfig, MeasuringMode, Scan, Units, Variant
 from driver.settings import DEFAULT_VARIANT, Backoff, SessionSettings, Timeouts
-from driver.timing import (
-    BAUD_RATES,
-    BITS_PER_BYTE,
-    DEFAULT_BAUD,
-    REVOLUTION,
-    ScanSequencer,
-    byte_gap,
-    in_flight_allowance,
-    lattice_times,
-    wire_times,
-)
+from driver.timing import BAUD_RATES, BITS_PER_BYTE, ScanSequencer, lattice_times, wire_times
 
 log = logging.getLogger(__name__)
 
@@ -166,10 +136,10 @@ class LMS2xx:
         self._wake = threading.Condition(self._lock)   # the service thread waits on it
         self._ready = threading.Condition(self._lock)  # consumers and callers wait on it
         self._queue: collections.deque[Scan] = collections.deque(maxlen=queue_size)
-        self._results: dict[int, RequestDone] = {}
+        self._results: dict[int, ev.RequestDone] = {}
         self._ser: serial.Serial | None = None
-        self._port_lock = threading.Lock()  # reads against rate changes and flushes
-        self._epoch = 0  # bumped by every rate change / flush: bytes read before are stale
+        self._port_cond = threading.Condition()  # reads against rate changes and flushes
+        self._reading, self._holding, self._epoch = False, 0, 0
         self._reader: threading.Thread | None = None
         self._reader_stop = threading.Event()
         self._service: threading.Thread | None = None
@@ -212,12 +182,6 @@ class LMS2xx:
     def found_baud(self) -> int | None:
         """The rate the device was found at when the session last connected."""
         return self._conv.found_baud
-
-    @property
-    def conversation(self) -> Conversation:
-        """The sans-I/O state machine this session drives (read it under no lock at
-        your own risk: its counters change as bytes arrive)."""
-        return self._conv
 
     @property
     def stats(self) -> SessionStats:
@@ -343,7 +307,7 @@ class LMS2xx:
         """Hand an intention to the conversation and wait for its outcome."""
         with self._lock:
             if self._service is None:
-                raise PortLost(f"{self.port} is not open")
+                raise ev.PortLost(f"{self.port} is not open")
             handle = intend(time.monotonic())
             self._wake.notify()
             while handle not in self._results:
@@ -391,19 +355,19 @@ class LMS2xx:
                     deadline = conv.next_deadline()
                     self._wake.wait(_IDLE_WAKE if deadline is None
                                     else min(_IDLE_WAKE, max(0.0, deadline - now)))
-                if isinstance(out, ScanReceived):
+                if isinstance(out, ev.ScanReceived):
                     if len(self._queue) == self._queue.maxlen:
                         conv.stats.dropped += 1
                     self._queue.append(out.scan)
                     self._ready.notify_all()
-                elif isinstance(out, RequestDone):
+                elif isinstance(out, ev.RequestDone):
                     self._results[out.handle] = out
                     self._ready.notify_all()
                 elif isinstance(out, SessionEvent):
                     self._ready.notify_all()  # a failure may have come with it
-            if isinstance(out, Action):
+            if isinstance(out, ev.Action):
                 self._perform(out)
-            elif isinstance(out, RequestStarted):
+            elif isinstance(out, ev.RequestStarted):
                 self._transact(out.request, out.codes, out.timeout, out.tries, out.ack_wait)
             elif isinstance(out, SessionEvent) and self.on_event is not None:
                 try:
@@ -418,24 +382,22 @@ class LMS2xx:
         log.debug("%s: %s, waiting %g s for %s", self.port, type(request).__name__, timeout,
                   "/".join(f"{c:02X}h" for c in sorted(codes)))
 
-    def _perform(self, action: Action) -> None:
+    def _perform(self, action: ev.Action) -> None:
         error, took = None, 0.0
         try:
-            if isinstance(action, Write):
+            if isinstance(action, ev.Write):
                 started = time.perf_counter()
                 self._write_raw(action.data, action.rate)
                 took = time.perf_counter() - started
-            elif isinstance(action, SetBaud):
-                with self._port_lock:
-                    self._epoch += 1
+            elif isinstance(action, ev.SetBaud):
+                with self._reader_held():
                     self._ser.baudrate = action.rate
-            elif isinstance(action, FlushInput):
-                with self._port_lock:
-                    self._epoch += 1
+            elif isinstance(action, ev.FlushInput):
+                with self._reader_held():
                     self._ser.reset_input_buffer()
-            elif isinstance(action, OpenPort):
+            elif isinstance(action, ev.OpenPort):
                 self._open_port(action.rate)
-            elif isinstance(action, ClosePort):
+            elif isinstance(action, ev.ClosePort):
                 self._close_port()
         except Exception as exc:  # noqa: BLE001 - the conversation decides what a failure means
             error = exc
@@ -445,16 +407,7 @@ class LMS2xx:
     # ---------------------------------------------------------------- the port
 
     def _open_port(self, rate: int) -> None:
-        ser = serial.Serial(baudrate=rate, bytesize=serial.EIGHTBITS, parity=serial.PARITY_NONE,
-                            stopbits=serial.STOPBITS_ONE, timeout=0.01, write_timeout=1.0,
-                            xonxoff=False, rtscts=False, dsrdtr=False)
-        ser.port = self.port
-        try:
-            ser.open()
-        except serial.SerialException as exc:
-            raise _port_error(self.port, exc) from None
-        except (OSError, ValueError) as exc:
-            raise PortError(f"cannot open {self.port}: {exc}") from None
+        ser = serial_port.open_port(self.port, rate)
         self._ser = ser
         self._reader_stop = threading.Event()
         self._reader = threading.Thread(target=self._read_loop, args=(ser, self._reader_stop),
@@ -466,6 +419,8 @@ class LMS2xx:
         reader, self._reader = self._reader, None
         if reader is not None:
             self._reader_stop.set()
+            with self._port_cond:
+                self._port_cond.notify_all()
             if reader is not threading.current_thread():
                 reader.join()
         ser, self._ser = self._ser, None
@@ -476,17 +431,24 @@ class LMS2xx:
                 log.debug("%s: close failed: %s", self.port, exc)
 
     def _read_loop(self, ser: serial.Serial, stop: threading.Event) -> None:
+        port = self._port_cond
         while not stop.is_set():
+            with port:
+                while self._holding and not stop.is_set():
+                    port.wait()
+                self._reading, epoch = True, self._epoch
             try:
-                with self._port_lock:  # a flush or rate change between select and read fails it
-                    epoch = self._epoch
-                    data = ser.read(max(1, ser.in_waiting))
+                data = ser.read(max(1, ser.in_waiting))
             except Exception as exc:  # noqa: BLE001 - any failure of the port ends the reader
                 if not stop.is_set():
                     with self._lock:
                         self._conv.port_failed(exc, time.monotonic())
                         self._wake.notify()
                 return
+            finally:
+                with port:
+                    self._reading = False
+                    port.notify_all()
             if not data:
                 continue
             now = time.monotonic()
@@ -495,41 +457,31 @@ class LMS2xx:
                     self._conv.receive_data(data, now)
                     self._wake.notify()
 
+    @contextlib.contextmanager
+    def _reader_held(self):
+        """Keep the reader between two reads: a flush or rate change between its select
+        and its read fails the read (pyserial takes the port for disconnected); what
+        it read before is stale (``_epoch``)."""
+        port = self._port_cond
+        with port:
+            self._holding += 1
+            while self._reading:
+                port.wait()
+            self._epoch += 1
+        try:
+            yield
+        finally:
+            with port:
+                self._holding -= 1
+                port.notify_all()
+
     def _write_raw(self, payload: bytes, rate: int) -> None:
-        """Write ``payload`` paced as a request at ``rate`` must go out (:func:`byte_gap`)."""
-        ser, gap = self._ser, byte_gap(rate)
-        if ser is None:
+        """Write ``payload`` paced as a request at ``rate`` must go out."""
+        if self._ser is None:
             raise OSError(f"{self.port} is not open")
-        if gap <= 0:
-            ser.write(payload)
-            return
-        # Busy-wait: sleep() is far coarser than the 55 us the device needs.
-        next_at = time.perf_counter()
-        for b in payload:
-            while time.perf_counter() < next_at:
-                pass
-            ser.write(bytes((b,)))
-            next_at = time.perf_counter() + gap
+        serial_port.write_paced(self._ser, payload, timing.byte_gap(rate))
 
 
-def _port_error(port: str, exc: serial.SerialException) -> PortError:
-    code = getattr(exc, "errno", None)
-    if code == errno.ENOENT:
-        return PortError(f"serial port {port} does not exist (check the path; "
-                         "USB adapters appear as /dev/ttyUSB* or /dev/ttyACM*)")
-    if code in (errno.EACCES, errno.EPERM):
-        return PortError(f"permission denied opening {port}: add your user to the 'dialout' group "
-                         "(sudo usermod -aG dialout $USER, then log in again)")
-    if code == errno.EBUSY or "exclusively lock" in str(exc):
-        return PortError(f"serial port {port} is busy (another program has it open)")
-    if code == errno.EISDIR:
-        return PortError(f"{port} is a directory, not a serial port")
-    if "Could not configure port" in str(exc) or code == errno.ENOTTY:
-        return PortError(f"{port} is not a serial port")
-    return PortError(f"cannot open serial port {port}: {exc}")
-
-
-# Re-exported: the session's names as they were before the conversation moved out.
-__all__ = ["BAUD_RATES", "BITS_PER_BYTE", "DEFAULT_BAUD", "REVOLUTION", "Backoff", "LMS2xx",
-           "ScanSequencer", "SessionEvent", "SessionStats", "SessionSettings", "Timeouts",
-           "in_flight_allowance", "lattice_times", "wire_times"]
+# With the names tests and callers took from here before the conversation moved out.
+__all__ = ["BAUD_RATES", "BITS_PER_BYTE", "Backoff", "LMS2xx", "ScanSequencer", "SessionEvent",
+           "SessionSettings", "SessionStats", "Timeouts", "lattice_times", "wire_times"]
