@@ -246,9 +246,9 @@ class Conversation:
         if self._port_open:
             lst = self._listener
             if lst is not None:
-                if lst.decoder.pending and now - lst.last_rx >= self.timeouts.idle:
+                if lst.decoder.pending and now >= lst.last_rx + self.timeouts.idle:
                     self._listen_feed(lst, b"", now, expire=True)
-            elif self.decoder.pending and now - self._last_rx >= self.timeouts.idle:
+            elif self.decoder.pending and now >= self._last_rx + self.timeouts.idle:
                 for ev in self.decoder.expire():
                     self._dispatch(ev, now)
         self._advance()
@@ -525,13 +525,14 @@ class Conversation:
             now = self._now
             if lst.telegram:
                 return True
-            if lst.candidate_at is not None and now - max(lst.candidate_at, lst.last_rx) >= quiet:
+            # (Deadlines are compared as sums, the way they are waited for: a difference
+            # can fall an ulp short of its sum and never come true.)
+            quiet_at = None if lst.candidate_at is None else max(lst.candidate_at, lst.last_rx) + quiet
+            if quiet_at is not None and now >= quiet_at:
                 return True
             if now >= deadline:
-                return lst.candidate_at is not None and now - lst.last_rx >= quiet / 2
-            wake = deadline
-            if lst.candidate_at is not None:
-                wake = min(wake, max(lst.candidate_at, lst.last_rx) + quiet)
+                return quiet_at is not None and now >= lst.last_rx + quiet / 2
+            wake = deadline if quiet_at is None else min(deadline, quiet_at)
             lst.changed = False
             yield _Until(wake, lambda: lst.changed)
 
@@ -806,7 +807,7 @@ class Conversation:
                 and s.reconnect and self.is_open and not self._closing and not self._lost)
 
     def _check_stall(self) -> None:
-        if self._watching_stall() and self._now - self._stall_since() >= self._stall_limit():
+        if self._watching_stall() and self._now >= self._stall_since() + self._stall_limit():
             since = self._now - self._stall_since()
             self._signal_lost("stalled", f"{self.settings.port}: no scan for {since:.1f} s")
 
