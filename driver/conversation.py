@@ -9,8 +9,8 @@ clock) owns the port and the time, in the shape of h11 and of the emulator's
 :class:`fixtures.device.Device`:
 
 Inputs (``now``: seconds on the caller's monotonic clock)
-    ``receive_data(data, now)`` bytes read from the port, ``now`` when the read
-    returned; ``port_failed(error, now)`` a read failed; ``tick(now)`` time
+    ``receive_data(data, now)`` what a read of the port returned (b"": nothing),
+    ``now`` when it returned; ``port_failed(error, now)`` a read failed; ``tick(now)`` time
     passed (call it by :meth:`next_deadline`); host intentions ``open(now)``,
     ``close(now)``, ``ask(request, now)`` (a query such as 31h),
     ``poll_scan(now)`` (30h), ``reset_device(now)``: each returns a handle that
@@ -218,9 +218,6 @@ class Conversation:
         times = []
         if self._wait is not None and self._wait.deadline is not None and self._awaiting is None:
             times.append(self._wait.deadline)
-        decoder, last_rx = self._active_decoder()
-        if decoder.pending:
-            times.append(last_rx + self.timeouts.idle)
         if self._watching_stall():
             times.append(self._stall_since() + self._stall_limit())
         return min(times) if times else None
@@ -228,29 +225,31 @@ class Conversation:
     # ------------------------------------------------------------- inputs
 
     def receive_data(self, data: bytes, now: float) -> None:
-        """Bytes read from the port; ``now``: when the read returned."""
+        """What a read of the port returned at ``now``: bytes, or b"" (nothing came).
+
+        Only an empty read abandons a partial frame, once the line has been idle
+        ``Timeouts.idle`` (the device pauses at most 14 ms inside a telegram): a
+        reader held up by a busy host finds the rest of the frame waiting, so the
+        time alone proves nothing."""
         self._now = max(self._now, now)
-        if data and self._port_open:
-            if self._listener is not None:
-                self._listen_feed(self._listener, data, now, expire=False)
-            else:
+        if self._port_open:
+            lst, idle = self._listener, self.timeouts.idle
+            if lst is not None:
+                if data or (lst.decoder.pending and now >= lst.last_rx + idle):
+                    self._listen_feed(lst, data, now, expire=not data)
+            elif data:
                 self._last_rx = now
                 events = self.decoder.feed(data)
                 for ev, t_end in zip(events, self._arrival_times(events, now), strict=True):
                     self._dispatch(ev, t_end)
+            elif self.decoder.pending and now >= self._last_rx + idle:
+                for ev in self.decoder.expire():
+                    self._dispatch(ev, now)
         self._advance()
 
     def tick(self, now: float) -> None:
-        """Time has passed: expire a partial frame, timeouts, waits, the stall watch."""
+        """Time has passed: waits and timeouts expire, the stall watch looks."""
         self._now = max(self._now, now)
-        if self._port_open:
-            lst = self._listener
-            if lst is not None:
-                if lst.decoder.pending and now >= lst.last_rx + self.timeouts.idle:
-                    self._listen_feed(lst, b"", now, expire=True)
-            elif self.decoder.pending and now >= self._last_rx + self.timeouts.idle:
-                for ev in self.decoder.expire():
-                    self._dispatch(ev, now)
         self._advance()
 
     def port_failed(self, error: BaseException, now: float) -> None:
@@ -852,10 +851,6 @@ class Conversation:
                                           attempt, delay))
 
     # ------------------------------------------------------ received data
-
-    def _active_decoder(self) -> tuple[TelegramDecoder, float]:
-        lst = self._listener
-        return (self.decoder, self._last_rx) if lst is None else (lst.decoder, lst.last_rx)
 
     def _arrival_times(self, events: list, now: float) -> list[float]:
         """When each event's last byte arrived (the caller's clock); the read returned at ``now``."""

@@ -449,13 +449,12 @@ class LMS2xx:
                 with port:
                     self._reading = False
                     port.notify_all()
-            if not data:
-                continue
             now = time.monotonic()
-            with self._lock:
+            with self._lock:  # an empty read too: the line was idle (a partial frame may expire)
                 if epoch == self._epoch and not stop.is_set():
                     self._conv.receive_data(data, now)
-                    self._wake.notify()
+                    if data:
+                        self._wake.notify()
 
     @contextlib.contextmanager
     def _reader_held(self):

@@ -119,10 +119,9 @@ class Wire:
         if self.device is not None and (d := self.device.next_deadline()) is not None:
             times.append(max(d, self.now + QUANTUM))
         self.now = max(min(times), self.now + 1e-9)
-        if self.device is not None:
-            data = self.device.transmit(self.now, self.host_baud)
-            if data and self.port_open and not self.unplugged:
-                self.conv.receive_data(data, self.now)
+        data = b"" if self.device is None else self.device.transmit(self.now, self.host_baud)
+        if self.port_open and not self.unplugged:
+            self.conv.receive_data(data, self.now)  # a read: the bytes, or nothing
         self.conv.tick(self.now)
         self._carry_out()
 
@@ -350,17 +349,19 @@ def test_a_corrupt_telegram_is_counted_and_skipped():
     wire.wait_scans(2)  # and streaming goes on
 
 
-def test_a_partial_frame_is_abandoned_when_the_line_stays_idle():
+def test_a_partial_frame_is_abandoned_by_an_empty_read_after_the_idle_time():
     wire = Wire(settings(baud=9600, streaming=False), DeviceSettings(initial_baud=9600)).open()
-    t = Timeouts()
-    wire.conv.receive_data(b"\x02\x80\x10", wire.now)
+    conv, idle = wire.conv, Timeouts().idle
     start = wire.now
-    assert wire.conv.decoder.pending
-    assert wire.conv.next_deadline() == pytest.approx(start + t.idle)
-    wire.run(until=start + t.idle - 1e-4)
-    assert wire.conv.decoder.pending
-    wire.run(until=start + t.idle)
-    assert not wire.conv.decoder.pending
+    conv.receive_data(b"\x02\x80\x10", start)
+    resyncs = conv.counters().resyncs
+    conv.tick(start + 1.0)  # time alone: a reader held up finds the rest waiting
+    assert conv.decoder.pending
+    conv.receive_data(b"", start + idle - 1e-4)
+    assert conv.decoder.pending
+    conv.receive_data(b"", start + idle)  # a read that found the line idle long enough
+    assert not conv.decoder.pending
+    assert conv.counters().resyncs == resyncs + 1
 
 
 # ------------------------------------------------------------- streaming
