@@ -453,8 +453,7 @@ class LMS2xx:
             with self._lock:  # an empty read too: the line was idle (a partial frame may expire)
                 if epoch == self._epoch and not stop.is_set():
                     self._conv.receive_data(data, now)
-                    if data:
-                        self._wake.notify()
+                    self._wake.notify()
 
     @contextlib.contextmanager
     def _reader_held(self):

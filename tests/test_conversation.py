@@ -152,6 +152,12 @@ class Wire:
     def close(self) -> None:
         self.call(self.conv.close)
 
+    def drain_actions(self) -> list[tuple[float, object]]:
+        """Carry out what the conversation asks now; the actions it asked for."""
+        n = len(self.actions)
+        self._carry_out()
+        return self.actions[n:]
+
     # -- what happened -------------------------------------------------------------
 
     def writes(self, request_type=None, since: float = -1.0) -> list[tuple[float, Write]]:
@@ -548,3 +554,57 @@ def test_reset_without_a_power_on_message_times_out_at_power_on_and_reconnects()
     assert wire.now - reset_ack == pytest.approx(2.0, abs=1e-6)
     assert "reset_failed" in wire.kinds()
     assert wire.run(condition=lambda: "reconnected" in wire.kinds(), limit=20)
+
+
+def test_interlaced_streaming_delivers_each_partial_with_one_number_per_revolution():
+    wire = Wire(settings(baud=500000, interlaced=True, variant="180/0.5"),
+                DeviceSettings(initial_baud=500000)).open()
+    assert wire.writes(msg.SwitchMode.interlaced)
+    scans = wire.wait_scans(6)
+    assert {s.partial for s in scans} == {0, 2}
+    assert all(len(s.ranges) == (181 if s.partial == 0 else 180) for s in scans)
+    assert all(s.angles[0] == pytest.approx(np.deg2rad(0.25 * s.partial)) for s in scans)
+    assert np.all(np.diff([s.sequence for s in scans]) == 1)
+    assert np.median(np.diff([s.timestamp for s in scans])) == pytest.approx(1 / 75, rel=0.01)
+    for scan in scans:
+        assert from_history(wire.device, scan).partial == scan.partial
+
+
+# ------------------------------------------------------- scripted device bytes
+
+def test_scripted_bytes_answer_a_query_and_a_reply_nobody_waits_for_is_unrelated():
+    wire = Wire(settings(baud=9600, streaming=False), DeviceSettings(initial_baud=9600)).open()
+    wire.device = None  # from here on the test is the device
+    conv, t0 = wire.conv, wire.now
+    handle = conv.ask(msg.RequestErrors(), t0)
+    (_, write), = [a for a in wire.drain_actions()]
+    assert write.data == msg.RequestErrors().encode() and write.byte_gap == 0.0
+    conv.receive_data(b"\x06", t0 + 0.002)  # ACK
+    reply = msg.ErrorsReply(((0x03, 0x07), (0x81, 0x02))).to_telegram().encode()
+    conv.receive_data(reply, t0 + 0.010)
+    wire.step(t0 + 0.010)
+    done = wire.results.pop(handle)
+    assert done.error is None and done.value.current == ((0x03, 0x07),)
+    unrelated = conv.counters().unrelated
+    conv.receive_data(reply, t0 + 0.5)  # a reply no request waits for
+    assert conv.counters().unrelated == unrelated + 1
+
+
+def test_scripted_bytes_a_nak_then_the_reply_to_the_resend():
+    wire = Wire(settings(baud=9600, streaming=False), DeviceSettings(initial_baud=9600)).open()
+    wire.device = None
+    conv, t0 = wire.conv, wire.now
+    handle = conv.ask(msg.RequestType(), t0)
+    assert len(wire.drain_actions()) == 1
+    conv.receive_data(b"\x15", t0 + 0.002)  # NAK
+    assert conv.next_deadline() == pytest.approx(t0 + 0.002 + Timeouts().nak_wait)
+    conv.tick(t0 + 0.002 + Timeouts().nak_wait - 1e-4)
+    assert wire.drain_actions() == []  # not before the 30 ms
+    conv.tick(t0 + 0.002 + Timeouts().nak_wait)
+    (t, resend), = wire.drain_actions()
+    assert resend.data == msg.RequestType().encode()
+    conv.receive_data(b"\x06" + msg.TypeReply("LMS291;S05063;V02.10 ").to_telegram().encode(),
+                      t0 + 0.05)
+    wire.step(t0 + 0.05)
+    assert wire.results.pop(handle).value.text.strip() == "LMS291;S05063;V02.10"
+    assert conv.counters().naks == 1
