@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import math
 from collections import deque
 from collections.abc import Callable, Generator
 from dataclasses import dataclass
@@ -78,8 +77,11 @@ from driver.timing import (
     DEFAULT_BAUD,
     REVOLUTION,
     ScanSequencer,
+    delivery_interval,
     in_flight_allowance,
     lattice_times,
+    scan_period,
+    scan_telegram_size,
     wire_times,
 )
 
@@ -918,30 +920,17 @@ class Conversation:
         return scan
 
     def _scan_period(self) -> float:
-        """Seconds the device takes to measure one complete scan (one revolution for
-        an interlaced partial scan)."""
         s = self.settings
-        if s.interlaced:
-            return self._revolution
         variant = self.config.variant if self.config else s.variant
-        return {100: 1, 50: 2, 25: 4}[variant.resolution] * self._revolution * s.means
+        return scan_period(variant.resolution, self._revolution, s.interlaced, s.means)
 
     def _nominal_interval(self) -> float:
-        """Expected time between delivered complete scans, seconds: a new scan can
-        only go out once the previous one has left the wire (10 bits a byte)."""
+        """Expected time between delivered complete scans, seconds."""
         s = self.settings
         variant = self.config.variant if self.config else s.variant
-        n_values = 181 if s.interlaced else variant.n_values
-        header = 0  # the bytes before the count word: BYTE n (B6h), WORD first, last (B7h)
-        if s.subrange:
-            n_values = s.subrange[1] - s.subrange[0] + 1
-            header += 4
-        if s.means > 1:
-            header += 1
-        size = 10 + header + 2 * n_values + (2 if s.realtime_indices else 0)
-        wire = size * BITS_PER_BYTE / self.wire_baud
-        period = self._scan_period()
-        return math.ceil(wire / period - 1e-9) * period
+        size = scan_telegram_size(181 if s.interlaced else variant.n_values, s.subrange,
+                                  s.means, s.realtime_indices)
+        return delivery_interval(size, self._scan_period(), self.wire_baud)
 
 
 def _as_int(value) -> int:

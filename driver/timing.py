@@ -11,6 +11,7 @@ extra wait behind a telegram already on the line.
 from __future__ import annotations
 
 import collections
+import math
 import statistics
 
 from driver.framing import MAX_LENGTH
@@ -115,6 +116,37 @@ class ScanSequencer:
         return self.sequence
 
 
+def scan_period(resolution: int, revolution: float = REVOLUTION, interlaced: bool = False,
+                means: int = 1) -> float:
+    """Seconds the device takes to measure what it sends as one scan: one mirror
+    revolution per interlaced partial scan, else 1, 2 or 4 revolutions (``resolution``
+    100, 50, 25 in 1/100 deg) times the ``means`` scans averaged."""
+    if interlaced:
+        return revolution
+    return {100: 1, 50: 2, 25: 4}[resolution] * revolution * means
+
+
+def scan_telegram_size(n_values: int, subrange: tuple[int, int] | None = None, means: int = 1,
+                       realtime_indices: bool = False) -> int:
+    """Bytes of one measured-values telegram on the wire (B0h; B6h with ``means`` > 1,
+    B7h with a ``subrange``, BFh with both): frame, header, 2 per value, counters."""
+    header = 0  # the bytes before the count word: BYTE n (B6h), WORD first, last (B7h)
+    if subrange:
+        n_values = subrange[1] - subrange[0] + 1
+        header += 4
+    if means > 1:
+        header += 1
+    return 10 + header + 2 * n_values + (2 if realtime_indices else 0)
+
+
+def delivery_interval(size: int, period: float, baud: int) -> float:
+    """Seconds between delivered scans when streaming: a scan complete while the
+    previous telegram (``size`` bytes) is still on the line is skipped, so the wire
+    time is rounded up to whole scan ``period`` s (213.3 ms at 38400 Bd, 180/0.5)."""
+    wire = size * BITS_PER_BYTE / baud
+    return math.ceil(wire / period - 1e-9) * period
+
+
 def byte_gap(rate: int) -> float:
     """Seconds to leave between the bytes of a request written at ``rate``: none at
     <= 38400 Bd (a byte lasts >= 260 us, so back to back is far inside the device's
@@ -157,4 +189,4 @@ def lattice_times(times: list[float], ends: list[int], sizes: list[int], interva
 
 
 __all__ = ["BAUD_RATES", "BITS_PER_BYTE", "BYTE_PACING", "DEFAULT_BAUD", "REVOLUTION",
-           "ScanSequencer", "byte_gap", "in_flight_allowance", "lattice_times", "wire_times"]
+           "ScanSequencer", "byte_gap", "delivery_interval", "in_flight_allowance", "lattice_times", "scan_period", "scan_telegram_size", "wire_times"]

@@ -608,3 +608,22 @@ def test_scripted_bytes_a_nak_then_the_reply_to_the_resend():
     wire.step(t0 + 0.05)
     assert wire.results.pop(handle).value.text.strip() == "LMS291;S05063;V02.10"
     assert conv.counters().naks == 1
+
+
+# ------------------------------------------------------------ timing, pure
+
+@pytest.mark.parametrize("baud, variant, options, interval", [
+    (38400, (180, 50), {}, 16 / 75),        # 732 bytes, 190.6 ms: every 8th scan (213.3 ms)
+    (500000, (180, 50), {}, 2 / 75),        # every scan
+    (9600, (180, 100), {}, 30 / 75),        # 372 bytes, 387.5 ms: every 30th
+    (38400, (180, 50), dict(subrange=(161, 201)), 2 / 75),  # 96 bytes fit one scan
+    (38400, (180, 50), dict(means=4), 16 / 75),  # 733 bytes: every 2nd mean of 8 revolutions
+])
+def test_delivery_interval_is_the_wire_time_rounded_up_to_whole_scans(baud, variant, options,
+                                                                      interval):
+    from driver.timing import REVOLUTION, delivery_interval, scan_period, scan_telegram_size
+
+    n = {50: 361, 100: 181}[variant[1]]
+    period = scan_period(variant[1], REVOLUTION, means=options.get("means", 1))
+    size = scan_telegram_size(n, options.get("subrange"), options.get("means", 1))
+    assert delivery_interval(size, period, baud) == pytest.approx(interval)
