@@ -199,11 +199,6 @@ class Conversation:
         """True while the device is configured and delivering (not reconnecting)."""
         return self._running
 
-    @property
-    def busy(self) -> bool:
-        """A sequence is running or queued."""
-        return self._proc is not None or bool(self._queue)
-
     def counters(self) -> SessionStats:
         """A snapshot of :attr:`stats` with the decoder's counts filled in."""
         snap = dataclasses.replace(self.stats)

@@ -56,6 +56,7 @@ class Wire:
         self.requests: list[str] = []
         self.events: list[SessionEvent] = []
         self.scans = []
+        self.last_scan_read = None  # when the read that completed the last scan returned
         self.results: dict[int, RequestDone] = {}
         if self.device is not None:  # let it boot (its 90h goes to nobody)
             self.run(until=self.device.settings.boot_delay + 0.01)
@@ -84,6 +85,7 @@ class Wire:
                     self.port_open = False
             elif isinstance(out, ScanReceived):
                 self.scans.append(out.scan)
+                self.last_scan_read = self.now
                 continue
             elif isinstance(out, SessionEvent):
                 self.events.append(out)
@@ -463,10 +465,11 @@ def test_a_silent_stream_is_a_stall_after_exactly_the_stall_limit():
     wire.wait_scans(3)
     # Power-cycled at 500 kBd the device restarts at 9600: its 90h is noise here.
     wire.device.power_cycle(wire.now, boot_delay=0.0)
-    last = wire.conv._sequencer.last
+    last = wire.last_scan_read
     assert wire.run(condition=lambda: "stalled" in wire.kinds(), limit=5)
     stalled = next(e for e in wire.events if e.kind == "stalled")
-    assert stalled.time - last == pytest.approx(1.5, abs=1e-6)  # max(1.5 s, 5 intervals)
+    # max(1.5 s, 5 scan intervals) after the last scan's last byte (it ended its read)
+    assert stalled.time - last == pytest.approx(1.5, abs=1e-6)
     assert wire.run(condition=lambda: "reconnected" in wire.kinds(), limit=10)
     assert wire.device.baud == 500000
     wire.wait_scans(2)
