@@ -130,6 +130,8 @@ class _Listener:
     candidate_at: float | None = None  # an ACK/NAK that may prove the rate
     discarded: int = 0
     changed: bool = False
+    probed: bool = False    # the probe (20h 25h) went out
+    answered: bool = False  # and its A0h (or 92h) came back
 
 
 @dataclass(eq=False, slots=True)
@@ -503,7 +505,15 @@ class Conversation:
                 if (yield from self._listen(listener, self.timeouts.detect_listen, rate, False)):
                     return rate
                 yield from self._write(probe, rate)
+                listener.probed = True
                 if (yield from self._listen(listener, self.timeouts.detect_probe, rate, True)):
+                    if not listener.answered:
+                        # An ACK and a quiet line proved the rate; let the probe's own A0h
+                        # come before anything else is said. A request the device gets
+                        # while it still switches is ignored, or (handled late) earns a
+                        # second A0h, which a later 20h request would take for its own.
+                        yield _Until(self._now + self.timeouts.mode_switch
+                                     + in_flight_allowance(rate), lambda lst=listener: lst.answered)
                     return rate
         finally:
             self._listener = None
@@ -542,6 +552,8 @@ class Conversation:
         for ev in events:
             if isinstance(ev, Telegram):
                 lst.telegram = True
+                if lst.probed and ev.command in (_MODE_SWITCHED, _BAD_COMMAND):
+                    lst.answered = True
             elif lst.accept_ack and isinstance(ev, Ack | Nak):
                 lst.candidate_at, lst.discarded = now, lst.decoder.stats.bytes_discarded
         if lst.candidate_at is not None and lst.decoder.stats.bytes_discarded > lst.discarded:

@@ -44,8 +44,12 @@ class Wire:
 
     def __init__(self, settings: SessionSettings | None = None,
                  device: DeviceSettings | None = None, faults: Faults | None = None,
-                 attached: bool = True) -> None:
+                 attached: bool = True, device_lag: float = 0.0) -> None:
         self.now = 0.0
+        #: The device model handles host bytes this late (stamped with their arrival, as
+        #: the emulator's loop does when a loaded machine holds it up).
+        self.device_lag = device_lag
+        self._in_flight: list[tuple[float, bytes, int]] = []
         self.device = Device(device or DeviceSettings(), faults, now=0.0) if attached else None
         self.conv = Conversation(settings or SessionSettings(port="wire"))
         self.host_baud = 9600
@@ -56,6 +60,7 @@ class Wire:
         self.requests: list[str] = []
         self.events: list[SessionEvent] = []
         self.scans = []
+        self.device_baud_at_set: list[tuple[int, int]] = []  # (host's new rate, device's rate)
         self.last_scan_read = None  # when the read that completed the last scan returned
         self.results: dict[int, RequestDone] = {}
         if self.device is not None:  # let it boot (its 90h goes to nobody)
@@ -74,6 +79,8 @@ class Wire:
                 self.actions.append((self.now, out))
                 if isinstance(out, SetBaud):
                     self.host_baud = out.rate
+                    if self.device is not None:
+                        self.device_baud_at_set.append((out.rate, self.device.baud))
                 elif isinstance(out, FlushInput) and self.device is not None:
                     self.device.transmit(self.now, self.host_baud)
                 elif isinstance(out, OpenPort):
@@ -102,6 +109,9 @@ class Wire:
         """The device receives the bytes as they arrive; returns how long the write took."""
         if self.device is None or not self.port_open or self.unplugged:
             return 0.0
+        if self.device_lag:
+            self._in_flight.append((self.now, write.data, self.host_baud))
+            return 0.0
         hold = self.hold_next
         if hold is not None and write.data == hold[0]().encode():
             # The writing thread was descheduled after 3 bytes for hold[1] seconds.
@@ -120,8 +130,12 @@ class Wire:
             times.append(deadline)
         if self.device is not None and (d := self.device.next_deadline()) is not None:
             times.append(max(d, self.now + QUANTUM))
+        times += [t + self.device_lag for t, _, _ in self._in_flight]
         self.now = max(min(times), self.now + 1e-9)
         data = b"" if self.device is None else self.device.transmit(self.now, self.host_baud)
+        while self._in_flight and self._in_flight[0][0] + self.device_lag <= self.now:
+            t, sent, rate = self._in_flight.pop(0)
+            self.device.receive(sent, t, rate)
         if self.port_open and not self.unplugged:
             self.conv.receive_data(data, self.now)  # a read: the bytes, or nothing
         self.conv.tick(self.now)
@@ -234,6 +248,24 @@ def test_switches_the_device_to_the_rate_asked_for_the_devices_way(baud):
         t_check, check = wire.writes(msg.RequestErrors)[0]
         assert check.rate == baud
         assert t_check - follow[0][0] == pytest.approx(Timeouts().baud_settle, abs=1e-6)
+    assert_scans_are_the_devices(wire, wire.wait_scans(2))
+
+
+@pytest.mark.parametrize("mode_switch_delay, lag", [(0.001, 0), (0.05, 0), (0.5, 0),
+                                                    (0.05, 0.04), (0.05, 0.1)])
+def test_the_probes_own_reply_is_never_taken_for_a_later_requests(mode_switch_delay, lag):
+    # An ACK and a quiet line prove the rate before a slow device's A0 to the probe is
+    # out. A request sent then reaches a device still switching (ignored) or, handled
+    # late, one that has switched: a second A0 follows, and each later 20h request
+    # would take the previous one's A0 for its own: the baud switch would have the
+    # host follow a device that was never asked (the device ignores it while busy).
+    wire = Wire(settings(baud=500000), DeviceSettings(initial_baud=9600,
+                                                      mode_switch_delay=mode_switch_delay),
+                device_lag=lag).open()
+    assert wire.conv.counters().unrelated == 0
+    follow = [(host, dev) for host, dev in wire.device_baud_at_set if host == 500000][-1]
+    assert follow == (500000, 500000)  # the host followed a device that had switched
+    assert wire.device.baud == 500000
     assert_scans_are_the_devices(wire, wire.wait_scans(2))
 
 
