@@ -482,7 +482,10 @@ class Conversation:
         Each rate, the last known / requested one first: flush, listen for a
         CRC-valid frame (a streaming device gives its rate away), then send a
         harmless 20h 25h; an ACK or NAK followed by a quiet line, or any valid
-        frame, proves the rate (line noise at a wrong rate is never quiet)."""
+        frame, proves the rate (line noise at a wrong rate is never quiet). After
+        the probe, nothing is sent before its A0h is back (or ``mode_switch`` has
+        passed): so no later request takes it for its own. With nothing attached
+        the four rates take 4 x (``detect_listen`` + ``detect_probe``), 1.24 s."""
         s = self.settings
         first = self._last_baud or s.baud
         order = [first] + [r for r in (s.baud, DEFAULT_BAUD, 38400, 19200, 500000) if r != first]
