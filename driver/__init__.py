@@ -42,12 +42,17 @@ from driver.scan import (
     decode_scan,
 )
 
-#: The device session's public names, from driver.session on first use (it imports pyserial).
-_SESSION_NAMES = ("LMS2xx", "SessionEvent", "SessionStats", "Timeouts", "Backoff")
+#: The device session's public names and their modules, imported on first use
+#: (driver.session imports pyserial).
+_LAZY = {"LMS2xx": "driver.session", "SessionEvent": "driver.session",
+         "SessionStats": "driver.session", "Timeouts": "driver.session",
+         "Backoff": "driver.session", "Conversation": "driver.conversation",
+         "SessionSettings": "driver.settings"}
 
 __all__ = [
-    # the device session
-    "LMS2xx", "SessionEvent", "SessionStats", "Timeouts", "Backoff",
+    # the device session, and the sans-I/O conversation inside it
+    "LMS2xx", "SessionEvent", "SessionStats", "Timeouts", "Backoff", "Conversation",
+    "SessionSettings",
     # scans and their configuration
     "Scan", "Variant", "VARIANTS", "Units", "MeasuringMode", "Reason", "DeviceConfig", "BAUD_RATES",
     # errors (each with the exit_code the CLI honours)
@@ -60,6 +65,6 @@ __all__ = [
 
 
 def __getattr__(name: str):
-    if name in _SESSION_NAMES:
-        return getattr(importlib.import_module("driver.session"), name)
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'driver' has no attribute {name!r}")

@@ -28,24 +28,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from driver.framing import TelegramDecoder
 from service import validators
 from service.config import ConfigError
 
 log = logging.getLogger("scanlines")
-
-
-class TappedDecoder(TelegramDecoder):
-    """A TelegramDecoder that also hands every chunk it is fed to ``tap(t, bytes)``."""
-
-    def __init__(self, tap, **kwargs: Any) -> None:
-        super().__init__(**kwargs)
-        self._tap = tap
-
-    def feed(self, data):
-        if data:
-            self._tap(time.time(), bytes(data))
-        return super().feed(data)
 
 
 def register(subparsers: Any) -> None:
@@ -67,7 +53,7 @@ def main(args: argparse.Namespace) -> int:
     from driver.session import LMS2xx
     from service.console import setup_logging
     from service.pipeline import ShutdownSignals
-    from service.recordings import RawWriter, device_header
+    from service.recordings import RawRecording, RawWriter, device_header
 
     baud, variant = validators.baud()(args.baud), validators.variant()(args.variant)
     units = validators.units()(args.units)
@@ -80,16 +66,15 @@ def main(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise ConfigError(f"--out: cannot write {out}: {exc.strerror}") from None
     stop = threading.Event()
-    scans = 0
     with fh, ShutdownSignals(stop):
         header = {"port": args.port, "baud": baud, "variant": variant, "units": units,
                   "started": time.time()}
         # The header waits for the device's own configuration (units, measuring mode);
         # the set-up bytes received meanwhile are kept and written after it.
         writer = RawWriter(fh)
-        session = LMS2xx(args.port, baud=baud, variant=variant, units=units, queue_size=8)
-        # Every byte the reader thread receives goes to the file first (no driver change needed).
-        session._decoder = TappedDecoder(writer.write, from_device=True, address=session.address)
+        # Every byte of the device's stream goes to the file first.
+        session = LMS2xx(args.port, baud=baud, variant=variant, units=units, queue_size=8,
+                         on_bytes=writer.write)
         try:
             session.open()
         finally:
@@ -103,12 +88,14 @@ def main(args: argparse.Namespace) -> int:
                     break
                 try:
                     session.read_scan(0.2)
-                    scans += 1
                 except Exception as exc:  # noqa: BLE001 - timeouts while reconnecting
                     if getattr(exc, "exit_code", None) is not None and not session.is_open:
                         raise
         finally:
             session.close()
+    # Counted as a replay will find them: the file also holds the scans the loop did not
+    # take from the session's queue, and those that arrived while the stream stopped.
+    scans = sum(1 for _ in RawRecording(str(out)))
     print(f"scanlines record: {scans} scans, {writer.bytes} bytes in {writer.records} records "
           f"-> {out}", file=sys.stderr)
     return 0
