@@ -52,7 +52,7 @@ import numpy as np
 from mapping._params import check_fields, shared_checks
 from mapping.line import Line, Segment
 
-__all__ = ["WSACParams", "extract_wsac", "compiled_available"]
+__all__ = ["WSACParams", "extract_wsac", "compiled_available", "compiled_kernels"]
 
 
 @dataclass(frozen=True)
@@ -116,6 +116,14 @@ class WSACParams:
 def compiled_available() -> bool:
     """Whether the compiled kernel can be used here (numba importable)."""
     return importlib.util.find_spec("numba") is not None
+
+
+def compiled_kernels() -> tuple:
+    """WSAC's numba-compiled entry points (``valid_readings``, ``wsac_kernel``): what a
+    warm-up compiles or loads from numba's on-disk cache. ImportError without numba."""
+    from mapping import _wsac_numba
+
+    return _wsac_numba.valid_readings, _wsac_numba.wsac_kernel
 
 
 def _kernels(compiled: bool):

@@ -317,11 +317,11 @@ def kernels_cached() -> bool:
     """Whether numba's on-disk cache holds current kernels for WSAC's entry points, judged from
     its index files without compiling or loading anything (an index written for another
     version of the source counts as empty). False if numba's cache cannot be read."""
-    from mapping import _wsac_numba
+    from mapping.wsac import compiled_kernels
 
     try:
         return all(bool(k._cache._cache_file._load_index())  # numba's own freshness check
-                   for k in (_wsac_numba.valid_readings, _wsac_numba.wsac_kernel))
+                   for k in compiled_kernels())
     except Exception:  # noqa: BLE001 - a numba without these internals: say "compile"
         return False
 
@@ -350,7 +350,9 @@ def _child_main(argv: list[str]) -> int:
         print(f"failing on purpose: {FAIL_ENV} is set", file=sys.stderr)
         return EXIT_FORCED
     try:
-        from mapping import _wsac_numba  # noqa: F401
+        from mapping.wsac import compiled_kernels
+
+        compiled_kernels()
     except ImportError as exc:
         print(f"numba is not importable: {exc}", file=sys.stderr)
         return EXIT_NO_NUMBA

@@ -130,10 +130,8 @@ def _imports(path: Path):
                 yield a.name, []
 
 
-#: Private names the service still takes from another package, and why. WSAC's compiled
-#: kernels have no public name in mapping yet (mapping is the layers branch's); the warm-up
-#: asks numba's cache about them and imports them in its child.
-KNOWN_PRIVATE = {("service/warmup.py", "mapping", "_wsac_numba")}
+#: Private names the service may take from another package (none): (file, module, name).
+KNOWN_PRIVATE: set[tuple[str, str, str]] = set()
 
 
 def test_no_service_module_imports_a_command_or_a_private_name_of_another_module():
