@@ -27,14 +27,6 @@ MODELS = ("LMS200", "LMS211", "LMS220", "LMS221", "LMS291")
 _DEFAULT_UNITS = {"LMS200": Units.MM, "LMS220": Units.MM}
 
 
-
-
-
-
-
-
-
-
 def _model(text: str) -> str:
     model = text.strip().upper()
     if model not in MODELS:
@@ -94,6 +86,10 @@ def register(subparsers) -> None:
     p.add_argument("--mode-switch-delay", type=_SECONDS, default=0.05, metavar="S",
                    help="time a mode switch (20h) takes before its reply, s (default 0.05; "
                         "the real device takes up to 3)")
+    p.add_argument("--request-in-flight", choices=("cut", "finish"), default="cut",
+                   help="what a request arriving while a telegram is on the line does to it: "
+                        "cut (cut off at once, then answered; default) or finish (sent whole "
+                        "first)")
     p.add_argument("--boot-delay", type=_SECONDS, default=0.2, metavar="S",
                    help="time from power-on to the 90h message, s (default 0.2)")
     faults = p.add_argument_group("fault injection")
@@ -124,7 +120,8 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed, robot_speed=args.robot_speed,
         noise=NoiseModel(sigma=args.sigma, spurious_fraction=args.spurious_fraction,
                          max_range=args.max_range),
-        mode_switch_delay=args.mode_switch_delay, boot_delay=args.boot_delay)
+        mode_switch_delay=args.mode_switch_delay, boot_delay=args.boot_delay,
+        request_in_flight=args.request_in_flight)
     faults = Faults(bit_flip_rate=args.bit_flip_rate, drop_rate=args.drop_rate,
                     false_header_rate=args.false_header_rate, stall_rate=args.stall_rate,
                     stall_seconds=args.stall_seconds, nak_storm=args.nak_storm,
