@@ -83,9 +83,11 @@ def register(subparsers) -> None:
                    help="fraction of readings replaced by spurious uniform values (default 0.2)")
     p.add_argument("--max-range", type=_number("a distance in metres", 0.1), default=32.0,
                    metavar="M", help="walls beyond this are not seen (no return), m (default 32)")
-    p.add_argument("--mode-switch-delay", type=_SECONDS, default=0.05, metavar="S",
-                   help="time a mode switch (20h) takes before its reply, s (default 0.05; "
-                        "the real device takes up to 3)")
+    p.add_argument("--mode-switch-delay", type=_SECONDS,
+                   default=DeviceSettings.mode_switch_delay, metavar="S",
+                   help="time a mode switch (20h) takes before its reply, s (default "
+                        f"{DeviceSettings.mode_switch_delay:g}, as the real LMS200's rate "
+                        "switch; the sheet allows up to 3)")
     p.add_argument("--request-in-flight", choices=("cut", "finish"), default="cut",
                    help="what a request arriving while a telegram is on the line does to it: "
                         "cut (cut off at once, then answered; default) or finish (sent whole "
