@@ -112,18 +112,26 @@ class Host:
         raise StepFailed(f"{step}: no {code:02X}h reply within {timeout or self.reply_timeout:g} s "
                          f"({len(self.buf)} bytes received)")
 
-    def scans(self, n: int, timeout: float) -> list[float]:
-        """Read ``n`` consecutive B0 telegrams of 361 values; their arrival times (s)."""
+    def scans(self, n: int, timeout: float, spans: list[float] | None = None) -> list[float]:
+        """Read ``n`` consecutive B0 telegrams of 361 values; their arrival times (s).
+        ``spans`` gets, for each telegram, the time from the read that brought its header to
+        the read that completed it (its wire time at the device's pace, 14.6 ms at 500 kBd)."""
         times: list[float] = []
         deadline = time.monotonic() + timeout
         start = 0
+        header_seen = None
         while len(times) < n:
             if time.monotonic() > deadline:
                 raise StepFailed(f"stream: {len(times)} of {n} scans within {timeout:g} s")
             self._read()
+            if header_seen is None and b"\x02\x80\xd6\x02\xb0" in self.buf:
+                header_seen = time.monotonic()
             found = find_reply(self.buf, 0xB0, start)
             if found is None:
                 continue
+            if spans is not None and header_seen is not None:
+                spans.append(time.monotonic() - header_seen)
+            header_seen = None
             payload, end = found
             count = int.from_bytes(payload[1:3], "little") & 0x3FF
             if count != 361 or len(payload) != 1 + 2 + 2 * 361 + 1:
@@ -139,7 +147,8 @@ def switch_ok(payload: bytes, step: str) -> None:
         raise StepFailed(f"{step}: refused (A0 {payload[1]:02X})")
 
 
-def one_run(path: str, scans: int, start_baud: int = 9600) -> list[float]:
+def one_run(path: str, scans: int, start_baud: int = 9600,
+            spans: list[float] | None = None) -> list[float]:
     """One start/stream/stop run; the scans' arrival times. Raises StepFailed."""
     with serial.Serial(path, start_baud, timeout=0.005) as port:
         host = Host(port)
@@ -150,7 +159,7 @@ def one_run(path: str, scans: int, start_baud: int = 9600) -> list[float]:
         if variant[1] != 0x01 or variant[2:6] != b"\xb4\x00\x32\x00":
             raise StepFailed(f"3B 180/50: refused ({variant[1:6].hex(' ')})")
         switch_ok(host.request(b"\x20\x24", 0xA0, "20 24 (stream)", timeout=3.0), "20 24")
-        times = host.scans(scans, timeout=2.0 + scans * 0.1)
+        times = host.scans(scans, timeout=2.0 + scans * 0.1, spans=spans)
         switch_ok(host.request(b"\x20\x25", 0xA0, "20 25 (stop)", timeout=3.0), "20 25")
         switch_ok(host.request(b"\x20\x42", 0xA0, "20 42 (9600)", timeout=3.0), "20 42")
         port.baudrate = start_baud
@@ -163,6 +172,7 @@ class Report:
     runs: int = 0
     failures: collections.Counter = field(default_factory=collections.Counter)
     periods: list[float] = field(default_factory=list)
+    spans: list[float] = field(default_factory=list)
     seconds: float = 0.0
 
     @property
@@ -178,6 +188,10 @@ class Report:
             lines.append(f"scan period at 500 kBd: median {1e3 * p[len(p) // 2]:.1f} ms, "
                          f"mean {1e3 * sum(p) / len(p):.1f} ms over {len(p)} intervals "
                          f"(26.6 ms = every second revolution)")
+        if self.spans:
+            q = sorted(self.spans)
+            lines.append(f"a 732-byte B0 arrives over {1e3 * q[len(q) // 2]:.1f} ms (median; "
+                         f"14.6 ms of wire time at 500 kBd)")
         return "\n".join(lines)
 
 
@@ -202,7 +216,7 @@ def run_host(path: str, runs: int = 20, scans: int = 20, log=None) -> Report:
     for i in range(runs):
         report.runs += 1
         try:
-            times = one_run(path, scans)
+            times = one_run(path, scans, spans=report.spans)
             report.periods += [b - a for a, b in zip(times, times[1:], strict=False)]
             if log:
                 log(f"run {i + 1}: ok")
