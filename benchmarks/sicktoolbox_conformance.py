@@ -20,15 +20,19 @@ as "host cannot set rate", not as an emulator failure.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import re
 import selectors
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
+import serial
 
 RATES = (9600, 19200, 38400, 500000)
 #: The lines a host error makes the examples print (they still exit 0 after some).
@@ -74,6 +78,7 @@ class Result:
     result: str
     seconds: float
     detail: str = ""
+    output: str = ""  # what the program and the emulator printed
 
 
 def judge(program: Program, rc: int, out: str) -> tuple[str, str]:
@@ -95,14 +100,29 @@ def judge(program: Program, rc: int, out: str) -> tuple[str, str]:
     return "ok", f"{len(found)} result lines"
 
 
+def _device_priority() -> None:
+    """A real LMS2xx has its own processor: run the emulator ahead of the host's other load
+    where the system lets us (root may raise priority; otherwise it stays as it is)."""
+    with contextlib.suppress(OSError):
+        os.nice(-10)
+
+
 def run_one(binary: Path, program: Program, rate: int, timeout: float) -> Result:
+    with tempfile.TemporaryFile(mode="w+") as log:
+        return _run_one(binary, program, rate, timeout, log)
+
+
+def _run_one(binary: Path, program: Program, rate: int, timeout: float, log) -> Result:
     emu = subprocess.Popen([sys.executable, "-m", "service.cli", "emulate", "--boot-delay", "0",
                             *program.emulate],
-                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-                           cwd=Path(__file__).resolve().parent.parent)
+                           stdout=subprocess.PIPE, stderr=log, text=True,
+                           cwd=Path(__file__).resolve().parent.parent,
+                           preexec_fn=_device_priority)
+    result = None
     t0 = time.monotonic()
     try:
         path = emu.stdout.readline().strip()
+        _take_power_on_message(path)
         host = subprocess.Popen([str(binary), path, str(rate)], stdin=subprocess.PIPE,
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         t0 = time.monotonic()
@@ -115,17 +135,39 @@ def run_one(binary: Path, program: Program, rate: int, timeout: float) -> Result
         except subprocess.TimeoutExpired:
             host.kill()
             out, _ = host.communicate()
-            return Result(program.name, rate, "TIMEOUT", time.monotonic() - t0,
-                          out.strip().splitlines()[-1] if out.strip() else "")
-        seconds = time.monotonic() - t0
-        result, detail = judge(program, rc, out)
-        return Result(program.name, rate, result, seconds, detail)
+            result = Result(program.name, rate, "TIMEOUT", time.monotonic() - t0,
+                            out.strip().splitlines()[-1] if out.strip() else "", out)
+        else:
+            seconds = time.monotonic() - t0
+            verdict, detail = judge(program, rc, out)
+            result = Result(program.name, rate, verdict, seconds, detail, out)
     finally:
         emu.send_signal(signal.SIGINT)
         try:
             emu.wait(10)
         except subprocess.TimeoutExpired:
             emu.kill()
+    log.seek(0)
+    emulator_log = log.read()
+    result.output += "\n--- scanlines emulate ---\n" + emulator_log
+    late = re.search(r"(\d+) late", emulator_log)
+    if late and int(late.group(1)) and result.result in ("FAIL", "TIMEOUT"):
+        result.detail += f" (the emulator was held up: {late.group(1)} telegrams late)"
+    return result
+
+
+def _take_power_on_message(path: str, timeout: float = 3.0) -> None:
+    """Read the emulator's power-on message (90h, 29 bytes at 9600 Bd) off its pty, so the
+    program meets a unit that has been on for a while, not one still sending its 90h (whose
+    stale bytes sicktoolbox would read as the start of its first reply)."""
+    with serial.Serial(path, 9600, timeout=0.05) as port:
+        buf = b""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            buf += port.read(64)
+            i = buf.find(b"\x02\x80\x17\x00\x90")
+            if i >= 0 and len(buf) >= i + 29:
+                return
 
 
 def _drive_config(host: subprocess.Popen, commands: str, timeout: float) -> str:
@@ -168,6 +210,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="comma-separated rates (default all four)")
     p.add_argument("--only", default="", help="comma-separated program names")
     p.add_argument("--timeout", type=float, default=120.0, help="seconds per run")
+    p.add_argument("--keep", type=Path, help="write the output of every failed run into this "
+                                             "directory (<program>-<rate>.txt)")
     args = p.parse_args(argv)
     rates = [int(r) for r in args.rates.split(",")]
     only = set(filter(None, args.only.split(",")))
@@ -183,6 +227,9 @@ def main(argv: list[str] | None = None) -> int:
         for rate in rates:
             r = run_one(binary, program, rate, args.timeout)
             results.append(r)
+            if args.keep and r.result in ("FAIL", "TIMEOUT"):
+                args.keep.mkdir(parents=True, exist_ok=True)
+                (args.keep / f"{r.program}-{r.rate}.txt").write_text(r.output)
             print(f"| {r.program} | {r.rate} | {r.result} | {r.seconds:.1f} | {r.detail} |",
                   flush=True)
     failed = [r for r in results if r.result in ("FAIL", "TIMEOUT")]

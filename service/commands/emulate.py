@@ -145,8 +145,14 @@ def run(args: argparse.Namespace) -> int:
                           file=sys.stderr, flush=True)
                     return 1
             stats = emu.stats
+            late = sum("late" in sent.faults for sent in emu.history)
+            dropped = (f", {stats.dropped_requests} dropped (last: {stats.last_drop_reason})"
+                       if stats.dropped_requests else "")
             print(f"scanlines emulate: stopped; {stats.requests} requests, "
-                  f"{stats.scans_sent} scans sent", file=sys.stderr, flush=True)
+                  f"{stats.ignored_requests} ignored while busy{dropped}, "
+                  f"{stats.scans_sent} scans sent, {late} late (paused past 14 ms inside "
+                  f"a telegram because this machine held the emulator up)",
+                  file=sys.stderr, flush=True)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
