@@ -150,9 +150,20 @@ def _run_one(binary: Path, program: Program, rate: int, timeout: float, log) -> 
     log.seek(0)
     emulator_log = log.read()
     result.output += "\n--- scanlines emulate ---\n" + emulator_log
+    # What a pass can hide: sicktoolbox's retries after a timeout, and why the emulator
+    # ignored or dropped a request.
+    retries = result.output.count("tries remaining")
+    if retries:
+        result.detail += f"; {retries} retries"
+    dropped = re.search(r"(\d+) dropped \(last: ([^)]*)\)", emulator_log)
+    if dropped:
+        result.detail += f"; emulator dropped {dropped.group(1)} ({dropped.group(2)})"
+    ignored = re.search(r"(\d+) ignored while busy", emulator_log)
+    if ignored and int(ignored.group(1)):
+        result.detail += f"; emulator ignored {ignored.group(1)} while busy"
     late = re.search(r"(\d+) late", emulator_log)
-    if late and int(late.group(1)) and result.result in ("FAIL", "TIMEOUT"):
-        result.detail += f" (the emulator was held up: {late.group(1)} telegrams late)"
+    if late and int(late.group(1)):
+        result.detail += f"; {late.group(1)} telegrams late (the emulator was held up)"
     return result
 
 
