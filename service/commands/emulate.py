@@ -27,14 +27,6 @@ MODELS = ("LMS200", "LMS211", "LMS220", "LMS221", "LMS291")
 _DEFAULT_UNITS = {"LMS200": Units.MM, "LMS220": Units.MM}
 
 
-
-
-
-
-
-
-
-
 def _model(text: str) -> str:
     model = text.strip().upper()
     if model not in MODELS:
@@ -91,9 +83,15 @@ def register(subparsers) -> None:
                    help="fraction of readings replaced by spurious uniform values (default 0.2)")
     p.add_argument("--max-range", type=_number("a distance in metres", 0.1), default=32.0,
                    metavar="M", help="walls beyond this are not seen (no return), m (default 32)")
-    p.add_argument("--mode-switch-delay", type=_SECONDS, default=0.05, metavar="S",
-                   help="time a mode switch (20h) takes before its reply, s (default 0.05; "
-                        "the real device takes up to 3)")
+    p.add_argument("--mode-switch-delay", type=_SECONDS,
+                   default=DeviceSettings.mode_switch_delay, metavar="S",
+                   help="time a mode switch (20h) takes before its reply, s (default "
+                        f"{DeviceSettings.mode_switch_delay:g}, as the real LMS200's rate "
+                        "switch; the sheet allows up to 3)")
+    p.add_argument("--request-in-flight", choices=("cut", "finish"), default="cut",
+                   help="what a request arriving while a telegram is on the line does to it: "
+                        "cut (cut off at once, then answered; default) or finish (sent whole "
+                        "first)")
     p.add_argument("--boot-delay", type=_SECONDS, default=0.2, metavar="S",
                    help="time from power-on to the 90h message, s (default 0.2)")
     faults = p.add_argument_group("fault injection")
@@ -124,7 +122,8 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed, robot_speed=args.robot_speed,
         noise=NoiseModel(sigma=args.sigma, spurious_fraction=args.spurious_fraction,
                          max_range=args.max_range),
-        mode_switch_delay=args.mode_switch_delay, boot_delay=args.boot_delay)
+        mode_switch_delay=args.mode_switch_delay, boot_delay=args.boot_delay,
+        request_in_flight=args.request_in_flight)
     faults = Faults(bit_flip_rate=args.bit_flip_rate, drop_rate=args.drop_rate,
                     false_header_rate=args.false_header_rate, stall_rate=args.stall_rate,
                     stall_seconds=args.stall_seconds, nak_storm=args.nak_storm,
@@ -146,8 +145,14 @@ def run(args: argparse.Namespace) -> int:
                           file=sys.stderr, flush=True)
                     return 1
             stats = emu.stats
+            late = sum("late" in sent.faults for sent in emu.history)
+            dropped = (f", {stats.dropped_requests} dropped (last: {stats.last_drop_reason})"
+                       if stats.dropped_requests else "")
             print(f"scanlines emulate: stopped; {stats.requests} requests, "
-                  f"{stats.scans_sent} scans sent", file=sys.stderr, flush=True)
+                  f"{stats.ignored_requests} ignored while busy{dropped}, "
+                  f"{stats.scans_sent} scans sent, {late} late (paused past 14 ms inside "
+                  f"a telegram because this machine held the emulator up)",
+                  file=sys.stderr, flush=True)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
