@@ -7,6 +7,9 @@ deserializer."""
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 import threading
 import time
 
@@ -16,7 +19,7 @@ import zenoh.ext
 
 from service.ros2 import rmw_zenoh as rz
 from service.zenoh_config import session_config
-from tests._helpers import loopback_endpoint, wait_until
+from tests._helpers import REPO, loopback_endpoint, wait_until
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -275,3 +278,67 @@ def test_a_sample_on_the_data_key_carries_an_attachment_another_session_decodes(
         1, stamp, pub_entity.gid)
     sub.undeclare()
     publisher.undeclare()
+
+
+#: Another process's view: connect to argv[1], print the tokens its liveliness query on
+#: argv[2] finds once it finds argv[3] of them, subscribe to argv[4], say so, and print the
+#: first sample's key and its attachment as zenoh-ext deserializes it; one JSON line each.
+OTHER_PROCESS = r"""
+import json, sys, threading, time, zenoh, zenoh.ext
+conf = zenoh.Config()
+conf.insert_json5("mode", '"peer"')
+conf.insert_json5("scouting/multicast/enabled", "false")
+conf.insert_json5("scouting/gossip/enabled", "false")
+conf.insert_json5("listen/endpoints", "[]")
+conf.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
+s = zenoh.open(conf)
+found, deadline = [], time.monotonic() + 30
+while len(found) < int(sys.argv[3]) and time.monotonic() < deadline:
+    found = sorted(str(r.ok.key_expr) for r in s.liveliness().get(sys.argv[2], timeout=2.0)
+                   if r.ok is not None)
+print(json.dumps({"tokens": found}), flush=True)
+got, done = [], threading.Event()
+def on(sample):
+    seq, ts, gid = zenoh.ext.z_deserialize(tuple[zenoh.ext.Int64, zenoh.ext.Int64, bytes],
+                                           sample.attachment)
+    got.append({"key": str(sample.key_expr), "seq": seq, "ts": ts, "gid": gid.hex()})
+    done.set()
+sub = s.declare_subscriber(sys.argv[4], on)
+print(json.dumps({"subscribed": True}), flush=True)
+done.wait(30)
+print(json.dumps(got[0] if got else {}), flush=True)
+s.close()
+"""
+
+
+def test_another_process_sees_the_tokens_and_decodes_the_attachment():
+    """What issue 11 checks: a liveliness query and a subscriber in another process (its
+    own Zenoh session, zenoh-ext's own deserializer) find the node and publisher tokens
+    and read the sample's attachment as rmw_zenoh writes it."""
+    endpoint = loopback_endpoint()
+    with zenoh.open(session_config(listen=[endpoint])) as a:
+        zid = str(a.info.zid())
+        node = rz.node_entity(0, zid, 0, "scanlines")
+        pub = rz.publisher_entity(0, zid, 0, 1, "scanlines", "scan", "sensor_msgs/msg/LaserScan",
+                                  SOME_HASH, rz.SENSOR_DATA_QOS)
+        tokens = [a.liveliness().declare_token(node.token), a.liveliness().declare_token(pub.token)]
+        publisher = a.declare_publisher(pub.key)
+        proc = subprocess.Popen([sys.executable, "-c", OTHER_PROCESS, endpoint, "@ros2_lv/0/**",
+                                 "2", "0/**"], stdout=subprocess.PIPE, text=True, cwd=REPO)
+        try:
+            assert json.loads(proc.stdout.readline()) == {"tokens": sorted([node.token,
+                                                                            pub.token])}
+            assert json.loads(proc.stdout.readline()) == {"subscribed": True}
+            assert wait_until(lambda: publisher.matching_status.matching, timeout=20)
+            stamp = time.time_ns()
+            publisher.put(b"\x00\x01\x00\x00", attachment=rz.encode_attachment(1, stamp, pub.gid))
+            assert json.loads(proc.stdout.readline()) == {"key": pub.key, "seq": 1, "ts": stamp,
+                                                          "gid": pub.gid.hex()}
+            assert proc.wait(20) == 0
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(10)
+        for t in tokens:
+            t.undeclare()
+        publisher.undeclare()
