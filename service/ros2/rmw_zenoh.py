@@ -39,7 +39,9 @@ What ROS 2 (Jazzy and later, ``rmw_zenoh_cpp`` on zenoh 1.x) expects, from ros2/
   ``AttachmentData::serialize_to_zbytes``, zenoh-ext serializer): sequence number int64 LE
   (per publisher, from 1: ``rmw_publisher_data.cpp``), source timestamp int64 LE (ns since
   the UNIX epoch), the GID as a zenoh-ext sequence (LEB128 length, 0x10, then 16 bytes):
-  33 bytes.
+  33 bytes. A subscriber drops a sample without one (``rmw_subscription_data.cpp``: "Unable
+  to obtain attachment") and counts a sequence step other than +1 per GID as lost messages,
+  so each publisher numbers its own puts 1, 2, 3, ...
 """
 
 from __future__ import annotations
