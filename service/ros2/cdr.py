@@ -1,0 +1,260 @@
+"""CDR encoding of the ROS 2 messages scanlines publishes, without ROS.
+
+The layout is plain CDR (XCDR1) little-endian as Fast-CDR writes it for ROS 2: a
+4-byte encapsulation header ``00 01 00 00`` (CDR_LE), then the fields in their
+``.msg`` order (:mod:`service.ros2.messages`), each primitive aligned to its own
+size counted from the end of the header (float64 and int64 to 8), a string as a
+uint32 length that counts its terminating NUL, the UTF-8 bytes and the NUL, a
+sequence as a uint32 count and its elements, a nested message inline.
+
+Frames: the LMS's scan frame has angle 0 to the device's right and pi/2 straight
+ahead (:mod:`driver.scan`); ROS (REP 103) wants x forward, so the messages use the
+scan frame turned by :data:`ROS_ANGLE_OFFSET` (-pi/2): a 180 deg scan spans
+-pi/2..pi/2 and a point (x, y) of the scan frame is (y, -x) in the ROS frame. Times
+in seconds, lengths in metres, angles in radians.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from driver.scan import Reason, Scan, Units
+from driver.timing import REVOLUTION, delivery_interval, scan_period, scan_telegram_size
+
+#: CDR_LE: plain CDR, little-endian, no options.
+ENCAPSULATION = b"\x00\x01\x00\x00"
+#: Scan-frame angle -> ROS laser-frame angle (x forward, y left), radians.
+ROS_ANGLE_OFFSET = -math.pi / 2
+#: visualization_msgs/msg/Marker constants.
+LINE_LIST, ADD, DELETEALL = 5, 0, 3
+
+
+class CdrWriter:
+    """Appends CDR little-endian values to a buffer that starts with the encapsulation
+    header; :meth:`bytes` is the message."""
+
+    __slots__ = ("buf",)
+
+    def __init__(self) -> None:
+        self.buf = bytearray(ENCAPSULATION)
+
+    def align(self, size: int) -> None:
+        pad = -(len(self.buf) - len(ENCAPSULATION)) % size
+        if pad:
+            self.buf += b"\x00" * pad
+
+    def pack(self, fmt: struct.Struct, *values: Any, alignment: int) -> None:
+        """``values`` packed by ``fmt`` (little-endian, no padding inside) after aligning
+        to ``alignment``: for runs of fields of one size, such as a Time or a Pose."""
+        self.align(alignment)
+        self.buf += fmt.pack(*values)
+
+    def uint32(self, value: int) -> None:
+        self.pack(_U32, value, alignment=4)
+
+    def boolean(self, value: bool) -> None:
+        self.buf.append(1 if value else 0)
+
+    def string(self, text: str) -> None:
+        data = text.encode("utf-8")
+        self.uint32(len(data) + 1)
+        self.buf += data
+        self.buf.append(0)
+
+    def array(self, values: np.ndarray, dtype: str) -> None:
+        """A sequence of primitives: its length, then ``values`` as ``dtype`` (``"<f4"``,
+        ``"<f8"``...) in one copy; a 2-D array is a sequence of its rows (a Point[] is
+        an (n, 3) float64 array)."""
+        values = np.ascontiguousarray(values, dtype=dtype)
+        self.uint32(len(values))
+        if values.size:
+            self.align(values.dtype.itemsize)
+            self.buf += values.tobytes()
+
+    def time(self, seconds: float) -> None:
+        """A builtin_interfaces Time or Duration from seconds (0 when not finite)."""
+        self.pack(_TIME, *split_time(seconds), alignment=4)
+
+    def header(self, stamp: float, frame_id: str) -> None:
+        self.time(stamp)
+        self.string(frame_id)
+
+    def bytes(self) -> bytes:
+        return bytes(self.buf)
+
+
+_U32 = struct.Struct("<I")
+_TIME = struct.Struct("<iI")
+_F32x7 = struct.Struct("<7f")
+_I32x3 = struct.Struct("<3i")
+_POSE_SCALE = struct.Struct("<10d")
+_F32x4 = struct.Struct("<4f")
+
+
+def split_time(seconds: float) -> tuple[int, int]:
+    """``(sec, nanosec)`` of a time in seconds, nanosec in [0, 1e9); (0, 0) if not finite."""
+    if not math.isfinite(seconds):
+        return 0, 0
+    sec = math.floor(seconds)
+    nanosec = round((seconds - sec) * 1e9)  # the fraction is exact in float64
+    if nanosec >= 1_000_000_000:
+        sec, nanosec = sec + 1, nanosec - 1_000_000_000
+    return int(sec), int(nanosec)
+
+
+# ------------------------------------------------------------------- LaserScan
+
+@dataclass(frozen=True, slots=True)
+class LaserScanFields:
+    """The scalar fields of a LaserScan. Radians, seconds, metres."""
+
+    angle_min: float
+    angle_max: float
+    angle_increment: float
+    time_increment: float
+    scan_time: float
+    range_min: float
+    range_max: float
+
+
+def laser_scan_fields(scan: Scan) -> LaserScanFields:
+    """Angles, timing and range limits of ``scan`` as a LaserScan states them.
+
+    Angles from the scan's own beam angles (variant, sub-range or interlaced partial) in
+    the ROS frame; ``time_increment`` the mirror's time from one beam angle to the next
+    (1/75 s per revolution; with 0.5 and 0.25 deg neighbours come from different
+    revolutions, which LaserScan cannot say); ``scan_time`` the time between delivered
+    scans at the configured rate (:func:`driver.timing.delivery_interval`: 213 ms at
+    38400 Bd 180/0.5, 26.7 ms at 500 kBd); ``range_min`` one count of the units,
+    ``range_max`` the measuring mode's largest distance in those units."""
+    config = scan.config
+    n = len(scan.ranges)
+    interlaced = scan.partial is not None
+    increment = math.radians(1.0) if interlaced else config.variant.step
+    angle_min = float(scan.angles[0]) + ROS_ANGLE_OFFSET if n else ROS_ANGLE_OFFSET
+    subrange = None
+    if not interlaced and n != config.variant.n_values:
+        subrange = (scan.first + 1, scan.first + n)
+    size = scan_telegram_size(n if interlaced else config.variant.n_values, subrange,
+                              scan.means, config.realtime_indices)
+    period = scan_period(config.variant.resolution, interlaced=interlaced, means=scan.means)
+    units = Units(config.units)
+    return LaserScanFields(
+        angle_min=angle_min,
+        angle_max=angle_min + max(n - 1, 0) * increment,
+        angle_increment=increment,
+        time_increment=REVOLUTION * increment / (2 * math.pi),
+        scan_time=delivery_interval(size, period, config.baud),
+        range_min=units.metres,
+        range_max=config.measuring_mode.max_range(units),
+    )
+
+
+#: Reasons that mean nothing was seen in range: +inf by REP 117 (the others, a reading
+#: that failed, are NaN).
+NOTHING_IN_RANGE = (Reason.TOO_FAR, Reason.NO_MEASUREMENT)
+
+
+def ros_ranges(scan: Scan) -> np.ndarray:
+    """float32 ranges per REP 117: metres, +inf for "too far" and "no measurement" (no
+    echo), NaN for dazzle, overflow, low SNR and read errors."""
+    ranges = scan.ranges.astype(np.float32)
+    reasons = scan.reasons
+    failed = reasons != Reason.OK
+    ranges[failed] = np.nan
+    ranges[np.isin(reasons, NOTHING_IN_RANGE)] = np.inf
+    return ranges
+
+
+def encode_laser_scan(scan: Scan, frame_id: str = "laser") -> bytes:
+    """The CDR of a ``sensor_msgs/msg/LaserScan`` of ``scan``: stamp its host timestamp,
+    ``frame_id``, fields from :func:`laser_scan_fields`, ranges from :func:`ros_ranges`,
+    no intensities."""
+    f = laser_scan_fields(scan)
+    w = CdrWriter()
+    w.header(scan.timestamp, frame_id)
+    w.pack(_F32x7, f.angle_min, f.angle_max, f.angle_increment, f.time_increment,
+           f.scan_time, f.range_min, f.range_max, alignment=4)
+    w.array(ros_ranges(scan), "<f4")
+    w.uint32(0)  # intensities
+    return w.bytes()
+
+
+# ------------------------------------------------------------------ MarkerArray
+
+@dataclass(frozen=True, slots=True)
+class MarkerStyle:
+    """How the lines look in rviz2 / Foxglove: ``ns`` the markers' namespace, ``width``
+    the line width (scale.x, metres), ``color`` RGBA in 0..1, ``lifetime`` seconds a
+    marker lasts without an update (0 = forever)."""
+
+    frame_id: str = "laser"
+    ns: str = "scanlines"
+    width: float = 0.03
+    color: tuple[float, float, float, float] = (1.0, 0.55, 0.0, 1.0)
+    lifetime: float = 1.0
+
+
+def segment_points(line: Any) -> np.ndarray:
+    """(2 k, 3) float64 end points of a line's k segments in the ROS frame, pairwise as a
+    LINE_LIST draws them (z = 0)."""
+    segments = getattr(line, "segments", None) or ()
+    if segments:
+        ends = np.array([(s.start, s.end) for s in segments], dtype=np.float64).reshape(-1, 2)
+    else:
+        ends = np.array([line.start, line.end], dtype=np.float64)
+    points = np.zeros((len(ends), 3))
+    points[:, 0] = ends[:, 1]   # ROS x = scan-frame y (forward)
+    points[:, 1] = -ends[:, 0]  # ROS y = -scan-frame x (left)
+    return points
+
+
+def _marker(w: CdrWriter, stamp: float, style: MarkerStyle, marker_id: int, kind: int,
+            action: int, points: np.ndarray | None) -> None:
+    w.header(stamp, style.frame_id)
+    w.string(style.ns)
+    w.pack(_I32x3, marker_id, kind, action, alignment=4)
+    # pose (position 0, orientation identity), scale (x = line width)
+    w.pack(_POSE_SCALE, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, style.width, 0.0, 0.0, alignment=8)
+    w.pack(_F32x4, *style.color, alignment=4)
+    w.time(style.lifetime)
+    w.boolean(False)  # frame_locked
+    if points is None:
+        w.uint32(0)
+    else:
+        w.array(points, "<f8")
+    w.uint32(0)  # colors
+    w.string("")  # texture_resource
+    w.header(0.0, "")  # texture: CompressedImage header, format, data
+    w.string("")
+    w.uint32(0)
+    w.uint32(0)  # uv_coordinates
+    w.string("")  # text
+    w.string("")  # mesh_resource
+    w.string("")  # mesh_file: filename, data
+    w.uint32(0)
+    w.boolean(False)  # mesh_use_embedded_materials
+
+
+def encode_marker_array(scan: Scan, lines: Sequence[Any], style: MarkerStyle = MarkerStyle()) -> bytes:
+    """The CDR of a ``visualization_msgs/msg/MarkerArray`` of a scan's lines: a DELETEALL
+    marker in ``style.ns`` first (stale lines vanish), then one LINE_LIST marker per line,
+    id = the line's id (its index, as in the lines JSON), its segments as point pairs;
+    stamp the scan's host timestamp."""
+    w = CdrWriter()
+    w.uint32(1 + len(lines))
+    _marker(w, scan.timestamp, style, 0, 0, DELETEALL, None)
+    for line_id, line in enumerate(lines):
+        _marker(w, scan.timestamp, style, line_id, LINE_LIST, ADD, segment_points(line))
+    return w.bytes()
+
+
+__all__ = ["ENCAPSULATION", "NOTHING_IN_RANGE", "ROS_ANGLE_OFFSET", "CdrWriter", "LaserScanFields",
+           "MarkerStyle", "encode_laser_scan", "encode_marker_array", "laser_scan_fields",
+           "ros_ranges", "segment_points", "split_time"]
