@@ -39,6 +39,7 @@ from service.console import command_path
 if TYPE_CHECKING:
     from service.pipeline import Pipeline, ScanSource
     from service.sinks import Sink
+    from service.sinks.mcap_sink import McapSink
     from service.sinks.rerun_sink import RerunSink
     from service.sinks.zenoh_sink import ZenohSink
     from service.warmup import LineExtractor
@@ -88,6 +89,25 @@ def rerun_sink(cfg: ServiceConfig) -> RerunSink | None:
     # taken, e.g. by the daemon of another sensor; a port the user chose must be free.
     return RerunSink(target.mode, url=target.url, path=target.path, port=target.port,
                      sensor=cfg.sensor, port_fallback=target.port == DEFAULT_RERUN_PORT)
+
+
+def mcap_sink(cfg: ServiceConfig) -> McapSink | None:
+    """The MCAP recorder, or None without ``--mcap``."""
+    if cfg.mcap is None:
+        return None
+    from service.sinks.mcap_sink import McapSink
+
+    return McapSink(cfg.mcap, prefix=cfg.prefix, sensor=cfg.sensor, method=cfg.method,
+                    frame_id=cfg.frame_id)
+
+
+def describe_mcap(cfg: ServiceConfig, sink: Any) -> list[str]:
+    """The start line about the MCAP recording (none without a sink)."""
+    if sink is None:
+        return []
+    return [f"mcap: recording /scan (sensor_msgs/msg/LaserScan), /lines "
+            f"(visualization_msgs/msg/MarkerArray) and {sink.lines_topic} (JSON) in frame "
+            f"{sink.frame_id!r} to {sink.path} ({sink.compression.name.lower()} chunks)"]
 
 
 def _reachable_locally(endpoint: str) -> str:
@@ -176,6 +196,7 @@ class Output:
 OUTPUTS: tuple[Output, ...] = (
     Output("zenoh", zenoh_sink, describe_zenoh),
     Output("rerun", rerun_sink, describe_rerun),
+    Output("mcap", mcap_sink, describe_mcap),
 )
 
 
@@ -274,5 +295,6 @@ def serve(service: Service, stop: threading.Event | None = None, *,
     return code
 
 
-__all__ = ["OUTPUTS", "Output", "Service", "build_service", "build_sinks", "describe_outputs",
-           "describe_rerun", "describe_zenoh", "rerun_sink", "serve", "zenoh_sink"]
+__all__ = ["OUTPUTS", "Output", "Service", "build_service", "build_sinks", "describe_mcap",
+           "describe_outputs", "describe_rerun", "describe_zenoh", "mcap_sink", "rerun_sink",
+           "serve", "zenoh_sink"]

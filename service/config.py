@@ -83,6 +83,8 @@ class ServiceConfig:
     publish_scan: bool = True
     rerun: RerunTarget = field(default_factory=RerunTarget)
     status_interval: float = 5.0
+    mcap: str | None = None
+    frame_id: str = "laser"
     #: The options set by the file or a flag (the others are defaults).
     given: frozenset[str] = field(default=frozenset(), compare=False)
 
@@ -206,6 +208,34 @@ def check_toml_type(opt: Option, key: str, value: Any, path: str | os.PathLike) 
 
 _ENDPOINTS_TOML = ("string", "array of strings")
 
+
+def output_file(option: str) -> Callable[[Any], str]:
+    """A file to create (or truncate): its folder must exist and it must not be a folder."""
+    def check(value: Any) -> str:
+        path = Path(str(value))
+        if not str(value).strip():
+            raise validators.OptionError(option, "needs a file name (e.g. --mcap run.mcap)")
+        if path.is_dir():
+            raise validators.OptionError(option, f"{value} is a directory; accepted: a file to "
+                                         "write (e.g. --mcap run.mcap)")
+        if not path.absolute().parent.is_dir():
+            raise validators.OptionError(option, f"folder not found: {path.absolute().parent}")
+        return str(value)
+    check.__name__ = option
+    return check
+
+
+_FRAME_ID = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_./-]*$")
+
+
+def frame_id(value: Any) -> str:
+    """A ROS 2 tf frame name: letters, digits, ``_``, ``.``, ``/``, ``-``, not starting
+    with ``/``, ``.`` or ``-``."""
+    if not (isinstance(value, str) and _FRAME_ID.match(value)):
+        raise validators.invalid("frame-id", value, "a tf frame name of letters, digits, "
+                                 "_ . / - (e.g. laser, base_scan)")
+    return value
+
 OPTIONS: tuple[Option, ...] = (
     Option("port", "port", validators.device_path("port"), "serial port of the laser (e.g. /dev/ttyUSB0); without "
            "it the built-in LMS2xx emulator runs (default: emulator)", "PATH",
@@ -241,6 +271,12 @@ OPTIONS: tuple[Option, ...] = (
            f"available, else serve on 127.0.0.1:{DEFAULT_RERUN_PORT} and print the command to "
            "connect a viewer)", "MODE[:ARG]", toml=("string", "array of strings"),
            example='rerun = "save:/var/log/scanlines/front.rrd"'),
+    Option("mcap", "mcap", output_file("mcap"), "record to an MCAP file: /scan "
+           "(sensor_msgs/msg/LaserScan), /lines (visualization_msgs/msg/MarkerArray) and the "
+           "lines JSON, for Foxglove and ros2 bag (default: none)", "FILE",
+           example='mcap = "/var/log/scanlines/front.mcap"'),
+    Option("frame-id", "frame_id", frame_id, "frame_id of the ROS 2 messages (default: laser)",
+           "FRAME", example='frame-id = "laser"'),
     Option("status-interval", "status_interval", validators.positive_seconds("status-interval"),
            "seconds between status log lines and status messages (default: 5)", "S",
            toml=("integer", "float"), example="status-interval = 5"),
