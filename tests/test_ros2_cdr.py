@@ -1,6 +1,7 @@
 """The CDR of LaserScan and MarkerArray, decoded by mcap-ros2-support (not scanlines' code) with
 the official message definitions, field by field."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -128,3 +129,23 @@ def test_no_lines_is_only_the_deleteall():
 def test_unknown_stamp_is_zero():
     assert split_time(float("nan")) == (0, 0)
     assert split_time(1.9999999999) == (2, 0)
+
+
+def test_interlaced_partial_and_subrange_angles():
+    config = DeviceConfig(variant="180/0.5", baud=500000)
+    partial = decode_scan(MeasuredValues(np.full(180, 1000, dtype=np.uint16), partial=2,
+                                         interlaced=True), config, timestamp=STAMP)
+    msg = decoder(LASER_SCAN)(encode_laser_scan(partial))
+    assert msg.angle_min == pytest.approx(math.radians(0.5) - math.pi / 2, abs=1e-6)
+    assert msg.angle_increment == pytest.approx(math.radians(1.0), rel=1e-6)
+    assert msg.angle_max == pytest.approx(msg.angle_min + 179 * msg.angle_increment, abs=1e-5)
+    assert msg.scan_time == pytest.approx(1 / 75, rel=1e-6)  # one revolution per partial
+    assert list(msg.ranges) == [1.0] * 180
+
+    full = room_scan("180/0.5")
+    sub = dataclasses.replace(full, ranges=full.ranges[161:202], angles=full.angles[161:202],
+                              reasons=full.reasons[161:202], flags=full.flags[161:202], first=161)
+    msg = decoder(LASER_SCAN)(encode_laser_scan(sub))
+    assert msg.angle_min == pytest.approx(math.radians(80.5) - math.pi / 2, abs=1e-6)
+    assert msg.angle_max == pytest.approx(math.radians(100.5) - math.pi / 2, abs=1e-6)
+    assert len(msg.ranges) == 41
