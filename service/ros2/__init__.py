@@ -6,4 +6,6 @@
 - :mod:`service.ros2.cdr`: CDR (little-endian, XCDR1 as Fast-CDR writes it) encoders
   of a LaserScan from a :class:`driver.scan.Scan` and of a MarkerArray from its lines.
 - :mod:`service.ros2.typehash`: RIHS01 type hashes (REP 2011) computed from the definitions.
+- :mod:`service.ros2.rmw_zenoh`: rmw_zenoh's wire conventions (keys, liveliness tokens,
+  GIDs, attachments) as pure functions.
 """
