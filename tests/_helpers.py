@@ -37,6 +37,22 @@ def emulate(faults=None, **settings):
     return Emulator(DeviceSettings(**{**FAST_DEVICE, **settings}), faults or Faults())
 
 
+@contextmanager
+def benchmark_script(name: str):
+    """``benchmarks/<name>.py`` imported as a module (the scripts are not a package), for
+    the tests that check a benchmark's own functions; removed from sys.modules after."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
+    try:
+        spec.loader.exec_module(module)
+        yield module
+    finally:
+        sys.modules.pop(spec.name, None)
+
+
 def wait_until(cond: Callable[[], object], timeout: float = 10.0, step: float = 0.01) -> bool:
     """True as soon as ``cond()`` is true, polled every ``step`` s; after ``timeout`` s, the
     last ``cond()``. The timeout is how long a loaded machine may take, not an expectation."""

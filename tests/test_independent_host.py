@@ -3,26 +3,16 @@ code) runs start/stream/stop at 500 kBd 180/0.5 against the emulator without a f
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-
 import pytest
 
 from fixtures.emulator import DeviceSettings, Emulator
-from tests.conftest import REPO
+from tests._helpers import REPO, benchmark_script
 
 
 @pytest.fixture(scope="module")
 def independent_host():
-    spec = importlib.util.spec_from_file_location("independent_host",
-                                                  REPO / "benchmarks" / "independent_host.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up there
-    try:
-        spec.loader.exec_module(module)
+    with benchmark_script("independent_host") as module:
         yield module
-    finally:
-        sys.modules.pop(spec.name, None)
 
 
 def test_the_host_imports_nothing_of_the_project():
