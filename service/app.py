@@ -16,8 +16,9 @@ source and in what they say about it; both go through here::
                      delivered none of the scans), a hard exit past sinks that cannot close.
 
 An output is an :class:`Output`: its name, ``build(cfg) -> Sink | None`` (None: ``cfg``
-turns it off) and ``describe(cfg, sink) -> start lines``. A new one (a ROS 2 publisher,
-an MCAP writer) is one more entry of :data:`OUTPUTS` and its options in
+turns it off; ``build(cfg, built)`` with the sinks built before it when the output
+``uses_built``, as ``--ros2`` does to publish on the Zenoh sink's session) and
+``describe(cfg, sink) -> start lines``. A new one (a ROS 2 publisher, an MCAP writer) is one more entry of :data:`OUTPUTS` and its options in
 ``service.config.OPTIONS``; ``run`` and ``replay`` do not change.
 """
 
@@ -41,6 +42,7 @@ if TYPE_CHECKING:
     from service.sinks import Sink
     from service.sinks.mcap_sink import McapSink
     from service.sinks.rerun_sink import RerunSink
+    from service.sinks.ros2_sink import Ros2Sink
     from service.sinks.zenoh_sink import ZenohSink
     from service.warmup import LineExtractor
 
@@ -108,6 +110,31 @@ def describe_mcap(cfg: ServiceConfig, sink: Any) -> list[str]:
     return [f"mcap: recording /scan (sensor_msgs/msg/LaserScan), /lines "
             f"(visualization_msgs/msg/MarkerArray) and {sink.lines_topic} (JSON) in frame "
             f"{sink.frame_id!r} to {sink.path} ({sink.compression.name.lower()} chunks)"]
+
+
+def ros2_sink(cfg: ServiceConfig, built: Sequence[Sink] = ()) -> Ros2Sink | None:
+    """The ROS 2 publisher (rmw_zenoh's conventions) on the Zenoh sink's session among
+    ``built``, or None without ``--ros2``."""
+    if not cfg.ros2:
+        return None
+    from service.sinks.ros2_sink import Ros2Sink
+
+    zenoh_out = next((s for s in built if getattr(s, "name", "") == "zenoh"), None)
+    if zenoh_out is None:
+        raise RuntimeError("--ros2 publishes on the Zenoh sink's session: build it first")
+    return Ros2Sink(lambda: zenoh_out.session, domain_id=cfg.ros2_domain,
+                    node_name=cfg.ros2_node, namespace=cfg.ros2_namespace,
+                    scan_topic=cfg.ros2_scan_topic, lines_topic=cfg.ros2_lines_topic,
+                    frame_id=cfg.frame_id)
+
+
+def describe_ros2(cfg: ServiceConfig, sink: Any) -> list[str]:
+    """The start line about the ROS 2 node (none without a sink)."""
+    if sink is None:
+        return []
+    return [f"ros2: node {sink.namespace.rstrip('/')}/{sink.node_name} (domain {sink.domain_id}, "
+            f"rmw_zenoh) publishing {sink.scan_topic} (sensor_msgs/msg/LaserScan) and "
+            f"{sink.lines_topic} (visualization_msgs/msg/MarkerArray) in frame {sink.frame_id!r}"]
 
 
 def _reachable_locally(endpoint: str) -> str:
@@ -188,8 +215,10 @@ class Output:
     none of this name among the sinks); ``name``: the sink's ``name``."""
 
     name: str
-    build: Callable[[ServiceConfig], Sink | None]
+    build: Callable[..., Sink | None]
     describe: Callable[[ServiceConfig, Any], list[str]]
+    #: True: ``build(cfg, built)``, ``built`` the sinks built before this one (in order).
+    uses_built: bool = False
 
 
 #: Every output of the service, in the order they are built and described.
@@ -197,13 +226,19 @@ OUTPUTS: tuple[Output, ...] = (
     Output("zenoh", zenoh_sink, describe_zenoh),
     Output("rerun", rerun_sink, describe_rerun),
     Output("mcap", mcap_sink, describe_mcap),
+    Output("ros2", ros2_sink, describe_ros2, uses_built=True),
 )
 
 
 def build_sinks(cfg: ServiceConfig, outputs: Sequence[Output] | None = None) -> list[Sink]:
     """The sinks ``cfg`` asks for, one per output that is on, in ``outputs`` order
     (default: :data:`OUTPUTS`)."""
-    return [sink for out in (OUTPUTS if outputs is None else outputs) if (sink := out.build(cfg)) is not None]
+    sinks: list[Sink] = []
+    for out in OUTPUTS if outputs is None else outputs:
+        sink = out.build(cfg, tuple(sinks)) if out.uses_built else out.build(cfg)
+        if sink is not None:
+            sinks.append(sink)
+    return sinks
 
 
 def describe_outputs(cfg: ServiceConfig, sinks: Sequence[Any],
@@ -296,5 +331,5 @@ def serve(service: Service, stop: threading.Event | None = None, *,
 
 
 __all__ = ["OUTPUTS", "Output", "Service", "build_service", "build_sinks", "describe_mcap",
-           "describe_outputs", "describe_rerun", "describe_zenoh", "mcap_sink", "rerun_sink",
-           "serve", "zenoh_sink"]
+           "describe_outputs", "describe_rerun", "describe_ros2", "describe_zenoh", "mcap_sink",
+           "rerun_sink", "ros2_sink", "serve", "zenoh_sink"]

@@ -85,6 +85,12 @@ class ServiceConfig:
     status_interval: float = 5.0
     mcap: str | None = None
     frame_id: str = "laser"
+    ros2: bool = False
+    ros2_domain: int = 0
+    ros2_node: str = "scanlines"
+    ros2_namespace: str = "/"
+    ros2_scan_topic: str = "scan"
+    ros2_lines_topic: str = "lines"
     #: The options set by the file or a flag (the others are defaults).
     given: frozenset[str] = field(default=frozenset(), compare=False)
 
@@ -161,6 +167,7 @@ class Option:
     help: str
     metavar: str | None = None
     nargs: str | None = None
+    const: str | None = None
     action: str | None = None
     toml: tuple[str, ...] = ("string",)
     example: str = ""
@@ -236,6 +243,43 @@ def frame_id(value: Any) -> str:
                                  "_ . / - (e.g. laser, base_scan)")
     return value
 
+
+#: ROS_DOMAIN_ID's range (ROS 2's DDS port arithmetic; rmw_zenoh keeps it).
+ROS_DOMAIN_MAX = 232
+
+
+def ros2_domain(value: Any) -> int:
+    """A ROS domain id: an integer 0..232 (a TOML integer, or its digits on the command line)."""
+    text = str(value).strip()
+    if isinstance(value, (bool, float)) or not text.isdigit() \
+            or int(text) > ROS_DOMAIN_MAX:
+        raise validators.invalid("ros2-domain", value, f"an integer 0..{ROS_DOMAIN_MAX} "
+                                 "(ROS_DOMAIN_ID, e.g. --ros2-domain 0)")
+    return int(text)
+
+
+def ros2_name(option: str) -> Callable[[Any], str]:
+    """A ROS name checked by :mod:`service.ros2.rmw_zenoh` (node name, namespace, topic),
+    its error naming ``option``; a namespace comes back absolute (``robot1`` -> ``/robot1``)."""
+    from service.ros2 import rmw_zenoh
+
+    checks = {"ros2-node": rmw_zenoh.check_node_name, "ros2-namespace": rmw_zenoh.check_namespace}
+
+    def check(value: Any) -> str:
+        if not isinstance(value, str):
+            raise validators.invalid(option, value, "a string")
+        try:
+            if option in checks:
+                return checks[option](value)
+            rmw_zenoh.fully_qualified_name(value, "/")
+        except ValueError as exc:
+            raise validators.OptionError(option, f"invalid value {value!r}; "
+                                         + str(exc).split(": ", 1)[1]) from None
+        return value
+    check.__name__ = option
+    return check
+
+
 OPTIONS: tuple[Option, ...] = (
     Option("port", "port", validators.device_path("port"), "serial port of the laser (e.g. /dev/ttyUSB0); without "
            "it the built-in LMS2xx emulator runs (default: emulator)", "PATH",
@@ -277,6 +321,24 @@ OPTIONS: tuple[Option, ...] = (
            example='mcap = "/var/log/scanlines/front.mcap"'),
     Option("frame-id", "frame_id", frame_id, "frame_id of the ROS 2 messages (default: laser)",
            "FRAME", example='frame-id = "laser"'),
+    Option("ros2", "ros2", validators.boolean("ros2"), "publish to ROS 2 the way rmw_zenoh does "
+           "(Jazzy and later): sensor_msgs/msg/LaserScan on the scan topic, "
+           "visualization_msgs/msg/MarkerArray on the lines topic, and the node's and topics' "
+           "liveliness tokens; --ros2 alone is true (default: false)", "BOOL", nargs="?",
+           const="true", toml=("boolean",), example="ros2 = true"),
+    Option("ros2-domain", "ros2_domain", ros2_domain, "ROS domain id (ROS_DOMAIN_ID) of --ros2: "
+           f"0..{ROS_DOMAIN_MAX} (default: 0)", "ID", toml=("integer",), example="ros2-domain = 0"),
+    Option("ros2-node", "ros2_node", ros2_name("ros2-node"), "ROS node name of --ros2 "
+           "(default: scanlines)", "NAME", example='ros2-node = "scanlines"'),
+    Option("ros2-namespace", "ros2_namespace", ros2_name("ros2-namespace"), "ROS namespace of "
+           "the node and its relative topics (default: /)", "NS",
+           example='ros2-namespace = "/robot1"'),
+    Option("ros2-scan-topic", "ros2_scan_topic", ros2_name("ros2-scan-topic"), "LaserScan topic, "
+           "relative to the namespace or absolute (default: scan)", "TOPIC",
+           example='ros2-scan-topic = "scan"'),
+    Option("ros2-lines-topic", "ros2_lines_topic", ros2_name("ros2-lines-topic"), "MarkerArray "
+           "topic of the lines, relative to the namespace or absolute (default: lines)", "TOPIC",
+           example='ros2-lines-topic = "lines"'),
     Option("status-interval", "status_interval", validators.positive_seconds("status-interval"),
            "seconds between status log lines and status messages (default: 5)", "S",
            toml=("integer", "float"), example="status-interval = 5"),
@@ -299,6 +361,8 @@ def add_arguments(parser: argparse.ArgumentParser, exclude: tuple[str, ...] = ()
             kwargs["action"] = opt.action
         if opt.nargs:
             kwargs["nargs"] = opt.nargs
+        if opt.const is not None:
+            kwargs["const"] = opt.const
         parser.add_argument(f"--{opt.name}", **kwargs)
 
 
