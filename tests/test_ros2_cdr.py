@@ -3,6 +3,7 @@ the official message definitions, field by field."""
 
 import dataclasses
 import math
+import struct
 
 import numpy as np
 import pytest
@@ -149,3 +150,21 @@ def test_interlaced_partial_and_subrange_angles():
     assert msg.angle_min == pytest.approx(math.radians(80.5) - math.pi / 2, abs=1e-6)
     assert msg.angle_max == pytest.approx(math.radians(100.5) - math.pi / 2, abs=1e-6)
     assert len(msg.ranges) == 41
+
+
+def test_laser_scan_bytes_equal_the_field_by_field_writer():
+    """encode_laser_scan caches what is the same for every scan of a stream; the bytes
+    stay those of writing every field in .msg order."""
+    from service.ros2.cdr import CdrWriter, laser_scan_fields, ros_ranges
+
+    for scan in (room_scan("180/0.5"), room_scan("100/0.25", "cm"),
+                 dataclasses.replace(room_scan("180/1"), timestamp=float("nan"))):
+        f = laser_scan_fields(scan)
+        w = CdrWriter()
+        w.header(scan.timestamp, "base_laser")
+        for value in (f.angle_min, f.angle_max, f.angle_increment, f.time_increment,
+                      f.scan_time, f.range_min, f.range_max):
+            w.pack(struct.Struct("<f"), value, alignment=4)
+        w.array(ros_ranges(scan), "<f4")
+        w.uint32(0)
+        assert encode_laser_scan(scan, "base_laser") == w.bytes()

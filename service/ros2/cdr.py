@@ -20,11 +20,12 @@ import math
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
 
-from driver.scan import Reason, Scan, Units
+from driver.scan import DeviceConfig, Reason, Scan, Units
 from driver.timing import REVOLUTION, delivery_interval, scan_period, scan_telegram_size
 
 #: CDR_LE: plain CDR, little-endian, no options.
@@ -124,6 +125,16 @@ class LaserScanFields:
 
 
 def laser_scan_fields(scan: Scan) -> LaserScanFields:
+    """:func:`scan_fields` of ``scan``'s configuration, size and first angle (the same for
+    every scan of a stream, so computed once per stream)."""
+    n = len(scan.ranges)
+    return scan_fields(scan.config, n, scan.partial is not None, scan.first, scan.means,
+                       float(scan.angles[0]) if n else None)
+
+
+@lru_cache(maxsize=64)
+def scan_fields(config: DeviceConfig, n: int, interlaced: bool, first: int, means: int,
+                first_angle: float | None) -> LaserScanFields:
     """Angles, timing and range limits of ``scan`` as a LaserScan states them.
 
     Angles from the scan's own beam angles (variant, sub-range or interlaced partial) in
@@ -133,17 +144,14 @@ def laser_scan_fields(scan: Scan) -> LaserScanFields:
     scans at the configured rate (:func:`driver.timing.delivery_interval`: 213 ms at
     38400 Bd 180/0.5, 26.7 ms at 500 kBd); ``range_min`` one count of the units,
     ``range_max`` the measuring mode's largest distance in those units."""
-    config = scan.config
-    n = len(scan.ranges)
-    interlaced = scan.partial is not None
     increment = math.radians(1.0) if interlaced else config.variant.step
-    angle_min = float(scan.angles[0]) + ROS_ANGLE_OFFSET if n else ROS_ANGLE_OFFSET
+    angle_min = first_angle + ROS_ANGLE_OFFSET if n else ROS_ANGLE_OFFSET
     subrange = None
     if not interlaced and n != config.variant.n_values:
-        subrange = (scan.first + 1, scan.first + n)
+        subrange = (first + 1, first + n)
     size = scan_telegram_size(n if interlaced else config.variant.n_values, subrange,
-                              scan.means, config.realtime_indices)
-    period = scan_period(config.variant.resolution, interlaced=interlaced, means=scan.means)
+                              means, config.realtime_indices)
+    period = scan_period(config.variant.resolution, interlaced=interlaced, means=means)
     units = Units(config.units)
     return LaserScanFields(
         angle_min=angle_min,
@@ -166,24 +174,40 @@ def ros_ranges(scan: Scan) -> np.ndarray:
     echo), NaN for dazzle, overflow, low SNR and read errors."""
     ranges = scan.ranges.astype(np.float32)
     reasons = scan.reasons
-    failed = reasons != Reason.OK
-    ranges[failed] = np.nan
-    ranges[np.isin(reasons, NOTHING_IN_RANGE)] = np.inf
+    if reasons.any():  # Reason.OK is 0; (np.isin costs more than the rest of the message)
+        ranges[reasons != Reason.OK] = np.nan
+        ranges[(reasons == NOTHING_IN_RANGE[0]) | (reasons == NOTHING_IN_RANGE[1])] = np.inf
     return ranges
 
 
 def encode_laser_scan(scan: Scan, frame_id: str = "laser") -> bytes:
     """The CDR of a ``sensor_msgs/msg/LaserScan`` of ``scan``: stamp its host timestamp,
     ``frame_id``, fields from :func:`laser_scan_fields`, ranges from :func:`ros_ranges`,
-    no intensities."""
-    f = laser_scan_fields(scan)
+    no intensities. Everything between the stamp and the ranges is the same for every
+    scan of a stream (:func:`_laser_scan_middle`, computed once): per scan only the stamp
+    and the ranges are encoded."""
+    ranges = ros_ranges(scan)
+    middle = _laser_scan_middle(frame_id, laser_scan_fields(scan), len(ranges))
+    return b"".join((ENCAPSULATION, _TIME.pack(*split_time(scan.timestamp)), middle,
+                     ranges.tobytes(), _NO_INTENSITIES))
+
+
+#: An empty intensities sequence (its uint32 count, 4-aligned after float32 ranges).
+_NO_INTENSITIES = b"\x00\x00\x00\x00"
+
+
+@lru_cache(maxsize=64)
+def _laser_scan_middle(frame_id: str, f: LaserScanFields, n: int) -> bytes:
+    """The LaserScan's bytes after the stamp and before the range values: ``frame_id``,
+    the seven float32 fields, the ranges' count (the values then need no padding)."""
     w = CdrWriter()
-    w.header(scan.timestamp, frame_id)
+    w.time(0.0)
+    start = len(w.buf)
+    w.string(frame_id)
     w.pack(_F32x7, f.angle_min, f.angle_max, f.angle_increment, f.time_increment,
            f.scan_time, f.range_min, f.range_max, alignment=4)
-    w.array(ros_ranges(scan), "<f4")
-    w.uint32(0)  # intensities
-    return w.bytes()
+    w.uint32(n)
+    return bytes(w.buf[start:])
 
 
 # ------------------------------------------------------------------ MarkerArray
@@ -257,4 +281,4 @@ def encode_marker_array(scan: Scan, lines: Sequence[Any], style: MarkerStyle = M
 
 __all__ = ["ENCAPSULATION", "NOTHING_IN_RANGE", "ROS_ANGLE_OFFSET", "CdrWriter", "LaserScanFields",
            "MarkerStyle", "encode_laser_scan", "encode_marker_array", "laser_scan_fields",
-           "ros_ranges", "segment_points", "split_time"]
+           "ros_ranges", "scan_fields", "segment_points", "split_time"]
