@@ -168,3 +168,50 @@ def test_laser_scan_bytes_equal_the_field_by_field_writer():
         w.array(ros_ranges(scan), "<f4")
         w.uint32(0)
         assert encode_laser_scan(scan, "base_laser") == w.bytes()
+
+
+def _reference_marker_array(scan, lines, style):
+    """Every Marker field written in .msg order with CdrWriter (what encode_marker_array's
+    cached layout must equal)."""
+    from service.ros2.cdr import CdrWriter, segment_points
+
+    w = CdrWriter()
+    w.uint32(1 + len(lines))
+    for marker_id, kind, action, points in [(0, 0, 3, None)] + [
+            (i, 5, 0, segment_points(line)) for i, line in enumerate(lines)]:
+        w.header(scan.timestamp, style.frame_id)
+        w.string(style.ns)
+        for value in (marker_id, kind, action):
+            w.pack(struct.Struct("<i"), value, alignment=4)
+        for value in (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, style.width, 0.0, 0.0):
+            w.pack(struct.Struct("<d"), value, alignment=8)
+        for value in style.color:
+            w.pack(struct.Struct("<f"), value, alignment=4)
+        w.time(style.lifetime)
+        w.boolean(False)
+        if points is None:
+            w.uint32(0)
+        else:
+            w.array(points, "<f8")
+        w.uint32(0)
+        w.string("")
+        w.header(0.0, "")
+        w.string("")
+        w.uint32(0)
+        w.uint32(0)
+        w.string("")
+        w.string("")
+        w.string("")
+        w.uint32(0)
+        w.boolean(False)
+    return w.bytes()
+
+
+@pytest.mark.parametrize("frame_id, ns", [("laser", "scanlines"), ("l", "n"), ("base_laser", "ab"),
+                                          ("front/laser", "scanlines_lines")])
+def test_marker_array_bytes_equal_the_field_by_field_writer(frame_id, ns):
+    scan = room_scan("180/0.5")
+    lines = extract_lines(scan.ranges, scan.angles, "iepf", seed=1)
+    style = MarkerStyle(frame_id=frame_id, ns=ns, width=0.05, color=(0.1, 0.2, 0.3, 0.9))
+    for some in (lines, lines[:1], []):
+        assert encode_marker_array(scan, some, style) == _reference_marker_array(scan, some, style)

@@ -239,20 +239,43 @@ def segment_points(line: Any) -> np.ndarray:
     return points
 
 
-def _marker(w: CdrWriter, stamp: float, style: MarkerStyle, marker_id: int, kind: int,
-            action: int, points: np.ndarray | None) -> None:
-    w.header(stamp, style.frame_id)
+@lru_cache(maxsize=32)
+def _marker_layout(style: MarkerStyle, phase: int) -> tuple[bytes, bytes, bytes, bytes]:
+    """The constant bytes of a Marker in ``style`` that starts ``phase`` bytes (mod 8)
+    after the encapsulation header: (padding before the stamp, frame_id and ns after it,
+    pose to frame_locked after id/type/action, padding between the points' count and the
+    points). Fields in ``.msg`` order, each aligned as :class:`CdrWriter` aligns it."""
+    w = CdrWriter()
+    w.buf += b"\x00" * phase
+    mark = len(w.buf)
+    w.align(4)
+    before_stamp = bytes(w.buf[mark:])
+    w.time(0.0)
+    mark = len(w.buf)
+    w.string(style.frame_id)
     w.string(style.ns)
-    w.pack(_I32x3, marker_id, kind, action, alignment=4)
+    w.align(4)
+    names = bytes(w.buf[mark:])
+    w.pack(_I32x3, 0, 0, 0, alignment=4)
+    mark = len(w.buf)
     # pose (position 0, orientation identity), scale (x = line width)
     w.pack(_POSE_SCALE, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, style.width, 0.0, 0.0, alignment=8)
     w.pack(_F32x4, *style.color, alignment=4)
     w.time(style.lifetime)
     w.boolean(False)  # frame_locked
-    if points is None:
-        w.uint32(0)
-    else:
-        w.array(points, "<f8")
+    w.align(4)
+    look = bytes(w.buf[mark:])
+    w.uint32(0)  # the points' count
+    mark = len(w.buf)
+    w.align(8)
+    return before_stamp, names, look, bytes(w.buf[mark:])
+
+
+def _marker_tail() -> bytes:
+    """A Marker's bytes after its points, the same at any 4-aligned start (no field in
+    them is aligned to 8): colors, texture_resource, texture, uv_coordinates, text,
+    mesh_resource, mesh_file, mesh_use_embedded_materials."""
+    w = CdrWriter()
     w.uint32(0)  # colors
     w.string("")  # texture_resource
     w.header(0.0, "")  # texture: CompressedImage header, format, data
@@ -264,18 +287,60 @@ def _marker(w: CdrWriter, stamp: float, style: MarkerStyle, marker_id: int, kind
     w.string("")  # mesh_file: filename, data
     w.uint32(0)
     w.boolean(False)  # mesh_use_embedded_materials
+    return bytes(w.buf[len(ENCAPSULATION):])
+
+
+_MARKER_TAIL = _marker_tail()
+
+
+#: One LINE_LIST segment: two geometry_msgs/Point (x, y, z float64).
+_SEGMENT = struct.Struct("<6d")
+
+
+def _segment_bytes(line: Any) -> tuple[int, bytes]:
+    """(number of points, their float64 bytes) of :func:`segment_points`, packed straight
+    from the end points (a handful per line: cheaper than building arrays)."""
+    segments = getattr(line, "segments", None) or ()
+    ends = [(s.start, s.end) for s in segments] if segments else [(line.start, line.end)]
+    # ROS (x, y) = scan-frame (y, -x)
+    return 2 * len(ends), b"".join(_SEGMENT.pack(float(a[1]), -float(a[0]), 0.0,
+                                                 float(b[1]), -float(b[0]), 0.0)
+                                   for a, b in ends)
+
+
+def _marker(w: CdrWriter, stamp: bytes, style: MarkerStyle, marker_id: int, kind: int,
+            action: int, points: tuple[int, bytes] | None) -> None:
+    """One Marker from the cached constant bytes of ``style``; ``stamp`` the packed Time,
+    ``points`` (count, float64 bytes) as :func:`_segment_bytes` gives them, or None."""
+    before_stamp, names, look, before_points = _marker_layout(
+        style, (len(w.buf) - len(ENCAPSULATION)) % 8)
+    buf = w.buf
+    buf += before_stamp
+    buf += stamp
+    buf += names
+    buf += _I32x3.pack(marker_id, kind, action)
+    buf += look
+    if points is None or not points[0]:
+        buf += _U32.pack(0)
+    else:
+        buf += _U32.pack(points[0])
+        buf += before_points
+        buf += points[1]
+    buf += _MARKER_TAIL
 
 
 def encode_marker_array(scan: Scan, lines: Sequence[Any], style: MarkerStyle = MarkerStyle()) -> bytes:
     """The CDR of a ``visualization_msgs/msg/MarkerArray`` of a scan's lines: a DELETEALL
     marker in ``style.ns`` first (stale lines vanish), then one LINE_LIST marker per line,
     id = the line's id (its index, as in the lines JSON), its segments as point pairs;
-    stamp the scan's host timestamp."""
+    stamp the scan's host timestamp. Per marker only the stamp, id and points are
+    encoded; the rest is cached per style (:func:`_marker_layout`)."""
     w = CdrWriter()
     w.uint32(1 + len(lines))
-    _marker(w, scan.timestamp, style, 0, 0, DELETEALL, None)
+    stamp = _TIME.pack(*split_time(scan.timestamp))
+    _marker(w, stamp, style, 0, 0, DELETEALL, None)
     for line_id, line in enumerate(lines):
-        _marker(w, scan.timestamp, style, line_id, LINE_LIST, ADD, segment_points(line))
+        _marker(w, stamp, style, line_id, LINE_LIST, ADD, _segment_bytes(line))
     return w.bytes()
 
 
