@@ -19,7 +19,6 @@ import zenoh.ext
 
 from mapping import extract_lines
 from service.config import ConfigError, from_sources, load_toml
-from service.ros2.cdr import split_time
 from service.ros2.rmw_zenoh import decode_attachment
 from service.ros2.typehash import type_hash
 from service.sinks import ScanStats
@@ -85,7 +84,9 @@ def test_a_ros2_tool_in_another_process_sees_the_node_topics_and_messages():
         assert m["angle_min"] == pytest.approx(-math.pi / 2)
         assert m["angle_max"] == pytest.approx(math.pi / 2)
         assert m["angle_increment"] == pytest.approx(math.radians(1))
-        assert (m["sec"], m["nanosec"]) == split_time(m["stamp_ns"] / 1e9)
+        # header.stamp and the attachment's source timestamp: the same host timestamp (a
+        # float64 of seconds: the two roundings to ns may differ by well under 1 us)
+        assert abs(m["sec"] * 10**9 + m["nanosec"] - m["stamp_ns"]) < 1000
     by_seq = {m["sequence"]: m for m in scans}
     for m in arrays:
         assert m["key"] == (f"{domain}/scan_lines/visualization_msgs::msg::dds_::MarkerArray_/"
