@@ -20,11 +20,12 @@ import math
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
 
-from driver.scan import Reason, Scan, Units
+from driver.scan import DeviceConfig, Reason, Scan, Units
 from driver.timing import REVOLUTION, delivery_interval, scan_period, scan_telegram_size
 
 #: CDR_LE: plain CDR, little-endian, no options.
@@ -124,6 +125,16 @@ class LaserScanFields:
 
 
 def laser_scan_fields(scan: Scan) -> LaserScanFields:
+    """:func:`scan_fields` of ``scan``'s configuration, size and first angle (the same for
+    every scan of a stream, so computed once per stream)."""
+    n = len(scan.ranges)
+    return scan_fields(scan.config, n, scan.partial is not None, scan.first, scan.means,
+                       float(scan.angles[0]) if n else None)
+
+
+@lru_cache(maxsize=64)
+def scan_fields(config: DeviceConfig, n: int, interlaced: bool, first: int, means: int,
+                first_angle: float | None) -> LaserScanFields:
     """Angles, timing and range limits of ``scan`` as a LaserScan states them.
 
     Angles from the scan's own beam angles (variant, sub-range or interlaced partial) in
@@ -133,17 +144,14 @@ def laser_scan_fields(scan: Scan) -> LaserScanFields:
     scans at the configured rate (:func:`driver.timing.delivery_interval`: 213 ms at
     38400 Bd 180/0.5, 26.7 ms at 500 kBd); ``range_min`` one count of the units,
     ``range_max`` the measuring mode's largest distance in those units."""
-    config = scan.config
-    n = len(scan.ranges)
-    interlaced = scan.partial is not None
     increment = math.radians(1.0) if interlaced else config.variant.step
-    angle_min = float(scan.angles[0]) + ROS_ANGLE_OFFSET if n else ROS_ANGLE_OFFSET
+    angle_min = first_angle + ROS_ANGLE_OFFSET if n else ROS_ANGLE_OFFSET
     subrange = None
     if not interlaced and n != config.variant.n_values:
-        subrange = (scan.first + 1, scan.first + n)
+        subrange = (first + 1, first + n)
     size = scan_telegram_size(n if interlaced else config.variant.n_values, subrange,
-                              scan.means, config.realtime_indices)
-    period = scan_period(config.variant.resolution, interlaced=interlaced, means=scan.means)
+                              means, config.realtime_indices)
+    period = scan_period(config.variant.resolution, interlaced=interlaced, means=means)
     units = Units(config.units)
     return LaserScanFields(
         angle_min=angle_min,
@@ -166,24 +174,40 @@ def ros_ranges(scan: Scan) -> np.ndarray:
     echo), NaN for dazzle, overflow, low SNR and read errors."""
     ranges = scan.ranges.astype(np.float32)
     reasons = scan.reasons
-    failed = reasons != Reason.OK
-    ranges[failed] = np.nan
-    ranges[np.isin(reasons, NOTHING_IN_RANGE)] = np.inf
+    if reasons.any():  # Reason.OK is 0; (np.isin costs more than the rest of the message)
+        ranges[reasons != Reason.OK] = np.nan
+        ranges[(reasons == NOTHING_IN_RANGE[0]) | (reasons == NOTHING_IN_RANGE[1])] = np.inf
     return ranges
 
 
 def encode_laser_scan(scan: Scan, frame_id: str = "laser") -> bytes:
     """The CDR of a ``sensor_msgs/msg/LaserScan`` of ``scan``: stamp its host timestamp,
     ``frame_id``, fields from :func:`laser_scan_fields`, ranges from :func:`ros_ranges`,
-    no intensities."""
-    f = laser_scan_fields(scan)
+    no intensities. Everything between the stamp and the ranges is the same for every
+    scan of a stream (:func:`_laser_scan_middle`, computed once): per scan only the stamp
+    and the ranges are encoded."""
+    ranges = ros_ranges(scan)
+    middle = _laser_scan_middle(frame_id, laser_scan_fields(scan), len(ranges))
+    return b"".join((ENCAPSULATION, _TIME.pack(*split_time(scan.timestamp)), middle,
+                     ranges.tobytes(), _NO_INTENSITIES))
+
+
+#: An empty intensities sequence (its uint32 count, 4-aligned after float32 ranges).
+_NO_INTENSITIES = b"\x00\x00\x00\x00"
+
+
+@lru_cache(maxsize=64)
+def _laser_scan_middle(frame_id: str, f: LaserScanFields, n: int) -> bytes:
+    """The LaserScan's bytes after the stamp and before the range values: ``frame_id``,
+    the seven float32 fields, the ranges' count (the values then need no padding)."""
     w = CdrWriter()
-    w.header(scan.timestamp, frame_id)
+    w.time(0.0)
+    start = len(w.buf)
+    w.string(frame_id)
     w.pack(_F32x7, f.angle_min, f.angle_max, f.angle_increment, f.time_increment,
            f.scan_time, f.range_min, f.range_max, alignment=4)
-    w.array(ros_ranges(scan), "<f4")
-    w.uint32(0)  # intensities
-    return w.bytes()
+    w.uint32(n)
+    return bytes(w.buf[start:])
 
 
 # ------------------------------------------------------------------ MarkerArray
@@ -215,20 +239,43 @@ def segment_points(line: Any) -> np.ndarray:
     return points
 
 
-def _marker(w: CdrWriter, stamp: float, style: MarkerStyle, marker_id: int, kind: int,
-            action: int, points: np.ndarray | None) -> None:
-    w.header(stamp, style.frame_id)
+@lru_cache(maxsize=32)
+def _marker_layout(style: MarkerStyle, phase: int) -> tuple[bytes, bytes, bytes, bytes]:
+    """The constant bytes of a Marker in ``style`` that starts ``phase`` bytes (mod 8)
+    after the encapsulation header: (padding before the stamp, frame_id and ns after it,
+    pose to frame_locked after id/type/action, padding between the points' count and the
+    points). Fields in ``.msg`` order, each aligned as :class:`CdrWriter` aligns it."""
+    w = CdrWriter()
+    w.buf += b"\x00" * phase
+    mark = len(w.buf)
+    w.align(4)
+    before_stamp = bytes(w.buf[mark:])
+    w.time(0.0)
+    mark = len(w.buf)
+    w.string(style.frame_id)
     w.string(style.ns)
-    w.pack(_I32x3, marker_id, kind, action, alignment=4)
+    w.align(4)
+    names = bytes(w.buf[mark:])
+    w.pack(_I32x3, 0, 0, 0, alignment=4)
+    mark = len(w.buf)
     # pose (position 0, orientation identity), scale (x = line width)
     w.pack(_POSE_SCALE, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, style.width, 0.0, 0.0, alignment=8)
     w.pack(_F32x4, *style.color, alignment=4)
     w.time(style.lifetime)
     w.boolean(False)  # frame_locked
-    if points is None:
-        w.uint32(0)
-    else:
-        w.array(points, "<f8")
+    w.align(4)
+    look = bytes(w.buf[mark:])
+    w.uint32(0)  # the points' count
+    mark = len(w.buf)
+    w.align(8)
+    return before_stamp, names, look, bytes(w.buf[mark:])
+
+
+def _marker_tail() -> bytes:
+    """A Marker's bytes after its points, the same at any 4-aligned start (no field in
+    them is aligned to 8): colors, texture_resource, texture, uv_coordinates, text,
+    mesh_resource, mesh_file, mesh_use_embedded_materials."""
+    w = CdrWriter()
     w.uint32(0)  # colors
     w.string("")  # texture_resource
     w.header(0.0, "")  # texture: CompressedImage header, format, data
@@ -240,21 +287,63 @@ def _marker(w: CdrWriter, stamp: float, style: MarkerStyle, marker_id: int, kind
     w.string("")  # mesh_file: filename, data
     w.uint32(0)
     w.boolean(False)  # mesh_use_embedded_materials
+    return bytes(w.buf[len(ENCAPSULATION):])
+
+
+_MARKER_TAIL = _marker_tail()
+
+
+#: One LINE_LIST segment: two geometry_msgs/Point (x, y, z float64).
+_SEGMENT = struct.Struct("<6d")
+
+
+def _segment_bytes(line: Any) -> tuple[int, bytes]:
+    """(number of points, their float64 bytes) of :func:`segment_points`, packed straight
+    from the end points (a handful per line: cheaper than building arrays)."""
+    segments = getattr(line, "segments", None) or ()
+    ends = [(s.start, s.end) for s in segments] if segments else [(line.start, line.end)]
+    # ROS (x, y) = scan-frame (y, -x)
+    return 2 * len(ends), b"".join(_SEGMENT.pack(float(a[1]), -float(a[0]), 0.0,
+                                                 float(b[1]), -float(b[0]), 0.0)
+                                   for a, b in ends)
+
+
+def _marker(w: CdrWriter, stamp: bytes, style: MarkerStyle, marker_id: int, kind: int,
+            action: int, points: tuple[int, bytes] | None) -> None:
+    """One Marker from the cached constant bytes of ``style``; ``stamp`` the packed Time,
+    ``points`` (count, float64 bytes) as :func:`_segment_bytes` gives them, or None."""
+    before_stamp, names, look, before_points = _marker_layout(
+        style, (len(w.buf) - len(ENCAPSULATION)) % 8)
+    buf = w.buf
+    buf += before_stamp
+    buf += stamp
+    buf += names
+    buf += _I32x3.pack(marker_id, kind, action)
+    buf += look
+    if points is None or not points[0]:
+        buf += _U32.pack(0)
+    else:
+        buf += _U32.pack(points[0])
+        buf += before_points
+        buf += points[1]
+    buf += _MARKER_TAIL
 
 
 def encode_marker_array(scan: Scan, lines: Sequence[Any], style: MarkerStyle = MarkerStyle()) -> bytes:
     """The CDR of a ``visualization_msgs/msg/MarkerArray`` of a scan's lines: a DELETEALL
     marker in ``style.ns`` first (stale lines vanish), then one LINE_LIST marker per line,
     id = the line's id (its index, as in the lines JSON), its segments as point pairs;
-    stamp the scan's host timestamp."""
+    stamp the scan's host timestamp. Per marker only the stamp, id and points are
+    encoded; the rest is cached per style (:func:`_marker_layout`)."""
     w = CdrWriter()
     w.uint32(1 + len(lines))
-    _marker(w, scan.timestamp, style, 0, 0, DELETEALL, None)
+    stamp = _TIME.pack(*split_time(scan.timestamp))
+    _marker(w, stamp, style, 0, 0, DELETEALL, None)
     for line_id, line in enumerate(lines):
-        _marker(w, scan.timestamp, style, line_id, LINE_LIST, ADD, segment_points(line))
+        _marker(w, stamp, style, line_id, LINE_LIST, ADD, _segment_bytes(line))
     return w.bytes()
 
 
 __all__ = ["ENCAPSULATION", "NOTHING_IN_RANGE", "ROS_ANGLE_OFFSET", "CdrWriter", "LaserScanFields",
            "MarkerStyle", "encode_laser_scan", "encode_marker_array", "laser_scan_fields",
-           "ros_ranges", "segment_points", "split_time"]
+           "ros_ranges", "scan_fields", "segment_points", "split_time"]
