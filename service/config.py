@@ -324,8 +324,8 @@ OPTIONS: tuple[Option, ...] = (
     Option("ros2", "ros2", validators.boolean("ros2"), "publish to ROS 2 the way rmw_zenoh does "
            "(Jazzy and later): sensor_msgs/msg/LaserScan on the scan topic, "
            "visualization_msgs/msg/MarkerArray on the lines topic, and the node's and topics' "
-           "liveliness tokens; --ros2 alone is true (default: false)", "BOOL", nargs="?",
-           const="true", toml=("boolean",), example="ros2 = true"),
+           "liveliness tokens; --no-ros2 turns it off again (default: off)", None,
+           action=argparse.BooleanOptionalAction, toml=("boolean",), example="ros2 = true"),
     Option("ros2-domain", "ros2_domain", ros2_domain, "ROS domain id (ROS_DOMAIN_ID) of --ros2: "
            f"0..{ROS_DOMAIN_MAX} (default: 0)", "ID", toml=("integer",), example="ros2-domain = 0"),
     Option("ros2-node", "ros2_node", ros2_name("ros2-node"), "ROS node name of --ros2 "
@@ -355,8 +355,9 @@ def add_arguments(parser: argparse.ArgumentParser, exclude: tuple[str, ...] = ()
     for opt in OPTIONS:
         if opt.name in exclude:
             continue
-        kwargs: dict[str, Any] = {"metavar": opt.metavar, "help": opt.help, "default": None,
-                                  "dest": opt.attr}
+        kwargs: dict[str, Any] = {"help": opt.help, "default": None, "dest": opt.attr}
+        if opt.metavar is not None:  # a switch (BooleanOptionalAction) takes none
+            kwargs["metavar"] = opt.metavar
         if opt.action:
             kwargs["action"] = opt.action
         if opt.nargs:

@@ -149,7 +149,6 @@ def test_sequence_numbers_start_at_1_per_publisher_and_close_removes_the_tokens(
 
 
 @pytest.mark.parametrize("flag, value, accepted", [
-    ("--ros2", "maybe", "accepted: true, false"),
     ("--ros2-domain", "233", "accepted: an integer 0..232"),
     ("--ros2-domain", "-1", "accepted: an integer 0..232"),
     ("--ros2-node", "2d", "accepted: letters, digits and '_'"),
@@ -161,6 +160,17 @@ def test_bad_ros2_options_exit_2_naming_the_option(flag, value, accepted):
     r = cli("run", "--rerun", "off", f"{flag}={value}", timeout=30)
     assert r.returncode == 2, r
     assert f"{flag}: invalid value {value!r}" in r.stderr and accepted in r.stderr, r.stderr
+
+
+def test_ros2_is_a_switch_that_takes_no_value_so_replay_keeps_its_file():
+    from service.cli import build_parser
+
+    args = build_parser().parse_args(["replay", "--ros2", "log.clf"])
+    assert (args.ros2, args.file) == (True, "log.clf")
+    assert build_parser().parse_args(["replay", "log.clf", "--no-ros2"]).ros2 is False
+    assert build_parser().parse_args(["run"]).ros2 is None  # unset: the TOML file may set it
+    r = cli("run", "--rerun", "off", "--ros2=maybe", timeout=30)
+    assert r.returncode == 2 and "--ros2" in r.stderr, r
 
 
 def test_the_toml_keys_set_the_ros2_options(tmp_path):
