@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from fixtures.world import NoiseModel, Wall, World, simulate_scan
@@ -19,18 +19,21 @@ from service.benchmark.synthetic import default_params
 
 SIGMA = 0.03  # every method's default range noise, metres
 K = 5.0  # every method's default free_space_sigmas
+MIN_RANGE = 0.01  # every method's default min_range: a reading at or below it is no return
 ANGLES = np.radians(np.arange(361) * 0.5)
 ROBOT = (0.0, 0.0, math.pi / 2)  # facing north: the scan's pi/2 beam points along +y
 
 
 def unexplained(lines, ranges, angles, margin=K * SIGMA, side=0) -> np.ndarray:
-    """Indices of the finite rays that meet a segment of ``lines`` and return more than
-    ``margin`` metres from it along the ray: beyond it (side > 0), in front (side < 0) or
-    either (0)."""
+    """Indices of the rays with a return (finite, beyond ``MIN_RANGE``) that meet a segment
+    of ``lines`` and return more than ``margin`` metres from it along the ray: beyond it
+    (side > 0), in front (side < 0) or either (0)."""
     p, q = segment_end_points(lines)
     if p.size == 0:
         return np.empty(0, dtype=int)
-    dr = np.asarray(ranges)[None, :] - segment_ranges(angles, p, q)
+    ranges = np.asarray(ranges, dtype=float)
+    ranges = np.where(ranges > MIN_RANGE, ranges, np.nan)  # no return: no evidence
+    dr = ranges[None, :] - segment_ranges(angles, p, q)
     with np.errstate(invalid="ignore"):
         off = dr > margin if side > 0 else dr < -margin if side < 0 else np.abs(dr) > margin
     return np.flatnonzero(off.any(axis=0))
@@ -176,6 +179,8 @@ def test_no_segment_bridges_the_slots_of_a_slatted_wall(method):
 @given(slots=st.lists(st.tuples(st.floats(-3.5, 3.3), st.floats(0.05, 0.4)), max_size=5),
        wall_y=st.floats(1.5, 5.0), depth=st.floats(0.5, 4.0), spurious=st.sampled_from([0.0, 0.2]),
        seed=st.integers(0, 2**16))
+# a spurious 7 mm reading (at or below min_range: no return) inside a segment of the wall
+@example(slots=[], wall_y=2.0, depth=1.0, spurious=0.2, seed=44895)
 def test_no_segment_spans_a_ray_that_saw_through_it(method, slots, wall_y, depth, spurious, seed):
     merged = []
     for a, w in sorted(slots):
