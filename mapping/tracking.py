@@ -202,12 +202,19 @@ def _extent_compatible(track_extent: np.ndarray, line_intervals: np.ndarray, gap
     return bool(np.any(lo - hi <= gap))
 
 
+def _innovations(r: float, alpha: float, track_r: np.ndarray, track_alpha: np.ndarray) -> np.ndarray:
+    """(n, 2) the line (r m, alpha rad) minus each track's (r, alpha), alpha wrapped, in the
+    track's sign convention: near r = 0 a line may be written with the opposite normal
+    (-r, alpha + pi), and the writing nearer in alpha is the one compared."""
+    straight = np.mod(alpha - track_alpha + math.pi, _TWO_PI) - math.pi
+    flipped = np.mod(alpha + math.pi - track_alpha + math.pi, _TWO_PI) - math.pi
+    use_flipped = np.abs(flipped) < np.abs(straight)
+    return np.column_stack([np.where(use_flipped, -r, r) - track_r, np.where(use_flipped, flipped, straight)])
+
+
 def _innovation(line: Line, track: Track) -> np.ndarray:
-    """(r, alpha) of the line minus the track's, in the track's sign convention (near r = 0 a
-    line may be written with the opposite normal), alpha wrapped."""
-    straight = np.array([line.r - track.r, _wrap(line.alpha - track.alpha)])
-    flipped = np.array([-line.r - track.r, _wrap(line.alpha + math.pi - track.alpha)])
-    return straight if abs(straight[1]) <= abs(flipped[1]) else flipped
+    """(2,) the line's (r, alpha) minus the track's (see :func:`_innovations`)."""
+    return _innovations(line.r, line.alpha, np.array([track.r]), np.array([track.alpha]))[0]
 
 
 class LineTracker:
@@ -242,14 +249,27 @@ class LineTracker:
             track.covariance = track.covariance + noise
 
     def _cost(self, lines: list[Line]) -> np.ndarray:
+        """(lines, tracks) squared Mahalanobis distances of (r, alpha), inf outside the gate
+        or where the line's segments neither overlap nor continue the track's extent."""
         cost = np.full((len(lines), len(self._tracks)), np.inf)
+        if not self._tracks:
+            return cost
+        track_r = np.array([t.r for t in self._tracks])
+        track_alpha = np.array([t.alpha for t in self._tracks])
+        track_cov = np.array([t.covariance for t in self._tracks])
         for i, line in enumerate(lines):
-            for j, track in enumerate(self._tracks):
-                innov = _innovation(line, track)
-                d2 = float(innov @ np.linalg.solve(track.covariance + line.covariance, innov))
-                if d2 <= self.params.gate and _extent_compatible(
-                        track.extent, _segment_intervals(line, track.direction), self.params.extent_gap):
-                    cost[i, j] = d2
+            innov = _innovations(line.r, line.alpha, track_r, track_alpha)
+            s = track_cov + np.asarray(line.covariance)
+            det = s[:, 0, 0] * s[:, 1, 1] - s[:, 0, 1] * s[:, 1, 0]
+            # innov^T S^-1 innov with the closed-form 2x2 inverse
+            d2 = (s[:, 1, 1] * innov[:, 0] ** 2 - (s[:, 0, 1] + s[:, 1, 0]) * innov[:, 0] * innov[:, 1]
+                  + s[:, 0, 0] * innov[:, 1] ** 2) / det
+            ends = np.array([(seg.start, seg.end) for seg in line.segments])  # (k, 2, 2) metres
+            for j in np.flatnonzero(d2 <= self.params.gate):
+                track = self._tracks[j]
+                intervals = np.sort(ends @ track.direction, axis=1)
+                if _extent_compatible(track.extent, intervals, self.params.extent_gap):
+                    cost[i, j] = d2[j]
         return cost
 
     def update(self, lines: list[Line], motion=None) -> list[int]:
@@ -295,10 +315,13 @@ class LineTracker:
     def _fuse(self, track: Track, line: Line) -> None:
         """Kalman update of the track's (r, alpha) with the line's, and its extent's union."""
         innov = _innovation(line, track)
-        gain = track.covariance @ np.linalg.inv(track.covariance + line.covariance)
-        track.r += float(gain[0] @ innov)
-        track.alpha += float(gain[1] @ innov)
-        covariance = (np.eye(2) - gain) @ track.covariance
+        p = track.covariance
+        s = p + np.asarray(line.covariance)
+        s_inv = np.array([[s[1, 1], -s[0, 1]], [-s[1, 0], s[0, 0]]]) / (s[0, 0] * s[1, 1] - s[0, 1] * s[1, 0])
+        gain = p @ s_inv
+        track.r += float(gain[0, 0] * innov[0] + gain[0, 1] * innov[1])
+        track.alpha += float(gain[1, 0] * innov[0] + gain[1, 1] * innov[1])
+        covariance = p - gain @ p
         track.covariance = 0.5 * (covariance + covariance.T)
         track._flip_if_negative()
         track.extent = _union(np.vstack([track.extent, _segment_intervals(line, track.direction)]))
