@@ -228,3 +228,25 @@ def test_bad_params_and_motion_name_the_problem():
         TrackerParams(misses=0)
     with pytest.raises(ValueError, match="motion"):
         LineTracker().update([], motion=(1.0, float("nan"), 0.0))
+
+
+def test_line_through_the_sensor_keeps_its_track_across_the_normal_flip():
+    # A wall passing 1 cm from the sensor: the fit may write it with either normal.
+    tracker = LineTracker()
+    (wall,) = tracker.update([_line(0.01, 0.4, -2, 2)])
+    flipped = _line(0.005, 0.4 - math.pi, -2, 2)  # the same wall, 1.5 cm away, the other normal
+    assert tracker.update([flipped]) == [wall]
+    track = tracker.tracks[0]
+    assert track.r >= 0 and abs(math.remainder(track.alpha - 0.4, math.pi)) < 0.01
+    same_normal = abs(math.remainder(track.alpha - 0.4, 2 * math.pi)) < 0.01
+    signed_r = track.r if same_normal else -track.r  # in the first scan's normal (0.4 rad)
+    assert -0.005 < signed_r < 0.01  # fused between the two sightings, not at 0.005 + 0.01 apart
+
+
+def test_ids_are_never_reused():
+    tracker = LineTracker(TrackerParams(misses=1))
+    seen = []
+    for k in range(20):
+        seen += tracker.update([_line(1.0 + k, 0.1 * k, -1, 1)])  # every scan a new wall, the old one dies
+        assert len(tracker.tracks) == 1
+    assert seen == sorted(set(seen)) and len(seen) == 20
