@@ -165,6 +165,16 @@ def test_collinear_walls_far_apart_stay_two_tracks():
     assert tracker.update([_line(3.0, 0.5, -2.5, -1)]) == [ids[0]]
 
 
+def test_collinear_wall_seen_alone_far_from_the_track_is_a_new_track():
+    # The same (r, alpha) exactly: only the extent check tells the walls apart.
+    tracker = LineTracker(TrackerParams(extent_gap=1.0))
+    for _ in range(5):
+        (first,) = tracker.update([_line(3.0, 0.5, -6, -3)])
+    (second,) = tracker.update([_line(3.0, 0.5, 4, 7)])
+    assert second != first
+    np.testing.assert_allclose(tracker.tracks[0].extent, [[-6, -3]], atol=1e-9)
+
+
 def test_wall_that_disappears_dies_after_misses_and_a_new_one_gets_a_new_id():
     params = TrackerParams(misses=5)
     tracker = LineTracker(params)
