@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -35,6 +34,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _daemon import stop_daemon  # benchmarks/_daemon.py: this script's directory is on sys.path
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
@@ -180,11 +180,7 @@ def run_variant(variant: str, seconds: float) -> dict:
             baseline = zenoh_baseline(baseline_endpoint, sub, rate, size,
                                       min(seconds, 10.0))
         finally:
-            daemon.send_signal(signal.SIGTERM)
-            try:
-                daemon.wait(20)
-            except subprocess.TimeoutExpired:
-                os.killpg(daemon.pid, signal.SIGKILL)
+            stop_daemon(daemon)
             sub.close()
     t_end = np.array([h.t_end for h in history])
     index = {h.index: i for i, h in enumerate(history)}

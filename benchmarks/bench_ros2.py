@@ -23,7 +23,6 @@ import argparse
 import json
 import os
 import re
-import signal
 import socket
 import subprocess
 import sys
@@ -32,6 +31,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _daemon import stop_daemon  # benchmarks/_daemon.py: this script's directory is on sys.path
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
@@ -127,11 +127,7 @@ def one_run(ros2: bool, seconds: float, label: str, variant: str) -> dict:
             time.sleep(1.2)  # one more status line after the window
             status1 = STATUS.findall(log_text())[-1]
         finally:
-            daemon.send_signal(signal.SIGTERM)
-            try:
-                daemon.wait(20)
-            except subprocess.TimeoutExpired:
-                os.killpg(daemon.pid, signal.SIGKILL)
+            stop_daemon(daemon)
             sub.stdin.close()
             sub.wait(10)
         text = log_text()

@@ -37,7 +37,6 @@ import argparse
 import contextlib
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -46,6 +45,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from _daemon import stop_daemon  # benchmarks/_daemon.py: this script's directory is on sys.path
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
@@ -198,12 +198,7 @@ def measure(args: argparse.Namespace) -> dict:
                           f"(sinks {st.get('sink_dropped', '-')}), backend {st.get('backend', '-')}, "
                           f"load {os.getloadavg()[0]:.2f}", flush=True)
         finally:
-            daemon.send_signal(signal.SIGTERM)
-            try:
-                rc = daemon.wait(20)
-            except subprocess.TimeoutExpired:
-                os.killpg(daemon.pid, signal.SIGKILL)
-                rc = None
+            rc = stop_daemon(daemon)
             time.sleep(0.3)
             collect(emu.history, sent, late)
             sub.close()
