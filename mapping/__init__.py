@@ -20,11 +20,13 @@ from mapping.breakpoints import BreakpointParams
 from mapping.cost import LineSetCost, params_cost
 from mapping.freespace import cut_lines
 from mapping.line import Line, Segment
+from mapping.tracking import LineTracker, Track, TrackerParams, transform_line
 from mapping.wsac import WSACParams, extract_wsac
 
 __all__ = [
-    "METHODS", "BreakpointParams", "IEPFParams", "Line", "LineSetCost", "SMSMParams", "Segment",
-    "WSACParams", "extract_lines", "params_class",
+    "METHODS", "BreakpointParams", "IEPFParams", "Line", "LineSetCost", "LineTracker",
+    "SMSMParams", "Segment", "Track", "TrackerParams", "WSACParams", "extract_lines",
+    "params_class", "transform_line",
 ]
 
 _DEFAULT_WSAC = WSACParams()
