@@ -1,0 +1,119 @@
+"""A scan's lines as arrays (`LineSet`): what registration and tracking vectorise over.
+
+    lines_xy = LineSet.from_lines(lines, ranges, angles)   # the scan frame
+    in_world = lines_xy.transformed(pose)                  # pose = the scan frame's (x, y, theta)
+
+Every array is in one frame; :meth:`LineSet.transformed` moves all of them at once with
+the covariances propagated (the pose itself taken as exact).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from mapping.line import Line
+
+__all__ = ["LineSet", "compose", "invert", "wrap_angle"]
+
+_TWO_PI = 2.0 * math.pi
+
+
+def wrap_angle(angle):
+    """Angles (rad, scalar or array) wrapped into (-pi, pi], as `Line.alpha`."""
+    return math.pi - np.mod(math.pi - np.asarray(angle, dtype=float), _TWO_PI)
+
+
+def compose(a, b) -> np.ndarray:
+    """The pose ``a ∘ b`` (x m, y m, theta rad): ``b`` given in the frame whose pose is ``a``."""
+    ax, ay, at = (float(v) for v in a)
+    bx, by, bt = (float(v) for v in b)
+    c, s = math.cos(at), math.sin(at)
+    return np.array([ax + c * bx - s * by, ay + s * bx + c * by, float(wrap_angle(at + bt))])
+
+
+def invert(a) -> np.ndarray:
+    """The inverse pose of ``a`` (x m, y m, theta rad): ``compose(a, invert(a)) == 0``."""
+    ax, ay, at = (float(v) for v in a)
+    c, s = math.cos(at), math.sin(at)
+    return np.array([-c * ax - s * ay, s * ax - c * ay, float(wrap_angle(-at))])
+
+
+@dataclass(frozen=True, eq=False)
+class LineSet:
+    """n lines, their k segments and their m readings, as arrays in one frame.
+
+    r: (n,) metres >= 0; alpha: (n,) rad, the Hesse normal form x cos(alpha) + y sin(alpha) = r.
+    covariance: (n, 2, 2) of (r, alpha) (m^2, m rad, rad^2).
+    segments: (k, 2, 2) end points (metres) of the observed pieces: segments[i, 0] the start,
+        segments[i, 1] the end. segment_line: (k,) the line each piece belongs to.
+    points: (m, 2) metres, the readings the lines explain; point_line: (m,) their line.
+    n_points: (n,) readings per line.
+    """
+
+    r: np.ndarray
+    alpha: np.ndarray
+    covariance: np.ndarray
+    segments: np.ndarray
+    segment_line: np.ndarray
+    points: np.ndarray
+    point_line: np.ndarray
+    n_points: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.r)
+
+    @classmethod
+    def empty(cls) -> LineSet:
+        return cls(np.zeros(0), np.zeros(0), np.zeros((0, 2, 2)), np.zeros((0, 2, 2)),
+                   np.zeros(0, dtype=np.intp), np.zeros((0, 2)), np.zeros(0, dtype=np.intp),
+                   np.zeros(0, dtype=np.intp))
+
+    @classmethod
+    def from_lines(cls, lines: list[Line], ranges=None, angles=None) -> LineSet:
+        """The lines of one scan; with ``ranges`` and ``angles`` (metres, radians: the scan
+        the lines were found in) also their readings, else ``points`` is empty."""
+        if not lines:
+            return cls.empty()
+        r = np.array([ln.r for ln in lines], dtype=float)
+        alpha = np.array([ln.alpha for ln in lines], dtype=float)
+        covariance = np.array([ln.covariance for ln in lines], dtype=float).reshape(-1, 2, 2)
+        segments = np.array([(s.start, s.end) for ln in lines for s in ln.segments], dtype=float).reshape(-1, 2, 2)
+        segment_line = np.repeat(np.arange(len(lines)), [len(ln.segments) for ln in lines])
+        n_points = np.array([ln.n_points for ln in lines], dtype=np.intp)
+        if ranges is not None and angles is not None:
+            idx = np.concatenate([np.asarray(ln.indices, dtype=np.intp) for ln in lines])
+            rng = np.asarray(ranges, dtype=float)[idx]
+            ang = np.asarray(angles, dtype=float)[idx]
+            points = np.column_stack([rng * np.cos(ang), rng * np.sin(ang)])
+            point_line = np.repeat(np.arange(len(lines)), [len(ln.indices) for ln in lines])
+        else:
+            points, point_line = np.zeros((0, 2)), np.zeros(0, dtype=np.intp)
+        return cls(r, alpha, covariance, segments, segment_line, points, point_line, n_points)
+
+    def transformed(self, pose) -> LineSet:
+        """The same lines in the parent frame, where this frame's pose is ``pose`` (x m, y m,
+        theta rad): a point p becomes R(theta) p + (x, y). Covariances are propagated with
+        the pose taken as exact; a line whose r turns negative is written with the opposite
+        normal (r >= 0 always)."""
+        x, y, theta = (float(v) for v in pose)
+        c, s = math.cos(theta), math.sin(theta)
+        rot = np.array([[c, -s], [s, c]])
+        t = np.array([x, y])
+        alpha = self.alpha + theta
+        ca, sa = np.cos(alpha), np.sin(alpha)
+        r = self.r + x * ca + y * sa
+        # d r' / d alpha = t . (-sin alpha', cos alpha')
+        jac = np.zeros((len(r), 2, 2))
+        jac[:, 0, 0] = 1.0
+        jac[:, 0, 1] = -x * sa + y * ca
+        jac[:, 1, 1] = 1.0
+        flip = r < 0
+        r = np.where(flip, -r, r)
+        alpha = np.where(flip, alpha + math.pi, alpha)
+        jac[flip, 0, :] *= -1.0
+        cov = jac @ self.covariance @ np.swapaxes(jac, 1, 2)
+        return LineSet(r, wrap_angle(alpha), cov, self.segments @ rot.T + t, self.segment_line,
+                       self.points @ rot.T + t, self.point_line, self.n_points)
