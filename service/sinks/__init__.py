@@ -38,12 +38,17 @@ log = logging.getLogger("scanlines.sinks")
 
 @dataclass(frozen=True)
 class ScanStats:
-    """Per-scan facts the worker measured. Seconds; ``received`` is time.time() of the hand-off."""
+    """Per-scan facts the worker measured. Seconds; ``received`` is time.time() of the hand-off.
+
+    ``tracking``: the line map's step for this scan (`mapping.mapper.MapperStep`: each line's
+    ``track_ids`` and the sensor's ``pose``), None when tracking is off.
+    """
 
     processing_s: float
     received: float
     n_lines: int
     dropped: int = 0
+    tracking: Any = None
 
 
 @dataclass(frozen=True)
