@@ -39,6 +39,7 @@ reason in :class:`CarmenStats` and skipped, never raised.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import gzip
 import math
 from collections.abc import Iterator
@@ -136,8 +137,10 @@ class CarmenScan:
 
     ``ranges`` in metres (NaN for no-return codes), ``angles`` in radians in the
     LMS scan frame (0 = right, counter-clockwise), ``timestamp`` the IPC timestamp
-    (seconds), ``pose`` the logged (x, y, theta) (metres, radians), ``line`` the
-    1-based line number in the file.
+    (seconds), ``pose`` the logged (x, y, theta) (metres, radians; in SLAM-corrected
+    logs the corrected pose), ``line`` the 1-based line number in the file,
+    ``odometry`` the raw odometry (x, y, theta) of the last ``ODOM`` record before
+    this scan in the file (None if none came before it).
     """
 
     ranges: np.ndarray
@@ -145,6 +148,7 @@ class CarmenScan:
     timestamp: float
     pose: tuple[float, float, float]
     line: int
+    odometry: tuple[float, float, float] | None = None
 
 
 @dataclass
@@ -242,14 +246,30 @@ def parse_flaser(text: str, line: int = 0, rules: RangeRules | None = None) -> C
     return CarmenScan(ranges, angles, timestamp, (float(x), float(y), float(theta)), line)
 
 
+def parse_odom(text: str) -> tuple[float, float, float] | None:
+    """The (x m, y m, theta rad) of an ``ODOM x y theta tv rv accel ts host ts`` line;
+    None for any other line or a malformed or non-finite one."""
+    if not text.startswith("ODOM"):
+        return None
+    fields = text.split()
+    try:
+        x, y, theta = (float(v) for v in fields[1:4])
+    except ValueError:
+        return None
+    if not all(math.isfinite(v) for v in (x, y, theta)):
+        return None
+    return x, y, theta
+
+
 def read_carmen(path: str | Path, stats: CarmenStats | None = None,
                 limit: int | None = None) -> Iterator[CarmenScan]:
     """Yield the ``FLASER`` scans of a CARMEN log (plain or gzip), in file order.
 
     Malformed ``FLASER`` lines are counted in ``stats.skipped`` (by reason) and
     skipped; ``PARAM robot_front_laser_max`` sets ``stats.rules.max_range``;
-    ``limit`` stops after that many scans. A file that ends early (a cut ``.gz``)
-    raises EOFError after the scans before the cut.
+    ``limit`` stops after that many scans. Each scan carries the last ``ODOM``
+    record before it (``CarmenScan.odometry``). A file that ends early (a cut
+    ``.gz``) raises EOFError after the scans before the cut.
     """
     stats = stats if stats is not None else CarmenStats()
     rules = stats.rules
@@ -257,8 +277,12 @@ def read_carmen(path: str | Path, stats: CarmenStats | None = None,
     with open(path, "rb") as probe:
         gzipped = probe.read(2) == b"\x1f\x8b"  # whatever the file is called
     opener = gzip.open if gzipped else open
+    odometry = None
     with opener(path, "rt", encoding="ascii", errors="replace") as fh:
         for number, text in enumerate(fh, start=1):
+            if text.startswith("ODOM"):
+                odometry = parse_odom(text) or odometry
+                continue
             param = _parse_param(text) if text.startswith("PARAM") else None
             if param and param[0] == "robot_front_laser_max":
                 with contextlib.suppress(ValueError):
@@ -276,6 +300,8 @@ def read_carmen(path: str | Path, stats: CarmenStats | None = None,
                 continue
             if scan is None:
                 continue
+            if odometry is not None:
+                scan = dataclasses.replace(scan, odometry=odometry)
             stats.scans += 1
             stats.no_return += int(np.isnan(scan.ranges).sum())
             yield scan

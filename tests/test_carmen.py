@@ -185,3 +185,25 @@ def test_every_method_runs_on_real_scans_with_sane_residuals(shared_data, name):
         rms = math.sqrt(sq / count)
         assert rms < 0.04, (method, rms)
         assert lines_total >= 2 * len(scans), (method, lines_total)
+
+
+def test_each_scan_carries_the_last_odom_record_before_it(tmp_path):
+    from mapping.carmen import parse_odom, read_carmen
+
+    ranges = " ".join(["1.0"] * 180)
+    text = "\n".join([
+        "ODOM 0.5 0.25 0.1 0 0 0 1.0 host 1.0",
+        "ODOM 0.75 0.25 0.2 0 0 0 1.5 host 1.5",
+        f"FLASER 180 {ranges} 9 9 9 9 9 9 1.6 host 1.6",
+        f"FLASER 180 {ranges} 9 9 9 9 9 9 1.7 host 1.7",
+        "ODOM x 0 0 0 0 0 1.8 host 1.8",
+        "ODOM 1.0 0.5 nan 0 0 0 1.8 host 1.8",
+        "ODOM 1.0 0.5 0.3 0 0 0 1.9 host 1.9",
+        f"FLASER 180 {ranges} 9 9 9 9 9 9 2.0 host 2.0",
+    ]) + "\n"
+    path = tmp_path / "odom.clf"
+    path.write_text(f"FLASER 180 {ranges} 9 9 9 9 9 9 0.5 host 0.5\n" + text)
+    scans = list(read_carmen(path))
+    assert [s.odometry for s in scans] == [None, (0.75, 0.25, 0.2), (0.75, 0.25, 0.2), (1.0, 0.5, 0.3)]
+    assert scans[1].pose == (9.0, 9.0, 9.0)
+    assert parse_odom("ODOM 1 2") is None and parse_odom("FLASER 1") is None
