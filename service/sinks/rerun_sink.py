@@ -11,10 +11,29 @@ Per scan, on the ``scan`` (sequence) and ``sensor_time`` (timestamp) timelines:
 ``map/laser`` is the scan frame (x to the device's right, y forward, metres);
 a static transform on it flips y so that the 2D view, whose y axis points
 down, shows forward up and does not mirror the scene.
+
+With tracking (``stats.tracking``, a `mapping.mapper.MapperStep`), each line and its
+readings take the stable colour of the line's *track* (:func:`track_palette_index`: the
+same track has the same colour in every scan and in the map), labelled ``T<track>``, and
+``world`` (the world frame of the poses, metres, y flipped like ``map/laser``) holds:
+
+- ``world/sensor``: the sensor's current pose, an arrow along its forward (y) axis;
+- ``world/scan/points`` and ``world/scan/lines``: the scan placed at that pose;
+- ``world/trajectory/history`` and ``world/trajectory/recent``: the positions so far as
+  two line strips that join: the history is logged at most every ``map_interval`` s, the
+  recent part (the positions since) every scan, so a scan costs O(scans per interval),
+  not O(run). The positions are a :class:`Trajectory`: a position within
+  :data:`TRAJECTORY_MIN_STEP` of the last one kept is skipped (a standing sensor adds
+  nothing), and at :data:`TRAJECTORY_MAX_POINTS` every other older position is dropped;
+- ``world/map``: the line map (the ``map_lines`` callable given to the sink), each map
+  line's segments as line strips in its track's colour labelled ``T<track>``, one batch
+  at most every ``map_interval`` s (by the sink's ``clock``).
+
+Without tracking nothing is logged under ``world``.
 - ``stats/processing_ms`` and ``stats/lines_per_scan``: time series;
 - ``log``: device events (reconnects, errors) as ``TextLog``.
 
-A blueprint puts the 2D map beside the time series and the log.
+A blueprint puts the 2D map and the 2D world view beside the time series and the log.
 
 Modes (``--rerun``): ``spawn`` the native viewer; ``connect:URL`` to a running
 viewer; ``serve`` a gRPC server on 127.0.0.1 (never all interfaces) with a
@@ -38,12 +57,14 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import os
 import socket
 import sys
 import tempfile
 import time
 import uuid
+from collections.abc import Callable
 from typing import Any
 from urllib.parse import urlsplit
 
@@ -75,6 +96,14 @@ SERVE_BIND_WAIT = 2.0
 #: Rerun's own log filter (its default, "warn") minus the FileSink warning that
 #: ``write_footer=False`` prints on every save: that choice is deliberate (see above).
 RUST_LOG_FOR_RERUN = "warn,re_log_encoding::rrd::file_sink=error"
+#: The trajectory skips a position closer than this (metres) to the last one kept.
+TRAJECTORY_MIN_STEP = 0.01
+#: The trajectory's capacity (positions); when full, every other older position is dropped.
+TRAJECTORY_MAX_POINTS = 4096
+#: Length (metres) of the sensor's forward arrow.
+FORWARD_ARROW = 0.5
+#: Fibonacci hashing: 2**64 / the golden ratio (odd), spreads consecutive track ids.
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 
 
 class RerunPortInUse(RuntimeError):
@@ -105,12 +134,13 @@ def blueprint():
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Spatial2DView(name="Map", origin="/map"),
+            rrb.Spatial2DView(name="World", origin="/world"),
             rrb.Vertical(
                 rrb.TimeSeriesView(name="Processing time (ms)", origin="/stats/processing_ms"),
                 rrb.TimeSeriesView(name="Lines per scan", origin="/stats/lines_per_scan"),
                 rrb.TextLogView(name="Device log", origin="/log"),
             ),
-            column_shares=[3, 2],
+            column_shares=[3, 3, 2],
         ),
         collapse_panels=True,
     )
@@ -150,13 +180,76 @@ def _serving_on(port: int) -> bool:
         time.sleep(0.01)
 
 
-def class_ids(n_readings: int, lines: list) -> np.ndarray:
-    """Per reading: 1 + (line index mod len(PALETTE)) for readings on a line, 0 otherwise."""
+def track_palette_index(track_ids) -> np.ndarray:
+    """Per track id (int >= 0), its colour's index in :data:`PALETTE`: a Fibonacci hash of
+    the id (upper 32 bits of id * 2**64/golden ratio) mod len(PALETTE). A fixed function of
+    the id alone, so a track has one colour in every scan, in the map and in every run; ids
+    born together (consecutive) get different colours."""
+    ids = np.asarray(track_ids, dtype=np.int64).reshape(-1).astype(np.uint64)
+    return ((ids * _GOLDEN) >> np.uint64(32)) % np.uint64(len(PALETTE))
+
+
+def track_colours(track_ids) -> np.ndarray:
+    """(n, 3) uint8 RGB: the stable colour of each track id (:func:`track_palette_index`)."""
+    return _PALETTE_RGB[track_palette_index(track_ids).astype(np.intp)]
+
+
+_PALETTE_RGB = np.array(PALETTE, dtype=np.uint8)
+
+
+def class_ids(n_readings: int, lines: list, track_ids=None) -> np.ndarray:
+    """Per reading: 1 + the palette index of the line that explains it, 0 otherwise. The
+    palette index is the line's index mod len(PALETTE), or with ``track_ids`` (one per
+    line) its track's (:func:`track_palette_index`)."""
     ids = np.zeros(n_readings, dtype=np.uint16)
+    slots = (np.arange(len(lines)) % len(PALETTE) if track_ids is None
+             else track_palette_index(track_ids))
     for k, line in enumerate(lines):
         idx = np.asarray(getattr(line, "indices", ()), dtype=np.intp)
-        ids[idx] = 1 + k % len(PALETTE)
+        ids[idx] = 1 + int(slots[k])
     return ids
+
+
+class Trajectory:
+    """The sensor's positions (world frame, metres) in bounded memory: a position within
+    ``min_step`` (m) of the last one kept is skipped; at ``max_points`` every other position
+    but the last is dropped (the older track coarser, its shape kept). ``logged``: how many of
+    :attr:`points` the history strip holds (set by the sink)."""
+
+    def __init__(self, min_step: float = TRAJECTORY_MIN_STEP,
+                 max_points: int = TRAJECTORY_MAX_POINTS) -> None:
+        if max_points < 2:
+            raise ValueError(f"trajectory max_points must be at least 2 (got {max_points})")
+        self.min_step = min_step
+        self._xy = np.empty((max_points, 2))
+        self.n = 0
+        self.logged = 0
+
+    @property
+    def points(self) -> np.ndarray:
+        """(n, 2) the positions kept, oldest first (a view: copy to keep)."""
+        return self._xy[:self.n]
+
+    def add(self, x: float, y: float) -> bool:
+        """Adds a position unless it is within ``min_step`` of the last; returns whether the
+        positions were thinned (then the history must be logged anew)."""
+        if self.n and math.hypot(x - self._xy[self.n - 1, 0], y - self._xy[self.n - 1, 1]) < self.min_step:
+            return False
+        thinned = self.n == len(self._xy)
+        if thinned:
+            keep = np.r_[0:self.n - 1:2, self.n - 1]
+            self.n = len(keep)
+            self._xy[:self.n] = self._xy[keep]
+            self.logged = 0
+        self._xy[self.n] = (x, y)
+        self.n += 1
+        return thinned
+
+
+def _annotations(rr: Any) -> list:
+    """Class 0: the outliers' grey; class i + 1: PALETTE[i]."""
+    return [rr.AnnotationInfo(id=0, label="outlier", color=OUTLIER_GREY)] + [
+        rr.AnnotationInfo(id=i + 1, label=f"line {i}", color=c) for i, c in enumerate(PALETTE)]
 
 
 class RerunSink(Sink):
@@ -164,15 +257,35 @@ class RerunSink(Sink):
     ``port`` (serve, TCP on 127.0.0.1); ``port_fallback`` (serve) whether a taken ``port``
     moves to the next free one (else it is an error); ``sensor`` names the origin;
     ``recording_id`` groups several runs (default: a fresh id). After open() in serve
-    mode, ``port`` is the port really served on and ``requested_port`` the one asked for."""
+    mode, ``port`` is the port really served on and ``requested_port`` the one asked for.
+    With tracking: ``map_lines`` (None, or a callable returning the line map's
+    `mapping.linemap.MapLine` list, safe to call from the sink's thread) is logged at most
+    every ``map_interval`` s (>= 0) of ``clock`` (s, default time.monotonic), as is the
+    trajectory's history."""
 
     name = "rerun"
 
     def __init__(self, mode: str, *, url: str | None = None, path: str | None = None,
                  port: int = 9876, port_fallback: bool = False, sensor: str = "lms0",
-                 recording_id: str | None = None) -> None:
+                 recording_id: str | None = None, map_lines: Callable[[], list] | None = None,
+                 map_interval: float = 1.0, clock: Callable[[], float] = time.monotonic) -> None:
         if mode not in ("spawn", "connect", "serve", "save"):
             raise ValueError(f"rerun mode must be spawn, connect, serve or save (got {mode!r})")
+        if map_lines is not None and not callable(map_lines):
+            raise ValueError(f"rerun map_lines must be a callable returning the map's lines or None "
+                             f"(got {type(map_lines).__name__})")
+        try:
+            interval_ok = math.isfinite(map_interval) and map_interval >= 0
+        except TypeError:
+            interval_ok = False
+        if not interval_ok:
+            raise ValueError(f"rerun map_interval must be a finite number of seconds >= 0 "
+                             f"(got {map_interval!r})")
+        self.map_lines, self.map_interval, self.clock = map_lines, float(map_interval), clock
+        self.trajectory = Trajectory()
+        #: The stream the world's static entities went to (a new stream gets them again).
+        self._world_stream: Any = None
+        self._history_at = self._map_at = -math.inf
         self.mode, self.url, self.path, self.port = mode, url, path, port
         self.requested_port, self.port_fallback = port, port_fallback
         self.sensor = sensor
@@ -284,10 +397,7 @@ class RerunSink(Sink):
         elif self.mode == "spawn":  # a native viewer of our own, with a bounded memory budget
             stream.spawn(port=self.port, memory_limit=VIEWER_MEMORY_LIMIT,
                          server_memory_limit=SERVER_MEMORY_LIMIT, default_blueprint=bp)
-        annotations = [rr.AnnotationInfo(id=0, label="outlier", color=OUTLIER_GREY)]
-        annotations += [rr.AnnotationInfo(id=i + 1, label=f"line {i}", color=c)
-                        for i, c in enumerate(PALETTE)]
-        stream.log("map", rr.AnnotationContext(annotations), static=True)
+        stream.log("map", rr.AnnotationContext(_annotations(rr)), static=True)
         stream.log("map/laser", rr.Transform3D(mat3x3=[[1, 0, 0], [0, -1, 0], [0, 0, 1]]),
                    static=True)
         stream.log("map/laser/origin", rr.Points2D([[0.0, 0.0]], radii=0.08, colors=[(255, 255, 255)],
@@ -311,25 +421,80 @@ class RerunSink(Sink):
         angles = np.asarray(scan.angles, dtype=np.float64)
         valid = np.isfinite(ranges)
         xy = np.column_stack((ranges * np.cos(angles), ranges * np.sin(angles)))[valid]
-        ids = class_ids(len(ranges), lines)[valid]
         s.set_time("scan", sequence=int(scan.sequence))
         try:
             s.set_time("sensor_time", timestamp=float(scan.timestamp))
         except (ValueError, OverflowError):  # NaN, inf, out of Rerun's range: on "scan" only
             s.disable_timeline("sensor_time")
+        step = stats.tracking
+        track_ids = None if step is None else list(step.track_ids)
+        if track_ids is not None and len(track_ids) != len(lines):
+            raise ValueError(f"stats.tracking has {len(track_ids)} track ids for {len(lines)} lines")
+        ids = class_ids(len(ranges), lines, track_ids)[valid]
         s.log("map/laser/points", rr.Points2D(xy, class_ids=ids, radii=0.025))
-        strips, labels, colors = [], [], []
         from service.payloads import line_segments
 
-        for k, line in enumerate(lines):
-            for a, b in line_segments(line):
-                strips.append(np.stack((a, b)))
-                labels.append(f"L{k}")
-                colors.append(PALETTE[k % len(PALETTE)])
+        pieces = [line_segments(line) for line in lines]
+        strip_line = np.repeat(np.arange(len(lines), dtype=np.intp), [len(p) for p in pieces])
+        strips = np.array([np.stack(ab) for p in pieces for ab in p], dtype=np.float64).reshape(-1, 2, 2)
+        if track_ids is None:
+            labels = [f"L{k}" for k in strip_line]
+            colors = _PALETTE_RGB[strip_line % len(PALETTE)]
+        else:
+            owner = np.asarray(track_ids, dtype=np.int64)[strip_line]
+            labels = [f"T{t}" for t in owner]
+            colors = track_colours(owner)
         s.log("map/laser/lines", rr.LineStrips2D(strips, labels=labels, colors=colors, radii=0.03,
-                                           show_labels=True))
+                                                 show_labels=True))
         s.log("stats/processing_ms", rr.Scalars(1e3 * stats.processing_s))
         s.log("stats/lines_per_scan", rr.Scalars(float(len(lines))))
+        if step is not None:
+            self._publish_world(rr, s, step.pose, xy, ids, strips, labels, colors)
+
+    def _publish_world(self, rr: Any, s: Any, pose: Any, xy: np.ndarray, ids: np.ndarray,
+                       strips: np.ndarray, labels: list, colors: np.ndarray) -> None:
+        """``world/``: the sensor, this scan at its pose, the trajectory and (at most every
+        map_interval) the line map. ``xy``/``strips``: the scan's points and line strips in
+        the scan frame (metres)."""
+        if self._world_stream is not s:
+            s.log("world", rr.AnnotationContext(_annotations(rr)), static=True)
+            s.log("world", rr.Transform3D(mat3x3=[[1, 0, 0], [0, -1, 0], [0, 0, 1]]), static=True)
+            self._world_stream = s
+            self._history_at = self._map_at = -math.inf
+            self.trajectory.logged = 0
+        x, y, theta = float(pose.x), float(pose.y), float(pose.theta)
+        c, sn = math.cos(theta), math.sin(theta)
+        to_world = np.array([[c, sn], [-sn, c]])  # row vectors: p @ to_world = R(theta) p
+        origin = np.array([x, y])
+        s.log("world/sensor", rr.Arrows2D(origins=[origin], vectors=[FORWARD_ARROW * np.array([-sn, c])],
+                                          colors=[(255, 255, 255)], labels=[self.sensor], radii=0.04))
+        s.log("world/scan/points", rr.Points2D(xy @ to_world + origin, class_ids=ids, radii=0.025))
+        s.log("world/scan/lines", rr.LineStrips2D(strips @ to_world + origin, labels=labels, colors=colors,
+                                                  radii=0.03, draw_order=40.0))
+        now = self.clock()
+        traj = self.trajectory
+        thinned = traj.add(x, y)
+        if thinned or now - self._history_at >= self.map_interval:
+            s.log("world/trajectory/history", rr.LineStrips2D([traj.points.copy()], colors=[(255, 200, 0)],
+                                                              radii=0.02))
+            traj.logged, self._history_at = traj.n, now
+        s.log("world/trajectory/recent", rr.LineStrips2D([traj.points[traj.logged - 1:].copy()],
+                                                         colors=[(255, 200, 0)], radii=0.02))
+        if self.map_lines is not None and now - self._map_at >= self.map_interval:
+            self._map_at = now
+            self._log_map(rr, s)
+
+    def _log_map(self, rr: Any, s: Any) -> None:
+        """The line map as one batch of strips, each in its track's colour."""
+        map_lines = list(self.map_lines())
+        segments = [np.asarray(m.segments, dtype=np.float64).reshape(-1, 2, 2) for m in map_lines]
+        if segments:
+            strips = np.concatenate(segments)
+            owner = np.repeat(np.array([m.track for m in map_lines], dtype=np.int64), [len(g) for g in segments])
+        else:
+            strips, owner = np.zeros((0, 2, 2)), np.zeros(0, dtype=np.int64)
+        s.log("world/map", rr.LineStrips2D(strips, colors=track_colours(owner), labels=[f"T{t}" for t in owner],
+                                           radii=0.04, draw_order=20.0))
 
     def event(self, event: DeviceEvent) -> None:
         rr = _rerun()
