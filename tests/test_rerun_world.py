@@ -146,7 +146,7 @@ def test_the_trajectory_has_one_point_per_scan_history_logged_at_the_interval(tm
         np.testing.assert_allclose(np.reshape(history[i // 4], (-1, 2)), robots[:logged_at + 1], atol=1e-4)
         # the recent strip starts where the history ends and reaches this scan
         np.testing.assert_allclose(np.reshape(strips, (-1, 2)), robots[logged_at:i + 1], atol=1e-4)
-    assert "/world/map" not in rows  # no map_lines given: no map
+    assert not [e for e in rows if e.startswith("/world/map")]  # no map_lines given: no map
 
 
 def test_a_track_keeps_its_colour_across_scans_and_in_the_map(tmp_path, run40):

@@ -100,6 +100,7 @@ RUST_LOG_FOR_RERUN = "warn,re_log_encoding::rrd::file_sink=error"
 TRAJECTORY_MIN_STEP = 0.01
 #: The trajectory's capacity (positions); when full, every other older position is dropped.
 TRAJECTORY_MAX_POINTS = 4096
+TRAJECTORY_COLOUR = (255, 200, 0)
 #: Length (metres) of the sensor's forward arrow.
 FORWARD_ARROW = 0.5
 #: Fibonacci hashing: 2**64 / the golden ratio (odd), spreads consecutive track ids.
@@ -436,7 +437,7 @@ class RerunSink(Sink):
 
         pieces = [line_segments(line) for line in lines]
         strip_line = np.repeat(np.arange(len(lines), dtype=np.intp), [len(p) for p in pieces])
-        strips = np.array([np.stack(ab) for p in pieces for ab in p], dtype=np.float64).reshape(-1, 2, 2)
+        strips = np.array([ab for p in pieces for ab in p], dtype=np.float64).reshape(-1, 2, 2)
         if track_ids is None:
             labels = [f"L{k}" for k in strip_line]
             colors = _PALETTE_RGB[strip_line % len(PALETTE)]
@@ -459,6 +460,16 @@ class RerunSink(Sink):
         if self._world_stream is not s:
             s.log("world", rr.AnnotationContext(_annotations(rr)), static=True)
             s.log("world", rr.Transform3D(mat3x3=[[1, 0, 0], [0, -1, 0], [0, 0, 1]]), static=True)
+            # What does not change from scan to scan is logged once (static components).
+            s.log("world/sensor", rr.Arrows2D.from_fields(colors=[(255, 255, 255)], labels=[self.sensor],
+                                                          radii=0.04), static=True)
+            s.log("world/scan/points", rr.Points2D.from_fields(radii=0.025), static=True)
+            s.log("world/scan/lines", rr.LineStrips2D.from_fields(radii=0.03, draw_order=40.0), static=True)
+            if self.map_lines is not None:
+                s.log("world/map", rr.LineStrips2D.from_fields(radii=0.04, draw_order=20.0), static=True)
+            for part in ("history", "recent"):
+                s.log(f"world/trajectory/{part}", rr.LineStrips2D.from_fields(colors=[TRAJECTORY_COLOUR],
+                                                                              radii=0.02), static=True)
             self._world_stream = s
             self._history_at = self._map_at = -math.inf
             self.trajectory.logged = 0
@@ -466,35 +477,39 @@ class RerunSink(Sink):
         c, sn = math.cos(theta), math.sin(theta)
         to_world = np.array([[c, sn], [-sn, c]])  # row vectors: p @ to_world = R(theta) p
         origin = np.array([x, y])
-        s.log("world/sensor", rr.Arrows2D(origins=[origin], vectors=[FORWARD_ARROW * np.array([-sn, c])],
-                                          colors=[(255, 255, 255)], labels=[self.sensor], radii=0.04))
-        s.log("world/scan/points", rr.Points2D(xy @ to_world + origin, class_ids=ids, radii=0.025))
-        s.log("world/scan/lines", rr.LineStrips2D(strips @ to_world + origin, labels=labels, colors=colors,
-                                                  radii=0.03, draw_order=40.0))
+        s.log("world/sensor", rr.Arrows2D.from_fields(origins=[origin],
+                                                      vectors=[FORWARD_ARROW * np.array([-sn, c])]))
+        s.log("world/scan/points", rr.Points2D.from_fields(positions=xy @ to_world + origin, class_ids=ids))
+        s.log("world/scan/lines", rr.LineStrips2D.from_fields(strips=strips @ to_world + origin, labels=labels,
+                                                              colors=colors))
         now = self.clock()
         traj = self.trajectory
         thinned = traj.add(x, y)
         if thinned or now - self._history_at >= self.map_interval:
-            s.log("world/trajectory/history", rr.LineStrips2D([traj.points.copy()], colors=[(255, 200, 0)],
-                                                              radii=0.02))
+            s.log("world/trajectory/history", rr.LineStrips2D.from_fields(strips=traj.points.copy()))
             traj.logged, self._history_at = traj.n, now
-        s.log("world/trajectory/recent", rr.LineStrips2D([traj.points[traj.logged - 1:].copy()],
-                                                         colors=[(255, 200, 0)], radii=0.02))
+        s.log("world/trajectory/recent", rr.LineStrips2D.from_fields(strips=traj.points[traj.logged - 1:].copy()))
         if self.map_lines is not None and now - self._map_at >= self.map_interval:
             self._map_at = now
             self._log_map(rr, s)
 
     def _log_map(self, rr: Any, s: Any) -> None:
-        """The line map as one batch of strips, each in its track's colour."""
-        map_lines = list(self.map_lines())
-        segments = [np.asarray(m.segments, dtype=np.float64).reshape(-1, 2, 2) for m in map_lines]
-        if segments:
-            strips = np.concatenate(segments)
-            owner = np.repeat(np.array([m.track for m in map_lines], dtype=np.int64), [len(g) for g in segments])
+        """The line map as one batch of strips, each in its track's colour, labelled
+        ``T<track>`` (labels built by Arrow: a Python string per strip costs more than the
+        rest of a map of thousands of lines)."""
+        import pyarrow as pa
+        import pyarrow.compute as pc
+
+        map_lines = self.map_lines()
+        if map_lines:
+            segments = [m.segments for m in map_lines]
+            strips = np.concatenate(segments).reshape(-1, 2, 2)
+            owner = np.repeat(np.fromiter((m.track for m in map_lines), dtype=np.int64, count=len(map_lines)),
+                              [len(g) for g in segments])
         else:
             strips, owner = np.zeros((0, 2, 2)), np.zeros(0, dtype=np.int64)
-        s.log("world/map", rr.LineStrips2D(strips, colors=track_colours(owner), labels=[f"T{t}" for t in owner],
-                                           radii=0.04, draw_order=20.0))
+        labels = pc.binary_join_element_wise("T", pa.array(owner).cast(pa.string()), "")
+        s.log("world/map", rr.LineStrips2D.from_fields(strips=strips, colors=track_colours(owner), labels=labels))
 
     def event(self, event: DeviceEvent) -> None:
         rr = _rerun()
