@@ -328,12 +328,13 @@ def test_visual_check_headless_viewer_screenshot(tmp_path, process_group):
     assert scans_in_viewer() >= 60
     views = {v.name: v for v in state.views}
     assert views["Map"].view_class == "2D" and views["Map"].origin == "/map"
+    assert views["World"].view_class == "2D" and views["World"].origin == "/world"
     assert views["Processing time (ms)"].view_class == "TimeSeries"
     assert views["Device log"].view_class == "TextLog"
     assert all(v.visible for v in views.values())
     data = shot.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000  # a rendered frame, not blank
-    assert line_colours_in_map(shot) >= 2, "the map shows no readings coloured by line"
+    assert line_colours_in_map(shot, right=MAP_VIEW_RIGHT) >= 2, "the map shows no readings coloured by line"
     if os.environ.get(WRITE_SCREENSHOT_ENV) == "1":
         shutil.copyfile(shot, SCREENSHOT)
     daemon.send_signal(signal.SIGTERM)
@@ -342,16 +343,22 @@ def test_visual_check_headless_viewer_screenshot(tmp_path, process_group):
     assert not list(process_group.tmp.glob("scanlines-emu-*"))
 
 
-def line_colours_in_map(png: Path, min_pixels: int = 150) -> int:
+#: The Map view's right edge in a screenshot, as a fraction of the window's width: the
+#: blueprint's columns are Map 3, World 3, time series 2 (a little margin off the border).
+MAP_VIEW_RIGHT = 0.36
+
+
+def line_colours_in_map(png: Path, min_pixels: int = 150, right: float = 0.58) -> int:
     """How many distinct colours (hue twelfths) of at least ``min_pixels`` vivid pixels the
-    Map view of a viewer screenshot shows: the readings coloured by their line (outliers and
-    the background are grey, not vivid). The Map view is the left 58 % of the window below
-    its top bar."""
+    left ``right`` fraction of a viewer screenshot shows below its top bar: the readings
+    coloured by their line (outliers and the background are grey, not vivid). The default,
+    58 %, is the Map view of the blueprint before the World view (docs/screenshot.png, until
+    it is taken anew); a fresh screenshot is checked on its Map view (MAP_VIEW_RIGHT)."""
     from PIL import Image
 
     hsv = np.asarray(Image.open(png).convert("HSV")).astype(int)
     height, width = hsv.shape[:2]
-    view = hsv[int(0.06 * height):int(0.93 * height), :int(0.58 * width)]
+    view = hsv[int(0.06 * height):int(0.93 * height), :int(right * width)]
     vivid = (view[..., 1] > 120) & (view[..., 2] > 120)
     counts = np.bincount(view[..., 0][vivid] * 12 // 256, minlength=12)
     return int(np.count_nonzero(counts >= min_pixels))
