@@ -178,6 +178,37 @@ def test_a_track_keeps_its_colour_across_scans_and_in_the_map(tmp_path, run40):
         assert PALETTE[expected - 1] == tuple(track_colours([track])[0])
 
 
+def flipping_transforms(path) -> set[str]:
+    """The entity paths with a static Transform3D that flips y (and nothing else)."""
+    import pyarrow as pa
+    from rerun.chunk import RrdReader
+
+    out = set()
+    for chunk in RrdReader(str(path)).stream():
+        batch = chunk.to_record_batch()
+        if chunk.is_static and "Transform3D:mat3x3" in batch.schema.names:
+            for mat in pa.array(batch.column("Transform3D:mat3x3")).to_pylist():
+                if mat and list(mat[0]) == [1, 0, 0, 0, -1, 0, 0, 0, 1]:
+                    out.add(chunk.entity_path)
+    return out
+
+
+def test_the_world_view_shows_forward_up_like_the_map_view(tmp_path, run40):
+    """A view does not apply its origin's own transform: the y flip must sit below /world
+    (as below /map), once on the way to every entity the World view draws."""
+    run, mapper = run40
+    rows, _, _ = record(tmp_path / "f.rrd", run[:3], map_lines=mapper.map_lines)
+    flips = flipping_transforms(tmp_path / "f.rrd")
+    drawn = [e for e in rows if not e.endswith(":static")]
+    for origin in ("/map", "/world"):
+        assert origin not in flips
+        for entity in (e for e in drawn if e.startswith(origin + "/")):
+            parts = entity.split("/")
+            on_the_way = {"/".join(parts[:k]) for k in range(len(origin.split("/")) + 1, len(parts) + 1)}
+            assert len(on_the_way & flips) == 1, entity
+    assert any(e.startswith("/world/") for e in drawn) and any(e.startswith("/map/") for e in drawn)
+
+
 def test_track_colours_are_a_fixed_function_of_the_id():
     ids = np.arange(1000)
     slots = track_palette_index(ids)

@@ -15,7 +15,8 @@ down, shows forward up and does not mirror the scene.
 With tracking (``stats.tracking``, a `mapping.mapper.MapperStep`), each line and its
 readings take the stable colour of the line's *track* (:func:`track_palette_index`: the
 same track has the same colour in every scan and in the map), labelled ``T<track>``, and
-``world`` (the world frame of the poses, metres, y flipped like ``map/laser``) holds:
+``world`` (the world frame of the poses, metres; static transforms on its children flip
+y like ``map/laser``'s, since the World view's origin is ``world``) holds:
 
 - ``world/sensor``: the sensor's current pose, an arrow along its forward (y) axis;
 - ``world/scan/points`` and ``world/scan/lines``: the scan placed at that pose;
@@ -196,6 +197,8 @@ def track_colours(track_ids) -> np.ndarray:
 
 
 _PALETTE_RGB = np.array(PALETTE, dtype=np.uint8)
+#: Flips y: the 2D views' y axis points down, the scan's and the world's y up.
+_FLIP_Y = ((1, 0, 0), (0, -1, 0), (0, 0, 1))
 
 
 def class_ids(n_readings: int, lines: list, track_ids=None) -> np.ndarray:
@@ -399,8 +402,7 @@ class RerunSink(Sink):
             stream.spawn(port=self.port, memory_limit=VIEWER_MEMORY_LIMIT,
                          server_memory_limit=SERVER_MEMORY_LIMIT, default_blueprint=bp)
         stream.log("map", rr.AnnotationContext(_annotations(rr)), static=True)
-        stream.log("map/laser", rr.Transform3D(mat3x3=[[1, 0, 0], [0, -1, 0], [0, 0, 1]]),
-                   static=True)
+        stream.log("map/laser", rr.Transform3D(mat3x3=_FLIP_Y), static=True)
         stream.log("map/laser/origin", rr.Points2D([[0.0, 0.0]], radii=0.08, colors=[(255, 255, 255)],
                                                    labels=[self.sensor], show_labels=True), static=True)
         stream.log("map/laser/origin/forward", rr.Arrows2D(origins=[[0.0, 0.0]], vectors=[[0.0, 0.5]],
@@ -459,13 +461,17 @@ class RerunSink(Sink):
         the scan frame (metres)."""
         if self._world_stream is not s:
             s.log("world", rr.AnnotationContext(_annotations(rr)), static=True)
-            s.log("world", rr.Transform3D(mat3x3=[[1, 0, 0], [0, -1, 0], [0, 0, 1]]), static=True)
+            # The y flip goes on world's children: a view's origin's own transform (world's,
+            # to the root) is not applied in that view.
+            for child in ("world/sensor", "world/scan", "world/trajectory"):
+                s.log(child, rr.Transform3D(mat3x3=_FLIP_Y), static=True)
             # What does not change from scan to scan is logged once (static components).
             s.log("world/sensor", rr.Arrows2D.from_fields(colors=[(255, 255, 255)], labels=[self.sensor],
                                                           radii=0.04), static=True)
             s.log("world/scan/points", rr.Points2D.from_fields(radii=0.025), static=True)
             s.log("world/scan/lines", rr.LineStrips2D.from_fields(radii=0.03, draw_order=40.0), static=True)
             if self.map_lines is not None:
+                s.log("world/map", rr.Transform3D(mat3x3=_FLIP_Y), static=True)
                 s.log("world/map", rr.LineStrips2D.from_fields(radii=0.04, draw_order=20.0), static=True)
             for part in ("history", "recent"):
                 s.log(f"world/trajectory/{part}", rr.LineStrips2D.from_fields(colors=[TRAJECTORY_COLOUR],
