@@ -7,6 +7,8 @@ Per scan, on the ``scan`` (sequence) and ``sensor_time`` (timestamp) timelines:
   readings no line explains; an ``AnnotationContext`` on ``map`` names them;
 - ``map/laser/lines``: each line's segments as ``LineStrips2D`` labelled ``L<id>``;
 - ``map/laser/origin``: the sensor origin and its forward axis (static);
+- ``stats/processing_ms`` and ``stats/lines_per_scan``: time series;
+- ``log``: device events (reconnects, errors) as ``TextLog``.
 
 ``map/laser`` is the scan frame (x to the device's right, y forward, metres);
 a static transform on it flips y so that the 2D view, whose y axis points
@@ -31,8 +33,6 @@ y like ``map/laser``'s, since the World view's origin is ``world``) holds:
   at most every ``map_interval`` s (by the sink's ``clock``).
 
 Without tracking nothing is logged under ``world``.
-- ``stats/processing_ms`` and ``stats/lines_per_scan``: time series;
-- ``log``: device events (reconnects, errors) as ``TextLog``.
 
 A blueprint puts the 2D map and the 2D world view beside the time series and the log.
 
@@ -101,6 +101,7 @@ RUST_LOG_FOR_RERUN = "warn,re_log_encoding::rrd::file_sink=error"
 TRAJECTORY_MIN_STEP = 0.01
 #: The trajectory's capacity (positions); when full, every other older position is dropped.
 TRAJECTORY_MAX_POINTS = 4096
+#: The trajectory's colour (amber: no track colour is that close to it at that width).
 TRAJECTORY_COLOUR = (255, 200, 0)
 #: Length (metres) of the sensor's forward arrow.
 FORWARD_ARROW = 0.5
