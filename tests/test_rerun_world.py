@@ -295,3 +295,28 @@ def test_the_blueprint_shows_the_world_beside_the_map():
     views = blueprint().root_container.contents
     assert [(type(v).__name__, v.origin, v.name) for v in views[:2]] == [
         ("Spatial2DView", "/map", "Map"), ("Spatial2DView", "/world", "World")]
+
+
+def test_a_reopened_sink_logs_the_world_anew_at_once(tmp_path, run40):
+    """The runner reopens a broken sink (and connect mode makes a new stream when the viewer
+    returns): the new stream gets world's static entities, the trajectory's history and the
+    map at its first scan, not an interval later."""
+    run, mapper = run40
+    clock = FakeClock()
+    sink = RerunSink("save", path=str(tmp_path / "first.rrd"), map_lines=mapper.map_lines,
+                     map_interval=10.0, clock=clock)
+    sink.open()
+    for scan, lines, _robot, step in run[:3]:
+        sink.publish(scan, lines, ScanStats(0.001, time.time(), len(lines), tracking=step))
+    sink.close()
+    sink.path = str(tmp_path / "second.rrd")
+    sink.open()
+    for scan, lines, _robot, step in run[3:6]:
+        sink.publish(scan, lines, ScanStats(0.001, time.time(), len(lines), tracking=step))
+    sink.close()
+    rows, _, batches = read_chunks(tmp_path / "second.rrd")
+    assert "/world:static" in rows and "/world/scan:static" in rows
+    assert column(batches["/world/map"], "scan") == [3]
+    assert column(batches["/world/trajectory/history"], "scan") == [3]
+    history = np.reshape(column(batches["/world/trajectory/history"], "LineStrips2D:strips")[0], (-1, 2))
+    np.testing.assert_allclose(history, [r[:2] for _s, _l, r, _st in run[:4]], atol=1e-4)  # the whole path
