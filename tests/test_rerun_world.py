@@ -320,3 +320,18 @@ def test_a_reopened_sink_logs_the_world_anew_at_once(tmp_path, run40):
     assert column(batches["/world/trajectory/history"], "scan") == [3]
     history = np.reshape(column(batches["/world/trajectory/history"], "LineStrips2D:strips")[0], (-1, 2))
     np.testing.assert_allclose(history, [r[:2] for _s, _l, r, _st in run[:4]], atol=1e-4)  # the whole path
+
+
+def test_a_scan_without_a_finite_pose_is_not_placed(tmp_path, run40):
+    run, _ = run40
+    broken = []
+    for k, (scan, lines, robot, step) in enumerate(run[:4]):
+        pose = step.pose
+        if k == 2:
+            pose = Pose(pose.stamp, pose.sequence, math.nan, pose.y, pose.theta, pose.covariance, pose.source)
+        broken.append((scan, lines, robot, MapperStep(step.track_ids, pose, step.motion)))
+    rows, _, batches = record(tmp_path / "nan.rrd", broken)
+    assert column(batches["/world/scan/points"], "scan") == [0, 1, 3]
+    strips = column(batches["/world/trajectory/recent"], "LineStrips2D:strips")
+    assert np.all(np.isfinite(np.concatenate([np.reshape(s, (-1, 2)) for s in strips])))
+    assert rows["/map/laser/points"] == 4  # the scan itself is shown

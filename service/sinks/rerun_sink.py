@@ -481,6 +481,8 @@ class RerunSink(Sink):
             self._history_at = self._map_at = -math.inf
             self.trajectory.logged = 0
         x, y, theta = float(pose.x), float(pose.y), float(pose.theta)
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(theta)):
+            return  # no pose to place the scan at (nothing under world/ for this scan)
         c, sn = math.cos(theta), math.sin(theta)
         to_world = np.array([[c, sn], [-sn, c]])  # row vectors: p @ to_world = R(theta) p
         origin = np.array([x, y])
