@@ -34,8 +34,9 @@ __all__ = ["LineMapper", "MapperParams", "MapperStep", "Pose", "POSE_SOURCES"]
 
 #: What a published pose came from: ``lines`` (registration, constant-velocity prior),
 #: ``odom+lines`` (registration with the odometry as prior), ``odom`` (odometry only: the
-#: lines did not constrain it), ``log`` (a trusted pose, as given), ``first`` (the first scan).
-POSE_SOURCES = ("first", "lines", "odom+lines", "odom", "log")
+#: lines matched nothing), ``velocity`` (the constant-velocity prediction only: the lines
+#: matched nothing), ``log`` (a trusted pose, as given), ``first`` (the first scan).
+POSE_SOURCES = ("first", "lines", "odom+lines", "odom", "velocity", "log")
 
 
 @dataclass(frozen=True)
@@ -44,10 +45,48 @@ class MapperParams:
 
     tracker: the map's association, fusion, birth and death (`TrackerParams`).
     registration: the line registration (`RegistrationParams`).
+    odometry_std: (metres, rad) standard deviations of an odometry step of no motion.
+    odometry_per_metre: (metres, rad) standard deviations added per metre travelled.
+    odometry_per_rad: (metres, rad) standard deviations added per radian turned.
+    velocity_std: (metres, rad) standard deviations of the constant-velocity prediction
+        (per scan; a sensor may start, stop or turn at any time).
+    min_reference: reference lines below which the scan is registered to the previous
+        scan's lines instead of the map's (the first scans, before tracks are confirmed).
+    reference_margin: metres; map lines farther from the prior pose than the scan's
+        farthest line end point plus this are not given to the registration.
     """
 
     tracker: TrackerParams = field(default_factory=TrackerParams)
     registration: RegistrationParams = field(default_factory=RegistrationParams)
+    odometry_std: tuple[float, float] = (0.02, math.radians(1.0))
+    odometry_per_metre: tuple[float, float] = (0.1, math.radians(5.0))
+    odometry_per_rad: tuple[float, float] = (0.05, 0.15)
+    velocity_std: tuple[float, float] = (0.3, math.radians(15.0))
+    min_reference: int = 3
+    reference_margin: float = 2.0
+
+    def __post_init__(self) -> None:
+        for name in ("odometry_std", "odometry_per_metre", "odometry_per_rad", "velocity_std"):
+            value = getattr(self, name)
+            if len(value) != 2 or not all(math.isfinite(v) and v >= 0 for v in value):
+                raise ValueError(f"MapperParams.{name} must be (metres, rad), both finite and >= 0, got {value!r}")
+        if not (isinstance(self.min_reference, int) and self.min_reference >= 0):
+            raise ValueError(f"MapperParams.min_reference must be an integer >= 0, got {self.min_reference!r}")
+        if not (math.isfinite(self.reference_margin) and self.reference_margin >= 0):
+            raise ValueError(f"MapperParams.reference_margin must be a finite number >= 0 (metres), "
+                             f"got {self.reference_margin!r}")
+
+    def odometry_covariance(self, step) -> np.ndarray:
+        """3x3 covariance (m^2, m rad, rad^2) of an odometry ``step`` (x m, y m, theta rad)."""
+        dist, turn = math.hypot(step[0], step[1]), abs(float(step[2]))
+        sxy = self.odometry_std[0] + self.odometry_per_metre[0] * dist + self.odometry_per_rad[0] * turn
+        sth = self.odometry_std[1] + self.odometry_per_metre[1] * dist + self.odometry_per_rad[1] * turn
+        return np.diag([sxy * sxy, sxy * sxy, sth * sth])
+
+    def velocity_covariance(self) -> np.ndarray:
+        """3x3 covariance of the constant-velocity prediction of one scan."""
+        sxy, sth = self.velocity_std
+        return np.diag([sxy * sxy, sxy * sxy, sth * sth])
 
 
 @dataclass(frozen=True, eq=False)
@@ -94,6 +133,7 @@ class LineMapper:
         self._pose: np.ndarray | None = None
         self._velocity = np.zeros(3)  # last motion, previous sensor frame
         self._odometry: np.ndarray | None = None
+        self._previous: LineSet = LineSet.empty()  # the previous scan's lines, world frame
 
     def update(self, lines: list[Line], ranges=None, angles=None, *, stamp: float = math.nan,
                sequence: int = 0, odometry=None, pose=None) -> MapperStep:
@@ -111,23 +151,72 @@ class LineMapper:
         else:
             if odometry is not None and self._odometry is not None:
                 step = compose(invert(self._odometry), odometry)
-                source = "odom+lines"
+                step_cov, source, fallback = self.params.odometry_covariance(step), "odom+lines", "odom"
             else:
                 step = self._velocity
-                source = "lines"
+                step_cov, source, fallback = self.params.velocity_covariance(), "lines", "velocity"
             prior = compose(self._pose, step)
-            motion = register(scan, self.map.reference(), prior=prior, params=self.params.registration)
-            world_pose, cov, degenerate = motion.pose, motion.covariance, motion.degenerate
+            # the step's covariance is in the previous sensor frame; the prior's in the world
+            rot = np.eye(3)
+            rot[:2, :2] = _rotation(self._pose[2])
+            prior_cov = rot @ step_cov @ rot.T
+            reg = self.params.registration
+            reference = self._reference(scan, prior)
+            motion = register(scan, reference, prior=prior, prior_covariance=prior_cov, params=reg)
+            if motion.support < reg.accept_support and reference is not self._previous and len(self._previous):
+                # the map does not explain the scan (new ground, tracks not yet confirmed): the
+                # previous scan may
+                again = register(scan, self._previous, prior=prior, prior_covariance=prior_cov, params=reg)
+                if again.support > motion.support:
+                    motion = again
+            if motion.matched == 0:
+                world_pose, cov, degenerate, source = prior, motion.covariance, True, fallback
+            else:
+                world_pose, cov, degenerate = motion.pose, motion.covariance, motion.degenerate
         if self._pose is not None:
             self._velocity = compose(invert(self._pose), world_pose)
         self._pose = world_pose
         if odometry is not None:
             self._odometry = np.asarray(odometry, dtype=float)
-        ids = self.map.update(scan.transformed(world_pose), stamp, origin=world_pose, ranges=ranges, angles=angles)
+        world = scan.transformed(world_pose)
+        self._previous = world
+        ids = self.map.update(world, stamp, origin=world_pose, ranges=ranges, angles=angles)
         return MapperStep([int(i) for i in ids],
                           Pose(stamp, int(sequence), *(float(v) for v in world_pose), cov, source, degenerate),
                           motion)
 
+    def _reference(self, scan: LineSet, prior: np.ndarray) -> LineSet:
+        """What the scan is registered to: the map's confirmed tracks within reach of the
+        prior pose, or the previous scan's lines while the map has fewer than
+        ``min_reference``."""
+        reference = self.map.reference()
+        if len(reference) and len(scan.segments):
+            reach = float(np.max(np.hypot(scan.segments[..., 0], scan.segments[..., 1]))) + self.params.reference_margin
+            ends = reference.segments - prior[:2]
+            near = np.min(np.hypot(ends[..., 0], ends[..., 1]), axis=1) <= reach
+            keep = np.zeros(len(reference), dtype=bool)
+            keep[reference.segment_line[near]] = True
+            if not keep.all():
+                reference = _subset(reference, keep)
+        if len(reference) < self.params.min_reference:
+            return self._previous
+        return reference
+
     def map_lines(self) -> list[MapLine]:
         """The line map (world frame): see `mapping.linemap.LineMap.map_lines`."""
         return self.map.map_lines()
+
+
+def _rotation(theta: float) -> np.ndarray:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s], [s, c]])
+
+
+def _subset(lines: LineSet, keep: np.ndarray) -> LineSet:
+    """The lines of ``lines`` where ``keep`` (n,) is True, renumbered."""
+    new_index = np.cumsum(keep) - 1
+    seg = keep[lines.segment_line]
+    pts = keep[lines.point_line]
+    return LineSet(lines.r[keep], lines.alpha[keep], lines.covariance[keep], lines.segments[seg],
+                   new_index[lines.segment_line[seg]], lines.points[pts], new_index[lines.point_line[pts]],
+                   lines.n_points[keep])

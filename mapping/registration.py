@@ -6,23 +6,115 @@
 scan's frame in the reference's frame (a point p of the scan is R(theta) p + (x, y) there),
 with its covariance and a flag where the geometry does not constrain it.
 
-SKELETON: returns the prior (to be replaced by the registration itself).
+How: the reference is moved into the prior's frame (so a rotation error turns lines about
+the sensor, not about a far world origin), then
+
+1. fast path: starting at the prior, each scan line is matched to the reference line whose
+   (r, alpha) lies within a gate (widened by the prior's uncertainty on the first
+   iterations) and whose extent its segments overlap; the pose is refined point-to-line
+   (below). When enough of the scan's line length agrees, that is the answer;
+2. global path, otherwise (a poor prior, a big step): every scan x reference line pair
+   votes theta = alpha_ref - alpha_scan (mod pi, weighted by length); at each of the top
+   rotations, two non-parallel correspondences of the longest scan lines fix (x, y)
+   (linear: r_ref = +-r_scan + n_ref . t); every hypothesis is scored by the scan line
+   length that agrees with the reference (r/alpha gate AND extent overlap), the best are
+   refined, and the prior breaks near-ties.
+
+Refinement: Gauss-Newton on the squared distances of the scan's readings (or, without
+readings, of its segments taken as uniformly filled) to their matched reference lines,
+fused with the prior as a MAP estimate. The sums over a line's readings reduce to its
+first and second moments, so an iteration costs O(lines), not O(readings). Each line is
+weighted robustly (Cauchy on its RMS distance) and by the reference line's own r variance.
+The covariance is the inverse of the final information (prior + lines, readings' sigma
+pooled from their scatter about their own lines); ``degenerate`` where the lines alone
+leave a direction unconstrained (a corridor along its axis, one wall, no match).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from mapping.lineset import LineSet
+from mapping.lineset import LineSet, compose, wrap_angle
 
 __all__ = ["Motion", "RegistrationParams", "register"]
 
 
 @dataclass(frozen=True)
 class RegistrationParams:
-    """Parameters of :func:`register` (skeleton: none yet)."""
+    """Parameters of :func:`register`.
+
+    alpha_gate: rad; a scan line (moved by the pose) matches a reference line whose normal
+        is within this angle (mod pi).
+    r_gate: metres; ... and whose distance from the sensor is within this much.
+    extent_margin: metres; ... and whose extent its segments overlap, or come this close to.
+    prior_sigmas: gates are widened by this many standard deviations of the prior on the
+        first iterations of the fast path.
+    robust_scale: a line whose RMS distance to its reference line is this many reading
+        sigmas weighs half (Cauchy weight).
+    sigma_floor: metres; the least readings' sigma used for the information.
+    iterations: Gauss-Newton iterations of one refinement.
+    accept_support: the fast path's answer stands when at least this fraction of the scan's
+        line length agrees with the reference; otherwise the global search runs.
+    max_step: metres; the global search considers translations up to this far from the prior.
+    rotation_bin: rad; width of the rotation vote's bins.
+    rotations: rotation peaks the global search tries.
+    anchors: longest scan lines whose correspondences propose translations.
+    min_pair_angle: rad; two correspondences fix a translation when their reference normals
+        differ by at least this much.
+    refine_best: hypotheses of the global search refined.
+    prior_gate: hypotheses farther from the prior than this (squared Mahalanobis distance,
+        3 dof; 16.27 passes 99.9 %) are dropped, unless none is nearer.
+    tie_fraction: hypotheses whose support is within this fraction of the best are ranked
+        by their distance from the prior (Mahalanobis).
+    degenerate_std: metres (rotation in metres at ``lever``); the lines alone leave a
+        direction unconstrained when its standard deviation exceeds this.
+    lever: metres; rotation is compared with translation at this distance.
+    default_prior_std: (metres, rad) standard deviations of the prior when no
+        ``prior_covariance`` is given.
+    """
+
+    alpha_gate: float = math.radians(3.0)
+    r_gate: float = 0.15
+    extent_margin: float = 0.5
+    prior_sigmas: float = 3.0
+    robust_scale: float = 3.0
+    sigma_floor: float = 0.005
+    iterations: int = 8
+    accept_support: float = 0.6
+    max_step: float = 2.5
+    rotation_bin: float = math.radians(2.0)
+    rotations: int = 6
+    anchors: int = 4
+    min_pair_angle: float = math.radians(25.0)
+    refine_best: int = 4
+    prior_gate: float = 16.27
+    tie_fraction: float = 0.05
+    degenerate_std: float = 0.1
+    lever: float = 1.0
+    default_prior_std: tuple[float, float] = (1.0, 1.0)
+
+    def __post_init__(self) -> None:
+        for name in ("alpha_gate", "r_gate", "robust_scale", "prior_gate", "sigma_floor", "max_step", "rotation_bin",
+                     "min_pair_angle", "degenerate_std", "lever"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"RegistrationParams.{name} must be a finite number > 0, got {value!r}")
+        for name in ("extent_margin", "prior_sigmas", "tie_fraction"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"RegistrationParams.{name} must be a finite number >= 0, got {value!r}")
+        if not 0.0 <= self.accept_support <= 1.0:
+            raise ValueError(f"RegistrationParams.accept_support must be a fraction in [0, 1], got {self.accept_support!r}")
+        for name in ("iterations", "rotations", "anchors", "refine_best"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"RegistrationParams.{name} must be an integer >= 1, got {value!r}")
+        if len(self.default_prior_std) != 2 or not all(math.isfinite(v) and v > 0 for v in self.default_prior_std):
+            raise ValueError("RegistrationParams.default_prior_std must be (metres, rad), both finite and > 0, "
+                             f"got {self.default_prior_std!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -34,6 +126,8 @@ class Motion:
     degenerate: True where the lines do not constrain the pose in some direction (a
         corridor along its axis, one wall, no lines): there the prior fills in.
     matched: scan lines associated to reference lines.
+    support: the fraction (0..1) of the scan's line length that agrees with the reference
+        at the pose.
     """
 
     x: float
@@ -42,15 +136,344 @@ class Motion:
     covariance: np.ndarray
     degenerate: bool
     matched: int
+    support: float = 0.0
 
     @property
     def pose(self) -> np.ndarray:
         return np.array([self.x, self.y, self.theta])
 
 
+# --------------------------------------------------------------------------- the pieces
+
+
+@dataclass(frozen=True, eq=False)
+class _Scan:
+    """The scan's lines, in the scan frame, as registration uses them."""
+
+    alpha: np.ndarray      # (n,)
+    r: np.ndarray          # (n,)
+    ends: np.ndarray       # (n, 2, 2) the line's extreme end points
+    length: np.ndarray     # (n,) metres, observed length (gaps excluded)
+    count: np.ndarray      # (n,) readings
+    m1: np.ndarray         # (n, 2) sum of readings
+    m2: np.ndarray         # (n, 2, 2) sum of p p^T
+    sigma2: float          # m^2, readings' variance about their own lines (pooled)
+
+
+@dataclass(frozen=True, eq=False)
+class _Reference:
+    """The reference lines in the prior's frame."""
+
+    alpha: np.ndarray      # (m,)
+    r: np.ndarray          # (m,)
+    normal: np.ndarray     # (m, 2)
+    lo: np.ndarray         # (m,) extent along (-sin a, cos a), metres
+    hi: np.ndarray
+    var_r: np.ndarray      # (m,) m^2
+    length: np.ndarray     # (m,)
+
+
+def _line_ends(segments: np.ndarray, segment_line: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """(n, 2, 2): each line's two extreme segment end points along its direction, as offsets
+    along the direction from the line's foot point (add r * normal for the points)."""
+    n = len(alpha)
+    d = np.column_stack([-np.sin(alpha), np.cos(alpha)])
+    pts = segments.reshape(-1, 2)
+    owner = np.repeat(segment_line, 2)
+    u = np.einsum("ij,ij->i", pts, d[owner])
+    lo = np.full(n, np.inf)
+    hi = np.full(n, -np.inf)
+    np.minimum.at(lo, owner, u)
+    np.maximum.at(hi, owner, u)
+    seen = np.isfinite(lo)
+    return np.stack([d * np.where(seen, lo, 0.0)[:, None], d * np.where(seen, hi, 0.0)[:, None]], axis=1)
+
+
+def _prepare_scan(scan: LineSet, sigma_floor: float) -> _Scan:
+    n = len(scan)
+    alpha, r = np.asarray(scan.alpha, float), np.asarray(scan.r, float)
+    normal = np.column_stack([np.cos(alpha), np.sin(alpha)])
+    ends = _line_ends(scan.segments, scan.segment_line, alpha)
+    ends += (normal * r[:, None])[:, None, :]
+    seg_len = np.hypot(*(scan.segments[:, 1] - scan.segments[:, 0]).T) if len(scan.segments) else np.zeros(0)
+    length = np.bincount(scan.segment_line, weights=seg_len, minlength=n) if len(seg_len) else np.zeros(n)
+    if len(scan.points):
+        pts, owner = scan.points, scan.point_line
+        count = np.bincount(owner, minlength=n).astype(float)
+        m1 = np.column_stack([np.bincount(owner, pts[:, 0], n), np.bincount(owner, pts[:, 1], n)])
+        outer = pts[:, :, None] * pts[:, None, :]
+        m2 = np.stack([np.bincount(owner, outer[:, a, b], n) for a in range(2) for b in range(2)], axis=1).reshape(n, 2, 2)
+        mean = m1 / np.maximum(count, 1.0)[:, None]
+        scatter = m2 - count[:, None, None] * mean[:, :, None] * mean[:, None, :]
+        # scatter along the line's own normal: the readings' noise
+        across = np.einsum("ni,nij,nj->n", normal, scatter, normal)
+        dof = np.maximum(count - 2.0, 0.0).sum()
+        sigma2 = float(np.maximum(across, 0.0).sum() / dof) if dof > 0 else sigma_floor ** 2
+    else:
+        # no readings: each line's segments taken as uniformly filled with its n_points readings
+        count = np.maximum(np.asarray(scan.n_points, float), 2.0)
+        mid = ends.mean(axis=1)
+        d = ends[:, 1] - ends[:, 0]
+        m1 = count[:, None] * mid
+        m2 = count[:, None, None] * (mid[:, :, None] * mid[:, None, :] + d[:, :, None] * d[:, None, :] / 12.0)
+        sigma2 = sigma_floor ** 2
+    return _Scan(alpha, r, ends, np.maximum(length, 1e-3), count, m1, m2, max(sigma2, sigma_floor ** 2))
+
+
+def _prepare_reference(reference: LineSet, prior: np.ndarray) -> _Reference:
+    c, s = math.cos(prior[2]), math.sin(prior[2])
+    # the prior's frame: p_local = R^T (p - t)
+    alpha = wrap_angle(reference.alpha - prior[2])
+    r = reference.r - (prior[0] * np.cos(reference.alpha) + prior[1] * np.sin(reference.alpha))
+    # d r / d alpha of the world line at the prior: -t . (-sin a, cos a)
+    lever = prior[0] * np.sin(reference.alpha) - prior[1] * np.cos(reference.alpha)
+    cov = reference.covariance
+    var_r = cov[:, 0, 0] + 2 * lever * cov[:, 0, 1] + lever ** 2 * cov[:, 1, 1]
+    normal = np.column_stack([np.cos(alpha), np.sin(alpha)])
+    d = np.column_stack([-normal[:, 1], normal[:, 0]])
+    rot = np.array([[c, s], [-s, c]])
+    segs = (reference.segments.reshape(-1, 2) - prior[:2]) @ rot.T
+    owner = np.repeat(reference.segment_line, 2)
+    u = np.einsum("ij,ij->i", segs, d[owner])
+    m = len(alpha)
+    lo, hi = np.full(m, np.inf), np.full(m, -np.inf)
+    np.minimum.at(lo, owner, u)
+    np.maximum.at(hi, owner, u)
+    unseen = ~np.isfinite(lo)  # a line without extent matches anywhere along it
+    lo[unseen], hi[unseen] = -np.inf, np.inf
+    length = np.where(unseen, 1.0, hi - lo)
+    return _Reference(alpha, r, normal, lo, hi, np.maximum(var_r, 0.0), np.maximum(length, 1e-3))
+
+
+def _rotation(theta: float) -> np.ndarray:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s], [s, c]])
+
+
+def _match(scan: _Scan, ref: _Reference, pose: np.ndarray, alpha_gate: float, r_gate: float,
+           margin: float) -> np.ndarray:
+    """(n,) the reference line each scan line matches at ``pose`` (prior frame), -1 none."""
+    a = scan.alpha + pose[2]
+    r = scan.r + pose[0] * np.cos(a) + pose[1] * np.sin(a)
+    da = wrap_angle(a[:, None] - ref.alpha[None, :])
+    flip = np.abs(da) > math.pi / 2
+    da = np.where(flip, wrap_angle(da - math.pi), da)
+    dr = np.where(flip, -r[:, None], r[:, None]) - ref.r[None, :]
+    ends = scan.ends @ _rotation(pose[2]).T + pose[:2]                     # (n, 2, 2)
+    d = np.column_stack([-ref.normal[:, 1], ref.normal[:, 0]])             # (m, 2)
+    u = np.einsum("nkc,mc->nmk", ends, d)                                  # (n, m, 2)
+    u0, u1 = u.min(axis=2), u.max(axis=2)
+    overlap = (u1 >= ref.lo[None, :] - margin) & (u0 <= ref.hi[None, :] + margin)
+    cost = (da / alpha_gate) ** 2 + (dr / r_gate) ** 2
+    ok = (np.abs(da) <= alpha_gate) & (np.abs(dr) <= r_gate) & overlap
+    cost = np.where(ok, cost, np.inf)
+    best = np.argmin(cost, axis=1) if cost.shape[1] else np.zeros(len(cost), dtype=np.intp)
+    found = np.isfinite(cost[np.arange(len(cost)), best]) if cost.shape[1] else np.zeros(len(cost), bool)
+    return np.where(found, best, -1)
+
+
+def _normal_equations(scan: _Scan, ref: _Reference, pose: np.ndarray, match: np.ndarray, robust_scale: float):
+    """Information (3x3), gradient (3,) of the matched lines' readings at ``pose``, per-line
+    weights and RMS distances (m)."""
+    i = np.flatnonzero(match >= 0)
+    j = match[i]
+    rot = _rotation(pose[2])
+    n = ref.normal[j]                                           # (k, 2)
+    u = np.column_stack([n[:, 1], -n[:, 0]])                    # J^T n: d e / d theta = u . R p
+    q1 = scan.m1[i] @ rot.T                                     # sum R p
+    q2 = rot @ scan.m2[i] @ rot.T                               # sum R p p^T R^T
+    count = scan.count[i]
+    c = n @ pose[:2] - ref.r[j]                                 # e = n . R p + c
+    nq1 = np.einsum("kc,kc->k", n, q1)
+    uq1 = np.einsum("kc,kc->k", u, q1)
+    nq2n = np.einsum("ka,kab,kb->k", n, q2, n)
+    uq2u = np.einsum("ka,kab,kb->k", u, q2, u)
+    uq2n = np.einsum("ka,kab,kb->k", u, q2, n)
+    sse = nq2n + 2 * c * nq1 + count * c ** 2
+    rms = np.sqrt(np.maximum(sse, 0.0) / count)
+    sigma = math.sqrt(scan.sigma2)
+    w = 1.0 / (1.0 + (rms / (robust_scale * sigma)) ** 2)
+    # a reference line's own r error is shared by all the readings on it
+    w = w * scan.sigma2 / (scan.sigma2 + count * ref.var_r[j])
+    h = np.zeros((len(i), 3, 3))
+    h[:, :2, :2] = count[:, None, None] * n[:, :, None] * n[:, None, :]
+    h[:, :2, 2] = n * uq1[:, None]
+    h[:, 2, :2] = h[:, :2, 2]
+    h[:, 2, 2] = uq2u
+    g = np.zeros((len(i), 3))
+    g[:, :2] = n * (nq1 + count * c)[:, None]
+    g[:, 2] = uq2n + c * uq1
+    info = np.einsum("k,kab->ab", w, h) / scan.sigma2
+    grad = np.einsum("k,ka->a", w, g) / scan.sigma2
+    return info, grad, i, w, rms
+
+
+@dataclass(frozen=True, eq=False)
+class _Fit:
+    pose: np.ndarray       # prior frame
+    info: np.ndarray       # lines' information at the pose (without the prior)
+    support: float         # fraction of the scan's line length that agrees
+    matched: int
+    prior_d2: float
+
+
+def _refine(scan: _Scan, ref: _Reference, start: np.ndarray, prior_info: np.ndarray, p: RegistrationParams,
+            widen: tuple[float, float] = (0.0, 0.0)) -> _Fit:
+    """Gauss-Newton from ``start`` (prior frame, prior at 0) with gates ``widen`` (rad, m)
+    wider on the first iterations, halving each iteration."""
+    pose = np.array(start, dtype=float)
+    info = np.zeros((3, 3))
+    match = np.full(len(scan.alpha), -1)
+    for it in range(p.iterations):
+        shrink = 0.5 ** it
+        ga, gr = p.alpha_gate + widen[0] * shrink, p.r_gate + widen[1] * shrink
+        match = _match(scan, ref, pose, ga, gr, p.extent_margin + widen[1] * shrink)
+        if not np.any(match >= 0):
+            break
+        info, grad, _, _, _ = _normal_equations(scan, ref, pose, match, p.robust_scale)
+        step = -np.linalg.solve(info + prior_info + 1e-9 * np.eye(3), grad + prior_info @ pose)
+        pose = pose + step
+        pose[2] = float(wrap_angle(pose[2]))
+        if it >= 2 and abs(step[0]) + abs(step[1]) < 1e-6 and abs(step[2]) < 1e-7:
+            break
+    match = _match(scan, ref, pose, p.alpha_gate, p.r_gate, p.extent_margin)
+    matched = match >= 0
+    if np.any(matched):
+        info, _, i, w, rms = _normal_equations(scan, ref, pose, match, p.robust_scale)
+        agree = np.zeros(len(match), dtype=bool)
+        agree[i] = rms <= p.robust_scale * math.sqrt(scan.sigma2)
+    else:
+        info, agree = np.zeros((3, 3)), matched
+    support = float(scan.length[agree].sum() / scan.length.sum())
+    return _Fit(pose, info, support, int(np.count_nonzero(matched)), float(pose @ prior_info @ pose))
+
+
+def _score(scan: _Scan, ref: _Reference, poses: np.ndarray, p: RegistrationParams) -> np.ndarray:
+    """(h,) the scan line length that agrees with the reference at each pose (prior frame)."""
+    a = scan.alpha[None, :] + poses[:, 2:3]                                          # (h, n)
+    r = scan.r[None, :] + poses[:, 0:1] * np.cos(a) + poses[:, 1:2] * np.sin(a)
+    da = wrap_angle(a[:, :, None] - ref.alpha[None, None, :])                        # (h, n, m)
+    flip = np.abs(da) > math.pi / 2
+    da = np.where(flip, wrap_angle(da - math.pi), da)
+    dr = np.where(flip, -r[:, :, None], r[:, :, None]) - ref.r[None, None, :]
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    ex = scan.ends[None, :, :, 0] * c[:, None, None] - scan.ends[None, :, :, 1] * s[:, None, None] + poses[:, None, None, 0]
+    ey = scan.ends[None, :, :, 0] * s[:, None, None] + scan.ends[None, :, :, 1] * c[:, None, None] + poses[:, None, None, 1]
+    dx, dy = -ref.normal[:, 1], ref.normal[:, 0]
+    u0 = ex[:, :, None, 0] * dx + ey[:, :, None, 0] * dy                             # (h, n, m)
+    u1 = ex[:, :, None, 1] * dx + ey[:, :, None, 1] * dy
+    lo, hi = np.minimum(u0, u1), np.maximum(u0, u1)
+    ok = ((np.abs(da) <= p.alpha_gate) & (np.abs(dr) <= p.r_gate)
+          & (hi >= ref.lo - p.extent_margin) & (lo <= ref.hi + p.extent_margin))
+    return ok.any(axis=2) @ scan.length
+
+
+def _hypotheses(scan: _Scan, ref: _Reference, p: RegistrationParams) -> np.ndarray:
+    """(h, 3) candidate poses (prior frame) from rotation votes and line correspondences."""
+    votes = wrap_angle(ref.alpha[None, :] - scan.alpha[:, None]).ravel()
+    weight = np.minimum(scan.length[:, None], ref.length[None, :]).ravel()
+    votes = np.concatenate([votes, wrap_angle(votes + math.pi)])
+    weight = np.concatenate([weight, weight])
+    bins = int(math.ceil(2 * math.pi / p.rotation_bin))
+    index = np.floor((votes + math.pi) / (2 * math.pi) * bins).astype(int) % bins
+    hist = np.bincount(index, weights=weight, minlength=bins)
+    smooth = hist + 0.5 * (np.roll(hist, 1) + np.roll(hist, -1))
+    peaks = np.flatnonzero((smooth >= np.roll(smooth, 1)) & (smooth > np.roll(smooth, -1)) & (smooth > 0))
+    peaks = peaks[np.argsort(-smooth[peaks])][: p.rotations]
+    anchors = np.argsort(-scan.length)[: p.anchors]
+    out = [np.zeros((1, 3))]
+    near = p.alpha_gate + p.rotation_bin
+    for b in peaks:
+        centre = -math.pi + (b + 0.5) * 2 * math.pi / bins
+        close = np.abs(wrap_angle(votes - centre)) <= p.rotation_bin * 1.5
+        theta = float(centre + np.average(wrap_angle(votes[close] - centre), weights=weight[close] + 1e-12))
+        a = scan.alpha[anchors] + theta
+        da = wrap_angle(a[:, None] - ref.alpha[None, :])
+        sign = np.where(np.abs(da) > math.pi / 2, -1.0, 1.0)
+        da = np.where(sign < 0, wrap_angle(da - math.pi), da)
+        rhs = ref.r[None, :] - sign * scan.r[anchors][:, None]                       # n_ref . t = rhs
+        ok = (np.abs(da) <= near) & (np.abs(rhs) <= p.max_step)
+        corr = [np.flatnonzero(ok[k]) for k in range(len(anchors))]
+        pairs = 0
+        for k1 in range(len(anchors)):
+            for k2 in range(k1 + 1, len(anchors)):
+                if abs(math.sin(scan.alpha[anchors[k1]] - scan.alpha[anchors[k2]])) < math.sin(p.min_pair_angle):
+                    continue
+                j1, j2 = np.meshgrid(corr[k1], corr[k2], indexing="ij")
+                j1, j2 = j1.ravel(), j2.ravel()
+                if not len(j1):
+                    continue
+                n1, n2 = ref.normal[j1], ref.normal[j2]
+                det = n1[:, 0] * n2[:, 1] - n1[:, 1] * n2[:, 0]
+                good = np.abs(det) >= math.sin(p.min_pair_angle)
+                b1, b2 = rhs[k1, j1][good], rhs[k2, j2][good]
+                n1, n2, det = n1[good], n2[good], det[good]
+                tx = (b1 * n2[:, 1] - b2 * n1[:, 1]) / det
+                ty = (n1[:, 0] * b2 - n2[:, 0] * b1) / det
+                keep = np.hypot(tx, ty) <= p.max_step
+                out.append(np.column_stack([tx[keep], ty[keep], np.full(int(keep.sum()), theta)]))
+                pairs += 1
+        if pairs == 0:  # parallel lines only: each correspondence fixes the offset along its normal
+            for k in range(len(anchors)):
+                js = corr[k]
+                t = ref.normal[js] * rhs[k, js][:, None]
+                out.append(np.column_stack([t, np.full(len(js), theta)]))
+    return np.concatenate(out)
+
+
+def _prior_information(prior: np.ndarray, prior_covariance, p: RegistrationParams) -> np.ndarray:
+    """The prior's information (3x3) in the prior's frame."""
+    if prior_covariance is None:
+        sx, st = p.default_prior_std
+        cov = np.diag([sx * sx, sx * sx, st * st])
+    else:
+        cov = np.asarray(prior_covariance, dtype=float)
+        if cov.shape != (3, 3) or not np.all(np.isfinite(cov)):
+            raise ValueError(f"prior_covariance must be a finite 3x3 matrix of (x, y, theta), got shape {cov.shape}")
+        rot = np.eye(3)
+        rot[:2, :2] = _rotation(prior[2])
+        cov = rot.T @ cov @ rot
+    cov = 0.5 * (cov + cov.T) + np.diag([1e-12, 1e-12, 1e-14])
+    return np.linalg.inv(cov)
+
+
 def register(scan: LineSet, reference: LineSet, prior=(0.0, 0.0, 0.0), prior_covariance=None,
              params: RegistrationParams | None = None) -> Motion:
-    """The pose of ``scan``'s frame in ``reference``'s frame (see the module docstring)."""
-    cov = np.diag([1.0, 1.0, 1.0]) if prior_covariance is None else np.asarray(prior_covariance, dtype=float)
-    x, y, theta = (float(v) for v in prior)
-    return Motion(x, y, theta, cov, True, 0)
+    """The pose of ``scan``'s frame in ``reference``'s frame (see the module docstring).
+
+    prior: (x m, y m, theta rad), the expected pose; prior_covariance: its 3x3 covariance
+    (reference frame), None for :attr:`RegistrationParams.default_prior_std`.
+    """
+    p = params if params is not None else RegistrationParams()
+    prior = np.asarray(prior, dtype=float).reshape(3)
+    prior_info = _prior_information(prior, prior_covariance, p)
+    rot = np.eye(3)
+    rot[:2, :2] = _rotation(prior[2])
+    if len(scan) == 0 or len(reference) == 0:
+        cov = rot @ np.linalg.inv(prior_info) @ rot.T
+        return Motion(float(prior[0]), float(prior[1]), float(prior[2]), cov, True, 0)
+    lines = _prepare_scan(scan, p.sigma_floor)
+    ref = _prepare_reference(reference, prior)
+    prior_cov_local = np.linalg.inv(prior_info)
+    widen = (p.prior_sigmas * math.sqrt(prior_cov_local[2, 2]),
+             p.prior_sigmas * math.sqrt(max(prior_cov_local[0, 0], prior_cov_local[1, 1])))
+    best = _refine(lines, ref, np.zeros(3), prior_info, p, widen)
+    if best.support < p.accept_support:
+        hyps = _hypotheses(lines, ref, p)
+        scores = _score(lines, ref, hyps, p)
+        order = np.argsort(-scores, kind="stable")[: p.refine_best]
+        fits = [best] + [_refine(lines, ref, hyps[k], prior_info, p) for k in order]
+        plausible = [f for f in fits if f.prior_d2 <= p.prior_gate] or fits
+        top = max(f.support for f in plausible)
+        near = [f for f in plausible if f.support >= top - p.tie_fraction]
+        best = min(near, key=lambda f: f.prior_d2)
+    info_lines = best.info
+    cov_local = np.linalg.inv(info_lines + prior_info)
+    cov_local = 0.5 * (cov_local + cov_local.T)
+    # the lines' information with rotation in metres at the lever arm
+    unscale = np.array([1.0, 1.0, 1.0 / p.lever])
+    weakest = np.linalg.eigvalsh(info_lines * unscale[:, None] * unscale[None, :])[0]
+    degenerate = bool(best.matched == 0 or weakest < 1.0 / p.degenerate_std ** 2)
+    pose = compose(prior, best.pose)
+    return Motion(float(pose[0]), float(pose[1]), float(pose[2]), rot @ cov_local @ rot.T, degenerate, best.matched,
+                  best.support)
