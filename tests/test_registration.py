@@ -1,0 +1,177 @@
+"""Rigid motion from lines (mapping.registration.register) on synthetic line sets: exact
+recovery, a big step from a poor prior, outlier lines, a corridor's degeneracy, the
+covariance against noise, empty inputs and bad input."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mapping.lineset import LineSet, compose, invert, wrap_angle
+from mapping.registration import Motion, RegistrationParams, register
+
+#: An L-shaped room with a pillar and a cabinet (world frame, metres): no symmetry that
+#: would let another pose explain the walls as well.
+ROOM = np.array([
+    [(0, 0), (8, 0)], [(8, 0), (8, 3)], [(8, 3), (4, 3)], [(4, 3), (4, 7)], [(4, 7), (0, 7)], [(0, 7), (0, 0)],
+    [(2, 2), (2.6, 2)], [(2.6, 2), (2.6, 2.8)], [(6, 0.8), (7.2, 0.8)],
+], dtype=float)
+
+
+def lineset(segments, pose=(0.0, 0.0, 0.0), noise: float = 0.0, rng=None, per_metre: int = 40,
+            r_sigma: float = 0.0) -> LineSet:
+    """The lines along ``segments`` (world frame) seen from ``pose`` (the set's frame in the
+    world), with readings every 1/per_metre m moved across the line by Gaussian ``noise`` (m)."""
+    inv = invert(pose)
+    c, s = math.cos(inv[2]), math.sin(inv[2])
+    rot = np.array([[c, -s], [s, c]])
+    segs = np.asarray(segments, float) @ rot.T + inv[:2]
+    rs, alphas, pts, owner, counts = [], [], [], [], []
+    for i, (a, b) in enumerate(segs):
+        d = (b - a) / np.linalg.norm(b - a)
+        n = np.array([d[1], -d[0]])
+        r = float(n @ a)
+        if r < 0:
+            n, r = -n, -r
+        rs.append(r)
+        alphas.append(math.atan2(n[1], n[0]))
+        k = max(int(np.linalg.norm(b - a) * per_metre), 3)
+        t = np.linspace(0, 1, k)[:, None]
+        p = a + t * (b - a)
+        if noise:
+            p = p + rng.normal(0, noise, (k, 1)) * n
+        pts.append(p)
+        owner.append(np.full(k, i))
+        counts.append(k)
+    cov = np.tile(np.diag([max(r_sigma, 1e-9) ** 2, 1e-12]), (len(rs), 1, 1))
+    return LineSet(np.array(rs), np.array(alphas), cov, segs.copy(), np.arange(len(rs)),
+                   np.concatenate(pts), np.concatenate(owner), np.array(counts))
+
+
+def error(motion: Motion, truth) -> np.ndarray:
+    e = compose(invert(truth), motion.pose)
+    return np.array([math.hypot(e[0], e[1]), abs(float(wrap_angle(e[2])))])
+
+
+def test_exact_recovery_of_a_known_motion():
+    truth = (3.1, 1.7, 0.4)
+    scan = lineset(ROOM, truth)
+    motion = register(scan, lineset(ROOM), prior=(3.0, 1.8, 0.35), prior_covariance=np.diag([0.04, 0.04, 0.01]))
+    assert error(motion, truth)[0] < 1e-6 and error(motion, truth)[1] < 1e-7
+    assert motion.matched == len(ROOM) and not motion.degenerate and motion.support == pytest.approx(1.0)
+
+
+def test_without_readings_the_segments_serve():
+    truth = (3.1, 1.7, 0.4)
+    full = lineset(ROOM, truth)
+    scan = LineSet(full.r, full.alpha, full.covariance, full.segments, full.segment_line, np.zeros((0, 2)),
+                   np.zeros(0, dtype=np.intp), full.n_points)
+    motion = register(scan, lineset(ROOM), prior=(3.0, 1.8, 0.35), prior_covariance=np.diag([0.04, 0.04, 0.01]))
+    assert error(motion, truth)[0] < 1e-6 and error(motion, truth)[1] < 1e-7
+
+
+def test_a_one_metre_forty_degree_step_from_a_poor_prior():
+    start, step = np.array([2.0, 1.5, 0.2]), np.array([0.8, 0.6, math.radians(40)])
+    truth = compose(start, step)
+    reference = lineset(ROOM).transformed(invert(start))  # the reference in the start's frame
+    motion = register(lineset(ROOM, truth), reference, prior=(0.0, 0.0, 0.0),
+                      prior_covariance=np.diag([1.0, 1.0, 1.0]))
+    assert error(motion, step)[0] < 1e-5 and error(motion, step)[1] < 1e-6
+
+
+def test_the_prior_breaks_a_symmetry():
+    """A square room looks the same turned by 90 degrees: the hypothesis nearest the prior wins."""
+    square = np.array([[(0, 0), (5, 0)], [(5, 0), (5, 5)], [(5, 5), (0, 5)], [(0, 5), (0, 0)]], float)
+    truth = (2.5, 2.5, math.radians(30))
+    for prior_theta in (math.radians(10), math.radians(100)):
+        motion = register(lineset(square, truth), lineset(square), prior=(2.5, 2.5, prior_theta),
+                          prior_covariance=np.diag([0.01, 0.01, 0.3]))
+        assert abs(wrap_angle(motion.theta - prior_theta)) < math.radians(25)
+        assert abs(wrap_angle(motion.theta - math.radians(30)) % (math.pi / 2)) < 1e-6 or \
+            abs(abs(wrap_angle(motion.theta - math.radians(30)) % (math.pi / 2)) - math.pi / 2) < 1e-6
+
+
+def test_outlier_lines_do_not_pull():
+    rng = np.random.default_rng(3)
+    truth = (5.5, 1.2, -0.3)
+    clutter = np.array([[(1.0, 5.0), (2.5, 5.6)], [(5.0, 1.5), (5.3, 2.6)], [(0.5, 0.5), (1.5, 1.2)]])
+    scan = lineset(np.concatenate([ROOM[:6], clutter]), truth, noise=0.005, rng=rng)
+    ghosts = np.array([[(3.0, 4.5), (3.0, 6.5)], [(6.5, 2.0), (7.5, 2.4)]])  # in the map, not seen now
+    reference = lineset(np.concatenate([ROOM, ghosts]))
+    motion = register(scan, reference, prior=(5.3, 1.0, -0.2), prior_covariance=np.diag([0.1, 0.1, 0.05]))
+    e = error(motion, truth)
+    assert e[0] < 0.005 and e[1] < math.radians(0.1)
+    assert motion.matched == 6
+
+
+def test_corridor_along_its_axis_is_degenerate_and_the_prior_fills_in():
+    corridor = np.array([[(-20, 0), (20, 0)], [(-20, 2), (20, 2)]], float)
+    truth = (0.5, 1.0, 0.05)
+    prior, sigma = (0.0, 0.9, 0.0), 0.1
+    motion = register(lineset(corridor, truth), lineset(corridor), prior=prior,
+                      prior_covariance=np.diag([sigma ** 2, sigma ** 2, 0.01]))
+    assert motion.degenerate
+    assert motion.y == pytest.approx(1.0, abs=1e-5) and motion.theta == pytest.approx(0.05, abs=1e-6)
+    assert abs(motion.x - prior[0]) < 0.05  # along the axis the lines say nothing: the prior stays
+    assert math.sqrt(motion.covariance[0, 0]) == pytest.approx(sigma, rel=0.05)
+    assert math.sqrt(motion.covariance[1, 1]) < sigma / 20
+
+
+def test_one_wall_is_degenerate_and_two_are_not():
+    truth = (3.0, 2.0, 0.1)
+    kwargs = dict(prior=(3.05, 1.95, 0.12), prior_covariance=np.diag([0.01, 0.01, 0.01]))
+    assert register(lineset(ROOM[:1], truth), lineset(ROOM), **kwargs).degenerate
+    assert not register(lineset(ROOM[:2], truth), lineset(ROOM), **kwargs).degenerate
+
+
+def test_covariance_matches_the_spread_under_noise():
+    rng = np.random.default_rng(7)
+    truth, noise = np.array([3.0, 1.5, 0.3]), 0.01
+    reference = lineset(ROOM)
+    errors, covs = [], []
+    for _ in range(60):
+        motion = register(lineset(ROOM, truth, noise=noise, rng=rng, per_metre=10), reference,
+                          prior=truth + [0.05, -0.05, 0.02], prior_covariance=np.diag([1.0, 1.0, 1.0]))
+        errors.append(motion.pose - truth)
+        covs.append(motion.covariance)
+    spread = np.std(errors, axis=0)
+    predicted = np.sqrt(np.diag(np.mean(covs, axis=0)))
+    assert np.all(spread / predicted > 0.6) and np.all(spread / predicted < 1.6), (spread, predicted)
+
+
+def test_reference_uncertainty_widens_the_covariance():
+    truth = (3.0, 1.5, 0.3)
+    sharp = register(lineset(ROOM, truth), lineset(ROOM), prior=truth)
+    vague = register(lineset(ROOM, truth), lineset(ROOM, r_sigma=0.05), prior=truth)
+    assert np.trace(vague.covariance[:2, :2]) > 10 * np.trace(sharp.covariance[:2, :2])
+
+
+@pytest.mark.parametrize("which", ["scan", "reference"])
+def test_empty_inputs_give_the_prior(which):
+    full, empty = lineset(ROOM), LineSet.empty()
+    scan, reference = (empty, full) if which == "scan" else (full, empty)
+    cov = np.diag([0.04, 0.09, 0.01])
+    motion = register(scan, reference, prior=(1.0, 2.0, 0.5), prior_covariance=cov)
+    assert (motion.x, motion.y, motion.theta) == (1.0, 2.0, 0.5)
+    assert motion.degenerate and motion.matched == 0 and motion.support == 0.0
+    # the xy block is rotated in and out of the prior's frame: the same covariance back
+    assert np.allclose(motion.covariance, cov, atol=1e-9)
+
+
+def test_no_line_matches_gives_the_prior():
+    far = np.array([[(50, 50), (52, 50)], [(52, 50), (52, 53)]], float)
+    motion = register(lineset(far), lineset(ROOM), prior=(0.0, 0.0, 0.0), prior_covariance=np.eye(3) * 0.01)
+    assert motion.matched == 0 and motion.degenerate and np.allclose(motion.pose, 0.0)
+
+
+def test_bad_input_names_what_is_wrong():
+    with pytest.raises(ValueError, match="prior_covariance must be a finite 3x3"):
+        register(lineset(ROOM), lineset(ROOM), prior_covariance=np.eye(2))
+    with pytest.raises(ValueError, match=r"RegistrationParams.r_gate must be a finite number > 0"):
+        RegistrationParams(r_gate=0.0)
+    with pytest.raises(ValueError, match=r"RegistrationParams.accept_support must be a fraction"):
+        RegistrationParams(accept_support=1.5)
+    with pytest.raises(ValueError, match=r"RegistrationParams.iterations must be an integer >= 1"):
+        RegistrationParams(iterations=0)
