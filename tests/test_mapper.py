@@ -1,0 +1,145 @@
+"""The line mapper's motion sources (mapping.mapper.LineMapper): a static sensor stays put,
+lines alone follow the synthetic path under the issue's bar, a noisy odometry prior is
+corrected, trusted poses are used as given, a failed registration falls back to the prior
+and says so, and on the first scans of a real log the odometry-prior motion beats the raw
+odometry."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from fixtures.world import NoiseModel, paper_world, poses_along_path, simulate_scan
+from mapping import extract_lines
+from mapping.lineset import compose, invert, wrap_angle
+from mapping.mapper import POSE_SOURCES, LineMapper, MapperParams
+
+ANGLES = np.deg2rad(np.arange(361) * 0.5)
+
+
+def sensor(robot_pose) -> np.ndarray:
+    """The sensor's pose of a robot pose (x forward): the scan frame's x is the robot's right."""
+    return compose(robot_pose, (0.0, 0.0, -math.pi / 2))
+
+
+def path_scans(n_path: int, count: int, seed: int = 5):
+    """(sensor poses, [(lines, ranges)]) of the first ``count`` scans of an ``n_path``-scan run
+    along the paper world's path, under the paper's noise."""
+    world = paper_world()
+    rng = np.random.default_rng(seed)
+    poses, scans = [], []
+    for k, robot in enumerate(poses_along_path(world, n_path)[:count]):
+        sim = simulate_scan(world, robot, ANGLES, NoiseModel(), rng)
+        scans.append((extract_lines(sim.ranges, ANGLES, seed=k), sim.ranges))
+        poses.append(sensor(robot))
+    return poses, scans
+
+
+def relative_errors(estimate, truth) -> np.ndarray:
+    """(n-1, 2): per consecutive pair, the error of the estimated motion (m, rad)."""
+    out = []
+    for k in range(1, len(truth)):
+        e = compose(invert(compose(invert(estimate[k - 1]), estimate[k])), compose(invert(truth[k - 1]), truth[k]))
+        out.append((math.hypot(e[0], e[1]), abs(float(wrap_angle(e[2])))))
+    return np.array(out)
+
+
+@pytest.fixture(scope="module")
+def short_path():
+    return path_scans(1000, 80)
+
+
+def test_a_static_sensor_stays_put():
+    world = paper_world()
+    robot = poses_along_path(world, 10)[3]
+    rng = np.random.default_rng(11)
+    mapper = LineMapper()
+    for k in range(60):
+        sim = simulate_scan(world, robot, ANGLES, NoiseModel(), rng)
+        step = mapper.update(extract_lines(sim.ranges, ANGLES, seed=k), sim.ranges, ANGLES, stamp=k / 75, sequence=k)
+    assert step.pose.source == "lines"
+    assert math.hypot(step.pose.x, step.pose.y) < 0.01 and abs(step.pose.theta) < math.radians(0.2)
+
+
+def test_lines_alone_follow_the_synthetic_path(short_path):
+    truth, scans = short_path
+    mapper = LineMapper()
+    estimate, sources = [], []
+    for k, (lines, ranges) in enumerate(scans):
+        step = mapper.update(lines, ranges, ANGLES, stamp=k / 75, sequence=k)
+        estimate.append(step.pose.xytheta)
+        sources.append(step.pose.source)
+    assert sources[0] == "first" and set(sources[1:]) == {"lines"}
+    errors = relative_errors(estimate, truth)
+    assert np.median(errors[:, 0]) <= 0.01 and np.median(errors[:, 1]) <= math.radians(0.2), np.median(errors, axis=0)
+    # the world frame is the first scan's: the estimated path is the true one seen from there
+    drift = compose(invert(compose(invert(truth[0]), truth[-1])), estimate[-1])
+    assert math.hypot(drift[0], drift[1]) < 0.1 and abs(drift[2]) < math.radians(1.0)
+
+
+def test_a_noisy_odometry_prior_is_corrected(short_path):
+    truth, scans = short_path
+    rng = np.random.default_rng(2)
+    odometry = [np.array(truth[0])]
+    for k in range(1, len(truth)):  # each step off by a few centimetres and about a degree
+        step = compose(invert(truth[k - 1]), truth[k]) + rng.normal(0, [0.03, 0.03, math.radians(1.5)])
+        odometry.append(compose(odometry[-1], step))
+    mapper = LineMapper()
+    estimate = []
+    for k, (lines, ranges) in enumerate(scans):
+        step = mapper.update(lines, ranges, ANGLES, stamp=k / 75, sequence=k, odometry=odometry[k])
+        estimate.append(step.pose.xytheta)
+        assert step.pose.source == ("first" if k == 0 else "odom+lines")
+    assert np.allclose(estimate[0], odometry[0])  # the world frame is the odometry's
+    ours, raw = np.median(relative_errors(estimate, truth), axis=0), np.median(relative_errors(odometry, truth), axis=0)
+    assert ours[0] < raw[0] / 3 and ours[1] < raw[1] / 3, (ours, raw)
+
+
+def test_trusted_poses_are_used_as_given(short_path):
+    truth, scans = short_path
+    mapper = LineMapper()
+    for k, (lines, ranges) in enumerate(scans[:10]):
+        given = truth[k] + [0.01 * k, 0.0, 0.0]  # not even consistent with the lines
+        step = mapper.update(lines, ranges, ANGLES, stamp=k / 75, sequence=k, pose=given)
+        assert step.pose.source == "log" and step.motion is None
+        assert np.array_equal(step.pose.xytheta, given) and step.pose.sequence == k
+
+
+def test_without_lines_the_prior_carries_on_and_says_so(short_path):
+    _, scans = short_path
+    mapper = LineMapper()
+    poses = [mapper.update(lines, ranges, ANGLES, stamp=k / 75, sequence=k).pose.xytheta
+             for k, (lines, ranges) in enumerate(scans[:7])]
+    blind = mapper.update([], None, None, stamp=7 / 75, sequence=7)
+    assert blind.pose.source == "velocity" and blind.pose.degenerate and blind.pose.source in POSE_SOURCES
+    assert np.allclose(blind.pose.xytheta, compose(poses[-1], compose(invert(poses[-2]), poses[-1])))
+    assert blind.pose.covariance[0, 0] > 0.01  # the constant-velocity prior's, not the lines'
+    odo = LineMapper()
+    odo.update(scans[0][0], scans[0][1], ANGLES, odometry=(0.0, 0.0, 0.0))
+    step = odo.update([], None, None, odometry=(0.2, 0.1, 0.05))
+    assert step.pose.source == "odom" and np.allclose(step.pose.xytheta, (0.2, 0.1, 0.05))
+
+
+def test_bad_params_name_the_option():
+    with pytest.raises(ValueError, match=r"MapperParams.odometry_per_metre must be \(metres, rad\)"):
+        MapperParams(odometry_per_metre=(0.1, -1.0))
+    with pytest.raises(ValueError, match=r"MapperParams.min_reference must be an integer >= 0"):
+        MapperParams(min_reference=-1)
+
+
+def test_odometry_prior_beats_raw_odometry_on_intel_lab(shared_data):
+    from mapping.carmen import read_carmen
+
+    mapper = LineMapper()
+    estimate, odometry, truth = [], [], []
+    for k, scan in enumerate(read_carmen(shared_data / "intel-lab.clf.gz", limit=60)):
+        odo = sensor(scan.odometry)
+        step = mapper.update(extract_lines(scan.ranges, scan.angles, seed=k), scan.ranges, scan.angles,
+                             stamp=scan.timestamp, sequence=k, odometry=odo)
+        estimate.append(step.pose.xytheta)
+        odometry.append(odo)
+        truth.append(sensor(scan.pose))
+    ours, raw = np.median(relative_errors(estimate, truth), axis=0), np.median(relative_errors(odometry, truth), axis=0)
+    assert ours[0] < raw[0] and ours[1] < raw[1], (ours, raw)
