@@ -34,12 +34,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
 from mapping.lineset import LineSet, compose, wrap_angle
 
-__all__ = ["Motion", "RegistrationParams", "register"]
+__all__ = ["Motion", "RegistrationParams", "compiled_loaded", "load_compiled", "register"]
+
+#: The compiled fast path (`mapping._registration_numba`) once :func:`load_compiled` made it
+#: ready in this process; None: the numpy path.
+_KERNELS = None
 
 
 @dataclass(frozen=True)
@@ -421,8 +426,8 @@ def _hypotheses(scan: _Scan, ref: _Reference, p: RegistrationParams) -> np.ndarr
     return np.concatenate(out)
 
 
-def _prior_information(prior: np.ndarray, prior_covariance, p: RegistrationParams) -> np.ndarray:
-    """The prior's information (3x3) in the prior's frame."""
+def _prior_information(prior: np.ndarray, prior_covariance, p: RegistrationParams) -> tuple[np.ndarray, np.ndarray]:
+    """The prior's covariance and information (3x3 each) in the prior's frame."""
     if prior_covariance is None:
         sx, st = p.default_prior_std
         cov = np.diag([sx * sx, sx * sx, st * st])
@@ -434,35 +439,39 @@ def _prior_information(prior: np.ndarray, prior_covariance, p: RegistrationParam
         rot[:2, :2] = _rotation(prior[2])
         cov = rot.T @ cov @ rot
     cov = 0.5 * (cov + cov.T) + np.diag([1e-12, 1e-12, 1e-14])
-    return np.linalg.inv(cov)
+    return cov, np.linalg.inv(cov)
 
 
 def register(scan: LineSet, reference: LineSet, prior=(0.0, 0.0, 0.0), prior_covariance=None,
-             params: RegistrationParams | None = None) -> Motion:
+             params: RegistrationParams | None = None, compiled: bool | None = None) -> Motion:
     """The pose of ``scan``'s frame in ``reference``'s frame (see the module docstring).
 
     prior: (x m, y m, theta rad), the expected pose; prior_covariance: its 3x3 covariance
     (reference frame), None for :attr:`RegistrationParams.default_prior_std`.
+    compiled: the fast path compiled by numba (True: loads or compiles it now, seconds the
+    first time), numpy (False), or compiled once :func:`load_compiled` has made it ready in
+    this process (None: never stalls a caller on a compile). Both give the same motion.
     """
     p = params if params is not None else RegistrationParams()
     prior = np.asarray(prior, dtype=float).reshape(3)
-    prior_info = _prior_information(prior, prior_covariance, p)
+    prior_cov_local, prior_info = _prior_information(prior, prior_covariance, p)
     rot = np.eye(3)
     rot[:2, :2] = _rotation(prior[2])
     if len(scan) == 0 or len(reference) == 0:
-        cov = rot @ np.linalg.inv(prior_info) @ rot.T
+        cov = rot @ prior_cov_local @ rot.T
         return Motion(float(prior[0]), float(prior[1]), float(prior[2]), cov, True, 0)
-    lines = _prepare_scan(scan, p.sigma_floor)
-    ref = _prepare_reference(reference, prior)
-    prior_cov_local = np.linalg.inv(prior_info)
+    kernels = _KERNELS if compiled is None else (_load() if compiled else None)
+    lines = _prepare_scan(scan, p.sigma_floor) if kernels is None else _prepare_scan_compiled(kernels, scan, p.sigma_floor)
+    ref = _prepare_reference(reference, prior) if kernels is None else _prepare_reference_compiled(kernels, reference, prior)
     widen = (p.prior_sigmas * math.sqrt(prior_cov_local[2, 2]),
              p.prior_sigmas * math.sqrt(max(prior_cov_local[0, 0], prior_cov_local[1, 1])))
-    best = _refine(lines, ref, np.zeros(3), prior_info, p, widen)
+    refine = _refine if kernels is None else partial(_refine_compiled, kernels)
+    best = refine(lines, ref, np.zeros(3), prior_info, p, widen)
     if best.support < p.accept_support:
         hyps = _hypotheses(lines, ref, p)
         scores = _score(lines, ref, hyps, p)
         order = np.argsort(-scores, kind="stable")[: p.refine_best]
-        fits = [best] + [_refine(lines, ref, hyps[k], prior_info, p) for k in order]
+        fits = [best] + [refine(lines, ref, hyps[k], prior_info, p) for k in order]
         plausible = [f for f in fits if f.prior_d2 <= p.prior_gate] or fits
         top = max(f.support for f in plausible)
         near = [f for f in plausible if f.support >= top - p.tie_fraction]
@@ -477,3 +486,70 @@ def register(scan: LineSet, reference: LineSet, prior=(0.0, 0.0, 0.0), prior_cov
     pose = compose(prior, best.pose)
     return Motion(float(pose[0]), float(pose[1]), float(pose[2]), rot @ cov_local @ rot.T, degenerate, best.matched,
                   best.support)
+
+
+# --------------------------------------------------------------------------- compiled path
+
+
+def _load():
+    """The compiled kernels, compiled or loaded from numba's cache on the first call."""
+    global _KERNELS
+    if _KERNELS is None:
+        from mapping import _registration_numba
+
+        # one small registration makes numba compile (or load) every specialisation used
+        square = np.array([[(0, 0), (4, 0)], [(4, 0), (4, 3)], [(4, 3), (0, 3)]], float)
+        lines = LineSet(np.array([0.0, 4.0, 3.0]), np.array([-math.pi / 2, 0.0, math.pi / 2]),
+                        np.tile(np.eye(2) * 1e-4, (3, 1, 1)), square, np.arange(3), square.reshape(-1, 2),
+                        np.repeat(np.arange(3), 2), np.full(3, 2))
+        for points in (lines.points, np.zeros((0, 2))):
+            probe = LineSet(lines.r, lines.alpha, lines.covariance, lines.segments, lines.segment_line, points,
+                            lines.point_line[: len(points)], lines.n_points)
+            _refine_compiled(_registration_numba, _prepare_scan_compiled(_registration_numba, probe, 0.005),
+                             _prepare_reference_compiled(_registration_numba, lines, np.array([0.1, 0.1, 0.05])),
+                             np.zeros(3), np.eye(3), RegistrationParams(), (0.1, 0.1))
+        _KERNELS = _registration_numba
+    return _KERNELS
+
+
+def load_compiled() -> bool:
+    """Make the compiled fast path ready in this process (compiles it, 10-30 s, or loads it
+    from numba's cache, well under a second) so that ``register(compiled=None)`` uses it.
+    False when numba is not importable (the numpy path stays)."""
+    try:
+        _load()
+    except ImportError:
+        return False
+    return True
+
+
+def compiled_loaded() -> bool:
+    """Whether :func:`register` runs the compiled fast path by default in this process."""
+    return _KERNELS is not None
+
+
+def _prepare_scan_compiled(kernels, scan: LineSet, sigma_floor: float) -> _Scan:
+    alpha = np.ascontiguousarray(scan.alpha, dtype=float)
+    r = np.ascontiguousarray(scan.r, dtype=float)
+    ends, length, count, m1, m2, sigma2 = kernels.prepare_scan(
+        alpha, r, np.ascontiguousarray(scan.segments, dtype=float), np.ascontiguousarray(scan.segment_line, dtype=np.int64),
+        np.ascontiguousarray(scan.points, dtype=float), np.ascontiguousarray(scan.point_line, dtype=np.int64),
+        np.ascontiguousarray(scan.n_points, dtype=np.int64), float(sigma_floor))
+    return _Scan(alpha, r, ends, length, count, m1, m2, float(sigma2))
+
+
+def _prepare_reference_compiled(kernels, reference: LineSet, prior: np.ndarray) -> _Reference:
+    alpha, r, normal, lo, hi, var_r, length = kernels.prepare_reference(
+        np.ascontiguousarray(reference.alpha, dtype=float), np.ascontiguousarray(reference.r, dtype=float),
+        np.ascontiguousarray(reference.covariance, dtype=float), np.ascontiguousarray(reference.segments, dtype=float),
+        np.ascontiguousarray(reference.segment_line, dtype=np.int64), float(prior[0]), float(prior[1]), float(prior[2]))
+    return _Reference(alpha, r, normal, lo, hi, var_r, length)
+
+
+def _refine_compiled(kernels, scan: _Scan, ref: _Reference, start: np.ndarray, prior_info: np.ndarray,
+                     p: RegistrationParams, widen: tuple[float, float] = (0.0, 0.0)) -> _Fit:
+    pose, info, support, matched = kernels.refine(
+        scan.alpha, scan.r, scan.ends, scan.length, scan.count, scan.m1, scan.m2, scan.sigma2, ref.alpha, ref.r,
+        ref.normal, ref.lo, ref.hi, ref.var_r, np.asarray(start, dtype=float), np.ascontiguousarray(prior_info),
+        p.alpha_gate, p.r_gate, p.extent_margin, p.robust_scale, p.iterations, float(widen[0]), float(widen[1]))
+    return _Fit(pose, info, float(support), int(matched), float(pose @ prior_info @ pose))

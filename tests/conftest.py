@@ -146,7 +146,7 @@ def bench_scan():
 
 @pytest.fixture(scope="session", autouse=True)
 def compiled_kernels(tmp_path_factory) -> None:
-    """numba's cache holds WSAC's compiled kernels before any test runs: if it does not (a
+    """numba's cache holds WSAC's (and the registration's) compiled kernels before any test runs: if it does not (a
     fresh clone, an edited kernel), one ``python -m service.warmup`` compiles them, once per
     run (the workers of a parallel run take turns on a lock; the first compiles, the others
     find them). Without it every worker, and the warm-up child of every daemon a test starts,
@@ -169,3 +169,7 @@ def compiled_kernels(tmp_path_factory) -> None:
             # Cold (or service.warmup moved: then this fails too, and tests compile as they go).
             subprocess.run([sys.executable, "-m", "service.warmup"], cwd=REPO, capture_output=True,
                            timeout=600)
+        # the registration's compiled fast path (mapping._registration_numba): compiled or
+        # found in the same cache, by a child, once per run
+        subprocess.run([sys.executable, "-c", "from mapping.registration import load_compiled; load_compiled()"],
+                       cwd=REPO, capture_output=True, timeout=600)

@@ -175,3 +175,21 @@ def test_bad_input_names_what_is_wrong():
         RegistrationParams(accept_support=1.5)
     with pytest.raises(ValueError, match=r"RegistrationParams.iterations must be an integer >= 1"):
         RegistrationParams(iterations=0)
+
+
+def test_the_compiled_fast_path_gives_the_numpy_motion():
+    pytest.importorskip("numba")
+    rng = np.random.default_rng(5)
+    corridor = np.array([[(-20, 0), (20, 0)], [(-20, 2), (20, 2)]], float)
+    cases = [(ROOM, (3.1, 1.7, 0.4), (3.0, 1.8, 0.35), 0.005),          # fast path
+             (ROOM, (2.8, 2.1, 1.1), (2.0, 1.5, 0.2), 0.005),           # global search
+             (corridor, (0.5, 1.0, 0.05), (0.0, 0.9, 0.0), 0.0)]        # degenerate
+    for segments, truth, prior, noise in cases:
+        scan, reference = lineset(segments, truth, noise=noise, rng=rng), lineset(segments, r_sigma=0.01)
+        kwargs = dict(prior=prior, prior_covariance=np.diag([0.25, 0.25, 0.3]))
+        numpy_motion = register(scan, reference, compiled=False, **kwargs)
+        compiled_motion = register(scan, reference, compiled=True, **kwargs)
+        assert np.allclose(numpy_motion.pose, compiled_motion.pose, atol=1e-9)
+        assert np.allclose(numpy_motion.covariance, compiled_motion.covariance, rtol=1e-6, atol=1e-15)
+        assert (numpy_motion.degenerate, numpy_motion.matched, numpy_motion.support) == \
+            (compiled_motion.degenerate, compiled_motion.matched, pytest.approx(compiled_motion.support))

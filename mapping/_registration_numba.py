@@ -1,0 +1,278 @@
+"""The registration's fast path compiled (numba): the same preparation and Gauss-Newton
+refinement as `mapping.registration`'s numpy functions (``_prepare_scan``,
+``_prepare_reference``, ``_refine``), in loops, for a 75 Hz stream where the numpy path's
+per-call overhead dominates (tens of microseconds instead of about a millisecond).
+
+numba keeps the machine code in its on-disk cache (``cache=True``); the first call compiles
+(seconds) or loads it. tests/test_registration.py pins that both paths give the same motion.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = ["prepare_reference", "prepare_scan", "refine"]
+
+
+@njit(cache=True)
+def _wrap(a):
+    return math.pi - (math.pi - a) % (2.0 * math.pi)
+
+
+@njit(cache=True)
+def prepare_scan(alpha, r, segments, segment_line, points, point_line, n_points, sigma_floor):
+    """(ends (n,2,2), length (n,), count (n,), m1 (n,2), m2 (n,2,2), sigma2): see
+    `mapping.registration._prepare_scan`."""
+    n = alpha.shape[0]
+    lo = np.full(n, np.inf)
+    hi = np.full(n, -np.inf)
+    length = np.zeros(n)
+    for k in range(segments.shape[0]):
+        i = segment_line[k]
+        dx, dy = -math.sin(alpha[i]), math.cos(alpha[i])
+        for e in range(2):
+            u = segments[k, e, 0] * dx + segments[k, e, 1] * dy
+            lo[i] = min(lo[i], u)
+            hi[i] = max(hi[i], u)
+        length[i] += math.hypot(segments[k, 1, 0] - segments[k, 0, 0], segments[k, 1, 1] - segments[k, 0, 1])
+    ends = np.zeros((n, 2, 2))
+    for i in range(n):
+        ca, sa = math.cos(alpha[i]), math.sin(alpha[i])
+        a = lo[i] if np.isfinite(lo[i]) else 0.0
+        b = hi[i] if np.isfinite(hi[i]) else 0.0
+        ends[i, 0, 0], ends[i, 0, 1] = r[i] * ca - a * sa, r[i] * sa + a * ca
+        ends[i, 1, 0], ends[i, 1, 1] = r[i] * ca - b * sa, r[i] * sa + b * ca
+        length[i] = max(length[i], 1e-3)
+    count = np.zeros(n)
+    m1 = np.zeros((n, 2))
+    m2 = np.zeros((n, 2, 2))
+    floor2 = sigma_floor * sigma_floor
+    if points.shape[0] > 0:
+        for k in range(points.shape[0]):
+            i = point_line[k]
+            x, y = points[k, 0], points[k, 1]
+            count[i] += 1.0
+            m1[i, 0] += x
+            m1[i, 1] += y
+            m2[i, 0, 0] += x * x
+            m2[i, 0, 1] += x * y
+            m2[i, 1, 1] += y * y
+        across, dof = 0.0, 0.0
+        for i in range(n):
+            m2[i, 1, 0] = m2[i, 0, 1]
+            if count[i] <= 0:
+                continue
+            mx, my = m1[i, 0] / count[i], m1[i, 1] / count[i]
+            ca, sa = math.cos(alpha[i]), math.sin(alpha[i])
+            sxx = m2[i, 0, 0] - count[i] * mx * mx
+            sxy = m2[i, 0, 1] - count[i] * mx * my
+            syy = m2[i, 1, 1] - count[i] * my * my
+            across += max(ca * ca * sxx + 2 * ca * sa * sxy + sa * sa * syy, 0.0)
+            dof += max(count[i] - 2.0, 0.0)
+        sigma2 = across / dof if dof > 0 else floor2
+    else:
+        for i in range(n):
+            c = max(float(n_points[i]), 2.0)
+            count[i] = c
+            mx, my = 0.5 * (ends[i, 0, 0] + ends[i, 1, 0]), 0.5 * (ends[i, 0, 1] + ends[i, 1, 1])
+            dx, dy = ends[i, 1, 0] - ends[i, 0, 0], ends[i, 1, 1] - ends[i, 0, 1]
+            m1[i, 0], m1[i, 1] = c * mx, c * my
+            m2[i, 0, 0] = c * (mx * mx + dx * dx / 12.0)
+            m2[i, 0, 1] = c * (mx * my + dx * dy / 12.0)
+            m2[i, 1, 0] = m2[i, 0, 1]
+            m2[i, 1, 1] = c * (my * my + dy * dy / 12.0)
+        sigma2 = floor2
+    return ends, length, count, m1, m2, max(sigma2, floor2)
+
+
+@njit(cache=True)
+def prepare_reference(alpha, r, covariance, segments, segment_line, px, py, ptheta):
+    """(alpha, r, normal, lo, hi, var_r, length) in the prior's frame: see
+    `mapping.registration._prepare_reference`."""
+    m = alpha.shape[0]
+    c, s = math.cos(ptheta), math.sin(ptheta)
+    la = np.empty(m)
+    lr = np.empty(m)
+    normal = np.empty((m, 2))
+    var_r = np.empty(m)
+    for j in range(m):
+        ca, sa = math.cos(alpha[j]), math.sin(alpha[j])
+        la[j] = _wrap(alpha[j] - ptheta)
+        lr[j] = r[j] - (px * ca + py * sa)
+        lever = px * sa - py * ca
+        v = covariance[j, 0, 0] + 2 * lever * covariance[j, 0, 1] + lever * lever * covariance[j, 1, 1]
+        var_r[j] = max(v, 0.0)
+        normal[j, 0], normal[j, 1] = math.cos(la[j]), math.sin(la[j])
+    lo = np.full(m, np.inf)
+    hi = np.full(m, -np.inf)
+    for k in range(segments.shape[0]):
+        j = segment_line[k]
+        dx, dy = -normal[j, 1], normal[j, 0]
+        for e in range(2):
+            gx, gy = segments[k, e, 0] - px, segments[k, e, 1] - py
+            lx, ly = c * gx + s * gy, -s * gx + c * gy
+            u = lx * dx + ly * dy
+            lo[j] = min(lo[j], u)
+            hi[j] = max(hi[j], u)
+    length = np.empty(m)
+    for j in range(m):
+        if not np.isfinite(lo[j]):
+            lo[j], hi[j], length[j] = -np.inf, np.inf, 1.0
+        else:
+            length[j] = max(hi[j] - lo[j], 1e-3)
+    return la, lr, normal, lo, hi, var_r, length
+
+
+@njit(cache=True)
+def _solve3(a, b):
+    """x with a x = b, a 3x3 symmetric positive definite (Cholesky; numba's np.linalg needs scipy)."""
+    l00 = math.sqrt(a[0, 0])
+    l10 = a[1, 0] / l00
+    l20 = a[2, 0] / l00
+    l11 = math.sqrt(a[1, 1] - l10 * l10)
+    l21 = (a[2, 1] - l20 * l10) / l11
+    l22 = math.sqrt(a[2, 2] - l20 * l20 - l21 * l21)
+    y0 = b[0] / l00
+    y1 = (b[1] - l10 * y0) / l11
+    y2 = (b[2] - l20 * y0 - l21 * y1) / l22
+    x = np.empty(3)
+    x[2] = y2 / l22
+    x[1] = (y1 - l21 * x[2]) / l11
+    x[0] = (y0 - l10 * x[1] - l20 * x[2]) / l00
+    return x
+
+
+@njit(cache=True)
+def _match(s_alpha, s_r, ends, r_alpha, r_r, normal, lo, hi, x, y, th, ga, gr, margin, out):
+    n, m = s_alpha.shape[0], r_alpha.shape[0]
+    c, s = math.cos(th), math.sin(th)
+    found = 0
+    for i in range(n):
+        a = s_alpha[i] + th
+        rr = s_r[i] + x * math.cos(a) + y * math.sin(a)
+        e0x = c * ends[i, 0, 0] - s * ends[i, 0, 1] + x
+        e0y = s * ends[i, 0, 0] + c * ends[i, 0, 1] + y
+        e1x = c * ends[i, 1, 0] - s * ends[i, 1, 1] + x
+        e1y = s * ends[i, 1, 0] + c * ends[i, 1, 1] + y
+        best, bj = np.inf, -1
+        for j in range(m):
+            da = _wrap(a - r_alpha[j])
+            rs = rr
+            if abs(da) > math.pi / 2:
+                da = _wrap(da - math.pi)
+                rs = -rr
+            dr = rs - r_r[j]
+            if abs(da) > ga or abs(dr) > gr:
+                continue
+            dx, dy = -normal[j, 1], normal[j, 0]
+            u0 = e0x * dx + e0y * dy
+            u1 = e1x * dx + e1y * dy
+            if max(u0, u1) < lo[j] - margin or min(u0, u1) > hi[j] + margin:
+                continue
+            cost = (da / ga) ** 2 + (dr / gr) ** 2
+            if cost < best:
+                best, bj = cost, j
+        out[i] = bj
+        if bj >= 0:
+            found += 1
+    return found
+
+
+@njit(cache=True)
+def _normal_equations(count, m1, m2, sigma2, r_r, normal, var_r, x, y, th, match, robust_scale, info, grad, rms):
+    """Fills info (3x3), grad (3,) and rms (n,) (-1 where unmatched) at the pose."""
+    c, s = math.cos(th), math.sin(th)
+    sigma = math.sqrt(sigma2)
+    for a in range(3):
+        grad[a] = 0.0
+        for b in range(3):
+            info[a, b] = 0.0
+    for i in range(match.shape[0]):
+        j = match[i]
+        if j < 0:
+            rms[i] = -1.0
+            continue
+        nx, ny = normal[j, 0], normal[j, 1]
+        ux, uy = ny, -nx
+        q1x = c * m1[i, 0] - s * m1[i, 1]
+        q1y = s * m1[i, 0] + c * m1[i, 1]
+        # R M2 R^T
+        a00, a01, a11 = m2[i, 0, 0], m2[i, 0, 1], m2[i, 1, 1]
+        b00 = c * c * a00 - 2 * c * s * a01 + s * s * a11
+        b01 = c * s * a00 + (c * c - s * s) * a01 - c * s * a11
+        b11 = s * s * a00 + 2 * c * s * a01 + c * c * a11
+        k = count[i]
+        cc = nx * x + ny * y - r_r[j]
+        nq1 = nx * q1x + ny * q1y
+        uq1 = ux * q1x + uy * q1y
+        nq2n = nx * nx * b00 + 2 * nx * ny * b01 + ny * ny * b11
+        uq2u = ux * ux * b00 + 2 * ux * uy * b01 + uy * uy * b11
+        uq2n = ux * nx * b00 + (ux * ny + uy * nx) * b01 + uy * ny * b11
+        sse = nq2n + 2 * cc * nq1 + k * cc * cc
+        e = math.sqrt(max(sse, 0.0) / k)
+        rms[i] = e
+        w = 1.0 / (1.0 + (e / (robust_scale * sigma)) ** 2)
+        w = w * sigma2 / (sigma2 + k * var_r[j]) / sigma2
+        info[0, 0] += w * k * nx * nx
+        info[0, 1] += w * k * nx * ny
+        info[1, 1] += w * k * ny * ny
+        info[0, 2] += w * nx * uq1
+        info[1, 2] += w * ny * uq1
+        info[2, 2] += w * uq2u
+        grad[0] += w * nx * (nq1 + k * cc)
+        grad[1] += w * ny * (nq1 + k * cc)
+        grad[2] += w * (uq2n + cc * uq1)
+    info[1, 0] = info[0, 1]
+    info[2, 0] = info[0, 2]
+    info[2, 1] = info[1, 2]
+
+
+@njit(cache=True)
+def refine(s_alpha, s_r, ends, length, count, m1, m2, sigma2, r_alpha, r_r, normal, lo, hi, var_r,
+           start, prior_info, alpha_gate, r_gate, extent_margin, robust_scale, iterations, widen_a, widen_r):
+    """(pose (3,), info (3,3), support, matched): see `mapping.registration._refine`."""
+    n = s_alpha.shape[0]
+    pose = start.copy()
+    info = np.zeros((3, 3))
+    grad = np.zeros(3)
+    rms = np.zeros(n)
+    match = np.full(n, -1, dtype=np.int64)
+    system = np.zeros((3, 3))
+    rhs = np.zeros(3)
+    for it in range(iterations):
+        shrink = 0.5 ** it
+        ga, gr = alpha_gate + widen_a * shrink, r_gate + widen_r * shrink
+        if _match(s_alpha, s_r, ends, r_alpha, r_r, normal, lo, hi, pose[0], pose[1], pose[2], ga, gr,
+                  extent_margin + widen_r * shrink, match) == 0:
+            break
+        _normal_equations(count, m1, m2, sigma2, r_r, normal, var_r, pose[0], pose[1], pose[2], match,
+                          robust_scale, info, grad, rms)
+        for a in range(3):
+            rhs[a] = -(grad[a] + prior_info[a, 0] * pose[0] + prior_info[a, 1] * pose[1] + prior_info[a, 2] * pose[2])
+            for b in range(3):
+                system[a, b] = info[a, b] + prior_info[a, b] + (1e-9 if a == b else 0.0)
+        step = _solve3(system, rhs)
+        pose += step
+        pose[2] = _wrap(pose[2])
+        if it >= 2 and abs(step[0]) + abs(step[1]) < 1e-6 and abs(step[2]) < 1e-7:
+            break
+    matched = _match(s_alpha, s_r, ends, r_alpha, r_r, normal, lo, hi, pose[0], pose[1], pose[2], alpha_gate,
+                     r_gate, extent_margin, match)
+    agree, total = 0.0, 0.0
+    for i in range(n):
+        total += length[i]
+    if matched > 0:
+        _normal_equations(count, m1, m2, sigma2, r_r, normal, var_r, pose[0], pose[1], pose[2], match,
+                          robust_scale, info, grad, rms)
+        limit = robust_scale * math.sqrt(sigma2)
+        for i in range(n):
+            if match[i] >= 0 and rms[i] <= limit:
+                agree += length[i]
+    else:
+        for a in range(3):
+            for b in range(3):
+                info[a, b] = 0.0
+    return pose, info, agree / total, matched
