@@ -122,6 +122,11 @@ class MapperStep:
     motion: Motion | None
 
 
+#: Map lines above which the reference is cut to those within reach (below, the cut costs
+#: more than the registration saves).
+_FILTER_ABOVE = 48
+
+
 class LineMapper:
     """Tracks, poses and the line map of one sensor's stream of scans."""
 
@@ -190,7 +195,7 @@ class LineMapper:
         prior pose, or the previous scan's lines while the map has fewer than
         ``min_reference``."""
         reference = self.map.reference()
-        if len(reference) and len(scan.segments):
+        if len(reference) > _FILTER_ABOVE and len(scan.segments):
             reach = float(np.max(np.hypot(scan.segments[..., 0], scan.segments[..., 1]))) + self.params.reference_margin
             ends = reference.segments - prior[:2]
             near = np.min(np.hypot(ends[..., 0], ends[..., 1]), axis=1) <= reach
