@@ -15,6 +15,15 @@ Three sources of motion, one mechanism:
 - ``pose``: a trusted pose of the sensor in the world frame, used as it is.
 The world frame is the first scan's sensor frame, the odometry's frame (the first pose is
 the first odometry reading) or the given poses' frame.
+
+The prior's covariance grows with the odometry step's distance and rotation
+(``MapperParams.odometry_*``) or is the constant-velocity prediction's
+(``velocity_std``). The scan is registered (`mapping.registration.register`) to the map's
+confirmed tracks within reach of the prior pose; when those explain less of the scan than
+the registration's ``accept_support`` (new ground, tracks not yet confirmed), also to the
+previous scan's lines, and the better-supported motion wins. When no line matches at all,
+the pose is the prior's, with its covariance, ``degenerate`` and ``source`` ``odom`` or
+``velocity``.
 """
 
 from __future__ import annotations
