@@ -13,7 +13,7 @@ import pytest
 
 from fixtures.world import NoiseModel, paper_world, poses_along_path, simulate_scan
 from mapping import extract_lines
-from mapping.lineset import compose, invert, wrap_angle
+from mapping.lineset import LineSet, compose, invert, wrap_angle
 from mapping.mapper import POSE_SOURCES, LineMapper, MapperParams
 
 ANGLES = np.deg2rad(np.arange(361) * 0.5)
@@ -143,3 +143,23 @@ def test_odometry_prior_beats_raw_odometry_on_intel_lab(shared_data):
         truth.append(sensor(scan.pose))
     ours, raw = np.median(relative_errors(estimate, truth), axis=0), np.median(relative_errors(odometry, truth), axis=0)
     assert ours[0] < raw[0] and ours[1] < raw[1], (ours, raw)
+
+
+def test_a_big_map_is_cut_to_the_lines_within_reach():
+    from mapping.line import Line, Segment
+
+    def wall(x0: float) -> Line:  # a 1 m wall along y at x = x0 (world = scan frame here)
+        start, end = np.array([x0, 0.0]), np.array([x0, 1.0])
+        idx = np.arange(10)
+        return Line(r=abs(x0), alpha=0.0 if x0 >= 0 else math.pi, indices=idx, start=start, end=end,
+                    covariance=np.diag([1e-4, 1e-5]), n_points=10, segments=(Segment(start, end, idx),))
+
+    walls = [wall(1.0 + 2.0 * k) for k in range(60)]  # x = 1, 3, ..., 119 m
+    mapper = LineMapper()
+    for k in range(3):
+        mapper.update(walls, stamp=float(k), sequence=k, pose=(0.0, 0.0, 0.0))
+    assert len(mapper.map.reference()) == 60
+    scan = LineSet.from_lines([wall(1.0), wall(5.0)])  # its farthest end point, (5, 1), sets the reach
+    near = mapper._reference(scan, np.array([50.0, 0.0, 0.0]))
+    # the scan reaches 5.1 m, plus the 2 m margin: the walls from x = 43 to 57 m stay
+    assert np.allclose(np.sort(near.r), np.arange(43.0, 58.0, 2.0))
