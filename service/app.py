@@ -7,6 +7,9 @@ source and in what they say about it; both go through here::
             ├─ build_service(prog, cfg, source) ─► Service(source, extractor, sinks, pipeline)
     cfg ────┘        │ extractor: service.warmup.LineExtractor (interpreted at once) and its
                      │   NumbaWarmup (compiled kernel swapped in when ready)
+                     │ tracker: build_tracker(cfg): one LineMapper per sensor (unless
+                     │   --no-tracking), called by the worker after extraction, its
+                     │   pose hints from --poses (a CARMEN replay) or --pose-key
                      │ sinks: build_sinks(cfg), one per entry of OUTPUTS that cfg turns on
                      ▼
                serve(service, stop, started=..., finish=...) ─► exit status
@@ -44,6 +47,7 @@ if TYPE_CHECKING:
     from service.sinks.rerun_sink import RerunSink
     from service.sinks.ros2_sink import Ros2Sink
     from service.sinks.zenoh_sink import ZenohSink
+    from service.tracking import ScanTracker
     from service.warmup import LineExtractor
 
 log = logging.getLogger("scanlines")
@@ -51,8 +55,9 @@ log = logging.getLogger("scanlines")
 
 # ------------------------------------------------------------------------ outputs
 
-def zenoh_sink(cfg: ServiceConfig) -> ZenohSink:
-    """The Zenoh sink (always on).
+def zenoh_sink(cfg: ServiceConfig, tracker: ScanTracker | None = None) -> ZenohSink:
+    """The Zenoh sink (always on); with a ``tracker`` it publishes the pose and the map too
+    and subscribes to ``--pose-key`` (feeding the tracker's pose buffer).
 
     Without ``--listen`` and ``--zenoh-config`` the daemon joins the local mesh
     (:func:`service.zenoh_config.local_mesh_config`): the first daemon on the machine
@@ -75,12 +80,33 @@ def zenoh_sink(cfg: ServiceConfig) -> ZenohSink:
         meeting = meeting_endpoint()
         zconf = local_mesh_config(cfg.connect, meeting)
     holder = local_mesh_config(cfg.connect, meeting, hold=True) if meeting else None
+    feed = getattr(getattr(tracker, "pose_hint", None), "feed", None)
     return ZenohSink(zconf, prefix=cfg.prefix, sensor=cfg.sensor, method=cfg.method,
                      publish_scan=cfg.publish_scan, meeting=meeting, holder_config=holder,
-                     listen_option=option)
+                     listen_option=option,
+                     map_source=None if tracker is None else tracker.map_snapshot,
+                     map_rate=cfg.map_rate, pose_key=cfg.pose_key if feed else None,
+                     on_pose=feed)
 
 
-def rerun_sink(cfg: ServiceConfig) -> RerunSink | None:
+def rerun_map_options(sink_class: type, tracker: ScanTracker | None, map_rate: float) -> dict:
+    """``map_lines``/``map_interval`` for the Rerun sink's world view (the tracker's map, at
+    ``--map-rate``; 1 s when that is 0, "only on query", which Rerun has not), if its
+    constructor takes them."""
+    import inspect
+
+    if tracker is None:
+        return {}
+    accepted = inspect.signature(sink_class.__init__).parameters
+    if "map_lines" not in accepted:
+        return {}
+    out: dict[str, Any] = {"map_lines": tracker.map_lines}
+    if "map_interval" in accepted:
+        out["map_interval"] = 1.0 / map_rate if map_rate > 0 else 1.0
+    return out
+
+
+def rerun_sink(cfg: ServiceConfig, tracker: ScanTracker | None = None) -> RerunSink | None:
     """The Rerun sink, or None with ``--rerun off``."""
     target = cfg.rerun.resolved()
     if target.mode == "off":
@@ -90,7 +116,8 @@ def rerun_sink(cfg: ServiceConfig) -> RerunSink | None:
     # serve: the default port (auto, or serve without PORT) moves to a free one when
     # taken, e.g. by the daemon of another sensor; a port the user chose must be free.
     return RerunSink(target.mode, url=target.url, path=target.path, port=target.port,
-                     sensor=cfg.sensor, port_fallback=target.port == DEFAULT_RERUN_PORT)
+                     sensor=cfg.sensor, port_fallback=target.port == DEFAULT_RERUN_PORT,
+                     **rerun_map_options(RerunSink, tracker, cfg.map_rate))
 
 
 def mcap_sink(cfg: ServiceConfig) -> McapSink | None:
@@ -154,8 +181,9 @@ def describe_zenoh(cfg: ServiceConfig, sink: Any) -> list[str]:
         sink = SimpleNamespace(meeting=None if given else meeting_endpoint(), holds_meeting=None,
                                listening=[] if cfg.zenoh_config else list(cfg.listen))
     base = f"{cfg.prefix}/{cfg.sensor}"
-    out = [f"zenoh: publishing {base}/lines (application/json), {base}/scan, {base}/status; "
-           f"liveliness {base}/alive"]
+    tracked = f", {base}/pose, {base}/map" if cfg.tracking else ""
+    out = [f"zenoh: publishing {base}/lines (application/json), {base}/scan, {base}/status"
+           f"{tracked}; liveliness {base}/alive"]
     meeting = sink.meeting
     listening = list(sink.listening)
     own = [e for e in listening if e != meeting]
@@ -219,23 +247,27 @@ class Output:
     describe: Callable[[ServiceConfig, Any], list[str]]
     #: True: ``build(cfg, built)``, ``built`` the sinks built before this one (in order).
     uses_built: bool = False
+    #: True: ``build(..., tracker=tracker)``, the sensor's ScanTracker (None: tracking off).
+    uses_tracker: bool = False
 
 
 #: Every output of the service, in the order they are built and described.
 OUTPUTS: tuple[Output, ...] = (
-    Output("zenoh", zenoh_sink, describe_zenoh),
-    Output("rerun", rerun_sink, describe_rerun),
+    Output("zenoh", zenoh_sink, describe_zenoh, uses_tracker=True),
+    Output("rerun", rerun_sink, describe_rerun, uses_tracker=True),
     Output("mcap", mcap_sink, describe_mcap),
     Output("ros2", ros2_sink, describe_ros2, uses_built=True),
 )
 
 
-def build_sinks(cfg: ServiceConfig, outputs: Sequence[Output] | None = None) -> list[Sink]:
+def build_sinks(cfg: ServiceConfig, outputs: Sequence[Output] | None = None,
+                tracker: ScanTracker | None = None) -> list[Sink]:
     """The sinks ``cfg`` asks for, one per output that is on, in ``outputs`` order
-    (default: :data:`OUTPUTS`)."""
+    (default: :data:`OUTPUTS`); ``tracker`` goes to the outputs that use it."""
     sinks: list[Sink] = []
     for out in OUTPUTS if outputs is None else outputs:
-        sink = out.build(cfg, tuple(sinks)) if out.uses_built else out.build(cfg)
+        kw = {"tracker": tracker} if out.uses_tracker else {}
+        sink = out.build(cfg, tuple(sinks), **kw) if out.uses_built else out.build(cfg, **kw)
         if sink is not None:
             sinks.append(sink)
     return sinks
@@ -263,10 +295,27 @@ class Service:
     extractor: LineExtractor
     sinks: list[Sink]
     pipeline: Pipeline
+    #: The line map's tracker (None with --no-tracking).
+    tracker: ScanTracker | None = None
 
 
-def build_service(prog: str, cfg: ServiceConfig, source: ScanSource) -> Service:
-    """Source -> extractor -> sinks for ``cfg``.
+def build_tracker(cfg: ServiceConfig, pose_hint: Callable[[Any], Any] | None = None) -> ScanTracker | None:
+    """The sensor's :class:`service.tracking.ScanTracker` (one LineMapper), None with
+    ``--no-tracking``. Its pose hints: ``pose_hint`` (a CARMEN replay's ``--poses``), else
+    with ``--pose-key`` a :class:`service.tracking.PoseBuffer` the Zenoh sink feeds."""
+    if not cfg.tracking:
+        return None
+    from service.tracking import PoseBuffer, ScanTracker
+
+    if pose_hint is None and cfg.pose_key is not None:
+        pose_hint = PoseBuffer(cfg.pose_key)
+    return ScanTracker(pose_hint=pose_hint)
+
+
+def build_service(prog: str, cfg: ServiceConfig, source: ScanSource,
+                  pose_hint: Callable[[Any], Any] | None = None) -> Service:
+    """Source -> extractor -> tracker -> sinks for ``cfg``; ``pose_hint(scan)`` gives the
+    tracker a pose per scan (see :func:`build_tracker`).
 
     The extractor streams on WSAC's interpreted kernel at once; the compiled one is
     prepared out of process (a cold numba compile takes ~20 s) and swapped in when ready:
@@ -276,13 +325,14 @@ def build_service(prog: str, cfg: ServiceConfig, source: ScanSource) -> Service:
     from service.pipeline import Pipeline
     from service.warmup import LineExtractor, NumbaWarmup
 
-    sinks = build_sinks(cfg)
+    tracker = build_tracker(cfg, pose_hint)
+    sinks = build_sinks(cfg, tracker=tracker)
     extractor = LineExtractor(cfg.method, backend="interpreted")
     lossless = bool(getattr(source, "lossless", False))
     pipeline = Pipeline(source, sinks, extract=extractor, sensor=cfg.sensor, method=cfg.method,
                         lossless=lossless, lost_after=float("inf") if lossless else 1.0,
-                        warmup=NumbaWarmup(extractor))
-    return Service(prog, cfg, source, extractor, sinks, pipeline)
+                        warmup=NumbaWarmup(extractor), track=tracker)
+    return Service(prog, cfg, source, extractor, sinks, pipeline, tracker)
 
 
 def serve(service: Service, stop: threading.Event | None = None, *,
@@ -330,6 +380,6 @@ def serve(service: Service, stop: threading.Event | None = None, *,
     return code
 
 
-__all__ = ["OUTPUTS", "Output", "Service", "build_service", "build_sinks", "describe_mcap",
+__all__ = ["OUTPUTS", "Output", "Service", "build_service", "build_sinks", "build_tracker", "describe_mcap",
            "describe_outputs", "describe_rerun", "describe_ros2", "describe_zenoh", "mcap_sink",
-           "rerun_sink", "ros2_sink", "serve", "zenoh_sink"]
+           "rerun_map_options", "rerun_sink", "ros2_sink", "serve", "zenoh_sink"]

@@ -45,6 +45,8 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 EMULATOR_BAUD = 500000
 DEFAULT_PORT_BAUD = 38400
 DEFAULT_RERUN_PORT = 9876
+#: ``--poses``: the motion source of a CARMEN replay's tracking.
+POSE_MODES = ("none", "odom", "log")
 
 
 @dataclass(frozen=True)
@@ -91,6 +93,10 @@ class ServiceConfig:
     ros2_namespace: str = "/"
     ros2_scan_topic: str = "scan"
     ros2_lines_topic: str = "lines"
+    tracking: bool = True
+    poses: str = "none"
+    pose_key: str | None = None
+    map_rate: float = 1.0
     #: The options set by the file or a flag (the others are defaults).
     given: frozenset[str] = field(default=frozenset(), compare=False)
 
@@ -339,6 +345,22 @@ OPTIONS: tuple[Option, ...] = (
     Option("ros2-lines-topic", "ros2_lines_topic", ros2_name("ros2-lines-topic"), "MarkerArray "
            "topic of the lines, relative to the namespace or absolute (default: lines)", "TOPIC",
            example='ros2-lines-topic = "lines"'),
+    Option("tracking", "tracking", validators.boolean("tracking"), "track the lines across "
+           "scans and build the line map: each line gets a stable track id, the pose of every "
+           "scan goes out on <prefix>/<sensor>/pose and the map on <prefix>/<sensor>/map; "
+           "--no-tracking turns it off (default: on)", None,
+           action=argparse.BooleanOptionalAction, toml=("boolean",), example="tracking = false"),
+    Option("poses", "poses", validators.choice("poses", POSE_MODES), "replay of a CARMEN log: "
+           "the motion source of tracking: none (the lines alone), odom (its ODOM records, the "
+           "last before each scan, as the prior the lines correct), log (its FLASER poses, "
+           "trusted) (default: none)", "SRC", example='poses = "odom"'),
+    Option("pose-key", "pose_key", validators.key_expr("pose-key"), "Zenoh key expression of "
+           'odometry poses, JSON {"stamp", "x", "y", "theta"} (s, m, rad; the robot\'s, x '
+           "forward): the last one at or before each scan is the prior the lines correct "
+           "(default: none)", "KEY", example='pose-key = "robot/odom"'),
+    Option("map-rate", "map_rate", validators.rate_hz("map-rate", "only on query"), "Hz at "
+           "which the line map is published on <prefix>/<sensor>/map (0 = only on query) "
+           "(default: 1)", "HZ", toml=("integer", "float"), example="map-rate = 1"),
     Option("status-interval", "status_interval", validators.positive_seconds("status-interval"),
            "seconds between status log lines and status messages (default: 5)", "S",
            toml=("integer", "float"), example="status-interval = 5"),

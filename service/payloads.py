@@ -1,6 +1,6 @@
 """Versioned wire payloads of the service (what subscribers parse).
 
-Three messages, all timestamps in seconds since the epoch (float), lengths in
+The messages, all timestamps in seconds since the epoch (float), lengths in
 metres, angles in radians, in the scan frame (x to the device's right, y
 forward, angle 0 = right, counter-clockwise):
 
@@ -20,6 +20,38 @@ forward, angle 0 = right, counter-clockwise):
 lengths are rounded to 1 µm, angles to 0.1 µrad, covariances to 4 digits;
 ``segments`` are the collinear pieces of the line (a wall broken by a door
 is one line with two segments); ``start``/``end`` span all of them.
+
+With tracking on (the default; ``--no-tracking`` turns it off) every line also
+carries ``"track": id``, its track in the line map: the same wall keeps its id
+from scan to scan, and an id is never reused (``id`` stays the line's index in
+this scan). Without tracking the field is absent.
+
+``<prefix>/<sensor>/pose`` — JSON, every scan while tracking is on::
+
+    {"schema": "scanlines/pose/v1", "sensor": "lms0", "sequence": 42,
+     "stamp": 1765630000.123456, "x": 1.2345, "y": -0.5, "theta": 0.7854,
+     "covariance": [[1e-06, 0, 0], [0, 1e-06, 0], [0, 0, 1e-07]],
+     "source": "odom+lines", "degenerate": false}
+
+the pose of the scan frame (the frame of the lines message) in the world frame
+(the first scan's frame, the odometry's or the given poses'): ``x``, ``y`` m,
+``theta`` rad; ``covariance`` the 3x3 of (x, y, theta); ``source`` what it
+came from (``mapping.mapper.POSE_SOURCES``: first, lines, odom+lines, odom,
+log); ``degenerate`` true where the lines did not constrain it (a corridor).
+
+``<prefix>/<sensor>/map`` — JSON, the line map at ``--map-rate`` and on query::
+
+    {"schema": "scanlines/map/v1", "sensor": "lms0", "sequence": 42,
+     "stamp": 1765630000.123456,
+     "lines": [{"track": 7, "r": 2.0, "alpha": 1.5708,
+                "covariance": [[1e-06, 0], [0, 1e-07]],
+                "segments": [[[-3.1, 2.0], [2.2, 2.0]]], "hits": 120,
+                "last_seen": 1765630000.1}]}
+
+every track of the map in the world frame: ``r``/``alpha`` its fused Hesse
+form, ``covariance`` of (r, alpha), ``segments`` its observed extent,
+``hits`` the scans that saw it, ``last_seen`` the stamp of the last one;
+``sequence``/``stamp`` the latest scan the map holds.
 
 ``<prefix>/<sensor>/scan`` — binary, encoding
 ``application/octet-stream;scanlines/scan/v1``, little-endian::
@@ -66,6 +98,8 @@ import numpy as np
 
 LINES_SCHEMA = "scanlines/lines/v1"
 STATUS_SCHEMA = "scanlines/status/v1"
+POSE_SCHEMA = "scanlines/pose/v1"
+MAP_SCHEMA = "scanlines/map/v1"
 SCAN_SCHEMA = "scanlines/scan/v1"
 SCAN_MAGIC = b"SLS1"
 _SCAN_HEADER = struct.Struct("<4sHHQdI")
@@ -133,8 +167,16 @@ def line_to_dict(line_id: int, line: Any) -> dict[str, Any]:
 
 
 def encode_lines(scan: Any, lines: Sequence[Any], *, sensor: str, method: str,
-                 processing_s: float | None = None) -> bytes:
-    """The ``lines`` message of one scan (UTF-8 JSON bytes)."""
+                 processing_s: float | None = None,
+                 track_ids: Sequence[int] | None = None) -> bytes:
+    """The ``lines`` message of one scan (UTF-8 JSON bytes); ``track_ids`` (one per line)
+    adds each line's ``track``."""
+    dicts = [line_to_dict(i, ln) for i, ln in enumerate(lines)]
+    if track_ids is not None:
+        if len(track_ids) != len(dicts):
+            raise ValueError(f"{len(track_ids)} track ids for {len(dicts)} lines")
+        for d, track in zip(dicts, track_ids, strict=True):
+            d["track"] = int(track)
     msg = {
         "schema": LINES_SCHEMA,
         "sensor": sensor,
@@ -143,8 +185,71 @@ def encode_lines(scan: Any, lines: Sequence[Any], *, sensor: str, method: str,
         "method": method,
         "n_readings": int(len(scan.ranges)),
         "processing_s": None if processing_s is None else _f(processing_s, 7),
-        "lines": [line_to_dict(i, ln) for i, ln in enumerate(lines)],
+        "lines": dicts,
     }
+    return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
+
+
+def _g_array(a: Any) -> list:
+    """An array as nested lists with 4 significant digits, non-finite -> None."""
+    return _json_safe(_round_sig(np.asarray(a, dtype=float)).tolist())
+
+
+def encode_pose(pose: Any, *, sensor: str) -> bytes:
+    """The ``pose`` message of one scan (UTF-8 JSON bytes) from a `mapping.mapper.Pose`."""
+    msg = {
+        "schema": POSE_SCHEMA,
+        "sensor": sensor,
+        "sequence": int(pose.sequence),
+        "stamp": finite_or_none(pose.stamp),
+        "x": _f(pose.x),
+        "y": _f(pose.y),
+        "theta": _f(pose.theta, _ANGLE_DECIMALS),
+        "covariance": _g_array(np.asarray(pose.covariance, dtype=float).reshape(3, 3)),
+        "source": str(pose.source),
+        "degenerate": bool(pose.degenerate),
+    }
+    return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
+
+
+def _round_sig(a: np.ndarray, digits: int = 4) -> np.ndarray:
+    """``a`` rounded to ``digits`` significant digits, vectorised (0 and non-finite kept)."""
+    a = np.asarray(a, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mag = np.where(np.isfinite(a) & (a != 0), np.floor(np.log10(np.abs(a))), 0.0)
+        scale = 10.0 ** (digits - 1 - mag)
+        return np.where(np.isfinite(a), np.round(a * scale) / scale, a)
+
+
+def encode_map(stamp: float, sequence: int, map_lines: Sequence[Any], *, sensor: str) -> bytes:
+    """The ``map`` message (UTF-8 JSON bytes) of `mapping.linemap.MapLine` snapshots.
+
+    Vectorised: the numbers of all lines are rounded in a few numpy calls, so thousands of
+    lines encode in milliseconds (the map publisher runs beside the scan path, sharing the
+    GIL with it)."""
+    n = len(map_lines)
+    if n:
+        r = np.round(np.fromiter((m.r for m in map_lines), float, n), _LENGTH_DECIMALS)
+        alpha = np.round(np.fromiter((m.alpha for m in map_lines), float, n), _ANGLE_DECIMALS)
+        cov = _round_sig(np.stack([np.asarray(m.covariance, float).reshape(2, 2) for m in map_lines]))
+        last = np.fromiter((m.last_seen for m in map_lines), float, n)
+        counts = [len(np.asarray(m.segments).reshape(-1, 2, 2)) for m in map_lines]
+        segs = np.round(np.concatenate([np.asarray(m.segments, float).reshape(-1, 2, 2)
+                                        for m in map_lines]), _LENGTH_DECIMALS) \
+            if sum(counts) else np.zeros((0, 2, 2))
+        finite = bool(np.isfinite(r).all() and np.isfinite(alpha).all() and np.isfinite(cov).all()
+                      and np.isfinite(last).all() and np.isfinite(segs).all())
+        r_l, a_l, c_l, l_l, s_l = r.tolist(), alpha.tolist(), cov.tolist(), last.tolist(), segs.tolist()
+        starts = np.concatenate([[0], np.cumsum(counts)]).tolist()
+        lines = [{"track": int(m.track), "r": r_l[i], "alpha": a_l[i], "covariance": c_l[i],
+                  "segments": s_l[starts[i]:starts[i + 1]], "hits": int(m.hits),
+                  "last_seen": l_l[i]} for i, m in enumerate(map_lines)]
+        if not finite:
+            lines = _json_safe(lines)
+    else:
+        lines = []
+    msg = {"schema": MAP_SCHEMA, "sensor": sensor, "sequence": int(sequence),
+           "stamp": finite_or_none(stamp), "lines": lines}
     return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
 
 

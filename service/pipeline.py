@@ -125,13 +125,19 @@ class Pipeline:
     backlog: direct mode: scans kept waiting for the worker, processed oldest first (a worker
         held up briefly catches up); past it the oldest are dropped and counted. 8 scans are
         107 ms at 75 Hz. In direct mode each sink's queue holds at least as many.
+    track: ``(scan, lines) -> step`` called right after extraction (the service passes
+        ``service.tracking.ScanTracker``: the line map's step, `mapping.mapper.MapperStep`);
+        its result goes to the sinks as ``ScanStats.tracking``. None: no tracking. An
+        exception is counted (``tracking_errors``) and logged like an extraction error; that
+        scan still goes out, without tracking. Its time is ``tracking_p50_s``/``_p99_s``.
     """
 
     def __init__(self, source: ScanSource, sinks: Sequence[Sink], *,
                  extract: Callable[[Any], list], sensor: str = "lms0",
                  method: str = "wsac", lost_after: float = 1.0, sink_capacity: int = 4,
                  sink_stall_after: float = 2.0, lossless: bool = False, warmup: Any = None,
-                 warmup_wait: float = 15.0, backlog: int = 8) -> None:
+                 warmup_wait: float = 15.0, backlog: int = 8,
+                 track: Callable[[Any, list], Any] | None = None) -> None:
         self.source = source
         self.warmup = warmup
         self.warmup_wait = warmup_wait
@@ -145,6 +151,8 @@ class Pipeline:
         self.runners = [SinkRunner(s, capacity=sink_capacity, stall_after=sink_stall_after)
                         for s in sinks]
         self.extract = extract
+        self.track = track
+        self.tracking_errors = 0
         self.sensor = sensor
         self.method = method
         self.lost_after = lost_after
@@ -162,6 +170,7 @@ class Pipeline:
         self._lock = threading.Lock()
         self._window_times: list[float] = []
         self._window_lines: list[int] = []
+        self._window_track_times: list[float] = []
         self._window_start = time.monotonic()
         self._window_scans = 0
         self._recent_times: deque[float] = deque(maxlen=2048)
@@ -335,6 +344,7 @@ class Pipeline:
                                 type(exc).__name__, exc)
                 continue
             dt = time.perf_counter() - t0
+            step, track_dt = self._track(scan, lines) if self.track is not None else (None, None)
             with self._lock:
                 self.scans += 1
                 self.lines_total += len(lines)
@@ -342,11 +352,27 @@ class Pipeline:
                 self._window_times.append(dt)
                 self._window_lines.append(len(lines))
                 self._recent_times.append(dt)
+                if track_dt is not None:
+                    self._window_track_times.append(track_dt)
             stats = ScanStats(processing_s=dt, received=time.time(), n_lines=len(lines),
-                              dropped=self.handoff.dropped)
+                              dropped=self.handoff.dropped, tracking=step)
             for r in self.runners:
                 r.submit("publish", scan, lines, stats, block=self.lossless)
             self._handled += 1
+
+    def _track(self, scan: Any, lines: list) -> tuple[Any, float | None]:
+        """(the tracking step of ``scan``, its time in s); (None, None) when it raised."""
+        t0 = time.perf_counter()
+        try:
+            step = self.track(scan, lines)
+        except Exception as exc:  # noqa: BLE001 - one bad scan must not stop the stream
+            self.tracking_errors += 1
+            if self.tracking_errors <= 3 or self.tracking_errors % 100 == 0:
+                log.warning("tracking failed on scan %s (%d so far): %s: %s",
+                            getattr(scan, "sequence", "?"), self.tracking_errors,
+                            type(exc).__name__, exc)
+            return None, None
+        return step, time.perf_counter() - t0
 
     # -- status ------------------------------------------------------------------------
 
@@ -376,10 +402,12 @@ class Pipeline:
         with self._lock:
             times = np.asarray(self._window_times, dtype=float)
             lines = np.asarray(self._window_lines, dtype=float)
+            track_times = np.asarray(self._window_track_times, dtype=float)
             elapsed = max(1e-9, now - self._window_start)
             n = self._window_scans
             if reset_window:
                 self._window_times, self._window_lines = [], []
+                self._window_track_times = []
                 self._window_start, self._window_scans = now, 0
         try:
             dev = dict(self.source.counters())
@@ -404,11 +432,23 @@ class Pipeline:
             "missed": int(dev.get("missed", 0)),
             "sink_dropped": sink_drops,
             "extract_errors": self.extract_errors,
+            **(self._tracking_status(track_times) if self.track is not None else {}),
             "crc_errors": int(dev.get("crc_errors", 0)),
             "resyncs": int(dev.get("resyncs", 0)),
             "reconnects": int(dev.get("reconnects", 0)),
             "sinks": {r.name: r.snapshot() for r in self.runners},
         }
+
+    def _tracking_status(self, times: np.ndarray) -> dict[str, Any]:
+        """The status fields of tracking (only while it is on)."""
+        get = getattr(self.track, "counters", None)
+        try:
+            extra = dict(get()) if get else {}
+        except Exception:  # noqa: BLE001
+            extra = {}
+        return {"tracking_p50_s": float(np.percentile(times, 50)) if times.size else None,
+                "tracking_p99_s": float(np.percentile(times, 99)) if times.size else None,
+                "tracking_errors": self.tracking_errors, **extra}
 
     def emit_status(self, log_line: bool = True) -> dict[str, Any]:
         st = self.status()
@@ -429,6 +469,10 @@ def format_status(st: dict[str, Any]) -> str:
     sinks = " ".join(f"{k}={v['state']}" + _sink_losses(v) for k, v in st["sinks"].items())
     return (f"status {st['sensor']}: {st['scans_per_s']:.1f} scans/s, {lps} lines/scan, "
             f"processing p50 {ms(st['processing_p50_s'])} ms p99 {ms(st['processing_p99_s'])} ms, "
+            + (f"tracking p50 {ms(st['tracking_p50_s'])} ms, " if "tracking_p50_s" in st else "")
+            + (f"tracking errors {st['tracking_errors']}, " if st.get("tracking_errors") else "")
+            + (f"poses {st['poses_received']} (malformed {st['poses_malformed']}, missing "
+               f"{st['poses_missing']}), " if "poses_received" in st else "") +
             f"dropped {st['dropped']}, missed {st.get('missed', 0)}, crc errors {st['crc_errors']}, "
             f"resyncs {st['resyncs']}, "
             f"reconnects {st['reconnects']}" + (f", sinks {sinks}" if sinks else "")

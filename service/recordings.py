@@ -32,7 +32,7 @@ import threading
 import time
 import zlib
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from datetime import UTC
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -602,11 +602,14 @@ class RawRecording:
 class CarmenReplay:
     """``driver.scan.Scan`` objects from a CARMEN log (``mapping.carmen.read_carmen``);
     ``stats`` counts what it skipped; a file that ends early (a cut ``.gz``) ends the
-    iteration and sets ``truncated``."""
+    iteration and sets ``truncated``. ``on_scan(sequence, pose, odometry)``, if set, is
+    told each scan's FLASER pose and last ODOM record as it is yielded (``--poses``)."""
 
-    def __init__(self, path: str) -> None:
+    def __init__(self, path: str,
+                 on_scan: Callable[[int, tuple, tuple | None], None] | None = None) -> None:
         from mapping.carmen import CarmenStats
 
+        self.on_scan = on_scan
         self.path = path
         self.stats = CarmenStats()
         self.truncated = ""
@@ -633,9 +636,19 @@ class CarmenReplay:
                 except Exception:  # noqa: BLE001 - e.g. 180 beams: not a device variant; metadata only
                     configs[n] = DeviceConfig()
             reasons = np.where(np.isnan(cs.ranges), Reason.NO_MEASUREMENT, Reason.OK).astype(np.uint16)
+            if self.on_scan is not None:
+                self.on_scan(seq, cs.pose, cs.odometry)
             yield Scan(np.asarray(cs.ranges, dtype=float), np.asarray(cs.angles, dtype=float), reasons,
                        np.zeros(n, np.uint8), float(cs.timestamp), seq, None, None, None, configs[n])
             seq += 1
+
+    def has_odometry(self) -> bool:
+        """Whether the log holds an ``ODOM`` record (read up to the first one)."""
+        try:
+            with open_text(self.path) as fh:
+                return any(text.startswith("ODOM") for text in fh)
+        except (EOFError, OSError, zlib.error):
+            return False
 
     def skip_report(self) -> list[str]:
         st = self.stats

@@ -199,6 +199,39 @@ def positive_seconds(option: str) -> Check[float]:
     return check
 
 
+def key_expr(option: str) -> Check[str]:
+    """A Zenoh key expression (wildcards allowed) that Zenoh itself accepts, in canonical form."""
+    def check(value: Any) -> str:
+        import zenoh
+
+        text = value if isinstance(value, str) else ""
+        try:
+            if not text.strip():
+                raise ValueError("empty")
+            zenoh.KeyExpr(text)
+        except Exception:  # noqa: BLE001 - zenoh.ZError or ValueError: not a key expression
+            raise invalid(option, value, "a Zenoh key expression: chunks separated by /, no "
+                          "empty chunks, no leading or trailing /, no '?' or '#', '*' and '**' "
+                          "only as whole chunks (e.g. robot/odom)") from None
+        return text
+    check.__name__ = option
+    return check
+
+
+def rate_hz(option: str, zero_means: str) -> Check[float]:
+    """A finite rate in Hz >= 0 (a boolean is none); 0 means ``zero_means``."""
+    def check(value: Any) -> float:
+        try:
+            x = -1.0 if isinstance(value, bool) else float(value)
+        except (TypeError, ValueError):
+            x = -1.0
+        if not (x >= 0 and math.isfinite(x)):
+            raise invalid(option, value, f"a rate in Hz >= 0 (0 = {zero_means}; e.g. --{option} 1)")
+        return x
+    check.__name__ = option
+    return check
+
+
 def device_path(option: str) -> Check[str]:
     def check(value: Any) -> str:
         if not isinstance(value, str) or not value.strip():
@@ -225,5 +258,5 @@ def boolean(option: str) -> Check[bool]:
 
 __all__ = ["BAUD_RATES", "METHODS", "RATES_TEXT", "UNITS", "VARIANTS", "VARIANTS_TEXT", "Check",
            "OptionError", "argtype", "baud", "boolean", "choice", "device_path", "endpoints",
-           "existing_file", "invalid", "key_chunks", "measuring_mode", "method",
+           "existing_file", "invalid", "key_chunks", "key_expr", "rate_hz", "measuring_mode", "method",
            "positive_seconds", "units", "variant"]

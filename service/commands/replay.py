@@ -206,6 +206,7 @@ def main(args: argparse.Namespace) -> int:
 
     from service.app import build_service, serve
     from service.recordings import CarmenReplay, RawRecording, detect_format
+    from service.tracking import CarmenPoses, check_pose_options
 
     speed = parse_speed(args.speed)
     if args.limit is not None and args.limit < 1:
@@ -215,16 +216,19 @@ def main(args: argparse.Namespace) -> int:
         raise ConfigError(f"replay: file not found: {args.file}")
     cfg = from_sources(args)
     fmt = detect_format(args.file)
-    setup_logging()
+    poses = CarmenPoses(cfg.poses) if fmt == "carmen" and cfg.poses != "none" else None
     if fmt == "carmen":
-        scans: Any = CarmenReplay(args.file)
+        scans: Any = CarmenReplay(args.file, on_scan=poses.record if poses else None)
         kind = "CARMEN log"
+        check_pose_options(cfg, None, has_odometry=cfg.poses != "odom" or scans.has_odometry())
     else:
         scans = RawRecording(args.file, cfg.variant if "variant" in cfg.given else None,
                              cfg.units if "units" in cfg.given else None, measuring_mode=mode,
                              bare=fmt == "bare", host_log=fmt == "host-log")
         kind = {"raw": "scanlines-raw recording", "bare": "bare device capture",
                 "host-log": "host log of the device's telegrams"}[fmt]
+        check_pose_options(cfg, f"a {kind}")
+    setup_logging()
     source = ReplaySource(scans, speed=speed, limit=args.limit, name=f"{kind} {args.file}")
 
     def finish(service: Any, st: dict) -> int:
@@ -250,5 +254,7 @@ def main(args: argparse.Namespace) -> int:
         return 0
 
     at = "maximum" if speed is None else f"{speed:g}x recorded"
-    return serve(build_service("scanlines replay", cfg, source),
-                 started=lambda: [f"{kind} {args.file} at {at} speed"], finish=finish)
+    motion = {"odom": ", tracking with its ODOM records as odometry",
+              "log": ", tracking at its FLASER poses"}.get(cfg.poses if poses else "", "")
+    return serve(build_service("scanlines replay", cfg, source, pose_hint=poses),
+                 started=lambda: [f"{kind} {args.file} at {at} speed{motion}"], finish=finish)

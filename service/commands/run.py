@@ -35,7 +35,10 @@ def register(subparsers: Any) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    from service.tracking import check_pose_options
+
     cfg = from_sources(args)
+    check_pose_options(cfg, stream="a live device")
     setup_logging()
     return run_service(cfg)
 

@@ -329,18 +329,22 @@ def _marker(w: CdrWriter, stamp: bytes, style: MarkerStyle, marker_id: int, kind
     buf += _MARKER_TAIL
 
 
-def encode_marker_array(scan: Scan, lines: Sequence[Any], style: MarkerStyle = MarkerStyle()) -> bytes:
+def encode_marker_array(scan: Scan, lines: Sequence[Any], style: MarkerStyle = MarkerStyle(),
+                        ids: Sequence[int] | None = None) -> bytes:
     """The CDR of a ``visualization_msgs/msg/MarkerArray`` of a scan's lines: a DELETEALL
     marker in ``style.ns`` first (stale lines vanish), then one LINE_LIST marker per line,
-    id = the line's id (its index, as in the lines JSON), its segments as point pairs;
+    id = the line's id (its index, as in the lines JSON; ``ids``, one per line, instead:
+    the lines' track ids with tracking on, stable across scans), its segments as point pairs;
     stamp the scan's host timestamp. Per marker only the stamp, id and points are
     encoded; the rest is cached per style (:func:`_marker_layout`)."""
     w = CdrWriter()
     w.uint32(1 + len(lines))
     stamp = _TIME.pack(*split_time(scan.timestamp))
     _marker(w, stamp, style, 0, 0, DELETEALL, None)
-    for line_id, line in enumerate(lines):
-        _marker(w, stamp, style, line_id, LINE_LIST, ADD, _segment_bytes(line))
+    if ids is not None and len(ids) != len(lines):
+        raise ValueError(f"{len(ids)} marker ids for {len(lines)} lines")
+    for line_id, line in zip(range(len(lines)) if ids is None else ids, lines, strict=True):
+        _marker(w, stamp, style, int(line_id), LINE_LIST, ADD, _segment_bytes(line))
     return w.bytes()
 
 

@@ -156,10 +156,11 @@ class McapSink(Sink):
         stamp = scan.timestamp
         log_time = round(stamp * 1e9) if math.isfinite(stamp) else time.time_ns()
         sequence = int(scan.sequence) & 0xFFFFFFFF
+        ids = None if stats.tracking is None else stats.tracking.track_ids
         native = payloads.encode_lines(scan, lines, sensor=self.sensor, method=self.method,
-                                       processing_s=stats.processing_s)
+                                       processing_s=stats.processing_s, track_ids=ids)
         for topic, data in (("/scan", cdr.encode_laser_scan(scan, self.frame_id)),
-                            ("/lines", cdr.encode_marker_array(scan, lines, self.style)),
+                            ("/lines", cdr.encode_marker_array(scan, lines, self.style, ids)),
                             (self.lines_topic, native)):
             writer.add_message(self._channels[topic], log_time=log_time, data=data,
                                publish_time=log_time, sequence=sequence)

@@ -7,7 +7,8 @@ Wire conventions: :mod:`service.ros2.rmw_zenoh` (keys, liveliness tokens, GIDs, 
 attachment); payloads: :mod:`service.ros2.cdr`. On open the sink declares the liveliness
 tokens of one node (id 0) and of its two publishers (ids 1 and 2: the scan topic with
 ``SENSOR_DATA_QOS``, the lines topic with ``DEFAULT_QOS``) and a publisher on each data
-key; per scan it puts the CDR of each message with its own attachment (a per-publisher
+key; per scan it puts the CDR of each message (each Marker's id the line's track id
+with tracking on, so rviz2 keeps a wall's marker from scan to scan; else its index) with its own attachment (a per-publisher
 sequence number from 1, the scan's host timestamp in ns, the publisher's GID). Close
 undeclares the tokens, so a ROS graph sees the node leave.
 
@@ -136,7 +137,8 @@ class Ros2Sink(Sink):
             raise SinkBroken("ros2: the Zenoh session was reopened; declaring the node anew")
         stamp = _stamp_ns(scan.timestamp)
         self.scan.put(cdr.encode_laser_scan(scan, self.frame_id), stamp)
-        self.lines.put(cdr.encode_marker_array(scan, lines, self.style), stamp)
+        ids = None if stats.tracking is None else stats.tracking.track_ids
+        self.lines.put(cdr.encode_marker_array(scan, lines, self.style, ids), stamp)
 
     def close(self) -> None:
         publishers = [p for p in (self.lines, self.scan) if p is not None]

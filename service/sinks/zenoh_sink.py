@@ -2,10 +2,13 @@
 
 Keys under ``<prefix>/<sensor>/``: ``lines`` (JSON, ``application/json``),
 ``scan`` (binary, ``application/octet-stream;scanlines/scan/v1``), ``status``
-(JSON); payloads in :mod:`service.payloads`. A liveliness token
+(JSON); with tracking on also ``pose`` (JSON, every scan) and ``map`` (JSON, the line
+map at ``map_rate`` Hz from a thread of its own, so encoding a map of thousands of lines
+never holds up the scans' puts); payloads in :mod:`service.payloads`. With ``pose_key``
+the sink subscribes there (odometry poses for tracking) on its own session. A liveliness token
 ``<prefix>/<sensor>/alive`` exists while scans are arriving, and a queryable
 on ``<prefix>/<sensor>/**`` answers a get with the latest lines, scan and
-status, each on its own concrete key. Publishers use
+status (and pose; the map as of the query), each on its own concrete key. Publishers use
 ``CongestionControl.DROP`` so a slow subscriber never throttles the service.
 
 The session is closed in :meth:`ZenohSink.close` (always: a Zenoh session
@@ -17,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Callable
 from typing import Any
 
 import zenoh
@@ -56,7 +60,11 @@ class ZenohSink(Sink):
     point when ``config`` is :func:`~service.zenoh_config.local_mesh_config`, and
     ``holder_config`` the config used instead when the meeting point is free (the same
     session then listens there too, so any client on the meeting point gets its data);
-    ``listen_option`` the option an endpoint-in-use error names.
+    ``listen_option`` the option an endpoint-in-use error names. Tracking:
+    ``map_source()`` returns ``(stamp, sequence, map lines)`` or None (no scan yet), for
+    the ``map`` key; ``map_rate`` Hz at which it is published (0: only on query);
+    ``pose_key`` a key expression subscribed to, each sample's payload handed to
+    ``on_pose`` (on Zenoh's thread).
 
     After :meth:`open`: ``listening`` the endpoints the session really listens on (from
     the kernel's socket table; the configured ones where that is unavailable),
@@ -70,7 +78,10 @@ class ZenohSink(Sink):
     def __init__(self, config: zenoh.Config, *, prefix: str = "scanlines", sensor: str = "lms0",
                  method: str = "wsac", publish_scan: bool = True, meeting: str | None = None,
                  holder_config: zenoh.Config | None = None,
-                 listen_option: str = "--listen") -> None:
+                 listen_option: str = "--listen",
+                 map_source: Callable[[], tuple[float, int, list] | None] | None = None,
+                 map_rate: float = 1.0, pose_key: str | None = None,
+                 on_pose: Callable[[bytes], None] | None = None) -> None:
         self.config = config
         self.meeting = meeting
         self.holder_config = holder_config
@@ -84,7 +95,15 @@ class ZenohSink(Sink):
         self.prefix, self.sensor, self.method = prefix, sensor, method
         self.publish_scan = publish_scan
         base = f"{prefix}/{sensor}"
-        self.keys = {"lines": f"{base}/lines", "scan": f"{base}/scan", "status": f"{base}/status"}
+        self.keys = {"lines": f"{base}/lines", "scan": f"{base}/scan", "status": f"{base}/status",
+                     "pose": f"{base}/pose", "map": f"{base}/map"}
+        self.map_source, self.map_rate = map_source, map_rate
+        self.pose_key, self.on_pose = pose_key, on_pose
+        self.maps_published = 0
+        self._map_stop = threading.Event()
+        self._map_thread: threading.Thread | None = None
+        self._map_lock = threading.Lock()  # one map encode and put at a time
+        self._pose_sub = None
         self.alive_key = f"{base}/alive"
         self.session: zenoh.Session | None = None
         self._pubs: dict[str, Any] = {}
@@ -124,18 +143,38 @@ class ZenohSink(Sink):
                                             congestion_control=drop),
                 "status": s.declare_publisher(self.keys["status"], encoding=JSON, congestion_control=drop),
             }
+            if self.map_source is not None:
+                for name in ("pose", "map"):
+                    self._pubs[name] = s.declare_publisher(self.keys[name], encoding=JSON,
+                                                           congestion_control=drop)
+            if self.pose_key is not None and self.on_pose is not None:
+                on_pose = self.on_pose
+                self._pose_sub = s.declare_subscriber(
+                    self.pose_key, lambda sample: on_pose(sample.payload.to_bytes()))
             self._queryable = s.declare_queryable(f"{self.prefix}/{self.sensor}/**", self._on_query)
         except BaseException:
             self.close()
             raise
+        if self.map_source is not None and self.map_rate > 0:
+            self._map_stop.clear()
+            self._map_thread = threading.Thread(target=self._map_loop, daemon=True,
+                                                name="zenoh-map")
+            self._map_thread.start()
 
     def publish(self, scan: Any, lines: list, stats: ScanStats) -> None:
+        step = stats.tracking
         body = payloads.encode_lines(scan, lines, sensor=self.sensor, method=self.method,
-                                     processing_s=stats.processing_s)
+                                     processing_s=stats.processing_s,
+                                     track_ids=None if step is None else step.track_ids)
         att = payloads.attachment(scan)
         self._pubs["lines"].put(body, attachment=att)
         with self._lock:
             self._latest["lines"] = (body, JSON)
+        if step is not None and "pose" in self._pubs:
+            pose = payloads.encode_pose(step.pose, sensor=self.sensor)
+            self._pubs["pose"].put(pose, attachment=att)
+            with self._lock:
+                self._latest["pose"] = (pose, JSON)
         if self.publish_scan:
             raw = payloads.encode_scan(scan)
             self._pubs["scan"].put(raw, attachment=att)
@@ -157,6 +196,11 @@ class ZenohSink(Sink):
             self._set_alive(True)
 
     def close(self) -> None:
+        self._map_stop.set()
+        if self._map_thread is not None:
+            self._map_thread.join(5.0)
+            self._map_thread = None
+            self._publish_map()  # the final map, so a subscriber gets the whole run
         self._meeting_stop.set()
         if self._meeting_thread is not None:
             self._meeting_thread.join(5.0)
@@ -168,7 +212,7 @@ class ZenohSink(Sink):
             except Exception as exc:  # noqa: BLE001 - close can time out on a lossy link
                 log.warning("zenoh meeting-point session close: %s", exc)
         session, self.session = self.session, None
-        self._pubs, self._queryable, self._token = {}, None, None
+        self._pubs, self._queryable, self._token, self._pose_sub = {}, None, None, None
         if session is not None:
             try:
                 session.close()  # undeclares the token, the queryable and the publishers
@@ -225,8 +269,37 @@ class ZenohSink(Sink):
             token, self._token = self._token, None
             token.undeclare()
 
+    def _encode_map(self) -> bytes | None:
+        """The map message as of now, None before the first scan (or without tracking)."""
+        snapshot = self.map_source() if self.map_source is not None else None
+        if snapshot is None:
+            return None
+        stamp, sequence, lines = snapshot
+        return payloads.encode_map(stamp, sequence, lines, sensor=self.sensor)
+
+    def _publish_map(self) -> None:
+        """Encode and put the map (on the map thread, or at close); errors are logged."""
+        pub = self._pubs.get("map")
+        if pub is None:
+            return
+        try:
+            with self._map_lock:
+                body = self._encode_map()
+                if body is None:
+                    return
+                pub.put(body)
+                self.maps_published += 1
+        except Exception as exc:  # noqa: BLE001 - the next period tries again
+            log.warning("zenoh: map publish failed: %s: %s", type(exc).__name__, exc)
+
+    def _map_loop(self) -> None:
+        period = 1.0 / self.map_rate
+        while not self._map_stop.wait(period):
+            self._publish_map()
+
     def _on_query(self, query: zenoh.Query) -> None:
-        # Runs on a Zenoh thread: only reads the latest payloads under the lock.
+        # Runs on a Zenoh thread: reads the latest payloads under the lock; the map is
+        # snapshot and encoded here, off the scan path.
         with query:
             with self._lock:
                 latest = dict(self._latest)
@@ -234,3 +307,12 @@ class ZenohSink(Sink):
                 key = self.keys[name]
                 if query.key_expr.intersects(zenoh.KeyExpr(key)):
                     query.reply(key, body, encoding=encoding)
+            key = self.keys["map"]
+            if self.map_source is not None and query.key_expr.intersects(zenoh.KeyExpr(key)):
+                try:
+                    body = self._encode_map()
+                except Exception as exc:  # noqa: BLE001 - a failed snapshot fails this reply only
+                    log.warning("zenoh: map query failed: %s: %s", type(exc).__name__, exc)
+                    body = None
+                if body is not None:
+                    query.reply(key, body, encoding=JSON)
