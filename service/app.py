@@ -181,9 +181,13 @@ def describe_zenoh(cfg: ServiceConfig, sink: Any) -> list[str]:
         sink = SimpleNamespace(meeting=None if given else meeting_endpoint(), holds_meeting=None,
                                listening=[] if cfg.zenoh_config else list(cfg.listen))
     base = f"{cfg.prefix}/{cfg.sensor}"
-    tracked = f", {base}/pose, {base}/map" if cfg.tracking else ""
-    out = [f"zenoh: publishing {base}/lines (application/json), {base}/scan, {base}/status"
-           f"{tracked}; liveliness {base}/alive"]
+    out = [f"zenoh: publishing {base}/lines (application/json), {base}/scan, {base}/status; "
+           f"liveliness {base}/alive"]
+    if cfg.tracking:
+        rate = f"at {cfg.map_rate:g} Hz and on query" if cfg.map_rate > 0 else "on query only"
+        odom = f"; odometry from {cfg.pose_key}" if cfg.pose_key else ""
+        out.append(f"zenoh: tracking: publishing {base}/pose (every scan) and {base}/map "
+                   f"({rate}){odom}")
     meeting = sink.meeting
     listening = list(sink.listening)
     own = [e for e in listening if e != meeting]

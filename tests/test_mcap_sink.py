@@ -70,7 +70,9 @@ def test_replay_terminated_with_sigterm_leaves_a_complete_file(tmp_path, shared_
         assert (scan.header.stamp.sec, scan.header.stamp.nanosec) == split_time(lines["stamp"])
         assert scan.header.frame_id == "laser" and len(scan.ranges) == lines["n_readings"] == 361
         assert array.markers[0].action == 3  # DELETEALL
-        assert [m.id for m in array.markers[1:]] == [ln["id"] for ln in lines["lines"]]
+        # marker ids: the lines' track ids (tracking is on by default), else their index
+        assert [m.id for m in array.markers[1:]] == [ln.get("track", ln["id"]) for ln in lines["lines"]]
+        assert all("track" in ln for ln in lines["lines"])
         for marker, line in zip(array.markers[1:], lines["lines"], strict=True):
             got = np.array([(p.x, p.y) for p in marker.points])
             want = np.array([(y, -x) for seg in line["segments"] for x, y in seg])

@@ -148,7 +148,7 @@ def test_replay_summary_and_exit_status_show_a_sink_that_delivered_nothing(
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     sink_class = RefusingZenohSink if refusing else ZenohSink
     monkeypatch.setattr(app, "build_sinks",
-                        lambda cfg: [sink_class(session_config(listen=[endpoint]))])
+                        lambda cfg, **_: [sink_class(session_config(listen=[endpoint]))])
     monkeypatch.setenv(FAIL_ENV, "1")  # no numba warm-up child: the numpy path is enough here
     log = tmp_path / "wall.clf"
     write_carmen(log, 12)

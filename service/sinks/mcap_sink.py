@@ -70,6 +70,8 @@ LINES_JSON_SCHEMA: dict[str, Any] = {
                     "minItems": 2, "maxItems": 2}},
                 "covariance": {"type": ["array", "null"]},
                 "n_points": {"type": "integer"},
+                "track": {"type": "integer", "description": "the line's track in the line "
+                          "map (stable across scans, never reused); absent without tracking"},
             },
         }},
     },
