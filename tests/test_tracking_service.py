@@ -327,7 +327,8 @@ def test_replay_at_the_logs_poses_publishes_poses_tracks_and_a_world_frame_map(s
     seen = [ln for ln in final if ln["hits"] >= 3]
     assert seen
     on = [points_on(ln, pts) for ln in seen]
-    assert sum(k >= 20 for k in on) >= 0.8 * len(seen), on
+    # >= 5 readings per hit within 3 cm (at the robot's pose, not the scan frame's, 1 in 4 would)
+    assert sum(k >= 5 * ln["hits"] for k, ln in zip(on, seen, strict=True)) >= 0.8 * len(seen), on
     assert all(ln["track"] in {t for m in lines.msgs for t in (x["track"] for x in m["lines"])}
                for ln in seen)
 
