@@ -221,36 +221,44 @@ def _round_sig(a: np.ndarray, digits: int = 4) -> np.ndarray:
         return np.where(np.isfinite(a), np.round(a * scale) / scale, a)
 
 
+#: Map lines per ``json.dumps`` call: the C encoder holds the GIL for a whole call, so a
+#: map of thousands of lines is encoded in pieces that each take about a millisecond and
+#: the scan path's threads get the GIL in between.
+MAP_CHUNK_LINES = 100
+
+
 def encode_map(stamp: float, sequence: int, map_lines: Sequence[Any], *, sensor: str) -> bytes:
     """The ``map`` message (UTF-8 JSON bytes) of `mapping.linemap.MapLine` snapshots.
 
-    Vectorised: the numbers of all lines are rounded in a few numpy calls, so thousands of
-    lines encode in milliseconds (the map publisher runs beside the scan path, sharing the
-    GIL with it)."""
+    The numbers of all lines are rounded in a few numpy calls; the JSON is written
+    :data:`MAP_CHUNK_LINES` lines at a time (the map publisher runs beside the scan path,
+    sharing the GIL with it)."""
+    head = json.dumps({"schema": MAP_SCHEMA, "sensor": sensor, "sequence": int(sequence),
+                       "stamp": finite_or_none(stamp)}, separators=(",", ":"), allow_nan=False)
     n = len(map_lines)
-    if n:
-        r = np.round(np.fromiter((m.r for m in map_lines), float, n), _LENGTH_DECIMALS)
-        alpha = np.round(np.fromiter((m.alpha for m in map_lines), float, n), _ANGLE_DECIMALS)
-        cov = _round_sig(np.stack([np.asarray(m.covariance, float).reshape(2, 2) for m in map_lines]))
-        last = np.fromiter((m.last_seen for m in map_lines), float, n)
-        counts = [len(np.asarray(m.segments).reshape(-1, 2, 2)) for m in map_lines]
-        segs = np.round(np.concatenate([np.asarray(m.segments, float).reshape(-1, 2, 2)
-                                        for m in map_lines]), _LENGTH_DECIMALS) \
-            if sum(counts) else np.zeros((0, 2, 2))
-        finite = bool(np.isfinite(r).all() and np.isfinite(alpha).all() and np.isfinite(cov).all()
-                      and np.isfinite(last).all() and np.isfinite(segs).all())
-        r_l, a_l, c_l, l_l, s_l = r.tolist(), alpha.tolist(), cov.tolist(), last.tolist(), segs.tolist()
-        starts = np.concatenate([[0], np.cumsum(counts)]).tolist()
-        lines = [{"track": int(m.track), "r": r_l[i], "alpha": a_l[i], "covariance": c_l[i],
+    if not n:
+        return (head[:-1] + ',"lines":[]}').encode()
+    r = np.round(np.fromiter((m.r for m in map_lines), float, n), _LENGTH_DECIMALS)
+    alpha = np.round(np.fromiter((m.alpha for m in map_lines), float, n), _ANGLE_DECIMALS)
+    cov = _round_sig(np.stack([np.asarray(m.covariance, float).reshape(2, 2) for m in map_lines]))
+    last = np.fromiter((m.last_seen for m in map_lines), float, n)
+    seg_arrays = [np.asarray(m.segments, float).reshape(-1, 2, 2) for m in map_lines]
+    counts = [len(a) for a in seg_arrays]
+    segs = np.round(np.concatenate(seg_arrays), _LENGTH_DECIMALS)
+    finite = bool(np.isfinite(r).all() and np.isfinite(alpha).all() and np.isfinite(cov).all()
+                  and np.isfinite(last).all() and np.isfinite(segs).all())
+    r_l, a_l, c_l, l_l, s_l = r.tolist(), alpha.tolist(), cov.tolist(), last.tolist(), segs.tolist()
+    starts = np.concatenate([[0], np.cumsum(counts)]).astype(int).tolist()
+    pieces = []
+    for lo in range(0, n, MAP_CHUNK_LINES):
+        chunk = [{"track": int(m.track), "r": r_l[i], "alpha": a_l[i], "covariance": c_l[i],
                   "segments": s_l[starts[i]:starts[i + 1]], "hits": int(m.hits),
-                  "last_seen": l_l[i]} for i, m in enumerate(map_lines)]
+                  "last_seen": l_l[i]}
+                 for i, m in enumerate(map_lines[lo:lo + MAP_CHUNK_LINES], start=lo)]
         if not finite:
-            lines = _json_safe(lines)
-    else:
-        lines = []
-    msg = {"schema": MAP_SCHEMA, "sensor": sensor, "sequence": int(sequence),
-           "stamp": finite_or_none(stamp), "lines": lines}
-    return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
+            chunk = _json_safe(chunk)
+        pieces.append(json.dumps(chunk, separators=(",", ":"), allow_nan=False)[1:-1])
+    return (head[:-1] + ',"lines":[' + ",".join(pieces) + "]}").encode()
 
 
 def attachment(scan: Any) -> bytes:
