@@ -365,6 +365,9 @@ class Pipeline:
         t0 = time.perf_counter()
         try:
             step = self.track(scan, lines)
+            ids = getattr(step, "track_ids", None)
+            if ids is not None and len(ids) != len(lines):  # would fail every sink's message
+                raise ValueError(f"{len(ids)} track ids for {len(lines)} lines")
         except Exception as exc:  # noqa: BLE001 - one bad scan must not stop the stream
             self.tracking_errors += 1
             if self.tracking_errors <= 3 or self.tracking_errors % 100 == 0:

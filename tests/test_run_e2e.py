@@ -85,16 +85,18 @@ def test_run_publishes_world_lines_answers_queries_and_stops_cleanly(tmp_path):
             os.killpg(proc.pid, signal.SIGCONT)
             assert emu.baud == 500000
 
-            # The queryable answers with the latest lines, scan and status on their own keys.
+            # The queryable answers with the latest lines, scan, status and (tracking on by
+            # default) pose and the map, on their own keys.
             assert wait_until(lambda: any("status" in line for line in proc.output), 5)
             replies = {}
             for _ in range(50):
                 replies = {str(r.ok.key_expr): r.ok for r in session.get("scanlines/e2e/**", timeout=3)
                            if r.ok is not None}
-                if len(replies) == 3:
+                if len(replies) == 5:
                     break
                 time.sleep(0.1)
-            assert set(replies) == {"scanlines/e2e/lines", "scanlines/e2e/scan", "scanlines/e2e/status"}
+            assert set(replies) == {"scanlines/e2e/lines", "scanlines/e2e/scan", "scanlines/e2e/status",
+                                    "scanlines/e2e/pose", "scanlines/e2e/map"}
             status = json.loads(replies["scanlines/e2e/status"].payload.to_bytes())
             assert status["schema"] == "scanlines/status/v1" and status["streaming"] is True
 

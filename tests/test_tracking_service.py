@@ -232,10 +232,16 @@ def test_the_worker_tracks_each_scan_and_a_tracking_error_costs_only_that_scans_
 
     seen = []
 
+    class Step:
+        def __init__(self, n: int) -> None:
+            self.track_ids = list(range(n))
+
     def track(scan, lines):
         seen.append(scan.sequence)
         if scan.sequence == 2:
             raise RuntimeError("bad geometry")
+        if scan.sequence == 4:
+            return Step(1)  # one id for two lines: a step no sink could publish
         return ("step", scan.sequence, len(lines))
 
     keep = Keep()
@@ -246,11 +252,11 @@ def test_the_worker_tracks_each_scan_and_a_tracking_error_costs_only_that_scans_
     pipe.stop()
     assert seen == [0, 1, 2, 3, 4]
     assert keep.stats == [(0, ("step", 0, 2)), (1, ("step", 1, 2)), (2, None), (3, ("step", 3, 2)),
-                          (4, ("step", 4, 2))]
-    assert st["tracking_errors"] == 1 and st["scans"] == 5 and st["tracking_p50_s"] > 0
+                          (4, None)]
+    assert st["tracking_errors"] == 2 and st["scans"] == 5 and st["tracking_p50_s"] > 0
     from service.pipeline import format_status
 
-    assert "tracking p50 " in format_status(st) and "tracking errors 1" in format_status(st)
+    assert "tracking p50 " in format_status(st) and "tracking errors 2" in format_status(st)
     untracked = Pipeline(ListSource(1), [], extract=lambda scan: [])
     assert "tracking_p50_s" not in untracked.status()
 
@@ -401,3 +407,19 @@ def test_run_with_a_pose_key_takes_odometry_from_a_zenoh_publisher():
             proc.terminate()
             assert proc.wait(30) == 0, "".join(proc.output)
     assert all(m["source"] in ("first", "lines", "odom+lines", "odom") for m in poses.msgs)
+
+
+def test_the_rerun_sink_gets_the_map_only_when_its_constructor_takes_it():
+    from service.app import rerun_map_options
+
+    class Old:
+        def __init__(self, mode, *, sensor="lms0") -> None: ...
+
+    class New:
+        def __init__(self, mode, *, map_lines=None, map_interval=1.0) -> None: ...
+
+    tracker = ScanTracker(pose_hint=None)
+    assert rerun_map_options(Old, tracker, 5.0) == {}
+    assert rerun_map_options(New, None, 5.0) == {}
+    assert rerun_map_options(New, tracker, 4.0) == {"map_lines": tracker.map_lines, "map_interval": 0.25}
+    assert rerun_map_options(New, tracker, 0.0)["map_interval"] == 1.0
