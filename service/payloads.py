@@ -263,7 +263,12 @@ def encode_map(stamp: float, sequence: int, map_lines: Sequence[Any], *, sensor:
 
 def attachment(scan: Any) -> bytes:
     """The ``{"sequence", "stamp"}`` attachment of every sample (stamp null when not finite)."""
-    return json.dumps({"sequence": int(scan.sequence), "stamp": finite_or_none(scan.timestamp)},
+    return stamp_attachment(scan.sequence, scan.timestamp)
+
+
+def stamp_attachment(sequence: int, stamp: float) -> bytes:
+    """:func:`attachment` of a message that is not one scan's (the map: its latest scan's)."""
+    return json.dumps({"sequence": int(sequence), "stamp": finite_or_none(stamp)},
                       separators=(",", ":"), allow_nan=False).encode()
 
 

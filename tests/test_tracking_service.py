@@ -295,6 +295,9 @@ def test_replay_at_the_logs_poses_publishes_poses_tracks_and_a_world_frame_map(s
     with zenoh.open(session_config(listen=[endpoint])) as session:
         lines, poses = Collector(session, "scanlines/lms0/lines"), Collector(session, "scanlines/lms0/pose")
         maps = Collector(session, "scanlines/lms0/map")
+        attachments = []
+        session.declare_subscriber("scanlines/lms0/map", lambda sample: attachments.append(
+            json.loads(sample.attachment.to_bytes())))
         with daemon(str(log), "--poses", "log", "--limit", str(limit), "--speed", "40",
                     "--map-rate", "5", "--rerun", "off", "--listen", f"tcp/127.0.0.1:{free_port()}",
                     "--connect", endpoint, command="replay") as proc:
@@ -328,6 +331,7 @@ def test_replay_at_the_logs_poses_publishes_poses_tracks_and_a_world_frame_map(s
     # published at its rate and once more at the end; in the world frame: each map line with
     # a few hits lies on the log's readings placed at the corrected poses
     assert maps.msgs and maps.msgs[-1]["sequence"] == limit - 1
+    assert attachments[-1] == {"sequence": limit - 1, "stamp": maps.msgs[-1]["stamp"]}
     final = maps.msgs[-1]["lines"]
     pts = world_points(scans)
     seen = [ln for ln in final if ln["hits"] >= 3]

@@ -269,13 +269,15 @@ class ZenohSink(Sink):
             token, self._token = self._token, None
             token.undeclare()
 
-    def _encode_map(self) -> bytes | None:
-        """The map message as of now, None before the first scan (or without tracking)."""
+    def _encode_map(self) -> tuple[bytes, bytes] | None:
+        """The map message as of now and its attachment (the latest scan's sequence and
+        stamp), None before the first scan (or without tracking)."""
         snapshot = self.map_source() if self.map_source is not None else None
         if snapshot is None:
             return None
         stamp, sequence, lines = snapshot
-        return payloads.encode_map(stamp, sequence, lines, sensor=self.sensor)
+        return (payloads.encode_map(stamp, sequence, lines, sensor=self.sensor),
+                payloads.stamp_attachment(sequence, stamp))
 
     def _publish_map(self) -> None:
         """Encode and put the map (on the map thread, or at close); errors are logged."""
@@ -284,10 +286,10 @@ class ZenohSink(Sink):
             return
         try:
             with self._map_lock:
-                body = self._encode_map()
-                if body is None:
+                encoded = self._encode_map()
+                if encoded is None:
                     return
-                pub.put(body)
+                pub.put(encoded[0], attachment=encoded[1])
                 self.maps_published += 1
         except Exception as exc:  # noqa: BLE001 - the next period tries again
             log.warning("zenoh: map publish failed: %s: %s", type(exc).__name__, exc)
@@ -310,9 +312,9 @@ class ZenohSink(Sink):
             key = self.keys["map"]
             if self.map_source is not None and query.key_expr.intersects(zenoh.KeyExpr(key)):
                 try:
-                    body = self._encode_map()
+                    encoded = self._encode_map()
                 except Exception as exc:  # noqa: BLE001 - a failed snapshot fails this reply only
                     log.warning("zenoh: map query failed: %s: %s", type(exc).__name__, exc)
-                    body = None
-                if body is not None:
-                    query.reply(key, body, encoding=JSON)
+                    encoded = None
+                if encoded is not None:
+                    query.reply(key, encoded[0], encoding=JSON)
