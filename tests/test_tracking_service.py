@@ -427,3 +427,27 @@ def test_the_rerun_sink_gets_the_map_only_when_its_constructor_takes_it():
     assert rerun_map_options(New, None, 5.0) == {}
     assert rerun_map_options(New, tracker, 4.0) == {"map_lines": tracker.map_lines, "map_interval": 0.25}
     assert rerun_map_options(New, tracker, 0.0)["map_interval"] == 1.0
+
+
+def _rerun_takes_the_map() -> bool:
+    import inspect
+
+    from service.sinks.rerun_sink import RerunSink
+
+    return "map_lines" in inspect.signature(RerunSink.__init__).parameters
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not _rerun_takes_the_map(), reason="RerunSink without map_lines (issue 12's world/)")
+def test_replay_draws_the_line_map_in_rerun(shared_data, tmp_path):
+    from rerun.chunk import RrdReader
+
+    rrd = tmp_path / "world.rrd"
+    proc = cli("replay", str(shared_data / "intel-lab.clf.gz"), "--poses", "log", "--limit", "10",
+               "--speed", "max", "--map-rate", "0", "--rerun", f"save:{rrd}",
+               "--listen", f"tcp/127.0.0.1:{free_port()}")
+    assert proc.returncode == 0, proc.stderr
+    rows: dict[str, int] = {}
+    for chunk in RrdReader(str(rrd)).stream():
+        rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    assert rows.get("/world/map", 0) >= 1, rows  # --map-rate 0: Rerun's map still every 1 s
