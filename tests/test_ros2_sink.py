@@ -94,12 +94,16 @@ def test_a_ros2_tool_in_another_process_sees_the_node_topics_and_messages():
         first_marker, *lines = m["markers"]
         assert (first_marker["action"], first_marker["ns"]) == (3, "scanlines")  # DELETEALL
         assert lines, "the emulator's room has walls"
-        assert [x["id"] for x in lines] == list(range(len(lines)))
+        ids = [x["id"] for x in lines]  # the lines' track ids (tracking is on by default)
+        assert len(set(ids)) == len(ids) and min(ids) >= 0
         for x in lines:
             assert (x["type"], x["action"], x["frame_id"]) == (5, 0, "base_laser")  # LINE_LIST
             assert len(x["points"]) >= 2 and len(x["points"]) % 2 == 0
         if m["sequence"] in by_seq:  # the same scan: the same source timestamp
             assert m["stamp_ns"] == by_seq[m["sequence"]]["stamp_ns"]
+    # the emulator's room does not change: its walls keep their marker ids from scan to scan
+    marker_ids = [{x["id"] for x in m["markers"][1:]} for m in arrays]
+    assert set.intersection(*marker_ids), marker_ids
 
 
 def test_sequence_numbers_start_at_1_per_publisher_and_close_removes_the_tokens():
