@@ -168,6 +168,75 @@ def map_encode_ms(n_lines: int, repeats: int = 5) -> float:
     return 1e3 * float(np.median(times))
 
 
+def stress_map(n_lines: int, seconds: float, map_rate: float) -> dict:
+    """The Zenoh sink in this process behind a SinkRunner (as the pipeline drives it), fed a
+    scan at 75 Hz while its map thread publishes a map of ``n_lines`` lines at ``map_rate``
+    (0: none); a second session over loopback receives. Returns the runner's drops and the
+    lines' latency (ms, the scan's stamp to the subscriber's callback)."""
+    import threading
+
+    import zenoh
+
+    from fixtures.world import paper_world, poses_along_path, raycast
+    from mapping import extract_lines
+    from mapping.linemap import MapLine
+    from mapping.mapper import MapperStep, Pose
+    from service.sinks import ScanStats, SinkRunner
+    from service.sinks.zenoh_sink import ZenohSink
+    from service.zenoh_config import client_config, session_config
+
+    rng = np.random.default_rng(1)
+    big_map = [MapLine(i, float(rng.uniform(0, 20)), float(rng.uniform(-3, 3)), np.eye(2) * 1e-5,
+                       rng.uniform(-20, 20, (2, 2, 2)), 100, 1.7e9) for i in range(n_lines)]
+    world = paper_world()
+    angles = np.linspace(0.0, np.pi, 361)
+    ranges = np.asarray(raycast(world, poses_along_path(world, 2)[0], angles)[0], float)
+    lines = extract_lines(ranges, angles, method="iepf")
+
+    class StressScan:
+        def __init__(self, seq: int) -> None:
+            self.sequence, self.timestamp, self.ranges, self.angles = seq, time.time(), ranges, angles
+            self.reasons, self.partial = None, False
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    latest = [0]
+    sink = ZenohSink(session_config(listen=[endpoint]), sensor="stress",
+                     map_source=lambda: (time.time(), latest[0], big_map), map_rate=map_rate)
+    runner = SinkRunner(sink, capacity=4)
+    lat, maps, lock = [], [0], threading.Lock()
+
+    def on_lines(sample) -> None:
+        stamp = json.loads(sample.payload.to_bytes())["stamp"]
+        with lock:
+            lat.append(1e3 * (time.time() - stamp))
+
+    def on_map(sample) -> None:
+        maps[0] += 1
+
+    with zenoh.open(client_config([endpoint])) as session:
+        runner.start(open_first=True)
+        session.declare_subscriber("scanlines/stress/lines", on_lines)
+        session.declare_subscriber("scanlines/stress/map", on_map)
+        time.sleep(0.5)  # the link
+        t0, n = time.monotonic(), int(seconds * 75)
+        for seq in range(n):
+            time.sleep(max(0.0, t0 + seq / 75 - time.monotonic()))
+            latest[0] = seq
+            step = MapperStep(list(range(len(lines))), Pose(time.time(), seq, 0.0, 0.0, 0.0,
+                                                            np.zeros((3, 3)), "lines"), None)
+            runner.submit("publish", StressScan(seq), lines, ScanStats(0.0, time.time(), len(lines),
+                                                                      tracking=step))
+        time.sleep(0.5)
+        runner.stop(10.0)
+    with lock:
+        got = np.asarray(lat)
+    return {"n_lines": n_lines, "map_rate": map_rate, "scans": n, "received": int(got.size),
+            "runner_dropped": runner.counters.dropped, "maps": maps[0],
+            "latency_p50_ms": float(np.percentile(got, 50)) if got.size else float("nan"),
+            "latency_p99_ms": float(np.percentile(got, 99)) if got.size else float("nan"),
+            "latency_max_ms": float(got.max()) if got.size else float("nan")}
+
+
 def med(values: list[float]) -> float:
     return float(np.median(values)) if values else float("nan")
 
@@ -181,8 +250,19 @@ def main() -> int:
     ap.add_argument("--variant", default="180/1", help="variant at 500 kBd (default: 180/1, 75 Hz)")
     ap.add_argument("--map-rate", type=float, default=5.0, help="--map-rate of the tracking runs "
                     "(default: 5 Hz)")
+    ap.add_argument("--stress-lines", type=int, default=5000, help="lines of the synthetic map "
+                    "of the in-process stress of the map publisher (default: 5000; 0: skip it)")
     ap.add_argument("--json", action="store_true", help="print every run as JSON too")
     args = ap.parse_args()
+    if args.stress_lines:
+        print(f"map publisher stress: the Zenoh sink in-process at 75 Hz, a {args.stress_lines}-line "
+              f"map at {args.map_rate:g} Hz vs none, {args.duration:g} s each")
+        for rate in (0.0, args.map_rate):
+            r = stress_map(args.stress_lines, args.duration, rate)
+            print(f"  map {'off' if rate == 0 else f'{rate:g} Hz'}: {r['received']}/{r['scans']} lines "
+                  f"received, runner dropped {r['runner_dropped']}, maps {r['maps']}, lines latency "
+                  f"p50 {r['latency_p50_ms']:.2f} ms p99 {r['latency_p99_ms']:.2f} ms max "
+                  f"{r['latency_max_ms']:.1f} ms")
     runs = []
     for i in range(args.repeats):
         for tracking in (False, True):
