@@ -335,7 +335,7 @@ def build_service(prog: str, cfg: ServiceConfig, source: ScanSource,
     lossless = bool(getattr(source, "lossless", False))
     pipeline = Pipeline(source, sinks, extract=extractor, sensor=cfg.sensor, method=cfg.method,
                         lossless=lossless, lost_after=float("inf") if lossless else 1.0,
-                        warmup=NumbaWarmup(extractor), track=tracker)
+                        warmup=NumbaWarmup(extractor, tracking=tracker is not None), track=tracker)
     return Service(prog, cfg, source, extractor, sinks, pipeline, tracker)
 
 

@@ -150,12 +150,16 @@ class NumbaWarmup:
     ``child_env``: extra environment variables for the child (tests set ``NUMBA_CACHE_DIR``
     or ``SCANLINES_WARMUP_FAIL``). ``timeout``: seconds before a child that has not
     finished is killed. ``nice``: the child's niceness increment, so compiling takes the
-    CPU the stream leaves.
+    CPU the stream leaves. ``tracking``: the line map's and the registration's compiled
+    kernels too (:func:`load_tracking_kernels`: the child compiles them after WSAC's, this
+    process loads them before ``done``, so with a warm cache the worker never meets an
+    uncompiled one); their failure is logged and leaves WSAC's switch alone.
     """
 
     def __init__(self, extractor: LineExtractor, *, child_env: dict[str, str] | None = None,
-                 timeout: float = 600.0, nice: int = 10) -> None:
+                 timeout: float = 600.0, nice: int = 10, tracking: bool = False) -> None:
         self.extractor = extractor
+        self.tracking = tracking
         self.child_env = dict(child_env or {})
         self.timeout = timeout
         self.nice = nice
@@ -187,7 +191,8 @@ class NumbaWarmup:
         self._t0 = time.monotonic()
         try:
             self._proc = subprocess.Popen(
-                [sys.executable, "-m", "service.warmup", "--parent", str(os.getpid()), "--nice", str(self.nice)],
+                [sys.executable, "-m", "service.warmup", "--parent", str(os.getpid()), "--nice", str(self.nice),
+                 *(["--tracking"] if self.tracking else [])],
                 stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=root,
                 start_new_session=True,  # a Ctrl-C in the terminal is the daemon's to handle, not the child's
             )  # fmt: skip
@@ -293,6 +298,11 @@ class NumbaWarmup:
             return
         self.extractor.use_backend("compiled")
         self.outcome = "compiled"
+        if self.tracking:
+            try:
+                load_tracking_kernels()
+            except Exception as exc:  # noqa: BLE001 - tracking then compiles on its first scan
+                log.warning("tracking: loading its compiled kernels failed: %s: %s", type(exc).__name__, exc)
         self.verdict.set()
         if compiling:
             self._emit(logging.INFO, f"WSAC: switched to the compiled kernel after {self.child_s + self.load_s:.1f} s "
@@ -311,6 +321,19 @@ def load_kernels(method: str = "wsac", pause: float = 0.0) -> None:
         extractor.extract(scan, "compiled")
         if pause:
             time.sleep(pause)
+
+
+def load_tracking_kernels() -> None:
+    """Compile (or load from numba's cache) the kernels of tracking in this process, where
+    mapping has them: ``mapping.linemap.compile_kernels()`` (the line map's) and
+    ``mapping.registration.load_compiled()`` (the registration's fast path)."""
+    import mapping.linemap
+    import mapping.registration
+
+    for module, name in ((mapping.linemap, "compile_kernels"), (mapping.registration, "load_compiled")):
+        load = getattr(module, name, None)
+        if load is not None:
+            load()
 
 
 def kernels_cached() -> bool:
@@ -340,6 +363,7 @@ def _child_main(argv: list[str]) -> int:
                                  description="Compile WSAC's numba kernels into numba's on-disk cache.")
     ap.add_argument("--parent", type=int, default=None, help="exit when this process is gone")
     ap.add_argument("--nice", type=int, default=0, help="niceness increment")
+    ap.add_argument("--tracking", action="store_true", help="compile tracking's kernels too")
     args = ap.parse_args(argv)
     if args.parent is not None:
         threading.Thread(target=_watch_parent, args=(args.parent,), daemon=True).start()
@@ -362,6 +386,11 @@ def _child_main(argv: list[str]) -> int:
     except Exception as exc:  # noqa: BLE001 - the parent logs the last stderr line
         print(f"{type(exc).__name__}: {exc}", file=sys.stderr)
         return EXIT_ERROR
+    if args.tracking:
+        try:
+            load_tracking_kernels()
+        except Exception as exc:  # noqa: BLE001 - WSAC's kernels are ready all the same
+            print(f"tracking kernels: {type(exc).__name__}: {exc}", file=sys.stderr)
     return 0
 
 

@@ -451,3 +451,19 @@ def test_replay_draws_the_line_map_in_rerun(shared_data, tmp_path):
     for chunk in RrdReader(str(rrd)).stream():
         rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
     assert rows.get("/world/map", 0) >= 1, rows  # --map-rate 0: Rerun's map still every 1 s
+
+
+def test_the_warm_up_loads_trackings_kernels_where_mapping_has_them(monkeypatch):
+    import mapping.linemap
+    import mapping.registration
+    from service.warmup import load_tracking_kernels
+
+    called = []
+    monkeypatch.setattr(mapping.linemap, "compile_kernels", lambda: called.append("map"), raising=False)
+    monkeypatch.setattr(mapping.registration, "load_compiled", lambda: called.append("reg"), raising=False)
+    load_tracking_kernels()
+    assert called == ["map", "reg"]
+    monkeypatch.delattr(mapping.linemap, "compile_kernels")
+    monkeypatch.delattr(mapping.registration, "load_compiled")
+    load_tracking_kernels()  # a mapping without them: nothing to load
+    assert called == ["map", "reg"]
