@@ -13,6 +13,13 @@ timing), ``max`` (as fast as extraction allows), or a factor such as ``2``
 (twice as fast). Nothing is dropped at any speed: a replay that cannot keep
 up falls behind.
 
+Tracking (on unless --no-tracking) follows the lines from scan to scan and builds
+the line map; on a CARMEN log, --poses odom takes its ODOM records (the last
+before each scan) as the odometry the lines correct, --poses log its FLASER
+poses as they are (the robot's, x forward: the scan frame's pose is
+compose(p, (0, 0, -pi/2))). A file without ODOM records, or --poses odom|log on
+anything but a CARMEN log, is refused before the replay starts.
+
 Device streams are decoded in the measuring mode the stream itself gives (the
 header, then each 74h/77h/B1h reply; ``--measuring-mode`` overrides). What is
 skipped is counted in the summary (malformed FLASER lines, B0 telegrams that do

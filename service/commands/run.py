@@ -21,7 +21,9 @@ from service.console import setup_logging
 DESCRIPTION = """\
 Run the live service: read scans from a SICK LMS2xx, extract lines from every
 scan, publish them over Zenoh under <prefix>/<sensor>/{lines,scan,status} and
-stream them to the Rerun viewer. Without --port the built-in emulator runs, so
+stream them to the Rerun viewer. Tracking (on unless --no-tracking) gives each
+line a stable track id, publishes each scan's pose on .../pose and the line map
+on .../map (--map-rate); --pose-key KEY takes odometry poses from Zenoh. Without --port the built-in emulator runs, so
 this works with no laser attached. Stop with Ctrl-C (or SIGTERM).
 """
 
