@@ -1,26 +1,53 @@
 """The line map: tracks of lines in a world frame, sans-I/O.
 
     line_map = LineMap(TrackerParams())
-    ids = line_map.update(world_lines, stamp, origin=pose)   # one track id per line
-    reference = line_map.reference()                          # LineSet of the confirmed tracks
-    snapshot = line_map.map_lines()                           # list of MapLine (thread safe)
+    ids = line_map.update(world_lines, stamp, origin=pose, ranges=r, angles=a)  # a track id per line
+    reference = line_map.reference(near=(x, y), radius=30.0)  # LineSet of the confirmed tracks
+    snapshot = line_map.map_lines()                            # list of MapLine (thread safe)
 
-SKELETON: an adapter over `mapping.tracking.LineTracker` fed world-frame lines (to be
-replaced by the world-frame map: dormant tracks, loop re-association, free-space carving).
+Each scan's lines arrive in the world frame (`LineSet.transformed(pose)`). A line may join
+a track when its (r, alpha) lies within the chi-square ``gate`` of the track's (the
+Mahalanobis distance with the line's covariance, the pose's uncertainty propagated into it,
+and the track's) and one of its segments overlaps the track's extent or continues it within
+``extent_gap`` metres (two collinear walls far apart are two tracks). The association is
+solved globally per scan over the gated sub-problem only (`mapping.tracking.assign` on the
+lines and tracks that share a gated pair; a pair alone in its row and column is taken as
+is), so a map of thousands of tracks costs what its gated pairs cost. A matched track is
+fused by a Kalman update and its extent becomes the union of what was observed; an
+unmatched line starts a tentative track, confirmed after ``hits`` hits; a tentative track
+unseen for ``misses`` scans is deleted, a confirmed one becomes dormant: it stays in the
+map and in the gate, so a wall seen again after a loop gets its old id back. Ids come from
+a counter and are never reused.
+
+Free space: with the scan's ``ranges``/``angles`` and ``origin``, the extents of the
+confirmed tracks near the sensor are carved where a ray of this scan crossed them clearly
+in front of its reading (the laser saw through: `mapping.freespace`'s "beyond" rule, the
+margin ``free_space_sigmas`` times the range noise combined with the map line's and the
+pose's uncertainty along the ray). Each crossing removes the extent up to halfway to its
+neighbouring rays' crossings, so no map segment is left where such a ray passed. A track
+carved to nothing leaves the map.
+
+State is struct-of-arrays; every update builds new arrays and publishes them at once, so
+:meth:`LineMap.map_lines` (another thread) reads one consistent state without waiting.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 
 import numpy as np
 
-from mapping.line import Line, Segment
 from mapping.lineset import LineSet
-from mapping.tracking import LineTracker, TrackerParams
+from mapping.tracking import TrackerParams, assign
 
-__all__ = ["LineMap", "MapLine"]
+__all__ = ["LineMap", "MapLine", "TENTATIVE", "CONFIRMED", "DORMANT"]
+
+#: Track states.
+TENTATIVE, CONFIRMED, DORMANT = 0, 1, 2
+_STATE_NAMES = {TENTATIVE: "tentative", CONFIRMED: "confirmed", DORMANT: "dormant"}
+_TWO_PI = 2.0 * math.pi
 
 
 @dataclass(frozen=True, eq=False)
@@ -29,8 +56,9 @@ class MapLine:
 
     track: the track id (never reused). r: metres >= 0, alpha: rad (Hesse form, world frame).
     covariance: 2x2 of (r, alpha). segments: (k, 2, 2) end points (metres, world frame) of
-    the observed extent, the union of what was seen. hits: scans that saw it.
-    last_seen: stamp (s) of the last scan that saw it.
+    the observed extent, the union of what was seen (less what the free space carved).
+    hits: scans that saw it. last_seen: stamp (s) of the last scan that saw it.
+    dormant: not seen for ``misses`` scans (kept in the map, re-associated when seen again).
     """
 
     track: int
@@ -40,17 +68,87 @@ class MapLine:
     segments: np.ndarray
     hits: int
     last_seen: float
+    dormant: bool = False
 
 
-def _to_lines(world: LineSet) -> list[Line]:
-    out = []
-    for i in range(len(world)):
-        segs = world.segments[world.segment_line == i]
-        pieces = tuple(Segment(start=s[0], end=s[1], indices=np.zeros(0, dtype=np.intp)) for s in segs)
-        out.append(Line(r=float(world.r[i]), alpha=float(world.alpha[i]), indices=np.zeros(0, dtype=np.intp),
-                        start=segs[0, 0], end=segs[-1, 1], covariance=world.covariance[i],
-                        n_points=int(world.n_points[i]), segments=pieces))
-    return out
+@dataclass(eq=False)
+class _State:
+    """The map's tracks as arrays (T rows); never mutated once published.
+
+    ext: (T, K, 2) extent intervals [lo, hi] (metres along the direction (-sin alpha,
+    cos alpha) from the projection of the world origin), the first ext_n[t] valid, sorted
+    and disjoint; the rest NaN."""
+
+    ids: np.ndarray
+    r: np.ndarray
+    alpha: np.ndarray
+    cov: np.ndarray
+    ext: np.ndarray
+    ext_n: np.ndarray
+    hits: np.ndarray
+    misses: np.ndarray
+    status: np.ndarray
+    last_seen: np.ndarray
+
+    @classmethod
+    def empty(cls) -> _State:
+        return cls(np.zeros(0, np.int64), np.zeros(0), np.zeros(0), np.zeros((0, 2, 2)), np.zeros((0, 1, 2)),
+                   np.zeros(0, np.intp), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int8),
+                   np.zeros(0))
+
+    def copy(self) -> _State:
+        return _State(*(np.array(getattr(self, f)) for f in _FIELDS))
+
+    def take(self, rows) -> _State:
+        return _State(*(getattr(self, f)[rows] for f in _FIELDS))
+
+    def segments(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(k, 2, 2) world end points of the valid extent intervals of ``rows``, and (k,)
+        the position in ``rows`` each belongs to."""
+        k = self.ext.shape[1]
+        valid = np.arange(k)[None, :] < self.ext_n[rows][:, None]
+        owner, slot = np.nonzero(valid)
+        row = rows[owner]
+        c, s = np.cos(self.alpha[row]), np.sin(self.alpha[row])
+        foot = self.r[row, None] * np.column_stack([c, s])
+        d = np.column_stack([-s, c])
+        lo, hi = self.ext[row, slot, 0], self.ext[row, slot, 1]
+        return np.stack([foot + lo[:, None] * d, foot + hi[:, None] * d], axis=1), owner
+
+
+_FIELDS = tuple(_State.__dataclass_fields__)
+
+
+def _kernels():
+    """The compiled kernels (`mapping._linemap_numba`), or the interpreted ones without numba."""
+    global _KERNELS
+    if _KERNELS is None:
+        try:
+            from mapping import _linemap_numba as kernels
+        except ImportError:  # pragma: no cover - numba is a dependency
+            from mapping import _linemap_kernel as kernels
+        _KERNELS = kernels
+    return _KERNELS
+
+
+_KERNELS = None
+
+
+def _pose_jacobian(alpha: np.ndarray, origin) -> np.ndarray:
+    """(n, 2, 3) d(r, alpha)/d(x, y, theta) of world lines (alpha rad) seen from the pose origin."""
+    x, y = float(origin[0]), float(origin[1])
+    c, s = np.cos(alpha), np.sin(alpha)
+    jac = np.zeros((len(alpha), 2, 3))
+    jac[:, 0, 0], jac[:, 0, 1], jac[:, 0, 2] = c, s, -x * s + y * c
+    jac[:, 1, 2] = 1.0
+    return jac
+
+
+def _check_pose(name: str, value, shape) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != shape or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be {' x '.join(map(str, shape))} finite numbers, got {value!r}")
+    return arr
 
 
 class LineMap:
@@ -58,47 +156,212 @@ class LineMap:
 
     def __init__(self, params: TrackerParams | None = None) -> None:
         self.params = params if params is not None else TrackerParams()
-        self._tracker = LineTracker(self.params)
-        self._last_seen: dict[int, float] = {}
+        if not isinstance(self.params, TrackerParams):
+            raise ValueError(f"params must be a TrackerParams, got {type(self.params).__name__}")
+        self._state = _State.empty()
+        self._lock = threading.Lock()
+        self._next_id = 0
 
-    def update(self, world: LineSet, stamp: float = math.nan, origin=None, ranges=None, angles=None) -> np.ndarray:
-        """Associate one scan's lines (world frame) to the tracks; returns (n,) track ids.
+    # -- queries -------------------------------------------------------------------------
 
-        origin: the sensor's pose (x m, y m, theta rad) in the world at this scan; with
-        ``ranges``/``angles`` (the scan, sensor frame) it carves the free space the rays
-        crossed out of the map's extents (skeleton: ignored).
-        """
-        ids = self._tracker.update(_to_lines(world), motion=None)
-        for track in ids:
-            self._last_seen[track] = stamp
-        return np.asarray(ids, dtype=np.intp)
+    def __len__(self) -> int:
+        """Tracks in the map: tentative, confirmed and dormant."""
+        return len(self._state.ids)
 
-    def reference(self) -> LineSet:
-        """The confirmed tracks as a `LineSet` (world frame; segments = extents; no points)."""
-        tracks = [t for t in self._tracker.tracks if t.confirmed]
-        if not tracks:
+    def status(self, track: int) -> str | None:
+        """"tentative", "confirmed" or "dormant"; None for a track deleted (or never made)."""
+        st = self._state
+        row = np.flatnonzero(st.ids == track)
+        return _STATE_NAMES[int(st.status[row[0]])] if row.size else None
+
+    def reference(self, near=None, radius: float | None = None) -> LineSet:
+        """The confirmed (and dormant) tracks as a `LineSet` in the world frame: segments =
+        their extents, n_points = their hits, no points. ``near=(x, y)`` with ``radius`` (m)
+        keeps the tracks with some extent within ``radius`` of that point."""
+        st = self._state
+        rows = np.flatnonzero((st.status != TENTATIVE) & (st.ext_n > 0))
+        segs, owner = st.segments(rows)
+        if near is not None:
+            if radius is None or not (math.isfinite(radius) and radius > 0):
+                raise ValueError(f"reference(near=...) needs radius, a finite number > 0 (metres), got {radius!r}")
+            p = _check_pose("near", near, (2,))
+            e = segs[:, 1] - segs[:, 0]
+            u = np.clip(np.einsum("ij,ij->i", p - segs[:, 0], e) / np.maximum(np.einsum("ij,ij->i", e, e), 1e-12),
+                        0.0, 1.0)
+            close = np.hypot(*(segs[:, 0] + u[:, None] * e - p).T) <= radius
+            keep = np.zeros(len(rows), dtype=bool)
+            keep[owner[close]] = True
+            sel = keep[owner]
+            remap = np.cumsum(keep) - 1
+            rows, segs, owner = rows[keep], segs[sel], remap[owner[sel]]
+        if rows.size == 0:
             return LineSet.empty()
-        segs, owner = [], []
-        for i, t in enumerate(tracks):
-            n = np.array([math.cos(t.alpha), math.sin(t.alpha)])
-            d = t.direction
-            for lo, hi in t.extent:
-                segs.append((t.r * n + lo * d, t.r * n + hi * d))
-                owner.append(i)
-        return LineSet(np.array([t.r for t in tracks]), np.array([t.alpha for t in tracks]),
-                       np.array([t.covariance for t in tracks]), np.array(segs).reshape(-1, 2, 2),
-                       np.array(owner, dtype=np.intp), np.zeros((0, 2)), np.zeros(0, dtype=np.intp),
-                       np.array([t.hits for t in tracks], dtype=np.intp))
+        return LineSet(st.r[rows], st.alpha[rows], st.cov[rows], segs, owner.astype(np.intp), np.zeros((0, 2)),
+                       np.zeros(0, dtype=np.intp), st.hits[rows].astype(np.intp))
 
     def map_lines(self) -> list[MapLine]:
-        """A snapshot of the confirmed tracks (safe to call from another thread)."""
-        out = []
-        for t in list(self._tracker.tracks):
-            if not t.confirmed:
-                continue
-            n = np.array([math.cos(t.alpha), math.sin(t.alpha)])
-            d = t.direction
-            segs = np.array([(t.r * n + lo * d, t.r * n + hi * d) for lo, hi in t.extent]).reshape(-1, 2, 2)
-            out.append(MapLine(t.id, t.r, t.alpha, t.covariance.copy(), segs, t.hits,
-                               self._last_seen.get(t.id, math.nan)))
-        return out
+        """A snapshot of the confirmed and dormant tracks (safe to call from another thread:
+        it reads one published state, which the worker never mutates)."""
+        with self._lock:
+            st = self._state
+        rows = np.flatnonzero((st.status != TENTATIVE) & (st.ext_n > 0))
+        segs, owner = st.segments(rows)
+        bounds = np.searchsorted(owner, np.arange(len(rows) + 1))
+        return [MapLine(int(st.ids[row]), float(st.r[row]), float(st.alpha[row]), st.cov[row].copy(),
+                        segs[bounds[k]:bounds[k + 1]], int(st.hits[row]), float(st.last_seen[row]),
+                        bool(st.status[row] == DORMANT))
+                for k, row in enumerate(rows.tolist())]
+
+    # -- update --------------------------------------------------------------------------
+
+    def update(self, world: LineSet, stamp: float = math.nan, origin=None, ranges=None, angles=None,
+               pose_covariance=None) -> np.ndarray:
+        """Associate one scan's lines (world frame) to the tracks; returns (n,) track ids.
+
+        origin: the sensor's pose (x m, y m, theta rad) in the world at this scan.
+        pose_covariance: 3x3 of (x, y, theta) (m^2, m rad, rad^2) of ``origin``, propagated
+        into the lines' world covariance; None: the params' ``pose_sigma_xy`` /
+        ``pose_sigma_theta``. With ``ranges``/``angles`` (the scan, sensor frame: metres,
+        NaN = no return, radians) and ``origin``, the rays carve the free space they
+        crossed out of the confirmed tracks' extents.
+        """
+        p = self.params
+        if origin is not None:
+            origin = _check_pose("origin", origin, (3,))
+        if pose_covariance is not None:
+            if origin is None:
+                raise ValueError("pose_covariance needs origin (the pose it is the covariance of)")
+            pose_cov = _check_pose("pose_covariance", pose_covariance, (3, 3))
+        else:
+            pose_cov = np.diag([p.pose_sigma_xy ** 2, p.pose_sigma_xy ** 2, p.pose_sigma_theta ** 2])
+        if (ranges is None) != (angles is None):
+            raise ValueError("ranges and angles go together (both or neither)")
+        st = self._state.copy()
+        n = len(world)
+        line_cov = np.asarray(world.covariance, dtype=float)
+        if n and origin is not None and np.any(pose_cov):
+            jac = _pose_jacobian(world.alpha, origin)
+            line_cov = line_cov + jac @ pose_cov @ np.swapaxes(jac, 1, 2)
+        self._predict(st)
+        seg_start = np.searchsorted(world.segment_line, np.arange(n + 1))
+        segs = np.ascontiguousarray(world.segments, dtype=float)
+        pairs = self._associate(st, world, line_cov, segs, seg_start)
+        matched = np.full(n, -1, dtype=np.intp)
+        if pairs.size:
+            matched[pairs[:, 0]] = pairs[:, 1]
+            self._extend(st, world, line_cov, segs, seg_start, pairs[:, 0], pairs[:, 1], kalman=True)
+        seen = np.zeros(len(st.ids), dtype=bool)
+        seen[pairs[:, 1]] = True
+        st.hits[seen] += 1
+        st.misses[seen] = 0
+        st.last_seen[seen] = stamp
+        st.status[seen & (st.status == DORMANT)] = CONFIRMED
+        st.status[seen & (st.hits >= p.hits)] = CONFIRMED
+        unseen = ~seen & (st.status != DORMANT)
+        st.misses[unseen] += 1
+        gone = unseen & (st.misses >= p.misses)
+        st.status[gone & (st.status == CONFIRMED)] = DORMANT
+        drop = gone & (st.status == TENTATIVE)
+        if drop.any():
+            st = st.take(~drop)
+        ids = np.full(n, -1, dtype=np.int64)
+        born = np.flatnonzero(matched < 0)
+        if born.size:
+            st, rows = self._births(st, world, line_cov, born, stamp)
+            self._extend(st, world, line_cov, segs, seg_start, born, rows, kalman=False)
+            ids[born] = st.ids[rows]
+        if pairs.size:
+            ids[pairs[:, 0]] = self._state.ids[pairs[:, 1]]
+        if ranges is not None and origin is not None:
+            st = self._carve(st, np.ascontiguousarray(ranges, dtype=float), np.ascontiguousarray(angles, dtype=float),
+                             origin, pose_cov)
+        with self._lock:
+            self._state = st
+        return ids.astype(np.intp)
+
+    def _predict(self, st: _State) -> None:
+        """The random walk of the active tracks: offset, and rotation about the extent's centre."""
+        p = self.params
+        active = st.status != DORMANT
+        if not active.any() or (p.map_process_offset == 0 and p.map_process_rotation == 0):
+            return
+        rows = np.flatnonzero(active)
+        centre = 0.5 * (st.ext[rows, 0, 0] + st.ext[rows, np.maximum(st.ext_n[rows] - 1, 0), 1])
+        centre = np.where(np.isfinite(centre), centre, 0.0)
+        q_rot = p.map_process_rotation ** 2
+        st.cov[active, 0, 0] += p.map_process_offset ** 2 + q_rot * centre ** 2
+        st.cov[active, 0, 1] += q_rot * centre
+        st.cov[active, 1, 0] += q_rot * centre
+        st.cov[active, 1, 1] += q_rot
+
+    def _associate(self, st: _State, world: LineSet, line_cov, segs, seg_start) -> np.ndarray:
+        """(m, 2) the (line, row) pairs of a minimum-cost assignment over the gated pairs."""
+        p = self.params
+        if len(world) == 0 or len(st.ids) == 0:
+            return np.zeros((0, 2), dtype=np.intp)
+        li, rows, cost = _kernels().gate_pairs(world.r, world.alpha, line_cov, segs, seg_start, st.r, st.alpha,
+                                               st.cov, st.ext, st.ext_n, p.gate, p.extent_gap)
+        if li.size == 0:
+            return np.zeros((0, 2), dtype=np.intp)
+        line_deg = np.bincount(li, minlength=len(world))[li]
+        row_deg = np.bincount(rows, minlength=len(st.ids))[rows]
+        alone = (line_deg == 1) & (row_deg == 1)
+        if alone.all():
+            return np.column_stack([li, rows]).astype(np.intp)
+        sub_l, sub_r, sub_c = li[~alone], rows[~alone], cost[~alone]
+        ul, il = np.unique(sub_l, return_inverse=True)
+        ur, ir = np.unique(sub_r, return_inverse=True)
+        matrix = np.full((ul.size, ur.size), np.inf)
+        matrix[il, ir] = sub_c
+        solved = [(int(ul[i]), int(ur[j])) for i, j in assign(matrix)]
+        both = np.concatenate([np.column_stack([li[alone], rows[alone]]), np.array(solved).reshape(-1, 2)])
+        return both.astype(np.intp)
+
+    @staticmethod
+    def _extend(st: _State, world: LineSet, line_cov, segs, seg_start, li, rows, kalman: bool) -> None:
+        """Fuse (``kalman``) and extend the extents of ``rows`` with lines ``li``, in place."""
+        need = int((st.ext_n[rows] + seg_start[li + 1] - seg_start[li]).max())
+        if need > st.ext.shape[1]:
+            wider = np.full((st.ext.shape[0], need, 2), np.nan)
+            wider[:, :st.ext.shape[1]] = st.ext
+            st.ext = wider
+        _kernels().fuse(np.asarray(li, np.int64), np.asarray(rows, np.int64), world.r, world.alpha, line_cov, segs,
+                        seg_start, st.r, st.alpha, st.cov, st.ext, st.ext_n, kalman)
+
+    def _births(self, st: _State, world: LineSet, line_cov, born: np.ndarray, stamp: float):
+        """``st`` with a new row per line in ``born`` (empty extent), and those rows."""
+        k = born.size
+        ids = np.arange(self._next_id, self._next_id + k, dtype=np.int64)
+        self._next_id += k
+        status = CONFIRMED if self.params.hits <= 1 else TENTATIVE
+        width = st.ext.shape[1]
+        new = _State(ids, world.r[born].astype(float), world.alpha[born].astype(float), line_cov[born].copy(),
+                     np.full((k, width, 2), np.nan), np.zeros(k, np.intp), np.ones(k, np.int64), np.zeros(k, np.int64),
+                     np.full(k, status, np.int8), np.full(k, stamp, dtype=float))
+        rows = np.arange(len(st.ids), len(st.ids) + k)
+        return _State(*(np.concatenate([getattr(st, f), getattr(new, f)]) for f in _FIELDS)), rows
+
+    def _carve(self, st: _State, ranges: np.ndarray, angles: np.ndarray, origin: np.ndarray,
+               pose_cov: np.ndarray) -> _State:
+        """Carve out of the confirmed (and dormant) extents what this scan's rays crossed
+        clearly in front of their readings (`mapping._linemap_kernel.carve`)."""
+        p = self.params
+        if len(st.ids) == 0 or not np.isfinite(ranges).any():
+            return st
+        ox, oy, theta = (float(v) for v in origin)
+        kernels = _kernels()
+        mapped = st.status != TENTATIVE
+        cut_rows, lo, hi = kernels.carve(ranges, angles, ox, oy, theta, st.r, st.alpha, st.cov, st.ext, st.ext_n,
+                                         mapped, p.sigma, p.free_space_sigmas,
+                                         0.5 * float(pose_cov[0, 0] + pose_cov[1, 1]), float(pose_cov[2, 2]))
+        if cut_rows.size == 0:
+            return st
+        extra = int(np.bincount(cut_rows).max())
+        out = np.full((st.ext.shape[0], st.ext.shape[1] + extra, 2), np.nan)
+        out[:, :st.ext.shape[1]] = st.ext
+        out_n = st.ext_n.copy()
+        kernels.subtract(st.ext, st.ext_n, cut_rows, lo, hi, out, out_n)
+        st.ext, st.ext_n = out[:, :max(1, int(out_n.max()))], out_n
+        if (out_n == 0).any():
+            st = st.take(out_n > 0)
+        return st

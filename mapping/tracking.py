@@ -47,6 +47,21 @@ class TrackerParams:
     misses: consecutive scans without a line that delete a track.
     process_r: standard deviation (m) of the random walk added to a track's r per scan.
     process_alpha: standard deviation (rad) of the random walk added to a track's alpha per scan.
+
+    The world-frame line map (`mapping.linemap.LineMap`) uses the fields above with the same
+    meaning (``misses`` there turns a confirmed track dormant, not deleted) and these:
+
+    map_process_offset: standard deviation (m) of the random walk of a map track's
+        perpendicular offset per scan it is active (a static wall: small; it keeps the fused
+        covariance from shrinking below the poses' and the extraction's correlated errors).
+    map_process_rotation: standard deviation (rad) of the random walk of a map track's
+        direction per active scan, about the centre of its extent.
+    pose_sigma_xy: metres; pose_sigma_theta: rad. The uncertainty of a pose given without a
+        covariance (a trusted pose is not exact), added to every line's world covariance.
+    sigma: range noise standard deviation along the beam (m), and free_space_sigmas: the
+        carving threshold in sigmas: a map extent is carved where a ray crossed it more than
+        this many sigmas (with the map line's and the pose's uncertainty along the ray) in
+        front of its reading (`mapping.freespace`'s rule; same names and defaults as WSAC's).
     """
 
     gate: float = 13.82
@@ -55,12 +70,22 @@ class TrackerParams:
     misses: int = 5
     process_r: float = 0.01
     process_alpha: float = 0.005
+    map_process_offset: float = 0.002
+    map_process_rotation: float = 0.0005
+    pose_sigma_xy: float = 0.02
+    pose_sigma_theta: float = 0.005
+    sigma: float = 0.03
+    free_space_sigmas: float = 5.0
 
     def __post_init__(self) -> None:
-        for name in ("gate", "process_r", "process_alpha"):
+        for name in ("gate", "process_r", "process_alpha", "sigma", "free_space_sigmas"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"TrackerParams.{name} must be a finite number > 0, got {value!r}")
+        for name in ("map_process_offset", "map_process_rotation", "pose_sigma_xy", "pose_sigma_theta"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"TrackerParams.{name} must be a finite number >= 0, got {value!r}")
         if not (math.isfinite(self.extent_gap) and self.extent_gap >= 0):
             raise ValueError(f"TrackerParams.extent_gap must be a finite number >= 0 (metres), got {self.extent_gap!r}")
         for name in ("hits", "misses"):

@@ -1,0 +1,251 @@
+"""The line map's hot loops (`mapping.linemap`), plain Python over numpy arrays: compiled by
+numba in `mapping._linemap_numba` (``cache=True``), run as they are where numba is missing.
+
+Tracks are rows of struct-of-arrays: r (T,), alpha (T,), cov (T, 2, 2), ext (T, K, 2) the
+extent intervals [lo, hi] (metres along (-sin alpha, cos alpha)), the first ext_n[t] valid,
+sorted and disjoint. A line's segments are rows seg_start[i]:seg_start[i + 1] of segs
+(k, 2, 2), world end points (metres).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+_TWO_PI = 2.0 * math.pi
+
+
+def wrapped(angle):
+    """``angle`` (rad) wrapped into [-pi, pi)."""
+    return (angle + math.pi) % _TWO_PI - math.pi
+
+
+def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ext, ext_n, gate, gap):
+    """The (line, row, cost) triples whose squared Mahalanobis distance of (r, alpha) is
+    within ``gate`` and where a segment of the line overlaps the row's extent or lies
+    within ``gap`` metres of it. A line near r = 0 is compared in the writing (r, alpha)
+    or (-r, alpha + pi) nearer the track's alpha."""
+    out_l, out_t, out_c = [], [], []
+    for i in range(line_r.size):
+        for j in range(tr_r.size):
+            if ext_n[j] == 0:
+                continue
+            da = wrapped(line_a[i] - tr_a[j])
+            sign = 1.0
+            flipped = wrapped(line_a[i] + math.pi - tr_a[j])
+            if abs(flipped) < abs(da):
+                da, sign = flipped, -1.0
+            dr = sign * line_r[i] - tr_r[j]
+            s00 = tr_cov[j, 0, 0] + line_cov[i, 0, 0]
+            s01 = tr_cov[j, 0, 1] + sign * line_cov[i, 0, 1]
+            s11 = tr_cov[j, 1, 1] + line_cov[i, 1, 1]
+            d2 = (s11 * dr * dr - 2.0 * s01 * dr * da + s00 * da * da) / (s00 * s11 - s01 * s01)
+            if not d2 <= gate:
+                continue
+            dx, dy = -math.sin(tr_a[j]), math.cos(tr_a[j])
+            ok = False
+            for s in range(seg_start[i], seg_start[i + 1]):
+                t0 = segs[s, 0, 0] * dx + segs[s, 0, 1] * dy
+                t1 = segs[s, 1, 0] * dx + segs[s, 1, 1] * dy
+                lo, hi = min(t0, t1), max(t0, t1)
+                for e in range(ext_n[j]):
+                    if max(lo, ext[j, e, 0]) - min(hi, ext[j, e, 1]) <= gap:
+                        ok = True
+                        break
+                if ok:
+                    break
+            if ok:
+                out_l.append(i)
+                out_t.append(j)
+                out_c.append(d2)
+    n = len(out_l)
+    li, rows, cost = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n)
+    for k in range(n):
+        li[k], rows[k], cost[k] = out_l[k], out_t[k], out_c[k]
+    return li, rows, cost
+
+
+def merge_sorted(lo, hi, n, out, row):
+    """Sort the n intervals (lo, hi) by lo, merge the overlapping ones into out[row];
+    returns how many."""
+    order = np.argsort(lo[:n])
+    m = 0
+    for k in order:
+        a, b = lo[k], hi[k]
+        if m > 0 and a <= out[row, m - 1, 1]:
+            if b > out[row, m - 1, 1]:
+                out[row, m - 1, 1] = b
+        else:
+            out[row, m, 0] = a
+            out[row, m, 1] = b
+            m += 1
+    for k in range(m, out.shape[1]):
+        out[row, k, 0] = np.nan
+        out[row, k, 1] = np.nan
+    return m
+
+
+def fuse(li, rows, line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ext, ext_n, kalman):
+    """For each pair (li[k], rows[k]): with ``kalman``, the Kalman update of the row's (r,
+    alpha, cov) with the line's (normal flipped back when r turns negative); then the row's
+    extent becomes the union of its intervals (re-projected on the updated line) and the
+    line's segments. In place; ext must be wide enough (ext_n + the line's segments)."""
+    width = ext.shape[1]
+    lo = np.empty(width)
+    hi = np.empty(width)
+    for k in range(li.size):
+        i, j = li[k], rows[k]
+        r_old, a_old = tr_r[j], tr_a[j]
+        if kalman:
+            da = wrapped(line_a[i] - a_old)
+            sign = 1.0
+            flipped = wrapped(line_a[i] + math.pi - a_old)
+            if abs(flipped) < abs(da):
+                da, sign = flipped, -1.0
+            dr = sign * line_r[i] - r_old
+            p00, p01, p11 = tr_cov[j, 0, 0], tr_cov[j, 0, 1], tr_cov[j, 1, 1]
+            s00, s01, s11 = p00 + line_cov[i, 0, 0], p01 + sign * line_cov[i, 0, 1], p11 + line_cov[i, 1, 1]
+            det = s00 * s11 - s01 * s01
+            i00, i01, i11 = s11 / det, -s01 / det, s00 / det
+            g00, g01 = p00 * i00 + p01 * i01, p00 * i01 + p01 * i11
+            g10, g11 = p01 * i00 + p11 * i01, p01 * i01 + p11 * i11
+            r_new = r_old + g00 * dr + g01 * da
+            a_new = a_old + g10 * dr + g11 * da
+            c00 = p00 - (g00 * p00 + g01 * p01)
+            c01 = p01 - (g00 * p01 + g01 * p11)
+            c10 = p01 - (g10 * p00 + g11 * p01)
+            c11 = p11 - (g10 * p01 + g11 * p11)
+            c01 = 0.5 * (c01 + c10)
+            if r_new < 0:
+                r_new, a_new, c01 = -r_new, a_new + math.pi, -c01
+            a_new = math.pi - (math.pi - a_new) % _TWO_PI
+            tr_r[j], tr_a[j] = r_new, a_new
+            tr_cov[j, 0, 0], tr_cov[j, 0, 1], tr_cov[j, 1, 0], tr_cov[j, 1, 1] = c00, c01, c01, c11
+        a_new = tr_a[j]
+        dx, dy = -math.sin(a_new), math.cos(a_new)
+        # old interval end p = r_old n_old + t d_old, projected on d_new
+        base = r_old * (math.cos(a_old) * dx + math.sin(a_old) * dy)
+        scale = -math.sin(a_old) * dx + math.cos(a_old) * dy
+        n = 0
+        for e in range(ext_n[j]):
+            t0, t1 = base + scale * ext[j, e, 0], base + scale * ext[j, e, 1]
+            lo[n], hi[n] = min(t0, t1), max(t0, t1)
+            n += 1
+        for s in range(seg_start[i], seg_start[i + 1]):
+            t0 = segs[s, 0, 0] * dx + segs[s, 0, 1] * dy
+            t1 = segs[s, 1, 0] * dx + segs[s, 1, 1] * dy
+            lo[n], hi[n] = min(t0, t1), max(t0, t1)
+            n += 1
+        ext_n[j] = merge_sorted(lo, hi, n, ext, j)
+
+
+def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tr_cov, ext, ext_n, mapped,
+          sigma, sigmas, pose_var_xy, pose_var_theta):
+    """The cuts of this scan's rays in the mapped rows' extents: (row, lo, hi) triples.
+
+    A finite reading's ray crossing a mapped row's line inside its extent, at a range
+    ``dist`` more than ``sigmas`` * sqrt(sigma^2 + (line and pose variance across the line)
+    / cos(incidence)^2) in front of the reading, cuts the extent from halfway to the
+    previous beam's crossing to halfway to the next's (0.05 m where a neighbour does not
+    cross the line ahead)."""
+    out_row, out_lo, out_hi = [], [], []
+    reach = 0.0
+    for k in range(ranges.size):
+        if ranges[k] > reach:
+            reach = ranges[k]
+    base_margin = sigmas * sigma
+    n_rays = ranges.size
+    for j in range(tr_r.size):
+        if not mapped[j] or ext_n[j] == 0:
+            continue
+        ca, sa = math.cos(tr_a[j]), math.sin(tr_a[j])
+        offset = tr_r[j] - ox * ca - oy * sa
+        t_o = -ox * sa + oy * ca
+        lo_all, hi_all = ext[j, 0, 0], ext[j, ext_n[j] - 1, 1]
+        beside = t_o - min(max(t_o, lo_all), hi_all)
+        if offset * offset + beside * beside >= reach * reach or abs(offset) < 1e-6:
+            continue
+        for k in range(n_rays):
+            rng = ranges[k]
+            if not math.isfinite(rng):
+                continue
+            wa = angles[k] + theta
+            ux, uy = math.cos(wa), math.sin(wa)
+            nu = ca * ux + sa * uy
+            if nu == 0.0:
+                continue
+            dist = offset / nu
+            if dist <= 0.0 or rng - dist <= base_margin:
+                continue
+            t = t_o + dist * (-sa * ux + ca * uy)
+            inside = False
+            for e in range(ext_n[j]):
+                if ext[j, e, 0] < t < ext[j, e, 1]:
+                    inside = True
+                    break
+            if not inside:
+                continue
+            var_line = tr_cov[j, 0, 0] - 2.0 * t * tr_cov[j, 0, 1] + t * t * tr_cov[j, 1, 1]
+            var_pose = pose_var_xy + dist * dist * pose_var_theta
+            margin = sigmas * math.sqrt(sigma * sigma + (var_line + var_pose) / (nu * nu))
+            if rng - dist <= margin:
+                continue
+            half = math.inf
+            for nb in (k - 1, k + 1):
+                if nb < 0 or nb >= n_rays:
+                    continue
+                wb = angles[nb] + theta
+                vx, vy = math.cos(wb), math.sin(wb)
+                nv = ca * vx + sa * vy
+                if nv == 0.0:
+                    continue
+                s_nb = offset / nv
+                if s_nb <= 0.0:
+                    continue
+                h = abs(t_o + s_nb * (-sa * vx + ca * vy) - t) / 2.0
+                if h < half:
+                    half = h
+            if not math.isfinite(half):
+                half = 0.05
+            out_row.append(j)
+            out_lo.append(t - half)
+            out_hi.append(t + half)
+    n = len(out_row)
+    rows, lo, hi = np.empty(n, np.int64), np.empty(n), np.empty(n)
+    for k in range(n):
+        rows[k], lo[k], hi[k] = out_row[k], out_lo[k], out_hi[k]
+    return rows, lo, hi
+
+
+def subtract(ext, ext_n, cut_rows, cut_lo, cut_hi, out, out_n):
+    """out[r] = ext[r] less the cuts of row r, for the rows in cut_rows (sorted, grouped);
+    out must be ext.shape[0] x (K + cuts) x 2, out_n (T,). Pieces of zero length dropped."""
+    k = 0
+    while k < cut_rows.size:
+        j = cut_rows[k]
+        end = k
+        while end < cut_rows.size and cut_rows[end] == j:
+            end += 1
+        order = np.argsort(cut_lo[k:end]) + k
+        m = 0
+        for e in range(ext_n[j]):
+            start, stop = ext[j, e, 0], ext[j, e, 1]
+            for c in order:
+                c0, c1 = cut_lo[c], cut_hi[c]
+                if c1 <= start or c0 >= stop:
+                    continue
+                if c0 > start:
+                    out[j, m, 0], out[j, m, 1] = start, c0
+                    m += 1
+                start = max(start, c1)
+                if start >= stop:
+                    break
+            if start < stop:
+                out[j, m, 0], out[j, m, 1] = start, stop
+                m += 1
+        for e in range(m, out.shape[1]):
+            out[j, e, 0] = np.nan
+            out[j, e, 1] = np.nan
+        out_n[j] = m
+        k = end

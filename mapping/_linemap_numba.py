@@ -1,0 +1,32 @@
+"""The line map's kernels compiled: `mapping._linemap_kernel`'s functions through numba.
+
+As `mapping._wsac_numba`: each function is compiled from its own code object with the
+kernel module's globals, the other kernel functions resolving to their compiled versions;
+``cache=True`` keeps the machine code on disk (``NUMBA_CACHE_DIR`` or ``mapping/__pycache__``).
+The first call of each compiles it (a few seconds) or loads it from the cache.
+"""
+
+from __future__ import annotations
+
+import types
+
+from numba import njit
+
+from mapping import _linemap_kernel
+
+__all__ = ["KERNELS", "carve", "fuse", "gate_pairs", "subtract"]
+
+KERNELS = tuple(name for name, value in vars(_linemap_kernel).items()
+                if isinstance(value, types.FunctionType) and value.__module__ == _linemap_kernel.__name__)
+
+_namespace = dict(vars(_linemap_kernel))
+for _name in KERNELS:
+    _py = getattr(_linemap_kernel, _name)
+    _copy = types.FunctionType(_py.__code__, _namespace, _name, _py.__defaults__)
+    _copy.__qualname__, _copy.__doc__ = _py.__qualname__, _py.__doc__
+    _namespace[_name] = njit(cache=True)(_copy)
+
+gate_pairs = _namespace["gate_pairs"]
+fuse = _namespace["fuse"]
+carve = _namespace["carve"]
+subtract = _namespace["subtract"]
