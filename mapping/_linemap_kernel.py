@@ -27,9 +27,14 @@ def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ex
     within ``gap`` metres of it. A line near r = 0 is compared in the writing (r, alpha)
     or (-r, alpha + pi) nearer the track's alpha."""
     out_l, out_t, out_c = [], [], []
+    tc, ts = np.cos(tr_a), np.sin(tr_a)
     for i in range(line_r.size):
+        lc, ls = math.cos(line_a[i]), math.sin(line_a[i])
         for j in range(tr_r.size):
             if ext_n[j] == 0:
+                continue
+            cross = ls * tc[j] - lc * ts[j]  # sin of the angle between them: |da| >= |cross|
+            if cross * cross > gate * (tr_cov[j, 1, 1] + line_cov[i, 1, 1]):
                 continue
             da = wrapped(line_a[i] - tr_a[j])
             sign = 1.0
@@ -43,12 +48,15 @@ def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ex
             d2 = (s11 * dr * dr - 2.0 * s01 * dr * da + s00 * da * da) / (s00 * s11 - s01 * s01)
             if not d2 <= gate:
                 continue
-            dx, dy = -math.sin(tr_a[j]), math.cos(tr_a[j])
+            dx, dy = -ts[j], tc[j]
             ok = False
+            first, last = ext[j, 0, 0], ext[j, ext_n[j] - 1, 1]
             for s in range(seg_start[i], seg_start[i + 1]):
                 t0 = segs[s, 0, 0] * dx + segs[s, 0, 1] * dy
                 t1 = segs[s, 1, 0] * dx + segs[s, 1, 1] * dy
                 lo, hi = min(t0, t1), max(t0, t1)
+                if max(lo, first) - min(hi, last) > gap:
+                    continue
                 for e in range(ext_n[j]):
                     if max(lo, ext[j, e, 0]) - min(hi, ext[j, e, 1]) <= gap:
                         ok = True
@@ -141,12 +149,13 @@ def fuse(li, rows, line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov
 
 
 def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tr_cov, ext, ext_n, mapped,
-          sigma, sigmas, pose_var_xy, pose_var_theta):
+          sigma, sigmas, pose_var_xy, pose_var_theta, min_rays):
     """The cuts of this scan's rays in the mapped rows' extents: (row, lo, hi) triples.
 
     A finite reading's ray crossing a mapped row's line inside its extent, at a range
     ``dist`` more than ``sigmas`` * sqrt(sigma^2 + (line and pose variance across the line)
-    / cos(incidence)^2) in front of the reading, cuts the extent from halfway to the
+    / cos(incidence)^2) in front of the reading, sees through it; each ray of a run of at
+    least ``min_rays`` adjacent such rays (one row) cuts the extent from halfway to the
     previous beam's crossing to halfway to the next's (0.05 m where a neighbour does not
     cross the line ahead)."""
     out_row, out_lo, out_hi = [], [], []
@@ -156,6 +165,10 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tr_cov, ext, ext_n, mapped,
             reach = ranges[k]
     base_margin = sigmas * sigma
     n_rays = ranges.size
+    ray_x = np.cos(angles + theta)
+    ray_y = np.sin(angles + theta)
+    run_t = np.empty(n_rays)
+    run_h = np.empty(n_rays)
     for j in range(tr_r.size):
         if not mapped[j] or ext_n[j] == 0:
             continue
@@ -166,51 +179,47 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tr_cov, ext, ext_n, mapped,
         beside = t_o - min(max(t_o, lo_all), hi_all)
         if offset * offset + beside * beside >= reach * reach or abs(offset) < 1e-6:
             continue
-        for k in range(n_rays):
-            rng = ranges[k]
-            if not math.isfinite(rng):
-                continue
-            wa = angles[k] + theta
-            ux, uy = math.cos(wa), math.sin(wa)
-            nu = ca * ux + sa * uy
-            if nu == 0.0:
-                continue
-            dist = offset / nu
-            if dist <= 0.0 or rng - dist <= base_margin:
-                continue
-            t = t_o + dist * (-sa * ux + ca * uy)
-            inside = False
-            for e in range(ext_n[j]):
-                if ext[j, e, 0] < t < ext[j, e, 1]:
-                    inside = True
-                    break
-            if not inside:
-                continue
-            var_line = tr_cov[j, 0, 0] - 2.0 * t * tr_cov[j, 0, 1] + t * t * tr_cov[j, 1, 1]
-            var_pose = pose_var_xy + dist * dist * pose_var_theta
-            margin = sigmas * math.sqrt(sigma * sigma + (var_line + var_pose) / (nu * nu))
-            if rng - dist <= margin:
-                continue
-            half = math.inf
-            for nb in (k - 1, k + 1):
-                if nb < 0 or nb >= n_rays:
-                    continue
-                wb = angles[nb] + theta
-                vx, vy = math.cos(wb), math.sin(wb)
-                nv = ca * vx + sa * vy
-                if nv == 0.0:
-                    continue
-                s_nb = offset / nv
-                if s_nb <= 0.0:
-                    continue
-                h = abs(t_o + s_nb * (-sa * vx + ca * vy) - t) / 2.0
-                if h < half:
-                    half = h
-            if not math.isfinite(half):
-                half = 0.05
-            out_row.append(j)
-            out_lo.append(t - half)
-            out_hi.append(t + half)
+        run = 0
+        for k in range(n_rays + 1):
+            through = False
+            if k < n_rays and math.isfinite(ranges[k]):
+                rng = ranges[k]
+                ux, uy = ray_x[k], ray_y[k]
+                nu = ca * ux + sa * uy
+                dist = offset / nu if nu != 0.0 else -1.0
+                if dist > 0.0 and rng - dist > base_margin:
+                    t = t_o + dist * (-sa * ux + ca * uy)
+                    for e in range(ext_n[j]):
+                        if ext[j, e, 0] < t < ext[j, e, 1]:
+                            var_line = tr_cov[j, 0, 0] - 2.0 * t * tr_cov[j, 0, 1] + t * t * tr_cov[j, 1, 1]
+                            var_pose = pose_var_xy + dist * dist * pose_var_theta
+                            margin = sigmas * math.sqrt(sigma * sigma + (var_line + var_pose) / (nu * nu))
+                            through = rng - dist > margin
+                            break
+            if through:
+                half = math.inf
+                for nb in (k - 1, k + 1):
+                    if nb < 0 or nb >= n_rays:
+                        continue
+                    nv = ca * ray_x[nb] + sa * ray_y[nb]
+                    if nv == 0.0:
+                        continue
+                    s_nb = offset / nv
+                    if s_nb <= 0.0:
+                        continue
+                    h = abs(t_o + s_nb * (-sa * ray_x[nb] + ca * ray_y[nb]) - t) / 2.0
+                    if h < half:
+                        half = h
+                run_t[run] = t
+                run_h[run] = half if math.isfinite(half) else 0.05
+                run += 1
+            else:
+                if run >= min_rays:
+                    for q in range(run):
+                        out_row.append(j)
+                        out_lo.append(run_t[q] - run_h[q])
+                        out_hi.append(run_t[q] + run_h[q])
+                run = 0
     n = len(out_row)
     rows, lo, hi = np.empty(n, np.int64), np.empty(n), np.empty(n)
     for k in range(n):
@@ -249,3 +258,137 @@ def subtract(ext, ext_n, cut_rows, cut_lo, cut_hi, out, out_n):
             out[j, e, 1] = np.nan
         out_n[j] = m
         k = end
+
+
+def predict(status, ext, ext_n, cov, var_offset, var_rotation, dormant):
+    """The random walk of the rows not ``dormant``: ``var_offset`` (m^2) on r and
+    ``var_rotation`` (rad^2) about the centre of the extent, in place."""
+    for j in range(status.size):
+        if status[j] == dormant:
+            continue
+        centre = 0.0
+        if ext_n[j] > 0:
+            centre = 0.5 * (ext[j, 0, 0] + ext[j, ext_n[j] - 1, 1])
+        cov[j, 0, 0] += var_offset + var_rotation * centre * centre
+        cov[j, 0, 1] += var_rotation * centre
+        cov[j, 1, 0] += var_rotation * centre
+        cov[j, 1, 1] += var_rotation
+
+
+def merge_pairs(rows, tr_r, tr_a, tr_cov, ext, ext_n, gate, gap):
+    """(a, b, cost) for each row a in ``rows`` and every other row b whose (r, alpha) is
+    within ``gate`` of a's (squared Mahalanobis, both covariances) and whose extent a's
+    overlaps or continues within ``gap`` metres (a's intervals projected on b's line)."""
+    out_a, out_b, out_c = [], [], []
+    tc, ts = np.cos(tr_a), np.sin(tr_a)
+    for a in rows:
+        ca, sa = tc[a], ts[a]
+        for b in range(tr_r.size):
+            if b == a or ext_n[b] == 0 or ext_n[a] == 0:
+                continue
+            cross = sa * tc[b] - ca * ts[b]
+            if cross * cross > gate * (tr_cov[b, 1, 1] + tr_cov[a, 1, 1]):
+                continue
+            da = wrapped(tr_a[a] - tr_a[b])
+            sign = 1.0
+            flipped = wrapped(tr_a[a] + math.pi - tr_a[b])
+            if abs(flipped) < abs(da):
+                da, sign = flipped, -1.0
+            dr = sign * tr_r[a] - tr_r[b]
+            s00 = tr_cov[b, 0, 0] + tr_cov[a, 0, 0]
+            s01 = tr_cov[b, 0, 1] + sign * tr_cov[a, 0, 1]
+            s11 = tr_cov[b, 1, 1] + tr_cov[a, 1, 1]
+            d2 = (s11 * dr * dr - 2.0 * s01 * dr * da + s00 * da * da) / (s00 * s11 - s01 * s01)
+            if not d2 <= gate:
+                continue
+            dx, dy = -ts[b], tc[b]
+            base = tr_r[a] * (ca * dx + sa * dy)
+            scale = -sa * dx + ca * dy
+            t0, t1 = base + scale * ext[a, 0, 0], base + scale * ext[a, ext_n[a] - 1, 1]
+            if max(min(t0, t1), ext[b, 0, 0]) - min(max(t0, t1), ext[b, ext_n[b] - 1, 1]) > gap:
+                continue
+            ok = False
+            for e in range(ext_n[a]):
+                t0, t1 = base + scale * ext[a, e, 0], base + scale * ext[a, e, 1]
+                lo, hi = min(t0, t1), max(t0, t1)
+                for f in range(ext_n[b]):
+                    if max(lo, ext[b, f, 0]) - min(hi, ext[b, f, 1]) <= gap:
+                        ok = True
+                        break
+                if ok:
+                    break
+            if ok:
+                out_a.append(a)
+                out_b.append(b)
+                out_c.append(d2)
+    n = len(out_a)
+    first, second, cost = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n)
+    for k in range(n):
+        first[k], second[k], cost[k] = out_a[k], out_b[k], out_c[k]
+    return first, second, cost
+
+
+def assign_dense(cost):
+    """`mapping.tracking.assign` compiled: (rows, cols) of an exact minimum-cost assignment
+    of the (n_rows, n_cols) ``cost`` using no ``inf`` entry (Hungarian with potentials, the
+    matrix padded square with a cost above any finite total)."""
+    n_rows, n_cols = cost.shape
+    n = max(n_rows, n_cols)
+    total = 0.0
+    for i in range(n_rows):
+        for j in range(n_cols):
+            if math.isfinite(cost[i, j]):
+                total += abs(cost[i, j])
+    big = (total + 1.0) * 2.0
+    square = np.full((n, n), big)
+    for i in range(n_rows):
+        for j in range(n_cols):
+            if math.isfinite(cost[i, j]):
+                square[i, j] = cost[i, j]
+    u = np.zeros(n + 1)
+    v = np.zeros(n + 1)
+    owner = np.zeros(n + 1, np.int64)
+    way = np.zeros(n + 1, np.int64)
+    for row in range(1, n + 1):
+        owner[0] = row
+        col0 = 0
+        minv = np.full(n + 1, np.inf)
+        used = np.zeros(n + 1, np.bool_)
+        while True:
+            used[col0] = True
+            row0 = owner[col0]
+            delta = np.inf
+            col1 = 0
+            for j in range(1, n + 1):
+                if not used[j]:
+                    cur = square[row0 - 1, j - 1] - u[row0] - v[j]
+                    if cur < minv[j]:
+                        minv[j] = cur
+                        way[j] = col0
+                    if minv[j] < delta:
+                        delta = minv[j]
+                        col1 = j
+            for j in range(n + 1):
+                if used[j]:
+                    u[owner[j]] += delta
+                    v[j] -= delta
+                else:
+                    minv[j] -= delta
+            col0 = col1
+            if owner[col0] == 0:
+                break
+        while col0:
+            col1 = way[col0]
+            owner[col0] = owner[col1]
+            col0 = col1
+    out_r, out_c = [], []
+    for col in range(1, n + 1):
+        i, j = owner[col] - 1, col - 1
+        if i < n_rows and j < n_cols and math.isfinite(cost[i, j]):
+            out_r.append(i)
+            out_c.append(j)
+    m = len(out_r)
+    rows, cols = np.empty(m, np.int64), np.empty(m, np.int64)
+    for k in range(m):
+        rows[k], cols[k] = out_r[k], out_c[k]
+    return rows, cols

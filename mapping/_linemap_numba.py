@@ -14,7 +14,7 @@ from numba import njit
 
 from mapping import _linemap_kernel
 
-__all__ = ["KERNELS", "carve", "fuse", "gate_pairs", "subtract"]
+__all__ = ["KERNELS", "assign_dense", "carve", "fuse", "gate_pairs", "merge_pairs", "predict", "subtract"]
 
 KERNELS = tuple(name for name, value in vars(_linemap_kernel).items()
                 if isinstance(value, types.FunctionType) and value.__module__ == _linemap_kernel.__name__)
@@ -30,3 +30,6 @@ gate_pairs = _namespace["gate_pairs"]
 fuse = _namespace["fuse"]
 carve = _namespace["carve"]
 subtract = _namespace["subtract"]
+merge_pairs = _namespace["merge_pairs"]
+predict = _namespace["predict"]
+assign_dense = _namespace["assign_dense"]

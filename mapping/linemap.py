@@ -10,7 +10,7 @@ a track when its (r, alpha) lies within the chi-square ``gate`` of the track's (
 Mahalanobis distance with the line's covariance, the pose's uncertainty propagated into it,
 and the track's) and one of its segments overlaps the track's extent or continues it within
 ``extent_gap`` metres (two collinear walls far apart are two tracks). The association is
-solved globally per scan over the gated sub-problem only (`mapping.tracking.assign` on the
+solved globally per scan over the gated sub-problem only (`mapping.tracking.assign`, compiled, on the
 lines and tracks that share a gated pair; a pair alone in its row and column is taken as
 is), so a map of thousands of tracks costs what its gated pairs cost. A matched track is
 fused by a Kalman update and its extent becomes the union of what was observed; an
@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mapping.lineset import LineSet
-from mapping.tracking import TrackerParams, assign
+from mapping.tracking import TrackerParams
 
 __all__ = ["LineMap", "MapLine", "TENTATIVE", "CONFIRMED", "DORMANT"]
 
@@ -134,14 +134,18 @@ def _kernels():
 _KERNELS = None
 
 
-def _pose_jacobian(alpha: np.ndarray, origin) -> np.ndarray:
-    """(n, 2, 3) d(r, alpha)/d(x, y, theta) of world lines (alpha rad) seen from the pose origin."""
-    x, y = float(origin[0]), float(origin[1])
+def _pose_term(alpha: np.ndarray, origin, pose_cov: np.ndarray) -> np.ndarray:
+    """(n, 2, 2) J P J^T: the pose covariance P (3x3 of x m, y m, theta rad) of ``origin``
+    propagated into world lines (alpha rad) seen from it, J = d(r, alpha)/d(x, y, theta)
+    = [[cos alpha, sin alpha, -x sin alpha + y cos alpha], [0, 0, 1]]."""
     c, s = np.cos(alpha), np.sin(alpha)
-    jac = np.zeros((len(alpha), 2, 3))
-    jac[:, 0, 0], jac[:, 0, 1], jac[:, 0, 2] = c, s, -x * s + y * c
-    jac[:, 1, 2] = 1.0
-    return jac
+    jac = np.column_stack([c, s, -float(origin[0]) * s + float(origin[1]) * c])  # the r row
+    jp = jac @ pose_cov
+    out = np.empty((len(alpha), 2, 2))
+    out[:, 0, 0] = np.einsum("ij,ij->i", jp, jac)
+    out[:, 0, 1] = out[:, 1, 0] = jp[:, 2]
+    out[:, 1, 1] = pose_cov[2, 2]
+    return out
 
 
 def _check_pose(name: str, value, shape) -> np.ndarray:
@@ -240,8 +244,7 @@ class LineMap:
         n = len(world)
         line_cov = np.asarray(world.covariance, dtype=float)
         if n and origin is not None and np.any(pose_cov):
-            jac = _pose_jacobian(world.alpha, origin)
-            line_cov = line_cov + jac @ pose_cov @ np.swapaxes(jac, 1, 2)
+            line_cov = line_cov + _pose_term(world.alpha, origin, pose_cov)
         self._predict(st)
         seg_start = np.searchsorted(world.segment_line, np.arange(n + 1))
         segs = np.ascontiguousarray(world.segments, dtype=float)
@@ -265,13 +268,19 @@ class LineMap:
         if drop.any():
             st = st.take(~drop)
         ids = np.full(n, -1, dtype=np.int64)
+        if pairs.size:
+            ids[pairs[:, 0]] = self._state.ids[pairs[:, 1]]
         born = np.flatnonzero(matched < 0)
+        touched = (np.cumsum(~drop) - 1)[seen] if drop.any() else np.flatnonzero(seen)
         if born.size:
             st, rows = self._births(st, world, line_cov, born, stamp)
             self._extend(st, world, line_cov, segs, seg_start, born, rows, kalman=False)
             ids[born] = st.ids[rows]
-        if pairs.size:
-            ids[pairs[:, 0]] = self._state.ids[pairs[:, 1]]
+            touched = np.concatenate([touched, rows])
+        if touched.size:
+            st, merged = self._merge(st, touched)
+            if merged:
+                ids = np.array([merged.get(int(i), int(i)) for i in ids.tolist()], dtype=np.int64)
         if ranges is not None and origin is not None:
             st = self._carve(st, np.ascontiguousarray(ranges, dtype=float), np.ascontiguousarray(angles, dtype=float),
                              origin, pose_cov)
@@ -282,17 +291,9 @@ class LineMap:
     def _predict(self, st: _State) -> None:
         """The random walk of the active tracks: offset, and rotation about the extent's centre."""
         p = self.params
-        active = st.status != DORMANT
-        if not active.any() or (p.map_process_offset == 0 and p.map_process_rotation == 0):
-            return
-        rows = np.flatnonzero(active)
-        centre = 0.5 * (st.ext[rows, 0, 0] + st.ext[rows, np.maximum(st.ext_n[rows] - 1, 0), 1])
-        centre = np.where(np.isfinite(centre), centre, 0.0)
-        q_rot = p.map_process_rotation ** 2
-        st.cov[active, 0, 0] += p.map_process_offset ** 2 + q_rot * centre ** 2
-        st.cov[active, 0, 1] += q_rot * centre
-        st.cov[active, 1, 0] += q_rot * centre
-        st.cov[active, 1, 1] += q_rot
+        if len(st.ids):
+            _kernels().predict(st.status, st.ext, st.ext_n, st.cov, p.map_process_offset ** 2,
+                               p.map_process_rotation ** 2, DORMANT)
 
     def _associate(self, st: _State, world: LineSet, line_cov, segs, seg_start) -> np.ndarray:
         """(m, 2) the (line, row) pairs of a minimum-cost assignment over the gated pairs."""
@@ -313,9 +314,8 @@ class LineMap:
         ur, ir = np.unique(sub_r, return_inverse=True)
         matrix = np.full((ul.size, ur.size), np.inf)
         matrix[il, ir] = sub_c
-        solved = [(int(ul[i]), int(ur[j])) for i, j in assign(matrix)]
-        both = np.concatenate([np.column_stack([li[alone], rows[alone]]), np.array(solved).reshape(-1, 2)])
-        return both.astype(np.intp)
+        si, sj = _kernels().assign_dense(matrix)
+        return np.concatenate([np.column_stack([li[alone], rows[alone]]), np.column_stack([ul[si], ur[sj]])]).astype(np.intp)
 
     @staticmethod
     def _extend(st: _State, world: LineSet, line_cov, segs, seg_start, li, rows, kalman: bool) -> None:
@@ -327,6 +327,49 @@ class LineMap:
             st.ext = wider
         _kernels().fuse(np.asarray(li, np.int64), np.asarray(rows, np.int64), world.r, world.alpha, line_cov, segs,
                         seg_start, st.r, st.alpha, st.cov, st.ext, st.ext_n, kalman)
+
+    def _merge(self, st: _State, rows: np.ndarray) -> tuple[_State, dict[int, int]]:
+        """Merge the tracks of ``rows`` (updated this scan) with any other track within the
+        gate whose extent they overlap or continue (one wall that was two tracks: seen in
+        two parts that have now met, or a second line of the wall in one scan). The older
+        id survives; returns the state and {merged id: surviving id}."""
+        p = self.params
+        a, other, cost = _kernels().merge_pairs(np.asarray(rows, np.int64), st.r, st.alpha, st.cov, st.ext, st.ext_n,
+                                                p.gate, p.extent_gap)
+        if a.size == 0:
+            return st, {}
+        b = other
+        gone: set[int] = set()
+        merged: dict[int, int] = {}
+        for k in np.argsort(cost).tolist():
+            x, y = int(a[k]), int(b[k])
+            if x in gone or y in gone:
+                continue
+            keep, drop = (x, y) if st.ids[x] < st.ids[y] else (y, x)
+            d_segs, d_owner = st.segments(np.array([drop]))
+            need = int(st.ext_n[keep]) + len(d_segs)
+            if need > st.ext.shape[1]:
+                wider = np.full((st.ext.shape[0], need, 2), np.nan)
+                wider[:, :st.ext.shape[1]] = st.ext
+                st.ext = wider
+            _kernels().fuse(np.zeros(1, np.int64), np.array([keep], np.int64), st.r[[drop]], st.alpha[[drop]],
+                            st.cov[[drop]], d_segs, np.array([0, len(d_segs)]), st.r, st.alpha, st.cov, st.ext,
+                            st.ext_n, True)
+            st.hits[keep] += st.hits[drop]
+            st.misses[keep] = min(st.misses[keep], st.misses[drop])
+            st.last_seen[keep] = np.fmax(st.last_seen[keep], st.last_seen[drop])
+            mapped = st.status[keep] != TENTATIVE or st.status[drop] != TENTATIVE or st.hits[keep] >= p.hits
+            st.status[keep] = CONFIRMED if mapped else TENTATIVE
+            gone.add(drop)
+            merged[int(st.ids[drop])] = int(st.ids[keep])
+        keep_mask = np.ones(len(st.ids), dtype=bool)
+        keep_mask[list(gone)] = False
+        for src in list(merged):  # chains: a -> b -> c
+            dst = merged[src]
+            while dst in merged:
+                dst = merged[dst]
+            merged[src] = dst
+        return st.take(keep_mask), merged
 
     def _births(self, st: _State, world: LineSet, line_cov, born: np.ndarray, stamp: float):
         """``st`` with a new row per line in ``born`` (empty extent), and those rows."""
@@ -353,7 +396,8 @@ class LineMap:
         mapped = st.status != TENTATIVE
         cut_rows, lo, hi = kernels.carve(ranges, angles, ox, oy, theta, st.r, st.alpha, st.cov, st.ext, st.ext_n,
                                          mapped, p.sigma, p.free_space_sigmas,
-                                         0.5 * float(pose_cov[0, 0] + pose_cov[1, 1]), float(pose_cov[2, 2]))
+                                         0.5 * float(pose_cov[0, 0] + pose_cov[1, 1]), float(pose_cov[2, 2]),
+                                         p.carve_min_rays)
         if cut_rows.size == 0:
             return st
         extra = int(np.bincount(cut_rows).max())

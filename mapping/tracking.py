@@ -62,6 +62,9 @@ class TrackerParams:
         carving threshold in sigmas: a map extent is carved where a ray crossed it more than
         this many sigmas (with the map line's and the pose's uncertainty along the ray) in
         front of its reading (`mapping.freespace`'s rule; same names and defaults as WSAC's).
+    carve_min_rays: a cut needs this many adjacent rays of one scan seeing through the
+        extent (1: every such ray cuts, the extraction's rule; 2: a lone reading beyond a
+        wall, spurious or through a gap narrower than two beams, does not).
     """
 
     gate: float = 13.82
@@ -76,6 +79,7 @@ class TrackerParams:
     pose_sigma_theta: float = 0.005
     sigma: float = 0.03
     free_space_sigmas: float = 5.0
+    carve_min_rays: int = 2
 
     def __post_init__(self) -> None:
         for name in ("gate", "process_r", "process_alpha", "sigma", "free_space_sigmas"):
@@ -88,7 +92,7 @@ class TrackerParams:
                 raise ValueError(f"TrackerParams.{name} must be a finite number >= 0, got {value!r}")
         if not (math.isfinite(self.extent_gap) and self.extent_gap >= 0):
             raise ValueError(f"TrackerParams.extent_gap must be a finite number >= 0 (metres), got {self.extent_gap!r}")
-        for name in ("hits", "misses"):
+        for name in ("hits", "misses", "carve_min_rays"):
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 1):
                 raise ValueError(f"TrackerParams.{name} must be an integer >= 1, got {value!r}")
