@@ -248,7 +248,7 @@ class LineMap:
         self._predict(st)
         seg_start = np.searchsorted(world.segment_line, np.arange(n + 1))
         segs = np.ascontiguousarray(world.segments, dtype=float)
-        pairs = self._associate(st, world, line_cov, segs, seg_start)
+        pairs, cogated = self._associate(st, world, line_cov, segs, seg_start)
         matched = np.full(n, -1, dtype=np.intp)
         if pairs.size:
             matched[pairs[:, 0]] = pairs[:, 1]
@@ -278,7 +278,7 @@ class LineMap:
             ids[born] = st.ids[rows]
             touched = np.concatenate([touched, rows])
         if touched.size:
-            st, merged = self._merge(st, touched)
+            st, merged = self._merge(st, touched, cogated)
             if merged:
                 ids = np.array([merged.get(int(i), int(i)) for i in ids.tolist()], dtype=np.int64)
         if ranges is not None and origin is not None:
@@ -295,27 +295,36 @@ class LineMap:
             _kernels().predict(st.status, st.ext, st.ext_n, st.cov, p.map_process_offset ** 2,
                                p.map_process_rotation ** 2, DORMANT)
 
-    def _associate(self, st: _State, world: LineSet, line_cov, segs, seg_start) -> np.ndarray:
-        """(m, 2) the (line, row) pairs of a minimum-cost assignment over the gated pairs."""
+    def _associate(self, st: _State, world: LineSet, line_cov, segs, seg_start) -> tuple[np.ndarray, np.ndarray]:
+        """(m, 2) the (line, row) pairs of a minimum-cost assignment over the gated pairs, and
+        (c, 2) the ids of track pairs one line was compatible with (to merge: the same wall)."""
         p = self.params
+        none = np.zeros((0, 2), dtype=np.intp)
         if len(world) == 0 or len(st.ids) == 0:
-            return np.zeros((0, 2), dtype=np.intp)
+            return none, none
         li, rows, cost = _kernels().gate_pairs(world.r, world.alpha, line_cov, segs, seg_start, st.r, st.alpha,
                                                st.cov, st.ext, st.ext_n, p.gate, p.extent_gap)
         if li.size == 0:
-            return np.zeros((0, 2), dtype=np.intp)
+            return none, none
         line_deg = np.bincount(li, minlength=len(world))[li]
         row_deg = np.bincount(rows, minlength=len(st.ids))[rows]
         alone = (line_deg == 1) & (row_deg == 1)
         if alone.all():
-            return np.column_stack([li, rows]).astype(np.intp)
+            return np.column_stack([li, rows]).astype(np.intp), none
+        shared = np.flatnonzero(line_deg > 1)  # each of a line's candidates with its best one
+        best = np.full(len(world), -1, dtype=np.intp)
+        order = shared[np.argsort(-cost[shared])]
+        best[li[order]] = rows[order]  # the last write per line is its lowest cost
+        other = rows[shared] != best[li[shared]]
+        cogated = np.column_stack([st.ids[best[li[shared]][other]], st.ids[rows[shared][other]]])
         sub_l, sub_r, sub_c = li[~alone], rows[~alone], cost[~alone]
         ul, il = np.unique(sub_l, return_inverse=True)
         ur, ir = np.unique(sub_r, return_inverse=True)
         matrix = np.full((ul.size, ur.size), np.inf)
         matrix[il, ir] = sub_c
         si, sj = _kernels().assign_dense(matrix)
-        return np.concatenate([np.column_stack([li[alone], rows[alone]]), np.column_stack([ul[si], ur[sj]])]).astype(np.intp)
+        pairs = np.concatenate([np.column_stack([li[alone], rows[alone]]), np.column_stack([ul[si], ur[sj]])])
+        return pairs.astype(np.intp), cogated
 
     @staticmethod
     def _extend(st: _State, world: LineSet, line_cov, segs, seg_start, li, rows, kalman: bool) -> None:
@@ -328,17 +337,23 @@ class LineMap:
         _kernels().fuse(np.asarray(li, np.int64), np.asarray(rows, np.int64), world.r, world.alpha, line_cov, segs,
                         seg_start, st.r, st.alpha, st.cov, st.ext, st.ext_n, kalman)
 
-    def _merge(self, st: _State, rows: np.ndarray) -> tuple[_State, dict[int, int]]:
+    def _merge(self, st: _State, rows: np.ndarray, cogated: np.ndarray) -> tuple[_State, dict[int, int]]:
         """Merge the tracks of ``rows`` (updated this scan) with any other track within the
         gate whose extent they overlap or continue (one wall that was two tracks: seen in
-        two parts that have now met, or a second line of the wall in one scan). The older
-        id survives; returns the state and {merged id: surviving id}."""
+        two parts that have now met, or a second line of the wall in one scan), and the
+        track pairs of ``cogated`` (ids) that one line of this scan was compatible with. The
+        older id survives; returns the state and {merged id: surviving id}."""
         p = self.params
-        a, other, cost = _kernels().merge_pairs(np.asarray(rows, np.int64), st.r, st.alpha, st.cov, st.ext, st.ext_n,
-                                                p.gate, p.extent_gap)
+        a, b, cost = _kernels().merge_pairs(np.asarray(rows, np.int64), st.r, st.alpha, st.cov, st.ext, st.ext_n,
+                                            p.gate, p.extent_gap)
+        if cogated.size:  # st.ids is sorted (ids grow, rows keep their order)
+            at = np.searchsorted(st.ids, cogated).clip(0, len(st.ids) - 1)
+            alive = (st.ids[at] == cogated).all(axis=1)
+            a = np.concatenate([a, at[alive, 0]])
+            b = np.concatenate([b, at[alive, 1]])
+            cost = np.concatenate([cost, np.full(int(alive.sum()), np.inf)])
         if a.size == 0:
             return st, {}
-        b = other
         gone: set[int] = set()
         merged: dict[int, int] = {}
         for k in np.argsort(cost).tolist():
