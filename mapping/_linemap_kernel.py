@@ -156,8 +156,8 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tr_cov, ext, ext_n, mapped,
     ``dist`` more than ``sigmas`` * sqrt(sigma^2 + (line and pose variance across the line)
     / cos(incidence)^2) in front of the reading, sees through it; each ray of a run of at
     least ``min_rays`` adjacent such rays (one row) cuts the extent from halfway to the
-    previous beam's crossing to halfway to the next's (0.05 m where a neighbour does not
-    cross the line ahead)."""
+    previous beam's crossing to halfway to the next's (where a neighbour does not cross the
+    line ahead, as far as the other side, at least 0.05 m)."""
     out_row, out_lo, out_hi = [], [], []
     reach = 0.0
     for k in range(ranges.size):
@@ -167,7 +167,7 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tr_cov, ext, ext_n, mapped,
     n_rays = ranges.size
     ray_x = np.cos(angles + theta)
     ray_y = np.sin(angles + theta)
-    run_t = np.empty(n_rays)
+    run_t = np.empty(n_rays)  # the run's cuts: run_t[q] to run_h[q]
     run_h = np.empty(n_rays)
     for j in range(tr_r.size):
         if not mapped[j] or ext_n[j] == 0:
@@ -197,7 +197,7 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tr_cov, ext, ext_n, mapped,
                             through = rng - dist > margin
                             break
             if through:
-                half = math.inf
+                cut_lo, cut_hi = t, t
                 for nb in (k - 1, k + 1):
                     if nb < 0 or nb >= n_rays:
                         continue
@@ -207,18 +207,21 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tr_cov, ext, ext_n, mapped,
                     s_nb = offset / nv
                     if s_nb <= 0.0:
                         continue
-                    h = abs(t_o + s_nb * (-sa * ray_x[nb] + ca * ray_y[nb]) - t) / 2.0
-                    if h < half:
-                        half = h
-                run_t[run] = t
-                run_h[run] = half if math.isfinite(half) else 0.05
+                    mid = 0.5 * (t + t_o + s_nb * (-sa * ray_x[nb] + ca * ray_y[nb]))
+                    cut_lo, cut_hi = min(cut_lo, mid), max(cut_hi, mid)
+                if cut_lo == t:
+                    cut_lo = t - max(cut_hi - t, 0.05)
+                if cut_hi == t:
+                    cut_hi = t + max(t - cut_lo, 0.05)
+                run_t[run] = cut_lo
+                run_h[run] = cut_hi
                 run += 1
             else:
                 if run >= min_rays:
                     for q in range(run):
                         out_row.append(j)
-                        out_lo.append(run_t[q] - run_h[q])
-                        out_hi.append(run_t[q] + run_h[q])
+                        out_lo.append(run_t[q])
+                        out_hi.append(run_h[q])
                 run = 0
     n = len(out_row)
     rows, lo, hi = np.empty(n, np.int64), np.empty(n), np.empty(n)
@@ -227,9 +230,10 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tr_cov, ext, ext_n, mapped,
     return rows, lo, hi
 
 
-def subtract(ext, ext_n, cut_rows, cut_lo, cut_hi, out, out_n):
+def subtract(ext, ext_n, cut_rows, cut_lo, cut_hi, out, out_n, min_piece):
     """out[r] = ext[r] less the cuts of row r, for the rows in cut_rows (sorted, grouped);
-    out must be ext.shape[0] x (K + cuts) x 2, out_n (T,). Pieces of zero length dropped."""
+    out must be ext.shape[0] x (K + cuts) x 2, out_n (T,). A piece a cut leaves shorter
+    than ``min_piece`` metres is dropped."""
     k = 0
     while k < cut_rows.size:
         j = cut_rows[k]
@@ -244,13 +248,13 @@ def subtract(ext, ext_n, cut_rows, cut_lo, cut_hi, out, out_n):
                 c0, c1 = cut_lo[c], cut_hi[c]
                 if c1 <= start or c0 >= stop:
                     continue
-                if c0 > start:
+                if c0 - start >= min_piece:
                     out[j, m, 0], out[j, m, 1] = start, c0
                     m += 1
                 start = max(start, c1)
                 if start >= stop:
                     break
-            if start < stop:
+            if stop - start >= min_piece or (start == ext[j, e, 0] and stop > start):
                 out[j, m, 0], out[j, m, 1] = start, stop
                 m += 1
         for e in range(m, out.shape[1]):

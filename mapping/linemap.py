@@ -23,9 +23,10 @@ Free space: with the scan's ``ranges``/``angles`` and ``origin``, the extents of
 confirmed tracks near the sensor are carved where a ray of this scan crossed them clearly
 in front of its reading (the laser saw through: `mapping.freespace`'s "beyond" rule, the
 margin ``free_space_sigmas`` times the range noise combined with the map line's and the
-pose's uncertainty along the ray). Each crossing removes the extent up to halfway to its
-neighbouring rays' crossings, so no map segment is left where such a ray passed. A track
-carved to nothing leaves the map.
+pose's uncertainty along the ray; a run of at least ``carve_min_rays`` adjacent rays).
+Each crossing removes the extent up to halfway to its neighbouring rays' crossings, so no
+map segment is left where such a ray passed; a piece shorter than 2 cm left by a cut goes
+too. A track carved to nothing leaves the map.
 
 State is struct-of-arrays; every update builds new arrays and publishes them at once, so
 :meth:`LineMap.map_lines` (another thread) reads one consistent state without waiting.
@@ -47,6 +48,9 @@ __all__ = ["LineMap", "MapLine", "TENTATIVE", "CONFIRMED", "DORMANT"]
 #: Track states.
 TENTATIVE, CONFIRMED, DORMANT = 0, 1, 2
 _STATE_NAMES = {TENTATIVE: "tentative", CONFIRMED: "confirmed", DORMANT: "dormant"}
+#: Metres: a piece of an extent that a cut leaves shorter than this goes too (the end of an
+#: extent between the last ray that saw through it and its tip: less than a beam spacing).
+_MIN_PIECE = 0.02
 _TWO_PI = 2.0 * math.pi
 
 
@@ -419,7 +423,7 @@ class LineMap:
         out = np.full((st.ext.shape[0], st.ext.shape[1] + extra, 2), np.nan)
         out[:, :st.ext.shape[1]] = st.ext
         out_n = st.ext_n.copy()
-        kernels.subtract(st.ext, st.ext_n, cut_rows, lo, hi, out, out_n)
+        kernels.subtract(st.ext, st.ext_n, cut_rows, lo, hi, out, out_n, _MIN_PIECE)
         st.ext, st.ext_n = out[:, :max(1, int(out_n.max()))], out_n
         if (out_n == 0).any():
             st = st.take(out_n > 0)

@@ -75,8 +75,8 @@ class TrackerParams:
     process_alpha: float = 0.005
     map_process_offset: float = 0.002
     map_process_rotation: float = 0.0005
-    pose_sigma_xy: float = 0.02
-    pose_sigma_theta: float = 0.005
+    pose_sigma_xy: float = 0.05
+    pose_sigma_theta: float = 0.01
     sigma: float = 0.03
     free_space_sigmas: float = 5.0
     carve_min_rays: int = 2

@@ -1,0 +1,369 @@
+"""The world-frame line map (mapping.linemap): identity over the synthetic path at trusted
+poses, collinear walls, loop re-association, dormant and deleted tracks, free-space carving,
+the pose's uncertainty, a snapshot from another thread, and the map of a real log."""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import numpy as np
+import pytest
+
+from fixtures.world import NoiseModel, Wall, World, paper_world, poses_along_path, simulate_scan
+from mapping import extract_lines
+from mapping.line import Line, Segment
+from mapping.linemap import LineMap, MapLine
+from mapping.lineset import LineSet, compose
+from mapping.raycast import segment_ranges
+from mapping.tracking import TrackerParams
+
+ANGLES = np.deg2rad(np.arange(361) * 0.5)
+MIN_POINTS = 15  # lines this long are a wall's, not a fragment
+
+
+def _line(r: float, alpha: float, *pieces: tuple[float, float], sigma_r: float = 0.01,
+          sigma_alpha: float = 0.005) -> Line:
+    """A `Line` (r m, alpha rad) observed over ``pieces`` (t0, t1) metres along its direction."""
+    n = np.array([math.cos(alpha), math.sin(alpha)])
+    d = np.array([-math.sin(alpha), math.cos(alpha)])
+    idx = np.arange(10)
+    segs = tuple(Segment(start=r * n + t0 * d, end=r * n + t1 * d, indices=idx) for t0, t1 in pieces)
+    return Line(r=r, alpha=alpha, indices=idx, start=segs[0].start, end=segs[-1].end,
+                covariance=np.diag([sigma_r ** 2, sigma_alpha ** 2]), n_points=10, segments=segs)
+
+
+def _lines(*lines: Line) -> LineSet:
+    return LineSet.from_lines(list(lines))
+
+
+def _sensor_pose(robot_pose) -> np.ndarray:
+    return compose(robot_pose, (0.0, 0.0, -math.pi / 2))
+
+
+def _wall_of(line: Line, wall_ids: np.ndarray) -> int:
+    hit = wall_ids[line.indices]
+    hit = hit[hit >= 0]
+    return int(np.bincount(hit).argmax()) if hit.size else -1
+
+
+def _drive(line_map: LineMap, world: World, poses: np.ndarray, seed: int = 5, noise: NoiseModel | None = None):
+    """Scans along ``poses`` (robot poses) fed to the map at the true sensor poses; per scan
+    the (wall, track id) of each wall's longest line."""
+    rng = np.random.default_rng(seed)
+    noise = noise if noise is not None else NoiseModel()
+    out = []
+    for k, pose in enumerate(poses):
+        sim = simulate_scan(world, pose, ANGLES, noise, rng)
+        lines = extract_lines(sim.ranges, ANGLES, seed=k)
+        sensor = _sensor_pose(pose)
+        ids = line_map.update(LineSet.from_lines(lines, sim.ranges, ANGLES).transformed(sensor), float(k),
+                              origin=sensor, ranges=sim.ranges, angles=ANGLES)
+        longest: dict[int, tuple[int, int]] = {}
+        for line, track in zip(lines, ids.tolist(), strict=True):
+            wall = _wall_of(line, sim.wall_ids)
+            if wall >= 0 and line.n_points >= MIN_POINTS and line.n_points > longest.get(wall, (-1, 0))[1]:
+                longest[wall] = (track, line.n_points)
+        out.append({wall: track for wall, (track, _) in longest.items()})
+    return out
+
+
+def _switches(scans: list[dict[int, int]]) -> tuple[dict[int, int], int]:
+    """Per wall the identity switches between consecutive scans that both see it, and the
+    number of such consecutive sightings."""
+    switches: dict[int, int] = {}
+    sightings = 0
+    for before, after in zip(scans, scans[1:], strict=False):
+        for wall, track in after.items():
+            if wall in before:
+                sightings += 1
+                switches[wall] = switches.get(wall, 0) + (before[wall] != track)
+    return switches, sightings
+
+
+def _see_through(line_map: LineMap, ranges: np.ndarray, sensor, margin: float = 0.15) -> int:
+    """Rays of the scan (taken at ``sensor``) that cross a map segment more than ``margin``
+    metres in front of their reading."""
+    segments = np.concatenate([m.segments for m in line_map.map_lines()] or [np.zeros((0, 2, 2))])
+    if len(segments) == 0:
+        return 0
+    x, y, theta = sensor
+    local = (segments - (x, y)) @ np.array([[math.cos(theta), -math.sin(theta)],
+                                            [math.sin(theta), math.cos(theta)]])
+    along = segment_ranges(ANGLES, local[:, 0], local[:, 1])
+    with np.errstate(invalid="ignore"):
+        return int(np.count_nonzero((ranges[None, :] - along > margin).any(axis=0)))
+
+
+def test_identity_over_the_synthetic_path_at_trusted_poses():
+    world = paper_world()
+    line_map = LineMap()
+    scans = _drive(line_map, world, poses_along_path(world, 300))
+    switches, sightings = _switches(scans)
+    assert sightings > 1000
+    # Bar: at most 1 switch per wall per 1000 scans (300 here), a wall kept in >= 99 %.
+    assert max(switches.values()) <= 1
+    assert 1 - sum(switches.values()) / sightings >= 0.99
+    # One track per wall, or close: the map is not a pile of duplicates.
+    mapped = line_map.map_lines()
+    assert len(mapped) <= len(world.walls) + 3
+
+
+def test_collinear_walls_far_apart_stay_two_tracks():
+    line_map = LineMap(TrackerParams(extent_gap=1.0))
+    for _ in range(10):
+        ids = line_map.update(_lines(_line(3.0, 0.5, (-6, -3)), _line(3.0, 0.5, (4, 7))))
+        assert ids[0] != ids[1]
+    assert len(line_map) == 2
+    # A segment continuing one within the gap joins it; the other keeps its extent.
+    assert line_map.update(_lines(_line(3.0, 0.5, (-2.5, -1))))[0] == ids[0]
+    extents = {m.track: m.segments for m in line_map.map_lines()}
+    assert len(extents[ids[0]]) == 2 and len(extents[ids[1]]) == 1
+
+
+def test_parts_of_one_wall_that_meet_become_one_track_the_older_id():
+    line_map = LineMap(TrackerParams(extent_gap=0.5))
+    for _ in range(4):
+        first, second = line_map.update(_lines(_line(3.0, 0.5, (-6, -4)), _line(3.0, 0.5, (-2, 0))))
+    assert first != second
+    (joined,) = line_map.update(_lines(_line(3.0, 0.5, (-4.2, -1.8))))
+    assert joined == min(first, second)
+    assert [m.track for m in line_map.map_lines()] == [joined]
+    assert line_map.status(max(first, second)) is None
+
+
+def test_dormant_after_misses_and_back_with_its_id_tentative_deleted():
+    params = TrackerParams(hits=3, misses=4)
+    line_map = LineMap(params)
+    for _ in range(3):
+        (wall,) = line_map.update(_lines(_line(2.0, 0.3, (-1, 1))))
+    (glimpse,) = line_map.update(_lines(_line(5.0, -1.0, (0, 1))))  # seen once: tentative
+    assert line_map.status(wall) == "confirmed" and line_map.status(glimpse) == "tentative"
+    for _ in range(params.misses):
+        line_map.update(LineSet.empty())
+    assert line_map.status(wall) == "dormant"
+    assert line_map.status(glimpse) is None  # deleted
+    (snapshot,) = line_map.map_lines()
+    assert snapshot.track == wall and snapshot.dormant
+    assert len(line_map.reference()) == 1  # the registration still sees it
+    for _ in range(20):  # a long time away
+        line_map.update(LineSet.empty())
+    assert line_map.status(wall) == "dormant"
+    (again,) = line_map.update(_lines(_line(2.01, 0.302, (0.5, 2))))
+    assert again == wall and line_map.status(wall) == "confirmed"
+    (fresh,) = line_map.update(_lines(_line(5.0, -1.0, (0, 1))))
+    assert fresh > glimpse  # the deleted one's id is not reused
+
+
+def test_ids_are_never_reused():
+    line_map = LineMap(TrackerParams(misses=1))
+    seen = []
+    for k in range(30):
+        seen += line_map.update(_lines(_line(1.0 + k, 0.1 * k, (-1, 1)))).tolist()  # a new wall each scan
+    assert seen == sorted(set(seen)) and len(seen) == 30
+
+
+def test_loop_reassociation_gives_the_old_ids_back():
+    world = paper_world()
+    poses = poses_along_path(world, 150)
+    line_map = LineMap(TrackerParams(misses=3))
+    out = _drive(line_map, world, poses)
+    first_pass = {track for scan in out for track in scan.values()}
+    mapped = len(line_map.map_lines())
+    assert any(m.dormant for m in line_map.map_lines())  # walls left behind went dormant
+    back = _drive(line_map, world, poses[::-1][::2], seed=6)  # the way back
+    back_ids = {track for scan in back for track in scan.values()}
+    assert len(back_ids & first_pass) >= len(first_pass) - 2  # the walls got their old ids back
+    # A part of a wall the first pass did not see starts a track of its own, which merges
+    # into the old one (the older id) once their extents meet: nothing is left duplicated.
+    assert all(line_map.status(track) is None for track in back_ids - first_pass)
+    assert len(line_map.map_lines()) <= mapped
+
+
+def _door_world(door_open: bool, occluder: bool = False) -> World:
+    walls = [Wall(1, (-4.0, 3.0), (-0.6, 3.0)), Wall(2, (0.6, 3.0), (4.0, 3.0)), Wall(4, (-6.0, 8.0), (6.0, 8.0))]
+    if not door_open:
+        walls.append(Wall(3, (-0.6, 3.0), (0.6, 3.0)))
+    if occluder:
+        walls.append(Wall(5, (-1.0, 1.5), (0.0, 1.5)))
+    return World(walls=tuple(walls), path=np.array([[0.0, 0.0], [0.0, 1.0]]))
+
+
+def _scan_at_origin(line_map: LineMap, world: World, n: int, rng) -> np.ndarray:
+    robot = np.array([0.0, 0.0, math.pi / 2])  # facing +y: the sensor frame is the world frame
+    sensor = _sensor_pose(robot)
+    for k in range(n):
+        sim = simulate_scan(world, robot, ANGLES, NoiseModel(spurious_fraction=0.0), rng)
+        lines = extract_lines(sim.ranges, ANGLES, seed=k)
+        line_map.update(LineSet.from_lines(lines, sim.ranges, ANGLES).transformed(sensor), float(k),
+                        origin=sensor, ranges=sim.ranges, angles=ANGLES)
+    return sim.ranges
+
+
+def test_a_door_opened_is_carved_out_of_the_map():
+    rng = np.random.default_rng(1)
+    line_map = LineMap()
+    _scan_at_origin(line_map, _door_world(door_open=False), 5, rng)
+    (front,) = [m for m in line_map.map_lines() if abs(m.r - 3.0) < 0.05]
+    assert front.segments[:, :, 0].min() < -3.5 and front.segments[:, :, 0].max() > 3.5  # the door is wall
+    ranges = _scan_at_origin(line_map, _door_world(door_open=True), 1, rng)
+    assert _see_through(line_map, ranges, (0.0, 0.0, 0.0)) == 0
+    (front,) = [m for m in line_map.map_lines() if abs(m.r - 3.0) < 0.05]
+    xs = np.sort(front.segments[:, :, 0], axis=1)
+    assert not ((xs[:, 0] < -0.3) & (xs[:, 1] > 0.3)).any()  # nothing spans the doorway
+    assert xs[:, 0].min() < -3.5 and xs[:, 1].max() > 3.5  # the wall either side stays
+
+
+def test_the_wall_behind_a_removed_occluder_is_completed_and_the_occluder_carved():
+    rng = np.random.default_rng(2)
+    line_map = LineMap()
+    _scan_at_origin(line_map, _door_world(door_open=False, occluder=True), 5, rng)
+    occluder = [m.track for m in line_map.map_lines() if abs(m.r - 1.5) < 0.05]
+    assert len(occluder) == 1
+    ranges = _scan_at_origin(line_map, _door_world(door_open=False), 3, rng)
+    assert _see_through(line_map, ranges, (0.0, 0.0, 0.0)) == 0
+    left = {m.track: m for m in line_map.map_lines()}
+    assert occluder[0] not in left or len(left[occluder[0]].segments) == 0
+    (front,) = [m for m in left.values() if abs(m.r - 3.0) < 0.05]
+    xs = np.sort(front.segments[:, :, 0], axis=1)
+    assert len(front.segments) == 1 and xs[0, 0] < -3.5 and xs[0, 1] > 3.5  # seen whole now
+
+
+def test_pose_covariance_is_propagated_into_the_world_lines():
+    from mapping.linemap import _pose_term
+    rng = np.random.default_rng(3)
+    alpha = rng.uniform(-math.pi, math.pi, 5)
+    origin = np.array([2.0, -3.0, 0.4])
+    sensor_lines = LineSet(rng.uniform(1, 5, 5), alpha, np.zeros((5, 2, 2)), np.zeros((0, 2, 2)),
+                           np.zeros(0, np.intp), np.zeros((0, 2)), np.zeros(0, np.intp), np.zeros(5, np.intp))
+    world = sensor_lines.transformed(origin)
+    # Finite differences of the world (r, alpha) in the pose.
+    jac = np.zeros((5, 2, 3))
+    eps = 1e-6
+    for k in range(3):
+        step = np.zeros(3)
+        step[k] = eps
+        hi, lo = sensor_lines.transformed(origin + step), sensor_lines.transformed(origin - step)
+        jac[:, 0, k] = (hi.r - lo.r) / (2 * eps)
+        jac[:, 1, k] = np.remainder(hi.alpha - lo.alpha + math.pi, 2 * math.pi) - math.pi
+        jac[:, 1, k] /= 2 * eps
+    pose_cov = np.diag([0.04, 0.01, 0.003]) + 0.001
+    expected = jac @ pose_cov @ np.swapaxes(jac, 1, 2)
+    np.testing.assert_allclose(_pose_term(world.alpha, origin, pose_cov), expected, atol=1e-8)
+    # A large pose covariance widens the gate: a line 30 cm off joins the track.
+    for pose_covariance, joins in ((None, False), (np.diag([0.1 ** 2, 0.1 ** 2, 0.01 ** 2]), True)):
+        line_map = LineMap()
+        (wall,) = line_map.update(_lines(_line(3.0, 0.2, (-1, 1))), origin=(0, 0, 0))
+        (again,) = line_map.update(_lines(_line(3.3, 0.2, (-1, 1))), origin=(0, 0, 0),
+                                   pose_covariance=pose_covariance)
+        assert (again == wall) == joins
+
+
+def test_reference_near_keeps_the_tracks_within_the_radius():
+    line_map = LineMap(TrackerParams(hits=1))
+    ids = line_map.update(_lines(_line(2.0, 0.0, (-1, 1)), _line(40.0, 0.0, (-1, 1)), _line(3.0, math.pi / 2, (-1, 1))))
+    assert len(line_map.reference()) == 3
+    near = line_map.reference(near=(0.0, 0.0), radius=5.0)
+    assert sorted(near.r.tolist()) == [2.0, 3.0]
+    assert len(near.segments) == 2 and set(near.segment_line.tolist()) == {0, 1}
+    assert len(ids) == 3
+
+
+def test_bad_input_names_the_problem():
+    line_map = LineMap()
+    with pytest.raises(ValueError, match="origin"):
+        line_map.update(LineSet.empty(), origin=(0.0, float("nan"), 0.0))
+    with pytest.raises(ValueError, match="pose_covariance"):
+        line_map.update(LineSet.empty(), origin=(0, 0, 0), pose_covariance=np.eye(2))
+    with pytest.raises(ValueError, match="pose_covariance needs origin"):
+        line_map.update(LineSet.empty(), pose_covariance=np.eye(3))
+    with pytest.raises(ValueError, match="ranges and angles"):
+        line_map.update(LineSet.empty(), origin=(0, 0, 0), ranges=np.ones(3))
+    with pytest.raises(ValueError, match="radius"):
+        line_map.reference(near=(0, 0))
+    with pytest.raises(ValueError, match="TrackerParams.carve_min_rays"):
+        TrackerParams(carve_min_rays=0)
+    with pytest.raises(ValueError, match="TrackerParams.map_process_offset"):
+        TrackerParams(map_process_offset=-1.0)
+    with pytest.raises(ValueError, match="params must be a TrackerParams"):
+        LineMap(params=object())
+
+
+def _consistent(snapshot: list[MapLine]) -> bool:
+    """Every segment of a snapshot lies on its own line: r, alpha and extents of one state."""
+    for m in snapshot:
+        n = np.array([math.cos(m.alpha), math.sin(m.alpha)])
+        if m.segments.size and np.abs(m.segments @ n - m.r).max() > 1e-6:
+            return False
+    return True
+
+
+def test_snapshot_from_another_thread_while_updating():
+    world = paper_world()
+    poses = poses_along_path(world, 40)
+    rng = np.random.default_rng(4)
+    scans = []
+    for k, pose in enumerate(poses):
+        sim = simulate_scan(world, pose, ANGLES, NoiseModel(), rng)
+        sensor = _sensor_pose(pose)
+        scans.append((LineSet.from_lines(extract_lines(sim.ranges, ANGLES, seed=k), sim.ranges, ANGLES)
+                      .transformed(sensor), sensor, sim.ranges))
+    line_map = LineMap()
+    started = threading.Event()
+    done = threading.Event()
+    taken: list[int] = []
+    bad: list[list[MapLine]] = []
+
+    def reader() -> None:
+        started.wait()
+        while not done.is_set():
+            snapshot = line_map.map_lines()
+            taken.append(len(snapshot))
+            if not _consistent(snapshot):
+                bad.append(snapshot)
+
+    thread = threading.Thread(target=reader)
+    thread.start()
+    try:
+        for k, (lines, sensor, ranges) in enumerate(scans):
+            line_map.update(lines, float(k), origin=sensor, ranges=ranges, angles=ANGLES)
+            started.set()
+    finally:
+        started.set()
+        done.set()
+        thread.join(timeout=60)
+    assert not thread.is_alive()
+    assert taken and not bad
+    final = line_map.map_lines()
+    assert _consistent(final) and len(final) >= max(taken) - 3
+
+
+def test_intel_lab_map_at_corrected_poses_reassociates(shared_data):
+    from mapping.carmen import read_carmen
+    line_map = LineMap()
+    scans = list(read_carmen(shared_data / "intel-lab.clf.gz"))
+    half = len(scans) // 2
+    born_at: dict[int, int] = {}
+    sightings = []  # (scan, born at) of every long line
+    counts, positions = [], []
+    for k, scan in enumerate(scans):
+        sensor = _sensor_pose(scan.pose)
+        positions.append(sensor[:2])
+        lines = extract_lines(scan.ranges, scan.angles, seed=k)
+        ids = line_map.update(LineSet.from_lines(lines, scan.ranges, scan.angles).transformed(sensor),
+                              scan.timestamp, origin=sensor, ranges=scan.ranges, angles=scan.angles)
+        for track, line in zip(ids.tolist(), lines, strict=True):
+            born_at.setdefault(track, k)
+            if line.n_points >= MIN_POINTS:
+                sightings.append((k, born_at[track]))
+        counts.append(len(line_map))
+    # Sublinear growth: the second half, much of it a revisit, adds fewer tracks than the first made.
+    assert counts[-1] - counts[half - 1] < 0.8 * counts[half - 1]
+    # Where the second half comes back within 0.5 m of a first-half pose, most of its walls
+    # are first-half tracks (measured: 0.74; 0.61 with the poses taken as exact).
+    positions = np.array(positions)
+    revisit = {k for k in range(half, len(scans))
+               if np.hypot(*(positions[:half] - positions[k]).T).min() < 0.5}
+    assert len(revisit) > 100
+    old = [born < half for k, born in sightings if k in revisit]
+    assert np.mean(old) > 0.65
