@@ -43,7 +43,7 @@ import numpy as np
 from mapping.lineset import LineSet
 from mapping.tracking import TrackerParams
 
-__all__ = ["LineMap", "MapLine", "TENTATIVE", "CONFIRMED", "DORMANT"]
+__all__ = ["LineMap", "MapLine", "TENTATIVE", "CONFIRMED", "DORMANT", "compile_kernels"]
 
 #: Track states.
 TENTATIVE, CONFIRMED, DORMANT = 0, 1, 2
@@ -428,3 +428,30 @@ class LineMap:
         if (out_n == 0).any():
             st = st.take(out_n > 0)
         return st
+
+
+def compile_kernels() -> None:
+    """Run every kernel of the map once on a small made-up scene, so numba compiles them (or
+    loads them from its cache) now rather than on a scan: a wall seen whole, a line that
+    two tracks share, a door opened in it."""
+    from mapping.line import Line, Segment
+
+    def wall(r, alpha, *pieces):
+        n, d = np.array([math.cos(alpha), math.sin(alpha)]), np.array([-math.sin(alpha), math.cos(alpha)])
+        idx = np.arange(2)
+        segs = tuple(Segment(start=r * n + a * d, end=r * n + b * d, indices=idx) for a, b in pieces)
+        return Line(r=r, alpha=alpha, indices=idx, start=segs[0].start, end=segs[-1].end,
+                    covariance=np.diag([1e-4, 1e-5]), n_points=2, segments=segs)
+
+    angles = np.deg2rad(np.arange(181.0))
+    ranges = np.where(np.abs(3.0 / np.tan(np.maximum(angles, 1e-3))) < 4.0, 3.0 / np.sin(np.maximum(angles, 1e-3)),
+                      np.nan)
+    line_map = LineMap(TrackerParams(hits=1))
+    for _ in range(2):
+        line_map.update(LineSet.from_lines([wall(3.0, math.pi / 2, (-4, -1)), wall(3.0, math.pi / 2, (1, 4))]),
+                        origin=(0.0, 0.0, 0.0), ranges=ranges, angles=angles)
+    line_map.update(LineSet.from_lines([wall(3.0, math.pi / 2, (-4, 4)), wall(3.02, math.pi / 2, (-1, 1))]),
+                    origin=(0.0, 0.0, 0.0), ranges=ranges, angles=angles)
+    opened = np.where(np.abs(3.0 / np.tan(np.maximum(angles, 1e-3))) < 1.0, 9.0, ranges)
+    line_map.update(LineSet.empty(), origin=(0.0, 0.0, 0.0), ranges=opened, angles=angles)
+    _kernels().assign_dense(np.array([[1.0, 2.0], [3.0, np.inf]]))

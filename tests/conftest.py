@@ -169,3 +169,6 @@ def compiled_kernels(tmp_path_factory) -> None:
             # Cold (or service.warmup moved: then this fails too, and tests compile as they go).
             subprocess.run([sys.executable, "-m", "service.warmup"], cwd=REPO, capture_output=True,
                            timeout=600)
+        # The line map's kernels (mapping._linemap_kernel): compiled here once, or loaded from the cache.
+        subprocess.run([sys.executable, "-c", "from mapping.linemap import compile_kernels; compile_kernels()"],
+                       cwd=REPO, capture_output=True, timeout=600)
