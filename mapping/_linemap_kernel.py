@@ -167,6 +167,7 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tr_cov, ext, ext_n, mapped,
     n_rays = ranges.size
     ray_x = np.cos(angles + theta)
     ray_y = np.sin(angles + theta)
+    mid = 0.5 * (angles[0] + angles[n_rays - 1])
     run_t = np.empty(n_rays)  # the run's cuts: run_t[q] to run_h[q]
     run_h = np.empty(n_rays)
     for j in range(tr_r.size):
@@ -179,10 +180,19 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tr_cov, ext, ext_n, mapped,
         beside = t_o - min(max(t_o, lo_all), hi_all)
         if offset * offset + beside * beside >= reach * reach or abs(offset) < 1e-6:
             continue
+        # Only the beams between the bearings of the extent's ends can cross it.
+        x0, y0 = ca * tr_r[j] - sa * lo_all - ox, sa * tr_r[j] + ca * lo_all - oy
+        x1, y1 = ca * tr_r[j] - sa * hi_all - ox, sa * tr_r[j] + ca * hi_all - oy
+        b0 = mid + wrapped(math.atan2(y0, x0) - theta - mid)
+        b1 = mid + wrapped(math.atan2(y1, x1) - theta - mid)
+        k_first, k_last = 0, n_rays
+        if abs(wrapped(b1 - b0)) == abs(b1 - b0) or abs(abs(wrapped(b1 - b0)) - abs(b1 - b0)) < 1e-9:
+            k_first = max(int(np.searchsorted(angles, min(b0, b1))) - 1, 0)
+            k_last = min(int(np.searchsorted(angles, max(b0, b1))) + 1, n_rays)
         run = 0
-        for k in range(n_rays + 1):
+        for k in range(k_first, k_last + 1):
             through = False
-            if k < n_rays and math.isfinite(ranges[k]):
+            if k < k_last and math.isfinite(ranges[k]):
                 rng = ranges[k]
                 ux, uy = ray_x[k], ray_y[k]
                 nu = ca * ux + sa * uy
@@ -231,10 +241,11 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tr_cov, ext, ext_n, mapped,
 
 
 def subtract(ext, ext_n, cut_rows, cut_lo, cut_hi, out, out_n, min_piece):
-    """out[r] = ext[r] less the cuts of row r, for the rows in cut_rows (sorted, grouped);
-    out must be ext.shape[0] x (K + cuts) x 2, out_n (T,). A piece a cut leaves shorter
-    than ``min_piece`` metres is dropped."""
+    """out[g] = the extent of the g-th row of ``cut_rows`` (sorted, grouped) less its cuts,
+    out_n[g] how many intervals; out is (groups, width, 2), wide enough (ext_n + cuts). A
+    piece a cut leaves shorter than ``min_piece`` metres is dropped."""
     k = 0
+    g = 0
     while k < cut_rows.size:
         j = cut_rows[k]
         end = k
@@ -249,18 +260,16 @@ def subtract(ext, ext_n, cut_rows, cut_lo, cut_hi, out, out_n, min_piece):
                 if c1 <= start or c0 >= stop:
                     continue
                 if c0 - start >= min_piece:
-                    out[j, m, 0], out[j, m, 1] = start, c0
+                    out[g, m, 0], out[g, m, 1] = start, c0
                     m += 1
                 start = max(start, c1)
                 if start >= stop:
                     break
             if stop - start >= min_piece or (start == ext[j, e, 0] and stop > start):
-                out[j, m, 0], out[j, m, 1] = start, stop
+                out[g, m, 0], out[g, m, 1] = start, stop
                 m += 1
-        for e in range(m, out.shape[1]):
-            out[j, e, 0] = np.nan
-            out[j, e, 1] = np.nan
-        out_n[j] = m
+        out_n[g] = m
+        g += 1
         k = end
 
 

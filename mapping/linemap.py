@@ -419,14 +419,20 @@ class LineMap:
                                          p.carve_min_rays)
         if cut_rows.size == 0:
             return st
-        extra = int(np.bincount(cut_rows).max())
-        out = np.full((st.ext.shape[0], st.ext.shape[1] + extra, 2), np.nan)
-        out[:, :st.ext.shape[1]] = st.ext
-        out_n = st.ext_n.copy()
+        cut, first = np.unique(cut_rows, return_index=True)
+        width = int((st.ext_n[cut] + np.diff(np.append(first, cut_rows.size))).max())
+        out = np.full((cut.size, width, 2), np.nan)
+        out_n = np.zeros(cut.size, dtype=np.intp)
         kernels.subtract(st.ext, st.ext_n, cut_rows, lo, hi, out, out_n, _MIN_PIECE)
-        st.ext, st.ext_n = out[:, :max(1, int(out_n.max()))], out_n
+        if int(out_n.max()) > st.ext.shape[1]:
+            wider = np.full((st.ext.shape[0], int(out_n.max()), 2), np.nan)
+            wider[:, :st.ext.shape[1]] = st.ext
+            st.ext = wider
+        st.ext[cut] = np.nan
+        st.ext[cut, :out.shape[1]] = out[:, :st.ext.shape[1]]
+        st.ext_n[cut] = out_n
         if (out_n == 0).any():
-            st = st.take(out_n > 0)
+            st = st.take(st.ext_n > 0)
         return st
 
 
