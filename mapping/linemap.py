@@ -244,6 +244,8 @@ class LineMap:
             pose_cov = np.diag([p.pose_sigma_xy ** 2, p.pose_sigma_xy ** 2, p.pose_sigma_theta ** 2])
         if (ranges is None) != (angles is None):
             raise ValueError("ranges and angles go together (both or neither)")
+        if ranges is not None and np.shape(ranges) != np.shape(angles):
+            raise ValueError(f"ranges and angles must have the same shape, got {np.shape(ranges)} and {np.shape(angles)}")
         st = self._state.copy()
         n = len(world)
         line_cov = np.asarray(world.covariance, dtype=float)

@@ -73,8 +73,8 @@ class TrackerParams:
     misses: int = 5
     process_r: float = 0.01
     process_alpha: float = 0.005
-    map_process_offset: float = 0.002
-    map_process_rotation: float = 0.0005
+    map_process_offset: float = 0.001
+    map_process_rotation: float = 0.0002
     pose_sigma_xy: float = 0.05
     pose_sigma_theta: float = 0.01
     sigma: float = 0.03

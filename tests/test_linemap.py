@@ -279,6 +279,8 @@ def test_bad_input_names_the_problem():
         line_map.update(LineSet.empty(), pose_covariance=np.eye(3))
     with pytest.raises(ValueError, match="ranges and angles"):
         line_map.update(LineSet.empty(), origin=(0, 0, 0), ranges=np.ones(3))
+    with pytest.raises(ValueError, match="same shape"):
+        line_map.update(LineSet.empty(), origin=(0, 0, 0), ranges=np.ones(3), angles=np.ones(4))
     with pytest.raises(ValueError, match="radius"):
         line_map.reference(near=(0, 0))
     with pytest.raises(ValueError, match="TrackerParams.carve_min_rays"):
