@@ -405,3 +405,88 @@ def assign_dense(cost):
     for k in range(m):
         rows[k], cols[k] = out_r[k], out_c[k]
     return rows, cols
+
+
+def associate(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ext, ext_n, gate, gap):
+    """The scan's association over the gated pairs (`gate_pairs`): (lines, rows) of a
+    minimum-cost assignment (a pair alone in its line and its row taken as is, the rest by
+    `assign_dense`), and (first, second) the row pairs one line was compatible with (its
+    best row and each other one: the same wall, to merge)."""
+    li, rows, cost = gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ext, ext_n, gate, gap)
+    n_lines, n_rows = line_r.size, tr_r.size
+    line_deg = np.zeros(n_lines, np.int64)
+    row_deg = np.zeros(n_rows, np.int64)
+    best = np.full(n_lines, -1, np.int64)
+    best_cost = np.full(n_lines, np.inf)
+    for k in range(li.size):
+        line_deg[li[k]] += 1
+        row_deg[rows[k]] += 1
+        if cost[k] < best_cost[li[k]]:
+            best_cost[li[k]] = cost[k]
+            best[li[k]] = rows[k]
+    m = li.size
+    pl, pr = np.empty(m, np.int64), np.empty(m, np.int64)  # at most one pair per gated pair
+    ca, cb = np.empty(m, np.int64), np.empty(m, np.int64)
+    n_pairs = n_cog = 0
+    line_at = np.full(n_lines, -1, np.int64)
+    row_at = np.full(n_rows, -1, np.int64)
+    tangled_l = np.empty(m, np.int64)
+    tangled_r = np.empty(m, np.int64)
+    n_tl = n_tr = 0
+    for k in range(m):
+        i, j = li[k], rows[k]
+        if line_deg[i] > 1 and j != best[i]:
+            ca[n_cog], cb[n_cog] = best[i], j
+            n_cog += 1
+        if line_deg[i] == 1 and row_deg[j] == 1:
+            pl[n_pairs], pr[n_pairs] = i, j
+            n_pairs += 1
+            continue
+        if line_at[i] < 0:
+            line_at[i] = n_tl
+            tangled_l[n_tl] = i
+            n_tl += 1
+        if row_at[j] < 0:
+            row_at[j] = n_tr
+            tangled_r[n_tr] = j
+            n_tr += 1
+    if n_tl > 0:
+        matrix = np.full((n_tl, n_tr), np.inf)
+        for k in range(m):
+            i, j = li[k], rows[k]
+            if not (line_deg[i] == 1 and row_deg[j] == 1):
+                matrix[line_at[i], row_at[j]] = cost[k]
+        si, sj = assign_dense(matrix)
+        for k in range(si.size):
+            pl[n_pairs], pr[n_pairs] = tangled_l[si[k]], tangled_r[sj[k]]
+            n_pairs += 1
+    pl, pr, ca, cb = pl[:n_pairs], pr[:n_pairs], ca[:n_cog], cb[:n_cog]
+    return pl, pr, ca, cb
+
+
+def bookkeep(pair_rows, status, hits, misses, last_seen, stamp, hits_needed, misses_max,
+             tentative, confirmed, dormant):
+    """After the fusion, in place: the rows seen (``pair_rows``) gain a hit, lose their misses,
+    take ``stamp``, wake (dormant) or get confirmed (``hits_needed``); the others not
+    dormant count a miss, and at ``misses_max`` a confirmed row turns dormant. Returns
+    (seen, drop): the rows seen, and the tentative rows to delete."""
+    n = status.size
+    seen = np.zeros(n, np.bool_)
+    drop = np.zeros(n, np.bool_)
+    for k in range(pair_rows.size):
+        seen[pair_rows[k]] = True
+    for j in range(n):
+        if seen[j]:
+            hits[j] += 1
+            misses[j] = 0
+            last_seen[j] = stamp
+            if status[j] == dormant or hits[j] >= hits_needed:
+                status[j] = confirmed
+        elif status[j] != dormant:
+            misses[j] += 1
+            if misses[j] >= misses_max:
+                if status[j] == confirmed:
+                    status[j] = dormant
+                elif status[j] == tentative:
+                    drop[j] = True
+    return seen, drop

@@ -254,30 +254,21 @@ class LineMap:
         self._predict(st)
         seg_start = np.searchsorted(world.segment_line, np.arange(n + 1))
         segs = np.ascontiguousarray(world.segments, dtype=float)
-        pairs, cogated = self._associate(st, world, line_cov, segs, seg_start)
-        matched = np.full(n, -1, dtype=np.intp)
-        if pairs.size:
-            matched[pairs[:, 0]] = pairs[:, 1]
-            self._extend(st, world, line_cov, segs, seg_start, pairs[:, 0], pairs[:, 1], kalman=True)
-        seen = np.zeros(len(st.ids), dtype=bool)
-        seen[pairs[:, 1]] = True
-        st.hits[seen] += 1
-        st.misses[seen] = 0
-        st.last_seen[seen] = stamp
-        st.status[seen & (st.status == DORMANT)] = CONFIRMED
-        st.status[seen & (st.hits >= p.hits)] = CONFIRMED
-        unseen = ~seen & (st.status != DORMANT)
-        st.misses[unseen] += 1
-        gone = unseen & (st.misses >= p.misses)
-        st.status[gone & (st.status == CONFIRMED)] = DORMANT
-        drop = gone & (st.status == TENTATIVE)
-        if drop.any():
-            st = st.take(~drop)
+        lines, rows, cogated = self._associate(st, world, line_cov, segs, seg_start)
+        if lines.size:
+            self._extend(st, world, line_cov, segs, seg_start, lines, rows, kalman=True)
+        seen, drop = _kernels().bookkeep(rows, st.status, st.hits, st.misses, st.last_seen, float(stamp),
+                                         p.hits, p.misses, TENTATIVE, CONFIRMED, DORMANT)
         ids = np.full(n, -1, dtype=np.int64)
-        if pairs.size:
-            ids[pairs[:, 0]] = self._state.ids[pairs[:, 1]]
-        born = np.flatnonzero(matched < 0)
-        touched = (np.cumsum(~drop) - 1)[seen] if drop.any() else np.flatnonzero(seen)
+        ids[lines] = st.ids[rows]
+        unmatched = np.ones(n, dtype=bool)
+        unmatched[lines] = False
+        born = np.flatnonzero(unmatched)
+        if drop.any():
+            touched = (np.cumsum(~drop) - 1)[seen]
+            st = st.take(~drop)
+        else:
+            touched = np.flatnonzero(seen)
         if born.size:
             st, rows = self._births(st, world, line_cov, born, stamp)
             self._extend(st, world, line_cov, segs, seg_start, born, rows, kalman=False)
@@ -301,36 +292,16 @@ class LineMap:
             _kernels().predict(st.status, st.ext, st.ext_n, st.cov, p.map_process_offset ** 2,
                                p.map_process_rotation ** 2, DORMANT)
 
-    def _associate(self, st: _State, world: LineSet, line_cov, segs, seg_start) -> tuple[np.ndarray, np.ndarray]:
-        """(m, 2) the (line, row) pairs of a minimum-cost assignment over the gated pairs, and
+    def _associate(self, st: _State, world: LineSet, line_cov, segs, seg_start):
+        """(lines, rows): the pairs of a minimum-cost assignment over the gated pairs, and
         (c, 2) the ids of track pairs one line was compatible with (to merge: the same wall)."""
         p = self.params
-        none = np.zeros((0, 2), dtype=np.intp)
         if len(world) == 0 or len(st.ids) == 0:
-            return none, none
-        li, rows, cost = _kernels().gate_pairs(world.r, world.alpha, line_cov, segs, seg_start, st.r, st.alpha,
-                                               st.cov, st.ext, st.ext_n, p.gate, p.extent_gap)
-        if li.size == 0:
-            return none, none
-        line_deg = np.bincount(li, minlength=len(world))[li]
-        row_deg = np.bincount(rows, minlength=len(st.ids))[rows]
-        alone = (line_deg == 1) & (row_deg == 1)
-        if alone.all():
-            return np.column_stack([li, rows]).astype(np.intp), none
-        shared = np.flatnonzero(line_deg > 1)  # each of a line's candidates with its best one
-        best = np.full(len(world), -1, dtype=np.intp)
-        order = shared[np.argsort(-cost[shared])]
-        best[li[order]] = rows[order]  # the last write per line is its lowest cost
-        other = rows[shared] != best[li[shared]]
-        cogated = np.column_stack([st.ids[best[li[shared]][other]], st.ids[rows[shared][other]]])
-        sub_l, sub_r, sub_c = li[~alone], rows[~alone], cost[~alone]
-        ul, il = np.unique(sub_l, return_inverse=True)
-        ur, ir = np.unique(sub_r, return_inverse=True)
-        matrix = np.full((ul.size, ur.size), np.inf)
-        matrix[il, ir] = sub_c
-        si, sj = _kernels().assign_dense(matrix)
-        pairs = np.concatenate([np.column_stack([li[alone], rows[alone]]), np.column_stack([ul[si], ur[sj]])])
-        return pairs.astype(np.intp), cogated
+            none = np.zeros(0, dtype=np.int64)
+            return none, none, np.zeros((0, 2), dtype=np.int64)
+        pl, pr, ca, cb = _kernels().associate(world.r, world.alpha, line_cov, segs, seg_start, st.r, st.alpha,
+                                              st.cov, st.ext, st.ext_n, p.gate, p.extent_gap)
+        return pl, pr, np.column_stack([st.ids[ca], st.ids[cb]])
 
     @staticmethod
     def _extend(st: _State, world: LineSet, line_cov, segs, seg_start, li, rows, kalman: bool) -> None:
