@@ -17,8 +17,13 @@ _TWO_PI = 2.0 * math.pi
 
 
 def wrapped(angle):
-    """``angle`` (rad) wrapped into [-pi, pi)."""
-    return (angle + math.pi) % _TWO_PI - math.pi
+    """``angle`` (rad) wrapped into [-pi, pi) (branches, not a modulo: the hot loops' inputs
+    are differences of wrapped angles, at most a turn or two off)."""
+    while angle >= math.pi:
+        angle -= _TWO_PI
+    while angle < -math.pi:
+        angle += _TWO_PI
+    return angle
 
 
 def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ext, ext_n, gate, gap):
@@ -35,6 +40,9 @@ def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ex
                 continue
             cross = ls * tc[j] - lc * ts[j]  # sin of the angle between them: |da| >= |cross|
             if cross * cross > gate * (tr_cov[j, 1, 1] + line_cov[i, 1, 1]):
+                continue
+            near_r = line_r[i] - tr_r[j] if lc * tc[j] + ls * ts[j] >= 0 else -line_r[i] - tr_r[j]
+            if near_r * near_r > gate * (tr_cov[j, 0, 0] + line_cov[i, 0, 0]):  # d2 >= dr^2 / s00
                 continue
             da = wrapped(line_a[i] - tr_a[j])
             sign = 1.0
@@ -301,6 +309,9 @@ def merge_pairs(rows, tr_r, tr_a, tr_cov, ext, ext_n, gate, gap):
                 continue
             cross = sa * tc[b] - ca * ts[b]
             if cross * cross > gate * (tr_cov[b, 1, 1] + tr_cov[a, 1, 1]):
+                continue
+            near_r = tr_r[a] - tr_r[b] if ca * tc[b] + sa * ts[b] >= 0 else -tr_r[a] - tr_r[b]
+            if near_r * near_r > gate * (tr_cov[b, 0, 0] + tr_cov[a, 0, 0]):
                 continue
             da = wrapped(tr_a[a] - tr_a[b])
             sign = 1.0
