@@ -433,4 +433,3 @@ def compile_kernels() -> None:
                     origin=(0.0, 0.0, 0.0), ranges=ranges, angles=angles)
     opened = np.where(np.abs(3.0 / np.tan(np.maximum(angles, 1e-3))) < 1.0, 9.0, ranges)
     line_map.update(LineSet.empty(), origin=(0.0, 0.0, 0.0), ranges=opened, angles=angles)
-    _kernels().assign_dense(np.array([[1.0, 2.0], [3.0, np.inf]]))

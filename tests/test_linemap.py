@@ -155,6 +155,28 @@ def test_dormant_after_misses_and_back_with_its_id_tentative_deleted():
     assert fresh > glimpse  # the deleted one's id is not reused
 
 
+def test_two_lines_of_one_wall_in_a_scan_both_get_its_id():
+    line_map = LineMap()
+    for _ in range(3):
+        (wall,) = line_map.update(_lines(_line(3.0, 0.5, (-3, 3))))
+    # An occluder splits the wall into two lines: one takes the track, the other is not a new wall.
+    ids = line_map.update(_lines(_line(3.0, 0.5, (-3, -1)), _line(3.005, 0.501, (1, 3))))
+    assert ids.tolist() == [wall, wall]
+    assert [m.track for m in line_map.map_lines()] == [wall] and len(line_map) == 1
+
+
+def test_compile_kernels_compiles_every_entry_point():
+    # In a fresh process (this one has run the kernels already): the warm-up alone reaches them all.
+    import subprocess
+    import sys
+    code = ("from mapping import _linemap_numba as k; from mapping.linemap import compile_kernels; compile_kernels(); "
+            "print(' '.join(n for n in ('associate', 'bookkeep', 'fuse', 'merge_pairs', 'carve', 'subtract', 'predict') "
+            "if not getattr(k, n).signatures))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == ""  # no entry point left uncompiled
+
+
 def test_ids_are_never_reused():
     line_map = LineMap(TrackerParams(misses=1))
     seen = []
