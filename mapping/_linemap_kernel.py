@@ -421,8 +421,9 @@ def assign_dense(cost):
 def associate(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ext, ext_n, gate, gap):
     """The scan's association over the gated pairs (`gate_pairs`): (lines, rows) of a
     minimum-cost assignment (a pair alone in its line and its row taken as is, the rest by
-    `assign_dense`), and (first, second) the row pairs one line was compatible with (its
-    best row and each other one: the same wall, to merge)."""
+    `assign_dense`), then each line left out with its best gated row (one wall, two lines);
+    and (first, second) the row pairs one line was compatible with (its best row and each
+    other one: the same wall, to merge)."""
     li, rows, cost = gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ext, ext_n, gate, gap)
     n_lines, n_rows = line_r.size, tr_r.size
     line_deg = np.zeros(n_lines, np.int64)
@@ -470,6 +471,15 @@ def associate(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ext
         si, sj = assign_dense(matrix)
         for k in range(si.size):
             pl[n_pairs], pr[n_pairs] = tangled_l[si[k]], tangled_r[sj[k]]
+            n_pairs += 1
+    # A line that gated but lost the assignment (a second line of a wall its first took in
+    # this scan, one each side of an occluder) joins its best track too, after the others.
+    assigned = np.zeros(n_lines, np.bool_)
+    for k in range(n_pairs):
+        assigned[pl[k]] = True
+    for i in range(n_lines):
+        if not assigned[i] and best[i] >= 0 and n_pairs < m:
+            pl[n_pairs], pr[n_pairs] = i, best[i]
             n_pairs += 1
     pl, pr, ca, cb = pl[:n_pairs], pr[:n_pairs], ca[:n_cog], cb[:n_cog]
     return pl, pr, ca, cb

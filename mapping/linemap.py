@@ -306,7 +306,8 @@ class LineMap:
     @staticmethod
     def _extend(st: _State, world: LineSet, line_cov, segs, seg_start, li, rows, kalman: bool) -> None:
         """Fuse (``kalman``) and extend the extents of ``rows`` with lines ``li``, in place."""
-        need = int((st.ext_n[rows] + seg_start[li + 1] - seg_start[li]).max())
+        added = np.bincount(rows, weights=seg_start[li + 1] - seg_start[li], minlength=len(st.ids))
+        need = int((st.ext_n + added).max())  # a row may take two lines of the scan
         if need > st.ext.shape[1]:
             wider = np.full((st.ext.shape[0], need, 2), np.nan)
             wider[:, :st.ext.shape[1]] = st.ext
