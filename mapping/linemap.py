@@ -275,7 +275,7 @@ class LineMap:
             ids[born] = st.ids[rows]
             touched = np.concatenate([touched, rows])
         if touched.size:
-            st, merged = self._merge(st, touched, cogated)
+            st, merged = self._merge(st, touched, cogated, origin, pose_cov)
             if merged:
                 ids = np.array([merged.get(int(i), int(i)) for i in ids.tolist()], dtype=np.int64)
         if ranges is not None and origin is not None:
@@ -315,21 +315,35 @@ class LineMap:
         _kernels().fuse(np.asarray(li, np.int64), np.asarray(rows, np.int64), world.r, world.alpha, line_cov, segs,
                         seg_start, st.r, st.alpha, st.cov, st.ext, st.ext_n, kalman)
 
-    def _merge(self, st: _State, rows: np.ndarray, cogated: np.ndarray) -> tuple[_State, dict[int, int]]:
+    def _merge(self, st: _State, rows: np.ndarray, cogated: np.ndarray, origin, pose_cov) -> tuple[_State, dict]:
         """Merge the tracks of ``rows`` (updated this scan) with any other track within the
         gate whose extent they overlap or continue (one wall that was two tracks: seen in
-        two parts that have now met, or a second line of the wall in one scan), and the
-        track pairs of ``cogated`` (ids) that one line of this scan was compatible with. The
-        older id survives; returns the state and {merged id: surviving id}."""
+        two parts that have now met), and the track pairs of ``cogated`` (ids) that one line
+        of this scan was compatible with when they are also within the gate of each other,
+        each track's covariance widened by the pose's (``pose_cov`` at ``origin``: two
+        tracks of one wall built from poses that uncertain may differ by that much; a short
+        line, compatible with two different walls, does not merge them). The older id
+        survives; returns the state and {merged id: surviving id}."""
         p = self.params
         a, b, cost = _kernels().merge_pairs(np.asarray(rows, np.int64), st.r, st.alpha, st.cov, st.ext, st.ext_n,
                                             p.gate, p.extent_gap)
         if cogated.size:  # st.ids is sorted (ids grow, rows keep their order)
             at = np.searchsorted(st.ids, cogated).clip(0, len(st.ids) - 1)
-            alive = (st.ids[at] == cogated).all(axis=1)
-            a = np.concatenate([a, at[alive, 0]])
-            b = np.concatenate([b, at[alive, 1]])
-            cost = np.concatenate([cost, np.full(int(alive.sum()), np.inf)])
+            at = at[(st.ids[at] == cogated).all(axis=1)]
+            ca, cb = at[:, 0], at[:, 1]
+            widen = _pose_term(st.alpha[cb], origin if origin is not None else np.zeros(3), pose_cov)
+            s = st.cov[ca] + st.cov[cb] + 2.0 * widen
+            straight = np.mod(st.alpha[ca] - st.alpha[cb] + math.pi, _TWO_PI) - math.pi
+            flipped = np.mod(st.alpha[ca] - st.alpha[cb], _TWO_PI) - math.pi
+            use_flip = np.abs(flipped) < np.abs(straight)
+            dr = np.where(use_flip, -st.r[ca], st.r[ca]) - st.r[cb]
+            da = np.where(use_flip, flipped, straight)
+            s01 = np.where(use_flip, -1.0, 1.0) * s[:, 0, 1]
+            d2 = (s[:, 1, 1] * dr * dr - 2.0 * s01 * dr * da + s[:, 0, 0] * da * da) / (s[:, 0, 0] * s[:, 1, 1] - s01 * s01)
+            close = d2 <= p.gate
+            a = np.concatenate([a, ca[close]])
+            b = np.concatenate([b, cb[close]])
+            cost = np.concatenate([cost, d2[close]])
         if a.size == 0:
             return st, {}
         gone: set[int] = set()
