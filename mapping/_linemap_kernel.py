@@ -511,3 +511,66 @@ def bookkeep(pair_rows, status, hits, misses, last_seen, stamp, hits_needed, mis
                 elif status[j] == tentative:
                     drop[j] = True
     return seen, drop
+
+
+def merge_rows(a, b, cost, ids, r, alpha, cov, ext, ext_n, hits, misses, last_seen, status,
+               hits_needed, tentative, confirmed):
+    """Merge the row pairs (a[k], b[k]) in order of ``cost``, each row at most once: the
+    younger (larger id) into the older, by a Kalman update with the younger's line and the
+    union of both extents (on the updated line); hits add up, misses take the smaller,
+    last_seen the later, and the older is confirmed if either was or the hits reach
+    ``hits_needed``. A pair whose union may not fit ext's width waits. Returns into (T,):
+    for each merged row the row it went into, else -1."""
+    into = np.full(r.size, -1, np.int64)
+    width = ext.shape[1]
+    lo = np.empty(2 * width)
+    hi = np.empty(2 * width)
+    for k in np.argsort(cost):
+        x, y = a[k], b[k]
+        if into[x] >= 0 or into[y] >= 0 or x == y:
+            continue
+        keep, drop = (x, y) if ids[x] < ids[y] else (y, x)
+        if ext_n[keep] + ext_n[drop] > width:
+            continue
+        r_old, a_old = r[keep], alpha[keep]
+        dr_, da_ = r[drop], alpha[drop]
+        da = wrapped(da_ - a_old)
+        sign = 1.0
+        flipped = wrapped(da_ + math.pi - a_old)
+        if abs(flipped) < abs(da):
+            da, sign = flipped, -1.0
+        dr = sign * dr_ - r_old
+        p00, p01, p11 = cov[keep, 0, 0], cov[keep, 0, 1], cov[keep, 1, 1]
+        s00, s01, s11 = p00 + cov[drop, 0, 0], p01 + sign * cov[drop, 0, 1], p11 + cov[drop, 1, 1]
+        det = s00 * s11 - s01 * s01
+        i00, i01, i11 = s11 / det, -s01 / det, s00 / det
+        g00, g01 = p00 * i00 + p01 * i01, p00 * i01 + p01 * i11
+        g10, g11 = p01 * i00 + p11 * i01, p01 * i01 + p11 * i11
+        r_new = r_old + g00 * dr + g01 * da
+        a_new = a_old + g10 * dr + g11 * da
+        c00 = p00 - (g00 * p00 + g01 * p01)
+        c01 = 0.5 * ((p01 - (g00 * p01 + g01 * p11)) + (p01 - (g10 * p00 + g11 * p01)))
+        c11 = p11 - (g10 * p01 + g11 * p11)
+        if r_new < 0:
+            r_new, a_new, c01 = -r_new, a_new + math.pi, -c01
+        a_new = math.pi - (math.pi - a_new) % _TWO_PI
+        r[keep], alpha[keep] = r_new, a_new
+        cov[keep, 0, 0], cov[keep, 0, 1], cov[keep, 1, 0], cov[keep, 1, 1] = c00, c01, c01, c11
+        dx, dy = -math.sin(a_new), math.cos(a_new)
+        n = 0
+        for row, rr, aa in ((keep, r_old, a_old), (drop, dr_, da_)):
+            base = rr * (math.cos(aa) * dx + math.sin(aa) * dy)
+            scale = -math.sin(aa) * dx + math.cos(aa) * dy
+            for e in range(ext_n[row]):
+                t0, t1 = base + scale * ext[row, e, 0], base + scale * ext[row, e, 1]
+                lo[n], hi[n] = min(t0, t1), max(t0, t1)
+                n += 1
+        ext_n[keep] = merge_sorted(lo, hi, n, ext, keep)
+        hits[keep] += hits[drop]
+        misses[keep] = min(misses[keep], misses[drop])
+        if last_seen[drop] > last_seen[keep] or not math.isfinite(last_seen[keep]):
+            last_seen[keep] = last_seen[drop]
+        if status[keep] != tentative or status[drop] != tentative or hits[keep] >= hits_needed:
+            status[keep] = confirmed
+        into[drop] = keep
+    return into

@@ -14,7 +14,7 @@ from numba import njit
 
 from mapping import _linemap_kernel
 
-__all__ = ["KERNELS", "assign_dense", "associate", "bookkeep", "carve", "fuse", "gate_pairs", "merge_pairs", "predict", "subtract"]
+__all__ = ["KERNELS", "assign_dense", "merge_rows", "associate", "bookkeep", "carve", "fuse", "gate_pairs", "merge_pairs", "predict", "subtract"]
 
 KERNELS = tuple(name for name, value in vars(_linemap_kernel).items()
                 if isinstance(value, types.FunctionType) and value.__module__ == _linemap_kernel.__name__)
@@ -35,3 +35,4 @@ predict = _namespace["predict"]
 assign_dense = _namespace["assign_dense"]
 associate = _namespace["associate"]
 bookkeep = _namespace["bookkeep"]
+merge_rows = _namespace["merge_rows"]

@@ -346,37 +346,24 @@ class LineMap:
             cost = np.concatenate([cost, d2[close]])
         if a.size == 0:
             return st, {}
-        gone: set[int] = set()
-        merged: dict[int, int] = {}
-        for k in np.argsort(cost).tolist():
-            x, y = int(a[k]), int(b[k])
-            if x in gone or y in gone:
-                continue
-            keep, drop = (x, y) if st.ids[x] < st.ids[y] else (y, x)
-            d_segs, d_owner = st.segments(np.array([drop]))
-            need = int(st.ext_n[keep]) + len(d_segs)
-            if need > st.ext.shape[1]:
-                wider = np.full((st.ext.shape[0], need, 2), np.nan)
-                wider[:, :st.ext.shape[1]] = st.ext
-                st.ext = wider
-            _kernels().fuse(np.zeros(1, np.int64), np.array([keep], np.int64), st.r[[drop]], st.alpha[[drop]],
-                            st.cov[[drop]], d_segs, np.array([0, len(d_segs)]), st.r, st.alpha, st.cov, st.ext,
-                            st.ext_n, True)
-            st.hits[keep] += st.hits[drop]
-            st.misses[keep] = min(st.misses[keep], st.misses[drop])
-            st.last_seen[keep] = np.fmax(st.last_seen[keep], st.last_seen[drop])
-            mapped = st.status[keep] != TENTATIVE or st.status[drop] != TENTATIVE or st.hits[keep] >= p.hits
-            st.status[keep] = CONFIRMED if mapped else TENTATIVE
-            gone.add(drop)
-            merged[int(st.ids[drop])] = int(st.ids[keep])
-        keep_mask = np.ones(len(st.ids), dtype=bool)
-        keep_mask[list(gone)] = False
-        for src in list(merged):  # chains: a -> b -> c
-            dst = merged[src]
-            while dst in merged:
-                dst = merged[dst]
-            merged[src] = dst
-        return st.take(keep_mask), merged
+        need = int((st.ext_n[a] + st.ext_n[b]).max())
+        if need > st.ext.shape[1]:
+            wider = np.full((st.ext.shape[0], need, 2), np.nan)
+            wider[:, :st.ext.shape[1]] = st.ext
+            st.ext = wider
+        into = _kernels().merge_rows(a.astype(np.int64), b.astype(np.int64), cost.astype(float), st.ids, st.r,
+                                     st.alpha, st.cov, st.ext, st.ext_n, st.hits, st.misses, st.last_seen,
+                                     st.status, p.hits, TENTATIVE, CONFIRMED)
+        gone = np.flatnonzero(into >= 0)
+        if gone.size == 0:
+            return st, {}
+        merged = {}
+        for row in gone.tolist():  # chains: a -> b -> c
+            dst = int(into[row])
+            while into[dst] >= 0:
+                dst = int(into[dst])
+            merged[int(st.ids[row])] = int(st.ids[dst])
+        return st.take(into < 0), merged
 
     def _births(self, st: _State, world: LineSet, line_cov, born: np.ndarray, stamp: float):
         """``st`` with a new row per line in ``born`` (empty extent), and those rows."""
