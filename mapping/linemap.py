@@ -264,11 +264,10 @@ class LineMap:
         unmatched = np.ones(n, dtype=bool)
         unmatched[lines] = False
         born = np.flatnonzero(unmatched)
-        if drop.any():
-            touched = (np.cumsum(~drop) - 1)[seen]
-            st = st.take(~drop)
-        else:
-            touched = np.flatnonzero(seen)
+        # Rows leave the map with ext_n = 0 (a tentative track's last miss, a merge, carving),
+        # compacted once at the end: row indices stay valid until then.
+        st.ext_n[drop] = 0
+        touched = np.flatnonzero(seen)
         if born.size:
             st, rows = self._births(st, world, line_cov, born, stamp)
             self._extend(st, world, line_cov, segs, seg_start, born, rows, kalman=False)
@@ -281,6 +280,9 @@ class LineMap:
         if ranges is not None and origin is not None:
             st = self._carve(st, np.ascontiguousarray(ranges, dtype=float), np.ascontiguousarray(angles, dtype=float),
                              origin, pose_cov)
+        alive = st.ext_n > 0
+        if not alive.all():
+            st = st.take(alive)
         with self._lock:
             self._state = st
         return ids.astype(np.intp)
@@ -330,6 +332,7 @@ class LineMap:
         if cogated.size:  # st.ids is sorted (ids grow, rows keep their order)
             at = np.searchsorted(st.ids, cogated).clip(0, len(st.ids) - 1)
             at = at[(st.ids[at] == cogated).all(axis=1)]
+            at = at[(st.ext_n[at] > 0).all(axis=1)]
             ca, cb = at[:, 0], at[:, 1]
             widen = _pose_term(st.alpha[cb], origin if origin is not None else np.zeros(3), pose_cov)
             s = st.cov[ca] + st.cov[cb] + 2.0 * widen
@@ -363,7 +366,8 @@ class LineMap:
             while into[dst] >= 0:
                 dst = int(into[dst])
             merged[int(st.ids[row])] = int(st.ids[dst])
-        return st.take(into < 0), merged
+        st.ext_n[gone] = 0
+        return st, merged
 
     def _births(self, st: _State, world: LineSet, line_cov, born: np.ndarray, stamp: float):
         """``st`` with a new row per line in ``born`` (empty extent), and those rows."""
@@ -406,8 +410,6 @@ class LineMap:
         st.ext[cut] = np.nan
         st.ext[cut, :out.shape[1]] = out[:, :st.ext.shape[1]]
         st.ext_n[cut] = out_n
-        if (out_n == 0).any():
-            st = st.take(st.ext_n > 0)
         return st
 
 

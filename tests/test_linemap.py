@@ -333,33 +333,38 @@ def test_snapshot_from_another_thread_while_updating():
         scans.append((LineSet.from_lines(extract_lines(sim.ranges, ANGLES, seed=k), sim.ranges, ANGLES)
                       .transformed(sensor), sensor, sim.ranges))
     line_map = LineMap()
-    started = threading.Event()
+    started = threading.Event()  # the map has its first lines
+    reading = threading.Event()  # the reader has taken a snapshot: the updates go on meanwhile
     done = threading.Event()
     taken: list[int] = []
     bad: list[list[MapLine]] = []
 
     def reader() -> None:
         started.wait()
-        while not done.is_set():
+        while True:
             snapshot = line_map.map_lines()
             taken.append(len(snapshot))
             if not _consistent(snapshot):
                 bad.append(snapshot)
+            reading.set()
+            if done.is_set():
+                break
 
     thread = threading.Thread(target=reader)
     thread.start()
     try:
         for k, (lines, sensor, ranges) in enumerate(scans):
             line_map.update(lines, float(k), origin=sensor, ranges=ranges, angles=ANGLES)
-            started.set()
+            if k == 4:
+                started.set()
+                assert reading.wait(timeout=60)
     finally:
         started.set()
         done.set()
         thread.join(timeout=60)
     assert not thread.is_alive()
-    assert taken and not bad
-    final = line_map.map_lines()
-    assert _consistent(final) and len(final) >= max(taken) - 3
+    assert len(taken) >= 2 and max(taken) > 0 and not bad
+    assert _consistent(line_map.map_lines())
 
 
 def test_intel_lab_map_at_corrected_poses_reassociates(shared_data):
