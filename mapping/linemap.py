@@ -10,14 +10,18 @@ a track when its (r, alpha) lies within the chi-square ``gate`` of the track's (
 Mahalanobis distance with the line's covariance, the pose's uncertainty propagated into it,
 and the track's) and one of its segments overlaps the track's extent or continues it within
 ``extent_gap`` metres (two collinear walls far apart are two tracks). The association is
-solved globally per scan over the gated sub-problem only (`mapping.tracking.assign`, compiled, on the
-lines and tracks that share a gated pair; a pair alone in its row and column is taken as
-is), so a map of thousands of tracks costs what its gated pairs cost. A matched track is
-fused by a Kalman update and its extent becomes the union of what was observed; an
-unmatched line starts a tentative track, confirmed after ``hits`` hits; a tentative track
-unseen for ``misses`` scans is deleted, a confirmed one becomes dormant: it stays in the
-map and in the gate, so a wall seen again after a loop gets its old id back. Ids come from
-a counter and are never reused.
+solved globally per scan over the gated sub-problem only (`mapping.tracking.assign`,
+compiled, on the lines and tracks that share a gated pair; a pair alone in its row and
+column is taken as is), so a map of thousands of tracks costs what its gated pairs cost; a
+line that gated but lost the assignment (a second line of the wall) joins its best track.
+A matched track is fused by a Kalman update and its extent becomes the union of what was
+observed; an unmatched line starts a tentative track, confirmed after ``hits`` hits; a
+tentative track unseen for ``misses`` scans is deleted, a confirmed one becomes dormant: it
+stays in the map and in the gate, so a wall seen again after a loop gets its old id back.
+Two tracks of one wall merge into the older id: an updated track and one whose extent it
+overlaps or continues within the gate (two parts of a wall that have met), or two tracks
+one line was compatible with that also agree with each other within the pose's
+uncertainty. Ids come from a counter and are never reused (a merged id is retired).
 
 Free space: with the scan's ``ranges``/``angles`` and ``origin``, the extents of the
 confirmed tracks near the sensor are carved where a ray of this scan crossed them clearly
