@@ -169,7 +169,9 @@ def compiled_kernels(tmp_path_factory) -> None:
             # Cold (or service.warmup moved: then this fails too, and tests compile as they go).
             subprocess.run([sys.executable, "-m", "service.warmup"], cwd=REPO, capture_output=True,
                            timeout=600)
-        # the registration's compiled fast path (mapping._registration_numba): compiled or
-        # found in the same cache, by a child, once per run
-        subprocess.run([sys.executable, "-c", "from mapping.registration import load_compiled; load_compiled()"],
+        # The registration's compiled fast path (mapping._registration_numba) and the line
+        # map's kernels (mapping._linemap_kernel): compiled by one child once per run, or
+        # loaded from the same cache.
+        subprocess.run([sys.executable, "-c", "from mapping.registration import load_compiled; "
+                        "from mapping.linemap import compile_kernels; load_compiled(); compile_kernels()"],
                        cwd=REPO, capture_output=True, timeout=600)

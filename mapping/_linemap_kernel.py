@@ -1,0 +1,576 @@
+"""The line map's hot loops (`mapping.linemap`), plain Python over numpy arrays: compiled by
+numba in `mapping._linemap_numba` (``cache=True``), run as they are where numba is missing.
+
+Tracks are rows of struct-of-arrays: r (T,), alpha (T,), cov (T, 2, 2), ext (T, K, 2) the
+extent intervals [lo, hi] (metres along (-sin alpha, cos alpha)), the first ext_n[t] valid,
+sorted and disjoint. A line's segments are rows seg_start[i]:seg_start[i + 1] of segs
+(k, 2, 2), world end points (metres).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+_TWO_PI = 2.0 * math.pi
+
+
+def wrapped(angle):
+    """``angle`` (rad) wrapped into [-pi, pi) (branches, not a modulo: the hot loops' inputs
+    are differences of wrapped angles, at most a turn or two off)."""
+    while angle >= math.pi:
+        angle -= _TWO_PI
+    while angle < -math.pi:
+        angle += _TWO_PI
+    return angle
+
+
+def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ext, ext_n, gate, gap):
+    """The (line, row, cost) triples whose squared Mahalanobis distance of (r, alpha) is
+    within ``gate`` and where a segment of the line overlaps the row's extent or lies
+    within ``gap`` metres of it. A line near r = 0 is compared in the writing (r, alpha)
+    or (-r, alpha + pi) nearer the track's alpha."""
+    out_l, out_t, out_c = [], [], []
+    tc, ts = np.cos(tr_a), np.sin(tr_a)
+    for i in range(line_r.size):
+        lc, ls = math.cos(line_a[i]), math.sin(line_a[i])
+        for j in range(tr_r.size):
+            if ext_n[j] == 0:
+                continue
+            cross = ls * tc[j] - lc * ts[j]  # sin of the angle between them: |da| >= |cross|
+            if cross * cross > gate * (tr_cov[j, 1, 1] + line_cov[i, 1, 1]):
+                continue
+            near_r = line_r[i] - tr_r[j] if lc * tc[j] + ls * ts[j] >= 0 else -line_r[i] - tr_r[j]
+            if near_r * near_r > gate * (tr_cov[j, 0, 0] + line_cov[i, 0, 0]):  # d2 >= dr^2 / s00
+                continue
+            da = wrapped(line_a[i] - tr_a[j])
+            sign = 1.0
+            flipped = wrapped(line_a[i] + math.pi - tr_a[j])
+            if abs(flipped) < abs(da):
+                da, sign = flipped, -1.0
+            dr = sign * line_r[i] - tr_r[j]
+            s00 = tr_cov[j, 0, 0] + line_cov[i, 0, 0]
+            s01 = tr_cov[j, 0, 1] + sign * line_cov[i, 0, 1]
+            s11 = tr_cov[j, 1, 1] + line_cov[i, 1, 1]
+            d2 = (s11 * dr * dr - 2.0 * s01 * dr * da + s00 * da * da) / (s00 * s11 - s01 * s01)
+            if not d2 <= gate:
+                continue
+            dx, dy = -ts[j], tc[j]
+            ok = False
+            first, last = ext[j, 0, 0], ext[j, ext_n[j] - 1, 1]
+            for s in range(seg_start[i], seg_start[i + 1]):
+                t0 = segs[s, 0, 0] * dx + segs[s, 0, 1] * dy
+                t1 = segs[s, 1, 0] * dx + segs[s, 1, 1] * dy
+                lo, hi = min(t0, t1), max(t0, t1)
+                if max(lo, first) - min(hi, last) > gap:
+                    continue
+                for e in range(ext_n[j]):
+                    if max(lo, ext[j, e, 0]) - min(hi, ext[j, e, 1]) <= gap:
+                        ok = True
+                        break
+                if ok:
+                    break
+            if ok:
+                out_l.append(i)
+                out_t.append(j)
+                out_c.append(d2)
+    n = len(out_l)
+    li, rows, cost = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n)
+    for k in range(n):
+        li[k], rows[k], cost[k] = out_l[k], out_t[k], out_c[k]
+    return li, rows, cost
+
+
+def merge_sorted(lo, hi, n, out, row):
+    """Sort the n intervals (lo, hi) by lo, merge the overlapping ones into out[row];
+    returns how many."""
+    order = np.argsort(lo[:n])
+    m = 0
+    for k in order:
+        a, b = lo[k], hi[k]
+        if m > 0 and a <= out[row, m - 1, 1]:
+            if b > out[row, m - 1, 1]:
+                out[row, m - 1, 1] = b
+        else:
+            out[row, m, 0] = a
+            out[row, m, 1] = b
+            m += 1
+    for k in range(m, out.shape[1]):
+        out[row, k, 0] = np.nan
+        out[row, k, 1] = np.nan
+    return m
+
+
+def fuse(li, rows, line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ext, ext_n, kalman):
+    """For each pair (li[k], rows[k]): with ``kalman``, the Kalman update of the row's (r,
+    alpha, cov) with the line's (normal flipped back when r turns negative); then the row's
+    extent becomes the union of its intervals (re-projected on the updated line) and the
+    line's segments. In place; ext must be wide enough (ext_n + the line's segments)."""
+    width = ext.shape[1]
+    lo = np.empty(width)
+    hi = np.empty(width)
+    for k in range(li.size):
+        i, j = li[k], rows[k]
+        r_old, a_old = tr_r[j], tr_a[j]
+        if kalman:
+            da = wrapped(line_a[i] - a_old)
+            sign = 1.0
+            flipped = wrapped(line_a[i] + math.pi - a_old)
+            if abs(flipped) < abs(da):
+                da, sign = flipped, -1.0
+            dr = sign * line_r[i] - r_old
+            p00, p01, p11 = tr_cov[j, 0, 0], tr_cov[j, 0, 1], tr_cov[j, 1, 1]
+            s00, s01, s11 = p00 + line_cov[i, 0, 0], p01 + sign * line_cov[i, 0, 1], p11 + line_cov[i, 1, 1]
+            det = s00 * s11 - s01 * s01
+            i00, i01, i11 = s11 / det, -s01 / det, s00 / det
+            g00, g01 = p00 * i00 + p01 * i01, p00 * i01 + p01 * i11
+            g10, g11 = p01 * i00 + p11 * i01, p01 * i01 + p11 * i11
+            r_new = r_old + g00 * dr + g01 * da
+            a_new = a_old + g10 * dr + g11 * da
+            c00 = p00 - (g00 * p00 + g01 * p01)
+            c01 = p01 - (g00 * p01 + g01 * p11)
+            c10 = p01 - (g10 * p00 + g11 * p01)
+            c11 = p11 - (g10 * p01 + g11 * p11)
+            c01 = 0.5 * (c01 + c10)
+            if r_new < 0:
+                r_new, a_new, c01 = -r_new, a_new + math.pi, -c01
+            a_new = math.pi - (math.pi - a_new) % _TWO_PI
+            tr_r[j], tr_a[j] = r_new, a_new
+            tr_cov[j, 0, 0], tr_cov[j, 0, 1], tr_cov[j, 1, 0], tr_cov[j, 1, 1] = c00, c01, c01, c11
+        a_new = tr_a[j]
+        dx, dy = -math.sin(a_new), math.cos(a_new)
+        # old interval end p = r_old n_old + t d_old, projected on d_new
+        base = r_old * (math.cos(a_old) * dx + math.sin(a_old) * dy)
+        scale = -math.sin(a_old) * dx + math.cos(a_old) * dy
+        n = 0
+        for e in range(ext_n[j]):
+            t0, t1 = base + scale * ext[j, e, 0], base + scale * ext[j, e, 1]
+            lo[n], hi[n] = min(t0, t1), max(t0, t1)
+            n += 1
+        for s in range(seg_start[i], seg_start[i + 1]):
+            t0 = segs[s, 0, 0] * dx + segs[s, 0, 1] * dy
+            t1 = segs[s, 1, 0] * dx + segs[s, 1, 1] * dy
+            lo[n], hi[n] = min(t0, t1), max(t0, t1)
+            n += 1
+        ext_n[j] = merge_sorted(lo, hi, n, ext, j)
+
+
+def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tr_cov, ext, ext_n, mapped,
+          sigma, sigmas, pose_var_xy, pose_var_theta, min_rays):
+    """The cuts of this scan's rays in the mapped rows' extents: (row, lo, hi) triples.
+
+    A finite reading's ray crossing a mapped row's line inside its extent, at a range
+    ``dist`` more than ``sigmas`` * sqrt(sigma^2 + (line and pose variance across the line)
+    / cos(incidence)^2) in front of the reading, sees through it; each ray of a run of at
+    least ``min_rays`` adjacent such rays (one row) cuts the extent from halfway to the
+    previous beam's crossing to halfway to the next's (where a neighbour does not cross the
+    line ahead, as far as the other side, at least 0.05 m)."""
+    out_row, out_lo, out_hi = [], [], []
+    reach = 0.0
+    for k in range(ranges.size):
+        if ranges[k] > reach:
+            reach = ranges[k]
+    base_margin = sigmas * sigma
+    n_rays = ranges.size
+    ray_x = np.cos(angles + theta)
+    ray_y = np.sin(angles + theta)
+    mid = 0.5 * (angles[0] + angles[n_rays - 1])
+    run_t = np.empty(n_rays)  # the run's cuts: run_t[q] to run_h[q]
+    run_h = np.empty(n_rays)
+    for j in range(tr_r.size):
+        if not mapped[j] or ext_n[j] == 0:
+            continue
+        ca, sa = math.cos(tr_a[j]), math.sin(tr_a[j])
+        offset = tr_r[j] - ox * ca - oy * sa
+        t_o = -ox * sa + oy * ca
+        lo_all, hi_all = ext[j, 0, 0], ext[j, ext_n[j] - 1, 1]
+        beside = t_o - min(max(t_o, lo_all), hi_all)
+        if offset * offset + beside * beside >= reach * reach or abs(offset) < 1e-6:
+            continue
+        # Only the beams between the bearings of the extent's ends can cross it.
+        x0, y0 = ca * tr_r[j] - sa * lo_all - ox, sa * tr_r[j] + ca * lo_all - oy
+        x1, y1 = ca * tr_r[j] - sa * hi_all - ox, sa * tr_r[j] + ca * hi_all - oy
+        b0 = mid + wrapped(math.atan2(y0, x0) - theta - mid)
+        b1 = mid + wrapped(math.atan2(y1, x1) - theta - mid)
+        k_first, k_last = 0, n_rays
+        if abs(wrapped(b1 - b0)) == abs(b1 - b0) or abs(abs(wrapped(b1 - b0)) - abs(b1 - b0)) < 1e-9:
+            k_first = max(int(np.searchsorted(angles, min(b0, b1))) - 1, 0)
+            k_last = min(int(np.searchsorted(angles, max(b0, b1))) + 1, n_rays)
+        run = 0
+        for k in range(k_first, k_last + 1):
+            through = False
+            if k < k_last and math.isfinite(ranges[k]):
+                rng = ranges[k]
+                ux, uy = ray_x[k], ray_y[k]
+                nu = ca * ux + sa * uy
+                dist = offset / nu if nu != 0.0 else -1.0
+                if dist > 0.0 and rng - dist > base_margin:
+                    t = t_o + dist * (-sa * ux + ca * uy)
+                    for e in range(ext_n[j]):
+                        if ext[j, e, 0] < t < ext[j, e, 1]:
+                            var_line = tr_cov[j, 0, 0] - 2.0 * t * tr_cov[j, 0, 1] + t * t * tr_cov[j, 1, 1]
+                            var_pose = pose_var_xy + dist * dist * pose_var_theta
+                            margin = sigmas * math.sqrt(sigma * sigma + (var_line + var_pose) / (nu * nu))
+                            through = rng - dist > margin
+                            break
+            if through:
+                cut_lo, cut_hi = t, t
+                for nb in (k - 1, k + 1):
+                    if nb < 0 or nb >= n_rays:
+                        continue
+                    nv = ca * ray_x[nb] + sa * ray_y[nb]
+                    if nv == 0.0:
+                        continue
+                    s_nb = offset / nv
+                    if s_nb <= 0.0:
+                        continue
+                    mid = 0.5 * (t + t_o + s_nb * (-sa * ray_x[nb] + ca * ray_y[nb]))
+                    cut_lo, cut_hi = min(cut_lo, mid), max(cut_hi, mid)
+                if cut_lo == t:
+                    cut_lo = t - max(cut_hi - t, 0.05)
+                if cut_hi == t:
+                    cut_hi = t + max(t - cut_lo, 0.05)
+                run_t[run] = cut_lo
+                run_h[run] = cut_hi
+                run += 1
+            else:
+                if run >= min_rays:
+                    for q in range(run):
+                        out_row.append(j)
+                        out_lo.append(run_t[q])
+                        out_hi.append(run_h[q])
+                run = 0
+    n = len(out_row)
+    rows, lo, hi = np.empty(n, np.int64), np.empty(n), np.empty(n)
+    for k in range(n):
+        rows[k], lo[k], hi[k] = out_row[k], out_lo[k], out_hi[k]
+    return rows, lo, hi
+
+
+def subtract(ext, ext_n, cut_rows, cut_lo, cut_hi, out, out_n, min_piece):
+    """out[g] = the extent of the g-th row of ``cut_rows`` (sorted, grouped) less its cuts,
+    out_n[g] how many intervals; out is (groups, width, 2), wide enough (ext_n + cuts). A
+    piece a cut leaves shorter than ``min_piece`` metres is dropped."""
+    k = 0
+    g = 0
+    while k < cut_rows.size:
+        j = cut_rows[k]
+        end = k
+        while end < cut_rows.size and cut_rows[end] == j:
+            end += 1
+        order = np.argsort(cut_lo[k:end]) + k
+        m = 0
+        for e in range(ext_n[j]):
+            start, stop = ext[j, e, 0], ext[j, e, 1]
+            for c in order:
+                c0, c1 = cut_lo[c], cut_hi[c]
+                if c1 <= start or c0 >= stop:
+                    continue
+                if c0 - start >= min_piece:
+                    out[g, m, 0], out[g, m, 1] = start, c0
+                    m += 1
+                start = max(start, c1)
+                if start >= stop:
+                    break
+            if stop - start >= min_piece or (start == ext[j, e, 0] and stop > start):
+                out[g, m, 0], out[g, m, 1] = start, stop
+                m += 1
+        out_n[g] = m
+        g += 1
+        k = end
+
+
+def predict(status, ext, ext_n, cov, var_offset, var_rotation, dormant):
+    """The random walk of the rows not ``dormant``: ``var_offset`` (m^2) on r and
+    ``var_rotation`` (rad^2) about the centre of the extent, in place."""
+    for j in range(status.size):
+        if status[j] == dormant:
+            continue
+        centre = 0.0
+        if ext_n[j] > 0:
+            centre = 0.5 * (ext[j, 0, 0] + ext[j, ext_n[j] - 1, 1])
+        cov[j, 0, 0] += var_offset + var_rotation * centre * centre
+        cov[j, 0, 1] += var_rotation * centre
+        cov[j, 1, 0] += var_rotation * centre
+        cov[j, 1, 1] += var_rotation
+
+
+def merge_pairs(rows, tr_r, tr_a, tr_cov, ext, ext_n, gate, gap):
+    """(a, b, cost) for each row a in ``rows`` and every other row b whose (r, alpha) is
+    within ``gate`` of a's (squared Mahalanobis, both covariances) and whose extent a's
+    overlaps or continues within ``gap`` metres (a's intervals projected on b's line)."""
+    out_a, out_b, out_c = [], [], []
+    tc, ts = np.cos(tr_a), np.sin(tr_a)
+    for a in rows:
+        ca, sa = tc[a], ts[a]
+        for b in range(tr_r.size):
+            if b == a or ext_n[b] == 0 or ext_n[a] == 0:
+                continue
+            cross = sa * tc[b] - ca * ts[b]
+            if cross * cross > gate * (tr_cov[b, 1, 1] + tr_cov[a, 1, 1]):
+                continue
+            near_r = tr_r[a] - tr_r[b] if ca * tc[b] + sa * ts[b] >= 0 else -tr_r[a] - tr_r[b]
+            if near_r * near_r > gate * (tr_cov[b, 0, 0] + tr_cov[a, 0, 0]):
+                continue
+            da = wrapped(tr_a[a] - tr_a[b])
+            sign = 1.0
+            flipped = wrapped(tr_a[a] + math.pi - tr_a[b])
+            if abs(flipped) < abs(da):
+                da, sign = flipped, -1.0
+            dr = sign * tr_r[a] - tr_r[b]
+            s00 = tr_cov[b, 0, 0] + tr_cov[a, 0, 0]
+            s01 = tr_cov[b, 0, 1] + sign * tr_cov[a, 0, 1]
+            s11 = tr_cov[b, 1, 1] + tr_cov[a, 1, 1]
+            d2 = (s11 * dr * dr - 2.0 * s01 * dr * da + s00 * da * da) / (s00 * s11 - s01 * s01)
+            if not d2 <= gate:
+                continue
+            dx, dy = -ts[b], tc[b]
+            base = tr_r[a] * (ca * dx + sa * dy)
+            scale = -sa * dx + ca * dy
+            t0, t1 = base + scale * ext[a, 0, 0], base + scale * ext[a, ext_n[a] - 1, 1]
+            if max(min(t0, t1), ext[b, 0, 0]) - min(max(t0, t1), ext[b, ext_n[b] - 1, 1]) > gap:
+                continue
+            ok = False
+            for e in range(ext_n[a]):
+                t0, t1 = base + scale * ext[a, e, 0], base + scale * ext[a, e, 1]
+                lo, hi = min(t0, t1), max(t0, t1)
+                for f in range(ext_n[b]):
+                    if max(lo, ext[b, f, 0]) - min(hi, ext[b, f, 1]) <= gap:
+                        ok = True
+                        break
+                if ok:
+                    break
+            if ok:
+                out_a.append(a)
+                out_b.append(b)
+                out_c.append(d2)
+    n = len(out_a)
+    first, second, cost = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n)
+    for k in range(n):
+        first[k], second[k], cost[k] = out_a[k], out_b[k], out_c[k]
+    return first, second, cost
+
+
+def assign_dense(cost):
+    """`mapping.tracking.assign` compiled: (rows, cols) of an exact minimum-cost assignment
+    of the (n_rows, n_cols) ``cost`` using no ``inf`` entry (Hungarian with potentials, the
+    matrix padded square with a cost above any finite total)."""
+    n_rows, n_cols = cost.shape
+    n = max(n_rows, n_cols)
+    total = 0.0
+    for i in range(n_rows):
+        for j in range(n_cols):
+            if math.isfinite(cost[i, j]):
+                total += abs(cost[i, j])
+    big = (total + 1.0) * 2.0
+    square = np.full((n, n), big)
+    for i in range(n_rows):
+        for j in range(n_cols):
+            if math.isfinite(cost[i, j]):
+                square[i, j] = cost[i, j]
+    u = np.zeros(n + 1)
+    v = np.zeros(n + 1)
+    owner = np.zeros(n + 1, np.int64)
+    way = np.zeros(n + 1, np.int64)
+    for row in range(1, n + 1):
+        owner[0] = row
+        col0 = 0
+        minv = np.full(n + 1, np.inf)
+        used = np.zeros(n + 1, np.bool_)
+        while True:
+            used[col0] = True
+            row0 = owner[col0]
+            delta = np.inf
+            col1 = 0
+            for j in range(1, n + 1):
+                if not used[j]:
+                    cur = square[row0 - 1, j - 1] - u[row0] - v[j]
+                    if cur < minv[j]:
+                        minv[j] = cur
+                        way[j] = col0
+                    if minv[j] < delta:
+                        delta = minv[j]
+                        col1 = j
+            for j in range(n + 1):
+                if used[j]:
+                    u[owner[j]] += delta
+                    v[j] -= delta
+                else:
+                    minv[j] -= delta
+            col0 = col1
+            if owner[col0] == 0:
+                break
+        while col0:
+            col1 = way[col0]
+            owner[col0] = owner[col1]
+            col0 = col1
+    out_r, out_c = [], []
+    for col in range(1, n + 1):
+        i, j = owner[col] - 1, col - 1
+        if i < n_rows and j < n_cols and math.isfinite(cost[i, j]):
+            out_r.append(i)
+            out_c.append(j)
+    m = len(out_r)
+    rows, cols = np.empty(m, np.int64), np.empty(m, np.int64)
+    for k in range(m):
+        rows[k], cols[k] = out_r[k], out_c[k]
+    return rows, cols
+
+
+def associate(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ext, ext_n, gate, gap):
+    """The scan's association over the gated pairs (`gate_pairs`): (lines, rows) of a
+    minimum-cost assignment (a pair alone in its line and its row taken as is, the rest by
+    `assign_dense`), then each line left out with its best gated row (one wall, two lines);
+    and (first, second) the row pairs one line was compatible with (its best row and each
+    other one: the same wall, to merge)."""
+    li, rows, cost = gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ext, ext_n, gate, gap)
+    n_lines, n_rows = line_r.size, tr_r.size
+    line_deg = np.zeros(n_lines, np.int64)
+    row_deg = np.zeros(n_rows, np.int64)
+    best = np.full(n_lines, -1, np.int64)
+    best_cost = np.full(n_lines, np.inf)
+    for k in range(li.size):
+        line_deg[li[k]] += 1
+        row_deg[rows[k]] += 1
+        if cost[k] < best_cost[li[k]]:
+            best_cost[li[k]] = cost[k]
+            best[li[k]] = rows[k]
+    m = li.size
+    pl, pr = np.empty(m, np.int64), np.empty(m, np.int64)  # at most one pair per gated pair
+    ca, cb = np.empty(m, np.int64), np.empty(m, np.int64)
+    n_pairs = n_cog = 0
+    line_at = np.full(n_lines, -1, np.int64)
+    row_at = np.full(n_rows, -1, np.int64)
+    tangled_l = np.empty(m, np.int64)
+    tangled_r = np.empty(m, np.int64)
+    n_tl = n_tr = 0
+    for k in range(m):
+        i, j = li[k], rows[k]
+        if line_deg[i] > 1 and j != best[i]:
+            ca[n_cog], cb[n_cog] = best[i], j
+            n_cog += 1
+        if line_deg[i] == 1 and row_deg[j] == 1:
+            pl[n_pairs], pr[n_pairs] = i, j
+            n_pairs += 1
+            continue
+        if line_at[i] < 0:
+            line_at[i] = n_tl
+            tangled_l[n_tl] = i
+            n_tl += 1
+        if row_at[j] < 0:
+            row_at[j] = n_tr
+            tangled_r[n_tr] = j
+            n_tr += 1
+    if n_tl > 0:
+        matrix = np.full((n_tl, n_tr), np.inf)
+        for k in range(m):
+            i, j = li[k], rows[k]
+            if not (line_deg[i] == 1 and row_deg[j] == 1):
+                matrix[line_at[i], row_at[j]] = cost[k]
+        si, sj = assign_dense(matrix)
+        for k in range(si.size):
+            pl[n_pairs], pr[n_pairs] = tangled_l[si[k]], tangled_r[sj[k]]
+            n_pairs += 1
+    # A line that gated but lost the assignment (a second line of a wall its first took in
+    # this scan, one each side of an occluder) joins its best track too, after the others.
+    assigned = np.zeros(n_lines, np.bool_)
+    for k in range(n_pairs):
+        assigned[pl[k]] = True
+    for i in range(n_lines):
+        if not assigned[i] and best[i] >= 0 and n_pairs < m:
+            pl[n_pairs], pr[n_pairs] = i, best[i]
+            n_pairs += 1
+    pl, pr, ca, cb = pl[:n_pairs], pr[:n_pairs], ca[:n_cog], cb[:n_cog]
+    return pl, pr, ca, cb
+
+
+def bookkeep(pair_rows, status, hits, misses, last_seen, stamp, hits_needed, misses_max,
+             tentative, confirmed, dormant):
+    """After the fusion, in place: the rows seen (``pair_rows``) gain a hit, lose their misses,
+    take ``stamp``, wake (dormant) or get confirmed (``hits_needed``); the others not
+    dormant count a miss, and at ``misses_max`` a confirmed row turns dormant. Returns
+    (seen, drop): the rows seen, and the tentative rows to delete."""
+    n = status.size
+    seen = np.zeros(n, np.bool_)
+    drop = np.zeros(n, np.bool_)
+    for k in range(pair_rows.size):
+        seen[pair_rows[k]] = True
+    for j in range(n):
+        if seen[j]:
+            hits[j] += 1
+            misses[j] = 0
+            last_seen[j] = stamp
+            if status[j] == dormant or hits[j] >= hits_needed:
+                status[j] = confirmed
+        elif status[j] != dormant:
+            misses[j] += 1
+            if misses[j] >= misses_max:
+                if status[j] == confirmed:
+                    status[j] = dormant
+                elif status[j] == tentative:
+                    drop[j] = True
+    return seen, drop
+
+
+def merge_rows(a, b, cost, ids, r, alpha, cov, ext, ext_n, hits, misses, last_seen, status,
+               hits_needed, tentative, confirmed):
+    """Merge the row pairs (a[k], b[k]) in order of ``cost``, each row at most once: the
+    younger (larger id) into the older, by a Kalman update with the younger's line and the
+    union of both extents (on the updated line); hits add up, misses take the smaller,
+    last_seen the later, and the older is confirmed if either was or the hits reach
+    ``hits_needed``. A pair whose union may not fit ext's width waits. Returns into (T,):
+    for each merged row the row it went into, else -1."""
+    into = np.full(r.size, -1, np.int64)
+    width = ext.shape[1]
+    lo = np.empty(2 * width)
+    hi = np.empty(2 * width)
+    for k in np.argsort(cost):
+        x, y = a[k], b[k]
+        if into[x] >= 0 or into[y] >= 0 or x == y:
+            continue
+        keep, drop = (x, y) if ids[x] < ids[y] else (y, x)
+        if ext_n[keep] + ext_n[drop] > width:
+            continue
+        r_old, a_old = r[keep], alpha[keep]
+        dr_, da_ = r[drop], alpha[drop]
+        da = wrapped(da_ - a_old)
+        sign = 1.0
+        flipped = wrapped(da_ + math.pi - a_old)
+        if abs(flipped) < abs(da):
+            da, sign = flipped, -1.0
+        dr = sign * dr_ - r_old
+        p00, p01, p11 = cov[keep, 0, 0], cov[keep, 0, 1], cov[keep, 1, 1]
+        s00, s01, s11 = p00 + cov[drop, 0, 0], p01 + sign * cov[drop, 0, 1], p11 + cov[drop, 1, 1]
+        det = s00 * s11 - s01 * s01
+        i00, i01, i11 = s11 / det, -s01 / det, s00 / det
+        g00, g01 = p00 * i00 + p01 * i01, p00 * i01 + p01 * i11
+        g10, g11 = p01 * i00 + p11 * i01, p01 * i01 + p11 * i11
+        r_new = r_old + g00 * dr + g01 * da
+        a_new = a_old + g10 * dr + g11 * da
+        c00 = p00 - (g00 * p00 + g01 * p01)
+        c01 = 0.5 * ((p01 - (g00 * p01 + g01 * p11)) + (p01 - (g10 * p00 + g11 * p01)))
+        c11 = p11 - (g10 * p01 + g11 * p11)
+        if r_new < 0:
+            r_new, a_new, c01 = -r_new, a_new + math.pi, -c01
+        a_new = math.pi - (math.pi - a_new) % _TWO_PI
+        r[keep], alpha[keep] = r_new, a_new
+        cov[keep, 0, 0], cov[keep, 0, 1], cov[keep, 1, 0], cov[keep, 1, 1] = c00, c01, c01, c11
+        dx, dy = -math.sin(a_new), math.cos(a_new)
+        n = 0
+        for row, rr, aa in ((keep, r_old, a_old), (drop, dr_, da_)):
+            base = rr * (math.cos(aa) * dx + math.sin(aa) * dy)
+            scale = -math.sin(aa) * dx + math.cos(aa) * dy
+            for e in range(ext_n[row]):
+                t0, t1 = base + scale * ext[row, e, 0], base + scale * ext[row, e, 1]
+                lo[n], hi[n] = min(t0, t1), max(t0, t1)
+                n += 1
+        ext_n[keep] = merge_sorted(lo, hi, n, ext, keep)
+        hits[keep] += hits[drop]
+        misses[keep] = min(misses[keep], misses[drop])
+        if last_seen[drop] > last_seen[keep] or not math.isfinite(last_seen[keep]):
+            last_seen[keep] = last_seen[drop]
+        if status[keep] != tentative or status[drop] != tentative or hits[keep] >= hits_needed:
+            status[keep] = confirmed
+        into[drop] = keep
+    return into
