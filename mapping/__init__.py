@@ -8,6 +8,13 @@ Each result is a `Line` in Hesse normal form ``x cos(alpha) + y sin(alpha) = r``
 the scan's frame, with its readings, end points, covariance and segments. Every method's
 segments obey the free-space rule (`mapping.freespace`): no segment spans a ray whose
 reading lies clearly beyond or in front of it (a segment is what was observed).
+
+Lines that keep their identity across scans, the sensor's motion from them, and a line
+map of the whole run: `LineMapper` (`mapping.mapper`)::
+
+    mapper = LineMapper()
+    step = mapper.update(lines, ranges, angles, stamp=t, sequence=n)  # odometry= / pose=
+    step.track_ids, step.pose, mapper.map_lines()
 """
 
 from __future__ import annotations
@@ -20,13 +27,18 @@ from mapping.breakpoints import BreakpointParams
 from mapping.cost import LineSetCost, params_cost
 from mapping.freespace import cut_lines
 from mapping.line import Line, Segment
+from mapping.linemap import LineMap, MapLine
+from mapping.lineset import LineSet
+from mapping.mapper import POSE_SOURCES, LineMapper, MapperParams, MapperStep, Pose
+from mapping.registration import Motion, RegistrationParams, register
 from mapping.tracking import LineTracker, Track, TrackerParams, transform_line
 from mapping.wsac import WSACParams, extract_wsac
 
 __all__ = [
-    "METHODS", "BreakpointParams", "IEPFParams", "Line", "LineSetCost", "LineTracker",
-    "SMSMParams", "Segment", "Track", "TrackerParams", "WSACParams", "extract_lines",
-    "params_class", "transform_line",
+    "METHODS", "POSE_SOURCES", "BreakpointParams", "IEPFParams", "Line", "LineMap", "LineMapper",
+    "LineSet", "LineSetCost", "LineTracker", "MapLine", "MapperParams", "MapperStep", "Motion",
+    "Pose", "RegistrationParams", "SMSMParams", "Segment", "Track", "TrackerParams", "WSACParams",
+    "extract_lines", "params_class", "register", "transform_line",
 ]
 
 _DEFAULT_WSAC = WSACParams()
