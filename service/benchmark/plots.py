@@ -237,3 +237,87 @@ def plot_furnished(result: FurnishedResult, path: str | Path) -> Path:
     fig.savefig(path, dpi=80)
     plt.close(fig)
     return path
+
+
+def _cdf(ax, values, label, color=None, ls="-"):
+    v = np.sort(np.asarray(values, dtype=float))
+    if v.size:
+        ax.plot(v, np.arange(1, v.size + 1) / v.size, ls, lw=1.5, label=label, color=color)
+
+
+def _clip_x(ax, value_sets):
+    """x from 0 to 1.2 x the largest p95 of ``value_sets`` (the CDFs' tails stay off the axes' scale)."""
+    tops = [float(np.percentile(v, 95)) for v in value_sets if len(v)]
+    if tops and max(tops) > 0:
+        ax.set_xlim(0.0, 1.2 * max(tops))
+
+
+def plot_tracking(synthetic, real=(), path: str | Path = "tracking.png") -> Path:
+    """PNG of the tracking section. Synthetic path (``synthetic``:
+    :class:`service.benchmark.tracking.SyntheticTracking`, or None): identity switches per
+    wall per pose source, and the lines-alone motion error CDFs (translation, rotation). Per
+    applicable real log (:class:`service.benchmark.tracking.RealTracking`): the translation
+    and rotation RPE CDFs of the odometry prior, lines alone and the raw odometry, and the
+    map's ray-cast RMSE and f beside the per-scan lines'."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from service.benchmark.tracking import BARS, REAL_SOURCES
+
+    logs = [r for r in real if not r.reason]
+    rows = max((1 if synthetic is not None else 0) + len(logs), 1)
+    fig, axes = plt.subplots(rows, 3, figsize=(14.0, 3.4 * rows), squeeze=False)
+    row = 0
+    if synthetic is not None:
+        ax = axes[0, 0]
+        walls = sorted({w for t in synthetic.identity.values() for w in t.sightings})
+        width = 0.8 / max(len(synthetic.identity), 1)
+        for k, (name, tally) in enumerate(synthetic.identity.items()):
+            per = tally.per_wall()
+            ax.bar(np.arange(len(walls)) + k * width, [per[w]["switches_per_1000"] if w in per else 0 for w in walls],
+                   width, label=name)
+        ax.axhline(BARS["switches_per_1000"], color="k", lw=1, ls="--", label="bar")
+        ax.set_xticks(np.arange(len(walls)) + width * (len(synthetic.identity) - 1) / 2, [str(w) for w in walls])
+        ax.set_xlabel("wall")
+        ax.set_ylabel("identity switches per 1000 scans")
+        ax.set_title(f"synthetic path, {synthetic.config.scans} scans: switches per wall", fontsize=9)
+        ax.legend(fontsize=7)
+        trans, rot, _ = synthetic.motion
+        for ax, values, unit, bar in ((axes[0, 1], trans * 100, "translation, cm", BARS["motion_median_cm"]),
+                                      (axes[0, 2], np.degrees(rot), "rotation, deg", BARS["motion_median_deg"])):
+            _cdf(ax, values, "lines alone")
+            ax.axvline(bar, color="k", lw=1, ls="--", label="bar (median)")
+            ax.axhline(0.5, color="0.7", lw=0.8)
+            _clip_x(ax, [values, [bar]])
+            ax.set_xlabel(f"motion error per scan ({unit})")
+            ax.set_ylabel("fraction of scans")
+            ax.set_title(f"synthetic path: motion error CDF ({unit.split(',')[0]})", fontsize=9)
+            ax.legend(fontsize=7)
+        row = 1
+    styles = {"odom+lines": ("tab:blue", "-"), "lines": ("tab:orange", "-"), "odometry": ("0.2", "--")}
+    for r in logs:
+        for col, (k, scale, unit) in enumerate(((0, 100.0, "translation, cm"), (1, math.degrees(1.0), "rotation, deg"))):
+            ax = axes[row, col]
+            for source in REAL_SOURCES:
+                _cdf(ax, r.rpe[source][k] * scale, source, *styles[source])
+            ax.axhline(0.5, color="0.7", lw=0.8)
+            _clip_x(ax, [r.rpe[source][k] * scale for source in REAL_SOURCES])
+            ax.set_xlabel(f"relative pose error per scan pair ({unit})")
+            ax.set_ylabel("fraction of pairs")
+            ax.set_title(f"{r.name}: {len(r.rpe[REAL_SOURCES[0]][0])} pairs against the corrected poses", fontsize=9)
+            ax.legend(fontsize=7)
+        ax = axes[row, 2]
+        m, ln = r.map_tally.summary(), r.lines_tally.summary()
+        ax.bar([0, 1], [m["rmse_mm"], ln["rmse_mm"]], color=["tab:green", "0.5"])
+        ax.set_xticks([0, 1], [f"final map\nf {m['f']:.3f}", f"per-scan lines\nf {ln['f']:.3f}"], fontsize=8)
+        ax.set_ylabel("ray-cast RMSE (mm)")
+        ax.set_title(f"{r.name}: map consistency at the corrected poses", fontsize=9)
+        row += 1
+    if synthetic is None and not logs:
+        axes[0, 0].text(0.5, 0.5, "nothing measured", ha="center")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return Path(path)

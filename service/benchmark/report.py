@@ -268,3 +268,135 @@ def format_ple(result: RealResult, baseline: str = "smsm", sample: str = "") -> 
     return "\n".join(text)
 
 
+
+
+# --------------------------------------------------------------------------- tracking
+
+def format_tracking_bars(bars) -> str:
+    rows = ["| tracking bar | measured | |", "|---|---|---|"]
+    rows += [f"| {name} | {text} | {verdict_word(ok)} |" for name, text, ok in bars]
+    return "\n".join(rows)
+
+
+def format_tracking_synthetic(result) -> str:
+    """Markdown of :class:`service.benchmark.tracking.SyntheticTracking`: identity per pose
+    source and per wall, the lines-alone motion error, the time per scan, the bars."""
+    from service.benchmark.tracking import (
+        MIN_SCANS_FOR_SWITCHES,
+        rpe_summary,
+        synthetic_bars,
+        times_summary,
+    )
+
+    c = result.config
+    out = [f"## Tracking: synthetic path, {c.scans} scans", "",
+           f"The paper world's path (seed {c.seed}, sigma {c.sigma * 100:g} cm, spurious {c.spurious * 100:g} %), "
+           "WSAC's lines fed to mapping.mapper.LineMapper given the true sensor poses (trusted poses) and given "
+           "nothing (lines alone). A line's wall is the majority wall of its clean readings; a wall's line in a scan "
+           "is the line with most of them. A switch: the wall's track changes between consecutive scans that both "
+           "have a line for it (per wall, per 1000 scans of the run); keep: the share of such pairs with the same "
+           "track; fragments: distinct tracks of the wall over the run.", "",
+           "| poses | walls | consecutive pairs | switches | switches/wall/1000 scans (worst, mean) | "
+           "keep % (worst wall, pooled) | fragments per wall (mean, max) |",
+           "|---|---|---|---|---|---|---|"]
+    for name, tally in result.identity.items():
+        s = tally.summary()
+        out.append(f"| {name} | {s['walls']} | {s['pairs']} | {s['switches']} | "
+                   f"{cell(s['max_switches_per_1000'], '{:.1f}')}, {cell(s['mean_switches_per_1000'], '{:.1f}')} | "
+                   f"{cell(s['min_keep_pct'], '{:.2f}')}, {cell(s['pooled_keep_pct'], '{:.2f}')} | "
+                   f"{cell(s['mean_fragments'], '{:.1f}')}, {cell(s['max_fragments'], '{:.0f}')} |")
+    out += ["", "| wall | " + " | ".join(f"{n}: sightings, switches, keep %, fragments" for n in result.identity) + " |",
+            "|---|" + "---|" * len(result.identity)]
+    walls = sorted({w for t in result.identity.values() for w in t.sightings})
+    per = {n: t.per_wall() for n, t in result.identity.items()}
+    for w in walls:
+        cells = []
+        for n in result.identity:
+            s = per[n].get(w)
+            cells.append("-" if s is None else
+                         f"{s['sightings']}, {s['switches']}, {cell(s['keep_pct'], '{:.1f}')}, {s['fragments']}")
+        out.append(f"| {w} | " + " | ".join(cells) + " |")
+    m = rpe_summary(*result.motion)
+    out += ["", "Motion, lines alone: the error of each estimated motion between consecutive scans against the "
+            "true one (invert(true) o estimated).", "",
+            "| pairs | translation median (cm) | p90 (cm) | rotation median (deg) | p90 (deg) | cm per m | deg per m |",
+            "|---|---|---|---|---|---|---|",
+            f"| {m['pairs']} | {cell(m['trans_median_cm'])} | {cell(m['trans_p90_cm'])} | "
+            f"{cell(m['rot_median_deg'], '{:.3f}')} | {cell(m['rot_p90_deg'], '{:.3f}')} | "
+            f"{cell(m['trans_cm_per_m'])} | {cell(m['rot_deg_per_m'], '{:.3f}')} |", "",
+            "| time per scan, same run | median (ms) | p90 (ms) |", "|---|---|---|"]
+    e = times_summary(result.extract_times)
+    out.append(f"| WSAC extract_lines | {cell(e['median_ms'], '{:.3f}')} | {cell(e['p90_ms'], '{:.3f}')} |")
+    for name, times in result.update_times.items():
+        t = times_summary(times)
+        out.append(f"| LineMapper.update, {name} | {cell(t['median_ms'], '{:.3f}')} | {cell(t['p90_ms'], '{:.3f}')} |")
+    out += ["", "Wall-clock times of each call; LineMapper.update is tracking and motion (the registration "
+            "runs only without trusted poses).", ""]
+    if c.scans < MIN_SCANS_FOR_SWITCHES:
+        out += [f"Small sample: {c.scans} scans; one switch is already more than "
+                f"{1000 / c.scans:.1f} per 1000 scans, so a failing switch bar says "
+                f"'{verdict_word(TOO_FEW)}' below {MIN_SCANS_FOR_SWITCHES} scans.", ""]
+    out.append(format_tracking_bars(synthetic_bars(result)))
+    return "\n".join(out)
+
+
+def format_tracking_real(results, skipped: Sequence[str] = ()) -> str:
+    """Markdown of the real logs' tracking (:class:`service.benchmark.tracking.RealTracking`
+    per log): relative pose errors per source, map consistency, time, the bars."""
+    from service.benchmark.tracking import REAL_SOURCES, real_bars, rpe_summary, times_summary
+
+    out = ["## Tracking: real logs", "",
+           "Relative pose error between consecutive scans against the logs' corrected FLASER poses "
+           "(sensor poses: robot pose o (0, 0, -90 deg)): e = invert(corrected motion) o estimated motion; "
+           "per scan pair (median, p90) and per metre travelled (sum of errors / corrected distance). "
+           "Sources: odom+lines = LineMapper with the raw odometry (the log's last ODOM record before each "
+           "scan) as prior; lines = LineMapper given nothing; odometry = the raw odometry itself.", "",
+           "| log | source | pairs | translation median (cm) | p90 (cm) | rotation median (deg) | p90 (deg) | "
+           "cm per m | deg per m | median / odometry's (translation, rotation) |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
+    applicable = [r for r in results if not r.reason]
+    for r in applicable:
+        raw = rpe_summary(*r.rpe["odometry"])
+        for source in REAL_SOURCES:
+            s = rpe_summary(*r.rpe[source])
+            rt = s["trans_median_cm"] / raw["trans_median_cm"] if raw["trans_median_cm"] > 0 else math.nan
+            rr = s["rot_median_deg"] / raw["rot_median_deg"] if raw["rot_median_deg"] > 0 else math.nan
+            out.append(f"| {r.name} | {source} | {s['pairs']} | {cell(s['trans_median_cm'])} | "
+                       f"{cell(s['trans_p90_cm'])} | {cell(s['rot_median_deg'], '{:.3f}')} | "
+                       f"{cell(s['rot_p90_deg'], '{:.3f}')} | {cell(s['trans_cm_per_m'])} | "
+                       f"{cell(s['rot_deg_per_m'], '{:.3f}')} | {cell(rt)}, {cell(rr)} |")
+    out += ["", "Map consistency at the corrected poses: the PLE ray-cast tally (RMSE over the valid rays "
+            "that meet a segment, f = those / valid rays) of every scan against the final map of a LineMapper "
+            "given the corrected poses (its map_lines() segments placed in the scan frame at the scan's "
+            "corrected pose), beside the same tally of the scan's own lines. The final map, not the map at "
+            "that scan: it is the map the run leaves (what a consumer keeps and the queryable answers), and "
+            "every scan is judged against lines fused from every visit, so drift, duplicates and smeared "
+            "extents after a loop count; the map at a scan holds that scan's own lines just fused and would "
+            "flatter it.", "",
+            "| log | what | scans | ray-cast RMSE (mm) | f | rays \\|dr\\| > 0.5 m per scan | segments/scan | "
+            "map lines |", "|---|---|---|---|---|---|---|---|"]
+    for r in applicable:
+        for what, tally in (("map (final, corrected poses)", r.map_tally), ("per-scan lines", r.lines_tally)):
+            s = tally.summary()
+            out.append(f"| {r.name} | {what} | {s['scans']} | {cell(s['rmse_mm'], '{:.1f}')} | {cell(s['f'], '{:.3f}')} | "
+                       f"{cell(s['far_per_scan'])} | {cell(s['segments_per_scan'], '{:.1f}')} | "
+                       f"{r.map_lines if tally is r.map_tally else '-'} |")
+    out += ["", "| time per scan, same run | log | median (ms) | p90 (ms) |", "|---|---|---|---|"]
+    for r in applicable:
+        e = times_summary(r.extract_times)
+        out.append(f"| WSAC extract_lines | {r.name} | {cell(e['median_ms'], '{:.3f}')} | {cell(e['p90_ms'], '{:.3f}')} |")
+        for name, times in r.update_times.items():
+            t = times_summary(times)
+            out.append(f"| LineMapper.update, {name} | {r.name} | {cell(t['median_ms'], '{:.3f}')} | "
+                       f"{cell(t['p90_ms'], '{:.3f}')} |")
+    logs = "; ".join(f"{r.name}: {r.scans} of {r.total} scans"
+                     + (f" (from the first ODOM record: {r.skipped} before it)" if r.skipped else "")
+                     + (f" ({r.problem})" if r.problem else "") for r in applicable)
+    out += ["", f"Scans (consecutive, from the first): {logs or 'none'}."]
+    na = [f"{r.name} ({r.reason})" for r in results if r.reason] + list(skipped)
+    if na:
+        out += ["", "Not applicable: " + "; ".join(na) + "."]
+    bars = [b for r in applicable for b in real_bars(r)]
+    if bars:
+        out += ["", format_tracking_bars(bars)]
+    return "\n".join(out)

@@ -12,8 +12,12 @@ with the ray-cast protocol of the PLE paper and writes ``real.md``, ``real.png``
 (scans with the rays that pass through segments) and ``real-summary.png``.
 ``--furnished`` (on by default) adds the furnished rooms
 (:mod:`service.benchmark.furnished`): rays that pass through each method's segments, in
-``bench.md`` and ``furnished.png``. The progress bar goes to stderr, the tables to
-stdout.
+``bench.md`` and ``furnished.png``. ``--tracking`` (on by default) adds the line map's
+section (:mod:`service.benchmark.tracking`): identity switches, fragmentation and keep
+rate per wall and the motion error on the synthetic path, the mapper's time per scan and,
+with ``--real-data``, the relative pose error against the logs' corrected poses (odometry
+prior, lines alone, raw odometry) and the map's ray-cast consistency, in ``tracking.md``
+and ``tracking.png``. The progress bar goes to stderr, the tables to stdout.
 """
 
 from __future__ import annotations
@@ -108,6 +112,16 @@ def register(subparsers) -> None:
                         "pixels): rays through segments per method, in bench.md and furnished.png (default on)")
     p.add_argument("--furnished-scans", type=_positive_int("--furnished-scans"), default=300,
                    help="scans of the furnished rooms (default 300; never more than --scans)")
+    p.add_argument("--tracking", action=argparse.BooleanOptionalAction, default=True,
+                   help="also measure the line map (mapping.mapper.LineMapper): identity switches per wall and "
+                        "motion error on the synthetic path, time per scan; with --real-data the relative pose "
+                        "error against the logs' corrected poses and the map's consistency; in tracking.md and "
+                        "tracking.png (default on)")
+    p.add_argument("--tracking-scans", type=_positive_int("--tracking-scans"), default=1000,
+                   help="scans of the tracking section's synthetic path (default 1000; never more than --scans)")
+    p.add_argument("--tracking-real-scans", type=_positive_int("--tracking-real-scans"), default=None,
+                   metavar="N", help="the first N scans of each real log in the tracking section (consecutive: "
+                                     "motion needs them; default --real-scans if given, else every scan)")
     p.add_argument("--sweep", action="append", default=[], metavar="METHOD.FIELD=V1,V2,...",
                    help="run METHOD once per value of one parameter (e.g. wsac.t_sigma=2.5,3,3.5, "
                         "smsm.split_distance=0.1,0.12); repeatable; replaces the main run")
@@ -186,6 +200,16 @@ def run(args) -> int:
         plots.plot_furnished(furnished, args.out / "furnished.png")
         print(f"wrote {args.out / 'furnished.png'}", file=out)
 
+    tracking_synthetic = None
+    if args.tracking:
+        from service.benchmark import tracking
+
+        cfg = synthetic.BenchConfig(scans=min(args.tracking_scans, args.scans), seed=args.seed, sigma=args.sigma,
+                                    spurious=args.spurious)
+        tracking_synthetic = tracking.run_synthetic_tracking(cfg, args.progress)
+        tracking_md = report.format_tracking_synthetic(tracking_synthetic)
+        print("\n" + tracking_md, file=out, flush=True)
+
     if args.real_data is not None:
         logs, skipped = load_real_logs(args.real_data, args.real_scans, args.seed)
         if not logs:
@@ -204,7 +228,36 @@ def run(args) -> int:
         plots.plot_real_summary(result, args.out / "real-summary.png")
         print(f"wrote {args.out / 'real.md'}, {args.out / 'real.png'} and {args.out / 'real-summary.png'}",
               file=out)
+    if args.tracking:
+        real = []
+        if args.real_data is not None:
+            real = run_real_tracking(args.real_data, args.tracking_real_scans or args.real_scans, args.progress)
+            text = report.format_tracking_real(*real)
+            print("\n" + text, file=out, flush=True)
+            tracking_md += "\n\n" + text
+            real = real[0]
+        (args.out / "tracking.md").write_text(tracking_md + "\n")
+        plots.plot_tracking(tracking_synthetic, real, args.out / "tracking.png")
+        print(f"wrote {args.out / 'tracking.md'} and {args.out / 'tracking.png'}", file=out)
     return 0
+
+
+def run_real_tracking(data_dir: Path, n: int | None, progress: bool) -> tuple[list, list[str]]:
+    """The tracking section on every file of ``data_dir`` (file name order): the
+    :class:`service.benchmark.tracking.RealTracking` of each log with raw odometry and
+    corrected poses (its first ``n`` scans, or all), and a phrase per other file saying why
+    it is not applicable."""
+    from service.benchmark import tracking
+
+    logs, skipped = [], []
+    for path in sorted(p for p in data_dir.iterdir() if p.is_file()):
+        log, why = tracking.read_pose_log(path, n)
+        if log is None:
+            if why != "not a log":
+                skipped.append(f"{path.name} ({why})")
+        else:
+            logs.append(log)
+    return tracking.run_real_tracking(logs, progress), skipped
 
 
 def carmen_log(path: Path, n: int | None = None, seed: int = 0):

@@ -1,0 +1,485 @@
+"""The tracking section of ``scanlines bench``: line identity, motion and the line map
+(:class:`mapping.mapper.LineMapper`) measured on the synthetic path and on real logs.
+
+Synthetic path (:func:`run_synthetic_tracking`): the paper world's scans
+(:func:`service.benchmark.synthetic.simulate`, ground-truth wall per reading), WSAC's lines,
+fed to two mappers: one given the true sensor poses (``pose=``), one given nothing (lines
+alone). A line's wall is the majority wall of its clean readings; a wall's line in a scan
+is the line with most of its readings. Per wall:
+
+- an *identity switch*: the track of the wall's line changes between consecutive scans
+  that both have a line for it; reported per 1000 scans of the run;
+- *fragmentation*: distinct tracks the wall's line had over the run;
+- *keep rate*: the share of such consecutive pairs with the same track.
+
+The lines-alone mapper's poses give the motion error (:func:`relative_pose_errors`
+against the true path) and its update time the tracking cost per scan.
+
+Real logs (:func:`run_real_tracking`): each CARMEN log with raw odometry (``ODOM``) and
+corrected ``FLASER`` poses runs three mappers (odometry as prior, lines alone, corrected
+poses trusted). The relative pose error between consecutive scans against the corrected
+poses is measured for the first two and for the raw odometry itself; the trusted-pose
+mapper's final map is ray cast from every scan at its corrected pose (the PLE tally of
+:mod:`service.benchmark.real_logs`) beside the scan's own lines.
+
+Sensor poses are ``compose(robot pose, (0, 0, -pi/2))`` (the scan frame has x to the
+device's right, y forward; a robot pose has x forward).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+import zlib
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mapping.line import Segment
+from mapping.lineset import compose, wrap_angle
+from service.benchmark.progress import progress_bar
+from service.benchmark.real_logs import PLETally, carmen_max_range, ray_errors
+from service.benchmark.synthetic import TOO_FEW, BenchConfig, sensor_params
+
+#: The scan frame in the robot frame (x m, y m, theta rad): the laser looks forward.
+SENSOR_IN_ROBOT = (0.0, 0.0, -math.pi / 2)
+#: Seconds between simulated scans (180 deg / 0.5 deg at 500 kBd: 37.5 Hz).
+SCAN_PERIOD = 1.0 / 37.5
+#: The issue's bars.
+BARS = {
+    "switches_per_1000": 1.0,    # identity switches per wall per 1000 scans, at most
+    "keep_pct": 99.0,            # consecutive sightings of a wall keeping its track, at least
+    "motion_median_cm": 1.0,     # synthetic per-scan motion error, lines alone, median at most
+    "motion_median_deg": 0.2,
+    "rpe_ratio": 0.5,            # odometry-prior RPE median / raw odometry's, at most
+    "map_rmse_ratio": 1.5,       # map ray-cast RMSE / the per-scan lines', at most
+    "map_f_ratio": 0.9,          # map f / the per-scan lines', at least
+    "update_median_ms": 0.3,     # mapper update (tracking + motion) per scan, median at most
+}
+#: A switch-rate verdict needs this many scans: fewer and one switch already exceeds the bar.
+MIN_SCANS_FOR_SWITCHES = 1000
+#: Pose sources of the real-log runs, in table order: the mapper with the odometry prior,
+#: the mapper with lines alone, and the raw odometry (no mapper).
+REAL_SOURCES = ("odom+lines", "lines", "odometry")
+
+
+def sensor_pose(robot_pose) -> np.ndarray:
+    """The sensor's pose (x m, y m, theta rad) of a robot pose (x forward, REP 103)."""
+    return compose(robot_pose, SENSOR_IN_ROBOT)
+
+
+# --------------------------------------------------------------------------- identity
+
+def line_walls(lines, wall_ids: np.ndarray, spurious: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(wall, count) per line: the wall (id > 0) most of the line's clean readings hit and how
+    many of them do; (-1, 0) for a line with none. ``spurious`` readings (True) do not count."""
+    walls = np.full(len(lines), -1, dtype=int)
+    counts = np.zeros(len(lines), dtype=int)
+    for k, line in enumerate(lines):
+        idx = np.asarray(line.indices, dtype=int)
+        if spurious is not None:
+            idx = idx[~spurious[idx]]
+        ids = wall_ids[idx]
+        ids = ids[ids > 0]
+        if ids.size:
+            values, n = np.unique(ids, return_counts=True)
+            walls[k], counts[k] = int(values[np.argmax(n)]), int(n.max())
+    return walls, counts
+
+
+def wall_tracks(walls: np.ndarray, counts: np.ndarray, track_ids: Sequence[int]) -> dict[int, int]:
+    """{wall: track} of one scan: each wall's line is its line with most of its readings
+    (the first of equals); walls without a line are absent."""
+    best: dict[int, tuple[int, int]] = {}
+    for wall, count, track in zip(walls.tolist(), counts.tolist(), track_ids, strict=True):
+        if wall > 0 and count > best.get(wall, (-1, 0))[0]:
+            best[wall] = (count, int(track))
+    return {w: t for w, (_, t) in best.items()}
+
+
+def identity_stats(sightings: Sequence[tuple[int, int]], scans: int) -> dict:
+    """One wall's identity over a run of ``scans`` scans, from its ``sightings`` ((scan
+    index, track) in scan order): ``sightings``, ``pairs`` (consecutive scans both seeing
+    it), ``switches`` (pairs whose tracks differ), ``switches_per_1000`` (per 1000 scans of
+    the run), ``keep_pct`` (pairs keeping the track, NaN without pairs), ``fragments``
+    (distinct tracks)."""
+    pairs = switches = 0
+    for (i, a), (j, b) in zip(sightings, sightings[1:], strict=False):
+        if j == i + 1:
+            pairs += 1
+            switches += a != b
+    return {
+        "sightings": len(sightings),
+        "pairs": pairs,
+        "switches": switches,
+        "switches_per_1000": 1000.0 * switches / scans if scans else math.nan,
+        "keep_pct": 100.0 * (pairs - switches) / pairs if pairs else math.nan,
+        "fragments": len({t for _, t in sightings}),
+    }
+
+
+@dataclass
+class IdentityTally:
+    """Every wall's sightings (wall -> [(scan index, track)]) over a run of ``scans`` scans."""
+
+    scans: int = 0
+    sightings: dict = field(default_factory=dict)
+
+    def add(self, index: int, tracks: dict[int, int]) -> None:
+        self.scans = max(self.scans, index + 1)
+        for wall, track in tracks.items():
+            self.sightings.setdefault(wall, []).append((index, track))
+
+    def per_wall(self) -> dict[int, dict]:
+        return {w: identity_stats(s, self.scans) for w, s in sorted(self.sightings.items())}
+
+    def summary(self) -> dict:
+        """Worst and mean switches per wall per 1000 scans, total switches, min keep % per
+        wall and pooled, mean and max fragments per wall, walls, pairs."""
+        walls = self.per_wall()
+        rows = list(walls.values())
+        pairs = sum(r["pairs"] for r in rows)
+        switches = sum(r["switches"] for r in rows)
+
+        def agg(fn, key):
+            vals = [r[key] for r in rows if not math.isnan(r[key])]
+            return float(fn(vals)) if vals else math.nan
+
+        return {
+            "walls": len(rows),
+            "pairs": pairs,
+            "switches": switches,
+            "max_switches_per_1000": agg(max, "switches_per_1000"),
+            "mean_switches_per_1000": agg(np.mean, "switches_per_1000"),
+            "min_keep_pct": agg(min, "keep_pct"),
+            "pooled_keep_pct": 100.0 * (pairs - switches) / pairs if pairs else math.nan,
+            "mean_fragments": agg(np.mean, "fragments"),
+            "max_fragments": agg(max, "fragments"),
+        }
+
+
+# --------------------------------------------------------------------------- motion
+
+def _compose_many(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
+    return np.column_stack([a[:, 0] + c * b[:, 0] - s * b[:, 1], a[:, 1] + s * b[:, 0] + c * b[:, 1],
+                            wrap_angle(a[:, 2] + b[:, 2])])
+
+
+def _invert_many(a: np.ndarray) -> np.ndarray:
+    c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
+    return np.column_stack([-c * a[:, 0] - s * a[:, 1], s * a[:, 0] - c * a[:, 1], wrap_angle(-a[:, 2])])
+
+
+def relative_motions(poses) -> np.ndarray:
+    """(n-1, 3): the motion between consecutive poses (x m, y m, theta rad), each in the frame
+    of the earlier one: ``invert(p[i]) o p[i+1]``."""
+    p = np.asarray(poses, dtype=float).reshape(-1, 3)
+    return _compose_many(_invert_many(p[:-1]), p[1:])
+
+
+def relative_pose_errors(estimated, truth) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(translation m, rotation rad, travelled m), each (n-1,): the relative pose error
+    between consecutive poses, ``e = invert(true motion) o estimated motion`` (|e_xy|,
+    |e_theta|), and the true distance between them. Frame-independent: ``estimated`` and
+    ``truth`` (n, 3) may be in different world frames."""
+    est, true = relative_motions(estimated), relative_motions(truth)
+    err = _compose_many(_invert_many(true), est)
+    return np.hypot(err[:, 0], err[:, 1]), np.abs(err[:, 2]), np.hypot(true[:, 0], true[:, 1])
+
+
+def rpe_summary(translation, rotation, travelled) -> dict:
+    """Median and p90 per scan pair (cm, deg) and per metre travelled (sum of the errors /
+    sum of the distances: cm/m, deg/m) of relative pose errors (m, rad, m)."""
+    t, r, d = (np.asarray(v, dtype=float) for v in (translation, rotation, travelled))
+    if not t.size:
+        return {"pairs": 0, **{k: math.nan for k in ("trans_median_cm", "trans_p90_cm", "rot_median_deg",
+                                                      "rot_p90_deg", "trans_cm_per_m", "rot_deg_per_m")}}
+    metres = float(d.sum())
+    return {
+        "pairs": int(t.size),
+        "trans_median_cm": 100.0 * float(np.median(t)),
+        "trans_p90_cm": 100.0 * float(np.percentile(t, 90)),
+        "rot_median_deg": math.degrees(float(np.median(r))),
+        "rot_p90_deg": math.degrees(float(np.percentile(r, 90))),
+        "trans_cm_per_m": 100.0 * float(t.sum()) / metres if metres > 0 else math.nan,
+        "rot_deg_per_m": math.degrees(float(r.sum())) / metres if metres > 0 else math.nan,
+    }
+
+
+def times_summary(seconds) -> dict:
+    """Median and p90 (ms) of per-scan times (s)."""
+    t = np.asarray(seconds, dtype=float) * 1e3
+    return {"median_ms": float(np.median(t)) if t.size else math.nan,
+            "p90_ms": float(np.percentile(t, 90)) if t.size else math.nan, "n": int(t.size)}
+
+
+# --------------------------------------------------------------------------- the map in a scan
+
+@dataclass(frozen=True)
+class PlacedLine:
+    """A map line's segments in a scan frame, as :func:`mapping.raycast.segment_end_points` reads them."""
+
+    segments: tuple
+
+
+def map_in_scan_frame(map_lines, pose) -> list[PlacedLine]:
+    """The segments of ``map_lines`` (:class:`mapping.linemap.MapLine`, world frame) in the
+    scan frame whose pose in the world is ``pose`` (x m, y m, theta rad)."""
+    x, y, theta = (float(v) for v in pose)
+    c, s = math.cos(theta), math.sin(theta)
+    to_scan = np.array([[c, s], [-s, c]])  # R(theta)^T
+    empty = np.zeros(0, dtype=np.intp)
+    out = []
+    for line in map_lines:
+        segs = (np.asarray(line.segments, dtype=float).reshape(-1, 2, 2) - (x, y)) @ to_scan.T
+        out.append(PlacedLine(tuple(Segment(start=seg[0], end=seg[1], indices=empty) for seg in segs)))
+    return out
+
+
+# --------------------------------------------------------------------------- synthetic path
+
+@dataclass
+class SyntheticTracking:
+    """The synthetic path's figures: ``identity`` {"trusted poses" | "lines alone":
+    IdentityTally}, ``motion`` (translation m, rotation rad, travelled m) of the lines-alone
+    mapper, ``update_times`` {source: [s]} per mapper, ``extract_times`` [s] of WSAC."""
+
+    config: BenchConfig
+    identity: dict
+    motion: tuple
+    update_times: dict
+    extract_times: list
+
+
+def run_synthetic_tracking(config: BenchConfig, progress: bool = True, mapper_params=None,
+                           world=None) -> SyntheticTracking:
+    """The paper world's path (``world``: default :func:`fixtures.world.paper_world`) of
+    ``config``'s scans, WSAC's lines (the main benchmark's seeds and sensor parameters), fed
+    to a mapper given the true sensor poses and to one given nothing (lines alone)."""
+    from mapping import extract_lines
+    from mapping.mapper import LineMapper
+    from service.benchmark.synthetic import simulate
+
+    scans = simulate(config, world)
+    angles = config.angles()
+    params = sensor_params("wsac", config.sigma)
+    extract_lines(scans[0].ranges, angles, seed=config.seed, params=params)  # untimed: JIT, caches
+    mappers = {"trusted poses": LineMapper(mapper_params), "lines alone": LineMapper(mapper_params)}
+    identity = {k: IdentityTally() for k in mappers}
+    times: dict[str, list] = {k: [] for k in mappers}
+    extract_times, estimated, truth = [], [], []
+    bar = progress_bar(len(scans), "bench tracking", progress)
+    try:
+        for i, scan in enumerate(scans):
+            t0 = time.perf_counter()
+            lines = extract_lines(scan.ranges, angles, seed=config.seed * 100_003 + i, params=params)
+            extract_times.append(time.perf_counter() - t0)
+            walls, counts = line_walls(lines, scan.wall_ids, scan.spurious)
+            true_pose = sensor_pose(scan.pose)
+            for name, mapper in mappers.items():
+                given = {"pose": true_pose} if name == "trusted poses" else {}
+                t0 = time.perf_counter()
+                step = mapper.update(lines, scan.ranges, angles, stamp=i * SCAN_PERIOD, sequence=i, **given)
+                times[name].append(time.perf_counter() - t0)
+                identity[name].add(i, wall_tracks(walls, counts, step.track_ids))
+                if name == "lines alone":
+                    estimated.append(step.pose.xytheta)
+            truth.append(true_pose)
+            bar.update(1)
+    finally:
+        bar.close()
+    return SyntheticTracking(config, identity, relative_pose_errors(estimated, truth), times, extract_times)
+
+
+def synthetic_bars(result: SyntheticTracking) -> list[tuple[str, str, bool | str | None]]:
+    """(bar, measured, verdict) of the synthetic path: switches and keep rate per pose
+    source, the lines-alone motion error, the update time."""
+    out = []
+    few = result.config.scans < MIN_SCANS_FOR_SWITCHES
+    for name, tally in result.identity.items():
+        s = tally.summary()
+        ok = s["max_switches_per_1000"] <= BARS["switches_per_1000"] if s["walls"] else None
+        out.append((f"<= {BARS['switches_per_1000']:g} identity switch per wall per 1000 scans ({name})",
+                    f"worst {_fmt(s['max_switches_per_1000'], '{:.1f}')} ({s['switches']} switches in {tally.scans} scans)",
+                    TOO_FEW if ok is False and few else ok))
+        ok = s["min_keep_pct"] >= BARS["keep_pct"] if s["pairs"] else None
+        out.append((f"a wall keeps its track in >= {BARS['keep_pct']:g} % of consecutive sightings ({name})",
+                    f"worst wall {_fmt(s['min_keep_pct'], '{:.2f}')} %, pooled {_fmt(s['pooled_keep_pct'], '{:.2f}')} %",
+                    ok))
+    m = rpe_summary(*result.motion)
+    ok = None if not m["pairs"] else m["trans_median_cm"] <= BARS["motion_median_cm"]
+    out.append((f"motion error, lines alone, median <= {BARS['motion_median_cm']:g} cm per scan",
+                f"{_fmt(m['trans_median_cm'], '{:.2f}')} cm (p90 {_fmt(m['trans_p90_cm'], '{:.2f}')})", ok))
+    ok = None if not m["pairs"] else m["rot_median_deg"] <= BARS["motion_median_deg"]
+    out.append((f"motion error, lines alone, median <= {BARS['motion_median_deg']:g} deg per scan",
+                f"{_fmt(m['rot_median_deg'], '{:.3f}')} deg (p90 {_fmt(m['rot_p90_deg'], '{:.3f}')})", ok))
+    t = times_summary(result.update_times["lines alone"])
+    out.append((f"mapper update (tracking + motion, lines alone) median <= {BARS['update_median_ms']:g} ms per scan",
+                f"{_fmt(t['median_ms'], '{:.3f}')} ms (p90 {_fmt(t['p90_ms'], '{:.3f}')})",
+                t["median_ms"] <= BARS["update_median_ms"] if t["n"] else None))
+    return out
+
+
+# --------------------------------------------------------------------------- real logs
+
+@dataclass
+class PoseLog:
+    """A real log's scans with poses: ``scans`` (:class:`mapping.carmen.CarmenScan`, those from
+    the first ODOM record on), ``max_range`` m, ``skipped`` scans before the first ODOM
+    record, ``total`` scans in the log, ``problem`` what was wrong with it ("" if sound)."""
+
+    name: str
+    scans: list
+    max_range: float
+    total: int
+    skipped: int = 0
+    problem: str = ""
+
+
+@dataclass
+class RealTracking:
+    """One real log's tracking figures; ``reason`` says why it is not applicable ("" when it is).
+    ``rpe`` {source: (translation m, rotation rad, travelled m)} for :data:`REAL_SOURCES`;
+    ``map_tally`` / ``lines_tally`` the PLE tallies of the final map and of the per-scan lines;
+    ``update_times`` {source: [s]}; ``extract_times`` [s]."""
+
+    name: str
+    reason: str = ""
+    scans: int = 0
+    total: int = 0
+    skipped: int = 0
+    problem: str = ""
+    rpe: dict = field(default_factory=dict)
+    map_tally: PLETally = field(default_factory=PLETally)
+    lines_tally: PLETally = field(default_factory=PLETally)
+    map_lines: int = 0
+    update_times: dict = field(default_factory=dict)
+    extract_times: list = field(default_factory=list)
+
+
+def read_pose_log(path: Path, limit: int | None = None) -> tuple[PoseLog | None, str]:
+    """(the log, "") of a CARMEN log with raw odometry and corrected poses, first ``limit``
+    scans (consecutive: motion needs them; None = all), or (None, why it is not applicable).
+
+    Raw odometry is the ODOM records (:attr:`mapping.carmen.CarmenScan.odometry`). The FLASER
+    poses count as corrected only when the log has ODOM records they differ from: a log
+    whose FLASER poses are all it has shows nothing that corrected them."""
+    from mapping.carmen import CarmenStats, read_carmen
+    from service.recordings import ReplayFormatError, detect_format
+
+    try:
+        fmt = detect_format(str(path))
+    except ReplayFormatError:
+        return None, "not a log"
+    except OSError as exc:
+        return None, f"unreadable: {exc}"
+    if fmt != "carmen":
+        return None, "a device capture: no poses"
+    stats = CarmenStats()
+    scans, problem = [], ""
+    try:
+        for scan in read_carmen(path, stats):
+            scans.append(scan)
+    except (EOFError, OSError, zlib.error) as exc:
+        problem = f"ends early ({type(exc).__name__})"
+    if not scans:
+        return None, "no scans"
+    if all(s.odometry is None for s in scans):
+        return None, ("no ODOM records: no raw odometry to compare with, and its FLASER poses are then "
+                      "all the poses it has, nothing shows they were corrected")
+    first = next(i for i, s in enumerate(scans) if s.odometry is not None)
+    kept = scans[first:]
+    if all(np.allclose(s.pose, s.odometry, atol=1e-9) for s in kept):
+        return None, "its FLASER poses are its ODOM records: not corrected"
+    if limit is not None:
+        kept = kept[:limit]
+    top, _ = carmen_max_range(stats.rules)
+    return PoseLog(path.name, kept, top, len(scans), first, problem), ""
+
+
+def run_real_tracking(logs: Sequence[PoseLog], progress: bool = True, mapper_params=None) -> list[RealTracking]:
+    """Per log: WSAC's lines of every scan, fed to a mapper with the raw odometry as prior,
+    one with lines alone and one given the corrected poses; the relative pose errors of the
+    first two and of the raw odometry against the corrected poses; the PLE tally of each
+    scan's lines and of the trusted-pose mapper's final map placed at the scan's corrected pose."""
+    from mapping import extract_lines
+    from mapping.mapper import LineMapper
+
+    out = []
+    for log in logs:
+        res = RealTracking(log.name, scans=len(log.scans), total=log.total, skipped=log.skipped, problem=log.problem)
+        if not log.scans:
+            res.reason = "no scans"
+            out.append(res)
+            continue
+        with contextlib.suppress(Exception):  # untimed warm-up: JIT, caches
+            extract_lines(log.scans[0].ranges, log.scans[0].angles, seed=0)
+        truth = np.array([sensor_pose(s.pose) for s in log.scans])
+        odometry = np.array([sensor_pose(s.odometry) for s in log.scans])
+        mappers = {"odom+lines": LineMapper(mapper_params), "lines": LineMapper(mapper_params),
+                   "log": LineMapper(mapper_params)}
+        res.update_times = {k: [] for k in mappers}
+        estimated = {"odom+lines": [], "lines": []}
+        bar = progress_bar(2 * len(log.scans), f"tracking {log.name}", progress)
+        try:
+            for i, scan in enumerate(log.scans):
+                t0 = time.perf_counter()
+                lines = extract_lines(scan.ranges, scan.angles, seed=i)
+                res.extract_times.append(time.perf_counter() - t0)
+                dr, valid = ray_errors(scan.ranges, scan.angles, lines, log.max_range)
+                res.lines_tally.add(dr, valid, lines)
+                for name, mapper in mappers.items():
+                    given = {"odom+lines": {"odometry": odometry[i]}, "lines": {}, "log": {"pose": truth[i]}}[name]
+                    t0 = time.perf_counter()
+                    step = mapper.update(lines, scan.ranges, scan.angles, stamp=scan.timestamp, sequence=i, **given)
+                    res.update_times[name].append(time.perf_counter() - t0)
+                    if name in estimated:
+                        estimated[name].append(step.pose.xytheta)
+                bar.update(1)
+            final = mappers["log"].map_lines()
+            res.map_lines = len(final)
+            for i, scan in enumerate(log.scans):
+                placed = map_in_scan_frame(final, truth[i])
+                dr, valid = ray_errors(scan.ranges, scan.angles, placed, log.max_range)
+                res.map_tally.add(dr, valid, placed)
+                bar.update(1)
+        finally:
+            bar.close()
+        res.rpe = {name: relative_pose_errors(est, truth) for name, est in estimated.items()}
+        res.rpe["odometry"] = relative_pose_errors(odometry, truth)
+        out.append(res)
+    return out
+
+
+def real_bars(res: RealTracking) -> list[tuple[str, str, bool | str | None]]:
+    """(bar, measured, verdict) of one real log: the odometry-prior RPE medians against raw
+    odometry's, the map's RMSE and f against the per-scan lines'."""
+    if res.reason:
+        return []
+    o, raw = rpe_summary(*res.rpe["odom+lines"]), rpe_summary(*res.rpe["odometry"])
+    out = []
+    for key, unit, fmt in (("trans_median_cm", "cm", "{:.2f}"), ("rot_median_deg", "deg", "{:.3f}")):
+        ratio = o[key] / raw[key] if raw[key] > 0 else math.nan
+        what = "translation" if key.startswith("trans") else "rotation"
+        out.append((f"{res.name}: RPE median with the odometry prior <= {BARS['rpe_ratio']:g} x raw odometry's ({what})",
+                    f"{_fmt(o[key], fmt)} / {_fmt(raw[key], fmt)} {unit} = "
+                    + (f"{ratio:.2f}x" if not math.isnan(ratio) else "no ratio (raw odometry's median is 0)"),
+                    None if math.isnan(ratio) else ratio <= BARS["rpe_ratio"]))
+    m, ln = res.map_tally.summary(), res.lines_tally.summary()
+    ratio = m["rmse_mm"] / ln["rmse_mm"] if ln["rmse_mm"] > 0 else math.nan
+    out.append((f"{res.name}: map ray-cast RMSE <= {BARS['map_rmse_ratio']:g} x the per-scan lines'",
+                f"{_fmt(m['rmse_mm'], '{:.1f}')} / {_fmt(ln['rmse_mm'], '{:.1f}')} mm = {_fmt(ratio)}x",
+                None if math.isnan(ratio) else ratio <= BARS["map_rmse_ratio"]))
+    ratio = m["f"] / ln["f"] if ln["f"] > 0 else math.nan
+    out.append((f"{res.name}: map f >= {BARS['map_f_ratio']:g} x the per-scan lines'",
+                f"{_fmt(m['f'], '{:.3f}')} / {_fmt(ln['f'], '{:.3f}')} = {_fmt(ratio)}x",
+                None if math.isnan(ratio) else ratio >= BARS["map_f_ratio"]))
+    return out
+
+
+def _fmt(v, fmt="{:.2f}") -> str:
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else fmt.format(v)
