@@ -1,0 +1,248 @@
+"""The tracking section of ``scanlines bench``: its metrics on cases with known answers, small
+runs of the synthetic path and of real logs, and the CLI."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mapping.fit import fit_tls, make_line
+from mapping.linemap import MapLine
+from mapping.lineset import LineSet, compose
+from service.benchmark.real_logs import PLETally, ray_errors
+from service.benchmark.report import format_tracking_real, format_tracking_synthetic
+from service.benchmark.synthetic import TOO_FEW, BenchConfig
+from service.benchmark.tracking import (
+    IdentityTally,
+    identity_stats,
+    line_walls,
+    map_in_scan_frame,
+    read_pose_log,
+    real_bars,
+    relative_motions,
+    relative_pose_errors,
+    rpe_summary,
+    run_real_tracking,
+    run_synthetic_tracking,
+    sensor_pose,
+    synthetic_bars,
+    wall_tracks,
+)
+from service.cli import main
+from tests._helpers import cli
+
+
+def _line(ranges, angles, idx):
+    idx = np.asarray(idx)
+    x, y = ranges[idx] * np.cos(angles[idx]), ranges[idx] * np.sin(angles[idx])
+    return make_line(x, y, idx, fit_tls(x, y))
+
+
+def _two_wall_scan():
+    """Wall 1: y = 2 for beams 0..59; wall 2: x = -3 for beams 60..99."""
+    angles = np.linspace(0.3, 2.8, 100)
+    wall_ids = np.where(np.arange(100) < 60, 1, 2)
+    ranges = np.where(wall_ids == 1, 2.0 / np.sin(angles), -3.0 / np.cos(angles))
+    return ranges, angles, wall_ids
+
+
+# --------------------------------------------------------------------------- identity
+
+def test_a_switch_is_counted_when_the_track_changes_between_consecutive_sightings():
+    # Scans 0-1 keep track 5, 1->2 switches to 7, 2-3 keep, 3 and 5 are not consecutive, 5->6 switches.
+    s = identity_stats([(0, 5), (1, 5), (2, 7), (3, 7), (5, 7), (6, 9)], scans=10)
+    assert s == {"sightings": 6, "pairs": 4, "switches": 2, "switches_per_1000": 200.0,
+                 "keep_pct": 50.0, "fragments": 3}
+    steady = identity_stats([(i, 4) for i in range(20)], scans=20)
+    assert steady["switches"] == 0 and steady["keep_pct"] == 100.0 and steady["fragments"] == 1
+    alone = identity_stats([(0, 1), (2, 2)], scans=3)  # never seen twice in a row: no pair to judge
+    assert alone["pairs"] == 0 and math.isnan(alone["keep_pct"]) and alone["fragments"] == 2
+
+
+def test_a_lines_wall_is_the_majority_of_its_clean_readings_and_a_wall_takes_its_longest_line():
+    ranges, angles, wall_ids = _two_wall_scan()
+    spurious = np.zeros(100, dtype=bool)
+    spurious[55:60] = True
+    # Line 0 on wall 1, line 1 a fragment of wall 1 (10 readings), line 2 across the corner:
+    # beams 50..64 are 10 of wall 1 (5 of them spurious) and 5 of wall 2.
+    lines = [_line(ranges, angles, range(0, 40)), _line(ranges, angles, range(40, 50)),
+             _line(ranges, angles, range(50, 65)), _line(ranges, angles, range(65, 100))]
+    walls, counts = line_walls(lines, wall_ids)
+    assert walls.tolist() == [1, 1, 1, 2] and counts.tolist() == [40, 10, 10, 35]
+    walls, counts = line_walls(lines, wall_ids, spurious)
+    assert walls.tolist() == [1, 1, 1, 2] and counts.tolist() == [40, 10, 5, 35]
+    all_spurious = np.ones(100, dtype=bool)
+    assert line_walls(lines[:1], wall_ids, all_spurious)[0].tolist() == [-1]
+    assert wall_tracks(walls, counts, [11, 12, 13, 14]) == {1: 11, 2: 14}
+
+
+def test_identity_tally_summarises_switches_fragments_and_keep_per_wall():
+    tally = IdentityTally()
+    for i in range(10):
+        tally.add(i, {1: 100, 2: 200 if i < 5 else 201})
+    s = tally.summary()
+    assert tally.scans == 10 and s["walls"] == 2 and s["pairs"] == 18 and s["switches"] == 1
+    assert s["max_switches_per_1000"] == 100.0 and s["mean_switches_per_1000"] == 50.0
+    assert s["min_keep_pct"] == pytest.approx(100 * 8 / 9) and s["pooled_keep_pct"] == pytest.approx(100 * 17 / 18)
+    assert s["mean_fragments"] == 1.5 and s["max_fragments"] == 2
+
+
+# --------------------------------------------------------------------------- motion
+
+def _path(n=12):
+    steps = np.column_stack([np.full(n - 1, 0.5), np.full(n - 1, 0.1), np.full(n - 1, 0.05)])
+    poses = [np.array([1.0, -2.0, 0.3])]
+    for step in steps:
+        poses.append(compose(poses[-1], step))
+    return np.array(poses), steps
+
+
+def test_rpe_of_identical_poses_is_zero_and_of_a_rigidly_moved_copy_too():
+    truth, steps = _path()
+    assert np.allclose(relative_motions(truth), steps)
+    for estimated in (truth, np.array([compose((5.0, 3.0, -2.0), p) for p in truth])):
+        trans, rot, travelled = relative_pose_errors(estimated, truth)
+        assert np.allclose(trans, 0.0, atol=1e-12) and np.allclose(rot, 0.0, atol=1e-12)
+        assert np.allclose(travelled, math.hypot(0.5, 0.1))
+
+
+def test_rpe_of_a_known_offset_per_step():
+    truth, steps = _path()
+    # Each estimated step is the true one followed by 3 cm sideways and 0.01 rad more.
+    estimated = [truth[0]]
+    for step in steps:
+        estimated.append(compose(estimated[-1], compose(step, (0.0, 0.03, 0.01))))
+    trans, rot, travelled = relative_pose_errors(np.array(estimated), truth)
+    assert np.allclose(trans, 0.03) and np.allclose(rot, 0.01)
+    s = rpe_summary(trans, rot, travelled)
+    assert s["pairs"] == 11 and s["trans_median_cm"] == pytest.approx(3.0) and s["trans_p90_cm"] == pytest.approx(3.0)
+    assert s["rot_median_deg"] == pytest.approx(math.degrees(0.01))
+    assert s["trans_cm_per_m"] == pytest.approx(3.0 / math.hypot(0.5, 0.1))
+    assert s["rot_deg_per_m"] == pytest.approx(math.degrees(0.01) / math.hypot(0.5, 0.1))
+    assert math.isnan(rpe_summary([], [], [])["trans_median_cm"])
+
+
+def test_sensor_pose_looks_along_the_robots_heading():
+    # A robot at (1, 2) heading +y: the scan frame's y axis (forward) is the world's +y.
+    x, y, theta = sensor_pose((1.0, 2.0, math.pi / 2))
+    assert (x, y) == pytest.approx((1.0, 2.0)) and theta == pytest.approx(0.0, abs=1e-12)
+
+
+# --------------------------------------------------------------------------- map consistency
+
+def test_the_maps_figures_equal_the_lines_when_the_map_is_those_lines():
+    ranges, angles, _ = _two_wall_scan()
+    ranges = ranges + np.random.default_rng(1).normal(0, 0.01, 100)
+    ranges[[20, 70]] = 1.0  # two readings in front of the walls
+    lines = [_line(ranges, angles, range(0, 60)), _line(ranges, angles, range(60, 100))]
+    pose = np.array([4.0, -1.5, 2.2])
+    world = LineSet.from_lines(lines).transformed(pose)
+    the_map = [MapLine(k, float(world.r[k]), float(world.alpha[k]), world.covariance[k],
+                       world.segments[world.segment_line == k], 1, 0.0) for k in range(len(lines))]
+    placed = map_in_scan_frame(the_map, pose)
+    expected, got = PLETally(), PLETally()
+    expected.add(*ray_errors(ranges, angles, lines, 30.0), lines)
+    got.add(*ray_errors(ranges, angles, placed, 30.0), placed)
+    e, g = expected.summary(), got.summary()
+    assert e["f"] > 0.9 and e["rmse_mm"] > 10.0  # the two readings in front count
+    for key in ("rmse_mm", "f", "far_per_scan", "segments_per_scan"):
+        assert g[key] == pytest.approx(e[key], rel=1e-9)
+    # The same map placed at a pose 20 cm off is no longer consistent.
+    shifted = PLETally()
+    off = map_in_scan_frame(the_map, compose(pose, (0.2, 0.0, 0.0)))
+    shifted.add(*ray_errors(ranges, angles, off, 30.0), off)
+    assert shifted.summary()["rmse_mm"] > 2 * e["rmse_mm"]
+
+
+# --------------------------------------------------------------------------- runs
+
+def test_synthetic_run_measures_every_scan_and_the_true_path():
+    result = run_synthetic_tracking(BenchConfig(scans=24, seed=3), progress=False)
+    assert set(result.identity) == {"trusted poses", "lines alone"}
+    assert all(t.scans == 24 for t in result.identity.values())
+    assert set(result.identity["trusted poses"].sightings) <= set(range(1, 13))  # the paper world's walls
+    trans, rot, travelled = result.motion
+    assert trans.shape == rot.shape == (23,)
+    from fixtures.world import paper_world, poses_along_path
+
+    path = poses_along_path(paper_world(), 24)
+    assert np.allclose(travelled, np.hypot(*np.diff(path[:, :2], axis=0).T))
+    assert len(result.extract_times) == 24 and all(len(t) == 24 for t in result.update_times.values())
+    bars = synthetic_bars(result)
+    assert len(bars) == 7
+    switch_verdicts = [ok for name, _, ok in bars if "switch" in name]
+    assert all(ok in (True, TOO_FEW) for ok in switch_verdicts)  # 24 scans: never a FAIL on switches
+    text = format_tracking_synthetic(result)
+    assert "## Tracking: synthetic path, 24 scans" in text and "| trusted poses | " in text
+    assert "Small sample: 24 scans" in text and "| LineMapper.update, lines alone |" in text
+
+
+def test_read_pose_log_says_why_a_log_is_not_applicable(tmp_path, shared_data):
+    log, why = read_pose_log(shared_data / "laserazos-sm3.clf.gz")
+    assert log is None and why.startswith("no ODOM records")
+    log, why = read_pose_log(shared_data / "lms200-real-38400.bin")
+    assert log is None and why == "a device capture: no poses"
+    ranges = " ".join(["2.5"] * 180)
+    text = "".join(f"ODOM {i * 0.1} 0.0 0.0 0 0 0 {i} host {i}\n"
+                   f"FLASER 180 {ranges} {i * 0.1} 0.0 0.0 {i * 0.1} 0.0 0.0 {i} host {i}\n" for i in range(3))
+    (tmp_path / "uncorrected.clf").write_text(text)
+    log, why = read_pose_log(tmp_path / "uncorrected.clf")
+    assert log is None and why == "its FLASER poses are its ODOM records: not corrected"
+    (tmp_path / "notes.txt").write_text("no log\n")
+    assert read_pose_log(tmp_path / "notes.txt") == (None, "not a log")
+
+
+def test_real_run_on_a_few_scans_of_a_log(shared_data):
+    log, why = read_pose_log(shared_data / "intel-lab.clf.gz", limit=4)
+    assert why == "" and len(log.scans) == 4 and log.total == 910
+    (res,) = run_real_tracking([log], progress=False)
+    truth = np.array([sensor_pose(s.pose) for s in log.scans])
+    odometry = np.array([sensor_pose(s.odometry) for s in log.scans])
+    for got, want in zip(res.rpe["odometry"], relative_pose_errors(odometry, truth), strict=True):
+        assert np.allclose(got, want)
+    assert rpe_summary(*res.rpe["odometry"])["trans_median_cm"] > 1.0  # raw odometry is not the corrected path
+    assert all(res.rpe[s][0].shape == (3,) for s in ("odom+lines", "lines", "odometry"))
+    assert res.map_tally.scans == res.lines_tally.scans == 4
+    assert res.lines_tally.summary()["f"] > 0.5
+    bars = real_bars(res)
+    assert [name.split(": ", 1)[0] for name, _, _ in bars] == ["intel-lab.clf.gz"] * 4
+    text = format_tracking_real([res], ["x.bin (a device capture: no poses)"])
+    assert "| intel-lab.clf.gz | odom+lines | 3 |" in text and "| intel-lab.clf.gz | odometry | 3 |" in text
+    assert "| intel-lab.clf.gz | map (final, corrected poses) | 4 |" in text
+    assert "Not applicable: x.bin (a device capture: no poses)." in text
+
+
+# --------------------------------------------------------------------------- CLI
+
+@pytest.mark.timeout(120)
+def test_cli_prints_the_tracking_tables_and_writes_the_png(tmp_path, capsys, shared_data):
+    out = tmp_path / "o"
+    assert main(["bench", "--scans", "12", "--no-conditions", "--no-furnished", "--methods", "wsac",
+                 "--out", str(out), "--no-progress", "--real-data", str(shared_data), "--real-scans", "3"]) == 0
+    text = capsys.readouterr().out
+    md = (out / "tracking.md").read_text()
+    synthetic, real = md.split("\n\n## Tracking: real logs")  # printed apart: the real logs' PLE between
+    assert synthetic in text and real.strip() in text
+    assert "## Tracking: synthetic path, 12 scans" in md and "## Tracking: real logs" in md
+    assert "| tracking bar | measured | |" in md
+    for log in ("intel-lab.clf.gz", "fr079.clf.gz"):
+        assert f"| {log} | odom+lines | 2 |" in md and f"{log}: 3 of " in md
+    assert "laserazos-sm3.clf.gz (no ODOM records" in md
+    data = (out / "tracking.png").read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
+
+
+def test_cli_no_tracking_writes_no_tracking_section(tmp_path, capsys):
+    assert main(["bench", "--scans", "3", "--no-conditions", "--no-furnished", "--methods", "wsac",
+                 "--out", str(tmp_path), "--no-progress", "--no-tracking"]) == 0
+    assert "## Tracking" not in capsys.readouterr().out and not (tmp_path / "tracking.md").exists()
+
+
+@pytest.mark.parametrize("option", ["--tracking-scans", "--tracking-real-scans"])
+def test_cli_bad_tracking_options_exit_2(tmp_path, option):
+    proc = cli("bench", "--scans", "2", "--no-conditions", "--no-progress", "--out", str(tmp_path),
+               option, "0", timeout=120)
+    assert proc.returncode == 2
+    assert f"{option} must be a whole number >= 1, got '0'" in proc.stderr and "Traceback" not in proc.stderr
