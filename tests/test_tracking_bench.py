@@ -16,6 +16,7 @@ from service.benchmark.report import format_tracking_real, format_tracking_synth
 from service.benchmark.synthetic import TOO_FEW, BenchConfig
 from service.benchmark.tracking import (
     IdentityTally,
+    RealTracking,
     identity_stats,
     line_walls,
     map_in_scan_frame,
@@ -154,6 +155,25 @@ def test_the_maps_figures_equal_the_lines_when_the_map_is_those_lines():
     off = map_in_scan_frame(the_map, compose(pose, (0.2, 0.0, 0.0)))
     shifted.add(*ray_errors(ranges, angles, off, 30.0), off)
     assert shifted.summary()["rmse_mm"] > 2 * e["rmse_mm"]
+
+
+def test_real_bars_judge_the_odometry_prior_against_raw_odometry_and_the_map_against_the_lines():
+    ranges, angles, _ = _two_wall_scan()
+    lines = [_line(ranges, angles, range(0, 60)), _line(ranges, angles, range(60, 100))]
+    lines_tally, empty_map = PLETally(), PLETally()
+    lines_tally.add(*ray_errors(ranges + 0.01, angles, lines, 30.0), lines)
+    empty_map.add(*ray_errors(ranges, angles, [], 30.0), [])
+    travelled = np.ones(5)
+    raw = (np.full(5, 0.04), np.full(5, 0.02), travelled)
+    half = (np.full(5, 0.02), np.full(5, 0.004), travelled)  # translation 0.5x (passes), rotation 0.2x
+    res = RealTracking("log", rpe={"odom+lines": half, "lines": raw, "odometry": raw},
+                       map_tally=lines_tally, lines_tally=lines_tally)
+    assert [ok for _, _, ok in real_bars(res)] == [True, True, True, True]
+    res.rpe["odom+lines"] = (np.full(5, 0.021), np.full(5, 0.004), travelled)  # 0.525x: above the bar
+    res.map_tally = empty_map  # a map no ray meets: f 0, no RMSE
+    verdicts = [ok for _, _, ok in real_bars(res)]
+    assert verdicts == [False, True, None, False]
+    assert real_bars(RealTracking("x", reason="a device capture: no poses")) == []
 
 
 # --------------------------------------------------------------------------- runs

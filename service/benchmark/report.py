@@ -272,6 +272,10 @@ def format_ple(result: RealResult, baseline: str = "smsm", sample: str = "") -> 
 
 # --------------------------------------------------------------------------- tracking
 
+def _ratio(a: float, b: float) -> float:
+    return a / b if b > 0 else math.nan
+
+
 def format_tracking_bars(bars) -> str:
     rows = ["| tracking bar | measured | |", "|---|---|---|"]
     rows += [f"| {name} | {text} | {verdict_word(ok)} |" for name, text, ok in bars]
@@ -324,12 +328,13 @@ def format_tracking_synthetic(result) -> str:
             f"| {m['pairs']} | {cell(m['trans_median_cm'])} | {cell(m['trans_p90_cm'])} | "
             f"{cell(m['rot_median_deg'], '{:.3f}')} | {cell(m['rot_p90_deg'], '{:.3f}')} | "
             f"{cell(m['trans_cm_per_m'])} | {cell(m['rot_deg_per_m'], '{:.3f}')} |", "",
-            "| time per scan, same run | median (ms) | p90 (ms) |", "|---|---|---|"]
+            "| time per scan, same run | median (ms) | p90 (ms) | median / WSAC's |", "|---|---|---|---|"]
     e = times_summary(result.extract_times)
-    out.append(f"| WSAC extract_lines | {cell(e['median_ms'], '{:.3f}')} | {cell(e['p90_ms'], '{:.3f}')} |")
+    out.append(f"| WSAC extract_lines | {cell(e['median_ms'], '{:.3f}')} | {cell(e['p90_ms'], '{:.3f}')} | 1.00 |")
     for name, times in result.update_times.items():
         t = times_summary(times)
-        out.append(f"| LineMapper.update, {name} | {cell(t['median_ms'], '{:.3f}')} | {cell(t['p90_ms'], '{:.3f}')} |")
+        out.append(f"| LineMapper.update, {name} | {cell(t['median_ms'], '{:.3f}')} | {cell(t['p90_ms'], '{:.3f}')} | "
+                   f"{cell(_ratio(t['median_ms'], e['median_ms']))} |")
     out += ["", "Wall-clock times of each call; LineMapper.update is tracking and motion (the registration "
             "runs only without trusted poses).", ""]
     if c.scans < MIN_SCANS_FOR_SWITCHES:
@@ -381,14 +386,15 @@ def format_tracking_real(results, skipped: Sequence[str] = ()) -> str:
             out.append(f"| {r.name} | {what} | {s['scans']} | {cell(s['rmse_mm'], '{:.1f}')} | {cell(s['f'], '{:.3f}')} | "
                        f"{cell(s['far_per_scan'])} | {cell(s['segments_per_scan'], '{:.1f}')} | "
                        f"{r.map_lines if tally is r.map_tally else '-'} |")
-    out += ["", "| time per scan, same run | log | median (ms) | p90 (ms) |", "|---|---|---|---|"]
+    out += ["", "| time per scan, same run | log | median (ms) | p90 (ms) | median / WSAC's |", "|---|---|---|---|---|"]
     for r in applicable:
         e = times_summary(r.extract_times)
-        out.append(f"| WSAC extract_lines | {r.name} | {cell(e['median_ms'], '{:.3f}')} | {cell(e['p90_ms'], '{:.3f}')} |")
+        out.append(f"| WSAC extract_lines | {r.name} | {cell(e['median_ms'], '{:.3f}')} | "
+                   f"{cell(e['p90_ms'], '{:.3f}')} | 1.00 |")
         for name, times in r.update_times.items():
             t = times_summary(times)
             out.append(f"| LineMapper.update, {name} | {r.name} | {cell(t['median_ms'], '{:.3f}')} | "
-                       f"{cell(t['p90_ms'], '{:.3f}')} |")
+                       f"{cell(t['p90_ms'], '{:.3f}')} | {cell(_ratio(t['median_ms'], e['median_ms']))} |")
     logs = "; ".join(f"{r.name}: {r.scans} of {r.total} scans"
                      + (f" (from the first ODOM record: {r.skipped} before it)" if r.skipped else "")
                      + (f" ({r.problem})" if r.problem else "") for r in applicable)
