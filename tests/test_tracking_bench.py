@@ -11,10 +11,11 @@ import pytest
 from mapping.fit import fit_tls, make_line
 from mapping.linemap import MapLine
 from mapping.lineset import LineSet, compose
-from service.benchmark.real_logs import PLETally, ray_errors
+from service.benchmark.real_logs import ray_errors
 from service.benchmark.report import format_tracking_real, format_tracking_synthetic
 from service.benchmark.synthetic import TOO_FEW, BenchConfig
 from service.benchmark.tracking import (
+    ConsistencyTally,
     IdentityTally,
     RealTracking,
     identity_stats,
@@ -136,22 +137,23 @@ def test_sensor_pose_looks_along_the_robots_heading():
 def test_the_maps_figures_equal_the_lines_when_the_map_is_those_lines():
     ranges, angles, _ = _two_wall_scan()
     ranges = ranges + np.random.default_rng(1).normal(0, 0.01, 100)
-    ranges[[20, 70]] = 1.0  # two readings in front of the walls
     lines = [_line(ranges, angles, range(0, 60)), _line(ranges, angles, range(60, 100))]
+    ranges[[20, 70]] = 1.0  # two readings in front of the walls, after the fit
     pose = np.array([4.0, -1.5, 2.2])
     world = LineSet.from_lines(lines).transformed(pose)
     the_map = [MapLine(k, float(world.r[k]), float(world.alpha[k]), world.covariance[k],
                        world.segments[world.segment_line == k], 1, 0.0) for k in range(len(lines))]
     placed = map_in_scan_frame(the_map, pose)
-    expected, got = PLETally(), PLETally()
+    expected, got = ConsistencyTally(), ConsistencyTally()
     expected.add(*ray_errors(ranges, angles, lines, 30.0), lines)
     got.add(*ray_errors(ranges, angles, placed, 30.0), placed)
     e, g = expected.summary(), got.summary()
-    assert e["f"] > 0.9 and e["rmse_mm"] > 10.0  # the two readings in front count
-    for key in ("rmse_mm", "f", "far_per_scan", "segments_per_scan"):
+    assert e["f"] > 0.9 and e["rmse_mm"] > 100.0  # the two readings in front count ...
+    assert e["far_per_scan"] == 2 and 5.0 < e["rmse_near_mm"] < 20.0  # ... and only they are gross
+    for key in ("rmse_mm", "f", "far_per_scan", "rmse_near_mm", "segments_per_scan"):
         assert g[key] == pytest.approx(e[key], rel=1e-9)
     # The same map placed at a pose 20 cm off is no longer consistent.
-    shifted = PLETally()
+    shifted = ConsistencyTally()
     off = map_in_scan_frame(the_map, compose(pose, (0.2, 0.0, 0.0)))
     shifted.add(*ray_errors(ranges, angles, off, 30.0), off)
     assert shifted.summary()["rmse_mm"] > 2 * e["rmse_mm"]
@@ -160,7 +162,7 @@ def test_the_maps_figures_equal_the_lines_when_the_map_is_those_lines():
 def test_real_bars_judge_the_odometry_prior_against_raw_odometry_and_the_map_against_the_lines():
     ranges, angles, _ = _two_wall_scan()
     lines = [_line(ranges, angles, range(0, 60)), _line(ranges, angles, range(60, 100))]
-    lines_tally, empty_map = PLETally(), PLETally()
+    lines_tally, empty_map = ConsistencyTally(), ConsistencyTally()
     lines_tally.add(*ray_errors(ranges + 0.01, angles, lines, 30.0), lines)
     empty_map.add(*ray_errors(ranges, angles, [], 30.0), [])
     travelled = np.ones(5)

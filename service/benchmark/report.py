@@ -377,14 +377,16 @@ def format_tracking_real(results, skipped: Sequence[str] = ()) -> str:
             "that scan: it is the map the run leaves (what a consumer keeps and the queryable answers), and "
             "every scan is judged against lines fused from every visit, so drift, duplicates and smeared "
             "extents after a loop count; the map at a scan holds that scan's own lines just fused and would "
-            "flatter it.", "",
-            "| log | what | scans | ray-cast RMSE (mm) | f | rays \\|dr\\| > 0.5 m per scan | segments/scan | "
-            "map lines |", "|---|---|---|---|---|---|---|---|"]
+            "flatter it. The RMSE of the rays within 0.5 m of their segment tells a misplaced map (high) from one "
+            "with segments where the laser saw through (low, with many rays beyond 0.5 m).", "",
+            "| log | what | scans | ray-cast RMSE (mm) | f | rays \\|dr\\| > 0.5 m per scan | "
+            "RMSE of \\|dr\\| <= 0.5 m (mm) | segments/scan | map lines |", "|---|---|---|---|---|---|---|---|---|"]
     for r in applicable:
         for what, tally in (("map (final, corrected poses)", r.map_tally), ("per-scan lines", r.lines_tally)):
             s = tally.summary()
             out.append(f"| {r.name} | {what} | {s['scans']} | {cell(s['rmse_mm'], '{:.1f}')} | {cell(s['f'], '{:.3f}')} | "
-                       f"{cell(s['far_per_scan'])} | {cell(s['segments_per_scan'], '{:.1f}')} | "
+                       f"{cell(s['far_per_scan'])} | {cell(s['rmse_near_mm'], '{:.1f}')} | "
+                       f"{cell(s['segments_per_scan'], '{:.1f}')} | "
                        f"{r.map_lines if tally is r.map_tally else '-'} |")
     out += ["", "| time per scan, same run | log | median (ms) | p90 (ms) | median / WSAC's |", "|---|---|---|---|---|"]
     for r in applicable:

@@ -41,7 +41,7 @@ import numpy as np
 from mapping.line import Segment
 from mapping.lineset import compose, wrap_angle
 from service.benchmark.progress import progress_bar
-from service.benchmark.real_logs import PLETally, carmen_max_range, ray_errors
+from service.benchmark.real_logs import FAR_DR, PLETally, carmen_max_range, ray_errors
 from service.benchmark.synthetic import TOO_FEW, BenchConfig, sensor_params
 
 #: The scan frame in the robot frame (x m, y m, theta rad): the laser looks forward.
@@ -219,6 +219,25 @@ def times_summary(seconds) -> dict:
 
 # --------------------------------------------------------------------------- the map in a scan
 
+@dataclass
+class ConsistencyTally(PLETally):
+    """The PLE ray-cast tally (:class:`service.benchmark.real_logs.PLETally`) and the RMSE of
+    the rays within :data:`service.benchmark.real_logs.FAR_DR` (m) of their segment: how well
+    the segments sit once the gross errors (a segment where the laser saw through) are set apart."""
+
+    sq_near_dr: float = 0.0  # sum of dr^2 over the rays with |dr| <= FAR_DR, m^2
+
+    def add(self, dr: np.ndarray, valid: np.ndarray, lines, cost: float = math.nan) -> None:
+        super().add(dr, valid, lines, cost)
+        near = dr[np.isfinite(dr) & (np.abs(np.nan_to_num(dr, nan=np.inf)) <= FAR_DR)]
+        self.sq_near_dr += float(near @ near)
+
+    def summary(self) -> dict:
+        near = self.hits - self.far
+        return {**super().summary(),
+                "rmse_near_mm": 1e3 * math.sqrt(self.sq_near_dr / near) if near else math.nan}
+
+
 @dataclass(frozen=True)
 class PlacedLine:
     """A map line's segments in a scan frame, as :func:`mapping.raycast.segment_end_points` reads them."""
@@ -344,7 +363,8 @@ class PoseLog:
 class RealTracking:
     """One real log's tracking figures; ``reason`` says why it is not applicable ("" when it is).
     ``rpe`` {source: (translation m, rotation rad, travelled m)} for :data:`REAL_SOURCES`;
-    ``map_tally`` / ``lines_tally`` the PLE tallies of the final map and of the per-scan lines;
+    ``map_tally`` / ``lines_tally`` the ray-cast tallies (:class:`ConsistencyTally`) of the final
+    map and of the per-scan lines;
     ``update_times`` {source: [s]}; ``extract_times`` [s]."""
 
     name: str
@@ -354,8 +374,8 @@ class RealTracking:
     skipped: int = 0
     problem: str = ""
     rpe: dict = field(default_factory=dict)
-    map_tally: PLETally = field(default_factory=PLETally)
-    lines_tally: PLETally = field(default_factory=PLETally)
+    map_tally: ConsistencyTally = field(default_factory=ConsistencyTally)
+    lines_tally: ConsistencyTally = field(default_factory=ConsistencyTally)
     map_lines: int = 0
     update_times: dict = field(default_factory=dict)
     extract_times: list = field(default_factory=list)
@@ -467,7 +487,7 @@ def real_bars(res: RealTracking) -> list[tuple[str, str, bool | str | None]]:
         what = "translation" if key.startswith("trans") else "rotation"
         out.append((f"{res.name}: RPE median with the odometry prior <= {BARS['rpe_ratio']:g} x raw odometry's ({what})",
                     f"{_fmt(o[key], fmt)} / {_fmt(raw[key], fmt)} {unit} = "
-                    + (f"{ratio:.2f}x" if not math.isnan(ratio) else "no ratio (raw odometry's median is 0)"),
+                    + (f"{ratio:.3f}x" if not math.isnan(ratio) else "no ratio (raw odometry's median is 0)"),
                     None if math.isnan(ratio) else ratio <= BARS["rpe_ratio"]))
     m, ln = res.map_tally.summary(), res.lines_tally.summary()
     ratio = m["rmse_mm"] / ln["rmse_mm"] if ln["rmse_mm"] > 0 else math.nan
