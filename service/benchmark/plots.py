@@ -303,7 +303,8 @@ def plot_tracking(synthetic, real=(), path: str | Path = "tracking.png") -> Path
             for source in REAL_SOURCES:
                 _cdf(ax, r.rpe[source][k] * scale, source, *styles[source])
             ax.axhline(0.5, color="0.7", lw=0.8)
-            _clip_x(ax, [r.rpe[source][k] * scale for source in REAL_SOURCES])
+            # Framed on the bar's two (the lines-alone tail reaches metres: its p90 is in the table).
+            _clip_x(ax, [r.rpe[source][k] * scale for source in ("odom+lines", "odometry")])
             ax.set_xlabel(f"relative pose error per scan pair ({unit})")
             ax.set_ylabel("fraction of pairs")
             ax.set_title(f"{r.name}: {len(r.rpe[REAL_SOURCES[0]][0])} pairs against the corrected poses", fontsize=9)
