@@ -14,7 +14,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["prepare_reference", "prepare_scan", "refine"]
+__all__ = ["fast_path", "finish", "prepare_reference", "prepare_scan", "refine"]
 
 
 @njit(cache=True)
@@ -276,3 +276,122 @@ def refine(s_alpha, s_r, ends, length, count, m1, m2, sigma2, r_alpha, r_r, norm
             for b in range(3):
                 info[a, b] = 0.0
     return pose, info, agree / total, matched
+
+
+@njit(cache=True)
+def _inverse3(a):
+    """The inverse of a 3x3 matrix (adjugate over determinant)."""
+    out = np.empty((3, 3))
+    out[0, 0] = a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]
+    out[0, 1] = a[0, 2] * a[2, 1] - a[0, 1] * a[2, 2]
+    out[0, 2] = a[0, 1] * a[1, 2] - a[0, 2] * a[1, 1]
+    out[1, 0] = a[1, 2] * a[2, 0] - a[1, 0] * a[2, 2]
+    out[1, 1] = a[0, 0] * a[2, 2] - a[0, 2] * a[2, 0]
+    out[1, 2] = a[0, 2] * a[1, 0] - a[0, 0] * a[1, 2]
+    out[2, 0] = a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]
+    out[2, 1] = a[0, 1] * a[2, 0] - a[0, 0] * a[2, 1]
+    out[2, 2] = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
+    det = a[0, 0] * out[0, 0] + a[0, 1] * out[1, 0] + a[0, 2] * out[2, 0]
+    for i in range(3):
+        for j in range(3):
+            out[i, j] /= det
+    return out
+
+
+@njit(cache=True)
+def _smallest_eigenvalue3(a):
+    """The smallest eigenvalue of a symmetric 3x3 matrix (closed form, trigonometric)."""
+    off = a[0, 1] * a[0, 1] + a[0, 2] * a[0, 2] + a[1, 2] * a[1, 2]
+    if off == 0.0:
+        return min(a[0, 0], a[1, 1], a[2, 2])
+    q = (a[0, 0] + a[1, 1] + a[2, 2]) / 3.0
+    d0, d1, d2 = a[0, 0] - q, a[1, 1] - q, a[2, 2] - q
+    p = math.sqrt((d0 * d0 + d1 * d1 + d2 * d2 + 2.0 * off) / 6.0)
+    if p == 0.0:
+        return q
+    b00, b11, b22 = d0 / p, d1 / p, d2 / p
+    b01, b02, b12 = a[0, 1] / p, a[0, 2] / p, a[1, 2] / p
+    half_det = 0.5 * (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02))
+    phi = math.acos(min(max(half_det, -1.0), 1.0)) / 3.0
+    return q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
+
+
+@njit(cache=True)
+def _rotate_covariance(cov, theta):
+    """R cov R^T with R the rotation by ``theta`` about z (x, y turn, theta stays); by hand:
+    numba's matrix product needs scipy."""
+    c, s = math.cos(theta), math.sin(theta)
+    rot = np.zeros((3, 3))
+    rot[0, 0], rot[0, 1], rot[1, 0], rot[1, 1], rot[2, 2] = c, -s, s, c, 1.0
+    tmp = np.zeros((3, 3))
+    for i in range(3):
+        for j in range(3):
+            for k in range(3):
+                tmp[i, j] += rot[i, k] * cov[k, j]
+    out = np.zeros((3, 3))
+    for i in range(3):
+        for j in range(3):
+            for k in range(3):
+                out[i, j] += tmp[i, k] * rot[j, k]
+    return out
+
+
+@njit(cache=True)
+def fast_path(s_alpha, s_r, s_segments, s_segment_line, s_points, s_point_line, s_n_points,
+              r_alpha, r_r, r_covariance, r_segments, r_segment_line, px, py, ptheta, prior_covariance,
+              sigma_floor, alpha_gate, r_gate, extent_margin, prior_sigmas, robust_scale, iterations, lever):
+    """`mapping.registration.register`'s fast path in one call: the prior's information,
+    the scan and the reference prepared, the refinement from the prior, the covariance and
+    the lines' weakest information. ``prior_covariance``: 3x3, reference frame.
+
+    Returns (pose (3,) and covariance (3,3) in the reference frame; the refinement's pose
+    (prior frame), the lines' information (3,3), support, matched and prior_d2 (the pose's
+    squared Mahalanobis distance from the prior), for the global search when the fast path's
+    answer does not stand; weakest: the smallest eigenvalue of the lines' information with
+    rotation at ``lever``)."""
+    cov = _rotate_covariance(prior_covariance, -ptheta)
+    for i in range(3):
+        for j in range(i + 1, 3):
+            v = 0.5 * (cov[i, j] + cov[j, i])
+            cov[i, j], cov[j, i] = v, v
+    cov[0, 0] += 1e-12
+    cov[1, 1] += 1e-12
+    cov[2, 2] += 1e-14
+    prior_info = _inverse3(cov)
+    ends, length, count, m1, m2, sigma2 = prepare_scan(s_alpha, s_r, s_segments, s_segment_line, s_points,
+                                                       s_point_line, s_n_points, sigma_floor)
+    la, lr, normal, lo, hi, var_r, _ = prepare_reference(r_alpha, r_r, r_covariance, r_segments, r_segment_line,
+                                                          px, py, ptheta)
+    widen_a = prior_sigmas * math.sqrt(cov[2, 2])
+    widen_r = prior_sigmas * math.sqrt(max(cov[0, 0], cov[1, 1]))
+    pose, info, support, matched = refine(s_alpha, s_r, ends, length, count, m1, m2, sigma2, la, lr, normal, lo,
+                                          hi, var_r, np.zeros(3), prior_info, alpha_gate, r_gate, extent_margin,
+                                          robust_scale, iterations, widen_a, widen_r)
+    prior_d2 = 0.0
+    for i in range(3):
+        for j in range(3):
+            prior_d2 += pose[i] * prior_info[i, j] * pose[j]
+    out, covariance, weakest = finish(px, py, ptheta, pose, info, prior_info, lever)
+    return out, covariance, pose, info, support, matched, prior_d2, weakest
+
+
+@njit(cache=True)
+def finish(px, py, ptheta, pose, info, prior_info, lever):
+    """(pose (3,), covariance (3,3), both in the reference frame, weakest) of a refinement's
+    ``pose`` (prior frame) and the lines' ``info``: see :func:`fast_path`."""
+    cov_local = _inverse3(info + prior_info)
+    for i in range(3):
+        for j in range(i + 1, 3):
+            v = 0.5 * (cov_local[i, j] + cov_local[j, i])
+            cov_local[i, j], cov_local[j, i] = v, v
+    scaled = info.copy()
+    for i in range(3):
+        scaled[i, 2] /= lever
+        scaled[2, i] /= lever
+    weakest = _smallest_eigenvalue3(scaled)
+    c, s = math.cos(ptheta), math.sin(ptheta)
+    out = np.empty(3)
+    out[0] = px + c * pose[0] - s * pose[1]
+    out[1] = py + s * pose[0] + c * pose[1]
+    out[2] = _wrap(ptheta + pose[2])
+    return out, _rotate_covariance(cov_local, ptheta), weakest

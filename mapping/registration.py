@@ -454,28 +454,22 @@ def register(scan: LineSet, reference: LineSet, prior=(0.0, 0.0, 0.0), prior_cov
     """
     p = params if params is not None else RegistrationParams()
     prior = np.asarray(prior, dtype=float).reshape(3)
+    kernels = _KERNELS if compiled is None else (_load() if compiled else None)
+    if kernels is not None and len(scan) and len(reference):
+        return _register_compiled(kernels, scan, reference, prior, prior_covariance, p)
     prior_cov_local, prior_info = _prior_information(prior, prior_covariance, p)
     rot = np.eye(3)
     rot[:2, :2] = _rotation(prior[2])
     if len(scan) == 0 or len(reference) == 0:
         cov = rot @ prior_cov_local @ rot.T
         return Motion(float(prior[0]), float(prior[1]), float(prior[2]), cov, True, 0)
-    kernels = _KERNELS if compiled is None else (_load() if compiled else None)
-    lines = _prepare_scan(scan, p.sigma_floor) if kernels is None else _prepare_scan_compiled(kernels, scan, p.sigma_floor)
-    ref = _prepare_reference(reference, prior) if kernels is None else _prepare_reference_compiled(kernels, reference, prior)
+    lines = _prepare_scan(scan, p.sigma_floor)
+    ref = _prepare_reference(reference, prior)
     widen = (p.prior_sigmas * math.sqrt(prior_cov_local[2, 2]),
              p.prior_sigmas * math.sqrt(max(prior_cov_local[0, 0], prior_cov_local[1, 1])))
-    refine = _refine if kernels is None else partial(_refine_compiled, kernels)
-    best = refine(lines, ref, np.zeros(3), prior_info, p, widen)
+    best = _refine(lines, ref, np.zeros(3), prior_info, p, widen)
     if best.support < p.accept_support:
-        hyps = _hypotheses(lines, ref, p)
-        scores = _score(lines, ref, hyps, p)
-        order = np.argsort(-scores, kind="stable")[: p.refine_best]
-        fits = [best] + [refine(lines, ref, hyps[k], prior_info, p) for k in order]
-        plausible = [f for f in fits if f.prior_d2 <= p.prior_gate] or fits
-        top = max(f.support for f in plausible)
-        near = [f for f in plausible if f.support >= top - p.tie_fraction]
-        best = min(near, key=lambda f: f.prior_d2)
+        best = _global_search(lines, ref, best, prior_info, p, _refine)
     info_lines = best.info
     cov_local = np.linalg.inv(info_lines + prior_info)
     cov_local = 0.5 * (cov_local + cov_local.T)
@@ -486,6 +480,20 @@ def register(scan: LineSet, reference: LineSet, prior=(0.0, 0.0, 0.0), prior_cov
     pose = compose(prior, best.pose)
     return Motion(float(pose[0]), float(pose[1]), float(pose[2]), rot @ cov_local @ rot.T, degenerate, best.matched,
                   best.support)
+
+
+def _global_search(lines: _Scan, ref: _Reference, best: _Fit, prior_info: np.ndarray, p: RegistrationParams,
+                   refine) -> _Fit:
+    """The best of the fast path's fit ``best`` and the refined hypotheses of the rotation
+    votes (see the module docstring)."""
+    hyps = _hypotheses(lines, ref, p)
+    scores = _score(lines, ref, hyps, p)
+    order = np.argsort(-scores, kind="stable")[: p.refine_best]
+    fits = [best] + [refine(lines, ref, hyps[k], prior_info, p) for k in order]
+    plausible = [f for f in fits if f.prior_d2 <= p.prior_gate] or fits
+    top = max(f.support for f in plausible)
+    near = [f for f in plausible if f.support >= top - p.tie_fraction]
+    return min(near, key=lambda f: f.prior_d2)
 
 
 # --------------------------------------------------------------------------- compiled path
@@ -508,6 +516,10 @@ def _load():
             _refine_compiled(_registration_numba, _prepare_scan_compiled(_registration_numba, probe, 0.005),
                              _prepare_reference_compiled(_registration_numba, lines, np.array([0.1, 0.1, 0.05])),
                              np.zeros(3), np.eye(3), RegistrationParams(), (0.1, 0.1))
+            _register_compiled(_registration_numba, probe, lines, np.array([0.1, 0.1, 0.05]), np.eye(3) * 0.01,
+                               RegistrationParams())
+        _finish(_registration_numba, np.zeros(3), _Fit(np.zeros(3), np.eye(3), 1.0, 3, 0.0), np.eye(3),
+                RegistrationParams())
         _KERNELS = _registration_numba
     return _KERNELS
 
@@ -553,3 +565,48 @@ def _refine_compiled(kernels, scan: _Scan, ref: _Reference, start: np.ndarray, p
         ref.normal, ref.lo, ref.hi, ref.var_r, np.asarray(start, dtype=float), np.ascontiguousarray(prior_info),
         p.alpha_gate, p.r_gate, p.extent_margin, p.robust_scale, p.iterations, float(widen[0]), float(widen[1]))
     return _Fit(pose, info, float(support), int(matched), float(pose @ prior_info @ pose))
+
+
+def _register_compiled(kernels, scan: LineSet, reference: LineSet, prior: np.ndarray, prior_covariance,
+                       p: RegistrationParams) -> Motion:
+    """:func:`register` on the compiled path: the fast path in one kernel call (prior,
+    preparation, refinement, covariance, degeneracy); the global search, when the fast
+    path's answer does not stand, as on the numpy path."""
+    if prior_covariance is None:
+        sx, st = p.default_prior_std
+        cov = np.diag([sx * sx, sx * sx, st * st])
+    else:
+        cov = np.asarray(prior_covariance, dtype=float)
+        if cov.shape != (3, 3) or not np.all(np.isfinite(cov)):
+            raise ValueError(f"prior_covariance must be a finite 3x3 matrix of (x, y, theta), got shape {cov.shape}")
+    pose, covariance, local, info, support, matched, prior_d2, weakest = kernels.fast_path(
+        _f64(scan.alpha), _f64(scan.r), _f64(scan.segments), _i64(scan.segment_line), _f64(scan.points),
+        _i64(scan.point_line), _i64(scan.n_points), _f64(reference.alpha), _f64(reference.r),
+        _f64(reference.covariance), _f64(reference.segments), _i64(reference.segment_line), float(prior[0]),
+        float(prior[1]), float(prior[2]), np.ascontiguousarray(cov), p.sigma_floor, p.alpha_gate, p.r_gate,
+        p.extent_margin, p.prior_sigmas, p.robust_scale, p.iterations, p.lever)
+    if support < p.accept_support:
+        prior_cov_local, prior_info = _prior_information(prior, prior_covariance, p)
+        lines = _prepare_scan_compiled(kernels, scan, p.sigma_floor)
+        ref = _prepare_reference_compiled(kernels, reference, prior)
+        best = _Fit(local, info, float(support), int(matched), float(prior_d2))
+        chosen = _global_search(lines, ref, best, prior_info, p, partial(_refine_compiled, kernels))
+        if chosen is not best:
+            pose, covariance, weakest = _finish(kernels, prior, chosen, prior_info, p)
+        support, matched = chosen.support, chosen.matched
+    degenerate = bool(matched == 0 or weakest < 1.0 / p.degenerate_std ** 2)
+    return Motion(float(pose[0]), float(pose[1]), float(pose[2]), covariance, degenerate, int(matched), float(support))
+
+
+def _finish(kernels, prior: np.ndarray, fit: _Fit, prior_info: np.ndarray, p: RegistrationParams):
+    """(pose, covariance (both reference frame), weakest) of a global search's fit."""
+    return kernels.finish(float(prior[0]), float(prior[1]), float(prior[2]), np.ascontiguousarray(fit.pose),
+                          np.ascontiguousarray(fit.info), np.ascontiguousarray(prior_info), p.lever)
+
+
+def _f64(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def _i64(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.int64)

@@ -193,3 +193,33 @@ def test_the_compiled_fast_path_gives_the_numpy_motion():
         assert np.allclose(numpy_motion.covariance, compiled_motion.covariance, rtol=1e-6, atol=1e-15)
         assert (numpy_motion.degenerate, numpy_motion.matched, numpy_motion.support) == \
             (compiled_motion.degenerate, compiled_motion.matched, pytest.approx(compiled_motion.support))
+
+
+def test_the_compiled_closed_form_algebra_matches_numpy():
+    pytest.importorskip("numba")
+    from mapping import _registration_numba as kernels
+
+    rng = np.random.default_rng(9)
+    for scale in (1.0, 1e-6, 1e6):
+        a = rng.normal(size=(3, 3))
+        spd = scale * (a @ a.T + 0.1 * np.eye(3))
+        assert np.allclose(kernels._inverse3(spd), np.linalg.inv(spd), rtol=1e-9)
+        assert kernels._smallest_eigenvalue3(spd) == pytest.approx(np.linalg.eigvalsh(spd)[0], rel=1e-6)
+        theta = float(rng.uniform(-math.pi, math.pi))
+        rot = np.eye(3)
+        rot[:2, :2] = [[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]]
+        assert np.allclose(kernels._rotate_covariance(spd, theta), rot @ spd @ rot.T, rtol=1e-12)
+    # a corridor's information: one direction (nearly) unconstrained, and a diagonal one
+    corridor = np.diag([4e4, 1e-3, 2e3])
+    corridor[0, 2] = corridor[2, 0] = 50.0
+    assert kernels._smallest_eigenvalue3(corridor) == pytest.approx(np.linalg.eigvalsh(corridor)[0], abs=1e-8)
+    assert kernels._smallest_eigenvalue3(np.diag([3.0, 0.5, 2.0])) == 0.5
+
+
+def test_the_compiled_path_without_a_prior_covariance_gives_the_numpy_motion():
+    pytest.importorskip("numba")
+    scan, reference = lineset(ROOM, (3.1, 1.7, 0.4)), lineset(ROOM, r_sigma=0.01)
+    numpy_motion = register(scan, reference, prior=(3.0, 1.8, 0.35), compiled=False)
+    compiled_motion = register(scan, reference, prior=(3.0, 1.8, 0.35), compiled=True)
+    assert np.allclose(numpy_motion.pose, compiled_motion.pose, atol=1e-9)
+    assert np.allclose(numpy_motion.covariance, compiled_motion.covariance, rtol=1e-6, atol=1e-15)
