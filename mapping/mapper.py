@@ -35,7 +35,7 @@ import numpy as np
 
 from mapping.line import Line
 from mapping.linemap import LineMap, MapLine
-from mapping.lineset import LineSet, compose, invert
+from mapping.lineset import LineSet
 from mapping.registration import Motion, RegistrationParams, register
 from mapping.tracking import TrackerParams
 
@@ -164,16 +164,14 @@ class LineMapper:
             cov, source, degenerate = np.zeros((3, 3)), "first", False
         else:
             if odometry is not None and self._odometry is not None:
-                step = compose(invert(self._odometry), odometry)
+                step = _between(self._odometry, odometry)
                 step_cov, source, fallback = self.params.odometry_covariance(step), "odom+lines", "odom"
             else:
                 step = self._velocity
                 step_cov, source, fallback = self.params.velocity_covariance(), "lines", "velocity"
-            prior = compose(self._pose, step)
+            prior = _compose(self._pose, step)
             # the step's covariance is in the previous sensor frame; the prior's in the world
-            rot = np.eye(3)
-            rot[:2, :2] = _rotation(self._pose[2])
-            prior_cov = rot @ step_cov @ rot.T
+            prior_cov = _rotated_covariance(step_cov, self._pose[2])
             reg = self.params.registration
             reference = self._reference(scan, prior)
             motion = register(scan, reference, prior=prior, prior_covariance=prior_cov, params=reg)
@@ -188,7 +186,7 @@ class LineMapper:
             else:
                 world_pose, cov, degenerate = motion.pose, motion.covariance, motion.degenerate
         if self._pose is not None:
-            self._velocity = compose(invert(self._pose), world_pose)
+            self._velocity = _between(self._pose, world_pose)
         self._pose = world_pose
         if odometry is not None:
             self._odometry = np.asarray(odometry, dtype=float)
@@ -221,9 +219,39 @@ class LineMapper:
         return self.map.map_lines()
 
 
-def _rotation(theta: float) -> np.ndarray:
+def _wrap(angle: float) -> float:
+    """``angle`` (rad) wrapped into (-pi, pi], as `mapping.lineset.wrap_angle` (scalar)."""
+    return math.pi - (math.pi - angle) % (2 * math.pi)
+
+
+def _compose(a, b) -> np.ndarray:
+    """`mapping.lineset.compose` of two poses, in scalar arithmetic (the mapper's per-scan
+    poses: numpy's per-call overhead is most of the cost)."""
+    ax, ay, at = float(a[0]), float(a[1]), float(a[2])
+    bx, by, bt = float(b[0]), float(b[1]), float(b[2])
+    c, s = math.cos(at), math.sin(at)
+    return np.array([ax + c * bx - s * by, ay + s * bx + c * by, _wrap(at + bt)])
+
+
+def _between(a, b) -> np.ndarray:
+    """The pose of ``b`` in the frame of ``a``: ``compose(invert(a), b)``, in scalar
+    arithmetic, step for step as those two (the same numbers to the last bit)."""
+    ax, ay, at = float(a[0]), float(a[1]), float(a[2])
+    c, s = math.cos(at), math.sin(at)
+    ix, iy, it = -c * ax - s * ay, s * ax - c * ay, _wrap(-at)
+    return _compose((ix, iy, it), b)
+
+
+def _rotated_covariance(cov: np.ndarray, theta: float) -> np.ndarray:
+    """R cov R^T, R the rotation by ``theta`` (rad) of (x, y); ``cov`` itself when it is
+    isotropic in (x, y) and uncorrelated with theta (as the odometry and constant-velocity
+    covariances are), which no rotation changes."""
+    if cov[0, 0] == cov[1, 1] and not (cov[0, 1] or cov[1, 0] or cov[0, 2] or cov[1, 2] or cov[2, 0] or cov[2, 1]):
+        return cov
+    rot = np.eye(3)
     c, s = math.cos(theta), math.sin(theta)
-    return np.array([[c, -s], [s, c]])
+    rot[:2, :2] = [[c, -s], [s, c]]
+    return rot @ cov @ rot.T
 
 
 def _subset(lines: LineSet, keep: np.ndarray) -> LineSet:
