@@ -18,12 +18,14 @@ the first odometry reading) or the given poses' frame.
 
 The prior's covariance grows with the odometry step's distance and rotation
 (``MapperParams.odometry_*``) or is the constant-velocity prediction's
-(``velocity_std``). The scan is registered (`mapping.registration.register`) to the map's
-confirmed tracks within reach of the prior pose; when those explain less of the scan than
-the registration's ``accept_support`` (new ground, tracks not yet confirmed), also to the
-previous scan's lines, and the better-supported motion wins. When no line matches at all,
-the pose is the prior's, with its covariance, ``degenerate`` and ``source`` ``odom`` or
-``velocity``.
+(``velocity_std``). The scan is registered (`mapping.registration.register`) to the previous
+scan's lines (world frame), or to the map's confirmed tracks while the previous scan has
+fewer than ``min_reference`` lines. ``MapperParams.reference="map"``: to the map's tracks
+within reach of the prior pose, and when those explain less of the scan than the
+registration's ``accept_support`` (new ground, tracks not yet confirmed) also to the
+previous scan's lines, the better-supported motion winning.
+When no line matches at all, the pose is the prior's, with its covariance, ``degenerate``
+and ``source`` ``odom`` or ``velocity``.
 """
 
 from __future__ import annotations
@@ -39,13 +41,16 @@ from mapping.lineset import LineSet
 from mapping.registration import Motion, RegistrationParams, register
 from mapping.tracking import TrackerParams
 
-__all__ = ["LineMapper", "MapperParams", "MapperStep", "Pose", "POSE_SOURCES"]
+__all__ = ["LineMapper", "MapperParams", "MapperStep", "Pose", "POSE_SOURCES", "REFERENCES"]
 
 #: What a published pose came from: ``lines`` (registration, constant-velocity prior),
 #: ``odom+lines`` (registration with the odometry as prior), ``odom`` (odometry only: the
 #: lines matched nothing), ``velocity`` (the constant-velocity prediction only: the lines
 #: matched nothing), ``log`` (a trusted pose, as given), ``first`` (the first scan).
 POSE_SOURCES = ("first", "lines", "odom+lines", "odom", "velocity", "log")
+
+#: What a scan is registered to first (`MapperParams.reference`).
+REFERENCES = ("previous", "map")
 
 
 @dataclass(frozen=True)
@@ -71,6 +76,7 @@ class MapperParams:
     odometry_per_metre: tuple[float, float] = (0.1, math.radians(5.0))
     odometry_per_rad: tuple[float, float] = (0.05, 0.15)
     velocity_std: tuple[float, float] = (0.3, math.radians(15.0))
+    reference: str = "previous"
     min_reference: int = 3
     reference_margin: float = 2.0
 
@@ -79,6 +85,8 @@ class MapperParams:
             value = getattr(self, name)
             if len(value) != 2 or not all(math.isfinite(v) and v >= 0 for v in value):
                 raise ValueError(f"MapperParams.{name} must be (metres, rad), both finite and >= 0, got {value!r}")
+        if self.reference not in REFERENCES:
+            raise ValueError(f"MapperParams.reference must be one of {', '.join(REFERENCES)}, got {self.reference!r}")
         if not (isinstance(self.min_reference, int) and self.min_reference >= 0):
             raise ValueError(f"MapperParams.min_reference must be an integer >= 0, got {self.min_reference!r}")
         if not (math.isfinite(self.reference_margin) and self.reference_margin >= 0):
@@ -173,14 +181,17 @@ class LineMapper:
             # the step's covariance is in the previous sensor frame; the prior's in the world
             prior_cov = _rotated_covariance(step_cov, self._pose[2])
             reg = self.params.registration
-            reference = self._reference(scan, prior)
-            motion = register(scan, reference, prior=prior, prior_covariance=prior_cov, params=reg)
-            if motion.support < reg.accept_support and reference is not self._previous and len(self._previous):
-                # the map does not explain the scan (new ground, tracks not yet confirmed): the
-                # previous scan may
-                again = register(scan, self._previous, prior=prior, prior_covariance=prior_cov, params=reg)
-                if again.support > motion.support:
-                    motion = again
+            if self.params.reference == "previous" and len(self._previous) >= self.params.min_reference:
+                motion = register(scan, self._previous, prior=prior, prior_covariance=prior_cov, params=reg)
+            else:
+                reference = self._reference(scan, prior)
+                motion = register(scan, reference, prior=prior, prior_covariance=prior_cov, params=reg)
+                if motion.support < reg.accept_support and reference is not self._previous and len(self._previous):
+                    # the map does not explain the scan (new ground, tracks not yet confirmed): the
+                    # previous scan may
+                    again = register(scan, self._previous, prior=prior, prior_covariance=prior_cov, params=reg)
+                    if again.support > motion.support:
+                        motion = again
             if motion.matched == 0:
                 world_pose, cov, degenerate, source = prior, motion.covariance, True, fallback
             else:

@@ -63,9 +63,10 @@ def test_a_static_sensor_stays_put():
     assert math.hypot(step.pose.x, step.pose.y) < 0.01 and abs(step.pose.theta) < math.radians(0.2)
 
 
-def test_lines_alone_follow_the_synthetic_path(short_path):
+@pytest.mark.parametrize("reference", ["previous", "map"])
+def test_lines_alone_follow_the_synthetic_path(short_path, reference):
     truth, scans = short_path
-    mapper = LineMapper()
+    mapper = LineMapper(MapperParams(reference=reference))
     estimate, sources = [], []
     for k, (lines, ranges) in enumerate(scans):
         step = mapper.update(lines, ranges, ANGLES, stamp=k / 75, sequence=k)
@@ -127,6 +128,38 @@ def test_bad_params_name_the_option():
         MapperParams(odometry_per_metre=(0.1, -1.0))
     with pytest.raises(ValueError, match=r"MapperParams.min_reference must be an integer >= 0"):
         MapperParams(min_reference=-1)
+    with pytest.raises(ValueError, match=r"MapperParams.reference must be one of previous, map, got 'tracks'"):
+        MapperParams(reference="tracks")
+
+
+def test_the_previous_scan_is_the_reference_and_the_map_after_a_scan_that_saw_little(short_path, monkeypatch):
+    import mapping.mapper as mapper_module
+
+    _, scans = short_path
+    mapper = LineMapper()
+    seen = []
+
+    def spy(scan, reference, **kwargs):
+        motion = mapper_module.register.__wrapped__(scan, reference, **kwargs)
+        seen.append((reference is mapper._previous, motion.support))
+        return motion
+
+    spy.__wrapped__ = mapper_module.register
+    monkeypatch.setattr(mapper_module, "register", spy)
+    for k, (lines, ranges) in enumerate(scans[:12]):
+        seen.clear()
+        mapper.update(lines, ranges, ANGLES, stamp=k / 75, sequence=k)
+        if k:
+            assert [first for first, _ in seen] == [True], "registered to the previous scan alone"
+    blind = LineMapper()
+    blind.update(scans[0][0], scans[0][1], ANGLES, pose=(0.0, 0.0, 0.0))
+    for _ in range(3):  # three more trusted scans confirm the map's tracks
+        blind.update(scans[0][0], scans[0][1], ANGLES, pose=(0.0, 0.0, 0.0))
+    blind.update(scans[0][0][:1], scans[0][1], ANGLES)  # a scan that saw one line: its successor uses the map
+    seen.clear()
+    mapper = blind
+    step = blind.update(scans[1][0], scans[1][1], ANGLES)
+    assert not seen[0][0] and seen[0][1] > 0.9 and step.pose.source == "lines"
 
 
 def test_odometry_prior_beats_raw_odometry_on_intel_lab(shared_data):
