@@ -14,7 +14,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["fast_path", "finish", "prepare_reference", "prepare_scan", "refine"]
+__all__ = ["fast_path", "finish", "score", "prepare_reference", "prepare_scan", "refine"]
 
 
 @njit(cache=True)
@@ -395,3 +395,38 @@ def finish(px, py, ptheta, pose, info, prior_info, lever):
     out[1] = py + s * pose[0] + c * pose[1]
     out[2] = _wrap(ptheta + pose[2])
     return out, _rotate_covariance(cov_local, ptheta), weakest
+
+
+@njit(cache=True)
+def score(s_alpha, s_r, ends, length, r_alpha, r_r, normal, lo, hi, poses, alpha_gate, r_gate, margin):
+    """(h,) the scan line length that agrees with the reference at each pose (prior
+    frame): see `mapping.registration._score`."""
+    h, n, m = poses.shape[0], s_alpha.shape[0], r_alpha.shape[0]
+    out = np.zeros(h)
+    for k in range(h):
+        x, y, th = poses[k, 0], poses[k, 1], poses[k, 2]
+        c, s = math.cos(th), math.sin(th)
+        total = 0.0
+        for i in range(n):
+            a = s_alpha[i] + th
+            rr = s_r[i] + x * math.cos(a) + y * math.sin(a)
+            e0x = ends[i, 0, 0] * c - ends[i, 0, 1] * s + x
+            e0y = ends[i, 0, 0] * s + ends[i, 0, 1] * c + y
+            e1x = ends[i, 1, 0] * c - ends[i, 1, 1] * s + x
+            e1y = ends[i, 1, 0] * s + ends[i, 1, 1] * c + y
+            for j in range(m):
+                da = _wrap(a - r_alpha[j])
+                rs = rr
+                if abs(da) > math.pi / 2:
+                    da = _wrap(da - math.pi)
+                    rs = -rr
+                if abs(da) > alpha_gate or abs(rs - r_r[j]) > r_gate:
+                    continue
+                dx, dy = -normal[j, 1], normal[j, 0]
+                u0 = e0x * dx + e0y * dy
+                u1 = e1x * dx + e1y * dy
+                if max(u0, u1) >= lo[j] - margin and min(u0, u1) <= hi[j] + margin:
+                    total += length[i]
+                    break
+        out[k] = total
+    return out

@@ -483,11 +483,11 @@ def register(scan: LineSet, reference: LineSet, prior=(0.0, 0.0, 0.0), prior_cov
 
 
 def _global_search(lines: _Scan, ref: _Reference, best: _Fit, prior_info: np.ndarray, p: RegistrationParams,
-                   refine) -> _Fit:
+                   refine, score=None) -> _Fit:
     """The best of the fast path's fit ``best`` and the refined hypotheses of the rotation
-    votes (see the module docstring)."""
+    votes (see the module docstring); ``score``: :func:`_score` or its compiled twin."""
     hyps = _hypotheses(lines, ref, p)
-    scores = _score(lines, ref, hyps, p)
+    scores = (score or _score)(lines, ref, hyps, p)
     order = np.argsort(-scores, kind="stable")[: p.refine_best]
     fits = [best] + [refine(lines, ref, hyps[k], prior_info, p) for k in order]
     plausible = [f for f in fits if f.prior_d2 <= p.prior_gate] or fits
@@ -513,9 +513,10 @@ def _load():
         for points in (lines.points, np.zeros((0, 2))):
             probe = LineSet(lines.r, lines.alpha, lines.covariance, lines.segments, lines.segment_line, points,
                             lines.point_line[: len(points)], lines.n_points)
-            _refine_compiled(_registration_numba, _prepare_scan_compiled(_registration_numba, probe, 0.005),
-                             _prepare_reference_compiled(_registration_numba, lines, np.array([0.1, 0.1, 0.05])),
-                             np.zeros(3), np.eye(3), RegistrationParams(), (0.1, 0.1))
+            prepared = _prepare_scan_compiled(_registration_numba, probe, 0.005)
+            ref = _prepare_reference_compiled(_registration_numba, lines, np.array([0.1, 0.1, 0.05]))
+            _refine_compiled(_registration_numba, prepared, ref, np.zeros(3), np.eye(3), RegistrationParams(), (0.1, 0.1))
+            _score_compiled(_registration_numba, prepared, ref, np.zeros((2, 3)), RegistrationParams())
             _register_compiled(_registration_numba, probe, lines, np.array([0.1, 0.1, 0.05]), np.eye(3) * 0.01,
                                RegistrationParams())
         _finish(_registration_numba, np.zeros(3), _Fit(np.zeros(3), np.eye(3), 1.0, 3, 0.0), np.eye(3),
@@ -590,12 +591,18 @@ def _register_compiled(kernels, scan: LineSet, reference: LineSet, prior: np.nda
         lines = _prepare_scan_compiled(kernels, scan, p.sigma_floor)
         ref = _prepare_reference_compiled(kernels, reference, prior)
         best = _Fit(local, info, float(support), int(matched), float(prior_d2))
-        chosen = _global_search(lines, ref, best, prior_info, p, partial(_refine_compiled, kernels))
+        chosen = _global_search(lines, ref, best, prior_info, p, partial(_refine_compiled, kernels),
+                                partial(_score_compiled, kernels))
         if chosen is not best:
             pose, covariance, weakest = _finish(kernels, prior, chosen, prior_info, p)
         support, matched = chosen.support, chosen.matched
     degenerate = bool(matched == 0 or weakest < 1.0 / p.degenerate_std ** 2)
     return Motion(float(pose[0]), float(pose[1]), float(pose[2]), covariance, degenerate, int(matched), float(support))
+
+
+def _score_compiled(kernels, scan: _Scan, ref: _Reference, poses: np.ndarray, p: RegistrationParams) -> np.ndarray:
+    return kernels.score(scan.alpha, scan.r, scan.ends, scan.length, ref.alpha, ref.r, ref.normal, ref.lo, ref.hi,
+                         np.ascontiguousarray(poses, dtype=np.float64), p.alpha_gate, p.r_gate, p.extent_margin)
 
 
 def _finish(kernels, prior: np.ndarray, fit: _Fit, prior_info: np.ndarray, p: RegistrationParams):

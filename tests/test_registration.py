@@ -223,3 +223,21 @@ def test_the_compiled_path_without_a_prior_covariance_gives_the_numpy_motion():
     compiled_motion = register(scan, reference, prior=(3.0, 1.8, 0.35), compiled=True)
     assert np.allclose(numpy_motion.pose, compiled_motion.pose, atol=1e-9)
     assert np.allclose(numpy_motion.covariance, compiled_motion.covariance, rtol=1e-6, atol=1e-15)
+
+
+def test_the_compiled_score_gives_the_numpy_score():
+    pytest.importorskip("numba")
+    from mapping import _registration_numba as kernels
+    from mapping.registration import _prepare_reference, _prepare_scan, _score
+
+    rng = np.random.default_rng(4)
+    scan, reference = lineset(ROOM, (2.8, 2.1, 1.1), noise=0.005, rng=rng), lineset(ROOM, r_sigma=0.01)
+    prior = np.array([2.0, 1.5, 0.2])
+    lines, ref, p = _prepare_scan(scan, 0.005), _prepare_reference(reference, prior), RegistrationParams()
+    truth = compose(invert(prior), (2.8, 2.1, 1.1))
+    poses = np.vstack([truth, np.zeros(3), rng.normal(0, [0.5, 0.5, 0.5], (200, 3))])
+    expected = _score(lines, ref, poses, p)
+    got = kernels.score(lines.alpha, lines.r, lines.ends, lines.length, ref.alpha, ref.r, ref.normal, ref.lo, ref.hi,
+                        poses, p.alpha_gate, p.r_gate, p.extent_margin)
+    assert np.allclose(got, expected, rtol=1e-12, atol=1e-12)
+    assert got[0] == pytest.approx(lines.length.sum()) and got[1] < got[0]  # all agrees at the truth only
