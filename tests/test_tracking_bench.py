@@ -29,6 +29,7 @@ from service.benchmark.tracking import (
     run_real_tracking,
     run_synthetic_tracking,
     sensor_pose,
+    sighted_walls,
     synthetic_bars,
     wall_tracks,
 )
@@ -78,6 +79,19 @@ def test_a_lines_wall_is_the_majority_of_its_clean_readings_and_a_wall_takes_its
     all_spurious = np.ones(100, dtype=bool)
     assert line_walls(lines[:1], wall_ids, all_spurious)[0].tolist() == [-1]
     assert wall_tracks(walls, counts, [11, 12, 13, 14]) == {1: 11, 2: 14}
+
+
+def test_a_scan_sights_a_wall_only_with_enough_clean_readings_of_it():
+    ranges, _, wall_ids = _two_wall_scan()  # 60 readings of wall 1, 40 of wall 2
+    wall_ids = wall_ids.copy()
+    wall_ids[:5] = 0  # beams that hit nothing straight
+    spurious = np.zeros(100, dtype=bool)
+    spurious[60:80] = True  # wall 2 keeps 20 clean readings
+    ranges = ranges.copy()
+    ranges[80:86] = np.nan  # ... and then 14
+    assert sighted_walls(wall_ids, spurious, ranges, min_clean=15) == {1}
+    assert sighted_walls(wall_ids, spurious, ranges, min_clean=14) == {1, 2}
+    assert sighted_walls(wall_ids, np.ones(100, dtype=bool), ranges, min_clean=1) == set()
 
 
 def test_identity_tally_summarises_switches_fragments_and_keep_per_wall():
@@ -192,6 +206,16 @@ def test_synthetic_run_measures_every_scan_and_the_true_path():
     path = poses_along_path(paper_world(), 24)
     assert np.allclose(travelled, np.hypot(*np.diff(path[:, :2], axis=0).T))
     assert len(result.extract_times) == 24 and all(len(t) == 24 for t in result.update_times.values())
+    from mapping.registration import compiled_loaded
+    from service.benchmark.synthetic import simulate
+
+    assert compiled_loaded()  # timed as the service runs it, not the numpy fallback
+    scans = simulate(BenchConfig(scans=24, seed=3))
+    sighted = [sighted_walls(s.wall_ids, s.spurious, s.ranges, BenchConfig().min_clean) for s in scans]
+    for tally in result.identity.values():
+        for wall, seen in tally.sightings.items():
+            assert all(wall in sighted[i] for i, _ in seen)
+        assert tally.sightings
     bars = synthetic_bars(result)
     assert len(bars) == 7
     switch_verdicts = [ok for name, _, ok in bars if "switch" in name]

@@ -297,7 +297,8 @@ def format_tracking_synthetic(result) -> str:
            f"The paper world's path (seed {c.seed}, sigma {c.sigma * 100:g} cm, spurious {c.spurious * 100:g} %), "
            "WSAC's lines fed to mapping.mapper.LineMapper given the true sensor poses (trusted poses) and given "
            "nothing (lines alone). A line's wall is the majority wall of its clean readings; a wall's line in a scan "
-           "is the line with most of them. A switch: the wall's track changes between consecutive scans that both "
+           f"is the line with most of them; a scan sights a wall with >= {c.min_clean} clean readings of it. "
+           "A switch: the wall's track changes between consecutive scans that both "
            "have a line for it (per wall, per 1000 scans of the run); keep: the share of such pairs with the same "
            "track; fragments: distinct tracks of the wall over the run.", "",
            "| poses | walls | consecutive pairs | switches | switches/wall/1000 scans (worst, mean) | "

@@ -5,7 +5,9 @@ Synthetic path (:func:`run_synthetic_tracking`): the paper world's scans
 (:func:`service.benchmark.synthetic.simulate`, ground-truth wall per reading), WSAC's lines,
 fed to two mappers: one given the true sensor poses (``pose=``), one given nothing (lines
 alone). A line's wall is the majority wall of its clean readings; a wall's line in a scan
-is the line with most of its readings. Per wall:
+is the line with most of its readings; a scan sights a wall when it has at least
+``BenchConfig.min_clean`` clean readings of it (:func:`sighted_walls`), the rule of the
+bench's detection statistics. Per wall:
 
 - an *identity switch*: the track of the wall's line changes between consecutive scans
   that both have a line for it; reported per 1000 scans of the run;
@@ -98,6 +100,17 @@ def wall_tracks(walls: np.ndarray, counts: np.ndarray, track_ids: Sequence[int])
         if wall > 0 and count > best.get(wall, (-1, 0))[0]:
             best[wall] = (count, int(track))
     return {w: t for w, (_, t) in best.items()}
+
+
+def sighted_walls(wall_ids: np.ndarray, spurious: np.ndarray, ranges: np.ndarray, min_clean: int) -> set[int]:
+    """The walls (id > 0) a scan sees with at least ``min_clean`` clean readings (not
+    ``spurious``, finite ``ranges``): the walls the bench's detection statistics count in
+    that scan (:attr:`service.benchmark.synthetic.BenchConfig.min_clean`). Fewer readings give
+    a line whose (r, alpha) may be decimetres off the wall, which a tracker rightly does not
+    associate; such a scan is no sighting of the wall for the identity figures."""
+    clean = ~np.asarray(spurious, dtype=bool) & np.isfinite(ranges)
+    ids, n = np.unique(np.asarray(wall_ids)[clean], return_counts=True)
+    return {int(w) for w, k in zip(ids.tolist(), n.tolist(), strict=True) if w > 0 and k >= min_clean}
 
 
 def identity_stats(sightings: Sequence[tuple[int, int]], scans: int) -> dict:
@@ -282,11 +295,13 @@ def run_synthetic_tracking(config: BenchConfig, progress: bool = True, mapper_pa
     from mapping import extract_lines
     from mapping.mapper import LineMapper
     from service.benchmark.synthetic import simulate
+    from service.warmup import load_tracking_kernels
 
     scans = simulate(config, world)
     angles = config.angles()
     params = sensor_params("wsac", config.sigma)
     extract_lines(scans[0].ranges, angles, seed=config.seed, params=params)  # untimed: JIT, caches
+    load_tracking_kernels()  # untimed: the compiled kernels the service runs (else numpy registration)
     mappers = {"trusted poses": LineMapper(mapper_params), "lines alone": LineMapper(mapper_params)}
     identity = {k: IdentityTally() for k in mappers}
     times: dict[str, list] = {k: [] for k in mappers}
@@ -298,13 +313,15 @@ def run_synthetic_tracking(config: BenchConfig, progress: bool = True, mapper_pa
             lines = extract_lines(scan.ranges, angles, seed=config.seed * 100_003 + i, params=params)
             extract_times.append(time.perf_counter() - t0)
             walls, counts = line_walls(lines, scan.wall_ids, scan.spurious)
+            sighted = sighted_walls(scan.wall_ids, scan.spurious, scan.ranges, config.min_clean)
             true_pose = sensor_pose(scan.pose)
             for name, mapper in mappers.items():
                 given = {"pose": true_pose} if name == "trusted poses" else {}
                 t0 = time.perf_counter()
                 step = mapper.update(lines, scan.ranges, angles, stamp=i * SCAN_PERIOD, sequence=i, **given)
                 times[name].append(time.perf_counter() - t0)
-                identity[name].add(i, wall_tracks(walls, counts, step.track_ids))
+                identity[name].add(i, {w: t for w, t in wall_tracks(walls, counts, step.track_ids).items()
+                                       if w in sighted})
                 if name == "lines alone":
                     estimated.append(step.pose.xytheta)
             truth.append(true_pose)
