@@ -574,3 +574,97 @@ def merge_rows(a, b, cost, ids, r, alpha, cov, ext, ext_n, hits, misses, last_se
             status[keep] = confirmed
         into[drop] = keep
     return into
+
+
+def add_pose_term(line_cov, alpha, ox, oy, pose_cov):
+    """(n, 2, 2) ``line_cov`` plus J P J^T: the pose covariance P (3x3 of x m, y m, theta
+    rad) of the origin (``ox``, ``oy``) propagated into world lines (alpha rad) seen from
+    it, J = d(r, alpha)/d(x, y, theta) = [[cos alpha, sin alpha, -ox sin alpha + oy cos alpha],
+    [0, 0, 1]]."""
+    out = np.empty_like(line_cov)
+    for i in range(alpha.size):
+        c, s = math.cos(alpha[i]), math.sin(alpha[i])
+        j0, j1, j2 = c, s, -ox * s + oy * c
+        p0 = j0 * pose_cov[0, 0] + j1 * pose_cov[1, 0] + j2 * pose_cov[2, 0]
+        p1 = j0 * pose_cov[0, 1] + j1 * pose_cov[1, 1] + j2 * pose_cov[2, 1]
+        p2 = j0 * pose_cov[0, 2] + j1 * pose_cov[1, 2] + j2 * pose_cov[2, 2]
+        out[i, 0, 0] = line_cov[i, 0, 0] + (p0 * j0 + p1 * j1 + p2 * j2)
+        out[i, 0, 1] = line_cov[i, 0, 1] + p2
+        out[i, 1, 0] = line_cov[i, 1, 0] + p2
+        out[i, 1, 1] = line_cov[i, 1, 1] + pose_cov[2, 2]
+    return out
+
+
+def merge_candidates(rows, cog_a, cog_b, ids, tr_r, tr_a, tr_cov, ext, ext_n, gate, gap, ox, oy, pose_cov):
+    """(a, b, cost): the pairs of `merge_pairs` for ``rows``, then the track pairs of
+    (``cog_a``, ``cog_b``) (ids, ``ids`` sorted) that one line was compatible with, both
+    still in the map, when they are within ``gate`` of each other (squared Mahalanobis),
+    each covariance widened by the pose covariance ``pose_cov`` of the origin (``ox``,
+    ``oy``) propagated into the second's line."""
+    first, second, cost = merge_pairs(rows, tr_r, tr_a, tr_cov, ext, ext_n, gate, gap)
+    n_cog = cog_a.size
+    if n_cog == 0:
+        return first, second, cost
+    n0 = first.size
+    out_a = np.empty(n0 + n_cog, np.int64)
+    out_b = np.empty(n0 + n_cog, np.int64)
+    out_c = np.empty(n0 + n_cog)
+    out_a[:n0], out_b[:n0], out_c[:n0] = first, second, cost
+    n = n0
+    last = ids.size - 1
+    for k in range(n_cog):
+        a = min(np.searchsorted(ids, cog_a[k]), last)
+        b = min(np.searchsorted(ids, cog_b[k]), last)
+        if ids[a] != cog_a[k] or ids[b] != cog_b[k] or ext_n[a] == 0 or ext_n[b] == 0:
+            continue
+        c, s = math.cos(tr_a[b]), math.sin(tr_a[b])
+        j0, j1, j2 = c, s, -ox * s + oy * c
+        p0 = j0 * pose_cov[0, 0] + j1 * pose_cov[1, 0] + j2 * pose_cov[2, 0]
+        p1 = j0 * pose_cov[0, 1] + j1 * pose_cov[1, 1] + j2 * pose_cov[2, 1]
+        p2 = j0 * pose_cov[0, 2] + j1 * pose_cov[1, 2] + j2 * pose_cov[2, 2]
+        s00 = tr_cov[a, 0, 0] + tr_cov[b, 0, 0] + 2.0 * (p0 * j0 + p1 * j1 + p2 * j2)
+        s01 = tr_cov[a, 0, 1] + tr_cov[b, 0, 1] + 2.0 * p2
+        s11 = tr_cov[a, 1, 1] + tr_cov[b, 1, 1] + 2.0 * pose_cov[2, 2]
+        straight = (tr_a[a] - tr_a[b] + math.pi) % _TWO_PI - math.pi
+        flipped = (tr_a[a] - tr_a[b]) % _TWO_PI - math.pi
+        if abs(flipped) < abs(straight):
+            dr, da, s01 = -tr_r[a] - tr_r[b], flipped, -s01
+        else:
+            dr, da = tr_r[a] - tr_r[b], straight
+        d2 = (s11 * dr * dr - 2.0 * s01 * dr * da + s00 * da * da) / (s00 * s11 - s01 * s01)
+        if d2 <= gate:
+            out_a[n], out_b[n], out_c[n] = a, b, d2
+            n += 1
+    return out_a[:n], out_b[:n], out_c[:n]
+
+
+def mapped_lines(status, tentative, r, alpha, cov, ext, ext_n, hits):
+    """The rows not ``tentative`` with some extent: (rows, r, alpha, cov, hits) of those
+    rows, (k, 2, 2) the world end points of their valid extent intervals and (k,) the
+    position in rows each belongs to."""
+    n_rows, n_segs = 0, 0
+    for j in range(status.size):
+        if status[j] != tentative and ext_n[j] > 0:
+            n_rows += 1
+            n_segs += ext_n[j]
+    rows = np.empty(n_rows, np.int64)
+    out_r, out_a, out_cov = np.empty(n_rows), np.empty(n_rows), np.empty((n_rows, 2, 2))
+    out_hits = np.empty(n_rows, np.intp)
+    segs = np.empty((n_segs, 2, 2))
+    owner = np.empty(n_segs, np.intp)
+    q, k = 0, 0
+    for j in range(status.size):
+        if status[j] == tentative or ext_n[j] == 0:
+            continue
+        rows[q], out_r[q], out_a[q], out_hits[q] = j, r[j], alpha[j], hits[j]
+        out_cov[q] = cov[j]
+        c, s = math.cos(alpha[j]), math.sin(alpha[j])
+        fx, fy = r[j] * c, r[j] * s
+        for e in range(ext_n[j]):
+            lo, hi = ext[j, e, 0], ext[j, e, 1]
+            segs[k, 0, 0], segs[k, 0, 1] = fx + lo * -s, fy + lo * c
+            segs[k, 1, 0], segs[k, 1, 1] = fx + hi * -s, fy + hi * c
+            owner[k] = q
+            k += 1
+        q += 1
+    return rows, out_r, out_a, out_cov, out_hits, segs, owner

@@ -14,7 +14,8 @@ from numba import njit
 
 from mapping import _linemap_kernel
 
-__all__ = ["KERNELS", "assign_dense", "merge_rows", "associate", "bookkeep", "carve", "fuse", "gate_pairs", "merge_pairs", "predict", "subtract"]
+__all__ = ["KERNELS", "assign_dense", "merge_rows", "associate", "bookkeep", "carve", "fuse", "gate_pairs", "merge_pairs", "predict", "subtract", "add_pose_term", "merge_candidates",
+           "mapped_lines"]
 
 KERNELS = tuple(name for name, value in vars(_linemap_kernel).items()
                 if isinstance(value, types.FunctionType) and value.__module__ == _linemap_kernel.__name__)
@@ -36,3 +37,6 @@ assign_dense = _namespace["assign_dense"]
 associate = _namespace["associate"]
 bookkeep = _namespace["bookkeep"]
 merge_rows = _namespace["merge_rows"]
+add_pose_term = _namespace["add_pose_term"]
+merge_candidates = _namespace["merge_candidates"]
+mapped_lines = _namespace["mapped_lines"]

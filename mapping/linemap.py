@@ -110,19 +110,6 @@ class _State:
     def take(self, rows) -> _State:
         return _State(*(getattr(self, f)[rows] for f in _FIELDS))
 
-    def segments(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(k, 2, 2) world end points of the valid extent intervals of ``rows``, and (k,)
-        the position in ``rows`` each belongs to."""
-        k = self.ext.shape[1]
-        valid = np.arange(k)[None, :] < self.ext_n[rows][:, None]
-        owner, slot = np.nonzero(valid)
-        row = rows[owner]
-        c, s = np.cos(self.alpha[row]), np.sin(self.alpha[row])
-        foot = self.r[row, None] * np.column_stack([c, s])
-        d = np.column_stack([-s, c])
-        lo, hi = self.ext[row, slot, 0], self.ext[row, slot, 1]
-        return np.stack([foot + lo[:, None] * d, foot + hi[:, None] * d], axis=1), owner
-
 
 _FIELDS = tuple(_State.__dataclass_fields__)
 
@@ -144,16 +131,16 @@ _KERNELS = None
 
 def _pose_term(alpha: np.ndarray, origin, pose_cov: np.ndarray) -> np.ndarray:
     """(n, 2, 2) J P J^T: the pose covariance P (3x3 of x m, y m, theta rad) of ``origin``
-    propagated into world lines (alpha rad) seen from it, J = d(r, alpha)/d(x, y, theta)
-    = [[cos alpha, sin alpha, -x sin alpha + y cos alpha], [0, 0, 1]]."""
-    c, s = np.cos(alpha), np.sin(alpha)
-    jac = np.column_stack([c, s, -float(origin[0]) * s + float(origin[1]) * c])  # the r row
-    jp = jac @ pose_cov
-    out = np.empty((len(alpha), 2, 2))
-    out[:, 0, 0] = np.einsum("ij,ij->i", jp, jac)
-    out[:, 0, 1] = out[:, 1, 0] = jp[:, 2]
-    out[:, 1, 1] = pose_cov[2, 2]
-    return out
+    propagated into world lines (alpha rad) seen from it (`mapping._linemap_kernel.add_pose_term`)."""
+    alpha = np.ascontiguousarray(alpha, dtype=float)
+    return _kernels().add_pose_term(np.zeros((alpha.size, 2, 2)), alpha, float(origin[0]), float(origin[1]),
+                                    np.ascontiguousarray(pose_cov, dtype=float))
+
+
+def _mapped(st: _State):
+    """(rows, r, alpha, cov, hits, segments, owner) of the confirmed and dormant tracks with
+    some extent (`mapping._linemap_kernel.mapped_lines`)."""
+    return _kernels().mapped_lines(st.status, TENTATIVE, st.r, st.alpha, st.cov, st.ext, st.ext_n, st.hits)
 
 
 def _check_pose(name: str, value, shape) -> np.ndarray:
@@ -191,8 +178,7 @@ class LineMap:
         their extents, n_points = their hits, no points. ``near=(x, y)`` with ``radius`` (m)
         keeps the tracks with some extent within ``radius`` of that point."""
         st = self._state
-        rows = np.flatnonzero((st.status != TENTATIVE) & (st.ext_n > 0))
-        segs, owner = st.segments(rows)
+        rows, r, alpha, cov, hits, segs, owner = _mapped(st)
         if near is not None:
             if radius is None or not (math.isfinite(radius) and radius > 0):
                 raise ValueError(f"reference(near=...) needs radius, a finite number > 0 (metres), got {radius!r}")
@@ -205,23 +191,21 @@ class LineMap:
             keep[owner[close]] = True
             sel = keep[owner]
             remap = np.cumsum(keep) - 1
-            rows, segs, owner = rows[keep], segs[sel], remap[owner[sel]]
+            rows, r, alpha, cov, hits = rows[keep], r[keep], alpha[keep], cov[keep], hits[keep]
+            segs, owner = segs[sel], remap[owner[sel]]
         if rows.size == 0:
             return LineSet.empty()
-        return LineSet(st.r[rows], st.alpha[rows], st.cov[rows], segs, owner.astype(np.intp), np.zeros((0, 2)),
-                       np.zeros(0, dtype=np.intp), st.hits[rows].astype(np.intp))
+        return LineSet(r, alpha, cov, segs, owner, np.zeros((0, 2)), np.zeros(0, dtype=np.intp), hits)
 
     def map_lines(self) -> list[MapLine]:
         """A snapshot of the confirmed and dormant tracks (safe to call from another thread:
         it reads one published state, which the worker never mutates)."""
         with self._lock:
             st = self._state
-        rows = np.flatnonzero((st.status != TENTATIVE) & (st.ext_n > 0))
-        segs, owner = st.segments(rows)
+        rows, r, alpha, cov, hits, segs, owner = _mapped(st)
         bounds = np.searchsorted(owner, np.arange(len(rows) + 1))
-        return [MapLine(int(st.ids[row]), float(st.r[row]), float(st.alpha[row]), st.cov[row].copy(),
-                        segs[bounds[k]:bounds[k + 1]], int(st.hits[row]), float(st.last_seen[row]),
-                        bool(st.status[row] == DORMANT))
+        return [MapLine(int(st.ids[row]), float(r[k]), float(alpha[k]), cov[k].copy(), segs[bounds[k]:bounds[k + 1]],
+                        int(hits[k]), float(st.last_seen[row]), bool(st.status[row] == DORMANT))
                 for k, row in enumerate(rows.tolist())]
 
     # -- update --------------------------------------------------------------------------
@@ -243,7 +227,7 @@ class LineMap:
         if pose_covariance is not None:
             if origin is None:
                 raise ValueError("pose_covariance needs origin (the pose it is the covariance of)")
-            pose_cov = _check_pose("pose_covariance", pose_covariance, (3, 3))
+            pose_cov = np.ascontiguousarray(_check_pose("pose_covariance", pose_covariance, (3, 3)))
         else:
             pose_cov = np.diag([p.pose_sigma_xy ** 2, p.pose_sigma_xy ** 2, p.pose_sigma_theta ** 2])
         if (ranges is None) != (angles is None):
@@ -254,7 +238,7 @@ class LineMap:
         n = len(world)
         line_cov = np.asarray(world.covariance, dtype=float)
         if n and origin is not None and np.any(pose_cov):
-            line_cov = line_cov + _pose_term(world.alpha, origin, pose_cov)
+            line_cov = _kernels().add_pose_term(line_cov, world.alpha, float(origin[0]), float(origin[1]), pose_cov)
         self._predict(st)
         seg_start = np.searchsorted(world.segment_line, np.arange(n + 1))
         segs = np.ascontiguousarray(world.segments, dtype=float)
@@ -300,14 +284,14 @@ class LineMap:
 
     def _associate(self, st: _State, world: LineSet, line_cov, segs, seg_start):
         """(lines, rows): the pairs of a minimum-cost assignment over the gated pairs, and
-        (c, 2) the ids of track pairs one line was compatible with (to merge: the same wall)."""
+        two (c,) arrays, the ids of track pairs one line was compatible with (to merge: the same wall)."""
         p = self.params
         if len(world) == 0 or len(st.ids) == 0:
             none = np.zeros(0, dtype=np.int64)
-            return none, none, np.zeros((0, 2), dtype=np.int64)
+            return none, none, (none, none)
         pl, pr, ca, cb = _kernels().associate(world.r, world.alpha, line_cov, segs, seg_start, st.r, st.alpha,
                                               st.cov, st.ext, st.ext_n, p.gate, p.extent_gap)
-        return pl, pr, np.column_stack([st.ids[ca], st.ids[cb]])
+        return pl, pr, (st.ids[ca], st.ids[cb])
 
     @staticmethod
     def _extend(st: _State, world: LineSet, line_cov, segs, seg_start, li, rows, kalman: bool) -> None:
@@ -321,36 +305,20 @@ class LineMap:
         _kernels().fuse(np.asarray(li, np.int64), np.asarray(rows, np.int64), world.r, world.alpha, line_cov, segs,
                         seg_start, st.r, st.alpha, st.cov, st.ext, st.ext_n, kalman)
 
-    def _merge(self, st: _State, rows: np.ndarray, cogated: np.ndarray, origin, pose_cov) -> tuple[_State, dict]:
+    def _merge(self, st: _State, rows: np.ndarray, cogated: tuple, origin, pose_cov) -> tuple[_State, dict]:
         """Merge the tracks of ``rows`` (updated this scan) with any other track within the
         gate whose extent they overlap or continue (one wall that was two tracks: seen in
-        two parts that have now met), and the track pairs of ``cogated`` (ids) that one line
+        two parts that have now met), and the track pairs of ``cogated`` (two arrays of ids) that one line
         of this scan was compatible with when they are also within the gate of each other,
         each track's covariance widened by the pose's (``pose_cov`` at ``origin``: two
         tracks of one wall built from poses that uncertain may differ by that much; a short
         line, compatible with two different walls, does not merge them). The older id
         survives; returns the state and {merged id: surviving id}."""
         p = self.params
-        a, b, cost = _kernels().merge_pairs(np.asarray(rows, np.int64), st.r, st.alpha, st.cov, st.ext, st.ext_n,
-                                            p.gate, p.extent_gap)
-        if cogated.size:  # st.ids is sorted (ids grow, rows keep their order)
-            at = np.searchsorted(st.ids, cogated).clip(0, len(st.ids) - 1)
-            at = at[(st.ids[at] == cogated).all(axis=1)]
-            at = at[(st.ext_n[at] > 0).all(axis=1)]
-            ca, cb = at[:, 0], at[:, 1]
-            widen = _pose_term(st.alpha[cb], origin if origin is not None else np.zeros(3), pose_cov)
-            s = st.cov[ca] + st.cov[cb] + 2.0 * widen
-            straight = np.mod(st.alpha[ca] - st.alpha[cb] + math.pi, _TWO_PI) - math.pi
-            flipped = np.mod(st.alpha[ca] - st.alpha[cb], _TWO_PI) - math.pi
-            use_flip = np.abs(flipped) < np.abs(straight)
-            dr = np.where(use_flip, -st.r[ca], st.r[ca]) - st.r[cb]
-            da = np.where(use_flip, flipped, straight)
-            s01 = np.where(use_flip, -1.0, 1.0) * s[:, 0, 1]
-            d2 = (s[:, 1, 1] * dr * dr - 2.0 * s01 * dr * da + s[:, 0, 0] * da * da) / (s[:, 0, 0] * s[:, 1, 1] - s01 * s01)
-            close = d2 <= p.gate
-            a = np.concatenate([a, ca[close]])
-            b = np.concatenate([b, cb[close]])
-            cost = np.concatenate([cost, d2[close]])
+        ox, oy = (float(origin[0]), float(origin[1])) if origin is not None else (0.0, 0.0)
+        a, b, cost = _kernels().merge_candidates(np.asarray(rows, np.int64), cogated[0], cogated[1], st.ids,
+                                                 st.r, st.alpha, st.cov, st.ext, st.ext_n, p.gate, p.extent_gap,
+                                                 ox, oy, pose_cov)
         if a.size == 0:
             return st, {}
         need = int((st.ext_n[a] + st.ext_n[b]).max())
@@ -358,7 +326,7 @@ class LineMap:
             wider = np.full((st.ext.shape[0], need, 2), np.nan)
             wider[:, :st.ext.shape[1]] = st.ext
             st.ext = wider
-        into = _kernels().merge_rows(a.astype(np.int64), b.astype(np.int64), cost.astype(float), st.ids, st.r,
+        into = _kernels().merge_rows(a, b, cost, st.ids, st.r,
                                      st.alpha, st.cov, st.ext, st.ext_n, st.hits, st.misses, st.last_seen,
                                      st.status, p.hits, TENTATIVE, CONFIRMED)
         gone = np.flatnonzero(into >= 0)
@@ -420,7 +388,7 @@ class LineMap:
 def compile_kernels() -> None:
     """Run every kernel of the map once on a small made-up scene, so numba compiles them (or
     loads them from its cache) now rather than on a scan: a wall seen whole, a line that
-    two tracks share, a door opened in it."""
+    two tracks share, a door opened in it, the reference read back."""
     from mapping.line import Line, Segment
 
     def wall(r, alpha, *pieces):
@@ -441,3 +409,4 @@ def compile_kernels() -> None:
                     origin=(0.0, 0.0, 0.0), ranges=ranges, angles=angles)
     opened = np.where(np.abs(3.0 / np.tan(np.maximum(angles, 1e-3))) < 1.0, 9.0, ranges)
     line_map.update(LineSet.empty(), origin=(0.0, 0.0, 0.0), ranges=opened, angles=angles)
+    line_map.reference()

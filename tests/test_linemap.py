@@ -170,7 +170,8 @@ def test_compile_kernels_compiles_every_entry_point():
     import subprocess
     import sys
     code = ("from mapping import _linemap_numba as k; from mapping.linemap import compile_kernels; compile_kernels(); "
-            "print(' '.join(n for n in ('associate', 'bookkeep', 'fuse', 'merge_pairs', 'merge_rows', 'carve', 'subtract', 'predict') "
+            "print(' '.join(n for n in ('associate', 'bookkeep', 'fuse', 'merge_rows', 'carve', 'subtract', 'predict', "
+            "'add_pose_term', 'merge_candidates', 'mapped_lines') "
             "if not getattr(k, n).signatures))")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
