@@ -668,3 +668,94 @@ def mapped_lines(status, tentative, r, alpha, cov, ext, ext_n, hits):
             k += 1
         q += 1
     return rows, out_r, out_a, out_cov, out_hits, segs, owner
+
+
+def widened(ext, width):
+    """A copy of ``ext`` (T, K, 2) ``width`` intervals wide, the new ones NaN."""
+    out = np.full((ext.shape[0], width, 2), np.nan)
+    out[:, :ext.shape[1]] = ext
+    return out
+
+
+def extend(li, rows, line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ext, ext_n, kalman):
+    """`fuse`, ext first widened (`widened`) if a row would hold more intervals than it has
+    room for (a row may take two lines of the scan); returns ext (the same array or the wider)."""
+    added = np.zeros(ext_n.size, np.int64)
+    for k in range(li.size):
+        added[rows[k]] += seg_start[li[k] + 1] - seg_start[li[k]]
+    need = 0
+    for j in range(ext_n.size):
+        need = max(need, ext_n[j] + added[j])
+    if need > ext.shape[1]:
+        ext = widened(ext, need)
+    fuse(li, rows, line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ext, ext_n, kalman)
+    return ext
+
+
+def carve_map(ranges, angles, ox, oy, theta, tr_r, tr_a, tr_cov, ext, ext_n, status, tentative,
+              sigma, sigmas, pose_var_xy, pose_var_theta, min_rays, min_piece):
+    """`carve` the rows not ``tentative`` and `subtract` the cuts from their extents, in
+    place (ext_n too); returns ext (the same array, or a wider copy where a cut row needs
+    more intervals)."""
+    cut_rows, lo, hi = carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tr_cov, ext, ext_n, status != tentative,
+                             sigma, sigmas, pose_var_xy, pose_var_theta, min_rays)
+    if cut_rows.size == 0:
+        return ext
+    groups, width, k = 0, 0, 0
+    while k < cut_rows.size:  # cut_rows is sorted: carve goes through the rows in order
+        end = k
+        while end < cut_rows.size and cut_rows[end] == cut_rows[k]:
+            end += 1
+        width = max(width, ext_n[cut_rows[k]] + end - k)
+        groups += 1
+        k = end
+    out = np.full((groups, width, 2), np.nan)
+    out_n = np.zeros(groups, np.intp)
+    subtract(ext, ext_n, cut_rows, lo, hi, out, out_n, min_piece)
+    if out_n.max() > ext.shape[1]:
+        ext = widened(ext, out_n.max())
+    g, k = 0, 0
+    while k < cut_rows.size:
+        j = cut_rows[k]
+        while k < cut_rows.size and cut_rows[k] == j:
+            k += 1
+        ext[j] = np.nan
+        ext[j, :out_n[g]] = out[g, :out_n[g]]
+        ext_n[j] = out_n[g]
+        g += 1
+    return ext
+
+
+def grow(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, born, line_r, line_a, line_cov,
+         first_id, born_status, stamp):
+    """The state's arrays (ids ... last_seen) with a new row per line of ``born``: ids from
+    ``first_id`` on, the line's (r, alpha, cov), no extent, one hit, ``born_status``, ``stamp``."""
+    t, k = ids.size, born.size
+    n = t + k
+    ids2, r2, alpha2, cov2 = np.empty(n, ids.dtype), np.empty(n), np.empty(n), np.empty((n, 2, 2))
+    ext2 = np.full((n, ext.shape[1], 2), np.nan)
+    ext_n2, hits2, misses2 = np.empty(n, ext_n.dtype), np.empty(n, hits.dtype), np.empty(n, misses.dtype)
+    status2, last_seen2 = np.empty(n, status.dtype), np.empty(n)
+    ids2[:t], r2[:t], alpha2[:t], cov2[:t], ext2[:t], ext_n2[:t] = ids, r, alpha, cov, ext, ext_n
+    hits2[:t], misses2[:t], status2[:t], last_seen2[:t] = hits, misses, status, last_seen
+    for q in range(k):
+        i = born[q]
+        ids2[t + q], r2[t + q], alpha2[t + q], cov2[t + q] = first_id + q, line_r[i], line_a[i], line_cov[i]
+        ext_n2[t + q], hits2[t + q], misses2[t + q], status2[t + q], last_seen2[t + q] = 0, 1, 0, born_status, stamp
+    return ids2, r2, alpha2, cov2, ext2, ext_n2, hits2, misses2, status2, last_seen2
+
+
+def compact(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen):
+    """The state's arrays (ids ... last_seen) less the rows with no extent (ext_n 0); the
+    arrays themselves where there is none."""
+    keep = np.flatnonzero(ext_n > 0)
+    if keep.size == ids.size:
+        return ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen
+    return (ids[keep], r[keep], alpha[keep], cov[keep], ext[keep], ext_n[keep], hits[keep], misses[keep],
+            status[keep], last_seen[keep])
+
+
+def copied(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen):
+    """Copies of the state's arrays (ids ... last_seen)."""
+    return (ids.copy(), r.copy(), alpha.copy(), cov.copy(), ext.copy(), ext_n.copy(), hits.copy(), misses.copy(),
+            status.copy(), last_seen.copy())

@@ -15,7 +15,7 @@ from numba import njit
 from mapping import _linemap_kernel
 
 __all__ = ["KERNELS", "assign_dense", "merge_rows", "associate", "bookkeep", "carve", "fuse", "gate_pairs", "merge_pairs", "predict", "subtract", "add_pose_term", "merge_candidates",
-           "mapped_lines"]
+           "mapped_lines", "widened", "extend", "carve_map", "grow", "compact", "copied"]
 
 KERNELS = tuple(name for name, value in vars(_linemap_kernel).items()
                 if isinstance(value, types.FunctionType) and value.__module__ == _linemap_kernel.__name__)
@@ -40,3 +40,9 @@ merge_rows = _namespace["merge_rows"]
 add_pose_term = _namespace["add_pose_term"]
 merge_candidates = _namespace["merge_candidates"]
 mapped_lines = _namespace["mapped_lines"]
+widened = _namespace["widened"]
+extend = _namespace["extend"]
+carve_map = _namespace["carve_map"]
+grow = _namespace["grow"]
+compact = _namespace["compact"]
+copied = _namespace["copied"]

@@ -104,14 +104,18 @@ class _State:
                    np.zeros(0, np.intp), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int8),
                    np.zeros(0))
 
+    def arrays(self) -> tuple:
+        return (self.ids, self.r, self.alpha, self.cov, self.ext, self.ext_n, self.hits, self.misses, self.status,
+                self.last_seen)
+
     def copy(self) -> _State:
-        return _State(*(np.array(getattr(self, f)) for f in _FIELDS))
+        return _State(*_kernels().copied(*self.arrays()))
 
-    def take(self, rows) -> _State:
-        return _State(*(getattr(self, f)[rows] for f in _FIELDS))
+    def compacted(self) -> _State:
+        """The state less the rows with no extent (the same state where there is none)."""
+        return _State(*_kernels().compact(*self.arrays()))
 
 
-_FIELDS = tuple(_State.__dataclass_fields__)
 
 
 def _kernels():
@@ -268,9 +272,7 @@ class LineMap:
         if ranges is not None and origin is not None:
             st = self._carve(st, np.ascontiguousarray(ranges, dtype=float), np.ascontiguousarray(angles, dtype=float),
                              origin, pose_cov)
-        alive = st.ext_n > 0
-        if not alive.all():
-            st = st.take(alive)
+        st = st.compacted()
         with self._lock:
             self._state = st
         return ids.astype(np.intp)
@@ -296,14 +298,8 @@ class LineMap:
     @staticmethod
     def _extend(st: _State, world: LineSet, line_cov, segs, seg_start, li, rows, kalman: bool) -> None:
         """Fuse (``kalman``) and extend the extents of ``rows`` with lines ``li``, in place."""
-        added = np.bincount(rows, weights=seg_start[li + 1] - seg_start[li], minlength=len(st.ids))
-        need = int((st.ext_n + added).max())  # a row may take two lines of the scan
-        if need > st.ext.shape[1]:
-            wider = np.full((st.ext.shape[0], need, 2), np.nan)
-            wider[:, :st.ext.shape[1]] = st.ext
-            st.ext = wider
-        _kernels().fuse(np.asarray(li, np.int64), np.asarray(rows, np.int64), world.r, world.alpha, line_cov, segs,
-                        seg_start, st.r, st.alpha, st.cov, st.ext, st.ext_n, kalman)
+        st.ext = _kernels().extend(np.asarray(li, np.int64), np.asarray(rows, np.int64), world.r, world.alpha, line_cov,
+                                   segs, seg_start, st.r, st.alpha, st.cov, st.ext, st.ext_n, kalman)
 
     def _merge(self, st: _State, rows: np.ndarray, cogated: tuple, origin, pose_cov) -> tuple[_State, dict]:
         """Merge the tracks of ``rows`` (updated this scan) with any other track within the
@@ -344,44 +340,24 @@ class LineMap:
     def _births(self, st: _State, world: LineSet, line_cov, born: np.ndarray, stamp: float):
         """``st`` with a new row per line in ``born`` (empty extent), and those rows."""
         k = born.size
-        ids = np.arange(self._next_id, self._next_id + k, dtype=np.int64)
         self._next_id += k
         status = CONFIRMED if self.params.hits <= 1 else TENTATIVE
-        width = st.ext.shape[1]
-        new = _State(ids, world.r[born].astype(float), world.alpha[born].astype(float), line_cov[born].copy(),
-                     np.full((k, width, 2), np.nan), np.zeros(k, np.intp), np.ones(k, np.int64), np.zeros(k, np.int64),
-                     np.full(k, status, np.int8), np.full(k, stamp, dtype=float))
         rows = np.arange(len(st.ids), len(st.ids) + k)
-        return _State(*(np.concatenate([getattr(st, f), getattr(new, f)]) for f in _FIELDS)), rows
+        grown = _kernels().grow(*st.arrays(), np.asarray(born, np.int64), world.r, world.alpha, line_cov,
+                                self._next_id - k, status, float(stamp))
+        return _State(*grown), rows
 
     def _carve(self, st: _State, ranges: np.ndarray, angles: np.ndarray, origin: np.ndarray,
                pose_cov: np.ndarray) -> _State:
         """Carve out of the confirmed (and dormant) extents what this scan's rays crossed
-        clearly in front of their readings (`mapping._linemap_kernel.carve`)."""
+        clearly in front of their readings (`mapping._linemap_kernel.carve_map`)."""
         p = self.params
-        if len(st.ids) == 0 or not np.isfinite(ranges).any():
+        if len(st.ids) == 0:
             return st
-        ox, oy, theta = (float(v) for v in origin)
-        kernels = _kernels()
-        mapped = st.status != TENTATIVE
-        cut_rows, lo, hi = kernels.carve(ranges, angles, ox, oy, theta, st.r, st.alpha, st.cov, st.ext, st.ext_n,
-                                         mapped, p.sigma, p.free_space_sigmas,
-                                         0.5 * float(pose_cov[0, 0] + pose_cov[1, 1]), float(pose_cov[2, 2]),
-                                         p.carve_min_rays)
-        if cut_rows.size == 0:
-            return st
-        cut, first = np.unique(cut_rows, return_index=True)
-        width = int((st.ext_n[cut] + np.diff(np.append(first, cut_rows.size))).max())
-        out = np.full((cut.size, width, 2), np.nan)
-        out_n = np.zeros(cut.size, dtype=np.intp)
-        kernels.subtract(st.ext, st.ext_n, cut_rows, lo, hi, out, out_n, _MIN_PIECE)
-        if int(out_n.max()) > st.ext.shape[1]:
-            wider = np.full((st.ext.shape[0], int(out_n.max()), 2), np.nan)
-            wider[:, :st.ext.shape[1]] = st.ext
-            st.ext = wider
-        st.ext[cut] = np.nan
-        st.ext[cut, :out.shape[1]] = out[:, :st.ext.shape[1]]
-        st.ext_n[cut] = out_n
+        st.ext = _kernels().carve_map(ranges, angles, float(origin[0]), float(origin[1]), float(origin[2]), st.r, st.alpha,
+                                      st.cov, st.ext, st.ext_n, st.status, TENTATIVE, p.sigma, p.free_space_sigmas,
+                                      0.5 * float(pose_cov[0, 0] + pose_cov[1, 1]), float(pose_cov[2, 2]),
+                                      p.carve_min_rays, _MIN_PIECE)
         return st
 
 

@@ -166,13 +166,18 @@ def test_two_lines_of_one_wall_in_a_scan_both_get_its_id():
 
 
 def test_compile_kernels_compiles_every_entry_point():
-    # In a fresh process (this one has run the kernels already): the warm-up alone reaches them all.
+    # In a fresh process (this one has run the kernels already): the warm-up alone reaches
+    # every kernel mapping.linemap calls.
+    import inspect
+    import re
     import subprocess
     import sys
+
+    import mapping.linemap
+    entry_points = sorted(set(re.findall(r"_kernels\(\)\.(\w+)\(", inspect.getsource(mapping.linemap))))
+    assert {"associate", "extend", "carve_map", "merge_candidates", "grow", "compact"} <= set(entry_points)
     code = ("from mapping import _linemap_numba as k; from mapping.linemap import compile_kernels; compile_kernels(); "
-            "print(' '.join(n for n in ('associate', 'bookkeep', 'fuse', 'merge_rows', 'carve', 'subtract', 'predict', "
-            "'add_pose_term', 'merge_candidates', 'mapped_lines') "
-            "if not getattr(k, n).signatures))")
+            f"print(' '.join(n for n in {entry_points!r} if not getattr(k, n).signatures))")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == ""  # no entry point left uncompiled
