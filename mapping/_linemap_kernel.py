@@ -759,3 +759,81 @@ def copied(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen):
     """Copies of the state's arrays (ids ... last_seen)."""
     return (ids.copy(), r.copy(), alpha.copy(), cov.copy(), ext.copy(), ext_n.copy(), hits.copy(), misses.copy(),
             status.copy(), last_seen.copy())
+
+
+def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen,
+               line_r, line_a, line_cov, segs, seg_start, stamp, next_id,
+               ox, oy, theta, pose_cov, add_pose, ranges, angles, carve_rays,
+               var_offset, var_rotation, gate, gap, hits_needed, misses_max, born_status,
+               sigma, sigmas, min_rays, min_piece, tentative, confirmed, dormant):
+    """One scan's update of the map, `mapping.linemap.LineMap.update`'s steps in one call.
+
+    The state's arrays (ids ... last_seen) are read, not changed. The scan's lines: r, alpha,
+    cov (their world covariance, plus the pose term (`add_pose_term`) of ``pose_cov`` at
+    (``ox``, ``oy``) if ``add_pose``) and their segments (rows seg_start[i]:seg_start[i + 1]
+    of segs). In order: `predict`; `associate`; the pairs fused (`extend`); `bookkeep`; the
+    tentative rows at their last miss out; a row per unmatched line, ids from ``next_id``
+    (`grow`, `extend`); the rows seen or born merged (`merge_candidates`, `merge_rows`);
+    with ``carve_rays``, the scan's ``ranges``/``angles`` from (``ox``, ``oy``, ``theta``)
+    carve the free space (`carve_map`); the rows left with no extent out (`compact`).
+    Returns (track id per line, the next free id, the new state's arrays ids ... last_seen)."""
+    ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen = copied(
+        ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen)
+    n, t = line_r.size, ids.size
+    if add_pose and n > 0:
+        line_cov = add_pose_term(line_cov, line_a, ox, oy, pose_cov)
+    if t > 0:
+        predict(status, ext, ext_n, cov, var_offset, var_rotation, dormant)
+    if n > 0 and t > 0:
+        pl, pr, ca, cb = associate(line_r, line_a, line_cov, segs, seg_start, r, alpha, cov, ext, ext_n, gate, gap)
+    else:
+        pl, pr = np.zeros(0, np.int64), np.zeros(0, np.int64)
+        ca, cb = np.zeros(0, np.int64), np.zeros(0, np.int64)
+    cog_a, cog_b = ids[ca], ids[cb]
+    if pl.size > 0:
+        ext = extend(pl, pr, line_r, line_a, line_cov, segs, seg_start, r, alpha, cov, ext, ext_n, True)
+    seen, drop = bookkeep(pr, status, hits, misses, last_seen, stamp, hits_needed, misses_max,
+                          tentative, confirmed, dormant)
+    line_row = np.full(n, -1, np.int64)
+    line_row[pl] = pr
+    # Rows leave the map with ext_n = 0 (a tentative track's last miss, a merge, carving),
+    # compacted once at the end: row indices stay valid until then.
+    for j in range(t):
+        if drop[j]:
+            ext_n[j] = 0
+    born = np.flatnonzero(line_row < 0)
+    touched = np.flatnonzero(seen)
+    if born.size > 0:
+        ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen = grow(
+            ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, born, line_r, line_a, line_cov,
+            next_id, born_status, stamp)
+        next_id += born.size
+        rows = np.arange(t, t + born.size)
+        ext = extend(born, rows, line_r, line_a, line_cov, segs, seg_start, r, alpha, cov, ext, ext_n, False)
+        line_row[born] = rows
+        touched = np.concatenate((touched, rows))
+    if touched.size > 0:
+        a, b, cost = merge_candidates(touched, cog_a, cog_b, ids, r, alpha, cov, ext, ext_n, gate, gap,
+                                      ox, oy, pose_cov)
+        if a.size > 0:
+            need = 0
+            for k in range(a.size):
+                need = max(need, ext_n[a[k]] + ext_n[b[k]])
+            if need > ext.shape[1]:
+                ext = widened(ext, need)
+            into = merge_rows(a, b, cost, ids, r, alpha, cov, ext, ext_n, hits, misses, last_seen, status,
+                              hits_needed, tentative, confirmed)
+            for i in range(n):  # chains: a -> b -> c
+                while into[line_row[i]] >= 0:
+                    line_row[i] = into[line_row[i]]
+            for j in range(into.size):
+                if into[j] >= 0:
+                    ext_n[j] = 0
+    track = ids[line_row]
+    if carve_rays and ids.size > 0:
+        ext = carve_map(ranges, angles, ox, oy, theta, r, alpha, cov, ext, ext_n, status, tentative,
+                        sigma, sigmas, 0.5 * (pose_cov[0, 0] + pose_cov[1, 1]), pose_cov[2, 2], min_rays,
+                        min_piece)
+    ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen = compact(
+        ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen)
+    return track, next_id, ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen

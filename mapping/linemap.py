@@ -55,7 +55,8 @@ _STATE_NAMES = {TENTATIVE: "tentative", CONFIRMED: "confirmed", DORMANT: "dorman
 #: Metres: a piece of an extent that a cut leaves shorter than this goes too (the end of an
 #: extent between the last ray that saw through it and its tip: less than a beam spacing).
 _MIN_PIECE = 0.02
-_TWO_PI = 2.0 * math.pi
+#: No scan rays (an update without ``ranges``/``angles`` or without ``origin``).
+_NO_RAYS = np.zeros(0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -108,15 +109,6 @@ class _State:
         return (self.ids, self.r, self.alpha, self.cov, self.ext, self.ext_n, self.hits, self.misses, self.status,
                 self.last_seen)
 
-    def copy(self) -> _State:
-        return _State(*_kernels().copied(*self.arrays()))
-
-    def compacted(self) -> _State:
-        """The state less the rows with no extent (the same state where there is none)."""
-        return _State(*_kernels().compact(*self.arrays()))
-
-
-
 
 def _kernels():
     """The compiled kernels (`mapping._linemap_numba`), or the interpreted ones without numba."""
@@ -131,14 +123,6 @@ def _kernels():
 
 
 _KERNELS = None
-
-
-def _pose_term(alpha: np.ndarray, origin, pose_cov: np.ndarray) -> np.ndarray:
-    """(n, 2, 2) J P J^T: the pose covariance P (3x3 of x m, y m, theta rad) of ``origin``
-    propagated into world lines (alpha rad) seen from it (`mapping._linemap_kernel.add_pose_term`)."""
-    alpha = np.ascontiguousarray(alpha, dtype=float)
-    return _kernels().add_pose_term(np.zeros((alpha.size, 2, 2)), alpha, float(origin[0]), float(origin[1]),
-                                    np.ascontiguousarray(pose_cov, dtype=float))
 
 
 def _mapped(st: _State):
@@ -238,133 +222,32 @@ class LineMap:
             raise ValueError("ranges and angles go together (both or neither)")
         if ranges is not None and np.shape(ranges) != np.shape(angles):
             raise ValueError(f"ranges and angles must have the same shape, got {np.shape(ranges)} and {np.shape(angles)}")
-        st = self._state.copy()
         n = len(world)
-        line_cov = np.asarray(world.covariance, dtype=float)
-        if n and origin is not None and np.any(pose_cov):
-            line_cov = _kernels().add_pose_term(line_cov, world.alpha, float(origin[0]), float(origin[1]), pose_cov)
-        self._predict(st)
-        seg_start = np.searchsorted(world.segment_line, np.arange(n + 1))
-        segs = np.ascontiguousarray(world.segments, dtype=float)
-        lines, rows, cogated = self._associate(st, world, line_cov, segs, seg_start)
-        if lines.size:
-            self._extend(st, world, line_cov, segs, seg_start, lines, rows, kalman=True)
-        seen, drop = _kernels().bookkeep(rows, st.status, st.hits, st.misses, st.last_seen, float(stamp),
-                                         p.hits, p.misses, TENTATIVE, CONFIRMED, DORMANT)
-        ids = np.full(n, -1, dtype=np.int64)
-        ids[lines] = st.ids[rows]
-        unmatched = np.ones(n, dtype=bool)
-        unmatched[lines] = False
-        born = np.flatnonzero(unmatched)
-        # Rows leave the map with ext_n = 0 (a tentative track's last miss, a merge, carving),
-        # compacted once at the end: row indices stay valid until then.
-        st.ext_n[drop] = 0
-        touched = np.flatnonzero(seen)
-        if born.size:
-            st, rows = self._births(st, world, line_cov, born, stamp)
-            self._extend(st, world, line_cov, segs, seg_start, born, rows, kalman=False)
-            ids[born] = st.ids[rows]
-            touched = np.concatenate([touched, rows])
-        if touched.size:
-            st, merged = self._merge(st, touched, cogated, origin, pose_cov)
-            if merged:
-                ids = np.array([merged.get(int(i), int(i)) for i in ids.tolist()], dtype=np.int64)
-        if ranges is not None and origin is not None:
-            st = self._carve(st, np.ascontiguousarray(ranges, dtype=float), np.ascontiguousarray(angles, dtype=float),
-                             origin, pose_cov)
-        st = st.compacted()
+        carve_rays = ranges is not None and origin is not None
+        if carve_rays:
+            ranges, angles = np.ascontiguousarray(ranges, dtype=float), np.ascontiguousarray(angles, dtype=float)
+        else:
+            ranges = angles = _NO_RAYS
+        ox, oy, theta = (float(v) for v in origin) if origin is not None else (0.0, 0.0, 0.0)
+        out = _kernels().update_map(
+            *self._state.arrays(), np.ascontiguousarray(world.r, dtype=float),
+            np.ascontiguousarray(world.alpha, dtype=float), np.ascontiguousarray(world.covariance, dtype=float),
+            np.ascontiguousarray(world.segments, dtype=float), np.searchsorted(world.segment_line, np.arange(n + 1)),
+            float(stamp), self._next_id, ox, oy, theta, pose_cov, bool(n and origin is not None and np.any(pose_cov)),
+            ranges, angles, carve_rays, p.map_process_offset ** 2, p.map_process_rotation ** 2, p.gate,
+            p.extent_gap, p.hits, p.misses, CONFIRMED if p.hits <= 1 else TENTATIVE, p.sigma, p.free_space_sigmas,
+            p.carve_min_rays, _MIN_PIECE, TENTATIVE, CONFIRMED, DORMANT)
+        ids, self._next_id, st = out[0], int(out[1]), _State(*out[2:])
         with self._lock:
             self._state = st
         return ids.astype(np.intp)
-
-    def _predict(self, st: _State) -> None:
-        """The random walk of the active tracks: offset, and rotation about the extent's centre."""
-        p = self.params
-        if len(st.ids):
-            _kernels().predict(st.status, st.ext, st.ext_n, st.cov, p.map_process_offset ** 2,
-                               p.map_process_rotation ** 2, DORMANT)
-
-    def _associate(self, st: _State, world: LineSet, line_cov, segs, seg_start):
-        """(lines, rows): the pairs of a minimum-cost assignment over the gated pairs, and
-        two (c,) arrays, the ids of track pairs one line was compatible with (to merge: the same wall)."""
-        p = self.params
-        if len(world) == 0 or len(st.ids) == 0:
-            none = np.zeros(0, dtype=np.int64)
-            return none, none, (none, none)
-        pl, pr, ca, cb = _kernels().associate(world.r, world.alpha, line_cov, segs, seg_start, st.r, st.alpha,
-                                              st.cov, st.ext, st.ext_n, p.gate, p.extent_gap)
-        return pl, pr, (st.ids[ca], st.ids[cb])
-
-    @staticmethod
-    def _extend(st: _State, world: LineSet, line_cov, segs, seg_start, li, rows, kalman: bool) -> None:
-        """Fuse (``kalman``) and extend the extents of ``rows`` with lines ``li``, in place."""
-        st.ext = _kernels().extend(np.asarray(li, np.int64), np.asarray(rows, np.int64), world.r, world.alpha, line_cov,
-                                   segs, seg_start, st.r, st.alpha, st.cov, st.ext, st.ext_n, kalman)
-
-    def _merge(self, st: _State, rows: np.ndarray, cogated: tuple, origin, pose_cov) -> tuple[_State, dict]:
-        """Merge the tracks of ``rows`` (updated this scan) with any other track within the
-        gate whose extent they overlap or continue (one wall that was two tracks: seen in
-        two parts that have now met), and the track pairs of ``cogated`` (two arrays of ids) that one line
-        of this scan was compatible with when they are also within the gate of each other,
-        each track's covariance widened by the pose's (``pose_cov`` at ``origin``: two
-        tracks of one wall built from poses that uncertain may differ by that much; a short
-        line, compatible with two different walls, does not merge them). The older id
-        survives; returns the state and {merged id: surviving id}."""
-        p = self.params
-        ox, oy = (float(origin[0]), float(origin[1])) if origin is not None else (0.0, 0.0)
-        a, b, cost = _kernels().merge_candidates(np.asarray(rows, np.int64), cogated[0], cogated[1], st.ids,
-                                                 st.r, st.alpha, st.cov, st.ext, st.ext_n, p.gate, p.extent_gap,
-                                                 ox, oy, pose_cov)
-        if a.size == 0:
-            return st, {}
-        need = int((st.ext_n[a] + st.ext_n[b]).max())
-        if need > st.ext.shape[1]:
-            wider = np.full((st.ext.shape[0], need, 2), np.nan)
-            wider[:, :st.ext.shape[1]] = st.ext
-            st.ext = wider
-        into = _kernels().merge_rows(a, b, cost, st.ids, st.r,
-                                     st.alpha, st.cov, st.ext, st.ext_n, st.hits, st.misses, st.last_seen,
-                                     st.status, p.hits, TENTATIVE, CONFIRMED)
-        gone = np.flatnonzero(into >= 0)
-        if gone.size == 0:
-            return st, {}
-        merged = {}
-        for row in gone.tolist():  # chains: a -> b -> c
-            dst = int(into[row])
-            while into[dst] >= 0:
-                dst = int(into[dst])
-            merged[int(st.ids[row])] = int(st.ids[dst])
-        st.ext_n[gone] = 0
-        return st, merged
-
-    def _births(self, st: _State, world: LineSet, line_cov, born: np.ndarray, stamp: float):
-        """``st`` with a new row per line in ``born`` (empty extent), and those rows."""
-        k = born.size
-        self._next_id += k
-        status = CONFIRMED if self.params.hits <= 1 else TENTATIVE
-        rows = np.arange(len(st.ids), len(st.ids) + k)
-        grown = _kernels().grow(*st.arrays(), np.asarray(born, np.int64), world.r, world.alpha, line_cov,
-                                self._next_id - k, status, float(stamp))
-        return _State(*grown), rows
-
-    def _carve(self, st: _State, ranges: np.ndarray, angles: np.ndarray, origin: np.ndarray,
-               pose_cov: np.ndarray) -> _State:
-        """Carve out of the confirmed (and dormant) extents what this scan's rays crossed
-        clearly in front of their readings (`mapping._linemap_kernel.carve_map`)."""
-        p = self.params
-        if len(st.ids) == 0:
-            return st
-        st.ext = _kernels().carve_map(ranges, angles, float(origin[0]), float(origin[1]), float(origin[2]), st.r, st.alpha,
-                                      st.cov, st.ext, st.ext_n, st.status, TENTATIVE, p.sigma, p.free_space_sigmas,
-                                      0.5 * float(pose_cov[0, 0] + pose_cov[1, 1]), float(pose_cov[2, 2]),
-                                      p.carve_min_rays, _MIN_PIECE)
-        return st
 
 
 def compile_kernels() -> None:
     """Run every kernel of the map once on a small made-up scene, so numba compiles them (or
     loads them from its cache) now rather than on a scan: a wall seen whole, a line that
-    two tracks share, a door opened in it, the reference read back."""
+    two tracks share, a door opened in it, the reference read back; and `LineSet`'s kernels
+    (`mapping._lineset_numba`: a scan's lines with their readings, moved by a pose)."""
     from mapping.line import Line, Segment
 
     def wall(r, alpha, *pieces):
@@ -386,3 +269,4 @@ def compile_kernels() -> None:
     opened = np.where(np.abs(3.0 / np.tan(np.maximum(angles, 1e-3))) < 1.0, 9.0, ranges)
     line_map.update(LineSet.empty(), origin=(0.0, 0.0, 0.0), ranges=opened, angles=angles)
     line_map.reference()
+    LineSet.from_lines([wall(3.0, math.pi / 2, (-4, 4))], ranges, angles).transformed((0.1, -0.2, 0.3))

@@ -80,15 +80,15 @@ class LineSet:
         r = np.array([ln.r for ln in lines], dtype=float)
         alpha = np.array([ln.alpha for ln in lines], dtype=float)
         covariance = np.array([ln.covariance for ln in lines], dtype=float).reshape(-1, 2, 2)
-        segments = np.array([(s.start, s.end) for ln in lines for s in ln.segments], dtype=float).reshape(-1, 2, 2)
-        segment_line = np.repeat(np.arange(len(lines)), [len(ln.segments) for ln in lines])
+        segments = np.array([end for ln in lines for s in ln.segments for end in (s.start, s.end)],
+                            dtype=float).reshape(-1, 2, 2)
+        segment_line = np.array([i for i, ln in enumerate(lines) for _ in ln.segments], dtype=np.intp)
         n_points = np.array([ln.n_points for ln in lines], dtype=np.intp)
         if ranges is not None and angles is not None:
-            idx = np.concatenate([np.asarray(ln.indices, dtype=np.intp) for ln in lines])
-            rng = np.asarray(ranges, dtype=float)[idx]
-            ang = np.asarray(angles, dtype=float)[idx]
-            points = np.column_stack([rng * np.cos(ang), rng * np.sin(ang)])
-            point_line = np.repeat(np.arange(len(lines)), [len(ln.indices) for ln in lines])
+            idx = np.concatenate([ln.indices for ln in lines]).astype(np.intp, copy=False)
+            counts = np.array([len(ln.indices) for ln in lines], dtype=np.intp)
+            points, point_line = _kernels().scan_points(np.ascontiguousarray(ranges, dtype=float),
+                                                        np.ascontiguousarray(angles, dtype=float), idx, counts)
         else:
             points, point_line = np.zeros((0, 2)), np.zeros(0, dtype=np.intp)
         return cls(r, alpha, covariance, segments, segment_line, points, point_line, n_points)
@@ -99,21 +99,23 @@ class LineSet:
         the pose taken as exact; a line whose r turns negative is written with the opposite
         normal (r >= 0 always)."""
         x, y, theta = (float(v) for v in pose)
-        c, s = math.cos(theta), math.sin(theta)
-        rot = np.array([[c, -s], [s, c]])
-        t = np.array([x, y])
-        alpha = self.alpha + theta
-        ca, sa = np.cos(alpha), np.sin(alpha)
-        r = self.r + x * ca + y * sa
-        # d r' / d alpha = t . (-sin alpha', cos alpha')
-        jac = np.zeros((len(r), 2, 2))
-        jac[:, 0, 0] = 1.0
-        jac[:, 0, 1] = -x * sa + y * ca
-        jac[:, 1, 1] = 1.0
-        flip = r < 0
-        r = np.where(flip, -r, r)
-        alpha = np.where(flip, alpha + math.pi, alpha)
-        jac[flip, 0, :] *= -1.0
-        cov = jac @ self.covariance @ np.swapaxes(jac, 1, 2)
-        return LineSet(r, wrap_angle(alpha), cov, self.segments @ rot.T + t, self.segment_line,
-                       self.points @ rot.T + t, self.point_line, self.n_points)
+        r, alpha, cov, segments, points = _kernels().transform(
+            np.ascontiguousarray(self.r, dtype=float), np.ascontiguousarray(self.alpha, dtype=float),
+            np.ascontiguousarray(self.covariance, dtype=float), np.ascontiguousarray(self.segments, dtype=float),
+            np.ascontiguousarray(self.points, dtype=float), x, y, theta)
+        return LineSet(r, alpha, cov, segments, self.segment_line, points, self.point_line, self.n_points)
+
+
+def _kernels():
+    """The compiled kernels (`mapping._lineset_numba`), or the interpreted ones without numba."""
+    global _KERNELS
+    if _KERNELS is None:
+        try:
+            from mapping import _lineset_numba as kernels
+        except ImportError:  # pragma: no cover - numba is a dependency
+            from mapping import _lineset_kernel as kernels
+        _KERNELS = kernels
+    return _KERNELS
+
+
+_KERNELS = None

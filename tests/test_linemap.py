@@ -167,17 +167,24 @@ def test_two_lines_of_one_wall_in_a_scan_both_get_its_id():
 
 def test_compile_kernels_compiles_every_entry_point():
     # In a fresh process (this one has run the kernels already): the warm-up alone reaches
-    # every kernel mapping.linemap calls.
+    # every kernel mapping.linemap and mapping.lineset call.
     import inspect
     import re
     import subprocess
     import sys
 
     import mapping.linemap
-    entry_points = sorted(set(re.findall(r"_kernels\(\)\.(\w+)\(", inspect.getsource(mapping.linemap))))
-    assert {"associate", "extend", "carve_map", "merge_candidates", "grow", "compact"} <= set(entry_points)
-    code = ("from mapping import _linemap_numba as k; from mapping.linemap import compile_kernels; compile_kernels(); "
-            f"print(' '.join(n for n in {entry_points!r} if not getattr(k, n).signatures))")
+    import mapping.lineset
+
+    def called(module) -> list[str]:
+        return sorted(set(re.findall(r"_kernels\(\)\.(\w+)\(", inspect.getsource(module))))
+
+    entry_points = {"_linemap_numba": called(mapping.linemap), "_lineset_numba": called(mapping.lineset)}
+    assert {"update_map", "mapped_lines"} <= set(entry_points["_linemap_numba"])
+    assert {"scan_points", "transform"} <= set(entry_points["_lineset_numba"])
+    code = ("import importlib; from mapping.linemap import compile_kernels; compile_kernels(); "
+            f"print(' '.join(m + '.' + n for m, names in {entry_points!r}.items() for n in names "
+            "if not getattr(importlib.import_module('mapping.' + m), n).signatures))")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == ""  # no entry point left uncompiled
@@ -258,7 +265,7 @@ def test_the_wall_behind_a_removed_occluder_is_completed_and_the_occluder_carved
 
 
 def test_pose_covariance_is_propagated_into_the_world_lines():
-    from mapping.linemap import _pose_term
+    from mapping._linemap_kernel import add_pose_term
     rng = np.random.default_rng(3)
     alpha = rng.uniform(-math.pi, math.pi, 5)
     origin = np.array([2.0, -3.0, 0.4])
@@ -277,7 +284,8 @@ def test_pose_covariance_is_propagated_into_the_world_lines():
         jac[:, 1, k] /= 2 * eps
     pose_cov = np.diag([0.04, 0.01, 0.003]) + 0.001
     expected = jac @ pose_cov @ np.swapaxes(jac, 1, 2)
-    np.testing.assert_allclose(_pose_term(world.alpha, origin, pose_cov), expected, atol=1e-8)
+    np.testing.assert_allclose(add_pose_term(np.zeros((5, 2, 2)), world.alpha, *origin[:2], pose_cov), expected,
+                               atol=1e-8)
     # A large pose covariance widens the gate: a line 30 cm off joins the track.
     for pose_covariance, joins in ((None, False), (np.diag([0.1 ** 2, 0.1 ** 2, 0.01 ** 2]), True)):
         line_map = LineMap()
