@@ -410,3 +410,68 @@ def test_intel_lab_map_at_corrected_poses_reassociates(shared_data):
     assert len(revisit) > 100
     old = [born < half for k, born in sightings if k in revisit]
     assert np.mean(old) > 0.65
+
+
+def test_compiled_and_interpreted_kernels_agree(monkeypatch):
+    # The kernels run as plain Python where numba is missing: the same map, id for id.
+    import mapping.linemap
+    import mapping.lineset
+    from mapping import _linemap_kernel, _linemap_numba, _lineset_kernel, _lineset_numba
+
+    world = paper_world()
+    rng = np.random.default_rng(5)
+    scans = []
+    for k, pose in enumerate(poses_along_path(world, 150)[:40]):
+        sim = simulate_scan(world, pose, ANGLES, NoiseModel(), rng)
+        scans.append((extract_lines(sim.ranges, ANGLES, seed=k), sim.ranges, _sensor_pose(pose)))
+    runs = {}
+    for name, kernels in (("compiled", (_linemap_numba, _lineset_numba)),
+                          ("interpreted", (_linemap_kernel, _lineset_kernel))):
+        monkeypatch.setattr(mapping.linemap, "_KERNELS", kernels[0])
+        monkeypatch.setattr(mapping.lineset, "_KERNELS", kernels[1])
+        line_map = LineMap(TrackerParams(misses=3))
+        ids = []
+        for k, (lines, ranges, sensor) in enumerate(scans):
+            world_lines = LineSet.from_lines(lines, ranges, ANGLES).transformed(sensor)
+            ids.append(line_map.update(world_lines, float(k), origin=sensor, ranges=ranges, angles=ANGLES).tolist())
+        runs[name] = ids, line_map.map_lines(), world_lines
+    (ids_c, map_c, last_c), (ids_i, map_i, last_i) = runs["compiled"], runs["interpreted"]
+    assert ids_c == ids_i
+    assert len(map_c) == len(map_i) > 5
+    for a, b in zip(map_c, map_i, strict=True):
+        assert (a.track, a.hits, a.dormant) == (b.track, b.hits, b.dormant)
+        np.testing.assert_allclose([a.r, a.alpha], [b.r, b.alpha], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(a.segments, b.segments, rtol=0, atol=1e-12)
+    for field in ("r", "alpha", "covariance", "segments", "points"):
+        np.testing.assert_allclose(getattr(last_c, field), getattr(last_i, field), rtol=0, atol=1e-12)
+
+
+def test_transformed_is_the_rigid_motion_with_the_covariance_propagated():
+    rng = np.random.default_rng(4)
+    n = 40
+    r = rng.uniform(0.0, 3.0, n)  # short normals: some turn negative and flip
+    alpha = rng.uniform(-math.pi, math.pi, n)
+    a = rng.normal(size=(n, 2, 2))
+    cov = a @ np.swapaxes(a, 1, 2) * 1e-3
+    segs = rng.uniform(-5, 5, (n, 2, 2))
+    points = rng.uniform(-5, 5, (3 * n, 2))
+    lines = LineSet(r, alpha, cov, segs, np.arange(n), points, np.repeat(np.arange(n), 3), np.full(n, 3))
+    x, y, theta = 1.5, -2.0, 2.5
+    moved = lines.transformed((x, y, theta))
+    # The matrix form: alpha' = alpha + theta, r' = r + t . n', J = [[1, t . d'], [0, 1]]
+    # (its first row negated where r' < 0, written with the opposite normal).
+    rot = np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
+    a2 = alpha + theta
+    r2 = r + x * np.cos(a2) + y * np.sin(a2)
+    jac = np.zeros((n, 2, 2))
+    jac[:, 0, 0], jac[:, 0, 1], jac[:, 1, 1] = 1.0, -x * np.sin(a2) + y * np.cos(a2), 1.0
+    flip = r2 < 0
+    assert 0 < flip.sum() < n
+    jac[flip, 0] *= -1.0
+    np.testing.assert_allclose(moved.r, np.abs(r2), atol=1e-12)
+    np.testing.assert_allclose(moved.alpha, np.angle(np.exp(1j * np.where(flip, a2 + math.pi, a2))), atol=1e-12)
+    assert np.all((moved.alpha > -math.pi) & (moved.alpha <= math.pi))
+    np.testing.assert_allclose(moved.covariance, jac @ cov @ np.swapaxes(jac, 1, 2), atol=1e-15)
+    np.testing.assert_allclose(moved.segments, segs @ rot.T + (x, y), atol=1e-12)
+    np.testing.assert_allclose(moved.points, points @ rot.T + (x, y), atol=1e-12)
+    assert moved.segment_line is lines.segment_line and moved.point_line is lines.point_line
