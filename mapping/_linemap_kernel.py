@@ -762,7 +762,7 @@ def copied(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen):
 
 
 def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen,
-               line_r, line_a, line_cov, segs, seg_start, stamp, next_id,
+               line_r, line_a, line_cov, segs, segment_line, stamp, next_id,
                ox, oy, theta, pose_cov, add_pose, ranges, angles, carve_rays,
                var_offset, var_rotation, gate, gap, hits_needed, misses_max, born_status,
                sigma, sigmas, min_rays, min_piece, tentative, confirmed, dormant):
@@ -770,8 +770,8 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen,
 
     The state's arrays (ids ... last_seen) are read, not changed. The scan's lines: r, alpha,
     cov (their world covariance, plus the pose term (`add_pose_term`) of ``pose_cov`` at
-    (``ox``, ``oy``) if ``add_pose``) and their segments (rows seg_start[i]:seg_start[i + 1]
-    of segs). In order: `predict`; `associate`; the pairs fused (`extend`); `bookkeep`; the
+    (``ox``, ``oy``) if ``add_pose``) and their segments (segs, (k, 2, 2), of the lines
+    ``segment_line``, (k,) sorted). In order: `predict`; `associate`; the pairs fused (`extend`); `bookkeep`; the
     tentative rows at their last miss out; a row per unmatched line, ids from ``next_id``
     (`grow`, `extend`); the rows seen or born merged (`merge_candidates`, `merge_rows`);
     with ``carve_rays``, the scan's ``ranges``/``angles`` from (``ox``, ``oy``, ``theta``)
@@ -780,6 +780,7 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen,
     ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen = copied(
         ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen)
     n, t = line_r.size, ids.size
+    seg_start = np.searchsorted(segment_line, np.arange(n + 1))
     if add_pose and n > 0:
         line_cov = add_pose_term(line_cov, line_a, ox, oy, pose_cov)
     if t > 0:
@@ -829,7 +830,9 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen,
             for j in range(into.size):
                 if into[j] >= 0:
                     ext_n[j] = 0
-    track = ids[line_row]
+    track = np.empty(n, np.intp)
+    for i in range(n):
+        track[i] = ids[line_row[i]]
     if carve_rays and ids.size > 0:
         ext = carve_map(ranges, angles, ox, oy, theta, r, alpha, cov, ext, ext_n, status, tentative,
                         sigma, sigmas, 0.5 * (pose_cov[0, 0] + pose_cov[1, 1]), pose_cov[2, 2], min_rays,

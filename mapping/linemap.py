@@ -133,7 +133,7 @@ def _mapped(st: _State):
 
 def _check_pose(name: str, value, shape) -> np.ndarray:
     arr = np.asarray(value, dtype=float)
-    if arr.shape != shape or not np.all(np.isfinite(arr)):
+    if arr.shape != shape or not np.isfinite(arr).all():
         raise ValueError(f"{name} must be {' x '.join(map(str, shape))} finite numbers, got {value!r}")
     return arr
 
@@ -148,6 +148,9 @@ class LineMap:
         self._state = _State.empty()
         self._lock = threading.Lock()
         self._next_id = 0
+        p = self.params
+        self._pose_cov = np.diag([p.pose_sigma_xy ** 2, p.pose_sigma_xy ** 2, p.pose_sigma_theta ** 2])
+        self._born_status = CONFIRMED if p.hits <= 1 else TENTATIVE
 
     # -- queries -------------------------------------------------------------------------
 
@@ -217,30 +220,29 @@ class LineMap:
                 raise ValueError("pose_covariance needs origin (the pose it is the covariance of)")
             pose_cov = np.ascontiguousarray(_check_pose("pose_covariance", pose_covariance, (3, 3)))
         else:
-            pose_cov = np.diag([p.pose_sigma_xy ** 2, p.pose_sigma_xy ** 2, p.pose_sigma_theta ** 2])
+            pose_cov = self._pose_cov
         if (ranges is None) != (angles is None):
             raise ValueError("ranges and angles go together (both or neither)")
         if ranges is not None and np.shape(ranges) != np.shape(angles):
             raise ValueError(f"ranges and angles must have the same shape, got {np.shape(ranges)} and {np.shape(angles)}")
-        n = len(world)
         carve_rays = ranges is not None and origin is not None
         if carve_rays:
             ranges, angles = np.ascontiguousarray(ranges, dtype=float), np.ascontiguousarray(angles, dtype=float)
         else:
             ranges = angles = _NO_RAYS
-        ox, oy, theta = (float(v) for v in origin) if origin is not None else (0.0, 0.0, 0.0)
+        ox, oy, theta = (float(origin[0]), float(origin[1]), float(origin[2])) if origin is not None else (0.0, 0.0, 0.0)
         out = _kernels().update_map(
             *self._state.arrays(), np.ascontiguousarray(world.r, dtype=float),
             np.ascontiguousarray(world.alpha, dtype=float), np.ascontiguousarray(world.covariance, dtype=float),
-            np.ascontiguousarray(world.segments, dtype=float), np.searchsorted(world.segment_line, np.arange(n + 1)),
-            float(stamp), self._next_id, ox, oy, theta, pose_cov, bool(n and origin is not None and np.any(pose_cov)),
+            np.ascontiguousarray(world.segments, dtype=float), np.asarray(world.segment_line, dtype=np.intp),
+            float(stamp), self._next_id, ox, oy, theta, pose_cov, origin is not None and bool(pose_cov.any()),
             ranges, angles, carve_rays, p.map_process_offset ** 2, p.map_process_rotation ** 2, p.gate,
-            p.extent_gap, p.hits, p.misses, CONFIRMED if p.hits <= 1 else TENTATIVE, p.sigma, p.free_space_sigmas,
+            p.extent_gap, p.hits, p.misses, self._born_status, p.sigma, p.free_space_sigmas,
             p.carve_min_rays, _MIN_PIECE, TENTATIVE, CONFIRMED, DORMANT)
-        ids, self._next_id, st = out[0], int(out[1]), _State(*out[2:])
+        ids, self._next_id, st = out[0], out[1], _State(*out[2:])
         with self._lock:
             self._state = st
-        return ids.astype(np.intp)
+        return ids
 
 
 def compile_kernels() -> None:
