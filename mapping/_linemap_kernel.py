@@ -672,8 +672,9 @@ def mapped_lines(status, tentative, r, alpha, cov, ext, ext_n, hits):
 
 def widened(ext, width):
     """A copy of ``ext`` (T, K, 2) ``width`` intervals wide, the new ones NaN."""
-    out = np.full((ext.shape[0], width, 2), np.nan)
+    out = np.empty((ext.shape[0], width, 2))
     out[:, :ext.shape[1]] = ext
+    out[:, ext.shape[1]:] = np.nan
     return out
 
 
@@ -733,7 +734,8 @@ def grow(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, born, 
     t, k = ids.size, born.size
     n = t + k
     ids2, r2, alpha2, cov2 = np.empty(n, ids.dtype), np.empty(n), np.empty(n), np.empty((n, 2, 2))
-    ext2 = np.full((n, ext.shape[1], 2), np.nan)
+    ext2 = np.empty((n, ext.shape[1], 2))
+    ext2[t:] = np.nan
     ext_n2, hits2, misses2 = np.empty(n, ext_n.dtype), np.empty(n, hits.dtype), np.empty(n, misses.dtype)
     status2, last_seen2 = np.empty(n, status.dtype), np.empty(n)
     ids2[:t], r2[:t], alpha2[:t], cov2[:t], ext2[:t], ext_n2[:t] = ids, r, alpha, cov, ext, ext_n
@@ -746,12 +748,19 @@ def grow(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, born, 
 
 
 def compact(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen):
-    """The state's arrays (ids ... last_seen) less the rows with no extent (ext_n 0); the
-    arrays themselves where there is none."""
+    """The state's arrays (ids ... last_seen) less the rows with no extent (ext_n 0), ext
+    no wider than its widest row needs (at least 1: every copy of the state copies all of
+    it); the arrays themselves where there is nothing to drop."""
     keep = np.flatnonzero(ext_n > 0)
-    if keep.size == ids.size:
+    width = 1
+    for j in keep:
+        width = max(width, ext_n[j])
+    if keep.size == ids.size and width == ext.shape[1]:
         return ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen
-    return (ids[keep], r[keep], alpha[keep], cov[keep], ext[keep], ext_n[keep], hits[keep], misses[keep],
+    ext2 = np.empty((keep.size, width, 2))
+    for q in range(keep.size):
+        ext2[q] = ext[keep[q], :width]
+    return (ids[keep], r[keep], alpha[keep], cov[keep], ext2, ext_n[keep], hits[keep], misses[keep],
             status[keep], last_seen[keep])
 
 
