@@ -10,16 +10,17 @@ import numpy as np
 _TWO_PI = 2.0 * math.pi
 
 
-def scan_points(ranges, angles, idx, counts):
-    """(m, 2) the readings ``idx`` (m,) of the scan as points (metres, x = r cos angle), and
-    (m,) the line each belongs to (``counts[i]`` readings for line i, in order)."""
+def scan_points(ranges, cos_a, sin_a, idx, counts):
+    """(m, 2) the readings ``idx`` (m,) of the scan as points (metres: x = r cos angle, y =
+    r sin angle, from the beams' ``cos_a``, ``sin_a``), and (m,) the line each belongs to
+    (``counts[i]`` readings for line i, in order)."""
     points = np.empty((idx.size, 2))
     owner = np.empty(idx.size, np.intp)
     k = 0
     for i in range(counts.size):
         for _ in range(counts[i]):
-            rng, ang = ranges[idx[k]], angles[idx[k]]
-            points[k, 0], points[k, 1] = rng * math.cos(ang), rng * math.sin(ang)
+            rng = ranges[idx[k]]
+            points[k, 0], points[k, 1] = rng * cos_a[idx[k]], rng * sin_a[idx[k]]
             owner[k] = i
             k += 1
     return points, owner

@@ -87,8 +87,9 @@ class LineSet:
         if ranges is not None and angles is not None:
             idx = np.concatenate([ln.indices for ln in lines]).astype(np.intp, copy=False)
             counts = np.array([len(ln.indices) for ln in lines], dtype=np.intp)
-            points, point_line = _kernels().scan_points(np.ascontiguousarray(ranges, dtype=float),
-                                                        np.ascontiguousarray(angles, dtype=float), idx, counts)
+            cos_a, sin_a = _beam_directions(angles)
+            points, point_line = _kernels().scan_points(np.ascontiguousarray(ranges, dtype=float), cos_a, sin_a,
+                                                        idx, counts)
         else:
             points, point_line = np.zeros((0, 2)), np.zeros(0, dtype=np.intp)
         return cls(r, alpha, covariance, segments, segment_line, points, point_line, n_points)
@@ -104,6 +105,27 @@ class LineSet:
             np.ascontiguousarray(self.covariance, dtype=float), np.ascontiguousarray(self.segments, dtype=float),
             np.ascontiguousarray(self.points, dtype=float), x, y, theta)
         return LineSet(r, alpha, cov, segments, self.segment_line, points, self.point_line, self.n_points)
+
+
+def _beam_directions(angles) -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin of the scan's beam ``angles`` (rad), kept for the next scan with the same
+    angles (a scanner's are the same every scan)."""
+    cached = _DIRECTIONS  # one tuple, replaced whole: safe to read from any thread
+    angles = np.asarray(angles, dtype=float)
+    if cached is not None and cached[0].shape == angles.shape and np.array_equal(cached[0], angles):
+        return cached[1], cached[2]
+    return _remember_directions(angles)
+
+
+def _remember_directions(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    global _DIRECTIONS
+    flat = np.ascontiguousarray(angles, dtype=float)
+    remembered = (flat.copy(), np.cos(flat), np.sin(flat))
+    _DIRECTIONS = remembered
+    return remembered[1], remembered[2]
+
+
+_DIRECTIONS: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
 def _kernels():
