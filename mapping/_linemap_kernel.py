@@ -5,6 +5,9 @@ Tracks are rows of struct-of-arrays: r (T,), alpha (T,), cov (T, 2, 2), ext (T, 
 extent intervals [lo, hi] (metres along (-sin alpha, cos alpha)), the first ext_n[t] valid,
 sorted and disjoint. A line's segments are rows seg_start[i]:seg_start[i + 1] of segs
 (k, 2, 2), world end points (metres).
+
+`update_map` is the one entry point of an update (the others are its steps; the map's
+reads use `mapped_lines`): one call per scan, no numpy glue between the steps.
 """
 
 from __future__ import annotations

@@ -13,7 +13,11 @@ _TWO_PI = 2.0 * math.pi
 def scan_points(ranges, cos_a, sin_a, idx, counts):
     """(m, 2) the readings ``idx`` (m,) of the scan as points (metres: x = r cos angle, y =
     r sin angle, from the beams' ``cos_a``, ``sin_a``), and (m,) the line each belongs to
-    (``counts[i]`` readings for line i, in order)."""
+    (``counts[i]`` readings for line i, in order). An index outside the scan raises IndexError."""
+    n_beams = min(ranges.size, cos_a.size)
+    for k in range(idx.size):
+        if idx[k] < 0 or idx[k] >= n_beams:
+            raise IndexError("a line's reading index is outside the scan (ranges/angles)")
     points = np.empty((idx.size, 2))
     owner = np.empty(idx.size, np.intp)
     k = 0

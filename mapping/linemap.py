@@ -32,8 +32,10 @@ Each crossing removes the extent up to halfway to its neighbouring rays' crossin
 map segment is left where such a ray passed; a piece shorter than 2 cm left by a cut goes
 too. A track carved to nothing leaves the map.
 
-State is struct-of-arrays; every update builds new arrays and publishes them at once, so
-:meth:`LineMap.map_lines` (another thread) reads one consistent state without waiting.
+State is struct-of-arrays; every update builds new arrays (one compiled call,
+`mapping._linemap_kernel.update_map`, from the copy to the compaction) and publishes them
+at once, so :meth:`LineMap.map_lines` (another thread) reads one consistent state without
+waiting.
 """
 
 from __future__ import annotations

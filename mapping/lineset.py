@@ -77,22 +77,29 @@ class LineSet:
         the lines were found in) also their readings, else ``points`` is empty."""
         if not lines:
             return cls.empty()
-        r = np.array([ln.r for ln in lines], dtype=float)
-        alpha = np.array([ln.alpha for ln in lines], dtype=float)
-        covariance = np.array([ln.covariance for ln in lines], dtype=float).reshape(-1, 2, 2)
-        segments = np.array([end for ln in lines for s in ln.segments for end in (s.start, s.end)],
-                            dtype=float).reshape(-1, 2, 2)
-        segment_line = np.array([i for i, ln in enumerate(lines) for _ in ln.segments], dtype=np.intp)
-        n_points = np.array([ln.n_points for ln in lines], dtype=np.intp)
+        # One pass over the lines' attributes (the cost here is Python's, per attribute read).
+        r, alpha, covariance, ends, segment_line, n_points, indices, counts = [], [], [], [], [], [], [], []
+        for i, ln in enumerate(lines):
+            r.append(ln.r)
+            alpha.append(ln.alpha)
+            covariance.append(ln.covariance)
+            n_points.append(ln.n_points)
+            indices.append(ln.indices)
+            counts.append(len(ln.indices))
+            for piece in ln.segments:
+                ends.append(piece.start)
+                ends.append(piece.end)
+                segment_line.append(i)
         if ranges is not None and angles is not None:
-            idx = np.concatenate([ln.indices for ln in lines]).astype(np.intp, copy=False)
-            counts = np.array([len(ln.indices) for ln in lines], dtype=np.intp)
             cos_a, sin_a = _beam_directions(angles)
             points, point_line = _kernels().scan_points(np.ascontiguousarray(ranges, dtype=float), cos_a, sin_a,
-                                                        idx, counts)
+                                                        np.concatenate(indices).astype(np.intp, copy=False),
+                                                        np.array(counts, dtype=np.intp))
         else:
             points, point_line = np.zeros((0, 2)), np.zeros(0, dtype=np.intp)
-        return cls(r, alpha, covariance, segments, segment_line, points, point_line, n_points)
+        return cls(np.array(r, dtype=float), np.array(alpha, dtype=float),
+                   np.array(covariance, dtype=float).reshape(-1, 2, 2), np.array(ends, dtype=float).reshape(-1, 2, 2),
+                   np.array(segment_line, dtype=np.intp), points, point_line, np.array(n_points, dtype=np.intp))
 
     def transformed(self, pose) -> LineSet:
         """The same lines in the parent frame, where this frame's pose is ``pose`` (x m, y m,

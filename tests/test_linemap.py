@@ -475,3 +475,11 @@ def test_transformed_is_the_rigid_motion_with_the_covariance_propagated():
     np.testing.assert_allclose(moved.segments, segs @ rot.T + (x, y), atol=1e-12)
     np.testing.assert_allclose(moved.points, points @ rot.T + (x, y), atol=1e-12)
     assert moved.segment_line is lines.segment_line and moved.point_line is lines.point_line
+
+
+def test_from_lines_with_a_reading_outside_the_scan_says_so():
+    line = _line(3.0, 0.5, (-1, 1))  # readings 0..9
+    with pytest.raises(IndexError, match="outside the scan"):
+        LineSet.from_lines([line], np.ones(5), np.linspace(0.0, 1.0, 5))
+    points = LineSet.from_lines([line], np.full(10, 2.0), np.zeros(10)).points
+    assert np.allclose(points, [[2.0, 0.0]] * 10)
