@@ -751,19 +751,13 @@ def grow(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, born, 
 
 
 def compact(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen):
-    """The state's arrays (ids ... last_seen) less the rows with no extent (ext_n 0), ext
-    no wider than its widest row needs (at least 1: every copy of the state copies all of
-    it); the arrays themselves where there is nothing to drop."""
+    """The state's arrays (ids ... last_seen) less the rows with no extent (ext_n 0); the
+    arrays themselves where there is none. (ext keeps its width: trimming it to the widest
+    row changes which merges of three rows in one scan fit, `merge_rows`.)"""
     keep = np.flatnonzero(ext_n > 0)
-    width = 1
-    for j in keep:
-        width = max(width, ext_n[j])
-    if keep.size == ids.size and width == ext.shape[1]:
+    if keep.size == ids.size:
         return ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen
-    ext2 = np.empty((keep.size, width, 2))
-    for q in range(keep.size):
-        ext2[q] = ext[keep[q], :width]
-    return (ids[keep], r[keep], alpha[keep], cov[keep], ext2, ext_n[keep], hits[keep], misses[keep],
+    return (ids[keep], r[keep], alpha[keep], cov[keep], ext[keep], ext_n[keep], hits[keep], misses[keep],
             status[keep], last_seen[keep])
 
 
