@@ -5,6 +5,9 @@ Tracks are rows of struct-of-arrays: r (T,), alpha (T,), cov (T, 2, 2), ext (T, 
 extent intervals [lo, hi] (metres along (-sin alpha, cos alpha)), the first ext_n[t] valid,
 sorted and disjoint. A line's segments are rows seg_start[i]:seg_start[i + 1] of segs
 (k, 2, 2), world end points (metres).
+
+`update_map` is the one entry point of an update (the others are its steps; the map's
+reads use `mapped_lines`): one call per scan, no numpy glue between the steps.
 """
 
 from __future__ import annotations
@@ -574,3 +577,272 @@ def merge_rows(a, b, cost, ids, r, alpha, cov, ext, ext_n, hits, misses, last_se
             status[keep] = confirmed
         into[drop] = keep
     return into
+
+
+def add_pose_term(line_cov, alpha, ox, oy, pose_cov):
+    """(n, 2, 2) ``line_cov`` plus J P J^T: the pose covariance P (3x3 of x m, y m, theta
+    rad) of the origin (``ox``, ``oy``) propagated into world lines (alpha rad) seen from
+    it, J = d(r, alpha)/d(x, y, theta) = [[cos alpha, sin alpha, -ox sin alpha + oy cos alpha],
+    [0, 0, 1]]."""
+    out = np.empty_like(line_cov)
+    for i in range(alpha.size):
+        c, s = math.cos(alpha[i]), math.sin(alpha[i])
+        j0, j1, j2 = c, s, -ox * s + oy * c
+        p0 = j0 * pose_cov[0, 0] + j1 * pose_cov[1, 0] + j2 * pose_cov[2, 0]
+        p1 = j0 * pose_cov[0, 1] + j1 * pose_cov[1, 1] + j2 * pose_cov[2, 1]
+        p2 = j0 * pose_cov[0, 2] + j1 * pose_cov[1, 2] + j2 * pose_cov[2, 2]
+        out[i, 0, 0] = line_cov[i, 0, 0] + (p0 * j0 + p1 * j1 + p2 * j2)
+        out[i, 0, 1] = line_cov[i, 0, 1] + p2
+        out[i, 1, 0] = line_cov[i, 1, 0] + p2
+        out[i, 1, 1] = line_cov[i, 1, 1] + pose_cov[2, 2]
+    return out
+
+
+def merge_candidates(rows, cog_a, cog_b, ids, tr_r, tr_a, tr_cov, ext, ext_n, gate, gap, ox, oy, pose_cov):
+    """(a, b, cost): the pairs of `merge_pairs` for ``rows``, then the track pairs of
+    (``cog_a``, ``cog_b``) (ids, ``ids`` sorted) that one line was compatible with, both
+    still in the map, when they are within ``gate`` of each other (squared Mahalanobis),
+    each covariance widened by the pose covariance ``pose_cov`` of the origin (``ox``,
+    ``oy``) propagated into the second's line."""
+    first, second, cost = merge_pairs(rows, tr_r, tr_a, tr_cov, ext, ext_n, gate, gap)
+    n_cog = cog_a.size
+    if n_cog == 0:
+        return first, second, cost
+    n0 = first.size
+    out_a = np.empty(n0 + n_cog, np.int64)
+    out_b = np.empty(n0 + n_cog, np.int64)
+    out_c = np.empty(n0 + n_cog)
+    out_a[:n0], out_b[:n0], out_c[:n0] = first, second, cost
+    n = n0
+    last = ids.size - 1
+    for k in range(n_cog):
+        a = min(np.searchsorted(ids, cog_a[k]), last)
+        b = min(np.searchsorted(ids, cog_b[k]), last)
+        if ids[a] != cog_a[k] or ids[b] != cog_b[k] or ext_n[a] == 0 or ext_n[b] == 0:
+            continue
+        c, s = math.cos(tr_a[b]), math.sin(tr_a[b])
+        j0, j1, j2 = c, s, -ox * s + oy * c
+        p0 = j0 * pose_cov[0, 0] + j1 * pose_cov[1, 0] + j2 * pose_cov[2, 0]
+        p1 = j0 * pose_cov[0, 1] + j1 * pose_cov[1, 1] + j2 * pose_cov[2, 1]
+        p2 = j0 * pose_cov[0, 2] + j1 * pose_cov[1, 2] + j2 * pose_cov[2, 2]
+        s00 = tr_cov[a, 0, 0] + tr_cov[b, 0, 0] + 2.0 * (p0 * j0 + p1 * j1 + p2 * j2)
+        s01 = tr_cov[a, 0, 1] + tr_cov[b, 0, 1] + 2.0 * p2
+        s11 = tr_cov[a, 1, 1] + tr_cov[b, 1, 1] + 2.0 * pose_cov[2, 2]
+        straight = (tr_a[a] - tr_a[b] + math.pi) % _TWO_PI - math.pi
+        flipped = (tr_a[a] - tr_a[b]) % _TWO_PI - math.pi
+        if abs(flipped) < abs(straight):
+            dr, da, s01 = -tr_r[a] - tr_r[b], flipped, -s01
+        else:
+            dr, da = tr_r[a] - tr_r[b], straight
+        d2 = (s11 * dr * dr - 2.0 * s01 * dr * da + s00 * da * da) / (s00 * s11 - s01 * s01)
+        if d2 <= gate:
+            out_a[n], out_b[n], out_c[n] = a, b, d2
+            n += 1
+    return out_a[:n], out_b[:n], out_c[:n]
+
+
+def mapped_lines(status, tentative, r, alpha, cov, ext, ext_n, hits):
+    """The rows not ``tentative`` with some extent: (rows, r, alpha, cov, hits) of those
+    rows, (k, 2, 2) the world end points of their valid extent intervals and (k,) the
+    position in rows each belongs to."""
+    n_rows, n_segs = 0, 0
+    for j in range(status.size):
+        if status[j] != tentative and ext_n[j] > 0:
+            n_rows += 1
+            n_segs += ext_n[j]
+    rows = np.empty(n_rows, np.int64)
+    out_r, out_a, out_cov = np.empty(n_rows), np.empty(n_rows), np.empty((n_rows, 2, 2))
+    out_hits = np.empty(n_rows, np.intp)
+    segs = np.empty((n_segs, 2, 2))
+    owner = np.empty(n_segs, np.intp)
+    q, k = 0, 0
+    for j in range(status.size):
+        if status[j] == tentative or ext_n[j] == 0:
+            continue
+        rows[q], out_r[q], out_a[q], out_hits[q] = j, r[j], alpha[j], hits[j]
+        out_cov[q] = cov[j]
+        c, s = math.cos(alpha[j]), math.sin(alpha[j])
+        fx, fy = r[j] * c, r[j] * s
+        for e in range(ext_n[j]):
+            lo, hi = ext[j, e, 0], ext[j, e, 1]
+            segs[k, 0, 0], segs[k, 0, 1] = fx + lo * -s, fy + lo * c
+            segs[k, 1, 0], segs[k, 1, 1] = fx + hi * -s, fy + hi * c
+            owner[k] = q
+            k += 1
+        q += 1
+    return rows, out_r, out_a, out_cov, out_hits, segs, owner
+
+
+def widened(ext, width):
+    """A copy of ``ext`` (T, K, 2) ``width`` intervals wide, the new ones NaN."""
+    out = np.empty((ext.shape[0], width, 2))
+    out[:, :ext.shape[1]] = ext
+    out[:, ext.shape[1]:] = np.nan
+    return out
+
+
+def extend(li, rows, line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ext, ext_n, kalman):
+    """`fuse`, ext first widened (`widened`) if a row would hold more intervals than it has
+    room for (a row may take two lines of the scan); returns ext (the same array or the wider)."""
+    added = np.zeros(ext_n.size, np.int64)
+    for k in range(li.size):
+        added[rows[k]] += seg_start[li[k] + 1] - seg_start[li[k]]
+    need = 0
+    for j in range(ext_n.size):
+        need = max(need, ext_n[j] + added[j])
+    if need > ext.shape[1]:
+        ext = widened(ext, need)
+    fuse(li, rows, line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ext, ext_n, kalman)
+    return ext
+
+
+def carve_map(ranges, angles, ox, oy, theta, tr_r, tr_a, tr_cov, ext, ext_n, status, tentative,
+              sigma, sigmas, pose_var_xy, pose_var_theta, min_rays, min_piece):
+    """`carve` the rows not ``tentative`` and `subtract` the cuts from their extents, in
+    place (ext_n too); returns ext (the same array, or a wider copy where a cut row needs
+    more intervals)."""
+    cut_rows, lo, hi = carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tr_cov, ext, ext_n, status != tentative,
+                             sigma, sigmas, pose_var_xy, pose_var_theta, min_rays)
+    if cut_rows.size == 0:
+        return ext
+    groups, width, k = 0, 0, 0
+    while k < cut_rows.size:  # cut_rows is sorted: carve goes through the rows in order
+        end = k
+        while end < cut_rows.size and cut_rows[end] == cut_rows[k]:
+            end += 1
+        width = max(width, ext_n[cut_rows[k]] + end - k)
+        groups += 1
+        k = end
+    out = np.full((groups, width, 2), np.nan)
+    out_n = np.zeros(groups, np.intp)
+    subtract(ext, ext_n, cut_rows, lo, hi, out, out_n, min_piece)
+    if out_n.max() > ext.shape[1]:
+        ext = widened(ext, out_n.max())
+    g, k = 0, 0
+    while k < cut_rows.size:
+        j = cut_rows[k]
+        while k < cut_rows.size and cut_rows[k] == j:
+            k += 1
+        ext[j] = np.nan
+        ext[j, :out_n[g]] = out[g, :out_n[g]]
+        ext_n[j] = out_n[g]
+        g += 1
+    return ext
+
+
+def grow(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, born, line_r, line_a, line_cov,
+         first_id, born_status, stamp):
+    """The state's arrays (ids ... last_seen) with a new row per line of ``born``: ids from
+    ``first_id`` on, the line's (r, alpha, cov), no extent, one hit, ``born_status``, ``stamp``."""
+    t, k = ids.size, born.size
+    n = t + k
+    ids2, r2, alpha2, cov2 = np.empty(n, ids.dtype), np.empty(n), np.empty(n), np.empty((n, 2, 2))
+    ext2 = np.empty((n, ext.shape[1], 2))
+    ext2[t:] = np.nan
+    ext_n2, hits2, misses2 = np.empty(n, ext_n.dtype), np.empty(n, hits.dtype), np.empty(n, misses.dtype)
+    status2, last_seen2 = np.empty(n, status.dtype), np.empty(n)
+    ids2[:t], r2[:t], alpha2[:t], cov2[:t], ext2[:t], ext_n2[:t] = ids, r, alpha, cov, ext, ext_n
+    hits2[:t], misses2[:t], status2[:t], last_seen2[:t] = hits, misses, status, last_seen
+    for q in range(k):
+        i = born[q]
+        ids2[t + q], r2[t + q], alpha2[t + q], cov2[t + q] = first_id + q, line_r[i], line_a[i], line_cov[i]
+        ext_n2[t + q], hits2[t + q], misses2[t + q], status2[t + q], last_seen2[t + q] = 0, 1, 0, born_status, stamp
+    return ids2, r2, alpha2, cov2, ext2, ext_n2, hits2, misses2, status2, last_seen2
+
+
+def compact(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen):
+    """The state's arrays (ids ... last_seen) less the rows with no extent (ext_n 0); the
+    arrays themselves where there is none. (ext keeps its width: trimming it to the widest
+    row changes which merges of three rows in one scan fit, `merge_rows`.)"""
+    keep = np.flatnonzero(ext_n > 0)
+    if keep.size == ids.size:
+        return ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen
+    return (ids[keep], r[keep], alpha[keep], cov[keep], ext[keep], ext_n[keep], hits[keep], misses[keep],
+            status[keep], last_seen[keep])
+
+
+def copied(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen):
+    """Copies of the state's arrays (ids ... last_seen)."""
+    return (ids.copy(), r.copy(), alpha.copy(), cov.copy(), ext.copy(), ext_n.copy(), hits.copy(), misses.copy(),
+            status.copy(), last_seen.copy())
+
+
+def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen,
+               line_r, line_a, line_cov, segs, segment_line, stamp, next_id,
+               ox, oy, theta, pose_cov, add_pose, ranges, angles, carve_rays,
+               var_offset, var_rotation, gate, gap, hits_needed, misses_max, born_status,
+               sigma, sigmas, min_rays, min_piece, tentative, confirmed, dormant):
+    """One scan's update of the map, `mapping.linemap.LineMap.update`'s steps in one call.
+
+    The state's arrays (ids ... last_seen) are read, not changed. The scan's lines: r, alpha,
+    cov (their world covariance, plus the pose term (`add_pose_term`) of ``pose_cov`` at
+    (``ox``, ``oy``) if ``add_pose``) and their segments (segs, (k, 2, 2), of the lines
+    ``segment_line``, (k,) sorted). In order: `predict`; `associate`; the pairs fused (`extend`); `bookkeep`; the
+    tentative rows at their last miss out; a row per unmatched line, ids from ``next_id``
+    (`grow`, `extend`); the rows seen or born merged (`merge_candidates`, `merge_rows`);
+    with ``carve_rays``, the scan's ``ranges``/``angles`` from (``ox``, ``oy``, ``theta``)
+    carve the free space (`carve_map`); the rows left with no extent out (`compact`).
+    Returns (track id per line, the next free id, the new state's arrays ids ... last_seen)."""
+    ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen = copied(
+        ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen)
+    n, t = line_r.size, ids.size
+    seg_start = np.searchsorted(segment_line, np.arange(n + 1))
+    if add_pose and n > 0:
+        line_cov = add_pose_term(line_cov, line_a, ox, oy, pose_cov)
+    if t > 0:
+        predict(status, ext, ext_n, cov, var_offset, var_rotation, dormant)
+    if n > 0 and t > 0:
+        pl, pr, ca, cb = associate(line_r, line_a, line_cov, segs, seg_start, r, alpha, cov, ext, ext_n, gate, gap)
+    else:
+        pl, pr = np.zeros(0, np.int64), np.zeros(0, np.int64)
+        ca, cb = np.zeros(0, np.int64), np.zeros(0, np.int64)
+    cog_a, cog_b = ids[ca], ids[cb]
+    if pl.size > 0:
+        ext = extend(pl, pr, line_r, line_a, line_cov, segs, seg_start, r, alpha, cov, ext, ext_n, True)
+    seen, drop = bookkeep(pr, status, hits, misses, last_seen, stamp, hits_needed, misses_max,
+                          tentative, confirmed, dormant)
+    line_row = np.full(n, -1, np.int64)
+    line_row[pl] = pr
+    # Rows leave the map with ext_n = 0 (a tentative track's last miss, a merge, carving),
+    # compacted once at the end: row indices stay valid until then.
+    for j in range(t):
+        if drop[j]:
+            ext_n[j] = 0
+    born = np.flatnonzero(line_row < 0)
+    touched = np.flatnonzero(seen)
+    if born.size > 0:
+        ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen = grow(
+            ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, born, line_r, line_a, line_cov,
+            next_id, born_status, stamp)
+        next_id += born.size
+        rows = np.arange(t, t + born.size)
+        ext = extend(born, rows, line_r, line_a, line_cov, segs, seg_start, r, alpha, cov, ext, ext_n, False)
+        line_row[born] = rows
+        touched = np.concatenate((touched, rows))
+    if touched.size > 0:
+        a, b, cost = merge_candidates(touched, cog_a, cog_b, ids, r, alpha, cov, ext, ext_n, gate, gap,
+                                      ox, oy, pose_cov)
+        if a.size > 0:
+            need = 0
+            for k in range(a.size):
+                need = max(need, ext_n[a[k]] + ext_n[b[k]])
+            if need > ext.shape[1]:
+                ext = widened(ext, need)
+            into = merge_rows(a, b, cost, ids, r, alpha, cov, ext, ext_n, hits, misses, last_seen, status,
+                              hits_needed, tentative, confirmed)
+            for i in range(n):  # chains: a -> b -> c
+                while into[line_row[i]] >= 0:
+                    line_row[i] = into[line_row[i]]
+            for j in range(into.size):
+                if into[j] >= 0:
+                    ext_n[j] = 0
+    track = np.empty(n, np.intp)
+    for i in range(n):
+        track[i] = ids[line_row[i]]
+    if carve_rays and ids.size > 0:
+        ext = carve_map(ranges, angles, ox, oy, theta, r, alpha, cov, ext, ext_n, status, tentative,
+                        sigma, sigmas, 0.5 * (pose_cov[0, 0] + pose_cov[1, 1]), pose_cov[2, 2], min_rays,
+                        min_piece)
+    ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen = compact(
+        ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen)
+    return track, next_id, ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen

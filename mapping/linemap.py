@@ -32,8 +32,10 @@ Each crossing removes the extent up to halfway to its neighbouring rays' crossin
 map segment is left where such a ray passed; a piece shorter than 2 cm left by a cut goes
 too. A track carved to nothing leaves the map.
 
-State is struct-of-arrays; every update builds new arrays and publishes them at once, so
-:meth:`LineMap.map_lines` (another thread) reads one consistent state without waiting.
+State is struct-of-arrays; every update builds new arrays (one compiled call,
+`mapping._linemap_kernel.update_map`, from the copy to the compaction) and publishes them
+at once, so :meth:`LineMap.map_lines` (another thread) reads one consistent state without
+waiting.
 """
 
 from __future__ import annotations
@@ -55,7 +57,8 @@ _STATE_NAMES = {TENTATIVE: "tentative", CONFIRMED: "confirmed", DORMANT: "dorman
 #: Metres: a piece of an extent that a cut leaves shorter than this goes too (the end of an
 #: extent between the last ray that saw through it and its tip: less than a beam spacing).
 _MIN_PIECE = 0.02
-_TWO_PI = 2.0 * math.pi
+#: No scan rays (an update without ``ranges``/``angles`` or without ``origin``).
+_NO_RAYS = np.zeros(0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -104,27 +107,9 @@ class _State:
                    np.zeros(0, np.intp), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int8),
                    np.zeros(0))
 
-    def copy(self) -> _State:
-        return _State(*(np.array(getattr(self, f)) for f in _FIELDS))
-
-    def take(self, rows) -> _State:
-        return _State(*(getattr(self, f)[rows] for f in _FIELDS))
-
-    def segments(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(k, 2, 2) world end points of the valid extent intervals of ``rows``, and (k,)
-        the position in ``rows`` each belongs to."""
-        k = self.ext.shape[1]
-        valid = np.arange(k)[None, :] < self.ext_n[rows][:, None]
-        owner, slot = np.nonzero(valid)
-        row = rows[owner]
-        c, s = np.cos(self.alpha[row]), np.sin(self.alpha[row])
-        foot = self.r[row, None] * np.column_stack([c, s])
-        d = np.column_stack([-s, c])
-        lo, hi = self.ext[row, slot, 0], self.ext[row, slot, 1]
-        return np.stack([foot + lo[:, None] * d, foot + hi[:, None] * d], axis=1), owner
-
-
-_FIELDS = tuple(_State.__dataclass_fields__)
+    def arrays(self) -> tuple:
+        return (self.ids, self.r, self.alpha, self.cov, self.ext, self.ext_n, self.hits, self.misses, self.status,
+                self.last_seen)
 
 
 def _kernels():
@@ -142,23 +127,15 @@ def _kernels():
 _KERNELS = None
 
 
-def _pose_term(alpha: np.ndarray, origin, pose_cov: np.ndarray) -> np.ndarray:
-    """(n, 2, 2) J P J^T: the pose covariance P (3x3 of x m, y m, theta rad) of ``origin``
-    propagated into world lines (alpha rad) seen from it, J = d(r, alpha)/d(x, y, theta)
-    = [[cos alpha, sin alpha, -x sin alpha + y cos alpha], [0, 0, 1]]."""
-    c, s = np.cos(alpha), np.sin(alpha)
-    jac = np.column_stack([c, s, -float(origin[0]) * s + float(origin[1]) * c])  # the r row
-    jp = jac @ pose_cov
-    out = np.empty((len(alpha), 2, 2))
-    out[:, 0, 0] = np.einsum("ij,ij->i", jp, jac)
-    out[:, 0, 1] = out[:, 1, 0] = jp[:, 2]
-    out[:, 1, 1] = pose_cov[2, 2]
-    return out
+def _mapped(st: _State):
+    """(rows, r, alpha, cov, hits, segments, owner) of the confirmed and dormant tracks with
+    some extent (`mapping._linemap_kernel.mapped_lines`)."""
+    return _kernels().mapped_lines(st.status, TENTATIVE, st.r, st.alpha, st.cov, st.ext, st.ext_n, st.hits)
 
 
 def _check_pose(name: str, value, shape) -> np.ndarray:
     arr = np.asarray(value, dtype=float)
-    if arr.shape != shape or not np.all(np.isfinite(arr)):
+    if arr.shape != shape or not np.isfinite(arr).all():
         raise ValueError(f"{name} must be {' x '.join(map(str, shape))} finite numbers, got {value!r}")
     return arr
 
@@ -173,6 +150,9 @@ class LineMap:
         self._state = _State.empty()
         self._lock = threading.Lock()
         self._next_id = 0
+        p = self.params
+        self._pose_cov = np.diag([p.pose_sigma_xy ** 2, p.pose_sigma_xy ** 2, p.pose_sigma_theta ** 2])
+        self._born_status = CONFIRMED if p.hits <= 1 else TENTATIVE
 
     # -- queries -------------------------------------------------------------------------
 
@@ -191,8 +171,7 @@ class LineMap:
         their extents, n_points = their hits, no points. ``near=(x, y)`` with ``radius`` (m)
         keeps the tracks with some extent within ``radius`` of that point."""
         st = self._state
-        rows = np.flatnonzero((st.status != TENTATIVE) & (st.ext_n > 0))
-        segs, owner = st.segments(rows)
+        rows, r, alpha, cov, hits, segs, owner = _mapped(st)
         if near is not None:
             if radius is None or not (math.isfinite(radius) and radius > 0):
                 raise ValueError(f"reference(near=...) needs radius, a finite number > 0 (metres), got {radius!r}")
@@ -205,23 +184,21 @@ class LineMap:
             keep[owner[close]] = True
             sel = keep[owner]
             remap = np.cumsum(keep) - 1
-            rows, segs, owner = rows[keep], segs[sel], remap[owner[sel]]
+            rows, r, alpha, cov, hits = rows[keep], r[keep], alpha[keep], cov[keep], hits[keep]
+            segs, owner = segs[sel], remap[owner[sel]]
         if rows.size == 0:
             return LineSet.empty()
-        return LineSet(st.r[rows], st.alpha[rows], st.cov[rows], segs, owner.astype(np.intp), np.zeros((0, 2)),
-                       np.zeros(0, dtype=np.intp), st.hits[rows].astype(np.intp))
+        return LineSet(r, alpha, cov, segs, owner, np.zeros((0, 2)), np.zeros(0, dtype=np.intp), hits)
 
     def map_lines(self) -> list[MapLine]:
         """A snapshot of the confirmed and dormant tracks (safe to call from another thread:
         it reads one published state, which the worker never mutates)."""
         with self._lock:
             st = self._state
-        rows = np.flatnonzero((st.status != TENTATIVE) & (st.ext_n > 0))
-        segs, owner = st.segments(rows)
+        rows, r, alpha, cov, hits, segs, owner = _mapped(st)
         bounds = np.searchsorted(owner, np.arange(len(rows) + 1))
-        return [MapLine(int(st.ids[row]), float(st.r[row]), float(st.alpha[row]), st.cov[row].copy(),
-                        segs[bounds[k]:bounds[k + 1]], int(st.hits[row]), float(st.last_seen[row]),
-                        bool(st.status[row] == DORMANT))
+        return [MapLine(int(st.ids[row]), float(r[k]), float(alpha[k]), cov[k].copy(), segs[bounds[k]:bounds[k + 1]],
+                        int(hits[k]), float(st.last_seen[row]), bool(st.status[row] == DORMANT))
                 for k, row in enumerate(rows.tolist())]
 
     # -- update --------------------------------------------------------------------------
@@ -243,184 +220,38 @@ class LineMap:
         if pose_covariance is not None:
             if origin is None:
                 raise ValueError("pose_covariance needs origin (the pose it is the covariance of)")
-            pose_cov = _check_pose("pose_covariance", pose_covariance, (3, 3))
+            pose_cov = np.ascontiguousarray(_check_pose("pose_covariance", pose_covariance, (3, 3)))
         else:
-            pose_cov = np.diag([p.pose_sigma_xy ** 2, p.pose_sigma_xy ** 2, p.pose_sigma_theta ** 2])
+            pose_cov = self._pose_cov
         if (ranges is None) != (angles is None):
             raise ValueError("ranges and angles go together (both or neither)")
         if ranges is not None and np.shape(ranges) != np.shape(angles):
             raise ValueError(f"ranges and angles must have the same shape, got {np.shape(ranges)} and {np.shape(angles)}")
-        st = self._state.copy()
-        n = len(world)
-        line_cov = np.asarray(world.covariance, dtype=float)
-        if n and origin is not None and np.any(pose_cov):
-            line_cov = line_cov + _pose_term(world.alpha, origin, pose_cov)
-        self._predict(st)
-        seg_start = np.searchsorted(world.segment_line, np.arange(n + 1))
-        segs = np.ascontiguousarray(world.segments, dtype=float)
-        lines, rows, cogated = self._associate(st, world, line_cov, segs, seg_start)
-        if lines.size:
-            self._extend(st, world, line_cov, segs, seg_start, lines, rows, kalman=True)
-        seen, drop = _kernels().bookkeep(rows, st.status, st.hits, st.misses, st.last_seen, float(stamp),
-                                         p.hits, p.misses, TENTATIVE, CONFIRMED, DORMANT)
-        ids = np.full(n, -1, dtype=np.int64)
-        ids[lines] = st.ids[rows]
-        unmatched = np.ones(n, dtype=bool)
-        unmatched[lines] = False
-        born = np.flatnonzero(unmatched)
-        # Rows leave the map with ext_n = 0 (a tentative track's last miss, a merge, carving),
-        # compacted once at the end: row indices stay valid until then.
-        st.ext_n[drop] = 0
-        touched = np.flatnonzero(seen)
-        if born.size:
-            st, rows = self._births(st, world, line_cov, born, stamp)
-            self._extend(st, world, line_cov, segs, seg_start, born, rows, kalman=False)
-            ids[born] = st.ids[rows]
-            touched = np.concatenate([touched, rows])
-        if touched.size:
-            st, merged = self._merge(st, touched, cogated, origin, pose_cov)
-            if merged:
-                ids = np.array([merged.get(int(i), int(i)) for i in ids.tolist()], dtype=np.int64)
-        if ranges is not None and origin is not None:
-            st = self._carve(st, np.ascontiguousarray(ranges, dtype=float), np.ascontiguousarray(angles, dtype=float),
-                             origin, pose_cov)
-        alive = st.ext_n > 0
-        if not alive.all():
-            st = st.take(alive)
+        carve_rays = ranges is not None and origin is not None
+        if carve_rays:
+            ranges, angles = np.ascontiguousarray(ranges, dtype=float), np.ascontiguousarray(angles, dtype=float)
+        else:
+            ranges = angles = _NO_RAYS
+        ox, oy, theta = (float(origin[0]), float(origin[1]), float(origin[2])) if origin is not None else (0.0, 0.0, 0.0)
+        out = _kernels().update_map(
+            *self._state.arrays(), np.ascontiguousarray(world.r, dtype=float),
+            np.ascontiguousarray(world.alpha, dtype=float), np.ascontiguousarray(world.covariance, dtype=float),
+            np.ascontiguousarray(world.segments, dtype=float), np.asarray(world.segment_line, dtype=np.intp),
+            float(stamp), self._next_id, ox, oy, theta, pose_cov, origin is not None and bool(pose_cov.any()),
+            ranges, angles, carve_rays, p.map_process_offset ** 2, p.map_process_rotation ** 2, p.gate,
+            p.extent_gap, p.hits, p.misses, self._born_status, p.sigma, p.free_space_sigmas,
+            p.carve_min_rays, _MIN_PIECE, TENTATIVE, CONFIRMED, DORMANT)
+        ids, self._next_id, st = out[0], out[1], _State(*out[2:])
         with self._lock:
             self._state = st
-        return ids.astype(np.intp)
-
-    def _predict(self, st: _State) -> None:
-        """The random walk of the active tracks: offset, and rotation about the extent's centre."""
-        p = self.params
-        if len(st.ids):
-            _kernels().predict(st.status, st.ext, st.ext_n, st.cov, p.map_process_offset ** 2,
-                               p.map_process_rotation ** 2, DORMANT)
-
-    def _associate(self, st: _State, world: LineSet, line_cov, segs, seg_start):
-        """(lines, rows): the pairs of a minimum-cost assignment over the gated pairs, and
-        (c, 2) the ids of track pairs one line was compatible with (to merge: the same wall)."""
-        p = self.params
-        if len(world) == 0 or len(st.ids) == 0:
-            none = np.zeros(0, dtype=np.int64)
-            return none, none, np.zeros((0, 2), dtype=np.int64)
-        pl, pr, ca, cb = _kernels().associate(world.r, world.alpha, line_cov, segs, seg_start, st.r, st.alpha,
-                                              st.cov, st.ext, st.ext_n, p.gate, p.extent_gap)
-        return pl, pr, np.column_stack([st.ids[ca], st.ids[cb]])
-
-    @staticmethod
-    def _extend(st: _State, world: LineSet, line_cov, segs, seg_start, li, rows, kalman: bool) -> None:
-        """Fuse (``kalman``) and extend the extents of ``rows`` with lines ``li``, in place."""
-        added = np.bincount(rows, weights=seg_start[li + 1] - seg_start[li], minlength=len(st.ids))
-        need = int((st.ext_n + added).max())  # a row may take two lines of the scan
-        if need > st.ext.shape[1]:
-            wider = np.full((st.ext.shape[0], need, 2), np.nan)
-            wider[:, :st.ext.shape[1]] = st.ext
-            st.ext = wider
-        _kernels().fuse(np.asarray(li, np.int64), np.asarray(rows, np.int64), world.r, world.alpha, line_cov, segs,
-                        seg_start, st.r, st.alpha, st.cov, st.ext, st.ext_n, kalman)
-
-    def _merge(self, st: _State, rows: np.ndarray, cogated: np.ndarray, origin, pose_cov) -> tuple[_State, dict]:
-        """Merge the tracks of ``rows`` (updated this scan) with any other track within the
-        gate whose extent they overlap or continue (one wall that was two tracks: seen in
-        two parts that have now met), and the track pairs of ``cogated`` (ids) that one line
-        of this scan was compatible with when they are also within the gate of each other,
-        each track's covariance widened by the pose's (``pose_cov`` at ``origin``: two
-        tracks of one wall built from poses that uncertain may differ by that much; a short
-        line, compatible with two different walls, does not merge them). The older id
-        survives; returns the state and {merged id: surviving id}."""
-        p = self.params
-        a, b, cost = _kernels().merge_pairs(np.asarray(rows, np.int64), st.r, st.alpha, st.cov, st.ext, st.ext_n,
-                                            p.gate, p.extent_gap)
-        if cogated.size:  # st.ids is sorted (ids grow, rows keep their order)
-            at = np.searchsorted(st.ids, cogated).clip(0, len(st.ids) - 1)
-            at = at[(st.ids[at] == cogated).all(axis=1)]
-            at = at[(st.ext_n[at] > 0).all(axis=1)]
-            ca, cb = at[:, 0], at[:, 1]
-            widen = _pose_term(st.alpha[cb], origin if origin is not None else np.zeros(3), pose_cov)
-            s = st.cov[ca] + st.cov[cb] + 2.0 * widen
-            straight = np.mod(st.alpha[ca] - st.alpha[cb] + math.pi, _TWO_PI) - math.pi
-            flipped = np.mod(st.alpha[ca] - st.alpha[cb], _TWO_PI) - math.pi
-            use_flip = np.abs(flipped) < np.abs(straight)
-            dr = np.where(use_flip, -st.r[ca], st.r[ca]) - st.r[cb]
-            da = np.where(use_flip, flipped, straight)
-            s01 = np.where(use_flip, -1.0, 1.0) * s[:, 0, 1]
-            d2 = (s[:, 1, 1] * dr * dr - 2.0 * s01 * dr * da + s[:, 0, 0] * da * da) / (s[:, 0, 0] * s[:, 1, 1] - s01 * s01)
-            close = d2 <= p.gate
-            a = np.concatenate([a, ca[close]])
-            b = np.concatenate([b, cb[close]])
-            cost = np.concatenate([cost, d2[close]])
-        if a.size == 0:
-            return st, {}
-        need = int((st.ext_n[a] + st.ext_n[b]).max())
-        if need > st.ext.shape[1]:
-            wider = np.full((st.ext.shape[0], need, 2), np.nan)
-            wider[:, :st.ext.shape[1]] = st.ext
-            st.ext = wider
-        into = _kernels().merge_rows(a.astype(np.int64), b.astype(np.int64), cost.astype(float), st.ids, st.r,
-                                     st.alpha, st.cov, st.ext, st.ext_n, st.hits, st.misses, st.last_seen,
-                                     st.status, p.hits, TENTATIVE, CONFIRMED)
-        gone = np.flatnonzero(into >= 0)
-        if gone.size == 0:
-            return st, {}
-        merged = {}
-        for row in gone.tolist():  # chains: a -> b -> c
-            dst = int(into[row])
-            while into[dst] >= 0:
-                dst = int(into[dst])
-            merged[int(st.ids[row])] = int(st.ids[dst])
-        st.ext_n[gone] = 0
-        return st, merged
-
-    def _births(self, st: _State, world: LineSet, line_cov, born: np.ndarray, stamp: float):
-        """``st`` with a new row per line in ``born`` (empty extent), and those rows."""
-        k = born.size
-        ids = np.arange(self._next_id, self._next_id + k, dtype=np.int64)
-        self._next_id += k
-        status = CONFIRMED if self.params.hits <= 1 else TENTATIVE
-        width = st.ext.shape[1]
-        new = _State(ids, world.r[born].astype(float), world.alpha[born].astype(float), line_cov[born].copy(),
-                     np.full((k, width, 2), np.nan), np.zeros(k, np.intp), np.ones(k, np.int64), np.zeros(k, np.int64),
-                     np.full(k, status, np.int8), np.full(k, stamp, dtype=float))
-        rows = np.arange(len(st.ids), len(st.ids) + k)
-        return _State(*(np.concatenate([getattr(st, f), getattr(new, f)]) for f in _FIELDS)), rows
-
-    def _carve(self, st: _State, ranges: np.ndarray, angles: np.ndarray, origin: np.ndarray,
-               pose_cov: np.ndarray) -> _State:
-        """Carve out of the confirmed (and dormant) extents what this scan's rays crossed
-        clearly in front of their readings (`mapping._linemap_kernel.carve`)."""
-        p = self.params
-        if len(st.ids) == 0 or not np.isfinite(ranges).any():
-            return st
-        ox, oy, theta = (float(v) for v in origin)
-        kernels = _kernels()
-        mapped = st.status != TENTATIVE
-        cut_rows, lo, hi = kernels.carve(ranges, angles, ox, oy, theta, st.r, st.alpha, st.cov, st.ext, st.ext_n,
-                                         mapped, p.sigma, p.free_space_sigmas,
-                                         0.5 * float(pose_cov[0, 0] + pose_cov[1, 1]), float(pose_cov[2, 2]),
-                                         p.carve_min_rays)
-        if cut_rows.size == 0:
-            return st
-        cut, first = np.unique(cut_rows, return_index=True)
-        width = int((st.ext_n[cut] + np.diff(np.append(first, cut_rows.size))).max())
-        out = np.full((cut.size, width, 2), np.nan)
-        out_n = np.zeros(cut.size, dtype=np.intp)
-        kernels.subtract(st.ext, st.ext_n, cut_rows, lo, hi, out, out_n, _MIN_PIECE)
-        if int(out_n.max()) > st.ext.shape[1]:
-            wider = np.full((st.ext.shape[0], int(out_n.max()), 2), np.nan)
-            wider[:, :st.ext.shape[1]] = st.ext
-            st.ext = wider
-        st.ext[cut] = np.nan
-        st.ext[cut, :out.shape[1]] = out[:, :st.ext.shape[1]]
-        st.ext_n[cut] = out_n
-        return st
+        return ids
 
 
 def compile_kernels() -> None:
     """Run every kernel of the map once on a small made-up scene, so numba compiles them (or
     loads them from its cache) now rather than on a scan: a wall seen whole, a line that
-    two tracks share, a door opened in it."""
+    two tracks share, a door opened in it, the reference read back; and `LineSet`'s kernels
+    (`mapping._lineset_numba`: a scan's lines with their readings, moved by a pose)."""
     from mapping.line import Line, Segment
 
     def wall(r, alpha, *pieces):
@@ -441,3 +272,5 @@ def compile_kernels() -> None:
                     origin=(0.0, 0.0, 0.0), ranges=ranges, angles=angles)
     opened = np.where(np.abs(3.0 / np.tan(np.maximum(angles, 1e-3))) < 1.0, 9.0, ranges)
     line_map.update(LineSet.empty(), origin=(0.0, 0.0, 0.0), ranges=opened, angles=angles)
+    line_map.reference()
+    LineSet.from_lines([wall(3.0, math.pi / 2, (-4, 4))], ranges, angles).transformed((0.1, -0.2, 0.3))

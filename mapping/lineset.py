@@ -77,21 +77,29 @@ class LineSet:
         the lines were found in) also their readings, else ``points`` is empty."""
         if not lines:
             return cls.empty()
-        r = np.array([ln.r for ln in lines], dtype=float)
-        alpha = np.array([ln.alpha for ln in lines], dtype=float)
-        covariance = np.array([ln.covariance for ln in lines], dtype=float).reshape(-1, 2, 2)
-        segments = np.array([(s.start, s.end) for ln in lines for s in ln.segments], dtype=float).reshape(-1, 2, 2)
-        segment_line = np.repeat(np.arange(len(lines)), [len(ln.segments) for ln in lines])
-        n_points = np.array([ln.n_points for ln in lines], dtype=np.intp)
+        # One pass over the lines' attributes (the cost here is Python's, per attribute read).
+        r, alpha, covariance, ends, segment_line, n_points, indices, counts = [], [], [], [], [], [], [], []
+        for i, ln in enumerate(lines):
+            r.append(ln.r)
+            alpha.append(ln.alpha)
+            covariance.append(ln.covariance)
+            n_points.append(ln.n_points)
+            indices.append(ln.indices)
+            counts.append(len(ln.indices))
+            for piece in ln.segments:
+                ends.append(piece.start)
+                ends.append(piece.end)
+                segment_line.append(i)
         if ranges is not None and angles is not None:
-            idx = np.concatenate([np.asarray(ln.indices, dtype=np.intp) for ln in lines])
-            rng = np.asarray(ranges, dtype=float)[idx]
-            ang = np.asarray(angles, dtype=float)[idx]
-            points = np.column_stack([rng * np.cos(ang), rng * np.sin(ang)])
-            point_line = np.repeat(np.arange(len(lines)), [len(ln.indices) for ln in lines])
+            cos_a, sin_a = _beam_directions(angles)
+            points, point_line = _kernels().scan_points(np.ascontiguousarray(ranges, dtype=float), cos_a, sin_a,
+                                                        np.concatenate(indices).astype(np.intp, copy=False),
+                                                        np.array(counts, dtype=np.intp))
         else:
             points, point_line = np.zeros((0, 2)), np.zeros(0, dtype=np.intp)
-        return cls(r, alpha, covariance, segments, segment_line, points, point_line, n_points)
+        return cls(np.array(r, dtype=float), np.array(alpha, dtype=float),
+                   np.array(covariance, dtype=float).reshape(-1, 2, 2), np.array(ends, dtype=float).reshape(-1, 2, 2),
+                   np.array(segment_line, dtype=np.intp), points, point_line, np.array(n_points, dtype=np.intp))
 
     def transformed(self, pose) -> LineSet:
         """The same lines in the parent frame, where this frame's pose is ``pose`` (x m, y m,
@@ -99,21 +107,44 @@ class LineSet:
         the pose taken as exact; a line whose r turns negative is written with the opposite
         normal (r >= 0 always)."""
         x, y, theta = (float(v) for v in pose)
-        c, s = math.cos(theta), math.sin(theta)
-        rot = np.array([[c, -s], [s, c]])
-        t = np.array([x, y])
-        alpha = self.alpha + theta
-        ca, sa = np.cos(alpha), np.sin(alpha)
-        r = self.r + x * ca + y * sa
-        # d r' / d alpha = t . (-sin alpha', cos alpha')
-        jac = np.zeros((len(r), 2, 2))
-        jac[:, 0, 0] = 1.0
-        jac[:, 0, 1] = -x * sa + y * ca
-        jac[:, 1, 1] = 1.0
-        flip = r < 0
-        r = np.where(flip, -r, r)
-        alpha = np.where(flip, alpha + math.pi, alpha)
-        jac[flip, 0, :] *= -1.0
-        cov = jac @ self.covariance @ np.swapaxes(jac, 1, 2)
-        return LineSet(r, wrap_angle(alpha), cov, self.segments @ rot.T + t, self.segment_line,
-                       self.points @ rot.T + t, self.point_line, self.n_points)
+        r, alpha, cov, segments, points = _kernels().transform(
+            np.ascontiguousarray(self.r, dtype=float), np.ascontiguousarray(self.alpha, dtype=float),
+            np.ascontiguousarray(self.covariance, dtype=float), np.ascontiguousarray(self.segments, dtype=float),
+            np.ascontiguousarray(self.points, dtype=float), x, y, theta)
+        return LineSet(r, alpha, cov, segments, self.segment_line, points, self.point_line, self.n_points)
+
+
+def _beam_directions(angles) -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin of the scan's beam ``angles`` (rad), kept for the next scan with the same
+    angles (a scanner's are the same every scan)."""
+    cached = _DIRECTIONS  # one tuple, replaced whole: safe to read from any thread
+    angles = np.asarray(angles, dtype=float)
+    if cached is not None and cached[0].shape == angles.shape and np.array_equal(cached[0], angles):
+        return cached[1], cached[2]
+    return _remember_directions(angles)
+
+
+def _remember_directions(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    global _DIRECTIONS
+    flat = np.ascontiguousarray(angles, dtype=float)
+    remembered = (flat.copy(), np.cos(flat), np.sin(flat))
+    _DIRECTIONS = remembered
+    return remembered[1], remembered[2]
+
+
+_DIRECTIONS: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+
+def _kernels():
+    """The compiled kernels (`mapping._lineset_numba`), or the interpreted ones without numba."""
+    global _KERNELS
+    if _KERNELS is None:
+        try:
+            from mapping import _lineset_numba as kernels
+        except ImportError:  # pragma: no cover - numba is a dependency
+            from mapping import _lineset_kernel as kernels
+        _KERNELS = kernels
+    return _KERNELS
+
+
+_KERNELS = None
