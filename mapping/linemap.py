@@ -46,6 +46,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mapping import _linemap_kernel as _plain_kernels
 from mapping.lineset import LineSet
 from mapping.tracking import TrackerParams
 
@@ -113,18 +114,30 @@ class _State:
 
 
 def _kernels():
-    """The compiled kernels (`mapping._linemap_numba`), or the interpreted ones without numba."""
-    global _KERNELS
-    if _KERNELS is None:
-        try:
-            from mapping import _linemap_numba as kernels
-        except ImportError:  # pragma: no cover - numba is a dependency
-            from mapping import _linemap_kernel as kernels
-        _KERNELS = kernels
-    return _KERNELS
+    """The kernels to run: the compiled ones (`mapping._linemap_numba`) once
+    `mapping.linemap.compile_kernels` has run them all in this process (so no scan ever
+    waits for numba to compile), the interpreted ones (`mapping._linemap_kernel`, the same
+    results, slower) until then or without numba; ``_KERNELS`` when set (a test's choice)."""
+    if _KERNELS is not None:
+        return _KERNELS
+    if _COMPILED is not None and (_compiled_ready or getattr(_compiling, "on", False)):
+        return _COMPILED
+    return _PLAIN
+
+
+def _compiled_module():
+    try:
+        from mapping import _linemap_numba as kernels
+    except ImportError:  # pragma: no cover - numba is a dependency
+        return None
+    return kernels
 
 
 _KERNELS = None
+_compiled_ready = False
+_compiling = threading.local()  # set while compile_kernels runs, in its thread only
+_COMPILED = None  # the compiled module, set by compile_kernels
+_PLAIN = _plain_kernels
 
 
 def _mapped(st: _State):
@@ -247,7 +260,28 @@ class LineMap:
         return ids
 
 
-def compile_kernels() -> None:
+def compile_kernels() -> bool:
+    """Compile (or load from numba's cache) the line map's and `LineSet`'s kernels and use
+    them from now on in this process; until this has run, the interpreted ones are used (the
+    same results, slower: the service runs this off the scan path, in its warm-up). False
+    without numba (the interpreted kernels stay)."""
+    global _COMPILED, _compiled_ready
+    from mapping import lineset
+
+    compiled, compiled_sets = _compiled_module(), lineset._compiled_module()
+    if compiled is None or compiled_sets is None:
+        return False
+    _COMPILED, lineset._COMPILED = compiled, compiled_sets
+    _compiling.on = lineset._compiling.on = True
+    try:
+        _exercise_kernels()
+    finally:
+        _compiling.on = lineset._compiling.on = False
+    _compiled_ready = lineset._compiled_ready = True
+    return True
+
+
+def _exercise_kernels() -> None:
     """Run every kernel of the map once on a small made-up scene, so numba compiles them (or
     loads them from its cache) now rather than on a scan: a wall seen whole, a line that
     two tracks share, a door opened in it, the reference read back; and `LineSet`'s kernels

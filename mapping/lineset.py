@@ -10,10 +10,12 @@ the covariances propagated (the pose itself taken as exact).
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 
 import numpy as np
 
+from mapping import _lineset_kernel as _plain_kernels
 from mapping.line import Line
 
 __all__ = ["LineSet", "compose", "invert", "wrap_angle"]
@@ -136,15 +138,27 @@ _DIRECTIONS: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
 def _kernels():
-    """The compiled kernels (`mapping._lineset_numba`), or the interpreted ones without numba."""
-    global _KERNELS
-    if _KERNELS is None:
-        try:
-            from mapping import _lineset_numba as kernels
-        except ImportError:  # pragma: no cover - numba is a dependency
-            from mapping import _lineset_kernel as kernels
-        _KERNELS = kernels
-    return _KERNELS
+    """The kernels to run: the compiled ones (`mapping._lineset_numba`) once
+    `mapping.linemap.compile_kernels` has run them all in this process (so no scan ever
+    waits for numba to compile), the interpreted ones (`mapping._lineset_kernel`, the same
+    results, slower) until then or without numba; ``_KERNELS`` when set (a test's choice)."""
+    if _KERNELS is not None:
+        return _KERNELS
+    if _COMPILED is not None and (_compiled_ready or getattr(_compiling, "on", False)):
+        return _COMPILED
+    return _PLAIN
+
+
+def _compiled_module():
+    try:
+        from mapping import _lineset_numba as kernels
+    except ImportError:  # pragma: no cover - numba is a dependency
+        return None
+    return kernels
 
 
 _KERNELS = None
+_compiled_ready = False
+_compiling = threading.local()  # set while compile_kernels runs, in its thread only
+_COMPILED = None  # the compiled module, set by compile_kernels
+_PLAIN = _plain_kernels

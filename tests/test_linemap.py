@@ -17,6 +17,7 @@ from mapping.linemap import LineMap, MapLine
 from mapping.lineset import LineSet, compose
 from mapping.raycast import segment_ranges
 from mapping.tracking import TrackerParams
+from tests._helpers import REPO
 
 ANGLES = np.deg2rad(np.arange(361) * 0.5)
 MIN_POINTS = 15  # lines this long are a wall's, not a fragment
@@ -483,3 +484,44 @@ def test_from_lines_with_a_reading_outside_the_scan_says_so():
         LineSet.from_lines([line], np.ones(5), np.linspace(0.0, 1.0, 5))
     points = LineSet.from_lines([line], np.full(10, 2.0), np.zeros(10)).points
     assert np.allclose(points, [[2.0, 0.0]] * 10)
+
+
+def test_the_map_runs_interpreted_until_compile_kernels_then_compiled_without_a_new_compile():
+    # In a fresh process: before compile_kernels no scan waits for numba (the interpreted
+    # kernels run); after it the compiled ones take over the same map mid-stream, with the
+    # signatures the warm-up compiled (no compile on a scan) and the same ids as all-compiled.
+    import subprocess
+    import sys
+
+    code = """
+import numpy as np, mapping.linemap as lm, mapping.lineset as ls
+from mapping import _linemap_numba, _linemap_kernel, extract_lines
+from mapping.lineset import LineSet, compose
+from mapping.tracking import TrackerParams
+from fixtures.world import paper_world, poses_along_path, simulate_scan, NoiseModel
+angles = np.deg2rad(np.arange(361) * 0.5)
+world = paper_world(); rng = np.random.default_rng(3); scans = []
+for k, pose in enumerate(poses_along_path(world, 150)[:30]):
+    sim = simulate_scan(world, pose, angles, NoiseModel(), rng)
+    scans.append((extract_lines(sim.ranges, angles, seed=k), sim.ranges, compose(pose, (0, 0, -np.pi / 2))))
+def run(switch_at):
+    line_map, ids, kinds = lm.LineMap(TrackerParams(misses=3)), [], []
+    for k, (lines, ranges, sensor) in enumerate(scans):
+        if k == switch_at:
+            assert lm.compile_kernels()
+            counts = {n: len(getattr(_linemap_numba, n).signatures) for n in ("update_map", "mapped_lines")}
+        kinds.append(lm._kernels() is _linemap_numba)
+        world_lines = LineSet.from_lines(lines, ranges, angles).transformed(sensor)
+        ids.append(line_map.update(world_lines, float(k), origin=sensor, ranges=ranges, angles=angles).tolist())
+        line_map.reference()
+    after = {n: len(getattr(_linemap_numba, n).signatures) for n in ("update_map", "mapped_lines")}
+    return ids, kinds, counts, after
+ids_switched, kinds, counts, after = run(12)
+assert kinds == [False] * 12 + [True] * 18, kinds
+assert counts == after, (counts, after)
+ids_compiled, kinds, _, _ = run(0)
+assert all(kinds) and ids_switched == ids_compiled
+print("ok")
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr[-3000:]
