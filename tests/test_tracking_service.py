@@ -18,6 +18,7 @@ import zenoh
 
 from mapping.carmen import read_carmen
 from mapping.lineset import compose
+from mapping.mapper import POSE_SOURCES
 from service import payloads
 from service.config import ConfigError, ServiceConfig, from_sources, load_toml
 from service.tracking import CarmenPoses, PoseBuffer, ScanTracker, check_pose_options, sensor_pose
@@ -410,7 +411,8 @@ def test_run_with_a_pose_key_takes_odometry_from_a_zenoh_publisher():
             assert "odometry from robot/odom" in "".join(proc.output)
             proc.terminate()
             assert proc.wait(30) == 0, "".join(proc.output)
-    assert all(m["source"] in ("first", "lines", "odom+lines", "odom") for m in poses.msgs)
+    # every pose names a source the schema knows (a scan no line registered: "velocity")
+    assert {m["source"] for m in poses.msgs} <= set(POSE_SOURCES) - {"log"}
 
 
 def test_the_rerun_sink_gets_the_map_only_when_its_constructor_takes_it():
