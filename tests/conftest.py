@@ -165,13 +165,17 @@ def compiled_kernels(tmp_path_factory) -> None:
     shared = base.parent if base.name.startswith("popen-gw") else base  # xdist: one per worker
     with open(shared / "numba-warmup.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        if subprocess.run(cached, cwd=REPO, capture_output=True, timeout=120).returncode != 0:
-            # Cold (or service.warmup moved: then this fails too, and tests compile as they go).
-            subprocess.run([sys.executable, "-m", "service.warmup"], cwd=REPO, capture_output=True,
-                           timeout=600)
         # The registration's compiled fast path (mapping._registration_numba) and the line
         # map's kernels (mapping._linemap_kernel): compiled by one child once per run, or
-        # loaded from the same cache.
-        subprocess.run([sys.executable, "-c", "from mapping.registration import load_compiled; "
-                        "from mapping.linemap import compile_kernels; load_compiled(); compile_kernels()"],
-                       cwd=REPO, capture_output=True, timeout=600)
+        # loaded from the same cache; beside WSAC's (two cores: the two compiles overlap).
+        tracking = subprocess.Popen([sys.executable, "-c", "from mapping.registration import load_compiled; "
+                                     "from mapping.linemap import compile_kernels; load_compiled(); "
+                                     "compile_kernels()"], cwd=REPO, stdout=subprocess.DEVNULL,
+                                    stderr=subprocess.DEVNULL)
+        try:
+            if subprocess.run(cached, cwd=REPO, capture_output=True, timeout=120).returncode != 0:
+                # Cold (or service.warmup moved: then this fails too, and tests compile as they go).
+                subprocess.run([sys.executable, "-m", "service.warmup"], cwd=REPO, capture_output=True,
+                               timeout=600)
+        finally:
+            tracking.wait(600)
