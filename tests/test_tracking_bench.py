@@ -21,6 +21,7 @@ from service.benchmark.tracking import (
     identity_stats,
     line_walls,
     map_in_scan_frame,
+    map_on_line_rays,
     read_pose_log,
     real_bars,
     relative_motions,
@@ -159,6 +160,29 @@ def test_the_maps_figures_equal_the_lines_when_the_map_is_those_lines():
     assert shifted.summary()["rmse_mm"] > 2 * e["rmse_mm"]
 
 
+def test_the_map_on_the_lines_rays_leaves_out_clutter_no_line_explains():
+    # A person (beams 20..29) 1 m in front of wall 1; the lines skip those beams, the map does not.
+    ranges, angles, _ = _two_wall_scan()
+    measured = ranges.copy()
+    measured[20:30] -= 1.0
+    lines = [_line(ranges, angles, range(0, 20)), _line(ranges, angles, range(30, 60)),
+             _line(ranges, angles, range(60, 100))]
+    wall = [_line(ranges, angles, range(0, 60)), _line(ranges, angles, range(60, 100))]
+    line_dr, valid = ray_errors(measured, angles, lines, 30.0)
+    map_dr, _ = ray_errors(measured, angles, wall, 30.0)
+    full, on_lines = ConsistencyTally(), ConsistencyTally()
+    full.add(map_dr, valid, wall)
+    on_lines.add(*map_on_line_rays(map_dr, line_dr), wall)
+    assert full.summary()["far_per_scan"] >= 9 and full.summary()["rmse_mm"] > 300.0
+    assert on_lines.valid == int(np.isfinite(line_dr).sum()) and on_lines.far == 0
+    assert on_lines.summary()["rmse_mm"] < 20.0 and on_lines.summary()["f"] == pytest.approx(1.0)
+    # A map missing wall 2 meets only the share of the lines' rays that fall on wall 1.
+    half, _ = ray_errors(measured, angles, wall[:1], 30.0)
+    missing = ConsistencyTally()
+    missing.add(*map_on_line_rays(half, line_dr), wall[:1])
+    assert missing.summary()["f"] == pytest.approx(np.isfinite(line_dr[:60]).sum() / np.isfinite(line_dr).sum())
+
+
 def test_real_bars_judge_the_odometry_prior_against_raw_odometry_and_the_map_against_the_lines():
     ranges, angles, _ = _two_wall_scan()
     lines = [_line(ranges, angles, range(0, 60)), _line(ranges, angles, range(60, 100))]
@@ -168,13 +192,15 @@ def test_real_bars_judge_the_odometry_prior_against_raw_odometry_and_the_map_aga
     travelled = np.ones(5)
     raw = (np.full(5, 0.04), np.full(5, 0.02), travelled)
     half = (np.full(5, 0.02), np.full(5, 0.004), travelled)  # translation 0.5x (passes), rotation 0.2x
+    on_lines = ConsistencyTally()
+    on_lines.add(*map_on_line_rays(*(ray_errors(ranges + 0.01, angles, lines, 30.0)[0],) * 2), lines)
     res = RealTracking("log", rpe={"odom+lines": half, "lines": raw, "odometry": raw},
-                       map_tally=lines_tally, lines_tally=lines_tally)
-    assert [ok for _, _, ok in real_bars(res)] == [True, True, True, True]
+                       map_tally=lines_tally, lines_tally=lines_tally, map_on_lines_tally=on_lines)
+    assert [ok for _, _, ok in real_bars(res)] == [True] * 6
     res.rpe["odom+lines"] = (np.full(5, 0.021), np.full(5, 0.004), travelled)  # 0.525x: above the bar
-    res.map_tally = empty_map  # a map no ray meets: f 0, no RMSE
+    res.map_tally = res.map_on_lines_tally = empty_map  # a map no ray meets: f 0, no RMSE
     verdicts = [ok for _, _, ok in real_bars(res)]
-    assert verdicts == [False, True, None, False]
+    assert verdicts == [False, True, None, False, None, False]
     assert real_bars(RealTracking("x", reason="a device capture: no poses")) == []
 
 
@@ -229,10 +255,14 @@ def test_real_run_on_a_few_scans_of_a_log(shared_data):
     assert res.map_tally.scans == res.lines_tally.scans == 4
     assert res.lines_tally.summary()["f"] > 0.5
     bars = real_bars(res)
-    assert [name.split(": ", 1)[0] for name, _, _ in bars] == ["intel-lab.clf.gz"] * 4
+    assert [name.split(": ", 1)[0] for name, _, _ in bars] == ["intel-lab.clf.gz"] * 6
+    on = res.map_on_lines_tally.summary()
+    assert res.map_on_lines_tally.valid == res.lines_tally.hits  # judged on exactly the lines' rays
+    assert res.map_on_lines_tally.hits <= res.map_tally.hits and 0.0 < on["f"] <= 1.0
     text = format_tracking_real([res], ["x.bin (a device capture: no poses)"])
     assert "| intel-lab.clf.gz | odom+lines | 3 |" in text and "| intel-lab.clf.gz | odometry | 3 |" in text
-    assert "| intel-lab.clf.gz | map (final, corrected poses) | 4 |" in text
+    assert "| intel-lab.clf.gz | map (final, corrected poses), all rays | 4 |" in text
+    assert "| intel-lab.clf.gz | map (final, corrected poses), the lines' rays | 4 |" in text
     assert "Not applicable: x.bin (a device capture: no poses)." in text
 
 

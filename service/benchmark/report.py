@@ -378,16 +378,23 @@ def format_tracking_real(results, skipped: Sequence[str] = ()) -> str:
             "every scan is judged against lines fused from every visit, so drift, duplicates and smeared "
             "extents after a loop count; the map at a scan holds that scan's own lines just fused and would "
             "flatter it. The RMSE of the rays within 0.5 m of their segment tells a misplaced map (high) from one "
-            "with segments where the laser saw through (low, with many rays beyond 0.5 m).", "",
+            "with segments where the laser saw through (low, with many rays beyond 0.5 m). "
+            "Two comparisons, each with its bars: *all rays* (every valid ray: the map meets nearly every ray, "
+            "including rays whose return is clutter, a person or a door in front of a wall, which no line model "
+            "explains, while the scan's lines meet only the rays they explain) and *the lines' rays* (only the rays "
+            "the scan's own lines meet: the map's RMSE over those it meets, beside the lines' over the same rays, "
+            "and f = the share of those rays the map meets, 1 for the lines themselves).", "",
             "| log | what | scans | ray-cast RMSE (mm) | f | rays \\|dr\\| > 0.5 m per scan | "
             "RMSE of \\|dr\\| <= 0.5 m (mm) | segments/scan | map lines |", "|---|---|---|---|---|---|---|---|---|"]
     for r in applicable:
-        for what, tally in (("map (final, corrected poses)", r.map_tally), ("per-scan lines", r.lines_tally)):
+        for what, tally in (("map (final, corrected poses), all rays", r.map_tally),
+                            ("map (final, corrected poses), the lines' rays", r.map_on_lines_tally),
+                            ("per-scan lines", r.lines_tally)):
             s = tally.summary()
             out.append(f"| {r.name} | {what} | {s['scans']} | {cell(s['rmse_mm'], '{:.1f}')} | {cell(s['f'], '{:.3f}')} | "
                        f"{cell(s['far_per_scan'])} | {cell(s['rmse_near_mm'], '{:.1f}')} | "
                        f"{cell(s['segments_per_scan'], '{:.1f}')} | "
-                       f"{r.map_lines if tally is r.map_tally else '-'} |")
+                       f"{r.map_lines if tally is not r.lines_tally else '-'} |")
     out += ["", "| time per scan, same run | log | median (ms) | p90 (ms) | median / WSAC's |", "|---|---|---|---|---|"]
     for r in applicable:
         e = times_summary(r.extract_times)

@@ -364,7 +364,9 @@ class RealTracking:
     """One real log's tracking figures; ``reason`` says why it is not applicable ("" when it is).
     ``rpe`` {source: (translation m, rotation rad, travelled m)} for :data:`REAL_SOURCES`;
     ``map_tally`` / ``lines_tally`` the ray-cast tallies (:class:`ConsistencyTally`) of the final
-    map and of the per-scan lines;
+    map and of the per-scan lines over every valid ray; ``map_on_lines_tally`` the final map's
+    over the rays the scan's own lines explain (its ``valid`` counts those rays, so its f is the
+    share of them the map meets: :func:`map_on_line_rays`);
     ``update_times`` {source: [s]}; ``extract_times`` [s]."""
 
     name: str
@@ -376,6 +378,7 @@ class RealTracking:
     rpe: dict = field(default_factory=dict)
     map_tally: ConsistencyTally = field(default_factory=ConsistencyTally)
     lines_tally: ConsistencyTally = field(default_factory=ConsistencyTally)
+    map_on_lines_tally: ConsistencyTally = field(default_factory=ConsistencyTally)
     map_lines: int = 0
     update_times: dict = field(default_factory=dict)
     extract_times: list = field(default_factory=list)
@@ -421,11 +424,24 @@ def read_pose_log(path: Path, limit: int | None = None) -> tuple[PoseLog | None,
     return PoseLog(path.name, kept, top, len(scans), first, problem), ""
 
 
+def map_on_line_rays(map_dr: np.ndarray, line_dr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(dr, rays) of the map on the rays the scan's own lines explain: ``rays`` are those
+    where the lines' ``line_dr`` is finite (a valid ray meeting one of the scan's segments),
+    ``dr`` the map's ``map_dr`` (m) there, NaN elsewhere. Tallied with ``rays`` as the valid
+    rays, the RMSE compares with the lines' over the same rays and f is the share of those
+    rays the map meets (the lines' own f over them is 1): the map judged only where a line
+    model explains the reading, with no clutter, people or open doors in front of a wall
+    that neither the lines nor the map can explain."""
+    rays = np.isfinite(line_dr)
+    return np.where(rays, map_dr, np.nan), rays
+
+
 def run_real_tracking(logs: Sequence[PoseLog], progress: bool = True, mapper_params=None) -> list[RealTracking]:
     """Per log: WSAC's lines of every scan, fed to a mapper with the raw odometry as prior,
     one with lines alone and one given the corrected poses; the relative pose errors of the
     first two and of the raw odometry against the corrected poses; the PLE tally of each
-    scan's lines and of the trusted-pose mapper's final map placed at the scan's corrected pose."""
+    scan's lines and of the trusted-pose mapper's final map placed at the scan's corrected pose,
+    over every valid ray and over the rays the scan's lines explain (:func:`map_on_line_rays`)."""
     from mapping import extract_lines
     from mapping.mapper import LineMapper
 
@@ -445,6 +461,7 @@ def run_real_tracking(logs: Sequence[PoseLog], progress: bool = True, mapper_par
         res.update_times = {k: [] for k in mappers}
         estimated = {"odom+lines": [], "lines": []}
         bar = progress_bar(2 * len(log.scans), f"tracking {log.name}", progress)
+        explained = np.zeros((len(log.scans), 0), dtype=bool)  # the rays each scan's lines meet
         try:
             for i, scan in enumerate(log.scans):
                 t0 = time.perf_counter()
@@ -452,6 +469,11 @@ def run_real_tracking(logs: Sequence[PoseLog], progress: bool = True, mapper_par
                 res.extract_times.append(time.perf_counter() - t0)
                 dr, valid = ray_errors(scan.ranges, scan.angles, lines, log.max_range)
                 res.lines_tally.add(dr, valid, lines)
+                if explained.shape[1] != dr.size:
+                    if i:
+                        raise ValueError(f"{log.name}: scan {i} has {dr.size} rays, the first had {explained.shape[1]}")
+                    explained = np.zeros((len(log.scans), dr.size), dtype=bool)
+                explained[i] = np.isfinite(dr)
                 for name, mapper in mappers.items():
                     given = {"odom+lines": {"odometry": odometry[i]}, "lines": {}, "log": {"pose": truth[i]}}[name]
                     t0 = time.perf_counter()
@@ -466,6 +488,7 @@ def run_real_tracking(logs: Sequence[PoseLog], progress: bool = True, mapper_par
                 placed = map_in_scan_frame(final, truth[i])
                 dr, valid = ray_errors(scan.ranges, scan.angles, placed, log.max_range)
                 res.map_tally.add(dr, valid, placed)
+                res.map_on_lines_tally.add(*map_on_line_rays(dr, np.where(explained[i], 0.0, np.nan)), placed)
                 bar.update(1)
         finally:
             bar.close()
@@ -498,6 +521,15 @@ def real_bars(res: RealTracking) -> list[tuple[str, str, bool | str | None]]:
     out.append((f"{res.name}: map f >= {BARS['map_f_ratio']:g} x the per-scan lines'",
                 f"{_fmt(m['f'], '{:.3f}')} / {_fmt(ln['f'], '{:.3f}')} = {_fmt(ratio)}x",
                 None if math.isnan(ratio) else ratio >= BARS["map_f_ratio"]))
+    s = res.map_on_lines_tally.summary()
+    ratio = s["rmse_mm"] / ln["rmse_mm"] if ln["rmse_mm"] > 0 else math.nan
+    out.append((f"{res.name}: map ray-cast RMSE on the rays the scan's lines explain <= {BARS['map_rmse_ratio']:g} x "
+                "the lines' (same rays)",
+                f"{_fmt(s['rmse_mm'], '{:.1f}')} / {_fmt(ln['rmse_mm'], '{:.1f}')} mm = {_fmt(ratio)}x",
+                None if math.isnan(ratio) else ratio <= BARS["map_rmse_ratio"]))
+    out.append((f"{res.name}: map f on the rays the scan's lines explain >= {BARS['map_f_ratio']:g} x the lines' "
+                "(1 there)",
+                f"{_fmt(s['f'], '{:.3f}')} of those rays", None if math.isnan(s["f"]) else s["f"] >= BARS["map_f_ratio"]))
     return out
 
 
