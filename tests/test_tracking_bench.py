@@ -246,6 +246,9 @@ def test_real_run_on_a_few_scans_of_a_log(shared_data):
     log, why = read_pose_log(shared_data / "intel-lab.clf.gz", limit=4)
     assert why == "" and len(log.scans) == 4 and log.total == 910
     (res,) = run_real_tracking([log], progress=False)
+    from mapping.registration import compiled_loaded
+
+    assert compiled_loaded()  # timed on the compiled registration the service warms up, not numpy's
     truth = np.array([sensor_pose(s.pose) for s in log.scans])
     odometry = np.array([sensor_pose(s.odometry) for s in log.scans])
     for got, want in zip(res.rpe["odometry"], relative_pose_errors(odometry, truth), strict=True):

@@ -43,6 +43,7 @@ from mapping.lineset import compose, wrap_angle
 from service.benchmark.progress import progress_bar
 from service.benchmark.real_logs import FAR_DR, PLETally, carmen_max_range, ray_errors
 from service.benchmark.synthetic import TOO_FEW, BenchConfig, sensor_params
+from service.warmup import load_tracking_kernels
 
 #: The scan frame in the robot frame (x m, y m, theta rad): the laser looks forward.
 SENSOR_IN_ROBOT = (0.0, 0.0, -math.pi / 2)
@@ -287,6 +288,7 @@ def run_synthetic_tracking(config: BenchConfig, progress: bool = True, mapper_pa
     angles = config.angles()
     params = sensor_params("wsac", config.sigma)
     extract_lines(scans[0].ranges, angles, seed=config.seed, params=params)  # untimed: JIT, caches
+    load_tracking_kernels()  # untimed: the compiled map and registration the service runs
     mappers = {"trusted poses": LineMapper(mapper_params), "lines alone": LineMapper(mapper_params)}
     identity = {k: IdentityTally() for k in mappers}
     times: dict[str, list] = {k: [] for k in mappers}
@@ -454,6 +456,7 @@ def run_real_tracking(logs: Sequence[PoseLog], progress: bool = True, mapper_par
             continue
         with contextlib.suppress(Exception):  # untimed warm-up: JIT, caches
             extract_lines(log.scans[0].ranges, log.scans[0].angles, seed=0)
+        load_tracking_kernels()  # untimed: the compiled map and registration the service runs
         truth = np.array([sensor_pose(s.pose) for s in log.scans])
         odometry = np.array([sensor_pose(s.odometry) for s in log.scans])
         mappers = {"odom+lines": LineMapper(mapper_params), "lines": LineMapper(mapper_params),
