@@ -284,6 +284,9 @@ def test_cli_prints_the_tracking_tables_and_writes_the_png(tmp_path, capsys, sha
     assert "| tracking bar | measured | |" in md
     for log in ("intel-lab.clf.gz", "fr079.clf.gz"):
         assert f"| {log} | odom+lines | 2 |" in md and f"{log}: 3 of " in md
+        assert f"| {log} | map (final, corrected poses), the lines' rays | 3 |" in md
+        assert f"{log}: map f on the rays the scan's lines explain >= 0.9" in md  # beside the full one's bars
+        assert f"{log}: map f >= 0.9 x the per-scan lines'" in md
     assert "laserazos-sm3.clf.gz (no ODOM records" in md
     data = (out / "tracking.png").read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000

@@ -310,9 +310,10 @@ def plot_tracking(synthetic, real=(), path: str | Path = "tracking.png") -> Path
             ax.set_title(f"{r.name}: {len(r.rpe[REAL_SOURCES[0]][0])} pairs against the corrected poses", fontsize=9)
             ax.legend(fontsize=7)
         ax = axes[row, 2]
-        m, ln = r.map_tally.summary(), r.lines_tally.summary()
-        ax.bar([0, 1], [m["rmse_mm"], ln["rmse_mm"]], color=["tab:green", "0.5"])
-        ax.set_xticks([0, 1], [f"final map\nf {m['f']:.3f}", f"per-scan lines\nf {ln['f']:.3f}"], fontsize=8)
+        m, on, ln = r.map_tally.summary(), r.map_on_lines_tally.summary(), r.lines_tally.summary()
+        ax.bar([0, 1, 2], [m["rmse_mm"], on["rmse_mm"], ln["rmse_mm"]], color=["tab:green", "tab:olive", "0.5"])
+        ax.set_xticks([0, 1, 2], [f"final map,\nall rays\nf {m['f']:.3f}", f"final map,\nthe lines' rays\nf {on['f']:.3f}",
+                                  f"per-scan lines\nf {ln['f']:.3f}"], fontsize=7)
         ax.set_ylabel("ray-cast RMSE (mm)")
         ax.set_title(f"{r.name}: map consistency at the corrected poses", fontsize=9)
         row += 1
