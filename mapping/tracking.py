@@ -69,7 +69,7 @@ class TrackerParams:
 
     gate: float = 13.82
     extent_gap: float = 1.0
-    hits: int = 3
+    hits: int = 2
     misses: int = 5
     process_r: float = 0.01
     process_alpha: float = 0.005
