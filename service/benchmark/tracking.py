@@ -296,7 +296,6 @@ def run_synthetic_tracking(config: BenchConfig, progress: bool = True, mapper_pa
     from mapping import extract_lines
     from mapping.mapper import LineMapper
     from service.benchmark.synthetic import simulate
-    from service.warmup import load_tracking_kernels
 
     scans = simulate(config, world)
     angles = config.angles()
