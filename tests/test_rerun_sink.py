@@ -349,7 +349,7 @@ MAP_VIEW_RIGHT = 0.36
 
 
 def line_colours_in_map(png: Path, min_pixels: int = 150, right: float = 0.58) -> int:
-    """How many distinct colours (hue twelfths) of at least ``min_pixels`` vivid pixels the
+    """How many distinct colours (hue twelfths) of at least ``min_pixels`` coloured pixels the
     left ``right`` fraction of a viewer screenshot shows below its top bar: the readings
     coloured by their line (outliers and the background are grey, not vivid). The default,
     58 %, is the Map view of the blueprint before the World view (docs/screenshot.png, until
@@ -359,7 +359,9 @@ def line_colours_in_map(png: Path, min_pixels: int = 150, right: float = 0.58) -
     hsv = np.asarray(Image.open(png).convert("HSV")).astype(int)
     height, width = hsv.shape[:2]
     view = hsv[int(0.06 * height):int(0.93 * height), :int(right * width)]
-    vivid = (view[..., 1] > 120) & (view[..., 2] > 120)
+    # grey (outliers, background, labels) has no saturation; the palette's light and dark
+    # colours (pink, olive: tracks' colours too) are not as saturated or bright as its reds
+    vivid = (view[..., 1] > 60) & (view[..., 2] > 60)
     counts = np.bincount(view[..., 0][vivid] * 12 // 256, minlength=12)
     return int(np.count_nonzero(counts >= min_pixels))
 
