@@ -197,7 +197,9 @@ class LineMapper:
             else:
                 world_pose, cov, degenerate = motion.pose, motion.covariance, motion.degenerate
         if self._pose is not None:
-            self._velocity = _between(self._pose, world_pose)
+            # A degenerate registration's step is partly the prior's own: fed back as the next
+            # velocity it would carry a static sensor along a corridor's axis for ever.
+            self._velocity = np.zeros(3) if degenerate else _between(self._pose, world_pose)
         self._pose = world_pose
         if odometry is not None:
             self._odometry = np.asarray(odometry, dtype=float)

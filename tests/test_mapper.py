@@ -63,6 +63,28 @@ def test_a_static_sensor_stays_put():
     assert math.hypot(step.pose.x, step.pose.y) < 0.01 and abs(step.pose.theta) < math.radians(0.2)
 
 
+def test_a_static_sensor_in_a_corridor_does_not_run_away_along_it():
+    # Two long parallel walls: the lines leave the corridor's axis unconstrained (degenerate);
+    # the constant-velocity prior must not carry the sensor along it (a degenerate step is
+    # partly the prior's own, and fed back as velocity it ran away by metres in seconds).
+    from fixtures.world import Wall, World
+
+    corridor = World(walls=(Wall(1, (-1.5, -40.0), (-1.5, 40.0)), Wall(2, (1.5, -40.0), (1.5, 40.0))),
+                     path=np.array([[0.0, 0.0], [0.0, 1.0]]))
+    robot = (0.0, 0.0, math.pi / 2)
+    rng = np.random.default_rng(12)
+    mapper = LineMapper()
+    degenerate = []
+    for k in range(150):
+        sim = simulate_scan(corridor, robot, ANGLES, NoiseModel(), rng)
+        step = mapper.update(extract_lines(sim.ranges, ANGLES, seed=k), sim.ranges, ANGLES, stamp=k / 75, sequence=k)
+        degenerate.append(step.pose.degenerate)
+    assert np.mean(degenerate[1:]) > 0.9  # the corridor is what it is
+    # The axis stays unobservable: what is left is a random walk of the lines' weak pull
+    # (0.36-0.38 m over these 150 scans); the prior fed back ran away by 26-30 m.
+    assert math.hypot(step.pose.x, step.pose.y) < 1.0 and abs(step.pose.theta) < math.radians(0.5), step.pose
+
+
 @pytest.mark.parametrize("reference", ["previous", "map"])
 def test_lines_alone_follow_the_synthetic_path(short_path, reference):
     truth, scans = short_path
