@@ -25,8 +25,6 @@ import argparse
 import ast
 import json
 import os
-import re
-import socket
 import subprocess
 import sys
 import tempfile
@@ -34,7 +32,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _daemon import stop_daemon  # benchmarks/_daemon.py: this script's directory is on sys.path
+from _daemon import (  # benchmarks/_daemon.py: this script's directory is on sys.path
+    DELIVERY,
+    STATUS,
+    free_port,
+    stop_daemon,
+    wait_compiled,
+)
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
@@ -58,15 +62,6 @@ with zenoh.open(client_config(sys.argv[1:])) as s:
     for line in sys.stdin:   # a line: print what came so far
         print(repr((dict(counts), list(statuses), dict(last_map))), flush=True)
 """
-
-STATUS = re.compile(r"status \S+: ([\d.]+) scans/s.*dropped (\d+), missed (\d+).*WSAC (\w+)")
-DELIVERY = re.compile(r"(\w+) delivered (\d+), failed (\d+), dropped (\d+)")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def one_run(tracking: bool, seconds: float, label: str, variant: str, map_rate: float) -> dict:
@@ -96,18 +91,7 @@ def one_run(tracking: bool, seconds: float, label: str, variant: str, map_rate: 
 
         try:
             sub.stdout.readline()  # READY
-            deadline = time.monotonic() + 120  # a cold numba cache compiles for ~20 s
-            while time.monotonic() < deadline:
-                st = STATUS.findall(log_text())
-                if st and st[-1][3] != "interpreted":
-                    break
-                if daemon.poll() is not None:
-                    raise RuntimeError("the daemon exited:\n" + log_text()[-3000:])
-                time.sleep(0.2)
-            else:
-                raise RuntimeError("the daemon never streamed on the compiled kernel:\n"
-                                   + log_text()[-3000:])
-            time.sleep(1.0)  # settle
+            wait_compiled(daemon, log_text)
             counts0, statuses0, _ = ask()
             status0 = STATUS.findall(log_text())[-1]
             start = time.monotonic()
