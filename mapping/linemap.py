@@ -47,7 +47,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mapping import _linemap_kernel as _plain_kernels
-from mapping.lineset import LineSet
+from mapping.lineset import KernelSwitch, LineSet
 from mapping.tracking import TrackerParams
 
 __all__ = ["LineMap", "MapLine", "TENTATIVE", "CONFIRMED", "DORMANT", "compile_kernels"]
@@ -114,30 +114,13 @@ class _State:
 
 
 def _kernels():
-    """The kernels to run: the compiled ones (`mapping._linemap_numba`) once
-    `mapping.linemap.compile_kernels` has run them all in this process (so no scan ever
-    waits for numba to compile), the interpreted ones (`mapping._linemap_kernel`, the same
-    results, slower) until then or without numba; ``_KERNELS`` when set (a test's choice)."""
-    if _KERNELS is not None:
-        return _KERNELS
-    if _COMPILED is not None and (_compiled_ready or getattr(_compiling, "on", False)):
-        return _COMPILED
-    return _PLAIN
-
-
-def _compiled_module():
-    try:
-        from mapping import _linemap_numba as kernels
-    except ImportError:  # pragma: no cover - numba is a dependency
-        return None
-    return kernels
+    """The kernels to run (`mapping.lineset.KernelSwitch`: interpreted until
+    :func:`compile_kernels`, then compiled); ``_KERNELS`` when set (a test's choice)."""
+    return _KERNELS if _KERNELS is not None else SWITCH.current()
 
 
 _KERNELS = None
-_compiled_ready = False
-_compiling = threading.local()  # set while compile_kernels runs, in its thread only
-_COMPILED = None  # the compiled module, set by compile_kernels
-_PLAIN = _plain_kernels
+SWITCH = KernelSwitch(_plain_kernels, "_linemap_numba")
 
 
 def _mapped(st: _State):
@@ -265,19 +248,14 @@ def compile_kernels() -> bool:
     them from now on in this process; until this has run, the interpreted ones are used (the
     same results, slower: the service runs this off the scan path, in its warm-up). False
     without numba (the interpreted kernels stay)."""
-    global _COMPILED, _compiled_ready
     from mapping import lineset
 
-    compiled, compiled_sets = _compiled_module(), lineset._compiled_module()
-    if compiled is None or compiled_sets is None:
+    if not (SWITCH.load() and lineset.SWITCH.load()):
         return False
-    _COMPILED, lineset._COMPILED = compiled, compiled_sets
-    _compiling.on = lineset._compiling.on = True
-    try:
+    with SWITCH.compiling(), lineset.SWITCH.compiling():
         _exercise_kernels()
-    finally:
-        _compiling.on = lineset._compiling.on = False
-    _compiled_ready = lineset._compiled_ready = True
+    SWITCH.ready()
+    lineset.SWITCH.ready()
     return True
 
 

@@ -9,6 +9,8 @@ the covariances propagated (the pose itself taken as exact).
 
 from __future__ import annotations
 
+import contextlib
+import importlib
 import math
 import threading
 from dataclasses import dataclass
@@ -137,28 +139,48 @@ def _remember_directions(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 _DIRECTIONS: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
+class KernelSwitch:
+    """Which kernel module a module of `mapping` runs: ``plain`` (the interpreted kernels:
+    the same results, slower) until the compiled one (``compiled``, a module name under
+    `mapping`) has been loaded and every kernel run once (:meth:`ready` after
+    `mapping.linemap.compile_kernels`), so no scan ever waits for numba to compile; inside
+    :meth:`compiling`, in that thread only, the compiled one (the warm-up runs it there)."""
+
+    def __init__(self, plain, compiled: str) -> None:
+        self.plain, self.compiled_name = plain, compiled
+        self.compiled = None
+        self.is_ready = False
+        self._local = threading.local()
+
+    def current(self):
+        if self.compiled is not None and (self.is_ready or getattr(self._local, "on", False)):
+            return self.compiled
+        return self.plain
+
+    def load(self) -> bool:
+        """Import the compiled module (numba compiles on first call); False without numba."""
+        try:
+            self.compiled = importlib.import_module(f"mapping.{self.compiled_name}")
+        except ImportError:  # pragma: no cover - numba is a dependency
+            return False
+        return True
+
+    @contextlib.contextmanager
+    def compiling(self):
+        self._local.on = True
+        try:
+            yield
+        finally:
+            self._local.on = False
+
+    def ready(self) -> None:
+        self.is_ready = True
+
+
 def _kernels():
-    """The kernels to run: the compiled ones (`mapping._lineset_numba`) once
-    `mapping.linemap.compile_kernels` has run them all in this process (so no scan ever
-    waits for numba to compile), the interpreted ones (`mapping._lineset_kernel`, the same
-    results, slower) until then or without numba; ``_KERNELS`` when set (a test's choice)."""
-    if _KERNELS is not None:
-        return _KERNELS
-    if _COMPILED is not None and (_compiled_ready or getattr(_compiling, "on", False)):
-        return _COMPILED
-    return _PLAIN
-
-
-def _compiled_module():
-    try:
-        from mapping import _lineset_numba as kernels
-    except ImportError:  # pragma: no cover - numba is a dependency
-        return None
-    return kernels
+    """The kernels to run (:class:`KernelSwitch`); ``_KERNELS`` when set (a test's choice)."""
+    return _KERNELS if _KERNELS is not None else SWITCH.current()
 
 
 _KERNELS = None
-_compiled_ready = False
-_compiling = threading.local()  # set while compile_kernels runs, in its thread only
-_COMPILED = None  # the compiled module, set by compile_kernels
-_PLAIN = _plain_kernels
+SWITCH = KernelSwitch(_plain_kernels, "_lineset_numba")
