@@ -771,10 +771,11 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen,
                line_r, line_a, line_cov, segs, segment_line, stamp, next_id,
                ox, oy, theta, pose_cov, add_pose, ranges, angles, carve_rays,
                var_offset, var_rotation, gate, gap, hits_needed, misses_max, born_status,
-               sigma, sigmas, min_rays, min_piece, tentative, confirmed, dormant):
+               sigma, sigmas, min_rays, min_piece, tentative, confirmed, dormant, copy):
     """One scan's update of the map, `mapping.linemap.LineMap.update`'s steps in one call.
 
-    The state's arrays (ids ... last_seen) are read, not changed. The scan's lines: r, alpha,
+    With ``copy`` the state's arrays (ids ... last_seen) are read, not changed (a reader
+    holds them); without, they may be updated in place (and some returned). The scan's lines: r, alpha,
     cov (their world covariance, plus the pose term (`add_pose_term`) of ``pose_cov`` at
     (``ox``, ``oy``) if ``add_pose``) and their segments (segs, (k, 2, 2), of the lines
     ``segment_line``, (k,) sorted). In order: `predict`; `associate`; the pairs fused (`extend`); `bookkeep`; the
@@ -783,8 +784,9 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen,
     with ``carve_rays``, the scan's ``ranges``/``angles`` from (``ox``, ``oy``, ``theta``)
     carve the free space (`carve_map`); the rows left with no extent out (`compact`).
     Returns (track id per line, the next free id, the new state's arrays ids ... last_seen)."""
-    ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen = copied(
-        ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen)
+    if copy:
+        ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen = copied(
+            ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen)
     n, t = line_r.size, ids.size
     seg_start = np.searchsorted(segment_line, np.arange(n + 1))
     if add_pose and n > 0:

@@ -162,6 +162,10 @@ class LineMap:
             raise ValueError(f"params must be a TrackerParams, got {type(self.params).__name__}")
         self._state = _State.empty()
         self._lock = threading.Lock()
+        # A reader (map_lines) holds the published state: the next update copies it rather
+        # than updating it in place. An update in place holds the lock, so no reader takes
+        # the state halfway.
+        self._shared = False
         self._next_id = 0
         p = self.params
         self._pose_cov = np.diag([p.pose_sigma_xy ** 2, p.pose_sigma_xy ** 2, p.pose_sigma_theta ** 2])
@@ -183,8 +187,8 @@ class LineMap:
         """The confirmed (and dormant) tracks as a `LineSet` in the world frame: segments =
         their extents, n_points = their hits, no points. ``near=(x, y)`` with ``radius`` (m)
         keeps the tracks with some extent within ``radius`` of that point."""
-        st = self._state
-        rows, r, alpha, cov, hits, segs, owner = _mapped(st)
+        with self._lock:  # the arrays read out are copies: the state stays unshared
+            rows, r, alpha, cov, hits, segs, owner = _mapped(self._state)
         if near is not None:
             if radius is None or not (math.isfinite(radius) and radius > 0):
                 raise ValueError(f"reference(near=...) needs radius, a finite number > 0 (metres), got {radius!r}")
@@ -208,6 +212,7 @@ class LineMap:
         it reads one published state, which the worker never mutates)."""
         with self._lock:
             st = self._state
+            self._shared = True
         rows, r, alpha, cov, hits, segs, owner = _mapped(st)
         bounds = np.searchsorted(owner, np.arange(len(rows) + 1))
         return [MapLine(int(st.ids[row]), float(r[k]), float(alpha[k]), cov[k].copy(), segs[bounds[k]:bounds[k + 1]],
@@ -227,7 +232,6 @@ class LineMap:
         NaN = no return, radians) and ``origin``, the rays carve the free space they
         crossed out of the confirmed tracks' extents.
         """
-        p = self.params
         if origin is not None:
             origin = _check_pose("origin", origin, (3,))
         if pose_covariance is not None:
@@ -246,18 +250,23 @@ class LineMap:
         else:
             ranges = angles = _NO_RAYS
         ox, oy, theta = (float(origin[0]), float(origin[1]), float(origin[2])) if origin is not None else (0.0, 0.0, 0.0)
-        out = _kernels().update_map(
+        with self._lock:
+            out = self._update_map(world, stamp, ox, oy, theta, pose_cov, origin is not None, ranges, angles,
+                                   carve_rays)
+            ids, self._next_id, self._state = out[0], out[1], _State(*out[2:])
+            self._shared = False
+        return ids
+
+    def _update_map(self, world, stamp, ox, oy, theta, pose_cov, add_pose, ranges, angles, carve_rays):
+        p = self.params
+        return _kernels().update_map(
             *self._state.arrays(), np.ascontiguousarray(world.r, dtype=float),
             np.ascontiguousarray(world.alpha, dtype=float), np.ascontiguousarray(world.covariance, dtype=float),
             np.ascontiguousarray(world.segments, dtype=float), np.asarray(world.segment_line, dtype=np.intp),
-            float(stamp), self._next_id, ox, oy, theta, pose_cov, origin is not None and bool(pose_cov.any()),
+            float(stamp), self._next_id, ox, oy, theta, pose_cov, add_pose and bool(pose_cov.any()),
             ranges, angles, carve_rays, p.map_process_offset ** 2, p.map_process_rotation ** 2, p.gate,
             p.extent_gap, p.hits, p.misses, self._born_status, p.sigma, p.free_space_sigmas,
-            p.carve_min_rays, _MIN_PIECE, TENTATIVE, CONFIRMED, DORMANT)
-        ids, self._next_id, st = out[0], out[1], _State(*out[2:])
-        with self._lock:
-            self._state = st
-        return ids
+            p.carve_min_rays, _MIN_PIECE, TENTATIVE, CONFIRMED, DORMANT, self._shared)
 
 
 def compile_kernels() -> bool:
@@ -302,6 +311,7 @@ def _exercise_kernels() -> None:
     for _ in range(2):
         line_map.update(LineSet.from_lines([wall(3.0, math.pi / 2, (-4, -1)), wall(3.0, math.pi / 2, (1, 4))]),
                         origin=(0.0, 0.0, 0.0), ranges=ranges, angles=angles)
+    line_map.map_lines()  # shared: the next update copies the state
     line_map.update(LineSet.from_lines([wall(3.0, math.pi / 2, (-4, 4)), wall(3.02, math.pi / 2, (-1, 1))]),
                     origin=(0.0, 0.0, 0.0), ranges=ranges, angles=angles)
     opened = np.where(np.abs(3.0 / np.tan(np.maximum(angles, 1e-3))) < 1.0, 9.0, ranges)
