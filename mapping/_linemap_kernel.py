@@ -730,35 +730,68 @@ def carve_map(ranges, angles, ox, oy, theta, tr_r, tr_a, tr_cov, ext, ext_n, sta
     return ext
 
 
-def grow(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, born, line_r, line_a, line_cov,
+def grow(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, t, born, line_r, line_a, line_cov,
          first_id, born_status, stamp):
-    """The state's arrays (ids ... last_seen) with a new row per line of ``born``: ids from
-    ``first_id`` on, the line's (r, alpha, cov), no extent, one hit, ``born_status``, ``stamp``."""
-    t, k = ids.size, born.size
+    """The state's buffers (ids ... last_seen, their first ``t`` rows the tracks) with a new
+    row per line of ``born`` after row ``t``: ids from ``first_id`` on, the line's (r, alpha,
+    cov), no extent, one hit, ``born_status``, ``stamp``. A buffer with room is written in
+    place; one without is replaced by one twice as long (the new rows' room amortised: no
+    copy of the whole map per scan)."""
+    k = born.size
     n = t + k
-    ids2, r2, alpha2, cov2 = np.empty(n, ids.dtype), np.empty(n), np.empty(n), np.empty((n, 2, 2))
-    ext2 = np.empty((n, ext.shape[1], 2))
-    ext2[t:] = np.nan
-    ext_n2, hits2, misses2 = np.empty(n, ext_n.dtype), np.empty(n, hits.dtype), np.empty(n, misses.dtype)
-    status2, last_seen2 = np.empty(n, status.dtype), np.empty(n)
-    ids2[:t], r2[:t], alpha2[:t], cov2[:t], ext2[:t], ext_n2[:t] = ids, r, alpha, cov, ext, ext_n
-    hits2[:t], misses2[:t], status2[:t], last_seen2[:t] = hits, misses, status, last_seen
+    if ids.shape[0] < n:
+        ids = _longer1(ids, t, n)
+    if r.shape[0] < n:
+        r = _longer1(r, t, n)
+    if alpha.shape[0] < n:
+        alpha = _longer1(alpha, t, n)
+    if cov.shape[0] < n:
+        cov2 = np.empty((2 * n, 2, 2))
+        cov2[:t] = cov[:t]
+        cov = cov2
+    if ext.shape[0] < n:
+        ext2 = np.empty((2 * n, ext.shape[1], 2))
+        ext2[:t] = ext[:t]
+        ext = ext2
+    if ext_n.shape[0] < n:
+        ext_n = _longer1(ext_n, t, n)
+    if hits.shape[0] < n:
+        hits = _longer1(hits, t, n)
+    if misses.shape[0] < n:
+        misses = _longer1(misses, t, n)
+    if status.shape[0] < n:
+        status = _longer1(status, t, n)
+    if last_seen.shape[0] < n:
+        last_seen = _longer1(last_seen, t, n)
+    ext[t:n] = np.nan
     for q in range(k):
         i = born[q]
-        ids2[t + q], r2[t + q], alpha2[t + q], cov2[t + q] = first_id + q, line_r[i], line_a[i], line_cov[i]
-        ext_n2[t + q], hits2[t + q], misses2[t + q], status2[t + q], last_seen2[t + q] = 0, 1, 0, born_status, stamp
-    return ids2, r2, alpha2, cov2, ext2, ext_n2, hits2, misses2, status2, last_seen2
+        ids[t + q], r[t + q], alpha[t + q], cov[t + q] = first_id + q, line_r[i], line_a[i], line_cov[i]
+        ext_n[t + q], hits[t + q], misses[t + q], status[t + q], last_seen[t + q] = 0, 1, 0, born_status, stamp
+    return ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen
 
 
-def compact(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen):
-    """The state's arrays (ids ... last_seen) less the rows with no extent (ext_n 0); the
-    arrays themselves where there is none. (ext keeps its width: trimming it to the widest
-    row changes which merges of three rows in one scan fit, `merge_rows`.)"""
-    keep = np.flatnonzero(ext_n > 0)
-    if keep.size == ids.size:
-        return ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen
-    return (ids[keep], r[keep], alpha[keep], cov[keep], ext[keep], ext_n[keep], hits[keep], misses[keep],
-            status[keep], last_seen[keep])
+def _longer1(a, t, n):
+    """A 1-d buffer ``2 n`` long holding ``a``'s first ``t`` entries."""
+    out = np.empty(2 * n, a.dtype)
+    out[:t] = a[:t]
+    return out
+
+
+def compact(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, t):
+    """In place in the state's buffers (ids ... last_seen, their first ``t`` rows the
+    tracks): the rows with no extent (ext_n 0) out, the others moved up in order; returns
+    the rows left. (ext keeps its width: trimming it to the widest row changes which merges
+    of three rows in one scan fit, `merge_rows`.)"""
+    w = 0
+    for j in range(t):
+        if ext_n[j] == 0:
+            continue
+        if w != j:
+            ids[w], r[w], alpha[w], cov[w], ext[w], ext_n[w] = ids[j], r[j], alpha[j], cov[j], ext[j], ext_n[j]
+            hits[w], misses[w], status[w], last_seen[w] = hits[j], misses[j], status[j], last_seen[j]
+        w += 1
+    return w
 
 
 def copied(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen):
@@ -767,15 +800,16 @@ def copied(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen):
             status.copy(), last_seen.copy())
 
 
-def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen,
+def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, t,
                line_r, line_a, line_cov, segs, segment_line, stamp, next_id,
                ox, oy, theta, pose_cov, add_pose, ranges, angles, carve_rays,
                var_offset, var_rotation, gate, gap, hits_needed, misses_max, born_status,
                sigma, sigmas, min_rays, min_piece, tentative, confirmed, dormant, copy):
     """One scan's update of the map, `mapping.linemap.LineMap.update`'s steps in one call.
 
-    With ``copy`` the state's arrays (ids ... last_seen) are read, not changed (a reader
-    holds them); without, they may be updated in place (and some returned). The scan's lines: r, alpha,
+    The state: buffers (ids ... last_seen) whose first ``t`` rows are the tracks. With
+    ``copy`` they are read, not changed (a reader holds them); without, they are updated in
+    place where they have room (`grow`, `compact`). The scan's lines: r, alpha,
     cov (their world covariance, plus the pose term (`add_pose_term`) of ``pose_cov`` at
     (``ox``, ``oy``) if ``add_pose``) and their segments (segs, (k, 2, 2), of the lines
     ``segment_line``, (k,) sorted). In order: `predict`; `associate`; the pairs fused (`extend`); `bookkeep`; the
@@ -783,11 +817,14 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen,
     (`grow`, `extend`); the rows seen or born merged (`merge_candidates`, `merge_rows`);
     with ``carve_rays``, the scan's ``ranges``/``angles`` from (``ox``, ``oy``, ``theta``)
     carve the free space (`carve_map`); the rows left with no extent out (`compact`).
-    Returns (track id per line, the next free id, the new state's arrays ids ... last_seen)."""
-    if copy:
-        ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen = copied(
-            ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen)
-    n, t = line_r.size, ids.size
+    Returns (track id per line, the next free id, the new state's buffers ids ... last_seen,
+    the number of tracks in them)."""
+    b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen = copied(
+        ids[:t], r[:t], alpha[:t], cov[:t], ext[:t], ext_n[:t], hits[:t], misses[:t], status[:t],
+        last_seen[:t]) if copy else (ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen)
+    ids, r, alpha, cov, ext, ext_n = b_ids[:t], b_r[:t], b_alpha[:t], b_cov[:t], b_ext[:t], b_ext_n[:t]
+    hits, misses, status, last_seen = b_hits[:t], b_misses[:t], b_status[:t], b_last_seen[:t]
+    n = line_r.size
     seg_start = np.searchsorted(segment_line, np.arange(n + 1))
     if add_pose and n > 0:
         line_cov = add_pose_term(line_cov, line_a, ox, oy, pose_cov)
@@ -801,6 +838,8 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen,
     cog_a, cog_b = ids[ca], ids[cb]
     if pl.size > 0:
         ext = extend(pl, pr, line_r, line_a, line_cov, segs, seg_start, r, alpha, cov, ext, ext_n, True)
+        if ext.shape[1] != b_ext.shape[1]:  # widened: a new array, t rows
+            b_ext = ext
     seen, drop = bookkeep(pr, status, hits, misses, last_seen, stamp, hits_needed, misses_max,
                           tentative, confirmed, dormant)
     line_row = np.full(n, -1, np.int64)
@@ -813,12 +852,17 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen,
     born = np.flatnonzero(line_row < 0)
     touched = np.flatnonzero(seen)
     if born.size > 0:
-        ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen = grow(
-            ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, born, line_r, line_a, line_cov,
-            next_id, born_status, stamp)
+        b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen = grow(
+            b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen, t, born,
+            line_r, line_a, line_cov, next_id, born_status, stamp)
         next_id += born.size
         rows = np.arange(t, t + born.size)
+        t += born.size
+        ids, r, alpha, cov, ext, ext_n = b_ids[:t], b_r[:t], b_alpha[:t], b_cov[:t], b_ext[:t], b_ext_n[:t]
+        hits, misses, status, last_seen = b_hits[:t], b_misses[:t], b_status[:t], b_last_seen[:t]
         ext = extend(born, rows, line_r, line_a, line_cov, segs, seg_start, r, alpha, cov, ext, ext_n, False)
+        if ext.shape[1] != b_ext.shape[1]:
+            b_ext = ext
         line_row[born] = rows
         touched = np.concatenate((touched, rows))
     if touched.size > 0:
@@ -830,6 +874,7 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen,
                 need = max(need, ext_n[a[k]] + ext_n[b[k]])
             if need > ext.shape[1]:
                 ext = widened(ext, need)
+                b_ext = ext
             into = merge_rows(a, b, cost, ids, r, alpha, cov, ext, ext_n, hits, misses, last_seen, status,
                               hits_needed, tentative, confirmed)
             for i in range(n):  # chains: a -> b -> c
@@ -845,6 +890,7 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen,
         ext = carve_map(ranges, angles, ox, oy, theta, r, alpha, cov, ext, ext_n, status, tentative,
                         sigma, sigmas, 0.5 * (pose_cov[0, 0] + pose_cov[1, 1]), pose_cov[2, 2], min_rays,
                         min_piece)
-    ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen = compact(
-        ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen)
-    return track, next_id, ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen
+        if ext.shape[1] != b_ext.shape[1]:
+            b_ext = ext
+    t = compact(b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen, t)
+    return track, next_id, b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen, t

@@ -85,7 +85,9 @@ class MapLine:
 
 @dataclass(eq=False)
 class _State:
-    """The map's tracks as arrays (T rows); never mutated once published.
+    """The map's tracks as arrays (T rows): views of the first T rows of ``buffers`` (the
+    same arrays, longer: room for the rows to come, `mapping._linemap_kernel.grow`). Not
+    mutated once a reader holds it (`LineMap.map_lines`).
 
     ext: (T, K, 2) extent intervals [lo, hi] (metres along the direction (-sin alpha,
     cos alpha) from the projection of the world origin), the first ext_n[t] valid, sorted
@@ -101,12 +103,19 @@ class _State:
     misses: np.ndarray
     status: np.ndarray
     last_seen: np.ndarray
+    buffers: tuple
 
     @classmethod
     def empty(cls) -> _State:
-        return cls(np.zeros(0, np.int64), np.zeros(0), np.zeros(0), np.zeros((0, 2, 2)), np.zeros((0, 1, 2)),
-                   np.zeros(0, np.intp), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int8),
-                   np.zeros(0))
+        arrays = (np.zeros(0, np.int64), np.zeros(0), np.zeros(0), np.zeros((0, 2, 2)), np.zeros((0, 1, 2)),
+                  np.zeros(0, np.intp), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int8),
+                  np.zeros(0))
+        return cls(*arrays, arrays)
+
+    @classmethod
+    def of(cls, buffers: tuple, rows: int) -> _State:
+        """The state of the first ``rows`` rows of ``buffers`` (ids ... last_seen)."""
+        return cls(*(b[:rows] for b in buffers), tuple(buffers))
 
     def arrays(self) -> tuple:
         return (self.ids, self.r, self.alpha, self.cov, self.ext, self.ext_n, self.hits, self.misses, self.status,
@@ -253,14 +262,14 @@ class LineMap:
         with self._lock:
             out = self._update_map(world, stamp, ox, oy, theta, pose_cov, origin is not None, ranges, angles,
                                    carve_rays)
-            ids, self._next_id, self._state = out[0], out[1], _State(*out[2:])
+            ids, self._next_id, self._state = out[0], out[1], _State.of(out[2:-1], out[-1])
             self._shared = False
         return ids
 
     def _update_map(self, world, stamp, ox, oy, theta, pose_cov, add_pose, ranges, angles, carve_rays):
         p = self.params
         return _kernels().update_map(
-            *self._state.arrays(), np.ascontiguousarray(world.r, dtype=float),
+            *self._state.buffers, len(self._state.ids), np.ascontiguousarray(world.r, dtype=float),
             np.ascontiguousarray(world.alpha, dtype=float), np.ascontiguousarray(world.covariance, dtype=float),
             np.ascontiguousarray(world.segments, dtype=float), np.asarray(world.segment_line, dtype=np.intp),
             float(stamp), self._next_id, ox, oy, theta, pose_cov, add_pose and bool(pose_cov.any()),
