@@ -29,13 +29,12 @@ def wrapped(angle):
     return angle
 
 
-def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ext, ext_n, gate, gap):
+def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, gate, gap):
     """The (line, row, cost) triples whose squared Mahalanobis distance of (r, alpha) is
     within ``gate`` and where a segment of the line overlaps the row's extent or lies
     within ``gap`` metres of it. A line near r = 0 is compared in the writing (r, alpha)
-    or (-r, alpha + pi) nearer the track's alpha."""
+    or (-r, alpha + pi) nearer the track's alpha. tc, ts: cos, sin of tr_a (`trig`)."""
     out_l, out_t, out_c = [], [], []
-    tc, ts = np.cos(tr_a), np.sin(tr_a)
     for i in range(line_r.size):
         lc, ls = math.cos(line_a[i]), math.sin(line_a[i])
         for j in range(tr_r.size):
@@ -159,7 +158,7 @@ def fuse(li, rows, line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov
         ext_n[j] = merge_sorted(lo, hi, n, ext, j)
 
 
-def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tr_cov, ext, ext_n, mapped,
+def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, mapped,
           sigma, sigmas, pose_var_xy, pose_var_theta, min_rays):
     """The cuts of this scan's rays in the mapped rows' extents: (row, lo, hi) triples.
 
@@ -184,7 +183,7 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tr_cov, ext, ext_n, mapped,
     for j in range(tr_r.size):
         if not mapped[j] or ext_n[j] == 0:
             continue
-        ca, sa = math.cos(tr_a[j]), math.sin(tr_a[j])
+        ca, sa = tc[j], ts[j]
         offset = tr_r[j] - ox * ca - oy * sa
         t_o = -ox * sa + oy * ca
         lo_all, hi_all = ext[j, 0, 0], ext[j, ext_n[j] - 1, 1]
@@ -284,6 +283,23 @@ def subtract(ext, ext_n, cut_rows, cut_lo, cut_hi, out, out_n, min_piece):
         k = end
 
 
+def trig(alpha, cached, tc, ts):
+    """(cached, tc, ts): cos and sin of ``alpha`` (tc, ts), from the previous ones where
+    alpha equals ``cached`` (the alpha they were computed for), computed for the rest (rows
+    changed or new); the arrays themselves, updated in place, where their length is alpha's."""
+    n = alpha.size
+    if cached.size != n:
+        m = min(n, cached.size)
+        c2, tc2, ts2 = np.full(n, np.nan), np.empty(n), np.empty(n)
+        c2[:m], tc2[:m], ts2[:m] = cached[:m], tc[:m], ts[:m]
+        cached, tc, ts = c2, tc2, ts2
+    for j in range(n):
+        if alpha[j] != cached[j]:
+            cached[j] = alpha[j]
+            tc[j], ts[j] = math.cos(alpha[j]), math.sin(alpha[j])
+    return cached, tc, ts
+
+
 def predict(status, ext, ext_n, cov, var_offset, var_rotation, dormant):
     """The random walk of the rows not ``dormant``: ``var_offset`` (m^2) on r and
     ``var_rotation`` (rad^2) about the centre of the extent, in place."""
@@ -299,12 +315,12 @@ def predict(status, ext, ext_n, cov, var_offset, var_rotation, dormant):
         cov[j, 1, 1] += var_rotation
 
 
-def merge_pairs(rows, tr_r, tr_a, tr_cov, ext, ext_n, gate, gap):
+def merge_pairs(rows, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, gate, gap):
     """(a, b, cost) for each row a in ``rows`` and every other row b whose (r, alpha) is
     within ``gate`` of a's (squared Mahalanobis, both covariances) and whose extent a's
-    overlaps or continues within ``gap`` metres (a's intervals projected on b's line)."""
+    overlaps or continues within ``gap`` metres (a's intervals projected on b's line).
+    tc, ts: cos, sin of tr_a (`trig`)."""
     out_a, out_b, out_c = [], [], []
-    tc, ts = np.cos(tr_a), np.sin(tr_a)
     for a in rows:
         ca, sa = tc[a], ts[a]
         for b in range(tr_r.size):
@@ -421,13 +437,14 @@ def assign_dense(cost):
     return rows, cols
 
 
-def associate(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ext, ext_n, gate, gap):
+def associate(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, gate, gap):
     """The scan's association over the gated pairs (`gate_pairs`): (lines, rows) of a
     minimum-cost assignment (a pair alone in its line and its row taken as is, the rest by
     `assign_dense`), then each line left out with its best gated row (one wall, two lines);
     and (first, second) the row pairs one line was compatible with (its best row and each
     other one: the same wall, to merge)."""
-    li, rows, cost = gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ext, ext_n, gate, gap)
+    li, rows, cost = gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n,
+                                gate, gap)
     n_lines, n_rows = line_r.size, tr_r.size
     line_deg = np.zeros(n_lines, np.int64)
     row_deg = np.zeros(n_rows, np.int64)
@@ -598,13 +615,13 @@ def add_pose_term(line_cov, alpha, ox, oy, pose_cov):
     return out
 
 
-def merge_candidates(rows, cog_a, cog_b, ids, tr_r, tr_a, tr_cov, ext, ext_n, gate, gap, ox, oy, pose_cov):
+def merge_candidates(rows, cog_a, cog_b, ids, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, gate, gap, ox, oy, pose_cov):
     """(a, b, cost): the pairs of `merge_pairs` for ``rows``, then the track pairs of
     (``cog_a``, ``cog_b``) (ids, ``ids`` sorted) that one line was compatible with, both
     still in the map, when they are within ``gate`` of each other (squared Mahalanobis),
     each covariance widened by the pose covariance ``pose_cov`` of the origin (``ox``,
     ``oy``) propagated into the second's line."""
-    first, second, cost = merge_pairs(rows, tr_r, tr_a, tr_cov, ext, ext_n, gate, gap)
+    first, second, cost = merge_pairs(rows, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, gate, gap)
     n_cog = cog_a.size
     if n_cog == 0:
         return first, second, cost
@@ -620,7 +637,7 @@ def merge_candidates(rows, cog_a, cog_b, ids, tr_r, tr_a, tr_cov, ext, ext_n, ga
         b = min(np.searchsorted(ids, cog_b[k]), last)
         if ids[a] != cog_a[k] or ids[b] != cog_b[k] or ext_n[a] == 0 or ext_n[b] == 0:
             continue
-        c, s = math.cos(tr_a[b]), math.sin(tr_a[b])
+        c, s = tc[b], ts[b]
         j0, j1, j2 = c, s, -ox * s + oy * c
         p0 = j0 * pose_cov[0, 0] + j1 * pose_cov[1, 0] + j2 * pose_cov[2, 0]
         p1 = j0 * pose_cov[0, 1] + j1 * pose_cov[1, 1] + j2 * pose_cov[2, 1]
@@ -696,12 +713,12 @@ def extend(li, rows, line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_c
     return ext
 
 
-def carve_map(ranges, angles, ox, oy, theta, tr_r, tr_a, tr_cov, ext, ext_n, status, tentative,
+def carve_map(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, status, tentative,
               sigma, sigmas, pose_var_xy, pose_var_theta, min_rays, min_piece):
     """`carve` the rows not ``tentative`` and `subtract` the cuts from their extents, in
     place (ext_n too); returns ext (the same array, or a wider copy where a cut row needs
     more intervals)."""
-    cut_rows, lo, hi = carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tr_cov, ext, ext_n, status != tentative,
+    cut_rows, lo, hi = carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, status != tentative,
                              sigma, sigmas, pose_var_xy, pose_var_theta, min_rays)
     if cut_rows.size == 0:
         return ext
@@ -825,13 +842,17 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, 
     ids, r, alpha, cov, ext, ext_n = b_ids[:t], b_r[:t], b_alpha[:t], b_cov[:t], b_ext[:t], b_ext_n[:t]
     hits, misses, status, last_seen = b_hits[:t], b_misses[:t], b_status[:t], b_last_seen[:t]
     n = line_r.size
+    # cos, sin of alpha, computed once and again only for the rows whose alpha changed (`trig`)
+    cached, tc, ts = np.zeros(0), np.zeros(0), np.zeros(0)
     seg_start = np.searchsorted(segment_line, np.arange(n + 1))
     if add_pose and n > 0:
         line_cov = add_pose_term(line_cov, line_a, ox, oy, pose_cov)
     if t > 0:
         predict(status, ext, ext_n, cov, var_offset, var_rotation, dormant)
     if n > 0 and t > 0:
-        pl, pr, ca, cb = associate(line_r, line_a, line_cov, segs, seg_start, r, alpha, cov, ext, ext_n, gate, gap)
+        cached, tc, ts = trig(alpha, cached, tc, ts)
+        pl, pr, ca, cb = associate(line_r, line_a, line_cov, segs, seg_start, r, alpha, tc, ts, cov, ext, ext_n,
+                                   gate, gap)
     else:
         pl, pr = np.zeros(0, np.int64), np.zeros(0, np.int64)
         ca, cb = np.zeros(0, np.int64), np.zeros(0, np.int64)
@@ -866,7 +887,8 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, 
         line_row[born] = rows
         touched = np.concatenate((touched, rows))
     if touched.size > 0:
-        a, b, cost = merge_candidates(touched, cog_a, cog_b, ids, r, alpha, cov, ext, ext_n, gate, gap,
+        cached, tc, ts = trig(alpha, cached, tc, ts)
+        a, b, cost = merge_candidates(touched, cog_a, cog_b, ids, r, alpha, tc, ts, cov, ext, ext_n, gate, gap,
                                       ox, oy, pose_cov)
         if a.size > 0:
             need = 0
@@ -887,7 +909,8 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, 
     for i in range(n):
         track[i] = ids[line_row[i]]
     if carve_rays and ids.size > 0:
-        ext = carve_map(ranges, angles, ox, oy, theta, r, alpha, cov, ext, ext_n, status, tentative,
+        cached, tc, ts = trig(alpha, cached, tc, ts)
+        ext = carve_map(ranges, angles, ox, oy, theta, r, alpha, tc, ts, cov, ext, ext_n, status, tentative,
                         sigma, sigmas, 0.5 * (pose_cov[0, 0] + pose_cov[1, 1]), pose_cov[2, 2], min_rays,
                         min_piece)
         if ext.shape[1] != b_ext.shape[1]:

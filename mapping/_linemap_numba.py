@@ -15,7 +15,7 @@ from numba import njit
 from mapping import _linemap_kernel
 
 __all__ = ["KERNELS", "assign_dense", "merge_rows", "associate", "bookkeep", "carve", "fuse", "gate_pairs", "merge_pairs", "predict", "subtract", "add_pose_term", "merge_candidates",
-           "mapped_lines", "widened", "extend", "carve_map", "grow", "compact", "copied",
+           "mapped_lines", "widened", "extend", "carve_map", "grow", "compact", "copied", "trig",
            "update_map"]
 
 KERNELS = tuple(name for name, value in vars(_linemap_kernel).items()
@@ -47,4 +47,5 @@ carve_map = _namespace["carve_map"]
 grow = _namespace["grow"]
 compact = _namespace["compact"]
 copied = _namespace["copied"]
+trig = _namespace["trig"]
 update_map = _namespace["update_map"]
