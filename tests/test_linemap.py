@@ -166,6 +166,21 @@ def test_two_lines_of_one_wall_in_a_scan_both_get_its_id():
     assert [m.track for m in line_map.map_lines()] == [wall] and len(line_map) == 1
 
 
+def test_update_in_place_unless_a_reader_holds_the_state():
+    line_map = LineMap(TrackerParams(hits=1))
+    for k in range(3):  # a wall seen again, and a new wall each scan (births)
+        line_map.update(_lines(_line(3.0, 0.5, (-3, 3)), _line(2.0 + k, 1.5 + 0.3 * k, (-1, 1))))
+    held = line_map._state
+    before = [a.copy() for a in held.arrays()]
+    line_map.map_lines()  # a reader holds this state: the next update must not change it
+    line_map.update(_lines(_line(3.0, 0.5, (-3, 3)), _line(9.0, -1.0, (0, 1))))
+    assert all(np.array_equal(a, b, equal_nan=True) for a, b in zip(held.arrays(), before, strict=True))
+    assert len(line_map) == len(held.ids) + 1 == 5
+    buffers = line_map._state.buffers
+    line_map.update(_lines(_line(3.0, 0.5, (-3, 3))))  # no reader, no birth: the same buffers
+    assert line_map._state.buffers[0] is buffers[0] and line_map._state.buffers[1] is buffers[1]
+
+
 def test_compile_kernels_compiles_every_entry_point():
     # In a fresh process (this one has run the kernels already): the warm-up alone reaches
     # every kernel mapping.linemap and mapping.lineset call.
