@@ -130,3 +130,25 @@ class Collector:
         """How many messages have every ``key=value`` of ``match``."""
         with self.lock:
             return sum(all(m.get(k) == v for k, v in match.items()) for m in self.msgs)
+
+
+def two_wall_scan():
+    """(ranges m, angles rad, wall_ids): wall 1 is y = 2 for beams 0..59, wall 2 is x = -3
+    for beams 60..99 (100 beams from 0.3 to 2.8 rad, noiseless)."""
+    import numpy as np
+
+    angles = np.linspace(0.3, 2.8, 100)
+    wall_ids = np.where(np.arange(100) < 60, 1, 2)
+    ranges = np.where(wall_ids == 1, 2.0 / np.sin(angles), -3.0 / np.cos(angles))
+    return ranges, angles, wall_ids
+
+
+def line_of_beams(ranges, angles, idx):
+    """The TLS `Line` of the readings ``idx`` of a scan (metres, radians)."""
+    import numpy as np
+
+    from mapping.fit import fit_tls, make_line
+
+    idx = np.asarray(idx)
+    x, y = ranges[idx] * np.cos(angles[idx]), ranges[idx] * np.sin(angles[idx])
+    return make_line(x, y, idx, fit_tls(x, y))

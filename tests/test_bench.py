@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from mapping.carmen import RangeRules
-from mapping.fit import fit_tls, make_line
 from mapping.line import Line, Segment
 from service.benchmark.real_logs import (
     FAR_DR,
@@ -39,20 +38,14 @@ from service.benchmark.synthetic import (
     wall_crb,
 )
 from service.cli import main
-from tests._helpers import cli
+from tests._helpers import cli, line_of_beams, two_wall_scan
 
-
-def _line(ranges, angles, idx):
-    idx = np.asarray(idx)
-    x, y = ranges[idx] * np.cos(angles[idx]), ranges[idx] * np.sin(angles[idx])
-    return make_line(x, y, idx, fit_tls(x, y))
+_line = line_of_beams
 
 
 def _two_wall_scan():
-    # Wall 1: y = 2 for beams 0..59; wall 2: x = -3 for beams 60..99; beam 30 spurious.
-    angles = np.linspace(0.3, 2.8, 100)
-    wall_ids = np.where(np.arange(100) < 60, 1, 2)
-    ranges = np.where(wall_ids == 1, 2.0 / np.sin(angles), -3.0 / np.cos(angles))
+    # two_wall_scan's walls; beam 30 spurious.
+    ranges, angles, wall_ids = two_wall_scan()
     spurious = np.zeros(100, dtype=bool)
     spurious[30] = True
     ranges = ranges.copy()

@@ -8,7 +8,6 @@ import math
 import numpy as np
 import pytest
 
-from mapping.fit import fit_tls, make_line
 from mapping.linemap import MapLine
 from mapping.lineset import LineSet, compose
 from service.benchmark.real_logs import ray_errors
@@ -35,21 +34,9 @@ from service.benchmark.tracking import (
     wall_tracks,
 )
 from service.cli import main
-from tests._helpers import cli
+from tests._helpers import cli, line_of_beams, two_wall_scan
 
-
-def _line(ranges, angles, idx):
-    idx = np.asarray(idx)
-    x, y = ranges[idx] * np.cos(angles[idx]), ranges[idx] * np.sin(angles[idx])
-    return make_line(x, y, idx, fit_tls(x, y))
-
-
-def _two_wall_scan():
-    """Wall 1: y = 2 for beams 0..59; wall 2: x = -3 for beams 60..99."""
-    angles = np.linspace(0.3, 2.8, 100)
-    wall_ids = np.where(np.arange(100) < 60, 1, 2)
-    ranges = np.where(wall_ids == 1, 2.0 / np.sin(angles), -3.0 / np.cos(angles))
-    return ranges, angles, wall_ids
+_line, _two_wall_scan = line_of_beams, two_wall_scan
 
 
 # --------------------------------------------------------------------------- identity
