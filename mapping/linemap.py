@@ -47,7 +47,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mapping import _linemap_kernel as _plain_kernels
-from mapping.lineset import KernelSwitch, LineSet
+from mapping.lineset import KernelSwitch, LineSet, kernel_array
 from mapping.tracking import TrackerParams
 
 __all__ = ["LineMap", "MapLine", "TENTATIVE", "CONFIRMED", "DORMANT", "compile_kernels"]
@@ -238,7 +238,7 @@ class LineMap:
             raise ValueError(f"ranges and angles must have the same shape, got {np.shape(ranges)} and {np.shape(angles)}")
         carve_rays = ranges is not None and origin is not None
         if carve_rays:
-            ranges, angles = np.ascontiguousarray(ranges, dtype=float), np.ascontiguousarray(angles, dtype=float)
+            ranges, angles = kernel_array(ranges), kernel_array(angles)
         else:
             ranges = angles = _NO_RAYS
         ox, oy, theta = (float(origin[0]), float(origin[1]), float(origin[2])) if origin is not None else (0.0, 0.0, 0.0)

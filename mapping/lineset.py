@@ -96,7 +96,7 @@ class LineSet:
                 segment_line.append(i)
         if ranges is not None and angles is not None:
             cos_a, sin_a = _beam_directions(angles)
-            points, point_line = _kernels().scan_points(np.ascontiguousarray(ranges, dtype=float), cos_a, sin_a,
+            points, point_line = _kernels().scan_points(kernel_array(ranges), cos_a, sin_a,
                                                         np.concatenate(indices).astype(np.intp, copy=False),
                                                         np.array(counts, dtype=np.intp))
         else:
@@ -126,6 +126,13 @@ def _beam_directions(angles) -> tuple[np.ndarray, np.ndarray]:
     if cached is not None and cached[0].shape == angles.shape and np.array_equal(cached[0], angles):
         return cached[1], cached[2]
     return _remember_directions(angles)
+
+
+def kernel_array(values) -> np.ndarray:
+    """``values`` as a C-contiguous, writable float64 array (a copy only when needed): numba
+    compiles a separate specialisation for read-only arrays, and a driver scan's arrays are
+    read-only while the warm-up's are not, so a kernel given one would compile on a scan."""
+    return np.require(values, dtype=float, requirements=("C", "W"))
 
 
 def _remember_directions(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -510,26 +510,31 @@ def test_the_map_runs_interpreted_until_compile_kernels_then_compiled_without_a_
 
     code = """
 import numpy as np, mapping.linemap as lm, mapping.lineset as ls
-from mapping import _linemap_numba, _linemap_kernel, extract_lines
+from mapping import _linemap_numba, _linemap_kernel, _lineset_numba, extract_lines
+def sig_counts():
+    return (len(_linemap_numba.update_map.signatures), len(_linemap_numba.mapped_lines.signatures),
+            len(_lineset_numba.scan_points.signatures))
 from mapping.lineset import LineSet, compose
 from mapping.tracking import TrackerParams
 from fixtures.world import paper_world, poses_along_path, simulate_scan, NoiseModel
 angles = np.deg2rad(np.arange(361) * 0.5)
+angles.setflags(write=False)  # a driver scan's arrays are read-only, the warm-up's are not
 world = paper_world(); rng = np.random.default_rng(3); scans = []
 for k, pose in enumerate(poses_along_path(world, 150)[:30]):
     sim = simulate_scan(world, pose, angles, NoiseModel(), rng)
+    sim.ranges.setflags(write=False)
     scans.append((extract_lines(sim.ranges, angles, seed=k), sim.ranges, compose(pose, (0, 0, -np.pi / 2))))
 def run(switch_at):
     line_map, ids, kinds = lm.LineMap(TrackerParams(misses=3)), [], []
     for k, (lines, ranges, sensor) in enumerate(scans):
         if k == switch_at:
             assert lm.compile_kernels()
-            counts = {n: len(getattr(_linemap_numba, n).signatures) for n in ("update_map", "mapped_lines")}
+            counts = sig_counts()
         kinds.append(lm._kernels() is _linemap_numba)
         world_lines = LineSet.from_lines(lines, ranges, angles).transformed(sensor)
         ids.append(line_map.update(world_lines, float(k), origin=sensor, ranges=ranges, angles=angles).tolist())
         line_map.reference()
-    after = {n: len(getattr(_linemap_numba, n).signatures) for n in ("update_map", "mapped_lines")}
+    after = sig_counts()
     return ids, kinds, counts, after
 ids_switched, kinds, counts, after = run(12)
 assert kinds == [False] * 12 + [True] * 18, kinds
