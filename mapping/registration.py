@@ -426,15 +426,22 @@ def _hypotheses(scan: _Scan, ref: _Reference, p: RegistrationParams) -> np.ndarr
     return np.concatenate(out)
 
 
-def _prior_information(prior: np.ndarray, prior_covariance, p: RegistrationParams) -> tuple[np.ndarray, np.ndarray]:
-    """The prior's covariance and information (3x3 each) in the prior's frame."""
+def _prior_covariance(prior_covariance, p: RegistrationParams) -> np.ndarray:
+    """The prior's 3x3 covariance of (x, y, theta) in the reference frame: the one given,
+    checked, or :attr:`RegistrationParams.default_prior_std`'s."""
     if prior_covariance is None:
         sx, st = p.default_prior_std
-        cov = np.diag([sx * sx, sx * sx, st * st])
-    else:
-        cov = np.asarray(prior_covariance, dtype=float)
-        if cov.shape != (3, 3) or not np.all(np.isfinite(cov)):
-            raise ValueError(f"prior_covariance must be a finite 3x3 matrix of (x, y, theta), got shape {cov.shape}")
+        return np.diag([sx * sx, sx * sx, st * st])
+    cov = np.asarray(prior_covariance, dtype=float)
+    if cov.shape != (3, 3) or not np.all(np.isfinite(cov)):
+        raise ValueError(f"prior_covariance must be a finite 3x3 matrix of (x, y, theta), got shape {cov.shape}")
+    return cov
+
+
+def _prior_information(prior: np.ndarray, prior_covariance, p: RegistrationParams) -> tuple[np.ndarray, np.ndarray]:
+    """The prior's covariance and information (3x3 each) in the prior's frame."""
+    cov = _prior_covariance(prior_covariance, p)
+    if prior_covariance is not None:  # the default is isotropic in (x, y): the same in any frame
         rot = np.eye(3)
         rot[:2, :2] = _rotation(prior[2])
         cov = rot.T @ cov @ rot
@@ -573,13 +580,7 @@ def _register_compiled(kernels, scan: LineSet, reference: LineSet, prior: np.nda
     """:func:`register` on the compiled path: the fast path in one kernel call (prior,
     preparation, refinement, covariance, degeneracy); the global search, when the fast
     path's answer does not stand, as on the numpy path."""
-    if prior_covariance is None:
-        sx, st = p.default_prior_std
-        cov = np.diag([sx * sx, sx * sx, st * st])
-    else:
-        cov = np.asarray(prior_covariance, dtype=float)
-        if cov.shape != (3, 3) or not np.all(np.isfinite(cov)):
-            raise ValueError(f"prior_covariance must be a finite 3x3 matrix of (x, y, theta), got shape {cov.shape}")
+    cov = _prior_covariance(prior_covariance, p)
     pose, covariance, local, info, support, matched, prior_d2, weakest = kernels.fast_path(
         _f64(scan.alpha), _f64(scan.r), _f64(scan.segments), _i64(scan.segment_line), _f64(scan.points),
         _i64(scan.point_line), _i64(scan.n_points), _f64(reference.alpha), _f64(reference.r),
