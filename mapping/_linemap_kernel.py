@@ -29,6 +29,24 @@ def wrapped(angle):
     return angle
 
 
+def meets_extent(lo, hi, ext, ext_n, row, gap):
+    """Whether the interval [lo, hi] (metres along a track) overlaps a piece of row ``row``'s
+    extent or lies within ``gap`` of one."""
+    for e in range(ext_n[row]):  # noqa: SIM110 - numba compiles the loop, not a generator
+        if max(lo, ext[row, e, 0]) - min(hi, ext[row, e, 1]) <= gap:
+            return True
+    return False
+
+
+def pair_arrays(first, second, cost):
+    """Lists of pairs (int, int) and their costs as arrays (int64, int64, float64)."""
+    n = len(first)
+    a, b, c = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n)
+    for k in range(n):
+        a[k], b[k], c[k] = first[k], second[k], cost[k]
+    return a, b, c
+
+
 def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, gate, gap):
     """The (line, row, cost) triples whose squared Mahalanobis distance of (r, alpha) is
     within ``gate`` and where a segment of the line overlaps the row's extent or lies
@@ -67,21 +85,14 @@ def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr
                 lo, hi = min(t0, t1), max(t0, t1)
                 if max(lo, first) - min(hi, last) > gap:
                     continue
-                for e in range(ext_n[j]):
-                    if max(lo, ext[j, e, 0]) - min(hi, ext[j, e, 1]) <= gap:
-                        ok = True
-                        break
-                if ok:
+                if meets_extent(lo, hi, ext, ext_n, j, gap):
+                    ok = True
                     break
             if ok:
                 out_l.append(i)
                 out_t.append(j)
                 out_c.append(d2)
-    n = len(out_l)
-    li, rows, cost = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n)
-    for k in range(n):
-        li[k], rows[k], cost[k] = out_l[k], out_t[k], out_c[k]
-    return li, rows, cost
+    return pair_arrays(out_l, out_t, out_c)
 
 
 def merge_sorted(lo, hi, n, out, row):
@@ -354,21 +365,14 @@ def merge_pairs(rows, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, gate, gap):
             for e in range(ext_n[a]):
                 t0, t1 = base + scale * ext[a, e, 0], base + scale * ext[a, e, 1]
                 lo, hi = min(t0, t1), max(t0, t1)
-                for f in range(ext_n[b]):
-                    if max(lo, ext[b, f, 0]) - min(hi, ext[b, f, 1]) <= gap:
-                        ok = True
-                        break
-                if ok:
+                if meets_extent(lo, hi, ext, ext_n, b, gap):
+                    ok = True
                     break
             if ok:
                 out_a.append(a)
                 out_b.append(b)
                 out_c.append(d2)
-    n = len(out_a)
-    first, second, cost = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n)
-    for k in range(n):
-        first[k], second[k], cost[k] = out_a[k], out_b[k], out_c[k]
-    return first, second, cost
+    return pair_arrays(out_a, out_b, out_c)
 
 
 def assign_dense(cost):
