@@ -1,0 +1,133 @@
+"""`mapping.scanmatch`'s numpy functions (``dense_scan``'s preparation, ``_refine``) in
+loops, compiled by numba (``cache=True``): the numpy path's per-call overhead is most of its
+cost on a few hundred beams. tests/test_scanmatch.py pins that both give the same motion."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from mapping._registration_numba import _inverse3, _smallest_eigenvalue3, _solve3, _wrap
+
+__all__ = ["dense_scan", "finish", "inverse3", "refine"]
+
+#: The inverse of a 3x3 matrix (the prior's information).
+inverse3 = _inverse3
+
+
+@njit(cache=True)
+def dense_scan(ranges, angles, min_range, max_range, neighbour_gap, window):
+    """(points, centres, normals), each (n,2), NaN where none: see `mapping.scanmatch.dense_scan`."""
+    n = ranges.shape[0]
+    points = np.full((n, 2), np.nan)
+    centres = np.full((n, 2), np.nan)
+    normals = np.full((n, 2), np.nan)
+    for i in range(n):
+        r = ranges[i]
+        if r >= min_range and r < max_range:
+            points[i, 0] = r * math.cos(angles[i])
+            points[i, 1] = r * math.sin(angles[i])
+    joined = np.zeros(max(n - 1, 0), dtype=np.bool_)
+    for i in range(n - 1):
+        joined[i] = math.hypot(points[i + 1, 0] - points[i, 0], points[i + 1, 1] - points[i, 1]) <= neighbour_gap
+    size = 2 * window + 1
+    for i in range(window, n - window):
+        ok = True
+        for j in range(i - window, i + window):
+            if not joined[j]:
+                ok = False
+                break
+        if not ok:
+            continue
+        cx = cy = 0.0
+        for j in range(i - window, i + window + 1):
+            cx += points[j, 0]
+            cy += points[j, 1]
+        cx /= size
+        cy /= size
+        sxx = syy = sxy = 0.0
+        for j in range(i - window, i + window + 1):
+            dx, dy = points[j, 0] - cx, points[j, 1] - cy
+            sxx += dx * dx
+            syy += dy * dy
+            sxy += dx * dy
+        along = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+        centres[i, 0], centres[i, 1] = cx, cy
+        normals[i, 0], normals[i, 1] = -math.sin(along), math.cos(along)
+    return points, centres, normals
+
+
+@njit(cache=True)
+def refine(ref_centres, ref_normals, first_angle, step, points, prior, prior_info, inv_var, inv_c2, max_d2,
+           iterations, min_points):
+    """(pose (3,), the readings' information (3,3), readings associated): see
+    `mapping.scanmatch._refine`."""
+    n_ref = ref_centres.shape[0]
+    pose = prior.copy()
+    info = np.zeros((3, 3))
+    grad = np.zeros(3)
+    matched = 0
+    for _ in range(iterations):
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        info[:, :] = 0.0
+        grad[:] = 0.0
+        matched = 0
+        for j in range(points.shape[0]):
+            px, py = points[j, 0], points[j, 1]
+            if px != px:
+                continue
+            rx, ry = c * px - s * py, s * px + c * py
+            qx, qy = rx + pose[0], ry + pose[1]
+            k = int(math.floor((math.atan2(qy, qx) - first_angle) / step + 0.5))
+            if k < 0 or k >= n_ref:
+                continue
+            nx, ny = ref_normals[k, 0], ref_normals[k, 1]
+            dx, dy = qx - ref_centres[k, 0], qy - ref_centres[k, 1]
+            if not (dx * dx + dy * dy <= max_d2) or nx != nx:
+                continue
+            matched += 1
+            e = nx * dx + ny * dy
+            w = inv_var / (1.0 + e * e * inv_c2)
+            jac0, jac1, jac2 = nx, ny, ny * rx - nx * ry
+            info[0, 0] += w * jac0 * jac0
+            info[0, 1] += w * jac0 * jac1
+            info[0, 2] += w * jac0 * jac2
+            info[1, 1] += w * jac1 * jac1
+            info[1, 2] += w * jac1 * jac2
+            info[2, 2] += w * jac2 * jac2
+            grad[0] += w * jac0 * e
+            grad[1] += w * jac1 * e
+            grad[2] += w * jac2 * e
+        info[1, 0], info[2, 0], info[2, 1] = info[0, 1], info[0, 2], info[1, 2]
+        if matched < min_points:
+            return prior.copy(), np.zeros((3, 3)), matched
+        o0, o1 = pose[0] - prior[0], pose[1] - prior[1]
+        o2 = _wrap(pose[2] - prior[2])
+        total = info + prior_info
+        rhs = np.empty(3)
+        for i in range(3):
+            rhs[i] = -(grad[i] + prior_info[i, 0] * o0 + prior_info[i, 1] * o1 + prior_info[i, 2] * o2)
+        delta = _solve3(total, rhs)
+        pose[0] += delta[0]
+        pose[1] += delta[1]
+        pose[2] = _wrap(pose[2] + delta[2])
+        if abs(delta[0]) + abs(delta[1]) < 1e-6 and abs(delta[2]) < 1e-7:
+            break
+    return pose, info, matched
+
+
+@njit(cache=True)
+def finish(info, prior_info, lever):
+    """(covariance (3,3), weakest): see `mapping.scanmatch._finish`."""
+    cov = _inverse3(info + prior_info)
+    for i in range(3):
+        for j in range(i + 1, 3):
+            v = 0.5 * (cov[i, j] + cov[j, i])
+            cov[i, j], cov[j, i] = v, v
+    scaled = info.copy()
+    for i in range(3):
+        scaled[i, 2] /= lever
+        scaled[2, i] /= lever
+    return cov, _smallest_eigenvalue3(scaled)

@@ -1,0 +1,279 @@
+"""Dense refinement of a motion between two consecutive scans of one sensor: point-to-line
+matching of the raw readings with projective association, fused with a prior.
+
+    earlier = dense_scan(prev_ranges, prev_angles)     # each scan once: the later one is
+    later = dense_scan(ranges, angles)                 # the next step's reference
+    motion = refine_motion(earlier, later, prior=(x, y, theta), prior_covariance=cov)
+
+The earlier scan's readings are points; where a beam and its ``window`` neighbours on
+either side lie on one surface, their centroid and normal (the scatter's weakest axis) are
+that beam's piece of surface. Each iteration moves the later scan's readings
+into the earlier frame by the current pose, looks up the earlier beam at each one's bearing
+(the beams are evenly spaced, so this is an index: O(N), no search tree), and takes the
+point-to-line distance to that beam's piece of surface. Gauss-Newton on those
+distances with a Cauchy weight, fused with the prior (MAP), gives the pose and its
+covariance.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from mapping.lineset import kernel_array
+from mapping.registration import Motion
+
+__all__ = ["DenseScan", "ScanMatchParams", "compiled_loaded", "dense_scan", "load_compiled", "refine_motion"]
+
+
+@dataclass(frozen=True)
+class ScanMatchParams:
+    """Parameters of :func:`dense_reference` and :func:`refine_motion`.
+
+    sigma: metres; a reading's point-to-line standard deviation in the information (the
+        weight of the readings against the prior).
+    robust_scale: metres; a reading this far from its line weighs half (Cauchy weight).
+    max_distance: metres; a reading farther than this from the earlier beam's point it is
+        associated with is left out (occlusion, a surface not seen before).
+    neighbour_gap: metres; two neighbouring readings farther apart than this are not one
+        surface.
+    window: beams on either side of a beam whose readings, with its own, make its piece of
+        surface (none where one of them is missing or not on it).
+    min_range, max_range: metres; readings outside [min_range, max_range) are no returns.
+    iterations: Gauss-Newton iterations (each re-associates).
+    min_points: fewer associated readings than this: the prior is returned as it is.
+    degenerate_std: metres (rotation in metres at ``lever``); the readings leave a direction
+        unconstrained when its standard deviation exceeds this.
+    lever: metres; rotation is compared with translation at this distance.
+    """
+
+    sigma: float = 0.01
+    robust_scale: float = 0.05
+    max_distance: float = 0.3
+    neighbour_gap: float = 0.3
+    window: int = 2
+    min_range: float = 0.01
+    max_range: float = 30.0
+    iterations: int = 6
+    min_points: int = 20
+    degenerate_std: float = 0.1
+    lever: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("sigma", "robust_scale", "max_distance", "neighbour_gap", "max_range", "degenerate_std",
+                     "lever"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"ScanMatchParams.{name} must be a finite number > 0, got {value!r}")
+        if not (math.isfinite(self.min_range) and 0 <= self.min_range < self.max_range):
+            raise ValueError(f"ScanMatchParams.min_range must be >= 0 and below max_range, got {self.min_range!r}")
+        for name in ("iterations", "min_points", "window"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"ScanMatchParams.{name} must be an integer >= 1, got {value!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class DenseScan:
+    """One scan as :func:`refine_motion` matches it, made by :func:`dense_scan`.
+
+    points: (n, 2) metres, one per beam (NaN where no return). centres, normals: (n, 2)
+    metres and unit vectors, each beam's piece of surface: the centroid and the normal of its
+    readings and its ``window`` neighbours' (NaN where they are not one surface).
+    first_angle: rad, the first beam's bearing; step: rad between beams.
+    """
+
+    points: np.ndarray
+    centres: np.ndarray
+    normals: np.ndarray
+    first_angle: float
+    step: float
+
+
+def _beam_grid(angles: np.ndarray) -> tuple[float, float]:
+    """(first bearing, step) rad of evenly spaced ``angles``; ValueError otherwise."""
+    if angles.ndim != 1 or angles.size < 3:
+        raise ValueError(f"angles must be a 1-d array of at least 3 bearings, got shape {angles.shape}")
+    step = (float(angles[-1]) - float(angles[0])) / (angles.size - 1)
+    if not (math.isfinite(step) and step > 0) or np.max(np.abs(np.diff(angles) - step)) > 1e-6 + 1e-3 * step:
+        raise ValueError("angles must be increasing and evenly spaced (one sensor's beams)")
+    return float(angles[0]), step
+
+
+def dense_scan(ranges, angles, params: ScanMatchParams | None = None) -> DenseScan:
+    """The scan of ``ranges`` (metres) at ``angles`` (rad, evenly spaced) prepared for
+    :func:`refine_motion`: its points and each beam's piece of surface (the centroid and
+    normal of the beam's and its ``window`` neighbours' readings on either side, where each
+    is within ``neighbour_gap`` of the next)."""
+    p = params if params is not None else ScanMatchParams()
+    ranges = np.asarray(ranges, dtype=float)
+    angles = np.asarray(angles, dtype=float)
+    if ranges.shape != angles.shape:
+        raise ValueError(f"ranges and angles must have one shape, got {ranges.shape} and {angles.shape}")
+    first, step = _beam_grid(angles)
+    kernels = _KERNELS
+    if kernels is not None:
+        # writable copies where read-only (a driver scan's): numba specialises on that
+        points, centres, normals = kernels.dense_scan(kernel_array(ranges), kernel_array(angles), p.min_range,
+                                                      p.max_range, p.neighbour_gap, p.window)
+        return DenseScan(points, centres, normals, first, step)
+    with np.errstate(invalid="ignore"):
+        valid = (ranges >= p.min_range) & (ranges < p.max_range)
+    r = np.where(valid, ranges, np.nan)
+    points = np.column_stack([r * np.cos(angles), r * np.sin(angles)])
+    w = p.window
+    centres = np.full_like(points, np.nan)
+    normals = np.full_like(points, np.nan)
+    if len(points) < 2 * w + 1:
+        return DenseScan(points, centres, normals, first, step)
+    with np.errstate(invalid="ignore"):
+        joined = np.hypot(*(points[1:] - points[:-1]).T) <= p.neighbour_gap  # False next to a missing return
+    ok = np.lib.stride_tricks.sliding_window_view(joined, 2 * w).all(axis=1)
+    window = np.lib.stride_tricks.sliding_window_view(points[:, 0] + 1j * points[:, 1], 2 * w + 1)[ok]
+    centre = window.mean(axis=1)
+    d = window - centre[:, None]
+    sxx, syy, sxy = np.sum(d.real * d.real, axis=1), np.sum(d.imag * d.imag, axis=1), np.sum(d.real * d.imag, axis=1)
+    along = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # the scatter's strongest axis
+    rows = np.flatnonzero(ok) + w
+    centres[rows] = np.column_stack([centre.real, centre.imag])
+    normals[rows] = np.column_stack([-np.sin(along), np.cos(along)])
+    return DenseScan(points, centres, normals, first, step)
+
+
+def refine_motion(reference: DenseScan, scan: DenseScan, prior, prior_covariance,
+                  params: ScanMatchParams | None = None) -> Motion:
+    """The pose (x m, y m, theta rad) of ``scan`` in the frame of ``reference`` (the earlier
+    scan of the same sensor; both from :func:`dense_scan`), refined from ``prior`` with its
+    3x3 ``prior_covariance`` (m^2, m rad, rad^2): a :class:`mapping.registration.Motion`
+    with the posterior covariance, ``matched`` readings associated at the end, ``support``
+    their share of the scan's returns and ``degenerate`` where the readings alone leave a
+    direction free. With fewer than ``min_points`` readings associated it is the prior
+    (``matched`` 0, ``degenerate``)."""
+    p = params if params is not None else ScanMatchParams()
+    prior = kernel_array(prior)
+    prior_cov = kernel_array(prior_covariance)
+    if prior.shape != (3,) or not np.all(np.isfinite(prior)):
+        raise ValueError(f"prior must be a finite (x, y, theta), got {prior!r}")
+    if prior_cov.shape != (3, 3) or not np.all(np.isfinite(prior_cov)):
+        raise ValueError(f"prior_covariance must be a finite 3x3 matrix, got shape {prior_cov.shape}")
+    if not _positive_definite(prior_cov):
+        raise ValueError("prior_covariance must be symmetric positive definite")
+    if not math.isclose(reference.step, scan.step, rel_tol=1e-6):
+        raise ValueError(f"reference and scan must be one sensor's: beam steps {reference.step!r} and {scan.step!r} rad")
+    inv_var = 1.0 / (p.sigma * p.sigma)
+    inv_c2 = 1.0 / (p.robust_scale * p.robust_scale)
+    kernels = _KERNELS
+    if kernels is not None:
+        prior_info = kernels.inverse3(prior_cov)
+        pose, dense_info, matched = kernels.refine(
+            reference.centres, reference.normals, reference.first_angle, reference.step, scan.points, prior,
+            prior_info, inv_var, inv_c2, p.max_distance ** 2, p.iterations, p.min_points)
+    else:
+        prior_info = np.linalg.inv(prior_cov)
+        pose, dense_info, matched = _refine(reference, scan.points, prior, prior_info, inv_var, inv_c2, p)
+    if matched < p.min_points:
+        return Motion(*(float(v) for v in prior), prior_cov, True, 0, 0.0)
+    covariance, weakest = (kernels.finish if kernels is not None else _finish)(dense_info, prior_info, p.lever)
+    returns = int(np.count_nonzero(scan.points[:, 0] == scan.points[:, 0]))
+    return Motion(float(pose[0]), float(pose[1]), float(pose[2]), covariance,
+                  bool(weakest < 1.0 / p.degenerate_std ** 2), int(matched), matched / max(returns, 1))
+
+
+def _positive_definite(a: np.ndarray) -> bool:
+    """Whether the 3x3 ``a`` is symmetric (to rounding) and positive definite (leading
+    minors > 0)."""
+    a00, a01, a02, a10, a11, a12, a20, a21, a22 = (float(v) for v in a.ravel())
+    tol = 1e-9 * max(abs(a00), abs(a11), abs(a22))
+    if abs(a01 - a10) > tol or abs(a02 - a20) > tol or abs(a12 - a21) > tol:
+        return False
+    det = a00 * (a11 * a22 - a12 * a21) - a01 * (a10 * a22 - a12 * a20) + a02 * (a10 * a21 - a11 * a20)
+    return a00 > 0 and a00 * a11 - a01 * a10 > 0 and det > 0
+
+
+def _finish(info: np.ndarray, prior_info: np.ndarray, lever: float) -> tuple[np.ndarray, float]:
+    """(posterior covariance (3x3), the readings' weakest information with rotation as
+    metres at ``lever``) of the readings' ``info`` and the prior's."""
+    covariance = np.linalg.inv(info + prior_info)
+    unscale = np.diag([1.0, 1.0, 1.0 / lever])
+    return 0.5 * (covariance + covariance.T), float(np.linalg.eigvalsh(unscale @ info @ unscale).min())
+
+
+def _refine(reference: DenseScan, points: np.ndarray, prior: np.ndarray, prior_info: np.ndarray, inv_var: float,
+            inv_c2: float, p: ScanMatchParams) -> tuple[np.ndarray, np.ndarray, int]:
+    """(pose, the readings' information (3x3), readings associated) of the Gauss-Newton
+    refinement from ``prior``: numpy, as `mapping._scanmatch_numba.refine` in loops."""
+    points = points[~np.isnan(points[:, 0])]
+    n_ref = len(reference.points)
+    max_d2 = p.max_distance * p.max_distance
+    pose = prior.copy()
+    dense_info = np.zeros((3, 3))
+    matched = 0
+    for _ in range(p.iterations):
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        rx = c * points[:, 0] - s * points[:, 1]
+        ry = s * points[:, 0] + c * points[:, 1]
+        qx, qy = rx + pose[0], ry + pose[1]
+        beam = np.floor((np.arctan2(qy, qx) - reference.first_angle) / reference.step + 0.5).astype(np.intp)
+        inside = np.flatnonzero((beam >= 0) & (beam < n_ref))
+        ref = reference.centres[beam[inside]]
+        nrm = reference.normals[beam[inside]]
+        dx, dy = qx[inside] - ref[:, 0], qy[inside] - ref[:, 1]
+        with np.errstate(invalid="ignore"):
+            keep = (dx * dx + dy * dy <= max_d2) & ~np.isnan(nrm[:, 0])
+        matched = int(np.count_nonzero(keep))
+        if matched < p.min_points:
+            return prior, np.zeros((3, 3)), matched
+        idx = inside[keep]
+        nx, ny = nrm[keep, 0], nrm[keep, 1]
+        e = nx * dx[keep] + ny * dy[keep]
+        w = inv_var / (1.0 + e * e * inv_c2)
+        # d e / d theta = n . (d R / d theta) p = n . (-ry, rx)
+        jac = np.column_stack([nx, ny, ny * rx[idx] - nx * ry[idx]])
+        wj = jac * w[:, None]
+        dense_info = jac.T @ wj
+        offset = pose - prior
+        offset[2] = _wrap(offset[2])
+        delta = np.linalg.solve(dense_info + prior_info, -(wj.T @ e + prior_info @ offset))
+        pose = pose + delta
+        pose[2] = _wrap(pose[2])
+        if abs(delta[0]) + abs(delta[1]) < 1e-6 and abs(delta[2]) < 1e-7:
+            break
+    return pose, dense_info, matched
+
+
+def _wrap(angle: float) -> float:
+    """``angle`` (rad) wrapped into (-pi, pi], as `mapping.lineset.wrap_angle` (scalar)."""
+    return math.pi - (math.pi - angle) % (2 * math.pi)
+
+
+# --------------------------------------------------------------------------- compiled path
+
+#: The compiled kernels (`mapping._scanmatch_numba`) once :func:`load_compiled` made them
+#: ready in this process; None: the numpy path.
+_KERNELS = None
+
+
+def load_compiled() -> bool:
+    """Make the compiled kernels ready in this process (compiles them, seconds, or loads
+    them from numba's cache) so that :func:`dense_scan` and :func:`refine_motion` use them.
+    False when numba is not importable (the numpy path stays)."""
+    global _KERNELS
+    if _KERNELS is None:
+        try:
+            from mapping import _scanmatch_numba
+        except ImportError:  # pragma: no cover - numba is a dependency
+            return False
+        angles = np.linspace(-1.0, 1.0, 41)
+        ranges = 2.0 / np.cos(angles)
+        points, centres, normals = _scanmatch_numba.dense_scan(ranges, angles, 0.01, 30.0, 0.3, 2)
+        _scanmatch_numba.refine(centres, normals, -1.0, 0.05, points, np.zeros(3), np.eye(3), 1.0, 1.0, 0.09, 2, 5)
+        _scanmatch_numba.finish(np.eye(3), _scanmatch_numba.inverse3(np.eye(3)), 1.0)
+        _KERNELS = _scanmatch_numba
+    return True
+
+
+def compiled_loaded() -> bool:
+    """Whether :func:`refine_motion` runs the compiled kernels in this process."""
+    return _KERNELS is not None

@@ -1,0 +1,149 @@
+"""mapping.scanmatch: the dense refinement of a motion between two scans of one sensor."""
+
+import math
+
+import numpy as np
+import pytest
+
+import mapping.scanmatch as scanmatch
+from fixtures.world import Wall, World, raycast
+from mapping.lineset import compose, invert
+from mapping.scanmatch import ScanMatchParams, dense_scan, refine_motion
+
+ANGLES = np.radians(np.arange(-90.0, 90.25, 0.5))
+SENSOR = (0.0, 0.0, -math.pi / 2)  # the scan frame in the robot frame (raycast takes robot poses)
+ROOM = World(walls=(Wall(1, (-4, -3), (6, -3)), Wall(2, (6, -3), (6, 5)), Wall(3, (6, 5), (-4, 5)),
+                    Wall(4, (-4, 5), (-4, -3)), Wall(5, (1.0, 1.0), (2.0, 1.5)), Wall(6, (-2.0, 2.0), (-1.0, 3.0))),
+             path=np.zeros((2, 2)))
+CORRIDOR = World(walls=(Wall(1, (-1.5, -40.0), (-1.5, 40.0)), Wall(2, (1.5, -40.0), (1.5, 40.0))),
+                 path=np.zeros((2, 2)))
+
+
+@pytest.fixture(params=["numpy", "compiled"])
+def path(request, monkeypatch):
+    """Each test on the numpy path and on the compiled kernels."""
+    if request.param == "compiled":
+        assert scanmatch.load_compiled()
+        monkeypatch.setattr(scanmatch, "_KERNELS", scanmatch._KERNELS)
+    else:
+        monkeypatch.setattr(scanmatch, "_KERNELS", None)
+    return request.param
+
+
+def scan_at(world, robot, noise=0.0, seed=0):
+    ranges, _ = raycast(world, robot, ANGLES)
+    return ranges + np.random.default_rng(seed).normal(0.0, noise, ranges.shape)
+
+
+def true_motion(robot_a, robot_b):
+    return compose(invert(compose(robot_a, SENSOR)), compose(robot_b, SENSOR))
+
+
+def test_a_known_rigid_motion_is_recovered_from_a_prior_off_by_centimetres(path):
+    a, b = (0.0, 0.0, 0.3), (0.12, 0.05, 0.33)
+    earlier, later = dense_scan(scan_at(ROOM, a, 0.01, 1), ANGLES), dense_scan(scan_at(ROOM, b, 0.01, 2), ANGLES)
+    truth = true_motion(a, b)
+    prior = truth + (0.05, -0.04, math.radians(1.5))
+    motion = refine_motion(earlier, later, prior, np.diag([0.1, 0.1, 0.05]) ** 2)
+    assert math.hypot(*(motion.pose[:2] - truth[:2])) < 0.003
+    assert abs(motion.pose[2] - truth[2]) < math.radians(0.05)
+    assert not motion.degenerate and motion.matched > 300 and motion.support > 0.9
+    assert np.all(np.linalg.eigvalsh(motion.covariance) > 0)
+
+
+def test_a_static_scan_stays_put(path):
+    robot = (0.5, -0.5, 1.0)
+    earlier = dense_scan(scan_at(ROOM, robot, 0.01, 3), ANGLES)
+    later = dense_scan(scan_at(ROOM, robot, 0.01, 4), ANGLES)
+    motion = refine_motion(earlier, later, (0.03, 0.02, -0.01), np.eye(3) * 0.01)
+    assert math.hypot(motion.x, motion.y) < 0.002 and abs(motion.theta) < math.radians(0.05)
+
+
+def test_the_prior_holds_the_direction_a_corridor_leaves_free(path):
+    # noiseless: the walls' normals are exact, so the readings say nothing along the axis
+    robot = (0.3, 0.0, math.pi / 2)  # looking along the corridor (+y)
+    earlier, later = dense_scan(scan_at(CORRIDOR, robot), ANGLES), dense_scan(scan_at(CORRIDOR, robot), ANGLES)
+    prior = np.array([0.05, 0.2, 0.0])  # scan frame: x across the corridor, y along it
+    motion = refine_motion(earlier, later, prior, np.diag([0.1, 0.05, 0.02]) ** 2)
+    assert abs(motion.x) < 0.002  # across: the walls fix it
+    assert abs(motion.y - 0.2) < 0.005  # along: the prior's
+    assert motion.degenerate
+    assert math.sqrt(motion.covariance[1, 1]) > 0.9 * 0.05  # the prior's uncertainty remains there
+
+
+def test_too_few_readings_in_common_give_the_prior(path):
+    ranges = np.full(ANGLES.shape, np.inf)
+    ranges[:10] = 2.0
+    empty = dense_scan(ranges, ANGLES)
+    room = dense_scan(scan_at(ROOM, (0.0, 0.0, 0.0)), ANGLES)
+    cov = np.eye(3) * 0.01
+    motion = refine_motion(room, empty, (0.1, 0.0, 0.0), cov)
+    assert motion.matched == 0 and motion.degenerate and motion.support == 0.0
+    assert np.array_equal(motion.pose, [0.1, 0.0, 0.0]) and np.array_equal(motion.covariance, cov)
+
+
+def test_no_returns_and_gaps_have_no_points_and_no_surface(path):
+    ranges = np.full(ANGLES.shape, 3.0)
+    ranges[100] = np.inf
+    ranges[200] = 40.0  # beyond max_range (30 m)
+    ranges[300] = 6.0  # a jump: not on its neighbours' surface
+    prepared = dense_scan(ranges, ANGLES, ScanMatchParams(window=2))
+    assert np.isnan(prepared.points[[100, 200]]).all() and not np.isnan(prepared.points[300]).any()
+    no_surface = np.isnan(prepared.normals[:, 0])
+    near = np.zeros(len(ANGLES), dtype=bool)
+    near[:2] = near[-2:] = True  # the first and last beams have no neighbours on one side
+    for beam in (100, 200, 300):
+        near[beam - 2:beam + 3] = True
+    assert np.array_equal(no_surface, near)
+    assert np.array_equal(np.isnan(prepared.centres[:, 0]), near)
+    # a circle about the sensor: its normals point along the beams, its centres just inside it
+    assert np.allclose(np.abs(np.sum(prepared.normals[10] * prepared.points[10] / 3.0)), 1.0)
+    assert 2.99 < math.hypot(*prepared.centres[10]) < 3.0
+
+
+def test_the_compiled_kernels_give_the_numpy_paths_motion(monkeypatch):
+    a, b = (0.0, 0.0, 0.3), (0.25, -0.1, 0.2)
+    ranges_a, ranges_b = scan_at(ROOM, a, 0.02, 5), scan_at(ROOM, b, 0.02, 6)
+    ranges_b[50:60] = np.inf
+    ranges_b.setflags(write=False)  # a driver scan's are read-only
+    prior, cov = true_motion(a, b) + (0.03, 0.03, 0.02), np.diag([0.2, 0.2, 0.1]) ** 2
+    out = {}
+    for name in ("numpy", "compiled"):
+        if name == "compiled":
+            assert scanmatch.load_compiled()
+            monkeypatch.setattr(scanmatch, "_KERNELS", scanmatch._KERNELS)
+        else:
+            monkeypatch.setattr(scanmatch, "_KERNELS", None)
+        earlier, later = dense_scan(ranges_a, ANGLES), dense_scan(ranges_b, ANGLES)
+        out[name] = (earlier, refine_motion(earlier, later, prior, cov))
+    (e0, m0), (e1, m1) = out["numpy"], out["compiled"]
+    assert np.array_equal(e0.points, e1.points, equal_nan=True)
+    assert np.allclose(e0.centres, e1.centres, equal_nan=True, atol=1e-12)
+    assert np.allclose(e0.normals, e1.normals, equal_nan=True, atol=1e-12)
+    assert np.allclose(m0.pose, m1.pose, atol=1e-9) and np.allclose(m0.covariance, m1.covariance, rtol=1e-6)
+    assert (m0.matched, m0.degenerate) == (m1.matched, m1.degenerate)
+
+
+def test_bad_input_is_refused_with_what_is_wrong():
+    room = dense_scan(scan_at(ROOM, (0.0, 0.0, 0.0)), ANGLES)
+    with pytest.raises(ValueError, match="one shape"):
+        dense_scan(np.ones(10), ANGLES)
+    with pytest.raises(ValueError, match="evenly spaced"):
+        dense_scan(np.ones(4), np.array([0.0, 0.1, 0.3, 0.4]))
+    with pytest.raises(ValueError, match="at least 3"):
+        dense_scan(np.ones(2), np.array([0.0, 0.1]))
+    with pytest.raises(ValueError, match="positive definite"):
+        refine_motion(room, room, (0.0, 0.0, 0.0), np.diag([1.0, 1.0, 0.0]))
+    with pytest.raises(ValueError, match="positive definite"):
+        refine_motion(room, room, (0.0, 0.0, 0.0), np.array([[1.0, 0.5, 0], [0, 1.0, 0], [0, 0, 1.0]]))
+    with pytest.raises(ValueError, match="3x3"):
+        refine_motion(room, room, (0.0, 0.0, 0.0), np.eye(2))
+    with pytest.raises(ValueError, match="finite"):
+        refine_motion(room, room, (math.nan, 0.0, 0.0), np.eye(3))
+    coarse = dense_scan(np.ones(181), np.radians(np.arange(-90.0, 90.5, 1.0)))
+    with pytest.raises(ValueError, match="one sensor"):
+        refine_motion(room, coarse, (0.0, 0.0, 0.0), np.eye(3))
+    for bad in (dict(sigma=0.0), dict(robust_scale=math.inf), dict(iterations=0), dict(min_points=1.5),
+                dict(min_range=40.0), dict(max_distance=-1.0), dict(window=0)):
+        with pytest.raises(ValueError, match="ScanMatchParams"):
+            ScanMatchParams(**bad)
