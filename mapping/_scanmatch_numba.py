@@ -13,6 +13,11 @@ from mapping._registration_numba import _inverse3, _smallest_eigenvalue3, _solve
 
 __all__ = ["dense_scan", "finish", "inverse3", "refine"]
 
+#: A normal distribution's standard deviation over its median absolute deviation.
+_MAD_TO_SIGMA = 1.4826
+#: Gauss-Newton stops once a step moves less than this: (|dx| + |dy| m, |dtheta| rad).
+_STEP_DONE = (1e-4, 1e-5)
+
 #: The inverse of a 3x3 matrix (the prior's information).
 inverse3 = _inverse3
 
@@ -60,21 +65,22 @@ def dense_scan(ranges, angles, min_range, max_range, neighbour_gap, window):
 
 
 @njit(cache=True)
-def refine(ref_centres, ref_normals, first_angle, step, points, prior, prior_info, inv_var, inv_c2, max_d2,
+def refine(ref_centres, ref_normals, first_angle, step, points, prior, prior_info, sigma_floor, share, inv_c2, max_d2,
            iterations, min_points):
     """(pose (3,), the readings' information (3,3), readings associated): see
     `mapping.scanmatch._refine`."""
     n_ref = ref_centres.shape[0]
+    m = points.shape[0]
     pose = prior.copy()
     info = np.zeros((3, 3))
     grad = np.zeros(3)
+    res = np.empty(m)
+    jac = np.empty((m, 3))
     matched = 0
     for _ in range(iterations):
         c, s = math.cos(pose[2]), math.sin(pose[2])
-        info[:, :] = 0.0
-        grad[:] = 0.0
         matched = 0
-        for j in range(points.shape[0]):
+        for j in range(m):
             px, py = points[j, 0], points[j, 1]
             if px != px:
                 continue
@@ -87,22 +93,22 @@ def refine(ref_centres, ref_normals, first_angle, step, points, prior, prior_inf
             dx, dy = qx - ref_centres[k, 0], qy - ref_centres[k, 1]
             if not (dx * dx + dy * dy <= max_d2) or nx != nx:
                 continue
+            res[matched] = nx * dx + ny * dy
+            jac[matched, 0], jac[matched, 1], jac[matched, 2] = nx, ny, ny * rx - nx * ry
             matched += 1
-            e = nx * dx + ny * dy
-            w = inv_var / (1.0 + e * e * inv_c2)
-            jac0, jac1, jac2 = nx, ny, ny * rx - nx * ry
-            info[0, 0] += w * jac0 * jac0
-            info[0, 1] += w * jac0 * jac1
-            info[0, 2] += w * jac0 * jac2
-            info[1, 1] += w * jac1 * jac1
-            info[1, 2] += w * jac1 * jac2
-            info[2, 2] += w * jac2 * jac2
-            grad[0] += w * jac0 * e
-            grad[1] += w * jac1 * e
-            grad[2] += w * jac2 * e
-        info[1, 0], info[2, 0], info[2, 1] = info[0, 1], info[0, 2], info[1, 2]
         if matched < min_points:
             return prior.copy(), np.zeros((3, 3)), matched
+        sigma = max(sigma_floor, _MAD_TO_SIGMA * np.median(np.abs(res[:matched])))
+        info[:, :] = 0.0
+        grad[:] = 0.0
+        for j in range(matched):
+            e = res[j]
+            w = share / (sigma * sigma * (1.0 + e * e * inv_c2))
+            for a in range(3):
+                grad[a] += w * jac[j, a] * e
+                for b in range(a, 3):
+                    info[a, b] += w * jac[j, a] * jac[j, b]
+        info[1, 0], info[2, 0], info[2, 1] = info[0, 1], info[0, 2], info[1, 2]
         o0, o1 = pose[0] - prior[0], pose[1] - prior[1]
         o2 = _wrap(pose[2] - prior[2])
         total = info + prior_info
@@ -113,7 +119,7 @@ def refine(ref_centres, ref_normals, first_angle, step, points, prior, prior_inf
         pose[0] += delta[0]
         pose[1] += delta[1]
         pose[2] = _wrap(pose[2] + delta[2])
-        if abs(delta[0]) + abs(delta[1]) < 1e-6 and abs(delta[2]) < 1e-7:
+        if abs(delta[0]) + abs(delta[1]) < _STEP_DONE[0] and abs(delta[2]) < _STEP_DONE[1]:
             break
     return pose, info, matched
 

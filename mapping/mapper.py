@@ -39,6 +39,7 @@ from mapping.line import Line
 from mapping.linemap import LineMap, MapLine
 from mapping.lineset import LineSet
 from mapping.registration import Motion, RegistrationParams, register
+from mapping.scanmatch import ScanMatchParams, dense_scan, refine_motion
 from mapping.tracking import TrackerParams
 
 __all__ = ["LineMapper", "MapperParams", "MapperStep", "Pose", "POSE_SOURCES", "REFERENCES"]
@@ -68,6 +69,8 @@ class MapperParams:
         scan's lines instead of the map's (the first scans, before tracks are confirmed).
     reference_margin: metres; map lines farther from the prior pose than the scan's
         farthest line end point plus this are not given to the registration.
+    scan_match: the dense refinement of each registered step on the raw readings against the
+        previous scan's (`mapping.scanmatch`), the lines' motion as its prior; None: off.
     """
 
     tracker: TrackerParams = field(default_factory=TrackerParams)
@@ -79,6 +82,7 @@ class MapperParams:
     reference: str = "previous"
     min_reference: int = 3
     reference_margin: float = 2.0
+    scan_match: ScanMatchParams | None = field(default_factory=ScanMatchParams)
 
     def __post_init__(self) -> None:
         for name in ("odometry_std", "odometry_per_metre", "odometry_per_rad", "velocity_std"):
@@ -89,6 +93,8 @@ class MapperParams:
             raise ValueError(f"MapperParams.reference must be one of {', '.join(REFERENCES)}, got {self.reference!r}")
         if not (isinstance(self.min_reference, int) and self.min_reference >= 0):
             raise ValueError(f"MapperParams.min_reference must be an integer >= 0, got {self.min_reference!r}")
+        if self.scan_match is not None and not isinstance(self.scan_match, ScanMatchParams):
+            raise ValueError(f"MapperParams.scan_match must be a ScanMatchParams or None, got {self.scan_match!r}")
         if not (math.isfinite(self.reference_margin) and self.reference_margin >= 0):
             raise ValueError(f"MapperParams.reference_margin must be a finite number >= 0 (metres), "
                              f"got {self.reference_margin!r}")
@@ -156,6 +162,7 @@ class LineMapper:
         self._velocity = np.zeros(3)  # last motion, previous sensor frame
         self._odometry: np.ndarray | None = None
         self._previous: LineSet = LineSet.empty()  # the previous scan's lines, world frame
+        self._dense = None  # the previous scan's readings (`mapping.scanmatch.DenseScan`)
 
     def update(self, lines: list[Line], ranges=None, angles=None, *, stamp: float = math.nan,
                sequence: int = 0, odometry=None, pose=None) -> MapperStep:
@@ -196,6 +203,12 @@ class LineMapper:
                 world_pose, cov, degenerate, source = prior, motion.covariance, True, fallback
             else:
                 world_pose, cov, degenerate = motion.pose, motion.covariance, motion.degenerate
+        dense = None
+        if self.params.scan_match is not None and pose is None and ranges is not None and angles is not None:
+            dense = dense_scan(ranges, angles, self.params.scan_match)
+            if motion is not None and motion.matched and self._dense is not None:
+                world_pose, cov, degenerate = self._scan_match(dense, world_pose, cov, degenerate)
+        self._dense = dense
         if self._pose is not None:
             # A degenerate registration's step is partly the prior's own: fed back as the next
             # velocity it would carry a static sensor along a corridor's axis for ever.
@@ -209,6 +222,17 @@ class LineMapper:
         return MapperStep([int(i) for i in ids],
                           Pose(stamp, int(sequence), *(float(v) for v in world_pose), cov, source, degenerate),
                           motion)
+
+    def _scan_match(self, dense, world_pose, cov, degenerate):
+        """(pose, covariance, degenerate) of the registered ``world_pose`` refined on the raw
+        readings against the previous scan's, the registered step as the prior. ``degenerate``
+        stays the lines': a wall's noisy normals claim some information along it."""
+        step = _between(self._pose, world_pose)
+        refined = refine_motion(self._dense, dense, step, _rotated_covariance(cov, -self._pose[2]),
+                                self.params.scan_match)
+        if not refined.matched:
+            return world_pose, cov, degenerate
+        return _compose(self._pose, refined.pose), _rotated_covariance(refined.covariance, self._pose[2]), degenerate
 
     def _reference(self, scan: LineSet, prior: np.ndarray) -> LineSet:
         """What the scan is registered to: the map's confirmed tracks within reach of the

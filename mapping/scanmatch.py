@@ -32,8 +32,12 @@ __all__ = ["DenseScan", "ScanMatchParams", "compiled_loaded", "dense_scan", "loa
 class ScanMatchParams:
     """Parameters of :func:`dense_reference` and :func:`refine_motion`.
 
-    sigma: metres; a reading's point-to-line standard deviation in the information (the
-        weight of the readings against the prior).
+    sigma_floor: metres; the least point-to-line standard deviation of a reading in the
+        information (the weight of the readings against the prior); above it, the deviation
+        is estimated from the residuals each iteration (1.4826 x their median absolute value).
+    information_share: the share (0..1] of the readings' information that counts: a
+        reading's residual shares its surface piece's readings with its neighbours', so they
+        are not independent (and the lines' motion, the prior, came from the same readings).
     robust_scale: metres; a reading this far from its line weighs half (Cauchy weight).
     max_distance: metres; a reading farther than this from the earlier beam's point it is
         associated with is left out (occlusion, a surface not seen before).
@@ -49,24 +53,27 @@ class ScanMatchParams:
     lever: metres; rotation is compared with translation at this distance.
     """
 
-    sigma: float = 0.01
+    sigma_floor: float = 0.01
+    information_share: float = 0.2
     robust_scale: float = 0.05
     max_distance: float = 0.3
     neighbour_gap: float = 0.3
-    window: int = 2
+    window: int = 1
     min_range: float = 0.01
     max_range: float = 30.0
-    iterations: int = 6
+    iterations: int = 4
     min_points: int = 20
     degenerate_std: float = 0.1
     lever: float = 1.0
 
     def __post_init__(self) -> None:
-        for name in ("sigma", "robust_scale", "max_distance", "neighbour_gap", "max_range", "degenerate_std",
+        for name in ("sigma_floor", "robust_scale", "max_distance", "neighbour_gap", "max_range", "degenerate_std",
                      "lever"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"ScanMatchParams.{name} must be a finite number > 0, got {value!r}")
+        if not 0 < self.information_share <= 1:
+            raise ValueError(f"ScanMatchParams.information_share must be in (0, 1], got {self.information_share!r}")
         if not (math.isfinite(self.min_range) and 0 <= self.min_range < self.max_range):
             raise ValueError(f"ScanMatchParams.min_range must be >= 0 and below max_range, got {self.min_range!r}")
         for name in ("iterations", "min_points", "window"):
@@ -154,25 +161,24 @@ def refine_motion(reference: DenseScan, scan: DenseScan, prior, prior_covariance
     p = params if params is not None else ScanMatchParams()
     prior = kernel_array(prior)
     prior_cov = kernel_array(prior_covariance)
-    if prior.shape != (3,) or not np.all(np.isfinite(prior)):
+    if prior.shape != (3,) or not all(map(math.isfinite, prior.tolist())):
         raise ValueError(f"prior must be a finite (x, y, theta), got {prior!r}")
-    if prior_cov.shape != (3, 3) or not np.all(np.isfinite(prior_cov)):
-        raise ValueError(f"prior_covariance must be a finite 3x3 matrix, got shape {prior_cov.shape}")
+    if prior_cov.shape != (3, 3):
+        raise ValueError(f"prior_covariance must be a 3x3 matrix, got shape {prior_cov.shape}")
     if not _positive_definite(prior_cov):
         raise ValueError("prior_covariance must be symmetric positive definite")
     if not math.isclose(reference.step, scan.step, rel_tol=1e-6):
         raise ValueError(f"reference and scan must be one sensor's: beam steps {reference.step!r} and {scan.step!r} rad")
-    inv_var = 1.0 / (p.sigma * p.sigma)
     inv_c2 = 1.0 / (p.robust_scale * p.robust_scale)
     kernels = _KERNELS
     if kernels is not None:
         prior_info = kernels.inverse3(prior_cov)
         pose, dense_info, matched = kernels.refine(
             reference.centres, reference.normals, reference.first_angle, reference.step, scan.points, prior,
-            prior_info, inv_var, inv_c2, p.max_distance ** 2, p.iterations, p.min_points)
+            prior_info, p.sigma_floor, p.information_share, inv_c2, p.max_distance ** 2, p.iterations, p.min_points)
     else:
         prior_info = np.linalg.inv(prior_cov)
-        pose, dense_info, matched = _refine(reference, scan.points, prior, prior_info, inv_var, inv_c2, p)
+        pose, dense_info, matched = _refine(reference, scan.points, prior, prior_info, inv_c2, p)
     if matched < p.min_points:
         return Motion(*(float(v) for v in prior), prior_cov, True, 0, 0.0)
     covariance, weakest = (kernels.finish if kernels is not None else _finish)(dense_info, prior_info, p.lever)
@@ -182,9 +188,11 @@ def refine_motion(reference: DenseScan, scan: DenseScan, prior, prior_covariance
 
 
 def _positive_definite(a: np.ndarray) -> bool:
-    """Whether the 3x3 ``a`` is symmetric (to rounding) and positive definite (leading
-    minors > 0)."""
-    a00, a01, a02, a10, a11, a12, a20, a21, a22 = (float(v) for v in a.ravel())
+    """Whether the 3x3 ``a`` is finite, symmetric (to rounding) and positive definite
+    (leading minors > 0)."""
+    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = a.tolist()
+    if not all(map(math.isfinite, (a00, a01, a02, a10, a11, a12, a20, a21, a22))):
+        return False
     tol = 1e-9 * max(abs(a00), abs(a11), abs(a22))
     if abs(a01 - a10) > tol or abs(a02 - a20) > tol or abs(a12 - a21) > tol:
         return False
@@ -200,8 +208,8 @@ def _finish(info: np.ndarray, prior_info: np.ndarray, lever: float) -> tuple[np.
     return 0.5 * (covariance + covariance.T), float(np.linalg.eigvalsh(unscale @ info @ unscale).min())
 
 
-def _refine(reference: DenseScan, points: np.ndarray, prior: np.ndarray, prior_info: np.ndarray, inv_var: float,
-            inv_c2: float, p: ScanMatchParams) -> tuple[np.ndarray, np.ndarray, int]:
+def _refine(reference: DenseScan, points: np.ndarray, prior: np.ndarray, prior_info: np.ndarray, inv_c2: float,
+            p: ScanMatchParams) -> tuple[np.ndarray, np.ndarray, int]:
     """(pose, the readings' information (3x3), readings associated) of the Gauss-Newton
     refinement from ``prior``: numpy, as `mapping._scanmatch_numba.refine` in loops."""
     points = points[~np.isnan(points[:, 0])]
@@ -228,7 +236,8 @@ def _refine(reference: DenseScan, points: np.ndarray, prior: np.ndarray, prior_i
         idx = inside[keep]
         nx, ny = nrm[keep, 0], nrm[keep, 1]
         e = nx * dx[keep] + ny * dy[keep]
-        w = inv_var / (1.0 + e * e * inv_c2)
+        sigma = max(p.sigma_floor, _MAD_TO_SIGMA * float(np.median(np.abs(e))))
+        w = p.information_share / (sigma * sigma * (1.0 + e * e * inv_c2))
         # d e / d theta = n . (d R / d theta) p = n . (-ry, rx)
         jac = np.column_stack([nx, ny, ny * rx[idx] - nx * ry[idx]])
         wj = jac * w[:, None]
@@ -238,9 +247,15 @@ def _refine(reference: DenseScan, points: np.ndarray, prior: np.ndarray, prior_i
         delta = np.linalg.solve(dense_info + prior_info, -(wj.T @ e + prior_info @ offset))
         pose = pose + delta
         pose[2] = _wrap(pose[2])
-        if abs(delta[0]) + abs(delta[1]) < 1e-6 and abs(delta[2]) < 1e-7:
+        if abs(delta[0]) + abs(delta[1]) < _STEP_DONE[0] and abs(delta[2]) < _STEP_DONE[1]:
             break
     return pose, dense_info, matched
+
+
+#: A normal distribution's standard deviation over its median absolute deviation.
+_MAD_TO_SIGMA = 1.4826
+#: Gauss-Newton stops once a step moves less than this: (|dx| + |dy| m, |dtheta| rad).
+_STEP_DONE = (1e-4, 1e-5)
 
 
 def _wrap(angle: float) -> float:
@@ -268,7 +283,7 @@ def load_compiled() -> bool:
         angles = np.linspace(-1.0, 1.0, 41)
         ranges = 2.0 / np.cos(angles)
         points, centres, normals = _scanmatch_numba.dense_scan(ranges, angles, 0.01, 30.0, 0.3, 2)
-        _scanmatch_numba.refine(centres, normals, -1.0, 0.05, points, np.zeros(3), np.eye(3), 1.0, 1.0, 0.09, 2, 5)
+        _scanmatch_numba.refine(centres, normals, -1.0, 0.05, points, np.zeros(3), np.eye(3), 1.0, 1.0, 1.0, 0.09, 2, 5)
         _scanmatch_numba.finish(np.eye(3), _scanmatch_numba.inverse3(np.eye(3)), 1.0)
         _KERNELS = _scanmatch_numba
     return True

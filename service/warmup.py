@@ -325,12 +325,15 @@ def load_kernels(method: str = "wsac", pause: float = 0.0) -> None:
 
 def load_tracking_kernels() -> None:
     """Compile (or load from numba's cache) the kernels of tracking in this process, where
-    mapping has them: ``mapping.linemap.compile_kernels()`` (the line map's) and
-    ``mapping.registration.load_compiled()`` (the registration's fast path)."""
+    mapping has them: ``mapping.linemap.compile_kernels()`` (the line map's),
+    ``mapping.registration.load_compiled()`` (the registration's fast path) and
+    ``mapping.scanmatch.load_compiled()`` (the dense refinement's)."""
     import mapping.linemap
     import mapping.registration
+    import mapping.scanmatch
 
-    for module, name in ((mapping.linemap, "compile_kernels"), (mapping.registration, "load_compiled")):
+    for module, name in ((mapping.linemap, "compile_kernels"), (mapping.registration, "load_compiled"),
+                         (mapping.scanmatch, "load_compiled")):
         load = getattr(module, name, None)
         if load is not None:
             load()

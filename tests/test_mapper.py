@@ -152,6 +152,21 @@ def test_bad_params_name_the_option():
         MapperParams(min_reference=-1)
     with pytest.raises(ValueError, match=r"MapperParams.reference must be one of previous, map, got 'tracks'"):
         MapperParams(reference="tracks")
+    with pytest.raises(ValueError, match=r"MapperParams.scan_match must be a ScanMatchParams or None"):
+        MapperParams(scan_match={"sigma_floor": 0.01})
+
+
+def test_the_dense_refinement_moves_the_lines_pose_a_little_and_turns_off(short_path):
+    truth, scans = short_path
+    on, off = LineMapper(), LineMapper(MapperParams(scan_match=None))
+    moved = []
+    for k, (lines, ranges) in enumerate(scans[:10]):
+        refined = on.update(lines, ranges, ANGLES, stamp=k / 75, sequence=k)
+        plain = off.update(lines, ranges, ANGLES, stamp=k / 75, sequence=k)
+        if k:
+            assert np.array_equal(plain.pose.xytheta, plain.motion.pose)  # off: the lines' pose as it was
+            moved.append(math.hypot(*(refined.pose.xytheta[:2] - refined.motion.pose[:2])))
+    assert 0 < max(moved) < 0.02, moved
 
 
 def test_the_previous_scan_is_the_reference_and_the_map_after_a_scan_that_saw_little(short_path, monkeypatch):
@@ -187,17 +202,22 @@ def test_the_previous_scan_is_the_reference_and_the_map_after_a_scan_that_saw_li
 def test_odometry_prior_beats_raw_odometry_on_intel_lab(shared_data):
     from mapping.carmen import read_carmen
 
-    mapper = LineMapper()
-    estimate, odometry, truth = [], [], []
+    mapper, lines_only = LineMapper(), LineMapper(MapperParams(scan_match=None))
+    estimate, plain, odometry, truth = [], [], [], []
     for k, scan in enumerate(read_carmen(shared_data / "intel-lab.clf.gz", limit=60)):
         odo = sensor(scan.odometry)
         step = mapper.update(extract_lines(scan.ranges, scan.angles, seed=k), scan.ranges, scan.angles,
                              stamp=scan.timestamp, sequence=k, odometry=odo)
         estimate.append(step.pose.xytheta)
+        plain.append(lines_only.update(extract_lines(scan.ranges, scan.angles, seed=k), scan.ranges, scan.angles,
+                                       stamp=scan.timestamp, sequence=k, odometry=odo).pose.xytheta)
         odometry.append(odo)
         truth.append(sensor(scan.pose))
     ours, raw = np.median(relative_errors(estimate, truth), axis=0), np.median(relative_errors(odometry, truth), axis=0)
     assert ours[0] < raw[0] and ours[1] < raw[1], (ours, raw)
+    # the dense refinement on the raw readings agrees with the corrected poses better than the lines alone
+    lines = np.median(relative_errors(plain, truth), axis=0)
+    assert ours[0] < lines[0] and ours[1] < lines[1], (ours, lines)
 
 
 def test_a_big_map_is_cut_to_the_lines_within_reach():

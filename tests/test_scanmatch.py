@@ -136,6 +136,8 @@ def test_bad_input_is_refused_with_what_is_wrong():
         refine_motion(room, room, (0.0, 0.0, 0.0), np.diag([1.0, 1.0, 0.0]))
     with pytest.raises(ValueError, match="positive definite"):
         refine_motion(room, room, (0.0, 0.0, 0.0), np.array([[1.0, 0.5, 0], [0, 1.0, 0], [0, 0, 1.0]]))
+    with pytest.raises(ValueError, match="positive definite"):
+        refine_motion(room, room, (0.0, 0.0, 0.0), np.diag([1.0, math.inf, 1.0]))
     with pytest.raises(ValueError, match="3x3"):
         refine_motion(room, room, (0.0, 0.0, 0.0), np.eye(2))
     with pytest.raises(ValueError, match="finite"):
@@ -143,7 +145,7 @@ def test_bad_input_is_refused_with_what_is_wrong():
     coarse = dense_scan(np.ones(181), np.radians(np.arange(-90.0, 90.5, 1.0)))
     with pytest.raises(ValueError, match="one sensor"):
         refine_motion(room, coarse, (0.0, 0.0, 0.0), np.eye(3))
-    for bad in (dict(sigma=0.0), dict(robust_scale=math.inf), dict(iterations=0), dict(min_points=1.5),
+    for bad in (dict(sigma_floor=0.0), dict(robust_scale=math.inf), dict(iterations=0), dict(min_points=1.5),
                 dict(min_range=40.0), dict(max_distance=-1.0), dict(window=0)):
         with pytest.raises(ValueError, match="ScanMatchParams"):
             ScanMatchParams(**bad)
