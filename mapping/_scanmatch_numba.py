@@ -23,9 +23,14 @@ inverse3 = _inverse3
 
 
 @njit(cache=True)
-def dense_scan(ranges, angles, min_range, max_range, neighbour_gap, window):
-    """(points, centres, normals), each (n,2), NaN where none: see `mapping.scanmatch.dense_scan`."""
+def dense_scan(ranges, angles, step, min_range, max_range, neighbour_gap, window):
+    """(points, centres, normals), each (n,2), NaN where none, and the beams' largest
+    deviation (rad) from the even ``step``: see `mapping.scanmatch.dense_scan`."""
     n = ranges.shape[0]
+    deviation = 0.0
+    for i in range(n - 1):
+        d = abs(angles[i + 1] - angles[i] - step)
+        deviation = math.inf if d != d else max(deviation, d)
     points = np.full((n, 2), np.nan)
     centres = np.full((n, 2), np.nan)
     normals = np.full((n, 2), np.nan)
@@ -61,7 +66,7 @@ def dense_scan(ranges, angles, min_range, max_range, neighbour_gap, window):
         along = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
         centres[i, 0], centres[i, 1] = cx, cy
         normals[i, 0], normals[i, 1] = -math.sin(along), math.cos(along)
-    return points, centres, normals
+    return points, centres, normals, deviation
 
 
 @njit(cache=True)

@@ -100,13 +100,20 @@ class DenseScan:
 
 
 def _beam_grid(angles: np.ndarray) -> tuple[float, float]:
-    """(first bearing, step) rad of evenly spaced ``angles``; ValueError otherwise."""
+    """(first bearing, step) rad of ``angles``, the step from the ends; ValueError when there
+    are under 3 or they do not increase (:func:`_check_even` checks the spacing)."""
     if angles.ndim != 1 or angles.size < 3:
         raise ValueError(f"angles must be a 1-d array of at least 3 bearings, got shape {angles.shape}")
     step = (float(angles[-1]) - float(angles[0])) / (angles.size - 1)
-    if not (math.isfinite(step) and step > 0) or np.max(np.abs(np.diff(angles) - step)) > 1e-6 + 1e-3 * step:
+    if not (math.isfinite(step) and step > 0):
         raise ValueError("angles must be increasing and evenly spaced (one sensor's beams)")
     return float(angles[0]), step
+
+
+def _check_even(deviation: float, step: float) -> None:
+    """ValueError unless the beams' largest ``deviation`` (rad) from the even ``step`` is rounding."""
+    if not deviation <= 1e-6 + 1e-3 * step:
+        raise ValueError("angles must be increasing and evenly spaced (one sensor's beams)")
 
 
 def dense_scan(ranges, angles, params: ScanMatchParams | None = None) -> DenseScan:
@@ -123,9 +130,11 @@ def dense_scan(ranges, angles, params: ScanMatchParams | None = None) -> DenseSc
     kernels = _KERNELS
     if kernels is not None:
         # writable copies where read-only (a driver scan's): numba specialises on that
-        points, centres, normals = kernels.dense_scan(kernel_array(ranges), kernel_array(angles), p.min_range,
-                                                      p.max_range, p.neighbour_gap, p.window)
+        points, centres, normals, deviation = kernels.dense_scan(
+            kernel_array(ranges), kernel_array(angles), step, p.min_range, p.max_range, p.neighbour_gap, p.window)
+        _check_even(deviation, step)
         return DenseScan(points, centres, normals, first, step)
+    _check_even(float(np.max(np.abs(np.diff(angles) - step))), step)
     with np.errstate(invalid="ignore"):
         valid = (ranges >= p.min_range) & (ranges < p.max_range)
     r = np.where(valid, ranges, np.nan)
@@ -282,7 +291,7 @@ def load_compiled() -> bool:
             return False
         angles = np.linspace(-1.0, 1.0, 41)
         ranges = 2.0 / np.cos(angles)
-        points, centres, normals = _scanmatch_numba.dense_scan(ranges, angles, 0.01, 30.0, 0.3, 2)
+        points, centres, normals, _ = _scanmatch_numba.dense_scan(ranges, angles, 0.05, 0.01, 30.0, 0.3, 1)
         _scanmatch_numba.refine(centres, normals, -1.0, 0.05, points, np.zeros(3), np.eye(3), 1.0, 1.0, 1.0, 0.09, 2, 5)
         _scanmatch_numba.finish(np.eye(3), _scanmatch_numba.inverse3(np.eye(3)), 1.0)
         _KERNELS = _scanmatch_numba

@@ -124,12 +124,13 @@ def test_the_compiled_kernels_give_the_numpy_paths_motion(monkeypatch):
     assert (m0.matched, m0.degenerate) == (m1.matched, m1.degenerate)
 
 
-def test_bad_input_is_refused_with_what_is_wrong():
+def test_bad_input_is_refused_with_what_is_wrong(path):
     room = dense_scan(scan_at(ROOM, (0.0, 0.0, 0.0)), ANGLES)
     with pytest.raises(ValueError, match="one shape"):
         dense_scan(np.ones(10), ANGLES)
-    with pytest.raises(ValueError, match="evenly spaced"):
-        dense_scan(np.ones(4), np.array([0.0, 0.1, 0.3, 0.4]))
+    for angles in (np.array([0.0, 0.1, 0.3, 0.4]), np.array([0.0, np.nan, 0.2, 0.3])):
+        with pytest.raises(ValueError, match="evenly spaced"):
+            dense_scan(np.ones(4), angles)
     with pytest.raises(ValueError, match="at least 3"):
         dense_scan(np.ones(2), np.array([0.0, 0.1]))
     with pytest.raises(ValueError, match="positive definite"):
