@@ -31,13 +31,14 @@ from mapping.linemap import LineMap, MapLine
 from mapping.lineset import LineSet
 from mapping.mapper import POSE_SOURCES, LineMapper, MapperParams, MapperStep, Pose
 from mapping.registration import Motion, RegistrationParams, register
+from mapping.scanmatch import ScanMatchParams
 from mapping.tracking import LineTracker, Track, TrackerParams, transform_line
 from mapping.wsac import WSACParams, extract_wsac
 
 __all__ = [
     "METHODS", "POSE_SOURCES", "BreakpointParams", "IEPFParams", "Line", "LineMap", "LineMapper",
     "LineSet", "LineSetCost", "LineTracker", "MapLine", "MapperParams", "MapperStep", "Motion",
-    "Pose", "RegistrationParams", "SMSMParams", "Segment", "Track", "TrackerParams", "WSACParams",
+    "Pose", "RegistrationParams", "SMSMParams", "ScanMatchParams", "Segment", "Track", "TrackerParams", "WSACParams",
     "extract_lines", "params_class", "register", "transform_line",
 ]
 

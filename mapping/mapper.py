@@ -25,7 +25,9 @@ within reach of the prior pose, and when those explain less of the scan than the
 registration's ``accept_support`` (new ground, tracks not yet confirmed) also to the
 previous scan's lines, the better-supported motion winning.
 When no line matches at all, the pose is the prior's, with its covariance, ``degenerate``
-and ``source`` ``odom`` or ``velocity``.
+and ``source`` ``odom`` or ``velocity``. A registered step is refined on the raw readings
+against the previous scan's (`mapping.scanmatch`, ``MapperParams.scan_match``), the lines'
+step as its prior; ``MapperStep.motion`` stays the registration's.
 """
 
 from __future__ import annotations
