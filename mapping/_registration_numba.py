@@ -14,7 +14,8 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["fast_path", "finish", "score", "prepare_reference", "prepare_scan", "refine"]
+__all__ = ["fast_path", "finish", "global_candidates", "hypotheses", "score", "prepare_reference", "prepare_scan",
+           "refine"]
 
 
 @njit(cache=True)
@@ -430,3 +431,215 @@ def score(s_alpha, s_r, ends, length, r_alpha, r_r, normal, lo, hi, poses, alpha
                     break
         out[k] = total
     return out
+
+
+@njit(cache=True)
+def _block_sum(x, lo, n):
+    """numpy's sum of a block of at most 128 contiguous float64 (eight running sums)."""
+    if n < 8:
+        total = 0.0
+        for i in range(lo, lo + n):
+            total += x[i]
+        return total
+    r = np.empty(8)
+    for k in range(8):
+        r[k] = x[lo + k]
+    i = 8
+    while i < n - (n % 8):
+        for k in range(8):
+            r[k] += x[lo + i + k]
+        i += 8
+    total = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+    while i < n:
+        total += x[lo + i]
+        i += 1
+    return total
+
+
+@njit(cache=True)
+def _pairwise_sum(x, n):
+    """The sum of ``x[:n]`` in numpy's own order (its pairwise summation of a contiguous
+    float64 array: halves, rounded down to a multiple of 8, down to blocks of 128), so that
+    averages agree with numpy's to the last bit. The halving is walked with a stack (numba
+    does not cache recursive functions reliably)."""
+    if n <= 128:
+        return _block_sum(x, 0, n)
+    los = np.zeros(64, dtype=np.int64)
+    ns = np.zeros(64, dtype=np.int64)
+    stage = np.zeros(64, dtype=np.int64)
+    sums = np.zeros(64)
+    ns[0] = n
+    top, done = 0, 0
+    while top >= 0:
+        lo, k = los[top], ns[top]
+        if k <= 128:
+            sums[done] = _block_sum(x, lo, k)
+            done += 1
+            top -= 1
+            continue
+        half = k // 2
+        half -= half % 8
+        if stage[top] == 2:
+            sums[done - 2] = sums[done - 2] + sums[done - 1]
+            done -= 1
+            top -= 1
+            continue
+        stage[top] += 1
+        top += 1
+        los[top], ns[top], stage[top] = (lo, half, 0) if stage[top - 1] == 1 else (lo + half, k - half, 0)
+    return sums[0]
+
+
+@njit(cache=True)
+def _stable_descending(values, k):
+    """The indices of the ``k`` largest ``values``, largest first, equal values in index
+    order: ``np.argsort(-values, kind="stable")[:k]``."""
+    n = values.shape[0]
+    k = min(k, n)
+    taken = np.zeros(n, dtype=np.bool_)
+    out = np.empty(k, dtype=np.int64)
+    for t in range(k):
+        best = -1
+        for i in range(n):
+            if not taken[i] and (best < 0 or values[i] > values[best]):
+                best = i
+        taken[best] = True
+        out[t] = best
+    return out
+
+
+@njit(cache=True)
+def _append(rows, count, x, y, th):
+    if count == rows.shape[0]:
+        grown = np.empty((2 * rows.shape[0], 3))
+        grown[:count] = rows[:count]
+        rows = grown
+    rows[count, 0], rows[count, 1], rows[count, 2] = x, y, th
+    return rows, count + 1
+
+
+@njit(cache=True)
+def hypotheses(s_alpha, s_r, s_length, r_alpha, r_r, normal, r_length, alpha_gate, rotation_bin, rotations,
+               anchors, min_pair_angle, max_step):
+    """(h, 3) candidate poses (prior frame) from the rotation votes and two non-parallel
+    correspondences: see `mapping.registration._hypotheses` (the same poses, in its order)."""
+    n, m = s_alpha.shape[0], r_alpha.shape[0]
+    nv = n * m
+    votes = np.empty(2 * nv)
+    weight = np.empty(2 * nv)
+    for i in range(n):
+        for j in range(m):
+            votes[i * m + j] = _wrap(r_alpha[j] - s_alpha[i])
+            weight[i * m + j] = min(s_length[i], r_length[j])
+    for k in range(nv):
+        votes[nv + k] = _wrap(votes[k] + math.pi)
+        weight[nv + k] = weight[k]
+    bins = int(math.ceil(2 * math.pi / rotation_bin))
+    hist = np.zeros(bins)
+    for k in range(2 * nv):
+        hist[int(math.floor((votes[k] + math.pi) / (2 * math.pi) * bins)) % bins] += weight[k]
+    smooth = np.empty(bins)
+    for b in range(bins):
+        smooth[b] = hist[b] + 0.5 * (hist[(b - 1) % bins] + hist[(b + 1) % bins])
+    n_peaks = 0
+    for b in range(bins):
+        if smooth[b] >= smooth[(b - 1) % bins] and smooth[b] > smooth[(b + 1) % bins] and smooth[b] > 0:
+            n_peaks += 1
+    peak_bins = np.empty(n_peaks, dtype=np.int64)
+    peak_values = np.empty(n_peaks)
+    n_peaks = 0
+    for b in range(bins):
+        if smooth[b] >= smooth[(b - 1) % bins] and smooth[b] > smooth[(b + 1) % bins] and smooth[b] > 0:
+            peak_bins[n_peaks] = b
+            peak_values[n_peaks] = smooth[b]
+            n_peaks += 1
+    peaks = peak_bins[_stable_descending(peak_values, rotations)]
+    chosen = _stable_descending(s_length, anchors)
+    na = chosen.shape[0]
+    rows = np.zeros((64, 3))
+    count = 1
+    near = alpha_gate + rotation_bin
+    sin_min = math.sin(min_pair_angle)
+    offsets = np.empty(2 * nv)
+    weighted = np.empty(2 * nv)
+    ok = np.zeros((na, m), dtype=np.bool_)
+    rhs = np.zeros((na, m))
+    for b in peaks:
+        centre = -math.pi + (b + 0.5) * 2 * math.pi / bins
+        close = 0
+        for k in range(2 * nv):
+            d = _wrap(votes[k] - centre)
+            if abs(d) <= rotation_bin * 1.5:
+                offsets[close] = d
+                weighted[close] = weight[k] + 1e-12
+                close += 1
+        scale = _pairwise_sum(weighted, close)
+        for k in range(close):
+            offsets[k] *= weighted[k]
+        theta = centre + _pairwise_sum(offsets, close) / scale
+        for k in range(na):
+            i = chosen[k]
+            a = s_alpha[i] + theta
+            for j in range(m):
+                da = _wrap(a - r_alpha[j])
+                sign = 1.0
+                if abs(da) > math.pi / 2:
+                    sign = -1.0
+                    da = _wrap(da - math.pi)
+                rhs[k, j] = r_r[j] - sign * s_r[i]
+                ok[k, j] = abs(da) <= near and abs(rhs[k, j]) <= max_step
+        pairs = 0
+        for k1 in range(na):
+            for k2 in range(k1 + 1, na):
+                if abs(math.sin(s_alpha[chosen[k1]] - s_alpha[chosen[k2]])) < sin_min:
+                    continue
+                any_pair = False
+                for j1 in range(m):
+                    if not ok[k1, j1]:
+                        continue
+                    for j2 in range(m):
+                        if not ok[k2, j2]:
+                            continue
+                        any_pair = True
+                        det = normal[j1, 0] * normal[j2, 1] - normal[j1, 1] * normal[j2, 0]
+                        if not abs(det) >= sin_min:
+                            continue
+                        b1, b2 = rhs[k1, j1], rhs[k2, j2]
+                        tx = (b1 * normal[j2, 1] - b2 * normal[j1, 1]) / det
+                        ty = (normal[j1, 0] * b2 - normal[j2, 0] * b1) / det
+                        if math.hypot(tx, ty) <= max_step:
+                            rows, count = _append(rows, count, tx, ty, theta)
+                if any_pair:
+                    pairs += 1
+        if pairs == 0:  # parallel lines only: each correspondence fixes the offset along its normal
+            for k in range(na):
+                for j in range(m):
+                    if ok[k, j]:
+                        rows, count = _append(rows, count, normal[j, 0] * rhs[k, j], normal[j, 1] * rhs[k, j], theta)
+    return rows[:count].copy()
+
+
+@njit(cache=True)
+def global_candidates(s_alpha, s_r, ends, length, count, m1, m2, sigma2, r_alpha, r_r, normal, lo, hi, var_r,
+                      r_length, prior_info, alpha_gate, r_gate, extent_margin, robust_scale, iterations,
+                      rotation_bin, rotations, anchors, min_pair_angle, max_step, refine_best):
+    """The global search's refined hypotheses, best scored first: (poses (k, 3), infos
+    (k, 3, 3), supports (k,), matched (k,)); see `mapping.registration._global_search`."""
+    hyps = hypotheses(s_alpha, s_r, length, r_alpha, r_r, normal, r_length, alpha_gate, rotation_bin, rotations,
+                      anchors, min_pair_angle, max_step)
+    scores = score(s_alpha, s_r, ends, length, r_alpha, r_r, normal, lo, hi, hyps, alpha_gate, r_gate, extent_margin)
+    order = _stable_descending(scores, refine_best)
+    k = order.shape[0]
+    poses = np.empty((k, 3))
+    infos = np.empty((k, 3, 3))
+    supports = np.empty(k)
+    matched = np.empty(k, dtype=np.int64)
+    for t in range(k):
+        pose, info, support, hits = refine(s_alpha, s_r, ends, length, count, m1, m2, sigma2, r_alpha, r_r, normal,
+                                           lo, hi, var_r, hyps[order[t]], prior_info, alpha_gate, r_gate,
+                                           extent_margin, robust_scale, iterations, 0.0, 0.0)
+        poses[t] = pose
+        infos[t] = info
+        supports[t] = support
+        matched[t] = hits
+    return poses, infos, supports, matched

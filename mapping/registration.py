@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import partial
 
 import numpy as np
 
@@ -384,8 +383,8 @@ def _hypotheses(scan: _Scan, ref: _Reference, p: RegistrationParams) -> np.ndarr
     hist = np.bincount(index, weights=weight, minlength=bins)
     smooth = hist + 0.5 * (np.roll(hist, 1) + np.roll(hist, -1))
     peaks = np.flatnonzero((smooth >= np.roll(smooth, 1)) & (smooth > np.roll(smooth, -1)) & (smooth > 0))
-    peaks = peaks[np.argsort(-smooth[peaks])][: p.rotations]
-    anchors = np.argsort(-scan.length)[: p.anchors]
+    peaks = peaks[np.argsort(-smooth[peaks], kind="stable")][: p.rotations]
+    anchors = np.argsort(-scan.length, kind="stable")[: p.anchors]
     out = [np.zeros((1, 3))]
     near = p.alpha_gate + p.rotation_bin
     for b in peaks:
@@ -476,7 +475,7 @@ def register(scan: LineSet, reference: LineSet, prior=(0.0, 0.0, 0.0), prior_cov
              p.prior_sigmas * math.sqrt(max(prior_cov_local[0, 0], prior_cov_local[1, 1])))
     best = _refine(lines, ref, np.zeros(3), prior_info, p, widen)
     if best.support < p.accept_support:
-        best = _global_search(lines, ref, best, prior_info, p, _refine)
+        best = _global_search(lines, ref, best, prior_info, p)
     info_lines = best.info
     cov_local = np.linalg.inv(info_lines + prior_info)
     cov_local = 0.5 * (cov_local + cov_local.T)
@@ -489,14 +488,20 @@ def register(scan: LineSet, reference: LineSet, prior=(0.0, 0.0, 0.0), prior_cov
                   best.support)
 
 
-def _global_search(lines: _Scan, ref: _Reference, best: _Fit, prior_info: np.ndarray, p: RegistrationParams,
-                   refine, score=None) -> _Fit:
+def _global_search(lines: _Scan, ref: _Reference, best: _Fit, prior_info: np.ndarray, p: RegistrationParams) -> _Fit:
     """The best of the fast path's fit ``best`` and the refined hypotheses of the rotation
-    votes (see the module docstring); ``score``: :func:`_score` or its compiled twin."""
+    votes (see the module docstring)."""
     hyps = _hypotheses(lines, ref, p)
-    scores = (score or _score)(lines, ref, hyps, p)
+    scores = _score(lines, ref, hyps, p)
     order = np.argsort(-scores, kind="stable")[: p.refine_best]
-    fits = [best] + [refine(lines, ref, hyps[k], prior_info, p) for k in order]
+    return _choose(best, [_refine(lines, ref, hyps[k], prior_info, p) for k in order], p)
+
+
+def _choose(best: _Fit, candidates: list[_Fit], p: RegistrationParams) -> _Fit:
+    """The fit kept of the fast path's ``best`` and the global search's ``candidates``: the
+    best supported within ``prior_gate`` of the prior (all, when none is), the prior's
+    nearest breaking near-ties."""
+    fits = [best, *candidates]
     plausible = [f for f in fits if f.prior_d2 <= p.prior_gate] or fits
     top = max(f.support for f in plausible)
     near = [f for f in plausible if f.support >= top - p.tie_fraction]
@@ -522,8 +527,7 @@ def _load():
                             lines.point_line[: len(points)], lines.n_points)
             prepared = _prepare_scan_compiled(_registration_numba, probe, 0.005)
             ref = _prepare_reference_compiled(_registration_numba, lines, np.array([0.1, 0.1, 0.05]))
-            _refine_compiled(_registration_numba, prepared, ref, np.zeros(3), np.eye(3), RegistrationParams(), (0.1, 0.1))
-            _score_compiled(_registration_numba, prepared, ref, np.zeros((2, 3)), RegistrationParams())
+            _global_candidates_compiled(_registration_numba, prepared, ref, np.eye(3), RegistrationParams())
             _register_compiled(_registration_numba, probe, lines, np.array([0.1, 0.1, 0.05]), np.eye(3) * 0.01,
                                RegistrationParams())
         _finish(_registration_numba, np.zeros(3), _Fit(np.zeros(3), np.eye(3), 1.0, 3, 0.0), np.eye(3),
@@ -566,15 +570,6 @@ def _prepare_reference_compiled(kernels, reference: LineSet, prior: np.ndarray) 
     return _Reference(alpha, r, normal, lo, hi, var_r, length)
 
 
-def _refine_compiled(kernels, scan: _Scan, ref: _Reference, start: np.ndarray, prior_info: np.ndarray,
-                     p: RegistrationParams, widen: tuple[float, float] = (0.0, 0.0)) -> _Fit:
-    pose, info, support, matched = kernels.refine(
-        scan.alpha, scan.r, scan.ends, scan.length, scan.count, scan.m1, scan.m2, scan.sigma2, ref.alpha, ref.r,
-        ref.normal, ref.lo, ref.hi, ref.var_r, np.asarray(start, dtype=float), np.ascontiguousarray(prior_info),
-        p.alpha_gate, p.r_gate, p.extent_margin, p.robust_scale, p.iterations, float(widen[0]), float(widen[1]))
-    return _Fit(pose, info, float(support), int(matched), float(pose @ prior_info @ pose))
-
-
 def _register_compiled(kernels, scan: LineSet, reference: LineSet, prior: np.ndarray, prior_covariance,
                        p: RegistrationParams) -> Motion:
     """:func:`register` on the compiled path: the fast path in one kernel call (prior,
@@ -592,8 +587,7 @@ def _register_compiled(kernels, scan: LineSet, reference: LineSet, prior: np.nda
         lines = _prepare_scan_compiled(kernels, scan, p.sigma_floor)
         ref = _prepare_reference_compiled(kernels, reference, prior)
         best = _Fit(local, info, float(support), int(matched), float(prior_d2))
-        chosen = _global_search(lines, ref, best, prior_info, p, partial(_refine_compiled, kernels),
-                                partial(_score_compiled, kernels))
+        chosen = _choose(best, _global_candidates_compiled(kernels, lines, ref, prior_info, p), p)
         if chosen is not best:
             pose, covariance, weakest = _finish(kernels, prior, chosen, prior_info, p)
         support, matched = chosen.support, chosen.matched
@@ -601,9 +595,16 @@ def _register_compiled(kernels, scan: LineSet, reference: LineSet, prior: np.nda
     return Motion(float(pose[0]), float(pose[1]), float(pose[2]), covariance, degenerate, int(matched), float(support))
 
 
-def _score_compiled(kernels, scan: _Scan, ref: _Reference, poses: np.ndarray, p: RegistrationParams) -> np.ndarray:
-    return kernels.score(scan.alpha, scan.r, scan.ends, scan.length, ref.alpha, ref.r, ref.normal, ref.lo, ref.hi,
-                         np.ascontiguousarray(poses, dtype=np.float64), p.alpha_gate, p.r_gate, p.extent_margin)
+def _global_candidates_compiled(kernels, scan: _Scan, ref: _Reference, prior_info: np.ndarray,
+                                p: RegistrationParams) -> list[_Fit]:
+    """The global search's refined hypotheses in one kernel call (`_registration_numba.global_candidates`)."""
+    poses, infos, supports, matched = kernels.global_candidates(
+        scan.alpha, scan.r, scan.ends, scan.length, scan.count, scan.m1, scan.m2, scan.sigma2, ref.alpha, ref.r,
+        ref.normal, ref.lo, ref.hi, ref.var_r, ref.length, np.ascontiguousarray(prior_info), p.alpha_gate, p.r_gate,
+        p.extent_margin, p.robust_scale, p.iterations, p.rotation_bin, p.rotations, p.anchors, p.min_pair_angle,
+        p.max_step, p.refine_best)
+    return [_Fit(pose, info, float(support), int(hits), float(pose @ prior_info @ pose))
+            for pose, info, support, hits in zip(poses, infos, supports, matched, strict=True)]
 
 
 def _finish(kernels, prior: np.ndarray, fit: _Fit, prior_info: np.ndarray, p: RegistrationParams):

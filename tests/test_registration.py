@@ -241,3 +241,43 @@ def test_the_compiled_score_gives_the_numpy_score():
                         poses, p.alpha_gate, p.r_gate, p.extent_margin)
     assert np.allclose(got, expected, rtol=1e-12, atol=1e-12)
     assert got[0] == pytest.approx(lines.length.sum()) and got[1] < got[0]  # all agrees at the truth only
+
+
+def test_the_compiled_global_search_gives_the_numpy_hypotheses_and_fits():
+    pytest.importorskip("numba")
+    from mapping import _registration_numba as kernels
+    from mapping.registration import (_global_candidates_compiled, _hypotheses, _prepare_reference, _prepare_scan,
+                                      _refine, _score)
+
+    rng = np.random.default_rng(8)
+    p = RegistrationParams()
+    # the room, and the room beside three copies of itself (a reference of 36 lines: more
+    # than 128 votes near a rotation peak, numpy's pairwise summation beyond one block)
+    copies = np.concatenate([ROOM + offset for offset in ((0, 0), (9, 0), (0, 8), (9, 8))])
+    for segments in (ROOM, copies):
+        scan = lineset(ROOM, (2.8, 2.1, 1.1), noise=0.005, rng=rng)
+        reference = lineset(segments, r_sigma=0.01)
+        prior = np.array([2.0, 1.5, 0.2])
+        lines, ref = _prepare_scan(scan, p.sigma_floor), _prepare_reference(reference, prior)
+        expected = _hypotheses(lines, ref, p)
+        got = kernels.hypotheses(lines.alpha, lines.r, lines.length, ref.alpha, ref.r, ref.normal, ref.length,
+                                 p.alpha_gate, p.rotation_bin, p.rotations, p.anchors, p.min_pair_angle, p.max_step)
+        assert len(expected) > 10 and np.array_equal(got, expected)  # the same poses, in the same order
+        prior_info = np.diag([4.0, 4.0, 3.0])
+        order = np.argsort(-_score(lines, ref, expected, p), kind="stable")[: p.refine_best]
+        fits = _global_candidates_compiled(kernels, lines, ref, prior_info, p)
+        assert len(fits) == p.refine_best
+        for k, fit in zip(order, fits, strict=True):
+            numpy_fit = _refine(lines, ref, expected[k], prior_info, p)
+            assert np.allclose(fit.pose, numpy_fit.pose, atol=1e-9)
+            assert (fit.matched, fit.support) == (numpy_fit.matched, pytest.approx(numpy_fit.support))
+
+
+def test_the_compiled_sum_adds_in_numpys_order():
+    pytest.importorskip("numba")
+    from mapping._registration_numba import _pairwise_sum
+
+    rng = np.random.default_rng(2)
+    for n in (0, 1, 7, 8, 9, 127, 128, 129, 300, 1031):
+        x = rng.normal(size=n) * 10.0 ** rng.uniform(-6, 6, size=n)  # wide magnitudes: order shows in the bits
+        assert _pairwise_sum(x, n) == x.sum()
