@@ -349,7 +349,9 @@ def fast_path(s_alpha, s_r, s_segments, s_segment_line, s_points, s_point_line, 
     (prior frame), the lines' information (3,3), support, matched and prior_d2 (the pose's
     squared Mahalanobis distance from the prior), for the global search when the fast path's
     answer does not stand; weakest: the smallest eigenvalue of the lines' information with
-    rotation at ``lever``)."""
+    rotation at ``lever``; prepared: what the global search starts from, the prepared scan
+    (ends, length, count, m1, m2, sigma2), the prepared reference (alpha, r, normal, lo, hi,
+    var_r, length) and the prior's covariance and information in its own frame)."""
     cov = _rotate_covariance(prior_covariance, -ptheta)
     for i in range(3):
         for j in range(i + 1, 3):
@@ -361,8 +363,8 @@ def fast_path(s_alpha, s_r, s_segments, s_segment_line, s_points, s_point_line, 
     prior_info = _inverse3(cov)
     ends, length, count, m1, m2, sigma2 = prepare_scan(s_alpha, s_r, s_segments, s_segment_line, s_points,
                                                        s_point_line, s_n_points, sigma_floor)
-    la, lr, normal, lo, hi, var_r, _ = prepare_reference(r_alpha, r_r, r_covariance, r_segments, r_segment_line,
-                                                          px, py, ptheta)
+    la, lr, normal, lo, hi, var_r, r_length = prepare_reference(r_alpha, r_r, r_covariance, r_segments,
+                                                                 r_segment_line, px, py, ptheta)
     widen_a = prior_sigmas * math.sqrt(cov[2, 2])
     widen_r = prior_sigmas * math.sqrt(max(cov[0, 0], cov[1, 1]))
     pose, info, support, matched = refine(s_alpha, s_r, ends, length, count, m1, m2, sigma2, la, lr, normal, lo,
@@ -373,7 +375,8 @@ def fast_path(s_alpha, s_r, s_segments, s_segment_line, s_points, s_point_line, 
         for j in range(3):
             prior_d2 += pose[i] * prior_info[i, j] * pose[j]
     out, covariance, weakest = finish(px, py, ptheta, pose, info, prior_info, lever)
-    return out, covariance, pose, info, support, matched, prior_d2, weakest
+    prepared = (ends, length, count, m1, m2, sigma2, la, lr, normal, lo, hi, var_r, r_length, cov, prior_info)
+    return out, covariance, pose, info, support, matched, prior_d2, weakest, prepared
 
 
 @njit(cache=True)

@@ -73,6 +73,12 @@ class RegistrationParams:
         3 dof; 16.27 passes 99.9 %) are dropped, unless none is nearer.
     tie_fraction: hypotheses whose support is within this fraction of the best are ranked
         by their distance from the prior (Mahalanobis).
+    turn_cost: a fit that matched at least two lines and moved at most
+        ``turn_translation_d2`` (squared Mahalanobis distance of its translation alone) from
+        the prior costs at most that translation's distance plus this (squared Mahalanobis,
+        as ``prior_gate``): the prior as a mixture whose rare part is a turn on the spot of
+        any angle, so a sudden turn that explains the scan is not dropped by ``prior_gate``.
+    turn_translation_d2: see ``turn_cost``.
     degenerate_std: metres (rotation in metres at ``lever``); the lines alone leave a
         direction unconstrained when its standard deviation exceeds this.
     lever: metres; rotation is compared with translation at this distance.
@@ -96,6 +102,8 @@ class RegistrationParams:
     refine_best: int = 4
     prior_gate: float = 16.27
     tie_fraction: float = 0.05
+    turn_cost: float = 4.0
+    turn_translation_d2: float = 0.04
     degenerate_std: float = 0.1
     lever: float = 1.0
     default_prior_std: tuple[float, float] = (1.0, 1.0)
@@ -110,6 +118,10 @@ class RegistrationParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"RegistrationParams.{name} must be a finite number >= 0, got {value!r}")
+        for name in ("turn_cost", "turn_translation_d2"):
+            value = getattr(self, name)
+            if math.isnan(value) or value < 0:
+                raise ValueError(f"RegistrationParams.{name} must be a number >= 0 (inf: off), got {value!r}")
         if not 0.0 <= self.accept_support <= 1.0:
             raise ValueError(f"RegistrationParams.accept_support must be a fraction in [0, 1], got {self.accept_support!r}")
         for name in ("iterations", "rotations", "anchors", "refine_best"):
@@ -475,7 +487,7 @@ def register(scan: LineSet, reference: LineSet, prior=(0.0, 0.0, 0.0), prior_cov
              p.prior_sigmas * math.sqrt(max(prior_cov_local[0, 0], prior_cov_local[1, 1])))
     best = _refine(lines, ref, np.zeros(3), prior_info, p, widen)
     if best.support < p.accept_support:
-        best = _global_search(lines, ref, best, prior_info, p)
+        best = _global_search(lines, ref, best, prior_info, prior_cov_local, p)
     info_lines = best.info
     cov_local = np.linalg.inv(info_lines + prior_info)
     cov_local = 0.5 * (cov_local + cov_local.T)
@@ -488,24 +500,40 @@ def register(scan: LineSet, reference: LineSet, prior=(0.0, 0.0, 0.0), prior_cov
                   best.support)
 
 
-def _global_search(lines: _Scan, ref: _Reference, best: _Fit, prior_info: np.ndarray, p: RegistrationParams) -> _Fit:
+def _global_search(lines: _Scan, ref: _Reference, best: _Fit, prior_info: np.ndarray, prior_cov_local: np.ndarray,
+                   p: RegistrationParams) -> _Fit:
     """The best of the fast path's fit ``best`` and the refined hypotheses of the rotation
     votes (see the module docstring)."""
     hyps = _hypotheses(lines, ref, p)
     scores = _score(lines, ref, hyps, p)
     order = np.argsort(-scores, kind="stable")[: p.refine_best]
-    return _choose(best, [_refine(lines, ref, hyps[k], prior_info, p) for k in order], p)
+    return _choose(best, [_refine(lines, ref, hyps[k], prior_info, p) for k in order], prior_cov_local, p)
 
 
-def _choose(best: _Fit, candidates: list[_Fit], p: RegistrationParams) -> _Fit:
-    """The fit kept of the fast path's ``best`` and the global search's ``candidates``: the
-    best supported within ``prior_gate`` of the prior (all, when none is), the prior's
-    nearest breaking near-ties."""
+def _choose(best: _Fit, candidates: list[_Fit], prior_cov_local: np.ndarray, p: RegistrationParams) -> _Fit:
+    """The fit kept of the fast path's ``best`` and the global search's ``candidates``
+    (``prior_cov_local``: the prior's covariance in its own frame): the best supported of
+    those within ``prior_gate`` of the prior (all, when none is), the cheapest breaking
+    near-ties; distances from the prior as :func:`_prior_cost` gives them."""
     fits = [best, *candidates]
-    plausible = [f for f in fits if f.prior_d2 <= p.prior_gate] or fits
-    top = max(f.support for f in plausible)
-    near = [f for f in plausible if f.support >= top - p.tie_fraction]
-    return min(near, key=lambda f: f.prior_d2)
+    cost = [_prior_cost(f, prior_cov_local, p) for f in fits]
+    plausible = [k for k in range(len(fits)) if cost[k] <= p.prior_gate] or list(range(len(fits)))
+    top = max(fits[k].support for k in plausible)
+    near = [k for k in plausible if fits[k].support >= top - p.tie_fraction]
+    return fits[min(near, key=lambda k: cost[k])]
+
+
+def _prior_cost(fit: _Fit, prior_cov_local: np.ndarray, p: RegistrationParams) -> float:
+    """A fit's squared Mahalanobis distance from the prior; for a turn on the spot (at
+    least two lines matched, the translation alone within ``turn_translation_d2``) at most
+    the translation's plus ``turn_cost``."""
+    if fit.matched < 2 or not math.isfinite(p.turn_cost):
+        return fit.prior_d2
+    xy = fit.pose[:2]
+    translation = float(xy @ np.linalg.solve(prior_cov_local[:2, :2], xy))
+    if translation > p.turn_translation_d2:
+        return fit.prior_d2
+    return min(fit.prior_d2, translation + p.turn_cost)
 
 
 # --------------------------------------------------------------------------- compiled path
@@ -576,18 +604,19 @@ def _register_compiled(kernels, scan: LineSet, reference: LineSet, prior: np.nda
     preparation, refinement, covariance, degeneracy); the global search, when the fast
     path's answer does not stand, as on the numpy path."""
     cov = _prior_covariance(prior_covariance, p)
-    pose, covariance, local, info, support, matched, prior_d2, weakest = kernels.fast_path(
+    pose, covariance, local, info, support, matched, prior_d2, weakest, prepared = kernels.fast_path(
         _f64(scan.alpha), _f64(scan.r), _f64(scan.segments), _i64(scan.segment_line), _f64(scan.points),
         _i64(scan.point_line), _i64(scan.n_points), _f64(reference.alpha), _f64(reference.r),
         _f64(reference.covariance), _f64(reference.segments), _i64(reference.segment_line), float(prior[0]),
         float(prior[1]), float(prior[2]), np.ascontiguousarray(cov), p.sigma_floor, p.alpha_gate, p.r_gate,
         p.extent_margin, p.prior_sigmas, p.robust_scale, p.iterations, p.lever)
     if support < p.accept_support:
-        prior_cov_local, prior_info = _prior_information(prior, prior_covariance, p)
-        lines = _prepare_scan_compiled(kernels, scan, p.sigma_floor)
-        ref = _prepare_reference_compiled(kernels, reference, prior)
+        ends, length, count, m1, m2, sigma2, alpha, r, normal, lo, hi, var_r, ref_length, prior_cov_local, prior_info \
+            = prepared
+        lines = _Scan(_f64(scan.alpha), _f64(scan.r), ends, length, count, m1, m2, float(sigma2))
+        ref = _Reference(alpha, r, normal, lo, hi, var_r, ref_length)
         best = _Fit(local, info, float(support), int(matched), float(prior_d2))
-        chosen = _choose(best, _global_candidates_compiled(kernels, lines, ref, prior_info, p), p)
+        chosen = _choose(best, _global_candidates_compiled(kernels, lines, ref, prior_info, p), prior_cov_local, p)
         if chosen is not best:
             pose, covariance, weakest = _finish(kernels, prior, chosen, prior_info, p)
         support, matched = chosen.support, chosen.matched

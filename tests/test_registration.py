@@ -281,3 +281,39 @@ def test_the_compiled_sum_adds_in_numpys_order():
     for n in (0, 1, 7, 8, 9, 127, 128, 129, 300, 1031):
         x = rng.normal(size=n) * 10.0 ** rng.uniform(-6, 6, size=n)  # wide magnitudes: order shows in the bits
         assert _pairwise_sum(x, n) == x.sum()
+
+
+def test_a_sudden_turn_on_the_spot_is_found_though_the_prior_says_straight_on():
+    # The synthetic path's corners: the sensor turns 90 degrees between two scans while the
+    # constant-velocity prior (0.3 m, 15 deg) expects no turn, 6 sigma away: beyond
+    # prior_gate, where only the turn's own rule (turn_cost) keeps the hypothesis.
+    truth = (3.0, 2.0, math.pi / 2)
+    prior, cov = (3.0, 2.0, 0.0), np.diag([0.09, 0.09, math.radians(15.0) ** 2])
+    scan, reference = lineset(ROOM, truth), lineset(ROOM, r_sigma=0.01)
+    for compiled in (False, True):
+        if compiled:
+            pytest.importorskip("numba")
+        motion = register(scan, reference, prior=prior, prior_covariance=cov, compiled=compiled)
+        assert np.all(error(motion, truth) < [0.01, math.radians(0.2)]), motion.pose
+        # without the rule the turn is out of reach: the prior's straight-on answer stands
+        strict = register(scan, reference, prior=prior, prior_covariance=cov, compiled=compiled,
+                          params=RegistrationParams(turn_cost=math.inf))
+        assert error(strict, truth)[1] > math.radians(45), strict.pose
+
+
+def test_only_a_turn_on_the_spot_that_two_lines_fix_is_cheap():
+    from mapping.registration import _Fit, _prior_cost
+
+    p = RegistrationParams()
+    cov = np.diag([0.09, 0.09, math.radians(15.0) ** 2])
+    info = np.linalg.inv(cov)
+
+    def cost(pose, matched):
+        pose = np.asarray(pose, float)
+        return _prior_cost(_Fit(pose, np.eye(3), 1.0, matched, float(pose @ info @ pose)), cov, p)
+
+    turn = (0.03, -0.02, math.pi / 2)
+    assert cost(turn, 2) == pytest.approx(p.turn_cost + (0.03 ** 2 + 0.02 ** 2) / 0.09)
+    assert cost(turn, 1) == pytest.approx(36.0 + (0.03 ** 2 + 0.02 ** 2) / 0.09)   # one line fixes no turn
+    assert cost((1.8, 0.0, math.pi / 2), 3) == pytest.approx(36.0 + 36.0)          # a jump is no turn on the spot
+    assert cost((0.05, 0.0, 0.05), 3) == pytest.approx(0.05 ** 2 / 0.09 + 0.05 ** 2 / cov[2, 2])  # small: as it is
