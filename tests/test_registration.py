@@ -246,8 +246,14 @@ def test_the_compiled_score_gives_the_numpy_score():
 def test_the_compiled_global_search_gives_the_numpy_hypotheses_and_fits():
     pytest.importorskip("numba")
     from mapping import _registration_numba as kernels
-    from mapping.registration import (_global_candidates_compiled, _hypotheses, _prepare_reference, _prepare_scan,
-                                      _refine, _score)
+    from mapping.registration import (
+        _global_candidates_compiled,
+        _hypotheses,
+        _prepare_reference,
+        _prepare_scan,
+        _refine,
+        _score,
+    )
 
     rng = np.random.default_rng(8)
     p = RegistrationParams()
