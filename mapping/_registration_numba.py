@@ -1,7 +1,8 @@
-"""The registration's fast path compiled (numba): the same preparation and Gauss-Newton
-refinement as `mapping.registration`'s numpy functions (``_prepare_scan``,
-``_prepare_reference``, ``_refine``), in loops, for a 75 Hz stream where the numpy path's
-per-call overhead dominates (tens of microseconds instead of about a millisecond).
+"""The registration compiled (numba): the same preparation, Gauss-Newton refinement and
+global search as `mapping.registration`'s numpy functions (``_prepare_scan``,
+``_prepare_reference``, ``_refine``, ``_hypotheses``, ``_score``), in loops, for a 75 Hz
+stream where the numpy path's per-call overhead dominates (tens of microseconds instead of
+about a millisecond).
 
 numba keeps the machine code in its on-disk cache (``cache=True``); the first call compiles
 (seconds) or loads it. tests/test_registration.py pins that both paths give the same motion.

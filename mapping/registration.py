@@ -18,7 +18,10 @@ the sensor, not about a far world origin), then
    rotations, two non-parallel correspondences of the longest scan lines fix (x, y)
    (linear: r_ref = +-r_scan + n_ref . t); every hypothesis is scored by the scan line
    length that agrees with the reference (r/alpha gate AND extent overlap), the best are
-   refined, and the prior breaks near-ties.
+   refined, and the prior breaks near-ties. The prior counts as a mixture whose rare part is
+   a turn on the spot of any angle: a fit two lines fix that turned but hardly moved costs
+   its translation's distance plus ``turn_cost``, so a sudden turn is not dropped by the
+   prior's gate while a jump of the same Mahalanobis distance still is.
 
 Refinement: Gauss-Newton on the squared distances of the scan's readings (or, without
 readings, of its segments taken as uniformly filled) to their matched reference lines,
@@ -602,7 +605,8 @@ def _register_compiled(kernels, scan: LineSet, reference: LineSet, prior: np.nda
                        p: RegistrationParams) -> Motion:
     """:func:`register` on the compiled path: the fast path in one kernel call (prior,
     preparation, refinement, covariance, degeneracy); the global search, when the fast
-    path's answer does not stand, as on the numpy path."""
+    path's answer does not stand, in another (`_registration_numba.global_candidates`), the
+    choice among the fits as on the numpy path (:func:`_choose`)."""
     cov = _prior_covariance(prior_covariance, p)
     pose, covariance, local, info, support, matched, prior_d2, weakest, prepared = kernels.fast_path(
         _f64(scan.alpha), _f64(scan.r), _f64(scan.segments), _i64(scan.segment_line), _f64(scan.points),
