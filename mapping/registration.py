@@ -82,6 +82,11 @@ class RegistrationParams:
         as ``prior_gate``): the prior as a mixture whose rare part is a turn on the spot of
         any angle, so a sudden turn that explains the scan is not dropped by ``prior_gate``.
     turn_translation_d2: see ``turn_cost``.
+    jump_d2: when the fast path's answer stands on its support but its translation alone is
+        farther than this from the prior (squared Mahalanobis distance, 2 dof: a jump), the
+        global search runs too, and a turn on the spot (see ``turn_cost``) that costs less and
+        explains at least the fast path's support minus ``turn_tie`` replaces it.
+    turn_tie: see ``jump_d2``; a fraction of the scan's line length.
     degenerate_std: metres (rotation in metres at ``lever``); the lines alone leave a
         direction unconstrained when its standard deviation exceeds this.
     lever: metres; rotation is compared with translation at this distance.
@@ -107,6 +112,8 @@ class RegistrationParams:
     tie_fraction: float = 0.05
     turn_cost: float = 4.0
     turn_translation_d2: float = 0.04
+    jump_d2: float = 4.0
+    turn_tie: float = 0.1
     degenerate_std: float = 0.1
     lever: float = 1.0
     default_prior_std: tuple[float, float] = (1.0, 1.0)
@@ -121,7 +128,7 @@ class RegistrationParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"RegistrationParams.{name} must be a finite number >= 0, got {value!r}")
-        for name in ("turn_cost", "turn_translation_d2"):
+        for name in ("turn_cost", "turn_translation_d2", "jump_d2", "turn_tie"):
             value = getattr(self, name)
             if math.isnan(value) or value < 0:
                 raise ValueError(f"RegistrationParams.{name} must be a number >= 0 (inf: off), got {value!r}")
@@ -489,8 +496,9 @@ def register(scan: LineSet, reference: LineSet, prior=(0.0, 0.0, 0.0), prior_cov
     widen = (p.prior_sigmas * math.sqrt(prior_cov_local[2, 2]),
              p.prior_sigmas * math.sqrt(max(prior_cov_local[0, 0], prior_cov_local[1, 1])))
     best = _refine(lines, ref, np.zeros(3), prior_info, p, widen)
-    if best.support < p.accept_support:
-        best = _global_search(lines, ref, best, prior_info, prior_cov_local, p)
+    jumped = _jumped(best, prior_cov_local, p)
+    if best.support < p.accept_support or jumped:
+        best = _global_search(lines, ref, best, prior_info, prior_cov_local, p, jumped)
     info_lines = best.info
     cov_local = np.linalg.inv(info_lines + prior_info)
     cov_local = 0.5 * (cov_local + cov_local.T)
@@ -504,13 +512,14 @@ def register(scan: LineSet, reference: LineSet, prior=(0.0, 0.0, 0.0), prior_cov
 
 
 def _global_search(lines: _Scan, ref: _Reference, best: _Fit, prior_info: np.ndarray, prior_cov_local: np.ndarray,
-                   p: RegistrationParams) -> _Fit:
+                   p: RegistrationParams, jumped: bool = False) -> _Fit:
     """The best of the fast path's fit ``best`` and the refined hypotheses of the rotation
-    votes (see the module docstring)."""
+    votes (see the module docstring); after a jump (``jumped``) a turn on the spot or ``best``."""
     hyps = _hypotheses(lines, ref, p)
     scores = _score(lines, ref, hyps, p)
     order = np.argsort(-scores, kind="stable")[: p.refine_best]
-    return _choose(best, [_refine(lines, ref, hyps[k], prior_info, p) for k in order], prior_cov_local, p)
+    candidates = [_refine(lines, ref, hyps[k], prior_info, p) for k in order]
+    return (_turn_instead if jumped else _choose)(best, candidates, prior_cov_local, p)
 
 
 def _choose(best: _Fit, candidates: list[_Fit], prior_cov_local: np.ndarray, p: RegistrationParams) -> _Fit:
@@ -524,6 +533,34 @@ def _choose(best: _Fit, candidates: list[_Fit], prior_cov_local: np.ndarray, p: 
     top = max(fits[k].support for k in plausible)
     near = [k for k in plausible if fits[k].support >= top - p.tie_fraction]
     return fits[min(near, key=lambda k: cost[k])]
+
+
+def _translation_d2(pose, cov) -> float:
+    """The squared Mahalanobis distance of ``pose``'s translation (prior frame) under the xy
+    block of ``cov`` (the prior's covariance in its own frame), in scalar arithmetic."""
+    a, b, d = float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])
+    x, y = float(pose[0]), float(pose[1])
+    return (d * x * x - 2 * b * x * y + a * y * y) / (a * d - b * b)
+
+
+def _jumped(best: _Fit, prior_cov_local: np.ndarray, p: RegistrationParams) -> bool:
+    """Whether the fast path's fit ``best`` stands on its support but only by a jump: its
+    translation farther than ``jump_d2`` from the prior."""
+    return best.support >= p.accept_support and best.matched <= 2 and math.isfinite(p.jump_d2) and \
+        _translation_d2(best.pose, prior_cov_local) > p.jump_d2
+
+
+def _turn_instead(best: _Fit, candidates: list[_Fit], prior_cov_local: np.ndarray, p: RegistrationParams) -> _Fit:
+    """After a jump of the fast path (``best``): the best supported turn on the spot among the
+    global search's ``candidates`` that costs less (:func:`_prior_cost`) and explains at least
+    ``best``'s support minus ``turn_tie``; ``best`` when there is none."""
+    limit = _prior_cost(best, prior_cov_local, p)
+    turns = []
+    for fit in candidates:
+        cost = _prior_cost(fit, prior_cov_local, p)
+        if cost < fit.prior_d2 and cost < limit and fit.support >= best.support - p.turn_tie:
+            turns.append(fit)
+    return max(turns, key=lambda f: f.support) if turns else best
 
 
 def _prior_cost(fit: _Fit, prior_cov_local: np.ndarray, p: RegistrationParams) -> float:
@@ -614,13 +651,16 @@ def _register_compiled(kernels, scan: LineSet, reference: LineSet, prior: np.nda
         _f64(reference.covariance), _f64(reference.segments), _i64(reference.segment_line), float(prior[0]),
         float(prior[1]), float(prior[2]), np.ascontiguousarray(cov), p.sigma_floor, p.alpha_gate, p.r_gate,
         p.extent_margin, p.prior_sigmas, p.robust_scale, p.iterations, p.lever)
-    if support < p.accept_support:
+    best = _Fit(local, info, float(support), int(matched), float(prior_d2))
+    jumped = _jumped(best, prepared[13], p)
+    if support < p.accept_support or jumped:
         ends, length, count, m1, m2, sigma2, alpha, r, normal, lo, hi, var_r, ref_length, prior_cov_local, prior_info \
             = prepared
         lines = _Scan(_f64(scan.alpha), _f64(scan.r), ends, length, count, m1, m2, float(sigma2))
         ref = _Reference(alpha, r, normal, lo, hi, var_r, ref_length)
-        best = _Fit(local, info, float(support), int(matched), float(prior_d2))
-        chosen = _choose(best, _global_candidates_compiled(kernels, lines, ref, prior_info, p), prior_cov_local, p)
+        candidates = _global_candidates_compiled(kernels, lines, ref, prior_info, p)
+        chosen = _turn_instead(best, candidates, prior_cov_local, p) if jumped else \
+            _choose(best, candidates, prior_cov_local, p)
         if chosen is not best:
             pose, covariance, weakest = _finish(kernels, prior, chosen, prior_info, p)
         support, matched = chosen.support, chosen.matched

@@ -220,21 +220,23 @@ def test_a_big_map_is_cut_to_the_lines_within_reach():
     assert np.allclose(np.sort(near.r), np.arange(43.0, 58.0, 2.0))
 
 
-def test_lines_alone_keep_the_pose_through_a_corner_where_the_path_turns_on_the_spot():
-    # Scans 298-309 of the paper world's 1000-scan path: at 305 the sensor turns 90 degrees
-    # between two scans, 6 sigma of the constant-velocity prior; the registration's turn rule
-    # (RegistrationParams.turn_cost) keeps the turn, without it every wall in view was born again.
+@pytest.mark.parametrize("first", [298, 722, 806])
+def test_lines_alone_keep_the_pose_through_a_corner_where_the_path_turns_on_the_spot(first):
+    # Twelve scans of the paper world's 1000-scan path around each of its corners (scans 305,
+    # 728, 813), where the sensor turns 79-92 degrees between two scans, 5-6 sigma of the
+    # constant-velocity prior: the registration's turn rule (RegistrationParams.turn_cost,
+    # jump_d2) keeps the turn; without it every wall in view was born again.
     from mapping.registration import RegistrationParams
 
     world = paper_world()
-    path = poses_along_path(world, 1000)[298:310]
+    path = poses_along_path(world, 1000)[first:first + 12]
     rng = np.random.default_rng(5)
     scans = []
     for k, robot in enumerate(path):
         sim = simulate_scan(world, robot, ANGLES, NoiseModel(), rng)
         scans.append((extract_lines(sim.ranges, ANGLES, seed=k), sim.ranges))
     truth = [sensor(robot) for robot in path]
-    assert max(abs(wrap_angle(b[2] - a[2])) for a, b in zip(truth, truth[1:], strict=False)) > math.radians(85)
+    assert max(abs(wrap_angle(b[2] - a[2])) for a, b in zip(truth, truth[1:], strict=False)) > math.radians(75)
     for turn_cost, kept in ((RegistrationParams().turn_cost, True), (math.inf, False)):
         mapper = LineMapper(MapperParams(registration=RegistrationParams(turn_cost=turn_cost)))
         estimate = [mapper.update(lines, ranges, ANGLES, stamp=k / 37.5, sequence=k).pose.xytheta

@@ -323,3 +323,26 @@ def test_only_a_turn_on_the_spot_that_two_lines_fix_is_cheap():
     assert cost(turn, 1) == pytest.approx(36.0 + (0.03 ** 2 + 0.02 ** 2) / 0.09)   # one line fixes no turn
     assert cost((1.8, 0.0, math.pi / 2), 3) == pytest.approx(36.0 + 36.0)          # a jump is no turn on the spot
     assert cost((0.05, 0.0, 0.05), 3) == pytest.approx(0.05 ** 2 / 0.09 + 0.05 ** 2 / cov[2, 2])  # small: as it is
+
+
+def test_after_a_jump_a_turn_on_the_spot_that_explains_nearly_as_much_wins():
+    # The synthetic path's corner at scan 728: the fast path explains 0.65 of the scan by a
+    # 0.78 m jump (2.6 sigma); a 79 deg turn on the spot explains 0.57 and costs less.
+    from mapping.registration import _Fit, _jumped, _turn_instead
+
+    p = RegistrationParams()
+    cov = np.diag([0.09, 0.09, math.radians(15.0) ** 2])
+    info = np.linalg.inv(cov)
+
+    def fit(pose, support, matched=2):
+        pose = np.asarray(pose, float)
+        return _Fit(pose, np.eye(3), support, matched, float(pose @ info @ pose))
+
+    jump = fit((-0.78, 0.27, -0.197), 0.65)
+    turn = fit((-0.026, -0.021, 1.371), 0.57)
+    assert _jumped(jump, cov, p) and not _jumped(turn, cov, p)
+    assert not _jumped(fit((-0.78, 0.27, -0.197), 0.5), cov, p)          # a poor fit: the search runs anyway
+    assert _turn_instead(jump, [fit((1.8, 0.0, 0.0), 0.9), turn], cov, p) is turn
+    assert _turn_instead(jump, [fit(turn.pose, 0.50)], cov, p) is jump      # explains too little
+    assert _turn_instead(jump, [fit(turn.pose, 0.57, matched=1)], cov, p) is jump  # one line fixes no turn
+    assert _turn_instead(jump, [fit((0.5, 0.0, 1.371), 0.9)], cov, p) is jump      # moved: no turn on the spot
