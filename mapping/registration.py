@@ -82,10 +82,11 @@ class RegistrationParams:
         as ``prior_gate``): the prior as a mixture whose rare part is a turn on the spot of
         any angle, so a sudden turn that explains the scan is not dropped by ``prior_gate``.
     turn_translation_d2: see ``turn_cost``.
-    jump_d2: when the fast path's answer stands on its support but its translation alone is
-        farther than this from the prior (squared Mahalanobis distance, 2 dof: a jump), the
-        global search runs too, and a turn on the spot (see ``turn_cost``) that costs less and
-        explains at least the fast path's support minus ``turn_tie`` replaces it.
+    jump_d2: when the fast path's answer stands on its support but on at most two lines and
+        its translation alone is farther than this from the prior (squared Mahalanobis
+        distance, 2 dof: a jump), the global search runs too, and a turn on the spot (see
+        ``turn_cost``) that costs less and explains at least the fast path's support minus
+        ``turn_tie`` replaces it.
     turn_tie: see ``jump_d2``; a fraction of the scan's line length.
     degenerate_std: metres (rotation in metres at ``lever``); the lines alone leave a
         direction unconstrained when its standard deviation exceeds this.
@@ -544,8 +545,9 @@ def _translation_d2(pose, cov) -> float:
 
 
 def _jumped(best: _Fit, prior_cov_local: np.ndarray, p: RegistrationParams) -> bool:
-    """Whether the fast path's fit ``best`` stands on its support but only by a jump: its
-    translation farther than ``jump_d2`` from the prior."""
+    """Whether the fast path's fit ``best`` stands on its support but only by a jump: at
+    most two lines (no third to confirm it) and its translation farther than ``jump_d2``
+    from the prior."""
     return best.support >= p.accept_support and best.matched <= 2 and math.isfinite(p.jump_d2) and \
         _translation_d2(best.pose, prior_cov_local) > p.jump_d2
 
@@ -569,8 +571,7 @@ def _prior_cost(fit: _Fit, prior_cov_local: np.ndarray, p: RegistrationParams) -
     the translation's plus ``turn_cost``."""
     if fit.matched < 2 or not math.isfinite(p.turn_cost):
         return fit.prior_d2
-    xy = fit.pose[:2]
-    translation = float(xy @ np.linalg.solve(prior_cov_local[:2, :2], xy))
+    translation = _translation_d2(fit.pose, prior_cov_local)
     if translation > p.turn_translation_d2:
         return fit.prior_d2
     return min(fit.prior_d2, translation + p.turn_cost)
