@@ -18,7 +18,10 @@ the sensor, not about a far world origin), then
    rotations, two non-parallel correspondences of the longest scan lines fix (x, y)
    (linear: r_ref = +-r_scan + n_ref . t); every hypothesis is scored by the scan line
    length that agrees with the reference (r/alpha gate AND extent overlap), the best are
-   refined, and the prior breaks near-ties.
+   refined, and the prior breaks near-ties. The prior counts as a mixture whose rare part is
+   a turn on the spot of any angle: a fit two lines fix that turned but hardly moved costs
+   its translation's distance plus ``turn_cost``, so a sudden turn is not dropped by the
+   prior's gate while a jump of the same Mahalanobis distance still is.
 
 Refinement: Gauss-Newton on the squared distances of the scan's readings (or, without
 readings, of its segments taken as uniformly filled) to their matched reference lines,
@@ -34,7 +37,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import partial
 
 import numpy as np
 
@@ -74,6 +76,18 @@ class RegistrationParams:
         3 dof; 16.27 passes 99.9 %) are dropped, unless none is nearer.
     tie_fraction: hypotheses whose support is within this fraction of the best are ranked
         by their distance from the prior (Mahalanobis).
+    turn_cost: a fit that matched at least two lines and moved at most
+        ``turn_translation_d2`` (squared Mahalanobis distance of its translation alone) from
+        the prior costs at most that translation's distance plus this (squared Mahalanobis,
+        as ``prior_gate``): the prior as a mixture whose rare part is a turn on the spot of
+        any angle, so a sudden turn that explains the scan is not dropped by ``prior_gate``.
+    turn_translation_d2: see ``turn_cost``.
+    jump_d2: when the fast path's answer stands on its support but on at most two lines and
+        its translation alone is farther than this from the prior (squared Mahalanobis
+        distance, 2 dof: a jump), the global search runs too, and a turn on the spot (see
+        ``turn_cost``) that costs less and explains at least the fast path's support minus
+        ``turn_tie`` replaces it.
+    turn_tie: see ``jump_d2``; a fraction of the scan's line length.
     degenerate_std: metres (rotation in metres at ``lever``); the lines alone leave a
         direction unconstrained when its standard deviation exceeds this.
     lever: metres; rotation is compared with translation at this distance.
@@ -97,6 +111,10 @@ class RegistrationParams:
     refine_best: int = 4
     prior_gate: float = 16.27
     tie_fraction: float = 0.05
+    turn_cost: float = 4.0
+    turn_translation_d2: float = 0.04
+    jump_d2: float = 4.0
+    turn_tie: float = 0.1
     degenerate_std: float = 0.1
     lever: float = 1.0
     default_prior_std: tuple[float, float] = (1.0, 1.0)
@@ -111,6 +129,10 @@ class RegistrationParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"RegistrationParams.{name} must be a finite number >= 0, got {value!r}")
+        for name in ("turn_cost", "turn_translation_d2", "jump_d2", "turn_tie"):
+            value = getattr(self, name)
+            if math.isnan(value) or value < 0:
+                raise ValueError(f"RegistrationParams.{name} must be a number >= 0 (inf: off), got {value!r}")
         if not 0.0 <= self.accept_support <= 1.0:
             raise ValueError(f"RegistrationParams.accept_support must be a fraction in [0, 1], got {self.accept_support!r}")
         for name in ("iterations", "rotations", "anchors", "refine_best"):
@@ -384,8 +406,8 @@ def _hypotheses(scan: _Scan, ref: _Reference, p: RegistrationParams) -> np.ndarr
     hist = np.bincount(index, weights=weight, minlength=bins)
     smooth = hist + 0.5 * (np.roll(hist, 1) + np.roll(hist, -1))
     peaks = np.flatnonzero((smooth >= np.roll(smooth, 1)) & (smooth > np.roll(smooth, -1)) & (smooth > 0))
-    peaks = peaks[np.argsort(-smooth[peaks])][: p.rotations]
-    anchors = np.argsort(-scan.length)[: p.anchors]
+    peaks = peaks[np.argsort(-smooth[peaks], kind="stable")][: p.rotations]
+    anchors = np.argsort(-scan.length, kind="stable")[: p.anchors]
     out = [np.zeros((1, 3))]
     near = p.alpha_gate + p.rotation_bin
     for b in peaks:
@@ -475,8 +497,9 @@ def register(scan: LineSet, reference: LineSet, prior=(0.0, 0.0, 0.0), prior_cov
     widen = (p.prior_sigmas * math.sqrt(prior_cov_local[2, 2]),
              p.prior_sigmas * math.sqrt(max(prior_cov_local[0, 0], prior_cov_local[1, 1])))
     best = _refine(lines, ref, np.zeros(3), prior_info, p, widen)
-    if best.support < p.accept_support:
-        best = _global_search(lines, ref, best, prior_info, p, _refine)
+    jumped = _jumped(best, prior_cov_local, p)
+    if best.support < p.accept_support or jumped:
+        best = _global_search(lines, ref, best, prior_info, prior_cov_local, p, jumped)
     info_lines = best.info
     cov_local = np.linalg.inv(info_lines + prior_info)
     cov_local = 0.5 * (cov_local + cov_local.T)
@@ -489,18 +512,69 @@ def register(scan: LineSet, reference: LineSet, prior=(0.0, 0.0, 0.0), prior_cov
                   best.support)
 
 
-def _global_search(lines: _Scan, ref: _Reference, best: _Fit, prior_info: np.ndarray, p: RegistrationParams,
-                   refine, score=None) -> _Fit:
+def _global_search(lines: _Scan, ref: _Reference, best: _Fit, prior_info: np.ndarray, prior_cov_local: np.ndarray,
+                   p: RegistrationParams, jumped: bool = False) -> _Fit:
     """The best of the fast path's fit ``best`` and the refined hypotheses of the rotation
-    votes (see the module docstring); ``score``: :func:`_score` or its compiled twin."""
+    votes (see the module docstring); after a jump (``jumped``) a turn on the spot or ``best``."""
     hyps = _hypotheses(lines, ref, p)
-    scores = (score or _score)(lines, ref, hyps, p)
+    scores = _score(lines, ref, hyps, p)
     order = np.argsort(-scores, kind="stable")[: p.refine_best]
-    fits = [best] + [refine(lines, ref, hyps[k], prior_info, p) for k in order]
-    plausible = [f for f in fits if f.prior_d2 <= p.prior_gate] or fits
-    top = max(f.support for f in plausible)
-    near = [f for f in plausible if f.support >= top - p.tie_fraction]
-    return min(near, key=lambda f: f.prior_d2)
+    candidates = [_refine(lines, ref, hyps[k], prior_info, p) for k in order]
+    return (_turn_instead if jumped else _choose)(best, candidates, prior_cov_local, p)
+
+
+def _choose(best: _Fit, candidates: list[_Fit], prior_cov_local: np.ndarray, p: RegistrationParams) -> _Fit:
+    """The fit kept of the fast path's ``best`` and the global search's ``candidates``
+    (``prior_cov_local``: the prior's covariance in its own frame): the best supported of
+    those within ``prior_gate`` of the prior (all, when none is), the cheapest breaking
+    near-ties; distances from the prior as :func:`_prior_cost` gives them."""
+    fits = [best, *candidates]
+    cost = [_prior_cost(f, prior_cov_local, p) for f in fits]
+    plausible = [k for k in range(len(fits)) if cost[k] <= p.prior_gate] or list(range(len(fits)))
+    top = max(fits[k].support for k in plausible)
+    near = [k for k in plausible if fits[k].support >= top - p.tie_fraction]
+    return fits[min(near, key=lambda k: cost[k])]
+
+
+def _translation_d2(pose, cov) -> float:
+    """The squared Mahalanobis distance of ``pose``'s translation (prior frame) under the xy
+    block of ``cov`` (the prior's covariance in its own frame), in scalar arithmetic."""
+    a, b, d = float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])
+    x, y = float(pose[0]), float(pose[1])
+    return (d * x * x - 2 * b * x * y + a * y * y) / (a * d - b * b)
+
+
+def _jumped(best: _Fit, prior_cov_local: np.ndarray, p: RegistrationParams) -> bool:
+    """Whether the fast path's fit ``best`` stands on its support but only by a jump: at
+    most two lines (no third to confirm it) and its translation farther than ``jump_d2``
+    from the prior."""
+    return best.support >= p.accept_support and best.matched <= 2 and math.isfinite(p.jump_d2) and \
+        _translation_d2(best.pose, prior_cov_local) > p.jump_d2
+
+
+def _turn_instead(best: _Fit, candidates: list[_Fit], prior_cov_local: np.ndarray, p: RegistrationParams) -> _Fit:
+    """After a jump of the fast path (``best``): the best supported turn on the spot among the
+    global search's ``candidates`` that costs less (:func:`_prior_cost`) and explains at least
+    ``best``'s support minus ``turn_tie``; ``best`` when there is none."""
+    limit = _prior_cost(best, prior_cov_local, p)
+    turns = []
+    for fit in candidates:
+        cost = _prior_cost(fit, prior_cov_local, p)
+        if cost < fit.prior_d2 and cost < limit and fit.support >= best.support - p.turn_tie:
+            turns.append(fit)
+    return max(turns, key=lambda f: f.support) if turns else best
+
+
+def _prior_cost(fit: _Fit, prior_cov_local: np.ndarray, p: RegistrationParams) -> float:
+    """A fit's squared Mahalanobis distance from the prior; for a turn on the spot (at
+    least two lines matched, the translation alone within ``turn_translation_d2``) at most
+    the translation's plus ``turn_cost``."""
+    if fit.matched < 2 or not math.isfinite(p.turn_cost):
+        return fit.prior_d2
+    translation = _translation_d2(fit.pose, prior_cov_local)
+    if translation > p.turn_translation_d2:
+        return fit.prior_d2
+    return min(fit.prior_d2, translation + p.turn_cost)
 
 
 # --------------------------------------------------------------------------- compiled path
@@ -522,8 +596,7 @@ def _load():
                             lines.point_line[: len(points)], lines.n_points)
             prepared = _prepare_scan_compiled(_registration_numba, probe, 0.005)
             ref = _prepare_reference_compiled(_registration_numba, lines, np.array([0.1, 0.1, 0.05]))
-            _refine_compiled(_registration_numba, prepared, ref, np.zeros(3), np.eye(3), RegistrationParams(), (0.1, 0.1))
-            _score_compiled(_registration_numba, prepared, ref, np.zeros((2, 3)), RegistrationParams())
+            _global_candidates_compiled(_registration_numba, prepared, ref, np.eye(3), RegistrationParams())
             _register_compiled(_registration_numba, probe, lines, np.array([0.1, 0.1, 0.05]), np.eye(3) * 0.01,
                                RegistrationParams())
         _finish(_registration_numba, np.zeros(3), _Fit(np.zeros(3), np.eye(3), 1.0, 3, 0.0), np.eye(3),
@@ -566,34 +639,29 @@ def _prepare_reference_compiled(kernels, reference: LineSet, prior: np.ndarray) 
     return _Reference(alpha, r, normal, lo, hi, var_r, length)
 
 
-def _refine_compiled(kernels, scan: _Scan, ref: _Reference, start: np.ndarray, prior_info: np.ndarray,
-                     p: RegistrationParams, widen: tuple[float, float] = (0.0, 0.0)) -> _Fit:
-    pose, info, support, matched = kernels.refine(
-        scan.alpha, scan.r, scan.ends, scan.length, scan.count, scan.m1, scan.m2, scan.sigma2, ref.alpha, ref.r,
-        ref.normal, ref.lo, ref.hi, ref.var_r, np.asarray(start, dtype=float), np.ascontiguousarray(prior_info),
-        p.alpha_gate, p.r_gate, p.extent_margin, p.robust_scale, p.iterations, float(widen[0]), float(widen[1]))
-    return _Fit(pose, info, float(support), int(matched), float(pose @ prior_info @ pose))
-
-
 def _register_compiled(kernels, scan: LineSet, reference: LineSet, prior: np.ndarray, prior_covariance,
                        p: RegistrationParams) -> Motion:
     """:func:`register` on the compiled path: the fast path in one kernel call (prior,
     preparation, refinement, covariance, degeneracy); the global search, when the fast
-    path's answer does not stand, as on the numpy path."""
+    path's answer does not stand, in another (`_registration_numba.global_candidates`), the
+    choice among the fits as on the numpy path (:func:`_choose`)."""
     cov = _prior_covariance(prior_covariance, p)
-    pose, covariance, local, info, support, matched, prior_d2, weakest = kernels.fast_path(
+    pose, covariance, local, info, support, matched, prior_d2, weakest, prepared = kernels.fast_path(
         _f64(scan.alpha), _f64(scan.r), _f64(scan.segments), _i64(scan.segment_line), _f64(scan.points),
         _i64(scan.point_line), _i64(scan.n_points), _f64(reference.alpha), _f64(reference.r),
         _f64(reference.covariance), _f64(reference.segments), _i64(reference.segment_line), float(prior[0]),
         float(prior[1]), float(prior[2]), np.ascontiguousarray(cov), p.sigma_floor, p.alpha_gate, p.r_gate,
         p.extent_margin, p.prior_sigmas, p.robust_scale, p.iterations, p.lever)
-    if support < p.accept_support:
-        prior_cov_local, prior_info = _prior_information(prior, prior_covariance, p)
-        lines = _prepare_scan_compiled(kernels, scan, p.sigma_floor)
-        ref = _prepare_reference_compiled(kernels, reference, prior)
-        best = _Fit(local, info, float(support), int(matched), float(prior_d2))
-        chosen = _global_search(lines, ref, best, prior_info, p, partial(_refine_compiled, kernels),
-                                partial(_score_compiled, kernels))
+    best = _Fit(local, info, float(support), int(matched), float(prior_d2))
+    jumped = _jumped(best, prepared[13], p)
+    if support < p.accept_support or jumped:
+        ends, length, count, m1, m2, sigma2, alpha, r, normal, lo, hi, var_r, ref_length, prior_cov_local, prior_info \
+            = prepared
+        lines = _Scan(_f64(scan.alpha), _f64(scan.r), ends, length, count, m1, m2, float(sigma2))
+        ref = _Reference(alpha, r, normal, lo, hi, var_r, ref_length)
+        candidates = _global_candidates_compiled(kernels, lines, ref, prior_info, p)
+        chosen = _turn_instead(best, candidates, prior_cov_local, p) if jumped else \
+            _choose(best, candidates, prior_cov_local, p)
         if chosen is not best:
             pose, covariance, weakest = _finish(kernels, prior, chosen, prior_info, p)
         support, matched = chosen.support, chosen.matched
@@ -601,9 +669,16 @@ def _register_compiled(kernels, scan: LineSet, reference: LineSet, prior: np.nda
     return Motion(float(pose[0]), float(pose[1]), float(pose[2]), covariance, degenerate, int(matched), float(support))
 
 
-def _score_compiled(kernels, scan: _Scan, ref: _Reference, poses: np.ndarray, p: RegistrationParams) -> np.ndarray:
-    return kernels.score(scan.alpha, scan.r, scan.ends, scan.length, ref.alpha, ref.r, ref.normal, ref.lo, ref.hi,
-                         np.ascontiguousarray(poses, dtype=np.float64), p.alpha_gate, p.r_gate, p.extent_margin)
+def _global_candidates_compiled(kernels, scan: _Scan, ref: _Reference, prior_info: np.ndarray,
+                                p: RegistrationParams) -> list[_Fit]:
+    """The global search's refined hypotheses in one kernel call (`_registration_numba.global_candidates`)."""
+    poses, infos, supports, matched = kernels.global_candidates(
+        scan.alpha, scan.r, scan.ends, scan.length, scan.count, scan.m1, scan.m2, scan.sigma2, ref.alpha, ref.r,
+        ref.normal, ref.lo, ref.hi, ref.var_r, ref.length, np.ascontiguousarray(prior_info), p.alpha_gate, p.r_gate,
+        p.extent_margin, p.robust_scale, p.iterations, p.rotation_bin, p.rotations, p.anchors, p.min_pair_angle,
+        p.max_step, p.refine_best)
+    return [_Fit(pose, info, float(support), int(hits), float(pose @ prior_info @ pose))
+            for pose, info, support, hits in zip(poses, infos, supports, matched, strict=True)]
 
 
 def _finish(kernels, prior: np.ndarray, fit: _Fit, prior_info: np.ndarray, p: RegistrationParams):

@@ -241,3 +241,108 @@ def test_the_compiled_score_gives_the_numpy_score():
                         poses, p.alpha_gate, p.r_gate, p.extent_margin)
     assert np.allclose(got, expected, rtol=1e-12, atol=1e-12)
     assert got[0] == pytest.approx(lines.length.sum()) and got[1] < got[0]  # all agrees at the truth only
+
+
+def test_the_compiled_global_search_gives_the_numpy_hypotheses_and_fits():
+    pytest.importorskip("numba")
+    from mapping import _registration_numba as kernels
+    from mapping.registration import (
+        _global_candidates_compiled,
+        _hypotheses,
+        _prepare_reference,
+        _prepare_scan,
+        _refine,
+        _score,
+    )
+
+    rng = np.random.default_rng(8)
+    p = RegistrationParams()
+    # the room, and the room beside three copies of itself (a reference of 36 lines: more
+    # than 128 votes near a rotation peak, numpy's pairwise summation beyond one block)
+    copies = np.concatenate([ROOM + offset for offset in ((0, 0), (9, 0), (0, 8), (9, 8))])
+    for segments in (ROOM, copies):
+        scan = lineset(ROOM, (2.8, 2.1, 1.1), noise=0.005, rng=rng)
+        reference = lineset(segments, r_sigma=0.01)
+        prior = np.array([2.0, 1.5, 0.2])
+        lines, ref = _prepare_scan(scan, p.sigma_floor), _prepare_reference(reference, prior)
+        expected = _hypotheses(lines, ref, p)
+        got = kernels.hypotheses(lines.alpha, lines.r, lines.length, ref.alpha, ref.r, ref.normal, ref.length,
+                                 p.alpha_gate, p.rotation_bin, p.rotations, p.anchors, p.min_pair_angle, p.max_step)
+        assert len(expected) > 10 and np.array_equal(got, expected)  # the same poses, in the same order
+        prior_info = np.diag([4.0, 4.0, 3.0])
+        order = np.argsort(-_score(lines, ref, expected, p), kind="stable")[: p.refine_best]
+        fits = _global_candidates_compiled(kernels, lines, ref, prior_info, p)
+        assert len(fits) == p.refine_best
+        for k, fit in zip(order, fits, strict=True):
+            numpy_fit = _refine(lines, ref, expected[k], prior_info, p)
+            assert np.allclose(fit.pose, numpy_fit.pose, atol=1e-9)
+            assert (fit.matched, fit.support) == (numpy_fit.matched, pytest.approx(numpy_fit.support))
+
+
+def test_the_compiled_sum_adds_in_numpys_order():
+    pytest.importorskip("numba")
+    from mapping._registration_numba import _pairwise_sum
+
+    rng = np.random.default_rng(2)
+    for n in (0, 1, 7, 8, 9, 127, 128, 129, 300, 1031):
+        x = rng.normal(size=n) * 10.0 ** rng.uniform(-6, 6, size=n)  # wide magnitudes: order shows in the bits
+        assert _pairwise_sum(x, n) == x.sum()
+
+
+def test_a_sudden_turn_on_the_spot_is_found_though_the_prior_says_straight_on():
+    # The synthetic path's corners: the sensor turns 90 degrees between two scans while the
+    # constant-velocity prior (0.3 m, 15 deg) expects no turn, 6 sigma away: beyond
+    # prior_gate, where only the turn's own rule (turn_cost) keeps the hypothesis.
+    truth = (3.0, 2.0, math.pi / 2)
+    prior, cov = (3.0, 2.0, 0.0), np.diag([0.09, 0.09, math.radians(15.0) ** 2])
+    scan, reference = lineset(ROOM, truth), lineset(ROOM, r_sigma=0.01)
+    for compiled in (False, True):
+        if compiled:
+            pytest.importorskip("numba")
+        motion = register(scan, reference, prior=prior, prior_covariance=cov, compiled=compiled)
+        assert np.all(error(motion, truth) < [0.01, math.radians(0.2)]), motion.pose
+        # without the rule the turn is out of reach: the prior's straight-on answer stands
+        strict = register(scan, reference, prior=prior, prior_covariance=cov, compiled=compiled,
+                          params=RegistrationParams(turn_cost=math.inf))
+        assert error(strict, truth)[1] > math.radians(45), strict.pose
+
+
+def test_only_a_turn_on_the_spot_that_two_lines_fix_is_cheap():
+    from mapping.registration import _Fit, _prior_cost
+
+    p = RegistrationParams()
+    cov = np.diag([0.09, 0.09, math.radians(15.0) ** 2])
+    info = np.linalg.inv(cov)
+
+    def cost(pose, matched):
+        pose = np.asarray(pose, float)
+        return _prior_cost(_Fit(pose, np.eye(3), 1.0, matched, float(pose @ info @ pose)), cov, p)
+
+    turn = (0.03, -0.02, math.pi / 2)
+    assert cost(turn, 2) == pytest.approx(p.turn_cost + (0.03 ** 2 + 0.02 ** 2) / 0.09)
+    assert cost(turn, 1) == pytest.approx(36.0 + (0.03 ** 2 + 0.02 ** 2) / 0.09)   # one line fixes no turn
+    assert cost((1.8, 0.0, math.pi / 2), 3) == pytest.approx(36.0 + 36.0)          # a jump is no turn on the spot
+    assert cost((0.05, 0.0, 0.05), 3) == pytest.approx(0.05 ** 2 / 0.09 + 0.05 ** 2 / cov[2, 2])  # small: as it is
+
+
+def test_after_a_jump_a_turn_on_the_spot_that_explains_nearly_as_much_wins():
+    # The synthetic path's corner at scan 728: the fast path explains 0.65 of the scan by a
+    # 0.78 m jump (2.6 sigma); a 79 deg turn on the spot explains 0.57 and costs less.
+    from mapping.registration import _Fit, _jumped, _turn_instead
+
+    p = RegistrationParams()
+    cov = np.diag([0.09, 0.09, math.radians(15.0) ** 2])
+    info = np.linalg.inv(cov)
+
+    def fit(pose, support, matched=2):
+        pose = np.asarray(pose, float)
+        return _Fit(pose, np.eye(3), support, matched, float(pose @ info @ pose))
+
+    jump = fit((-0.78, 0.27, -0.197), 0.65)
+    turn = fit((-0.026, -0.021, 1.371), 0.57)
+    assert _jumped(jump, cov, p) and not _jumped(turn, cov, p)
+    assert not _jumped(fit((-0.78, 0.27, -0.197), 0.5), cov, p)          # a poor fit: the search runs anyway
+    assert _turn_instead(jump, [fit((1.8, 0.0, 0.0), 0.9), turn], cov, p) is turn
+    assert _turn_instead(jump, [fit(turn.pose, 0.50)], cov, p) is jump      # explains too little
+    assert _turn_instead(jump, [fit(turn.pose, 0.57, matched=1)], cov, p) is jump  # one line fixes no turn
+    assert _turn_instead(jump, [fit((0.5, 0.0, 1.371), 0.9)], cov, p) is jump      # moved: no turn on the spot
