@@ -19,6 +19,7 @@ from service.benchmark.tracking import (
     RealTracking,
     identity_stats,
     line_walls,
+    live_map,
     map_in_scan_frame,
     map_on_line_rays,
     read_pose_log,
@@ -161,6 +162,27 @@ def test_the_maps_figures_equal_the_lines_when_the_map_is_those_lines():
     assert shifted.summary()["rmse_mm"] > 2 * e["rmse_mm"]
 
 
+def test_the_live_map_is_the_published_map_within_reach_placed_at_the_scan():
+    from mapping.mapper import LineMapper
+
+    ranges, angles, _ = _two_wall_scan()
+    lines = [_line(ranges, angles, range(0, 60)), _line(ranges, angles, range(60, 100))]
+    pose = np.array([4.0, -1.5, 2.2])
+    mapper = LineMapper()
+    mapper.update(lines, ranges, angles, stamp=0.0, sequence=0, pose=pose)
+    assert live_map(mapper, pose, 30.0) == []  # a wall seen once is not confirmed yet: not published
+    mapper.update(lines, ranges, angles, stamp=0.1, sequence=1, pose=pose)
+    live = live_map(mapper, pose, 30.0)
+    assert not mapper.map._shared  # read without making the next (timed) update copy the state
+    published = map_in_scan_frame(mapper.map_lines(), pose)
+    got, want = ray_errors(ranges, angles, live, 30.0), ray_errors(ranges, angles, published, 30.0)
+    assert np.array_equal(got[1], want[1]) and np.allclose(got[0], want[0], equal_nan=True)
+    assert np.isfinite(got[0]).mean() > 0.9 and np.nanmax(np.abs(got[0])) < 0.01
+    assert len(live_map(mapper, pose, math.inf)) == 2
+    assert live_map(mapper, pose, 1.5) == []  # both walls are 2 m and more from the sensor
+    assert len(live_map(mapper, compose(pose, (-2.5, 0.0, 0.0)), 1.5)) == 1  # beside wall 2 (x = -3)
+
+
 def test_the_map_on_the_lines_rays_leaves_out_clutter_no_line_explains():
     # A person (beams 20..29) 1 m in front of wall 1; the lines skip those beams, the map does not.
     ranges, angles, _ = _two_wall_scan()
@@ -196,12 +218,18 @@ def test_real_bars_judge_the_odometry_prior_against_raw_odometry_and_the_map_aga
     on_lines = ConsistencyTally()
     on_lines.add(*map_on_line_rays(*(ray_errors(ranges + 0.01, angles, lines, 30.0)[0],) * 2), lines)
     res = RealTracking("log", rpe={"odom+lines": half, "lines": raw, "odometry": raw},
-                       map_tally=lines_tally, lines_tally=lines_tally, map_on_lines_tally=on_lines)
-    assert [ok for _, _, ok in real_bars(res)] == [True] * 6
+                       map_tally=lines_tally, lines_tally=lines_tally, map_on_lines_tally=on_lines,
+                       live_tally=lines_tally, live_on_lines_tally=on_lines)
+    assert [ok for _, _, ok in real_bars(res)] == [True] * 10
     res.rpe["odom+lines"] = (np.full(5, 0.021), np.full(5, 0.004), travelled)  # 0.525x: above the bar
-    res.map_tally = res.map_on_lines_tally = empty_map  # a map no ray meets: f 0, no RMSE
+    res.map_tally = res.map_on_lines_tally = empty_map  # a final map no ray meets: f 0, no RMSE
     verdicts = [ok for _, _, ok in real_bars(res)]
-    assert verdicts == [False, True, None, False, None, False]
+    assert verdicts == [False, True, None, False, None, False] + [True] * 4  # the live map keeps its own
+    res.live_tally = res.live_on_lines_tally = empty_map
+    names = [name for name, _, _ in real_bars(res)]
+    assert [ok for _, _, ok in real_bars(res)][6:] == [None, False, None, False]
+    assert all("live map (right after each scan)" in n for n in names[6:])
+    assert not any("live" in n for n in names[:6])
     assert real_bars(RealTracking("x", reason="a device capture: no poses")) == []
 
 
@@ -269,14 +297,20 @@ def test_real_run_on_a_few_scans_of_a_log(shared_data):
     assert res.map_tally.scans == res.lines_tally.scans == 4
     assert res.lines_tally.summary()["f"] > 0.5
     bars = real_bars(res)
-    assert [name.split(": ", 1)[0] for name, _, _ in bars] == ["intel-lab.clf.gz"] * 6
+    assert [name.split(": ", 1)[0] for name, _, _ in bars] == ["intel-lab.clf.gz"] * 10
     on = res.map_on_lines_tally.summary()
     assert res.map_on_lines_tally.valid == res.lines_tally.hits  # judged on exactly the lines' rays
     assert res.map_on_lines_tally.hits <= res.map_tally.hits and 0.0 < on["f"] <= 1.0
+    assert res.live_tally.scans == res.live_on_lines_tally.scans == 4
+    assert res.live_on_lines_tally.valid == res.lines_tally.hits
+    assert res.live_on_lines_tally.hits <= res.live_tally.hits
+    assert res.live_tally.hits < res.map_tally.hits  # the first scan's live map is empty (nothing confirmed)
     text = format_tracking_real([res], ["x.bin (a device capture: no poses)"])
     assert "| intel-lab.clf.gz | odom+lines | 3 |" in text and "| intel-lab.clf.gz | odometry | 3 |" in text
     assert "| intel-lab.clf.gz | map (final, corrected poses), all rays | 4 |" in text
     assert "| intel-lab.clf.gz | map (final, corrected poses), the lines' rays | 4 |" in text
+    assert "| intel-lab.clf.gz | map (live: right after each scan), all rays | 4 |" in text
+    assert "| intel-lab.clf.gz | map (live: right after each scan), the lines' rays | 4 |" in text
     assert "Not applicable: x.bin (a device capture: no poses)." in text
 
 

@@ -384,18 +384,24 @@ def format_tracking_real(results, skipped: Sequence[str] = ()) -> str:
             "including rays whose return is clutter, a person or a door in front of a wall, which no line model "
             "explains, while the scan's lines meet only the rays they explain) and *the lines' rays* (only the rays "
             "the scan's own lines meet: the map's RMSE over those it meets, beside the lines' over the same rays, "
-            "and f = the share of those rays the map meets, 1 for the lines themselves).", "",
+            "and f = the share of those rays the map meets, 1 for the lines themselves). "
+            "The *live* rows, a second view with verdicts of their own: the same map as published right after each "
+            "scan was added (what a subscriber sees at that moment: confirmed and dormant tracks, not yet carved by the "
+            "later scans, a wall seen once not yet confirmed), ray cast from that scan at its corrected pose; only "
+            "its tracks within the laser's maximum range of the sensor are cast.", "",
             "| log | what | scans | ray-cast RMSE (mm) | f | rays \\|dr\\| > 0.5 m per scan | "
             "RMSE of \\|dr\\| <= 0.5 m (mm) | segments/scan | map lines |", "|---|---|---|---|---|---|---|---|---|"]
     for r in applicable:
         for what, tally in (("map (final, corrected poses), all rays", r.map_tally),
                             ("map (final, corrected poses), the lines' rays", r.map_on_lines_tally),
+                            ("map (live: right after each scan), all rays", r.live_tally),
+                            ("map (live: right after each scan), the lines' rays", r.live_on_lines_tally),
                             ("per-scan lines", r.lines_tally)):
             s = tally.summary()
             out.append(f"| {r.name} | {what} | {s['scans']} | {cell(s['rmse_mm'], '{:.1f}')} | {cell(s['f'], '{:.3f}')} | "
                        f"{cell(s['far_per_scan'])} | {cell(s['rmse_near_mm'], '{:.1f}')} | "
                        f"{cell(s['segments_per_scan'], '{:.1f}')} | "
-                       f"{r.map_lines if tally is not r.lines_tally else '-'} |")
+                       f"{r.map_lines if tally in (r.map_tally, r.map_on_lines_tally) else '-'} |")
     out += ["", "| time per scan, same run | log | median (ms) | p90 (ms) | median / WSAC's |", "|---|---|---|---|---|"]
     for r in applicable:
         e = times_summary(r.extract_times)

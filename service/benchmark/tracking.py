@@ -22,7 +22,8 @@ corrected ``FLASER`` poses runs three mappers (odometry as prior, lines alone, c
 poses trusted). The relative pose error between consecutive scans against the corrected
 poses is measured for the first two and for the raw odometry itself; the trusted-pose
 mapper's final map is ray cast from every scan at its corrected pose (the PLE tally of
-:mod:`service.benchmark.real_logs`) beside the scan's own lines.
+:mod:`service.benchmark.real_logs`) beside the scan's own lines; so is its *live* map, the
+map as published right after that scan was added (what a subscriber sees at that moment).
 
 Sensor poses are ``compose(robot pose, (0, 0, -pi/2))`` (the scan frame has x to the
 device's right, y forward; a robot pose has x forward).
@@ -67,6 +68,8 @@ MIN_SCANS_FOR_SWITCHES = 1000
 #: Pose sources of the real-log runs, in table order: the mapper with the odometry prior,
 #: the mapper with lines alone, and the raw odometry (no mapper).
 REAL_SOURCES = ("odom+lines", "lines", "odometry")
+#: The live map's name in the bars: the map right after each scan was added, ray cast from that scan.
+LIVE_MAP = "live map (right after each scan)"
 
 
 def sensor_pose(robot_pose) -> np.ndarray:
@@ -262,15 +265,25 @@ class PlacedLine:
 def map_in_scan_frame(map_lines, pose) -> list[PlacedLine]:
     """The segments of ``map_lines`` (:class:`mapping.linemap.MapLine`, world frame) in the
     scan frame whose pose in the world is ``pose`` (x m, y m, theta rad)."""
+    return [_placed(line.segments, pose) for line in map_lines]
+
+
+def reference_in_scan_frame(reference, pose) -> list[PlacedLine]:
+    """The segments of ``reference`` (:class:`mapping.lineset.LineSet`, world frame: what
+    `mapping.linemap.LineMap.reference` returns, the same segments as its ``map_lines()``), one
+    :class:`PlacedLine` per line, in the scan frame whose pose in the world is ``pose``."""
+    bounds = np.searchsorted(reference.segment_line, np.arange(len(reference) + 1))
+    return [_placed(reference.segments[bounds[k]:bounds[k + 1]], pose) for k in range(len(reference))]
+
+
+def _placed(segments, pose) -> PlacedLine:
+    """World-frame segments ((k, 2, 2) end points, metres) in the scan frame at ``pose``."""
     x, y, theta = (float(v) for v in pose)
     c, s = math.cos(theta), math.sin(theta)
     to_scan = np.array([[c, s], [-s, c]])  # R(theta)^T
     empty = np.zeros(0, dtype=np.intp)
-    out = []
-    for line in map_lines:
-        segs = (np.asarray(line.segments, dtype=float).reshape(-1, 2, 2) - (x, y)) @ to_scan.T
-        out.append(PlacedLine(tuple(Segment(start=seg[0], end=seg[1], indices=empty) for seg in segs)))
-    return out
+    segs = (np.asarray(segments, dtype=float).reshape(-1, 2, 2) - (x, y)) @ to_scan.T
+    return PlacedLine(tuple(Segment(start=seg[0], end=seg[1], indices=empty) for seg in segs))
 
 
 # --------------------------------------------------------------------------- synthetic path
@@ -383,7 +396,10 @@ class RealTracking:
     ``map_tally`` / ``lines_tally`` the ray-cast tallies (:class:`ConsistencyTally`) of the final
     map and of the per-scan lines over every valid ray; ``map_on_lines_tally`` the final map's
     over the rays the scan's own lines explain (its ``valid`` counts those rays, so its f is the
-    share of them the map meets: :func:`map_on_line_rays`);
+    share of them the map meets: :func:`map_on_line_rays`); ``live_tally`` /
+    ``live_on_lines_tally`` the same two of the *live* map (the trusted-pose mapper's map right
+    after each scan was added, ray cast from that scan: what a subscriber sees then; its tracks
+    within the laser's reach, :func:`live_map`);
     ``update_times`` {source: [s]}; ``extract_times`` [s]."""
 
     name: str
@@ -396,6 +412,8 @@ class RealTracking:
     map_tally: ConsistencyTally = field(default_factory=ConsistencyTally)
     lines_tally: ConsistencyTally = field(default_factory=ConsistencyTally)
     map_on_lines_tally: ConsistencyTally = field(default_factory=ConsistencyTally)
+    live_tally: ConsistencyTally = field(default_factory=ConsistencyTally)
+    live_on_lines_tally: ConsistencyTally = field(default_factory=ConsistencyTally)
     map_lines: int = 0
     update_times: dict = field(default_factory=dict)
     extract_times: list = field(default_factory=list)
@@ -453,12 +471,23 @@ def map_on_line_rays(map_dr: np.ndarray, line_dr: np.ndarray) -> tuple[np.ndarra
     return np.where(rays, map_dr, np.nan), rays
 
 
+def live_map(mapper, pose, max_range: float) -> list[PlacedLine]:
+    """The map of ``mapper`` (:class:`mapping.mapper.LineMapper`) as published now, in the
+    scan frame at ``pose`` (the sensor's, world frame): its tracks with some extent within
+    ``max_range`` metres of the sensor (no ray of the laser meets the others before its
+    maximum range; inf: every track). Read with `mapping.linemap.LineMap.reference`, which
+    copies the state and leaves it unshared, so the next update is not made to copy it."""
+    near = {} if not math.isfinite(max_range) else {"near": (float(pose[0]), float(pose[1])), "radius": max_range}
+    return reference_in_scan_frame(mapper.map.reference(**near), pose)
+
+
 def run_real_tracking(logs: Sequence[PoseLog], progress: bool = True, mapper_params=None) -> list[RealTracking]:
     """Per log: WSAC's lines of every scan, fed to a mapper with the raw odometry as prior,
     one with lines alone and one given the corrected poses; the relative pose errors of the
     first two and of the raw odometry against the corrected poses; the PLE tally of each
     scan's lines and of the trusted-pose mapper's final map placed at the scan's corrected pose,
-    over every valid ray and over the rays the scan's lines explain (:func:`map_on_line_rays`)."""
+    over every valid ray and over the rays the scan's lines explain (:func:`map_on_line_rays`);
+    the same two of its live map (:func:`live_map`) right after each scan, from that scan."""
     from mapping import extract_lines
     from mapping.mapper import LineMapper
 
@@ -499,6 +528,10 @@ def run_real_tracking(logs: Sequence[PoseLog], progress: bool = True, mapper_par
                     res.update_times[name].append(time.perf_counter() - t0)
                     if name in estimated:
                         estimated[name].append(step.pose.xytheta)
+                live = live_map(mappers["log"], truth[i], log.max_range)  # untimed
+                live_dr, live_valid = ray_errors(scan.ranges, scan.angles, live, log.max_range)
+                res.live_tally.add(live_dr, live_valid, live)
+                res.live_on_lines_tally.add(*map_on_line_rays(live_dr, dr), live)
                 bar.update(1)
             final = mappers["log"].map_lines()
             res.map_lines = len(final)
@@ -518,7 +551,8 @@ def run_real_tracking(logs: Sequence[PoseLog], progress: bool = True, mapper_par
 
 def real_bars(res: RealTracking) -> list[tuple[str, str, bool | str | None]]:
     """(bar, measured, verdict) of one real log: the odometry-prior RPE medians against raw
-    odometry's, the map's RMSE and f against the per-scan lines'."""
+    odometry's, the final map's RMSE and f against the per-scan lines' (all rays, the lines'
+    rays), then the same of the live map (:data:`LIVE_MAP`), each its own verdict."""
     if res.reason:
         return []
     o, raw = rpe_summary(*res.rpe["odom+lines"]), rpe_summary(*res.rpe["odometry"])
@@ -530,25 +564,39 @@ def real_bars(res: RealTracking) -> list[tuple[str, str, bool | str | None]]:
                     f"{_fmt(o[key], fmt)} / {_fmt(raw[key], fmt)} {unit} = "
                     + (f"{ratio:.3f}x" if not math.isnan(ratio) else "no ratio (raw odometry's median is 0)"),
                     None if math.isnan(ratio) else ratio <= BARS["rpe_ratio"]))
-    m, ln = res.map_tally.summary(), res.lines_tally.summary()
+    ln = res.lines_tally.summary()
+    out += _map_bars(res.name, "map", res.map_tally, ln)
+    out += _on_lines_bars(res.name, "map", res.map_on_lines_tally, ln)
+    out += _map_bars(res.name, LIVE_MAP, res.live_tally, ln)
+    out += _on_lines_bars(res.name, LIVE_MAP, res.live_on_lines_tally, ln)
+    return out
+
+
+def _map_bars(log: str, what: str, tally: ConsistencyTally, ln: dict) -> list[tuple[str, str, bool | None]]:
+    """The RMSE and f bars of the map ``tally`` over every valid ray against the lines' ``ln``."""
+    m = tally.summary()
     ratio = m["rmse_mm"] / ln["rmse_mm"] if ln["rmse_mm"] > 0 else math.nan
-    out.append((f"{res.name}: map ray-cast RMSE <= {BARS['map_rmse_ratio']:g} x the per-scan lines'",
-                f"{_fmt(m['rmse_mm'], '{:.1f}')} / {_fmt(ln['rmse_mm'], '{:.1f}')} mm = {_fmt(ratio)}x",
-                None if math.isnan(ratio) else ratio <= BARS["map_rmse_ratio"]))
+    out = [(f"{log}: {what} ray-cast RMSE <= {BARS['map_rmse_ratio']:g} x the per-scan lines'",
+            f"{_fmt(m['rmse_mm'], '{:.1f}')} / {_fmt(ln['rmse_mm'], '{:.1f}')} mm = {_fmt(ratio)}x",
+            None if math.isnan(ratio) else ratio <= BARS["map_rmse_ratio"])]
     ratio = m["f"] / ln["f"] if ln["f"] > 0 else math.nan
-    out.append((f"{res.name}: map f >= {BARS['map_f_ratio']:g} x the per-scan lines'",
+    out.append((f"{log}: {what} f >= {BARS['map_f_ratio']:g} x the per-scan lines'",
                 f"{_fmt(m['f'], '{:.3f}')} / {_fmt(ln['f'], '{:.3f}')} = {_fmt(ratio)}x",
                 None if math.isnan(ratio) else ratio >= BARS["map_f_ratio"]))
-    s = res.map_on_lines_tally.summary()
-    ratio = s["rmse_mm"] / ln["rmse_mm"] if ln["rmse_mm"] > 0 else math.nan
-    out.append((f"{res.name}: map ray-cast RMSE on the rays the scan's lines explain <= {BARS['map_rmse_ratio']:g} x "
-                "the lines' (same rays)",
-                f"{_fmt(s['rmse_mm'], '{:.1f}')} / {_fmt(ln['rmse_mm'], '{:.1f}')} mm = {_fmt(ratio)}x",
-                None if math.isnan(ratio) else ratio <= BARS["map_rmse_ratio"]))
-    out.append((f"{res.name}: map f on the rays the scan's lines explain >= {BARS['map_f_ratio']:g} x the lines' "
-                "(1 there)",
-                f"{_fmt(s['f'], '{:.3f}')} of those rays", None if math.isnan(s["f"]) else s["f"] >= BARS["map_f_ratio"]))
     return out
+
+
+def _on_lines_bars(log: str, what: str, tally: ConsistencyTally, ln: dict) -> list[tuple[str, str, bool | None]]:
+    """The RMSE and f bars of the map ``tally`` on the rays the scan's lines explain."""
+    s = tally.summary()
+    ratio = s["rmse_mm"] / ln["rmse_mm"] if ln["rmse_mm"] > 0 else math.nan
+    return [(f"{log}: {what} ray-cast RMSE on the rays the scan's lines explain <= {BARS['map_rmse_ratio']:g} x "
+             "the lines' (same rays)",
+             f"{_fmt(s['rmse_mm'], '{:.1f}')} / {_fmt(ln['rmse_mm'], '{:.1f}')} mm = {_fmt(ratio)}x",
+             None if math.isnan(ratio) else ratio <= BARS["map_rmse_ratio"]),
+            (f"{log}: {what} f on the rays the scan's lines explain >= {BARS['map_f_ratio']:g} x the lines' "
+             "(1 there)",
+             f"{_fmt(s['f'], '{:.3f}')} of those rays", None if math.isnan(s["f"]) else s["f"] >= BARS["map_f_ratio"])]
 
 
 def _fmt(v, fmt="{:.2f}") -> str:
