@@ -441,7 +441,23 @@ def assign_dense(cost):
     return rows, cols
 
 
-def associate(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, gate, gap):
+def lines_agree(line_r, line_a, cov, i, k, gate):
+    """Whether lines i and k are within ``gate`` (squared Mahalanobis distance of (r, alpha),
+    their covariances ``cov`` summed; the writing of k nearer i's alpha)."""
+    da = wrapped(line_a[k] - line_a[i])
+    sign = 1.0
+    flipped = wrapped(line_a[k] + math.pi - line_a[i])
+    if abs(flipped) < abs(da):
+        da, sign = flipped, -1.0
+    dr = sign * line_r[k] - line_r[i]
+    s00 = cov[i, 0, 0] + cov[k, 0, 0]
+    s01 = cov[i, 0, 1] + sign * cov[k, 0, 1]
+    s11 = cov[i, 1, 1] + cov[k, 1, 1]
+    return (s11 * dr * dr - 2.0 * s01 * dr * da + s00 * da * da) / (s00 * s11 - s01 * s01) <= gate
+
+
+def associate(line_r, line_a, line_cov, own_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, gate,
+              gap):
     """The scan's association over the gated pairs (`gate_pairs`): (lines, rows) of a
     minimum-cost assignment (a pair alone in its line and its row taken as is, the rest by
     `assign_dense`), then each line left out with its best gated row (one wall, two lines);
@@ -497,12 +513,21 @@ def associate(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr_
             pl[n_pairs], pr[n_pairs] = tangled_l[si[k]], tangled_r[sj[k]]
             n_pairs += 1
     # A line that gated but lost the assignment (a second line of a wall its first took in
-    # this scan, one each side of an occluder) joins its best track too, after the others.
+    # this scan, one each side of an occluder) joins its best track too, after the others,
+    # if it is the same surface as the line that took that track: both are in this scan's
+    # frame, so their own covariances (``own_cov``, no pose term) compare them; a step in a
+    # wall or a desk in front of it (cm apart: one track within the pose's uncertainty) is
+    # a line of its own.
     assigned = np.zeros(n_lines, np.bool_)
+    winner = np.full(n_rows, -1, np.int64)
     for k in range(n_pairs):
         assigned[pl[k]] = True
+        winner[pr[k]] = pl[k]
     for i in range(n_lines):
         if not assigned[i] and best[i] >= 0 and n_pairs < m:
+            w = winner[best[i]]
+            if w >= 0 and not lines_agree(line_r, line_a, own_cov, i, w, gate):
+                continue
             pl[n_pairs], pr[n_pairs] = i, best[i]
             n_pairs += 1
     pl, pr, ca, cb = pl[:n_pairs], pr[:n_pairs], ca[:n_cog], cb[:n_cog]
@@ -617,6 +642,22 @@ def add_pose_term(line_cov, alpha, ox, oy, pose_cov):
         out[i, 1, 0] = line_cov[i, 1, 0] + p2
         out[i, 1, 1] = line_cov[i, 1, 1] + pose_cov[2, 2]
     return out
+
+
+def seen_apart(a, b, cost, line_row, t, line_r, line_a, own_cov, gate):
+    """The merge pairs (a, b, cost) less those whose two rows this scan saw as two lines
+    that are not one surface (`lines_agree` on their own covariances ``own_cov``: one scan,
+    one pose, so the pose's uncertainty does not widen the test); ``line_row`` the row of
+    each line (t rows)."""
+    row_line = np.full(t, -1, np.int64)
+    for i in range(line_row.size):
+        row_line[line_row[i]] = i
+    keep = np.ones(a.size, np.bool_)
+    for k in range(a.size):
+        i, w = row_line[a[k]], row_line[b[k]]
+        if i >= 0 and w >= 0 and not lines_agree(line_r, line_a, own_cov, i, w, gate):
+            keep[k] = False
+    return a[keep], b[keep], cost[keep]
 
 
 def merge_candidates(rows, cog_a, cog_b, ids, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, gate, gap, ox, oy, pose_cov):
@@ -849,14 +890,15 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, 
     # cos, sin of alpha, computed once and again only for the rows whose alpha changed (`trig`)
     cached, tc, ts = np.zeros(0), np.zeros(0), np.zeros(0)
     seg_start = np.searchsorted(segment_line, np.arange(n + 1))
+    own_cov = line_cov
     if add_pose and n > 0:
         line_cov = add_pose_term(line_cov, line_a, ox, oy, pose_cov)
     if t > 0:
         predict(status, ext, ext_n, cov, var_offset, var_rotation, dormant)
     if n > 0 and t > 0:
         cached, tc, ts = trig(alpha, cached, tc, ts)
-        pl, pr, ca, cb = associate(line_r, line_a, line_cov, segs, seg_start, r, alpha, tc, ts, cov, ext, ext_n,
-                                   gate, gap)
+        pl, pr, ca, cb = associate(line_r, line_a, line_cov, own_cov, segs, seg_start, r, alpha, tc, ts, cov, ext,
+                                   ext_n, gate, gap)
     else:
         pl, pr = np.zeros(0, np.int64), np.zeros(0, np.int64)
         ca, cb = np.zeros(0, np.int64), np.zeros(0, np.int64)
@@ -894,6 +936,7 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, 
         cached, tc, ts = trig(alpha, cached, tc, ts)
         a, b, cost = merge_candidates(touched, cog_a, cog_b, ids, r, alpha, tc, ts, cov, ext, ext_n, gate, gap,
                                       ox, oy, pose_cov)
+        a, b, cost = seen_apart(a, b, cost, line_row, t, line_r, line_a, own_cov, gate)
         if a.size > 0:
             need = 0
             for k in range(a.size):

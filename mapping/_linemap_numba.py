@@ -14,7 +14,7 @@ from numba import njit
 
 from mapping import _linemap_kernel
 
-__all__ = ["KERNELS", "assign_dense", "merge_rows", "associate", "bookkeep", "carve", "fuse", "gate_pairs", "merge_pairs", "predict", "subtract", "add_pose_term", "merge_candidates",
+__all__ = ["KERNELS", "assign_dense", "merge_rows", "associate", "lines_agree", "seen_apart", "bookkeep", "carve", "fuse", "gate_pairs", "merge_pairs", "predict", "subtract", "add_pose_term", "merge_candidates",
            "mapped_lines", "widened", "extend", "carve_map", "grow", "compact", "copied", "trig",
            "update_map"]
 
@@ -36,6 +36,8 @@ merge_pairs = _namespace["merge_pairs"]
 predict = _namespace["predict"]
 assign_dense = _namespace["assign_dense"]
 associate = _namespace["associate"]
+lines_agree = _namespace["lines_agree"]
+seen_apart = _namespace["seen_apart"]
 bookkeep = _namespace["bookkeep"]
 merge_rows = _namespace["merge_rows"]
 add_pose_term = _namespace["add_pose_term"]

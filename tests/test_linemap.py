@@ -166,6 +166,20 @@ def test_two_lines_of_one_wall_in_a_scan_both_get_its_id():
     assert [m.track for m in line_map.map_lines()] == [wall] and len(line_map) == 1
 
 
+def test_two_lines_of_a_scan_a_step_apart_are_two_tracks_though_the_pose_gate_joins_them():
+    # A wall with a 15 cm step: both parts gate to the wall's track once the pose's 5 cm are
+    # added, but one scan sees them as two lines 15 sigma apart on their own covariances.
+    line_map = LineMap()
+    for _ in range(3):
+        (wall,) = line_map.update(_lines(_line(3.0, 0.5, (-3, -0.5))), origin=(0.0, 0.0, 0.0))
+    for _ in range(4):
+        ids = line_map.update(_lines(_line(3.0, 0.5, (-3, -0.5)), _line(3.15, 0.5, (0, 3))), origin=(0.0, 0.0, 0.0))
+        assert ids[0] == wall and ids[1] != wall
+    tracks = {m.track: m for m in line_map.map_lines()}
+    assert set(tracks) == {wall, int(ids[1])}
+    assert tracks[wall].r == pytest.approx(3.0, abs=0.01) and tracks[int(ids[1])].r == pytest.approx(3.15, abs=0.01)
+
+
 def test_update_in_place_unless_a_reader_holds_the_state():
     line_map = LineMap(TrackerParams(hits=1))
     for k in range(3):  # a wall seen again, and a new wall each scan (births)
