@@ -644,17 +644,21 @@ def add_pose_term(line_cov, alpha, ox, oy, pose_cov):
     return out
 
 
-def seen_apart(a, b, cost, line_row, t, line_r, line_a, own_cov, gate):
+def seen_apart(a, b, cost, line_row, line_r, line_a, own_cov, gate):
     """The merge pairs (a, b, cost) less those whose two rows this scan saw as two lines
     that are not one surface (`lines_agree` on their own covariances ``own_cov``: one scan,
     one pose, so the pose's uncertainty does not widen the test); ``line_row`` the row of
-    each line (t rows)."""
-    row_line = np.full(t, -1, np.int64)
-    for i in range(line_row.size):
-        row_line[line_row[i]] = i
+    each line."""
+    if a.size == 0:
+        return a, b, cost
     keep = np.ones(a.size, np.bool_)
     for k in range(a.size):
-        i, w = row_line[a[k]], row_line[b[k]]
+        i = w = -1
+        for q in range(line_row.size):
+            if line_row[q] == a[k]:
+                i = q
+            elif line_row[q] == b[k]:
+                w = q
         if i >= 0 and w >= 0 and not lines_agree(line_r, line_a, own_cov, i, w, gate):
             keep[k] = False
     return a[keep], b[keep], cost[keep]
@@ -936,7 +940,7 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, 
         cached, tc, ts = trig(alpha, cached, tc, ts)
         a, b, cost = merge_candidates(touched, cog_a, cog_b, ids, r, alpha, tc, ts, cov, ext, ext_n, gate, gap,
                                       ox, oy, pose_cov)
-        a, b, cost = seen_apart(a, b, cost, line_row, t, line_r, line_a, own_cov, gate)
+        a, b, cost = seen_apart(a, b, cost, line_row, line_r, line_a, own_cov, gate)
         if a.size > 0:
             need = 0
             for k in range(a.size):
