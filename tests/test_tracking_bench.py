@@ -29,6 +29,7 @@ from service.benchmark.tracking import (
     rpe_summary,
     run_real_tracking,
     run_synthetic_tracking,
+    segments_ray_errors,
     sensor_pose,
     sighted_walls,
     synthetic_bars,
@@ -162,7 +163,7 @@ def test_the_maps_figures_equal_the_lines_when_the_map_is_those_lines():
     assert shifted.summary()["rmse_mm"] > 2 * e["rmse_mm"]
 
 
-def test_the_live_map_is_the_published_map_within_reach_placed_at_the_scan():
+def test_the_live_map_is_the_published_map_within_reach():
     from mapping.mapper import LineMapper
 
     ranges, angles, _ = _two_wall_scan()
@@ -170,17 +171,45 @@ def test_the_live_map_is_the_published_map_within_reach_placed_at_the_scan():
     pose = np.array([4.0, -1.5, 2.2])
     mapper = LineMapper()
     mapper.update(lines, ranges, angles, stamp=0.0, sequence=0, pose=pose)
-    assert live_map(mapper, pose, 30.0) == []  # a wall seen once is not confirmed yet: not published
+    assert len(live_map(mapper, pose, 30.0)) == 0  # a wall seen once is not confirmed yet: not published
     mapper.update(lines, ranges, angles, stamp=0.1, sequence=1, pose=pose)
     live = live_map(mapper, pose, 30.0)
     assert not mapper.map._shared  # read without making the next (timed) update copy the state
-    published = map_in_scan_frame(mapper.map_lines(), pose)
-    got, want = ray_errors(ranges, angles, live, 30.0), ray_errors(ranges, angles, published, 30.0)
-    assert np.array_equal(got[1], want[1]) and np.allclose(got[0], want[0], equal_nan=True)
-    assert np.isfinite(got[0]).mean() > 0.9 and np.nanmax(np.abs(got[0])) < 0.01
+    published = mapper.map_lines()
+    np.testing.assert_array_equal(live.segments, np.concatenate([m.segments for m in published]))
+    dr, valid = segments_ray_errors(ranges, angles, live.segments, pose, 30.0)
+    assert np.isfinite(dr).mean() > 0.9 and np.nanmax(np.abs(dr)) < 0.01
     assert len(live_map(mapper, pose, math.inf)) == 2
-    assert live_map(mapper, pose, 1.5) == []  # both walls are 2 m and more from the sensor
+    assert len(live_map(mapper, pose, 1.5)) == 0  # both walls are 2 m and more from the sensor
     assert len(live_map(mapper, compose(pose, (-2.5, 0.0, 0.0)), 1.5)) == 1  # beside wall 2 (x = -3)
+
+
+def test_segments_ray_errors_equal_the_full_cast():
+    # Segments all around the sensor, behind it, across the scan's edges and through the
+    # bearing +-pi: leaving out those no beam can meet changes no ray's dr.
+    rng = np.random.default_rng(3)
+    angles = np.linspace(-0.2, math.pi + 0.2, 181)
+    ranges = rng.uniform(0.5, 12.0, 181)
+    ranges[::17] = np.nan
+    centres = rng.uniform(-10, 10, (400, 2))
+    heading = rng.uniform(-math.pi, math.pi, 400)
+    half = rng.uniform(0.05, 4.0, 400)[:, None] * np.stack([np.cos(heading), np.sin(heading)], axis=1)
+    world = np.stack([centres - half, centres + half], axis=1)
+    pose = np.array([1.0, -2.0, 0.7])
+    the_map = [MapLine(k, 0.0, 0.0, np.eye(2), world[k:k + 1], 1, 0.0) for k in range(len(world))]
+    want, want_valid = ray_errors(ranges, angles, map_in_scan_frame(the_map, pose), 11.0)
+    got, got_valid = segments_ray_errors(ranges, angles, world, pose, 11.0)
+    np.testing.assert_array_equal(got_valid, want_valid)
+    np.testing.assert_array_equal(got, want)
+    assert np.isfinite(got).sum() > 100
+    from service.benchmark.tracking import _facing
+
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    facing = _facing((world - pose[:2]) @ np.array([[c, -s], [s, c]]), angles)
+    assert 0.2 < facing.mean() < 0.9  # some segments were left out, not all
+    tally = ConsistencyTally()
+    tally.add_cast(got, got_valid, 7, 9)
+    assert (tally.lines, tally.segments, tally.scans) == (7, 9, 1)
 
 
 def test_the_map_on_the_lines_rays_leaves_out_clutter_no_line_explains():

@@ -44,7 +44,7 @@ import numpy as np
 from mapping.line import Segment
 from mapping.lineset import compose, wrap_angle
 from service.benchmark.progress import progress_bar
-from service.benchmark.real_logs import FAR_DR, PLETally, carmen_max_range, ray_errors
+from service.benchmark.real_logs import FAR_DR, PLETally, carmen_max_range, ray_errors, valid_rays
 from service.benchmark.synthetic import TOO_FEW, BenchConfig, sensor_params
 from service.warmup import load_tracking_kernels
 
@@ -249,6 +249,13 @@ class ConsistencyTally(PLETally):
         near = dr[np.isfinite(dr) & (np.abs(np.nan_to_num(dr, nan=np.inf)) <= FAR_DR)]
         self.sq_near_dr += float(near @ near)
 
+    def add_cast(self, dr: np.ndarray, valid: np.ndarray, n_lines: int, n_segments: int) -> None:
+        """:meth:`add` of a ray cast given as its (dr, valid) and the lines and segments
+        it cast (counts), as :func:`segments_ray_errors` returns it."""
+        self.add(dr, valid, ())
+        self.lines += n_lines
+        self.segments += n_segments
+
     def summary(self) -> dict:
         near = self.hits - self.far
         return {**super().summary(),
@@ -265,25 +272,46 @@ class PlacedLine:
 def map_in_scan_frame(map_lines, pose) -> list[PlacedLine]:
     """The segments of ``map_lines`` (:class:`mapping.linemap.MapLine`, world frame) in the
     scan frame whose pose in the world is ``pose`` (x m, y m, theta rad)."""
-    return [_placed(line.segments, pose) for line in map_lines]
-
-
-def reference_in_scan_frame(reference, pose) -> list[PlacedLine]:
-    """The segments of ``reference`` (:class:`mapping.lineset.LineSet`, world frame: what
-    `mapping.linemap.LineMap.reference` returns, the same segments as its ``map_lines()``), one
-    :class:`PlacedLine` per line, in the scan frame whose pose in the world is ``pose``."""
-    bounds = np.searchsorted(reference.segment_line, np.arange(len(reference) + 1))
-    return [_placed(reference.segments[bounds[k]:bounds[k + 1]], pose) for k in range(len(reference))]
-
-
-def _placed(segments, pose) -> PlacedLine:
-    """World-frame segments ((k, 2, 2) end points, metres) in the scan frame at ``pose``."""
     x, y, theta = (float(v) for v in pose)
     c, s = math.cos(theta), math.sin(theta)
     to_scan = np.array([[c, s], [-s, c]])  # R(theta)^T
     empty = np.zeros(0, dtype=np.intp)
-    segs = (np.asarray(segments, dtype=float).reshape(-1, 2, 2) - (x, y)) @ to_scan.T
-    return PlacedLine(tuple(Segment(start=seg[0], end=seg[1], indices=empty) for seg in segs))
+    out = []
+    for line in map_lines:
+        segs = (np.asarray(line.segments, dtype=float).reshape(-1, 2, 2) - (x, y)) @ to_scan.T
+        out.append(PlacedLine(tuple(Segment(start=seg[0], end=seg[1], indices=empty) for seg in segs)))
+    return out
+
+
+def segments_ray_errors(ranges: np.ndarray, angles: np.ndarray, world_segments: np.ndarray, pose,
+                        max_range: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`service.benchmark.real_logs.ray_errors` of world-frame segments ((S, 2, 2) end
+    points, metres) placed in the scan frame at ``pose`` (x m, y m, theta rad): the same
+    (dr, valid), cast only with the segments some beam of ``angles`` can meet (those whose
+    bearings from the sensor overlap the scan's; a segment behind the laser meets no ray)."""
+    from mapping.raycast import predicted_ranges
+
+    valid = valid_rays(ranges, max_range)
+    x, y, theta = (float(v) for v in pose)
+    c, s = math.cos(theta), math.sin(theta)
+    local = (np.asarray(world_segments, dtype=float).reshape(-1, 2, 2) - (x, y)) @ np.array([[c, -s], [s, c]])
+    local = local[_facing(local, angles)]
+    predicted = predicted_ranges(angles, local[:, 0], local[:, 1])
+    return np.where(valid & np.isfinite(predicted), np.asarray(ranges, dtype=float) - predicted, np.nan), valid
+
+
+def _facing(local: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """(S,) whether the arc of bearings each segment ((S, 2, 2), scan frame) spans from the
+    origin overlaps the arc of the beams ``angles`` (rad), ends included."""
+    b0 = np.arctan2(local[:, 0, 1], local[:, 0, 0])
+    b1 = np.arctan2(local[:, 1, 1], local[:, 1, 0])
+    width = wrap_angle(b1 - b0)
+    low = np.where(width >= 0, b0, b1)
+    width = np.abs(width)
+    first, span = float(np.min(angles)), float(np.ptp(angles))
+    start = np.mod(low - first, 2 * math.pi)  # where the segment's arc begins, from the first beam
+    slack = 1e-9
+    return (start <= span + slack) | (start + width >= 2 * math.pi - slack)
 
 
 # --------------------------------------------------------------------------- synthetic path
@@ -471,14 +499,15 @@ def map_on_line_rays(map_dr: np.ndarray, line_dr: np.ndarray) -> tuple[np.ndarra
     return np.where(rays, map_dr, np.nan), rays
 
 
-def live_map(mapper, pose, max_range: float) -> list[PlacedLine]:
-    """The map of ``mapper`` (:class:`mapping.mapper.LineMapper`) as published now, in the
-    scan frame at ``pose`` (the sensor's, world frame): its tracks with some extent within
-    ``max_range`` metres of the sensor (no ray of the laser meets the others before its
-    maximum range; inf: every track). Read with `mapping.linemap.LineMap.reference`, which
-    copies the state and leaves it unshared, so the next update is not made to copy it."""
+def live_map(mapper, pose, max_range: float):
+    """The map of ``mapper`` (:class:`mapping.mapper.LineMapper`) as published now (a
+    :class:`mapping.lineset.LineSet`, world frame: the segments its ``map_lines()`` holds):
+    its tracks with some extent within ``max_range`` metres of the sensor at ``pose`` (x m,
+    y m, theta rad; no ray of the laser meets the others before its maximum range; inf:
+    every track). Read with `mapping.linemap.LineMap.reference`, which copies the state and
+    leaves it unshared, so the next update is not made to copy it."""
     near = {} if not math.isfinite(max_range) else {"near": (float(pose[0]), float(pose[1])), "radius": max_range}
-    return reference_in_scan_frame(mapper.map.reference(**near), pose)
+    return mapper.map.reference(**near)
 
 
 def run_real_tracking(logs: Sequence[PoseLog], progress: bool = True, mapper_params=None) -> list[RealTracking]:
@@ -529,17 +558,19 @@ def run_real_tracking(logs: Sequence[PoseLog], progress: bool = True, mapper_par
                     if name in estimated:
                         estimated[name].append(step.pose.xytheta)
                 live = live_map(mappers["log"], truth[i], log.max_range)  # untimed
-                live_dr, live_valid = ray_errors(scan.ranges, scan.angles, live, log.max_range)
-                res.live_tally.add(live_dr, live_valid, live)
-                res.live_on_lines_tally.add(*map_on_line_rays(live_dr, dr), live)
+                live_dr, live_valid = segments_ray_errors(scan.ranges, scan.angles, live.segments, truth[i],
+                                                          log.max_range)
+                res.live_tally.add_cast(live_dr, live_valid, len(live), len(live.segments))
+                res.live_on_lines_tally.add_cast(*map_on_line_rays(live_dr, dr), len(live), len(live.segments))
                 bar.update(1)
             final = mappers["log"].map_lines()
             res.map_lines = len(final)
+            final_segments = np.concatenate([m.segments for m in final]) if final else np.zeros((0, 2, 2))
             for i, scan in enumerate(log.scans):
-                placed = map_in_scan_frame(final, truth[i])
-                dr, valid = ray_errors(scan.ranges, scan.angles, placed, log.max_range)
-                res.map_tally.add(dr, valid, placed)
-                res.map_on_lines_tally.add(*map_on_line_rays(dr, np.where(explained[i], 0.0, np.nan)), placed)
+                dr, valid = segments_ray_errors(scan.ranges, scan.angles, final_segments, truth[i], log.max_range)
+                res.map_tally.add_cast(dr, valid, len(final), len(final_segments))
+                res.map_on_lines_tally.add_cast(*map_on_line_rays(dr, np.where(explained[i], 0.0, np.nan)), len(final),
+                                                len(final_segments))
                 bar.update(1)
         finally:
             bar.close()
