@@ -166,9 +166,15 @@ def test_two_lines_of_one_wall_in_a_scan_both_get_its_id():
     assert [m.track for m in line_map.map_lines()] == [wall] and len(line_map) == 1
 
 
-def test_two_lines_of_a_scan_a_step_apart_are_two_tracks_though_the_pose_gate_joins_them():
+@pytest.mark.parametrize("kernels", ["_linemap_numba", "_linemap_kernel"])
+def test_two_lines_of_a_scan_a_step_apart_are_two_tracks_though_the_pose_gate_joins_them(monkeypatch, kernels):
     # A wall with a 15 cm step: both parts gate to the wall's track once the pose's 5 cm are
     # added, but one scan sees them as two lines 15 sigma apart on their own covariances.
+    import importlib
+
+    import mapping.linemap
+
+    monkeypatch.setattr(mapping.linemap, "_KERNELS", importlib.import_module(f"mapping.{kernels}"))
     line_map = LineMap()
     for _ in range(3):
         (wall,) = line_map.update(_lines(_line(3.0, 0.5, (-3, -0.5))), origin=(0.0, 0.0, 0.0))
