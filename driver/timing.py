@@ -91,6 +91,7 @@ class ScanSequencer:
         last, self.last = self.last, t
         if last is None or self._lattice is None:
             self._lattice = t
+            self._resumed = False  # the first scan is the resume: the second is judged as any other
             self.sequence += 1
             return self.sequence
         if self._resumed:
