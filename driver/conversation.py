@@ -915,9 +915,12 @@ class Conversation:
         try:
             values = msg.parse_reply(telegram)
             start = telegram.end - len(telegram) if telegram.end is not None else None
-            back_to_back = start is not None and start == self._last_scan_end
+            between = None if start is None or self._last_scan_end is None \
+                else start - self._last_scan_end  # bytes discarded since the last scan
             self._last_scan_end = telegram.end
-            seq = self._sequencer.next(t_end, back_to_back)
+            lost_at_most = None if between is None or between < 0 \
+                else -(-between // len(telegram))
+            seq = self._sequencer.next(t_end, lost_at_most=lost_at_most)
             self.stats.missed = self._sequencer.skipped
             # The lattice point is the better estimate: it keeps most of a late reader's delay out.
             stamp = t_end - max(0.0, t_end - self._sequencer.expected) + self.epoch_offset

@@ -39,12 +39,25 @@ class ScanSequencer:
     not fake a gap: the lattice follows early arrivals at once and late ones
     slowly. A lost telegram, or the time across a reconnect, shows as a jump.
 
-    ``next(t, back_to_back)`` takes a monotonic arrival time (seconds) and returns the
-    scan's sequence number; ``back_to_back``: the scan's first byte came right after the
-    previous scan's last one (no byte lost or discarded between), so a step of two is a
-    late arrival (more than half an interval: at 500 kBd 180/1 the idle line between two
-    scans is 5.8 ms of a 13.3 ms interval), not a lost scan; ``resume()`` says the next scan follows a gap of unknown
-    phase (a reconnect); ``reset(period, nominal_spacing)`` starts learning anew.
+    ``next(t, back_to_back, lost_at_most=m)`` takes a monotonic arrival time (seconds) and
+    returns the scan's sequence number. ``lost_at_most``: the most scan telegrams the bytes
+    between the previous scan's last byte and this one's first could have been (the bytes
+    discarded there, lost on the line or abandoned, over a telegram's size, rounded up);
+    ``back_to_back`` (no byte between) is ``lost_at_most=0``. A step of m + 2 is then a late
+    arrival (more than half an interval: at 500 kBd 180/1 the idle line between two scans is
+    5.8 ms of a 13.3 ms interval), not one scan more lost, and counts m + 1.
+    ``resume()`` says the next scan follows a gap of unknown phase (a reconnect);
+    ``reset(period, nominal_spacing)`` starts learning anew.
+
+    The limit: an arrival later than that, 1.5 intervals or more behind its slot beyond
+    what the bytes between allow, is counted as the slots it missed. Nothing on the line
+    tells it from scans lost without a trace (a line cut and restored while idle): a reader
+    held up finds the later scans waiting and keeps their times, but when the bytes themselves
+    come late (a device, or an emulator's thread, held up while sending) the first of them
+    looks like a scan sent slots later. Each slot too many then shows in the scan's timestamp,
+    which is later than the scan left by at least (slots too many - 1/2) intervals: the
+    lattice never runs ahead of the device's slots, and a timestamp is never more than half
+    an interval before the lattice point it was numbered by.
     """
 
     #: Spacings observed before the learnt k replaces the nominal one.
@@ -87,7 +100,7 @@ class ScanSequencer:
         """Current estimate of the time between delivered scans, seconds."""
         return self.spacing * self.period
 
-    def next(self, t: float, back_to_back: bool = False) -> int:
+    def next(self, t: float, back_to_back: bool = False, lost_at_most: int | None = None) -> int:
         last, self.last = self.last, t
         if last is None or self._lattice is None:
             self._lattice = t
@@ -103,8 +116,10 @@ class ScanSequencer:
             learning = len(self._spacings) <= self.LEARN
             interval = self.interval
             step = max(1, round((t - (last if learning else self._lattice)) / interval))
-            if back_to_back and step == 2:
-                step = 1  # nothing lost between them in the byte stream: a late arrival
+            if back_to_back:
+                lost_at_most = 0
+            if lost_at_most is not None and step == lost_at_most + 2:
+                step -= 1  # the byte stream had room for one scan fewer: a late arrival
             if learning:
                 self._lattice = t
             else:
