@@ -449,6 +449,11 @@ class LMS2xx:
                     self._reading = False
                     port.notify_all()
             now = time.monotonic()
+            if not data and not _still_idle(ser):
+                # Bytes came after the empty read's wait, while the thread was held up: the line
+                # was not idle until now, and the next read brings them (a device's pause
+                # within its limit must not look long enough to expire a frame).
+                continue
             with self._lock:  # an empty read too: the line was idle (a partial frame may expire)
                 if epoch == self._epoch and not stop.is_set():
                     self._conv.receive_data(data, now)
@@ -477,6 +482,15 @@ class LMS2xx:
         if self._ser is None:
             raise OSError(f"{self.port} is not open")
         serial_port.write_paced(self._ser, payload, timing.byte_gap(rate))
+
+
+def _still_idle(ser: serial.Serial) -> bool:
+    """Nothing waiting on ``ser`` (checked after the caller took its time): the line has been
+    idle since the last read; False also when the port cannot say (the next read will fail)."""
+    try:
+        return not ser.in_waiting
+    except Exception:  # noqa: BLE001 - a failing port is the next read's to report
+        return False
 
 
 # With the names tests and callers took from here before the conversation moved out.

@@ -209,17 +209,27 @@ def test_streamed_scans_equal_ground_truth_with_timestamps_and_sequence():
         scans = read_scans(lms, 40)
         errors = assert_matches_history(emu, scans)
         assert np.median(np.abs(errors)) < 0.005, f"timestamp errors {errors}"
+        history = {e.index: e for e in emu.history}
+        interval = float(np.median(np.diff([e.t_end for e in history.values()])))
         # Sequence numbers count the device's scan slots: between two scans read they step by
-        # as many telegrams as the device sent (a loaded machine may hold the emulator or the
-        # reader up; what the device sent, not the host's timing, decides).
+        # as many telegrams as the device sent, except where the emulator's own bytes came
+        # late (a loaded machine holding its thread up), which the line cannot tell from scans
+        # lost (ScanSequencer's limit): there the step is larger, and each slot too many shows
+        # as that scan's timestamp late by at least half an interval more.
         seqs = [s.sequence for s in scans]
         sent = [matching_entry(emu, s).index for s in scans]
-        assert np.diff(seqs).tolist() == np.diff(sent).tolist(), (seqs, sent)
+        extra = np.diff(seqs) - np.diff(sent)
+        explained = errors[1:] >= (extra - 0.5) * interval - 0.001
+        assert np.all((extra == 0) | ((extra > 0) & explained)), \
+            (seqs, sent, (errors / interval).round(2).tolist())
         stats = lms.stats
         assert stats.scans >= 40 and stats.crc_errors == 0
         # At 500 kBd nothing is lost on the wire: a telegram the reads skipped was dropped
-        # from the session's queue, and counted.
-        assert sent[-1] - sent[0] + 1 - len(scans) <= stats.dropped, (sent, stats)
+        # from the session's queue, and counted, or came with a pause longer than the device
+        # makes (the emulator's thread held up: "late") and was fairly abandoned.
+        unread = set(range(sent[0], sent[-1] + 1)) - set(sent)
+        assert len({i for i in unread if "late" not in history[i].faults}) <= stats.dropped, \
+            (sent, stats)
 
 
 def test_polling_mode_request_scan_and_queries():
@@ -464,6 +474,50 @@ def test_sequencer_counts_lost_scans_and_ignores_host_delays(spacing, nominal):
     numbers = np.array([seq.next(t) for t in arrivals])
     np.testing.assert_array_equal(numbers - numbers[0], kept - kept[0])
     assert seq.interval == pytest.approx(interval)
+
+
+class _ScriptedPort:
+    """A serial port for the reader loop alone: each read returns the next scripted bytes,
+    moves the fake clock by what the read took (its wait, and any time the thread then lost)
+    and leaves ``in_waiting`` the bytes that came meanwhile; when the script ends the reader
+    is stopped."""
+
+    def __init__(self, clock: list[float], script, stop: threading.Event) -> None:
+        self.clock, self.script, self.stop = clock, list(script), stop
+        self.in_waiting = 0
+
+    def read(self, size: int = 1) -> bytes:
+        if not self.script:
+            self.stop.set()
+            return b""
+        data, took, self.in_waiting = self.script.pop(0)
+        self.clock[0] += took
+        return data
+
+
+@pytest.mark.parametrize("came_meanwhile", [432, 0])
+def test_an_empty_read_held_up_after_its_wait_proves_the_line_idle_only_if_nothing_came(
+        monkeypatch, came_meanwhile):
+    """The reader's empty read waited its 10 ms, then its thread lost 40 ms more (a loaded
+    machine). If the rest of the telegram came meanwhile (the device paused 11 ms, within its
+    14 ms), the line was not idle for 50 ms: the empty read is not reported, so the telegram
+    is not abandoned (the pty run lost one so, counted as none the emulator was late with).
+    If nothing came, it was, and the read is reported at the time it returned."""
+    import driver.session as session_module
+
+    lms = LMS2xx("/dev/null-scripted")  # not opened: no thread, no port
+    clock = [100.0]
+    monkeypatch.setattr(session_module, "time", type("FakeTime", (), {
+        "monotonic": staticmethod(lambda: clock[0])}))
+    seen = []
+    monkeypatch.setattr(lms, "_conv", type("Recorder", (), {
+        "receive_data": lambda self, data, now: seen.append((data, round(now - 100.0, 6)))})())
+    stop = threading.Event()
+    partial = b"\x02\x80" + bytes(298)
+    script = [(partial, 0.001, 0), (b"", 0.050, came_meanwhile), (bytes(432), 0.001, 0)]
+    lms._read_loop(_ScriptedPort(clock, script, stop), stop)
+    empty_read = [(b"", 0.051)] if not came_meanwhile else []
+    assert seen == [(partial, 0.001), *empty_read, (bytes(432), 0.052)]
 
 
 def test_sequencer_jumps_across_a_reconnect():
