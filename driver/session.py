@@ -61,6 +61,8 @@ from driver.timing import BAUD_RATES, BITS_PER_BYTE, ScanSequencer, lattice_time
 
 log = logging.getLogger(__name__)
 
+#: Most bytes one hand-over to the conversation drains from the port (1.3 s at 500 kBd).
+_DRAIN_LIMIT = 1 << 16
 #: Longest the service thread sleeps without a deadline, seconds.
 _IDLE_WAKE = 0.1
 _TIMEOUTS, _BACKOFF = Timeouts(), Backoff()
@@ -438,6 +440,10 @@ class LMS2xx:
                 self._reading, epoch = True, self._epoch
             try:
                 data = ser.read(max(1, ser.in_waiting))
+                # What is already waiting goes with it (the kernel hands a backlog over in
+                # 4 KB reads): each read is stamped as if its last byte had just arrived.
+                while data and len(data) < _DRAIN_LIMIT and (waiting := ser.in_waiting):
+                    data += ser.read(waiting)
             except Exception as exc:  # noqa: BLE001 - any failure of the port ends the reader
                 if not stop.is_set():
                     with self._lock:

@@ -527,6 +527,27 @@ def test_an_empty_read_held_up_after_its_wait_proves_the_line_idle_only_if_nothi
     assert seen == [(partial, 0.001), *empty_read, (bytes(432), 0.052)]
 
 
+def test_the_reader_hands_a_backlog_over_in_one_go(monkeypatch):
+    """An emulator thread held 650 ms wrote 18 KB at once; the kernel handed it over in 4 KB
+    reads, and each read's scans were stamped as if its last byte had just come (the first
+    0.62 s late, numbered 24 slots on). What is waiting after a read goes with it, so the
+    scans of the backlog are spaced back from its end (``lattice_times``)."""
+    import driver.session as session_module
+
+    lms = LMS2xx("/dev/null-scripted")  # not opened: no thread, no port
+    clock = [100.0]
+    monkeypatch.setattr(session_module, "time", type("FakeTime", (), {
+        "monotonic": staticmethod(lambda: clock[0])}))
+    seen = []
+    monkeypatch.setattr(lms, "_conv", type("Recorder", (), {
+        "receive_data": lambda self, data, now: seen.append((len(data), round(now - 100.0, 6)))})())
+    stop = threading.Event()
+    script = [(bytes(4095), 0.0002, 4095), (bytes(4095), 0.0002, 2270), (bytes(2270), 0.0002, 0),
+              (bytes(199), 0.004, 0)]
+    lms._read_loop(_ScriptedPort(clock, script, stop), stop)
+    assert seen == [(4095 + 4095 + 2270, 0.0006), (199, 0.0046)]
+
+
 def test_sequencer_jumps_across_a_reconnect():
     period = 2 * 0.01332
     seq = ScanSequencer(period, nominal_spacing=1)
