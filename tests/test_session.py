@@ -74,6 +74,31 @@ def assert_matches_history(emu, scans, window: float = 0.5):
     return np.asarray(errors)
 
 
+def assert_host_promises(emu, scans, received) -> tuple[list, dict]:
+    """What the host promises about streamed ``scans`` (handed over at the times
+    ``received``, time.time()), however loaded the machine: each matches a telegram the
+    emulator sent; its timestamp is never before that telegram's last byte left (1 ms for the
+    two clocks' epoch offsets) nor after the scan was handed over (how close it comes is the
+    host's load, measured by benchmarks/bench_soak.py, not here); its sequence number steps by
+    as many telegrams as the device sent, except where the emulator's own bytes came late (a
+    loaded machine holding its thread up), which the line cannot tell from scans lost
+    (ScanSequencer's limit): there the step is larger, and each slot too many shows as that
+    scan's timestamp late by at least half an interval more. Returns (the history index of
+    each scan's telegram, the history by index)."""
+    errors = assert_matches_history(emu, scans)
+    assert np.all(errors > -0.001), f"timestamp errors {errors}"
+    assert np.all(np.array([s.timestamp for s in scans]) <= received), (scans, received)
+    history = {e.index: e for e in emu.history}
+    interval = float(np.median(np.diff([e.t_end for e in history.values()])))
+    seqs = [s.sequence for s in scans]
+    sent = [matching_entry(emu, s).index for s in scans]
+    extra = np.diff(seqs) - np.diff(sent)
+    explained = errors[1:] >= (extra - 0.5) * interval - 0.001
+    assert np.all((extra == 0) | ((extra > 0) & explained)), \
+        (seqs, sent, (errors / interval).round(2).tolist())
+    return sent, history
+
+
 def read_scans(session: LMS2xx, n: int, timeout: float = 5.0) -> list:
     return [session.read_scan(timeout) for _ in range(n)]
 
@@ -210,25 +235,7 @@ def test_streamed_scans_equal_ground_truth_with_timestamps_and_sequence():
         for _ in range(40):
             scans.append(lms.read_scan(5.0))
             received.append(time.time())
-        errors = assert_matches_history(emu, scans)
-        # A timestamp is never before the telegram's last byte left (1 ms for the two clocks'
-        # epoch offsets) nor after the scan was handed over; how close it comes is the host's
-        # load, measured by benchmarks/bench_soak.py (timestamp error p50/p99), not here.
-        assert np.all(errors > -0.001), f"timestamp errors {errors}"
-        assert np.all(np.array([s.timestamp for s in scans]) <= received), (scans, received)
-        history = {e.index: e for e in emu.history}
-        interval = float(np.median(np.diff([e.t_end for e in history.values()])))
-        # Sequence numbers count the device's scan slots: between two scans read they step by
-        # as many telegrams as the device sent, except where the emulator's own bytes came
-        # late (a loaded machine holding its thread up), which the line cannot tell from scans
-        # lost (ScanSequencer's limit): there the step is larger, and each slot too many shows
-        # as that scan's timestamp late by at least half an interval more.
-        seqs = [s.sequence for s in scans]
-        sent = [matching_entry(emu, s).index for s in scans]
-        extra = np.diff(seqs) - np.diff(sent)
-        explained = errors[1:] >= (extra - 0.5) * interval - 0.001
-        assert np.all((extra == 0) | ((extra > 0) & explained)), \
-            (seqs, sent, (errors / interval).round(2).tolist())
+        sent, history = assert_host_promises(emu, scans, received)
         stats = lms.stats
         assert stats.scans >= 40 and stats.crc_errors == 0
         # At 500 kBd nothing is lost on the wire: a telegram the reads skipped was dropped

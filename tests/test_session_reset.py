@@ -18,6 +18,7 @@ from tests.test_session import (
     FAST,
     Recording,
     assert_closed_cleanly,
+    assert_host_promises,
     assert_matches_history,
     emulate,
     matching_entry,
@@ -125,20 +126,20 @@ def test_interlaced_stream_delivers_each_partial_with_its_angles(variant, cycle)
             LMS2xx(emu.path, baud=500000, variant=variant, interlaced=True,
                    timeouts=FAST) as lms:
         assert emu.mode == MODE_INTERLACED
-        scans = read_scans(lms, 24)
-        errors = assert_matches_history(emu, scans)
-        assert np.median(np.abs(errors)) < 0.005, f"timestamp errors {errors}"
+        scans, received = [], []
+        for _ in range(24):
+            scans.append(lms.read_scan(5.0))
+            received.append(time.time())
+        # Timestamps and sequence numbers as the plain stream promises (one partial per
+        # revolution, one sequence number each, in the device's order: what the device sent
+        # decides, not how promptly a loaded host read it).
+        sent, _ = assert_host_promises(emu, scans, received)
         for scan in scans:
             entry = matching_entry(emu, scan)
             assert scan.partial == entry.partial
             assert len(scan) == (181 if scan.partial == 0 else 180)
             np.testing.assert_allclose(scan.angles, partial_angles(scan.partial, len(scan)))
             assert scan.angles[0] == pytest.approx(np.deg2rad(0.25 * scan.partial))
-        # One partial per revolution, one sequence number each, in the device's order (what
-        # the device sent decides, not how promptly a loaded host read it).
-        sent = [matching_entry(emu, s).index for s in scans]
-        assert np.diff([s.sequence for s in scans]).tolist() == np.diff(sent).tolist(), \
-            np.round(np.diff([s.timestamp for s in scans]) * 1e3, 1).tolist()  # host spacing, ms
         first = cycle.index(scans[0].partial)
         assert [s.partial for s in scans] == [cycle[(first + i - sent[0]) % len(cycle)] for i in sent]
         spacing = np.diff([s.timestamp for s in scans])
