@@ -14,9 +14,11 @@ from service.benchmark.real_logs import ray_errors
 from service.benchmark.report import format_tracking_real, format_tracking_synthetic
 from service.benchmark.synthetic import TOO_FEW, BenchConfig
 from service.benchmark.tracking import (
+    FURNISHED_PATH,
     ConsistencyTally,
     IdentityTally,
     RealTracking,
+    furnished_tracking_config,
     identity_stats,
     line_walls,
     live_map,
@@ -27,6 +29,7 @@ from service.benchmark.tracking import (
     relative_motions,
     relative_pose_errors,
     rpe_summary,
+    run_furnished_tracking,
     run_real_tracking,
     run_synthetic_tracking,
     segments_ray_errors,
@@ -295,6 +298,38 @@ def test_synthetic_run_measures_every_scan_and_the_true_path():
     assert "Small sample: 24 scans" in text and "| LineMapper.update, lines alone |" in text
 
 
+def test_the_furnished_run_judges_its_straight_walls_only_and_no_bar():
+    config = furnished_tracking_config(scans=8)
+    assert config.mixed > 0 and config.spurious == 0  # the furnished condition's scans
+    result = run_furnished_tracking(config, progress=False)
+    assert result.world == FURNISHED_PATH and all(t.scans == 8 for t in result.identity.values())
+    from fixtures.world import furnished_world
+    from service.benchmark.synthetic import simulate
+
+    straight = set(furnished_world().wall_ids.tolist())
+    sighted = [sighted_walls(s.wall_ids, s.spurious, s.ranges, config.min_clean)
+               for s in simulate(config, furnished_world())]
+    assert any(w not in straight for seen in sighted for w in seen)  # the curved wall and the pillar are sighted
+    for tally in result.identity.values():
+        assert tally.sightings and set(tally.sightings) <= straight
+        for wall, seen in tally.sightings.items():
+            assert all(wall in sighted[i] for i, _ in seen)
+    assert result.motion[0].shape == (7,) and all(len(t) == 8 for t in result.update_times.values())
+    assert synthetic_bars(result) == []  # information: the issue's bars are on the paper path
+    text = format_tracking_synthetic(result)
+    assert text.startswith("## Tracking: furnished path, 8 scans (information: no bar)")
+    assert "| trusted poses | " in text and "| LineMapper.update, lines alone |" in text
+    assert "| tracking bar |" not in text and "Small sample" not in text
+
+
+def test_the_plot_draws_the_furnished_path_in_its_own_row(tmp_path):
+    from service.benchmark.plots import plot_tracking
+
+    furnished = run_furnished_tracking(furnished_tracking_config(scans=4), progress=False)
+    data = plot_tracking(None, (), tmp_path / "t.png", furnished=furnished).read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
+
+
 def test_read_pose_log_says_why_a_log_is_not_applicable(tmp_path, shared_data):
     log, why = read_pose_log(shared_data / "laserazos-sm3.clf.gz")
     assert log is None and why.startswith("no ODOM records")
@@ -362,8 +397,21 @@ def test_cli_prints_the_tracking_tables_and_writes_the_png(tmp_path, capsys, sha
         assert f"{log}: map f on the rays the scan's lines explain >= 0.9" in md  # beside the full one's bars
         assert f"{log}: map f >= 0.9 x the per-scan lines'" in md
     assert "laserazos-sm3.clf.gz (no ODOM records" in md
+    assert "furnished path" not in md  # --no-furnished skips it
     data = (out / "tracking.png").read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
+
+
+@pytest.mark.timeout(120)
+def test_cli_adds_the_furnished_path_to_the_tracking_section(tmp_path, capsys):
+    assert main(["bench", "--scans", "4", "--no-conditions", "--methods", "wsac", "--out", str(tmp_path),
+                 "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    md = (tmp_path / "tracking.md").read_text()
+    paper, furnished = md.split("\n\n## Tracking: furnished path, 4 scans (information: no bar)")
+    assert paper.startswith("## Tracking: synthetic path, 4 scans") and "| tracking bar |" in paper
+    assert "| trusted poses | " in furnished and "| tracking bar |" not in furnished
+    assert "## Tracking: furnished path, 4 scans" in text
 
 
 def test_cli_no_tracking_writes_no_tracking_section(tmp_path, capsys):

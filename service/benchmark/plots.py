@@ -252,50 +252,66 @@ def _clip_x(ax, value_sets):
         ax.set_xlim(0.0, 1.2 * max(tops))
 
 
-def plot_tracking(synthetic, real=(), path: str | Path = "tracking.png") -> Path:
+def _synthetic_tracking_row(axes, result, what: str, bars: bool) -> None:
+    """One row of :func:`plot_tracking`: switches per wall per pose source, and the
+    lines-alone motion error CDFs, of ``result`` (``what`` names the path); the bars'
+    lines drawn only when ``bars`` (the paper path)."""
+    from service.benchmark.tracking import BARS
+
+    ax = axes[0]
+    walls = sorted({w for t in result.identity.values() for w in t.sightings})
+    width = 0.8 / max(len(result.identity), 1)
+    for k, (name, tally) in enumerate(result.identity.items()):
+        per = tally.per_wall()
+        ax.bar(np.arange(len(walls)) + k * width, [per[w]["switches_per_1000"] if w in per else 0 for w in walls],
+               width, label=name)
+    if bars:
+        ax.axhline(BARS["switches_per_1000"], color="k", lw=1, ls="--", label="bar")
+    ax.set_xticks(np.arange(len(walls)) + width * (len(result.identity) - 1) / 2, [str(w) for w in walls])
+    ax.set_xlabel("wall")
+    ax.set_ylabel("identity switches per 1000 scans")
+    ax.set_title(f"{what}, {result.config.scans} scans: switches per wall", fontsize=9)
+    ax.legend(fontsize=7)
+    trans, rot, _ = result.motion
+    for ax, values, unit, bar in ((axes[1], trans * 100, "translation, cm", BARS["motion_median_cm"]),
+                                  (axes[2], np.degrees(rot), "rotation, deg", BARS["motion_median_deg"])):
+        _cdf(ax, values, "lines alone")
+        if bars:
+            ax.axvline(bar, color="k", lw=1, ls="--", label="bar (median)")
+        ax.axhline(0.5, color="0.7", lw=0.8)
+        _clip_x(ax, [values, [bar]] if bars else [values])
+        ax.set_xlabel(f"motion error per scan ({unit})")
+        ax.set_ylabel("fraction of scans")
+        ax.set_title(f"{what}: motion error CDF ({unit.split(',')[0]})", fontsize=9)
+        if ax.get_legend_handles_labels()[0]:  # a one-scan run has no motion and, without bars, nothing to label
+            ax.legend(fontsize=7)
+
+
+def plot_tracking(synthetic, real=(), path: str | Path = "tracking.png", furnished=None) -> Path:
     """PNG of the tracking section. Synthetic path (``synthetic``:
     :class:`service.benchmark.tracking.SyntheticTracking`, or None): identity switches per
-    wall per pose source, and the lines-alone motion error CDFs (translation, rotation). Per
-    applicable real log (:class:`service.benchmark.tracking.RealTracking`): the translation
-    and rotation RPE CDFs of the odometry prior, lines alone and the raw odometry, and the
-    map's ray-cast RMSE and f beside the per-scan lines'."""
+    wall per pose source, and the lines-alone motion error CDFs (translation, rotation); the
+    furnished path (``furnished``, the same kind, or None) the same in its own row, without
+    the bars (information). Per applicable real log
+    (:class:`service.benchmark.tracking.RealTracking`): the translation and rotation RPE
+    CDFs of the odometry prior, lines alone and the raw odometry, and the map's ray-cast
+    RMSE and f beside the per-scan lines'."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from service.benchmark.tracking import BARS, REAL_SOURCES
+    from service.benchmark.tracking import REAL_SOURCES
 
     logs = [r for r in real if not r.reason]
-    rows = max((1 if synthetic is not None else 0) + len(logs), 1)
+    paths = [(r, what, bars) for r, what, bars in ((synthetic, "synthetic path", True),
+                                                    (furnished, "furnished path (information)", False))
+             if r is not None]
+    rows = max(len(paths) + len(logs), 1)
     fig, axes = plt.subplots(rows, 3, figsize=(14.0, 3.4 * rows), squeeze=False)
-    row = 0
-    if synthetic is not None:
-        ax = axes[0, 0]
-        walls = sorted({w for t in synthetic.identity.values() for w in t.sightings})
-        width = 0.8 / max(len(synthetic.identity), 1)
-        for k, (name, tally) in enumerate(synthetic.identity.items()):
-            per = tally.per_wall()
-            ax.bar(np.arange(len(walls)) + k * width, [per[w]["switches_per_1000"] if w in per else 0 for w in walls],
-                   width, label=name)
-        ax.axhline(BARS["switches_per_1000"], color="k", lw=1, ls="--", label="bar")
-        ax.set_xticks(np.arange(len(walls)) + width * (len(synthetic.identity) - 1) / 2, [str(w) for w in walls])
-        ax.set_xlabel("wall")
-        ax.set_ylabel("identity switches per 1000 scans")
-        ax.set_title(f"synthetic path, {synthetic.config.scans} scans: switches per wall", fontsize=9)
-        ax.legend(fontsize=7)
-        trans, rot, _ = synthetic.motion
-        for ax, values, unit, bar in ((axes[0, 1], trans * 100, "translation, cm", BARS["motion_median_cm"]),
-                                      (axes[0, 2], np.degrees(rot), "rotation, deg", BARS["motion_median_deg"])):
-            _cdf(ax, values, "lines alone")
-            ax.axvline(bar, color="k", lw=1, ls="--", label="bar (median)")
-            ax.axhline(0.5, color="0.7", lw=0.8)
-            _clip_x(ax, [values, [bar]])
-            ax.set_xlabel(f"motion error per scan ({unit})")
-            ax.set_ylabel("fraction of scans")
-            ax.set_title(f"synthetic path: motion error CDF ({unit.split(',')[0]})", fontsize=9)
-            ax.legend(fontsize=7)
-        row = 1
+    for row, (result, what, bars) in enumerate(paths):
+        _synthetic_tracking_row(axes[row], result, what, bars)
+    row = len(paths)
     styles = {"odom+lines": ("tab:blue", "-"), "lines": ("tab:orange", "-"), "odometry": ("0.2", "--")}
     for r in logs:
         for col, (k, scale, unit) in enumerate(((0, 100.0, "translation, cm"), (1, math.degrees(1.0), "rotation, deg"))):
@@ -320,7 +336,7 @@ def plot_tracking(synthetic, real=(), path: str | Path = "tracking.png") -> Path
         ax.set_ylabel("ray-cast RMSE (mm)")
         ax.set_title(f"{r.name}: map consistency at the corrected poses", fontsize=9)
         row += 1
-    if synthetic is None and not logs:
+    if not paths and not logs:
         axes[0, 0].text(0.5, 0.5, "nothing measured", ha="center")
     fig.tight_layout()
     fig.savefig(path, dpi=80)

@@ -284,23 +284,38 @@ def format_tracking_bars(bars) -> str:
 
 def format_tracking_synthetic(result) -> str:
     """Markdown of :class:`service.benchmark.tracking.SyntheticTracking`: identity per pose
-    source and per wall, the lines-alone motion error, the time per scan, the bars."""
+    source and per wall, the lines-alone motion error, the time per scan, the bars (the
+    paper path's; the furnished path's figures are information)."""
     from service.benchmark.tracking import (
         MIN_SCANS_FOR_SWITCHES,
+        PAPER_PATH,
         rpe_summary,
         synthetic_bars,
         times_summary,
     )
 
     c = result.config
-    out = [f"## Tracking: synthetic path, {c.scans} scans", "",
-           f"The paper world's path (seed {c.seed}, sigma {c.sigma * 100:g} cm, spurious {c.spurious * 100:g} %), "
+    paper = result.world == PAPER_PATH
+    if paper:
+        out = [f"## Tracking: synthetic path, {c.scans} scans", "",
+               f"The paper world's path (seed {c.seed}, sigma {c.sigma * 100:g} cm, spurious {c.spurious * 100:g} %), "]
+    else:
+        out = [f"## Tracking: furnished path, {c.scans} scans (information: no bar)", "",
+               "The issue's bars are on the paper path (above); these figures judge nothing. "
+               f"The furnished world's path (seed {c.seed}, sigma {c.sigma * 100:g} cm, spurious "
+               f"{c.spurious * 100:g} %, mixed pixels at {c.mixed * 100:g} % of depth edges: the furnished "
+               "condition's scans; doorways, an opening, a hole, tables, chairs, a person, a railing of posts in "
+               "front of the south wall). Only straight walls count (collinear pieces around a door, an opening or "
+               "a hole are one wall): a line on the curved wall, the pillar, a leg or a post is a false line by the "
+               "matching rules. "]
+    out[-1] += (
            "WSAC's lines fed to mapping.mapper.LineMapper given the true sensor poses (trusted poses) and given "
            "nothing (lines alone). A line's wall is the majority wall of its clean readings; a wall's line in a scan "
            f"is the line with most of them; a scan sights a wall with >= {c.min_clean} clean readings of it. "
            "A switch: the wall's track changes between consecutive scans that both "
            "have a line for it (per wall, per 1000 scans of the run); keep: the share of such pairs with the same "
-           "track; fragments: distinct tracks of the wall over the run.", "",
+           "track; fragments: distinct tracks of the wall over the run.")
+    out += ["",
            "| poses | walls | consecutive pairs | switches | switches/wall/1000 scans (worst, mean) | "
            "keep % (worst wall, pooled) | fragments per wall (mean, max) |",
            "|---|---|---|---|---|---|---|"]
@@ -338,6 +353,8 @@ def format_tracking_synthetic(result) -> str:
                    f"{cell(_ratio(t['median_ms'], e['median_ms']))} |")
     out += ["", "Wall-clock times of each call; LineMapper.update is tracking and motion (the registration "
             "runs only without trusted poses).", ""]
+    if not paper:
+        return "\n".join(out).rstrip()
     if c.scans < MIN_SCANS_FOR_SWITCHES:
         out += [f"Small sample: {c.scans} scans; one switch is already more than "
                 f"{1000 / c.scans:.1f} per 1000 scans, so a failing switch bar says "

@@ -7,7 +7,12 @@ fed to two mappers: one given the true sensor poses (``pose=``), one given nothi
 alone). A line's wall is the majority wall of its clean readings; a wall's line in a scan
 is the line with most of its readings; a scan sights a wall when it has at least
 ``BenchConfig.min_clean`` clean readings of it (:func:`sighted_walls`), the rule of the
-bench's detection statistics. Per wall:
+bench's detection statistics. Only straight walls count: a line on a round surface (a
+curved wall, a pillar, a leg, a post) is a false line by the matching rules, and a curved
+wall's lines take turns as the sensor moves along it. The furnished path
+(:func:`run_furnished_tracking`: :func:`fixtures.world.furnished_world`, the furnished
+condition's noise and mixed pixels) is the same measure on a harder world, shown as
+information: the issue's bars are on the paper path. Per wall:
 
 - an *identity switch*: the track of the wall's line changes between consecutive scans
   that both have a line for it; reported per 1000 scans of the run;
@@ -63,6 +68,14 @@ BARS = {
     "map_f_ratio": 0.9,          # map f / the per-scan lines', at least
     "update_median_ms": 0.3,     # mapper update (tracking + motion) per scan, median at most
 }
+#: The synthetic paths' names in the results: the issue's bars judge the paper path only.
+PAPER_PATH = "paper"
+FURNISHED_PATH = "furnished"
+#: Scans of the furnished path in the tracking section by default: the paper path's count.
+#: At 300 (the furnished condition's) a step is 10 cm and one switch already 3.3 per 1000
+#: scans; 300 and 1000 scans put different walls worst (docs/tuning.md, "Identity on the
+#: furnished path").
+FURNISHED_TRACKING_SCANS = 1000
 #: A switch-rate verdict needs this many scans: fewer and one switch already exceeds the bar.
 MIN_SCANS_FOR_SWITCHES = 1000
 #: Pose sources of the real-log runs, in table order: the mapper with the odometry prior,
@@ -327,17 +340,23 @@ class SyntheticTracking:
     motion: tuple
     update_times: dict
     extract_times: list
+    world: str = PAPER_PATH
 
 
 def run_synthetic_tracking(config: BenchConfig, progress: bool = True, mapper_params=None,
-                           world=None) -> SyntheticTracking:
+                           world=None, path_name: str = PAPER_PATH) -> SyntheticTracking:
     """The paper world's path (``world``: default :func:`fixtures.world.paper_world`) of
     ``config``'s scans, WSAC's lines (the main benchmark's seeds and sensor parameters), fed
-    to a mapper given the true sensor poses and to one given nothing (lines alone)."""
+    to a mapper given the true sensor poses and to one given nothing (lines alone). The
+    identity figures count the world's straight walls only; ``path_name`` names the path in the
+    result (:data:`PAPER_PATH`, :data:`FURNISHED_PATH`)."""
+    from fixtures.world import paper_world
     from mapping import extract_lines
     from mapping.mapper import LineMapper
     from service.benchmark.synthetic import simulate
 
+    world = world if world is not None else paper_world()
+    straight = set(world.wall_ids.tolist())
     scans = simulate(config, world)
     angles = config.angles()
     params = sensor_params("wsac", config.sigma)
@@ -347,14 +366,14 @@ def run_synthetic_tracking(config: BenchConfig, progress: bool = True, mapper_pa
     identity = {k: IdentityTally() for k in mappers}
     times: dict[str, list] = {k: [] for k in mappers}
     extract_times, estimated, truth = [], [], []
-    bar = progress_bar(len(scans), "bench tracking", progress)
+    bar = progress_bar(len(scans), "bench tracking" + ("" if path_name == PAPER_PATH else f", {path_name} path"), progress)
     try:
         for i, scan in enumerate(scans):
             t0 = time.perf_counter()
             lines = extract_lines(scan.ranges, angles, seed=config.seed * 100_003 + i, params=params)
             extract_times.append(time.perf_counter() - t0)
             walls, counts = line_walls(lines, scan.wall_ids, scan.spurious)
-            sighted = sighted_walls(scan.wall_ids, scan.spurious, scan.ranges, config.min_clean)
+            sighted = sighted_walls(scan.wall_ids, scan.spurious, scan.ranges, config.min_clean) & straight
             true_pose = sensor_pose(scan.pose)
             for name, mapper in mappers.items():
                 given = {"pose": true_pose} if name == "trusted poses" else {}
@@ -369,12 +388,33 @@ def run_synthetic_tracking(config: BenchConfig, progress: bool = True, mapper_pa
             bar.update(1)
     finally:
         bar.close()
-    return SyntheticTracking(config, identity, relative_pose_errors(estimated, truth), times, extract_times)
+    return SyntheticTracking(config, identity, relative_pose_errors(estimated, truth), times, extract_times, path_name)
+
+
+def furnished_tracking_config(scans: int = FURNISHED_TRACKING_SCANS, seed: int = 0, sigma: float = 0.03) -> BenchConfig:
+    """The furnished path's run: the furnished condition's scans
+    (:func:`service.benchmark.furnished.furnished_config`: no spurious readings, mixed pixels
+    at depth edges), ``scans`` poses along :func:`fixtures.world.furnished_world`'s path."""
+    from service.benchmark.furnished import furnished_config
+
+    return furnished_config(scans, seed, sigma)
+
+
+def run_furnished_tracking(config: BenchConfig, progress: bool = True, mapper_params=None) -> SyntheticTracking:
+    """:func:`run_synthetic_tracking` on the furnished world (doorways, openings, tables,
+    chairs, a person, a railing in front of the south wall, a curved wall, a pillar), its
+    straight walls judged: information beside the paper path, which the issue's bars judge."""
+    from fixtures.world import furnished_world
+
+    return run_synthetic_tracking(config, progress, mapper_params, world=furnished_world(), path_name=FURNISHED_PATH)
 
 
 def synthetic_bars(result: SyntheticTracking) -> list[tuple[str, str, bool | str | None]]:
     """(bar, measured, verdict) of the synthetic path: switches and keep rate per pose
-    source, the lines-alone motion error, the update time."""
+    source, the lines-alone motion error, the update time. Empty on any path but the paper
+    path (:data:`PAPER_PATH`): the issue's bars are on that one, the others are information."""
+    if result.world != PAPER_PATH:
+        return []
     out = []
     few = result.config.scans < MIN_SCANS_FOR_SWITCHES
     for name, tally in result.identity.items():

@@ -14,8 +14,9 @@ with the ray-cast protocol of the PLE paper and writes ``real.md``, ``real.png``
 (:mod:`service.benchmark.furnished`): rays that pass through each method's segments, in
 ``bench.md`` and ``furnished.png``. ``--tracking`` (on by default) adds the line map's
 section (:mod:`service.benchmark.tracking`): identity switches, fragmentation and keep
-rate per wall and the motion error on the synthetic path, the mapper's time per scan and,
-with ``--real-data``, the relative pose error against the logs' corrected poses (odometry
+rate per wall and the motion error on the synthetic path, the mapper's time per scan (and,
+unless ``--no-furnished``, the same on the furnished path as information) and, with
+``--real-data``, the relative pose error against the logs' corrected poses (odometry
 prior, lines alone, raw odometry) and the map's ray-cast consistency, in ``tracking.md``
 and ``tracking.png``. The progress bar goes to stderr, the tables to stdout.
 """
@@ -109,7 +110,8 @@ def register(subparsers) -> None:
                    help="scans per extra condition (default 1000; never more than --scans)")
     p.add_argument("--furnished", action=argparse.BooleanOptionalAction, default=True,
                    help="also run the furnished rooms (doorways, clutter, railing, curved wall, mixed "
-                        "pixels): rays through segments per method, in bench.md and furnished.png (default on)")
+                        "pixels): rays through segments per method, in bench.md and furnished.png, and with "
+                        "--tracking the furnished path's identity and motion in tracking.md (default on)")
     p.add_argument("--furnished-scans", type=_positive_int("--furnished-scans"), default=300,
                    help="scans of the furnished rooms (default 300; never more than --scans)")
     p.add_argument("--tracking", action=argparse.BooleanOptionalAction, default=True,
@@ -118,7 +120,8 @@ def register(subparsers) -> None:
                         "error against the logs' corrected poses and the map's consistency; in tracking.md and "
                         "tracking.png (default on)")
     p.add_argument("--tracking-scans", type=_positive_int("--tracking-scans"), default=1000,
-                   help="scans of the tracking section's synthetic path (default 1000; never more than --scans)")
+                   help="scans of the tracking section's synthetic path and of its furnished path (default "
+                        "1000; never more than --scans)")
     p.add_argument("--tracking-real-scans", type=_positive_int("--tracking-real-scans"), default=None,
                    metavar="N", help="the first N scans of each real log in the tracking section (consecutive: "
                                      "motion needs them; default --real-scans if given, else every scan)")
@@ -200,7 +203,7 @@ def run(args) -> int:
         plots.plot_furnished(furnished, args.out / "furnished.png")
         print(f"wrote {args.out / 'furnished.png'}", file=out)
 
-    tracking_synthetic = None
+    tracking_synthetic = tracking_furnished = None
     if args.tracking:
         from service.benchmark import tracking
 
@@ -209,6 +212,12 @@ def run(args) -> int:
         tracking_synthetic = tracking.run_synthetic_tracking(cfg, args.progress)
         tracking_md = report.format_tracking_synthetic(tracking_synthetic)
         print("\n" + tracking_md, file=out, flush=True)
+        if args.furnished:
+            cfg = tracking.furnished_tracking_config(min(args.tracking_scans, args.scans), args.seed, args.sigma)
+            tracking_furnished = tracking.run_furnished_tracking(cfg, args.progress)
+            text = report.format_tracking_synthetic(tracking_furnished)
+            print("\n" + text, file=out, flush=True)
+            tracking_md += "\n\n" + text
 
     if args.real_data is not None:
         logs, skipped = load_real_logs(args.real_data, args.real_scans, args.seed)
@@ -237,7 +246,7 @@ def run(args) -> int:
             tracking_md += "\n\n" + text
             real = real[0]
         (args.out / "tracking.md").write_text(tracking_md + "\n")
-        plots.plot_tracking(tracking_synthetic, real, args.out / "tracking.png")
+        plots.plot_tracking(tracking_synthetic, real, args.out / "tracking.png", furnished=tracking_furnished)
         print(f"wrote {args.out / 'tracking.md'} and {args.out / 'tracking.png'}", file=out)
     return 0
 
