@@ -11,7 +11,7 @@ from numba import njit
 
 from mapping._registration_numba import _inverse3, _smallest_eigenvalue3, _solve3, _wrap
 
-__all__ = ["dense_scan", "finish", "inverse3", "refine"]
+__all__ = ["beam_grid", "dense_scan", "finish", "inverse3", "refine"]
 
 #: A normal distribution's standard deviation over its median absolute deviation.
 _MAD_TO_SIGMA = 1.4826
@@ -23,22 +23,33 @@ inverse3 = _inverse3
 
 
 @njit(cache=True)
-def dense_scan(ranges, angles, step, min_range, max_range, neighbour_gap, window):
-    """(points, centres, normals), each (n,2), NaN where none, and the beams' largest
-    deviation (rad) from the even ``step``: see `mapping.scanmatch.dense_scan`."""
-    n = ranges.shape[0]
+def beam_grid(angles, step):
+    """(cos, sin) of the beams' ``angles`` (rad) and their largest deviation (rad) from the
+    even ``step``: what `dense_scan` needs of the angles, the same every scan of a sensor."""
+    n = angles.shape[0]
     deviation = 0.0
     for i in range(n - 1):
         d = abs(angles[i + 1] - angles[i] - step)
         deviation = math.inf if d != d else max(deviation, d)
+    cos_a, sin_a = np.empty(n), np.empty(n)
+    for i in range(n):
+        cos_a[i], sin_a[i] = math.cos(angles[i]), math.sin(angles[i])
+    return cos_a, sin_a, deviation
+
+
+@njit(cache=True)
+def dense_scan(ranges, cos_a, sin_a, min_range, max_range, neighbour_gap, window):
+    """(points, centres, normals), each (n,2), NaN where none, of ``ranges`` along the beams
+    of `beam_grid`'s ``cos_a``, ``sin_a``: see `mapping.scanmatch.dense_scan`."""
+    n = ranges.shape[0]
     points = np.full((n, 2), np.nan)
     centres = np.full((n, 2), np.nan)
     normals = np.full((n, 2), np.nan)
     for i in range(n):
         r = ranges[i]
         if r >= min_range and r < max_range:
-            points[i, 0] = r * math.cos(angles[i])
-            points[i, 1] = r * math.sin(angles[i])
+            points[i, 0] = r * cos_a[i]
+            points[i, 1] = r * sin_a[i]
     joined = np.zeros(max(n - 1, 0), dtype=np.bool_)
     for i in range(n - 1):
         joined[i] = math.hypot(points[i + 1, 0] - points[i, 0], points[i + 1, 1] - points[i, 1]) <= neighbour_gap
@@ -66,7 +77,7 @@ def dense_scan(ranges, angles, step, min_range, max_range, neighbour_gap, window
         along = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
         centres[i, 0], centres[i, 1] = cx, cy
         normals[i, 0], normals[i, 1] = -math.sin(along), math.cos(along)
-    return points, centres, normals, deviation
+    return points, centres, normals
 
 
 @njit(cache=True)

@@ -129,10 +129,10 @@ def dense_scan(ranges, angles, params: ScanMatchParams | None = None) -> DenseSc
     first, step = _beam_grid(angles)
     kernels = _KERNELS
     if kernels is not None:
+        cos_a, sin_a = _beam_directions(kernels, angles, step)
         # writable copies where read-only (a driver scan's): numba specialises on that
-        points, centres, normals, deviation = kernels.dense_scan(
-            kernel_array(ranges), kernel_array(angles), step, p.min_range, p.max_range, p.neighbour_gap, p.window)
-        _check_even(deviation, step)
+        points, centres, normals = kernels.dense_scan(
+            kernel_array(ranges), cos_a, sin_a, p.min_range, p.max_range, p.neighbour_gap, p.window)
         return DenseScan(points, centres, normals, first, step)
     _check_even(float(np.max(np.abs(np.diff(angles) - step))), step)
     with np.errstate(invalid="ignore"):
@@ -156,6 +156,27 @@ def dense_scan(ranges, angles, params: ScanMatchParams | None = None) -> DenseSc
     centres[rows] = np.column_stack([centre.real, centre.imag])
     normals[rows] = np.column_stack([-np.sin(along), np.cos(along)])
     return DenseScan(points, centres, normals, first, step)
+
+
+def _beam_directions(kernels, angles: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin (`_scanmatch_numba.beam_grid`) of the beams' ``angles`` (rad), checked
+    even once and kept for the next scan with the same angles (a sensor's are the same every
+    scan); ValueError where they are not evenly spaced."""
+    cached = _DIRECTIONS  # one tuple, replaced whole: safe to read from any thread
+    if cached is not None and cached[0].shape == angles.shape and np.array_equal(cached[0], angles):
+        return cached[1], cached[2]
+    cos_a, sin_a, deviation = kernels.beam_grid(kernel_array(angles), step)
+    _check_even(deviation, step)
+    return _remember_directions(angles, cos_a, sin_a)
+
+
+def _remember_directions(angles: np.ndarray, cos_a: np.ndarray, sin_a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    global _DIRECTIONS
+    _DIRECTIONS = (angles.copy(), cos_a, sin_a)
+    return cos_a, sin_a
+
+
+_DIRECTIONS: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
 def refine_motion(reference: DenseScan, scan: DenseScan, prior, prior_covariance,
@@ -291,7 +312,8 @@ def load_compiled() -> bool:
             return False
         angles = np.linspace(-1.0, 1.0, 41)
         ranges = 2.0 / np.cos(angles)
-        points, centres, normals, _ = _scanmatch_numba.dense_scan(ranges, angles, 0.05, 0.01, 30.0, 0.3, 1)
+        cos_a, sin_a, _ = _scanmatch_numba.beam_grid(angles, 0.05)
+        points, centres, normals = _scanmatch_numba.dense_scan(ranges, cos_a, sin_a, 0.01, 30.0, 0.3, 1)
         _scanmatch_numba.refine(centres, normals, -1.0, 0.05, points, np.zeros(3), np.eye(3), 1.0, 1.0, 1.0, 0.09, 2, 5)
         _scanmatch_numba.finish(np.eye(3), _scanmatch_numba.inverse3(np.eye(3)), 1.0)
         _KERNELS = _scanmatch_numba
