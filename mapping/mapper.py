@@ -41,7 +41,7 @@ from mapping.line import Line
 from mapping.linemap import LineMap, MapLine
 from mapping.lineset import LineSet
 from mapping.registration import Motion, RegistrationParams, register
-from mapping.scanmatch import ScanMatchParams, dense_scan, refine_motion
+from mapping.scanmatch import ScanMatchParams, dense_scan, refine_checked, refine_motion
 from mapping.tracking import TrackerParams
 
 __all__ = ["LineMapper", "MapperParams", "MapperStep", "Pose", "POSE_SOURCES", "REFERENCES"]
@@ -221,8 +221,9 @@ class LineMapper:
         world = scan.transformed(world_pose)
         self._previous = world
         ids = self.map.update(world, stamp, origin=world_pose, ranges=ranges, angles=angles)
-        return MapperStep([int(i) for i in ids],
-                          Pose(stamp, int(sequence), *(float(v) for v in world_pose), cov, source, degenerate),
+        return MapperStep(np.asarray(ids, dtype=np.int64).tolist(),
+                          Pose(stamp, int(sequence), *np.asarray(world_pose, dtype=float).tolist(), cov, source,
+                               degenerate),
                           motion)
 
     def _scan_match(self, dense, world_pose, cov, degenerate):
@@ -230,8 +231,10 @@ class LineMapper:
         readings against the previous scan's, the registered step as the prior. ``degenerate``
         stays the lines': a wall's noisy normals claim some information along it."""
         step = _between(self._pose, world_pose)
-        refined = refine_motion(self._dense, dense, step, _rotated_covariance(cov, -self._pose[2]),
-                                self.params.scan_match)
+        # the mapper's own arrays, the step finite and the covariance the registration's (or the
+        # prior's) rotated: checked only where the beams changed (refine_motion raises there)
+        refine = refine_checked if self._dense.step == dense.step else refine_motion
+        refined = refine(self._dense, dense, step, _rotated_covariance(cov, -self._pose[2]), self.params.scan_match)
         if not refined.matched:
             return world_pose, cov, degenerate
         return _compose(self._pose, refined.pose), _rotated_covariance(refined.covariance, self._pose[2]), degenerate
@@ -287,9 +290,8 @@ def _rotated_covariance(cov: np.ndarray, theta: float) -> np.ndarray:
     covariances are), which no rotation changes."""
     if cov[0, 0] == cov[1, 1] and not (cov[0, 1] or cov[1, 0] or cov[0, 2] or cov[1, 2] or cov[2, 0] or cov[2, 1]):
         return cov
-    rot = np.eye(3)
     c, s = math.cos(theta), math.sin(theta)
-    rot[:2, :2] = [[c, -s], [s, c]]
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     return rot @ cov @ rot.T
 
 

@@ -25,7 +25,8 @@ import numpy as np
 from mapping.lineset import kernel_array
 from mapping.registration import Motion
 
-__all__ = ["DenseScan", "ScanMatchParams", "compiled_loaded", "dense_scan", "load_compiled", "refine_motion"]
+__all__ = ["DenseScan", "ScanMatchParams", "compiled_loaded", "dense_scan", "load_compiled", "refine_checked",
+           "refine_motion"]
 
 
 @dataclass(frozen=True)
@@ -199,6 +200,14 @@ def refine_motion(reference: DenseScan, scan: DenseScan, prior, prior_covariance
         raise ValueError("prior_covariance must be symmetric positive definite")
     if not math.isclose(reference.step, scan.step, rel_tol=1e-6):
         raise ValueError(f"reference and scan must be one sensor's: beam steps {reference.step!r} and {scan.step!r} rad")
+    return refine_checked(reference, scan, prior, prior_cov, p)
+
+
+def refine_checked(reference: DenseScan, scan: DenseScan, prior: np.ndarray, prior_cov: np.ndarray,
+                   p: ScanMatchParams) -> Motion:
+    """:func:`refine_motion` of arguments already known good: ``prior`` a finite float64
+    (3,), ``prior_cov`` a C-contiguous float64 symmetric positive definite (3, 3), both
+    scans one sensor's (`mapping.mapper.LineMapper`'s own, checked once where they are made)."""
     inv_c2 = 1.0 / (p.robust_scale * p.robust_scale)
     kernels = _KERNELS
     if kernels is not None:
