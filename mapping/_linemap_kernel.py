@@ -47,56 +47,17 @@ def pair_arrays(first, second, cost):
     return a, b, c
 
 
-def within_reach(points, tr_r, tc, ts, tr_cov, ext, ext_n, var_r, var_a, gate, gap):
-    """The rows (sorted) that a line through some of ``points`` ((m, 2) metres), of (r,
-    alpha) variance at most ``var_r``, ``var_a``, could meet: within ``gate`` (squared
-    Mahalanobis) and with the points projected on the row's line within ``gap`` of its
-    extent's hull. A necessary condition only, from the circle around the points' bounding
-    box (centre c, radius rad): the projection is within rad of c's, and a point p of such a
-    line is at most |dr| + |p| |da| from the row's line, |dr| <= sqrt(gate s00) and |da| <=
-    sqrt(gate s11); the rows that fail it would fail `gate_pairs`' own tests."""
-    rows = np.empty(tr_r.size, np.int64)
-    if points.shape[0] == 0:
-        return rows[:0]
-    x0, x1, y0, y1 = points[0, 0], points[0, 0], points[0, 1], points[0, 1]
-    for k in range(points.shape[0]):
-        x0, x1 = min(x0, points[k, 0]), max(x1, points[k, 0])
-        y0, y1 = min(y0, points[k, 1]), max(y1, points[k, 1])
-    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
-    rad = 0.0
-    for k in range(points.shape[0]):
-        rad = max(rad, math.hypot(points[k, 0] - cx, points[k, 1] - cy))
-    rad = rad * (1.0 + 1e-9) + 1e-6  # rounding
-    lever = math.hypot(cx, cy) + rad  # |p| for every point p within rad of c
-    n = 0
-    for j in range(tr_r.size):
-        if ext_n[j] == 0:
-            continue
-        t_c = -cx * ts[j] + cy * tc[j]
-        beside = t_c - min(max(t_c, ext[j, 0, 0]), ext[j, ext_n[j] - 1, 1])
-        if abs(beside) > rad + gap:
-            continue
-        offset = abs(tr_r[j] - cx * tc[j] - cy * ts[j])
-        if offset > rad + math.sqrt(gate * (tr_cov[j, 0, 0] + var_r)) + lever * math.sqrt(gate * (tr_cov[j, 1, 1] + var_a)):
-            continue
-        rows[n] = j
-        n += 1
-    return rows[:n]
-
-
 def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, gate, gap):
     """The (line, row, cost) triples whose squared Mahalanobis distance of (r, alpha) is
     within ``gate`` and where a segment of the line overlaps the row's extent or lies
     within ``gap`` metres of it. A line near r = 0 is compared in the writing (r, alpha)
     or (-r, alpha + pi) nearer the track's alpha. tc, ts: cos, sin of tr_a (`trig`)."""
     out_l, out_t, out_c = [], [], []
-    var_r = var_a = 0.0
-    for i in range(line_r.size):
-        var_r, var_a = max(var_r, line_cov[i, 0, 0]), max(var_a, line_cov[i, 1, 1])
-    near = within_reach(segs.reshape(-1, 2), tr_r, tc, ts, tr_cov, ext, ext_n, var_r, var_a, gate, gap)
     for i in range(line_r.size):
         lc, ls = math.cos(line_a[i]), math.sin(line_a[i])
-        for j in near:
+        for j in range(tr_r.size):
+            if ext_n[j] == 0:
+                continue
             cross = ls * tc[j] - lc * ts[j]  # sin of the angle between them: |da| >= |cross|
             if cross * cross > gate * (tr_cov[j, 1, 1] + line_cov[i, 1, 1]):
                 continue
@@ -371,20 +332,9 @@ def merge_pairs(rows, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, gate, gap):
     overlaps or continues within ``gap`` metres (a's intervals projected on b's line).
     tc, ts: cos, sin of tr_a (`trig`)."""
     out_a, out_b, out_c = [], [], []
-    ends = np.empty((2 * rows.size, 2))  # the rows' extents' hull ends (world)
-    var_r = var_a = 0.0
-    m = 0
-    for a in rows:
-        if ext_n[a] == 0:
-            continue
-        for t_end in (ext[a, 0, 0], ext[a, ext_n[a] - 1, 1]):
-            ends[m, 0], ends[m, 1] = tr_r[a] * tc[a] - t_end * ts[a], tr_r[a] * ts[a] + t_end * tc[a]
-            m += 1
-        var_r, var_a = max(var_r, tr_cov[a, 0, 0]), max(var_a, tr_cov[a, 1, 1])
-    near = within_reach(ends[:m], tr_r, tc, ts, tr_cov, ext, ext_n, var_r, var_a, gate, gap)
     for a in rows:
         ca, sa = tc[a], ts[a]
-        for b in near:
+        for b in range(tr_r.size):
             if b == a or ext_n[b] == 0 or ext_n[a] == 0:
                 continue
             cross = sa * tc[b] - ca * ts[b]
