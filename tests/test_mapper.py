@@ -266,3 +266,20 @@ def test_lines_alone_keep_the_pose_through_a_corner_where_the_path_turns_on_the_
             assert worst[0] < 0.05 and worst[1] < math.radians(0.5), worst
         else:
             assert worst[1] > math.radians(45), worst
+
+
+def test_a_scan_of_other_beams_is_refused_by_the_dense_refinement():
+    """The mapper hands the dense refinement its own scans unchecked; one whose beam step
+    changed still gets `refine_motion`'s error, as when every call was checked."""
+    world = paper_world()
+    robot = poses_along_path(world, 400)[0]
+    coarse = ANGLES[::2]
+    mapper = LineMapper()
+    for k, angles in enumerate((ANGLES, ANGLES, coarse)):
+        ranges = simulate_scan(world, robot, angles, NoiseModel(), np.random.default_rng(k)).ranges
+        lines = extract_lines(ranges, angles, seed=k)
+        if k < 2:
+            mapper.update(lines, ranges, angles, stamp=k / 75, sequence=k)
+            continue
+        with pytest.raises(ValueError, match="one sensor's"):
+            mapper.update(lines, ranges, angles, stamp=k / 75, sequence=k)

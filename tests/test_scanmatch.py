@@ -150,3 +150,23 @@ def test_bad_input_is_refused_with_what_is_wrong(path):
                 dict(min_range=40.0), dict(max_distance=-1.0), dict(window=0)):
         with pytest.raises(ValueError, match="ScanMatchParams"):
             ScanMatchParams(**bad)
+
+
+def test_the_beams_kept_between_scans_follow_the_angles(monkeypatch):
+    """The compiled path keeps the beams' cos/sin for the next scan with the same angles: a
+    scan with other angles of the same count gets its own, and uneven ones still raise."""
+    assert scanmatch.load_compiled()
+    monkeypatch.setattr(scanmatch, "_KERNELS", scanmatch._KERNELS)
+    ranges = scan_at(ROOM, (0.0, 0.0, 0.0))
+    first = dense_scan(ranges, ANGLES)
+    turned = ANGLES + 0.1
+    second = dense_scan(ranges, turned)
+    finite = np.isfinite(ranges)
+    assert np.allclose(first.points[finite, 0], ranges[finite] * np.cos(ANGLES[finite]), atol=1e-12)
+    assert np.allclose(second.points[finite, 0], ranges[finite] * np.cos(turned[finite]), atol=1e-12)
+    assert second.first_angle == pytest.approx(turned[0])
+    assert np.array_equal(dense_scan(ranges, ANGLES).points, first.points, equal_nan=True)
+    uneven = ANGLES.copy()
+    uneven[100] += 0.004
+    with pytest.raises(ValueError, match="evenly spaced"):
+        dense_scan(ranges, uneven)
