@@ -25,7 +25,8 @@ import numpy as np
 from mapping.lineset import kernel_array
 from mapping.registration import Motion
 
-__all__ = ["DenseScan", "ScanMatchParams", "compiled_loaded", "dense_scan", "load_compiled", "refine_motion"]
+__all__ = ["DenseScan", "ScanMatchParams", "compiled_loaded", "dense_scan", "load_compiled", "refine_checked",
+           "refine_motion"]
 
 
 @dataclass(frozen=True)
@@ -129,10 +130,10 @@ def dense_scan(ranges, angles, params: ScanMatchParams | None = None) -> DenseSc
     first, step = _beam_grid(angles)
     kernels = _KERNELS
     if kernels is not None:
+        cos_a, sin_a = _beam_directions(kernels, angles, step)
         # writable copies where read-only (a driver scan's): numba specialises on that
-        points, centres, normals, deviation = kernels.dense_scan(
-            kernel_array(ranges), kernel_array(angles), step, p.min_range, p.max_range, p.neighbour_gap, p.window)
-        _check_even(deviation, step)
+        points, centres, normals = kernels.dense_scan(
+            kernel_array(ranges), cos_a, sin_a, p.min_range, p.max_range, p.neighbour_gap, p.window)
         return DenseScan(points, centres, normals, first, step)
     _check_even(float(np.max(np.abs(np.diff(angles) - step))), step)
     with np.errstate(invalid="ignore"):
@@ -158,6 +159,27 @@ def dense_scan(ranges, angles, params: ScanMatchParams | None = None) -> DenseSc
     return DenseScan(points, centres, normals, first, step)
 
 
+def _beam_directions(kernels, angles: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin (`_scanmatch_numba.beam_grid`) of the beams' ``angles`` (rad), checked
+    even once and kept for the next scan with the same angles (a sensor's are the same every
+    scan); ValueError where they are not evenly spaced."""
+    cached = _DIRECTIONS  # one tuple, replaced whole: safe to read from any thread
+    if cached is not None and cached[0].shape == angles.shape and np.array_equal(cached[0], angles):
+        return cached[1], cached[2]
+    cos_a, sin_a, deviation = kernels.beam_grid(kernel_array(angles), step)
+    _check_even(deviation, step)
+    return _remember_directions(angles, cos_a, sin_a)
+
+
+def _remember_directions(angles: np.ndarray, cos_a: np.ndarray, sin_a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    global _DIRECTIONS
+    _DIRECTIONS = (angles.copy(), cos_a, sin_a)
+    return cos_a, sin_a
+
+
+_DIRECTIONS: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+
 def refine_motion(reference: DenseScan, scan: DenseScan, prior, prior_covariance,
                   params: ScanMatchParams | None = None) -> Motion:
     """The pose (x m, y m, theta rad) of ``scan`` in the frame of ``reference`` (the earlier
@@ -178,6 +200,14 @@ def refine_motion(reference: DenseScan, scan: DenseScan, prior, prior_covariance
         raise ValueError("prior_covariance must be symmetric positive definite")
     if not math.isclose(reference.step, scan.step, rel_tol=1e-6):
         raise ValueError(f"reference and scan must be one sensor's: beam steps {reference.step!r} and {scan.step!r} rad")
+    return refine_checked(reference, scan, prior, prior_cov, p)
+
+
+def refine_checked(reference: DenseScan, scan: DenseScan, prior: np.ndarray, prior_cov: np.ndarray,
+                   p: ScanMatchParams) -> Motion:
+    """:func:`refine_motion` of arguments already known good: ``prior`` a finite float64
+    (3,), ``prior_cov`` a C-contiguous float64 symmetric positive definite (3, 3), both
+    scans one sensor's (`mapping.mapper.LineMapper`'s own, checked once where they are made)."""
     inv_c2 = 1.0 / (p.robust_scale * p.robust_scale)
     kernels = _KERNELS
     if kernels is not None:
@@ -291,7 +321,8 @@ def load_compiled() -> bool:
             return False
         angles = np.linspace(-1.0, 1.0, 41)
         ranges = 2.0 / np.cos(angles)
-        points, centres, normals, _ = _scanmatch_numba.dense_scan(ranges, angles, 0.05, 0.01, 30.0, 0.3, 1)
+        cos_a, sin_a, _ = _scanmatch_numba.beam_grid(angles, 0.05)
+        points, centres, normals = _scanmatch_numba.dense_scan(ranges, cos_a, sin_a, 0.01, 30.0, 0.3, 1)
         _scanmatch_numba.refine(centres, normals, -1.0, 0.05, points, np.zeros(3), np.eye(3), 1.0, 1.0, 1.0, 0.09, 2, 5)
         _scanmatch_numba.finish(np.eye(3), _scanmatch_numba.inverse3(np.eye(3)), 1.0)
         _KERNELS = _scanmatch_numba
