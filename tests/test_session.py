@@ -509,6 +509,22 @@ class _ScriptedPort:
         return data
 
 
+def _scripted_reader(monkeypatch, record):
+    """(session, clock, what its conversation received, stop): an unopened session (no
+    thread, no port) whose reader runs on the fake clock ``clock`` (seconds, from 100) and
+    hands its conversation ``record(data)`` with the time (s since 100) of each hand-over."""
+    import driver.session as session_module
+
+    lms = LMS2xx("/dev/null-scripted")
+    clock = [100.0]
+    monkeypatch.setattr(session_module, "time", type("FakeTime", (), {
+        "monotonic": staticmethod(lambda: clock[0])}))
+    seen = []
+    monkeypatch.setattr(lms, "_conv", type("Recorder", (), {
+        "receive_data": lambda self, data, now: seen.append((record(data), round(now - 100.0, 6)))})())
+    return lms, clock, seen, threading.Event()
+
+
 @pytest.mark.parametrize("came_meanwhile", [432, 0])
 def test_an_empty_read_held_up_after_its_wait_proves_the_line_idle_only_if_nothing_came(
         monkeypatch, came_meanwhile):
@@ -517,16 +533,7 @@ def test_an_empty_read_held_up_after_its_wait_proves_the_line_idle_only_if_nothi
     14 ms), the line was not idle for 50 ms: the empty read is not reported, so the telegram
     is not abandoned (the pty run lost one so, counted as none the emulator was late with).
     If nothing came, it was, and the read is reported at the time it returned."""
-    import driver.session as session_module
-
-    lms = LMS2xx("/dev/null-scripted")  # not opened: no thread, no port
-    clock = [100.0]
-    monkeypatch.setattr(session_module, "time", type("FakeTime", (), {
-        "monotonic": staticmethod(lambda: clock[0])}))
-    seen = []
-    monkeypatch.setattr(lms, "_conv", type("Recorder", (), {
-        "receive_data": lambda self, data, now: seen.append((data, round(now - 100.0, 6)))})())
-    stop = threading.Event()
+    lms, clock, seen, stop = _scripted_reader(monkeypatch, lambda data: data)
     partial = b"\x02\x80" + bytes(298)
     script = [(partial, 0.001, 0), (b"", 0.050, came_meanwhile), (bytes(432), 0.001, 0)]
     lms._read_loop(_ScriptedPort(clock, script, stop), stop)
@@ -539,16 +546,7 @@ def test_the_reader_hands_a_backlog_over_in_one_go(monkeypatch):
     reads, and each read's scans were stamped as if its last byte had just come (the first
     0.62 s late, numbered 24 slots on). What is waiting after a read goes with it, so the
     scans of the backlog are spaced back from its end (``lattice_times``)."""
-    import driver.session as session_module
-
-    lms = LMS2xx("/dev/null-scripted")  # not opened: no thread, no port
-    clock = [100.0]
-    monkeypatch.setattr(session_module, "time", type("FakeTime", (), {
-        "monotonic": staticmethod(lambda: clock[0])}))
-    seen = []
-    monkeypatch.setattr(lms, "_conv", type("Recorder", (), {
-        "receive_data": lambda self, data, now: seen.append((len(data), round(now - 100.0, 6)))})())
-    stop = threading.Event()
+    lms, clock, seen, stop = _scripted_reader(monkeypatch, len)
     script = [(bytes(4095), 0.0002, 4095), (bytes(4095), 0.0002, 2270), (bytes(2270), 0.0002, 0),
               (bytes(199), 0.004, 0)]
     lms._read_loop(_ScriptedPort(clock, script, stop), stop)
