@@ -188,7 +188,7 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n,
     n_rays = ranges.size
     ray_x = np.cos(angles + theta)
     ray_y = np.sin(angles + theta)
-    mid = 0.5 * (angles[0] + angles[n_rays - 1])
+    mid_bearing = 0.5 * (angles[0] + angles[n_rays - 1])  # rad, the scan's central beam
     run_t = np.empty(n_rays)  # the run's cuts: run_t[q] to run_h[q]
     run_h = np.empty(n_rays)
     for j in range(tr_r.size):
@@ -204,8 +204,8 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n,
         # Only the beams between the bearings of the extent's ends can cross it.
         x0, y0 = ca * tr_r[j] - sa * lo_all - ox, sa * tr_r[j] + ca * lo_all - oy
         x1, y1 = ca * tr_r[j] - sa * hi_all - ox, sa * tr_r[j] + ca * hi_all - oy
-        b0 = mid + wrapped(math.atan2(y0, x0) - theta - mid)
-        b1 = mid + wrapped(math.atan2(y1, x1) - theta - mid)
+        b0 = mid_bearing + wrapped(math.atan2(y0, x0) - theta - mid_bearing)
+        b1 = mid_bearing + wrapped(math.atan2(y1, x1) - theta - mid_bearing)
         k_first, k_last = 0, n_rays
         if abs(wrapped(b1 - b0)) == abs(b1 - b0) or abs(abs(wrapped(b1 - b0)) - abs(b1 - b0)) < 1e-9:
             k_first = max(int(np.searchsorted(angles, min(b0, b1))) - 1, 0)
@@ -238,8 +238,8 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n,
                     s_nb = offset / nv
                     if s_nb <= 0.0:
                         continue
-                    mid = 0.5 * (t + t_o + s_nb * (-sa * ray_x[nb] + ca * ray_y[nb]))
-                    cut_lo, cut_hi = min(cut_lo, mid), max(cut_hi, mid)
+                    halfway = 0.5 * (t + t_o + s_nb * (-sa * ray_x[nb] + ca * ray_y[nb]))
+                    cut_lo, cut_hi = min(cut_lo, halfway), max(cut_hi, halfway)
                 if cut_lo == t:
                     cut_lo = t - max(cut_hi - t, 0.05)
                 if cut_hi == t:

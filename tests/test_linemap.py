@@ -300,6 +300,44 @@ def test_the_wall_behind_a_removed_occluder_is_completed_and_the_occluder_carved
     assert len(front.segments) == 1 and xs[0, 0] < -3.5 and xs[0, 1] > 3.5  # seen whole now
 
 
+@pytest.mark.parametrize("kernels", ["_linemap_numba", "_linemap_kernel"])
+def test_two_rows_seen_through_in_one_scan_are_both_carved(monkeypatch, kernels):
+    # Two walls, a hole in each, seen through in one scan from a sensor away from the world
+    # origin (so a cut's position along a wall, metres, is far from the scan's bearings):
+    # each wall loses its hole, whichever row is carved first.
+    import importlib
+
+    import mapping.linemap
+
+    monkeypatch.setattr(mapping.linemap, "_KERNELS", importlib.import_module(f"mapping.{kernels}"))
+    sensor = (10.0, 6.0, 0.0)
+    # Sensor frame: wall A along y = 3 (x in [-4, 4], a door at |x| < 0.5), wall B along
+    # x = 2 (y in [0.2, 1.2], a hole at y in [0.5, 0.8]); world = sensor frame + (10, 6).
+    front = _line(9.0, math.pi / 2, (-14.0, -6.0))  # t = -x (world)
+    side = _line(12.0, 0.0, (6.2, 7.2))  # t = y (world)
+    sin_a, cos_a = np.sin(ANGLES), np.cos(ANGLES)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_front, y_side = 3.0 * cos_a / sin_a, 2.0 * sin_a / cos_a
+        ranges = np.where(np.abs(x_front) <= 4.0, 3.0 / sin_a, np.nan)
+        ranges = np.where((cos_a > 0) & (y_side >= 0.2) & (y_side <= 1.2), 2.0 / cos_a, ranges)
+        holed = np.where((np.abs(x_front) < 0.5) | ((cos_a > 0) & (y_side > 0.5) & (y_side < 0.8)), 9.0, ranges)
+    for order in ((front, side), (side, front)):
+        line_map = LineMap(TrackerParams(hits=1))
+        for k in range(3):
+            line_map.update(_lines(*order), float(k), origin=sensor, ranges=ranges, angles=ANGLES)
+        assert _see_through(line_map, holed, sensor) > 10  # both holes are still wall
+        line_map.update(LineSet.empty(), 3.0, origin=sensor, ranges=holed, angles=ANGLES)
+        assert _see_through(line_map, holed, sensor) == 0
+        walls = {round(m.r): np.sort(m.segments @ np.array([-math.sin(m.alpha), math.cos(m.alpha)]), axis=1)
+                 for m in line_map.map_lines()}
+        assert set(walls) == {9, 12}
+        for r, (hole_lo, hole_hi), (end_lo, end_hi) in ((9, (-10.4, -9.6), (-14.0, -6.0)),
+                                                       (12, (6.55, 6.75), (6.2, 7.2))):
+            t = walls[r]
+            assert not ((t[:, 0] < hole_lo) & (t[:, 1] > hole_hi)).any()  # nothing spans the hole
+            assert t[:, 0].min() < end_lo + 0.1 and t[:, 1].max() > end_hi - 0.1  # the wall either side stays
+
+
 def test_pose_covariance_is_propagated_into_the_world_lines():
     from mapping._linemap_kernel import add_pose_term
     rng = np.random.default_rng(3)
