@@ -63,8 +63,8 @@ class TrackerParams:
         this many sigmas (with the map line's and the pose's uncertainty along the ray) in
         front of its reading (`mapping.freespace`'s rule; same names and defaults as WSAC's).
     carve_min_rays: a cut needs this many adjacent rays of one scan seeing through the
-        extent (1: every such ray cuts, the extraction's rule; 2: a lone reading beyond a
-        wall, spurious or through a gap narrower than two beams, does not).
+        extent (1: every such ray cuts, the extraction's rule; 3: a reading or two beyond a
+        wall, spurious or through a gap narrower than three beams, do not).
     """
 
     gate: float = 13.82
@@ -79,7 +79,7 @@ class TrackerParams:
     pose_sigma_theta: float = 0.01
     sigma: float = 0.03
     free_space_sigmas: float = 5.0
-    carve_min_rays: int = 2
+    carve_min_rays: int = 3
 
     def __post_init__(self) -> None:
         for name in ("gate", "process_r", "process_alpha", "sigma", "free_space_sigmas"):
