@@ -47,6 +47,22 @@ def pair_arrays(first, second, cost):
     return a, b, c
 
 
+def line_d2(r_x, a_x, cov_x, r_y, a_y, cov_y):
+    """Squared Mahalanobis distance of line x's (r, alpha) from line y's, their 2x2
+    covariances summed, x written as (r, alpha) or (-r, alpha + pi), whichever is nearer y's
+    alpha (a line near r = 0 has both writings)."""
+    da = wrapped(a_x - a_y)
+    sign = 1.0
+    flipped = wrapped(a_x + math.pi - a_y)
+    if abs(flipped) < abs(da):
+        da, sign = flipped, -1.0
+    dr = sign * r_x - r_y
+    s00 = cov_y[0, 0] + cov_x[0, 0]
+    s01 = cov_y[0, 1] + sign * cov_x[0, 1]
+    s11 = cov_y[1, 1] + cov_x[1, 1]
+    return (s11 * dr * dr - 2.0 * s01 * dr * da + s00 * da * da) / (s00 * s11 - s01 * s01)
+
+
 def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, gate, gap):
     """The (line, row, cost) triples whose squared Mahalanobis distance of (r, alpha) is
     within ``gate`` and where a segment of the line overlaps the row's extent or lies
@@ -64,16 +80,7 @@ def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr
             near_r = line_r[i] - tr_r[j] if lc * tc[j] + ls * ts[j] >= 0 else -line_r[i] - tr_r[j]
             if near_r * near_r > gate * (tr_cov[j, 0, 0] + line_cov[i, 0, 0]):  # d2 >= dr^2 / s00
                 continue
-            da = wrapped(line_a[i] - tr_a[j])
-            sign = 1.0
-            flipped = wrapped(line_a[i] + math.pi - tr_a[j])
-            if abs(flipped) < abs(da):
-                da, sign = flipped, -1.0
-            dr = sign * line_r[i] - tr_r[j]
-            s00 = tr_cov[j, 0, 0] + line_cov[i, 0, 0]
-            s01 = tr_cov[j, 0, 1] + sign * line_cov[i, 0, 1]
-            s11 = tr_cov[j, 1, 1] + line_cov[i, 1, 1]
-            d2 = (s11 * dr * dr - 2.0 * s01 * dr * da + s00 * da * da) / (s00 * s11 - s01 * s01)
+            d2 = line_d2(line_r[i], line_a[i], line_cov[i], tr_r[j], tr_a[j], tr_cov[j])
             if not d2 <= gate:
                 continue
             dx, dy = -ts[j], tc[j]
@@ -343,16 +350,7 @@ def merge_pairs(rows, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, gate, gap):
             near_r = tr_r[a] - tr_r[b] if ca * tc[b] + sa * ts[b] >= 0 else -tr_r[a] - tr_r[b]
             if near_r * near_r > gate * (tr_cov[b, 0, 0] + tr_cov[a, 0, 0]):
                 continue
-            da = wrapped(tr_a[a] - tr_a[b])
-            sign = 1.0
-            flipped = wrapped(tr_a[a] + math.pi - tr_a[b])
-            if abs(flipped) < abs(da):
-                da, sign = flipped, -1.0
-            dr = sign * tr_r[a] - tr_r[b]
-            s00 = tr_cov[b, 0, 0] + tr_cov[a, 0, 0]
-            s01 = tr_cov[b, 0, 1] + sign * tr_cov[a, 0, 1]
-            s11 = tr_cov[b, 1, 1] + tr_cov[a, 1, 1]
-            d2 = (s11 * dr * dr - 2.0 * s01 * dr * da + s00 * da * da) / (s00 * s11 - s01 * s01)
+            d2 = line_d2(tr_r[a], tr_a[a], tr_cov[a], tr_r[b], tr_a[b], tr_cov[b])
             if not d2 <= gate:
                 continue
             dx, dy = -ts[b], tc[b]
@@ -444,16 +442,7 @@ def assign_dense(cost):
 def lines_agree(line_r, line_a, cov, i, k, gate):
     """Whether lines i and k are within ``gate`` (squared Mahalanobis distance of (r, alpha),
     their covariances ``cov`` summed; the writing of k nearer i's alpha)."""
-    da = wrapped(line_a[k] - line_a[i])
-    sign = 1.0
-    flipped = wrapped(line_a[k] + math.pi - line_a[i])
-    if abs(flipped) < abs(da):
-        da, sign = flipped, -1.0
-    dr = sign * line_r[k] - line_r[i]
-    s00 = cov[i, 0, 0] + cov[k, 0, 0]
-    s01 = cov[i, 0, 1] + sign * cov[k, 0, 1]
-    s11 = cov[i, 1, 1] + cov[k, 1, 1]
-    return (s11 * dr * dr - 2.0 * s01 * dr * da + s00 * da * da) / (s00 * s11 - s01 * s01) <= gate
+    return line_d2(line_r[k], line_a[k], cov[k], line_r[i], line_a[i], cov[i]) <= gate
 
 
 def associate(line_r, line_a, line_cov, own_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, gate,

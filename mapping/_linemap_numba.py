@@ -14,7 +14,7 @@ from numba import njit
 
 from mapping import _linemap_kernel
 
-__all__ = ["KERNELS", "assign_dense", "merge_rows", "associate", "lines_agree", "seen_apart", "bookkeep", "carve", "fuse", "gate_pairs", "merge_pairs", "predict", "subtract", "add_pose_term", "merge_candidates",
+__all__ = ["KERNELS", "assign_dense", "line_d2", "merge_rows", "associate", "lines_agree", "seen_apart", "bookkeep", "carve", "fuse", "gate_pairs", "merge_pairs", "predict", "subtract", "add_pose_term", "merge_candidates",
            "mapped_lines", "widened", "extend", "carve_map", "grow", "compact", "copied", "trig",
            "update_map"]
 
@@ -37,6 +37,7 @@ predict = _namespace["predict"]
 assign_dense = _namespace["assign_dense"]
 associate = _namespace["associate"]
 lines_agree = _namespace["lines_agree"]
+line_d2 = _namespace["line_d2"]
 seen_apart = _namespace["seen_apart"]
 bookkeep = _namespace["bookkeep"]
 merge_rows = _namespace["merge_rows"]
