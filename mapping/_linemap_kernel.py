@@ -860,13 +860,33 @@ def compact(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, t):
     return w
 
 
+def compact_trig(cached, tc, ts, ext_n, t):
+    """The `trig` cache of the first ``t`` rows, compacted as `compact` will compact them
+    (ext_n before it; the rows `trig` never reached get NaN, computed when next used)."""
+    w = 0
+    for j in range(t):
+        if ext_n[j] > 0:
+            w += 1
+    c2, tc2, ts2 = np.empty(w), np.empty(w), np.empty(w)
+    w = 0
+    for j in range(t):
+        if ext_n[j] == 0:
+            continue
+        if j < cached.size:
+            c2[w], tc2[w], ts2[w] = cached[j], tc[j], ts[j]
+        else:
+            c2[w] = np.nan
+        w += 1
+    return c2, tc2, ts2
+
+
 def copied(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen):
     """Copies of the state's arrays (ids ... last_seen)."""
     return (ids.copy(), r.copy(), alpha.copy(), cov.copy(), ext.copy(), ext_n.copy(), hits.copy(), misses.copy(),
             status.copy(), last_seen.copy())
 
 
-def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, t,
+def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, t, cached, tc, ts,
                line_r, line_a, line_cov, segs, segment_line, stamp, next_id,
                ox, oy, theta, pose_cov, add_pose, ranges, angles, carve_rays,
                var_offset, var_rotation, gate, gap, hits_needed, misses_max, born_status,
@@ -884,15 +904,18 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, 
     with ``carve_rays``, the scan's ``ranges``/``angles`` from (``ox``, ``oy``, ``theta``)
     carve the free space (`carve_map`); the rows left with no extent out (`compact`).
     Returns (track id per line, the next free id, the new state's buffers ids ... last_seen,
-    the number of tracks in them)."""
+    the number of tracks in them, and the cos/sin cache of their alpha).
+
+    cached, tc, ts: the cos/sin cache of the state's rows (`trig`: the alpha each was
+    computed for, its cos, its sin; the writer's own, never published), as the previous
+    update returned it; updated in place where its length allows."""
     b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen = copied(
         ids[:t], r[:t], alpha[:t], cov[:t], ext[:t], ext_n[:t], hits[:t], misses[:t], status[:t],
         last_seen[:t]) if copy else (ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen)
     ids, r, alpha, cov, ext, ext_n = b_ids[:t], b_r[:t], b_alpha[:t], b_cov[:t], b_ext[:t], b_ext_n[:t]
     hits, misses, status, last_seen = b_hits[:t], b_misses[:t], b_status[:t], b_last_seen[:t]
     n = line_r.size
-    # cos, sin of alpha, computed once and again only for the rows whose alpha changed (`trig`)
-    cached, tc, ts = np.zeros(0), np.zeros(0), np.zeros(0)
+    # cos, sin of alpha kept across scans, computed again only for the rows whose alpha changed (`trig`)
     seg_start = np.searchsorted(segment_line, np.arange(n + 1))
     own_cov = line_cov
     if add_pose and n > 0:
@@ -966,5 +989,7 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, 
                         min_piece)
         if ext.shape[1] != b_ext.shape[1]:
             b_ext = ext
+    cached, tc, ts = compact_trig(cached, tc, ts, b_ext_n, t)
     t = compact(b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen, t)
-    return track, next_id, b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen, t
+    return (track, next_id, b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen, t,
+            cached, tc, ts)

@@ -15,7 +15,7 @@ from numba import njit
 from mapping import _linemap_kernel
 
 __all__ = ["KERNELS", "assign_dense", "merge_rows", "associate", "lines_agree", "seen_apart", "bookkeep", "carve", "fuse", "gate_pairs", "merge_pairs", "predict", "subtract", "add_pose_term", "merge_candidates",
-           "mapped_lines", "widened", "extend", "carve_map", "grow", "compact", "copied", "trig",
+           "mapped_lines", "widened", "extend", "carve_map", "grow", "compact", "copied", "trig", "compact_trig",
            "update_map"]
 
 KERNELS = tuple(name for name, value in vars(_linemap_kernel).items()
@@ -50,4 +50,5 @@ grow = _namespace["grow"]
 compact = _namespace["compact"]
 copied = _namespace["copied"]
 trig = _namespace["trig"]
+compact_trig = _namespace["compact_trig"]
 update_map = _namespace["update_map"]

@@ -159,6 +159,8 @@ class LineMap:
         # the state halfway.
         self._shared = False
         self._next_id = 0
+        # cos/sin of the state's alpha, row for row (`_linemap_kernel.trig`): the writer's own
+        self._trig = (np.zeros(0), np.zeros(0), np.zeros(0))
         p = self.params
         self._pose_cov = np.diag([p.pose_sigma_xy ** 2, p.pose_sigma_xy ** 2, p.pose_sigma_theta ** 2])
         self._born_status = CONFIRMED if p.hits <= 1 else TENTATIVE
@@ -245,14 +247,15 @@ class LineMap:
         with self._lock:
             out = self._update_map(world, stamp, ox, oy, theta, pose_cov, origin is not None, ranges, angles,
                                    carve_rays)
-            ids, self._next_id, self._state = out[0], out[1], _State.of(out[2:-1], out[-1])
+            ids, self._next_id, self._state = out[0], out[1], _State.of(out[2:12], out[12])
+            self._trig = out[13:]
             self._shared = False
         return ids
 
     def _update_map(self, world, stamp, ox, oy, theta, pose_cov, add_pose, ranges, angles, carve_rays):
         p = self.params
         return _kernels().update_map(
-            *self._state.buffers, len(self._state.ids), np.ascontiguousarray(world.r, dtype=float),
+            *self._state.buffers, len(self._state.ids), *self._trig, np.ascontiguousarray(world.r, dtype=float),
             np.ascontiguousarray(world.alpha, dtype=float), np.ascontiguousarray(world.covariance, dtype=float),
             np.ascontiguousarray(world.segments, dtype=float), np.asarray(world.segment_line, dtype=np.intp),
             float(stamp), self._next_id, ox, oy, theta, pose_cov, add_pose and bool(pose_cov.any()),

@@ -169,6 +169,33 @@ def test_the_dense_refinement_moves_the_lines_pose_a_little_and_turns_off(short_
     assert 0 < max(moved) < 0.02, moved
 
 
+def test_the_maps_cos_sin_cache_follows_its_rows_across_scans(short_path):
+    # the map's cos/sin of each track's alpha is kept from scan to scan (births, merges and
+    # deletions reorder the rows): after an update with rays it is every row's, in row order
+    from mapping.line import Line, Segment
+
+    def stray(k):  # a line far off, a new tentative track each time, gone at its first miss
+        r, alpha = 40.0 + k, 0.3 * k
+        n, d = np.array([math.cos(alpha), math.sin(alpha)]), np.array([-math.sin(alpha), math.cos(alpha)])
+        piece = Segment(start=r * n - d, end=r * n + d, indices=np.arange(2))
+        return Line(r=r, alpha=alpha, indices=np.arange(2), start=piece.start, end=piece.end,
+                    covariance=np.diag([1e-4, 1e-5]), n_points=2, segments=(piece,))
+
+    truth, scans = short_path
+    mapper = LineMapper()
+    removed = 0
+    for k, (lines, ranges) in enumerate(scans[:30]):
+        before = mapper.map._state.ids.tolist()
+        mapper.update(lines + ([stray(k)] if k % 3 == 0 else []), ranges, ANGLES, stamp=k / 75, sequence=k)
+        alpha = mapper.map._state.alpha
+        cached, cos_a, sin_a = mapper.map._trig
+        assert np.array_equal(cached, alpha)
+        np.testing.assert_allclose(cos_a, np.cos(alpha), rtol=0, atol=1e-15)
+        np.testing.assert_allclose(sin_a, np.sin(alpha), rtol=0, atol=1e-15)
+        removed += len(set(before) - set(mapper.map._state.ids.tolist()))
+    assert removed >= 5  # rows left the map and the ones after them moved up
+
+
 def test_the_previous_scan_is_the_reference_and_the_map_after_a_scan_that_saw_little(short_path, monkeypatch):
     import mapping.mapper as mapper_module
 
