@@ -18,6 +18,10 @@ _MAD_TO_SIGMA = 1.4826
 #: Gauss-Newton stops once a step moves less than this: (|dx| + |dy| m, |dtheta| rad).
 _STEP_DONE = (1e-4, 1e-5)
 
+#: rad; a reading's bearing is its last one plus the first-order turn (tan ~ angle: off by
+#: turn^3 / 3, 4e-5 rad here) up to this turn between iterations, atan2 beyond.
+_FIRST_ORDER_TURN = 0.05
+
 #: The inverse of a 3x3 matrix (the prior's information).
 inverse3 = _inverse3
 
@@ -92,8 +96,10 @@ def refine(ref_centres, ref_normals, first_angle, step, points, prior, prior_inf
     grad = np.zeros(3)
     res = np.empty(m)
     jac = np.empty((m, 3))
+    bearing = np.empty(m)
+    last = np.empty((m, 2))
     matched = 0
-    for _ in range(iterations):
+    for it in range(iterations):
         c, s = math.cos(pose[2]), math.sin(pose[2])
         matched = 0
         for j in range(m):
@@ -102,7 +108,18 @@ def refine(ref_centres, ref_normals, first_angle, step, points, prior, prior_inf
                 continue
             rx, ry = c * px - s * py, s * px + c * py
             qx, qy = rx + pose[0], ry + pose[1]
-            k = int(math.floor((math.atan2(qy, qx) - first_angle) / step + 0.5))
+            if it == 0:
+                bearing[j] = math.atan2(qy, qx)
+            else:  # the turn from the last iteration's point, first order (`_FIRST_ORDER_TURN`)
+                lx, ly = last[j, 0], last[j, 1]
+                along = lx * qx + ly * qy
+                turn = (lx * qy - ly * qx) / along if along > 0 else math.inf
+                if abs(turn) <= _FIRST_ORDER_TURN:
+                    bearing[j] += turn
+                else:
+                    bearing[j] = math.atan2(qy, qx)
+            last[j, 0], last[j, 1] = qx, qy
+            k = int(math.floor((bearing[j] - first_angle) / step + 0.5))
             if k < 0 or k >= n_ref:
                 continue
             nx, ny = ref_normals[k, 0], ref_normals[k, 1]

@@ -257,12 +257,15 @@ def _refine(reference: DenseScan, points: np.ndarray, prior: np.ndarray, prior_i
     pose = prior.copy()
     dense_info = np.zeros((3, 3))
     matched = 0
+    bearing = last = None
     for _ in range(p.iterations):
         c, s = math.cos(pose[2]), math.sin(pose[2])
         rx = c * points[:, 0] - s * points[:, 1]
         ry = s * points[:, 0] + c * points[:, 1]
         qx, qy = rx + pose[0], ry + pose[1]
-        beam = np.floor((np.arctan2(qy, qx) - reference.first_angle) / reference.step + 0.5).astype(np.intp)
+        bearing = np.arctan2(qy, qx) if last is None else _turned(bearing, last, qx, qy)
+        last = (qx, qy)
+        beam = np.floor((bearing - reference.first_angle) / reference.step + 0.5).astype(np.intp)
         inside = np.flatnonzero((beam >= 0) & (beam < n_ref))
         ref = reference.centres[beam[inside]]
         nrm = reference.normals[beam[inside]]
@@ -291,8 +294,23 @@ def _refine(reference: DenseScan, points: np.ndarray, prior: np.ndarray, prior_i
     return pose, dense_info, matched
 
 
+def _turned(bearing: np.ndarray, last: tuple[np.ndarray, np.ndarray], qx: np.ndarray, qy: np.ndarray) -> np.ndarray:
+    """The bearings (rad) of the points (qx, qy), the readings moved by this iteration's
+    pose: their ``bearing`` at the ``last`` iteration's points plus the first-order turn
+    since (up to `_FIRST_ORDER_TURN`; atan2 beyond), as `mapping._scanmatch_numba.refine`."""
+    lx, ly = last
+    along = lx * qx + ly * qy
+    with np.errstate(divide="ignore", invalid="ignore"):
+        turn = np.where(along > 0, (lx * qy - ly * qx) / along, np.inf)
+    small = np.abs(turn) <= _FIRST_ORDER_TURN
+    return np.where(small, bearing + np.where(small, turn, 0.0), np.arctan2(qy, qx))
+
+
 #: A normal distribution's standard deviation over its median absolute deviation.
 _MAD_TO_SIGMA = 1.4826
+#: rad; a reading's bearing is its last one plus the first-order turn (tan ~ angle: off by
+#: turn^3 / 3, 4e-5 rad here) up to this turn between iterations, atan2 beyond.
+_FIRST_ORDER_TURN = 0.05
 #: Gauss-Newton stops once a step moves less than this: (|dx| + |dy| m, |dtheta| rad).
 _STEP_DONE = (1e-4, 1e-5)
 
