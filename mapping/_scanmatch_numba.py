@@ -19,8 +19,8 @@ _MAD_TO_SIGMA = 1.4826
 _STEP_DONE = (1e-4, 1e-5)
 
 #: rad; a reading's bearing is its last one plus the first-order turn (tan ~ angle: off by
-#: turn^3 / 3, 4e-5 rad here) up to this turn between iterations, atan2 beyond.
-_FIRST_ORDER_TURN = 0.05
+#: turn^3 / 3, 3e-7 rad here) up to this turn between iterations, atan2 beyond.
+_FIRST_ORDER_TURN = 0.01
 
 #: The inverse of a 3x3 matrix (the prior's information).
 inverse3 = _inverse3

@@ -309,8 +309,8 @@ def _turned(bearing: np.ndarray, last: tuple[np.ndarray, np.ndarray], qx: np.nda
 #: A normal distribution's standard deviation over its median absolute deviation.
 _MAD_TO_SIGMA = 1.4826
 #: rad; a reading's bearing is its last one plus the first-order turn (tan ~ angle: off by
-#: turn^3 / 3, 4e-5 rad here) up to this turn between iterations, atan2 beyond.
-_FIRST_ORDER_TURN = 0.05
+#: turn^3 / 3, 3e-7 rad here) up to this turn between iterations, atan2 beyond.
+_FIRST_ORDER_TURN = 0.01
 #: Gauss-Newton stops once a step moves less than this: (|dx| + |dy| m, |dtheta| rad).
 _STEP_DONE = (1e-4, 1e-5)
 

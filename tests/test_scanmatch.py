@@ -175,14 +175,14 @@ def test_the_beams_kept_between_scans_follow_the_angles(monkeypatch):
 def test_a_readings_bearing_follows_a_small_turn_to_first_order_and_a_large_one_exactly():
     rng = np.random.default_rng(3)
     bearing = rng.uniform(-1.5, 1.5, 200)
-    dist = rng.uniform(0.5, 8.0, 200)
+    dist = rng.uniform(1.0, 8.0, 200)
     lx, ly = dist * np.cos(bearing), dist * np.sin(bearing)
 
     def moved(dx, dy, dtheta):
         c, s = math.cos(dtheta), math.sin(dtheta)
         return c * lx - s * ly + dx, s * lx + c * ly + dy
 
-    qx, qy = moved(0.004, -0.003, 0.006)  # a Gauss-Newton step late on
-    assert np.allclose(scanmatch._turned(bearing, (lx, ly), qx, qy), np.arctan2(qy, qx), rtol=0, atol=1e-5)
+    qx, qy = moved(0.002, -0.001, 0.004)  # a Gauss-Newton step late on: turns under 0.01 rad
+    assert np.allclose(scanmatch._turned(bearing, (lx, ly), qx, qy), np.arctan2(qy, qx), rtol=0, atol=1e-6)
     qx, qy = moved(0.0, 0.0, 0.3)  # beyond the first order's reach: atan2 itself
     assert np.array_equal(scanmatch._turned(bearing, (lx, ly), qx, qy), np.arctan2(qy, qx))
