@@ -78,9 +78,17 @@ def dense_scan(ranges, cos_a, sin_a, min_range, max_range, neighbour_gap, window
             sxx += dx * dx
             syy += dy * dy
             sxy += dx * dy
-        along = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+        # the scatter's strongest axis at half the angle of (sxx - syy, 2 sxy), by half-angle
+        # formulas (no trig): the normal is (-sin, cos) of it
+        a, b = sxx - syy, 2.0 * sxy
+        rho = math.hypot(a, b)
+        cos_full = a / rho if rho > 0 else 1.0
+        half_cos = math.sqrt(max(0.0, 0.5 * (1.0 + cos_full)))
+        half_sin = math.sqrt(max(0.0, 0.5 * (1.0 - cos_full)))
+        if b < 0:
+            half_sin = -half_sin
         centres[i, 0], centres[i, 1] = cx, cy
-        normals[i, 0], normals[i, 1] = -math.sin(along), math.cos(along)
+        normals[i, 0], normals[i, 1] = -half_sin, half_cos
     return points, centres, normals
 
 

@@ -152,10 +152,17 @@ def dense_scan(ranges, angles, params: ScanMatchParams | None = None) -> DenseSc
     centre = window.mean(axis=1)
     d = window - centre[:, None]
     sxx, syy, sxy = np.sum(d.real * d.real, axis=1), np.sum(d.imag * d.imag, axis=1), np.sum(d.real * d.imag, axis=1)
-    along = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # the scatter's strongest axis
+    # the scatter's strongest axis at half the angle of (sxx - syy, 2 sxy), by half-angle
+    # formulas (no trig): the normal is (-sin, cos) of it
+    a, b = sxx - syy, 2.0 * sxy
+    rho = np.hypot(a, b)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos_full = np.where(rho > 0, a / rho, 1.0)
+    half_cos = np.sqrt(np.maximum(0.0, 0.5 * (1.0 + cos_full)))
+    half_sin = np.copysign(np.sqrt(np.maximum(0.0, 0.5 * (1.0 - cos_full))), np.where(b < 0, -1.0, 1.0))
     rows = np.flatnonzero(ok) + w
     centres[rows] = np.column_stack([centre.real, centre.imag])
-    normals[rows] = np.column_stack([-np.sin(along), np.cos(along)])
+    normals[rows] = np.column_stack([-half_sin, half_cos])
     return DenseScan(points, centres, normals, first, step)
 
 
