@@ -11,7 +11,7 @@ from numba import njit
 
 from mapping._registration_numba import _inverse3, _smallest_eigenvalue3, _solve3, _wrap
 
-__all__ = ["beam_grid", "dense_scan", "finish", "inverse3", "refine"]
+__all__ = ["beam_grid", "dense_scan", "finish", "inverse3", "refine", "refine_finished"]
 
 #: A normal distribution's standard deviation over its median absolute deviation.
 _MAD_TO_SIGMA = 1.4826
@@ -178,3 +178,22 @@ def finish(info, prior_info, lever):
         scaled[i, 2] /= lever
         scaled[2, i] /= lever
     return cov, _smallest_eigenvalue3(scaled)
+
+
+@njit(cache=True)
+def refine_finished(ref_centres, ref_normals, first_angle, step, points, prior, prior_cov, sigma_floor, share, inv_c2,
+                    max_d2, iterations, min_points, lever):
+    """`refine` from the prior's covariance, and `finish` where enough readings matched, in
+    one call: (pose (3,), posterior covariance (3,3; zeros when too few matched), the
+    readings' weakest information, readings associated, the scan's returns)."""
+    prior_info = _inverse3(prior_cov)
+    pose, info, matched = refine(ref_centres, ref_normals, first_angle, step, points, prior, prior_info, sigma_floor,
+                                 share, inv_c2, max_d2, iterations, min_points)
+    returns = 0
+    for j in range(points.shape[0]):
+        if points[j, 0] == points[j, 0]:
+            returns += 1
+    if matched < min_points:
+        return pose, np.zeros((3, 3)), 0.0, matched, returns
+    cov, weakest = finish(info, prior_info, lever)
+    return pose, cov, weakest, matched, returns

@@ -217,18 +217,20 @@ def refine_checked(reference: DenseScan, scan: DenseScan, prior: np.ndarray, pri
     scans one sensor's (`mapping.mapper.LineMapper`'s own, checked once where they are made)."""
     inv_c2 = 1.0 / (p.robust_scale * p.robust_scale)
     kernels = _KERNELS
-    if kernels is not None:
-        prior_info = kernels.inverse3(prior_cov)
-        pose, dense_info, matched = kernels.refine(
+    if kernels is not None:  # one call: the prior's information, the refinement, its covariance
+        pose, covariance, weakest, matched, returns = kernels.refine_finished(
             reference.centres, reference.normals, reference.first_angle, reference.step, scan.points, prior,
-            prior_info, p.sigma_floor, p.information_share, inv_c2, p.max_distance ** 2, p.iterations, p.min_points)
+            prior_cov, p.sigma_floor, p.information_share, inv_c2, p.max_distance ** 2, p.iterations, p.min_points,
+            p.lever)
+        if matched < p.min_points:
+            return Motion(*(float(v) for v in prior), prior_cov, True, 0, 0.0)
     else:
         prior_info = np.linalg.inv(prior_cov)
         pose, dense_info, matched = _refine(reference, scan.points, prior, prior_info, inv_c2, p)
-    if matched < p.min_points:
-        return Motion(*(float(v) for v in prior), prior_cov, True, 0, 0.0)
-    covariance, weakest = (kernels.finish if kernels is not None else _finish)(dense_info, prior_info, p.lever)
-    returns = int(np.count_nonzero(scan.points[:, 0] == scan.points[:, 0]))
+        if matched < p.min_points:
+            return Motion(*(float(v) for v in prior), prior_cov, True, 0, 0.0)
+        covariance, weakest = _finish(dense_info, prior_info, p.lever)
+        returns = int(np.count_nonzero(scan.points[:, 0] == scan.points[:, 0]))
     return Motion(float(pose[0]), float(pose[1]), float(pose[2]), covariance,
                   bool(weakest < 1.0 / p.degenerate_std ** 2), int(matched), matched / max(returns, 1))
 
@@ -350,6 +352,8 @@ def load_compiled() -> bool:
         points, centres, normals = _scanmatch_numba.dense_scan(ranges, cos_a, sin_a, 0.01, 30.0, 0.3, 1)
         _scanmatch_numba.refine(centres, normals, -1.0, 0.05, points, np.zeros(3), np.eye(3), 1.0, 1.0, 1.0, 0.09, 2, 5)
         _scanmatch_numba.finish(np.eye(3), _scanmatch_numba.inverse3(np.eye(3)), 1.0)
+        _scanmatch_numba.refine_finished(centres, normals, -1.0, 0.05, points, np.zeros(3), np.eye(3), 1.0, 1.0, 1.0,
+                                         0.09, 2, 5, 1.0)
         _KERNELS = _scanmatch_numba
     return True
 
