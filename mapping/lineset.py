@@ -123,7 +123,8 @@ def _beam_directions(angles) -> tuple[np.ndarray, np.ndarray]:
     angles (a scanner's are the same every scan)."""
     cached = _DIRECTIONS  # one tuple, replaced whole: safe to read from any thread
     angles = np.asarray(angles, dtype=float)
-    if cached is not None and cached[0].shape == angles.shape and np.array_equal(cached[0], angles):
+    # the same bytes, the same angles to the bit (a fraction of np.array_equal's cost)
+    if cached is not None and cached[0].shape == angles.shape and cached[3] == angles.tobytes():
         return cached[1], cached[2]
     return _remember_directions(angles)
 
@@ -138,12 +139,13 @@ def kernel_array(values) -> np.ndarray:
 def _remember_directions(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     global _DIRECTIONS
     flat = np.ascontiguousarray(angles, dtype=float)
-    remembered = (flat.copy(), np.cos(flat), np.sin(flat))
+    remembered = (flat.copy(), np.cos(flat), np.sin(flat), flat.tobytes())
     _DIRECTIONS = remembered
     return remembered[1], remembered[2]
 
 
-_DIRECTIONS: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+#: (angles, their cos, their sin, the angles' bytes) of the last scan's beams
+_DIRECTIONS: tuple[np.ndarray, np.ndarray, np.ndarray, bytes] | None = None
 
 
 class KernelSwitch:

@@ -171,7 +171,8 @@ def _beam_directions(kernels, angles: np.ndarray, step: float) -> tuple[np.ndarr
     even once and kept for the next scan with the same angles (a sensor's are the same every
     scan); ValueError where they are not evenly spaced."""
     cached = _DIRECTIONS  # one tuple, replaced whole: safe to read from any thread
-    if cached is not None and cached[0].shape == angles.shape and np.array_equal(cached[0], angles):
+    # the same bytes, the same angles to the bit (a fraction of np.array_equal's cost)
+    if cached is not None and cached[0].shape == angles.shape and cached[3] == angles.tobytes():
         return cached[1], cached[2]
     cos_a, sin_a, deviation = kernels.beam_grid(kernel_array(angles), step)
     _check_even(deviation, step)
@@ -180,11 +181,12 @@ def _beam_directions(kernels, angles: np.ndarray, step: float) -> tuple[np.ndarr
 
 def _remember_directions(angles: np.ndarray, cos_a: np.ndarray, sin_a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     global _DIRECTIONS
-    _DIRECTIONS = (angles.copy(), cos_a, sin_a)
+    _DIRECTIONS = (angles.copy(), cos_a, sin_a, angles.tobytes())
     return cos_a, sin_a
 
 
-_DIRECTIONS: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+#: (angles, their cos, their sin, the angles' bytes) of the last scan's beams
+_DIRECTIONS: tuple[np.ndarray, np.ndarray, np.ndarray, bytes] | None = None
 
 
 def refine_motion(reference: DenseScan, scan: DenseScan, prior, prior_covariance,

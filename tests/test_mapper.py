@@ -310,3 +310,16 @@ def test_a_scan_of_other_beams_is_refused_by_the_dense_refinement():
             continue
         with pytest.raises(ValueError, match="one sensor's"):
             mapper.update(lines, ranges, angles, stamp=k / 75, sequence=k)
+
+
+def test_a_scans_readings_are_placed_along_its_own_beams_when_the_angles_change(short_path):
+    # the beams' cos/sin are kept from scan to scan: other angles (even one beam, by one ulp) get their own
+    _, scans = short_path
+    lines, ranges = scans[0]
+    idx = np.concatenate([ln.indices for ln in lines])
+    nudged = ANGLES.copy()
+    nudged[idx[0]] = np.nextafter(nudged[idx[0]], 10.0)
+    for angles in (ANGLES, nudged, ANGLES + 0.01, ANGLES):
+        points = LineSet.from_lines(lines, ranges, angles).points
+        assert np.array_equal(points, np.column_stack([ranges[idx] * np.cos(angles[idx]),
+                                                       ranges[idx] * np.sin(angles[idx])]))
