@@ -11,12 +11,16 @@ from numba import njit
 
 from mapping._registration_numba import _inverse3, _smallest_eigenvalue3, _solve3, _wrap
 
-__all__ = ["beam_grid", "dense_scan", "finish", "inverse3", "refine"]
+__all__ = ["beam_grid", "dense_scan", "finish", "inverse3", "refine", "refine_finished"]
 
 #: A normal distribution's standard deviation over its median absolute deviation.
 _MAD_TO_SIGMA = 1.4826
 #: Gauss-Newton stops once a step moves less than this: (|dx| + |dy| m, |dtheta| rad).
 _STEP_DONE = (1e-4, 1e-5)
+
+#: rad; a reading's bearing is its last one plus the first-order turn (tan ~ angle: off by
+#: turn^3 / 3, 3e-7 rad here) up to this turn between iterations, atan2 beyond.
+_FIRST_ORDER_TURN = 0.01
 
 #: The inverse of a 3x3 matrix (the prior's information).
 inverse3 = _inverse3
@@ -74,9 +78,17 @@ def dense_scan(ranges, cos_a, sin_a, min_range, max_range, neighbour_gap, window
             sxx += dx * dx
             syy += dy * dy
             sxy += dx * dy
-        along = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+        # the scatter's strongest axis at half the angle of (sxx - syy, 2 sxy), by half-angle
+        # formulas (no trig): the normal is (-sin, cos) of it
+        a, b = sxx - syy, 2.0 * sxy
+        rho = math.hypot(a, b)
+        cos_full = a / rho if rho > 0 else 1.0
+        half_cos = math.sqrt(max(0.0, 0.5 * (1.0 + cos_full)))
+        half_sin = math.sqrt(max(0.0, 0.5 * (1.0 - cos_full)))
+        if b < 0:
+            half_sin = -half_sin
         centres[i, 0], centres[i, 1] = cx, cy
-        normals[i, 0], normals[i, 1] = -math.sin(along), math.cos(along)
+        normals[i, 0], normals[i, 1] = -half_sin, half_cos
     return points, centres, normals
 
 
@@ -92,8 +104,10 @@ def refine(ref_centres, ref_normals, first_angle, step, points, prior, prior_inf
     grad = np.zeros(3)
     res = np.empty(m)
     jac = np.empty((m, 3))
+    bearing = np.empty(m)
+    last = np.empty((m, 2))
     matched = 0
-    for _ in range(iterations):
+    for it in range(iterations):
         c, s = math.cos(pose[2]), math.sin(pose[2])
         matched = 0
         for j in range(m):
@@ -102,7 +116,18 @@ def refine(ref_centres, ref_normals, first_angle, step, points, prior, prior_inf
                 continue
             rx, ry = c * px - s * py, s * px + c * py
             qx, qy = rx + pose[0], ry + pose[1]
-            k = int(math.floor((math.atan2(qy, qx) - first_angle) / step + 0.5))
+            if it == 0:
+                bearing[j] = math.atan2(qy, qx)
+            else:  # the turn from the last iteration's point, first order (`_FIRST_ORDER_TURN`)
+                lx, ly = last[j, 0], last[j, 1]
+                along = lx * qx + ly * qy
+                turn = (lx * qy - ly * qx) / along if along > 0 else math.inf
+                if abs(turn) <= _FIRST_ORDER_TURN:
+                    bearing[j] += turn
+                else:
+                    bearing[j] = math.atan2(qy, qx)
+            last[j, 0], last[j, 1] = qx, qy
+            k = int(math.floor((bearing[j] - first_angle) / step + 0.5))
             if k < 0 or k >= n_ref:
                 continue
             nx, ny = ref_normals[k, 0], ref_normals[k, 1]
@@ -153,3 +178,22 @@ def finish(info, prior_info, lever):
         scaled[i, 2] /= lever
         scaled[2, i] /= lever
     return cov, _smallest_eigenvalue3(scaled)
+
+
+@njit(cache=True)
+def refine_finished(ref_centres, ref_normals, first_angle, step, points, prior, prior_cov, sigma_floor, share, inv_c2,
+                    max_d2, iterations, min_points, lever):
+    """`refine` from the prior's covariance, and `finish` where enough readings matched, in
+    one call: (pose (3,), posterior covariance (3,3; zeros when too few matched), the
+    readings' weakest information, readings associated, the scan's returns)."""
+    prior_info = _inverse3(prior_cov)
+    pose, info, matched = refine(ref_centres, ref_normals, first_angle, step, points, prior, prior_info, sigma_floor,
+                                 share, inv_c2, max_d2, iterations, min_points)
+    returns = 0
+    for j in range(points.shape[0]):
+        if points[j, 0] == points[j, 0]:
+            returns += 1
+    if matched < min_points:
+        return pose, np.zeros((3, 3)), 0.0, matched, returns
+    cov, weakest = finish(info, prior_info, lever)
+    return pose, cov, weakest, matched, returns

@@ -152,10 +152,17 @@ def dense_scan(ranges, angles, params: ScanMatchParams | None = None) -> DenseSc
     centre = window.mean(axis=1)
     d = window - centre[:, None]
     sxx, syy, sxy = np.sum(d.real * d.real, axis=1), np.sum(d.imag * d.imag, axis=1), np.sum(d.real * d.imag, axis=1)
-    along = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # the scatter's strongest axis
+    # the scatter's strongest axis at half the angle of (sxx - syy, 2 sxy), by half-angle
+    # formulas (no trig): the normal is (-sin, cos) of it
+    a, b = sxx - syy, 2.0 * sxy
+    rho = np.hypot(a, b)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos_full = np.where(rho > 0, a / rho, 1.0)
+    half_cos = np.sqrt(np.maximum(0.0, 0.5 * (1.0 + cos_full)))
+    half_sin = np.copysign(np.sqrt(np.maximum(0.0, 0.5 * (1.0 - cos_full))), np.where(b < 0, -1.0, 1.0))
     rows = np.flatnonzero(ok) + w
     centres[rows] = np.column_stack([centre.real, centre.imag])
-    normals[rows] = np.column_stack([-np.sin(along), np.cos(along)])
+    normals[rows] = np.column_stack([-half_sin, half_cos])
     return DenseScan(points, centres, normals, first, step)
 
 
@@ -164,7 +171,8 @@ def _beam_directions(kernels, angles: np.ndarray, step: float) -> tuple[np.ndarr
     even once and kept for the next scan with the same angles (a sensor's are the same every
     scan); ValueError where they are not evenly spaced."""
     cached = _DIRECTIONS  # one tuple, replaced whole: safe to read from any thread
-    if cached is not None and cached[0].shape == angles.shape and np.array_equal(cached[0], angles):
+    # the same bytes, the same angles to the bit (a fraction of np.array_equal's cost)
+    if cached is not None and cached[0].shape == angles.shape and cached[3] == angles.tobytes():
         return cached[1], cached[2]
     cos_a, sin_a, deviation = kernels.beam_grid(kernel_array(angles), step)
     _check_even(deviation, step)
@@ -173,11 +181,12 @@ def _beam_directions(kernels, angles: np.ndarray, step: float) -> tuple[np.ndarr
 
 def _remember_directions(angles: np.ndarray, cos_a: np.ndarray, sin_a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     global _DIRECTIONS
-    _DIRECTIONS = (angles.copy(), cos_a, sin_a)
+    _DIRECTIONS = (angles.copy(), cos_a, sin_a, angles.tobytes())
     return cos_a, sin_a
 
 
-_DIRECTIONS: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+#: (angles, their cos, their sin, the angles' bytes) of the last scan's beams
+_DIRECTIONS: tuple[np.ndarray, np.ndarray, np.ndarray, bytes] | None = None
 
 
 def refine_motion(reference: DenseScan, scan: DenseScan, prior, prior_covariance,
@@ -210,18 +219,20 @@ def refine_checked(reference: DenseScan, scan: DenseScan, prior: np.ndarray, pri
     scans one sensor's (`mapping.mapper.LineMapper`'s own, checked once where they are made)."""
     inv_c2 = 1.0 / (p.robust_scale * p.robust_scale)
     kernels = _KERNELS
-    if kernels is not None:
-        prior_info = kernels.inverse3(prior_cov)
-        pose, dense_info, matched = kernels.refine(
+    if kernels is not None:  # one call: the prior's information, the refinement, its covariance
+        pose, covariance, weakest, matched, returns = kernels.refine_finished(
             reference.centres, reference.normals, reference.first_angle, reference.step, scan.points, prior,
-            prior_info, p.sigma_floor, p.information_share, inv_c2, p.max_distance ** 2, p.iterations, p.min_points)
+            prior_cov, p.sigma_floor, p.information_share, inv_c2, p.max_distance ** 2, p.iterations, p.min_points,
+            p.lever)
+        if matched < p.min_points:
+            return Motion(*(float(v) for v in prior), prior_cov, True, 0, 0.0)
     else:
         prior_info = np.linalg.inv(prior_cov)
         pose, dense_info, matched = _refine(reference, scan.points, prior, prior_info, inv_c2, p)
-    if matched < p.min_points:
-        return Motion(*(float(v) for v in prior), prior_cov, True, 0, 0.0)
-    covariance, weakest = (kernels.finish if kernels is not None else _finish)(dense_info, prior_info, p.lever)
-    returns = int(np.count_nonzero(scan.points[:, 0] == scan.points[:, 0]))
+        if matched < p.min_points:
+            return Motion(*(float(v) for v in prior), prior_cov, True, 0, 0.0)
+        covariance, weakest = _finish(dense_info, prior_info, p.lever)
+        returns = int(np.count_nonzero(scan.points[:, 0] == scan.points[:, 0]))
     return Motion(float(pose[0]), float(pose[1]), float(pose[2]), covariance,
                   bool(weakest < 1.0 / p.degenerate_std ** 2), int(matched), matched / max(returns, 1))
 
@@ -257,12 +268,15 @@ def _refine(reference: DenseScan, points: np.ndarray, prior: np.ndarray, prior_i
     pose = prior.copy()
     dense_info = np.zeros((3, 3))
     matched = 0
+    bearing = last = None
     for _ in range(p.iterations):
         c, s = math.cos(pose[2]), math.sin(pose[2])
         rx = c * points[:, 0] - s * points[:, 1]
         ry = s * points[:, 0] + c * points[:, 1]
         qx, qy = rx + pose[0], ry + pose[1]
-        beam = np.floor((np.arctan2(qy, qx) - reference.first_angle) / reference.step + 0.5).astype(np.intp)
+        bearing = np.arctan2(qy, qx) if last is None else _turned(bearing, last, qx, qy)
+        last = (qx, qy)
+        beam = np.floor((bearing - reference.first_angle) / reference.step + 0.5).astype(np.intp)
         inside = np.flatnonzero((beam >= 0) & (beam < n_ref))
         ref = reference.centres[beam[inside]]
         nrm = reference.normals[beam[inside]]
@@ -291,8 +305,23 @@ def _refine(reference: DenseScan, points: np.ndarray, prior: np.ndarray, prior_i
     return pose, dense_info, matched
 
 
+def _turned(bearing: np.ndarray, last: tuple[np.ndarray, np.ndarray], qx: np.ndarray, qy: np.ndarray) -> np.ndarray:
+    """The bearings (rad) of the points (qx, qy), the readings moved by this iteration's
+    pose: their ``bearing`` at the ``last`` iteration's points plus the first-order turn
+    since (up to `_FIRST_ORDER_TURN`; atan2 beyond), as `mapping._scanmatch_numba.refine`."""
+    lx, ly = last
+    along = lx * qx + ly * qy
+    with np.errstate(divide="ignore", invalid="ignore"):
+        turn = np.where(along > 0, (lx * qy - ly * qx) / along, np.inf)
+    small = np.abs(turn) <= _FIRST_ORDER_TURN
+    return np.where(small, bearing + np.where(small, turn, 0.0), np.arctan2(qy, qx))
+
+
 #: A normal distribution's standard deviation over its median absolute deviation.
 _MAD_TO_SIGMA = 1.4826
+#: rad; a reading's bearing is its last one plus the first-order turn (tan ~ angle: off by
+#: turn^3 / 3, 3e-7 rad here) up to this turn between iterations, atan2 beyond.
+_FIRST_ORDER_TURN = 0.01
 #: Gauss-Newton stops once a step moves less than this: (|dx| + |dy| m, |dtheta| rad).
 _STEP_DONE = (1e-4, 1e-5)
 
@@ -325,6 +354,8 @@ def load_compiled() -> bool:
         points, centres, normals = _scanmatch_numba.dense_scan(ranges, cos_a, sin_a, 0.01, 30.0, 0.3, 1)
         _scanmatch_numba.refine(centres, normals, -1.0, 0.05, points, np.zeros(3), np.eye(3), 1.0, 1.0, 1.0, 0.09, 2, 5)
         _scanmatch_numba.finish(np.eye(3), _scanmatch_numba.inverse3(np.eye(3)), 1.0)
+        _scanmatch_numba.refine_finished(centres, normals, -1.0, 0.05, points, np.zeros(3), np.eye(3), 1.0, 1.0, 1.0,
+                                         0.09, 2, 5, 1.0)
         _KERNELS = _scanmatch_numba
     return True
 
