@@ -15,7 +15,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["fast_path", "finish", "global_candidates", "hypotheses", "score", "prepare_reference", "prepare_scan",
+__all__ = ["fast_path", "finish", "global_candidates", "hypotheses", "posterior", "score", "prepare_reference", "prepare_scan",
            "refine"]
 
 
@@ -381,19 +381,28 @@ def fast_path(s_alpha, s_r, s_segments, s_segment_line, s_points, s_point_line, 
 
 
 @njit(cache=True)
-def finish(px, py, ptheta, pose, info, prior_info, lever):
-    """(pose (3,), covariance (3,3), both in the reference frame, weakest) of a refinement's
-    ``pose`` (prior frame) and the lines' ``info``: see :func:`fast_path`."""
-    cov_local = _inverse3(info + prior_info)
+def posterior(info, prior_info, lever):
+    """(covariance (3,3), weakest) of a fit with information ``info`` (3x3, of x m, y m,
+    theta rad) fused with the prior's ``prior_info``: the inverse of their sum, made exactly
+    symmetric, and the smallest eigenvalue of ``info`` with its rotation scaled to metres at
+    ``lever`` (m): how well the fit alone fixes its weakest direction."""
+    cov = _inverse3(info + prior_info)
     for i in range(3):
         for j in range(i + 1, 3):
-            v = 0.5 * (cov_local[i, j] + cov_local[j, i])
-            cov_local[i, j], cov_local[j, i] = v, v
+            v = 0.5 * (cov[i, j] + cov[j, i])
+            cov[i, j], cov[j, i] = v, v
     scaled = info.copy()
     for i in range(3):
         scaled[i, 2] /= lever
         scaled[2, i] /= lever
-    weakest = _smallest_eigenvalue3(scaled)
+    return cov, _smallest_eigenvalue3(scaled)
+
+
+@njit(cache=True)
+def finish(px, py, ptheta, pose, info, prior_info, lever):
+    """(pose (3,), covariance (3,3), both in the reference frame, weakest) of a refinement's
+    ``pose`` (prior frame) and the lines' ``info``: see :func:`fast_path`."""
+    cov_local, weakest = posterior(info, prior_info, lever)
     c, s = math.cos(ptheta), math.sin(ptheta)
     out = np.empty(3)
     out[0] = px + c * pose[0] - s * pose[1]

@@ -9,7 +9,10 @@ import math
 import numpy as np
 from numba import njit
 
-from mapping._registration_numba import _inverse3, _smallest_eigenvalue3, _solve3, _wrap
+from mapping._registration_numba import _inverse3, _solve3, _wrap
+from mapping._registration_numba import (
+    posterior as finish,  # (covariance, weakest) of the fit and its prior
+)
 
 __all__ = ["beam_grid", "dense_scan", "finish", "inverse3", "refine", "refine_finished"]
 
@@ -163,21 +166,6 @@ def refine(ref_centres, ref_normals, first_angle, step, points, prior, prior_inf
         if abs(delta[0]) + abs(delta[1]) < _STEP_DONE[0] and abs(delta[2]) < _STEP_DONE[1]:
             break
     return pose, info, matched
-
-
-@njit(cache=True)
-def finish(info, prior_info, lever):
-    """(covariance (3,3), weakest): see `mapping.scanmatch._finish`."""
-    cov = _inverse3(info + prior_info)
-    for i in range(3):
-        for j in range(i + 1, 3):
-            v = 0.5 * (cov[i, j] + cov[j, i])
-            cov[i, j], cov[j, i] = v, v
-    scaled = info.copy()
-    for i in range(3):
-        scaled[i, 2] /= lever
-        scaled[2, i] /= lever
-    return cov, _smallest_eigenvalue3(scaled)
 
 
 @njit(cache=True)
