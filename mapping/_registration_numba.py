@@ -148,31 +148,54 @@ def _solve3(a, b):
 
 
 @njit(cache=True)
+def _placed(s_alpha, s_r, ends, i, x, y, th, c, s):
+    """Scan line i placed at the pose (x m, y m, th rad; c, s = cos, sin th): (alpha rad,
+    r m, the segment's ends' x0, y0, x1, y1 m) in the reference frame."""
+    a = s_alpha[i] + th
+    rr = s_r[i] + x * math.cos(a) + y * math.sin(a)
+    e0x = c * ends[i, 0, 0] - s * ends[i, 0, 1] + x
+    e0y = s * ends[i, 0, 0] + c * ends[i, 0, 1] + y
+    e1x = c * ends[i, 1, 0] - s * ends[i, 1, 1] + x
+    e1y = s * ends[i, 1, 0] + c * ends[i, 1, 1] + y
+    return a, rr, e0x, e0y, e1x, e1y
+
+
+@njit(cache=True)
+def _facing(a, rr, ref_alpha):
+    """(alpha difference rad, r m) of a line (a, rr) written as (rr, a) or (-rr, a + pi),
+    whichever faces the reference line's alpha ``ref_alpha``."""
+    da = _wrap(a - ref_alpha)
+    rs = rr
+    if abs(da) > math.pi / 2:
+        da = _wrap(da - math.pi)
+        rs = -rr
+    return da, rs
+
+
+@njit(cache=True)
+def _overlaps(e0x, e0y, e1x, e1y, normal, lo, hi, j, margin):
+    """Whether the segment (e0x, e0y)-(e1x, e1y) (m), projected along reference line j,
+    overlaps its extent [lo[j], hi[j]] widened by ``margin`` (m)."""
+    dx, dy = -normal[j, 1], normal[j, 0]
+    u0 = e0x * dx + e0y * dy
+    u1 = e1x * dx + e1y * dy
+    return not (max(u0, u1) < lo[j] - margin or min(u0, u1) > hi[j] + margin)
+
+
+@njit(cache=True)
 def _match(s_alpha, s_r, ends, r_alpha, r_r, normal, lo, hi, x, y, th, ga, gr, margin, out):
     n, m = s_alpha.shape[0], r_alpha.shape[0]
     c, s = math.cos(th), math.sin(th)
     found = 0
     for i in range(n):
-        a = s_alpha[i] + th
-        rr = s_r[i] + x * math.cos(a) + y * math.sin(a)
-        e0x = c * ends[i, 0, 0] - s * ends[i, 0, 1] + x
-        e0y = s * ends[i, 0, 0] + c * ends[i, 0, 1] + y
-        e1x = c * ends[i, 1, 0] - s * ends[i, 1, 1] + x
-        e1y = s * ends[i, 1, 0] + c * ends[i, 1, 1] + y
+        a, rr, e0x, e0y, e1x, e1y = _placed(s_alpha, s_r, ends, i, x, y, th, c, s)
         best, bj = np.inf, -1
         for j in range(m):
-            da = _wrap(a - r_alpha[j])
-            rs = rr
-            if abs(da) > math.pi / 2:
-                da = _wrap(da - math.pi)
-                rs = -rr
+            da, rs = _facing(a, rr, r_alpha[j])
             dr = rs - r_r[j]
             if abs(da) > ga or abs(dr) > gr:
                 continue
-            dx, dy = -normal[j, 1], normal[j, 0]
-            u0 = e0x * dx + e0y * dy
-            u1 = e1x * dx + e1y * dy
-            if max(u0, u1) < lo[j] - margin or min(u0, u1) > hi[j] + margin:
+            if not _overlaps(e0x, e0y, e1x, e1y, normal, lo, hi, j, margin):
                 continue
             cost = (da / ga) ** 2 + (dr / gr) ** 2
             if cost < best:
@@ -422,24 +445,12 @@ def score(s_alpha, s_r, ends, length, r_alpha, r_r, normal, lo, hi, poses, alpha
         c, s = math.cos(th), math.sin(th)
         total = 0.0
         for i in range(n):
-            a = s_alpha[i] + th
-            rr = s_r[i] + x * math.cos(a) + y * math.sin(a)
-            e0x = ends[i, 0, 0] * c - ends[i, 0, 1] * s + x
-            e0y = ends[i, 0, 0] * s + ends[i, 0, 1] * c + y
-            e1x = ends[i, 1, 0] * c - ends[i, 1, 1] * s + x
-            e1y = ends[i, 1, 0] * s + ends[i, 1, 1] * c + y
+            a, rr, e0x, e0y, e1x, e1y = _placed(s_alpha, s_r, ends, i, x, y, th, c, s)
             for j in range(m):
-                da = _wrap(a - r_alpha[j])
-                rs = rr
-                if abs(da) > math.pi / 2:
-                    da = _wrap(da - math.pi)
-                    rs = -rr
+                da, rs = _facing(a, rr, r_alpha[j])
                 if abs(da) > alpha_gate or abs(rs - r_r[j]) > r_gate:
                     continue
-                dx, dy = -normal[j, 1], normal[j, 0]
-                u0 = e0x * dx + e0y * dy
-                u1 = e1x * dx + e1y * dy
-                if max(u0, u1) >= lo[j] - margin and min(u0, u1) <= hi[j] + margin:
+                if _overlaps(e0x, e0y, e1x, e1y, normal, lo, hi, j, margin):
                     total += length[i]
                     break
         out[k] = total
