@@ -794,12 +794,9 @@ def grow(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, t, bor
     copy of the whole map per scan)."""
     k = born.size
     n = t + k
-    if ids.shape[0] < n:
-        ids = _longer1(ids, t, n)
-    if r.shape[0] < n:
-        r = _longer1(r, t, n)
-    if alpha.shape[0] < n:
-        alpha = _longer1(alpha, t, n)
+    ids = _with_room(ids, t, n)
+    r = _with_room(r, t, n)
+    alpha = _with_room(alpha, t, n)
     if cov.shape[0] < n:
         cov2 = np.empty((2 * n, 2, 2))
         cov2[:t] = cov[:t]
@@ -808,16 +805,11 @@ def grow(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, t, bor
         ext2 = np.empty((2 * n, ext.shape[1], 2))
         ext2[:t] = ext[:t]
         ext = ext2
-    if ext_n.shape[0] < n:
-        ext_n = _longer1(ext_n, t, n)
-    if hits.shape[0] < n:
-        hits = _longer1(hits, t, n)
-    if misses.shape[0] < n:
-        misses = _longer1(misses, t, n)
-    if status.shape[0] < n:
-        status = _longer1(status, t, n)
-    if last_seen.shape[0] < n:
-        last_seen = _longer1(last_seen, t, n)
+    ext_n = _with_room(ext_n, t, n)
+    hits = _with_room(hits, t, n)
+    misses = _with_room(misses, t, n)
+    status = _with_room(status, t, n)
+    last_seen = _with_room(last_seen, t, n)
     ext[t:n] = np.nan
     for q in range(k):
         i = born[q]
@@ -826,8 +818,11 @@ def grow(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, t, bor
     return ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen
 
 
-def _longer1(a, t, n):
-    """A 1-d buffer ``2 n`` long holding ``a``'s first ``t`` entries."""
+def _with_room(a, t, n):
+    """``a`` (a 1-d buffer whose first ``t`` entries count) if it holds ``n`` entries, else a
+    buffer ``2 n`` long holding those ``t`` (the room amortised)."""
+    if a.shape[0] >= n:
+        return a
     out = np.empty(2 * n, a.dtype)
     out[:t] = a[:t]
     return out
