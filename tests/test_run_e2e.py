@@ -29,17 +29,20 @@ FAST = DeviceSettings(**FAST_DEVICE)
 
 def wall_match_fraction(msgs: list[dict], emu: Emulator) -> tuple[float, int]:
     """Fraction of the received lines that are one of the world's walls at the pose the
-    emulator had when it sent that scan (matched by the scan's timestamp: the nearest
-    telegram, if nearer than half the time between telegrams, so that a timestamp a loaded
-    host made late still finds its own scan and never a neighbour's)."""
+    emulator had when it sent that scan (matched by the scan's timestamp, which the host
+    never makes earlier than the telegram's end (tests/test_session.py): the last telegram
+    that ended by then (1 ms for the two clocks), if less than the time between telegrams
+    before it, so that a timestamp a loaded host made late by up to an interval still finds
+    its own scan; the nearest telegram would be the next one once it is half an interval
+    late)."""
     world = paper_world()
     history = list(emu.history)
     t_end = np.array([h.t_end for h in history])
-    half_gap = 0.5 * float(np.median(np.diff(t_end)))
+    gap = float(np.median(np.diff(t_end)))
     matched = total = 0
     for m in msgs:
-        k = int(np.argmin(np.abs(t_end - m["stamp"])))
-        if abs(t_end[k] - m["stamp"]) > half_gap or history[k].pose is None:
+        k = int(np.searchsorted(t_end, m["stamp"] + 0.001, side="right")) - 1
+        if k < 0 or m["stamp"] - t_end[k] > gap or history[k].pose is None:
             continue
         walls = [w.in_scan_frame(history[k].pose) for w in world.walls]
         for ln in m["lines"]:
