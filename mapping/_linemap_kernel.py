@@ -17,6 +17,8 @@ import math
 import numpy as np
 
 _TWO_PI = 2.0 * math.pi
+# Beams per run of `carve`'s free-space test (a speed choice: the cuts are the same for any).
+CARVE_BLOCK = 32
 
 
 def wrapped(angle):
@@ -176,8 +178,40 @@ def fuse(li, rows, line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov
         ext_n[j] = merge_sorted(lo, hi, n, ext, j)
 
 
+def end_boxes(ranges, ray_x, ray_y, ox, oy, block):
+    """(blocks, 4): the bounding box (x_lo, x_hi, y_lo, y_hi, metres, world) of the end
+    points of the finite readings in each run of ``block`` adjacent beams (the last run
+    shorter); an empty box (inf, -inf, inf, -inf) where a run has none."""
+    n_blocks = (ranges.size + block - 1) // block
+    boxes = np.empty((n_blocks, 4))
+    boxes[:, 0], boxes[:, 1], boxes[:, 2], boxes[:, 3] = math.inf, -math.inf, math.inf, -math.inf
+    for k in range(ranges.size):
+        if math.isfinite(ranges[k]):
+            b = k // block
+            x, y = ox + ranges[k] * ray_x[k], oy + ranges[k] * ray_y[k]
+            boxes[b, 0], boxes[b, 1] = min(boxes[b, 0], x), max(boxes[b, 1], x)
+            boxes[b, 2], boxes[b, 3] = min(boxes[b, 2], y), max(boxes[b, 3], y)
+    return boxes
+
+
+def first_at_least(angles, value, per_rad):
+    """``np.searchsorted(angles, value)`` (the first index whose angle is >= ``value``;
+    angles increasing) by a walk from a guess of a uniform grid of ``per_rad`` beams per
+    radian: a step or two where the beams are evenly spaced."""
+    n = angles.size
+    if not math.isfinite(value) or n == 0:
+        return int(np.searchsorted(angles, value))
+    guess = (value - angles[0]) * per_rad
+    i = n if guess >= n else (min(int(guess) + 1, n) if guess > 0.0 else 0)
+    while i > 0 and angles[i - 1] >= value:
+        i -= 1
+    while i < n and angles[i] < value:
+        i += 1
+    return i
+
+
 def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, mapped,
-          sigma, sigmas, pose_var_xy, pose_var_theta, min_rays):
+          sigma, sigmas, pose_var_xy, pose_var_theta, min_rays, block):
     """The cuts of this scan's rays in the mapped rows' extents: (row, lo, hi) triples.
 
     A finite reading's ray crossing a mapped row's line inside its extent, at a range
@@ -185,17 +219,29 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n,
     / cos(incidence)^2) in front of the reading, sees through it; each ray of a run of at
     least ``min_rays`` adjacent such rays (one row) cuts the extent from halfway to the
     previous beam's crossing to halfway to the next's (where a neighbour does not cross the
-    line ahead, as far as the other side, at least 0.05 m)."""
+    line ahead, as far as the other side, at least 0.05 m).
+
+    block: with block > 0, the beams go in runs of ``block`` (`end_boxes`), and a run none of
+    whose readings ends beyond a row's line (seen from the sensor) is passed over for that
+    row without a look at its beams; the same cuts as ``block`` = 0 (every beam looked at)."""
     out_row, out_lo, out_hi = [], [], []
-    reach = 0.0
+    reach, longest = 0.0, 0.0  # m: the longest reading, the longest finite one
     for k in range(ranges.size):
         if ranges[k] > reach:
             reach = ranges[k]
+        if ranges[k] > longest and math.isfinite(ranges[k]):
+            longest = ranges[k]
     base_margin = sigmas * sigma
     n_rays = ranges.size
     ray_x = np.cos(angles + theta)
     ray_y = np.sin(angles + theta)
+    boxes = end_boxes(ranges, ray_x, ray_y, ox, oy, block) if block > 0 else np.empty((0, 4))
+    # A reading ends beyond a line only if its end point's projection on the normal passes
+    # r: a run whose box does not is skipped (by a rounding allowance short of r).
+    beyond_tol = 1e-9 * (1.0 + abs(ox) + abs(oy) + longest)
     mid_bearing = 0.5 * (angles[0] + angles[n_rays - 1])  # rad, the scan's central beam
+    span = angles[n_rays - 1] - angles[0]
+    per_rad = (n_rays - 1) / span if span > 0.0 else 0.0  # beams per radian, were they even
     run_t = np.empty(n_rays)  # the run's cuts: run_t[q] to run_h[q]
     run_h = np.empty(n_rays)
     for j in range(tr_r.size):
@@ -215,28 +261,57 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n,
         b1 = mid_bearing + wrapped(math.atan2(y1, x1) - theta - mid_bearing)
         k_first, k_last = 0, n_rays
         if abs(wrapped(b1 - b0)) == abs(b1 - b0) or abs(abs(wrapped(b1 - b0)) - abs(b1 - b0)) < 1e-9:
-            k_first = max(int(np.searchsorted(angles, min(b0, b1))) - 1, 0)
-            k_last = min(int(np.searchsorted(angles, max(b0, b1))) + 1, n_rays)
+            k_first = max(first_at_least(angles, min(b0, b1), per_rad) - 1, 0)
+            k_last = min(first_at_least(angles, max(b0, b1), per_rad) + 1, n_rays)
         run = 0
-        for k in range(k_first, k_last + 1):
-            through = False
-            if k < k_last and math.isfinite(ranges[k]):
-                rng = ranges[k]
-                ux, uy = ray_x[k], ray_y[k]
-                nu = ca * ux + sa * uy
-                dist = offset / nu if nu != 0.0 else -1.0
-                if dist > 0.0 and rng - dist > base_margin:
-                    t = t_o + dist * (-sa * ux + ca * uy)
-                    for e in range(ext_n[j]):
-                        if ext[j, e, 0] < t < ext[j, e, 1]:
-                            var_line = tr_cov[j, 0, 0] - 2.0 * t * tr_cov[j, 0, 1] + t * t * tr_cov[j, 1, 1]
-                            var_pose = pose_var_xy + dist * dist * pose_var_theta
-                            margin = sigmas * math.sqrt(sigma * sigma + (var_line + var_pose) / (nu * nu))
-                            through = rng - dist > margin
-                            break
-            if through:
+        k = k_first
+        while k < k_last:
+            k_end = min((k // block + 1) * block, k_last) if block > 0 else k_last
+            if block > 0:
+                b = k // block
+                if offset > 0.0:  # a reading ends beyond the line: n . p > r (the box's corner furthest along n)
+                    far = ca * (boxes[b, 1] if ca > 0.0 else boxes[b, 0]) + sa * (boxes[b, 3] if sa > 0.0 else boxes[b, 2])
+                    skip = not far > tr_r[j] - beyond_tol
+                else:
+                    near = ca * (boxes[b, 0] if ca > 0.0 else boxes[b, 1]) + sa * (boxes[b, 2] if sa > 0.0 else boxes[b, 3])
+                    skip = not near < tr_r[j] + beyond_tol
+                if skip:  # no ray of these through: the run so far ends
+                    if run >= min_rays:
+                        for q in range(run):
+                            out_row.append(j)
+                            out_lo.append(run_t[q])
+                            out_hi.append(run_h[q])
+                    run = 0
+                    k = k_end
+                    continue
+            for kk in range(k, k_end):
+                through = False
+                rng = ranges[kk]
+                if math.isfinite(rng):
+                    ux, uy = ray_x[kk], ray_y[kk]
+                    nu = ca * ux + sa * uy
+                    dist = offset / nu if nu != 0.0 else -1.0
+                    if dist > 0.0 and rng - dist > base_margin:
+                        t = t_o + dist * (-sa * ux + ca * uy)
+                        for e in range(ext_n[j]):
+                            if t <= ext[j, e, 0]:  # sorted: no later interval holds t
+                                break
+                            if t < ext[j, e, 1]:
+                                var_line = tr_cov[j, 0, 0] - 2.0 * t * tr_cov[j, 0, 1] + t * t * tr_cov[j, 1, 1]
+                                var_pose = pose_var_xy + dist * dist * pose_var_theta
+                                margin = sigmas * math.sqrt(sigma * sigma + (var_line + var_pose) / (nu * nu))
+                                through = rng - dist > margin
+                                break
+                if not through:
+                    if run >= min_rays:
+                        for q in range(run):
+                            out_row.append(j)
+                            out_lo.append(run_t[q])
+                            out_hi.append(run_h[q])
+                    run = 0
+                    continue
                 cut_lo, cut_hi = t, t
-                for nb in (k - 1, k + 1):
+                for nb in (kk - 1, kk + 1):
                     if nb < 0 or nb >= n_rays:
                         continue
                     nv = ca * ray_x[nb] + sa * ray_y[nb]
@@ -254,13 +329,13 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n,
                 run_t[run] = cut_lo
                 run_h[run] = cut_hi
                 run += 1
-            else:
-                if run >= min_rays:
-                    for q in range(run):
-                        out_row.append(j)
-                        out_lo.append(run_t[q])
-                        out_hi.append(run_h[q])
-                run = 0
+            k = k_end
+        if run >= min_rays:
+            for q in range(run):
+                out_row.append(j)
+                out_lo.append(run_t[q])
+                out_hi.append(run_h[q])
+        run = 0
     n = len(out_row)
     rows, lo, hi = np.empty(n, np.int64), np.empty(n), np.empty(n)
     for k in range(n):
@@ -757,7 +832,7 @@ def carve_map(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ex
     place (ext_n too); returns ext (the same array, or a wider copy where a cut row needs
     more intervals)."""
     cut_rows, lo, hi = carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, status != tentative,
-                             sigma, sigmas, pose_var_xy, pose_var_theta, min_rays)
+                             sigma, sigmas, pose_var_xy, pose_var_theta, min_rays, CARVE_BLOCK)
     if cut_rows.size == 0:
         return ext
     groups, width, k = 0, 0, 0

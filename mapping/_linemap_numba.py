@@ -15,7 +15,7 @@ from numba import njit
 from mapping import _linemap_kernel
 
 __all__ = ["KERNELS", "assign_dense", "line_d2", "merge_rows", "associate", "lines_agree", "seen_apart", "bookkeep",
-           "carve", "fuse", "gate_pairs", "merge_pairs", "predict", "subtract", "add_pose_term", "merge_candidates",
+           "carve", "end_boxes", "first_at_least", "fuse", "gate_pairs", "merge_pairs", "predict", "subtract", "add_pose_term", "merge_candidates",
            "mapped_lines", "widened", "extend", "carve_map", "grow", "compact", "copied", "trig", "compact_trig",
            "update_map"]
 
@@ -32,6 +32,8 @@ for _name in KERNELS:
 gate_pairs = _namespace["gate_pairs"]
 fuse = _namespace["fuse"]
 carve = _namespace["carve"]
+end_boxes = _namespace["end_boxes"]
+first_at_least = _namespace["first_at_least"]
 subtract = _namespace["subtract"]
 merge_pairs = _namespace["merge_pairs"]
 predict = _namespace["predict"]

@@ -603,3 +603,94 @@ print("ok")
 """
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=REPO)
     assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr[-3000:]
+
+
+def _carve_scene(rng, angles: np.ndarray, n_rows: int):
+    """A random scene for `carve`: a sensor pose, ``n_rows`` mapped rows near it (1-4 extent
+    intervals each, some rows behind others), and a scan of them with doors: runs of 1-40
+    beams that read further than the nearest row, several starting or ending at a multiple
+    of 32 beams, plus no-returns (NaN, inf) and clutter in front."""
+    ox, oy, theta = rng.uniform(-5, 5), rng.uniform(-5, 5), rng.uniform(-math.pi, math.pi)
+    alpha = rng.uniform(-math.pi, math.pi, n_rows)
+    tc, ts = np.cos(alpha), np.sin(alpha)
+    offset = rng.choice([-1.0, 1.0], n_rows) * rng.uniform(0.3, 7.0, n_rows)  # the sensor's distance to the line
+    r = ox * tc + oy * ts + offset
+    t_o = -ox * ts + oy * tc
+    width = 5
+    ext = np.full((n_rows, width, 2), np.nan)
+    ext_n = rng.integers(1, width, n_rows)
+    for j in range(n_rows):
+        ends = np.sort(rng.uniform(-8.0, 8.0, 2 * ext_n[j])) + t_o[j]
+        ext[j, :ext_n[j]] = ends.reshape(-1, 2)
+    cov = np.zeros((n_rows, 2, 2))
+    cov[:, 0, 0], cov[:, 1, 1] = rng.uniform(1e-6, 1e-5, n_rows), rng.uniform(1e-8, 1e-6, n_rows)
+    cov[:, 0, 1] = cov[:, 1, 0] = 0.5 * np.sqrt(cov[:, 0, 0] * cov[:, 1, 1]) * rng.uniform(-1, 1, n_rows)
+    # Ray cast: each beam's range to the nearest extent interval in front of the sensor.
+    ux, uy = np.cos(angles + theta), np.sin(angles + theta)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        nu = tc[:, None] * ux + ts[:, None] * uy  # (rows, beams)
+        dist = offset[:, None] / nu
+        t = t_o[:, None] + dist * (-ts[:, None] * ux + tc[:, None] * uy)
+        inside = np.zeros_like(dist, dtype=bool)
+        for e in range(width):
+            inside |= (t > ext[:, e, 0, None]) & (t < ext[:, e, 1, None])
+        hit = np.where((dist > 0) & inside, dist, np.inf).min(axis=0)
+    ranges = np.where(np.isfinite(hit), hit, 12.0)
+    for _ in range(6):  # doors: this many beams see beyond the nearest row
+        length = int(rng.integers(1, 41))
+        start = int(rng.choice([rng.integers(0, angles.size), 32 * rng.integers(0, angles.size // 32 + 1) - length,
+                                32 * rng.integers(0, angles.size // 32 + 1) + rng.integers(-1, 2)]))
+        door = slice(max(start, 0), max(start + length, 0))
+        ranges[door] += rng.uniform(0.5, 4.0) if rng.random() < 0.5 else rng.uniform(0.03, 0.1)  # far, or about the margin
+    ranges[rng.random(angles.size) < 0.05] = np.nan
+    ranges[rng.random(angles.size) < 0.02] = np.inf
+    clutter = rng.random(angles.size) < 0.05
+    ranges[clutter] *= rng.uniform(0.2, 0.9, clutter.sum())
+    mapped = rng.random(n_rows) < 0.9
+    return ranges, (ox, oy, theta, r, alpha, tc, ts, cov, ext, ext_n, mapped)
+
+
+@pytest.mark.parametrize("kernels", ["_linemap_numba", "_linemap_kernel"])
+def test_carve_by_runs_of_beams_cuts_what_carve_beam_by_beam_cuts(kernels):
+    # `carve` passes over a run of beams whose readings all end short of a row's line: the
+    # same cuts, bit for bit, as looking at every beam (block 0), whatever the runs' length,
+    # on 0.5- and 1-degree scans and a full turn (bearings across +-pi), with doors at and
+    # across the runs' edges.
+    import importlib
+
+    carve = importlib.import_module(f"mapping.{kernels}").carve
+    rng = np.random.default_rng(18)
+    scans = (ANGLES - math.pi / 2, np.deg2rad(np.arange(181) - 90.0), np.deg2rad(np.arange(360) - 180.0))
+    cuts, rows_cut = 0, 0
+    for scene in range(12 if kernels == "_linemap_numba" else 3):
+        angles = scans[scene % 3]
+        ranges, (ox, oy, theta, r, alpha, tc, ts, cov, ext, ext_n, mapped) = _carve_scene(rng, angles, 60)
+        for min_rays in (1, 3):
+            args = (ranges, angles, ox, oy, theta, r, alpha, tc, ts, cov, ext, ext_n, mapped, 0.01, 3.0, 1e-6, 1e-7,
+                    min_rays)
+            beam_by_beam = carve(*args, 0)
+            for block in (1, 3, 8, 32, 400):
+                blocked = carve(*args, block)
+                for a, b in zip(beam_by_beam, blocked, strict=True):
+                    assert a.dtype == b.dtype and np.array_equal(a, b), (scene, min_rays, block)
+            cuts += beam_by_beam[0].size
+            rows_cut += np.unique(beam_by_beam[0]).size
+    assert cuts > 100 and rows_cut > 10  # the scenes do carve
+
+
+@pytest.mark.parametrize("kernels", ["_linemap_numba", "_linemap_kernel"])
+def test_first_at_least_is_searchsorted(kernels):
+    # The bearing window's index lookup: np.searchsorted's answer on even and uneven beams,
+    # for values between, on and beyond the beams' angles.
+    import importlib
+
+    first_at_least = importlib.import_module(f"mapping.{kernels}").first_at_least
+    rng = np.random.default_rng(3)
+    even = ANGLES - math.pi / 2
+    uneven = np.sort(rng.uniform(-2.0, 2.0, 200))
+    for angles in (even, uneven, even[:1]):
+        per_rad = (angles.size - 1) / (angles[-1] - angles[0]) if angles.size > 1 else 0.0
+        values = np.concatenate((rng.uniform(angles[0] - 1.0, angles[-1] + 1.0, 300), angles, angles + 1e-15,
+                                 angles - 1e-15, [-math.inf, math.inf, math.nan]))
+        for value in values:
+            assert first_at_least(angles, value, per_rad) == np.searchsorted(angles, value), value
