@@ -36,6 +36,7 @@ from service.benchmark.tracking import (
     sensor_pose,
     sighted_walls,
     synthetic_bars,
+    times_summary,
     wall_tracks,
 )
 from service.cli import main
@@ -131,6 +132,54 @@ def test_rpe_of_a_known_offset_per_step():
     assert s["trans_cm_per_m"] == pytest.approx(3.0 / math.hypot(0.5, 0.1))
     assert s["rot_deg_per_m"] == pytest.approx(math.degrees(0.01) / math.hypot(0.5, 0.1))
     assert math.isnan(rpe_summary([], [], [])["trans_median_cm"])
+
+
+def test_times_summary_gives_the_tails_and_a_median_per_thousand_scans():
+    # 2500 scans: the first thousand take 1 ms, the second 2 ms, the last 500 3 ms, one 50 ms outlier.
+    seconds = np.r_[np.full(1000, 1e-3), np.full(1000, 2e-3), np.full(500, 3e-3)]
+    seconds[10] = 50e-3
+    t = times_summary(seconds)
+    assert t["n"] == 2500 and t["median_ms"] == pytest.approx(2.0)
+    assert t["p90_ms"] == pytest.approx(3.0) and t["p99_ms"] == pytest.approx(3.0)
+    assert t["per_block_ms"] == pytest.approx([1.0, 2.0, 3.0])  # the last block is the 500 left
+    empty = times_summary([])
+    assert empty["n"] == 0 and empty["per_block_ms"] == [] and math.isnan(empty["p99_ms"])
+
+
+def _record_scan_path(monkeypatch) -> list[str]:
+    """The calls of WSAC's extraction ("extract") and of LineMapper.update ("update:" and what
+    it was given: odometry, pose or nothing), in order."""
+    import mapping
+    from mapping.mapper import LineMapper
+
+    calls: list[str] = []
+    extract, update = mapping.extract_lines, LineMapper.update
+
+    def extract_lines(*args, **kwargs):
+        calls.append("extract")
+        return extract(*args, **kwargs)
+
+    def recorded_update(self, *args, **kwargs):
+        calls.append("update:" + next((k for k in ("odometry", "pose") if k in kwargs), "nothing"))
+        return update(self, *args, **kwargs)
+
+    monkeypatch.setattr(mapping, "extract_lines", extract_lines)
+    monkeypatch.setattr(LineMapper, "update", recorded_update)
+    return calls
+
+
+def test_the_timed_pass_runs_the_scan_path_alone_extraction_then_one_mapper(monkeypatch, shared_data):
+    log, _ = read_pose_log(shared_data / "intel-lab.clf.gz", limit=5)
+    calls = _record_scan_path(monkeypatch)
+    (res,) = run_real_tracking([log], progress=False)
+    timed = calls[1:11]  # after the untimed warm-up extraction
+    assert timed == ["extract", "update:odometry"] * 5  # nothing else between the timed calls
+    assert sorted(calls[11:]) == ["update:nothing"] * 5 + ["update:pose"] * 5  # the other two: no extraction again
+    assert set(res.update_times) == {"odom+lines"} and len(res.update_times["odom+lines"]) == 5
+    calls.clear()
+    result = run_synthetic_tracking(BenchConfig(scans=4, seed=3), progress=False)
+    assert calls[1:9] == ["extract", "update:nothing"] * 4 and calls[9:] == ["update:pose"] * 4
+    assert set(result.update_times) == {"lines alone"}
 
 
 def test_sensor_pose_looks_along_the_robots_heading():
@@ -251,16 +300,20 @@ def test_real_bars_judge_the_odometry_prior_against_raw_odometry_and_the_map_aga
     on_lines.add(*map_on_line_rays(*(ray_errors(ranges + 0.01, angles, lines, 30.0)[0],) * 2), lines)
     res = RealTracking("log", rpe={"odom+lines": half, "lines": raw, "odometry": raw},
                        map_tally=lines_tally, lines_tally=lines_tally, map_on_lines_tally=on_lines,
-                       live_tally=lines_tally, live_on_lines_tally=on_lines)
-    assert [ok for _, _, ok in real_bars(res)] == [True] * 10
+                       live_tally=lines_tally, live_on_lines_tally=on_lines,
+                       update_times={"odom+lines": [0.2e-3] * 3 + [0.5e-3] * 2})  # median 0.2 ms: passes
+    assert [ok for _, _, ok in real_bars(res)] == [True] * 11
     res.rpe["odom+lines"] = (np.full(5, 0.021), np.full(5, 0.004), travelled)  # 0.525x: above the bar
     res.map_tally = res.map_on_lines_tally = empty_map  # a final map no ray meets: f 0, no RMSE
+    res.update_times = {"odom+lines": [0.2e-3] * 2 + [0.5e-3] * 3}  # median 0.5 ms: above the bar
     verdicts = [ok for _, _, ok in real_bars(res)]
-    assert verdicts == [False, True, None, False, None, False] + [True] * 4  # the live map keeps its own
+    assert verdicts == [False, True, None, False, None, False] + [True] * 4 + [False]  # the live map keeps its own
+    assert real_bars(res)[-1][1] == "0.500 ms (p90 0.500, p99 0.500)"
     res.live_tally = res.live_on_lines_tally = empty_map
+    res.update_times = {}
     names = [name for name, _, _ in real_bars(res)]
-    assert [ok for _, _, ok in real_bars(res)][6:] == [None, False, None, False]
-    assert all("live map (right after each scan)" in n for n in names[6:])
+    assert [ok for _, _, ok in real_bars(res)][6:] == [None, False, None, False, None]  # no times: no verdict
+    assert all("live map (right after each scan)" in n for n in names[6:10])
     assert not any("live" in n for n in names[:6])
     assert real_bars(RealTracking("x", reason="a device capture: no poses")) == []
 
@@ -296,6 +349,7 @@ def test_synthetic_run_measures_every_scan_and_the_true_path():
     text = format_tracking_synthetic(result)
     assert "## Tracking: synthetic path, 24 scans" in text and "| trusted poses | " in text
     assert "Small sample: 24 scans" in text and "| LineMapper.update, lines alone |" in text
+    assert "| time per scan, one pass | median (ms) | p90 (ms) | p99 (ms) | median per 1000 scans (ms) |" in text
 
 
 def test_the_furnished_run_judges_its_straight_walls_only_and_no_bar():
@@ -361,7 +415,12 @@ def test_real_run_on_a_few_scans_of_a_log(shared_data):
     assert res.map_tally.scans == res.lines_tally.scans == 4
     assert res.lines_tally.summary()["f"] > 0.5
     bars = real_bars(res)
-    assert [name.split(": ", 1)[0] for name, _, _ in bars] == ["intel-lab.clf.gz"] * 10
+    assert [name.split(": ", 1)[0] for name, _, _ in bars] == ["intel-lab.clf.gz"] * 11
+    speed = bars[-1]
+    assert speed[0] == "intel-lab.clf.gz: mapper update (tracking + motion, odometry prior) median <= 0.3 ms per scan"
+    t = times_summary(res.update_times["odom+lines"])
+    assert speed[1].startswith(f"{t['median_ms']:.3f} ms (p90 ") and speed[2] == (t["median_ms"] <= 0.3)
+    assert len(res.extract_times) == 4 and len(t["per_block_ms"]) == 1
     on = res.map_on_lines_tally.summary()
     assert res.map_on_lines_tally.valid == res.lines_tally.hits  # judged on exactly the lines' rays
     assert res.map_on_lines_tally.hits <= res.map_tally.hits and 0.0 < on["f"] <= 1.0
@@ -376,6 +435,8 @@ def test_real_run_on_a_few_scans_of_a_log(shared_data):
     assert "| intel-lab.clf.gz | map (live: right after each scan), all rays | 4 |" in text
     assert "| intel-lab.clf.gz | map (live: right after each scan), the lines' rays | 4 |" in text
     assert "Not applicable: x.bin (a device capture: no poses)." in text
+    assert "| time per scan, one pass (intel-lab.clf.gz) | median (ms) |" in text
+    assert "| LineMapper.update, odom+lines | " in text and "| LineMapper.update, lines |" not in text
 
 
 # --------------------------------------------------------------------------- CLI

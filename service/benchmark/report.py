@@ -276,6 +276,23 @@ def _ratio(a: float, b: float) -> float:
     return a / b if b > 0 else math.nan
 
 
+def _times_table(extract_times, update_times: dict, log: str = "") -> list[str]:
+    """Markdown rows of a timed pass's per-scan times (s): WSAC's extraction and each of
+    ``update_times`` ({mapper: [s]}): median, p90, p99, the median of each block of
+    :data:`service.benchmark.tracking.TIMES_BLOCK` scans, the median's ratio to WSAC's."""
+    from service.benchmark.tracking import TIMES_BLOCK, times_summary
+
+    e = times_summary(extract_times)
+    rows = [f"| time per scan, one pass{f' ({log})' if log else ''} | median (ms) | p90 (ms) | p99 (ms) | "
+            f"median per {TIMES_BLOCK} scans (ms) | median / WSAC's |", "|---|---|---|---|---|---|"]
+    named = [("WSAC extract_lines", e)] + [(f"LineMapper.update, {n}", times_summary(v)) for n, v in update_times.items()]
+    for name, t in named:
+        blocks = ", ".join(f"{v:.3f}" for v in t["per_block_ms"]) or "-"
+        rows.append(f"| {name} | {cell(t['median_ms'], '{:.3f}')} | {cell(t['p90_ms'], '{:.3f}')} | "
+                    f"{cell(t['p99_ms'], '{:.3f}')} | {blocks} | {cell(_ratio(t['median_ms'], e['median_ms']))} |")
+    return rows
+
+
 def format_tracking_bars(bars) -> str:
     rows = ["| tracking bar | measured | |", "|---|---|---|"]
     rows += [f"| {name} | {text} | {verdict_word(ok)} |" for name, text, ok in bars]
@@ -291,7 +308,6 @@ def format_tracking_synthetic(result) -> str:
         PAPER_PATH,
         rpe_summary,
         synthetic_bars,
-        times_summary,
     )
 
     c = result.config
@@ -344,15 +360,10 @@ def format_tracking_synthetic(result) -> str:
             f"| {m['pairs']} | {cell(m['trans_median_cm'])} | {cell(m['trans_p90_cm'])} | "
             f"{cell(m['rot_median_deg'], '{:.3f}')} | {cell(m['rot_p90_deg'], '{:.3f}')} | "
             f"{cell(m['trans_cm_per_m'])} | {cell(m['rot_deg_per_m'], '{:.3f}')} |", "",
-            "| time per scan, same run | median (ms) | p90 (ms) | median / WSAC's |", "|---|---|---|---|"]
-    e = times_summary(result.extract_times)
-    out.append(f"| WSAC extract_lines | {cell(e['median_ms'], '{:.3f}')} | {cell(e['p90_ms'], '{:.3f}')} | 1.00 |")
-    for name, times in result.update_times.items():
-        t = times_summary(times)
-        out.append(f"| LineMapper.update, {name} | {cell(t['median_ms'], '{:.3f}')} | {cell(t['p90_ms'], '{:.3f}')} | "
-                   f"{cell(_ratio(t['median_ms'], e['median_ms']))} |")
-    out += ["", "Wall-clock times of each call; LineMapper.update is tracking and motion (the registration "
-            "runs only without trusted poses).", ""]
+            *_times_table(result.extract_times, result.update_times), "",
+            "Wall-clock times of each call in one pass that runs what the service's scan path runs: per scan "
+            "WSAC's extraction, then the one mapper (lines alone); LineMapper.update is tracking and motion. "
+            "The trusted-pose mapper runs in a second pass over the same lines, untimed.", ""]
     if not paper:
         return "\n".join(out).rstrip()
     if c.scans < MIN_SCANS_FOR_SWITCHES:
@@ -366,7 +377,7 @@ def format_tracking_synthetic(result) -> str:
 def format_tracking_real(results, skipped: Sequence[str] = ()) -> str:
     """Markdown of the real logs' tracking (:class:`service.benchmark.tracking.RealTracking`
     per log): relative pose errors per source, map consistency, time, the bars."""
-    from service.benchmark.tracking import REAL_SOURCES, real_bars, rpe_summary, times_summary
+    from service.benchmark.tracking import REAL_SOURCES, real_bars, rpe_summary
 
     out = ["## Tracking: real logs", "",
            "Relative pose error between consecutive scans against the logs' corrected FLASER poses "
@@ -419,15 +430,12 @@ def format_tracking_real(results, skipped: Sequence[str] = ()) -> str:
                        f"{cell(s['far_per_scan'])} | {cell(s['rmse_near_mm'], '{:.1f}')} | "
                        f"{cell(s['segments_per_scan'], '{:.1f}')} | "
                        f"{r.map_lines if tally in (r.map_tally, r.map_on_lines_tally) else '-'} |")
-    out += ["", "| time per scan, same run | log | median (ms) | p90 (ms) | median / WSAC's |", "|---|---|---|---|---|"]
     for r in applicable:
-        e = times_summary(r.extract_times)
-        out.append(f"| WSAC extract_lines | {r.name} | {cell(e['median_ms'], '{:.3f}')} | "
-                   f"{cell(e['p90_ms'], '{:.3f}')} | 1.00 |")
-        for name, times in r.update_times.items():
-            t = times_summary(times)
-            out.append(f"| LineMapper.update, {name} | {r.name} | {cell(t['median_ms'], '{:.3f}')} | "
-                       f"{cell(t['p90_ms'], '{:.3f}')} | {cell(_ratio(t['median_ms'], e['median_ms']))} |")
+        out += ["", *_times_table(r.extract_times, r.update_times, r.name)]
+    out += ["", "Wall-clock times of each call in one pass per log that runs what the service's scan path runs: "
+            "per scan WSAC's extraction, then the one mapper (odometry prior); LineMapper.update is tracking and "
+            "motion. The lines-alone and trusted-pose mappers, the ray casts and the live map run in a second pass "
+            "over the same lines, untimed."]
     logs = "; ".join(f"{r.name}: {r.scans} of {r.total} scans"
                      + (f" (from the first ODOM record: {r.skipped} before it)" if r.skipped else "")
                      + (f" ({r.problem})" if r.problem else "") for r in applicable)

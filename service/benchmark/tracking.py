@@ -20,12 +20,15 @@ information: the issue's bars are on the paper path. Per wall:
 - *keep rate*: the share of such consecutive pairs with the same track.
 
 The lines-alone mapper's poses give the motion error (:func:`relative_pose_errors`
-against the true path) and its update time the tracking cost per scan.
+against the true path) and its update time the tracking cost per scan, timed in a pass of
+its own as the service's scan path runs it (the extraction, then that one mapper).
 
 Real logs (:func:`run_real_tracking`): each CARMEN log with raw odometry (``ODOM``) and
 corrected ``FLASER`` poses runs three mappers (odometry as prior, lines alone, corrected
 poses trusted). The relative pose error between consecutive scans against the corrected
-poses is measured for the first two and for the raw odometry itself; the trusted-pose
+poses is measured for the first two and for the raw odometry itself (the odometry-prior
+mapper, the service's, runs in a timed pass of its own, the extraction then that mapper per
+scan: the tracking cost per scan; the other two in a second pass, untimed); the trusted-pose
 mapper's final map is ray cast from every scan at its corrected pose (the PLE tally of
 :mod:`service.benchmark.real_logs`) beside the scan's own lines; so is its *live* map, the
 map as published right after that scan was added (what a subscriber sees at that moment).
@@ -81,6 +84,8 @@ MIN_SCANS_FOR_SWITCHES = 1000
 #: Pose sources of the real-log runs, in table order: the mapper with the odometry prior,
 #: the mapper with lines alone, and the raw odometry (no mapper).
 REAL_SOURCES = ("odom+lines", "lines", "odometry")
+#: Scans per block of the per-block medians of the times (:func:`times_summary`).
+TIMES_BLOCK = 1000
 #: The live map's name in the bars: the map right after each scan was added, ray cast from that scan.
 LIVE_MAP = "live map (right after each scan)"
 
@@ -241,10 +246,15 @@ def rpe_summary(translation, rotation, travelled) -> dict:
 
 
 def times_summary(seconds) -> dict:
-    """Median and p90 (ms) of per-scan times (s)."""
+    """Median, p90 and p99 (ms) of per-scan times (s, in scan order), and ``per_block_ms``:
+    the median of each :data:`TIMES_BLOCK` consecutive scans (the last block may be shorter),
+    since the map, and with it the update's time, grows over a run."""
     t = np.asarray(seconds, dtype=float) * 1e3
-    return {"median_ms": float(np.median(t)) if t.size else math.nan,
-            "p90_ms": float(np.percentile(t, 90)) if t.size else math.nan, "n": int(t.size)}
+    if not t.size:
+        return {"median_ms": math.nan, "p90_ms": math.nan, "p99_ms": math.nan, "per_block_ms": [], "n": 0}
+    blocks = [float(np.median(t[a:a + TIMES_BLOCK])) for a in range(0, t.size, TIMES_BLOCK)]
+    return {"median_ms": float(np.median(t)), "p90_ms": float(np.percentile(t, 90)),
+            "p99_ms": float(np.percentile(t, 99)), "per_block_ms": blocks, "n": int(t.size)}
 
 
 # --------------------------------------------------------------------------- the map in a scan
@@ -333,7 +343,8 @@ def _facing(local: np.ndarray, angles: np.ndarray) -> np.ndarray:
 class SyntheticTracking:
     """The synthetic path's figures: ``identity`` {"trusted poses" | "lines alone":
     IdentityTally}, ``motion`` (translation m, rotation rad, travelled m) of the lines-alone
-    mapper, ``update_times`` {source: [s]} per mapper, ``extract_times`` [s] of WSAC."""
+    mapper, ``update_times`` {"lines alone": [s]} and ``extract_times`` [s] of WSAC, per scan
+    of the timed pass (:func:`run_synthetic_tracking`)."""
 
     config: BenchConfig
     identity: dict
@@ -347,9 +358,11 @@ def run_synthetic_tracking(config: BenchConfig, progress: bool = True, mapper_pa
                            world=None, path_name: str = PAPER_PATH) -> SyntheticTracking:
     """The paper world's path (``world``: default :func:`fixtures.world.paper_world`) of
     ``config``'s scans, WSAC's lines (the main benchmark's seeds and sensor parameters), fed
-    to a mapper given the true sensor poses and to one given nothing (lines alone). The
-    identity figures count the world's straight walls only; ``path_name`` names the path in the
-    result (:data:`PAPER_PATH`, :data:`FURNISHED_PATH`)."""
+    to a mapper given nothing (lines alone) and to one given the true sensor poses. The first
+    pass is timed and runs what the service's scan path runs: per scan the extraction, then
+    the lines-alone mapper; the trusted-pose mapper and the identity figures take a second,
+    untimed pass over the same lines. The identity figures count the world's straight walls
+    only; ``path_name`` names the path in the result (:data:`PAPER_PATH`, :data:`FURNISHED_PATH`)."""
     from fixtures.world import paper_world
     from mapping import extract_lines
     from mapping.mapper import LineMapper
@@ -362,33 +375,26 @@ def run_synthetic_tracking(config: BenchConfig, progress: bool = True, mapper_pa
     params = sensor_params("wsac", config.sigma)
     extract_lines(scans[0].ranges, angles, seed=config.seed, params=params)  # untimed: JIT, caches
     load_tracking_kernels()  # untimed: the compiled map and registration the service runs
-    mappers = {"trusted poses": LineMapper(mapper_params), "lines alone": LineMapper(mapper_params)}
-    identity = {k: IdentityTally() for k in mappers}
-    times: dict[str, list] = {k: [] for k in mappers}
-    extract_times, estimated, truth = [], [], []
-    bar = progress_bar(len(scans), "bench tracking" + ("" if path_name == PAPER_PATH else f", {path_name} path"), progress)
+    truth = [sensor_pose(scan.pose) for scan in scans]
+    bar = progress_bar(2 * len(scans), "bench tracking" + ("" if path_name == PAPER_PATH else f", {path_name} path"),
+                       progress)
     try:
-        for i, scan in enumerate(scans):
-            t0 = time.perf_counter()
-            lines = extract_lines(scan.ranges, angles, seed=config.seed * 100_003 + i, params=params)
-            extract_times.append(time.perf_counter() - t0)
+        lines_of, extract_times, update_times, alone = _timed_pass(
+            [(scan.ranges, angles, i * SCAN_PERIOD) for i, scan in enumerate(scans)], LineMapper(mapper_params),
+            [{}] * len(scans), lambda i: {"seed": config.seed * 100_003 + i, "params": params}, bar)
+        trusted = LineMapper(mapper_params)
+        identity = {"trusted poses": IdentityTally(), "lines alone": IdentityTally()}
+        for i, (scan, lines) in enumerate(zip(scans, lines_of, strict=True)):
+            step = trusted.update(lines, scan.ranges, angles, stamp=i * SCAN_PERIOD, sequence=i, pose=truth[i])
             walls, counts = line_walls(lines, scan.wall_ids, scan.spurious)
             sighted = sighted_walls(scan.wall_ids, scan.spurious, scan.ranges, config.min_clean) & straight
-            true_pose = sensor_pose(scan.pose)
-            for name, mapper in mappers.items():
-                given = {"pose": true_pose} if name == "trusted poses" else {}
-                t0 = time.perf_counter()
-                step = mapper.update(lines, scan.ranges, angles, stamp=i * SCAN_PERIOD, sequence=i, **given)
-                times[name].append(time.perf_counter() - t0)
-                identity[name].add(i, {w: t for w, t in wall_tracks(walls, counts, step.track_ids).items()
-                                       if w in sighted})
-                if name == "lines alone":
-                    estimated.append(step.pose.xytheta)
-            truth.append(true_pose)
+            for name, track_ids in (("trusted poses", step.track_ids), ("lines alone", alone[i].track_ids)):
+                identity[name].add(i, {w: t for w, t in wall_tracks(walls, counts, track_ids).items() if w in sighted})
             bar.update(1)
     finally:
         bar.close()
-    return SyntheticTracking(config, identity, relative_pose_errors(estimated, truth), times, extract_times, path_name)
+    return SyntheticTracking(config, identity, relative_pose_errors([s.pose.xytheta for s in alone], truth),
+                             {"lines alone": update_times}, extract_times, path_name)
 
 
 def furnished_tracking_config(scans: int = FURNISHED_TRACKING_SCANS, seed: int = 0, sigma: float = 0.03) -> BenchConfig:
@@ -434,11 +440,17 @@ def synthetic_bars(result: SyntheticTracking) -> list[tuple[str, str, bool | str
     ok = None if not m["pairs"] else m["rot_median_deg"] <= BARS["motion_median_deg"]
     out.append((f"motion error, lines alone, median <= {BARS['motion_median_deg']:g} deg per scan",
                 f"{_fmt(m['rot_median_deg'], '{:.3f}')} deg (p90 {_fmt(m['rot_p90_deg'], '{:.3f}')})", ok))
-    t = times_summary(result.update_times["lines alone"])
-    out.append((f"mapper update (tracking + motion, lines alone) median <= {BARS['update_median_ms']:g} ms per scan",
-                f"{_fmt(t['median_ms'], '{:.3f}')} ms (p90 {_fmt(t['p90_ms'], '{:.3f}')})",
-                t["median_ms"] <= BARS["update_median_ms"] if t["n"] else None))
+    out.append(_update_bar("lines alone", result.update_times["lines alone"]))
     return out
+
+
+def _update_bar(what: str, seconds) -> tuple[str, str, bool | None]:
+    """The speed bar of a timed pass's update times (s): the median per scan at most
+    ``BARS["update_median_ms"]``; p90 and p99 beside it."""
+    t = times_summary(seconds)
+    return (f"mapper update (tracking + motion, {what}) median <= {BARS['update_median_ms']:g} ms per scan",
+            f"{_fmt(t['median_ms'], '{:.3f}')} ms (p90 {_fmt(t['p90_ms'], '{:.3f}')}, p99 {_fmt(t['p99_ms'], '{:.3f}')})",
+            t["median_ms"] <= BARS["update_median_ms"] if t["n"] else None)
 
 
 # --------------------------------------------------------------------------- real logs
@@ -468,7 +480,8 @@ class RealTracking:
     ``live_on_lines_tally`` the same two of the *live* map (the trusted-pose mapper's map right
     after each scan was added, ray cast from that scan: what a subscriber sees then; its tracks
     within the laser's reach, :func:`live_map`);
-    ``update_times`` {source: [s]}; ``extract_times`` [s]."""
+    ``update_times`` {"odom+lines": [s]} and ``extract_times`` [s], per scan of the timed pass
+    (:func:`run_real_tracking`)."""
 
     name: str
     reason: str = ""
@@ -551,12 +564,15 @@ def live_map(mapper, pose, max_range: float):
 
 
 def run_real_tracking(logs: Sequence[PoseLog], progress: bool = True, mapper_params=None) -> list[RealTracking]:
-    """Per log: WSAC's lines of every scan, fed to a mapper with the raw odometry as prior,
-    one with lines alone and one given the corrected poses; the relative pose errors of the
-    first two and of the raw odometry against the corrected poses; the PLE tally of each
-    scan's lines and of the trusted-pose mapper's final map placed at the scan's corrected pose,
-    over every valid ray and over the rays the scan's lines explain (:func:`map_on_line_rays`);
-    the same two of its live map (:func:`live_map`) right after each scan, from that scan."""
+    """Per log, two passes over its scans. The first is timed and runs what the service's
+    scan path runs: per scan WSAC's lines, then the one mapper, with the raw odometry as prior
+    (nothing else in between, so neither call finds its caches filled by other work). The
+    second, untimed, feeds the same lines to a mapper with lines alone and to one given the
+    corrected poses. Then the relative pose errors of the first two mappers and of the raw
+    odometry against the corrected poses; the PLE tally of each scan's lines and of the
+    trusted-pose mapper's final map placed at the scan's corrected pose, over every valid ray
+    and over the rays the scan's lines explain (:func:`map_on_line_rays`); the same two of
+    its live map (:func:`live_map`) right after each scan, from that scan."""
     from mapping import extract_lines
     from mapping.mapper import LineMapper
 
@@ -572,17 +588,16 @@ def run_real_tracking(logs: Sequence[PoseLog], progress: bool = True, mapper_par
         load_tracking_kernels()  # untimed: the compiled map and registration the service runs
         truth = np.array([sensor_pose(s.pose) for s in log.scans])
         odometry = np.array([sensor_pose(s.odometry) for s in log.scans])
-        mappers = {"odom+lines": LineMapper(mapper_params), "lines": LineMapper(mapper_params),
-                   "log": LineMapper(mapper_params)}
-        res.update_times = {k: [] for k in mappers}
-        estimated = {"odom+lines": [], "lines": []}
-        bar = progress_bar(2 * len(log.scans), f"tracking {log.name}", progress)
-        explained = np.zeros((len(log.scans), 0), dtype=bool)  # the rays each scan's lines meet
+        bar = progress_bar(3 * len(log.scans), f"tracking {log.name}", progress)
         try:
-            for i, scan in enumerate(log.scans):
-                t0 = time.perf_counter()
-                lines = extract_lines(scan.ranges, scan.angles, seed=i)
-                res.extract_times.append(time.perf_counter() - t0)
+            lines_of, res.extract_times, update_times, estimated = _timed_pass(
+                [(s.ranges, s.angles, s.timestamp) for s in log.scans], LineMapper(mapper_params),
+                [{"odometry": o} for o in odometry], lambda i: {"seed": i}, bar)
+            res.update_times = {"odom+lines": update_times}
+            mappers = {"lines": LineMapper(mapper_params), "log": LineMapper(mapper_params)}
+            lines_alone = []
+            explained = np.zeros((len(log.scans), 0), dtype=bool)  # the rays each scan's lines meet
+            for i, (scan, lines) in enumerate(zip(log.scans, lines_of, strict=True)):
                 dr, valid = ray_errors(scan.ranges, scan.angles, lines, log.max_range)
                 res.lines_tally.add(dr, valid, lines)
                 if explained.shape[1] != dr.size:
@@ -590,14 +605,10 @@ def run_real_tracking(logs: Sequence[PoseLog], progress: bool = True, mapper_par
                         raise ValueError(f"{log.name}: scan {i} has {dr.size} rays, the first had {explained.shape[1]}")
                     explained = np.zeros((len(log.scans), dr.size), dtype=bool)
                 explained[i] = np.isfinite(dr)
-                for name, mapper in mappers.items():
-                    given = {"odom+lines": {"odometry": odometry[i]}, "lines": {}, "log": {"pose": truth[i]}}[name]
-                    t0 = time.perf_counter()
-                    step = mapper.update(lines, scan.ranges, scan.angles, stamp=scan.timestamp, sequence=i, **given)
-                    res.update_times[name].append(time.perf_counter() - t0)
-                    if name in estimated:
-                        estimated[name].append(step.pose.xytheta)
-                live = live_map(mappers["log"], truth[i], log.max_range)  # untimed
+                step = mappers["lines"].update(lines, scan.ranges, scan.angles, stamp=scan.timestamp, sequence=i)
+                lines_alone.append(step.pose.xytheta)
+                mappers["log"].update(lines, scan.ranges, scan.angles, stamp=scan.timestamp, sequence=i, pose=truth[i])
+                live = live_map(mappers["log"], truth[i], log.max_range)
                 live_dr, live_valid = segments_ray_errors(scan.ranges, scan.angles, live.segments, truth[i],
                                                           log.max_range)
                 res.live_tally.add_cast(live_dr, live_valid, len(live), len(live.segments))
@@ -614,16 +625,42 @@ def run_real_tracking(logs: Sequence[PoseLog], progress: bool = True, mapper_par
                 bar.update(1)
         finally:
             bar.close()
-        res.rpe = {name: relative_pose_errors(est, truth) for name, est in estimated.items()}
-        res.rpe["odometry"] = relative_pose_errors(odometry, truth)
+        res.rpe = {"odom+lines": relative_pose_errors([s.pose.xytheta for s in estimated], truth),
+                   "lines": relative_pose_errors(lines_alone, truth),
+                   "odometry": relative_pose_errors(odometry, truth)}
         out.append(res)
     return out
+
+
+def _timed_pass(scans, mapper, given, extract_kw, bar) -> tuple[list, list, list, list]:
+    """(lines, extraction times s, update times s, mapper steps), one each per scan: the pass
+    the service's scan path makes, per scan ``(ranges, angles, stamp)`` of ``scans`` WSAC's
+    ``extract_lines(ranges, angles, **extract_kw(i))``, then ``mapper.update`` given
+    ``given[i]`` (``{"odometry": ...}``, ``{"pose": ...}`` or ``{}``), each call timed (wall
+    clock) and nothing else done between them."""
+    from mapping import extract_lines
+
+    lines_of, extract_times, update_times, steps = [], [], [], []
+    clock = time.perf_counter
+    for i, (ranges, angles, stamp) in enumerate(scans):
+        t0 = clock()
+        lines = extract_lines(ranges, angles, **extract_kw(i))
+        t1 = clock()
+        step = mapper.update(lines, ranges, angles, stamp=stamp, sequence=i, **given[i])
+        t2 = clock()
+        extract_times.append(t1 - t0)
+        update_times.append(t2 - t1)
+        lines_of.append(lines)
+        steps.append(step)
+        bar.update(1)
+    return lines_of, extract_times, update_times, steps
 
 
 def real_bars(res: RealTracking) -> list[tuple[str, str, bool | str | None]]:
     """(bar, measured, verdict) of one real log: the odometry-prior RPE medians against raw
     odometry's, the final map's RMSE and f against the per-scan lines' (all rays, the lines'
-    rays), then the same of the live map (:data:`LIVE_MAP`), each its own verdict."""
+    rays), then the same of the live map (:data:`LIVE_MAP`), each its own verdict, and the
+    odometry-prior mapper's update time per scan (:func:`_update_bar`)."""
     if res.reason:
         return []
     o, raw = rpe_summary(*res.rpe["odom+lines"]), rpe_summary(*res.rpe["odometry"])
@@ -640,6 +677,8 @@ def real_bars(res: RealTracking) -> list[tuple[str, str, bool | str | None]]:
     out += _on_lines_bars(res.name, "map", res.map_on_lines_tally, ln)
     out += _map_bars(res.name, LIVE_MAP, res.live_tally, ln)
     out += _on_lines_bars(res.name, LIVE_MAP, res.live_on_lines_tally, ln)
+    name, text, ok = _update_bar("odometry prior", res.update_times.get("odom+lines", ()))
+    out.append((f"{res.name}: {name}", text, ok))
     return out
 
 
