@@ -65,7 +65,9 @@ with zenoh.open(client_config(sys.argv[1:])) as s:
 
 
 def one_run(tracking: bool, seconds: float, label: str, variant: str, map_rate: float) -> dict:
-    """One daemon run; returns its status windows, drops and what the subscriber counted."""
+    """One daemon run; returns its status windows, drops and what the subscriber counted, and
+    ``sent``: the complete scans the emulator sent while it was measured ((stamp s, ranges m)
+    each, in order) with their ``angles`` (rad), for :func:`replay_scan_path`."""
     from fixtures.emulator import DeviceSettings, Emulator
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -94,11 +96,14 @@ def one_run(tracking: bool, seconds: float, label: str, variant: str, map_rate: 
             wait_compiled(daemon, log_text)
             counts0, statuses0, _ = ask()
             status0 = STATUS.findall(log_text())[-1]
-            start = time.monotonic()
+            start, start_epoch = time.monotonic(), time.time()
             for i in range(int(seconds)):
                 time.sleep(max(0.0, start + i + 1 - time.monotonic()))
                 print(f"\r  {label}: {i + 1:3d}/{int(seconds)} s", end="", flush=True)
             counts1, statuses1, last_map = ask()
+            sent = [(scan.t_end, scan.ranges) for scan in emu.history
+                    if scan.partial is None and scan.t_end >= start_epoch][: int(seconds * 80)]
+            angles = np.asarray(emu.variant.angles(), dtype=float)
             time.sleep(1.2)  # one more status line after the window
             status1 = STATUS.findall(log_text())[-1]
         finally:
@@ -131,7 +136,58 @@ def one_run(tracking: bool, seconds: float, label: str, variant: str, map_rate: 
         "pose_msgs": sum(v for k, v in window.items() if k.endswith("/pose")),
         "map_msgs": sum(v for k, v in window.items() if k.endswith("/map")),
         "map_lines": last_map.get("lines", 0), "map_bytes": last_map.get("bytes", 0),
+        "sent": sent, "angles": angles,
     }
+
+
+class _SentScan:
+    """A sent scan as the pipeline's hook reads it."""
+
+    def __init__(self, sequence: int, stamp: float, ranges: np.ndarray, angles: np.ndarray) -> None:
+        self.sequence, self.timestamp, self.ranges, self.angles = sequence, stamp, ranges, angles
+
+
+def replay_scan_path(sent: list, angles: np.ndarray, period: float | None) -> dict:
+    """The daemon's scan path over the scans it was sent, in this process: per scan the
+    service's extraction (``LineExtractor``, compiled WSAC), then a fresh ``ScanTracker`` (one
+    LineMapper, no pose hint), as the worker runs them. ``period`` s: each scan starts on its
+    own tick, as they arrive (the process sleeps in between); None: back to back. Returns
+    the hook's time per scan (ms: wall clock, as the daemon's ``tracking_p50_s``, and the
+    thread's CPU time) and ``LineMapper.update``'s inside it (wall), p50 and p99 each."""
+    from service.tracking import ScanTracker
+    from service.warmup import LineExtractor, load_kernels, load_tracking_kernels
+
+    load_kernels()
+    load_tracking_kernels()
+    extract, tracker = LineExtractor("wsac", "compiled"), ScanTracker()
+    inner: list[float] = []
+    update = tracker.mapper.update
+
+    def timed_update(*args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return update(*args, **kwargs)
+        finally:
+            inner.append(time.perf_counter() - t0)
+
+    tracker.mapper.update = timed_update
+    wall, cpu = [], []
+    tick = time.perf_counter()
+    for seq, (stamp, ranges) in enumerate(sent):
+        if period is not None:
+            tick += period
+            time.sleep(max(0.0, tick - time.perf_counter()))
+        scan = _SentScan(seq, stamp, ranges, angles)
+        lines = extract(scan)
+        t0, c0 = time.perf_counter(), time.thread_time()
+        tracker(scan, lines)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
+    out = {"scans": len(sent), "map_lines": len(tracker.map_lines())}
+    for name, values in (("hook", wall), ("hook_cpu", cpu), ("update", inner)):
+        ms = 1e3 * np.asarray(values)
+        out[f"{name}_p50_ms"], out[f"{name}_p99_ms"] = (float(np.percentile(ms, q)) for q in (50, 99))
+    return out
 
 
 def map_encode_ms(n_lines: int, repeats: int = 5) -> float:
@@ -290,8 +346,17 @@ def main() -> int:
           f"with the map at {args.map_rate:g} Hz, maps received: {'PASS' if ok else 'FAIL'}")
     print("map encode (payloads.encode_map, off the scan path but sharing the GIL): "
           + ", ".join(f"{n} lines {map_encode_ms(n):.1f} ms" for n in (100, 1000, 5000)))
+    last = tracked[-1]
+    print(f"the last tracking run's {len(last['sent'])} scans through the same scan path in this process "
+          "(extraction, then a fresh ScanTracker), hook wall / CPU / LineMapper.update inside, p50 and p99:")
+    for what, period in ((f"paced at {last['rate_hz']:.0f} Hz", 1.0 / max(last["rate_hz"], 1.0)),
+                         ("back to back", None)):
+        r = replay_scan_path(last["sent"], last["angles"], period)
+        print(f"  {what:>16}: hook {r['hook_p50_ms']:.3f}/{r['hook_p99_ms']:.3f} ms, CPU {r['hook_cpu_p50_ms']:.3f}/"
+              f"{r['hook_cpu_p99_ms']:.3f} ms, update {r['update_p50_ms']:.3f}/{r['update_p99_ms']:.3f} ms, "
+              f"{r['map_lines']} map lines")
     if args.json:
-        print(json.dumps(runs, indent=1))
+        print(json.dumps([{k: v for k, v in r.items() if k not in ("sent", "angles")} for r in runs], indent=1))
     return 0
 
 
