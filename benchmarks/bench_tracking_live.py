@@ -10,7 +10,12 @@ status, pose, map), so Zenoh really sends them, and keeps the status messages. O
 daemon streams on the compiled WSAC kernel, ``--duration`` s are measured: the status
 windows' processing (line extraction) and tracking p50/p99 (medians over the 1 s
 windows), the daemon's drops (scans dropped or missed, per-sink drops from its delivery
-lines), and the map messages received (and the size of the last one).
+lines), and the map messages received (and the size of the last one). Then the last
+tracking run's scans (as the emulator sent them) go through the same scan path in this
+process, paced at the scan rate and back to back (:func:`replay_scan_path`): the hook's
+wall clock (what ``tracking_p50_s`` times), its thread's CPU time and ``LineMapper.update``'s
+share, so the daemon's figure can be told apart from offline ones (a scan path that runs
+once per 13 ms runs on cold caches).
 
     nice .venv/bin/python benchmarks/bench_tracking_live.py                # 3 pairs x 20 s
     .venv/bin/python benchmarks/bench_tracking_live.py --repeats 1 --duration 5
