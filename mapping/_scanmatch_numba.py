@@ -58,8 +58,16 @@ def dense_scan(ranges, cos_a, sin_a, min_range, max_range, neighbour_gap, window
             points[i, 0] = r * cos_a[i]
             points[i, 1] = r * sin_a[i]
     joined = np.zeros(max(n - 1, 0), dtype=np.bool_)
+    # the squared distance decides where it is clearly on one side of the gap's square (its
+    # rounding is ~1e-16 relative); hypot, as before, where it is within 1e-9 of it
+    below, above = neighbour_gap * neighbour_gap * (1.0 - 1e-9), neighbour_gap * neighbour_gap * (1.0 + 1e-9)
     for i in range(n - 1):
-        joined[i] = math.hypot(points[i + 1, 0] - points[i, 0], points[i + 1, 1] - points[i, 1]) <= neighbour_gap
+        dx, dy = points[i + 1, 0] - points[i, 0], points[i + 1, 1] - points[i, 1]
+        d2 = dx * dx + dy * dy
+        if d2 < below:
+            joined[i] = True
+        elif not d2 > above:  # near the gap, or NaN (a missing return: hypot gives NaN, not joined)
+            joined[i] = math.hypot(dx, dy) <= neighbour_gap
     size = 2 * window + 1
     for i in range(window, n - window):
         ok = True
@@ -96,6 +104,38 @@ def dense_scan(ranges, cos_a, sin_a, min_range, max_range, neighbour_gap, window
 
 
 @njit(cache=True)
+def _median(values, n):
+    """The median of ``values[:n]`` (n >= 1, no NaN), the value np.median gives (the middle
+    one, or the mean of the two middle ones as (a + b) / 2); reorders ``values[:n]`` in place
+    (a selection, Wirth's: no copy, no sort)."""
+    half = n >> 1
+    lo, hi = 0, n - 1
+    while lo < hi:
+        pivot = values[half]
+        i, j = lo, hi
+        while i <= j:
+            while values[i] < pivot:
+                i += 1
+            while pivot < values[j]:
+                j -= 1
+            if i <= j:
+                values[i], values[j] = values[j], values[i]
+                i += 1
+                j -= 1
+        if j < half:
+            lo = i
+        if half < i:
+            hi = j
+    upper = values[half]
+    if n & 1:
+        return upper
+    lower = values[0]  # the largest of those below the middle: the (half - 1)-th smallest
+    for i in range(1, half):
+        lower = max(lower, values[i])
+    return (lower + upper) / 2
+
+
+@njit(cache=True)
 def refine(ref_centres, ref_normals, first_angle, step, points, prior, prior_info, sigma_floor, share, inv_c2, max_d2,
            iterations, min_points):
     """(pose (3,), the readings' information (3,3), readings associated): see
@@ -105,7 +145,10 @@ def refine(ref_centres, ref_normals, first_angle, step, points, prior, prior_inf
     pose = prior.copy()
     info = np.zeros((3, 3))
     grad = np.zeros(3)
+    total = np.empty((3, 3))
+    rhs = np.empty(3)
     res = np.empty(m)
+    spread = np.empty(m)  # |res|, reordered by the median's selection
     jac = np.empty((m, 3))
     bearing = np.empty(m)
     last = np.empty((m, 2))
@@ -137,12 +180,14 @@ def refine(ref_centres, ref_normals, first_angle, step, points, prior, prior_inf
             dx, dy = qx - ref_centres[k, 0], qy - ref_centres[k, 1]
             if not (dx * dx + dy * dy <= max_d2) or nx != nx:
                 continue
-            res[matched] = nx * dx + ny * dy
+            e = nx * dx + ny * dy
+            res[matched] = e
+            spread[matched] = abs(e)
             jac[matched, 0], jac[matched, 1], jac[matched, 2] = nx, ny, ny * rx - nx * ry
             matched += 1
         if matched < min_points:
             return prior.copy(), np.zeros((3, 3)), matched
-        sigma = max(sigma_floor, _MAD_TO_SIGMA * np.median(np.abs(res[:matched])))
+        sigma = max(sigma_floor, _MAD_TO_SIGMA * _median(spread, matched))
         info[:, :] = 0.0
         grad[:] = 0.0
         for j in range(matched):
@@ -155,10 +200,10 @@ def refine(ref_centres, ref_normals, first_angle, step, points, prior, prior_inf
         info[1, 0], info[2, 0], info[2, 1] = info[0, 1], info[0, 2], info[1, 2]
         o0, o1 = pose[0] - prior[0], pose[1] - prior[1]
         o2 = _wrap(pose[2] - prior[2])
-        total = info + prior_info
-        rhs = np.empty(3)
         for i in range(3):
             rhs[i] = -(grad[i] + prior_info[i, 0] * o0 + prior_info[i, 1] * o1 + prior_info[i, 2] * o2)
+            for k in range(3):
+                total[i, k] = info[i, k] + prior_info[i, k]
         delta = _solve3(total, rhs)
         pose[0] += delta[0]
         pose[1] += delta[1]

@@ -127,14 +127,18 @@ def dense_scan(ranges, angles, params: ScanMatchParams | None = None) -> DenseSc
     angles = np.asarray(angles, dtype=float)
     if ranges.shape != angles.shape:
         raise ValueError(f"ranges and angles must have one shape, got {ranges.shape} and {angles.shape}")
-    first, step = _beam_grid(angles)
     kernels = _KERNELS
     if kernels is not None:
-        cos_a, sin_a = _beam_directions(kernels, angles, step)
-        # writable copies where read-only (a driver scan's): numba specialises on that
+        first, step, cos_a, sin_a = _beam_directions(kernels, angles)
+        # a C-contiguous writable copy where it is not one (a driver scan's is read-only):
+        # numba specialises on that (`kernel_array`'s rule, without np.require's cost)
+        flags = ranges.flags
+        if not (flags.writeable and flags.c_contiguous):
+            ranges = np.array(ranges, order="C")
         points, centres, normals = kernels.dense_scan(
-            kernel_array(ranges), cos_a, sin_a, p.min_range, p.max_range, p.neighbour_gap, p.window)
+            ranges, cos_a, sin_a, p.min_range, p.max_range, p.neighbour_gap, p.window)
         return DenseScan(points, centres, normals, first, step)
+    first, step = _beam_grid(angles)
     _check_even(float(np.max(np.abs(np.diff(angles) - step))), step)
     with np.errstate(invalid="ignore"):
         valid = (ranges >= p.min_range) & (ranges < p.max_range)
@@ -166,27 +170,30 @@ def dense_scan(ranges, angles, params: ScanMatchParams | None = None) -> DenseSc
     return DenseScan(points, centres, normals, first, step)
 
 
-def _beam_directions(kernels, angles: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
-    """cos and sin (`_scanmatch_numba.beam_grid`) of the beams' ``angles`` (rad), checked
-    even once and kept for the next scan with the same angles (a sensor's are the same every
-    scan); ValueError where they are not evenly spaced."""
+def _beam_directions(kernels, angles: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray]:
+    """(first bearing rad, step rad, cos, sin) of the beams' ``angles`` (rad; `_beam_grid`,
+    `_scanmatch_numba.beam_grid`), checked even once and kept for the next scan with the same
+    angles (a sensor's are the same every scan); ValueError where they are not evenly spaced."""
     cached = _DIRECTIONS  # one tuple, replaced whole: safe to read from any thread
     # the same bytes, the same angles to the bit (a fraction of np.array_equal's cost)
     if cached is not None and cached[0].shape == angles.shape and cached[3] == angles.tobytes():
-        return cached[1], cached[2]
+        return cached[4], cached[5], cached[1], cached[2]
+    first, step = _beam_grid(angles)
     cos_a, sin_a, deviation = kernels.beam_grid(kernel_array(angles), step)
     _check_even(deviation, step)
-    return _remember_directions(angles, cos_a, sin_a)
+    return _remember_directions(angles, first, step, cos_a, sin_a)
 
 
-def _remember_directions(angles: np.ndarray, cos_a: np.ndarray, sin_a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _remember_directions(angles: np.ndarray, first: float, step: float, cos_a: np.ndarray,
+                         sin_a: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray]:
     global _DIRECTIONS
-    _DIRECTIONS = (angles.copy(), cos_a, sin_a, angles.tobytes())
-    return cos_a, sin_a
+    _DIRECTIONS = (angles.copy(), cos_a, sin_a, angles.tobytes(), first, step)
+    return first, step, cos_a, sin_a
 
 
-#: (angles, their cos, their sin, the angles' bytes) of the last scan's beams
-_DIRECTIONS: tuple[np.ndarray, np.ndarray, np.ndarray, bytes] | None = None
+#: (angles, their cos, their sin, the angles' bytes, the first bearing, the step) of the last
+#: scan's beams
+_DIRECTIONS: tuple[np.ndarray, np.ndarray, np.ndarray, bytes, float, float] | None = None
 
 
 def refine_motion(reference: DenseScan, scan: DenseScan, prior, prior_covariance,

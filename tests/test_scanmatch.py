@@ -186,3 +186,32 @@ def test_a_readings_bearing_follows_a_small_turn_to_first_order_and_a_large_one_
     assert np.allclose(scanmatch._turned(bearing, (lx, ly), qx, qy), np.arctan2(qy, qx), rtol=0, atol=1e-6)
     qx, qy = moved(0.0, 0.0, 0.3)  # beyond the first order's reach: atan2 itself
     assert np.array_equal(scanmatch._turned(bearing, (lx, ly), qx, qy), np.arctan2(qy, qx))
+
+
+def test_the_residuals_median_is_numpys_to_the_bit():
+    """The refinement's robust scale takes the median by an in-place selection: the value
+    np.median gives, for odd and even counts, ties and a few readings."""
+    from mapping._scanmatch_numba import _median
+    rng = np.random.default_rng(7)
+    for n in (1, 2, 3, 4, 5, 10, 11, 300, 301):
+        for values in (np.abs(rng.normal(0.0, 0.01, n)), np.round(rng.uniform(0.0, 0.05, n), 3)):
+            assert _median(values.copy(), n) == np.median(values)
+    values = np.array([0.3, 0.1, 0.2, 9.0, 9.0])  # only the first n count
+    assert _median(values, 3) == 0.2
+
+
+def test_neighbours_join_where_they_are_within_the_gap_to_the_last_bit():
+    """dense_scan's neighbour test decides most pairs on squared distances: pairs at the gap,
+    where the rounded squares and the distance itself disagree, are joined as the distance
+    says (as before)."""
+    assert scanmatch.load_compiled()
+    from mapping import _scanmatch_numba
+    gap = 0.3
+    # hypot(dx, dy) <= 0.3 but dx^2 + dy^2 > 0.09 as rounded; then a pair clearly apart
+    for dx, dy in ((0.2824366630510006, -0.10114114575490801), (0.2944757657346484, 0.057306399249930876),
+                   (0.3, 0.0), (np.nextafter(0.3, 1.0), 0.0), (0.31, 0.0)):
+        # beam 0 at the origin, beam 1 at (dx, dy), beam 2 a centimetre on: beam 1's piece
+        # exists where beams 0 and 1 are joined
+        ranges, cos_a, sin_a = np.array([0.0, 1.0, 1.0]), np.array([1.0, dx, dx + 0.01]), np.array([0.0, dy, dy])
+        _, centres, _ = _scanmatch_numba.dense_scan(ranges, cos_a, sin_a, 0.0, 30.0, gap, 1)
+        assert (not np.isnan(centres[1, 0])) == (math.hypot(dx, dy) <= gap), (dx, dy)
