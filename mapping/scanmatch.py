@@ -240,8 +240,9 @@ def refine_checked(reference: DenseScan, scan: DenseScan, prior: np.ndarray, pri
             return Motion(*(float(v) for v in prior), prior_cov, True, 0, 0.0)
         covariance, weakest = _finish(dense_info, prior_info, p.lever)
         returns = int(np.count_nonzero(scan.points[:, 0] == scan.points[:, 0]))
-    return Motion(float(pose[0]), float(pose[1]), float(pose[2]), covariance,
-                  bool(weakest < 1.0 / p.degenerate_std ** 2), int(matched), matched / max(returns, 1))
+    x, y, theta = pose.tolist()  # Python floats, as float() of each
+    return Motion(x, y, theta, covariance, bool(weakest < 1.0 / p.degenerate_std ** 2), int(matched),
+                  matched / max(returns, 1))
 
 
 def _positive_definite(a: np.ndarray) -> bool:
