@@ -46,12 +46,12 @@ def beam_grid(angles, step):
 
 @njit(cache=True)
 def dense_scan(ranges, cos_a, sin_a, min_range, max_range, neighbour_gap, window):
-    """(points, centres, normals), each (n,2), NaN where none, of ``ranges`` along the beams
-    of `beam_grid`'s ``cos_a``, ``sin_a``: see `mapping.scanmatch.dense_scan`."""
+    """(3, n, 2): the points, centres and normals (NaN where none) of ``ranges`` along the
+    beams of `beam_grid`'s ``cos_a``, ``sin_a``: see `mapping.scanmatch.dense_scan`."""
     n = ranges.shape[0]
-    points = np.full((n, 2), np.nan)
-    centres = np.full((n, 2), np.nan)
-    normals = np.full((n, 2), np.nan)
+    # one block (one allocation, one array handed back): points, centres, normals
+    block = np.full((3, n, 2), np.nan)
+    points, centres, normals = block[0], block[1], block[2]
     for i in range(n):
         r = ranges[i]
         if r >= min_range and r < max_range:
@@ -100,7 +100,7 @@ def dense_scan(ranges, cos_a, sin_a, min_range, max_range, neighbour_gap, window
             half_sin = -half_sin
         centres[i, 0], centres[i, 1] = cx, cy
         normals[i, 0], normals[i, 1] = -half_sin, half_cos
-    return points, centres, normals
+    return block
 
 
 @njit(cache=True)

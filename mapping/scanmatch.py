@@ -135,9 +135,8 @@ def dense_scan(ranges, angles, params: ScanMatchParams | None = None) -> DenseSc
         flags = ranges.flags
         if not (flags.writeable and flags.c_contiguous):
             ranges = np.array(ranges, order="C")
-        points, centres, normals = kernels.dense_scan(
-            ranges, cos_a, sin_a, p.min_range, p.max_range, p.neighbour_gap, p.window)
-        return DenseScan(points, centres, normals, first, step)
+        block = kernels.dense_scan(ranges, cos_a, sin_a, p.min_range, p.max_range, p.neighbour_gap, p.window)
+        return DenseScan(block[0], block[1], block[2], first, step)  # C-contiguous views
     first, step = _beam_grid(angles)
     _check_even(float(np.max(np.abs(np.diff(angles) - step))), step)
     with np.errstate(invalid="ignore"):
@@ -359,7 +358,7 @@ def load_compiled() -> bool:
         angles = np.linspace(-1.0, 1.0, 41)
         ranges = 2.0 / np.cos(angles)
         cos_a, sin_a, _ = _scanmatch_numba.beam_grid(angles, 0.05)
-        points, centres, normals = _scanmatch_numba.dense_scan(ranges, cos_a, sin_a, 0.01, 30.0, 0.3, 1)
+        points, centres, normals = _scanmatch_numba.dense_scan(ranges, cos_a, sin_a, 0.01, 30.0, 0.3, 1)  # (3, n, 2): its rows
         _scanmatch_numba.refine(centres, normals, -1.0, 0.05, points, np.zeros(3), np.eye(3), 1.0, 1.0, 1.0, 0.09, 2, 5)
         _scanmatch_numba.finish(np.eye(3), _scanmatch_numba.inverse3(np.eye(3)), 1.0)
         _scanmatch_numba.refine_finished(centres, normals, -1.0, 0.05, points, np.zeros(3), np.eye(3), 1.0, 1.0, 1.0,

@@ -213,5 +213,5 @@ def test_neighbours_join_where_they_are_within_the_gap_to_the_last_bit():
         # beam 0 at the origin, beam 1 at (dx, dy), beam 2 a centimetre on: beam 1's piece
         # exists where beams 0 and 1 are joined
         ranges, cos_a, sin_a = np.array([0.0, 1.0, 1.0]), np.array([1.0, dx, dx + 0.01]), np.array([0.0, dy, dy])
-        _, centres, _ = _scanmatch_numba.dense_scan(ranges, cos_a, sin_a, 0.0, 30.0, gap, 1)
+        centres = _scanmatch_numba.dense_scan(ranges, cos_a, sin_a, 0.0, 30.0, gap, 1)[1]
         assert (not np.isnan(centres[1, 0])) == (math.hypot(dx, dy) <= gap), (dx, dy)
