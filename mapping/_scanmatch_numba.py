@@ -19,7 +19,7 @@ __all__ = ["beam_grid", "dense_scan", "finish", "inverse3", "refine", "refine_fi
 #: A normal distribution's standard deviation over its median absolute deviation.
 _MAD_TO_SIGMA = 1.4826
 #: Gauss-Newton stops once a step moves less than this: (|dx| + |dy| m, |dtheta| rad).
-_STEP_DONE = (1e-4, 1e-5)
+_STEP_DONE = (5e-3, 5e-4)
 
 #: rad; a reading's bearing is its last one plus the first-order turn (tan ~ angle: off by
 #: turn^3 / 3, 3e-7 rad here) up to this turn between iterations, atan2 beyond.

@@ -47,7 +47,8 @@ class ScanMatchParams:
     window: beams on either side of a beam whose readings, with its own, make its piece of
         surface (none where one of them is missing or not on it).
     min_range, max_range: metres; readings outside [min_range, max_range) are no returns.
-    iterations: Gauss-Newton iterations (each re-associates).
+    iterations: at most this many Gauss-Newton iterations (each re-associates; fewer once a
+        step moves less than `_STEP_DONE`).
     min_points: fewer associated readings than this: the prior is returned as it is.
     degenerate_std: metres (rotation in metres at ``lever``); the readings leave a direction
         unconstrained when its standard deviation exceeds this.
@@ -62,7 +63,7 @@ class ScanMatchParams:
     window: int = 1
     min_range: float = 0.01
     max_range: float = 30.0
-    iterations: int = 4
+    iterations: int = 6
     min_points: int = 20
     degenerate_std: float = 0.1
     lever: float = 1.0
@@ -330,7 +331,7 @@ _MAD_TO_SIGMA = 1.4826
 #: turn^3 / 3, 3e-7 rad here) up to this turn between iterations, atan2 beyond.
 _FIRST_ORDER_TURN = 0.01
 #: Gauss-Newton stops once a step moves less than this: (|dx| + |dy| m, |dtheta| rad).
-_STEP_DONE = (1e-4, 1e-5)
+_STEP_DONE = (5e-3, 5e-4)
 
 
 def _wrap(angle: float) -> float:

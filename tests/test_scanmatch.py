@@ -215,3 +215,21 @@ def test_neighbours_join_where_they_are_within_the_gap_to_the_last_bit():
         ranges, cos_a, sin_a = np.array([0.0, 1.0, 1.0]), np.array([1.0, dx, dx + 0.01]), np.array([0.0, dy, dy])
         centres = _scanmatch_numba.dense_scan(ranges, cos_a, sin_a, 0.0, 30.0, gap, 1)[1]
         assert (not np.isnan(centres[1, 0])) == (math.hypot(dx, dy) <= gap), (dx, dy)
+
+
+def test_a_step_below_what_the_readings_resolve_ends_the_iterations(path):
+    """Gauss-Newton stops once a step moves under `_STEP_DONE` (a few mm, a fraction of a
+    milliradian): a static scan from a right prior is done after its first step, a prior
+    off by centimetres is not (and still ends within 3 mm)."""
+    robot = (0.5, -0.5, 1.0)
+    earlier = dense_scan(scan_at(ROOM, robot, 0.01, 3), ANGLES)
+    later = dense_scan(scan_at(ROOM, robot, 0.01, 4), ANGLES)
+    cov = np.diag([0.05, 0.05, 0.02]) ** 2
+    once = refine_motion(earlier, later, (0.0, 0.0, 0.0), cov, ScanMatchParams(iterations=1))
+    assert 1e-4 < math.hypot(once.x, once.y) < 5e-3  # a step the old 0.1 mm rule would have gone on from
+    assert np.array_equal(refine_motion(earlier, later, (0.0, 0.0, 0.0), cov).pose, once.pose)
+    far = (0.06, -0.04, 0.02)
+    first = refine_motion(earlier, later, far, cov, ScanMatchParams(iterations=1))
+    settled = refine_motion(earlier, later, far, cov)
+    assert not np.array_equal(settled.pose, first.pose)
+    assert math.hypot(settled.x, settled.y) < 0.003 and abs(settled.theta) < math.radians(0.05)
