@@ -47,7 +47,8 @@ class ScanMatchParams:
     window: beams on either side of a beam whose readings, with its own, make its piece of
         surface (none where one of them is missing or not on it).
     min_range, max_range: metres; readings outside [min_range, max_range) are no returns.
-    iterations: Gauss-Newton iterations (each re-associates).
+    iterations: at most this many Gauss-Newton iterations (each re-associates; fewer once a
+        step moves less than `_STEP_DONE`).
     min_points: fewer associated readings than this: the prior is returned as it is.
     degenerate_std: metres (rotation in metres at ``lever``); the readings leave a direction
         unconstrained when its standard deviation exceeds this.
@@ -62,7 +63,7 @@ class ScanMatchParams:
     window: int = 1
     min_range: float = 0.01
     max_range: float = 30.0
-    iterations: int = 4
+    iterations: int = 6
     min_points: int = 20
     degenerate_std: float = 0.1
     lever: float = 1.0
@@ -127,14 +128,17 @@ def dense_scan(ranges, angles, params: ScanMatchParams | None = None) -> DenseSc
     angles = np.asarray(angles, dtype=float)
     if ranges.shape != angles.shape:
         raise ValueError(f"ranges and angles must have one shape, got {ranges.shape} and {angles.shape}")
-    first, step = _beam_grid(angles)
     kernels = _KERNELS
     if kernels is not None:
-        cos_a, sin_a = _beam_directions(kernels, angles, step)
-        # writable copies where read-only (a driver scan's): numba specialises on that
-        points, centres, normals = kernels.dense_scan(
-            kernel_array(ranges), cos_a, sin_a, p.min_range, p.max_range, p.neighbour_gap, p.window)
-        return DenseScan(points, centres, normals, first, step)
+        first, step, cos_a, sin_a = _beam_directions(kernels, angles)
+        # a C-contiguous writable copy where it is not one (a driver scan's is read-only):
+        # numba specialises on that (`kernel_array`'s rule, without np.require's cost)
+        flags = ranges.flags
+        if not (flags.writeable and flags.c_contiguous):
+            ranges = np.array(ranges, order="C")
+        block = kernels.dense_scan(ranges, cos_a, sin_a, p.min_range, p.max_range, p.neighbour_gap, p.window)
+        return DenseScan(block[0], block[1], block[2], first, step)  # C-contiguous views
+    first, step = _beam_grid(angles)
     _check_even(float(np.max(np.abs(np.diff(angles) - step))), step)
     with np.errstate(invalid="ignore"):
         valid = (ranges >= p.min_range) & (ranges < p.max_range)
@@ -166,27 +170,30 @@ def dense_scan(ranges, angles, params: ScanMatchParams | None = None) -> DenseSc
     return DenseScan(points, centres, normals, first, step)
 
 
-def _beam_directions(kernels, angles: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
-    """cos and sin (`_scanmatch_numba.beam_grid`) of the beams' ``angles`` (rad), checked
-    even once and kept for the next scan with the same angles (a sensor's are the same every
-    scan); ValueError where they are not evenly spaced."""
+def _beam_directions(kernels, angles: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray]:
+    """(first bearing rad, step rad, cos, sin) of the beams' ``angles`` (rad; `_beam_grid`,
+    `_scanmatch_numba.beam_grid`), checked even once and kept for the next scan with the same
+    angles (a sensor's are the same every scan); ValueError where they are not evenly spaced."""
     cached = _DIRECTIONS  # one tuple, replaced whole: safe to read from any thread
     # the same bytes, the same angles to the bit (a fraction of np.array_equal's cost)
     if cached is not None and cached[0].shape == angles.shape and cached[3] == angles.tobytes():
-        return cached[1], cached[2]
+        return cached[4], cached[5], cached[1], cached[2]
+    first, step = _beam_grid(angles)
     cos_a, sin_a, deviation = kernels.beam_grid(kernel_array(angles), step)
     _check_even(deviation, step)
-    return _remember_directions(angles, cos_a, sin_a)
+    return _remember_directions(angles, first, step, cos_a, sin_a)
 
 
-def _remember_directions(angles: np.ndarray, cos_a: np.ndarray, sin_a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _remember_directions(angles: np.ndarray, first: float, step: float, cos_a: np.ndarray,
+                         sin_a: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray]:
     global _DIRECTIONS
-    _DIRECTIONS = (angles.copy(), cos_a, sin_a, angles.tobytes())
-    return cos_a, sin_a
+    _DIRECTIONS = (angles.copy(), cos_a, sin_a, angles.tobytes(), first, step)
+    return first, step, cos_a, sin_a
 
 
-#: (angles, their cos, their sin, the angles' bytes) of the last scan's beams
-_DIRECTIONS: tuple[np.ndarray, np.ndarray, np.ndarray, bytes] | None = None
+#: (angles, their cos, their sin, the angles' bytes, the first bearing, the step) of the last
+#: scan's beams
+_DIRECTIONS: tuple[np.ndarray, np.ndarray, np.ndarray, bytes, float, float] | None = None
 
 
 def refine_motion(reference: DenseScan, scan: DenseScan, prior, prior_covariance,
@@ -233,8 +240,9 @@ def refine_checked(reference: DenseScan, scan: DenseScan, prior: np.ndarray, pri
             return Motion(*(float(v) for v in prior), prior_cov, True, 0, 0.0)
         covariance, weakest = _finish(dense_info, prior_info, p.lever)
         returns = int(np.count_nonzero(scan.points[:, 0] == scan.points[:, 0]))
-    return Motion(float(pose[0]), float(pose[1]), float(pose[2]), covariance,
-                  bool(weakest < 1.0 / p.degenerate_std ** 2), int(matched), matched / max(returns, 1))
+    x, y, theta = pose.tolist()  # Python floats, as float() of each
+    return Motion(x, y, theta, covariance, bool(weakest < 1.0 / p.degenerate_std ** 2), int(matched),
+                  matched / max(returns, 1))
 
 
 def _positive_definite(a: np.ndarray) -> bool:
@@ -323,7 +331,7 @@ _MAD_TO_SIGMA = 1.4826
 #: turn^3 / 3, 3e-7 rad here) up to this turn between iterations, atan2 beyond.
 _FIRST_ORDER_TURN = 0.01
 #: Gauss-Newton stops once a step moves less than this: (|dx| + |dy| m, |dtheta| rad).
-_STEP_DONE = (1e-4, 1e-5)
+_STEP_DONE = (5e-3, 5e-4)
 
 
 def _wrap(angle: float) -> float:
@@ -351,7 +359,7 @@ def load_compiled() -> bool:
         angles = np.linspace(-1.0, 1.0, 41)
         ranges = 2.0 / np.cos(angles)
         cos_a, sin_a, _ = _scanmatch_numba.beam_grid(angles, 0.05)
-        points, centres, normals = _scanmatch_numba.dense_scan(ranges, cos_a, sin_a, 0.01, 30.0, 0.3, 1)
+        points, centres, normals = _scanmatch_numba.dense_scan(ranges, cos_a, sin_a, 0.01, 30.0, 0.3, 1)  # (3, n, 2): its rows
         _scanmatch_numba.refine(centres, normals, -1.0, 0.05, points, np.zeros(3), np.eye(3), 1.0, 1.0, 1.0, 0.09, 2, 5)
         _scanmatch_numba.finish(np.eye(3), _scanmatch_numba.inverse3(np.eye(3)), 1.0)
         _scanmatch_numba.refine_finished(centres, normals, -1.0, 0.05, points, np.zeros(3), np.eye(3), 1.0, 1.0, 1.0,
