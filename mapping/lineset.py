@@ -5,6 +5,9 @@
 
 Every array is in one frame; :meth:`LineSet.transformed` moves all of them at once with
 the covariances propagated (the pose itself taken as exact).
+
+WSAC's lines come as an :class:`ExtractedLines`: a list of `Line` that also carries the same
+lines as arrays, so :meth:`LineSet.from_lines` reads no `Line` attribute for them.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import numpy as np
 from mapping import _lineset_kernel as _plain_kernels
 from mapping.line import Line
 
-__all__ = ["LineSet", "compose", "invert", "wrap_angle"]
+__all__ = ["ExtractedLines", "LineSet", "compose", "invert", "wrap_angle"]
 
 _TWO_PI = 2.0 * math.pi
 
@@ -81,6 +84,14 @@ class LineSet:
         the lines were found in) also their readings, else ``points`` is empty."""
         if not lines:
             return cls.empty()
+        carried = lines.carried() if isinstance(lines, ExtractedLines) else None
+        if carried is not None:
+            arrays, indices = carried
+            if ranges is None or angles is None:
+                return arrays
+            points, point_line = _scan_points(ranges, angles, indices, arrays.n_points)
+            return cls(arrays.r, arrays.alpha, arrays.covariance, arrays.segments, arrays.segment_line, points,
+                       point_line, arrays.n_points)
         # One pass over the lines' attributes (the cost here is Python's, per attribute read).
         r, alpha, covariance, ends, segment_line, n_points, indices, counts = [], [], [], [], [], [], [], []
         for i, ln in enumerate(lines):
@@ -95,10 +106,8 @@ class LineSet:
                 ends.append(piece.end)
                 segment_line.append(i)
         if ranges is not None and angles is not None:
-            cos_a, sin_a = _beam_directions(angles)
-            points, point_line = _kernels().scan_points(kernel_array(ranges), cos_a, sin_a,
-                                                        np.concatenate(indices).astype(np.intp, copy=False),
-                                                        np.array(counts, dtype=np.intp))
+            points, point_line = _scan_points(ranges, angles, np.concatenate(indices).astype(np.intp, copy=False),
+                                              np.array(counts, dtype=np.intp))
         else:
             points, point_line = np.zeros((0, 2)), np.zeros(0, dtype=np.intp)
         return cls(np.array(r, dtype=float), np.array(alpha, dtype=float),
@@ -116,6 +125,43 @@ class LineSet:
             np.ascontiguousarray(self.covariance, dtype=float), np.ascontiguousarray(self.segments, dtype=float),
             np.ascontiguousarray(self.points, dtype=float), x, y, theta)
         return LineSet(r, alpha, cov, segments, self.segment_line, points, self.point_line, self.n_points)
+
+
+class ExtractedLines(list):
+    """A scan's lines as WSAC returns them (`mapping.extract_lines`): a list of `Line`, and
+    the same lines as a `LineSet` in the scan frame (no ``points``) with ``indices``, their
+    readings' scan indices line after line, made from the extraction's arrays at once.
+
+    The `Line` objects share those arrays (a line's ``covariance`` is a row of
+    ``arrays.covariance``, a segment's ``start``/``end`` rows of ``arrays.segments``, its
+    ``indices`` a slice of ``indices``). :meth:`carried` gives them only while the list
+    holds the very lines it was made with, in order: changed in any way, it is a list like
+    any other (`LineSet.from_lines` then reads the `Line` objects). A copy or a pickle of
+    it is a plain list of (copies of) its lines.
+    """
+
+    def __init__(self, lines: list[Line], arrays: LineSet, indices: np.ndarray) -> None:
+        super().__init__(lines)
+        self._members = list(lines)
+        self._arrays, self._indices = arrays, indices
+
+    def __reduce_ex__(self, protocol):
+        # a copy's Line arrays would no longer be views of the carried arrays
+        return list, (list(self),)
+
+    def carried(self) -> tuple[LineSet, np.ndarray] | None:
+        """(arrays, indices) of the lines as made, or None once the list has changed."""
+        # list equality of Lines (eq=False) is identity, element by element, in C
+        if not list.__eq__(self, self._members):
+            return None
+        return self._arrays, self._indices
+
+
+def _scan_points(ranges, angles, indices: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(m, 2) the readings ``indices`` (m,) of the scan (``ranges`` metres, ``angles`` rad)
+    as points, and (m,) the line of each (``counts[i]`` readings for line i, in order)."""
+    cos_a, sin_a = _beam_directions(angles)
+    return _kernels().scan_points(kernel_array(ranges), cos_a, sin_a, indices, counts)
 
 
 def _beam_directions(angles) -> tuple[np.ndarray, np.ndarray]:

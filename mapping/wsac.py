@@ -51,6 +51,7 @@ import numpy as np
 
 from mapping._params import check_fields, shared_checks
 from mapping.line import Line, Segment
+from mapping.lineset import ExtractedLines, LineSet
 
 __all__ = ["WSACParams", "extract_wsac", "compiled_available", "compiled_kernels"]
 
@@ -140,8 +141,9 @@ def _pairs(c_l: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng: np.random.Generator,
-                 compiled: bool | None = None) -> list[Line]:
-    """WSAC lines of one scan, sorted by their first reading.
+                 compiled: bool | None = None) -> ExtractedLines:
+    """WSAC lines of one scan, sorted by their first reading (a list of `Line` that also
+    carries them as arrays: `mapping.lineset.ExtractedLines`).
 
     ranges: metres (NaN = no return); angles: radians; validated by the caller
     (`mapping.extract_lines`). compiled: run the numba-compiled kernel (True), the same
@@ -156,7 +158,7 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
     scan_index, rho, phi, x, y = kernels.valid_readings(ranges, angles, float(params.min_range))
     n = rho.size
     if n < max(params.min_points, params.c_l):
-        return []
+        return _no_lines()
     pair_i, pair_j = _pairs(params.c_l)
     n_combos = (params.k + 1) * pair_i.size
     # Random draws for the whole scan at once (reused cyclically in the rare scans that need more).
@@ -167,27 +169,43 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
         params.gate_sigma * sigma, params.min_run, params.min_points, sigma, params.free_space_sigmas * sigma,
     )  # fmt: skip
     if r.size == 0:
-        return []
+        return _no_lines()
     return _lines(scan_index, label, r, alpha, cov, ends, first, seg_line, seg_lo, seg_hi, seg_ends)
 
 
-def _lines(scan_index, label, r, alpha, cov, ends, first, seg_line, seg_lo, seg_hi, seg_ends) -> list[Line]:
-    """The kernel's arrays as `Line` objects (readings as scan indices), by first reading."""
+def _no_lines() -> ExtractedLines:
+    return ExtractedLines([], LineSet.empty(), np.zeros(0, dtype=np.intp))
+
+
+def _lines(scan_index, label, r, alpha, cov, ends, first, seg_line, seg_lo, seg_hi, seg_ends) -> ExtractedLines:
+    """The kernel's arrays as `Line` objects (readings as scan indices), by first reading,
+    with the same lines as a `LineSet` (`ExtractedLines`: the lines share its arrays)."""
+    n = r.size
+    order = np.argsort(first, kind="stable")
+    # a line whose every piece was a single reading between unexplained rays: nothing observed
+    order = order[np.bincount(seg_line, minlength=n)[order] > 0]
+    kept = order.size
+    rank = np.full(n, kept, dtype=np.intp)  # each kernel line's place in the result (kept: dropped)
+    rank[order] = np.arange(kept)
     on_line = np.flatnonzero(label >= 0)
-    by_line = on_line[np.argsort(label[on_line], kind="stable")]  # stable: scan order within a line
-    bounds = np.concatenate(([0], np.cumsum(np.bincount(label[on_line], minlength=r.size)))).tolist()
-    all_indices = scan_index[by_line]
-    segments_of: list[list[Segment]] = [[] for _ in range(r.size)]
-    for s_i, (li, lo, hi) in enumerate(zip(seg_line.tolist(), seg_lo.tolist(), seg_hi.tolist(), strict=True)):
-        base = bounds[li]
-        segments_of[li].append(Segment(start=seg_ends[s_i, :2], end=seg_ends[s_i, 2:],
-                                       indices=all_indices[base + lo: base + hi]))
-    r_list, a_list = r.tolist(), alpha.tolist()
-    lines = []
-    for li in np.argsort(first, kind="stable").tolist():
-        if not segments_of[li]:
-            continue  # every piece a single reading between unexplained rays: nothing observed as a segment
-        indices = all_indices[bounds[li]: bounds[li + 1]]
-        lines.append(Line(r=r_list[li], alpha=a_list[li], indices=indices, start=ends[li, :2], end=ends[li, 2:],
-                          covariance=cov[li], n_points=len(indices), segments=tuple(segments_of[li])))
-    return lines
+    line_of = rank[label[on_line]]
+    by_line = on_line[np.argsort(line_of, kind="stable")]  # stable: scan order within a line
+    counts = np.bincount(line_of, minlength=kept + 1)[:kept]
+    bounds = np.concatenate(([0], np.cumsum(counts)))
+    indices = scan_index[by_line[:bounds[-1]]].astype(np.intp, copy=False)
+    seg_order = np.argsort(rank[seg_line], kind="stable")  # the kernel writes a line's pieces in order
+    segment_line = rank[seg_line[seg_order]]
+    arrays = LineSet(r[order], alpha[order], cov[order], seg_ends[seg_order].reshape(-1, 2, 2), segment_line,
+                     np.zeros((0, 2)), np.zeros(0, dtype=np.intp), counts.astype(np.intp, copy=False))
+    segs, line_ends = arrays.segments, ends[order]
+    base = bounds[segment_line]
+    pieces = [Segment(start=segs[k, 0], end=segs[k, 1], indices=indices[lo:hi])
+              for k, (lo, hi) in enumerate(zip((base + seg_lo[seg_order]).tolist(), (base + seg_hi[seg_order]).tolist(),
+                                               strict=True))]
+    piece_bounds = np.concatenate(([0], np.cumsum(np.bincount(segment_line, minlength=kept)))).tolist()
+    b = bounds.tolist()
+    lines = [Line(r=rk, alpha=ak, indices=indices[b[k]:b[k + 1]], start=line_ends[k, :2], end=line_ends[k, 2:],
+                  covariance=arrays.covariance[k], n_points=b[k + 1] - b[k],
+                  segments=tuple(pieces[piece_bounds[k]:piece_bounds[k + 1]]))
+             for k, (rk, ak) in enumerate(zip(arrays.r.tolist(), arrays.alpha.tolist(), strict=True))]
+    return ExtractedLines(lines, arrays, indices)
