@@ -9,6 +9,17 @@ import numpy as np
 __all__ = ["Line", "Segment"]
 
 
+def frozen_instance(cls, **fields):
+    """``cls(**fields)`` for a frozen dataclass of `mapping` without ``__post_init__`` (`Line`,
+    `Segment`, `mapping.lineset.LineSet`), at a third of the cost, for a caller's own values
+    (every field given, as the constructor takes them): the generated ``__init__`` sets each
+    field through ``object.__setattr__`` (what keeps them frozen), about 0.15 us a field; this
+    fills the instance's ``__dict__`` at once."""
+    instance = object.__new__(cls)
+    instance.__dict__.update(fields)
+    return instance
+
+
 @dataclass(frozen=True, eq=False)
 class Segment:
     """One contiguous piece of a line.

@@ -164,6 +164,11 @@ class LineMap:
         p = self.params
         self._pose_cov = np.diag([p.pose_sigma_xy ** 2, p.pose_sigma_xy ** 2, p.pose_sigma_theta ** 2])
         self._born_status = CONFIRMED if p.hits <= 1 else TENTATIVE
+        self._pose_cov_nonzero = bool(self._pose_cov.any())
+        # update_map's arguments after the scan's, the same every update
+        self._constants = (p.map_process_offset ** 2, p.map_process_rotation ** 2, p.gate, p.extent_gap, p.hits,
+                           p.misses, self._born_status, p.sigma, p.free_space_sigmas, p.carve_min_rays, _MIN_PIECE,
+                           TENTATIVE, CONFIRMED, DORMANT)
 
     # -- queries -------------------------------------------------------------------------
 
@@ -244,24 +249,46 @@ class LineMap:
         else:
             ranges = angles = _NO_RAYS
         ox, oy, theta = (float(origin[0]), float(origin[1]), float(origin[2])) if origin is not None else (0.0, 0.0, 0.0)
+        add_pose = origin is not None and bool(pose_cov.any())
+        return self._update_map(np.ascontiguousarray(world.r, dtype=float),
+                                np.ascontiguousarray(world.alpha, dtype=float),
+                                np.ascontiguousarray(world.covariance, dtype=float),
+                                np.ascontiguousarray(world.segments, dtype=float),
+                                np.asarray(world.segment_line, dtype=np.intp), stamp, ox, oy, theta, pose_cov, add_pose,
+                                ranges, angles, carve_rays)
+
+    def update_own(self, world: LineSet, stamp: float, origin: np.ndarray, ranges=None, angles=None) -> np.ndarray:
+        """:meth:`update` with the params' pose covariance, for a caller's own `LineSet` (the
+        mapper's: made by `LineSet.from_lines` and `LineSet.transformed`, so its arrays are
+        C-contiguous float64 and intp already; not converted here). ``origin`` (3,) and the
+        scan get only cheap checks; what they reject goes to :meth:`update`, which raises."""
+        if origin.shape != (3,) or (ranges is None) != (angles is None):
+            return self.update(world, stamp, origin=origin, ranges=ranges, angles=angles)
+        ox, oy, theta = origin.tolist()
+        carve_rays = ranges is not None
+        if carve_rays:
+            ranges, angles = kernel_array(ranges), kernel_array(angles)
+        if not (math.isfinite(ox) and math.isfinite(oy) and math.isfinite(theta)) or (
+                carve_rays and ranges.shape != angles.shape):
+            return self.update(world, stamp, origin=origin, ranges=ranges, angles=angles)
+        if not carve_rays:
+            ranges = angles = _NO_RAYS
+        return self._update_map(world.r, world.alpha, world.covariance, world.segments, world.segment_line, stamp,
+                                float(ox), float(oy), float(theta), self._pose_cov, self._pose_cov_nonzero, ranges,
+                                angles, carve_rays)
+
+    def _update_map(self, r, alpha, cov, segments, segment_line, stamp, ox, oy, theta, pose_cov, add_pose, ranges,
+                    angles, carve_rays) -> np.ndarray:
+        """One compiled `update_map` on the scan's arrays, as they are; publishes the new state."""
         with self._lock:
-            out = self._update_map(world, stamp, ox, oy, theta, pose_cov, origin is not None, ranges, angles,
-                                   carve_rays)
+            out = _kernels().update_map(
+                *self._state.buffers, len(self._state.ids), *self._trig, r, alpha, cov, segments, segment_line,
+                float(stamp), self._next_id, ox, oy, theta, pose_cov, add_pose, ranges, angles, carve_rays,
+                *self._constants, self._shared)
             ids, self._next_id, self._state = out[0], out[1], _State.of(out[2:12], out[12])
             self._trig = out[13:]
             self._shared = False
         return ids
-
-    def _update_map(self, world, stamp, ox, oy, theta, pose_cov, add_pose, ranges, angles, carve_rays):
-        p = self.params
-        return _kernels().update_map(
-            *self._state.buffers, len(self._state.ids), *self._trig, np.ascontiguousarray(world.r, dtype=float),
-            np.ascontiguousarray(world.alpha, dtype=float), np.ascontiguousarray(world.covariance, dtype=float),
-            np.ascontiguousarray(world.segments, dtype=float), np.asarray(world.segment_line, dtype=np.intp),
-            float(stamp), self._next_id, ox, oy, theta, pose_cov, add_pose and bool(pose_cov.any()),
-            ranges, angles, carve_rays, p.map_process_offset ** 2, p.map_process_rotation ** 2, p.gate,
-            p.extent_gap, p.hits, p.misses, self._born_status, p.sigma, p.free_space_sigmas,
-            p.carve_min_rays, _MIN_PIECE, TENTATIVE, CONFIRMED, DORMANT, self._shared)
 
 
 def compile_kernels() -> bool:

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mapping import _lineset_kernel as _plain_kernels
-from mapping.line import Line
+from mapping.line import Line, frozen_instance
 
 __all__ = ["ExtractedLines", "LineSet", "compose", "invert", "wrap_angle"]
 
@@ -90,8 +90,9 @@ class LineSet:
             if ranges is None or angles is None:
                 return arrays
             points, point_line = _scan_points(ranges, angles, indices, arrays.n_points)
-            return cls(arrays.r, arrays.alpha, arrays.covariance, arrays.segments, arrays.segment_line, points,
-                       point_line, arrays.n_points)
+            return frozen_instance(cls, r=arrays.r, alpha=arrays.alpha, covariance=arrays.covariance,
+                                   segments=arrays.segments, segment_line=arrays.segment_line, points=points,
+                                   point_line=point_line, n_points=arrays.n_points)
         # One pass over the lines' attributes (the cost here is Python's, per attribute read).
         r, alpha, covariance, ends, segment_line, n_points, indices, counts = [], [], [], [], [], [], [], []
         for i, ln in enumerate(lines):
@@ -119,12 +120,17 @@ class LineSet:
         theta rad): a point p becomes R(theta) p + (x, y). Covariances are propagated with
         the pose taken as exact; a line whose r turns negative is written with the opposite
         normal (r >= 0 always)."""
-        x, y, theta = (float(v) for v in pose)
+        if type(pose) is np.ndarray and pose.dtype is _FLOAT and pose.shape == (3,):
+            x, y, theta = pose.tolist()  # a mapper's pose: floats at once
+        else:
+            x, y, theta = (float(v) for v in pose)
         r, alpha, cov, segments, points = _kernels().transform(
             np.ascontiguousarray(self.r, dtype=float), np.ascontiguousarray(self.alpha, dtype=float),
             np.ascontiguousarray(self.covariance, dtype=float), np.ascontiguousarray(self.segments, dtype=float),
             np.ascontiguousarray(self.points, dtype=float), x, y, theta)
-        return LineSet(r, alpha, cov, segments, self.segment_line, points, self.point_line, self.n_points)
+        return frozen_instance(LineSet, r=r, alpha=alpha, covariance=cov, segments=segments,
+                               segment_line=self.segment_line, points=points, point_line=self.point_line,
+                               n_points=self.n_points)
 
 
 class ExtractedLines(list):
@@ -179,7 +185,14 @@ def kernel_array(values) -> np.ndarray:
     """``values`` as a C-contiguous, writable float64 array (a copy only when needed): numba
     compiles a separate specialisation for read-only arrays, and a driver scan's arrays are
     read-only while the warm-up's are not, so a kernel given one would compile on a scan."""
+    # an array already so, returned at once: np.require's own checks cost ~1.5 us a call,
+    # several calls a scan
+    if type(values) is np.ndarray and values.dtype is _FLOAT and values.flags.carray:
+        return values
     return np.require(values, dtype=float, requirements=("C", "W"))
+
+
+_FLOAT = np.dtype(float)
 
 
 def _remember_directions(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

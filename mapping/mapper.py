@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mapping.line import Line
+from mapping.line import Line, frozen_instance
 from mapping.linemap import LineMap, MapLine
 from mapping.lineset import LineSet
 from mapping.registration import Motion, RegistrationParams, register
@@ -106,7 +106,8 @@ class MapperParams:
         dist, turn = math.hypot(step[0], step[1]), abs(float(step[2]))
         sxy = self.odometry_std[0] + self.odometry_per_metre[0] * dist + self.odometry_per_rad[0] * turn
         sth = self.odometry_std[1] + self.odometry_per_metre[1] * dist + self.odometry_per_rad[1] * turn
-        return np.diag([sxy * sxy, sxy * sxy, sth * sth])
+        vxy, vth = sxy * sxy, sth * sth
+        return np.array([[vxy, 0.0, 0.0], [0.0, vxy, 0.0], [0.0, 0.0, vth]])
 
     def velocity_covariance(self) -> np.ndarray:
         """3x3 covariance of the constant-velocity prediction of one scan."""
@@ -220,11 +221,12 @@ class LineMapper:
             self._odometry = np.asarray(odometry, dtype=float)
         world = scan.transformed(world_pose)
         self._previous = world
-        ids = self.map.update(world, stamp, origin=world_pose, ranges=ranges, angles=angles)
-        return MapperStep(np.asarray(ids, dtype=np.int64).tolist(),
-                          Pose(stamp, int(sequence), *np.asarray(world_pose, dtype=float).tolist(), cov, source,
-                               degenerate),
-                          motion)
+        ids = self.map.update_own(world, stamp, world_pose, ranges, angles)
+        x, y, theta = np.asarray(world_pose, dtype=float).tolist()
+        published = frozen_instance(Pose, stamp=stamp, sequence=int(sequence), x=x, y=y, theta=theta, covariance=cov,
+                                    source=source, degenerate=degenerate)
+        return frozen_instance(MapperStep, track_ids=np.asarray(ids, dtype=np.int64).tolist(), pose=published,
+                               motion=motion)
 
     def _scan_match(self, dense, world_pose, cov, degenerate):
         """(pose, covariance, degenerate) of the registered ``world_pose`` refined on the raw

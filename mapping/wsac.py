@@ -50,7 +50,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mapping._params import check_fields, shared_checks
-from mapping.line import Line, Segment
+from mapping.line import Line, Segment, frozen_instance
 from mapping.lineset import ExtractedLines, LineSet
 
 __all__ = ["WSACParams", "extract_wsac", "compiled_available", "compiled_kernels"]
@@ -173,39 +173,42 @@ def extract_wsac(ranges: np.ndarray, angles: np.ndarray, params: WSACParams, rng
     return _lines(scan_index, label, r, alpha, cov, ends, first, seg_line, seg_lo, seg_hi, seg_ends)
 
 
+#: The points of a LineSet without readings (empty: nothing to write into, shared).
+_NO_POINTS, _NO_OWNERS = np.zeros((0, 2)), np.zeros(0, dtype=np.intp)
+
+
 def _no_lines() -> ExtractedLines:
     return ExtractedLines([], LineSet.empty(), np.zeros(0, dtype=np.intp))
 
 
 def _lines(scan_index, label, r, alpha, cov, ends, first, seg_line, seg_lo, seg_hi, seg_ends) -> ExtractedLines:
     """The kernel's arrays as `Line` objects (readings as scan indices), by first reading,
-    with the same lines as a `LineSet` (`ExtractedLines`: the lines share its arrays)."""
+    with the same lines as a `LineSet` (`ExtractedLines`: the lines share its arrays). Every
+    line of the kernel has a segment (it drops a line whose pieces were all single readings)."""
     n = r.size
     order = np.argsort(first, kind="stable")
-    # a line whose every piece was a single reading between unexplained rays: nothing observed
-    order = order[np.bincount(seg_line, minlength=n)[order] > 0]
-    kept = order.size
-    rank = np.full(n, kept, dtype=np.intp)  # each kernel line's place in the result (kept: dropped)
-    rank[order] = np.arange(kept)
-    on_line = np.flatnonzero(label >= 0)
-    line_of = rank[label[on_line]]
-    by_line = on_line[np.argsort(line_of, kind="stable")]  # stable: scan order within a line
-    counts = np.bincount(line_of, minlength=kept + 1)[:kept]
-    bounds = np.concatenate(([0], np.cumsum(counts)))
-    indices = scan_index[by_line[:bounds[-1]]].astype(np.intp, copy=False)
+    rank = np.empty(n + 1, dtype=np.intp)  # each kernel line's place in the result; rank[-1]: no line
+    rank[order], rank[n] = np.arange(n), n
+    line_of = rank[label]
+    by_line = np.argsort(line_of, kind="stable")  # stable: scan order within a line
+    counts = np.bincount(line_of, minlength=n + 1)[:n]
+    bounds = np.zeros(n + 1, dtype=np.intp)
+    np.cumsum(counts, out=bounds[1:])
+    indices = scan_index[by_line[:bounds[n]]].astype(np.intp, copy=False)
     seg_order = np.argsort(rank[seg_line], kind="stable")  # the kernel writes a line's pieces in order
     segment_line = rank[seg_line[seg_order]]
-    arrays = LineSet(r[order], alpha[order], cov[order], seg_ends[seg_order].reshape(-1, 2, 2), segment_line,
-                     np.zeros((0, 2)), np.zeros(0, dtype=np.intp), counts.astype(np.intp, copy=False))
-    segs, line_ends = arrays.segments, ends[order]
+    arrays = frozen_instance(LineSet, r=r[order], alpha=alpha[order], covariance=cov[order],
+                             segments=seg_ends[seg_order].reshape(-1, 2, 2), segment_line=segment_line,
+                             points=_NO_POINTS, point_line=_NO_OWNERS, n_points=counts.astype(np.intp, copy=False))
+    segs, line_covariance, line_ends = arrays.segments, arrays.covariance, ends[order]
     base = bounds[segment_line]
-    pieces = [Segment(start=segs[k, 0], end=segs[k, 1], indices=indices[lo:hi])
-              for k, (lo, hi) in enumerate(zip((base + seg_lo[seg_order]).tolist(), (base + seg_hi[seg_order]).tolist(),
-                                               strict=True))]
-    piece_bounds = np.concatenate(([0], np.cumsum(np.bincount(segment_line, minlength=kept)))).tolist()
+    pieces_of: list[list[Segment]] = [[] for _ in range(n)]
+    for k, (li, lo, hi) in enumerate(zip(segment_line.tolist(), (base + seg_lo[seg_order]).tolist(),
+                                         (base + seg_hi[seg_order]).tolist(), strict=True)):
+        pieces_of[li].append(frozen_instance(Segment, start=segs[k, 0], end=segs[k, 1], indices=indices[lo:hi]))
     b = bounds.tolist()
-    lines = [Line(r=rk, alpha=ak, indices=indices[b[k]:b[k + 1]], start=line_ends[k, :2], end=line_ends[k, 2:],
-                  covariance=arrays.covariance[k], n_points=b[k + 1] - b[k],
-                  segments=tuple(pieces[piece_bounds[k]:piece_bounds[k + 1]]))
+    lines = [frozen_instance(Line, r=rk, alpha=ak, indices=indices[b[k]:b[k + 1]], start=line_ends[k, :2],
+                             end=line_ends[k, 2:], covariance=line_covariance[k], n_points=b[k + 1] - b[k],
+                             segments=tuple(pieces_of[k]))
              for k, (rk, ak) in enumerate(zip(arrays.r.tolist(), arrays.alpha.tolist(), strict=True))]
     return ExtractedLines(lines, arrays, indices)

@@ -323,3 +323,31 @@ def test_a_scans_readings_are_placed_along_its_own_beams_when_the_angles_change(
         points = LineSet.from_lines(lines, ranges, angles).points
         assert np.array_equal(points, np.column_stack([ranges[idx] * np.cos(angles[idx]),
                                                        ranges[idx] * np.sin(angles[idx])]))
+
+
+def test_the_mappers_own_map_entry_gives_the_public_updates_tracks(short_path):
+    # LineMap.update_own skips update's conversions and checks for the mapper's own arrays
+    from mapping.linemap import LineMap
+
+    poses, scans = short_path
+    public, own = LineMap(), LineMap()
+    for k, ((lines, ranges), pose) in enumerate(zip(scans[:40], poses, strict=False)):
+        world = LineSet.from_lines(lines, ranges, ANGLES).transformed(pose)
+        expected = public.update(world, float(k), origin=pose, ranges=ranges, angles=ANGLES)
+        assert own.update_own(world, float(k), pose, ranges, ANGLES).tolist() == expected.tolist()
+    assert len(own) == len(public) > 0
+    for a, b in zip(own.map_lines(), public.map_lines(), strict=True):
+        assert (a.track, a.r, a.alpha, a.hits) == (b.track, b.r, b.alpha, b.hits)
+        assert a.segments.tobytes() == b.segments.tobytes() and a.covariance.tobytes() == b.covariance.tobytes()
+
+
+@pytest.mark.filterwarnings("ignore:invalid value:RuntimeWarning")  # the NaN pose moves the lines first
+def test_a_bad_pose_or_scan_given_to_the_mapper_still_raises_as_the_maps_update():
+    lines = [extract_lines(np.full(361, 3.0), ANGLES, seed=0)]
+    for kwargs, message in (({"pose": (0.0, math.nan, 0.0)}, "origin"), ({"odometry": (math.inf, 0.0, 0.0)}, "origin")):
+        with pytest.raises(ValueError, match=message):
+            LineMapper(MapperParams(scan_match=None)).update(lines[0], np.full(361, 3.0), ANGLES, **kwargs)
+    with pytest.raises(ValueError, match="ranges and angles go together"):
+        LineMapper(MapperParams(scan_match=None)).update(lines[0], np.full(361, 3.0), None, pose=(0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="same shape"):
+        LineMapper(MapperParams(scan_match=None)).update([], np.full(361, 3.0), ANGLES[:10], pose=(0.0, 0.0, 0.0))
