@@ -98,7 +98,9 @@ def _validate_scan(ranges, angles) -> tuple[np.ndarray, np.ndarray]:
 
 def extract_lines(ranges, angles, method: str = "wsac", seed=None, params=None, compiled: bool | None = None,
                   return_cost: bool = False):
-    """The lines of one scan, as a list of `Line` sorted by their first reading.
+    """The lines of one scan, as a list of `Line` sorted by their first reading (WSAC's: an
+    `mapping.lineset.ExtractedLines`, a list that also carries them as a `LineSet`, which
+    `LineMapper.update` then reads instead of the `Line` objects).
 
     ranges: metres, NaN where there is no return. angles: radians, same length, scan order.
     method: "wsac" (default), "smsm" or "iepf".

@@ -115,7 +115,7 @@ class _State:
     @classmethod
     def of(cls, buffers: tuple, rows: int) -> _State:
         """The state of the first ``rows`` rows of ``buffers`` (ids ... last_seen)."""
-        return cls(*(b[:rows] for b in buffers), tuple(buffers))
+        return cls(*[b[:rows] for b in buffers], tuple(buffers))
 
     def arrays(self) -> tuple:
         return (self.ids, self.r, self.alpha, self.cov, self.ext, self.ext_n, self.hits, self.misses, self.status,

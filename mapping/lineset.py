@@ -187,7 +187,7 @@ def kernel_array(values) -> np.ndarray:
     read-only while the warm-up's are not, so a kernel given one would compile on a scan."""
     # an array already so, returned at once: np.require's own checks cost ~1.5 us a call,
     # several calls a scan
-    if type(values) is np.ndarray and values.dtype is _FLOAT and values.flags.carray:
+    if type(values) is np.ndarray and values.dtype == _FLOAT and values.flags.carray:
         return values
     return np.require(values, dtype=float, requirements=("C", "W"))
 

@@ -39,7 +39,7 @@ import numpy as np
 
 from mapping.line import Line, frozen_instance
 from mapping.linemap import LineMap, MapLine
-from mapping.lineset import LineSet
+from mapping.lineset import LineSet, kernel_array
 from mapping.registration import Motion, RegistrationParams, register
 from mapping.scanmatch import ScanMatchParams, dense_scan, refine_checked, refine_motion
 from mapping.tracking import TrackerParams
@@ -172,6 +172,9 @@ class LineMapper:
         """One scan: its ``lines`` (scan frame), the scan's ``ranges``/``angles`` (metres,
         radians; for the point-to-line refinement and the free-space rule), its ``stamp``
         (s) and ``sequence``, and at most one of ``odometry`` / ``pose`` (x m, y m, theta rad)."""
+        # once for every kernel below (a driver's scan is read-only: each would copy it)
+        ranges = kernel_array(ranges) if ranges is not None else None
+        angles = kernel_array(angles) if angles is not None else None
         scan = LineSet.from_lines(lines, ranges, angles)
         motion = None
         if pose is not None:
