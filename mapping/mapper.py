@@ -103,7 +103,8 @@ class MapperParams:
 
     def odometry_covariance(self, step) -> np.ndarray:
         """3x3 covariance (m^2, m rad, rad^2) of an odometry ``step`` (x m, y m, theta rad)."""
-        dist, turn = math.hypot(step[0], step[1]), abs(float(step[2]))
+        x, y, theta = _floats(step)
+        dist, turn = math.hypot(x, y), abs(theta)
         sxy = self.odometry_std[0] + self.odometry_per_metre[0] * dist + self.odometry_per_rad[0] * turn
         sth = self.odometry_std[1] + self.odometry_per_metre[1] * dist + self.odometry_per_rad[1] * turn
         vxy, vth = sxy * sxy, sth * sth
@@ -271,11 +272,25 @@ def _wrap(angle: float) -> float:
     return math.pi - (math.pi - angle) % (2 * math.pi)
 
 
+def _floats(pose):
+    """(x, y, theta) of a pose as Python floats, each as ``float()`` of its element gives it
+    (a float64 (3,) array's ``tolist()``: a fraction of three indexings)."""
+    if type(pose) is np.ndarray and pose.dtype == _FLOAT64 and pose.shape == (3,):
+        return pose.tolist()
+    return float(pose[0]), float(pose[1]), float(pose[2])
+
+
+_FLOAT64 = np.dtype(float)
+
+
 def _compose(a, b) -> np.ndarray:
     """`mapping.lineset.compose` of two poses, in scalar arithmetic (the mapper's per-scan
     poses: numpy's per-call overhead is most of the cost)."""
-    ax, ay, at = float(a[0]), float(a[1]), float(a[2])
-    bx, by, bt = float(b[0]), float(b[1]), float(b[2])
+    return _composed(*_floats(a), b)
+
+
+def _composed(ax: float, ay: float, at: float, b) -> np.ndarray:
+    bx, by, bt = _floats(b)
     c, s = math.cos(at), math.sin(at)
     return np.array([ax + c * bx - s * by, ay + s * bx + c * by, _wrap(at + bt)])
 
@@ -283,17 +298,17 @@ def _compose(a, b) -> np.ndarray:
 def _between(a, b) -> np.ndarray:
     """The pose of ``b`` in the frame of ``a``: ``compose(invert(a), b)``, in scalar
     arithmetic, step for step as those two (the same numbers to the last bit)."""
-    ax, ay, at = float(a[0]), float(a[1]), float(a[2])
+    ax, ay, at = _floats(a)
     c, s = math.cos(at), math.sin(at)
-    ix, iy, it = -c * ax - s * ay, s * ax - c * ay, _wrap(-at)
-    return _compose((ix, iy, it), b)
+    return _composed(-c * ax - s * ay, s * ax - c * ay, _wrap(-at), b)
 
 
 def _rotated_covariance(cov: np.ndarray, theta: float) -> np.ndarray:
-    """R cov R^T, R the rotation by ``theta`` (rad) of (x, y); ``cov`` itself when it is
-    isotropic in (x, y) and uncorrelated with theta (as the odometry and constant-velocity
-    covariances are), which no rotation changes."""
-    if cov[0, 0] == cov[1, 1] and not (cov[0, 1] or cov[1, 0] or cov[0, 2] or cov[1, 2] or cov[2, 0] or cov[2, 1]):
+    """R cov R^T, R the rotation by ``theta`` (rad) of (x, y); ``cov`` (3x3 array) itself when
+    it is isotropic in (x, y) and uncorrelated with theta (as the odometry and
+    constant-velocity covariances are), which no rotation changes."""
+    (c00, c01, c02), (c10, c11, c12), (c20, c21, _) = cov.tolist()
+    if c00 == c11 and not (c01 or c10 or c02 or c12 or c20 or c21):
         return cov
     c, s = math.cos(theta), math.sin(theta)
     rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
