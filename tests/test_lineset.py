@@ -102,3 +102,18 @@ def test_a_readings_index_outside_the_scan_still_raises(scans):
     lines, ranges = scans[0]
     with pytest.raises(IndexError):
         LineSet.from_lines(lines, ranges[:10], ANGLES[:10])
+
+
+def test_the_extractions_lines_have_every_field_as_their_constructor_gives_them(scans):
+    # frozen_instance fills the fields without the dataclass's __init__: none may be missing
+    from dataclasses import fields
+
+    from mapping.line import Line, Segment
+
+    lines, _ = scans[6]
+    for line in lines:
+        assert list(vars(line)) == [f.name for f in fields(Line)] == list(vars(Line(**vars(line))))
+        for piece in line.segments:
+            assert list(vars(piece)) == [f.name for f in fields(Segment)]
+    arrays, _ = lines.carried()
+    assert list(vars(arrays)) == [f.name for f in fields(LineSet)]
