@@ -66,29 +66,44 @@ def line_d2(r_x, a_x, cov_x, r_y, a_y, cov_y):
 def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, gate, gap):
     """The (line, row, cost) triples whose squared Mahalanobis distance of (r, alpha) is
     within ``gate`` and where a segment of the line overlaps the row's extent or lies
-    within ``gap`` metres of it. A line near r = 0 is compared in the writing (r, alpha)
-    or (-r, alpha + pi) nearer the track's alpha. tc, ts: cos, sin of tr_a (`trig`)."""
+    within ``gap`` metres of it, ordered by line, then row. A line near r = 0 is compared in
+    the writing (r, alpha) or (-r, alpha + pi) nearer the track's alpha. tc, ts: cos, sin of
+    tr_a (`trig`)."""
+    n = line_r.size
+    lc, ls = np.empty(n), np.empty(n)
+    cx, cy, reach = np.empty(n), np.empty(n), np.empty(n)  # a circle about each line's segments
+    for i in range(n):
+        lc[i], ls[i] = math.cos(line_a[i]), math.sin(line_a[i])
+        cx[i], cy[i], reach[i] = segments_circle(segs, seg_start[i], seg_start[i + 1])
     out_l, out_t, out_c = [], [], []
-    for i in range(line_r.size):
-        lc, ls = math.cos(line_a[i]), math.sin(line_a[i])
-        for j in range(tr_r.size):
-            if ext_n[j] == 0:
+    # Rows outside, lines inside: a row's values are read once for all the scan's lines.
+    for j in range(tr_r.size):
+        if ext_n[j] == 0:
+            continue
+        c, s, v00, v11 = tc[j], ts[j], tr_cov[j, 0, 0], tr_cov[j, 1, 1]
+        first, last = ext[j, 0, 0], ext[j, ext_n[j] - 1, 1]
+        for i in range(n):
+            # Lower bounds of d2 first, in one test (the parallel walls of a building pass
+            # the first often: a branch on each would be mispredicted): |da| >= |sin da| and
+            # d2 >= da^2 / s11; d2 >= dr^2 / s00.
+            cross = ls[i] * c - lc[i] * s
+            near_r = line_r[i] - tr_r[j] if lc[i] * c + ls[i] * s >= 0 else -line_r[i] - tr_r[j]
+            if (cross * cross > gate * (v11 + line_cov[i, 1, 1])) | (near_r * near_r > gate * (v00 + line_cov[i, 0, 0])):
                 continue
-            cross = ls * tc[j] - lc * ts[j]  # sin of the angle between them: |da| >= |cross|
-            if cross * cross > gate * (tr_cov[j, 1, 1] + line_cov[i, 1, 1]):
-                continue
-            near_r = line_r[i] - tr_r[j] if lc * tc[j] + ls * ts[j] >= 0 else -line_r[i] - tr_r[j]
-            if near_r * near_r > gate * (tr_cov[j, 0, 0] + line_cov[i, 0, 0]):  # d2 >= dr^2 / s00
+            # The line's circle projected on the row's line, against the extent's hull: every
+            # segment's projection lies within it, so none could pass the test below (collinear
+            # rows of other walls fail here, cheaper than d2).
+            along = cx[i] * -s + cy[i] * c
+            if max(along - reach[i], first) - min(along + reach[i], last) > gap:
                 continue
             d2 = line_d2(line_r[i], line_a[i], line_cov[i], tr_r[j], tr_a[j], tr_cov[j])
             if not d2 <= gate:
                 continue
-            dx, dy = -ts[j], tc[j]
+            dx, dy = -s, c
             ok = False
-            first, last = ext[j, 0, 0], ext[j, ext_n[j] - 1, 1]
-            for s in range(seg_start[i], seg_start[i + 1]):
-                t0 = segs[s, 0, 0] * dx + segs[s, 0, 1] * dy
-                t1 = segs[s, 1, 0] * dx + segs[s, 1, 1] * dy
+            for q in range(seg_start[i], seg_start[i + 1]):
+                t0 = segs[q, 0, 0] * dx + segs[q, 0, 1] * dy
+                t1 = segs[q, 1, 0] * dx + segs[q, 1, 1] * dy
                 lo, hi = min(t0, t1), max(t0, t1)
                 if max(lo, first) - min(hi, last) > gap:
                     continue
@@ -99,7 +114,40 @@ def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr
                 out_l.append(i)
                 out_t.append(j)
                 out_c.append(d2)
-    return pair_arrays(out_l, out_t, out_c)
+    return grouped_pairs(out_l, out_t, out_c, n)
+
+
+def segments_circle(segs, start, stop):
+    """(x, y, radius): a circle (metres) holding the end points of segs[start:stop], its
+    radius widened by 1e-6 m so that a projection of an end point computed in floating point
+    never falls outside the circle's; no segments: radius -inf (no projection meets it)."""
+    if stop == start:
+        return 0.0, 0.0, -math.inf
+    x0, y0 = segs[start, 0, 0], segs[start, 0, 1]
+    x1, y1 = x0, y0
+    for q in range(start, stop):
+        for e in range(2):
+            x0, x1 = min(x0, segs[q, e, 0]), max(x1, segs[q, e, 0])
+            y0, y1 = min(y0, segs[q, e, 1]), max(y1, segs[q, e, 1])
+    mx, my = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+    return mx, my, 0.5 * math.hypot(x1 - x0, y1 - y0) + 1e-6
+
+
+def grouped_pairs(first, second, cost, n):
+    """`pair_arrays` of pairs found in order of ``second``, reordered by ``first`` (0 .. n - 1)
+    and within it in the order found."""
+    m = len(first)
+    start = np.zeros(n + 1, np.int64)
+    for k in range(m):
+        start[first[k] + 1] += 1
+    for i in range(n):
+        start[i + 1] += start[i]
+    a, b, c = np.empty(m, np.int64), np.empty(m, np.int64), np.empty(m)
+    for k in range(m):
+        q = start[first[k]]
+        start[first[k]] += 1
+        a[q], b[q], c[q] = first[k], second[k], cost[k]
+    return a, b, c
 
 
 def merge_sorted(lo, hi, n, out, row):
@@ -340,24 +388,26 @@ def merge_pairs(rows, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, gate, gap):
     tc, ts: cos, sin of tr_a (`trig`)."""
     out_a, out_b, out_c = [], [], []
     for a in rows:
-        ca, sa = tc[a], ts[a]
+        if ext_n[a] == 0:
+            continue
+        ca, sa, ra, a00, a11 = tc[a], ts[a], tr_r[a], tr_cov[a, 0, 0], tr_cov[a, 1, 1]
+        a_first, a_last = ext[a, 0, 0], ext[a, ext_n[a] - 1, 1]
         for b in range(tr_r.size):
-            if b == a or ext_n[b] == 0 or ext_n[a] == 0:
+            if b == a or ext_n[b] == 0:
                 continue
+            # the lower bounds of d2 in one test, then the hulls, then d2 (as `gate_pairs`)
             cross = sa * tc[b] - ca * ts[b]
-            if cross * cross > gate * (tr_cov[b, 1, 1] + tr_cov[a, 1, 1]):
-                continue
-            near_r = tr_r[a] - tr_r[b] if ca * tc[b] + sa * ts[b] >= 0 else -tr_r[a] - tr_r[b]
-            if near_r * near_r > gate * (tr_cov[b, 0, 0] + tr_cov[a, 0, 0]):
-                continue
-            d2 = line_d2(tr_r[a], tr_a[a], tr_cov[a], tr_r[b], tr_a[b], tr_cov[b])
-            if not d2 <= gate:
+            near_r = ra - tr_r[b] if ca * tc[b] + sa * ts[b] >= 0 else -ra - tr_r[b]
+            if (cross * cross > gate * (tr_cov[b, 1, 1] + a11)) | (near_r * near_r > gate * (tr_cov[b, 0, 0] + a00)):
                 continue
             dx, dy = -ts[b], tc[b]
-            base = tr_r[a] * (ca * dx + sa * dy)
+            base = ra * (ca * dx + sa * dy)
             scale = -sa * dx + ca * dy
-            t0, t1 = base + scale * ext[a, 0, 0], base + scale * ext[a, ext_n[a] - 1, 1]
+            t0, t1 = base + scale * a_first, base + scale * a_last
             if max(min(t0, t1), ext[b, 0, 0]) - min(max(t0, t1), ext[b, ext_n[b] - 1, 1]) > gap:
+                continue
+            d2 = line_d2(ra, tr_a[a], tr_cov[a], tr_r[b], tr_a[b], tr_cov[b])
+            if not d2 <= gate:
                 continue
             ok = False
             for e in range(ext_n[a]):
@@ -838,8 +888,13 @@ def compact(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, t):
         if ext_n[j] == 0:
             continue
         if w != j:
-            ids[w], r[w], alpha[w], cov[w], ext[w], ext_n[w] = ids[j], r[j], alpha[j], cov[j], ext[j], ext_n[j]
+            ids[w], r[w], alpha[w], ext_n[w] = ids[j], r[j], alpha[j], ext_n[j]
             hits[w], misses[w], status[w], last_seen[w] = hits[j], misses[j], status[j], last_seen[j]
+            # element by element: a row assigned as a slice of its own array is copied
+            # through a temporary first (numba cannot tell the two rows apart)
+            cov[w, 0, 0], cov[w, 0, 1], cov[w, 1, 0], cov[w, 1, 1] = cov[j, 0, 0], cov[j, 0, 1], cov[j, 1, 0], cov[j, 1, 1]
+            for e in range(ext.shape[1]):
+                ext[w, e, 0], ext[w, e, 1] = ext[j, e, 0], ext[j, e, 1]
         w += 1
     return w
 
