@@ -81,7 +81,6 @@ def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr
         if ext_n[j] == 0:
             continue
         c, s, v00, v11 = tc[j], ts[j], tr_cov[j, 0, 0], tr_cov[j, 1, 1]
-        first, last = ext[j, 0, 0], ext[j, ext_n[j] - 1, 1]
         for i in range(n):
             # Lower bounds of d2 first, in one test (the parallel walls of a building pass
             # the first often: a branch on each would be mispredicted): |da| >= |sin da| and
@@ -93,6 +92,7 @@ def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr
             # The line's circle projected on the row's line, against the extent's hull: every
             # segment's projection lies within it, so none could pass the test below (collinear
             # rows of other walls fail here, cheaper than d2).
+            first, last = ext[j, 0, 0], ext[j, ext_n[j] - 1, 1]  # only for the pairs that pass the bounds
             along = cx[i] * -s + cy[i] * c
             if max(along - reach[i], first) - min(along + reach[i], last) > gap:
                 continue
