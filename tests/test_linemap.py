@@ -603,3 +603,111 @@ print("ok")
 """
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=REPO)
     assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr[-3000:]
+
+
+def _random_map(rng, n_rows: int = 300, width: int = 4):
+    """Rows of a building's walls (four directions, a few degrees off), many collinear and
+    apart, some with no extent: r, alpha, cos, sin, cov, ext, ext_n."""
+    alpha = rng.choice([0.0, 0.5 * math.pi, math.pi, -0.5 * math.pi], n_rows) + rng.normal(0, 0.03, n_rows)
+    alpha = (alpha + math.pi) % (2 * math.pi) - math.pi
+    r = rng.choice([0.05, 1.0, 2.5, 4.0], n_rows) + rng.normal(0, 0.05, n_rows)
+    cov = np.zeros((n_rows, 2, 2))
+    cov[:, 0, 0] = rng.uniform(1e-4, 4e-3, n_rows)
+    cov[:, 1, 1] = rng.uniform(1e-5, 4e-4, n_rows)
+    cov[:, 0, 1] = cov[:, 1, 0] = 0.5 * np.sqrt(cov[:, 0, 0] * cov[:, 1, 1]) * rng.uniform(-1, 1, n_rows)
+    ext = np.full((n_rows, width, 2), np.nan)
+    ext_n = rng.integers(0, width + 1, n_rows).astype(np.intp)
+    for j in range(n_rows):
+        ends = np.sort(rng.uniform(-12, 12, 2 * ext_n[j]))
+        ext[j, :ext_n[j]] = ends.reshape(-1, 2)
+    return r, alpha, np.cos(alpha), np.sin(alpha), cov, ext, ext_n
+
+
+@pytest.mark.parametrize("kernels", ["_linemap_numba", "_linemap_kernel"])
+def test_the_gating_and_merge_search_find_what_a_pair_by_pair_check_finds(kernels):
+    # The searches' cheap rejections (bounds of d2, a line's bounding circle against a row's
+    # hull) must reject only pairs the full test rejects, and the pairs come in the order of
+    # a loop over lines (or the rows given), then rows. Lines are placed off rows' extents
+    # by about the gap, in both directions, so the hull tests decide many pairs.
+    import importlib
+
+    from mapping import _linemap_kernel as plain
+
+    k = importlib.import_module(f"mapping.{kernels}")
+    rng = np.random.default_rng(3)
+    gate, gap = 13.8, 0.3
+    r, alpha, tc, ts, cov, ext, ext_n = _random_map(rng)
+    live = np.flatnonzero(ext_n > 0)
+    n_lines = 12
+    line_r, line_a = np.empty(n_lines), np.empty(n_lines)
+    line_cov = np.tile(np.diag([2e-4, 5e-5]), (n_lines, 1, 1))
+    segs, owner = [], []
+    for i in range(n_lines):
+        j = rng.choice(live)
+        line_r[i], line_a[i] = r[j] + rng.normal(0, 0.01), alpha[j] + rng.normal(0, 0.003)
+        n, d = np.array([math.cos(line_a[i]), math.sin(line_a[i])]), np.array([-math.sin(line_a[i]), math.cos(line_a[i])])
+        for _ in range(rng.integers(1, 4)):
+            edge = ext[j, rng.integers(ext_n[j]), rng.integers(2)]
+            off = rng.choice([-1, 1]) * gap * rng.uniform(0.8, 1.2)
+            t0 = edge + off
+            t1 = t0 + np.sign(off) * rng.uniform(0.2, 2.0)
+            segs.append((line_r[i] * n + t0 * d, line_r[i] * n + t1 * d))
+            owner.append(i)
+    segs = np.array(segs)
+    seg_start = np.searchsorted(np.array(owner), np.arange(n_lines + 1))
+
+    def meets(lo, hi, j):
+        return ext_n[j] > 0 and bool(plain.meets_extent(lo, hi, ext, ext_n, j, gap))
+
+    expected = []
+    for i in range(n_lines):
+        for j in range(r.size):
+            if ext_n[j] == 0:
+                continue
+            d2 = plain.line_d2(line_r[i], line_a[i], line_cov[i], r[j], alpha[j], cov[j])
+            t = segs[seg_start[i]:seg_start[i + 1]] @ np.array([-ts[j], tc[j]])
+            if d2 <= gate and any(meets(min(t0, t1), max(t0, t1), j) for t0, t1 in t):
+                expected.append((i, j, d2))
+    li, rows, cost = k.gate_pairs(line_r, line_a, line_cov, segs, seg_start, r, alpha, tc, ts, cov, ext, ext_n, gate,
+                                  gap)
+    assert len(expected) >= 10
+    assert list(zip(li.tolist(), rows.tolist(), cost.tolist(), strict=True)) == expected
+
+    queries = np.unique(np.concatenate((rows, rng.choice(live, 20))))[::-1].copy()  # not sorted
+    expected = []
+    for a in queries:
+        for b in range(r.size):
+            if b == a or ext_n[a] == 0 or ext_n[b] == 0:
+                continue
+            d2 = plain.line_d2(r[a], alpha[a], cov[a], r[b], alpha[b], cov[b])
+            dx, dy = -ts[b], tc[b]
+            base, scale = r[a] * (tc[a] * dx + ts[a] * dy), -ts[a] * dx + tc[a] * dy
+            t = base + scale * ext[a, :ext_n[a]]
+            if d2 <= gate and any(meets(min(t0, t1), max(t0, t1), b) for t0, t1 in t):
+                expected.append((int(a), b, d2))
+    first, second, cost = k.merge_pairs(queries, r, alpha, tc, ts, cov, ext, ext_n, gate, gap)
+    assert len(expected) >= 10
+    assert list(zip(first.tolist(), second.tolist(), cost.tolist(), strict=True)) == expected
+
+
+@pytest.mark.parametrize("kernels", ["_linemap_numba", "_linemap_kernel"])
+def test_compact_moves_the_rows_left_up_whole(kernels):
+    # Each row left is moved whole (its extent's NaN tail too) and in order, as a boolean
+    # selection of every buffer would; the buffers past the rows left are not read.
+    import importlib
+
+    k = importlib.import_module(f"mapping.{kernels}")
+    rng = np.random.default_rng(4)
+    r, alpha, _, _, cov, ext, ext_n = _random_map(rng, n_rows=200, width=5)
+    t = 180  # the buffers hold 20 rows of room
+    ids = np.arange(200, dtype=np.int64) * 3
+    hits, misses = rng.integers(0, 9, 200), rng.integers(0, 9, 200)
+    status, last_seen = rng.integers(0, 3, 200).astype(np.int8), rng.uniform(0, 9, 200)
+    buffers = [ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen]
+    keep = ext_n[:t] > 0
+    expected = [b[:t][keep].copy() for b in buffers]
+    assert 0 < keep.sum() < t and not keep[0]
+    left = k.compact(*buffers, t)
+    assert left == keep.sum()
+    for got, want in zip(buffers, expected, strict=True):
+        assert np.array_equal(got[:left], want, equal_nan=True)
