@@ -66,35 +66,30 @@ def line_d2(r_x, a_x, cov_x, r_y, a_y, cov_y):
 def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, gate, gap):
     """The (line, row, cost) triples whose squared Mahalanobis distance of (r, alpha) is
     within ``gate`` and where a segment of the line overlaps the row's extent or lies
-    within ``gap`` metres of it, ordered by line, then row. A line near r = 0 is compared in
-    the writing (r, alpha) or (-r, alpha + pi) nearer the track's alpha. tc, ts: cos, sin of
-    tr_a (`trig`)."""
-    n = line_r.size
-    lc, ls = np.empty(n), np.empty(n)
-    cx, cy, reach = np.empty(n), np.empty(n), np.empty(n)  # a circle about each line's segments
-    for i in range(n):
-        lc[i], ls[i] = math.cos(line_a[i]), math.sin(line_a[i])
-        cx[i], cy[i], reach[i] = segments_circle(segs, seg_start[i], seg_start[i + 1])
+    within ``gap`` metres of it. A line near r = 0 is compared in the writing (r, alpha)
+    or (-r, alpha + pi) nearer the track's alpha. tc, ts: cos, sin of tr_a (`trig`)."""
     out_l, out_t, out_c = [], [], []
-    # Rows outside, lines inside: a row's values are read once for all the scan's lines.
-    for j in range(tr_r.size):
-        if ext_n[j] == 0:
-            continue
-        c, s, v00, v11 = tc[j], ts[j], tr_cov[j, 0, 0], tr_cov[j, 1, 1]
-        for i in range(n):
-            # Lower bounds of d2 first, in one test (the parallel walls of a building pass
-            # the first often: a branch on each would be mispredicted): |da| >= |sin da| and
-            # d2 >= da^2 / s11; d2 >= dr^2 / s00.
-            cross = ls[i] * c - lc[i] * s
-            near_r = line_r[i] - tr_r[j] if lc[i] * c + ls[i] * s >= 0 else -line_r[i] - tr_r[j]
-            if (cross * cross > gate * (v11 + line_cov[i, 1, 1])) | (near_r * near_r > gate * (v00 + line_cov[i, 0, 0])):
+    for i in range(line_r.size):
+        lc, ls = math.cos(line_a[i]), math.sin(line_a[i])
+        cx, cy, reach = segments_circle(segs, seg_start[i], seg_start[i + 1])
+        l00, l11 = line_cov[i, 0, 0], line_cov[i, 1, 1]
+        for j in range(tr_r.size):
+            if ext_n[j] == 0:
                 continue
-            # The line's circle projected on the row's line, against the extent's hull: every
-            # segment's projection lies within it, so none could pass the test below (collinear
-            # rows of other walls fail here, cheaper than d2).
-            first, last = ext[j, 0, 0], ext[j, ext_n[j] - 1, 1]  # only for the pairs that pass the bounds
-            along = cx[i] * -s + cy[i] * c
-            if max(along - reach[i], first) - min(along + reach[i], last) > gap:
+            c, s = tc[j], ts[j]
+            cross = ls * c - lc * s
+            near_r = line_r[i] - tr_r[j] if lc * c + ls * s >= 0 else -line_r[i] - tr_r[j]
+            # Lower bounds of d2 in one test (the parallel walls of a building pass the first
+            # often: a branch on each would be mispredicted): |da| >= |sin da| and d2 >= da^2 /
+            # s11; d2 >= dr^2 / s00.
+            if (cross * cross > gate * (tr_cov[j, 1, 1] + l11)) | (near_r * near_r > gate * (tr_cov[j, 0, 0] + l00)):
+                continue
+            # The line's circle projected on the row's line against the extent's hull: every
+            # segment's projection lies within it, so none could pass the test below (the
+            # collinear rows of other walls fail here, cheaper than d2).
+            first, last = ext[j, 0, 0], ext[j, ext_n[j] - 1, 1]
+            along = cx * -s + cy * c
+            if max(along - reach, first) - min(along + reach, last) > gap:
                 continue
             d2 = line_d2(line_r[i], line_a[i], line_cov[i], tr_r[j], tr_a[j], tr_cov[j])
             if not d2 <= gate:
@@ -114,7 +109,7 @@ def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr
                 out_l.append(i)
                 out_t.append(j)
                 out_c.append(d2)
-    return grouped_pairs(out_l, out_t, out_c, n)
+    return pair_arrays(out_l, out_t, out_c)
 
 
 def segments_circle(segs, start, stop):
@@ -131,23 +126,6 @@ def segments_circle(segs, start, stop):
             y0, y1 = min(y0, segs[q, e, 1]), max(y1, segs[q, e, 1])
     mx, my = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
     return mx, my, 0.5 * math.hypot(x1 - x0, y1 - y0) + 1e-6
-
-
-def grouped_pairs(first, second, cost, n):
-    """`pair_arrays` of pairs found in order of ``second``, reordered by ``first`` (0 .. n - 1)
-    and within it in the order found."""
-    m = len(first)
-    start = np.zeros(n + 1, np.int64)
-    for k in range(m):
-        start[first[k] + 1] += 1
-    for i in range(n):
-        start[i + 1] += start[i]
-    a, b, c = np.empty(m, np.int64), np.empty(m, np.int64), np.empty(m)
-    for k in range(m):
-        q = start[first[k]]
-        start[first[k]] += 1
-        a[q], b[q], c[q] = first[k], second[k], cost[k]
-    return a, b, c
 
 
 def merge_sorted(lo, hi, n, out, row):

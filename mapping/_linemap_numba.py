@@ -17,7 +17,7 @@ from mapping import _linemap_kernel
 __all__ = ["KERNELS", "assign_dense", "line_d2", "merge_rows", "associate", "lines_agree", "seen_apart", "bookkeep",
            "carve", "fuse", "gate_pairs", "merge_pairs", "predict", "subtract", "add_pose_term", "merge_candidates",
            "mapped_lines", "widened", "extend", "carve_map", "grow", "compact", "copied", "trig", "compact_trig",
-           "update_map", "grouped_pairs"]
+           "update_map"]
 
 KERNELS = tuple(name for name, value in vars(_linemap_kernel).items()
                 if isinstance(value, types.FunctionType) and value.__module__ == _linemap_kernel.__name__)
@@ -30,7 +30,6 @@ for _name in KERNELS:
     _namespace[_name] = njit(cache=True)(_copy)
 
 gate_pairs = _namespace["gate_pairs"]
-grouped_pairs = _namespace["grouped_pairs"]
 fuse = _namespace["fuse"]
 carve = _namespace["carve"]
 subtract = _namespace["subtract"]
