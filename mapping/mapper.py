@@ -40,7 +40,7 @@ import numpy as np
 from mapping.line import Line, frozen_instance
 from mapping.linemap import LineMap, MapLine
 from mapping.lineset import LineSet, kernel_array
-from mapping.registration import Motion, RegistrationParams, register
+from mapping.registration import Motion, RegistrationParams, register_own
 from mapping.scanmatch import ScanMatchParams, dense_scan, refine_checked, refine_motion
 from mapping.tracking import TrackerParams
 
@@ -192,24 +192,26 @@ class LineMapper:
                 step = self._velocity
                 step_cov, source, fallback = self.params.velocity_covariance(), "lines", "velocity"
             prior = _compose(self._pose, step)
-            # the step's covariance is in the previous sensor frame; the prior's in the world
-            prior_cov = _rotated_covariance(step_cov, self._pose[2])
+            # The step's covariance is in the previous sensor frame, the prior's in the world. Both
+            # step covariances are isotropic in (x, y) and uncorrelated with theta: the same in any
+            # frame (what `_rotated_covariance` returns for them).
+            prior_cov = step_cov
             reg = self.params.registration
             if self.params.reference == "previous" and len(self._previous) >= self.params.min_reference:
-                motion = register(scan, self._previous, prior=prior, prior_covariance=prior_cov, params=reg)
+                motion, registered = register_own(scan, self._previous, prior, prior_cov, reg)
             else:
                 reference = self._reference(scan, prior)
-                motion = register(scan, reference, prior=prior, prior_covariance=prior_cov, params=reg)
+                motion, registered = register_own(scan, reference, prior, prior_cov, reg)
                 if motion.support < reg.accept_support and reference is not self._previous and len(self._previous):
                     # the map does not explain the scan (new ground, tracks not yet confirmed): the
                     # previous scan may
-                    again = register(scan, self._previous, prior=prior, prior_covariance=prior_cov, params=reg)
-                    if again.support > motion.support:
-                        motion = again
+                    again = register_own(scan, self._previous, prior, prior_cov, reg)
+                    if again[0].support > motion.support:
+                        motion, registered = again
             if motion.matched == 0:
                 world_pose, cov, degenerate, source = prior, motion.covariance, True, fallback
             else:
-                world_pose, cov, degenerate = motion.pose, motion.covariance, motion.degenerate
+                world_pose, cov, degenerate = registered, motion.covariance, motion.degenerate
         dense = None
         if self.params.scan_match is not None and pose is None and ranges is not None and angles is not None:
             dense = dense_scan(ranges, angles, self.params.scan_match)
@@ -226,7 +228,7 @@ class LineMapper:
         world = scan.transformed(world_pose)
         self._previous = world
         ids = self.map.update_own(world, stamp, world_pose, ranges, angles)
-        x, y, theta = np.asarray(world_pose, dtype=float).tolist()
+        x, y, theta = world_pose.tolist()  # a float64 (3,) array on every path above
         published = frozen_instance(Pose, stamp=stamp, sequence=int(sequence), x=x, y=y, theta=theta, covariance=cov,
                                     source=source, degenerate=degenerate)
         return frozen_instance(MapperStep, track_ids=np.asarray(ids, dtype=np.int64).tolist(), pose=published,
@@ -236,14 +238,20 @@ class LineMapper:
         """(pose, covariance, degenerate) of the registered ``world_pose`` refined on the raw
         readings against the previous scan's, the registered step as the prior. ``degenerate``
         stays the lines': a wall's noisy normals claim some information along it."""
-        step = _between(self._pose, world_pose)
+        ax, ay, at = self._pose.tolist()  # float64 (3,): `update` makes every pose so
+        # _between(self._pose, world_pose), its terms as there
+        c, s = math.cos(at), math.sin(at)
+        step = _composed(-c * ax - s * ay, s * ax - c * ay, _wrap(-at), world_pose)
         # the mapper's own arrays, the step finite and the covariance the registration's (or the
         # prior's) rotated: checked only where the beams changed (refine_motion raises there)
         refine = refine_checked if self._dense.step == dense.step else refine_motion
-        refined = refine(self._dense, dense, step, _rotated_covariance(cov, -self._pose[2]), self.params.scan_match)
+        refined = refine(self._dense, dense, step, _rotated_covariance(cov, -at), self.params.scan_match)
         if not refined.matched:
             return world_pose, cov, degenerate
-        return _compose(self._pose, refined.pose), _rotated_covariance(refined.covariance, self._pose[2]), degenerate
+        # _compose(self._pose, refined.pose), from the motion's floats
+        pose = np.array([ax + c * refined.x - s * refined.y, ay + s * refined.x + c * refined.y,
+                         _wrap(at + refined.theta)])
+        return pose, _rotated_covariance(refined.covariance, at), degenerate
 
     def _reference(self, scan: LineSet, prior: np.ndarray) -> LineSet:
         """What the scan is registered to: the map's confirmed tracks within reach of the

@@ -40,6 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mapping.line import frozen_instance
 from mapping.lineset import LineSet, compose, wrap_angle
 
 __all__ = ["Motion", "RegistrationParams", "compiled_loaded", "load_compiled", "register"]
@@ -667,6 +668,54 @@ def _register_compiled(kernels, scan: LineSet, reference: LineSet, prior: np.nda
         support, matched = chosen.support, chosen.matched
     degenerate = bool(matched == 0 or weakest < 1.0 / p.degenerate_std ** 2)
     return Motion(float(pose[0]), float(pose[1]), float(pose[2]), covariance, degenerate, int(matched), float(support))
+
+
+def register_own(scan: LineSet, reference: LineSet, prior: np.ndarray, prior_covariance: np.ndarray,
+                 p: RegistrationParams) -> tuple[Motion, np.ndarray]:
+    """:func:`register` (``compiled=None``) of a `mapping.mapper.LineMapper`'s own arguments,
+    and the motion's pose as a float64 (3,) array (the same floats as ``Motion.pose``):
+    ``prior`` a float64 (3,) array, ``prior_covariance`` a float64 C-contiguous (3, 3), both
+    sets made by `LineSet.from_lines` / `LineSet.transformed` / the map. Without the compiled
+    path, with an empty set or a non-finite prior or covariance it is :func:`register`'s
+    (which raises where that does)."""
+    kernels = _KERNELS
+    px, py, ptheta = prior.tolist()
+    if kernels is None or not len(scan) or not len(reference) or \
+            not all(map(math.isfinite, (px, py, ptheta, *prior_covariance.ravel().tolist()))):
+        motion = register(scan, reference, prior, prior_covariance, p)
+        return motion, motion.pose
+    pose, covariance, local, info, support, matched, prior_d2, weakest, prepared = kernels.fast_path(
+        scan.alpha, scan.r, scan.segments, scan.segment_line, scan.points, scan.point_line, scan.n_points,
+        reference.alpha, reference.r, reference.covariance, reference.segments, reference.segment_line, px, py,
+        ptheta, prior_covariance, p.sigma_floor, p.alpha_gate, p.r_gate, p.extent_margin, p.prior_sigmas,
+        p.robust_scale, p.iterations, p.lever)
+    best = frozen_instance(_Fit, pose=local, info=info, support=support, matched=matched, prior_d2=prior_d2)
+    jumped = _jumped(best, prepared[13], p)
+    if support < p.accept_support or jumped:
+        prior_cov_local, prior_info = prepared[13], prepared[14]
+        candidates = _candidates(kernels.global_candidates(
+            scan.alpha, scan.r, *prepared[:13], prior_info, p.alpha_gate, p.r_gate, p.extent_margin,
+            p.robust_scale, p.iterations, p.rotation_bin, p.rotations, p.anchors, p.min_pair_angle, p.max_step,
+            p.refine_best), prior_info)
+        chosen = _turn_instead(best, candidates, prior_cov_local, p) if jumped else \
+            _choose(best, candidates, prior_cov_local, p)
+        if chosen is not best:
+            pose, covariance, weakest = _finish(kernels, prior, chosen, prior_info, p)
+        support, matched = chosen.support, chosen.matched
+    x, y, theta = pose.tolist()
+    motion = frozen_instance(Motion, x=x, y=y, theta=theta, covariance=covariance,
+                             degenerate=matched == 0 or weakest < 1.0 / p.degenerate_std ** 2, matched=matched,
+                             support=support)
+    return motion, pose
+
+
+def _candidates(found, prior_info: np.ndarray) -> list[_Fit]:
+    """The global search's fits of `_registration_numba.global_candidates`' arrays (as
+    :func:`_global_candidates_compiled` makes them)."""
+    poses, infos, supports, matched = found
+    return [frozen_instance(_Fit, pose=pose, info=info, support=float(support), matched=int(hits),
+                            prior_d2=float(pose @ prior_info @ pose))
+            for pose, info, support, hits in zip(poses, infos, supports, matched, strict=True)]
 
 
 def _global_candidates_compiled(kernels, scan: _Scan, ref: _Reference, prior_info: np.ndarray,

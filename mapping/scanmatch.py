@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mapping.line import frozen_instance
 from mapping.lineset import kernel_array
 from mapping.registration import Motion
 
@@ -137,7 +138,9 @@ def dense_scan(ranges, angles, params: ScanMatchParams | None = None) -> DenseSc
         if not (flags.writeable and flags.c_contiguous):
             ranges = np.array(ranges, order="C")
         block = kernels.dense_scan(ranges, cos_a, sin_a, p.min_range, p.max_range, p.neighbour_gap, p.window)
-        return DenseScan(block[0], block[1], block[2], first, step)  # C-contiguous views
+        # C-contiguous views
+        return frozen_instance(DenseScan, points=block[0], centres=block[1], normals=block[2], first_angle=first,
+                               step=step)
     first, step = _beam_grid(angles)
     _check_even(float(np.max(np.abs(np.diff(angles) - step))), step)
     with np.errstate(invalid="ignore"):
@@ -241,8 +244,9 @@ def refine_checked(reference: DenseScan, scan: DenseScan, prior: np.ndarray, pri
         covariance, weakest = _finish(dense_info, prior_info, p.lever)
         returns = int(np.count_nonzero(scan.points[:, 0] == scan.points[:, 0]))
     x, y, theta = pose.tolist()  # Python floats, as float() of each
-    return Motion(x, y, theta, covariance, bool(weakest < 1.0 / p.degenerate_std ** 2), int(matched),
-                  matched / max(returns, 1))
+    return frozen_instance(Motion, x=x, y=y, theta=theta, covariance=covariance,
+                           degenerate=bool(weakest < 1.0 / p.degenerate_std ** 2), matched=int(matched),
+                           support=matched / max(returns, 1))
 
 
 def _positive_definite(a: np.ndarray) -> bool:

@@ -203,13 +203,13 @@ def test_the_previous_scan_is_the_reference_and_the_map_after_a_scan_that_saw_li
     mapper = LineMapper()
     seen = []
 
-    def spy(scan, reference, **kwargs):
-        motion = mapper_module.register.__wrapped__(scan, reference, **kwargs)
+    def spy(scan, reference, *args):
+        motion, pose = mapper_module.register_own.__wrapped__(scan, reference, *args)
         seen.append((reference is mapper._previous, motion.support))
-        return motion
+        return motion, pose
 
-    spy.__wrapped__ = mapper_module.register
-    monkeypatch.setattr(mapper_module, "register", spy)
+    spy.__wrapped__ = mapper_module.register_own
+    monkeypatch.setattr(mapper_module, "register_own", spy)
     for k, (lines, ranges) in enumerate(scans[:12]):
         seen.clear()
         mapper.update(lines, ranges, ANGLES, stamp=k / 75, sequence=k)

@@ -346,3 +346,76 @@ def test_after_a_jump_a_turn_on_the_spot_that_explains_nearly_as_much_wins():
     assert _turn_instead(jump, [fit(turn.pose, 0.50)], cov, p) is jump      # explains too little
     assert _turn_instead(jump, [fit(turn.pose, 0.57, matched=1)], cov, p) is jump  # one line fixes no turn
     assert _turn_instead(jump, [fit((0.5, 0.0, 1.371), 0.9)], cov, p) is jump      # moved: no turn on the spot
+
+
+def _same_motion(a: Motion, b: Motion) -> bool:
+    """Two motions equal to the bit: pose, covariance bytes, flags, counts, support."""
+    return (a.x, a.y, a.theta, a.degenerate, a.matched, a.support) == (b.x, b.y, b.theta, b.degenerate, b.matched,
+                                                                        b.support) and \
+        a.covariance.tobytes() == b.covariance.tobytes() and type(a.degenerate) is type(b.degenerate) is bool
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_the_mappers_own_entry_gives_registers_motion_to_the_bit(compiled, monkeypatch):
+    import mapping.registration as registration
+    from mapping.registration import _load, register_own
+
+    monkeypatch.setattr(registration, "_KERNELS", _load() if compiled else None)
+    rng = np.random.default_rng(3)
+    reference = lineset(ROOM, r_sigma=0.01)
+    p = RegistrationParams()
+    cases = [((3.1, 1.7, 0.4), (3.0, 1.8, 0.35), np.diag([0.01, 0.01, 0.003])),      # fast path
+             ((2.8, 2.1, 1.1), (2.0, 1.5, 0.2), np.diag([0.25, 0.25, 0.09])),        # global search
+             ((3.1, 1.7, 0.4), (3.1, 1.7, 0.4), np.array([[0.02, 0.004, 0.001], [0.004, 0.03, -0.002],
+                                                          [0.001, -0.002, 0.01]]))]  # correlated prior
+    searched = 0
+    for truth, prior, cov in cases:
+        scan = lineset(ROOM, truth, noise=0.005, rng=rng)
+        prior = np.array(prior)
+        motion, pose = register_own(scan, reference, prior, cov, p)
+        public = register(scan, reference, prior=prior, prior_covariance=cov, params=p)
+        assert _same_motion(motion, public)
+        assert pose.dtype == np.float64 and pose.tobytes() == public.pose.tobytes()
+        searched += public.support < 1.0
+    empty = LineSet.empty()
+    motion, pose = register_own(empty, reference, np.array([1.0, 2.0, 0.3]), np.diag([0.1, 0.1, 0.01]), p)
+    assert _same_motion(motion, register(empty, reference, prior=(1.0, 2.0, 0.3),
+                                         prior_covariance=np.diag([0.1, 0.1, 0.01]), params=p))
+    assert motion.matched == 0 and motion.degenerate and pose.tolist() == [1.0, 2.0, 0.3]
+
+
+def test_the_mappers_own_entry_takes_the_global_search_and_the_turn_as_register_does():
+    from mapping.registration import _load, register_own
+
+    _load()
+    p = RegistrationParams()
+    reference = lineset(ROOM)
+    # far from the prior: the fast path's answer does not stand, the global search runs
+    scan = lineset(ROOM, (2.8, 2.1, 1.1))
+    prior, cov = np.array([2.0, 1.5, 0.2]), np.diag([0.25, 0.25, 0.09])
+    motion, _ = register_own(scan, reference, prior, cov, p)
+    assert _same_motion(motion, register(scan, reference, prior=prior, prior_covariance=cov, params=p, compiled=True))
+    assert np.allclose(motion.pose, (2.8, 2.1, 1.1), atol=1e-6)
+    # two walls only and a turn on the spot (test_a_sudden_turn_on_the_spot_...'s corner)
+    corner = np.array([[(4, -3), (4, 3)], [(-2, 3), (4, 3)]], float)
+    scan = lineset(corner, (0.0, 0.0, math.radians(80)))
+    prior, cov = np.zeros(3), np.diag([0.04, 0.04, 0.01])
+    motion, _ = register_own(scan, lineset(corner), prior, cov, p)
+    assert _same_motion(motion, register(scan, lineset(corner), prior=prior, prior_covariance=cov, params=p,
+                                         compiled=True))
+
+
+def test_the_mappers_own_entry_refuses_a_non_finite_prior_as_register():
+    from mapping.registration import _load, register_own
+
+    _load()
+    scan, reference = lineset(ROOM, (0.1, 0.0, 0.0)), lineset(ROOM)
+    bad_cov = np.diag([0.01, np.nan, 0.01])
+    with pytest.raises(ValueError, match="prior_covariance"):
+        register_own(scan, reference, np.zeros(3), bad_cov, RegistrationParams())
+    with pytest.raises(ValueError, match="prior_covariance"):
+        register(scan, reference, prior=np.zeros(3), prior_covariance=bad_cov)
+    motion, pose = register_own(scan, reference, np.array([np.nan, 0.0, 0.0]), np.eye(3) * 0.01,
+                                RegistrationParams())
+    public = register(scan, reference, prior=(np.nan, 0.0, 0.0), prior_covariance=np.eye(3) * 0.01)
+    assert math.isnan(motion.x) and math.isnan(public.x) and motion.matched == public.matched
