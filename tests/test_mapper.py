@@ -351,3 +351,22 @@ def test_a_bad_pose_or_scan_given_to_the_mapper_still_raises_as_the_maps_update(
         LineMapper(MapperParams(scan_match=None)).update(lines[0], np.full(361, 3.0), None, pose=(0.0, 0.0, 0.0))
     with pytest.raises(ValueError, match="same shape"):
         LineMapper(MapperParams(scan_match=None)).update([], np.full(361, 3.0), ANGLES[:10], pose=(0.0, 0.0, 0.0))
+
+
+@pytest.mark.parametrize("reference", ["previous", "map"])
+def test_the_mappers_arrays_need_no_new_compiled_registration(short_path, reference):
+    # register_own hands the mapper's arrays to the kernels as they are: one of another dtype or
+    # layout would make numba compile a new specialisation in the middle of a stream
+    from mapping import _registration_numba as kernels
+    from mapping.registration import load_compiled
+
+    assert load_compiled()
+    before = {name: len(getattr(kernels, name).signatures) for name in ("fast_path", "global_candidates", "finish")}
+    poses, scans = short_path
+    mapper = LineMapper(MapperParams(reference=reference))
+    sources = set()
+    for k, (lines, ranges) in enumerate(scans[:40]):
+        odometry = compose(poses[k], (0.01 * (k % 3), 0.0, 0.002)) if k % 2 else None
+        sources.add(mapper.update(lines, ranges, ANGLES, stamp=k / 75, sequence=k, odometry=odometry).pose.source)
+    assert {"lines", "odom+lines"} <= sources
+    assert {name: len(getattr(kernels, name).signatures) for name in before} == before
