@@ -713,9 +713,10 @@ def _candidates(found, prior_info: np.ndarray) -> list[_Fit]:
     """The global search's fits of `_registration_numba.global_candidates`' arrays (as
     :func:`_global_candidates_compiled` makes them)."""
     poses, infos, supports, matched = found
-    return [frozen_instance(_Fit, pose=pose, info=info, support=float(support), matched=int(hits),
+    # tolist(): Python floats and ints at once, as float() / int() of each element
+    return [frozen_instance(_Fit, pose=pose, info=info, support=support, matched=hits,
                             prior_d2=float(pose @ prior_info @ pose))
-            for pose, info, support, hits in zip(poses, infos, supports, matched, strict=True)]
+            for pose, info, support, hits in zip(poses, infos, supports.tolist(), matched.tolist(), strict=True)]
 
 
 def _global_candidates_compiled(kernels, scan: _Scan, ref: _Reference, prior_info: np.ndarray,
