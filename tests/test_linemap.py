@@ -802,3 +802,121 @@ def test_compact_moves_the_rows_left_up_whole(kernels):
     assert left == keep.sum()
     for got, want in zip(buffers, expected, strict=True):
         assert np.array_equal(got[:left], want, equal_nan=True)
+
+
+def _wall_row(point, alpha: float, pieces):
+    """A row (r, alpha, ext) of the wall through ``point`` (world, m) at normal angle
+    ``alpha``, its extent ``pieces`` ((t0, t1), metres along it from the point), r >= 0."""
+    n = np.array([math.cos(alpha), math.sin(alpha)])
+    r = float(n @ point)
+    if r < 0:
+        r, alpha = -r, alpha + math.pi
+    alpha = (alpha + math.pi) % (2 * math.pi) - math.pi
+    t = float(np.array([-math.sin(alpha), math.cos(alpha)]) @ point)
+    return r, alpha, sorted((t + min(a, b), t + max(a, b)) for a, b in pieces)
+
+
+@pytest.mark.parametrize("kernels", ["_linemap_numba", "_linemap_kernel"])
+def test_a_large_maps_far_rows_passed_over_by_the_gating_are_rows_no_line_pairs_with(kernels):
+    # A map of a large building (more rows than NEAR_ROWS_FROM: the gating marks the rows out
+    # of reach first, `near_rows`) and a scan far from the origin (line covariances with the
+    # pose's term); among the rows, copies of the scan's lines whose extents end about the
+    # gap from a segment's end, and parallels about the r gate's bound away. The gating must
+    # find every pair a pair-by-pair check finds; the bound must keep each paired row, and
+    # one a gap tighter must lose some (the scene tests the bound's edge).
+    import importlib
+
+    from mapping import _linemap_kernel as plain
+
+    k = importlib.import_module(f"mapping.{kernels}")
+    rng = np.random.default_rng(18)
+    gate, gap = 13.8, 0.3
+    ox, oy = 31.0, 17.0
+    pose_cov = np.diag([4e-4, 4e-4, 1e-4])
+    n_lines = 10
+    line_r, line_a, segs, owner = np.empty(n_lines), np.empty(n_lines), [], []
+    rows = []
+    for i in range(n_lines):
+        a = rng.choice([0.0, 0.5 * math.pi, math.pi, -0.5 * math.pi]) + rng.normal(0, 0.02)
+        centre = np.array([ox, oy]) + rng.uniform(-6, 6, 2)
+        line_r[i], line_a[i], _ = _wall_row(centre, a, [(0.0, 0.0)])
+        n = np.array([math.cos(line_a[i]), math.sin(line_a[i])])
+        d = np.array([-math.sin(line_a[i]), math.cos(line_a[i])])
+        foot = line_r[i] * n + float(d @ centre) * d
+        t0 = 0.0
+        for _ in range(rng.integers(1, 3)):
+            t1 = t0 + rng.uniform(0.5, 3.0)
+            segs.append((foot + t0 * d, foot + t1 * d))
+            owner.append(i)
+            end = t1
+            t0 = t1 + rng.uniform(0.3, 1.0)
+        for _ in range(3):  # collinear, the extent starting about the gap past the line's end
+            start = end + gap * rng.uniform(0.9, 1.1)
+            rows.append(_wall_row(foot, line_a[i] + rng.normal(0, 0.002), [(start, start + rng.uniform(0.5, 4))]))
+        for side in (-1, 1):  # parallel, about the r gate's reach away
+            shift = side * math.sqrt(gate * 3e-3) * rng.uniform(0.7, 1.3)
+            rows.append(_wall_row(foot + shift * n, line_a[i], [(-2.0, end + 2.0)]))
+    segs = np.array(segs)
+    seg_start = np.searchsorted(np.array(owner), np.arange(n_lines + 1))
+    line_cov = np.tile(np.diag([1e-4, 2e-5]), (n_lines, 1, 1))
+    line_cov = k.add_pose_term(line_cov, line_a, ox, oy, pose_cov)
+    while len(rows) < plain.NEAR_ROWS_FROM + 600:  # the building's other walls, anywhere in 80 m x 50 m
+        point = rng.uniform((0.0, 0.0), (80.0, 50.0))
+        a = rng.choice([0.0, 0.5 * math.pi]) + rng.normal(0, 0.01)
+        pieces = [(lo, lo + rng.uniform(0.3, 5.0)) for lo in np.sort(rng.uniform(-8, 8, rng.integers(0, 4)))]
+        rows.append(_wall_row(point, a, pieces))
+    order = rng.permutation(len(rows))
+    width = 4
+    n_rows = len(rows)
+    r, alpha = np.empty(n_rows), np.empty(n_rows)
+    ext, ext_n = np.full((n_rows, width, 2), np.nan), np.zeros(n_rows, np.intp)
+    for j, q in enumerate(order):
+        r[j], alpha[j], pieces = rows[q]
+        merged = []
+        for lo, hi in pieces:
+            if merged and lo <= merged[-1][1]:
+                merged[-1][1] = max(merged[-1][1], hi)
+            else:
+                merged.append([lo, hi])
+        ext_n[j] = len(merged)
+        if merged:
+            ext[j, :len(merged)] = merged
+    cov = np.zeros((n_rows, 2, 2))
+    cov[:, 0, 0] = rng.uniform(1e-4, 3e-3, n_rows)
+    cov[:, 1, 1] = rng.uniform(1e-6, 1e-4, n_rows)
+    cov[:, 0, 1] = cov[:, 1, 0] = 0.5 * np.sqrt(cov[:, 0, 0] * cov[:, 1, 1]) * rng.uniform(-1, 1, n_rows)
+    tc, ts = np.cos(alpha), np.sin(alpha)
+
+    def meets(lo, hi, j):
+        return bool(plain.meets_extent(lo, hi, ext, ext_n, j, gap))
+
+    expected = []
+    for i in range(n_lines):
+        for j in range(n_rows):
+            if ext_n[j] == 0:
+                continue
+            d2 = plain.line_d2(line_r[i], line_a[i], line_cov[i], r[j], alpha[j], cov[j])
+            t = segs[seg_start[i]:seg_start[i + 1]] @ np.array([-ts[j], tc[j]])
+            if d2 <= gate and any(meets(min(t0, t1), max(t0, t1), j) for t0, t1 in t):
+                expected.append((i, j, d2))
+    li, pair_rows, cost = k.gate_pairs(line_r, line_a, line_cov, segs, seg_start, r, alpha, tc, ts, cov, ext, ext_n,
+                                       gate, gap)
+    assert len(expected) >= 15
+    assert list(zip(li.tolist(), pair_rows.tolist(), cost.tolist(), strict=True)) == expected
+
+    paired = np.unique(pair_rows)
+    live = k.near_rows(line_r, line_a, line_cov, segs, seg_start, r, tc, ts, cov, ext, ext_n, gate, gap, 0.0)
+    assert live[paired].all() and not live[ext_n == 0].any()
+    assert live.sum() < 0.5 * (ext_n > 0).sum()  # the far rows are most
+    # Line by line (a line's circle is its segments' span: the bound's edge is the hull test's)
+    lost = 0
+    for i in range(n_lines):
+        own = np.unique(pair_rows[li == i])
+        args = (line_r[i:i + 1], line_a[i:i + 1], line_cov[i:i + 1], segs, seg_start[i:i + 2], r, tc, ts, cov, ext,
+                ext_n, gate, gap)
+        assert k.near_rows(*args, 0.0)[own].all()
+        lost += int((k.near_rows(*args, -gap)[own] == 0).sum())
+        one = k.gate_pairs(*args[:3], segs, seg_start[i:i + 2], r, alpha, tc, ts, cov, ext, ext_n, gate, gap)
+        assert [(j, c) for _, j, c in zip(*(a.tolist() for a in one), strict=True)] == [
+            (j, c) for q, j, c in expected if q == i]
+    assert lost > 0
