@@ -19,9 +19,6 @@ import numpy as np
 _TWO_PI = 2.0 * math.pi
 # Beams per run of `carve`'s free-space test (a speed choice: the cuts are the same for any).
 CARVE_BLOCK = 32
-# Rows from which `gate_pairs` first marks the rows out of this scan's reach (`near_rows`): a
-# speed choice (the pairs are the same either way); below it, every row is looked at.
-NEAR_ROWS_FROM = 600
 
 
 def wrapped(angle):
@@ -74,16 +71,12 @@ def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr
     within ``gap`` metres of it. A line near r = 0 is compared in the writing (r, alpha)
     or (-r, alpha + pi) nearer the track's alpha. tc, ts: cos, sin of tr_a (`trig`)."""
     out_l, out_t, out_c = [], [], []
-    # A large map's rows out of every line's reach are passed over as the empty ones are
-    # (`near_rows`: 0 where none can pair; the same pairs).
-    live = near_rows(line_r, line_a, line_cov, segs, seg_start, tr_r, tc, ts, tr_cov, ext, ext_n, gate, gap,
-                     0.0) if tr_r.size >= NEAR_ROWS_FROM else ext_n
     for i in range(line_r.size):
         lc, ls = math.cos(line_a[i]), math.sin(line_a[i])
         cx, cy, reach = segments_circle(segs, seg_start[i], seg_start[i + 1])
         l00, l11 = line_cov[i, 0, 0], line_cov[i, 1, 1]
         for j in range(tr_r.size):
-            if live[j] == 0:
+            if ext_n[j] == 0:
                 continue
             c, s = tc[j], ts[j]
             cross = ls * c - lc * s
@@ -119,72 +112,6 @@ def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr
                 out_t.append(j)
                 out_c.append(d2)
     return pair_arrays(out_l, out_t, out_c)
-
-
-def near_rows(line_r, line_a, line_cov, segs, seg_start, tr_r, tc, ts, tr_cov, ext, ext_n, gate, gap, slack):
-    """(T,) intp: 1 for the rows with an extent that some line of the scan could pair with in
-    `gate_pairs`, 0 for the others (a superset of the rows it pairs: the far ones for sure).
-
-    The scan's segment end points lie in a box, centre c, half diagonal h; every line's
-    circle (`segments_circle`, centre c_i, radius rho_i) in the circle of c, radius
-    h' = max_i |c_i - c| + rho_i. A row (r, n = (cos, sin) of alpha, d = (-sin, cos), hull
-    [first, last] along d) pairs with line i only if the three tests of `gate_pairs` pass:
-
-    - the hull test: the circle's projection on d within ``gap`` of the hull; it is inside
-      [c.d - h', c.d + h'], so the row is far where that interval is more than gap away;
-    - the two bounds of d2: |near_r| <= a = sqrt(gate (cov00 + l00)) and |sin da| <= b =
-      sqrt(gate (cov11 + l11)), the line written as s (r_i, n_i) with s n_i . n >= 0. Then
-      for an end point p of line i (|n_i . p - r_i| <= e, measured here; |p| <= |c| + h):
-      |n . p - r| <= |near_r| + e + |n - s n_i| |p| <= a + e + sqrt(2) b (|c| + h) (|n - s
-      n_i| = 2 sin(da / 2) <= sqrt(2) sin da for da <= pi / 2), and |n . p - r| >= |n . c -
-      r| - h: the row is far where x = |n . c - r| - h - e > 0 and x^2 > 2 (a^2 + K^2 b^2),
-      K = sqrt(2) (|c| + h) (sqrt(u) + sqrt(v) <= sqrt(2 (u + v))), l00, l11 the scan's
-      largest.
-
-    Both with a rounding allowance of 1e-9 (1 + |c| + h') m; ``slack`` (m) widens both
-    bounds (a test's handle: 0 in `gate_pairs`). A scan with no segments pairs no row."""
-    n_rows = tr_r.size
-    live = np.zeros(n_rows, np.intp)
-    n_lines = line_r.size
-    if seg_start[n_lines] == seg_start[0]:
-        return live
-    q0, q1 = seg_start[0], seg_start[n_lines]
-    x0, y0 = segs[q0, 0, 0], segs[q0, 0, 1]
-    x1, y1 = x0, y0
-    for q in range(q0, q1):
-        for e in range(2):
-            x0, x1 = min(x0, segs[q, e, 0]), max(x1, segs[q, e, 0])
-            y0, y1 = min(y0, segs[q, e, 1]), max(y1, segs[q, e, 1])
-    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
-    half = 0.5 * math.hypot(x1 - x0, y1 - y0)
-    outer, off_line, l00, l11 = half, 0.0, 0.0, 0.0
-    for i in range(n_lines):
-        if seg_start[i + 1] == seg_start[i]:
-            continue
-        lx, ly, rho = segments_circle(segs, seg_start[i], seg_start[i + 1])
-        outer = max(outer, math.hypot(lx - cx, ly - cy) + rho)
-        lc, ls = math.cos(line_a[i]), math.sin(line_a[i])
-        for q in range(seg_start[i], seg_start[i + 1]):
-            for e in range(2):
-                off_line = max(off_line, abs(lc * segs[q, e, 0] + ls * segs[q, e, 1] - line_r[i]))
-        l00, l11 = max(l00, line_cov[i, 0, 0]), max(l11, line_cov[i, 1, 1])
-    centre = math.hypot(cx, cy)
-    tol = 1e-9 * (1.0 + centre + outer) + slack
-    lever2 = 2.0 * (centre + half) * (centre + half)
-    along_reach = outer + tol
-    across_reach = half + off_line + tol
-    for j in range(n_rows):
-        if ext_n[j] == 0:
-            continue
-        c, s = tc[j], ts[j]
-        along = cx * -s + cy * c
-        if max(along - along_reach, ext[j, 0, 0]) - min(along + along_reach, ext[j, ext_n[j] - 1, 1]) > gap:
-            continue
-        x = abs(cx * c + cy * s - tr_r[j]) - across_reach
-        if x > 0.0 and x * x > 2.0 * gate * ((tr_cov[j, 0, 0] + l00) + lever2 * (tr_cov[j, 1, 1] + l11)):
-            continue
-        live[j] = 1
-    return live
 
 
 def segments_circle(segs, start, stop):

@@ -15,7 +15,7 @@ from numba import njit
 from mapping import _linemap_kernel
 
 __all__ = ["KERNELS", "assign_dense", "line_d2", "merge_rows", "associate", "lines_agree", "seen_apart", "bookkeep",
-           "carve", "end_boxes", "near_rows", "first_at_least", "fuse", "gate_pairs", "merge_pairs", "predict", "subtract", "add_pose_term", "merge_candidates",
+           "carve", "end_boxes", "first_at_least", "fuse", "gate_pairs", "merge_pairs", "predict", "subtract", "add_pose_term", "merge_candidates",
            "mapped_lines", "widened", "extend", "carve_map", "grow", "compact", "copied", "trig", "compact_trig",
            "update_map"]
 
@@ -30,7 +30,6 @@ for _name in KERNELS:
     _namespace[_name] = njit(cache=True)(_copy)
 
 gate_pairs = _namespace["gate_pairs"]
-near_rows = _namespace["near_rows"]
 fuse = _namespace["fuse"]
 carve = _namespace["carve"]
 end_boxes = _namespace["end_boxes"]
