@@ -802,3 +802,38 @@ def test_compact_moves_the_rows_left_up_whole(kernels):
     assert left == keep.sum()
     for got, want in zip(buffers, expected, strict=True):
         assert np.array_equal(got[:left], want, equal_nan=True)
+
+
+@pytest.mark.parametrize("kernels", ["_linemap_numba", "_linemap_kernel"])
+def test_carve_passes_over_only_the_rows_beyond_the_longest_reading(kernels):
+    # `carve` skips a row whose line is at least the longest reading away from the sensor
+    # before it looks at the row's extent: a row 0.1 m short of that reading, seen through by
+    # it and its neighbours, is still cut; rows at and just beyond it are not.
+    import importlib
+
+    carve = importlib.import_module(f"mapping.{kernels}").carve
+    angles = ANGLES - math.pi / 2
+    ox, oy, theta = 1.0, 2.0, 0.3
+    k0 = 200
+    bearing = angles[k0] + theta
+    longest = 8.0
+    ranges = np.full(angles.size, 3.0)
+    ranges[k0 - 4:k0 + 5] = longest
+    rows = []
+    for distance in (longest - 0.1, longest, longest + 0.01, longest + 3.0):
+        n = np.array([math.cos(bearing), math.sin(bearing)])
+        r = float(n @ (ox, oy)) + distance
+        rows.append((r, bearing))
+    r = np.array([a for a, _ in rows])
+    alpha = np.array([b for _, b in rows])
+    tc, ts = np.cos(alpha), np.sin(alpha)
+    t_o = -ox * ts + oy * tc
+    ext = np.full((len(rows), 2, 2), np.nan)
+    ext[:, 0, 0], ext[:, 0, 1] = t_o - 2.0, t_o + 2.0
+    ext_n = np.ones(len(rows), np.intp)
+    cov = np.tile(np.diag([1e-6, 1e-8]), (len(rows), 1, 1))
+    mapped = np.ones(len(rows), bool)
+    cut_rows, lo, hi = carve(ranges, angles, ox, oy, theta, r, alpha, tc, ts, cov, ext, ext_n, mapped, 0.01, 3.0,
+                             1e-6, 1e-7, 3, 32)
+    assert set(cut_rows.tolist()) == {0}
+    assert cut_rows.size >= 3 and (lo < hi).all()
