@@ -275,10 +275,6 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n,
             continue
         ca, sa = tc[j], ts[j]
         offset = tr_r[j] - ox * ca - oy * sa
-        # A line beyond reach whatever the extent (the test below, beside^2 >= 0): its row's
-        # extent is not read (a dormant row's is mostly out of cache).
-        if offset * offset >= reach * reach or abs(offset) < 1e-6:
-            continue
         t_o = -ox * sa + oy * ca
         lo_all, hi_all = ext[j, 0, 0], ext[j, ext_n[j] - 1, 1]
         beside = t_o - min(max(t_o, lo_all), hi_all)

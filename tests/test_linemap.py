@@ -806,9 +806,9 @@ def test_compact_moves_the_rows_left_up_whole(kernels):
 
 @pytest.mark.parametrize("kernels", ["_linemap_numba", "_linemap_kernel"])
 def test_carve_passes_over_only_the_rows_beyond_the_longest_reading(kernels):
-    # `carve` skips a row whose line is at least the longest reading away from the sensor
-    # before it looks at the row's extent: a row 0.1 m short of that reading, seen through by
-    # it and its neighbours, is still cut; rows at and just beyond it are not.
+    # `carve` skips a row out of the longest reading's reach: a row whose line is 0.1 m short
+    # of that reading, seen through by it and its neighbours, is still cut; rows at and just
+    # beyond it are not.
     import importlib
 
     carve = importlib.import_module(f"mapping.{kernels}").carve
