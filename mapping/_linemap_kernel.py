@@ -49,16 +49,44 @@ def pair_arrays(first, second, cost):
     return a, b, c
 
 
-def line_d2(r_x, a_x, cov_x, r_y, a_y, cov_y):
-    """Squared Mahalanobis distance of line x's (r, alpha) from line y's, their 2x2
-    covariances summed, x written as (r, alpha) or (-r, alpha + pi), whichever is nearer y's
-    alpha (a line near r = 0 has both writings)."""
+def nearer(r_x, a_x, r_y, a_y):
+    """(dr, dalpha, sign) of line x (r m, alpha rad) from line y, x written as (r, alpha)
+    (sign 1) or (-r, alpha + pi) (sign -1), whichever is nearer y's alpha."""
     da = wrapped(a_x - a_y)
     sign = 1.0
     flipped = wrapped(a_x + math.pi - a_y)
     if abs(flipped) < abs(da):
         da, sign = flipped, -1.0
-    dr = sign * r_x - r_y
+    return sign * r_x - r_y, da, sign
+
+
+def fused(r_old, a_old, p00, p01, p11, r_x, a_x, q00, q01, q11):
+    """(r, alpha, c00, c01, c11): a row's line (r_old m, a_old rad, covariance [[p00, p01],
+    [p01, p11]]) updated in the Kalman manner by line x (r_x, a_x, covariance [[q00, q01],
+    [q01, q11]]) in its writing nearer a_old (`nearer`); the result with r >= 0, alpha in
+    (-pi, pi] and a symmetric covariance."""
+    dr, da, sign = nearer(r_x, a_x, r_old, a_old)
+    s00, s01, s11 = p00 + q00, p01 + sign * q01, p11 + q11
+    det = s00 * s11 - s01 * s01
+    i00, i01, i11 = s11 / det, -s01 / det, s00 / det
+    g00, g01 = p00 * i00 + p01 * i01, p00 * i01 + p01 * i11
+    g10, g11 = p01 * i00 + p11 * i01, p01 * i01 + p11 * i11
+    r_new = r_old + g00 * dr + g01 * da
+    a_new = a_old + g10 * dr + g11 * da
+    c00 = p00 - (g00 * p00 + g01 * p01)
+    c01 = 0.5 * ((p01 - (g00 * p01 + g01 * p11)) + (p01 - (g10 * p00 + g11 * p01)))
+    c11 = p11 - (g10 * p01 + g11 * p11)
+    if r_new < 0:
+        r_new, a_new, c01 = -r_new, a_new + math.pi, -c01
+    a_new = math.pi - (math.pi - a_new) % _TWO_PI
+    return r_new, a_new, c00, c01, c11
+
+
+def line_d2(r_x, a_x, cov_x, r_y, a_y, cov_y):
+    """Squared Mahalanobis distance of line x's (r, alpha) from line y's, their 2x2
+    covariances summed, x written as (r, alpha) or (-r, alpha + pi), whichever is nearer y's
+    alpha (a line near r = 0 has both writings)."""
+    dr, da, sign = nearer(r_x, a_x, r_y, a_y)
     s00 = cov_y[0, 0] + cov_x[0, 0]
     s01 = cov_y[0, 1] + sign * cov_x[0, 1]
     s11 = cov_y[1, 1] + cov_x[1, 1]
@@ -162,28 +190,9 @@ def fuse(li, rows, line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov
         i, j = li[k], rows[k]
         r_old, a_old = tr_r[j], tr_a[j]
         if kalman:
-            da = wrapped(line_a[i] - a_old)
-            sign = 1.0
-            flipped = wrapped(line_a[i] + math.pi - a_old)
-            if abs(flipped) < abs(da):
-                da, sign = flipped, -1.0
-            dr = sign * line_r[i] - r_old
-            p00, p01, p11 = tr_cov[j, 0, 0], tr_cov[j, 0, 1], tr_cov[j, 1, 1]
-            s00, s01, s11 = p00 + line_cov[i, 0, 0], p01 + sign * line_cov[i, 0, 1], p11 + line_cov[i, 1, 1]
-            det = s00 * s11 - s01 * s01
-            i00, i01, i11 = s11 / det, -s01 / det, s00 / det
-            g00, g01 = p00 * i00 + p01 * i01, p00 * i01 + p01 * i11
-            g10, g11 = p01 * i00 + p11 * i01, p01 * i01 + p11 * i11
-            r_new = r_old + g00 * dr + g01 * da
-            a_new = a_old + g10 * dr + g11 * da
-            c00 = p00 - (g00 * p00 + g01 * p01)
-            c01 = p01 - (g00 * p01 + g01 * p11)
-            c10 = p01 - (g10 * p00 + g11 * p01)
-            c11 = p11 - (g10 * p01 + g11 * p11)
-            c01 = 0.5 * (c01 + c10)
-            if r_new < 0:
-                r_new, a_new, c01 = -r_new, a_new + math.pi, -c01
-            a_new = math.pi - (math.pi - a_new) % _TWO_PI
+            r_new, a_new, c00, c01, c11 = fused(r_old, a_old, tr_cov[j, 0, 0], tr_cov[j, 0, 1], tr_cov[j, 1, 1],
+                                                line_r[i], line_a[i], line_cov[i, 0, 0], line_cov[i, 0, 1],
+                                                line_cov[i, 1, 1])
             tr_r[j], tr_a[j] = r_new, a_new
             tr_cov[j, 0, 0], tr_cov[j, 0, 1], tr_cov[j, 1, 0], tr_cov[j, 1, 1] = c00, c01, c01, c11
         a_new = tr_a[j]
@@ -678,26 +687,8 @@ def merge_rows(a, b, cost, ids, r, alpha, cov, ext, ext_n, hits, misses, last_se
             continue
         r_old, a_old = r[keep], alpha[keep]
         dr_, da_ = r[drop], alpha[drop]
-        da = wrapped(da_ - a_old)
-        sign = 1.0
-        flipped = wrapped(da_ + math.pi - a_old)
-        if abs(flipped) < abs(da):
-            da, sign = flipped, -1.0
-        dr = sign * dr_ - r_old
-        p00, p01, p11 = cov[keep, 0, 0], cov[keep, 0, 1], cov[keep, 1, 1]
-        s00, s01, s11 = p00 + cov[drop, 0, 0], p01 + sign * cov[drop, 0, 1], p11 + cov[drop, 1, 1]
-        det = s00 * s11 - s01 * s01
-        i00, i01, i11 = s11 / det, -s01 / det, s00 / det
-        g00, g01 = p00 * i00 + p01 * i01, p00 * i01 + p01 * i11
-        g10, g11 = p01 * i00 + p11 * i01, p01 * i01 + p11 * i11
-        r_new = r_old + g00 * dr + g01 * da
-        a_new = a_old + g10 * dr + g11 * da
-        c00 = p00 - (g00 * p00 + g01 * p01)
-        c01 = 0.5 * ((p01 - (g00 * p01 + g01 * p11)) + (p01 - (g10 * p00 + g11 * p01)))
-        c11 = p11 - (g10 * p01 + g11 * p11)
-        if r_new < 0:
-            r_new, a_new, c01 = -r_new, a_new + math.pi, -c01
-        a_new = math.pi - (math.pi - a_new) % _TWO_PI
+        r_new, a_new, c00, c01, c11 = fused(r_old, a_old, cov[keep, 0, 0], cov[keep, 0, 1], cov[keep, 1, 1], dr_, da_,
+                                            cov[drop, 0, 0], cov[drop, 0, 1], cov[drop, 1, 1])
         r[keep], alpha[keep] = r_new, a_new
         cov[keep, 0, 0], cov[keep, 0, 1], cov[keep, 1, 0], cov[keep, 1, 1] = c00, c01, c01, c11
         dx, dy = -math.sin(a_new), math.cos(a_new)
