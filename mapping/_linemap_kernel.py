@@ -245,22 +245,6 @@ def first_at_least(angles, value, per_rad):
     return i
 
 
-def kept_run(run, min_rays, row, run_t, run_h, found_rows, found_lo, found_hi, n_found):
-    """`carve`'s run of ``run`` adjacent rays through ``row`` has ended: its cuts (run_t[q]
-    to run_h[q], metres along the row's line) appended to the first ``n_found`` of
-    found_rows, found_lo, found_hi if the run has at least ``min_rays`` rays. Returns the
-    three buffers (grown where they lacked room) and the new count."""
-    if run < min_rays:
-        return found_rows, found_lo, found_hi, n_found
-    need = n_found + run
-    found_rows = _with_room(found_rows, n_found, need)
-    found_lo = _with_room(found_lo, n_found, need)
-    found_hi = _with_room(found_hi, n_found, need)
-    for q in range(run):
-        found_rows[n_found + q], found_lo[n_found + q], found_hi[n_found + q] = row, run_t[q], run_h[q]
-    return found_rows, found_lo, found_hi, need
-
-
 def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, mapped,
           sigma, sigmas, pose_var_xy, pose_var_theta, min_rays, block):
     """The cuts of this scan's rays in the mapped rows' extents: (row, lo, hi) triples.
@@ -275,7 +259,7 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n,
     block: with block > 0, the beams go in runs of ``block`` (`end_boxes`), and a run none of
     whose readings ends beyond a row's line (seen from the sensor) is passed over for that
     row without a look at its beams; the same cuts as ``block`` = 0 (every beam looked at)."""
-    found_rows, found_lo, found_hi, n_found = np.empty(16, np.int64), np.empty(16), np.empty(16), 0
+    out_row, out_lo, out_hi = [], [], []
     reach, longest = 0.0, 0.0  # m: the longest reading, the longest finite one
     for k in range(ranges.size):
         if ranges[k] > reach:
@@ -327,8 +311,11 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n,
                     near = ca * (boxes[b, 0] if ca > 0.0 else boxes[b, 1]) + sa * (boxes[b, 2] if sa > 0.0 else boxes[b, 3])
                     skip = not near < tr_r[j] + beyond_tol
                 if skip:  # no ray of these through: the run so far ends
-                    found_rows, found_lo, found_hi, n_found = kept_run(run, min_rays, j, run_t, run_h, found_rows, found_lo,
-                                                                            found_hi, n_found)
+                    if run >= min_rays:
+                        for q in range(run):
+                            out_row.append(j)
+                            out_lo.append(run_t[q])
+                            out_hi.append(run_h[q])
                     run = 0
                     k = k_end
                     continue
@@ -351,8 +338,11 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n,
                                 through = rng - dist > margin
                                 break
                 if not through:
-                    found_rows, found_lo, found_hi, n_found = kept_run(run, min_rays, j, run_t, run_h, found_rows, found_lo,
-                                                                            found_hi, n_found)
+                    if run >= min_rays:
+                        for q in range(run):
+                            out_row.append(j)
+                            out_lo.append(run_t[q])
+                            out_hi.append(run_h[q])
                     run = 0
                     continue
                 cut_lo, cut_hi = t, t
@@ -375,10 +365,17 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n,
                 run_h[run] = cut_hi
                 run += 1
             k = k_end
-        found_rows, found_lo, found_hi, n_found = kept_run(run, min_rays, j, run_t, run_h, found_rows, found_lo,
-                                                                found_hi, n_found)
+        if run >= min_rays:
+            for q in range(run):
+                out_row.append(j)
+                out_lo.append(run_t[q])
+                out_hi.append(run_h[q])
         run = 0
-    return found_rows[:n_found], found_lo[:n_found], found_hi[:n_found]
+    n = len(out_row)
+    rows, lo, hi = np.empty(n, np.int64), np.empty(n), np.empty(n)
+    for k in range(n):
+        rows[k], lo[k], hi[k] = out_row[k], out_lo[k], out_hi[k]
+    return rows, lo, hi
 
 
 def subtract(ext, ext_n, cut_rows, cut_lo, cut_hi, out, out_n, min_piece):
