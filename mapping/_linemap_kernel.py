@@ -299,31 +299,29 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n,
             k_first = max(first_at_least(angles, min(b0, b1), per_rad) - 1, 0)
             k_last = min(first_at_least(angles, max(b0, b1), per_rad) + 1, n_rays)
         run = 0
+        # One beam a step; a run of beams the box test passes over is one step, a ray not
+        # through; the step at k_last ends the row. A ray not through ends the run so far.
         k = k_first
-        while k < k_last:
-            k_end = min((k // block + 1) * block, k_last) if block > 0 else k_last
-            if block > 0:
-                b = k // block
-                if offset > 0.0:  # a reading ends beyond the line: n . p > r (the box's corner furthest along n)
-                    far = ca * (boxes[b, 1] if ca > 0.0 else boxes[b, 0]) + sa * (boxes[b, 3] if sa > 0.0 else boxes[b, 2])
-                    skip = not far > tr_r[j] - beyond_tol
-                else:
-                    near = ca * (boxes[b, 0] if ca > 0.0 else boxes[b, 1]) + sa * (boxes[b, 2] if sa > 0.0 else boxes[b, 3])
-                    skip = not near < tr_r[j] + beyond_tol
-                if skip:  # no ray of these through: the run so far ends
-                    if run >= min_rays:
-                        for q in range(run):
-                            out_row.append(j)
-                            out_lo.append(run_t[q])
-                            out_hi.append(run_h[q])
-                    run = 0
-                    k = k_end
-                    continue
-            for kk in range(k, k_end):
-                through = False
-                rng = ranges[kk]
-                if math.isfinite(rng):
-                    ux, uy = ray_x[kk], ray_y[kk]
+        block_end = k_first  # the beams before it are in runs already tested
+        while k <= k_last:
+            through = False
+            k_next = k + 1
+            if k < k_last:
+                skipped = False
+                if block > 0 and k >= block_end:
+                    block_end = min((k // block + 1) * block, k_last)
+                    b = k // block
+                    if offset > 0.0:  # a reading ends beyond the line: n . p > r (the box's corner furthest along n)
+                        far = ca * (boxes[b, 1] if ca > 0.0 else boxes[b, 0]) + sa * (boxes[b, 3] if sa > 0.0 else boxes[b, 2])
+                        skipped = not far > tr_r[j] - beyond_tol
+                    else:
+                        near = ca * (boxes[b, 0] if ca > 0.0 else boxes[b, 1]) + sa * (boxes[b, 2] if sa > 0.0 else boxes[b, 3])
+                        skipped = not near < tr_r[j] + beyond_tol
+                    if skipped:
+                        k_next = block_end
+                rng = ranges[k]
+                if not skipped and math.isfinite(rng):
+                    ux, uy = ray_x[k], ray_y[k]
                     nu = ca * ux + sa * uy
                     dist = offset / nu if nu != 0.0 else -1.0
                     if dist > 0.0 and rng - dist > base_margin:
@@ -337,40 +335,35 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n,
                                 margin = sigmas * math.sqrt(sigma * sigma + (var_line + var_pose) / (nu * nu))
                                 through = rng - dist > margin
                                 break
-                if not through:
-                    if run >= min_rays:
-                        for q in range(run):
-                            out_row.append(j)
-                            out_lo.append(run_t[q])
-                            out_hi.append(run_h[q])
-                    run = 0
+            if not through:
+                if run >= min_rays:
+                    for q in range(run):
+                        out_row.append(j)
+                        out_lo.append(run_t[q])
+                        out_hi.append(run_h[q])
+                run = 0
+                k = k_next
+                continue
+            cut_lo, cut_hi = t, t
+            for nb in (k - 1, k + 1):
+                if nb < 0 or nb >= n_rays:
                     continue
-                cut_lo, cut_hi = t, t
-                for nb in (kk - 1, kk + 1):
-                    if nb < 0 or nb >= n_rays:
-                        continue
-                    nv = ca * ray_x[nb] + sa * ray_y[nb]
-                    if nv == 0.0:
-                        continue
-                    s_nb = offset / nv
-                    if s_nb <= 0.0:
-                        continue
-                    halfway = 0.5 * (t + t_o + s_nb * (-sa * ray_x[nb] + ca * ray_y[nb]))
-                    cut_lo, cut_hi = min(cut_lo, halfway), max(cut_hi, halfway)
-                if cut_lo == t:
-                    cut_lo = t - max(cut_hi - t, 0.05)
-                if cut_hi == t:
-                    cut_hi = t + max(t - cut_lo, 0.05)
-                run_t[run] = cut_lo
-                run_h[run] = cut_hi
-                run += 1
-            k = k_end
-        if run >= min_rays:
-            for q in range(run):
-                out_row.append(j)
-                out_lo.append(run_t[q])
-                out_hi.append(run_h[q])
-        run = 0
+                nv = ca * ray_x[nb] + sa * ray_y[nb]
+                if nv == 0.0:
+                    continue
+                s_nb = offset / nv
+                if s_nb <= 0.0:
+                    continue
+                halfway = 0.5 * (t + t_o + s_nb * (-sa * ray_x[nb] + ca * ray_y[nb]))
+                cut_lo, cut_hi = min(cut_lo, halfway), max(cut_hi, halfway)
+            if cut_lo == t:
+                cut_lo = t - max(cut_hi - t, 0.05)
+            if cut_hi == t:
+                cut_hi = t + max(t - cut_lo, 0.05)
+            run_t[run] = cut_lo
+            run_h[run] = cut_hi
+            run += 1
+            k = k_next
     n = len(out_row)
     rows, lo, hi = np.empty(n, np.int64), np.empty(n), np.empty(n)
     for k in range(n):
