@@ -21,6 +21,7 @@ from service.benchmark.tracking import (
     furnished_tracking_config,
     identity_stats,
     line_walls,
+    lines_in_world,
     live_map,
     map_in_scan_frame,
     map_on_line_rays,
@@ -264,6 +265,23 @@ def test_segments_ray_errors_equal_the_full_cast():
     assert (tally.lines, tally.segments, tally.scans) == (7, 9, 1)
 
 
+def test_a_scans_lines_in_the_world_cast_from_its_pose_are_its_own_cast():
+    ranges, angles, _ = _two_wall_scan()
+    ranges = ranges + np.random.default_rng(2).normal(0, 0.01, 100)
+    lines = [_line(ranges, angles, range(0, 60)), _line(ranges, angles, range(60, 100))]
+    pose = np.array([-3.0, 2.5, -2.0])
+    world = lines_in_world(lines, pose)
+    assert world.shape == (2, 2, 2)
+    want, want_valid = ray_errors(ranges, angles, lines, 30.0)
+    got, got_valid = segments_ray_errors(ranges, angles, world, pose, 30.0)
+    np.testing.assert_array_equal(got_valid, want_valid)
+    np.testing.assert_allclose(got, want, atol=1e-9)
+    # The floor's cast: a neighbour scan's lines placed 20 cm off in the scan frame.
+    off, _ = segments_ray_errors(ranges, angles, lines_in_world(lines, compose(pose, (0.0, 0.2, 0.0))), pose, 30.0)
+    assert np.nanmax(np.abs(off - want)) > 0.1
+    assert lines_in_world([], pose).shape == (0, 2, 2)
+
+
 def test_the_map_on_the_lines_rays_leaves_out_clutter_no_line_explains():
     # A person (beams 20..29) 1 m in front of wall 1; the lines skip those beams, the map does not.
     ranges, angles, _ = _two_wall_scan()
@@ -303,6 +321,11 @@ def test_real_bars_judge_the_odometry_prior_against_raw_odometry_and_the_map_aga
                        live_tally=lines_tally, live_on_lines_tally=on_lines,
                        update_times={"odom+lines": [0.2e-3] * 3 + [0.5e-3] * 2})  # median 0.2 ms: passes
     assert [ok for _, _, ok in real_bars(res)] == [True] * 11
+    assert not any("previous scan" in text for _, text, _ in real_bars(res))  # no floor measured: none said
+    res.floor_tally = res.floor_on_lines_tally = on_lines
+    texts = [text for _, text, _ in real_bars(res)]
+    assert sum("the previous scan's own lines at these poses, no map: " in t for t in texts) == 4  # the RMSE bars
+    assert [ok for _, _, ok in real_bars(res)] == [True] * 11  # information: no verdict changes
     res.rpe["odom+lines"] = (np.full(5, 0.021), np.full(5, 0.004), travelled)  # 0.525x: above the bar
     res.map_tally = res.map_on_lines_tally = empty_map  # a final map no ray meets: f 0, no RMSE
     res.update_times = {"odom+lines": [0.2e-3] * 2 + [0.5e-3] * 3}  # median 0.5 ms: above the bar
@@ -428,12 +451,18 @@ def test_real_run_on_a_few_scans_of_a_log(shared_data):
     assert res.live_on_lines_tally.valid == res.lines_tally.hits
     assert res.live_on_lines_tally.hits <= res.live_tally.hits
     assert res.live_tally.hits < res.map_tally.hits  # the first scan's live map is empty (nothing confirmed)
+    assert res.floor_tally.scans == res.floor_on_lines_tally.scans == 3  # every scan but the first
+    assert 0 < res.floor_on_lines_tally.valid <= res.lines_tally.hits
+    assert res.floor_tally.summary()["rmse_mm"] > res.lines_tally.summary()["rmse_mm"]  # a neighbour is not the scan
     text = format_tracking_real([res], ["x.bin (a device capture: no poses)"])
     assert "| intel-lab.clf.gz | odom+lines | 3 |" in text and "| intel-lab.clf.gz | odometry | 3 |" in text
     assert "| intel-lab.clf.gz | map (final, corrected poses), all rays | 4 |" in text
     assert "| intel-lab.clf.gz | map (final, corrected poses), the lines' rays | 4 |" in text
     assert "| intel-lab.clf.gz | map (live: right after each scan), all rays | 4 |" in text
     assert "| intel-lab.clf.gz | map (live: right after each scan), the lines' rays | 4 |" in text
+    assert "| intel-lab.clf.gz | the previous scan's lines (no map: the data's floor), all rays | 3 |" in text
+    assert "| intel-lab.clf.gz | the previous scan's lines (no map: the data's floor), the lines' rays | 3 |" in text
+    assert "the previous scan's own lines at these poses, no map: " in bars[2][1]  # beside the map's RMSE
     assert "Not applicable: x.bin (a device capture: no poses)." in text
     assert "| time per scan, one pass (intel-lab.clf.gz) | median (ms) |" in text
     assert "| LineMapper.update, odom+lines | " in text and "| LineMapper.update, lines |" not in text

@@ -328,11 +328,15 @@ def plot_tracking(synthetic, real=(), path: str | Path = "tracking.png", furnish
         ax = axes[row, 2]
         m, on, ln = r.map_tally.summary(), r.map_on_lines_tally.summary(), r.lines_tally.summary()
         lv, lvon = r.live_tally.summary(), r.live_on_lines_tally.summary()
-        ax.bar(range(5), [m["rmse_mm"], on["rmse_mm"], lv["rmse_mm"], lvon["rmse_mm"], ln["rmse_mm"]],
-               color=["tab:green", "tab:olive", "tab:blue", "tab:cyan", "0.5"])
-        ax.set_xticks(range(5), [f"final map,\nall rays\nf {m['f']:.3f}", f"final map,\nthe lines' rays\nf {on['f']:.3f}",
+        fl, flon = r.floor_tally.summary(), r.floor_on_lines_tally.summary()
+        ax.bar(range(7), [m["rmse_mm"], on["rmse_mm"], lv["rmse_mm"], lvon["rmse_mm"], fl["rmse_mm"], flon["rmse_mm"],
+                          ln["rmse_mm"]],
+               color=["tab:green", "tab:olive", "tab:blue", "tab:cyan", "tab:red", "salmon", "0.5"])
+        ax.set_xticks(range(7), [f"final map,\nall rays\nf {m['f']:.3f}", f"final map,\nthe lines' rays\nf {on['f']:.3f}",
                                  f"live map,\nall rays\nf {lv['f']:.3f}", f"live map,\nthe lines' rays\nf {lvon['f']:.3f}",
-                                 f"per-scan lines\nf {ln['f']:.3f}"], fontsize=6)
+                                 f"floor: previous\nscan's lines,\nall rays f {fl['f']:.3f}",
+                                 f"floor: previous\nscan's lines,\nthe lines' rays f {flon['f']:.3f}",
+                                 f"per-scan lines\nf {ln['f']:.3f}"], fontsize=5)
         ax.set_ylabel("ray-cast RMSE (mm)")
         ax.set_title(f"{r.name}: map consistency at the corrected poses", fontsize=9)
         row += 1

@@ -416,7 +416,11 @@ def format_tracking_real(results, skipped: Sequence[str] = ()) -> str:
             "The *live* rows, a second view with verdicts of their own: the same map as published right after each "
             "scan was added (what a subscriber sees at that moment: confirmed and dormant tracks, not yet carved by the "
             "later scans, a wall seen once not yet confirmed), ray cast from that scan at its corrected pose; only "
-            "its tracks within the laser's maximum range of the sensor are cast.", "",
+            "its tracks within the laser's maximum range of the sensor are cast. "
+            "The *data's floor* rows (information, no bar): every scan but the first against the previous scan's own "
+            "lines placed at its corrected pose: no map and no fusion, the nearest scan in time, so what they miss "
+            "is the data's own: the corrected poses' error between neighbouring scans and what one step of "
+            "viewpoint hides or shows. Any map built at these poses inherits it.", "",
             "| log | what | scans | ray-cast RMSE (mm) | f | rays \\|dr\\| > 0.5 m per scan | "
             "RMSE of \\|dr\\| <= 0.5 m (mm) | segments/scan | map lines |", "|---|---|---|---|---|---|---|---|---|"]
     for r in applicable:
@@ -424,6 +428,9 @@ def format_tracking_real(results, skipped: Sequence[str] = ()) -> str:
                             ("map (final, corrected poses), the lines' rays", r.map_on_lines_tally),
                             ("map (live: right after each scan), all rays", r.live_tally),
                             ("map (live: right after each scan), the lines' rays", r.live_on_lines_tally),
+                            ("the previous scan's lines (no map: the data's floor), all rays", r.floor_tally),
+                            ("the previous scan's lines (no map: the data's floor), the lines' rays",
+                             r.floor_on_lines_tally),
                             ("per-scan lines", r.lines_tally)):
             s = tally.summary()
             out.append(f"| {r.name} | {what} | {s['scans']} | {cell(s['rmse_mm'], '{:.1f}')} | {cell(s['f'], '{:.3f}')} | "

@@ -306,6 +306,17 @@ def map_in_scan_frame(map_lines, pose) -> list[PlacedLine]:
     return out
 
 
+def lines_in_world(lines, pose) -> np.ndarray:
+    """(S, 2, 2) end points (metres, world frame) of every segment of ``lines`` (`mapping.Line`,
+    scan frame) of a scan whose pose in the world is ``pose`` (x m, y m, theta rad)."""
+    from mapping.raycast import segment_end_points
+
+    starts, ends = segment_end_points(lines)
+    x, y, theta = (float(v) for v in pose)
+    c, s = math.cos(theta), math.sin(theta)
+    return np.stack([starts, ends], axis=1) @ np.array([[c, s], [-s, c]]) + (x, y)
+
+
 def segments_ray_errors(ranges: np.ndarray, angles: np.ndarray, world_segments: np.ndarray, pose,
                         max_range: float) -> tuple[np.ndarray, np.ndarray]:
     """:func:`service.benchmark.real_logs.ray_errors` of world-frame segments ((S, 2, 2) end
@@ -479,7 +490,11 @@ class RealTracking:
     share of them the map meets: :func:`map_on_line_rays`); ``live_tally`` /
     ``live_on_lines_tally`` the same two of the *live* map (the trusted-pose mapper's map right
     after each scan was added, ray cast from that scan: what a subscriber sees then; its tracks
-    within the laser's reach, :func:`live_map`);
+    within the laser's reach, :func:`live_map`); ``floor_tally`` / ``floor_on_lines_tally`` the
+    same two of the previous scan's own lines placed at its corrected pose, from every scan
+    but the first: no map, no fusion, the scan next in time, so what they miss is the data's
+    own (the corrected poses' error between neighbouring scans, what one step of viewpoint
+    hides or shows): a floor for any map built at those poses;
     ``update_times`` {"odom+lines": [s]} and ``extract_times`` [s], per scan of the timed pass
     (:func:`run_real_tracking`)."""
 
@@ -495,6 +510,8 @@ class RealTracking:
     map_on_lines_tally: ConsistencyTally = field(default_factory=ConsistencyTally)
     live_tally: ConsistencyTally = field(default_factory=ConsistencyTally)
     live_on_lines_tally: ConsistencyTally = field(default_factory=ConsistencyTally)
+    floor_tally: ConsistencyTally = field(default_factory=ConsistencyTally)
+    floor_on_lines_tally: ConsistencyTally = field(default_factory=ConsistencyTally)
     map_lines: int = 0
     update_times: dict = field(default_factory=dict)
     extract_times: list = field(default_factory=list)
@@ -613,6 +630,13 @@ def run_real_tracking(logs: Sequence[PoseLog], progress: bool = True, mapper_par
                                                           log.max_range)
                 res.live_tally.add_cast(live_dr, live_valid, len(live), len(live.segments))
                 res.live_on_lines_tally.add_cast(*map_on_line_rays(live_dr, dr), len(live), len(live.segments))
+                if i:
+                    before = lines_in_world(lines_of[i - 1], truth[i - 1])
+                    floor_dr, floor_valid = segments_ray_errors(scan.ranges, scan.angles, before, truth[i],
+                                                                log.max_range)
+                    res.floor_tally.add_cast(floor_dr, floor_valid, len(lines_of[i - 1]), len(before))
+                    res.floor_on_lines_tally.add_cast(*map_on_line_rays(floor_dr, dr), len(lines_of[i - 1]),
+                                                      len(before))
                 bar.update(1)
             final = mappers["log"].map_lines()
             res.map_lines = len(final)
@@ -673,21 +697,34 @@ def real_bars(res: RealTracking) -> list[tuple[str, str, bool | str | None]]:
                     + (f"{ratio:.3f}x" if not math.isnan(ratio) else "no ratio (raw odometry's median is 0)"),
                     None if math.isnan(ratio) else ratio <= BARS["rpe_ratio"]))
     ln = res.lines_tally.summary()
-    out += _map_bars(res.name, "map", res.map_tally, ln)
-    out += _on_lines_bars(res.name, "map", res.map_on_lines_tally, ln)
-    out += _map_bars(res.name, LIVE_MAP, res.live_tally, ln)
-    out += _on_lines_bars(res.name, LIVE_MAP, res.live_on_lines_tally, ln)
+    floor, floor_on = res.floor_tally.summary(), res.floor_on_lines_tally.summary()
+    out += _map_bars(res.name, "map", res.map_tally, ln, floor)
+    out += _on_lines_bars(res.name, "map", res.map_on_lines_tally, ln, floor_on)
+    out += _map_bars(res.name, LIVE_MAP, res.live_tally, ln, floor)
+    out += _on_lines_bars(res.name, LIVE_MAP, res.live_on_lines_tally, ln, floor_on)
     name, text, ok = _update_bar("odometry prior", res.update_times.get("odom+lines", ()))
     out.append((f"{res.name}: {name}", text, ok))
     return out
 
 
-def _map_bars(log: str, what: str, tally: ConsistencyTally, ln: dict) -> list[tuple[str, str, bool | None]]:
-    """The RMSE and f bars of the map ``tally`` over every valid ray against the lines' ``ln``."""
+def _floor_text(floor: dict | None, ln: dict) -> str:
+    """What the previous scan's lines at the corrected poses (the data's floor, ``floor``, a
+    tally's summary) give against the lines' ``ln``: "" when not measured."""
+    if not floor or not floor.get("scans") or not ln["rmse_mm"] > 0:
+        return ""
+    return (f" (the previous scan's own lines at these poses, no map: {_fmt(floor['rmse_mm'], '{:.1f}')} mm = "
+            f"{_fmt(floor['rmse_mm'] / ln['rmse_mm'])}x)")
+
+
+def _map_bars(log: str, what: str, tally: ConsistencyTally, ln: dict,
+              floor: dict | None = None) -> list[tuple[str, str, bool | None]]:
+    """The RMSE and f bars of the map ``tally`` over every valid ray against the lines' ``ln``;
+    the RMSE's text also gives the data's floor (``floor``, :func:`_floor_text`)."""
     m = tally.summary()
     ratio = m["rmse_mm"] / ln["rmse_mm"] if ln["rmse_mm"] > 0 else math.nan
     out = [(f"{log}: {what} ray-cast RMSE <= {BARS['map_rmse_ratio']:g} x the per-scan lines'",
-            f"{_fmt(m['rmse_mm'], '{:.1f}')} / {_fmt(ln['rmse_mm'], '{:.1f}')} mm = {_fmt(ratio)}x",
+            f"{_fmt(m['rmse_mm'], '{:.1f}')} / {_fmt(ln['rmse_mm'], '{:.1f}')} mm = {_fmt(ratio)}x"
+            + _floor_text(floor, ln),
             None if math.isnan(ratio) else ratio <= BARS["map_rmse_ratio"])]
     ratio = m["f"] / ln["f"] if ln["f"] > 0 else math.nan
     out.append((f"{log}: {what} f >= {BARS['map_f_ratio']:g} x the per-scan lines'",
@@ -696,13 +733,16 @@ def _map_bars(log: str, what: str, tally: ConsistencyTally, ln: dict) -> list[tu
     return out
 
 
-def _on_lines_bars(log: str, what: str, tally: ConsistencyTally, ln: dict) -> list[tuple[str, str, bool | None]]:
-    """The RMSE and f bars of the map ``tally`` on the rays the scan's lines explain."""
+def _on_lines_bars(log: str, what: str, tally: ConsistencyTally, ln: dict,
+                   floor: dict | None = None) -> list[tuple[str, str, bool | None]]:
+    """The RMSE and f bars of the map ``tally`` on the rays the scan's lines explain; the RMSE's
+    text also gives the data's floor on those rays (``floor``, :func:`_floor_text`)."""
     s = tally.summary()
     ratio = s["rmse_mm"] / ln["rmse_mm"] if ln["rmse_mm"] > 0 else math.nan
     return [(f"{log}: {what} ray-cast RMSE on the rays the scan's lines explain <= {BARS['map_rmse_ratio']:g} x "
              "the lines' (same rays)",
-             f"{_fmt(s['rmse_mm'], '{:.1f}')} / {_fmt(ln['rmse_mm'], '{:.1f}')} mm = {_fmt(ratio)}x",
+             f"{_fmt(s['rmse_mm'], '{:.1f}')} / {_fmt(ln['rmse_mm'], '{:.1f}')} mm = {_fmt(ratio)}x"
+             + _floor_text(floor, ln),
              None if math.isnan(ratio) else ratio <= BARS["map_rmse_ratio"]),
             (f"{log}: {what} f on the rays the scan's lines explain >= {BARS['map_f_ratio']:g} x the lines' "
              "(1 there)",
