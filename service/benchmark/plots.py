@@ -332,11 +332,12 @@ def plot_tracking(synthetic, real=(), path: str | Path = "tracking.png", furnish
         ax.bar(range(7), [m["rmse_mm"], on["rmse_mm"], lv["rmse_mm"], lvon["rmse_mm"], fl["rmse_mm"], flon["rmse_mm"],
                           ln["rmse_mm"]],
                color=["tab:green", "tab:olive", "tab:blue", "tab:cyan", "tab:red", "salmon", "0.5"])
-        ax.set_xticks(range(7), [f"final map,\nall rays\nf {m['f']:.3f}", f"final map,\nthe lines' rays\nf {on['f']:.3f}",
-                                 f"live map,\nall rays\nf {lv['f']:.3f}", f"live map,\nthe lines' rays\nf {lvon['f']:.3f}",
-                                 f"floor: previous\nscan's lines,\nall rays f {fl['f']:.3f}",
-                                 f"floor: previous\nscan's lines,\nthe lines' rays f {flon['f']:.3f}",
-                                 f"per-scan lines\nf {ln['f']:.3f}"], fontsize=5)
+        ax.set_xticks(range(7), [f"final map\nall rays\nf {m['f']:.3f}", f"final map\nlines' rays\nf {on['f']:.3f}",
+                                 f"live map\nall rays\nf {lv['f']:.3f}", f"live map\nlines' rays\nf {lvon['f']:.3f}",
+                                 f"floor*\nall rays\nf {fl['f']:.3f}", f"floor*\nlines' rays\nf {flon['f']:.3f}",
+                                 f"per-scan\nlines\nf {ln['f']:.3f}"], fontsize=6)
+        ax.text(0.98, 0.97, "* floor: the previous scan's\nlines, no map", transform=ax.transAxes, ha="right", va="top",
+                fontsize=6)
         ax.set_ylabel("ray-cast RMSE (mm)")
         ax.set_title(f"{r.name}: map consistency at the corrected poses", fontsize=9)
         row += 1
