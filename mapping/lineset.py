@@ -120,6 +120,17 @@ class LineSet:
         theta rad): a point p becomes R(theta) p + (x, y). Covariances are propagated with
         the pose taken as exact; a line whose r turns negative is written with the opposite
         normal (r >= 0 always)."""
+        return self._moved(pose, np.ascontiguousarray(self.points, dtype=float), self.point_line)
+
+    def transformed_lines(self, pose) -> LineSet:
+        """:meth:`transformed` of the lines, their covariances and segments only: ``points`` and
+        ``point_line`` empty (the mapper's world-frame set: neither the map nor the next scan's
+        registration, which takes it as the reference, reads a reference's readings)."""
+        return self._moved(pose, _NO_POINTS, _NO_POINT_LINE)
+
+    def _moved(self, pose, points: np.ndarray, point_line: np.ndarray) -> LineSet:
+        """The lines moved by ``pose`` (:meth:`transformed`), with ``points`` (C-contiguous
+        float64 (m, 2), this frame's) moved and ``point_line`` their lines."""
         if type(pose) is np.ndarray and pose.dtype is _FLOAT and pose.shape == (3,):
             x, y, theta = pose.tolist()  # a mapper's pose: floats at once
         else:
@@ -127,9 +138,9 @@ class LineSet:
         r, alpha, cov, segments, points = _kernels().transform(
             np.ascontiguousarray(self.r, dtype=float), np.ascontiguousarray(self.alpha, dtype=float),
             np.ascontiguousarray(self.covariance, dtype=float), np.ascontiguousarray(self.segments, dtype=float),
-            np.ascontiguousarray(self.points, dtype=float), x, y, theta)
+            points, x, y, theta)
         return frozen_instance(LineSet, r=r, alpha=alpha, covariance=cov, segments=segments,
-                               segment_line=self.segment_line, points=points, point_line=self.point_line,
+                               segment_line=self.segment_line, points=points, point_line=point_line,
                                n_points=self.n_points)
 
 
@@ -193,6 +204,10 @@ def kernel_array(values) -> np.ndarray:
 
 
 _FLOAT = np.dtype(float)
+#: No readings: what `LineSet.transformed_lines` moves (the same specialisation of `transform`
+#: as any scan's points, C-contiguous writable float64).
+_NO_POINTS = np.zeros((0, 2))
+_NO_POINT_LINE = np.zeros(0, dtype=np.intp)
 
 
 def _remember_directions(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -41,7 +41,7 @@ from mapping.line import Line, frozen_instance
 from mapping.linemap import LineMap, MapLine
 from mapping.lineset import LineSet, kernel_array
 from mapping.registration import Motion, RegistrationParams, register_own
-from mapping.scanmatch import ScanMatchParams, dense_scan, refine_checked, refine_motion
+from mapping.scanmatch import ScanMatchParams, dense_scan_own, refine_checked, refine_motion
 from mapping.tracking import TrackerParams
 
 __all__ = ["LineMapper", "MapperParams", "MapperStep", "Pose", "POSE_SOURCES", "REFERENCES"]
@@ -163,7 +163,9 @@ class LineMapper:
             raise ValueError(f"params must be a MapperParams, got {type(self.params).__name__}")
         self.map = LineMap(self.params.tracker)
         self._pose: np.ndarray | None = None
-        self._velocity = np.zeros(3)  # last motion, previous sensor frame
+        # (previous pose, pose) of the last motion, or None for none: its step (the
+        # constant-velocity prior) is made only for a scan without odometry
+        self._moved: tuple[np.ndarray, np.ndarray] | None = None
         self._odometry: np.ndarray | None = None
         self._previous: LineSet = LineSet.empty()  # the previous scan's lines, world frame
         self._dense = None  # the previous scan's readings (`mapping.scanmatch.DenseScan`)
@@ -179,19 +181,22 @@ class LineMapper:
         scan = LineSet.from_lines(lines, ranges, angles)
         motion = None
         if pose is not None:
-            world_pose = np.asarray(pose, dtype=float)
+            world_pose = np.array(pose, dtype=float)  # a copy: kept as the next scan's previous pose
             cov, source, degenerate = np.zeros((3, 3)), "log", False
         elif self._pose is None:
-            world_pose = np.asarray(odometry, dtype=float) if odometry is not None else np.zeros(3)
+            world_pose = np.array(odometry, dtype=float) if odometry is not None else np.zeros(3)
             cov, source, degenerate = np.zeros((3, 3)), "first", False
         else:
             if odometry is not None and self._odometry is not None:
                 step = _between(self._odometry, odometry)
                 step_cov, source, fallback = self.params.odometry_covariance(step), "odom+lines", "odom"
             else:
-                step = self._velocity
+                step = np.zeros(3) if self._moved is None else _between(*self._moved)
                 step_cov, source, fallback = self.params.velocity_covariance(), "lines", "velocity"
-            prior = _compose(self._pose, step)
+            # the previous pose's floats and trig, once for the prior and the dense refinement
+            ax, ay, at = self._pose.tolist()  # float64 (3,): every path below makes the pose so
+            previous = (ax, ay, at, math.cos(at), math.sin(at))
+            prior = _composed_trig(*previous, step)
             # The step's covariance is in the previous sensor frame, the prior's in the world. Both
             # step covariances are isotropic in (x, y) and uncorrelated with theta: the same in any
             # frame (what `_rotated_covariance` returns for them).
@@ -214,18 +219,20 @@ class LineMapper:
                 world_pose, cov, degenerate = registered, motion.covariance, motion.degenerate
         dense = None
         if self.params.scan_match is not None and pose is None and ranges is not None and angles is not None:
-            dense = dense_scan(ranges, angles, self.params.scan_match)
+            dense = dense_scan_own(ranges, angles, self.params.scan_match)
             if motion is not None and motion.matched and self._dense is not None:
-                world_pose, cov, degenerate = self._scan_match(dense, world_pose, cov, degenerate)
+                world_pose, cov, degenerate = self._scan_match(dense, world_pose, cov, degenerate, previous)
         self._dense = dense
         if self._pose is not None:
             # A degenerate registration's step is partly the prior's own: fed back as the next
             # velocity it would carry a static sensor along a corridor's axis for ever.
-            self._velocity = np.zeros(3) if degenerate else _between(self._pose, world_pose)
+            self._moved = None if degenerate else (self._pose, world_pose)
         self._pose = world_pose
         if odometry is not None:
             self._odometry = np.asarray(odometry, dtype=float)
-        world = scan.transformed(world_pose)
+        # its readings are not needed in the world frame (the map and the next registration's
+        # reference read none)
+        world = scan.transformed_lines(world_pose)
         self._previous = world
         ids = self.map.update_own(world, stamp, world_pose, ranges, angles)
         x, y, theta = world_pose.tolist()  # a float64 (3,) array on every path above
@@ -234,24 +241,25 @@ class LineMapper:
         return frozen_instance(MapperStep, track_ids=np.asarray(ids, dtype=np.int64).tolist(), pose=published,
                                motion=motion)
 
-    def _scan_match(self, dense, world_pose, cov, degenerate):
+    def _scan_match(self, dense, world_pose, cov, degenerate, previous):
         """(pose, covariance, degenerate) of the registered ``world_pose`` refined on the raw
         readings against the previous scan's, the registered step as the prior. ``degenerate``
-        stays the lines': a wall's noisy normals claim some information along it."""
-        ax, ay, at = self._pose.tolist()  # float64 (3,): `update` makes every pose so
+        stays the lines'. ``previous``: (x, y, theta, cos theta, sin theta) of the previous
+        pose (`update`'s)."""
+        ax, ay, at, c, s = previous
         # _between(self._pose, world_pose), its terms as there
-        c, s = math.cos(at), math.sin(at)
         step = _composed(-c * ax - s * ay, s * ax - c * ay, _wrap(-at), world_pose)
         # the mapper's own arrays, the step finite and the covariance the registration's (or the
         # prior's) rotated: checked only where the beams changed (refine_motion raises there)
         refine = refine_checked if self._dense.step == dense.step else refine_motion
-        refined = refine(self._dense, dense, step, _rotated_covariance(cov, -at), self.params.scan_match)
+        refined = refine(self._dense, dense, step, _rotated_covariance(cov, math.cos(-at), math.sin(-at)),
+                         self.params.scan_match)
         if not refined.matched:
             return world_pose, cov, degenerate
         # _compose(self._pose, refined.pose), from the motion's floats
         pose = np.array([ax + c * refined.x - s * refined.y, ay + s * refined.x + c * refined.y,
                          _wrap(at + refined.theta)])
-        return pose, _rotated_covariance(refined.covariance, at), degenerate
+        return pose, _rotated_covariance(refined.covariance, c, s), degenerate
 
     def _reference(self, scan: LineSet, prior: np.ndarray) -> LineSet:
         """What the scan is registered to: the map's confirmed tracks within reach of the
@@ -298,8 +306,12 @@ def _compose(a, b) -> np.ndarray:
 
 
 def _composed(ax: float, ay: float, at: float, b) -> np.ndarray:
+    return _composed_trig(ax, ay, at, math.cos(at), math.sin(at), b)
+
+
+def _composed_trig(ax: float, ay: float, at: float, c: float, s: float, b) -> np.ndarray:
+    """`_compose` of (ax, ay, at) and ``b``, ``c``, ``s`` the cos and sin of ``at``."""
     bx, by, bt = _floats(b)
-    c, s = math.cos(at), math.sin(at)
     return np.array([ax + c * bx - s * by, ay + s * bx + c * by, _wrap(at + bt)])
 
 
@@ -311,14 +323,13 @@ def _between(a, b) -> np.ndarray:
     return _composed(-c * ax - s * ay, s * ax - c * ay, _wrap(-at), b)
 
 
-def _rotated_covariance(cov: np.ndarray, theta: float) -> np.ndarray:
-    """R cov R^T, R the rotation by ``theta`` (rad) of (x, y); ``cov`` (3x3 array) itself when
-    it is isotropic in (x, y) and uncorrelated with theta (as the odometry and
-    constant-velocity covariances are), which no rotation changes."""
+def _rotated_covariance(cov: np.ndarray, c: float, s: float) -> np.ndarray:
+    """R cov R^T, R the rotation of (x, y) whose angle has cosine ``c`` and sine ``s``; ``cov``
+    (3x3 array) itself when it is isotropic in (x, y) and uncorrelated with theta (as the
+    odometry and constant-velocity covariances are), which no rotation changes."""
     (c00, c01, c02), (c10, c11, c12), (c20, c21, _) = cov.tolist()
     if c00 == c11 and not (c01 or c10 or c02 or c12 or c20 or c21):
         return cov
-    c, s = math.cos(theta), math.sin(theta)
     # from a flat list: the same C-contiguous 3x3 as a nested list's, in 0.7 of the time
     rot = np.array([c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0]).reshape(3, 3)
     return rot @ cov @ rot.T

@@ -26,8 +26,8 @@ from mapping.line import frozen_instance
 from mapping.lineset import kernel_array
 from mapping.registration import Motion
 
-__all__ = ["DenseScan", "ScanMatchParams", "compiled_loaded", "dense_scan", "load_compiled", "refine_checked",
-           "refine_motion"]
+__all__ = ["DenseScan", "ScanMatchParams", "compiled_loaded", "dense_scan", "dense_scan_own", "load_compiled",
+           "refine_checked", "refine_motion"]
 
 
 @dataclass(frozen=True)
@@ -171,6 +171,19 @@ def dense_scan(ranges, angles, params: ScanMatchParams | None = None) -> DenseSc
     centres[rows] = np.column_stack([centre.real, centre.imag])
     normals[rows] = np.column_stack([-half_sin, half_cos])
     return DenseScan(points, centres, normals, first, step)
+
+
+def dense_scan_own(ranges: np.ndarray, angles: np.ndarray, p: ScanMatchParams) -> DenseScan:
+    """:func:`dense_scan` of a `mapping.mapper.LineMapper`'s own scan: ``ranges`` and ``angles``
+    C-contiguous writable float64 (`mapping.lineset.kernel_array`), ``p`` given. Without the
+    compiled kernels, or with mismatched shapes, it is :func:`dense_scan`'s (which raises there)."""
+    kernels = _KERNELS
+    if kernels is None or ranges.shape != angles.shape:
+        return dense_scan(ranges, angles, p)
+    first, step, cos_a, sin_a = _beam_directions(kernels, angles)
+    points, centres, normals = kernels.dense_scan(ranges, cos_a, sin_a, p.min_range, p.max_range, p.neighbour_gap,
+                                                  p.window)
+    return frozen_instance(DenseScan, points=points, centres=centres, normals=normals, first_angle=first, step=step)
 
 
 def _beam_directions(kernels, angles: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray]:

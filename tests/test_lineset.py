@@ -117,3 +117,26 @@ def test_the_extractions_lines_have_every_field_as_their_constructor_gives_them(
             assert list(vars(piece)) == [f.name for f in fields(Segment)]
     arrays, _ = lines.carried()
     assert list(vars(arrays)) == [f.name for f in fields(LineSet)]
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_the_lines_moved_without_their_readings_are_the_transformed_lines_to_the_bit(scans, monkeypatch, compiled):
+    # transformed_lines (the mapper's world-frame set) moves what transformed moves but the
+    # readings, which it leaves empty
+    from mapping import _lineset_kernel, lineset
+    from mapping.linemap import compile_kernels
+
+    if compiled:
+        assert compile_kernels()
+    monkeypatch.setattr(lineset, "_KERNELS", lineset.SWITCH.compiled if compiled else _lineset_kernel)
+    for k, (lines, ranges) in enumerate(scans):
+        scan = LineSet.from_lines(lines, ranges, ANGLES)
+        assert len(scan.points) > 0
+        pose = np.array([0.3 * k - 1.0, 2.0 - 0.1 * k, 0.7 * k - 3.0])  # some turn r negative
+        full, lines_only = scan.transformed(pose), scan.transformed_lines(pose)
+        for name in ("r", "alpha", "covariance", "segments", "segment_line", "n_points"):
+            x, y = getattr(full, name), getattr(lines_only, name)
+            assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes(), name
+        assert lines_only.points.shape == (0, 2) and lines_only.points.dtype == np.float64
+        assert lines_only.point_line.shape == (0,) and lines_only.point_line.dtype == np.intp
+        assert lines_only.points.flags.c_contiguous and lines_only.points.flags.writeable

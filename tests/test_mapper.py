@@ -370,3 +370,62 @@ def test_the_mappers_arrays_need_no_new_compiled_registration(short_path, refere
         sources.add(mapper.update(lines, ranges, ANGLES, stamp=k / 75, sequence=k, odometry=odometry).pose.source)
     assert {"lines", "odom+lines"} <= sources
     assert {name: len(getattr(kernels, name).signatures) for name in before} == before
+
+
+def test_the_mappers_shortcuts_give_the_public_calls_steps(short_path, monkeypatch):
+    # the world-frame set without readings (transformed_lines) and dense_scan_own give the
+    # steps of the public transformed and dense_scan, to the bit, with odometry and without
+    from mapping import mapper as mapper_module
+    from mapping.scanmatch import dense_scan
+
+    poses, scans = short_path
+
+    def run():
+        mapper, steps = LineMapper(), []
+        for k, (lines, ranges) in enumerate(scans[:50]):
+            odometry = compose(poses[k], (0.01 * (k % 3), 0.0, 0.002)) if k % 4 else None
+            step = mapper.update(lines, ranges, ANGLES, stamp=k / 75, sequence=k, odometry=odometry)
+            steps.append((step.track_ids, step.pose.x, step.pose.y, step.pose.theta, step.pose.covariance.tobytes(),
+                          step.pose.source, step.pose.degenerate, None if step.motion is None else
+                          (step.motion.pose.tobytes(), step.motion.covariance.tobytes(), step.motion.support)))
+        return steps
+
+    own = run()
+    monkeypatch.setattr(LineSet, "transformed_lines", LineSet.transformed)
+    monkeypatch.setattr(mapper_module, "dense_scan_own", dense_scan)
+    public = run()
+    assert own == public
+    assert {"odom+lines", "lines"} <= {s[5] for s in own}
+
+
+def test_the_constant_velocity_prior_is_the_last_motion_made_when_needed(short_path):
+    # the mapper keeps the last (previous pose, pose) and makes the step only for a scan
+    # without odometry: the step between the last two published poses, none after a
+    # degenerate one
+    from mapping.mapper import _between
+
+    poses, scans = short_path
+    mapper, last = LineMapper(), None
+    for k, (lines, ranges) in enumerate(scans[:30]):
+        odometry = compose(poses[k], (0.0, 0.0, 0.001 * k)) if k % 2 else None
+        step = mapper.update(lines, ranges, ANGLES, stamp=k / 75, sequence=k, odometry=odometry)
+        pose = step.pose.xytheta
+        if last is None or step.pose.degenerate:
+            assert mapper._moved is None
+        else:
+            assert _between(*mapper._moved).tobytes() == _between(last, pose).tobytes()
+        last = pose
+
+
+def test_the_mappers_world_lines_need_no_new_compiled_transform(short_path):
+    # transformed_lines' empty readings are of the layout transform is compiled for
+    from mapping import _lineset_numba as kernels
+    from mapping.linemap import compile_kernels
+
+    assert compile_kernels()
+    before = len(kernels.transform.signatures)
+    poses, scans = short_path
+    mapper = LineMapper()
+    for k, (lines, ranges) in enumerate(scans[:10]):
+        mapper.update(lines, ranges, ANGLES, stamp=k / 75, sequence=k, odometry=poses[k])
+    assert len(kernels.transform.signatures) == before

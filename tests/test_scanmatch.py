@@ -233,3 +233,24 @@ def test_a_step_below_what_the_readings_resolve_ends_the_iterations(path):
     settled = refine_motion(earlier, later, far, cov)
     assert not np.array_equal(settled.pose, first.pose)
     assert math.hypot(settled.x, settled.y) < 0.003 and abs(settled.theta) < math.radians(0.05)
+
+
+def test_the_mappers_dense_scan_is_dense_scans_to_the_bit(monkeypatch):
+    # dense_scan_own skips dense_scan's conversions for the mapper's own arrays; without the
+    # compiled kernels or with mismatched shapes it is dense_scan (which raises)
+    from mapping.scanmatch import dense_scan_own
+
+    assert scanmatch.load_compiled()
+    p = ScanMatchParams()
+    for kernels in (scanmatch._KERNELS, None):
+        monkeypatch.setattr(scanmatch, "_KERNELS", kernels)
+        for k, robot in enumerate([(0.0, 0.0, 0.0), (1.0, 0.5, 0.3), (-2.0, 1.0, 2.5)]):
+            ranges = np.ascontiguousarray(scan_at(ROOM, robot, noise=0.01, seed=k))
+            ranges[[5, 6, 40]] = np.nan  # no returns
+            want, got = dense_scan(ranges, ANGLES, p), dense_scan_own(ranges, ANGLES, p)
+            for name in ("points", "centres", "normals"):
+                x, y = getattr(want, name), getattr(got, name)
+                assert x.shape == y.shape and x.tobytes() == y.tobytes(), name
+            assert (got.first_angle, got.step) == (want.first_angle, want.step)
+        with pytest.raises(ValueError, match="one shape"):
+            dense_scan_own(np.ones(10), ANGLES, p)
