@@ -103,12 +103,15 @@ class MapperParams:
 
     def odometry_covariance(self, step) -> np.ndarray:
         """3x3 covariance (m^2, m rad, rad^2) of an odometry ``step`` (x m, y m, theta rad)."""
-        x, y, theta = _floats(step)
+        return self._odometry_covariance(*_floats(step))
+
+    def _odometry_covariance(self, x: float, y: float, theta: float) -> np.ndarray:
         dist, turn = math.hypot(x, y), abs(theta)
         sxy = self.odometry_std[0] + self.odometry_per_metre[0] * dist + self.odometry_per_rad[0] * turn
         sth = self.odometry_std[1] + self.odometry_per_metre[1] * dist + self.odometry_per_rad[1] * turn
         vxy, vth = sxy * sxy, sth * sth
-        return np.array([[vxy, 0.0, 0.0], [0.0, vxy, 0.0], [0.0, 0.0, vth]])
+        # from a flat list: the same C-contiguous 3x3 as a nested list's, in less time
+        return np.array([vxy, 0.0, 0.0, 0.0, vxy, 0.0, 0.0, 0.0, vth]).reshape(3, 3)
 
     def velocity_covariance(self) -> np.ndarray:
         """3x3 covariance of the constant-velocity prediction of one scan."""
@@ -188,15 +191,15 @@ class LineMapper:
             cov, source, degenerate = np.zeros((3, 3)), "first", False
         else:
             if odometry is not None and self._odometry is not None:
-                step = _between(self._odometry, odometry)
-                step_cov, source, fallback = self.params.odometry_covariance(step), "odom+lines", "odom"
+                step = _step(self._odometry, odometry)
+                step_cov, source, fallback = self.params._odometry_covariance(*step), "odom+lines", "odom"
             else:
-                step = np.zeros(3) if self._moved is None else _between(*self._moved)
+                step = (0.0, 0.0, 0.0) if self._moved is None else _step(*self._moved)
                 step_cov, source, fallback = self.params.velocity_covariance(), "lines", "velocity"
             # the previous pose's floats and trig, once for the prior and the dense refinement
             ax, ay, at = self._pose.tolist()  # float64 (3,): every path below makes the pose so
             previous = (ax, ay, at, math.cos(at), math.sin(at))
-            prior = _composed_trig(*previous, step)
+            prior = np.array(_composed_floats(*previous, *step))
             # The step's covariance is in the previous sensor frame, the prior's in the world. Both
             # step covariances are isotropic in (x, y) and uncorrelated with theta: the same in any
             # frame (what `_rotated_covariance` returns for them).
@@ -249,17 +252,19 @@ class LineMapper:
         ax, ay, at, c, s = previous
         # _between(self._pose, world_pose), its terms as there
         step = _composed(-c * ax - s * ay, s * ax - c * ay, _wrap(-at), world_pose)
+        # R(at) for the covariance into the previous sensor frame and back: R(-at) is its
+        # transpose to the bit (cos(-at), sin(-at) are cos(at), -sin(at) exactly)
+        rot = _rotation(c, s)
         # the mapper's own arrays, the step finite and the covariance the registration's (or the
         # prior's) rotated: checked only where the beams changed (refine_motion raises there)
         refine = refine_checked if self._dense.step == dense.step else refine_motion
-        refined = refine(self._dense, dense, step, _rotated_covariance(cov, math.cos(-at), math.sin(-at)),
-                         self.params.scan_match)
+        refined = refine(self._dense, dense, step, _rotated_covariance(cov, rot.T), self.params.scan_match)
         if not refined.matched:
             return world_pose, cov, degenerate
         # _compose(self._pose, refined.pose), from the motion's floats
         pose = np.array([ax + c * refined.x - s * refined.y, ay + s * refined.x + c * refined.y,
                          _wrap(at + refined.theta)])
-        return pose, _rotated_covariance(refined.covariance, c, s), degenerate
+        return pose, _rotated_covariance(refined.covariance, rot), degenerate
 
     def _reference(self, scan: LineSet, prior: np.ndarray) -> LineSet:
         """What the scan is registered to: the map's confirmed tracks within reach of the
@@ -306,33 +311,44 @@ def _compose(a, b) -> np.ndarray:
 
 
 def _composed(ax: float, ay: float, at: float, b) -> np.ndarray:
-    return _composed_trig(ax, ay, at, math.cos(at), math.sin(at), b)
-
-
-def _composed_trig(ax: float, ay: float, at: float, c: float, s: float, b) -> np.ndarray:
-    """`_compose` of (ax, ay, at) and ``b``, ``c``, ``s`` the cos and sin of ``at``."""
-    bx, by, bt = _floats(b)
-    return np.array([ax + c * bx - s * by, ay + s * bx + c * by, _wrap(at + bt)])
+    return np.array(_composed_floats(ax, ay, at, math.cos(at), math.sin(at), *_floats(b)))
 
 
 def _between(a, b) -> np.ndarray:
     """The pose of ``b`` in the frame of ``a``: ``compose(invert(a), b)``, in scalar
     arithmetic, step for step as those two (the same numbers to the last bit)."""
+    return np.array(_step(a, b))
+
+
+def _step(a, b) -> tuple[float, float, float]:
+    """`_between` of ``a`` and ``b`` as floats."""
     ax, ay, at = _floats(a)
     c, s = math.cos(at), math.sin(at)
-    return _composed(-c * ax - s * ay, s * ax - c * ay, _wrap(-at), b)
+    at = _wrap(-at)
+    return _composed_floats(-c * ax - s * ay, s * ax - c * ay, at, math.cos(at), math.sin(at), *_floats(b))
 
 
-def _rotated_covariance(cov: np.ndarray, c: float, s: float) -> np.ndarray:
-    """R cov R^T, R the rotation of (x, y) whose angle has cosine ``c`` and sine ``s``; ``cov``
-    (3x3 array) itself when it is isotropic in (x, y) and uncorrelated with theta (as the
-    odometry and constant-velocity covariances are), which no rotation changes."""
+def _composed_floats(ax: float, ay: float, at: float, c: float, s: float, bx: float, by: float,
+                     bt: float) -> tuple[float, float, float]:
+    """(ax, ay, at) composed with (bx, by, bt), ``c``, ``s`` the cos and sin of ``at``."""
+    return ax + c * bx - s * by, ay + s * bx + c * by, _wrap(at + bt)
+
+
+def _rotation(c: float, s: float) -> np.ndarray:
+    """The 3x3 rotation of (x, y) whose angle has cosine ``c`` and sine ``s``."""
+    # from a flat list: the same C-contiguous 3x3 as a nested list's, in 0.7 of the time
+    return np.array([c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0]).reshape(3, 3)
+
+
+def _rotated_covariance(cov: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """rot cov rot^T of the 3x3 ``cov`` and rotation ``rot`` (`_rotation`, or its transpose);
+    ``cov`` itself when it is isotropic in (x, y) and uncorrelated with theta (as the odometry
+    and constant-velocity covariances are), which no rotation changes."""
     (c00, c01, c02), (c10, c11, c12), (c20, c21, _) = cov.tolist()
     if c00 == c11 and not (c01 or c10 or c02 or c12 or c20 or c21):
         return cov
-    # from a flat list: the same C-contiguous 3x3 as a nested list's, in 0.7 of the time
-    rot = np.array([c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0]).reshape(3, 3)
-    return rot @ cov @ rot.T
+    # ndarray.dot: the same BLAS product as @ to the bit, without the matmul ufunc's overhead
+    return rot.dot(cov).dot(rot.T)
 
 
 def _subset(lines: LineSet, keep: np.ndarray) -> LineSet:

@@ -429,3 +429,43 @@ def test_the_mappers_world_lines_need_no_new_compiled_transform(short_path):
     for k, (lines, ranges) in enumerate(scans[:10]):
         mapper.update(lines, ranges, ANGLES, stamp=k / 75, sequence=k, odometry=poses[k])
     assert len(kernels.transform.signatures) == before
+
+
+def test_the_mappers_covariance_rotations_are_the_matmul_ones_to_the_bit():
+    # one rotation per update, its transpose for the way back, and ndarray.dot instead of @:
+    # the products R cov R^T of R(theta) and R(-theta) built from their own cos and sin
+    from mapping.mapper import _rotated_covariance, _rotation
+
+    rng = np.random.default_rng(7)
+    for k in range(3000):
+        theta = rng.uniform(-4.0, 4.0) if k % 2 else rng.uniform(-1e-3, 1e-3)
+        m = rng.normal(size=(3, 3)) * 10.0 ** rng.uniform(-6.0, 0.0)
+        cov = m @ m.T
+        rot = _rotation(math.cos(theta), math.sin(theta))
+        for angle, got in ((theta, _rotated_covariance(cov, rot)), (-theta, _rotated_covariance(cov, rot.T))):
+            c, s = math.cos(angle), math.sin(angle)
+            old = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            assert got.tobytes() == (old @ cov @ old.T).tobytes()
+    isotropic = np.diag([0.04, 0.04, 0.001])
+    assert _rotated_covariance(isotropic, _rotation(0.6, 0.8)) is isotropic
+
+
+def test_the_mappers_float_steps_are_the_pose_algebras_to_the_bit():
+    from mapping.mapper import _between, _step
+
+    rng = np.random.default_rng(8)
+    params = MapperParams()
+    for _ in range(2000):
+        a, b = rng.uniform(-50.0, 50.0, 3), rng.uniform(-50.0, 50.0, 3)
+        a[2], b[2] = wrap_angle(a[2]), wrap_angle(b[2])
+        step = _step(a, b)
+        assert np.array(step).tobytes() == compose(invert(a), b).tobytes() == _between(a, b).tobytes()
+        x, y, theta = step
+        nested = params._odometry_covariance(x, y, theta)
+        sxy = params.odometry_std[0] + params.odometry_per_metre[0] * math.hypot(x, y) + \
+            params.odometry_per_rad[0] * abs(theta)
+        sth = params.odometry_std[1] + params.odometry_per_metre[1] * math.hypot(x, y) + \
+            params.odometry_per_rad[1] * abs(theta)
+        expected = np.array([[sxy * sxy, 0.0, 0.0], [0.0, sxy * sxy, 0.0], [0.0, 0.0, sth * sth]])
+        assert nested.tobytes() == expected.tobytes() and nested.flags.c_contiguous
+        assert params.odometry_covariance(step).tobytes() == expected.tobytes()
