@@ -136,6 +136,36 @@ def _median(values, n):
 
 
 @njit(cache=True)
+def _weighted_sums(res, jac, matched, sigma, share, inv_c2, grad, info):
+    """Into ``grad`` (3,) and ``info`` (3, 3): the sums over the first ``matched`` readings of
+    w J^T e and w J^T J, w = share / (sigma^2 (1 + e^2 inv_c2)) the Cauchy weight of the
+    residual e (``res``) with its Jacobian row J (``jac``)."""
+    sigma2 = sigma * sigma
+    # the sums in locals (registers: an array's element is stored and reloaded on every +=);
+    # each term w * J[a] * (e or J[b]) and each sum over j in order, as one loop over (a, b)
+    g0 = g1 = g2 = 0.0
+    i00 = i01 = i02 = i11 = i12 = i22 = 0.0
+    for j in range(matched):
+        e = res[j]
+        w = share / (sigma2 * (1.0 + e * e * inv_c2))
+        j0, j1, j2 = jac[j, 0], jac[j, 1], jac[j, 2]
+        w0, w1, w2 = w * j0, w * j1, w * j2
+        g0 += w0 * e
+        g1 += w1 * e
+        g2 += w2 * e
+        i00 += w0 * j0
+        i01 += w0 * j1
+        i02 += w0 * j2
+        i11 += w1 * j1
+        i12 += w1 * j2
+        i22 += w2 * j2
+    grad[0], grad[1], grad[2] = g0, g1, g2
+    info[0, 0], info[0, 1], info[0, 2] = i00, i01, i02
+    info[1, 0], info[1, 1], info[1, 2] = i01, i11, i12
+    info[2, 0], info[2, 1], info[2, 2] = i02, i12, i22
+
+
+@njit(cache=True)
 def refine(ref_centres, ref_normals, first_angle, step, points, prior, prior_info, sigma_floor, share, inv_c2, max_d2,
            iterations, min_points):
     """(pose (3,), the readings' information (3,3), readings associated): see
@@ -188,16 +218,7 @@ def refine(ref_centres, ref_normals, first_angle, step, points, prior, prior_inf
         if matched < min_points:
             return prior.copy(), np.zeros((3, 3)), matched
         sigma = max(sigma_floor, _MAD_TO_SIGMA * _median(spread, matched))
-        info[:, :] = 0.0
-        grad[:] = 0.0
-        for j in range(matched):
-            e = res[j]
-            w = share / (sigma * sigma * (1.0 + e * e * inv_c2))
-            for a in range(3):
-                grad[a] += w * jac[j, a] * e
-                for b in range(a, 3):
-                    info[a, b] += w * jac[j, a] * jac[j, b]
-        info[1, 0], info[2, 0], info[2, 1] = info[0, 1], info[0, 2], info[1, 2]
+        _weighted_sums(res, jac, matched, sigma, share, inv_c2, grad, info)
         o0, o1 = pose[0] - prior[0], pose[1] - prior[1]
         o2 = _wrap(pose[2] - prior[2])
         for i in range(3):

@@ -254,3 +254,28 @@ def test_the_mappers_dense_scan_is_dense_scans_to_the_bit(monkeypatch):
             assert (got.first_angle, got.step) == (want.first_angle, want.step)
         with pytest.raises(ValueError, match="one shape"):
             dense_scan_own(np.ones(10), ANGLES, p)
+
+
+def test_the_refinements_weighted_sums_are_the_loop_over_a_and_b_to_the_bit():
+    # _weighted_sums keeps the sums in locals; each term and each sum's order is the loop's
+    # that wrote them into the arrays element by element
+    from mapping import _scanmatch_numba as kernels
+
+    rng = np.random.default_rng(11)
+    for m in (1, 7, 361):
+        res = rng.normal(0.0, 0.03, m)
+        jac = np.column_stack([rng.normal(size=m), rng.normal(size=m), rng.normal(0.0, 5.0, m)])
+        matched = max(1, m - 3)
+        sigma, share, inv_c2 = 0.013, 0.2, 1.0 / 0.05 ** 2
+        grad, info = np.full(3, np.nan), np.full((3, 3), np.nan)
+        kernels._weighted_sums(res, jac, matched, sigma, share, inv_c2, grad, info)
+        old_grad, old_info = np.zeros(3), np.zeros((3, 3))
+        for j in range(matched):
+            e = float(res[j])
+            w = share / (sigma * sigma * (1.0 + e * e * inv_c2))
+            for a in range(3):
+                old_grad[a] += w * float(jac[j, a]) * e
+                for b in range(a, 3):
+                    old_info[a, b] += w * float(jac[j, a]) * float(jac[j, b])
+        old_info[1, 0], old_info[2, 0], old_info[2, 1] = old_info[0, 1], old_info[0, 2], old_info[1, 2]
+        assert grad.tobytes() == old_grad.tobytes() and info.tobytes() == old_info.tobytes()
