@@ -14,7 +14,7 @@ from mapping._registration_numba import (
     posterior as finish,  # (covariance, weakest) of the fit and its prior
 )
 
-__all__ = ["beam_grid", "dense_scan", "finish", "inverse3", "refine", "refine_finished"]
+__all__ = ["beam_grid", "dense_refined", "dense_scan", "finish", "inverse3", "refine", "refine_finished"]
 
 #: A normal distribution's standard deviation over its median absolute deviation.
 _MAD_TO_SIGMA = 1.4826
@@ -251,3 +251,16 @@ def refine_finished(ref_centres, ref_normals, first_angle, step, points, prior, 
         return pose, np.zeros((3, 3)), 0.0, matched, returns
     cov, weakest = finish(info, prior_info, lever)
     return pose, cov, weakest, matched, returns
+
+
+@njit(cache=True)
+def dense_refined(ranges, cos_a, sin_a, min_range, max_range, neighbour_gap, window, ref_centres, ref_normals,
+                  first_angle, step, prior, prior_cov, sigma_floor, share, inv_c2, max_d2, iterations, min_points,
+                  lever):
+    """`dense_scan` of the scan and `refine_finished` of its points against the earlier scan's
+    pieces of surface, in one call: (the scan's (3, n, 2) block, then `refine_finished`'s five)."""
+    block = dense_scan(ranges, cos_a, sin_a, min_range, max_range, neighbour_gap, window)
+    pose, cov, weakest, matched, returns = refine_finished(ref_centres, ref_normals, first_angle, step, block[0],
+                                                           prior, prior_cov, sigma_floor, share, inv_c2, max_d2,
+                                                           iterations, min_points, lever)
+    return block, pose, cov, weakest, matched, returns

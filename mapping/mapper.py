@@ -41,7 +41,7 @@ from mapping.line import Line, frozen_instance
 from mapping.linemap import LineMap, MapLine
 from mapping.lineset import LineSet, kernel_array
 from mapping.registration import Motion, RegistrationParams, register_own
-from mapping.scanmatch import ScanMatchParams, dense_scan_own, refine_checked, refine_motion
+from mapping.scanmatch import ScanMatchParams, dense_refined_own, dense_scan_own
 from mapping.tracking import TrackerParams
 
 __all__ = ["LineMapper", "MapperParams", "MapperStep", "Pose", "POSE_SOURCES", "REFERENCES"]
@@ -222,9 +222,11 @@ class LineMapper:
                 world_pose, cov, degenerate = registered, motion.covariance, motion.degenerate
         dense = None
         if self.params.scan_match is not None and pose is None and ranges is not None and angles is not None:
-            dense = dense_scan_own(ranges, angles, self.params.scan_match)
             if motion is not None and motion.matched and self._dense is not None:
-                world_pose, cov, degenerate = self._scan_match(dense, world_pose, cov, degenerate, previous)
+                dense, world_pose, cov, degenerate = self._scan_match(ranges, angles, world_pose, cov, degenerate,
+                                                                      previous)
+            else:
+                dense = dense_scan_own(ranges, angles, self.params.scan_match)
         self._dense = dense
         if self._pose is not None:
             # A degenerate registration's step is partly the prior's own: fed back as the next
@@ -244,11 +246,11 @@ class LineMapper:
         return frozen_instance(MapperStep, track_ids=np.asarray(ids, dtype=np.int64).tolist(), pose=published,
                                motion=motion)
 
-    def _scan_match(self, dense, world_pose, cov, degenerate, previous):
-        """(pose, covariance, degenerate) of the registered ``world_pose`` refined on the raw
-        readings against the previous scan's, the registered step as the prior. ``degenerate``
-        stays the lines'. ``previous``: (x, y, theta, cos theta, sin theta) of the previous
-        pose (`update`'s)."""
+    def _scan_match(self, ranges, angles, world_pose, cov, degenerate, previous):
+        """(the scan's readings as `dense_scan` makes them, pose, covariance, degenerate) of the
+        registered ``world_pose`` refined on the raw readings against the previous scan's, the
+        registered step as the prior. ``degenerate`` stays the lines'. ``previous``: (x, y,
+        theta, cos theta, sin theta) of the previous pose (`update`'s)."""
         ax, ay, at, c, s = previous
         # _between(self._pose, world_pose), its terms as there
         step = _composed(-c * ax - s * ay, s * ax - c * ay, _wrap(-at), world_pose)
@@ -257,14 +259,14 @@ class LineMapper:
         rot = _rotation(c, s)
         # the mapper's own arrays, the step finite and the covariance the registration's (or the
         # prior's) rotated: checked only where the beams changed (refine_motion raises there)
-        refine = refine_checked if self._dense.step == dense.step else refine_motion
-        refined = refine(self._dense, dense, step, _rotated_covariance(cov, rot.T), self.params.scan_match)
+        dense, refined = dense_refined_own(self._dense, ranges, angles, step, _rotated_covariance(cov, rot.T),
+                                           self.params.scan_match)
         if not refined.matched:
-            return world_pose, cov, degenerate
+            return dense, world_pose, cov, degenerate
         # _compose(self._pose, refined.pose), from the motion's floats
         pose = np.array([ax + c * refined.x - s * refined.y, ay + s * refined.x + c * refined.y,
                          _wrap(at + refined.theta)])
-        return pose, _rotated_covariance(refined.covariance, rot), degenerate
+        return dense, pose, _rotated_covariance(refined.covariance, rot), degenerate
 
     def _reference(self, scan: LineSet, prior: np.ndarray) -> LineSet:
         """What the scan is registered to: the map's confirmed tracks within reach of the

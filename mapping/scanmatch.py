@@ -26,8 +26,8 @@ from mapping.line import frozen_instance
 from mapping.lineset import kernel_array
 from mapping.registration import Motion
 
-__all__ = ["DenseScan", "ScanMatchParams", "compiled_loaded", "dense_scan", "dense_scan_own", "load_compiled",
-           "refine_checked", "refine_motion"]
+__all__ = ["DenseScan", "ScanMatchParams", "compiled_loaded", "dense_refined_own", "dense_scan", "dense_scan_own",
+           "load_compiled", "refine_checked", "refine_motion"]
 
 
 @dataclass(frozen=True)
@@ -243,23 +243,54 @@ def refine_checked(reference: DenseScan, scan: DenseScan, prior: np.ndarray, pri
     inv_c2 = 1.0 / (p.robust_scale * p.robust_scale)
     kernels = _KERNELS
     if kernels is not None:  # one call: the prior's information, the refinement, its covariance
-        pose, covariance, weakest, matched, returns = kernels.refine_finished(
+        return _motion(*kernels.refine_finished(
             reference.centres, reference.normals, reference.first_angle, reference.step, scan.points, prior,
             prior_cov, p.sigma_floor, p.information_share, inv_c2, p.max_distance ** 2, p.iterations, p.min_points,
-            p.lever)
-        if matched < p.min_points:
-            return Motion(*(float(v) for v in prior), prior_cov, True, 0, 0.0)
-    else:
-        prior_info = np.linalg.inv(prior_cov)
-        pose, dense_info, matched = _refine(reference, scan.points, prior, prior_info, inv_c2, p)
-        if matched < p.min_points:
-            return Motion(*(float(v) for v in prior), prior_cov, True, 0, 0.0)
-        covariance, weakest = _finish(dense_info, prior_info, p.lever)
-        returns = int(np.count_nonzero(scan.points[:, 0] == scan.points[:, 0]))
+            p.lever), prior, prior_cov, p)
+    prior_info = np.linalg.inv(prior_cov)
+    pose, dense_info, matched = _refine(reference, scan.points, prior, prior_info, inv_c2, p)
+    if matched < p.min_points:
+        return Motion(*(float(v) for v in prior), prior_cov, True, 0, 0.0)
+    covariance, weakest = _finish(dense_info, prior_info, p.lever)
+    returns = int(np.count_nonzero(scan.points[:, 0] == scan.points[:, 0]))
+    return _motion(pose, covariance, weakest, matched, returns, prior, prior_cov, p)
+
+
+def _motion(pose: np.ndarray, covariance: np.ndarray, weakest: float, matched: int, returns: int, prior: np.ndarray,
+            prior_cov: np.ndarray, p: ScanMatchParams) -> Motion:
+    """The refinement's `Motion` of its pose (3,), covariance (3, 3), the readings' weakest
+    information, readings associated and the scan's returns; the prior's with too few associated."""
+    if matched < p.min_points:
+        return Motion(*(float(v) for v in prior), prior_cov, True, 0, 0.0)
     x, y, theta = pose.tolist()  # Python floats, as float() of each
     return frozen_instance(Motion, x=x, y=y, theta=theta, covariance=covariance,
                            degenerate=bool(weakest < 1.0 / p.degenerate_std ** 2), matched=int(matched),
                            support=matched / max(returns, 1))
+
+
+def dense_refined_own(reference: DenseScan, ranges: np.ndarray, angles: np.ndarray, prior: np.ndarray,
+                      prior_cov: np.ndarray, p: ScanMatchParams) -> tuple[DenseScan, Motion]:
+    """(`dense_scan_own` of the scan, `refine_checked` of ``reference`` and it): a
+    `mapping.mapper.LineMapper`'s own arguments (``prior``, ``prior_cov`` as `refine_checked`
+    takes them, the scan's arrays as `dense_scan_own`), in one compiled call where the beams'
+    step is the reference's; else the two calls, `refine_motion` instead of `refine_checked`
+    (which raises where the steps differ) and `dense_scan` without the compiled kernels."""
+    kernels = _KERNELS
+    if kernels is not None and ranges.shape == angles.shape:
+        first, step, cos_a, sin_a = _beam_directions(kernels, angles)
+        if step == reference.step:
+            inv_c2 = 1.0 / (p.robust_scale * p.robust_scale)
+            block, *refined = kernels.dense_refined(
+                ranges, cos_a, sin_a, p.min_range, p.max_range, p.neighbour_gap, p.window, reference.centres,
+                reference.normals, reference.first_angle, reference.step, prior, prior_cov, p.sigma_floor,
+                p.information_share, inv_c2, p.max_distance ** 2, p.iterations, p.min_points, p.lever)
+            points, centres, normals = block  # C-contiguous views
+            scan = frozen_instance(DenseScan, points=points, centres=centres, normals=normals, first_angle=first,
+                                   step=step)
+            return scan, _motion(*refined, prior, prior_cov, p)
+    scan = dense_scan_own(ranges, angles, p)
+    refine = refine_checked if reference.step == scan.step else refine_motion
+    return scan, refine(reference, scan, prior, prior_cov, p)
 
 
 def _positive_definite(a: np.ndarray) -> bool:
@@ -381,6 +412,8 @@ def load_compiled() -> bool:
         _scanmatch_numba.finish(np.eye(3), _scanmatch_numba.inverse3(np.eye(3)), 1.0)
         _scanmatch_numba.refine_finished(centres, normals, -1.0, 0.05, points, np.zeros(3), np.eye(3), 1.0, 1.0, 1.0,
                                          0.09, 2, 5, 1.0)
+        _scanmatch_numba.dense_refined(ranges, cos_a, sin_a, 0.01, 30.0, 0.3, 1, centres, normals, -1.0, 0.05,
+                                       np.zeros(3), np.eye(3), 1.0, 1.0, 1.0, 0.09, 2, 5, 1.0)
         _KERNELS = _scanmatch_numba
     return True
 

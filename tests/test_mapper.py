@@ -373,10 +373,15 @@ def test_the_mappers_arrays_need_no_new_compiled_registration(short_path, refere
 
 
 def test_the_mappers_shortcuts_give_the_public_calls_steps(short_path, monkeypatch):
-    # the world-frame set without readings (transformed_lines) and dense_scan_own give the
-    # steps of the public transformed and dense_scan, to the bit, with odometry and without
+    # the world-frame set without readings (transformed_lines), dense_scan_own and the dense
+    # scan fused with its refinement (dense_refined_own) give the steps of the public
+    # transformed, dense_scan and refine_motion, to the bit, with odometry and without
     from mapping import mapper as mapper_module
-    from mapping.scanmatch import dense_scan
+    from mapping.scanmatch import dense_scan, refine_motion
+
+    def two_calls(reference, ranges, angles, prior, prior_cov, p):
+        scan = dense_scan(ranges, angles, p)
+        return scan, refine_motion(reference, scan, prior, prior_cov, p)
 
     poses, scans = short_path
 
@@ -393,6 +398,7 @@ def test_the_mappers_shortcuts_give_the_public_calls_steps(short_path, monkeypat
     own = run()
     monkeypatch.setattr(LineSet, "transformed_lines", LineSet.transformed)
     monkeypatch.setattr(mapper_module, "dense_scan_own", dense_scan)
+    monkeypatch.setattr(mapper_module, "dense_refined_own", two_calls)
     public = run()
     assert own == public
     assert {"odom+lines", "lines"} <= {s[5] for s in own}

@@ -279,3 +279,33 @@ def test_the_refinements_weighted_sums_are_the_loop_over_a_and_b_to_the_bit():
                     old_info[a, b] += w * float(jac[j, a]) * float(jac[j, b])
         old_info[1, 0], old_info[2, 0], old_info[2, 1] = old_info[0, 1], old_info[0, 2], old_info[1, 2]
         assert grad.tobytes() == old_grad.tobytes() and info.tobytes() == old_info.tobytes()
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_the_dense_scan_fused_with_its_refinement_is_the_two_calls_to_the_bit(monkeypatch, compiled):
+    # dense_refined_own: one compiled call for the scan's readings and its refinement, the
+    # same DenseScan and Motion as dense_scan then refine_motion; other beams still raise
+    from mapping.scanmatch import dense_refined_own, refine_checked
+
+    assert scanmatch.load_compiled()
+    monkeypatch.setattr(scanmatch, "_KERNELS", scanmatch._KERNELS if compiled else None)
+    p = ScanMatchParams()
+    cov = np.diag([0.01, 0.01, 0.003])
+    earlier = dense_scan(scan_at(ROOM, (0.0, 0.0, 0.0), noise=0.005, seed=1), ANGLES, p)
+    moves = [((0.1, 0.05, 0.02), p), ((0.3, -0.1, 0.1), p), ((0.0, 0.0, 0.0), ScanMatchParams(min_points=400))]
+    for k, (robot, params) in enumerate(moves):
+        ranges = np.ascontiguousarray(scan_at(ROOM, robot, noise=0.005, seed=k + 2))
+        prior = np.array(true_motion((0.0, 0.0, 0.0), robot)) + 0.01
+        scan, motion = dense_refined_own(earlier, ranges, ANGLES, prior, cov, params)
+        want_scan = dense_scan(ranges, ANGLES, params)
+        want = refine_checked(earlier, want_scan, prior, cov, params)
+        for name in ("points", "centres", "normals"):
+            assert getattr(scan, name).tobytes() == getattr(want_scan, name).tobytes(), name
+        assert (scan.first_angle, scan.step) == (want_scan.first_angle, want_scan.step)
+        assert (motion.x, motion.y, motion.theta, motion.degenerate, motion.matched, motion.support) == \
+            (want.x, want.y, want.theta, want.degenerate, want.matched, want.support)
+        assert motion.covariance.tobytes() == want.covariance.tobytes()
+        assert motion.matched == (0 if params.min_points == 400 else motion.matched) and (k < 2) == (motion.matched > 0)
+    finer = np.radians(np.arange(-90.0, 90.1, 0.25))
+    with pytest.raises(ValueError, match="one sensor"):
+        dense_refined_own(earlier, np.full(finer.shape, 3.0), finer, np.zeros(3), cov, p)
