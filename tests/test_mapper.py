@@ -423,18 +423,22 @@ def test_the_constant_velocity_prior_is_the_last_motion_made_when_needed(short_p
         last = pose
 
 
-def test_the_mappers_world_lines_need_no_new_compiled_transform(short_path):
-    # transformed_lines' empty readings are of the layout transform is compiled for
+def test_the_mappers_world_lines_and_fused_refinement_need_no_new_compiled_kernel(short_path):
+    # transformed_lines' empty readings are of the layout transform is compiled for, and the
+    # mapper's arguments to dense_refined those of the warm-up's call (load_compiled)
     from mapping import _lineset_numba as kernels
+    from mapping import _scanmatch_numba
     from mapping.linemap import compile_kernels
+    from mapping.scanmatch import load_compiled
 
-    assert compile_kernels()
-    before = len(kernels.transform.signatures)
+    assert compile_kernels() and load_compiled()
+    before = (len(kernels.transform.signatures), len(_scanmatch_numba.dense_refined.signatures))
     poses, scans = short_path
     mapper = LineMapper()
     for k, (lines, ranges) in enumerate(scans[:10]):
-        mapper.update(lines, ranges, ANGLES, stamp=k / 75, sequence=k, odometry=poses[k])
-    assert len(kernels.transform.signatures) == before
+        mapper.update(lines, ranges, ANGLES, stamp=k / 75, sequence=k, odometry=poses[k] if k % 2 else None)
+    assert mapper.update(*scans[10], ANGLES, stamp=0.2, sequence=10).motion is not None
+    assert (len(kernels.transform.signatures), len(_scanmatch_numba.dense_refined.signatures)) == before
 
 
 def test_the_mappers_covariance_rotations_are_the_matmul_ones_to_the_bit():
