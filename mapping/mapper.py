@@ -41,7 +41,7 @@ from mapping.line import Line, frozen_instance
 from mapping.linemap import LineMap, MapLine
 from mapping.lineset import LineSet, kernel_array
 from mapping.registration import Motion, RegistrationParams, register_own
-from mapping.scanmatch import ScanMatchParams, dense_scan, refine_checked, refine_motion
+from mapping.scanmatch import ScanMatchParams, dense_refined_own, dense_scan_own
 from mapping.tracking import TrackerParams
 
 __all__ = ["LineMapper", "MapperParams", "MapperStep", "Pose", "POSE_SOURCES", "REFERENCES"]
@@ -103,12 +103,15 @@ class MapperParams:
 
     def odometry_covariance(self, step) -> np.ndarray:
         """3x3 covariance (m^2, m rad, rad^2) of an odometry ``step`` (x m, y m, theta rad)."""
-        x, y, theta = _floats(step)
+        return self._odometry_covariance(*_floats(step))
+
+    def _odometry_covariance(self, x: float, y: float, theta: float) -> np.ndarray:
         dist, turn = math.hypot(x, y), abs(theta)
         sxy = self.odometry_std[0] + self.odometry_per_metre[0] * dist + self.odometry_per_rad[0] * turn
         sth = self.odometry_std[1] + self.odometry_per_metre[1] * dist + self.odometry_per_rad[1] * turn
         vxy, vth = sxy * sxy, sth * sth
-        return np.array([[vxy, 0.0, 0.0], [0.0, vxy, 0.0], [0.0, 0.0, vth]])
+        # from a flat list: the same C-contiguous 3x3 as a nested list's, in less time
+        return np.array([vxy, 0.0, 0.0, 0.0, vxy, 0.0, 0.0, 0.0, vth]).reshape(3, 3)
 
     def velocity_covariance(self) -> np.ndarray:
         """3x3 covariance of the constant-velocity prediction of one scan."""
@@ -163,7 +166,9 @@ class LineMapper:
             raise ValueError(f"params must be a MapperParams, got {type(self.params).__name__}")
         self.map = LineMap(self.params.tracker)
         self._pose: np.ndarray | None = None
-        self._velocity = np.zeros(3)  # last motion, previous sensor frame
+        # (previous pose, pose) of the last motion, or None for none: its step (the
+        # constant-velocity prior) is made only for a scan without odometry
+        self._moved: tuple[np.ndarray, np.ndarray] | None = None
         self._odometry: np.ndarray | None = None
         self._previous: LineSet = LineSet.empty()  # the previous scan's lines, world frame
         self._dense = None  # the previous scan's readings (`mapping.scanmatch.DenseScan`)
@@ -179,19 +184,22 @@ class LineMapper:
         scan = LineSet.from_lines(lines, ranges, angles)
         motion = None
         if pose is not None:
-            world_pose = np.asarray(pose, dtype=float)
+            world_pose = np.array(pose, dtype=float)  # a copy: kept as the next scan's previous pose
             cov, source, degenerate = np.zeros((3, 3)), "log", False
         elif self._pose is None:
-            world_pose = np.asarray(odometry, dtype=float) if odometry is not None else np.zeros(3)
+            world_pose = np.array(odometry, dtype=float) if odometry is not None else np.zeros(3)
             cov, source, degenerate = np.zeros((3, 3)), "first", False
         else:
             if odometry is not None and self._odometry is not None:
-                step = _between(self._odometry, odometry)
-                step_cov, source, fallback = self.params.odometry_covariance(step), "odom+lines", "odom"
+                step = _step(self._odometry, odometry)
+                step_cov, source, fallback = self.params._odometry_covariance(*step), "odom+lines", "odom"
             else:
-                step = self._velocity
+                step = (0.0, 0.0, 0.0) if self._moved is None else _step(*self._moved)
                 step_cov, source, fallback = self.params.velocity_covariance(), "lines", "velocity"
-            prior = _compose(self._pose, step)
+            # the previous pose's floats and trig, once for the prior and the dense refinement
+            ax, ay, at = self._pose.tolist()  # float64 (3,): every path below makes the pose so
+            previous = (ax, ay, at, math.cos(at), math.sin(at))
+            prior = np.array(_composed_floats(*previous, *step))
             # The step's covariance is in the previous sensor frame, the prior's in the world. Both
             # step covariances are isotropic in (x, y) and uncorrelated with theta: the same in any
             # frame (what `_rotated_covariance` returns for them).
@@ -214,18 +222,22 @@ class LineMapper:
                 world_pose, cov, degenerate = registered, motion.covariance, motion.degenerate
         dense = None
         if self.params.scan_match is not None and pose is None and ranges is not None and angles is not None:
-            dense = dense_scan(ranges, angles, self.params.scan_match)
             if motion is not None and motion.matched and self._dense is not None:
-                world_pose, cov, degenerate = self._scan_match(dense, world_pose, cov, degenerate)
+                dense, world_pose, cov, degenerate = self._scan_match(ranges, angles, world_pose, cov, degenerate,
+                                                                      previous)
+            else:
+                dense = dense_scan_own(ranges, angles, self.params.scan_match)
         self._dense = dense
         if self._pose is not None:
             # A degenerate registration's step is partly the prior's own: fed back as the next
             # velocity it would carry a static sensor along a corridor's axis for ever.
-            self._velocity = np.zeros(3) if degenerate else _between(self._pose, world_pose)
+            self._moved = None if degenerate else (self._pose, world_pose)
         self._pose = world_pose
         if odometry is not None:
             self._odometry = np.asarray(odometry, dtype=float)
-        world = scan.transformed(world_pose)
+        # its readings are not needed in the world frame (the map and the next registration's
+        # reference read none)
+        world = scan.transformed_lines(world_pose)
         self._previous = world
         ids = self.map.update_own(world, stamp, world_pose, ranges, angles)
         x, y, theta = world_pose.tolist()  # a float64 (3,) array on every path above
@@ -234,24 +246,27 @@ class LineMapper:
         return frozen_instance(MapperStep, track_ids=np.asarray(ids, dtype=np.int64).tolist(), pose=published,
                                motion=motion)
 
-    def _scan_match(self, dense, world_pose, cov, degenerate):
-        """(pose, covariance, degenerate) of the registered ``world_pose`` refined on the raw
-        readings against the previous scan's, the registered step as the prior. ``degenerate``
-        stays the lines': a wall's noisy normals claim some information along it."""
-        ax, ay, at = self._pose.tolist()  # float64 (3,): `update` makes every pose so
+    def _scan_match(self, ranges, angles, world_pose, cov, degenerate, previous):
+        """(the scan's readings as `dense_scan` makes them, pose, covariance, degenerate) of the
+        registered ``world_pose`` refined on the raw readings against the previous scan's, the
+        registered step as the prior. ``degenerate`` stays the lines'. ``previous``: (x, y,
+        theta, cos theta, sin theta) of the previous pose (`update`'s)."""
+        ax, ay, at, c, s = previous
         # _between(self._pose, world_pose), its terms as there
-        c, s = math.cos(at), math.sin(at)
         step = _composed(-c * ax - s * ay, s * ax - c * ay, _wrap(-at), world_pose)
+        # R(at) for the covariance into the previous sensor frame and back: R(-at) is its
+        # transpose to the bit (cos(-at), sin(-at) are cos(at), -sin(at) exactly)
+        rot = _rotation(c, s)
         # the mapper's own arrays, the step finite and the covariance the registration's (or the
         # prior's) rotated: checked only where the beams changed (refine_motion raises there)
-        refine = refine_checked if self._dense.step == dense.step else refine_motion
-        refined = refine(self._dense, dense, step, _rotated_covariance(cov, -at), self.params.scan_match)
+        dense, refined = dense_refined_own(self._dense, ranges, angles, step, _rotated_covariance(cov, rot.T),
+                                           self.params.scan_match)
         if not refined.matched:
-            return world_pose, cov, degenerate
+            return dense, world_pose, cov, degenerate
         # _compose(self._pose, refined.pose), from the motion's floats
         pose = np.array([ax + c * refined.x - s * refined.y, ay + s * refined.x + c * refined.y,
                          _wrap(at + refined.theta)])
-        return pose, _rotated_covariance(refined.covariance, at), degenerate
+        return dense, pose, _rotated_covariance(refined.covariance, rot), degenerate
 
     def _reference(self, scan: LineSet, prior: np.ndarray) -> LineSet:
         """What the scan is registered to: the map's confirmed tracks within reach of the
@@ -298,30 +313,44 @@ def _compose(a, b) -> np.ndarray:
 
 
 def _composed(ax: float, ay: float, at: float, b) -> np.ndarray:
-    bx, by, bt = _floats(b)
-    c, s = math.cos(at), math.sin(at)
-    return np.array([ax + c * bx - s * by, ay + s * bx + c * by, _wrap(at + bt)])
+    return np.array(_composed_floats(ax, ay, at, math.cos(at), math.sin(at), *_floats(b)))
 
 
 def _between(a, b) -> np.ndarray:
     """The pose of ``b`` in the frame of ``a``: ``compose(invert(a), b)``, in scalar
     arithmetic, step for step as those two (the same numbers to the last bit)."""
+    return np.array(_step(a, b))
+
+
+def _step(a, b) -> tuple[float, float, float]:
+    """`_between` of ``a`` and ``b`` as floats."""
     ax, ay, at = _floats(a)
     c, s = math.cos(at), math.sin(at)
-    return _composed(-c * ax - s * ay, s * ax - c * ay, _wrap(-at), b)
+    at = _wrap(-at)
+    return _composed_floats(-c * ax - s * ay, s * ax - c * ay, at, math.cos(at), math.sin(at), *_floats(b))
 
 
-def _rotated_covariance(cov: np.ndarray, theta: float) -> np.ndarray:
-    """R cov R^T, R the rotation by ``theta`` (rad) of (x, y); ``cov`` (3x3 array) itself when
-    it is isotropic in (x, y) and uncorrelated with theta (as the odometry and
-    constant-velocity covariances are), which no rotation changes."""
+def _composed_floats(ax: float, ay: float, at: float, c: float, s: float, bx: float, by: float,
+                     bt: float) -> tuple[float, float, float]:
+    """(ax, ay, at) composed with (bx, by, bt), ``c``, ``s`` the cos and sin of ``at``."""
+    return ax + c * bx - s * by, ay + s * bx + c * by, _wrap(at + bt)
+
+
+def _rotation(c: float, s: float) -> np.ndarray:
+    """The 3x3 rotation of (x, y) whose angle has cosine ``c`` and sine ``s``."""
+    # from a flat list: the same C-contiguous 3x3 as a nested list's, in 0.7 of the time
+    return np.array([c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0]).reshape(3, 3)
+
+
+def _rotated_covariance(cov: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """rot cov rot^T of the 3x3 ``cov`` and rotation ``rot`` (`_rotation`, or its transpose);
+    ``cov`` itself when it is isotropic in (x, y) and uncorrelated with theta (as the odometry
+    and constant-velocity covariances are), which no rotation changes."""
     (c00, c01, c02), (c10, c11, c12), (c20, c21, _) = cov.tolist()
     if c00 == c11 and not (c01 or c10 or c02 or c12 or c20 or c21):
         return cov
-    c, s = math.cos(theta), math.sin(theta)
-    # from a flat list: the same C-contiguous 3x3 as a nested list's, in 0.7 of the time
-    rot = np.array([c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0]).reshape(3, 3)
-    return rot @ cov @ rot.T
+    # ndarray.dot: the same BLAS product as @ to the bit, without the matmul ufunc's overhead
+    return rot.dot(cov).dot(rot.T)
 
 
 def _subset(lines: LineSet, keep: np.ndarray) -> LineSet:

@@ -370,3 +370,112 @@ def test_the_mappers_arrays_need_no_new_compiled_registration(short_path, refere
         sources.add(mapper.update(lines, ranges, ANGLES, stamp=k / 75, sequence=k, odometry=odometry).pose.source)
     assert {"lines", "odom+lines"} <= sources
     assert {name: len(getattr(kernels, name).signatures) for name in before} == before
+
+
+def test_the_mappers_shortcuts_give_the_public_calls_steps(short_path, monkeypatch):
+    # the world-frame set without readings (transformed_lines), dense_scan_own and the dense
+    # scan fused with its refinement (dense_refined_own) give the steps of the public
+    # transformed, dense_scan and refine_motion, to the bit, with odometry and without
+    from mapping import mapper as mapper_module
+    from mapping.scanmatch import dense_scan, refine_motion
+
+    def two_calls(reference, ranges, angles, prior, prior_cov, p):
+        scan = dense_scan(ranges, angles, p)
+        return scan, refine_motion(reference, scan, prior, prior_cov, p)
+
+    poses, scans = short_path
+
+    def run():
+        mapper, steps = LineMapper(), []
+        for k, (lines, ranges) in enumerate(scans[:50]):
+            odometry = compose(poses[k], (0.01 * (k % 3), 0.0, 0.002)) if k % 4 else None
+            step = mapper.update(lines, ranges, ANGLES, stamp=k / 75, sequence=k, odometry=odometry)
+            steps.append((step.track_ids, step.pose.x, step.pose.y, step.pose.theta, step.pose.covariance.tobytes(),
+                          step.pose.source, step.pose.degenerate, None if step.motion is None else
+                          (step.motion.pose.tobytes(), step.motion.covariance.tobytes(), step.motion.support)))
+        return steps
+
+    own = run()
+    monkeypatch.setattr(LineSet, "transformed_lines", LineSet.transformed)
+    monkeypatch.setattr(mapper_module, "dense_scan_own", dense_scan)
+    monkeypatch.setattr(mapper_module, "dense_refined_own", two_calls)
+    public = run()
+    assert own == public
+    assert {"odom+lines", "lines"} <= {s[5] for s in own}
+
+
+def test_the_constant_velocity_prior_is_the_last_motion_made_when_needed(short_path):
+    # the mapper keeps the last (previous pose, pose) and makes the step only for a scan
+    # without odometry: the step between the last two published poses, none after a
+    # degenerate one
+    from mapping.mapper import _between
+
+    poses, scans = short_path
+    mapper, last = LineMapper(), None
+    for k, (lines, ranges) in enumerate(scans[:30]):
+        odometry = compose(poses[k], (0.0, 0.0, 0.001 * k)) if k % 2 else None
+        step = mapper.update(lines, ranges, ANGLES, stamp=k / 75, sequence=k, odometry=odometry)
+        pose = step.pose.xytheta
+        if last is None or step.pose.degenerate:
+            assert mapper._moved is None
+        else:
+            assert _between(*mapper._moved).tobytes() == _between(last, pose).tobytes()
+        last = pose
+
+
+def test_the_mappers_world_lines_and_fused_refinement_need_no_new_compiled_kernel(short_path):
+    # transformed_lines' empty readings are of the layout transform is compiled for, and the
+    # mapper's arguments to dense_refined those of the warm-up's call (load_compiled)
+    from mapping import _lineset_numba as kernels
+    from mapping import _scanmatch_numba
+    from mapping.linemap import compile_kernels
+    from mapping.scanmatch import load_compiled
+
+    assert compile_kernels() and load_compiled()
+    before = (len(kernels.transform.signatures), len(_scanmatch_numba.dense_refined.signatures))
+    poses, scans = short_path
+    mapper = LineMapper()
+    for k, (lines, ranges) in enumerate(scans[:10]):
+        mapper.update(lines, ranges, ANGLES, stamp=k / 75, sequence=k, odometry=poses[k] if k % 2 else None)
+    assert mapper.update(*scans[10], ANGLES, stamp=0.2, sequence=10).motion is not None
+    assert (len(kernels.transform.signatures), len(_scanmatch_numba.dense_refined.signatures)) == before
+
+
+def test_the_mappers_covariance_rotations_are_the_matmul_ones_to_the_bit():
+    # one rotation per update, its transpose for the way back, and ndarray.dot instead of @:
+    # the products R cov R^T of R(theta) and R(-theta) built from their own cos and sin
+    from mapping.mapper import _rotated_covariance, _rotation
+
+    rng = np.random.default_rng(7)
+    for k in range(3000):
+        theta = rng.uniform(-4.0, 4.0) if k % 2 else rng.uniform(-1e-3, 1e-3)
+        m = rng.normal(size=(3, 3)) * 10.0 ** rng.uniform(-6.0, 0.0)
+        cov = m @ m.T
+        rot = _rotation(math.cos(theta), math.sin(theta))
+        for angle, got in ((theta, _rotated_covariance(cov, rot)), (-theta, _rotated_covariance(cov, rot.T))):
+            c, s = math.cos(angle), math.sin(angle)
+            old = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            assert got.tobytes() == (old @ cov @ old.T).tobytes()
+    isotropic = np.diag([0.04, 0.04, 0.001])
+    assert _rotated_covariance(isotropic, _rotation(0.6, 0.8)) is isotropic
+
+
+def test_the_mappers_float_steps_are_the_pose_algebras_to_the_bit():
+    from mapping.mapper import _between, _step
+
+    rng = np.random.default_rng(8)
+    params = MapperParams()
+    for _ in range(2000):
+        a, b = rng.uniform(-50.0, 50.0, 3), rng.uniform(-50.0, 50.0, 3)
+        a[2], b[2] = wrap_angle(a[2]), wrap_angle(b[2])
+        step = _step(a, b)
+        assert np.array(step).tobytes() == compose(invert(a), b).tobytes() == _between(a, b).tobytes()
+        x, y, theta = step
+        nested = params._odometry_covariance(x, y, theta)
+        sxy = params.odometry_std[0] + params.odometry_per_metre[0] * math.hypot(x, y) + \
+            params.odometry_per_rad[0] * abs(theta)
+        sth = params.odometry_std[1] + params.odometry_per_metre[1] * math.hypot(x, y) + \
+            params.odometry_per_rad[1] * abs(theta)
+        expected = np.array([[sxy * sxy, 0.0, 0.0], [0.0, sxy * sxy, 0.0], [0.0, 0.0, sth * sth]])
+        assert nested.tobytes() == expected.tobytes() and nested.flags.c_contiguous
+        assert params.odometry_covariance(step).tobytes() == expected.tobytes()

@@ -233,3 +233,79 @@ def test_a_step_below_what_the_readings_resolve_ends_the_iterations(path):
     settled = refine_motion(earlier, later, far, cov)
     assert not np.array_equal(settled.pose, first.pose)
     assert math.hypot(settled.x, settled.y) < 0.003 and abs(settled.theta) < math.radians(0.05)
+
+
+def test_the_mappers_dense_scan_is_dense_scans_to_the_bit(monkeypatch):
+    # dense_scan_own skips dense_scan's conversions for the mapper's own arrays; without the
+    # compiled kernels or with mismatched shapes it is dense_scan (which raises)
+    from mapping.scanmatch import dense_scan_own
+
+    assert scanmatch.load_compiled()
+    p = ScanMatchParams()
+    for kernels in (scanmatch._KERNELS, None):
+        monkeypatch.setattr(scanmatch, "_KERNELS", kernels)
+        for k, robot in enumerate([(0.0, 0.0, 0.0), (1.0, 0.5, 0.3), (-2.0, 1.0, 2.5)]):
+            ranges = np.ascontiguousarray(scan_at(ROOM, robot, noise=0.01, seed=k))
+            ranges[[5, 6, 40]] = np.nan  # no returns
+            want, got = dense_scan(ranges, ANGLES, p), dense_scan_own(ranges, ANGLES, p)
+            for name in ("points", "centres", "normals"):
+                x, y = getattr(want, name), getattr(got, name)
+                assert x.shape == y.shape and x.tobytes() == y.tobytes(), name
+            assert (got.first_angle, got.step) == (want.first_angle, want.step)
+        with pytest.raises(ValueError, match="one shape"):
+            dense_scan_own(np.ones(10), ANGLES, p)
+
+
+def test_the_refinements_weighted_sums_are_the_loop_over_a_and_b_to_the_bit():
+    # _weighted_sums keeps the sums in locals; each term and each sum's order is the loop's
+    # that wrote them into the arrays element by element
+    from mapping import _scanmatch_numba as kernels
+
+    rng = np.random.default_rng(11)
+    for m in (1, 7, 361):
+        res = rng.normal(0.0, 0.03, m)
+        jac = np.column_stack([rng.normal(size=m), rng.normal(size=m), rng.normal(0.0, 5.0, m)])
+        matched = max(1, m - 3)
+        sigma, share, inv_c2 = 0.013, 0.2, 1.0 / 0.05 ** 2
+        grad, info = np.full(3, np.nan), np.full((3, 3), np.nan)
+        kernels._weighted_sums(res, jac, matched, sigma, share, inv_c2, grad, info)
+        old_grad, old_info = np.zeros(3), np.zeros((3, 3))
+        for j in range(matched):
+            e = float(res[j])
+            w = share / (sigma * sigma * (1.0 + e * e * inv_c2))
+            for a in range(3):
+                old_grad[a] += w * float(jac[j, a]) * e
+                for b in range(a, 3):
+                    old_info[a, b] += w * float(jac[j, a]) * float(jac[j, b])
+        old_info[1, 0], old_info[2, 0], old_info[2, 1] = old_info[0, 1], old_info[0, 2], old_info[1, 2]
+        assert grad.tobytes() == old_grad.tobytes() and info.tobytes() == old_info.tobytes()
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_the_dense_scan_fused_with_its_refinement_is_the_two_calls_to_the_bit(monkeypatch, compiled):
+    # dense_refined_own: one compiled call for the scan's readings and its refinement, the
+    # same DenseScan and Motion as dense_scan then refine_motion; other beams still raise
+    from mapping.scanmatch import dense_refined_own, refine_checked
+
+    assert scanmatch.load_compiled()
+    monkeypatch.setattr(scanmatch, "_KERNELS", scanmatch._KERNELS if compiled else None)
+    p = ScanMatchParams()
+    cov = np.diag([0.01, 0.01, 0.003])
+    earlier = dense_scan(scan_at(ROOM, (0.0, 0.0, 0.0), noise=0.005, seed=1), ANGLES, p)
+    moves = [((0.1, 0.05, 0.02), p), ((0.3, -0.1, 0.1), p), ((0.0, 0.0, 0.0), ScanMatchParams(min_points=400))]
+    for k, (robot, params) in enumerate(moves):
+        ranges = np.ascontiguousarray(scan_at(ROOM, robot, noise=0.005, seed=k + 2))
+        prior = np.array(true_motion((0.0, 0.0, 0.0), robot)) + 0.01
+        scan, motion = dense_refined_own(earlier, ranges, ANGLES, prior, cov, params)
+        want_scan = dense_scan(ranges, ANGLES, params)
+        want = refine_checked(earlier, want_scan, prior, cov, params)
+        for name in ("points", "centres", "normals"):
+            assert getattr(scan, name).tobytes() == getattr(want_scan, name).tobytes(), name
+        assert (scan.first_angle, scan.step) == (want_scan.first_angle, want_scan.step)
+        assert (motion.x, motion.y, motion.theta, motion.degenerate, motion.matched, motion.support) == \
+            (want.x, want.y, want.theta, want.degenerate, want.matched, want.support)
+        assert motion.covariance.tobytes() == want.covariance.tobytes()
+        assert motion.matched == (0 if params.min_points == 400 else motion.matched) and (k < 2) == (motion.matched > 0)
+    finer = np.radians(np.arange(-90.0, 90.1, 0.25))
+    with pytest.raises(ValueError, match="one sensor"):
+        dense_refined_own(earlier, np.full(finer.shape, 3.0), finer, np.zeros(3), cov, p)
