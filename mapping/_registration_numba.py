@@ -150,14 +150,32 @@ def _solve3(a, b):
 @njit(cache=True)
 def _placed(s_alpha, s_r, ends, i, x, y, th, c, s):
     """Scan line i placed at the pose (x m, y m, th rad; c, s = cos, sin th): (alpha rad,
-    r m, the segment's ends' x0, y0, x1, y1 m) in the reference frame."""
+    r m, the segment's ends' x0, y0, x1, y1 m, cos and sin of alpha) in the reference frame."""
     a = s_alpha[i] + th
-    rr = s_r[i] + x * math.cos(a) + y * math.sin(a)
+    ca, sa = math.cos(a), math.sin(a)
+    rr = s_r[i] + x * ca + y * sa
     e0x = c * ends[i, 0, 0] - s * ends[i, 0, 1] + x
     e0y = s * ends[i, 0, 0] + c * ends[i, 0, 1] + y
     e1x = c * ends[i, 1, 0] - s * ends[i, 1, 1] + x
     e1y = s * ends[i, 1, 0] + c * ends[i, 1, 1] + y
-    return a, rr, e0x, e0y, e1x, e1y
+    return a, rr, e0x, e0y, e1x, e1y, ca, sa
+
+
+@njit(cache=True)
+def _sine_gate(gate):
+    """A bound on |sin| of the alpha difference (mod pi) of two lines within ``gate`` (rad)
+    of each other: a pair whose |sin(a - a_ref)| exceeds it fails the gate for sure, so the
+    exact test (two `_wrap`, each a float modulo) is skipped for it. The margin, 1e-9, is far
+    above the rounding of the sines and of `_wrap` (~1e-15): the pairs the bound lets through
+    are the exact test's and more, never fewer. 2 (nothing skipped) for a gate near pi/2."""
+    return math.sin(gate) + 1e-9 if gate < 1.5 else 2.0
+
+
+@njit(cache=True)
+def _far_apart(ca, sa, normal, j, sine_gate):
+    """Whether the line with normal (ca, sa) lies beyond ``sine_gate`` (see `_sine_gate`) of
+    reference line j's normal, mod pi: |sin(a - a_j)| = |sa cos a_j - ca sin a_j|."""
+    return abs(sa * normal[j, 0] - ca * normal[j, 1]) > sine_gate
 
 
 @njit(cache=True)
@@ -187,10 +205,13 @@ def _match(s_alpha, s_r, ends, r_alpha, r_r, normal, lo, hi, x, y, th, ga, gr, m
     n, m = s_alpha.shape[0], r_alpha.shape[0]
     c, s = math.cos(th), math.sin(th)
     found = 0
+    sine_gate = _sine_gate(ga)
     for i in range(n):
-        a, rr, e0x, e0y, e1x, e1y = _placed(s_alpha, s_r, ends, i, x, y, th, c, s)
+        a, rr, e0x, e0y, e1x, e1y, ca, sa = _placed(s_alpha, s_r, ends, i, x, y, th, c, s)
         best, bj = np.inf, -1
         for j in range(m):
+            if _far_apart(ca, sa, normal, j, sine_gate):
+                continue
             da, rs = _facing(a, rr, r_alpha[j])
             dr = rs - r_r[j]
             if abs(da) > ga or abs(dr) > gr:
@@ -440,13 +461,16 @@ def score(s_alpha, s_r, ends, length, r_alpha, r_r, normal, lo, hi, poses, alpha
     frame): see `mapping.registration._score`."""
     h, n, m = poses.shape[0], s_alpha.shape[0], r_alpha.shape[0]
     out = np.zeros(h)
+    sine_gate = _sine_gate(alpha_gate)
     for k in range(h):
         x, y, th = poses[k, 0], poses[k, 1], poses[k, 2]
         c, s = math.cos(th), math.sin(th)
         total = 0.0
         for i in range(n):
-            a, rr, e0x, e0y, e1x, e1y = _placed(s_alpha, s_r, ends, i, x, y, th, c, s)
+            a, rr, e0x, e0y, e1x, e1y, ca, sa = _placed(s_alpha, s_r, ends, i, x, y, th, c, s)
             for j in range(m):
+                if _far_apart(ca, sa, normal, j, sine_gate):
+                    continue
                 da, rs = _facing(a, rr, r_alpha[j])
                 if abs(da) > alpha_gate or abs(rs - r_r[j]) > r_gate:
                     continue
@@ -543,6 +567,16 @@ def _append(rows, count, x, y, th):
 
 
 @njit(cache=True)
+def _surely_apart(vote, centre, beyond):
+    """Whether two angles in [-pi, pi] (rad) differ by more than ``beyond`` either way round
+    the circle, without `_wrap`'s float modulo; ``beyond`` is the window plus a margin
+    (1e-9) far above the rounding of the difference and of `_wrap` (~1e-15), so every angle
+    `_wrap` puts within the window is kept."""
+    apart = abs(vote - centre)
+    return apart > beyond and abs(2 * math.pi - apart) > beyond
+
+
+@njit(cache=True)
 def hypotheses(s_alpha, s_r, s_length, r_alpha, r_r, normal, r_length, alpha_gate, rotation_bin, rotations,
                anchors, min_pair_angle, max_step):
     """(h, 3) candidate poses (prior frame) from the rotation votes and two non-parallel
@@ -588,10 +622,14 @@ def hypotheses(s_alpha, s_r, s_length, r_alpha, r_r, normal, r_length, alpha_gat
     weighted = np.empty(2 * nv)
     ok = np.zeros((na, m), dtype=np.bool_)
     rhs = np.zeros((na, m))
+    beyond = rotation_bin * 1.5 + 1e-9  # see _surely_apart
+    sine_near = _sine_gate(near)
     for b in peaks:
         centre = -math.pi + (b + 0.5) * 2 * math.pi / bins
         close = 0
         for k in range(2 * nv):
+            if _surely_apart(votes[k], centre, beyond):
+                continue
             d = _wrap(votes[k] - centre)
             if abs(d) <= rotation_bin * 1.5:
                 offsets[close] = d
@@ -604,7 +642,11 @@ def hypotheses(s_alpha, s_r, s_length, r_alpha, r_r, normal, r_length, alpha_gat
         for k in range(na):
             i = chosen[k]
             a = s_alpha[i] + theta
+            ca, sa = math.cos(a), math.sin(a)
             for j in range(m):
+                if _far_apart(ca, sa, normal, j, sine_near):
+                    ok[k, j] = False  # its rhs is read only where ok
+                    continue
                 da = _wrap(a - r_alpha[j])
                 sign = 1.0
                 if abs(da) > math.pi / 2:

@@ -419,3 +419,54 @@ def test_the_mappers_own_entry_refuses_a_non_finite_prior_as_register():
                                 RegistrationParams())
     public = register(scan, reference, prior=(np.nan, 0.0, 0.0), prior_covariance=np.eye(3) * 0.01)
     assert math.isnan(motion.x) and math.isnan(public.x) and motion.matched == public.matched
+
+
+def _angles_near(rng, centres, gates, k):
+    """Angles (rad) at the gates' edges about ``centres`` and their opposites (mod pi, both
+    ways round the circle), nudged by a few ulps to 1e-12, with uniform ones among them."""
+    picks = []
+    for gate in gates:
+        for c in centres:
+            for side in (-1.0, 1.0):
+                for turn in (-2 * math.pi, -math.pi, 0.0, math.pi, 2 * math.pi):
+                    edge = c + turn + side * gate
+                    picks.extend(edge + rng.choice([-1e-12, -1e-15, 0.0, 1e-15, 1e-12], k))
+    return np.concatenate([np.array(picks), rng.uniform(-3 * math.pi, 3 * math.pi, 20 * k)])
+
+
+def test_the_sine_gate_skips_only_pairs_the_exact_gate_rejects():
+    pytest.importorskip("numba")
+    from mapping._registration_numba import _facing, _far_apart, _sine_gate
+
+    rng = np.random.default_rng(11)
+    centres = rng.uniform(-math.pi, math.pi, 6)
+    gates = [math.radians(3.0), math.radians(5.0), math.radians(48.0), 1.49, 1.6]
+    skipped = 0
+    for gate in gates:
+        sine_gate = _sine_gate(gate)
+        for ref in centres:
+            normal = np.array([[math.cos(ref), math.sin(ref)]])
+            for a in _angles_near(rng, [ref], [gate], 4):
+                far = _far_apart(math.cos(a), math.sin(a), normal, 0, sine_gate)
+                inside = abs(_facing(a, 1.0, ref)[0]) <= gate
+                assert not (far and inside), (a, ref, gate)
+                skipped += far
+    assert skipped > 1000  # and it does skip: most uniform angles are far from a 3 or 5 deg gate
+    assert _sine_gate(1.6) >= 1.0  # a gate near pi/2: nothing is skipped
+
+
+def test_the_vote_window_skips_only_votes_the_exact_window_rejects():
+    pytest.importorskip("numba")
+    from mapping._registration_numba import _surely_apart, _wrap
+
+    rng = np.random.default_rng(12)
+    window = 1.5 * math.radians(2.0)
+    centres = np.concatenate([rng.uniform(-math.pi, math.pi, 6), [-math.pi + 1e-3, math.pi - 1e-3]])
+    skipped = 0
+    for centre in centres:
+        votes = [_wrap(v) for v in _angles_near(rng, [centre], [window], 4)]
+        for vote in votes + [math.pi, -math.pi]:
+            apart = _surely_apart(vote, centre, window + 1e-9)
+            assert not (apart and abs(_wrap(vote - centre)) <= window), (vote, centre)
+            skipped += apart
+    assert skipped > 500
