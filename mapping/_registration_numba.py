@@ -15,8 +15,8 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["fast_path", "finish", "global_candidates", "hypotheses", "posterior", "score", "prepare_reference", "prepare_scan",
-           "refine"]
+__all__ = ["fast_path", "finish", "global_candidates", "hypotheses", "posterior", "register_lines", "score",
+           "prepare_reference", "prepare_scan", "refine"]
 
 
 @njit(cache=True)
@@ -709,3 +709,44 @@ def global_candidates(s_alpha, s_r, ends, length, count, m1, m2, sigma2, r_alpha
         supports[t] = support
         matched[t] = hits
     return poses, infos, supports, matched
+
+
+@njit(cache=True)
+def register_lines(s_alpha, s_r, s_segments, s_segment_line, s_points, s_point_line, s_n_points,
+                   r_alpha, r_r, r_covariance, r_segments, r_segment_line, px, py, ptheta, prior_covariance,
+                   sigma_floor, alpha_gate, r_gate, extent_margin, prior_sigmas, robust_scale, iterations, lever,
+                   accept_support, jump_d2, rotation_bin, rotations, anchors, min_pair_angle, max_step, refine_best):
+    """:func:`fast_path` and, where its answer does not stand on its own, :func:`global_candidates`
+    on what it prepared, in one call: `mapping.registration.register_own`'s kernels. The
+    search runs (``search`` 1) when the fast path's support is under ``accept_support``, or
+    (``search`` 2) when it stands on its support but only by a jump: at most two lines matched
+    and its translation farther than ``jump_d2`` from the prior (squared Mahalanobis distance
+    under the prior's xy covariance, as `mapping.registration._translation_d2` computes it).
+
+    Returns (pose (3,), covariance (3,3), support, matched, weakest: :func:`fast_path`'s answer;
+    search; the fast path's fit (pose (3,), prior frame, info (3,3), prior_d2) and the prior's
+    covariance and information in its own frame (3,3 each); the search's poses (k,3), infos
+    (k,3,3), supports (k,), matched (k,), k = 0 where it did not run)."""
+    out, covariance, local, info, support, matched, prior_d2, weakest, prepared = fast_path(
+        s_alpha, s_r, s_segments, s_segment_line, s_points, s_point_line, s_n_points, r_alpha, r_r, r_covariance,
+        r_segments, r_segment_line, px, py, ptheta, prior_covariance, sigma_floor, alpha_gate, r_gate, extent_margin,
+        prior_sigmas, robust_scale, iterations, lever)
+    ends, length, count, m1, m2, sigma2, la, lr, normal, lo, hi, var_r, r_length, cov, prior_info = prepared
+    search = 0
+    if support < accept_support:
+        search = 1
+    elif matched <= 2 and math.isfinite(jump_d2):
+        a, b, d = cov[0, 0], cov[0, 1], cov[1, 1]
+        x, y = local[0], local[1]
+        if (d * x * x - 2 * b * x * y + a * y * y) / (a * d - b * b) > jump_d2:
+            search = 2
+    if search:
+        poses, infos, supports, hits = global_candidates(
+            s_alpha, s_r, ends, length, count, m1, m2, sigma2, la, lr, normal, lo, hi, var_r, r_length, prior_info,
+            alpha_gate, r_gate, extent_margin, robust_scale, iterations, rotation_bin, rotations, anchors,
+            min_pair_angle, max_step, refine_best)
+    else:
+        poses, infos = np.empty((0, 3)), np.empty((0, 3, 3))
+        supports, hits = np.empty(0), np.empty(0, dtype=np.int64)
+    return (out, covariance, support, matched, weakest, search, local, info, prior_d2, cov, prior_info, poses, infos,
+            supports, hits)

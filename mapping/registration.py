@@ -600,6 +600,7 @@ def _load():
             _global_candidates_compiled(_registration_numba, prepared, ref, np.eye(3), RegistrationParams())
             _register_compiled(_registration_numba, probe, lines, np.array([0.1, 0.1, 0.05]), np.eye(3) * 0.01,
                                RegistrationParams())
+            _register_lines(_registration_numba, probe, lines, 0.1, 0.1, 0.05, np.eye(3) * 0.01, RegistrationParams())
         _finish(_registration_numba, np.zeros(3), _Fit(np.zeros(3), np.eye(3), 1.0, 3, 0.0), np.eye(3),
                 RegistrationParams())
         _KERNELS = _registration_numba
@@ -684,20 +685,12 @@ def register_own(scan: LineSet, reference: LineSet, prior: np.ndarray, prior_cov
             not all(map(math.isfinite, (px, py, ptheta, *prior_covariance.ravel().tolist()))):
         motion = register(scan, reference, prior, prior_covariance, p)
         return motion, motion.pose
-    pose, covariance, local, info, support, matched, prior_d2, weakest, prepared = kernels.fast_path(
-        scan.alpha, scan.r, scan.segments, scan.segment_line, scan.points, scan.point_line, scan.n_points,
-        reference.alpha, reference.r, reference.covariance, reference.segments, reference.segment_line, px, py,
-        ptheta, prior_covariance, p.sigma_floor, p.alpha_gate, p.r_gate, p.extent_margin, p.prior_sigmas,
-        p.robust_scale, p.iterations, p.lever)
-    best = frozen_instance(_Fit, pose=local, info=info, support=support, matched=matched, prior_d2=prior_d2)
-    jumped = _jumped(best, prepared[13], p)
-    if support < p.accept_support or jumped:
-        prior_cov_local, prior_info = prepared[13], prepared[14]
-        candidates = _candidates(kernels.global_candidates(
-            scan.alpha, scan.r, *prepared[:13], prior_info, p.alpha_gate, p.r_gate, p.extent_margin,
-            p.robust_scale, p.iterations, p.rotation_bin, p.rotations, p.anchors, p.min_pair_angle, p.max_step,
-            p.refine_best), prior_info)
-        chosen = _turn_instead(best, candidates, prior_cov_local, p) if jumped else \
+    (pose, covariance, support, matched, weakest, search, local, info, prior_d2, prior_cov_local, prior_info,
+     *found) = _register_lines(kernels, scan, reference, px, py, ptheta, prior_covariance, p)
+    if search:
+        best = frozen_instance(_Fit, pose=local, info=info, support=support, matched=matched, prior_d2=prior_d2)
+        candidates = _candidates(found, prior_info)
+        chosen = _turn_instead(best, candidates, prior_cov_local, p) if search == 2 else \
             _choose(best, candidates, prior_cov_local, p)
         if chosen is not best:
             pose, covariance, weakest = _finish(kernels, prior, chosen, prior_info, p)
@@ -707,6 +700,18 @@ def register_own(scan: LineSet, reference: LineSet, prior: np.ndarray, prior_cov
                              degenerate=matched == 0 or weakest < 1.0 / p.degenerate_std ** 2, matched=matched,
                              support=support)
     return motion, pose
+
+
+def _register_lines(kernels, scan: LineSet, reference: LineSet, px: float, py: float, ptheta: float,
+                    prior_covariance: np.ndarray, p: RegistrationParams):
+    """`_registration_numba.register_lines` of the sets' arrays as they are (C-contiguous
+    float64 / int64, as `LineSet.from_lines`, `LineSet.transformed` and the map make them)."""
+    return kernels.register_lines(
+        scan.alpha, scan.r, scan.segments, scan.segment_line, scan.points, scan.point_line, scan.n_points,
+        reference.alpha, reference.r, reference.covariance, reference.segments, reference.segment_line, px, py,
+        ptheta, prior_covariance, p.sigma_floor, p.alpha_gate, p.r_gate, p.extent_margin, p.prior_sigmas,
+        p.robust_scale, p.iterations, p.lever, p.accept_support, p.jump_d2, p.rotation_bin, p.rotations, p.anchors,
+        p.min_pair_angle, p.max_step, p.refine_best)
 
 
 def _candidates(found, prior_info: np.ndarray) -> list[_Fit]:

@@ -361,7 +361,8 @@ def test_the_mappers_arrays_need_no_new_compiled_registration(short_path, refere
     from mapping.registration import load_compiled
 
     assert load_compiled()
-    before = {name: len(getattr(kernels, name).signatures) for name in ("fast_path", "global_candidates", "finish")}
+    names = ("register_lines", "fast_path", "global_candidates", "finish")
+    before = {name: len(getattr(kernels, name).signatures) for name in names}
     poses, scans = short_path
     mapper = LineMapper(MapperParams(reference=reference))
     sources = set()
