@@ -470,3 +470,31 @@ def test_the_vote_window_skips_only_votes_the_exact_window_rejects():
             assert not (apart and abs(_wrap(vote - centre)) <= window), (vote, centre)
             skipped += apart
     assert skipped > 500
+
+
+def test_the_one_kernel_searches_where_register_does_and_gives_its_motion():
+    # register_lines decides in the kernel what register decides in Python (support under
+    # accept_support: 1; a jump, _jumped: 2; neither: 0), and register_own's motion stays
+    # register's to the bit on each
+    pytest.importorskip("numba")
+    from mapping.registration import _Fit, _jumped, _load, _register_lines, register_own
+
+    kernels = _load()
+    p = RegistrationParams()
+    corner = np.array([[(4, -3), (4, 3)], [(-2, 3), (4, 3)]], float)
+    cases = [(ROOM, (3.1, 1.7, 0.4), (3.0, 1.8, 0.35), np.diag([0.01, 0.01, 0.003]), 0),   # the fast path stands
+             (ROOM, (2.8, 2.1, 1.1), (2.0, 1.5, 0.2), np.diag([0.25, 0.25, 0.09]), 1),     # support too low
+             (corner, (0.2, 0.15, 0.0), (0.0, 0.0, 0.0), np.diag([0.01, 0.01, 0.01]), 2)]  # two lines, a jump
+    for segments, truth, prior, cov, expected in cases:
+        scan, reference = lineset(segments, truth), lineset(segments, r_sigma=0.01)
+        prior = np.array(prior)
+        out = _register_lines(kernels, scan, reference, *prior.tolist(), cov, p)
+        support, matched, search, local, prior_cov_local = out[2], out[3], out[5], out[6], out[9]
+        assert search == expected
+        jumped = _jumped(_Fit(local, out[7], support, matched, out[8]), prior_cov_local, p)
+        assert search == (1 if support < p.accept_support else 2 if jumped else 0)
+        assert (len(out[11]) > 0) == (search > 0)
+        motion, pose = register_own(scan, reference, prior, cov, p)
+        assert _same_motion(motion, register(scan, reference, prior=prior, prior_covariance=cov, params=p,
+                                             compiled=True))
+        assert pose.tobytes() == motion.pose.tobytes()
