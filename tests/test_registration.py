@@ -419,3 +419,82 @@ def test_the_mappers_own_entry_refuses_a_non_finite_prior_as_register():
                                 RegistrationParams())
     public = register(scan, reference, prior=(np.nan, 0.0, 0.0), prior_covariance=np.eye(3) * 0.01)
     assert math.isnan(motion.x) and math.isnan(public.x) and motion.matched == public.matched
+
+
+def _angles_near(rng, centres, gates, k):
+    """Angles (rad) at the gates' edges about ``centres`` and their opposites (mod pi, both
+    ways round the circle), nudged by a few ulps to 1e-12, with uniform ones among them."""
+    picks = []
+    for gate in gates:
+        for c in centres:
+            for side in (-1.0, 1.0):
+                for turn in (-2 * math.pi, -math.pi, 0.0, math.pi, 2 * math.pi):
+                    edge = c + turn + side * gate
+                    picks.extend(edge + rng.choice([-1e-12, -1e-15, 0.0, 1e-15, 1e-12], k))
+    return np.concatenate([np.array(picks), rng.uniform(-3 * math.pi, 3 * math.pi, 20 * k)])
+
+
+def test_the_sine_gate_skips_only_pairs_the_exact_gate_rejects():
+    pytest.importorskip("numba")
+    from mapping._registration_numba import _facing, _far_apart, _sine_gate
+
+    rng = np.random.default_rng(11)
+    centres = rng.uniform(-math.pi, math.pi, 6)
+    gates = [math.radians(3.0), math.radians(5.0), math.radians(48.0), 1.49, 1.6]
+    skipped = 0
+    for gate in gates:
+        sine_gate = _sine_gate(gate)
+        for ref in centres:
+            normal = np.array([[math.cos(ref), math.sin(ref)]])
+            for a in _angles_near(rng, [ref], [gate], 4):
+                far = _far_apart(math.cos(a), math.sin(a), normal, 0, sine_gate)
+                inside = abs(_facing(a, 1.0, ref)[0]) <= gate
+                assert not (far and inside), (a, ref, gate)
+                skipped += far
+    assert skipped > 1000  # and it does skip: most uniform angles are far from a 3 or 5 deg gate
+    assert _sine_gate(1.6) >= 1.0  # a gate near pi/2: nothing is skipped
+
+
+def test_the_vote_window_skips_only_votes_the_exact_window_rejects():
+    pytest.importorskip("numba")
+    from mapping._registration_numba import _surely_apart, _wrap
+
+    rng = np.random.default_rng(12)
+    window = 1.5 * math.radians(2.0)
+    centres = np.concatenate([rng.uniform(-math.pi, math.pi, 6), [-math.pi + 1e-3, math.pi - 1e-3]])
+    skipped = 0
+    for centre in centres:
+        votes = [_wrap(v) for v in _angles_near(rng, [centre], [window], 4)]
+        for vote in votes + [math.pi, -math.pi]:
+            apart = _surely_apart(vote, centre, window + 1e-9)
+            assert not (apart and abs(_wrap(vote - centre)) <= window), (vote, centre)
+            skipped += apart
+    assert skipped > 500
+
+
+def test_the_one_kernel_searches_where_register_does_and_gives_its_motion():
+    # register_lines decides in the kernel what register decides in Python (support under
+    # accept_support: 1; a jump, _jumped: 2; neither: 0), and register_own's motion stays
+    # register's to the bit on each
+    pytest.importorskip("numba")
+    from mapping.registration import _Fit, _jumped, _load, _register_lines, register_own
+
+    kernels = _load()
+    p = RegistrationParams()
+    corner = np.array([[(4, -3), (4, 3)], [(-2, 3), (4, 3)]], float)
+    cases = [(ROOM, (3.1, 1.7, 0.4), (3.0, 1.8, 0.35), np.diag([0.01, 0.01, 0.003]), 0),   # the fast path stands
+             (ROOM, (2.8, 2.1, 1.1), (2.0, 1.5, 0.2), np.diag([0.25, 0.25, 0.09]), 1),     # support too low
+             (corner, (0.2, 0.15, 0.0), (0.0, 0.0, 0.0), np.diag([0.01, 0.01, 0.01]), 2)]  # two lines, a jump
+    for segments, truth, prior, cov, expected in cases:
+        scan, reference = lineset(segments, truth), lineset(segments, r_sigma=0.01)
+        prior = np.array(prior)
+        out = _register_lines(kernels, scan, reference, *prior.tolist(), cov, p)
+        support, matched, search, local, prior_cov_local = out[2], out[3], out[5], out[6], out[9]
+        assert search == expected
+        jumped = _jumped(_Fit(local, out[7], support, matched, out[8]), prior_cov_local, p)
+        assert search == (1 if support < p.accept_support else 2 if jumped else 0)
+        assert (len(out[11]) > 0) == (search > 0)
+        motion, pose = register_own(scan, reference, prior, cov, p)
+        assert _same_motion(motion, register(scan, reference, prior=prior, prior_covariance=cov, params=p,
+                                             compiled=True))
+        assert pose.tobytes() == motion.pose.tobytes()
