@@ -3,7 +3,10 @@ numba in `mapping._linemap_numba` (``cache=True``), run as they are where numba 
 
 Tracks are rows of struct-of-arrays: r (T,), alpha (T,), cov (T, 2, 2), ext (T, K, 2) the
 extent intervals [lo, hi] (metres along (-sin alpha, cos alpha)), the first ext_n[t] valid,
-sorted and disjoint. A line's segments are rows seg_start[i]:seg_start[i + 1] of segs
+sorted and disjoint; hull (T, 2) each row's (first, last): the lowest and the highest end of its
+extent (ext[t, 0, 0], ext[t, ext_n[t] - 1, 1]; NaN with no extent), kept with every write of
+ext so that a test of a row against the scan reads 16 contiguous bytes, not the row's extent.
+A line's segments are rows seg_start[i]:seg_start[i + 1] of segs
 (k, 2, 2), world end points (metres).
 
 `update_map` is the one entry point of an update (the others are its steps; the map's
@@ -38,6 +41,24 @@ def meets_extent(lo, hi, ext, ext_n, row, gap):
         if max(lo, ext[row, e, 0]) - min(hi, ext[row, e, 1]) <= gap:
             return True
     return False
+
+
+def hull_of(ext, ext_n, hull, row):
+    """hull[row] = (first, last) of row ``row``'s extent (metres along the track; NaN with no
+    extent), in place: the write that keeps the hull with the extent."""
+    n = ext_n[row]
+    if n > 0:
+        hull[row, 0], hull[row, 1] = ext[row, 0, 0], ext[row, n - 1, 1]
+    else:
+        hull[row, 0], hull[row, 1] = np.nan, np.nan
+
+
+def extent_hulls(ext, ext_n):
+    """(T, 2) the hull of every row's extent (`hull_of`), computed from ext."""
+    hull = np.empty((ext_n.size, 2))
+    for j in range(ext_n.size):
+        hull_of(ext, ext_n, hull, j)
+    return hull
 
 
 def pair_arrays(first, second, cost):
@@ -93,19 +114,25 @@ def line_d2(r_x, a_x, cov_x, r_y, a_y, cov_y):
     return (s11 * dr * dr - 2.0 * s01 * dr * da + s00 * da * da) / (s00 * s11 - s01 * s01)
 
 
-def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, gate, gap):
+def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, hull, gate, gap):
     """The (line, row, cost) triples whose squared Mahalanobis distance of (r, alpha) is
     within ``gate`` and where a segment of the line overlaps the row's extent or lies
     within ``gap`` metres of it. A line near r = 0 is compared in the writing (r, alpha)
-    or (-r, alpha + pi) nearer the track's alpha. tc, ts: cos, sin of tr_a (`trig`)."""
+    or (-r, alpha + pi) nearer the track's alpha. tc, ts: cos, sin of tr_a (`trig`); hull:
+    the rows' extent hulls (`hull_of`). Only the rows `near_rows` leaves are looked at."""
     out_l, out_t, out_c = [], [], []
-    for i in range(line_r.size):
+    n_lines = line_r.size
+    if n_lines == 0:
+        return pair_arrays(out_l, out_t, out_c)
+    circles = np.empty((n_lines, 3))
+    for i in range(n_lines):
+        circles[i, 0], circles[i, 1], circles[i, 2] = segments_circle(segs, seg_start[i], seg_start[i + 1])
+    near = near_rows(circles, tc, ts, ext_n, hull, gap)
+    for i in range(n_lines):
         lc, ls = math.cos(line_a[i]), math.sin(line_a[i])
-        cx, cy, reach = segments_circle(segs, seg_start[i], seg_start[i + 1])
+        cx, cy, reach = circles[i, 0], circles[i, 1], circles[i, 2]
         l00, l11 = line_cov[i, 0, 0], line_cov[i, 1, 1]
-        for j in range(tr_r.size):
-            if ext_n[j] == 0:
-                continue
+        for j in near:
             c, s = tc[j], ts[j]
             cross = ls * c - lc * s
             near_r = line_r[i] - tr_r[j] if lc * c + ls * s >= 0 else -line_r[i] - tr_r[j]
@@ -117,7 +144,7 @@ def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr
             # The line's circle projected on the row's line against the extent's hull: every
             # segment's projection lies within it, so none could pass the test below (the
             # collinear rows of other walls fail here, cheaper than d2).
-            first, last = ext[j, 0, 0], ext[j, ext_n[j] - 1, 1]
+            first, last = hull[j, 0], hull[j, 1]
             along = cx * -s + cy * c
             if max(along - reach, first) - min(along + reach, last) > gap:
                 continue
@@ -140,6 +167,39 @@ def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr
                 out_t.append(j)
                 out_c.append(d2)
     return pair_arrays(out_l, out_t, out_c)
+
+
+def near_rows(circles, tc, ts, ext_n, hull, gap):
+    """The rows with some extent that a line of the scan could pair with along its line
+    (`gate_pairs`' test of a line's circle projected on the row's line against the row's
+    hull, ``gap`` metres), in order: (n_lines, 3) ``circles`` (x, y, radius, metres,
+    `segments_circle`) lie in one circle, and a row whose hull that circle's projection
+    misses by more than ``gap`` is missed by every line's. The one circle is widened by a
+    rounding allowance (1e-9 of the coordinates) so that no row a line's projection meets
+    is left out."""
+    x0, x1, y0, y1 = math.inf, -math.inf, math.inf, -math.inf
+    for i in range(circles.shape[0]):
+        if circles[i, 2] > -math.inf:
+            x0, x1 = min(x0, circles[i, 0]), max(x1, circles[i, 0])
+            y0, y1 = min(y0, circles[i, 1]), max(y1, circles[i, 1])
+    rows = np.empty(ext_n.size, np.int64)
+    if x0 > x1:  # no line has a segment: none pairs
+        return rows[:0]
+    mx, my = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+    radius = -math.inf
+    for i in range(circles.shape[0]):
+        radius = max(radius, math.hypot(circles[i, 0] - mx, circles[i, 1] - my) + circles[i, 2])
+    radius += 1e-9 * (1.0 + abs(mx) + abs(my) + radius)
+    n = 0
+    for j in range(ext_n.size):
+        if ext_n[j] == 0:
+            continue
+        along = mx * -ts[j] + my * tc[j]
+        if max(along - radius, hull[j, 0]) - min(along + radius, hull[j, 1]) > gap:
+            continue
+        rows[n] = j
+        n += 1
+    return rows[:n]
 
 
 def segments_circle(segs, start, stop):
@@ -178,11 +238,12 @@ def merge_sorted(lo, hi, n, out, row):
     return m
 
 
-def fuse(li, rows, line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ext, ext_n, kalman):
+def fuse(li, rows, line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ext, ext_n, hull, kalman):
     """For each pair (li[k], rows[k]): with ``kalman``, the Kalman update of the row's (r,
     alpha, cov) with the line's (normal flipped back when r turns negative); then the row's
     extent becomes the union of its intervals (re-projected on the updated line) and the
-    line's segments. In place; ext must be wide enough (ext_n + the line's segments)."""
+    line's segments (and hull, `hull_of`). In place; ext must be wide enough (ext_n + the
+    line's segments)."""
     width = ext.shape[1]
     lo = np.empty(width)
     hi = np.empty(width)
@@ -211,6 +272,7 @@ def fuse(li, rows, line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov
             lo[n], hi[n] = min(t0, t1), max(t0, t1)
             n += 1
         ext_n[j] = merge_sorted(lo, hi, n, ext, j)
+        hull_of(ext, ext_n, hull, j)
 
 
 def end_boxes(ranges, ray_x, ray_y, ox, oy, block):
@@ -245,7 +307,7 @@ def first_at_least(angles, value, per_rad):
     return i
 
 
-def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, mapped,
+def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, hull, mapped,
           sigma, sigmas, pose_var_xy, pose_var_theta, min_rays, block):
     """The cuts of this scan's rays in the mapped rows' extents: (row, lo, hi) triples.
 
@@ -285,7 +347,7 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n,
         ca, sa = tc[j], ts[j]
         offset = tr_r[j] - ox * ca - oy * sa
         t_o = -ox * sa + oy * ca
-        lo_all, hi_all = ext[j, 0, 0], ext[j, ext_n[j] - 1, 1]
+        lo_all, hi_all = hull[j, 0], hull[j, 1]
         beside = t_o - min(max(t_o, lo_all), hi_all)
         if offset * offset + beside * beside >= reach * reach or abs(offset) < 1e-6:
             continue
@@ -421,32 +483,32 @@ def trig(alpha, cached, tc, ts):
     return cached, tc, ts
 
 
-def predict(status, ext, ext_n, cov, var_offset, var_rotation, dormant):
+def predict(status, hull, ext_n, cov, var_offset, var_rotation, dormant):
     """The random walk of the rows not ``dormant``: ``var_offset`` (m^2) on r and
-    ``var_rotation`` (rad^2) about the centre of the extent, in place."""
+    ``var_rotation`` (rad^2) about the centre of the extent's hull, in place."""
     for j in range(status.size):
         if status[j] == dormant:
             continue
         centre = 0.0
         if ext_n[j] > 0:
-            centre = 0.5 * (ext[j, 0, 0] + ext[j, ext_n[j] - 1, 1])
+            centre = 0.5 * (hull[j, 0] + hull[j, 1])
         cov[j, 0, 0] += var_offset + var_rotation * centre * centre
         cov[j, 0, 1] += var_rotation * centre
         cov[j, 1, 0] += var_rotation * centre
         cov[j, 1, 1] += var_rotation
 
 
-def merge_pairs(rows, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, gate, gap):
+def merge_pairs(rows, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, hull, gate, gap):
     """(a, b, cost) for each row a in ``rows`` and every other row b whose (r, alpha) is
     within ``gate`` of a's (squared Mahalanobis, both covariances) and whose extent a's
     overlaps or continues within ``gap`` metres (a's intervals projected on b's line).
-    tc, ts: cos, sin of tr_a (`trig`)."""
+    tc, ts: cos, sin of tr_a (`trig`); hull: the rows' extent hulls (`hull_of`)."""
     out_a, out_b, out_c = [], [], []
     for a in rows:
         if ext_n[a] == 0:
             continue
         ca, sa, ra, a00, a11 = tc[a], ts[a], tr_r[a], tr_cov[a, 0, 0], tr_cov[a, 1, 1]
-        a_first, a_last = ext[a, 0, 0], ext[a, ext_n[a] - 1, 1]
+        a_first, a_last = hull[a, 0], hull[a, 1]
         for b in range(tr_r.size):
             if b == a or ext_n[b] == 0:
                 continue
@@ -459,7 +521,7 @@ def merge_pairs(rows, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, gate, gap):
             base = ra * (ca * dx + sa * dy)
             scale = -sa * dx + ca * dy
             t0, t1 = base + scale * a_first, base + scale * a_last
-            if max(min(t0, t1), ext[b, 0, 0]) - min(max(t0, t1), ext[b, ext_n[b] - 1, 1]) > gap:
+            if max(min(t0, t1), hull[b, 0]) - min(max(t0, t1), hull[b, 1]) > gap:
                 continue
             d2 = line_d2(ra, tr_a[a], tr_cov[a], tr_r[b], tr_a[b], tr_cov[b])
             if not d2 <= gate:
@@ -550,15 +612,15 @@ def lines_agree(line_r, line_a, cov, i, k, gate):
     return line_d2(line_r[k], line_a[k], cov[k], line_r[i], line_a[i], cov[i]) <= gate
 
 
-def associate(line_r, line_a, line_cov, own_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, gate,
-              gap):
+def associate(line_r, line_a, line_cov, own_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, hull,
+              gate, gap):
     """The scan's association over the gated pairs (`gate_pairs`): (lines, rows) of a
     minimum-cost assignment (a pair alone in its line and its row taken as is, the rest by
     `assign_dense`), then each line left out with its best gated row (one wall, two lines);
     and (first, second) the row pairs one line was compatible with (its best row and each
     other one: the same wall, to merge)."""
     li, rows, cost = gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n,
-                                gate, gap)
+                                hull, gate, gap)
     n_lines, n_rows = line_r.size, tr_r.size
     line_deg = np.zeros(n_lines, np.int64)
     row_deg = np.zeros(n_rows, np.int64)
@@ -656,13 +718,13 @@ def bookkeep(pair_rows, status, hits, misses, last_seen, stamp, hits_needed, mis
     return seen, drop
 
 
-def merge_rows(a, b, cost, ids, r, alpha, cov, ext, ext_n, hits, misses, last_seen, status,
+def merge_rows(a, b, cost, ids, r, alpha, cov, ext, ext_n, hull, hits, misses, last_seen, status,
                hits_needed, tentative, confirmed):
     """Merge the row pairs (a[k], b[k]) in order of ``cost``, each row at most once: the
     younger (larger id) into the older, by a Kalman update with the younger's line and the
     union of both extents (on the updated line); hits add up, misses take the smaller,
     last_seen the later, and the older is confirmed if either was or the hits reach
-    ``hits_needed``. A pair whose union may not fit ext's width waits. Returns into (T,):
+    ``hits_needed`` (the older's hull too, `hull_of`). A pair whose union may not fit ext's width waits. Returns into (T,):
     for each merged row the row it went into, else -1."""
     into = np.full(r.size, -1, np.int64)
     width = ext.shape[1]
@@ -691,6 +753,7 @@ def merge_rows(a, b, cost, ids, r, alpha, cov, ext, ext_n, hits, misses, last_se
                 lo[n], hi[n] = min(t0, t1), max(t0, t1)
                 n += 1
         ext_n[keep] = merge_sorted(lo, hi, n, ext, keep)
+        hull_of(ext, ext_n, hull, keep)
         hits[keep] += hits[drop]
         misses[keep] = min(misses[keep], misses[drop])
         if last_seen[drop] > last_seen[keep] or not math.isfinite(last_seen[keep]):
@@ -740,13 +803,14 @@ def seen_apart(a, b, cost, line_row, line_r, line_a, own_cov, gate):
     return a[keep], b[keep], cost[keep]
 
 
-def merge_candidates(rows, cog_a, cog_b, ids, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, gate, gap, ox, oy, pose_cov):
+def merge_candidates(rows, cog_a, cog_b, ids, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, hull, gate, gap, ox, oy,
+                     pose_cov):
     """(a, b, cost): the pairs of `merge_pairs` for ``rows``, then the track pairs of
     (``cog_a``, ``cog_b``) (ids, ``ids`` sorted) that one line was compatible with, both
     still in the map, when they are within ``gate`` of each other (squared Mahalanobis),
     each covariance widened by the pose covariance ``pose_cov`` of the origin (``ox``,
     ``oy``) propagated into the second's line."""
-    first, second, cost = merge_pairs(rows, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, gate, gap)
+    first, second, cost = merge_pairs(rows, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, hull, gate, gap)
     n_cog = cog_a.size
     if n_cog == 0:
         return first, second, cost
@@ -823,7 +887,7 @@ def widened(ext, width):
     return out
 
 
-def extend(li, rows, line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ext, ext_n, kalman):
+def extend(li, rows, line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ext, ext_n, hull, kalman):
     """`fuse`, ext first widened (`widened`) if a row would hold more intervals than it has
     room for (a row may take two lines of the scan); returns ext (the same array or the wider)."""
     added = np.zeros(ext_n.size, np.int64)
@@ -834,16 +898,16 @@ def extend(li, rows, line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_c
         need = max(need, ext_n[j] + added[j])
     if need > ext.shape[1]:
         ext = widened(ext, need)
-    fuse(li, rows, line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ext, ext_n, kalman)
+    fuse(li, rows, line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tr_cov, ext, ext_n, hull, kalman)
     return ext
 
 
-def carve_map(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, status, tentative,
+def carve_map(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, hull, status, tentative,
               sigma, sigmas, pose_var_xy, pose_var_theta, min_rays, min_piece):
     """`carve` the rows not ``tentative`` and `subtract` the cuts from their extents, in
-    place (ext_n too); returns ext (the same array, or a wider copy where a cut row needs
+    place (ext_n and hull too); returns ext (the same array, or a wider copy where a cut row needs
     more intervals)."""
-    cut_rows, lo, hi = carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, status != tentative,
+    cut_rows, lo, hi = carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, hull, status != tentative,
                              sigma, sigmas, pose_var_xy, pose_var_theta, min_rays, CARVE_BLOCK)
     if cut_rows.size == 0:
         return ext
@@ -868,15 +932,16 @@ def carve_map(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ex
         ext[j] = np.nan
         ext[j, :out_n[g]] = out[g, :out_n[g]]
         ext_n[j] = out_n[g]
+        hull_of(ext, ext_n, hull, j)
         g += 1
     return ext
 
 
-def grow(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, t, born, line_r, line_a, line_cov,
+def grow(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, hull, t, born, line_r, line_a, line_cov,
          first_id, born_status, stamp):
-    """The state's buffers (ids ... last_seen, their first ``t`` rows the tracks) with a new
-    row per line of ``born`` after row ``t``: ids from ``first_id`` on, the line's (r, alpha,
-    cov), no extent, one hit, ``born_status``, ``stamp``. A buffer with room is written in
+    """The state's buffers (ids ... last_seen, hull, their first ``t`` rows the tracks) with a
+    new row per line of ``born`` after row ``t``: ids from ``first_id`` on, the line's (r,
+    alpha, cov), no extent (hull NaN), one hit, ``born_status``, ``stamp``. A buffer with room is written in
     place; one without is replaced by one twice as long (the new rows' room amortised: no
     copy of the whole map per scan)."""
     k = born.size
@@ -897,12 +962,17 @@ def grow(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, t, bor
     misses = _with_room(misses, t, n)
     status = _with_room(status, t, n)
     last_seen = _with_room(last_seen, t, n)
+    if hull.shape[0] < n:
+        hull2 = np.empty((2 * n, 2))
+        hull2[:t] = hull[:t]
+        hull = hull2
     ext[t:n] = np.nan
+    hull[t:n] = np.nan
     for q in range(k):
         i = born[q]
         ids[t + q], r[t + q], alpha[t + q], cov[t + q] = first_id + q, line_r[i], line_a[i], line_cov[i]
         ext_n[t + q], hits[t + q], misses[t + q], status[t + q], last_seen[t + q] = 0, 1, 0, born_status, stamp
-    return ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen
+    return ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, hull
 
 
 def _with_room(a, t, n):
@@ -915,8 +985,8 @@ def _with_room(a, t, n):
     return out
 
 
-def compact(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, t):
-    """In place in the state's buffers (ids ... last_seen, their first ``t`` rows the
+def compact(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, hull, t):
+    """In place in the state's buffers (ids ... last_seen, hull, their first ``t`` rows the
     tracks): the rows with no extent (ext_n 0) out, the others moved up in order; returns
     the rows left. (ext keeps its width: trimming it to the widest row changes which merges
     of three rows in one scan fit, `merge_rows`.)"""
@@ -927,6 +997,7 @@ def compact(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, t):
         if w != j:
             ids[w], r[w], alpha[w], ext_n[w] = ids[j], r[j], alpha[j], ext_n[j]
             hits[w], misses[w], status[w], last_seen[w] = hits[j], misses[j], status[j], last_seen[j]
+            hull[w, 0], hull[w, 1] = hull[j, 0], hull[j, 1]
             # element by element: a row assigned as a slice of its own array is copied
             # through a temporary first (numba cannot tell the two rows apart)
             cov[w, 0, 0], cov[w, 0, 1], cov[w, 1, 0], cov[w, 1, 1] = cov[j, 0, 0], cov[j, 0, 1], cov[j, 1, 0], cov[j, 1, 1]
@@ -956,20 +1027,20 @@ def compact_trig(cached, tc, ts, ext_n, t):
     return c2, tc2, ts2
 
 
-def copied(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen):
-    """Copies of the state's arrays (ids ... last_seen)."""
+def copied(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, hull):
+    """Copies of the state's arrays (ids ... last_seen, hull)."""
     return (ids.copy(), r.copy(), alpha.copy(), cov.copy(), ext.copy(), ext_n.copy(), hits.copy(), misses.copy(),
-            status.copy(), last_seen.copy())
+            status.copy(), last_seen.copy(), hull.copy())
 
 
-def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, t, cached, tc, ts,
+def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, hull, t, cached, tc, ts,
                line_r, line_a, line_cov, segs, segment_line, stamp, next_id,
                ox, oy, theta, pose_cov, add_pose, ranges, angles, carve_rays,
                var_offset, var_rotation, gate, gap, hits_needed, misses_max, born_status,
                sigma, sigmas, min_rays, min_piece, tentative, confirmed, dormant, copy):
     """One scan's update of the map, `mapping.linemap.LineMap.update`'s steps in one call.
 
-    The state: buffers (ids ... last_seen) whose first ``t`` rows are the tracks. With
+    The state: buffers (ids ... last_seen, hull) whose first ``t`` rows are the tracks. With
     ``copy`` they are read, not changed (a reader holds them); without, they are updated in
     place where they have room (`grow`, `compact`). The scan's lines: r, alpha,
     cov (their world covariance, plus the pose term (`add_pose_term`) of ``pose_cov`` at
@@ -979,16 +1050,17 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, 
     (`grow`, `extend`); the rows seen or born merged (`merge_candidates`, `merge_rows`);
     with ``carve_rays``, the scan's ``ranges``/``angles`` from (``ox``, ``oy``, ``theta``)
     carve the free space (`carve_map`); the rows left with no extent out (`compact`).
-    Returns (track id per line, the next free id, the new state's buffers ids ... last_seen,
+    Returns (track id per line, the next free id, the new state's buffers ids ... hull,
     the number of tracks in them, and the cos/sin cache of their alpha).
 
     cached, tc, ts: the cos/sin cache of the state's rows (`trig`: the alpha each was
     computed for, its cos, its sin; the writer's own, never published), as the previous
     update returned it; updated in place where its length allows."""
-    b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen = copied(
+    b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen, b_hull = copied(
         ids[:t], r[:t], alpha[:t], cov[:t], ext[:t], ext_n[:t], hits[:t], misses[:t], status[:t],
-        last_seen[:t]) if copy else (ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen)
+        last_seen[:t], hull[:t]) if copy else (ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, hull)
     ids, r, alpha, cov, ext, ext_n = b_ids[:t], b_r[:t], b_alpha[:t], b_cov[:t], b_ext[:t], b_ext_n[:t]
+    hull = b_hull[:t]
     hits, misses, status, last_seen = b_hits[:t], b_misses[:t], b_status[:t], b_last_seen[:t]
     n = line_r.size
     # cos, sin of alpha kept across scans, computed again only for the rows whose alpha changed (`trig`)
@@ -997,17 +1069,17 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, 
     if add_pose and n > 0:
         line_cov = add_pose_term(line_cov, line_a, ox, oy, pose_cov)
     if t > 0:
-        predict(status, ext, ext_n, cov, var_offset, var_rotation, dormant)
+        predict(status, hull, ext_n, cov, var_offset, var_rotation, dormant)
     if n > 0 and t > 0:
         cached, tc, ts = trig(alpha, cached, tc, ts)
         pl, pr, ca, cb = associate(line_r, line_a, line_cov, own_cov, segs, seg_start, r, alpha, tc, ts, cov, ext,
-                                   ext_n, gate, gap)
+                                   ext_n, hull, gate, gap)
     else:
         pl, pr = np.zeros(0, np.int64), np.zeros(0, np.int64)
         ca, cb = np.zeros(0, np.int64), np.zeros(0, np.int64)
     cog_a, cog_b = ids[ca], ids[cb]
     if pl.size > 0:
-        ext = extend(pl, pr, line_r, line_a, line_cov, segs, seg_start, r, alpha, cov, ext, ext_n, True)
+        ext = extend(pl, pr, line_r, line_a, line_cov, segs, seg_start, r, alpha, cov, ext, ext_n, hull, True)
         if ext.shape[1] != b_ext.shape[1]:  # widened: a new array, t rows
             b_ext = ext
     seen, drop = bookkeep(pr, status, hits, misses, last_seen, stamp, hits_needed, misses_max,
@@ -1022,22 +1094,23 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, 
     born = np.flatnonzero(line_row < 0)
     touched = np.flatnonzero(seen)
     if born.size > 0:
-        b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen = grow(
-            b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen, t, born,
+        b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen, b_hull = grow(
+            b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen, b_hull, t, born,
             line_r, line_a, line_cov, next_id, born_status, stamp)
         next_id += born.size
         rows = np.arange(t, t + born.size)
         t += born.size
         ids, r, alpha, cov, ext, ext_n = b_ids[:t], b_r[:t], b_alpha[:t], b_cov[:t], b_ext[:t], b_ext_n[:t]
         hits, misses, status, last_seen = b_hits[:t], b_misses[:t], b_status[:t], b_last_seen[:t]
-        ext = extend(born, rows, line_r, line_a, line_cov, segs, seg_start, r, alpha, cov, ext, ext_n, False)
+        hull = b_hull[:t]
+        ext = extend(born, rows, line_r, line_a, line_cov, segs, seg_start, r, alpha, cov, ext, ext_n, hull, False)
         if ext.shape[1] != b_ext.shape[1]:
             b_ext = ext
         line_row[born] = rows
         touched = np.concatenate((touched, rows))
     if touched.size > 0:
         cached, tc, ts = trig(alpha, cached, tc, ts)
-        a, b, cost = merge_candidates(touched, cog_a, cog_b, ids, r, alpha, tc, ts, cov, ext, ext_n, gate, gap,
+        a, b, cost = merge_candidates(touched, cog_a, cog_b, ids, r, alpha, tc, ts, cov, ext, ext_n, hull, gate, gap,
                                       ox, oy, pose_cov)
         a, b, cost = seen_apart(a, b, cost, line_row, line_r, line_a, own_cov, gate)
         if a.size > 0:
@@ -1047,7 +1120,7 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, 
             if need > ext.shape[1]:
                 ext = widened(ext, need)
                 b_ext = ext
-            into = merge_rows(a, b, cost, ids, r, alpha, cov, ext, ext_n, hits, misses, last_seen, status,
+            into = merge_rows(a, b, cost, ids, r, alpha, cov, ext, ext_n, hull, hits, misses, last_seen, status,
                               hits_needed, tentative, confirmed)
             for i in range(n):  # chains: a -> b -> c
                 while into[line_row[i]] >= 0:
@@ -1060,12 +1133,12 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, 
         track[i] = ids[line_row[i]]
     if carve_rays and ids.size > 0:
         cached, tc, ts = trig(alpha, cached, tc, ts)
-        ext = carve_map(ranges, angles, ox, oy, theta, r, alpha, tc, ts, cov, ext, ext_n, status, tentative,
+        ext = carve_map(ranges, angles, ox, oy, theta, r, alpha, tc, ts, cov, ext, ext_n, hull, status, tentative,
                         sigma, sigmas, 0.5 * (pose_cov[0, 0] + pose_cov[1, 1]), pose_cov[2, 2], min_rays,
                         min_piece)
         if ext.shape[1] != b_ext.shape[1]:
             b_ext = ext
     cached, tc, ts = compact_trig(cached, tc, ts, b_ext_n, t)
-    t = compact(b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen, t)
-    return (track, next_id, b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen, t,
-            cached, tc, ts)
+    t = compact(b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen, b_hull, t)
+    return (track, next_id, b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen, b_hull,
+            t, cached, tc, ts)

@@ -91,7 +91,8 @@ class _State:
 
     ext: (T, K, 2) extent intervals [lo, hi] (metres along the direction (-sin alpha,
     cos alpha) from the projection of the world origin), the first ext_n[t] valid, sorted
-    and disjoint; the rest NaN."""
+    and disjoint; the rest NaN. hull: (T, 2) each row's (first, last) extent end, kept with
+    ext (`mapping._linemap_kernel.hull_of`)."""
 
     ids: np.ndarray
     r: np.ndarray
@@ -103,23 +104,24 @@ class _State:
     misses: np.ndarray
     status: np.ndarray
     last_seen: np.ndarray
+    hull: np.ndarray
     buffers: tuple
 
     @classmethod
     def empty(cls) -> _State:
         arrays = (np.zeros(0, np.int64), np.zeros(0), np.zeros(0), np.zeros((0, 2, 2)), np.zeros((0, 1, 2)),
                   np.zeros(0, np.intp), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int8),
-                  np.zeros(0))
+                  np.zeros(0), np.zeros((0, 2)))
         return cls(*arrays, arrays)
 
     @classmethod
     def of(cls, buffers: tuple, rows: int) -> _State:
-        """The state of the first ``rows`` rows of ``buffers`` (ids ... last_seen)."""
+        """The state of the first ``rows`` rows of ``buffers`` (ids ... last_seen, hull)."""
         return cls(*[b[:rows] for b in buffers], tuple(buffers))
 
     def arrays(self) -> tuple:
         return (self.ids, self.r, self.alpha, self.cov, self.ext, self.ext_n, self.hits, self.misses, self.status,
-                self.last_seen)
+                self.last_seen, self.hull)
 
 
 def _kernels():
@@ -285,8 +287,8 @@ class LineMap:
                 *self._state.buffers, len(self._state.ids), *self._trig, r, alpha, cov, segments, segment_line,
                 float(stamp), self._next_id, ox, oy, theta, pose_cov, add_pose, ranges, angles, carve_rays,
                 *self._constants, self._shared)
-            ids, self._next_id, self._state = out[0], out[1], _State.of(out[2:12], out[12])
-            self._trig = out[13:]
+            ids, self._next_id, self._state = out[0], out[1], _State.of(out[2:13], out[13])
+            self._trig = out[14:]
             self._shared = False
         return ids
 

@@ -666,8 +666,8 @@ def test_carve_by_runs_of_beams_cuts_what_carve_beam_by_beam_cuts(kernels):
         angles = scans[scene % 3]
         ranges, (ox, oy, theta, r, alpha, tc, ts, cov, ext, ext_n, mapped) = _carve_scene(rng, angles, 60)
         for min_rays in (1, 3):
-            args = (ranges, angles, ox, oy, theta, r, alpha, tc, ts, cov, ext, ext_n, mapped, 0.01, 3.0, 1e-6, 1e-7,
-                    min_rays)
+            args = (ranges, angles, ox, oy, theta, r, alpha, tc, ts, cov, ext, ext_n, _hulls(ext, ext_n), mapped, 0.01,
+                    3.0, 1e-6, 1e-7, min_rays)
             beam_by_beam = carve(*args, 0)
             for block in (1, 3, 8, 32, 400):
                 blocked = carve(*args, block)
@@ -694,6 +694,16 @@ def test_first_at_least_is_searchsorted(kernels):
                                  angles - 1e-15, [-math.inf, math.inf, math.nan]))
         for value in values:
             assert first_at_least(angles, value, per_rad) == np.searchsorted(angles, value), value
+
+
+def _hulls(ext: np.ndarray, ext_n: np.ndarray) -> np.ndarray:
+    """(T, 2) each row's (first, last) extent end, NaN with no extent: the hull buffer's
+    values, computed here in numpy (not by the kernels under test)."""
+    hull = np.full((ext_n.size, 2), np.nan)
+    live = ext_n > 0
+    hull[live, 0] = ext[live, 0, 0]
+    hull[live, 1] = ext[np.flatnonzero(live), ext_n[live] - 1, 1]
+    return hull
 
 
 def _random_map(rng, n_rows: int = 300, width: int = 4):
@@ -759,8 +769,8 @@ def test_the_gating_and_merge_search_find_what_a_pair_by_pair_check_finds(kernel
             t = segs[seg_start[i]:seg_start[i + 1]] @ np.array([-ts[j], tc[j]])
             if d2 <= gate and any(meets(min(t0, t1), max(t0, t1), j) for t0, t1 in t):
                 expected.append((i, j, d2))
-    li, rows, cost = k.gate_pairs(line_r, line_a, line_cov, segs, seg_start, r, alpha, tc, ts, cov, ext, ext_n, gate,
-                                  gap)
+    li, rows, cost = k.gate_pairs(line_r, line_a, line_cov, segs, seg_start, r, alpha, tc, ts, cov, ext, ext_n,
+                                  _hulls(ext, ext_n), gate, gap)
     assert len(expected) >= 10
     assert list(zip(li.tolist(), rows.tolist(), cost.tolist(), strict=True)) == expected
 
@@ -776,7 +786,7 @@ def test_the_gating_and_merge_search_find_what_a_pair_by_pair_check_finds(kernel
             t = base + scale * ext[a, :ext_n[a]]
             if d2 <= gate and any(meets(min(t0, t1), max(t0, t1), b) for t0, t1 in t):
                 expected.append((int(a), b, d2))
-    first, second, cost = k.merge_pairs(queries, r, alpha, tc, ts, cov, ext, ext_n, gate, gap)
+    first, second, cost = k.merge_pairs(queries, r, alpha, tc, ts, cov, ext, ext_n, _hulls(ext, ext_n), gate, gap)
     assert len(expected) >= 10
     assert list(zip(first.tolist(), second.tolist(), cost.tolist(), strict=True)) == expected
 
@@ -794,7 +804,7 @@ def test_compact_moves_the_rows_left_up_whole(kernels):
     ids = np.arange(200, dtype=np.int64) * 3
     hits, misses = rng.integers(0, 9, 200), rng.integers(0, 9, 200)
     status, last_seen = rng.integers(0, 3, 200).astype(np.int8), rng.uniform(0, 9, 200)
-    buffers = [ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen]
+    buffers = [ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, _hulls(ext, ext_n)]
     keep = ext_n[:t] > 0
     expected = [b[:t][keep].copy() for b in buffers]
     assert 0 < keep.sum() < t and not keep[0]
@@ -833,7 +843,7 @@ def test_carve_passes_over_only_the_rows_beyond_the_longest_reading(kernels):
     ext_n = np.ones(len(rows), np.intp)
     cov = np.tile(np.diag([1e-6, 1e-8]), (len(rows), 1, 1))
     mapped = np.ones(len(rows), bool)
-    cut_rows, lo, hi = carve(ranges, angles, ox, oy, theta, r, alpha, tc, ts, cov, ext, ext_n, mapped, 0.01, 3.0,
-                             1e-6, 1e-7, 3, 32)
+    cut_rows, lo, hi = carve(ranges, angles, ox, oy, theta, r, alpha, tc, ts, cov, ext, ext_n, _hulls(ext, ext_n),
+                             mapped, 0.01, 3.0, 1e-6, 1e-7, 3, 32)
     assert set(cut_rows.tolist()) == {0}
     assert cut_rows.size >= 3 and (lo < hi).all()
