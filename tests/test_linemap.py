@@ -847,3 +847,184 @@ def test_carve_passes_over_only_the_rows_beyond_the_longest_reading(kernels):
                              mapped, 0.01, 3.0, 1e-6, 1e-7, 3, 32)
     assert set(cut_rows.tolist()) == {0}
     assert cut_rows.size >= 3 and (lo < hi).all()
+
+
+@pytest.mark.parametrize("kernels", ["_linemap_numba", "_linemap_kernel"])
+def test_the_hull_buffer_is_the_extents_hull_after_every_update(monkeypatch, kernels):
+    # The (first, last) hull kept per row equals the hull recomputed from the extents after
+    # every update of a synthetic stream (births, fusions, merges, carving, compaction, and a
+    # reader's copy), and after each writer of the extents called alone on random rows.
+    import importlib
+
+    import mapping.linemap
+
+    k = importlib.import_module(f"mapping.{kernels}")
+    monkeypatch.setattr(mapping.linemap, "_KERNELS", k)
+
+    def assert_hull(hull, ext, ext_n, where):
+        live = ext_n > 0
+        assert np.array_equal(hull[live], _hulls(ext, ext_n)[live]), where
+
+    world, rng = paper_world(), np.random.default_rng(19)
+    line_map = LineMap(TrackerParams(misses=3))
+    for step, pose in enumerate(poses_along_path(world, 150)[:40 if kernels == "_linemap_numba" else 12]):
+        sim = simulate_scan(world, pose, ANGLES, NoiseModel(), rng)
+        sensor = compose(pose, (0, 0, -math.pi / 2))
+        lines = LineSet.from_lines(extract_lines(sim.ranges, ANGLES, seed=step), sim.ranges, ANGLES)
+        line_map.update(lines.transformed(sensor), float(step), origin=sensor, ranges=sim.ranges, angles=ANGLES)
+        if step % 5 == 0:
+            line_map.map_lines()  # a reader: the next update copies the state
+        st = line_map._state
+        assert st.hull.shape == (st.ids.size, 2) and (st.ext_n > 0).all()
+        assert_hull(st.hull, st.ext, st.ext_n, step)
+    assert len(line_map) >= 5
+
+    # The writers alone, on random rows (the rows past the map's are the buffers' room).
+    r, alpha, tc, ts, cov, ext, ext_n = _random_map(rng, n_rows=200, width=3)
+    hull = _hulls(ext, ext_n)
+    live = np.flatnonzero(ext_n > 0)
+    n_lines = 10
+    line_r, line_a = r[live[:n_lines]] + 0.01, alpha[live[:n_lines]] + 0.002
+    line_cov = np.tile(np.diag([2e-4, 5e-5]), (n_lines, 1, 1))
+    segs = np.empty((2 * n_lines, 2, 2))
+    for i in range(n_lines):
+        n, d = np.array([math.cos(line_a[i]), math.sin(line_a[i])]), np.array([-math.sin(line_a[i]), math.cos(line_a[i])])
+        for q, (t0, t1) in enumerate(((-14.0, -13.0), (rng.uniform(-3, 0), rng.uniform(1, 14)))):
+            segs[2 * i + q] = (line_r[i] * n + t0 * d, line_r[i] * n + t1 * d)
+    seg_start = np.arange(0, 2 * n_lines + 1, 2)
+    li = np.arange(n_lines, dtype=np.int64)
+    ext = k.extend(li, live[:n_lines].astype(np.int64), line_r, line_a, line_cov, segs, seg_start, r, alpha, cov, ext,
+                   ext_n, hull, True)  # fused: a new piece at either end of each row's hull
+    assert_hull(hull, ext, ext_n, "fuse")
+    assert (hull[live[:n_lines], 1] - hull[live[:n_lines], 0] > 13.9).all()
+    ids = np.arange(200, dtype=np.int64)
+    hits, misses = np.ones(200, np.int64), np.zeros(200, np.int64)
+    last_seen, status = np.zeros(200), np.ones(200, np.int8)
+    a, b = live[:n_lines:2].astype(np.int64), live[1:n_lines:2].astype(np.int64)
+    ext = k.widened(ext, 2 * ext.shape[1])
+    into = k.merge_rows(a, b, np.arange(a.size, dtype=float), ids, r, alpha, cov, ext, ext_n, hull, hits, misses,
+                        last_seen, status, 2, 0, 1)
+    assert (into[b] == a).all()  # each older row took its pair: its hull is the union's
+    assert_hull(hull, ext, ext_n, "merge_rows")
+    angles = ANGLES - math.pi / 2
+    ends_cut = 0
+    for _ in range(6):
+        ranges, (ox, oy, theta, r2, alpha2, tc2, ts2, cov2, ext2, ext_n2, mapped) = _carve_scene(rng, angles, 60)
+        hull2 = _hulls(ext2, ext_n2)
+        first = hull2.copy()
+        status2 = np.where(mapped, 1, 0).astype(np.int8)
+        ext2 = k.carve_map(ranges, angles, ox, oy, theta, r2, alpha2, tc2, ts2, cov2, ext2, ext_n2, hull2, status2, 0,
+                           0.01, 3.0, 1e-6, 1e-7, 1, 0.02)
+        assert_hull(hull2, ext2, ext_n2, "carve_map")
+        ends_cut += int(((hull2 != first) & (ext_n2 > 0)[:, None]).sum())
+    assert ends_cut > 0  # cuts took an end of some rows' hulls
+    grown = k.grow(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, hull, 190, np.arange(3), line_r,
+                   line_a, line_cov, 500, 0, 0.0)
+    assert grown[-1].shape[0] >= 193 and np.array_equal(grown[-1][:190], hull[:190], equal_nan=True)
+    assert np.isnan(grown[-1][190:193]).all()
+    buffers = k.copied(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, hull)
+    assert buffers[-1] is not hull and np.array_equal(buffers[-1], hull, equal_nan=True)
+
+
+def _pairs_by_brute_force(line_r, line_a, line_cov, segs, seg_start, r, alpha, cov, ext, ext_n, gate, gap):
+    """`gate_pairs`' (line, row, cost) triples by the full test of every pair, in numpy."""
+    from mapping import _linemap_kernel as plain
+
+    out = []
+    for i in range(line_r.size):
+        for j in range(r.size):
+            if ext_n[j] == 0:
+                continue
+            d2 = plain.line_d2(line_r[i], line_a[i], line_cov[i], r[j], alpha[j], cov[j])
+            t = segs[seg_start[i]:seg_start[i + 1]] @ np.array([-math.sin(alpha[j]), math.cos(alpha[j])])
+            if d2 <= gate and any(plain.meets_extent(min(t0, t1), max(t0, t1), ext, ext_n, j, gap) for t0, t1 in t):
+                out.append((i, j, d2))
+    return out
+
+
+def _scan_near_far_rows(rng, n_lines: int, gap: float):
+    """A scan of ``n_lines`` lines 35 m from the origin among 400 rows of a building's walls
+    over 80 x 80 m, plus for each line rows on its line whose extents begin or end within
+    0.9-1.1 gaps of the line's segments' ends (the pair decided at the gap). Returns the
+    scan's (line_r, line_a, line_cov, segs, seg_start) and the rows' (r, alpha, cov, ext, ext_n)."""
+    centre = np.array([35.0, 3.0]) + rng.uniform(-1, 1, 2)
+    line_a = rng.uniform(-math.pi, math.pi, n_lines)
+    line_r = np.empty(n_lines)
+    segs, owner = [], []
+    for i in range(n_lines):
+        n = np.array([math.cos(line_a[i]), math.sin(line_a[i])])
+        d = np.array([-math.sin(line_a[i]), math.cos(line_a[i])])
+        p = centre + rng.uniform(-4, 4, 2)
+        line_r[i] = n @ p
+        if line_r[i] < 0:
+            line_r[i], line_a[i], n, d = -line_r[i], line_a[i] + math.pi if line_a[i] < 0 else line_a[i] - math.pi, -n, -d
+        t = d @ p
+        pieces = np.sort(rng.uniform(t - 3, t + 3, 2 * int(rng.integers(1, 3))))
+        for t0, t1 in pieces.reshape(-1, 2):
+            segs.append((line_r[i] * n + t0 * d, line_r[i] * n + t1 * d))
+            owner.append(i)
+    segs = np.array(segs)
+    seg_start = np.searchsorted(np.array(owner), np.arange(n_lines + 1))
+    line_cov = np.tile(np.diag([4e-4, 1e-4]), (n_lines, 1, 1))
+    alpha = rng.choice([0.0, 0.5 * math.pi, math.pi, -0.5 * math.pi], 400) + rng.normal(0, 0.03, 400)
+    r = rng.uniform(0, 80, 400)
+    width = 4
+    ext_rows, ext_n, extra_r, extra_a = [], [], [], []
+    for _ in range(400):
+        count = int(rng.integers(0, width + 1))
+        ext_rows.append(np.sort(rng.uniform(-40, 40, 2 * count)).reshape(-1, 2))
+        ext_n.append(count)
+    for i in range(n_lines):
+        d = np.array([-math.sin(line_a[i]), math.cos(line_a[i])])
+        t = segs[seg_start[i]:seg_start[i + 1]] @ d
+        for u in (0.9, 0.99, 1.01, 1.1):
+            lo = t.max() + u * gap
+            ext_rows.append(np.array([[lo, lo + rng.uniform(0.1, 5)]]))
+            hi = t.min() - u * gap
+            ext_rows.append(np.array([[hi - rng.uniform(0.1, 5), hi]]))
+            extra_r += [line_r[i] + rng.normal(0, 0.005)] * 2
+            extra_a += [line_a[i] + rng.normal(0, 0.001)] * 2
+            ext_n += [1, 1]
+    r, alpha = np.concatenate((r, extra_r)), np.concatenate((alpha, extra_a))
+    alpha = (alpha + math.pi) % (2 * math.pi) - math.pi
+    ext = np.full((r.size, width, 2), np.nan)
+    for j, e in enumerate(ext_rows):
+        ext[j, :len(e)] = e
+    cov = np.zeros((r.size, 2, 2))
+    cov[:, 0, 0], cov[:, 1, 1] = rng.uniform(1e-4, 4e-3, r.size), rng.uniform(1e-5, 4e-4, r.size)
+    return (line_r, line_a, line_cov, segs, seg_start), (r, alpha, cov, ext, np.array(ext_n, np.intp))
+
+
+@pytest.mark.parametrize("kernels", ["_linemap_numba", "_linemap_kernel"])
+def test_gate_pairs_looking_only_at_the_near_rows_finds_every_pair(kernels):
+    # `near_rows` leaves out the rows no line of the scan can pair with along its line: the
+    # pairs of `gate_pairs` (which looks only at the rows it leaves) are those of the full
+    # test over every row, on scans 35 m out among rows far and near, some of them on a
+    # scan line's line with their extent within 0.9-1.1 gaps of the line's ends. The bound
+    # tightened by one gap leaves out rows that pair: it must not be any tighter.
+    import importlib
+
+    k = importlib.import_module(f"mapping.{kernels}")
+    rng = np.random.default_rng(19)
+    gate, gap = 13.8, 0.3
+    far = near_pairs = lost_if_tighter = 0
+    scenes = 8 if kernels == "_linemap_numba" else 3
+    for scene in range(scenes):
+        n_lines = 1 if scene % 2 == 0 else 8
+        (line_r, line_a, line_cov, segs, seg_start), (r, alpha, cov, ext, ext_n) = _scan_near_far_rows(rng, n_lines,
+                                                                                                         gap)
+        tc, ts, hull = np.cos(alpha), np.sin(alpha), _hulls(ext, ext_n)
+        expected = _pairs_by_brute_force(line_r, line_a, line_cov, segs, seg_start, r, alpha, cov, ext, ext_n, gate,
+                                         gap)
+        li, rows, cost = k.gate_pairs(line_r, line_a, line_cov, segs, seg_start, r, alpha, tc, ts, cov, ext, ext_n,
+                                      hull, gate, gap)
+        assert list(zip(li.tolist(), rows.tolist(), cost.tolist(), strict=True)) == expected, scene
+        circles = np.array([k.segments_circle(segs, seg_start[i], seg_start[i + 1]) for i in range(n_lines)])
+        near = set(k.near_rows(circles, tc, ts, ext_n, hull, gap).tolist())
+        paired = {j for _, j, _ in expected}
+        assert paired <= near
+        near_pairs += len(paired & near)
+        far += int((ext_n > 0).sum()) - len(near)
+        lost_if_tighter += len(paired - set(k.near_rows(circles, tc, ts, ext_n, hull, 0.0).tolist()))
+    assert near_pairs > 4 * scenes and far > 60 * scenes  # the scenes pair near rows and leave most rows out
+    assert lost_if_tighter > 0
