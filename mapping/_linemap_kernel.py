@@ -127,7 +127,7 @@ def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr
     circles = np.empty((n_lines, 3))
     for i in range(n_lines):
         circles[i, 0], circles[i, 1], circles[i, 2] = segments_circle(segs, seg_start[i], seg_start[i + 1])
-    near = near_rows(circles, tc, ts, ext_n, hull, gap)
+    near = near_rows(one_circle(circles), tc, ts, ext_n, hull, gap)
     for i in range(n_lines):
         lc, ls = math.cos(line_a[i]), math.sin(line_a[i])
         cx, cy, reach = circles[i, 0], circles[i, 1], circles[i, 2]
@@ -169,27 +169,35 @@ def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr
     return pair_arrays(out_l, out_t, out_c)
 
 
-def near_rows(circles, tc, ts, ext_n, hull, gap):
-    """The rows with some extent that a line of the scan could pair with along its line
-    (`gate_pairs`' test of a line's circle projected on the row's line against the row's
-    hull, ``gap`` metres), in order: (n_lines, 3) ``circles`` (x, y, radius, metres,
-    `segments_circle`) lie in one circle, and a row whose hull that circle's projection
-    misses by more than ``gap`` is missed by every line's. The one circle is widened by a
-    rounding allowance (1e-9 of the coordinates) so that no row a line's projection meets
-    is left out."""
+def one_circle(circles):
+    """(x, y, radius): one circle (metres) holding the (k, 3) ``circles`` (x, y, radius;
+    radius -inf: none, left out), widened by a rounding allowance (1e-9 of the coordinates)
+    so that a projection of a point of theirs computed in floating point never falls outside
+    its; none: radius -inf."""
     x0, x1, y0, y1 = math.inf, -math.inf, math.inf, -math.inf
     for i in range(circles.shape[0]):
         if circles[i, 2] > -math.inf:
             x0, x1 = min(x0, circles[i, 0]), max(x1, circles[i, 0])
             y0, y1 = min(y0, circles[i, 1]), max(y1, circles[i, 1])
-    rows = np.empty(ext_n.size, np.int64)
-    if x0 > x1:  # no line has a segment: none pairs
-        return rows[:0]
+    if x0 > x1:
+        return 0.0, 0.0, -math.inf
     mx, my = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
     radius = -math.inf
     for i in range(circles.shape[0]):
         radius = max(radius, math.hypot(circles[i, 0] - mx, circles[i, 1] - my) + circles[i, 2])
-    radius += 1e-9 * (1.0 + abs(mx) + abs(my) + radius)
+    return mx, my, radius + 1e-9 * (1.0 + abs(mx) + abs(my) + radius)
+
+
+def near_rows(circle, tc, ts, ext_n, hull, gap):
+    """The rows with some extent whose hull the projection of ``circle`` (x, y, radius,
+    metres; `one_circle`) on the row's line meets or continues within ``gap`` metres, in
+    order. A row left out is missed, by more than ``gap``, by the projection of any point
+    inside the circle: of every line of the scan (`gate_pairs`: each line's
+    `segments_circle` inside it), or of every touched row's hull (`merge_pairs`)."""
+    mx, my, radius = circle
+    rows = np.empty(ext_n.size, np.int64)
+    if radius == -math.inf:  # nothing to meet
+        return rows[:0]
     n = 0
     for j in range(ext_n.size):
         if ext_n[j] == 0:
@@ -200,6 +208,23 @@ def near_rows(circles, tc, ts, ext_n, hull, gap):
         rows[n] = j
         n += 1
     return rows[:n]
+
+
+def hull_circles(rows, tr_r, tc, ts, ext_n, hull):
+    """(len(rows), 3): for each of ``rows`` a circle (x, y, radius, metres, world) holding
+    the world end points of its extent's hull, the radius widened by 1e-6 m as
+    `segments_circle`'s; a row with no extent: radius -inf."""
+    out = np.empty((rows.size, 3))
+    for q in range(rows.size):
+        j = rows[q]
+        if ext_n[j] == 0:
+            out[q, 0], out[q, 1], out[q, 2] = 0.0, 0.0, -math.inf
+            continue
+        c, s = tc[j], ts[j]
+        mid = 0.5 * (hull[j, 0] + hull[j, 1])
+        out[q, 0], out[q, 1] = tr_r[j] * c - mid * s, tr_r[j] * s + mid * c
+        out[q, 2] = 0.5 * (hull[j, 1] - hull[j, 0]) + 1e-6
+    return out
 
 
 def segments_circle(segs, start, stop):
@@ -333,6 +358,11 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n,
     ray_x = np.cos(angles + theta)
     ray_y = np.sin(angles + theta)
     boxes = end_boxes(ranges, ray_x, ray_y, ox, oy, block) if block > 0 else np.empty((0, 4))
+    # the box of all the runs' boxes: a row none of whose runs could be seen through (no box beyond its line) is passed over whole
+    wx0, wx1, wy0, wy1 = math.inf, -math.inf, math.inf, -math.inf
+    for b in range(boxes.shape[0]):
+        wx0, wx1 = min(wx0, boxes[b, 0]), max(wx1, boxes[b, 1])
+        wy0, wy1 = min(wy0, boxes[b, 2]), max(wy1, boxes[b, 3])
     # A reading ends beyond a line only if its end point's projection on the normal passes
     # r: a run whose box does not is skipped (by a rounding allowance short of r).
     beyond_tol = 1e-9 * (1.0 + abs(ox) + abs(oy) + longest)
@@ -351,6 +381,15 @@ def carve(ranges, angles, ox, oy, theta, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n,
         beside = t_o - min(max(t_o, lo_all), hi_all)
         if offset * offset + beside * beside >= reach * reach or abs(offset) < 1e-6:
             continue
+        if block > 0:  # every run's box test below would pass over every run (the whole box's corner bounds theirs)
+            if offset > 0.0:
+                far = ca * (wx1 if ca > 0.0 else wx0) + sa * (wy1 if sa > 0.0 else wy0)
+                if not far > tr_r[j] - beyond_tol:
+                    continue
+            else:
+                near = ca * (wx0 if ca > 0.0 else wx1) + sa * (wy0 if sa > 0.0 else wy1)
+                if not near < tr_r[j] + beyond_tol:
+                    continue
         # Only the beams between the bearings of the extent's ends can cross it.
         x0, y0 = ca * tr_r[j] - sa * lo_all - ox, sa * tr_r[j] + ca * lo_all - oy
         x1, y1 = ca * tr_r[j] - sa * hi_all - ox, sa * tr_r[j] + ca * hi_all - oy
@@ -502,15 +541,17 @@ def merge_pairs(rows, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, hull, gate, gap):
     """(a, b, cost) for each row a in ``rows`` and every other row b whose (r, alpha) is
     within ``gate`` of a's (squared Mahalanobis, both covariances) and whose extent a's
     overlaps or continues within ``gap`` metres (a's intervals projected on b's line).
-    tc, ts: cos, sin of tr_a (`trig`); hull: the rows' extent hulls (`hull_of`)."""
+    tc, ts: cos, sin of tr_a (`trig`); hull: the rows' extent hulls (`hull_of`). Only the
+    rows `near_rows` leaves for the circle of ``rows``' hulls (`hull_circles`) are looked at."""
     out_a, out_b, out_c = [], [], []
+    near = near_rows(one_circle(hull_circles(rows, tr_r, tc, ts, ext_n, hull)), tc, ts, ext_n, hull, gap)
     for a in rows:
         if ext_n[a] == 0:
             continue
         ca, sa, ra, a00, a11 = tc[a], ts[a], tr_r[a], tr_cov[a, 0, 0], tr_cov[a, 1, 1]
         a_first, a_last = hull[a, 0], hull[a, 1]
-        for b in range(tr_r.size):
-            if b == a or ext_n[b] == 0:
+        for b in near:
+            if b == a:
                 continue
             # the lower bounds of d2 in one test, then the hulls, then d2 (as `gate_pairs`)
             cross = sa * tc[b] - ca * ts[b]

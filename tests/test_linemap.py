@@ -1020,11 +1020,79 @@ def test_gate_pairs_looking_only_at_the_near_rows_finds_every_pair(kernels):
                                       hull, gate, gap)
         assert list(zip(li.tolist(), rows.tolist(), cost.tolist(), strict=True)) == expected, scene
         circles = np.array([k.segments_circle(segs, seg_start[i], seg_start[i + 1]) for i in range(n_lines)])
-        near = set(k.near_rows(circles, tc, ts, ext_n, hull, gap).tolist())
+        near = set(k.near_rows(k.one_circle(circles), tc, ts, ext_n, hull, gap).tolist())
         paired = {j for _, j, _ in expected}
         assert paired <= near
         near_pairs += len(paired & near)
         far += int((ext_n > 0).sum()) - len(near)
-        lost_if_tighter += len(paired - set(k.near_rows(circles, tc, ts, ext_n, hull, 0.0).tolist()))
+        lost_if_tighter += len(paired - set(k.near_rows(k.one_circle(circles), tc, ts, ext_n, hull, 0.0).tolist()))
     assert near_pairs > 4 * scenes and far > 60 * scenes  # the scenes pair near rows and leave most rows out
+    assert lost_if_tighter > 0
+
+
+def _merge_pairs_by_brute_force(queries, r, alpha, cov, ext, ext_n, gate, gap):
+    """`merge_pairs`' (a, b, cost) triples by the full test of every pair, in numpy."""
+    from mapping import _linemap_kernel as plain
+
+    out = []
+    for a in queries:
+        for b in range(r.size):
+            if b == a or ext_n[a] == 0 or ext_n[b] == 0:
+                continue
+            d2 = plain.line_d2(r[a], alpha[a], cov[a], r[b], alpha[b], cov[b])
+            dx, dy = -math.sin(alpha[b]), math.cos(alpha[b])
+            base = r[a] * (math.cos(alpha[a]) * dx + math.sin(alpha[a]) * dy)
+            scale = -math.sin(alpha[a]) * dx + math.cos(alpha[a]) * dy
+            t = base + scale * ext[a, :ext_n[a]]
+            if d2 <= gate and any(plain.meets_extent(min(t0, t1), max(t0, t1), ext, ext_n, b, gap) for t0, t1 in t):
+                out.append((int(a), b, d2))
+    return out
+
+
+@pytest.mark.parametrize("kernels", ["_linemap_numba", "_linemap_kernel"])
+def test_merge_pairs_looking_only_at_the_rows_near_the_touched_ones_finds_every_pair(kernels):
+    # `merge_pairs` looks only at the rows `near_rows` leaves for one circle around the
+    # touched rows' hulls: its pairs are those of the full test over every row, on maps 35 m
+    # out where the touched rows (the rows a scan's lines paired with) have partners on their
+    # line whose extents begin or end within 0.9-1.1 gaps of theirs. The bound one gap
+    # tighter leaves out partners that pair.
+    import importlib
+
+    k = importlib.import_module(f"mapping.{kernels}")
+    rng = np.random.default_rng(7)
+    gate, gap = 13.8, 0.3
+    scenes = 6 if kernels == "_linemap_numba" else 2
+    found = far = lost_if_tighter = 0
+    for _ in range(scenes):
+        (line_r, line_a, line_cov, segs, seg_start), (r, alpha, cov, ext, ext_n) = _scan_near_far_rows(rng, 3, gap)
+        tc, ts, hull = np.cos(alpha), np.sin(alpha), _hulls(ext, ext_n)
+        _, rows, _ = k.gate_pairs(line_r, line_a, line_cov, segs, seg_start, r, alpha, tc, ts, cov, ext, ext_n, hull,
+                                  gate, gap)
+        queries = np.unique(rows)[::-1].copy()
+        assert queries.size > 0
+        # partners of the touched rows on their line, just within and beyond a gap of their hull's ends
+        extra_r, extra_a, extra_ext = [], [], []
+        for a in queries[:4]:
+            for u in (0.9, 0.99, 1.01, 1.1):
+                lo = hull[a, 1] + u * gap
+                extra_ext += [(lo, lo + rng.uniform(0.1, 3)), (hull[a, 0] - u * gap - rng.uniform(0.1, 3),
+                                                                hull[a, 0] - u * gap)]
+                extra_r += [r[a] + rng.normal(0, 0.005)] * 2
+                extra_a += [alpha[a] + rng.normal(0, 0.001)] * 2
+        n0 = r.size
+        r, alpha = np.concatenate((r, extra_r)), np.concatenate((alpha, extra_a))
+        cov = np.concatenate((cov, np.tile(np.diag([1e-3, 1e-4]), (len(extra_r), 1, 1))))
+        ext = np.concatenate((ext, np.full((len(extra_r), ext.shape[1], 2), np.nan)))
+        ext[n0:, 0] = extra_ext
+        ext_n = np.concatenate((ext_n, np.ones(len(extra_r), np.intp)))
+        tc, ts, hull = np.cos(alpha), np.sin(alpha), _hulls(ext, ext_n)
+        expected = _merge_pairs_by_brute_force(queries, r, alpha, cov, ext, ext_n, gate, gap)
+        first, second, cost = k.merge_pairs(queries, r, alpha, tc, ts, cov, ext, ext_n, hull, gate, gap)
+        assert list(zip(first.tolist(), second.tolist(), cost.tolist(), strict=True)) == expected
+        found += len(expected)
+        circle = k.one_circle(k.hull_circles(queries, r, tc, ts, ext_n, hull))
+        far += int((ext_n > 0).sum()) - k.near_rows(circle, tc, ts, ext_n, hull, gap).size
+        tighter = set(k.near_rows(circle, tc, ts, ext_n, hull, 0.0).tolist())
+        lost_if_tighter += sum(b not in tighter for _, b, _ in expected)
+    assert found > 8 * scenes and far > 60 * scenes
     assert lost_if_tighter > 0
