@@ -1050,8 +1050,18 @@ def compact(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, hul
 
 def compact_trig(cached, tc, ts, ext_n, t):
     """The `trig` cache of the first ``t`` rows, compacted as `compact` will compact them
-    (ext_n before it; the rows `trig` never reached get NaN, computed when next used)."""
+    (ext_n before it; the rows `trig` never reached get NaN, computed when next used): in
+    place (the first rows of the same arrays; the cache is the writer's own) where it holds
+    all ``t`` rows."""
     w = 0
+    if cached.size >= t:
+        for j in range(t):
+            if ext_n[j] == 0:
+                continue
+            if w != j:
+                cached[w], tc[w], ts[w] = cached[j], tc[j], ts[j]
+            w += 1
+        return cached[:w], tc[:w], ts[:w]
     for j in range(t):
         if ext_n[j] > 0:
             w += 1
