@@ -22,6 +22,9 @@ import numpy as np
 _TWO_PI = 2.0 * math.pi
 # Beams per run of `carve`'s free-space test (a speed choice: the cuts are the same for any).
 CARVE_BLOCK = 32
+# Rows from which `gate_pairs` and `merge_pairs` look only at the rows `near_rows` leaves (a
+# speed choice, the pairs are the same: below it the pass that finds them costs more than it saves).
+NEAR_ROWS_FROM = 600
 
 
 def wrapped(angle):
@@ -119,20 +122,26 @@ def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr
     within ``gate`` and where a segment of the line overlaps the row's extent or lies
     within ``gap`` metres of it. A line near r = 0 is compared in the writing (r, alpha)
     or (-r, alpha + pi) nearer the track's alpha. tc, ts: cos, sin of tr_a (`trig`); hull:
-    the rows' extent hulls (`hull_of`). Only the rows `near_rows` leaves are looked at."""
+    the rows' extent hulls (`hull_of`). From ``NEAR_ROWS_FROM`` rows on only the rows
+    `near_rows` leaves are looked at."""
     out_l, out_t, out_c = [], [], []
     n_lines = line_r.size
-    if n_lines == 0:
-        return pair_arrays(out_l, out_t, out_c)
-    circles = np.empty((n_lines, 3))
-    for i in range(n_lines):
-        circles[i, 0], circles[i, 1], circles[i, 2] = segments_circle(segs, seg_start[i], seg_start[i + 1])
-    near = near_rows(one_circle(circles), tc, ts, ext_n, hull, gap)
+    use_near = tr_r.size >= NEAR_ROWS_FROM and n_lines > 0
+    near = np.empty(0, np.int64)
+    if use_near:
+        circles = np.empty((n_lines, 3))
+        for i in range(n_lines):
+            circles[i, 0], circles[i, 1], circles[i, 2] = segments_circle(segs, seg_start[i], seg_start[i + 1])
+        near = near_rows(one_circle(circles), tc, ts, ext_n, hull, gap)
+    n_rows = near.size if use_near else tr_r.size
     for i in range(n_lines):
         lc, ls = math.cos(line_a[i]), math.sin(line_a[i])
-        cx, cy, reach = circles[i, 0], circles[i, 1], circles[i, 2]
+        cx, cy, reach = segments_circle(segs, seg_start[i], seg_start[i + 1])
         l00, l11 = line_cov[i, 0, 0], line_cov[i, 1, 1]
-        for j in near:
+        for q in range(n_rows):
+            j = near[q] if use_near else q
+            if ext_n[j] == 0:
+                continue
             c, s = tc[j], ts[j]
             cross = ls * c - lc * s
             near_r = line_r[i] - tr_r[j] if lc * c + ls * s >= 0 else -line_r[i] - tr_r[j]
@@ -541,17 +550,23 @@ def merge_pairs(rows, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, hull, gate, gap):
     """(a, b, cost) for each row a in ``rows`` and every other row b whose (r, alpha) is
     within ``gate`` of a's (squared Mahalanobis, both covariances) and whose extent a's
     overlaps or continues within ``gap`` metres (a's intervals projected on b's line).
-    tc, ts: cos, sin of tr_a (`trig`); hull: the rows' extent hulls (`hull_of`). Only the
-    rows `near_rows` leaves for the circle of ``rows``' hulls (`hull_circles`) are looked at."""
+    tc, ts: cos, sin of tr_a (`trig`); hull: the rows' extent hulls (`hull_of`). From
+    ``NEAR_ROWS_FROM`` rows on only the rows `near_rows` leaves for the circle of ``rows``'
+    hulls (`hull_circles`) are looked at."""
     out_a, out_b, out_c = [], [], []
-    near = near_rows(one_circle(hull_circles(rows, tr_r, tc, ts, ext_n, hull)), tc, ts, ext_n, hull, gap)
+    use_near = tr_r.size >= NEAR_ROWS_FROM
+    near = np.empty(0, np.int64)
+    if use_near:
+        near = near_rows(one_circle(hull_circles(rows, tr_r, tc, ts, ext_n, hull)), tc, ts, ext_n, hull, gap)
+    n_rows = near.size if use_near else tr_r.size
     for a in rows:
         if ext_n[a] == 0:
             continue
         ca, sa, ra, a00, a11 = tc[a], ts[a], tr_r[a], tr_cov[a, 0, 0], tr_cov[a, 1, 1]
         a_first, a_last = hull[a, 0], hull[a, 1]
-        for b in near:
-            if b == a:
+        for q in range(n_rows):
+            b = near[q] if use_near else q
+            if b == a or ext_n[b] == 0:
                 continue
             # the lower bounds of d2 in one test, then the hulls, then d2 (as `gate_pairs`)
             cross = sa * tc[b] - ca * ts[b]

@@ -12,6 +12,7 @@ import pytest
 
 from fixtures.world import NoiseModel, Wall, World, paper_world, poses_along_path, simulate_scan
 from mapping import extract_lines
+from mapping._linemap_kernel import NEAR_ROWS_FROM
 from mapping.line import Line, Segment
 from mapping.linemap import LineMap, MapLine
 from mapping.lineset import LineSet, compose
@@ -943,7 +944,7 @@ def _pairs_by_brute_force(line_r, line_a, line_cov, segs, seg_start, r, alpha, c
 
 
 def _scan_near_far_rows(rng, n_lines: int, gap: float):
-    """A scan of ``n_lines`` lines 35 m from the origin among 400 rows of a building's walls
+    """A scan of ``n_lines`` lines 35 m from the origin among 700 rows (more than `NEAR_ROWS_FROM`) of a building's walls
     over 80 x 80 m, plus for each line rows on its line whose extents begin or end within
     0.9-1.1 gaps of the line's segments' ends (the pair decided at the gap). Returns the
     scan's (line_r, line_a, line_cov, segs, seg_start) and the rows' (r, alpha, cov, ext, ext_n)."""
@@ -966,11 +967,11 @@ def _scan_near_far_rows(rng, n_lines: int, gap: float):
     segs = np.array(segs)
     seg_start = np.searchsorted(np.array(owner), np.arange(n_lines + 1))
     line_cov = np.tile(np.diag([4e-4, 1e-4]), (n_lines, 1, 1))
-    alpha = rng.choice([0.0, 0.5 * math.pi, math.pi, -0.5 * math.pi], 400) + rng.normal(0, 0.03, 400)
-    r = rng.uniform(0, 80, 400)
+    alpha = rng.choice([0.0, 0.5 * math.pi, math.pi, -0.5 * math.pi], 700) + rng.normal(0, 0.03, 700)
+    r = rng.uniform(0, 80, 700)
     width = 4
     ext_rows, ext_n, extra_r, extra_a = [], [], [], []
-    for _ in range(400):
+    for _ in range(700):
         count = int(rng.integers(0, width + 1))
         ext_rows.append(np.sort(rng.uniform(-40, 40, 2 * count)).reshape(-1, 2))
         ext_n.append(count)
@@ -1014,6 +1015,7 @@ def test_gate_pairs_looking_only_at_the_near_rows_finds_every_pair(kernels):
         (line_r, line_a, line_cov, segs, seg_start), (r, alpha, cov, ext, ext_n) = _scan_near_far_rows(rng, n_lines,
                                                                                                          gap)
         tc, ts, hull = np.cos(alpha), np.sin(alpha), _hulls(ext, ext_n)
+        assert r.size >= NEAR_ROWS_FROM  # the path with the cut
         expected = _pairs_by_brute_force(line_r, line_a, line_cov, segs, seg_start, r, alpha, cov, ext, ext_n, gate,
                                          gap)
         li, rows, cost = k.gate_pairs(line_r, line_a, line_cov, segs, seg_start, r, alpha, tc, ts, cov, ext, ext_n,
@@ -1086,6 +1088,7 @@ def test_merge_pairs_looking_only_at_the_rows_near_the_touched_ones_finds_every_
         ext[n0:, 0] = extra_ext
         ext_n = np.concatenate((ext_n, np.ones(len(extra_r), np.intp)))
         tc, ts, hull = np.cos(alpha), np.sin(alpha), _hulls(ext, ext_n)
+        assert r.size >= NEAR_ROWS_FROM
         expected = _merge_pairs_by_brute_force(queries, r, alpha, cov, ext, ext_n, gate, gap)
         first, second, cost = k.merge_pairs(queries, r, alpha, tc, ts, cov, ext, ext_n, hull, gate, gap)
         assert list(zip(first.tolist(), second.tolist(), cost.tolist(), strict=True)) == expected
