@@ -12,6 +12,7 @@ import pytest
 
 from fixtures.world import NoiseModel, Wall, World, paper_world, poses_along_path, simulate_scan
 from mapping import extract_lines
+from mapping._linemap_kernel import NEAR_ROWS_FROM
 from mapping.line import Line, Segment
 from mapping.linemap import LineMap, MapLine
 from mapping.lineset import LineSet, compose
@@ -666,8 +667,8 @@ def test_carve_by_runs_of_beams_cuts_what_carve_beam_by_beam_cuts(kernels):
         angles = scans[scene % 3]
         ranges, (ox, oy, theta, r, alpha, tc, ts, cov, ext, ext_n, mapped) = _carve_scene(rng, angles, 60)
         for min_rays in (1, 3):
-            args = (ranges, angles, ox, oy, theta, r, alpha, tc, ts, cov, ext, ext_n, mapped, 0.01, 3.0, 1e-6, 1e-7,
-                    min_rays)
+            args = (ranges, angles, ox, oy, theta, r, alpha, tc, ts, cov, ext, ext_n, _hulls(ext, ext_n), mapped, 0.01,
+                    3.0, 1e-6, 1e-7, min_rays)
             beam_by_beam = carve(*args, 0)
             for block in (1, 3, 8, 32, 400):
                 blocked = carve(*args, block)
@@ -694,6 +695,16 @@ def test_first_at_least_is_searchsorted(kernels):
                                  angles - 1e-15, [-math.inf, math.inf, math.nan]))
         for value in values:
             assert first_at_least(angles, value, per_rad) == np.searchsorted(angles, value), value
+
+
+def _hulls(ext: np.ndarray, ext_n: np.ndarray) -> np.ndarray:
+    """(T, 2) each row's (first, last) extent end, NaN with no extent: the hull buffer's
+    values, computed here in numpy (not by the kernels under test)."""
+    hull = np.full((ext_n.size, 2), np.nan)
+    live = ext_n > 0
+    hull[live, 0] = ext[live, 0, 0]
+    hull[live, 1] = ext[np.flatnonzero(live), ext_n[live] - 1, 1]
+    return hull
 
 
 def _random_map(rng, n_rows: int = 300, width: int = 4):
@@ -759,8 +770,8 @@ def test_the_gating_and_merge_search_find_what_a_pair_by_pair_check_finds(kernel
             t = segs[seg_start[i]:seg_start[i + 1]] @ np.array([-ts[j], tc[j]])
             if d2 <= gate and any(meets(min(t0, t1), max(t0, t1), j) for t0, t1 in t):
                 expected.append((i, j, d2))
-    li, rows, cost = k.gate_pairs(line_r, line_a, line_cov, segs, seg_start, r, alpha, tc, ts, cov, ext, ext_n, gate,
-                                  gap)
+    li, rows, cost = k.gate_pairs(line_r, line_a, line_cov, segs, seg_start, r, alpha, tc, ts, cov, ext, ext_n,
+                                  _hulls(ext, ext_n), gate, gap)
     assert len(expected) >= 10
     assert list(zip(li.tolist(), rows.tolist(), cost.tolist(), strict=True)) == expected
 
@@ -776,7 +787,7 @@ def test_the_gating_and_merge_search_find_what_a_pair_by_pair_check_finds(kernel
             t = base + scale * ext[a, :ext_n[a]]
             if d2 <= gate and any(meets(min(t0, t1), max(t0, t1), b) for t0, t1 in t):
                 expected.append((int(a), b, d2))
-    first, second, cost = k.merge_pairs(queries, r, alpha, tc, ts, cov, ext, ext_n, gate, gap)
+    first, second, cost = k.merge_pairs(queries, r, alpha, tc, ts, cov, ext, ext_n, _hulls(ext, ext_n), gate, gap)
     assert len(expected) >= 10
     assert list(zip(first.tolist(), second.tolist(), cost.tolist(), strict=True)) == expected
 
@@ -794,7 +805,7 @@ def test_compact_moves_the_rows_left_up_whole(kernels):
     ids = np.arange(200, dtype=np.int64) * 3
     hits, misses = rng.integers(0, 9, 200), rng.integers(0, 9, 200)
     status, last_seen = rng.integers(0, 3, 200).astype(np.int8), rng.uniform(0, 9, 200)
-    buffers = [ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen]
+    buffers = [ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, _hulls(ext, ext_n)]
     keep = ext_n[:t] > 0
     expected = [b[:t][keep].copy() for b in buffers]
     assert 0 < keep.sum() < t and not keep[0]
@@ -833,7 +844,258 @@ def test_carve_passes_over_only_the_rows_beyond_the_longest_reading(kernels):
     ext_n = np.ones(len(rows), np.intp)
     cov = np.tile(np.diag([1e-6, 1e-8]), (len(rows), 1, 1))
     mapped = np.ones(len(rows), bool)
-    cut_rows, lo, hi = carve(ranges, angles, ox, oy, theta, r, alpha, tc, ts, cov, ext, ext_n, mapped, 0.01, 3.0,
-                             1e-6, 1e-7, 3, 32)
+    cut_rows, lo, hi = carve(ranges, angles, ox, oy, theta, r, alpha, tc, ts, cov, ext, ext_n, _hulls(ext, ext_n),
+                             mapped, 0.01, 3.0, 1e-6, 1e-7, 3, 32)
     assert set(cut_rows.tolist()) == {0}
     assert cut_rows.size >= 3 and (lo < hi).all()
+
+
+@pytest.mark.parametrize("kernels", ["_linemap_numba", "_linemap_kernel"])
+def test_the_hull_buffer_is_the_extents_hull_after_every_update(monkeypatch, kernels):
+    # The (first, last) hull kept per row equals the hull recomputed from the extents after
+    # every update of a synthetic stream (births, fusions, merges, carving, compaction, and a
+    # reader's copy), and after each writer of the extents called alone on random rows.
+    import importlib
+
+    import mapping.linemap
+
+    k = importlib.import_module(f"mapping.{kernels}")
+    monkeypatch.setattr(mapping.linemap, "_KERNELS", k)
+
+    def assert_hull(hull, ext, ext_n, where):
+        live = ext_n > 0
+        assert np.array_equal(hull[live], _hulls(ext, ext_n)[live]), where
+
+    world, rng = paper_world(), np.random.default_rng(19)
+    line_map = LineMap(TrackerParams(misses=3))
+    for step, pose in enumerate(poses_along_path(world, 150)[:40 if kernels == "_linemap_numba" else 12]):
+        sim = simulate_scan(world, pose, ANGLES, NoiseModel(), rng)
+        sensor = compose(pose, (0, 0, -math.pi / 2))
+        lines = LineSet.from_lines(extract_lines(sim.ranges, ANGLES, seed=step), sim.ranges, ANGLES)
+        line_map.update(lines.transformed(sensor), float(step), origin=sensor, ranges=sim.ranges, angles=ANGLES)
+        if step % 5 == 0:
+            line_map.map_lines()  # a reader: the next update copies the state
+        st = line_map._state
+        assert st.hull.shape == (st.ids.size, 2) and (st.ext_n > 0).all()
+        assert_hull(st.hull, st.ext, st.ext_n, step)
+    assert len(line_map) >= 5
+
+    # The writers alone, on random rows (the rows past the map's are the buffers' room).
+    r, alpha, tc, ts, cov, ext, ext_n = _random_map(rng, n_rows=200, width=3)
+    hull = _hulls(ext, ext_n)
+    live = np.flatnonzero(ext_n > 0)
+    n_lines = 10
+    line_r, line_a = r[live[:n_lines]] + 0.01, alpha[live[:n_lines]] + 0.002
+    line_cov = np.tile(np.diag([2e-4, 5e-5]), (n_lines, 1, 1))
+    segs = np.empty((2 * n_lines, 2, 2))
+    for i in range(n_lines):
+        n, d = np.array([math.cos(line_a[i]), math.sin(line_a[i])]), np.array([-math.sin(line_a[i]), math.cos(line_a[i])])
+        for q, (t0, t1) in enumerate(((-14.0, -13.0), (rng.uniform(-3, 0), rng.uniform(1, 14)))):
+            segs[2 * i + q] = (line_r[i] * n + t0 * d, line_r[i] * n + t1 * d)
+    seg_start = np.arange(0, 2 * n_lines + 1, 2)
+    li = np.arange(n_lines, dtype=np.int64)
+    ext = k.extend(li, live[:n_lines].astype(np.int64), line_r, line_a, line_cov, segs, seg_start, r, alpha, cov, ext,
+                   ext_n, hull, True)  # fused: a new piece at either end of each row's hull
+    assert_hull(hull, ext, ext_n, "fuse")
+    assert (hull[live[:n_lines], 1] - hull[live[:n_lines], 0] > 13.9).all()
+    ids = np.arange(200, dtype=np.int64)
+    hits, misses = np.ones(200, np.int64), np.zeros(200, np.int64)
+    last_seen, status = np.zeros(200), np.ones(200, np.int8)
+    a, b = live[:n_lines:2].astype(np.int64), live[1:n_lines:2].astype(np.int64)
+    ext = k.widened(ext, 2 * ext.shape[1])
+    into = k.merge_rows(a, b, np.arange(a.size, dtype=float), ids, r, alpha, cov, ext, ext_n, hull, hits, misses,
+                        last_seen, status, 2, 0, 1)
+    assert (into[b] == a).all()  # each older row took its pair: its hull is the union's
+    assert_hull(hull, ext, ext_n, "merge_rows")
+    angles = ANGLES - math.pi / 2
+    ends_cut = 0
+    for _ in range(6):
+        ranges, (ox, oy, theta, r2, alpha2, tc2, ts2, cov2, ext2, ext_n2, mapped) = _carve_scene(rng, angles, 60)
+        hull2 = _hulls(ext2, ext_n2)
+        first = hull2.copy()
+        status2 = np.where(mapped, 1, 0).astype(np.int8)
+        ext2 = k.carve_map(ranges, angles, ox, oy, theta, r2, alpha2, tc2, ts2, cov2, ext2, ext_n2, hull2, status2, 0,
+                           0.01, 3.0, 1e-6, 1e-7, 1, 0.02)
+        assert_hull(hull2, ext2, ext_n2, "carve_map")
+        ends_cut += int(((hull2 != first) & (ext_n2 > 0)[:, None]).sum())
+    assert ends_cut > 0  # cuts took an end of some rows' hulls
+    grown = k.grow(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, hull, 190, np.arange(3), line_r,
+                   line_a, line_cov, 500, 0, 0.0)
+    assert grown[-1].shape[0] >= 193 and np.array_equal(grown[-1][:190], hull[:190], equal_nan=True)
+    assert np.isnan(grown[-1][190:193]).all()
+    buffers = k.copied(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, hull)
+    assert buffers[-1] is not hull and np.array_equal(buffers[-1], hull, equal_nan=True)
+
+
+def _pairs_by_brute_force(line_r, line_a, line_cov, segs, seg_start, r, alpha, cov, ext, ext_n, gate, gap):
+    """`gate_pairs`' (line, row, cost) triples by the full test of every pair, in numpy."""
+    from mapping import _linemap_kernel as plain
+
+    out = []
+    for i in range(line_r.size):
+        for j in range(r.size):
+            if ext_n[j] == 0:
+                continue
+            d2 = plain.line_d2(line_r[i], line_a[i], line_cov[i], r[j], alpha[j], cov[j])
+            t = segs[seg_start[i]:seg_start[i + 1]] @ np.array([-math.sin(alpha[j]), math.cos(alpha[j])])
+            if d2 <= gate and any(plain.meets_extent(min(t0, t1), max(t0, t1), ext, ext_n, j, gap) for t0, t1 in t):
+                out.append((i, j, d2))
+    return out
+
+
+def _scan_near_far_rows(rng, n_lines: int, gap: float):
+    """A scan of ``n_lines`` lines 35 m from the origin among 700 rows (more than `NEAR_ROWS_FROM`) of a building's walls
+    over 80 x 80 m, plus for each line rows on its line whose extents begin or end within
+    0.9-1.1 gaps of the line's segments' ends (the pair decided at the gap). Returns the
+    scan's (line_r, line_a, line_cov, segs, seg_start) and the rows' (r, alpha, cov, ext, ext_n)."""
+    centre = np.array([35.0, 3.0]) + rng.uniform(-1, 1, 2)
+    line_a = rng.uniform(-math.pi, math.pi, n_lines)
+    line_r = np.empty(n_lines)
+    segs, owner = [], []
+    for i in range(n_lines):
+        n = np.array([math.cos(line_a[i]), math.sin(line_a[i])])
+        d = np.array([-math.sin(line_a[i]), math.cos(line_a[i])])
+        p = centre + rng.uniform(-4, 4, 2)
+        line_r[i] = n @ p
+        if line_r[i] < 0:
+            line_r[i], line_a[i], n, d = -line_r[i], line_a[i] + math.pi if line_a[i] < 0 else line_a[i] - math.pi, -n, -d
+        t = d @ p
+        pieces = np.sort(rng.uniform(t - 3, t + 3, 2 * int(rng.integers(1, 3))))
+        for t0, t1 in pieces.reshape(-1, 2):
+            segs.append((line_r[i] * n + t0 * d, line_r[i] * n + t1 * d))
+            owner.append(i)
+    segs = np.array(segs)
+    seg_start = np.searchsorted(np.array(owner), np.arange(n_lines + 1))
+    line_cov = np.tile(np.diag([4e-4, 1e-4]), (n_lines, 1, 1))
+    alpha = rng.choice([0.0, 0.5 * math.pi, math.pi, -0.5 * math.pi], 700) + rng.normal(0, 0.03, 700)
+    r = rng.uniform(0, 80, 700)
+    width = 4
+    ext_rows, ext_n, extra_r, extra_a = [], [], [], []
+    for _ in range(700):
+        count = int(rng.integers(0, width + 1))
+        ext_rows.append(np.sort(rng.uniform(-40, 40, 2 * count)).reshape(-1, 2))
+        ext_n.append(count)
+    for i in range(n_lines):
+        d = np.array([-math.sin(line_a[i]), math.cos(line_a[i])])
+        t = segs[seg_start[i]:seg_start[i + 1]] @ d
+        for u in (0.9, 0.99, 1.01, 1.1):
+            lo = t.max() + u * gap
+            ext_rows.append(np.array([[lo, lo + rng.uniform(0.1, 5)]]))
+            hi = t.min() - u * gap
+            ext_rows.append(np.array([[hi - rng.uniform(0.1, 5), hi]]))
+            extra_r += [line_r[i] + rng.normal(0, 0.005)] * 2
+            extra_a += [line_a[i] + rng.normal(0, 0.001)] * 2
+            ext_n += [1, 1]
+    r, alpha = np.concatenate((r, extra_r)), np.concatenate((alpha, extra_a))
+    alpha = (alpha + math.pi) % (2 * math.pi) - math.pi
+    ext = np.full((r.size, width, 2), np.nan)
+    for j, e in enumerate(ext_rows):
+        ext[j, :len(e)] = e
+    cov = np.zeros((r.size, 2, 2))
+    cov[:, 0, 0], cov[:, 1, 1] = rng.uniform(1e-4, 4e-3, r.size), rng.uniform(1e-5, 4e-4, r.size)
+    return (line_r, line_a, line_cov, segs, seg_start), (r, alpha, cov, ext, np.array(ext_n, np.intp))
+
+
+@pytest.mark.parametrize("kernels", ["_linemap_numba", "_linemap_kernel"])
+def test_gate_pairs_looking_only_at_the_near_rows_finds_every_pair(kernels):
+    # `near_rows` leaves out the rows no line of the scan can pair with along its line: the
+    # pairs of `gate_pairs` (which looks only at the rows it leaves) are those of the full
+    # test over every row, on scans 35 m out among rows far and near, some of them on a
+    # scan line's line with their extent within 0.9-1.1 gaps of the line's ends. The bound
+    # tightened by one gap leaves out rows that pair: it must not be any tighter.
+    import importlib
+
+    k = importlib.import_module(f"mapping.{kernels}")
+    rng = np.random.default_rng(19)
+    gate, gap = 13.8, 0.3
+    far = near_pairs = lost_if_tighter = 0
+    scenes = 8 if kernels == "_linemap_numba" else 3
+    for scene in range(scenes):
+        n_lines = 1 if scene % 2 == 0 else 8
+        (line_r, line_a, line_cov, segs, seg_start), (r, alpha, cov, ext, ext_n) = _scan_near_far_rows(rng, n_lines,
+                                                                                                         gap)
+        tc, ts, hull = np.cos(alpha), np.sin(alpha), _hulls(ext, ext_n)
+        assert r.size >= NEAR_ROWS_FROM  # the path with the cut
+        expected = _pairs_by_brute_force(line_r, line_a, line_cov, segs, seg_start, r, alpha, cov, ext, ext_n, gate,
+                                         gap)
+        li, rows, cost = k.gate_pairs(line_r, line_a, line_cov, segs, seg_start, r, alpha, tc, ts, cov, ext, ext_n,
+                                      hull, gate, gap)
+        assert list(zip(li.tolist(), rows.tolist(), cost.tolist(), strict=True)) == expected, scene
+        circles = np.array([k.segments_circle(segs, seg_start[i], seg_start[i + 1]) for i in range(n_lines)])
+        near = set(k.near_rows(k.one_circle(circles), tc, ts, ext_n, hull, gap).tolist())
+        paired = {j for _, j, _ in expected}
+        assert paired <= near
+        near_pairs += len(paired & near)
+        far += int((ext_n > 0).sum()) - len(near)
+        lost_if_tighter += len(paired - set(k.near_rows(k.one_circle(circles), tc, ts, ext_n, hull, 0.0).tolist()))
+    assert near_pairs > 4 * scenes and far > 60 * scenes  # the scenes pair near rows and leave most rows out
+    assert lost_if_tighter > 0
+
+
+def _merge_pairs_by_brute_force(queries, r, alpha, cov, ext, ext_n, gate, gap):
+    """`merge_pairs`' (a, b, cost) triples by the full test of every pair, in numpy."""
+    from mapping import _linemap_kernel as plain
+
+    out = []
+    for a in queries:
+        for b in range(r.size):
+            if b == a or ext_n[a] == 0 or ext_n[b] == 0:
+                continue
+            d2 = plain.line_d2(r[a], alpha[a], cov[a], r[b], alpha[b], cov[b])
+            dx, dy = -math.sin(alpha[b]), math.cos(alpha[b])
+            base = r[a] * (math.cos(alpha[a]) * dx + math.sin(alpha[a]) * dy)
+            scale = -math.sin(alpha[a]) * dx + math.cos(alpha[a]) * dy
+            t = base + scale * ext[a, :ext_n[a]]
+            if d2 <= gate and any(plain.meets_extent(min(t0, t1), max(t0, t1), ext, ext_n, b, gap) for t0, t1 in t):
+                out.append((int(a), b, d2))
+    return out
+
+
+@pytest.mark.parametrize("kernels", ["_linemap_numba", "_linemap_kernel"])
+def test_merge_pairs_looking_only_at_the_rows_near_the_touched_ones_finds_every_pair(kernels):
+    # `merge_pairs` looks only at the rows `near_rows` leaves for one circle around the
+    # touched rows' hulls: its pairs are those of the full test over every row, on maps 35 m
+    # out where the touched rows (the rows a scan's lines paired with) have partners on their
+    # line whose extents begin or end within 0.9-1.1 gaps of theirs. The bound one gap
+    # tighter leaves out partners that pair.
+    import importlib
+
+    k = importlib.import_module(f"mapping.{kernels}")
+    rng = np.random.default_rng(7)
+    gate, gap = 13.8, 0.3
+    scenes = 6 if kernels == "_linemap_numba" else 2
+    found = far = lost_if_tighter = 0
+    for _ in range(scenes):
+        (line_r, line_a, line_cov, segs, seg_start), (r, alpha, cov, ext, ext_n) = _scan_near_far_rows(rng, 3, gap)
+        tc, ts, hull = np.cos(alpha), np.sin(alpha), _hulls(ext, ext_n)
+        _, rows, _ = k.gate_pairs(line_r, line_a, line_cov, segs, seg_start, r, alpha, tc, ts, cov, ext, ext_n, hull,
+                                  gate, gap)
+        queries = np.unique(rows)[::-1].copy()
+        assert queries.size > 0
+        # partners of the touched rows on their line, just within and beyond a gap of their hull's ends
+        extra_r, extra_a, extra_ext = [], [], []
+        for a in queries[:4]:
+            for u in (0.9, 0.99, 1.01, 1.1):
+                lo = hull[a, 1] + u * gap
+                extra_ext += [(lo, lo + rng.uniform(0.1, 3)), (hull[a, 0] - u * gap - rng.uniform(0.1, 3),
+                                                                hull[a, 0] - u * gap)]
+                extra_r += [r[a] + rng.normal(0, 0.005)] * 2
+                extra_a += [alpha[a] + rng.normal(0, 0.001)] * 2
+        n0 = r.size
+        r, alpha = np.concatenate((r, extra_r)), np.concatenate((alpha, extra_a))
+        cov = np.concatenate((cov, np.tile(np.diag([1e-3, 1e-4]), (len(extra_r), 1, 1))))
+        ext = np.concatenate((ext, np.full((len(extra_r), ext.shape[1], 2), np.nan)))
+        ext[n0:, 0] = extra_ext
+        ext_n = np.concatenate((ext_n, np.ones(len(extra_r), np.intp)))
+        tc, ts, hull = np.cos(alpha), np.sin(alpha), _hulls(ext, ext_n)
+        assert r.size >= NEAR_ROWS_FROM
+        expected = _merge_pairs_by_brute_force(queries, r, alpha, cov, ext, ext_n, gate, gap)
+        first, second, cost = k.merge_pairs(queries, r, alpha, tc, ts, cov, ext, ext_n, hull, gate, gap)
+        assert list(zip(first.tolist(), second.tolist(), cost.tolist(), strict=True)) == expected
+        found += len(expected)
+        circle = k.one_circle(k.hull_circles(queries, r, tc, ts, ext_n, hull))
+        far += int((ext_n > 0).sum()) - k.near_rows(circle, tc, ts, ext_n, hull, gap).size
+        tighter = set(k.near_rows(circle, tc, ts, ext_n, hull, 0.0).tolist())
+        lost_if_tighter += sum(b not in tighter for _, b, _ in expected)
+    assert found > 8 * scenes and far > 60 * scenes
+    assert lost_if_tighter > 0
