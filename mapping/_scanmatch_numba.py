@@ -92,7 +92,7 @@ def dense_scan(ranges, cos_a, sin_a, min_range, max_range, neighbour_gap, window
         # the scatter's strongest axis at half the angle of (sxx - syy, 2 sxy), by half-angle
         # formulas (no trig): the normal is (-sin, cos) of it
         a, b = sxx - syy, 2.0 * sxy
-        rho = math.hypot(a, b)
+        rho = math.sqrt(a * a + b * b)  # not hypot (~13 ns each): a scatter of metres has no over- or underflow
         cos_full = a / rho if rho > 0 else 1.0
         half_cos = math.sqrt(max(0.0, 0.5 * (1.0 + cos_full)))
         half_sin = math.sqrt(max(0.0, 0.5 * (1.0 - cos_full)))

@@ -162,7 +162,7 @@ def dense_scan(ranges, angles, params: ScanMatchParams | None = None) -> DenseSc
     # the scatter's strongest axis at half the angle of (sxx - syy, 2 sxy), by half-angle
     # formulas (no trig): the normal is (-sin, cos) of it
     a, b = sxx - syy, 2.0 * sxy
-    rho = np.hypot(a, b)
+    rho = np.sqrt(a * a + b * b)  # as the compiled kernel (no hypot: metres neither over- nor underflow)
     with np.errstate(invalid="ignore", divide="ignore"):
         cos_full = np.where(rho > 0, a / rho, 1.0)
     half_cos = np.sqrt(np.maximum(0.0, 0.5 * (1.0 + cos_full)))
