@@ -1099,32 +1099,35 @@ def copied(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, hull
             status.copy(), last_seen.copy(), hull.copy())
 
 
-def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, hull, t, cached, tc, ts,
-               line_r, line_a, line_cov, segs, segment_line, stamp, next_id,
-               ox, oy, theta, pose_cov, add_pose, ranges, angles, carve_rays,
-               var_offset, var_rotation, gate, gap, hits_needed, misses_max, born_status,
-               sigma, sigmas, min_rays, min_piece, tentative, confirmed, dormant, copy):
-    """One scan's update of the map, `mapping.linemap.LineMap.update`'s steps in one call.
+def update_map(buffers, trig_buffers, t, line_r, line_a, line_cov, segs, segment_line, stamp, next_id,
+               ox, oy, theta, pose_cov, add_pose, ranges, angles, carve_rays, params):
+    """One scan's update of the map, `mapping.linemap.LineMap.update`'s steps in one call, in
+    place in the state's buffers.
 
-    The state: buffers (ids ... last_seen, hull) whose first ``t`` rows are the tracks. With
-    ``copy`` they are read, not changed (a reader holds them); without, they are updated in
-    place where they have room (`grow`, `compact`). The scan's lines: r, alpha,
-    cov (their world covariance, plus the pose term (`add_pose_term`) of ``pose_cov`` at
-    (``ox``, ``oy``) if ``add_pose``) and their segments (segs, (k, 2, 2), of the lines
-    ``segment_line``, (k,) sorted). In order: `predict`; `associate`; the pairs fused (`extend`); `bookkeep`; the
-    tentative rows at their last miss out; a row per unmatched line, ids from ``next_id``
-    (`grow`, `extend`); the rows seen or born merged (`merge_candidates`, `merge_rows`);
-    with ``carve_rays``, the scan's ``ranges``/``angles`` from (``ox``, ``oy``, ``theta``)
-    carve the free space (`carve_map`); the rows left with no extent out (`compact`).
-    Returns (track id per line, the next free id, the new state's buffers ids ... hull,
-    the number of tracks in them, and the cos/sin cache of their alpha).
-
-    cached, tc, ts: the cos/sin cache of the state's rows (`trig`: the alpha each was
-    computed for, its cos, its sin; the writer's own, never published), as the previous
-    update returned it; updated in place where its length allows."""
-    b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen, b_hull = copied(
-        ids[:t], r[:t], alpha[:t], cov[:t], ext[:t], ext_n[:t], hits[:t], misses[:t], status[:t],
-        last_seen[:t], hull[:t]) if copy else (ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, hull)
+    buffers: the state's buffers (ids ... last_seen, hull) whose first ``t`` rows are the
+    tracks, with room for ``t`` plus one row per line (the caller's: `room`); updated in
+    place (`grow`, `compact`), ext replaced where it widens. trig_buffers: (cached, tc, ts),
+    the cos/sin cache of the rows (`trig`: the alpha each was computed for, its cos, its
+    sin; the writer's own, never published), as long as ``buffers``; updated in place.
+    The scan's lines: r, alpha, cov (their world covariance, plus the pose term
+    (`add_pose_term`) of ``pose_cov`` at (``ox``, ``oy``) if ``add_pose``) and their
+    segments (segs, (k, 2, 2), of the lines ``segment_line``, (k,) sorted). params: float64
+    (var_offset m^2, var_rotation rad^2, gate, gap m, hits_needed, misses_max, born_status,
+    sigma m, sigmas, min_rays, min_piece m, tentative, confirmed, dormant)
+    (`mapping.linemap.LineMap`'s, made once). In order: `predict`; `associate`; the pairs
+    fused (`extend`); `bookkeep`; the tentative rows at their last miss out; a row per
+    unmatched line, ids from ``next_id`` (`grow`, `extend`); the rows seen or born merged
+    (`merge_candidates`, `merge_rows`); with ``carve_rays``, the scan's ``ranges``/``angles``
+    from (``ox``, ``oy``, ``theta``) carve the free space (`carve_map`); the rows left with
+    no extent out (`compact`). Returns (track id per line, the next free id, the number of
+    tracks now, the ext buffer: ``buffers``' own unless it widened)."""
+    var_offset, var_rotation, gate, gap = params[0], params[1], params[2], params[3]
+    hits_needed, misses_max, born_status = int(params[4]), int(params[5]), int(params[6])
+    sigma, sigmas, min_rays, min_piece = params[7], params[8], int(params[9]), params[10]
+    tentative, confirmed, dormant = int(params[11]), int(params[12]), int(params[13])
+    b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen, b_hull = buffers
+    trig_cached, trig_cos, trig_sin = trig_buffers
+    cached, tc, ts = trig_cached[:t], trig_cos[:t], trig_sin[:t]
     ids, r, alpha, cov, ext, ext_n = b_ids[:t], b_r[:t], b_alpha[:t], b_cov[:t], b_ext[:t], b_ext_n[:t]
     hull = b_hull[:t]
     hits, misses, status, last_seen = b_hits[:t], b_misses[:t], b_status[:t], b_last_seen[:t]
@@ -1175,7 +1178,7 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, 
         line_row[born] = rows
         touched = np.concatenate((touched, rows))
     if touched.size > 0:
-        cached, tc, ts = trig(alpha, cached, tc, ts)
+        cached, tc, ts = trig(alpha, trig_cached[:t], trig_cos[:t], trig_sin[:t])
         a, b, cost = merge_candidates(touched, cog_a, cog_b, ids, r, alpha, tc, ts, cov, ext, ext_n, hull, gate, gap,
                                       ox, oy, pose_cov)
         a, b, cost = seen_apart(a, b, cost, line_row, line_r, line_a, own_cov, gate)
@@ -1198,13 +1201,12 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, 
     for i in range(n):
         track[i] = ids[line_row[i]]
     if carve_rays and ids.size > 0:
-        cached, tc, ts = trig(alpha, cached, tc, ts)
+        cached, tc, ts = trig(alpha, trig_cached[:t], trig_cos[:t], trig_sin[:t])
         ext = carve_map(ranges, angles, ox, oy, theta, r, alpha, tc, ts, cov, ext, ext_n, hull, status, tentative,
                         sigma, sigmas, 0.5 * (pose_cov[0, 0] + pose_cov[1, 1]), pose_cov[2, 2], min_rays,
                         min_piece)
         if ext.shape[1] != b_ext.shape[1]:
             b_ext = ext
-    cached, tc, ts = compact_trig(cached, tc, ts, b_ext_n, t)
+    compact_trig(trig_cached, trig_cos, trig_sin, b_ext_n, t)
     t = compact(b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen, b_hull, t)
-    return (track, next_id, b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen, b_hull,
-            t, cached, tc, ts)
+    return track, next_id, t, b_ext

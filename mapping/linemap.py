@@ -154,29 +154,48 @@ class LineMap:
         self.params = params if params is not None else TrackerParams()
         if not isinstance(self.params, TrackerParams):
             raise ValueError(f"params must be a TrackerParams, got {type(self.params).__name__}")
-        self._state = _State.empty()
+        # The state: the buffers (ids ... last_seen, hull; `_State`) whose first _rows rows
+        # are the tracks, with room for _room rows; _State views of them made when read.
+        self._buffers = _State.empty().buffers
+        self._rows = 0
+        self._room = 0
+        self._view = None
         self._lock = threading.Lock()
         # A reader (map_lines) holds the published state: the next update copies it rather
         # than updating it in place. An update in place holds the lock, so no reader takes
         # the state halfway.
         self._shared = False
         self._next_id = 0
-        # cos/sin of the state's alpha, row for row (`_linemap_kernel.trig`): the writer's own
-        self._trig = (np.zeros(0), np.zeros(0), np.zeros(0))
+        # cos/sin of the state's alpha, row for row (`_linemap_kernel.trig`), as long as the
+        # buffers: the writer's own
+        self._trig_buffers = (np.zeros(0), np.zeros(0), np.zeros(0))
         p = self.params
         self._pose_cov = np.diag([p.pose_sigma_xy ** 2, p.pose_sigma_xy ** 2, p.pose_sigma_theta ** 2])
         self._born_status = CONFIRMED if p.hits <= 1 else TENTATIVE
         self._pose_cov_nonzero = bool(self._pose_cov.any())
-        # update_map's arguments after the scan's, the same every update
-        self._constants = (p.map_process_offset ** 2, p.map_process_rotation ** 2, p.gate, p.extent_gap, p.hits,
-                           p.misses, self._born_status, p.sigma, p.free_space_sigmas, p.carve_min_rays, _MIN_PIECE,
-                           TENTATIVE, CONFIRMED, DORMANT)
+        # update_map's params (`mapping._linemap_kernel.update_map`), the same every update
+        self._params = np.array([p.map_process_offset ** 2, p.map_process_rotation ** 2, p.gate, p.extent_gap,
+                                 p.hits, p.misses, self._born_status, p.sigma, p.free_space_sigmas,
+                                 p.carve_min_rays, _MIN_PIECE, TENTATIVE, CONFIRMED, DORMANT], dtype=float)
+
+    @property
+    def _state(self) -> _State:
+        """The state: views of the first rows of the buffers (made once per update, when read)."""
+        view = self._view
+        if view is None:
+            view = self._view = _State.of(self._buffers, self._rows)
+        return view
+
+    @property
+    def _trig(self) -> tuple:
+        """(cached, cos, sin) of the state's rows (`mapping._linemap_kernel.trig`)."""
+        return tuple(b[:self._rows] for b in self._trig_buffers)
 
     # -- queries -------------------------------------------------------------------------
 
     def __len__(self) -> int:
         """Tracks in the map: tentative, confirmed and dormant."""
-        return len(self._state.ids)
+        return self._rows
 
     def status(self, track: int) -> str | None:
         """"tentative", "confirmed" or "dormant"; None for a track deleted (or never made)."""
@@ -281,16 +300,36 @@ class LineMap:
 
     def _update_map(self, r, alpha, cov, segments, segment_line, stamp, ox, oy, theta, pose_cov, add_pose, ranges,
                     angles, carve_rays) -> np.ndarray:
-        """One compiled `update_map` on the scan's arrays, as they are; publishes the new state."""
+        """One compiled `update_map` on the scan's arrays, as they are, in place in the state's
+        buffers (new ones first if a reader holds them or they lack room for a row per line)."""
         with self._lock:
-            out = _kernels().update_map(
-                *self._state.buffers, len(self._state.ids), *self._trig, r, alpha, cov, segments, segment_line,
-                float(stamp), self._next_id, ox, oy, theta, pose_cov, add_pose, ranges, angles, carve_rays,
-                *self._constants, self._shared)
-            ids, self._next_id, self._state = out[0], out[1], _State.of(out[2:13], out[13])
-            self._trig = out[14:]
-            self._shared = False
+            if self._shared or self._rows + r.size > self._room:
+                self._make_room(r.size)
+            ids, self._next_id, self._rows, ext = _kernels().update_map(
+                self._buffers, self._trig_buffers, self._rows, r, alpha, cov, segments, segment_line, float(stamp),
+                self._next_id, ox, oy, theta, pose_cov, add_pose, ranges, angles, carve_rays, self._params)
+            if ext is not self._buffers[4]:  # widened
+                buffers = self._buffers
+                self._buffers = (*buffers[:4], ext, *buffers[5:])
+                self._room = min(self._room, ext.shape[0])
+            self._view = None
         return ids
+
+    def _make_room(self, n: int) -> None:
+        """New buffers (and trig cache) holding the state's rows, with room for twice the rows
+        and ``n`` more (amortised); the old ones stay as they are (a reader may hold them)."""
+        t = self._rows
+        room = 2 * (t + n)
+        buffers = []
+        for b in self._buffers:
+            out = np.empty((room, *b.shape[1:]), b.dtype)
+            out[:t] = b[:t]
+            buffers.append(out)
+        cached, tc, ts = (np.full(room, np.nan), np.empty(room), np.empty(room))
+        m = min(t, self._trig_buffers[0].size)
+        for new, old in zip((cached, tc, ts), self._trig_buffers, strict=True):
+            new[:m] = old[:m]
+        self._buffers, self._trig_buffers, self._room, self._shared = tuple(buffers), (cached, tc, ts), room, False
 
 
 def compile_kernels() -> bool:

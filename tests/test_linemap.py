@@ -1099,3 +1099,57 @@ def test_merge_pairs_looking_only_at_the_rows_near_the_touched_ones_finds_every_
         lost_if_tighter += sum(b not in tighter for _, b, _ in expected)
     assert found > 8 * scenes and far > 60 * scenes
     assert lost_if_tighter > 0
+
+
+def _synthetic_scans(n_scans: int, seed: int) -> list:
+    world, rng, scans = paper_world(), np.random.default_rng(seed), []
+    for k, pose in enumerate(poses_along_path(world, 150)[:n_scans]):
+        sim = simulate_scan(world, pose, ANGLES, NoiseModel(), rng)
+        sim.ranges.setflags(write=False)  # a driver scan's arrays are read-only
+        scans.append((extract_lines(sim.ranges, ANGLES, seed=k), sim.ranges, _sensor_pose(pose)))
+    return scans
+
+
+def test_a_map_read_every_scan_is_the_map_updated_in_place():
+    # A reader makes the next update copy the state into new buffers; without one the update
+    # runs in place in buffers with room: the two give the same map, id for id and bit for bit.
+    scans = _synthetic_scans(40, seed=7)
+    runs = {}
+    for read_every in (1, 0):
+        line_map, ids, moved = LineMap(TrackerParams(misses=3)), [], 0
+        for k, (lines, ranges, sensor) in enumerate(scans):
+            buffers = line_map._state.buffers
+            world_lines = LineSet.from_lines(lines, ranges, ANGLES).transformed(sensor)
+            ids.append(line_map.update_own(world_lines, float(k), sensor, ranges, ANGLES).tolist())
+            moved += line_map._state.buffers[0] is not buffers[0]
+            if read_every:
+                line_map.map_lines()
+        st = line_map._state
+        runs[read_every] = ids, [a.copy() for a in st.arrays()], moved
+    (ids_read, arrays_read, moved_read), (ids_own, arrays_own, moved_own) = runs[1], runs[0]
+    assert ids_read == ids_own
+    assert all(np.array_equal(a, b, equal_nan=True) for a, b in zip(arrays_read, arrays_own, strict=True))
+    assert moved_read == len(scans) and moved_own < len(scans) // 4  # new buffers only to grow
+    assert len(arrays_own[0]) > 5
+
+
+def test_a_stream_adds_no_compiled_update_map():
+    # update_map takes the state's buffers, the trig cache and the params as they are: a
+    # buffer of another dtype or layout (after a grow, a copy for a reader, a widened extent)
+    # would make numba compile a new specialisation in the middle of a stream
+    from mapping import _linemap_numba
+    from mapping.linemap import compile_kernels
+
+    assert compile_kernels()
+    before = len(_linemap_numba.update_map.signatures)
+    line_map = LineMap(TrackerParams(misses=3))
+    widths = set()
+    for k, (lines, ranges, sensor) in enumerate(_synthetic_scans(60, seed=11)):
+        world_lines = LineSet.from_lines(lines, ranges, ANGLES).transformed(sensor)
+        line_map.update_own(world_lines, float(k), sensor, ranges if k % 4 else None, ANGLES if k % 4 else None)
+        if k % 7 == 0:
+            line_map.map_lines()
+        widths.add(line_map._state.ext.shape[1])
+    line_map.update(LineSet.empty(), 60.0)
+    assert len(widths) > 1  # the extent buffer widened during the stream
+    assert len(_linemap_numba.update_map.signatures) == before
