@@ -117,6 +117,32 @@ def line_d2(r_x, a_x, cov_x, r_y, a_y, cov_y):
     return (s11 * dr * dr - 2.0 * s01 * dr * da + s00 * da * da) / (s00 * s11 - s01 * s01)
 
 
+def gathered(rows, tc, ts, tr_r, tr_cov):
+    """cos, sin (tc, ts), r and the covariance's diagonal (r r, alpha alpha) of ``rows``, each
+    contiguous (`bounds_pass`'s loop over them vectorises)."""
+    m = rows.size
+    g_c, g_s, g_r, g_v00, g_v11 = np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+    for q in range(m):
+        j = rows[q]
+        g_c[q], g_s[q], g_r[q], g_v00[q], g_v11[q] = tc[j], ts[j], tr_r[j], tr_cov[j, 0, 0], tr_cov[j, 1, 1]
+    return g_c, g_s, g_r, g_v00, g_v11
+
+
+def bounds_pass(lc, ls, r, v00, v11, g_c, g_s, g_r, g_v00, g_v11, gate, passed):
+    """passed[q]: the lower bounds of the squared Mahalanobis distance between (r, alpha)
+    (lc, ls: cos, sin of alpha; v00, v11: its covariance's diagonal) and the q-th gathered row
+    (`gathered`) are within ``gate``: |da| >= |sin da| so d2 >= sin(da)^2 / s11, and d2 >=
+    dr^2 / s00, dr in the writing (r, alpha) or (-r, alpha + pi) nearer the row's alpha.
+    Branch-free, so it vectorises (the parallel walls of a building pass the first bound
+    often: a branch on each would be mispredicted)."""
+    for q in range(g_c.size):
+        c, s = g_c[q], g_s[q]
+        cross = ls * c - lc * s
+        same, flipped = r - g_r[q], -r - g_r[q]
+        near_r = same if lc * c + ls * s >= 0 else flipped
+        passed[q] = not ((cross * cross > gate * (g_v11[q] + v11)) | (near_r * near_r > gate * (g_v00[q] + v00)))
+
+
 def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, hull, gate, gap):
     """The (line, row, cost) triples whose squared Mahalanobis distance of (r, alpha) is
     within ``gate`` and where a segment of the line overlaps the row's extent or lies
@@ -133,23 +159,20 @@ def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr
         for i in range(n_lines):
             circles[i, 0], circles[i, 1], circles[i, 2] = segments_circle(segs, seg_start[i], seg_start[i + 1])
         near = near_rows(one_circle(circles), tc, ts, ext_n, hull, gap)
-    n_rows = near.size if use_near else tr_r.size
+    rows = near if use_near else np.arange(tr_r.size)
+    g_c, g_s, g_r, g_v00, g_v11 = gathered(rows, tc, ts, tr_r, tr_cov)
+    passed = np.empty(rows.size, np.bool_)
     for i in range(n_lines):
         lc, ls = math.cos(line_a[i]), math.sin(line_a[i])
         cx, cy, reach = segments_circle(segs, seg_start[i], seg_start[i + 1])
-        l00, l11 = line_cov[i, 0, 0], line_cov[i, 1, 1]
-        for q in range(n_rows):
-            j = near[q] if use_near else q
+        bounds_pass(lc, ls, line_r[i], line_cov[i, 0, 0], line_cov[i, 1, 1], g_c, g_s, g_r, g_v00, g_v11, gate, passed)
+        for q in range(rows.size):
+            if not passed[q]:
+                continue
+            j = rows[q]
             if ext_n[j] == 0:
                 continue
             c, s = tc[j], ts[j]
-            cross = ls * c - lc * s
-            near_r = line_r[i] - tr_r[j] if lc * c + ls * s >= 0 else -line_r[i] - tr_r[j]
-            # Lower bounds of d2 in one test (the parallel walls of a building pass the first
-            # often: a branch on each would be mispredicted): |da| >= |sin da| and d2 >= da^2 /
-            # s11; d2 >= dr^2 / s00.
-            if (cross * cross > gate * (tr_cov[j, 1, 1] + l11)) | (near_r * near_r > gate * (tr_cov[j, 0, 0] + l00)):
-                continue
             # The line's circle projected on the row's line against the extent's hull: every
             # segment's projection lies within it, so none could pass the test below (the
             # collinear rows of other walls fail here, cheaper than d2).
@@ -162,9 +185,9 @@ def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr
                 continue
             dx, dy = -s, c
             ok = False
-            for q in range(seg_start[i], seg_start[i + 1]):
-                t0 = segs[q, 0, 0] * dx + segs[q, 0, 1] * dy
-                t1 = segs[q, 1, 0] * dx + segs[q, 1, 1] * dy
+            for g in range(seg_start[i], seg_start[i + 1]):
+                t0 = segs[g, 0, 0] * dx + segs[g, 0, 1] * dy
+                t1 = segs[g, 1, 0] * dx + segs[g, 1, 1] * dy
                 lo, hi = min(t0, t1), max(t0, t1)
                 if max(lo, first) - min(hi, last) > gap:
                     continue
@@ -558,20 +581,21 @@ def merge_pairs(rows, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, hull, gate, gap):
     near = np.empty(0, np.int64)
     if use_near:
         near = near_rows(one_circle(hull_circles(rows, tr_r, tc, ts, ext_n, hull)), tc, ts, ext_n, hull, gap)
-    n_rows = near.size if use_near else tr_r.size
+    rows_b = near if use_near else np.arange(tr_r.size)
+    g_c, g_s, g_r, g_v00, g_v11 = gathered(rows_b, tc, ts, tr_r, tr_cov)
+    passed = np.empty(rows_b.size, np.bool_)
     for a in rows:
         if ext_n[a] == 0:
             continue
-        ca, sa, ra, a00, a11 = tc[a], ts[a], tr_r[a], tr_cov[a, 0, 0], tr_cov[a, 1, 1]
+        ca, sa, ra = tc[a], ts[a], tr_r[a]
         a_first, a_last = hull[a, 0], hull[a, 1]
-        for q in range(n_rows):
-            b = near[q] if use_near else q
-            if b == a or ext_n[b] == 0:
+        # the lower bounds of d2 (as `gate_pairs`), then the hulls, then d2
+        bounds_pass(ca, sa, ra, tr_cov[a, 0, 0], tr_cov[a, 1, 1], g_c, g_s, g_r, g_v00, g_v11, gate, passed)
+        for q in range(rows_b.size):
+            if not passed[q]:
                 continue
-            # the lower bounds of d2 in one test, then the hulls, then d2 (as `gate_pairs`)
-            cross = sa * tc[b] - ca * ts[b]
-            near_r = ra - tr_r[b] if ca * tc[b] + sa * ts[b] >= 0 else -ra - tr_r[b]
-            if (cross * cross > gate * (tr_cov[b, 1, 1] + a11)) | (near_r * near_r > gate * (tr_cov[b, 0, 0] + a00)):
+            b = rows_b[q]
+            if b == a or ext_n[b] == 0:
                 continue
             dx, dy = -ts[b], tc[b]
             base = ra * (ca * dx + sa * dy)

@@ -17,7 +17,7 @@ from mapping import _linemap_kernel
 __all__ = ["KERNELS", "assign_dense", "line_d2", "merge_rows", "associate", "lines_agree", "seen_apart", "bookkeep",
            "carve", "end_boxes", "first_at_least", "fuse", "gate_pairs", "merge_pairs", "predict", "subtract", "add_pose_term", "merge_candidates",
            "mapped_lines", "widened", "extend", "carve_map", "grow", "compact", "copied", "trig", "compact_trig",
-           "hull_of", "extent_hulls", "near_rows", "one_circle", "hull_circles", "segments_circle", "update_map"]
+           "hull_of", "extent_hulls", "gathered", "bounds_pass", "near_rows", "one_circle", "hull_circles", "segments_circle", "update_map"]
 
 KERNELS = tuple(name for name, value in vars(_linemap_kernel).items()
                 if isinstance(value, types.FunctionType) and value.__module__ == _linemap_kernel.__name__)
@@ -57,6 +57,8 @@ trig = _namespace["trig"]
 compact_trig = _namespace["compact_trig"]
 hull_of = _namespace["hull_of"]
 extent_hulls = _namespace["extent_hulls"]
+gathered = _namespace["gathered"]
+bounds_pass = _namespace["bounds_pass"]
 near_rows = _namespace["near_rows"]
 one_circle = _namespace["one_circle"]
 hull_circles = _namespace["hull_circles"]
