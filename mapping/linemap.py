@@ -32,10 +32,10 @@ Each crossing removes the extent up to halfway to its neighbouring rays' crossin
 map segment is left where such a ray passed; a piece shorter than 2 cm left by a cut goes
 too. A track carved to nothing leaves the map.
 
-State is struct-of-arrays; every update builds new arrays (one compiled call,
-`mapping._linemap_kernel.update_map`, from the copy to the compaction) and publishes them
-at once, so :meth:`LineMap.map_lines` (another thread) reads one consistent state without
-waiting.
+State is struct-of-arrays in buffers with room for the rows to come; each update is one
+compiled call (`mapping._linemap_kernel.update_map`) in place in them, under a lock, or in
+new ones once :meth:`LineMap.map_lines` (another thread) holds the state, so a reader holds
+one consistent state, never changed under it.
 """
 
 from __future__ import annotations
