@@ -1153,3 +1153,38 @@ def test_a_stream_adds_no_compiled_update_map():
     line_map.update(LineSet.empty(), 60.0)
     assert len(widths) > 1  # the extent buffer widened during the stream
     assert len(_linemap_numba.update_map.signatures) == before
+
+
+@pytest.mark.parametrize("kernels", ["_linemap_numba", "_linemap_kernel"])
+def test_bounds_pass_is_the_row_by_row_bound_test(kernels):
+    # gate_pairs' and merge_pairs' lower bounds of d2, in one branch-free pass over gathered
+    # rows: the same decision as the test row by row, in either writing of (r, alpha), NaN
+    # rows rejected as before
+    import importlib
+
+    k = importlib.import_module(f"mapping.{kernels}")
+    rng = np.random.default_rng(23)
+    m = 500
+    r, alpha = rng.uniform(0.0, 8.0, m), rng.uniform(-math.pi, math.pi, m)
+    cov = np.zeros((m, 2, 2))
+    cov[:, 0, 0], cov[:, 1, 1] = rng.uniform(1e-4, 0.05, m), rng.uniform(1e-5, 0.02, m)
+    cov[::37, 1, 1] = np.nan
+    rows = np.sort(rng.choice(m, 300, replace=False))
+    r[rows[5]] = 0.03  # a row near r = 0, seen by a line in the other writing
+    tc, ts = np.cos(alpha), np.sin(alpha)
+    g = k.gathered(rows, tc, ts, r, cov)
+    passed, gate, counts = np.empty(rows.size, np.bool_), 9.21, [0, 0]
+    lines = [(r[j] + 0.01, alpha[j] + 0.005) for j in rows[10:200:20]] + [(0.02, alpha[rows[5]] + math.pi - 0.01)]
+    for lr, la in lines:
+        lc, ls, v00, v11 = math.cos(la), math.sin(la), 2e-3, 1e-3
+        k.bounds_pass(lc, ls, lr, v00, v11, *g, gate, passed)
+        expected = []
+        for j in rows:
+            cross = ls * tc[j] - lc * ts[j]
+            near_r = lr - r[j] if lc * tc[j] + ls * ts[j] >= 0 else -lr - r[j]
+            expected.append(not (cross * cross > gate * (cov[j, 1, 1] + v11) or near_r * near_r > gate * (cov[j, 0, 0] + v00)))
+        assert passed.tolist() == expected
+        counts[0] += int(passed.sum())
+        counts[1] += int((~passed).sum())
+    assert passed[5]  # the last line, in the flipped writing
+    assert counts[0] > 10 and counts[1] > 10
