@@ -117,6 +117,32 @@ def line_d2(r_x, a_x, cov_x, r_y, a_y, cov_y):
     return (s11 * dr * dr - 2.0 * s01 * dr * da + s00 * da * da) / (s00 * s11 - s01 * s01)
 
 
+def gathered(rows, tc, ts, tr_r, tr_cov):
+    """cos, sin (tc, ts), r and the covariance's diagonal (r r, alpha alpha) of ``rows``, each
+    contiguous (`bounds_pass`'s loop over them vectorises)."""
+    m = rows.size
+    g_c, g_s, g_r, g_v00, g_v11 = np.empty(m), np.empty(m), np.empty(m), np.empty(m), np.empty(m)
+    for q in range(m):
+        j = rows[q]
+        g_c[q], g_s[q], g_r[q], g_v00[q], g_v11[q] = tc[j], ts[j], tr_r[j], tr_cov[j, 0, 0], tr_cov[j, 1, 1]
+    return g_c, g_s, g_r, g_v00, g_v11
+
+
+def bounds_pass(lc, ls, r, v00, v11, g_c, g_s, g_r, g_v00, g_v11, gate, passed):
+    """passed[q]: the lower bounds of the squared Mahalanobis distance between (r, alpha)
+    (lc, ls: cos, sin of alpha; v00, v11: its covariance's diagonal) and the q-th gathered row
+    (`gathered`) are within ``gate``: |da| >= |sin da| so d2 >= sin(da)^2 / s11, and d2 >=
+    dr^2 / s00, dr in the writing (r, alpha) or (-r, alpha + pi) nearer the row's alpha.
+    Branch-free, so it vectorises (the parallel walls of a building pass the first bound
+    often: a branch on each would be mispredicted)."""
+    for q in range(g_c.size):
+        c, s = g_c[q], g_s[q]
+        cross = ls * c - lc * s
+        same, flipped = r - g_r[q], -r - g_r[q]
+        near_r = same if lc * c + ls * s >= 0 else flipped
+        passed[q] = not ((cross * cross > gate * (g_v11[q] + v11)) | (near_r * near_r > gate * (g_v00[q] + v00)))
+
+
 def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, hull, gate, gap):
     """The (line, row, cost) triples whose squared Mahalanobis distance of (r, alpha) is
     within ``gate`` and where a segment of the line overlaps the row's extent or lies
@@ -133,23 +159,20 @@ def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr
         for i in range(n_lines):
             circles[i, 0], circles[i, 1], circles[i, 2] = segments_circle(segs, seg_start[i], seg_start[i + 1])
         near = near_rows(one_circle(circles), tc, ts, ext_n, hull, gap)
-    n_rows = near.size if use_near else tr_r.size
+    rows = near if use_near else np.arange(tr_r.size)
+    g_c, g_s, g_r, g_v00, g_v11 = gathered(rows, tc, ts, tr_r, tr_cov)
+    passed = np.empty(rows.size, np.bool_)
     for i in range(n_lines):
         lc, ls = math.cos(line_a[i]), math.sin(line_a[i])
         cx, cy, reach = segments_circle(segs, seg_start[i], seg_start[i + 1])
-        l00, l11 = line_cov[i, 0, 0], line_cov[i, 1, 1]
-        for q in range(n_rows):
-            j = near[q] if use_near else q
+        bounds_pass(lc, ls, line_r[i], line_cov[i, 0, 0], line_cov[i, 1, 1], g_c, g_s, g_r, g_v00, g_v11, gate, passed)
+        for q in range(rows.size):
+            if not passed[q]:
+                continue
+            j = rows[q]
             if ext_n[j] == 0:
                 continue
             c, s = tc[j], ts[j]
-            cross = ls * c - lc * s
-            near_r = line_r[i] - tr_r[j] if lc * c + ls * s >= 0 else -line_r[i] - tr_r[j]
-            # Lower bounds of d2 in one test (the parallel walls of a building pass the first
-            # often: a branch on each would be mispredicted): |da| >= |sin da| and d2 >= da^2 /
-            # s11; d2 >= dr^2 / s00.
-            if (cross * cross > gate * (tr_cov[j, 1, 1] + l11)) | (near_r * near_r > gate * (tr_cov[j, 0, 0] + l00)):
-                continue
             # The line's circle projected on the row's line against the extent's hull: every
             # segment's projection lies within it, so none could pass the test below (the
             # collinear rows of other walls fail here, cheaper than d2).
@@ -162,9 +185,9 @@ def gate_pairs(line_r, line_a, line_cov, segs, seg_start, tr_r, tr_a, tc, ts, tr
                 continue
             dx, dy = -s, c
             ok = False
-            for q in range(seg_start[i], seg_start[i + 1]):
-                t0 = segs[q, 0, 0] * dx + segs[q, 0, 1] * dy
-                t1 = segs[q, 1, 0] * dx + segs[q, 1, 1] * dy
+            for g in range(seg_start[i], seg_start[i + 1]):
+                t0 = segs[g, 0, 0] * dx + segs[g, 0, 1] * dy
+                t1 = segs[g, 1, 0] * dx + segs[g, 1, 1] * dy
                 lo, hi = min(t0, t1), max(t0, t1)
                 if max(lo, first) - min(hi, last) > gap:
                     continue
@@ -558,20 +581,21 @@ def merge_pairs(rows, tr_r, tr_a, tc, ts, tr_cov, ext, ext_n, hull, gate, gap):
     near = np.empty(0, np.int64)
     if use_near:
         near = near_rows(one_circle(hull_circles(rows, tr_r, tc, ts, ext_n, hull)), tc, ts, ext_n, hull, gap)
-    n_rows = near.size if use_near else tr_r.size
+    rows_b = near if use_near else np.arange(tr_r.size)
+    g_c, g_s, g_r, g_v00, g_v11 = gathered(rows_b, tc, ts, tr_r, tr_cov)
+    passed = np.empty(rows_b.size, np.bool_)
     for a in rows:
         if ext_n[a] == 0:
             continue
-        ca, sa, ra, a00, a11 = tc[a], ts[a], tr_r[a], tr_cov[a, 0, 0], tr_cov[a, 1, 1]
+        ca, sa, ra = tc[a], ts[a], tr_r[a]
         a_first, a_last = hull[a, 0], hull[a, 1]
-        for q in range(n_rows):
-            b = near[q] if use_near else q
-            if b == a or ext_n[b] == 0:
+        # the lower bounds of d2 (as `gate_pairs`), then the hulls, then d2
+        bounds_pass(ca, sa, ra, tr_cov[a, 0, 0], tr_cov[a, 1, 1], g_c, g_s, g_r, g_v00, g_v11, gate, passed)
+        for q in range(rows_b.size):
+            if not passed[q]:
                 continue
-            # the lower bounds of d2 in one test, then the hulls, then d2 (as `gate_pairs`)
-            cross = sa * tc[b] - ca * ts[b]
-            near_r = ra - tr_r[b] if ca * tc[b] + sa * ts[b] >= 0 else -ra - tr_r[b]
-            if (cross * cross > gate * (tr_cov[b, 1, 1] + a11)) | (near_r * near_r > gate * (tr_cov[b, 0, 0] + a00)):
+            b = rows_b[q]
+            if b == a or ext_n[b] == 0:
                 continue
             dx, dy = -ts[b], tc[b]
             base = ra * (ca * dx + sa * dy)
@@ -1099,32 +1123,35 @@ def copied(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, hull
             status.copy(), last_seen.copy(), hull.copy())
 
 
-def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, hull, t, cached, tc, ts,
-               line_r, line_a, line_cov, segs, segment_line, stamp, next_id,
-               ox, oy, theta, pose_cov, add_pose, ranges, angles, carve_rays,
-               var_offset, var_rotation, gate, gap, hits_needed, misses_max, born_status,
-               sigma, sigmas, min_rays, min_piece, tentative, confirmed, dormant, copy):
-    """One scan's update of the map, `mapping.linemap.LineMap.update`'s steps in one call.
+def update_map(buffers, trig_buffers, t, line_r, line_a, line_cov, segs, segment_line, stamp, next_id,
+               ox, oy, theta, pose_cov, add_pose, ranges, angles, carve_rays, params):
+    """One scan's update of the map, `mapping.linemap.LineMap.update`'s steps in one call, in
+    place in the state's buffers.
 
-    The state: buffers (ids ... last_seen, hull) whose first ``t`` rows are the tracks. With
-    ``copy`` they are read, not changed (a reader holds them); without, they are updated in
-    place where they have room (`grow`, `compact`). The scan's lines: r, alpha,
-    cov (their world covariance, plus the pose term (`add_pose_term`) of ``pose_cov`` at
-    (``ox``, ``oy``) if ``add_pose``) and their segments (segs, (k, 2, 2), of the lines
-    ``segment_line``, (k,) sorted). In order: `predict`; `associate`; the pairs fused (`extend`); `bookkeep`; the
-    tentative rows at their last miss out; a row per unmatched line, ids from ``next_id``
-    (`grow`, `extend`); the rows seen or born merged (`merge_candidates`, `merge_rows`);
-    with ``carve_rays``, the scan's ``ranges``/``angles`` from (``ox``, ``oy``, ``theta``)
-    carve the free space (`carve_map`); the rows left with no extent out (`compact`).
-    Returns (track id per line, the next free id, the new state's buffers ids ... hull,
-    the number of tracks in them, and the cos/sin cache of their alpha).
-
-    cached, tc, ts: the cos/sin cache of the state's rows (`trig`: the alpha each was
-    computed for, its cos, its sin; the writer's own, never published), as the previous
-    update returned it; updated in place where its length allows."""
-    b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen, b_hull = copied(
-        ids[:t], r[:t], alpha[:t], cov[:t], ext[:t], ext_n[:t], hits[:t], misses[:t], status[:t],
-        last_seen[:t], hull[:t]) if copy else (ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, hull)
+    buffers: the state's buffers (ids ... last_seen, hull) whose first ``t`` rows are the
+    tracks, with room for ``t`` plus one row per line (the caller's: `room`); updated in
+    place (`grow`, `compact`), ext replaced where it widens. trig_buffers: (cached, tc, ts),
+    the cos/sin cache of the rows (`trig`: the alpha each was computed for, its cos, its
+    sin; the writer's own, never published), as long as ``buffers``; updated in place.
+    The scan's lines: r, alpha, cov (their world covariance, plus the pose term
+    (`add_pose_term`) of ``pose_cov`` at (``ox``, ``oy``) if ``add_pose``) and their
+    segments (segs, (k, 2, 2), of the lines ``segment_line``, (k,) sorted). params: float64
+    (var_offset m^2, var_rotation rad^2, gate, gap m, hits_needed, misses_max, born_status,
+    sigma m, sigmas, min_rays, min_piece m, tentative, confirmed, dormant)
+    (`mapping.linemap.LineMap`'s, made once). In order: `predict`; `associate`; the pairs
+    fused (`extend`); `bookkeep`; the tentative rows at their last miss out; a row per
+    unmatched line, ids from ``next_id`` (`grow`, `extend`); the rows seen or born merged
+    (`merge_candidates`, `merge_rows`); with ``carve_rays``, the scan's ``ranges``/``angles``
+    from (``ox``, ``oy``, ``theta``) carve the free space (`carve_map`); the rows left with
+    no extent out (`compact`). Returns (track id per line, the next free id, the number of
+    tracks now, the ext buffer: ``buffers``' own unless it widened)."""
+    var_offset, var_rotation, gate, gap = params[0], params[1], params[2], params[3]
+    hits_needed, misses_max, born_status = int(params[4]), int(params[5]), int(params[6])
+    sigma, sigmas, min_rays, min_piece = params[7], params[8], int(params[9]), params[10]
+    tentative, confirmed, dormant = int(params[11]), int(params[12]), int(params[13])
+    b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen, b_hull = buffers
+    trig_cached, trig_cos, trig_sin = trig_buffers
+    cached, tc, ts = trig_cached[:t], trig_cos[:t], trig_sin[:t]
     ids, r, alpha, cov, ext, ext_n = b_ids[:t], b_r[:t], b_alpha[:t], b_cov[:t], b_ext[:t], b_ext_n[:t]
     hull = b_hull[:t]
     hits, misses, status, last_seen = b_hits[:t], b_misses[:t], b_status[:t], b_last_seen[:t]
@@ -1175,7 +1202,7 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, 
         line_row[born] = rows
         touched = np.concatenate((touched, rows))
     if touched.size > 0:
-        cached, tc, ts = trig(alpha, cached, tc, ts)
+        cached, tc, ts = trig(alpha, trig_cached[:t], trig_cos[:t], trig_sin[:t])
         a, b, cost = merge_candidates(touched, cog_a, cog_b, ids, r, alpha, tc, ts, cov, ext, ext_n, hull, gate, gap,
                                       ox, oy, pose_cov)
         a, b, cost = seen_apart(a, b, cost, line_row, line_r, line_a, own_cov, gate)
@@ -1198,13 +1225,12 @@ def update_map(ids, r, alpha, cov, ext, ext_n, hits, misses, status, last_seen, 
     for i in range(n):
         track[i] = ids[line_row[i]]
     if carve_rays and ids.size > 0:
-        cached, tc, ts = trig(alpha, cached, tc, ts)
+        cached, tc, ts = trig(alpha, trig_cached[:t], trig_cos[:t], trig_sin[:t])
         ext = carve_map(ranges, angles, ox, oy, theta, r, alpha, tc, ts, cov, ext, ext_n, hull, status, tentative,
                         sigma, sigmas, 0.5 * (pose_cov[0, 0] + pose_cov[1, 1]), pose_cov[2, 2], min_rays,
                         min_piece)
         if ext.shape[1] != b_ext.shape[1]:
             b_ext = ext
-    cached, tc, ts = compact_trig(cached, tc, ts, b_ext_n, t)
+    compact_trig(trig_cached, trig_cos, trig_sin, b_ext_n, t)
     t = compact(b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen, b_hull, t)
-    return (track, next_id, b_ids, b_r, b_alpha, b_cov, b_ext, b_ext_n, b_hits, b_misses, b_status, b_last_seen, b_hull,
-            t, cached, tc, ts)
+    return track, next_id, t, b_ext

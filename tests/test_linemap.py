@@ -1099,3 +1099,92 @@ def test_merge_pairs_looking_only_at_the_rows_near_the_touched_ones_finds_every_
         lost_if_tighter += sum(b not in tighter for _, b, _ in expected)
     assert found > 8 * scenes and far > 60 * scenes
     assert lost_if_tighter > 0
+
+
+def _synthetic_scans(n_scans: int, seed: int) -> list:
+    world, rng, scans = paper_world(), np.random.default_rng(seed), []
+    for k, pose in enumerate(poses_along_path(world, 150)[:n_scans]):
+        sim = simulate_scan(world, pose, ANGLES, NoiseModel(), rng)
+        sim.ranges.setflags(write=False)  # a driver scan's arrays are read-only
+        scans.append((extract_lines(sim.ranges, ANGLES, seed=k), sim.ranges, _sensor_pose(pose)))
+    return scans
+
+
+def test_a_map_read_every_scan_is_the_map_updated_in_place():
+    # A reader makes the next update copy the state into new buffers; without one the update
+    # runs in place in buffers with room: the two give the same map, id for id and bit for bit.
+    scans = _synthetic_scans(40, seed=7)
+    runs = {}
+    for read_every in (1, 0):
+        line_map, ids, moved = LineMap(TrackerParams(misses=3)), [], 0
+        for k, (lines, ranges, sensor) in enumerate(scans):
+            buffers = line_map._state.buffers
+            world_lines = LineSet.from_lines(lines, ranges, ANGLES).transformed(sensor)
+            ids.append(line_map.update_own(world_lines, float(k), sensor, ranges, ANGLES).tolist())
+            moved += line_map._state.buffers[0] is not buffers[0]
+            if read_every:
+                line_map.map_lines()
+        st = line_map._state
+        runs[read_every] = ids, [a.copy() for a in st.arrays()], moved
+    (ids_read, arrays_read, moved_read), (ids_own, arrays_own, moved_own) = runs[1], runs[0]
+    assert ids_read == ids_own
+    assert all(np.array_equal(a, b, equal_nan=True) for a, b in zip(arrays_read, arrays_own, strict=True))
+    assert moved_read == len(scans) and moved_own < len(scans) // 4  # new buffers only to grow
+    assert len(arrays_own[0]) > 5
+
+
+def test_a_stream_adds_no_compiled_update_map():
+    # update_map takes the state's buffers, the trig cache and the params as they are: a
+    # buffer of another dtype or layout (after a grow, a copy for a reader, a widened extent)
+    # would make numba compile a new specialisation in the middle of a stream
+    from mapping import _linemap_numba
+    from mapping.linemap import compile_kernels
+
+    assert compile_kernels()
+    before = len(_linemap_numba.update_map.signatures)
+    line_map = LineMap(TrackerParams(misses=3))
+    widths = set()
+    for k, (lines, ranges, sensor) in enumerate(_synthetic_scans(60, seed=11)):
+        world_lines = LineSet.from_lines(lines, ranges, ANGLES).transformed(sensor)
+        line_map.update_own(world_lines, float(k), sensor, ranges if k % 4 else None, ANGLES if k % 4 else None)
+        if k % 7 == 0:
+            line_map.map_lines()
+        widths.add(line_map._state.ext.shape[1])
+    line_map.update(LineSet.empty(), 60.0)
+    assert len(widths) > 1  # the extent buffer widened during the stream
+    assert len(_linemap_numba.update_map.signatures) == before
+
+
+@pytest.mark.parametrize("kernels", ["_linemap_numba", "_linemap_kernel"])
+def test_bounds_pass_is_the_row_by_row_bound_test(kernels):
+    # gate_pairs' and merge_pairs' lower bounds of d2, in one branch-free pass over gathered
+    # rows: the same decision as the test row by row, in either writing of (r, alpha), NaN
+    # rows rejected as before
+    import importlib
+
+    k = importlib.import_module(f"mapping.{kernels}")
+    rng = np.random.default_rng(23)
+    m = 500
+    r, alpha = rng.uniform(0.0, 8.0, m), rng.uniform(-math.pi, math.pi, m)
+    cov = np.zeros((m, 2, 2))
+    cov[:, 0, 0], cov[:, 1, 1] = rng.uniform(1e-4, 0.05, m), rng.uniform(1e-5, 0.02, m)
+    cov[::37, 1, 1] = np.nan
+    rows = np.sort(rng.choice(m, 300, replace=False))
+    r[rows[5]] = 0.03  # a row near r = 0, seen by a line in the other writing
+    tc, ts = np.cos(alpha), np.sin(alpha)
+    g = k.gathered(rows, tc, ts, r, cov)
+    passed, gate, counts = np.empty(rows.size, np.bool_), 9.21, [0, 0]
+    lines = [(r[j] + 0.01, alpha[j] + 0.005) for j in rows[10:200:20]] + [(0.02, alpha[rows[5]] + math.pi - 0.01)]
+    for lr, la in lines:
+        lc, ls, v00, v11 = math.cos(la), math.sin(la), 2e-3, 1e-3
+        k.bounds_pass(lc, ls, lr, v00, v11, *g, gate, passed)
+        expected = []
+        for j in rows:
+            cross = ls * tc[j] - lc * ts[j]
+            near_r = lr - r[j] if lc * tc[j] + ls * ts[j] >= 0 else -lr - r[j]
+            expected.append(not (cross * cross > gate * (cov[j, 1, 1] + v11) or near_r * near_r > gate * (cov[j, 0, 0] + v00)))
+        assert passed.tolist() == expected
+        counts[0] += int(passed.sum())
+        counts[1] += int((~passed).sum())
+    assert passed[5]  # the last line, in the flipped writing
+    assert counts[0] > 10 and counts[1] > 10
