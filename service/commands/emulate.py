@@ -2,7 +2,8 @@
 
 The first line of standard output is the device path to open (with
 ``scanlines scan --port PATH`` or any serial program); the emulator then runs
-until SIGINT or SIGTERM and exits 0. The device behaves like a real LMS2xx: it
+until SIGINT or SIGTERM (or, with ``--parent``, until the process that started it
+is gone) and exits 0. The device behaves like a real LMS2xx: it
 powers up at 9600 Bd (or ``--baud``) and sends its 90h message, answers the
 driver's commands with the device's timing, and streams scans of a simulated
 floor plan at the rate the real device manages at the current baud rate.
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import signal
 import sys
 import threading
@@ -111,6 +113,8 @@ def register(subparsers) -> None:
                         default=0, metavar="N",
                         help="miss the first N valid requests (no ACK, no reply), as the real "
                              "device sometimes does while scanning")
+    p.add_argument("--parent", type=_number("a process id", 1, integer=True), default=None, metavar="PID",
+                   help="stop when process PID (the one that started this emulator) is gone")
     p.set_defaults(func=run)
 
 
@@ -134,6 +138,9 @@ def run(args: argparse.Namespace) -> int:
         stop.set()
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    if args.parent is not None:
+        threading.Thread(target=_stop_without_parent, args=(args.parent, stop), name="emulate-parent",
+                         daemon=True).start()
     try:
         with Emulator(settings, faults) as emu:
             print(emu.path, flush=True)
@@ -157,3 +164,11 @@ def run(args: argparse.Namespace) -> int:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     return 0
+
+
+def _stop_without_parent(parent: int, stop: threading.Event) -> None:
+    """Sets ``stop`` once this process's parent is no longer ``parent`` (it exited or was
+    killed: the orphan is adopted by another), checked every 0.5 s."""
+    while not stop.wait(0.5):
+        if os.getppid() != parent:
+            stop.set()

@@ -12,7 +12,11 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
+import subprocess
+import sys
 import threading
+from collections.abc import Iterator
 from typing import Any
 
 from service.config import ServiceConfig, add_arguments, from_sources
@@ -53,10 +57,7 @@ def run_service(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:
 
     with contextlib.ExitStack() as stack:
         if cfg.port is None:
-            from fixtures.emulator import DeviceSettings, Emulator
-
-            emulator = stack.enter_context(Emulator(DeviceSettings()))
-            port = emulator.path
+            port = stack.enter_context(emulator_process())
             print(f"scanlines run: no --port given: using the built-in LMS2xx emulator at {port} "
                   f"({cfg.effective_baud} Bd)", flush=True)
         else:
@@ -75,4 +76,57 @@ def run_service(cfg: ServiceConfig, stop: threading.Event | None = None) -> int:
                      finish=finish, resources=stack)
 
 
-__all__ = ["register", "run_service"]
+class EmulatorStartError(RuntimeError):
+    """The built-in emulator's process gave no device path."""
+
+    exit_code = 1
+
+
+@contextlib.contextmanager
+def emulator_process(timeout: float = 60.0) -> Iterator[str]:
+    """The built-in emulator (``scanlines emulate``'s defaults, the same device as
+    ``fixtures.emulator.Emulator(DeviceSettings())``) in a process of its own; yields its
+    device path. A laser does not wait for its host: in this process the emulator's threads
+    would, behind the GIL (loading the compiled kernels while scans stream made it send late,
+    which the driver counts as missed scans and resyncs). Its own session, so the terminal's
+    Ctrl-C stops the service first, which then puts the device back to 9600 Bd; SIGTERM
+    stops the emulator after; ``--parent`` stops it if this process dies without doing so.
+    Raises :class:`EmulatorStartError` (exit status 1, the emulator's last stderr line) if it
+    gives no path within ``timeout`` s."""
+    cmd = [sys.executable, "-m", "service.cli", "emulate", "--parent", str(os.getpid())]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
+                            start_new_session=True)
+    stderr: list[bytes] = []
+    drain = threading.Thread(target=lambda: stderr.extend(proc.stderr), name="emulator-stderr", daemon=True)
+    drain.start()
+    try:
+        path = _first_line(proc, timeout)
+        if not path:
+            proc.kill()
+            proc.wait()
+            drain.join(1.0)
+            last = next((line.decode(errors="replace").strip() for line in reversed(stderr) if line.strip()),
+                        f"exit status {proc.returncode}")
+            raise EmulatorStartError(f"the built-in emulator did not start: {last}")
+        yield path
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(5.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+def _first_line(proc: subprocess.Popen, timeout: float) -> str:
+    """The first line ``proc`` writes to its stdout, stripped; "" if it ends or ``timeout`` s
+    pass first."""
+    line: list[bytes] = []
+    reader = threading.Thread(target=lambda: line.append(proc.stdout.readline()), daemon=True)
+    reader.start()
+    reader.join(timeout)
+    return line[0].decode(errors="replace").strip() if line else ""
+
+
+__all__ = ["EmulatorStartError", "emulator_process", "register", "run_service"]
