@@ -50,7 +50,7 @@ from pathlib import Path
 import numpy as np
 
 from mapping.line import Segment
-from mapping.lineset import compose, wrap_angle
+from mapping.lineset import LineSet, compose, wrap_angle
 from service.benchmark.progress import progress_bar
 from service.benchmark.real_logs import FAR_DR, PLETally, carmen_max_range, ray_errors, valid_rays
 from service.benchmark.synthetic import TOO_FEW, BenchConfig, sensor_params
@@ -309,12 +309,7 @@ def map_in_scan_frame(map_lines, pose) -> list[PlacedLine]:
 def lines_in_world(lines, pose) -> np.ndarray:
     """(S, 2, 2) end points (metres, world frame) of every segment of ``lines`` (`mapping.Line`,
     scan frame) of a scan whose pose in the world is ``pose`` (x m, y m, theta rad)."""
-    from mapping.raycast import segment_end_points
-
-    starts, ends = segment_end_points(lines)
-    x, y, theta = (float(v) for v in pose)
-    c, s = math.cos(theta), math.sin(theta)
-    return np.stack([starts, ends], axis=1) @ np.array([[c, s], [-s, c]]) + (x, y)
+    return LineSet.from_lines(lines).transformed(pose).segments
 
 
 def segments_ray_errors(ranges: np.ndarray, angles: np.ndarray, world_segments: np.ndarray, pose,
