@@ -733,7 +733,6 @@ def test_the_gating_and_merge_search_find_what_a_pair_by_pair_check_finds(kernel
     # by about the gap, in both directions, so the hull tests decide many pairs.
     import importlib
 
-    from mapping import _linemap_kernel as plain
 
     k = importlib.import_module(f"mapping.{kernels}")
     rng = np.random.default_rng(3)
@@ -758,35 +757,15 @@ def test_the_gating_and_merge_search_find_what_a_pair_by_pair_check_finds(kernel
     segs = np.array(segs)
     seg_start = np.searchsorted(np.array(owner), np.arange(n_lines + 1))
 
-    def meets(lo, hi, j):
-        return ext_n[j] > 0 and bool(plain.meets_extent(lo, hi, ext, ext_n, j, gap))
-
-    expected = []
-    for i in range(n_lines):
-        for j in range(r.size):
-            if ext_n[j] == 0:
-                continue
-            d2 = plain.line_d2(line_r[i], line_a[i], line_cov[i], r[j], alpha[j], cov[j])
-            t = segs[seg_start[i]:seg_start[i + 1]] @ np.array([-ts[j], tc[j]])
-            if d2 <= gate and any(meets(min(t0, t1), max(t0, t1), j) for t0, t1 in t):
-                expected.append((i, j, d2))
+    expected = _pairs_by_brute_force(line_r, line_a, line_cov, segs, seg_start, r, alpha, tc, ts, cov, ext, ext_n,
+                                     gate, gap)
     li, rows, cost = k.gate_pairs(line_r, line_a, line_cov, segs, seg_start, r, alpha, tc, ts, cov, ext, ext_n,
                                   _hulls(ext, ext_n), gate, gap)
     assert len(expected) >= 10
     assert list(zip(li.tolist(), rows.tolist(), cost.tolist(), strict=True)) == expected
 
     queries = np.unique(np.concatenate((rows, rng.choice(live, 20))))[::-1].copy()  # not sorted
-    expected = []
-    for a in queries:
-        for b in range(r.size):
-            if b == a or ext_n[a] == 0 or ext_n[b] == 0:
-                continue
-            d2 = plain.line_d2(r[a], alpha[a], cov[a], r[b], alpha[b], cov[b])
-            dx, dy = -ts[b], tc[b]
-            base, scale = r[a] * (tc[a] * dx + ts[a] * dy), -ts[a] * dx + tc[a] * dy
-            t = base + scale * ext[a, :ext_n[a]]
-            if d2 <= gate and any(meets(min(t0, t1), max(t0, t1), b) for t0, t1 in t):
-                expected.append((int(a), b, d2))
+    expected = _merge_pairs_by_brute_force(queries, r, alpha, tc, ts, cov, ext, ext_n, gate, gap)
     first, second, cost = k.merge_pairs(queries, r, alpha, tc, ts, cov, ext, ext_n, _hulls(ext, ext_n), gate, gap)
     assert len(expected) >= 10
     assert list(zip(first.tolist(), second.tolist(), cost.tolist(), strict=True)) == expected
@@ -927,8 +906,9 @@ def test_the_hull_buffer_is_the_extents_hull_after_every_update(monkeypatch, ker
     assert buffers[-1] is not hull and np.array_equal(buffers[-1], hull, equal_nan=True)
 
 
-def _pairs_by_brute_force(line_r, line_a, line_cov, segs, seg_start, r, alpha, cov, ext, ext_n, gate, gap):
-    """`gate_pairs`' (line, row, cost) triples by the full test of every pair, in numpy."""
+def _pairs_by_brute_force(line_r, line_a, line_cov, segs, seg_start, r, alpha, tc, ts, cov, ext, ext_n, gate, gap):
+    """`gate_pairs`' (line, row, cost) triples by the full test of every pair, in numpy (``tc``,
+    ``ts``: the rows' cos and sin of alpha, as the kernel is given them)."""
     from mapping import _linemap_kernel as plain
 
     out = []
@@ -937,7 +917,7 @@ def _pairs_by_brute_force(line_r, line_a, line_cov, segs, seg_start, r, alpha, c
             if ext_n[j] == 0:
                 continue
             d2 = plain.line_d2(line_r[i], line_a[i], line_cov[i], r[j], alpha[j], cov[j])
-            t = segs[seg_start[i]:seg_start[i + 1]] @ np.array([-math.sin(alpha[j]), math.cos(alpha[j])])
+            t = segs[seg_start[i]:seg_start[i + 1]] @ np.array([-ts[j], tc[j]])
             if d2 <= gate and any(plain.meets_extent(min(t0, t1), max(t0, t1), ext, ext_n, j, gap) for t0, t1 in t):
                 out.append((i, j, d2))
     return out
@@ -1016,8 +996,8 @@ def test_gate_pairs_looking_only_at_the_near_rows_finds_every_pair(kernels):
                                                                                                          gap)
         tc, ts, hull = np.cos(alpha), np.sin(alpha), _hulls(ext, ext_n)
         assert r.size >= NEAR_ROWS_FROM  # the path with the cut
-        expected = _pairs_by_brute_force(line_r, line_a, line_cov, segs, seg_start, r, alpha, cov, ext, ext_n, gate,
-                                         gap)
+        expected = _pairs_by_brute_force(line_r, line_a, line_cov, segs, seg_start, r, alpha, tc, ts, cov, ext, ext_n,
+                                         gate, gap)
         li, rows, cost = k.gate_pairs(line_r, line_a, line_cov, segs, seg_start, r, alpha, tc, ts, cov, ext, ext_n,
                                       hull, gate, gap)
         assert list(zip(li.tolist(), rows.tolist(), cost.tolist(), strict=True)) == expected, scene
@@ -1032,8 +1012,9 @@ def test_gate_pairs_looking_only_at_the_near_rows_finds_every_pair(kernels):
     assert lost_if_tighter > 0
 
 
-def _merge_pairs_by_brute_force(queries, r, alpha, cov, ext, ext_n, gate, gap):
-    """`merge_pairs`' (a, b, cost) triples by the full test of every pair, in numpy."""
+def _merge_pairs_by_brute_force(queries, r, alpha, tc, ts, cov, ext, ext_n, gate, gap):
+    """`merge_pairs`' (a, b, cost) triples by the full test of every pair, in numpy (``tc``,
+    ``ts``: the rows' cos and sin of alpha, as the kernel is given them)."""
     from mapping import _linemap_kernel as plain
 
     out = []
@@ -1042,9 +1023,8 @@ def _merge_pairs_by_brute_force(queries, r, alpha, cov, ext, ext_n, gate, gap):
             if b == a or ext_n[a] == 0 or ext_n[b] == 0:
                 continue
             d2 = plain.line_d2(r[a], alpha[a], cov[a], r[b], alpha[b], cov[b])
-            dx, dy = -math.sin(alpha[b]), math.cos(alpha[b])
-            base = r[a] * (math.cos(alpha[a]) * dx + math.sin(alpha[a]) * dy)
-            scale = -math.sin(alpha[a]) * dx + math.cos(alpha[a]) * dy
+            dx, dy = -ts[b], tc[b]
+            base, scale = r[a] * (tc[a] * dx + ts[a] * dy), -ts[a] * dx + tc[a] * dy
             t = base + scale * ext[a, :ext_n[a]]
             if d2 <= gate and any(plain.meets_extent(min(t0, t1), max(t0, t1), ext, ext_n, b, gap) for t0, t1 in t):
                 out.append((int(a), b, d2))
@@ -1089,7 +1069,7 @@ def test_merge_pairs_looking_only_at_the_rows_near_the_touched_ones_finds_every_
         ext_n = np.concatenate((ext_n, np.ones(len(extra_r), np.intp)))
         tc, ts, hull = np.cos(alpha), np.sin(alpha), _hulls(ext, ext_n)
         assert r.size >= NEAR_ROWS_FROM
-        expected = _merge_pairs_by_brute_force(queries, r, alpha, cov, ext, ext_n, gate, gap)
+        expected = _merge_pairs_by_brute_force(queries, r, alpha, tc, ts, cov, ext, ext_n, gate, gap)
         first, second, cost = k.merge_pairs(queries, r, alpha, tc, ts, cov, ext, ext_n, hull, gate, gap)
         assert list(zip(first.tolist(), second.tolist(), cost.tolist(), strict=True)) == expected
         found += len(expected)
